@@ -1,0 +1,430 @@
+"""Compact, versioned binary encoding of `comms.messages`, one radio frame per message.
+
+Problem: every message must cross an XBee link as a single RF packet, so fragmentation by
+the radio (slow, and absent for broadcasts) never happens, and must still carry what a
+rover, a unit or the ground station needs.
+
+Frame layout (little-endian; `comms.auth` appends the tag and checks it):
+
+    offset size field
+    0      1    version (FORMAT_VERSION)
+    1      1    message type (see TYPE_CODES)
+    2      2    sender id
+    4      4    sequence number
+    8      6    timestamp, ms since the Unix epoch (48 bits)
+    14     n    body (per message type, below)
+    14+n   12   HMAC-SHA256 tag, truncated (comms.auth)
+
+`MAX_FRAME` = 66 bytes. Justification: it is the smallest single-packet payload among the
+XBee 3 configurations we use without APS security or source routing (Zigbee/DigiMesh
+unicast with encryption EE=1: 66; broadcast encrypted 74; unencrypted 84/92; 802.15.4
+95/100), so a frame never fragments whatever the EE setting; a transport should still read
+NP from its module and refuse to start when NP < MAX_FRAME. That leaves `MAX_BODY` = 40.
+
+Bodies and their largest encodings (body / whole frame):
+
+    VehicleState  (1) <H f f H B B B H I B H B + u16 ids   25 + 2·7 = 39 / 65 bytes
+        vehicle, x, y, heading (0.01°), mode, flags (bit 0 armed, bits 1-5 Link), battery %
+        (255 unknown), voltage (0.01 V, 65535 unknown), order id, autopilot link losses,
+        rejected frames, counts (high nibble vehicles, low nibble units), then the ids;
+        at most MAX_SEEN = 7 seen ids in all.
+    UnitBeacon    (2) <H f f B                              11 / 37 bytes
+    OrderPart     (3) <I H 6s B B + WAYPOINTS_PER_PART·(f f) 14 + 8·3 = 38 / 64 bytes
+        order, vehicle, expiry ms (48 bits), part, parts, waypoints (x, y float32)
+    OrderAck      (4) <I H B B B                            9 / 35 bytes
+    OrderProgress (5) <I H B H H f                          15 / 41 bytes
+    OrderRefusal  (6) <I H B H                              9 / 35 bytes
+
+Coordinates travel as float32 (≈ 1 mm resolution at 10 km from the origin); `decode` returns
+the float32 value. A relocation order with more than WAYPOINTS_PER_PART waypoints is split
+into up to 255 numbered parts (`split_order`), each its own signed frame, and put back
+together by a `Reassembler`. `decode` never raises: it returns a `Rejection`.
+
+Complexity: O(frame length) per encode/decode.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import operator
+import struct
+from dataclasses import dataclass
+
+from comms.messages import (
+    Link, Message, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal,
+    ProgressStatus, RefusalReason, RelocationOrder, UnitBeacon, VehicleState,
+)
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+MAX_FRAME = 66
+TAG_SIZE = 12
+HEADER = struct.Struct("<BBHI6s")
+HEADER_SIZE = HEADER.size  # 14
+MAX_BODY = MAX_FRAME - HEADER_SIZE - TAG_SIZE  # 40
+MAX_SEEN = 7
+WAYPOINTS_PER_PART = 3
+MAX_PARTS = 255
+
+_STATE = struct.Struct("<HffHBBBHIBHB")
+_BEACON = struct.Struct("<HffB")
+_PART = struct.Struct("<IH6sBB")
+_POINT = struct.Struct("<ff")
+_ACK = struct.Struct("<IHBBB")
+_PROGRESS = struct.Struct("<IHBHHf")
+_REFUSAL = struct.Struct("<IHBH")
+
+TYPE_CODES: dict[type, int] = {
+    VehicleState: 1, UnitBeacon: 2, OrderPart: 3, OrderAck: 4, OrderProgress: 5, OrderRefusal: 6,
+}
+_TYPES = {code: cls for cls, code in TYPE_CODES.items()}
+
+
+class CodecError(ValueError):
+    """A message that cannot be encoded (a value out of its field's range)."""
+
+
+class RejectReason(enum.Enum):
+    TRUNCATED = "truncated"
+    OVERSIZE = "oversize"
+    WRONG_VERSION = "wrong version"
+    UNKNOWN_TYPE = "unknown type"
+    BAD_BYTES = "bad bytes"
+    BAD_TAG = "bad tag"
+    REPLAY = "replay"
+    STALE = "stale"
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why a frame was dropped; callers count these by `reason`."""
+
+    reason: RejectReason
+    detail: str = ""
+
+    def __bool__(self) -> bool:  # a rejection is never a usable result
+        return False
+
+
+@dataclass(frozen=True)
+class Frame:
+    sender: int
+    seq: int
+    timestamp_ms: int
+    message: Message
+
+
+# ---------------------------------------------------------------- encoding
+
+
+def encode(message: Message, sender: int, seq: int, timestamp_ms: int) -> bytes:
+    """The frame of `message` without its tag. Raises CodecError for out-of-range values."""
+    code = TYPE_CODES.get(type(message))
+    if code is None:
+        raise CodecError(f"cannot encode {type(message).__name__}")
+    _check_uint(sender, 16, "sender")
+    _check_uint(seq, 32, "sequence")
+    _check_uint(timestamp_ms, 48, "timestamp")
+    body = _ENCODERS[code](message)
+    assert len(body) <= MAX_BODY, (type(message).__name__, len(body))
+    return HEADER.pack(FORMAT_VERSION, code, sender, seq, timestamp_ms.to_bytes(6, "little")) + body
+
+
+def _encode_state(m: VehicleState) -> bytes:
+    seen = tuple(m.seen_vehicles) + tuple(m.seen_units)
+    if len(seen) > MAX_SEEN:
+        raise CodecError(f"at most {MAX_SEEN} seen vehicles and units fit a frame, got {len(seen)}")
+    for i in seen:
+        _check_uint(i, 16, "seen id")
+    _check_uint(m.vehicle_id, 16, "vehicle id")
+    _check_uint(int(m.links), 5, "links")
+    battery = 255 if m.battery_pct is None else _check_uint(int(m.battery_pct), 8, "battery", hi=100)
+    voltage = 0xFFFF if m.voltage is None else round(_finite(m.voltage, "voltage") * 100)
+    _check_uint(voltage, 16, "voltage")
+    heading = round(_finite(m.heading, "heading") % 360.0 * 100) % 36000
+    _check_uint(m.order_id, 32, "order id")
+    flags = int(bool(m.armed)) | (int(m.links) << 1)
+    return _STATE.pack(
+        m.vehicle_id, _f32(m.x, "x"), _f32(m.y, "y"), heading, int(Mode(m.mode)), flags, battery,
+        voltage, m.order_id, min(int(m.autopilot_link_losses), 255), min(int(m.rejected), 0xFFFF),
+        (len(m.seen_vehicles) << 4) | len(m.seen_units),
+    ) + struct.pack(f"<{len(seen)}H", *seen)
+
+
+def _encode_beacon(m: UnitBeacon) -> bytes:
+    _check_uint(m.unit_id, 16, "unit id")
+    _check_uint(m.fix, 8, "fix")
+    return _BEACON.pack(m.unit_id, _f32(m.x, "x"), _f32(m.y, "y"), m.fix)
+
+
+def _encode_part(m: OrderPart) -> bytes:
+    _check_uint(m.order_id, 32, "order id")
+    _check_uint(m.vehicle_id, 16, "vehicle id")
+    _check_uint(m.expiry_ms, 48, "expiry")
+    if not 1 <= m.parts <= MAX_PARTS or not 0 <= m.part < m.parts:
+        raise CodecError(f"part {m.part} of {m.parts} is not a valid part number")
+    if not 1 <= len(m.waypoints) <= WAYPOINTS_PER_PART:
+        raise CodecError(f"an order part holds 1..{WAYPOINTS_PER_PART} waypoints, got {len(m.waypoints)}")
+    points = b"".join(_POINT.pack(_f32(x, "waypoint x"), _f32(y, "waypoint y")) for x, y in m.waypoints)
+    return _PART.pack(m.order_id, m.vehicle_id, m.expiry_ms.to_bytes(6, "little"), m.part, m.parts) + points
+
+
+def _encode_ack(m: OrderAck) -> bytes:
+    _check_uint(m.order_id, 32, "order id")
+    _check_uint(m.vehicle_id, 16, "vehicle id")
+    _check_uint(m.parts_received, 8, "parts received")
+    _check_uint(m.parts, 8, "parts")
+    return _ACK.pack(m.order_id, m.vehicle_id, m.parts_received, m.parts, int(bool(m.complete)))
+
+
+def _encode_progress(m: OrderProgress) -> bytes:
+    _check_uint(m.order_id, 32, "order id")
+    _check_uint(m.vehicle_id, 16, "vehicle id")
+    _check_uint(m.reached, 16, "reached")
+    _check_uint(m.total, 16, "total")
+    return _PROGRESS.pack(m.order_id, m.vehicle_id, int(ProgressStatus(m.status)), m.reached, m.total,
+                          _f32(max(m.remaining_m, 0.0), "remaining"))
+
+
+def _encode_refusal(m: OrderRefusal) -> bytes:
+    _check_uint(m.order_id, 32, "order id")
+    _check_uint(m.vehicle_id, 16, "vehicle id")
+    _check_uint(m.index, 16, "index")
+    return _REFUSAL.pack(m.order_id, m.vehicle_id, int(RefusalReason(m.reason)), m.index)
+
+
+_ENCODERS = {1: _encode_state, 2: _encode_beacon, 3: _encode_part, 4: _encode_ack,
+             5: _encode_progress, 6: _encode_refusal}
+
+
+def _check_uint(value: int, bits: int, what: str, hi: int | None = None) -> int:
+    top = (1 << bits) - 1 if hi is None else hi
+    try:
+        number = operator.index(value)
+    except TypeError:
+        raise CodecError(f"{what} must be an integer, got {value!r}") from None
+    if not 0 <= number <= top:
+        raise CodecError(f"{what} must be in 0..{top}, got {value!r}")
+    return number
+
+
+def _finite(value: float, what: str) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise CodecError(f"{what} must be finite, got {value!r}")
+    return value
+
+
+_F32_MAX = 3.4028234663852886e38
+
+
+def _f32(value: float, what: str) -> float:
+    value = _finite(value, what)
+    if abs(value) > _F32_MAX:
+        raise CodecError(f"{what} does not fit a float32: {value!r}")
+    return value
+
+
+# ---------------------------------------------------------------- decoding
+
+
+def peek_header(data: bytes) -> tuple[int, int, int, int, int] | Rejection:
+    """(version, type, sender, seq, timestamp_ms) of a frame, or why it has none."""
+    if len(data) < HEADER_SIZE:
+        return Rejection(RejectReason.TRUNCATED, f"{len(data)} bytes, a header needs {HEADER_SIZE}")
+    version, code, sender, seq, ts = HEADER.unpack_from(data)
+    return version, code, sender, seq, int.from_bytes(ts, "little")
+
+
+def decode(data: bytes) -> Frame | Rejection:
+    """The message in an (untagged) frame. Never raises."""
+    try:
+        return _decode(bytes(data))
+    except Exception as exc:  # noqa: BLE001 - the contract is "never raises"; log what slipped through
+        log.debug("frame decode failed", exc_info=True)
+        return Rejection(RejectReason.BAD_BYTES, f"{type(exc).__name__}: {exc}")
+
+
+def _decode(data: bytes) -> Frame | Rejection:
+    head = peek_header(data)
+    if isinstance(head, Rejection):
+        return head
+    version, code, sender, seq, ts = head
+    if version != FORMAT_VERSION:
+        return Rejection(RejectReason.WRONG_VERSION, f"version {version}, expected {FORMAT_VERSION}")
+    if code not in _TYPES:
+        return Rejection(RejectReason.UNKNOWN_TYPE, f"type {code}")
+    body = data[HEADER_SIZE:]
+    if len(body) > MAX_BODY:
+        return Rejection(RejectReason.OVERSIZE, f"body of {len(body)} bytes, at most {MAX_BODY}")
+    message = _DECODERS[code](body)
+    if isinstance(message, Rejection):
+        return message
+    return Frame(sender, seq, ts, message)
+
+
+def _bad(detail: str) -> Rejection:
+    return Rejection(RejectReason.BAD_BYTES, detail)
+
+
+def _need(body: bytes, size: int, what: str, exact: bool = True) -> Rejection | None:
+    if len(body) < size:
+        return Rejection(RejectReason.TRUNCATED, f"{what}: {len(body)} bytes, needs {size}")
+    if exact and len(body) != size:
+        return _bad(f"{what}: {len(body)} bytes, expected {size}")
+    return None
+
+
+def _all_finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _decode_state(body: bytes) -> VehicleState | Rejection:
+    if (r := _need(body, _STATE.size, "vehicle state", exact=False)):
+        return r
+    (vid, x, y, heading, mode, flags, battery, voltage, order, reconnects, rejected,
+     counts) = _STATE.unpack_from(body)
+    n_vehicles, n_units = counts >> 4, counts & 0xF
+    if (r := _need(body, _STATE.size + 2 * (n_vehicles + n_units), "vehicle state")):
+        return r
+    if n_vehicles + n_units > MAX_SEEN or not _all_finite(x, y) or heading >= 36000 \
+            or flags >> 6 or mode not in Mode._value2member_map_ or battery > 100 and battery != 255:
+        return _bad("vehicle state: field out of range")
+    ids = struct.unpack_from(f"<{n_vehicles + n_units}H", body, _STATE.size)
+    return VehicleState(
+        vehicle_id=vid, x=x, y=y, heading=heading / 100.0, mode=Mode(mode), armed=bool(flags & 1),
+        battery_pct=None if battery == 255 else battery,
+        voltage=None if voltage == 0xFFFF else voltage / 100.0, links=Link(flags >> 1),
+        order_id=order, autopilot_link_losses=reconnects, rejected=rejected,
+        seen_vehicles=ids[:n_vehicles], seen_units=ids[n_vehicles:],
+    )
+
+
+def _decode_beacon(body: bytes) -> UnitBeacon | Rejection:
+    if (r := _need(body, _BEACON.size, "unit beacon")):
+        return r
+    uid, x, y, fix = _BEACON.unpack(body)
+    if not _all_finite(x, y):
+        return _bad("unit beacon: position not finite")
+    return UnitBeacon(uid, x, y, fix)
+
+
+def _decode_part(body: bytes) -> OrderPart | Rejection:
+    if (r := _need(body, _PART.size + _POINT.size, "order part", exact=False)):
+        return r
+    order, vid, expiry, part, parts = _PART.unpack_from(body)
+    rest = len(body) - _PART.size
+    n = rest // _POINT.size
+    if rest % _POINT.size or n > WAYPOINTS_PER_PART:
+        return _bad(f"order part: {rest} bytes of waypoints")
+    if not 1 <= parts or part >= parts:
+        return _bad(f"order part: part {part} of {parts}")
+    points = tuple(_POINT.unpack_from(body, _PART.size + k * _POINT.size) for k in range(n))
+    if not all(_all_finite(*p) for p in points):
+        return _bad("order part: waypoint not finite")
+    return OrderPart(order, vid, int.from_bytes(expiry, "little"), part, parts, points)
+
+
+def _decode_ack(body: bytes) -> OrderAck | Rejection:
+    if (r := _need(body, _ACK.size, "order ack")):
+        return r
+    order, vid, received, parts, complete = _ACK.unpack(body)
+    if complete > 1 or received > parts:
+        return _bad("order ack: field out of range")
+    return OrderAck(order, vid, received, parts, bool(complete))
+
+
+def _decode_progress(body: bytes) -> OrderProgress | Rejection:
+    if (r := _need(body, _PROGRESS.size, "order progress")):
+        return r
+    order, vid, status, reached, total, remaining = _PROGRESS.unpack(body)
+    if status not in ProgressStatus._value2member_map_ or not math.isfinite(remaining) \
+            or remaining < 0 or reached > total:
+        return _bad("order progress: field out of range")
+    return OrderProgress(order, vid, ProgressStatus(status), reached, total, remaining)
+
+
+def _decode_refusal(body: bytes) -> OrderRefusal | Rejection:
+    if (r := _need(body, _REFUSAL.size, "order refusal")):
+        return r
+    order, vid, reason, index = _REFUSAL.unpack(body)
+    if reason not in RefusalReason._value2member_map_:
+        return _bad(f"order refusal: reason {reason}")
+    return OrderRefusal(order, vid, RefusalReason(reason), index)
+
+
+_DECODERS = {1: _decode_state, 2: _decode_beacon, 3: _decode_part, 4: _decode_ack,
+             5: _decode_progress, 6: _decode_refusal}
+
+
+# ---------------------------------------------------------------- order parts
+
+
+def split_order(order: RelocationOrder) -> tuple[OrderPart, ...]:
+    """The numbered parts that carry `order`, WAYPOINTS_PER_PART waypoints each."""
+    points = tuple((float(x), float(y)) for x, y in order.waypoints)
+    if not points:
+        raise CodecError("an order needs at least one waypoint")
+    chunks = [points[i:i + WAYPOINTS_PER_PART] for i in range(0, len(points), WAYPOINTS_PER_PART)]
+    if len(chunks) > MAX_PARTS:
+        raise CodecError(f"at most {MAX_PARTS * WAYPOINTS_PER_PART} waypoints fit an order, got {len(points)}")
+    return tuple(OrderPart(order.order_id, order.vehicle_id, order.expiry_ms, k, len(chunks), chunk)
+                 for k, chunk in enumerate(chunks))
+
+
+@dataclass(frozen=True)
+class Pending:
+    """An order still missing parts: `received` of `parts` so far."""
+
+    order_id: int
+    received: int
+    parts: int
+
+
+@dataclass(frozen=True)
+class PartsMismatch:
+    """A part that disagrees with earlier parts of the same order (vehicle, expiry or count)."""
+
+    order_id: int
+    detail: str
+
+
+class Reassembler:
+    """Collects `OrderPart`s into `RelocationOrder`s.
+
+    At most `max_pending` incomplete orders are kept (the oldest is dropped first) and an
+    incomplete order is forgotten `timeout_ms` after its first part. A repeated part is
+    harmless. Memory is O(max_pending · MAX_PARTS).
+    """
+
+    def __init__(self, max_pending: int = 8, timeout_ms: int = 10_000) -> None:
+        self.max_pending = max_pending
+        self.timeout_ms = timeout_ms
+        self._pending: dict[tuple[int, int], tuple[int, OrderPart, dict[int, OrderPart]]] = {}
+
+    def add(self, sender: int, part: OrderPart, now_ms: int) -> RelocationOrder | Pending | PartsMismatch:
+        self._expire(now_ms)
+        key = (sender, part.order_id)
+        if key not in self._pending:
+            while len(self._pending) >= self.max_pending:
+                self._pending.pop(next(iter(self._pending)))
+            self._pending[key] = (now_ms, part, {})
+        _, first, parts = self._pending[key]
+        if (part.vehicle_id, part.expiry_ms, part.parts) != (first.vehicle_id, first.expiry_ms, first.parts):
+            del self._pending[key]
+            return PartsMismatch(part.order_id, f"part {part.part} disagrees with part {first.part}")
+        parts[part.part] = part
+        if len(parts) < part.parts:
+            return Pending(part.order_id, len(parts), part.parts)
+        del self._pending[key]
+        waypoints = tuple(p for k in range(part.parts) for p in parts[k].waypoints)
+        return RelocationOrder(part.order_id, part.vehicle_id, waypoints, part.expiry_ms)
+
+    def _expire(self, now_ms: int) -> None:
+        for key in [k for k, (t0, _, _) in self._pending.items() if now_ms - t0 > self.timeout_ms]:
+            log.info("order %d from %d: parts never all arrived", key[1], key[0])
+            del self._pending[key]
+

@@ -1,0 +1,175 @@
+"""Messages that flow between rovers, units and the ground station.
+
+Plain frozen dataclasses, independent of how they travel: `comms.codec` packs them into
+compact versioned frames, `comms.auth` signs those frames, and a `comms.transport.Transport`
+carries them. Coordinates are the world's local metric frame (x east, y north, metres);
+headings are compass degrees (0 = north, clockwise, in [0, 360)); times are milliseconds
+since the Unix epoch.
+
+Vehicle, unit and ground-station identities share one 16-bit id space (`sender` in a frame).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+#: the largest id a vehicle, unit or ground station may have (16 bits on the wire)
+MAX_ID = 0xFFFF
+
+
+class Mode(enum.IntEnum):
+    """Autopilot mode as reported in a vehicle state (ArduPilot Rover names)."""
+
+    UNKNOWN = 0
+    MANUAL = 1
+    HOLD = 2
+    AUTO = 3
+    RTL = 4
+    GUIDED = 5
+
+    @classmethod
+    def from_name(cls, name: str | None) -> "Mode":
+        """The mode called `name` (case-insensitive); UNKNOWN for anything else."""
+        try:
+            return cls[str(name).upper()]
+        except KeyError:
+            return cls.UNKNOWN
+
+
+class Link(enum.IntFlag):
+    """Health of a rover's links, as bits of `VehicleState.links`; a set bit means up."""
+
+    NONE = 0
+    AUTOPILOT = 1  # MAVLink heartbeats arriving
+    ZENOH = 2  # at least one Zenoh peer or router connected
+    XBEE = 4  # radio module open and answering
+    GPS = 8  # position fix
+    CAMERA = 16  # frames arriving
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """What a rover tells everyone about itself, a few times a second.
+
+    `battery_pct` is None when the autopilot does not know it; `voltage` likewise (volts).
+    `seen_vehicles` / `seen_units` are the ids the rover currently has line of sight to.
+    `autopilot_link_losses` counts autopilot links lost (and then sought again) since the daemon started
+    (saturating at 255); `rejected` counts frames the rover dropped (forged, replayed,
+    stale, malformed; saturating at 65535). `order_id` is the order being executed, 0 if none.
+    """
+
+    vehicle_id: int
+    x: float
+    y: float
+    heading: float
+    mode: Mode = Mode.UNKNOWN
+    armed: bool = False
+    battery_pct: int | None = None
+    voltage: float | None = None
+    links: Link = Link.NONE
+    order_id: int = 0
+    autopilot_link_losses: int = 0
+    rejected: int = 0
+    seen_vehicles: tuple[int, ...] = ()
+    seen_units: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class UnitBeacon:
+    """A mobile unit's position report. `fix` is the GNSS fix quality (0 none, 1 GPS, 2 DGPS, 4 RTK...)."""
+
+    unit_id: int
+    x: float
+    y: float
+    fix: int = 1
+
+
+@dataclass(frozen=True)
+class RelocationOrder:
+    """Drive `vehicle_id` through `waypoints` in order; void after `expiry_ms`.
+
+    On the wire an order travels as one or more `OrderPart`s (see `comms.codec.split_order`).
+    """
+
+    order_id: int
+    vehicle_id: int
+    waypoints: tuple[tuple[float, float], ...]
+    expiry_ms: int
+
+
+@dataclass(frozen=True)
+class OrderPart:
+    """Part `part` (0-based) of `parts` of a relocation order: a slice of its waypoints."""
+
+    order_id: int
+    vehicle_id: int
+    expiry_ms: int
+    part: int
+    parts: int
+    waypoints: tuple[tuple[float, float], ...]
+
+
+@dataclass(frozen=True)
+class OrderAck:
+    """Receipt of an order. `complete` is True once every part has arrived, the path passed
+    the rover's checks and the autopilot took it; before that it acknowledges `parts_received`
+    of `parts`."""
+
+    order_id: int
+    vehicle_id: int
+    parts_received: int
+    parts: int
+    complete: bool
+
+
+class ProgressStatus(enum.IntEnum):
+    EN_ROUTE = 0
+    ARRIVED = 1
+    ABORTED = 2  # replaced by a newer order, or the daemon stopped
+    FAILED = 3  # the autopilot refused or lost the vehicle
+
+
+@dataclass(frozen=True)
+class OrderProgress:
+    """How far an accepted order has got: `reached` of `total` waypoints, `remaining_m` along the path."""
+
+    order_id: int
+    vehicle_id: int
+    status: ProgressStatus
+    reached: int
+    total: int
+    remaining_m: float
+
+
+class RefusalReason(enum.IntEnum):
+    """Why a rover refused an authenticated order. `OrderRefusal.index` names the waypoint
+    (or leg, leg k ending at waypoint k; leg 0 starts at the vehicle) where it applies."""
+
+    EXPIRED = 1
+    WRONG_VEHICLE = 2
+    OUTSIDE_BOUNDARY = 3
+    WAYPOINT_IN_OBSTACLE = 4
+    LEG_BLOCKED = 5
+    BAD_PARTS = 6  # parts of one order disagree, or never all arrived
+    TOO_MANY_WAYPOINTS = 7
+    AUTOPILOT_DOWN = 8
+    AUTOPILOT_REJECTED = 9
+    NO_POSITION = 10
+    BAD_WAYPOINT = 11  # not a finite number
+
+
+@dataclass(frozen=True)
+class OrderRefusal:
+    order_id: int
+    vehicle_id: int
+    reason: RefusalReason
+    index: int = 0
+
+
+Message = VehicleState | UnitBeacon | OrderPart | OrderAck | OrderProgress | OrderRefusal
+
+__all__ = [
+    "MAX_ID", "Mode", "Link", "VehicleState", "UnitBeacon", "RelocationOrder", "OrderPart",
+    "OrderAck", "ProgressStatus", "OrderProgress", "RefusalReason", "OrderRefusal", "Message",
+]

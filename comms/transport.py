@@ -1,0 +1,116 @@
+"""The transport interface every sightlink daemon talks through, and the fleet's key space.
+
+A `Transport` moves opaque byte strings (signed frames from `comms.auth`) under string keys:
+publish/subscribe for streams (vehicle states, unit beacons, order progress) and
+request/reply with a timeout for orders. Callbacks and handlers run in the asyncio loop that
+opened the transport, never in a transport thread, so daemons need no locks.
+
+Keys (`FleetKeys`), for fleet `<fleet>`:
+
+    sightlink/@v1/<fleet>/vehicle/<id>/state     VehicleState, published by the vehicle
+    sightlink/@v1/<fleet>/vehicle/<id>/order     queried with OrderPart frames; the reply is an
+                                                 OrderAck or OrderRefusal frame, or an error
+                                                 reply naming why the frame was dropped
+    sightlink/@v1/<fleet>/vehicle/<id>/progress  OrderProgress, published by the vehicle
+    sightlink/@v1/<fleet>/unit/<id>/beacon       UnitBeacon, published by the unit
+
+`@v1` is a Zenoh verbatim chunk: wildcards never match it, so a subscriber to
+`sightlink/**` does not receive another format version by accident. Ids are decimal.
+"""
+
+from __future__ import annotations
+
+import abc
+import re
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+from planning.errors import SightlinkError
+
+_FLEET = re.compile(r"[A-Za-z0-9_-]{1,32}")
+
+
+@dataclass(frozen=True)
+class FleetKeys:
+    """Key expressions of one fleet."""
+
+    fleet: str
+
+    def __post_init__(self) -> None:
+        if not _FLEET.fullmatch(self.fleet):
+            raise SightlinkError(f"fleet name must be 1-32 letters, digits, '-' or '_', got {self.fleet!r}")
+
+    @property
+    def prefix(self) -> str:
+        return f"sightlink/@v1/{self.fleet}"
+
+    def state(self, vehicle: int | str = "*") -> str:
+        return f"{self.prefix}/vehicle/{vehicle}/state"
+
+    def order(self, vehicle: int | str) -> str:
+        return f"{self.prefix}/vehicle/{vehicle}/order"
+
+    def progress(self, vehicle: int | str = "*") -> str:
+        return f"{self.prefix}/vehicle/{vehicle}/progress"
+
+    def beacon(self, unit: int | str = "*") -> str:
+        return f"{self.prefix}/unit/{unit}/beacon"
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One answer to a request. `ok` False carries a short reason (a dropped frame)."""
+
+    payload: bytes
+    ok: bool = True
+
+
+class Closeable(abc.ABC):
+    @abc.abstractmethod
+    def close(self) -> None: ...
+
+
+#: subscriber callback: (key, payload)
+Callback = Callable[[str, bytes], None]
+#: request handler: (key, payload) -> reply, or None to send no reply at all
+Handler = Callable[[str, bytes], Awaitable[Reply | None]]
+
+
+class TransportError(RuntimeError):
+    """The transport could not be opened or has failed."""
+
+
+class Transport(abc.ABC):
+    """Publish/subscribe and request/reply over some network. Use as an async context manager."""
+
+    @abc.abstractmethod
+    async def open(self) -> None: ...
+
+    @abc.abstractmethod
+    async def close(self) -> None: ...
+
+    @abc.abstractmethod
+    async def publish(self, key: str, payload: bytes) -> None: ...
+
+    @abc.abstractmethod
+    def subscribe(self, key: str, callback: Callback) -> Closeable:
+        """Call `callback(key, payload)` in the loop for every sample matching `key` (wildcards allowed)."""
+
+    @abc.abstractmethod
+    def serve(self, key: str, handler: Handler) -> Closeable:
+        """Answer requests on `key` with `await handler(key, payload)`."""
+
+    @abc.abstractmethod
+    async def request(self, key: str, payload: bytes, timeout: float) -> list[Reply]:
+        """Every reply received within `timeout` seconds (empty if nobody answered)."""
+
+    @abc.abstractmethod
+    def connected(self) -> bool:
+        """True while at least one other node is reachable."""
+
+    async def __aenter__(self) -> "Transport":
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()

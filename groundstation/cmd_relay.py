@@ -1,0 +1,389 @@
+"""`relay-map`, `relay-chain`, `relay-tree`: where relays should stand (dissertation ch. 2).
+
+    sightlink-gs relay-map WORLD --operator X,Y --relays M [--grid STEP] [model flags] --save MAP.npz [--json]
+    sightlink-gs relay-chain (WORLD --operator X,Y [--grid STEP] [model flags] | --map MAP.npz)
+                 --unit X,Y --relays K [--json] [--plot FILE.png] [--qgc-plan FILE.plan]
+    sightlink-gs relay-tree WORLD --operator X,Y --unit X,Y [--unit X,Y ...] --relays M [--grid STEP]
+                 [model flags] [--method exact|enumerate] [--json] [--plot FILE.png] [--qgc-plan FILE.plan]
+
+Model flags: --model los|radio|logdistance, --alpha, --gamma, --range, and for logdistance
+--pl0, --exponent, --tx-power, --antenna-gain, --sensitivity, --attenuation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from groundstation.args import point, positive
+from planning.errors import SightlinkError
+
+_MODEL_DEFAULTS = {
+    "model": "los", "alpha": 1.0, "gamma": 10.0, "range": None, "pl0": 40.0, "exponent": 2.5,
+    "tx_power": 20.0, "antenna_gain": 4.0, "sensitivity": -100.0, "attenuation": 1.0,
+}
+
+#: Algorithm 2 refuses to enumerate more relay sets than this
+ENUMERATE_LIMIT = 2_000_000
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("relay-map", help="build and save a communication map (Algorithm 1)",
+                              description="Build the communication map of an operator position once and "
+                                          "save it, so that relay-chain answers any unit position quickly.")
+    p.add_argument("world", help="world: built-in name or GeoJSON / map_server YAML file")
+    p.add_argument("--operator", type=point, required=True, metavar="X,Y")
+    p.add_argument("--relays", type=_count, required=True, metavar="M", help="most relays a chain may use")
+    _grid_flags(p)
+    _model_flags(p)
+    p.add_argument("--save", required=True, metavar="MAP.npz", help="where to write the map")
+    p.add_argument("--json", action="store_true", help="print a JSON object")
+    p.set_defaults(handler=run_map)
+
+    p = subparsers.add_parser("relay-chain", help="optimal relay chain from the operator to a unit",
+                              description="The least-cost chain of at most K relays from the operator "
+                                          "to a unit (eq. 2.4), from a saved map or built on the spot.")
+    p.add_argument("world", nargs="?", help="world (not needed with --map)")
+    p.add_argument("--operator", type=point, metavar="X,Y")
+    p.add_argument("--map", metavar="MAP.npz", help="a map saved by relay-map")
+    p.add_argument("--unit", type=point, required=True, metavar="X,Y")
+    p.add_argument("--relays", type=_count, required=True, metavar="K")
+    _grid_flags(p)
+    _model_flags(p)
+    _output_flags(p)
+    p.set_defaults(handler=run_chain)
+
+    p = subparsers.add_parser("relay-tree", help="optimal relay tree from the operator to several units",
+                              description="The least-cost tree of at most M relays rooted at the operator "
+                                          "with every unit as a leaf (eq. 2.5).")
+    p.add_argument("world", help="world: built-in name or GeoJSON / map_server YAML file")
+    p.add_argument("--operator", type=point, required=True, metavar="X,Y")
+    p.add_argument("--unit", type=point, action="append", required=True, metavar="X,Y",
+                   help="a unit position; repeat for each unit")
+    p.add_argument("--relays", type=_count, required=True, metavar="M")
+    p.add_argument("--method", choices=("exact", "enumerate"), default="exact",
+                   help="exact: subset DP (default); enumerate: Algorithm 2, small grids only")
+    _grid_flags(p)
+    _model_flags(p)
+    _output_flags(p)
+    p.set_defaults(handler=run_tree)
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _grid_flags(p) -> None:
+    # STEP is checked by make_grid so that STEP <= 0 gets the project's one-line error
+    p.add_argument("--grid", type=_number, metavar="STEP",
+                   help="grid cell side in metres (default: longer side of the world / 32)")
+    p.add_argument("--force", action="store_true", help="allow grids over 200,000 nodes")
+
+
+def _model_flags(p) -> None:
+    g = p.add_argument_group("link model")
+    g.add_argument("--model", choices=("los", "radio", "logdistance"), help="link cost model (default los)")
+    g.add_argument("--alpha", type=positive, help="free-space loss coefficient α (default 1)")
+    g.add_argument("--gamma", type=_number, help="obstacle weight γ per metre, radio model (default 10)")
+    g.add_argument("--range", type=positive, help="no link at or beyond this distance (default none)")
+    g.add_argument("--pl0", type=_number, help="logdistance: loss at 1 m in dB (default 40)")
+    g.add_argument("--exponent", type=positive, help="logdistance: path-loss exponent n (default 2.5)")
+    g.add_argument("--tx-power", type=_number, help="logdistance: transmit power dBm (default 20)")
+    g.add_argument("--antenna-gain", type=_number, help="logdistance: both antennas' gain dB (default 4)")
+    g.add_argument("--sensitivity", type=_number, help="logdistance: receiver sensitivity dBm (default -100)")
+    g.add_argument("--attenuation", type=_number,
+                   help="logdistance: dB/m inside obstacles without attenuation_db_per_m (default 1)")
+
+
+def _output_flags(p) -> None:
+    p.add_argument("--json", action="store_true", help="print a JSON object")
+    p.add_argument("--plot", metavar="FILE.png", help="draw world, grid, shadow region and links")
+    p.add_argument("--qgc-plan", metavar="FILE.plan", help="write the relay positions as a QGroundControl plan")
+
+
+def _model_given(args) -> list[str]:
+    return [f"--{k.replace('_', '-')}" for k in _MODEL_DEFAULTS if getattr(args, k, None) is not None]
+
+
+def _link_model(args):
+    from planning.linkmodel import LinkModel
+
+    v = {k: (getattr(args, k) if getattr(args, k) is not None else d) for k, d in _MODEL_DEFAULTS.items()}
+    return LinkModel(kind=v["model"], alpha=v["alpha"], gamma=v["gamma"], range=v["range"], pl0_db=v["pl0"],
+                     exponent=v["exponent"], tx_power_dbm=v["tx_power"], antenna_gain_db=v["antenna_gain"],
+                     sensitivity_dbm=v["sensitivity"], attenuation_db_per_m=v["attenuation"])
+
+
+class _Progress:
+    """Progress of a long build on stderr, only when stderr is a terminal."""
+
+    def __init__(self, what: str) -> None:
+        self.what = what
+        self.on = sys.stderr.isatty()
+        self.last = None
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if not self.on:
+            return
+        key = (stage, int(fraction * 100))
+        if key != self.last:
+            self.last = key
+            sys.stderr.write(f"\r{self.what}: {stage} {key[1]:3d}%\x1b[K")
+            sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.on and self.last is not None:
+            sys.stderr.write("\r\x1b[K")
+            sys.stderr.flush()
+
+
+def _build(args, world, max_relays: int, timing: dict):
+    from planning.relaymap import CommunicationMap, make_grid
+
+    t = time.perf_counter()
+    grid = make_grid(world, args.grid, force=args.force)
+    timing["grid"] = time.perf_counter() - t
+    model = _link_model(args)
+    progress = _Progress("communication map")
+    t = time.perf_counter()
+    try:
+        cmap = CommunicationMap.build(world, args.operator, model, grid, max_relays, progress=progress)
+    finally:
+        progress.done()
+    timing["build"] = time.perf_counter() - t
+    return cmap
+
+
+def run_map(args) -> int:
+    from planning.world import load_world
+
+    timing: dict = {}
+    world = load_world(args.world)
+    cmap = _build(args, world, args.relays, timing)
+    t = time.perf_counter()
+    path = Path(args.save)
+    try:
+        with open(path, "wb") as fp:
+            cmap.save(fp)
+    except OSError as exc:
+        raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
+    timing["save"] = time.perf_counter() - t
+    shadow = {str(k): int(len(cmap.shadow(k))) for k in range(cmap.max_relays + 1)}
+    out = {
+        "map": str(path), "world": world.name, "operator": list(cmap.operator), "max_relays": cmap.max_relays,
+        "model": cmap.model.params(), "grid": _grid_json(cmap.grid), "shadow": shadow, "timing": _timing(timing),
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"communication map for operator ({_fmt(cmap.operator)}) in world '{world.name}', "
+              f"{cmap.grid.n} grid nodes (step {cmap.grid.step:g} m), up to {cmap.max_relays} relays, "
+              f"model {cmap.model.kind}: saved to {path}")
+        print("nodes the relays cannot serve (shadow region): "
+              + ", ".join(f"{k} relays: {v}" for k, v in shadow.items()))
+        print(f"built in {timing['build']:.3f} s")
+    return 0
+
+
+def run_chain(args) -> int:
+    from planning.relaymap import CommunicationMap
+    from planning.world import load_world
+
+    timing: dict = {}
+    if args.map:
+        extra = _model_given(args) + (["--grid"] if args.grid is not None else [])
+        if extra:
+            raise SightlinkError(f"a saved map fixes the link model and grid; drop {' '.join(extra)} "
+                                 f"or rebuild the map with relay-map")
+        world = load_world(args.world) if args.world else None
+        t = time.perf_counter()
+        try:
+            with open(args.map, "rb") as fp:
+                cmap = CommunicationMap.load(fp, world)
+        except OSError as exc:
+            raise SightlinkError(f"cannot read map {args.map}: {exc.strerror}") from None
+        timing["load"] = time.perf_counter() - t
+        if args.operator is not None and np.hypot(*(np.subtract(args.operator, cmap.operator))) > 1e-9:
+            raise SightlinkError(f"the map was built for the operator at ({_fmt(cmap.operator)}), "
+                                 f"not ({_fmt(args.operator)}); rebuild it with relay-map")
+        world = cmap.world
+    else:
+        if not args.world or args.operator is None:
+            raise SightlinkError("relay-chain needs WORLD and --operator, or --map MAP.npz")
+        world = load_world(args.world)
+        cmap = _build(args, world, args.relays, timing)
+    t = time.perf_counter()
+    chain = cmap.chain(args.unit, args.relays)
+    timing["chain"] = time.perf_counter() - t
+    out = _result_json(chain, cmap.model, cmap.grid, timing)
+    out.update(unit=list(chain.unit), operator=list(chain.operator), max_relays=chain.max_relays)
+    if not chain.feasible:
+        out["message"] = (f"no chain of at most {args.relays} relays reaches the unit at ({_fmt(chain.unit)}): "
+                          f"it is in the shadow region")
+    _outputs(args, world, cmap.model, cmap.grid.points, cmap.shadow(args.relays), chain, [chain.unit])
+    if args.json:
+        print(json.dumps(out))
+    elif not chain.feasible:
+        print(out["message"])
+    else:
+        print(f"chain to unit ({_fmt(chain.unit)}) with {chain.relays_used} of at most {args.relays} relays, "
+              f"cost {chain.cost:.6g} (model {cmap.model.kind}, {cmap.grid.n} grid nodes)")
+        _print_links(chain)
+    return 0
+
+
+def run_tree(args) -> int:
+    from math import comb
+
+    from planning.relaymap import make_grid
+    from planning.relaytree import relay_tree, tree_costs
+    from planning.world import load_world, require_free
+
+    timing: dict = {}
+    world = load_world(args.world)
+    require_free(world, args.operator, "operator")
+    units = require_free(world, args.unit, "unit")
+    t = time.perf_counter()
+    grid = make_grid(world, args.grid, force=args.force)
+    timing["grid"] = time.perf_counter() - t
+    model = _link_model(args)
+    if args.method == "enumerate":
+        sets = sum(comb(grid.n, k) for k in range(min(args.relays, grid.n) + 1))
+        if sets > ENUMERATE_LIMIT:
+            raise SightlinkError(f"--method enumerate would try {sets:.3g} relay sets on {grid.n} nodes; "
+                                 f"use --method exact or a coarser --grid")
+    progress = _Progress("relay tree")
+    t = time.perf_counter()
+    try:
+        costs = tree_costs(world, args.operator, units, model, grid.points, progress=progress)
+    finally:
+        progress.done()
+    timing["costs"] = time.perf_counter() - t
+    t = time.perf_counter()
+    tree = relay_tree(world, args.operator, units, model, grid.points, args.relays, args.method, costs)
+    timing["tree"] = time.perf_counter() - t
+    out = _result_json(tree, model, grid, timing)
+    out.update(units=units.tolist(), operator=list(tree.operator), max_relays=tree.max_relays, method=tree.method)
+    if not tree.feasible:
+        out["message"] = f"no tree of at most {args.relays} relays reaches every unit"
+    from planning.relaymap import CommunicationMap
+
+    shadow = np.zeros(0, np.int64)
+    if args.plot:  # the plot shades the nodes that M relays cannot serve as a unit
+        cmap = CommunicationMap.build(world, args.operator, model, grid, args.relays, costs=costs.grid_grid)
+        shadow = cmap.shadow(args.relays)
+    _outputs(args, world, model, grid.points, shadow, tree, [tuple(u) for u in units])
+    if args.json:
+        print(json.dumps(out))
+    elif not tree.feasible:
+        print(out["message"])
+    else:
+        print(f"tree to {len(units)} units with {tree.relays_used} of at most {args.relays} relays, "
+              f"cost {tree.cost:.6g} (model {model.kind}, {grid.n} grid nodes, method {tree.method})")
+        _print_links(tree)
+    return 0
+
+
+# ---------------------------------------------------------------------- output helpers
+def _fmt(p) -> str:
+    return f"{p[0]:g}, {p[1]:g}"
+
+
+def _finite(x: float):
+    return float(x) if math.isfinite(x) else None
+
+
+def _grid_json(grid) -> dict:
+    return {"step": grid.step, "nodes": grid.n}
+
+
+def _timing(timing: dict) -> dict:
+    return {k: round(v, 6) for k, v in timing.items()}
+
+
+def _result_json(res, model, grid, timing: dict) -> dict:
+    out = {
+        "cost": _finite(res.cost),
+        "feasible": bool(res.feasible),
+        "relays": res.relays.tolist(),
+        "relays_used": res.relays_used,
+        "links": res.links.tolist(),
+        "link_costs": [float(c) for c in res.link_costs],
+        "model": model.params(),
+        "grid": _grid_json(grid),
+        "timing": _timing(timing),
+    }
+    if model.kind == "logdistance":
+        out["link_loss_db"] = [model.budget_db + 10 * math.log10(c) for c in res.link_costs]
+    return out
+
+
+def _print_links(res) -> None:
+    for (a, b), c in zip(res.links, res.link_costs):
+        print(f"  ({_fmt(a)}) -> ({_fmt(b)})  cost {c:.6g}")
+
+
+def _outputs(args, world, model, points, shadow, res, units) -> None:
+    if args.plot:
+        from groundstation.plot_relay import plot_relays
+
+        plot_relays(args.plot, world, points, shadow, res, units, model)
+    if args.qgc_plan:
+        if not res.feasible:
+            raise SightlinkError("no relay positions to write: the units cannot be served")
+        _write_qgc(args.qgc_plan, world, res)
+
+
+def _write_qgc(path: str, world, res) -> None:
+    try:
+        from groundstation.qgc import write_plan
+    except ImportError:  # the shared writer is not there yet: same format, kept here
+        write_plan = _write_plan
+    if world.origin is None:
+        raise SightlinkError(f"--qgc-plan needs the world's geographic origin; world '{world.name}' has none")
+    latlons = world.to_geo(res.relays.reshape(-1, 2)) if res.relays_used else np.zeros((0, 2))
+    home = world.to_geo(np.asarray(res.operator, float).reshape(1, 2))[0]
+    try:
+        write_plan(path, [tuple(map(float, ll)) for ll in latlons], (float(home[0]), float(home[1])))
+    except OSError as exc:
+        raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
+
+
+def _write_plan(path, latlons, home, alt: float = 0.0) -> None:
+    """QGroundControl `.plan` (JSON) with one waypoint (MAV_CMD_NAV_WAYPOINT) per position."""
+    items = [{
+        "type": "SimpleItem", "autoContinue": True, "command": 16, "doJumpId": i + 1, "frame": 3,
+        "params": [0, 0, 0, None, float(lat), float(lon), alt], "AMSLAltAboveTerrain": None, "Altitude": alt,
+        "AltitudeMode": 1,
+    } for i, (lat, lon) in enumerate(latlons)]
+    plan = {
+        "fileType": "Plan", "version": 1, "groundStation": "sightlink",
+        "mission": {"version": 2, "firmwareType": 3, "vehicleType": 10, "cruiseSpeed": 1,
+                    "hoverSpeed": 1, "items": items,
+                    "plannedHomePosition": [float(home[0]), float(home[1]), alt]},
+        "geoFence": {"version": 2, "circles": [], "polygons": []},
+        "rallyPoints": {"version": 2, "points": []},
+    }
+    Path(path).write_text(json.dumps(plan, indent=2))

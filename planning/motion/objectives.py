@@ -1,0 +1,354 @@
+"""Cost objectives for RRT*: scalar and vector, additive and non-additive (§5.4-5.7).
+
+Problem
+    Each tree node carries a cost label L(x) = (l_1(x), ..., l_n(x)) (eq. 5.1 of the
+    dissertation). A motion from x to y has an arc cost vector c(x, y). Additive components
+    (length, time, exposure) accumulate, l(y) = l(x) + c(x, y) (eq. 5.8); non-additive ones
+    (visibility of a unit, clearance) are computed in place for the motion and averaged with
+    the parent's label, l(y) = (l(x) + c(x, y)) / 2 (eq. 5.9).
+
+Definitions (the numbers every method reports)
+    - length: metres driven (reversing counts as driving).
+    - time: seconds at ``speed``, reversing ``reverse_factor`` times slower.
+    - exposure: metres of the motion from which an adversary is in LoS within its firing range.
+    - visibility cost of a unit: the fraction of the motion's length from which the unit is
+      *not* in LoS within ``sight_range`` (0 = always seen, 1 = never seen).
+    - clearance cost: ``scale / (scale + d)`` for the smallest distance d of the motion to
+      the world's edges (1 when touching, towards 0 far from everything).
+
+Interface (as OMPL's ``OptimizationObjective``: the planner never adds or compares costs)
+    ``motion_cost`` (arc costs of a batch of motions), ``combine`` (eq. 5.8/5.9),
+    ``identity``/``root_cost``, ``infinite``, ``is_better``, ``choose_parent`` (which candidate
+    parent; eq. 5.2-5.7 for the Pareto method), ``rewire_mask`` (which neighbours take the
+    new node as parent; eq. 5.10-5.11), ``select`` (which goal node is the solution) and
+    ``path_cost`` (a whole path's cost vector, from which the reported numbers come).
+
+Methods
+    ``pareto``: the multi-objective rule of the dissertation: Pareto filtering of the near
+    nodes (eq. 5.2-5.4), utopia-normalised parent choice (eq. 5.5-5.7) with priority weights
+    alpha, rewiring only when every component improves (eq. 5.10-5.11).
+    ``weighted``: a weighted sum of the components divided by fixed scales.
+    ``tchebycheff``: the largest weighted, scaled distance to the utopia point (0, ..., 0).
+    With a single component all three are plain RRT* (Karaman & Frazzoli).
+
+Complexity
+    O(K n) for K candidates and n components, plus the LoS tests of the sampled motions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planning.motion.statespace import Steering
+from planning.world import World
+
+__all__ = [
+    "Component",
+    "Length",
+    "Time",
+    "Exposure",
+    "Visibility",
+    "Clearance",
+    "Objective",
+    "PathLength",
+    "pareto_front",
+]
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Poses sampled along a batch of motions, shared by every component."""
+
+    poses: np.ndarray  # (P, 3)
+    which: np.ndarray  # (P,) motion index of each pose
+    weight: np.ndarray  # (P,) fraction of its motion's length each pose stands for (sums to 1 per motion)
+
+
+def _samples(steering: Steering, resolution: float) -> Samples:
+    poses, which = steering.interpolate(resolution)
+    n = np.bincount(which, minlength=len(steering))
+    first = np.cumsum(n) - n
+    idx = np.arange(which.shape[0]) - first[which]
+    # trapezoid weights: the end poses of a motion stand for half a piece each
+    w = np.where((idx == 0) | (idx == n[which] - 1), 0.5, 1.0) / np.maximum(n[which] - 1, 1)
+    w = np.where(n[which] == 1, 1.0, w)
+    return Samples(poses, which, w)
+
+
+def _per_motion(samples: Samples, values: np.ndarray, k: int) -> np.ndarray:
+    return np.bincount(samples.which, weights=samples.weight * values, minlength=k)
+
+
+class Component:
+    """One objective l_i. ``local`` gives its arc cost c_i for each motion of a batch."""
+
+    name = "component"
+    additive = True
+    needs_samples = False
+    scale = 1.0  # a typical magnitude, for the scalarised methods and normalisation floors
+
+    def local(self, steering: Steering, samples: Samples | None) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+
+class Length(Component):
+    """Metres driven (additive)."""
+
+    name = "length"
+
+    def __init__(self, scale: float = 1.0):
+        self.scale = float(scale)
+
+    def local(self, steering, samples):
+        return steering.length
+
+
+class Time(Component):
+    """Seconds at ``speed`` m/s; reversing is ``reverse_factor`` times slower (additive)."""
+
+    name = "time"
+
+    def __init__(self, speed: float = 1.0, reverse_factor: float = 2.0, scale: float = 1.0):
+        self.speed, self.reverse_factor, self.scale = float(speed), float(reverse_factor), float(scale)
+
+    def local(self, steering, samples):
+        seg = steering.lengths
+        return (np.where(seg < 0, -seg * self.reverse_factor, seg)).sum(axis=1) / self.speed
+
+
+class Exposure(Component):
+    """Metres from which some adversary is in LoS within its firing range (additive)."""
+
+    name = "exposure"
+    needs_samples = True
+
+    def __init__(self, world: World, adversaries: np.ndarray, ranges: np.ndarray, scale: float = 1.0):
+        self.world = world
+        self.adversaries = np.asarray(adversaries, float).reshape(-1, 2)
+        self.ranges = np.broadcast_to(np.asarray(ranges, float), (len(self.adversaries),)).copy()
+        self.scale = float(scale)
+
+    def seen(self, xy: np.ndarray) -> np.ndarray:
+        """(P,) True where a point is in LoS of some adversary within its range."""
+        from planning.visibility import visible
+
+        out = np.zeros(len(xy), bool)
+        for a, r in zip(self.adversaries, self.ranges):
+            close = np.hypot(xy[:, 0] - a[0], xy[:, 1] - a[1]) <= r
+            if close.any():
+                idx = np.flatnonzero(close)
+                out[idx] |= visible(self.world, xy[idx], a[None, :])[:, 0]
+        return out
+
+    def local(self, steering, samples):
+        frac = _per_motion(samples, self.seen(samples.poses[:, :2]).astype(float), len(steering))
+        return frac * steering.length
+
+
+class Visibility(Component):
+    """Fraction of a motion's length from which ``unit`` is not in LoS within range (non-additive)."""
+
+    name = "visibility"
+    additive = False
+    needs_samples = True
+
+    def __init__(self, world: World, unit: np.ndarray, sight_range: float | None = None, scale: float = 1.0):
+        self.world = world
+        self.unit = np.asarray(unit, float).reshape(1, 2)
+        self.sight_range = sight_range
+        self.scale = float(scale)
+
+    def unseen(self, xy: np.ndarray) -> np.ndarray:
+        """(P,) True where the unit is not in LoS (within range) of a point."""
+        from planning.visibility import visible
+
+        out = np.ones(len(xy), bool)
+        close = np.ones(len(xy), bool)
+        if self.sight_range is not None:
+            close = np.hypot(xy[:, 0] - self.unit[0, 0], xy[:, 1] - self.unit[0, 1]) <= self.sight_range
+        if close.any():
+            idx = np.flatnonzero(close)
+            out[idx] = ~visible(self.world, xy[idx], self.unit)[:, 0]
+        return out
+
+    def local(self, steering, samples):
+        return _per_motion(samples, self.unseen(samples.poses[:, :2]).astype(float), len(steering))
+
+
+class Clearance(Component):
+    """``scale / (scale + d)`` for the motion's smallest distance d to the world (non-additive)."""
+
+    name = "clearance"
+    additive = False
+    needs_samples = True
+
+    def __init__(self, validity, scale: float = 5.0):
+        self.validity = validity
+        self.scale = float(scale)
+
+    def local(self, steering, samples):
+        c = self.validity.clearance(samples.poses[:, :2])
+        dmin = np.full(len(steering), np.inf)
+        np.minimum.at(dmin, samples.which, c)
+        return self.scale / (self.scale + dmin)
+
+
+def pareto_front(costs: np.ndarray) -> np.ndarray:
+    """(K,) True for the rows of ``costs`` (K, n) that no other row dominates (eq. 5.2-5.4).
+
+    Row j dominates row i when it is <= in every component and < in at least one; equal
+    rows do not remove each other.
+    """
+    le = (costs[:, None, :] <= costs[None, :, :] + _EPS).all(axis=2)  # le[j, i]: j <= i everywhere
+    lt = (costs[:, None, :] < costs[None, :, :] - _EPS).any(axis=2)
+    dominated = (le & lt).any(axis=0)
+    return ~dominated
+
+
+class Objective:
+    """A vector of components with a rule to compare them (``pareto``, ``weighted``, ``tchebycheff``).
+
+    Parameters
+    ----------
+    components : sequence of Component
+    method : str
+        ``pareto`` (eq. 5.2-5.11), ``weighted`` (weighted sum) or ``tchebycheff``.
+    weights : array, optional
+        Priority weights alpha_i (pareto) or scalarisation weights (the others); default
+        equal weights summing to 1.
+    resolution : float
+        Sampling step along motions for the non-additive and exposure components.
+    floors : array, optional
+        Smallest normaliser of each component in eq. 5.7, so a zero utopia value (the root's
+        zero length, a unit always in sight) cannot divide by zero; default each
+        component's ``scale`` times 0.05.
+    """
+
+    def __init__(self, components, method: str = "pareto", weights=None, resolution: float = 0.5, floors=None):
+        if method not in ("pareto", "weighted", "tchebycheff"):
+            raise ValueError(f"unknown objective method {method!r}")
+        self.components = tuple(components)
+        if not self.components:
+            raise ValueError("an objective needs at least one component")
+        self.method = method
+        self.m = len(self.components)
+        self.names = tuple(c.name for c in self.components)
+        self.additive = np.array([c.additive for c in self.components])
+        self.scales = np.array([c.scale for c in self.components], float)
+        w = np.full(self.m, 1.0 / self.m) if weights is None else np.asarray(weights, float)
+        if w.shape != (self.m,) or (w < 0).any() or not np.isfinite(w).all() or w.sum() <= 0:
+            raise ValueError(f"weights must be {self.m} non-negative numbers")
+        self.weights = w / w.sum()
+        self.resolution = float(resolution)
+        self.floors = self.scales * 0.05 if floors is None else np.asarray(floors, float)
+        self._needs_samples = any(c.needs_samples for c in self.components)
+        #: the planner may use steering lengths directly as arc costs
+        self.length_only = self.m == 1 and isinstance(self.components[0], Length)
+
+    # ----------------------------------------------------------- OMPL-style basics
+    def identity(self) -> np.ndarray:
+        return np.zeros(self.m)
+
+    def infinite(self) -> np.ndarray:
+        return np.full(self.m, np.inf)
+
+    def motion_cost(self, steering: Steering) -> np.ndarray:
+        """Arc costs c(x, y) of a batch of motions, (K, m)."""
+        samples = _samples(steering, self.resolution) if self._needs_samples else None
+        return np.stack([c.local(steering, samples) for c in self.components], axis=1)
+
+    def combine(self, parent: np.ndarray, arc: np.ndarray) -> np.ndarray:
+        """Label of a child from its parent's label and the arc cost (eq. 5.8, 5.9)."""
+        return np.where(self.additive, parent + arc, 0.5 * (parent + arc))
+
+    def root_cost(self, steering_at_root: Steering) -> np.ndarray:
+        """Label of the root: zero additive costs, in-place non-additive values at the start."""
+        arc = self.motion_cost(steering_at_root)[0]
+        return np.where(self.additive, 0.0, arc)
+
+    def scalarise(self, costs: np.ndarray) -> np.ndarray:
+        """A scalar order for the ``weighted`` and ``tchebycheff`` methods (K,)."""
+        z = costs / self.scales
+        if self.method == "tchebycheff":
+            return (self.weights * np.abs(z)).max(axis=-1)
+        return (self.weights * z).sum(axis=-1)
+
+    def is_better(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """a better than b: dominates (pareto) or has a smaller scalarisation."""
+        if self.method == "pareto":
+            return bool((a <= b + _EPS).all() and (a < b - _EPS).any())
+        return bool(self.scalarise(a) < self.scalarise(b) - _EPS)
+
+    # ------------------------------------------------------------- tree decisions
+    def _normalised(self, labels: np.ndarray, arcs: np.ndarray | None) -> np.ndarray:
+        """Eq. 5.5-5.7: sum_i alpha_i (l_i / l*_i + c_i / c*_i) over candidates."""
+        lstar = np.maximum(labels.min(axis=0), self.floors)
+        score = (self.weights * labels / lstar).sum(axis=1)
+        if arcs is not None:
+            cstar = np.maximum(arcs.min(axis=0), self.floors)
+            score = score + (self.weights * arcs / cstar).sum(axis=1)
+        return score
+
+    def parent_order(self, labels: np.ndarray, arcs: np.ndarray) -> np.ndarray:
+        """Candidate parents in order of preference (indices into the K candidates).
+
+        ``labels`` (K, m) are the candidates' labels, ``arcs`` (K, m) the arc costs to the
+        new node. For ``pareto`` only the non-dominated candidates are returned (eq. 5.4),
+        best first by eq. 5.7; otherwise all, by the scalarised new label.
+        """
+        if self.method == "pareto" and self.m > 1:
+            front = np.flatnonzero(pareto_front(labels))
+            score = self._normalised(labels[front], arcs[front])
+            return front[np.argsort(score, kind="stable")]
+        return np.argsort(self.scalarise(self.combine(labels, arcs)), kind="stable")
+
+    def rewire_mask(self, new_label: np.ndarray, arcs: np.ndarray, labels: np.ndarray,
+                    parent_labels: np.ndarray) -> np.ndarray:
+        """(K,) True where a neighbour should take the new node as its parent.
+
+        ``arcs`` (K, m) from the new node to the neighbours, ``labels`` the neighbours'
+        current labels, ``parent_labels`` their current parents' labels. Pareto: eq. 5.10 on
+        every additive component and eq. 5.11 on every non-additive one, with at least one
+        strict improvement of the new label; otherwise: the scalarised label improves.
+        """
+        cand = self.combine(new_label[None, :], arcs)
+        if self.method == "pareto" and self.m > 1:
+            add = self.additive
+            ok = (cand[:, add] <= labels[:, add] + _EPS).all(axis=1)
+            if (~add).any():
+                ok &= (new_label[~add][None, :] <= parent_labels[:, ~add] + _EPS).all(axis=1)
+            return ok & (cand < labels - _EPS).any(axis=1)
+        return self.scalarise(cand) < self.scalarise(labels) - _EPS
+
+    def select(self, labels: np.ndarray) -> int:
+        """Index of the goal node whose label is the solution (pareto: eq. 5.5-5.7 on the front)."""
+        if self.method == "pareto" and self.m > 1:
+            front = np.flatnonzero(pareto_front(labels))
+            return int(front[np.argmin(self._normalised(labels[front], None))])
+        return int(np.argmin(self.scalarise(labels)))
+
+    # ------------------------------------------------------------------- paths
+    def path_cost(self, steering: Steering) -> np.ndarray:
+        """Cost vector of the path made of the motions of ``steering`` in order, (m,).
+
+        Additive components are summed; non-additive ones are the length-weighted mean of
+        their arc values, so a path's visibility cost is the fraction of its length from
+        which the unit is not seen.
+        """
+        arcs = self.motion_cost(steering)
+        length = steering.length
+        total = length.sum()
+        mean = (arcs * length[:, None]).sum(axis=0) / total if total > 0 else arcs.mean(axis=0)
+        return np.where(self.additive, arcs.sum(axis=0), mean)
+
+
+class PathLength(Objective):
+    """Plain RRT*: path length only (the single-objective baseline)."""
+
+    def __init__(self):
+        super().__init__([Length()], method="weighted")

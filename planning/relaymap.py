@@ -1,0 +1,378 @@
+"""The communication map: optimal relay chains from a static operator (dissertation §2.4).
+
+Problem (MULTI-RELAY CHAIN, Problem 1): given the operator s, a unit r and at most K relays
+standing on grid nodes, find relay positions q_1..q_k (k ≤ K) minimising the chain cost
+f_C^L = f_C(s, q_1) + Σ f_C(q_i, q_{i+1}) + f_C(q_k, r) of eq. (2.4); k = 0 is the direct link.
+
+Grid: square cells of side `step` tile the bounding box of the boundary from its min corner;
+a node is a cell centre in free space (the set Ω of §2.4).
+
+Algorithm 1 of the dissertation explores the layered graph 𝒢 (eq. 2.6–2.7) breadth first and
+keeps, per layer, a node only where it improves on every earlier layer. The same structure is
+kept here as two arrays instead of one object per node:
+
+    dist[k, v]   = least cost of a chain s → … → v in which v is reached with at most
+                   k relays before it (layer l_{k+1} of 𝒢 together with all earlier layers),
+    parent[k, v] = the node before v on that chain (-1: the operator), to be read in layer k-1,
+
+computed by hop-limited min-plus relaxations over the n×n cost matrix C:
+dist[0] = f_C(s, ·) and dist[k] = min(dist[k-1], min_u dist[k-1, u] + C[u, ·]), where only the
+rows u that improved in layer k-1 can improve layer k (a Bellman–Ford frontier).
+
+A chain to any unit position r with at most k ≤ M relays then needs one vectorised pass,
+min(f_C(s, r), min_u dist[k-1, u] + f_C(u, r)), and a walk back along `parent`: the map is built
+once for (world, operator, link model, grid, M) and reused while the unit moves or the number of
+relays changes. The shadow region Φ^k of eq. (2.8) is {v : dist[k, v] = ∞}.
+
+Complexity: building is O(n²) link costs plus O(M·n·f) for the relaxations (f ≤ n frontier
+rows per layer), memory O(n²) for C during the build and O(M·n) for the map; a chain costs
+O(n) link costs plus O(n + k).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import BinaryIO, Callable
+
+import numpy as np
+
+from planning.errors import SightlinkError
+from planning.linkmodel import LinkModel, cost_matrix, link_costs
+
+log = logging.getLogger(__name__)
+
+#: a grid with more nodes than this needs `force=True` (`--force` on the CLI)
+MAX_NODES = 200_000
+
+#: format tag of saved maps
+MAP_FORMAT = "sightlink-communication-map/1"
+
+#: cost-matrix rows per min-plus block (bounds the (rows, n) temporaries)
+_RELAX_PAIRS = 1 << 22
+
+#: relative margin a longer chain must win by; ties keep the chain with fewer relays
+_TIE = 1e-12
+
+ProgressFn = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Grid nodes: centres of the square cells (side `step`) that lie in free space.
+
+    `points` (n, 2) are the node positions; `cells` (n, 2) their (column, row) cell indices;
+    `shape` = (columns, rows) of the tiling of the boundary's bounding box from `corner`.
+    """
+
+    step: float
+    corner: tuple[float, float]
+    shape: tuple[int, int]
+    points: np.ndarray = field(repr=False)
+    cells: np.ndarray = field(repr=False)
+
+    @property
+    def n(self) -> int:
+        return len(self.points)
+
+
+def default_step(world) -> float:
+    """The default grid step: the longer side of the bounding box over 32 (≈ 1,000 cells)."""
+    minx, miny, maxx, maxy = world.bounds
+    return max(maxx - minx, maxy - miny) / 32.0
+
+
+def make_grid(world, step: float | None = None, *, force: bool = False, max_nodes: int = MAX_NODES) -> Grid:
+    """The grid of `world` with cell side `step` (default :func:`default_step`).
+
+    Raises
+    ------
+    SightlinkError
+        `step` not a finite number > 0, no node in free space, or more than `max_nodes`
+        nodes (or cells) without `force`.
+    """
+    if step is None:
+        step = default_step(world)
+    if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
+        raise SightlinkError(f"grid step must be a finite number > 0, got {step}")
+    minx, miny, maxx, maxy = world.bounds
+    nx = max(1, math.ceil((maxx - minx) / step - 1e-9))
+    ny = max(1, math.ceil((maxy - miny) / step - 1e-9))
+    cells_total = nx * ny
+    too_many = f"use a larger --grid step or --force"
+    # counting free cells needs a point test per cell: refuse absurd tilings before trying
+    if not force and cells_total > 50 * max_nodes:
+        raise SightlinkError(f"grid step {step:g} gives {cells_total:,} cells, far over the limit of "
+                             f"{max_nodes:,} nodes; {too_many}")
+    rows = []
+    for j0 in range(0, ny, max(1, 1_000_000 // nx)):
+        j1 = min(ny, j0 + max(1, 1_000_000 // nx))
+        ii, jj = np.meshgrid(np.arange(nx), np.arange(j0, j1))
+        cells = np.column_stack([ii.ravel(), jj.ravel()])
+        pts = np.column_stack([minx + (cells[:, 0] + 0.5) * step, miny + (cells[:, 1] + 0.5) * step])
+        keep = world.contains(pts)
+        rows.append((cells[keep], pts[keep]))
+    cells = np.concatenate([c for c, _ in rows]) if rows else np.zeros((0, 2), int)
+    points = np.concatenate([p for _, p in rows]) if rows else np.zeros((0, 2))
+    if len(points) == 0:
+        raise SightlinkError(f"grid step {step:g} leaves no node in the free space of world '{world.name}'")
+    if not force and len(points) > max_nodes:
+        raise SightlinkError(f"grid step {step:g} gives {len(points):,} nodes, over the limit of "
+                             f"{max_nodes:,}; {too_many}")
+    return Grid(step=float(step), corner=(float(minx), float(miny)), shape=(nx, ny),
+                points=points, cells=cells.astype(np.int64))
+
+
+def world_hash(world) -> str:
+    """Hash of what a map depends on in the world: geometry and obstacle properties."""
+    h = hashlib.sha256(world.digest.encode())
+    h.update(json.dumps(list(world.obstacle_properties), sort_keys=True, default=str).encode())
+    return h.hexdigest()[:24]
+
+
+@dataclass(frozen=True)
+class Chain:
+    """An optimal relay chain operator → relays → unit (eq. 2.4).
+
+    `relays` (k, 2) in order from the operator; `relay_nodes` their grid node indices;
+    `links` (k+1, 2, 2) and `link_costs` (k+1,) the links in order. Infeasible: cost = inf,
+    no relays, no links.
+    """
+
+    operator: tuple[float, float]
+    unit: tuple[float, float]
+    max_relays: int
+    feasible: bool
+    cost: float
+    relays: np.ndarray = field(repr=False)
+    relay_nodes: np.ndarray = field(repr=False)
+    links: np.ndarray = field(repr=False)
+    link_costs: np.ndarray = field(repr=False)
+
+    @property
+    def relays_used(self) -> int:
+        return len(self.relays)
+
+
+@dataclass(frozen=True, eq=False)
+class CommunicationMap:
+    """The communication map M_c^s of Algorithm 1 for one operator position.
+
+    Build with :meth:`build`; query with :meth:`chain` and :meth:`shadow`. `dist` and `parent`
+    are (M+1, n) arrays as described in the module docstring.
+    """
+
+    world: object = field(repr=False)
+    operator: tuple[float, float]
+    model: LinkModel
+    grid: Grid = field(repr=False)
+    max_relays: int
+    dist: np.ndarray = field(repr=False)
+    parent: np.ndarray = field(repr=False)
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def build(
+        cls,
+        world,
+        operator,
+        model: LinkModel,
+        grid: Grid,
+        max_relays: int,
+        progress: ProgressFn | None = None,
+        costs: np.ndarray | None = None,
+    ) -> "CommunicationMap":
+        """Algorithm 1: the layered hop-limited shortest paths from `operator`.
+
+        Parameters
+        ----------
+        world, operator : the world and the operator's position (in free space).
+        model : link cost model; grid : from :func:`make_grid`; max_relays : M ≥ 0.
+        progress : optional callback(stage, fraction) for long builds.
+        costs : optional precomputed (n, n) grid cost matrix (diagonal inf).
+
+        Raises
+        ------
+        SightlinkError
+            operator outside free space, M < 0.
+        """
+        from planning.world import require_free
+
+        s = require_free(world, operator, "operator")[0]
+        M = _check_relays(max_relays, "max relays")
+        P = grid.points
+        n = len(P)
+        c0 = link_costs(world, model, np.broadcast_to(s, P.shape), P)
+        if M > 0 and costs is None:
+            log.info("communication map: link costs for %d grid nodes (%d pairs)", n, n * (n - 1) // 2)
+            costs = cost_matrix(world, model, P, progress=(lambda f: progress("link costs", f)) if progress else None)
+        dist = np.empty((M + 1, n))
+        parent = np.full((M + 1, n), -1, dtype=np.int32)
+        dist[0] = c0
+        frontier = np.flatnonzero(np.isfinite(c0))
+        for k in range(1, M + 1):
+            dist[k] = dist[k - 1]
+            parent[k] = parent[k - 1]
+            _relax(dist[k - 1], costs, frontier, dist[k], parent[k])
+            frontier = np.flatnonzero(dist[k] < dist[k - 1])
+            log.info("communication map: layer %d, %d nodes improved", k + 1, len(frontier))
+            if progress:
+                progress("layers", k / M)
+        return cls(world=world, operator=(float(s[0]), float(s[1])), model=model, grid=grid,
+                   max_relays=M, dist=dist, parent=parent)
+
+    # ------------------------------------------------------------------ queries
+    def chain(self, unit, k: int | None = None) -> Chain:
+        """The optimal chain to `unit` (any position in free space) with at most k ≤ M relays.
+
+        Raises
+        ------
+        SightlinkError
+            unit outside free space, k < 0 or k > M.
+        """
+        from planning.world import require_free
+
+        r = require_free(self.world, unit, "unit")[0]
+        k = self.max_relays if k is None else _check_relays(k, "relays")
+        if k > self.max_relays:
+            raise SightlinkError(f"{k} relays asked but the communication map was built for at most "
+                                 f"{self.max_relays}; rebuild it with --relays {k}")
+        s = np.asarray(self.operator)
+        P = self.grid.points
+        direct = float(link_costs(self.world, self.model, s[None], r[None])[0])
+        best, last = direct, -1
+        if k > 0:
+            to_unit = link_costs(self.world, self.model, P, np.broadcast_to(r, P.shape))
+            total = self.dist[k - 1] + to_unit
+            u = int(np.argmin(total))
+            # prefer the direct link on (near) ties: fewer relays for the same cost
+            if total[u] < direct * (1 - _TIE):
+                best, last = float(total[u]), u
+        if not math.isfinite(best):
+            return Chain(self.operator, (float(r[0]), float(r[1])), k, False, math.inf,
+                         np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 2, 2)), np.zeros(0))
+        nodes = []
+        layer, v = k - 1, last
+        while v >= 0:
+            nodes.append(v)
+            v = int(self.parent[layer, v])
+            layer -= 1
+        nodes = np.array(nodes[::-1], dtype=np.int64)
+        relays = P[nodes]
+        stops = np.vstack([s[None], relays, r[None]])
+        links = np.stack([stops[:-1], stops[1:]], axis=1)
+        costs = link_costs(self.world, self.model, links[:, 0], links[:, 1])
+        return Chain(self.operator, (float(r[0]), float(r[1])), k, True, float(costs.sum()),
+                     relays, nodes, links, costs)
+
+    def shadow(self, k: int) -> np.ndarray:
+        """Indices of the grid nodes that k relays cannot serve: Φ^k of eq. (2.8)."""
+        k = _check_relays(k, "relays")
+        if k > self.max_relays:
+            raise SightlinkError(f"shadow for {k} relays asked but the map was built for at most {self.max_relays}")
+        return np.flatnonzero(~np.isfinite(self.dist[k]))
+
+    # ------------------------------------------------------------------ persistence
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Everything needed to rebuild the map, as arrays (for `np.savez`)."""
+        meta = {
+            "format": MAP_FORMAT,
+            "world_hash": world_hash(self.world),
+            "world_name": self.world.name,
+            "operator": list(self.operator),
+            "model": self.model.params(),
+            "max_relays": self.max_relays,
+            "grid": {"step": self.grid.step, "corner": list(self.grid.corner), "shape": list(self.grid.shape)},
+        }
+        return {
+            "meta": np.array(json.dumps(meta)),
+            "world": np.array(json.dumps(self.world.to_geojson())),
+            "points": self.grid.points,
+            "cells": self.grid.cells,
+            "dist": self.dist,
+            "parent": self.parent,
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays, world=None) -> "CommunicationMap":
+        """Inverse of :meth:`to_arrays`; with `world`, check that the map was built for it.
+
+        Raises
+        ------
+        SightlinkError
+            not a communication map, inconsistent arrays, or built for another world.
+        """
+        from planning.world import World
+
+        try:
+            meta = json.loads(str(arrays["meta"][()]))
+            if meta.get("format") != MAP_FORMAT:
+                raise SightlinkError(f"not a sightlink communication map (format {meta.get('format')!r})")
+            stored = World.from_geojson(json.loads(str(arrays["world"][()])), name=meta.get("world_name"))
+            points = np.asarray(arrays["points"], dtype=float)
+            cells = np.asarray(arrays["cells"], dtype=np.int64)
+            dist = np.asarray(arrays["dist"], dtype=float)
+            parent = np.asarray(arrays["parent"], dtype=np.int32)
+            model = LinkModel.from_params(meta["model"])
+            M = int(meta["max_relays"])
+            g = meta["grid"]
+            grid = Grid(step=float(g["step"]), corner=tuple(map(float, g["corner"])),
+                        shape=tuple(map(int, g["shape"])), points=points, cells=cells)
+            operator = tuple(map(float, meta["operator"]))
+        except SightlinkError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise SightlinkError(f"not a valid communication map ({type(exc).__name__}: {exc})") from None
+        n = len(points)
+        if (points.shape != (n, 2) or cells.shape != (n, 2) or dist.shape != (M + 1, n)
+                or parent.shape != (M + 1, n) or M < 0 or np.isnan(dist).any()
+                or (parent < -1).any() or (parent >= n).any() or len(operator) != 2):
+            raise SightlinkError("communication map is damaged: its arrays do not fit together")
+        if world_hash(stored) != meta["world_hash"]:
+            raise SightlinkError("communication map is damaged: its world does not match its hash")
+        if world is not None and world_hash(world) != meta["world_hash"]:
+            raise SightlinkError(f"communication map was built for world '{stored.name}', "
+                                 f"not for '{world.name}'; rebuild it with relay-map")
+        return cls(world=world if world is not None else stored, operator=operator, model=model,
+                   grid=grid, max_relays=M, dist=dist, parent=parent)
+
+    def save(self, fp: BinaryIO) -> None:
+        """Write the map as `.npz` to an open binary file (the caller owns the file)."""
+        np.savez_compressed(fp, **self.to_arrays())
+
+    @classmethod
+    def load(cls, fp: BinaryIO, world=None) -> "CommunicationMap":
+        """Read a map written by :meth:`save` from an open binary file; see :meth:`from_arrays`."""
+        try:
+            data = fp.read()
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                arrays = {k: npz[k] for k in npz.files}
+        except SightlinkError:
+            raise
+        except Exception as exc:  # zipfile, pickle refusal, truncated data: all "not a map"
+            raise SightlinkError(f"not a readable communication map ({type(exc).__name__})") from None
+        return cls.from_arrays(arrays, world)
+
+
+def _check_relays(k, what: str) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise SightlinkError(f"{what} must be a whole number >= 0, got {k}")
+    return int(k)
+
+
+def _relax(prev: np.ndarray, costs: np.ndarray, rows: np.ndarray, out: np.ndarray, parent: np.ndarray) -> None:
+    """One min-plus layer: out[v] = min(out[v], min_{u in rows} prev[u] + costs[u, v]), in place."""
+    n = costs.shape[1]
+    block = max(1, _RELAX_PAIRS // max(n, 1))
+    for b0 in range(0, len(rows), block):
+        r = rows[b0:b0 + block]
+        cand = prev[r, None] + costs[r]
+        arg = np.argmin(cand, axis=0)
+        best = cand[arg, np.arange(n)]
+        better = best < out * (1 - _TIE)
+        out[better] = best[better]
+        parent[better] = r[arg[better]]

@@ -1,0 +1,465 @@
+"""Line of sight in a polygonal world: vectorised segment tests and exact visibility polygons.
+
+Problem
+    Two points of free space E see each other iff the closed segment between them lies in the
+    boundary polygon and crosses no obstacle interior (dissertation eq. 3.1). Grazing a vertex
+    or running along an edge is visible. An optional range caps the segment's length.
+
+Method
+    Every query reduces to one primitive, *first block*: the distance along a ray to the point
+    where it first enters blocked space (an obstacle interior or the outside of the boundary).
+    The ray enters blocked space only (a) by properly crossing an edge, (b) through a vertex,
+    when its direction lies strictly inside the vertex's blocked wedge, or (c) at its start,
+    when it starts on an edge or vertex pointing into the blocked side. Rings are oriented so
+    the blocked side is on the left of every edge, so (a)–(c) are sign tests on cross products,
+    evaluated for all rays × all edges at once with numpy.
+
+    A segment PQ is visible iff P and Q are free and first_block(P, Q − P) ≥ |PQ|.
+
+    The visibility polygon V(p) is exact: the critical directions are those of the vertices
+    seen from p; between two consecutive critical directions the first edge hit is fixed
+    (edges do not cross), so casting one ray per critical direction and one per gap gives,
+    for every direction, the distance to the visible boundary: a distance at the critical
+    directions themselves, and a supporting edge line over each open gap. The polygon's
+    vertices are the one-sided limits at each critical direction — the rotational sweep of
+    Asano / VisiLibity without its event queue. Zero-width spikes (a ray that slips exactly
+    between two obstacles touching at a point) have no area and are left out.
+
+    ``visible(P, Q)`` for N×M pairs builds this angular structure once per point of the
+    smaller set and answers the other set by binary search on angle, so the cost is
+    O(min(N, M)·V·E + N·M·log V) instead of O(N·M·E) for testing every segment against every
+    edge. ``visible_pairs`` (independent segments) tests every segment against every edge,
+    O(N·E), in chunks.
+
+Tolerance
+    ``world.tol`` (1e-9 of the world's extent): a point within tol of an edge's line is on it,
+    and a segment whose length exceeds the first-block distance by at most tol is visible.
+    Directions are compared with an angular tolerance of 1e-12 rad.
+
+Complexity
+    first_block: O(N·(V + E)) time, O(chunk·V) memory. visibility_polygon: O(V·E).
+    visible: O(min(N, M)·V·E + N·M·log V). blocked_length: O(N·E).
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+from planning.errors import SightlinkError
+from planning.world import World, as_points
+
+__all__ = [
+    "blocked_length",
+    "blocked_length_by_obstacle",
+    "first_block",
+    "visibility_polygon",
+    "visible",
+    "visible_pairs",
+]
+
+_ANG_EPS = 1e-12
+#: float64 elements per temporary array in one chunk of rays
+_CHUNK_ELEMENTS = 1 << 21
+
+
+@dataclass(frozen=True)
+class _Kernel:
+    """Per-world arrays for the ray primitive."""
+
+    a: np.ndarray  # (E, 2) edge starts = vertices
+    e: np.ndarray  # (E, 2) edge vectors
+    eu: np.ndarray  # (E, 2) unit edge vectors
+    length: np.ndarray  # (E,)
+    nxt: np.ndarray  # (E,) index of the edge (and vertex) that follows
+    cross_ae: np.ndarray  # (E,) cross(a, e)
+    w_out: np.ndarray  # (V, 2) unit direction of the outgoing edge at each vertex
+    w_in: np.ndarray  # (V, 2) unit direction back along the incoming edge
+    w_kind: np.ndarray  # (V,) +1 convex blocked wedge, -1 reflex, 0 straight
+    tol: float
+
+
+_KERNELS: "weakref.WeakKeyDictionary[World, _Kernel]" = weakref.WeakKeyDictionary()
+
+
+def _kernel(world: World) -> _Kernel:
+    k = _KERNELS.get(world)
+    if k is None:
+        edges = world.edges
+        a = edges[:, 0].copy()
+        e = edges[:, 1] - edges[:, 0]
+        length = np.hypot(e[:, 0], e[:, 1])
+        eu = e / length[:, None]
+        prev = world.edge_prev
+        w_out = eu
+        w_in = -eu[prev]
+        c = _cross(w_out, w_in)
+        kind = np.where(c > _ANG_EPS, 1, np.where(c < -_ANG_EPS, -1, 0)).astype(np.int8)
+        k = _Kernel(a, e, eu, length, world.edge_next.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
+        _KERNELS[world] = k
+    return k
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def _in_wedge(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Whether direction d[i] lies strictly inside the blocked wedge at vertex vtx[i]."""
+    w1, w0, kind = k.w_out[vtx], k.w_in[vtx], k.w_kind[vtx]
+    c1 = _cross(w1, d)  # > 0: d is counter-clockwise of the outgoing edge
+    c0 = _cross(d, w0)  # > 0: d is clockwise of the incoming edge (reversed)
+    convex = (c1 > _ANG_EPS) & (c0 > _ANG_EPS)
+    reflex = (c1 > _ANG_EPS) | (c0 > _ANG_EPS)
+    return np.where(kind > 0, convex, np.where(kind < 0, reflex, c1 > _ANG_EPS))
+
+
+def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, one_origin: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """First-block distance for rays origin[i] + t·d[i] (d unit), and the edge crossed there.
+
+    The edge is -1 when the ray is blocked at its start or through a vertex rather than by a
+    proper crossing. `one_origin` says all origins are equal (a fan of rays), which lets the
+    start-on-edge test run once.
+    """
+    n = len(origin)
+    t_best = np.full(n, np.inf)
+    e_best = np.full(n, -1, dtype=np.int64)
+    nv = len(k.a)
+    step = max(1, _CHUNK_ELEMENTS // max(nv, 1))
+    tol = k.tol
+    ax, ay = k.a[None, :, 0], k.a[None, :, 1]
+    for s in range(0, n, step):
+        o, dd = origin[s : s + step], d[s : s + step]
+        m = len(o)
+        dx, dy = dd[:, 0:1], dd[:, 1:2]
+        oo = o[:1] if one_origin else o
+        wx, wy = ax - oo[:, 0:1], ay - oo[:, 1:2]  # vertices relative to the origin(s)
+        # side of every vertex w.r.t. every ray line (cross(d, v - o)); the dense part
+        side = dx * wy
+        side -= dy * wx
+        pos, neg = side > tol, side < -tol
+        # (a) proper crossings. A ray enters blocked space only through an edge whose free
+        # (right) side faces its origin; with one origin the others are culled up front.
+        if one_origin:
+            fe = np.flatnonzero(_cross(k.e, oo[0] - k.a) < -tol)
+            fn = k.nxt[fe]
+            proper = pos[:, fe] & neg[:, fn]
+            proper |= neg[:, fe] & pos[:, fn]
+            ri, ej = np.nonzero(proper)
+            ei = fe[ej]
+        else:
+            proper = pos & neg[:, k.nxt]
+            proper |= neg & pos[:, k.nxt]
+            ri, ei = np.nonzero(proper)
+        # distance cross(a - o, e) / cross(d, e); few crossings per ray
+        orow = np.zeros(len(ri), dtype=np.int64) if one_origin else ri
+        num = _cross(k.a[ei] - oo[orow], k.e[ei])
+        t = num / (side[ri, k.nxt[ei]] - side[ri, ei])
+        ahead = t > tol
+        ri, ei, t = ri[ahead], ei[ahead], t[ahead]
+        t_min = np.full(m, np.inf)
+        np.minimum.at(t_min, ri, t)
+        e_idx = np.full(m, -1, dtype=np.int64)
+        first = t == t_min[ri]
+        e_idx[ri[first]] = ei[first]
+
+        # (b) through vertices on the ray line, (c) starting at a vertex
+        ri, vi = np.nonzero(~(pos | neg))
+        orow = np.zeros(len(ri), dtype=np.int64) if one_origin else ri
+        at = (dd[ri] * (k.a[vi] - oo[orow])).sum(axis=1)
+        front = at >= -tol
+        ri, vi, at = ri[front], vi[front], at[front]
+        t_vertex = np.full(m, np.inf)
+        if len(ri):
+            dv = dd[ri]
+            hit = _in_wedge(k, vi, dv) | (_in_wedge(k, vi, -dv) & (at > tol))
+            np.minimum.at(t_vertex, ri[hit], np.maximum(at[hit], 0.0))
+
+        # (c) starting on an edge's interior, pointing into the blocked side
+        perp = k.eu[None, :, 0] * (oo[:, 1:2] - ay) - k.eu[None, :, 1] * (oo[:, 0:1] - ax)
+        proj = k.eu[None, :, 0] * (oo[:, 0:1] - ax) + k.eu[None, :, 1] * (oo[:, 1:2] - ay)
+        on_edge = (np.abs(perp) <= tol) & (proj > tol) & (proj < k.length[None, :] - tol)
+        ri, ej = np.nonzero(on_edge)
+        start_blocked = np.zeros(m, dtype=bool)
+        if len(ri):
+            if one_origin:
+                into = (k.eu[None, ej, 0] * dy - k.eu[None, ej, 1] * dx) > _ANG_EPS
+                start_blocked = into.any(axis=1)
+            else:
+                into = _cross(k.eu[ej], dd[ri]) > _ANG_EPS
+                start_blocked[ri[into]] = True
+
+        t_all = np.where(start_blocked, 0.0, np.minimum(t_min, t_vertex))
+        e_all = np.where(~start_blocked & (t_min < t_vertex), e_idx, -1)
+        t_best[s : s + step] = t_all
+        e_best[s : s + step] = e_all
+    return t_best, e_best
+
+
+def first_block(world: World, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Distance along each ray to where it first enters blocked space.
+
+    Parameters
+    ----------
+    origins, directions : (N, 2) arrays; directions need not be unit length (not zero).
+
+    Returns
+    -------
+    (N,) distances in metres (0 for a ray that starts on an edge pointing into an obstacle).
+    """
+    o = as_points(origins, "ray origin")
+    d = as_points(directions, "ray direction")
+    norm = np.hypot(d[:, 0], d[:, 1])
+    if (norm == 0).any():
+        raise SightlinkError("ray direction of zero length")
+    return _ray_events(_kernel(world), o, d / norm[:, None])[0]
+
+
+def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | None = None) -> np.ndarray:
+    """(N,) line of sight for the segments a[k]–b[k]; O(N·E)."""
+    a = as_points(a, "segment start")
+    b = as_points(b, "segment end")
+    if a.shape != b.shape:
+        raise SightlinkError(f"segment starts and ends differ in number: {len(a)} vs {len(b)}")
+    k = _kernel(world)
+    w = b - a
+    length = np.hypot(w[:, 0], w[:, 1])
+    ok = world.contains(a) & world.contains(b)
+    if range is not None:
+        ok &= length <= range
+    test = ok & (length > k.tol)
+    if test.any():
+        idx = np.flatnonzero(test)
+        t, _ = _ray_events(k, a[idx], w[idx] / length[idx, None])
+        ok[idx] = length[idx] <= t + k.tol
+    return ok
+
+
+@dataclass(frozen=True)
+class _Fan:
+    """The angular structure of V(p): critical directions and the boundary over each gap."""
+
+    p: np.ndarray
+    angles: np.ndarray  # (K,) sorted, in (-pi, pi]
+    dirs: np.ndarray  # (K, 2) unit
+    t_crit: np.ndarray  # (K,) first block along each critical direction
+    gap_edge: np.ndarray  # (K,) edge bounding the gap (angles[k], angles[k+1]), or -1
+    gap_t: np.ndarray  # (K,) the gap's distance where gap_edge is -1
+
+
+def _fan(k: _Kernel, p: np.ndarray) -> _Fan:
+    w = k.a - p
+    dist = np.hypot(w[:, 0], w[:, 1])
+    far = dist > k.tol
+    ang = np.arctan2(w[far, 1], w[far, 0])
+    dist = dist[far]
+    order = np.argsort(ang)
+    ang, dist = ang[order], dist[order]
+    # rays through every vertex; only the vertices they reach can change the first edge hit,
+    # so only those directions are critical
+    dirs = np.column_stack([np.cos(ang), np.sin(ang)])
+    t, _ = _ray_events(k, np.broadcast_to(p, dirs.shape), dirs, one_origin=True)
+    seen = dist <= t + k.tol
+    ang, dirs, t = ang[seen], dirs[seen], t[seen]
+    if len(ang) > 1:
+        keep = np.concatenate([[True], np.diff(ang) > _ANG_EPS])
+        if ang[-1] - ang[0] > 2 * np.pi - _ANG_EPS:
+            keep[-1] = False
+        ang, dirs, t = ang[keep], dirs[keep], t[keep]
+    nxt = np.roll(ang, -1)
+    nxt[-1] += 2 * np.pi
+    mid = (ang + nxt) / 2
+    mdirs = np.column_stack([np.cos(mid), np.sin(mid)])
+    tg, eg = _ray_events(k, np.broadcast_to(p, mdirs.shape), mdirs, one_origin=True)
+    return _Fan(p, ang, dirs, t, eg, tg)
+
+
+def _gap_distance(k: _Kernel, fan: _Fan, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Distance from p to the visible boundary in direction d[i], inside gap[i]."""
+    edge = fan.gap_edge[gap]
+    has = edge >= 0
+    out = fan.gap_t[gap].copy()
+    if has.any():
+        ei = edge[has]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = _cross(k.a[ei] - fan.p, k.e[ei]) / _cross(d[has], k.e[ei])
+        out[has] = np.where(np.isfinite(t) & (t >= 0), t, fan.gap_t[gap][has])
+    return out
+
+
+def _visible_from(k: _Kernel, fan: _Fan, q: np.ndarray) -> np.ndarray:
+    """(M,) whether p sees each q, by binary search on angle; p assumed free."""
+    w = q - fan.p
+    length = np.hypot(w[:, 0], w[:, 1])
+    K = len(fan.angles)
+    theta = np.arctan2(w[:, 1], w[:, 0])
+    gap = (np.searchsorted(fan.angles, theta, side="right") - 1) % K
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = w / length[:, None]
+    reach = _gap_distance(k, fan, gap, d)
+    # on (within tol of) a critical direction: that ray's own first block decides
+    for c in (gap, (gap + 1) % K):
+        on = (np.abs(_cross(fan.dirs[c], w)) <= k.tol) & ((fan.dirs[c] * w).sum(axis=1) >= 0)
+        reach = np.where(on, fan.t_crit[c], reach)
+    return (length <= reach + k.tol) | (length <= k.tol)
+
+
+def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = None) -> np.ndarray:
+    """(N, M) line of sight between every p[i] and every q[j].
+
+    Parameters
+    ----------
+    world : the World.
+    p, q : (N, 2) and (M, 2) points (a single point may be given as (2,)).
+    range : optional maximum length of a line of sight, metres.
+
+    Returns
+    -------
+    Boolean array, True where the segment p[i]–q[j] is visible (both ends free, no obstacle
+    interior crossed, boundary never left, length ≤ range).
+    """
+    p = as_points(p, "point")
+    q = as_points(q, "point")
+    if len(q) < len(p):
+        return visible(world, q, p, range).T
+    k = _kernel(world)
+    out = np.zeros((len(p), len(q)), dtype=bool)
+    fp, fq = world.contains(p), world.contains(q)
+    if not fq.any():
+        return out
+    qi = np.flatnonzero(fq)
+    for i in np.flatnonzero(fp):
+        row = _visible_from(k, _fan(k, p[i]), q[qi])
+        if range is not None:
+            row &= np.hypot(*(q[qi] - p[i]).T) <= range
+        out[i, qi] = row
+    return out
+
+
+def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) -> Polygon:
+    """The exact visibility polygon V(p) (eq. 3.1) as a shapely Polygon.
+
+    With `range`, V(p) is clipped to the disc of that radius (drawn with 256 segments).
+
+    Raises
+    ------
+    SightlinkError if p is not in free space.
+    """
+    p = as_points(p, "observer")
+    if len(p) != 1:
+        raise SightlinkError("visibility_polygon takes one observer")
+    if not world.contains(p)[0]:
+        x, y = p[0]
+        raise SightlinkError(f"observer at ({x:g}, {y:g}) is not in free space of world '{world.name}'")
+    k = _kernel(world)
+    fan = _fan(k, p[0])
+    K = len(fan.angles)
+    gaps = np.arange(K)
+    r_plus = _gap_distance(k, fan, gaps, fan.dirs)
+    r_minus = _gap_distance(k, fan, (gaps - 1) % K, fan.dirs)
+    r = np.column_stack([r_minus, r_plus]).reshape(-1)
+    d = np.repeat(fan.dirs, 2, axis=0)
+    pts = fan.p + r[:, None] * d
+    # drop repeats (a vertex reached from both sides, runs of the observer itself)
+    keep = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T) > k.tol
+    pts = pts[keep] if keep.any() else pts[:1]
+    poly = Polygon(pts)
+    if not poly.is_valid:
+        poly = _largest_polygonal(shapely.make_valid(poly))
+    if range is not None:
+        poly = _largest_polygonal(poly.intersection(shapely.Point(p[0]).buffer(range, quad_segs=64)))
+    return poly
+
+
+def _largest_polygonal(geom) -> Polygon:
+    if isinstance(geom, Polygon):
+        return geom
+    polys = [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
+    polys += [h for g in getattr(geom, "geoms", []) for h in getattr(g, "geoms", []) if isinstance(h, Polygon)]
+    if not polys:
+        return Polygon()
+    merged = shapely.union_all(polys)
+    if isinstance(merged, Polygon):
+        return merged
+    return max(merged.geoms, key=lambda g: g.area)
+
+
+def blocked_length_by_obstacle(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, n_obstacles) length of each segment a[k]–b[k] inside each obstacle's interior.
+
+    The segment is cut at every point where it meets an obstacle's outline (crossings,
+    touching vertices, and the ends of runs along edges); each piece lies wholly inside or
+    outside the obstacle, decided at its midpoint. Pieces that run along an edge are outside.
+    O(N·E).
+    """
+    a = as_points(a, "segment start")
+    b = as_points(b, "segment end")
+    out = np.zeros((len(a), len(world.obstacles)))
+    if not len(world.obstacles) or not len(a):
+        return out
+    k = _kernel(world)
+    owner = world.obstacle_edge_owner
+    d = b - a
+    dd = (d * d).sum(axis=1)
+    length = np.sqrt(dd)
+    step = max(1, _CHUNK_ELEMENTS // 16)
+    for i, ob in enumerate(world.obstacles):
+        ei = np.flatnonzero(owner == i)
+        ea, ee = k.a[ei], k.e[ei]
+        lo, hi = np.asarray(ob.bounds[:2]), np.asarray(ob.bounds[2:])
+        # segments whose bounding box misses the obstacle's cannot enter it
+        near = np.flatnonzero(
+            (np.minimum(a, b) <= hi + k.tol).all(axis=1) & (np.maximum(a, b) >= lo - k.tol).all(axis=1) & (length > k.tol)
+        )
+        for s in range(0, len(near), step):
+            idx = near[s : s + step]
+            out[idx, i] = _inside_length(k, ob, a[idx], d[idx], dd[idx], ea, ee)
+    return out
+
+
+def _inside_length(k, ob, a, d, dd, ea, ee) -> np.ndarray:
+    tol = k.tol
+    n = len(a)
+    ax, ay = a[:, 0:1], a[:, 1:2]
+    dx, dy = d[:, 0:1], d[:, 1:2]
+    rx, ry = ea[None, :, 0] - ax, ea[None, :, 1] - ay  # edge start relative to segment start
+    ex, ey = ee[None, :, 0], ee[None, :, 1]
+    denom = dx * ey - dy * ex
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (rx * ey - ry * ex) / denom  # along the segment
+        u = (rx * dy - ry * dx) / denom  # along the edge
+    lin = np.sqrt(dd)[:, None]
+    elen = np.hypot(ex, ey)
+    cross_ok = (np.abs(denom) > 1e-12 * lin * elen) & (s * lin > -tol) & ((1 - s) * lin > -tol) & (u * elen > -tol) & ((1 - u) * elen > -tol)
+    params = [np.where(cross_ok, s, np.nan)]
+    # runs along an edge: both ends of the overlap cut the segment
+    coll = (np.abs(denom) <= 1e-12 * lin * elen) & (np.abs(rx * dy - ry * dx) <= tol * lin)
+    sa = (rx * dx + ry * dy) / dd[:, None]
+    sb = ((rx + ex) * dx + (ry + ey) * dy) / dd[:, None]
+    params.append(np.where(coll, sa, np.nan))
+    params.append(np.where(coll, sb, np.nan))
+    cuts = np.concatenate([np.zeros((n, 1)), np.ones((n, 1)), *params], axis=1)
+    cuts = np.sort(np.clip(cuts, 0.0, 1.0), axis=1)  # NaN sorts last
+    lo, hi = cuts[:, :-1], cuts[:, 1:]
+    valid = np.isfinite(hi) & (hi - lo > 0)
+    rows, cols = np.nonzero(valid)
+    m = (lo[rows, cols] + hi[rows, cols]) / 2
+    mx = a[rows, 0] + m * d[rows, 0]
+    my = a[rows, 1] + m * d[rows, 1]
+    inside = shapely.contains_xy(ob, mx, my)
+    if inside.any():
+        # a midpoint within tol of the outline lies on it (a run along an edge), not inside
+        j = np.flatnonzero(inside)
+        inside[j] = shapely.distance(ob.boundary, shapely.points(mx[j], my[j])) > tol
+    piece = (hi[rows, cols] - lo[rows, cols]) * np.sqrt(dd[rows])
+    return np.bincount(rows, weights=piece * inside, minlength=n)
+
+
+def blocked_length(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) length of each segment a[k]–b[k] inside obstacle interiors (the radio model's
+    |ρ₁ρ₂ ∩ O| of eq. 2.2)."""
+    return blocked_length_by_obstacle(world, a, b).sum(axis=1)

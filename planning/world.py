@@ -1,0 +1,615 @@
+"""The world: a boundary polygon with polygonal obstacles, in a local metric frame.
+
+Free space E is the closed boundary polygon minus the interiors of the obstacles
+(dissertation §2.3 and §3.3): a point on an obstacle's edge is free, a point strictly
+inside an obstacle is not. Coordinates are metres, x east and y north, with an optional
+geographic origin that maps them to WGS84 through a local tangent plane.
+
+Worlds come from
+
+- GeoJSON: a FeatureCollection whose features carry ``"role": "boundary"`` (exactly one
+  Polygon) or ``"role": "obstacle"`` (Polygon or MultiPolygon; other properties, such as
+  ``attenuation_db_per_m``, travel with the obstacle); the collection's ``properties`` may hold
+  ``"origin": {"lat": .., "lon": .., "alt": ..}`` (or ``[lat, lon, alt]``);
+- ROS ``map_server`` maps: a YAML file naming a PGM/PNG occupancy image, its resolution, origin
+  and thresholds; occupied (and unknown) cells become obstacle polygons through OpenCV contours;
+- built-in names: ``field``, ``urban`` and ``cluttered`` (see :func:`builtin_worlds`).
+
+Every loader validates and raises :class:`SightlinkError` with one message naming the bad
+feature. Overlapping obstacles are merged, so the obstacles of a World have disjoint interiors.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import shapely
+import shapely.affinity
+from shapely.geometry import MultiPolygon, Polygon, mapping, shape
+from shapely.geometry.polygon import orient
+from shapely.validation import explain_validity
+
+from planning.errors import SightlinkError
+
+__all__ = [
+    "Origin",
+    "World",
+    "as_points",
+    "builtin_worlds",
+    "load_world",
+    "require_free",
+]
+
+# WGS84 ellipsoid
+_A = 6378137.0
+_F = 1 / 298.257223563
+_E2 = _F * (2 - _F)
+
+#: geometric tolerance, relative to the world's extent
+REL_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Geographic position of the local frame's (0, 0): degrees and metres above the ellipsoid."""
+
+    lat: float
+    lon: float
+    alt: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lat) and math.isfinite(self.lon) and math.isfinite(self.alt)):
+            raise SightlinkError(f"origin has a non-finite value: {self.lat}, {self.lon}, {self.alt}")
+        if not (-90 < self.lat < 90 and -180 <= self.lon <= 180):
+            raise SightlinkError(f"origin lat/lon out of range: {self.lat}, {self.lon}")
+
+    @functools.cached_property
+    def _scale(self) -> tuple[float, float]:
+        """Metres per degree of latitude and of longitude at the origin (radii of curvature)."""
+        phi = math.radians(self.lat)
+        w = math.sqrt(1 - _E2 * math.sin(phi) ** 2)
+        meridian = _A * (1 - _E2) / w**3
+        normal = _A / w
+        return math.radians(meridian + self.alt), math.radians((normal + self.alt) * math.cos(phi))
+
+    def to_geo(self, xy: np.ndarray) -> np.ndarray:
+        """Local (x east, y north) metres → (lat, lon) degrees, on the tangent plane."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        m_lat, m_lon = self._scale
+        return np.column_stack([self.lat + xy[:, 1] / m_lat, self.lon + xy[:, 0] / m_lon])
+
+    def from_geo(self, latlon: np.ndarray) -> np.ndarray:
+        """(lat, lon) degrees → local (x east, y north) metres; inverse of :meth:`to_geo`."""
+        ll = np.asarray(latlon, dtype=float).reshape(-1, 2)
+        m_lat, m_lon = self._scale
+        return np.column_stack([(ll[:, 1] - self.lon) * m_lon, (ll[:, 0] - self.lat) * m_lat])
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """Boundary and obstacles; the obstacles are merged, valid and inside the boundary.
+
+    Use the loaders (:func:`load_world`, :meth:`from_geojson`, :meth:`from_map_server`) or
+    :meth:`from_polygons`; they validate. Derived arrays are computed once, on first use.
+    """
+
+    boundary: Polygon
+    obstacles: tuple[Polygon, ...] = ()
+    obstacle_properties: tuple[dict, ...] = ()
+    origin: Origin | None = None
+    name: str = "world"
+    _props: dict = field(default_factory=dict, repr=False)
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_polygons(
+        cls,
+        boundary: Polygon,
+        obstacles: Iterable[Polygon] = (),
+        properties: Sequence[dict] | None = None,
+        origin: Origin | None = None,
+        name: str = "world",
+        labels: Sequence[str] | None = None,
+    ) -> "World":
+        """Validate and merge. `labels` name the obstacles in error messages."""
+        obstacles = list(obstacles)
+        properties = list(properties) if properties is not None else [{} for _ in obstacles]
+        labels = list(labels) if labels is not None else [f"obstacle {i}" for i in range(len(obstacles))]
+        _check_polygon(boundary, "boundary")
+        # holes of the boundary are obstacles: one representation of blocked space
+        outer = Polygon(boundary.exterior)
+        for k, hole in enumerate(boundary.interiors):
+            obstacles.append(Polygon(hole))
+            properties.append({})
+            labels.append(f"boundary hole {k}")
+        parts: list[Polygon] = []
+        part_props: list[dict] = []
+        for ob, props, label in zip(obstacles, properties, labels):
+            _check_polygon(ob, label)
+            if not outer.covers(ob):
+                raise SightlinkError(f"{label} lies (partly) outside the boundary")
+            for poly in _polygons(ob):
+                parts.append(poly)
+                part_props.append(dict(props))
+        merged, merged_props = _merge(parts, part_props)
+        return cls(
+            boundary=orient(outer, 1.0),
+            obstacles=tuple(orient(p, 1.0) for p in merged),
+            obstacle_properties=tuple(merged_props),
+            origin=origin,
+            name=name,
+        )
+
+    @classmethod
+    def from_geojson(cls, obj: dict | str | os.PathLike, name: str | None = None) -> "World":
+        """A World from a GeoJSON FeatureCollection (a dict, or a path to one)."""
+        if not isinstance(obj, dict):
+            path = Path(obj)
+            name = name or path.stem
+            obj = _read_json(path)
+        name = name or "world"
+        if not isinstance(obj, dict) or obj.get("type") != "FeatureCollection":
+            raise SightlinkError(f"{name}: not a GeoJSON FeatureCollection")
+        features = obj.get("features")
+        if not isinstance(features, list):
+            raise SightlinkError(f"{name}: FeatureCollection has no 'features' list")
+        boundary = None
+        obstacles, props, labels = [], [], []
+        for i, feat in enumerate(features):
+            label = _feature_label(feat, i)
+            if not isinstance(feat, dict) or feat.get("type") != "Feature":
+                raise SightlinkError(f"{name}: {label} is not a GeoJSON Feature")
+            fprops = feat.get("properties") or {}
+            role = fprops.get("role") if isinstance(fprops, dict) else None
+            if role not in ("boundary", "obstacle"):
+                if role is None:
+                    raise SightlinkError(f"{name}: {label} has no 'role' (boundary or obstacle)")
+                continue  # annotations (operator, units, ...) travel along unharmed
+            geom = _geometry(feat.get("geometry"), f"{name}: {label}")
+            if role == "boundary":
+                if boundary is not None:
+                    raise SightlinkError(f"{name}: {label} is a second boundary; a world has exactly one")
+                if not isinstance(geom, Polygon):
+                    raise SightlinkError(f"{name}: {label}: the boundary must be one Polygon")
+                boundary = geom
+            else:
+                if not isinstance(geom, (Polygon, MultiPolygon)):
+                    raise SightlinkError(f"{name}: {label}: an obstacle must be a Polygon or MultiPolygon")
+                extra = {k: v for k, v in fprops.items() if k != "role"}
+                obstacles.append(geom)
+                props.append(extra)
+                labels.append(f"{name}: {label}")
+        if boundary is None:
+            raise SightlinkError(f"{name}: no feature with role 'boundary'")
+        _check_polygon(boundary, f"{name}: boundary")
+        origin = _origin((obj.get("properties") or {}).get("origin"), name)
+        return cls.from_polygons(boundary, obstacles, props, origin=origin, name=name, labels=labels)
+
+    @classmethod
+    def from_map_server(cls, yaml_path: str | os.PathLike, name: str | None = None) -> "World":
+        """A World from a ROS map_server map (YAML + PGM/PNG occupancy grid).
+
+        Cells whose occupancy probability exceeds ``occupied_thresh`` are obstacles, and so are
+        unknown cells (between the thresholds, trinary mode): line of sight through unmapped
+        space is not assumed. The boundary is the image's extent. Obstacle outlines follow the
+        cell edges to within half a cell (OpenCV contours of the cell centres, grown by half a
+        cell with mitred corners).
+        """
+        import cv2
+        import yaml
+
+        path = Path(yaml_path)
+        name = name or path.stem
+        try:
+            meta = yaml.safe_load(path.read_text())
+        except FileNotFoundError:
+            raise SightlinkError(f"{path}: no such file") from None
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+            raise SightlinkError(f"{path}: unreadable map YAML ({_first_line(exc)})") from None
+        if not isinstance(meta, dict):
+            raise SightlinkError(f"{path}: map YAML is not a mapping")
+        for key in ("image", "resolution", "origin"):
+            if key not in meta:
+                raise SightlinkError(f"{path}: map YAML lacks '{key}'")
+        res = _finite_number(meta["resolution"], f"{path}: resolution")
+        if res <= 0:
+            raise SightlinkError(f"{path}: resolution must be > 0")
+        org = meta["origin"]
+        if not (isinstance(org, (list, tuple)) and len(org) == 3):
+            raise SightlinkError(f"{path}: origin must be [x, y, yaw]")
+        ox, oy, yaw = (_finite_number(v, f"{path}: origin") for v in org)
+        negate = int(meta.get("negate", 0))
+        occ_th = _finite_number(meta.get("occupied_thresh", 0.65), f"{path}: occupied_thresh")
+        free_th = _finite_number(meta.get("free_thresh", 0.196), f"{path}: free_thresh")
+        mode = meta.get("mode", "trinary")
+        img_path = (path.parent / str(meta["image"])).resolve()
+        img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise SightlinkError(f"{path}: cannot read map image {img_path}")
+        h, w = img.shape
+        value = img.astype(float) / 255.0
+        occ = value if negate else 1.0 - value
+        blocked = occ > occ_th
+        if mode != "raw" and mode != "scale":
+            blocked |= ~(occ < free_th) & ~blocked  # unknown cells
+        mask = blocked.astype(np.uint8)
+        contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+        polys = []
+        hier = hierarchy[0] if hierarchy is not None else []
+
+        def to_world(c: np.ndarray) -> np.ndarray:
+            c = c.reshape(-1, 2).astype(float)
+            # cell (col, row) centre; image row 0 is the top (largest y)
+            return np.column_stack([(c[:, 0] + 0.5) * res, (h - c[:, 1] - 0.5) * res])
+
+        grow = dict(distance=res / 2, join_style="mitre", cap_style="square")
+        for i, c in enumerate(contours):
+            if hier[i][3] != -1:
+                continue  # a hole; handled with its parent
+            pts = to_world(c)
+            outer = shapely.LineString(pts).buffer(**grow) if len(pts) > 1 else shapely.Point(pts[0]).buffer(**grow)
+            if len(pts) >= 3:
+                outer = outer.union(Polygon(pts).buffer(**grow))
+            child = hier[i][2]
+            while child != -1:
+                hole = to_world(contours[child])
+                if len(hole) >= 3:
+                    # a free region inside: shrink back to the cell edges of the free cells
+                    outer = outer.difference(Polygon(hole).buffer(-res / 2, join_style="mitre"))
+                child = hier[child][0]
+            polys.extend(_polygons(outer))
+        box = shapely.box(0, 0, w * res, h * res)
+        obstacles = [p for p in (shapely.intersection(box, poly) for poly in polys) if not p.is_empty]
+        obstacles = [g for p in obstacles for g in _polygons(p) if g.area > 1e-12]
+
+        def place(g):
+            g = shapely.affinity.rotate(g, yaw, origin=(0, 0), use_radians=True)
+            return shapely.affinity.translate(g, ox, oy)
+
+        boundary = place(box)
+        merged = shapely.union_all([place(o) for o in obstacles]) if obstacles else None
+        merged_polys = _polygons(merged) if merged is not None else []
+        # obstacles covering the whole map leave no free space: that is a broken map
+        if merged is not None and merged.area >= boundary.area * (1 - 1e-9):
+            raise SightlinkError(f"{path}: the map has no free cells")
+        return cls.from_polygons(boundary, merged_polys, name=name)
+
+    # ---------------------------------------------------------------- derived data
+    @functools.cached_property
+    def free_space(self):
+        """E = boundary minus obstacle interiors (a shapely Polygon or MultiPolygon)."""
+        if not self.obstacles:
+            return self.boundary
+        return shapely.difference(self.boundary, shapely.union_all(self.obstacles))
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        return tuple(self.boundary.bounds)  # type: ignore[return-value]
+
+    @functools.cached_property
+    def tol(self) -> float:
+        """Points within `tol` metres of an edge are on it (1e-9 of the world's extent)."""
+        x0, y0, x1, y1 = self.bounds
+        return REL_TOL * max(x1 - x0, y1 - y0, 1.0)
+
+    @functools.cached_property
+    def _rings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Edges with the blocked side on the left, and each edge's ring neighbours."""
+        rings = [np.asarray(self.boundary.exterior.coords)[::-1]]  # CW: outside on the left
+        for ob in self.obstacles:
+            rings.append(np.asarray(ob.exterior.coords))  # CCW: interior on the left
+            rings.extend(np.asarray(h.coords) for h in ob.interiors)  # CW: obstacle on the left
+        edges, nxt, prv = [], [], []
+        base = 0
+        for ring in rings:
+            pts = _dedupe_ring(ring[:-1])
+            n = len(pts)
+            edges.append(np.stack([pts, np.roll(pts, -1, axis=0)], axis=1))
+            idx = np.arange(n)
+            nxt.append(base + (idx + 1) % n)
+            prv.append(base + (idx - 1) % n)
+            base += n
+        return np.concatenate(edges), np.concatenate(nxt), np.concatenate(prv)
+
+    @property
+    def edges(self) -> np.ndarray:
+        """(E, 2, 2) ring edges (start, end), blocked side (obstacle or outside) on the left."""
+        return self._rings[0]
+
+    @property
+    def edge_next(self) -> np.ndarray:
+        return self._rings[1]
+
+    @property
+    def edge_prev(self) -> np.ndarray:
+        return self._rings[2]
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """(V, 2) ring vertices; vertex k starts edge k."""
+        return self._rings[0][:, 0]
+
+    @functools.cached_property
+    def obstacle_edge_owner(self) -> np.ndarray:
+        """(E,) index of the obstacle that owns each edge; -1 for boundary edges."""
+        owner = [np.full(len(_dedupe_ring(np.asarray(self.boundary.exterior.coords)[:-1])), -1)]
+        for i, ob in enumerate(self.obstacles):
+            for ring in [ob.exterior, *ob.interiors]:
+                owner.append(np.full(len(_dedupe_ring(np.asarray(ring.coords)[:-1])), i))
+        return np.concatenate(owner)
+
+    @functools.cached_property
+    def digest(self) -> str:
+        """A short hash of the geometry, to tell whether saved results belong to this world."""
+        h = hashlib.sha256(np.ascontiguousarray(self.edges).tobytes())
+        return h.hexdigest()[:16]
+
+    # ---------------------------------------------------------------- queries
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,) True where a point lies in closed free space (within `tol`)."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        finite = np.isfinite(pts).all(axis=1)
+        x, y = np.where(finite, pts[:, 0], 0.0), np.where(finite, pts[:, 1], 0.0)
+        inside = shapely.intersects_xy(self.free_space, x, y)
+        near = ~inside & finite
+        if near.any():
+            d = shapely.distance(self.free_space, shapely.points(pts[near]))
+            inside[np.flatnonzero(near)] = d <= self.tol
+        return inside & finite
+
+    def obstacle_index(self, points: np.ndarray) -> np.ndarray:
+        """(N,) index of the obstacle whose interior holds each point, -1 where none does."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        out = np.full(len(pts), -1, dtype=np.int64)
+        for i, ob in enumerate(self.obstacles):
+            hit = shapely.contains_xy(ob, pts[:, 0], pts[:, 1]) & (out < 0)
+            out[hit] = i
+        return out
+
+    def to_geo(self, xy: np.ndarray) -> np.ndarray:
+        """Local metres → (lat, lon) degrees; needs the world's origin."""
+        return self._need_origin().to_geo(xy)
+
+    def from_geo(self, latlon: np.ndarray) -> np.ndarray:
+        """(lat, lon) degrees → local metres; needs the world's origin."""
+        return self._need_origin().from_geo(latlon)
+
+    def _need_origin(self) -> Origin:
+        if self.origin is None:
+            raise SightlinkError(f"world '{self.name}' has no geographic origin (add 'origin' to its properties)")
+        return self.origin
+
+    def to_geojson(self) -> dict:
+        """The GeoJSON FeatureCollection that :meth:`from_geojson` reads back."""
+        feats = [{"type": "Feature", "properties": {"role": "boundary"}, "geometry": mapping(self.boundary)}]
+        for ob, props in zip(self.obstacles, self.obstacle_properties):
+            feats.append({"type": "Feature", "properties": {"role": "obstacle", **props}, "geometry": mapping(ob)})
+        out: dict[str, Any] = {"type": "FeatureCollection", "features": feats, "properties": {"name": self.name}}
+        if self.origin is not None:
+            out["properties"]["origin"] = {"lat": self.origin.lat, "lon": self.origin.lon, "alt": self.origin.alt}
+        return json.loads(json.dumps(out))  # tuples → lists
+
+
+# -------------------------------------------------------------------- loading
+_BUILTIN = {"field": "field.geojson", "urban": "urban.geojson", "cluttered": "cluttered.geojson"}
+
+
+def builtin_worlds() -> list[str]:
+    """Names of the worlds shipped with sightlink."""
+    return sorted(_BUILTIN)
+
+
+@functools.lru_cache(maxsize=32)
+def _load_cached(spec: str, mtime: float) -> World:
+    if spec in _BUILTIN:
+        text = resources.files("planning").joinpath("data", _BUILTIN[spec]).read_text()
+        return World.from_geojson(json.loads(text), name=spec)
+    path = Path(spec)
+    if path.suffix.lower() in (".yaml", ".yml"):
+        return World.from_map_server(path)
+    return World.from_geojson(path)
+
+
+def load_world(spec: str | os.PathLike) -> World:
+    """A built-in world by name, a GeoJSON file, or a ROS map_server YAML file."""
+    spec = os.fspath(spec)
+    if spec in _BUILTIN:
+        return _load_cached(spec, 0.0)
+    path = Path(spec)
+    if not path.exists():
+        raise SightlinkError(f"{spec}: no such file, and not a built-in world ({', '.join(builtin_worlds())})")
+    if path.is_dir():
+        raise SightlinkError(f"{spec}: is a directory, not a world file")
+    return _load_cached(str(path.resolve()), path.stat().st_mtime)
+
+
+def as_points(value: Any, what: str = "point") -> np.ndarray:
+    """`value` as a finite (N, 2) float array, or a SightlinkError naming `what`."""
+    try:
+        pts = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise SightlinkError(f"{what}: not a list of x, y coordinates") from None
+    if pts.ndim == 1 and pts.size == 2:
+        pts = pts.reshape(1, 2)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise SightlinkError(f"{what}: expected x, y pairs, got shape {pts.shape}")
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise SightlinkError(f"{what} {i} has a non-finite coordinate: {pts[i].tolist()}")
+    return pts
+
+
+def require_free(world: World, points: Any, what: str = "point") -> np.ndarray:
+    """The points as an (N, 2) array; SightlinkError naming the first one outside free space."""
+    pts = as_points(points, what)
+    ok = world.contains(pts)
+    if not ok.all():
+        i = int(np.flatnonzero(~ok)[0])
+        x, y = pts[i]
+        where = "inside an obstacle" if world.obstacle_index(pts[i : i + 1])[0] >= 0 else "outside the boundary"
+        label = what if len(pts) == 1 else f"{what} {i}"
+        raise SightlinkError(f"{label} at ({x:g}, {y:g}) is not in free space: it is {where} of world '{world.name}'")
+    return pts
+
+
+# -------------------------------------------------------------------- helpers
+def _read_json(path: Path) -> Any:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise SightlinkError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise SightlinkError(f"{path}: is a directory, not a world file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SightlinkError(f"{path}: unreadable ({_first_line(exc)})") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise SightlinkError(f"{path}: not valid JSON (truncated or corrupt?) at line {exc.lineno} column {exc.colno}") from None
+    except ValueError as exc:
+        raise SightlinkError(f"{path}: {exc}") from None
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"non-finite number {name} in the file")
+
+
+def _feature_label(feat: Any, i: int) -> str:
+    if isinstance(feat, dict):
+        props = feat.get("properties") or {}
+        for key in ("name", "id"):
+            if isinstance(props, dict) and props.get(key) is not None:
+                return f"feature {i} ({props[key]})"
+        if feat.get("id") is not None:
+            return f"feature {i} ({feat['id']})"
+    return f"feature {i}"
+
+
+def _geometry(geom: Any, label: str):
+    if not isinstance(geom, dict) or "type" not in geom:
+        raise SightlinkError(f"{label} has no geometry")
+    coords = geom.get("coordinates")
+    _check_coordinates(coords, label)
+    if geom["type"] == "Polygon":
+        rings = [coords]
+    elif geom["type"] == "MultiPolygon":
+        rings = coords
+    else:
+        raise SightlinkError(f"{label}: geometry type {geom['type']} is not a Polygon or MultiPolygon")
+    for poly in rings:
+        if not isinstance(poly, list) or not poly:
+            raise SightlinkError(f"{label}: a polygon has no rings")
+        for ring in poly:
+            if not isinstance(ring, list) or len(ring) < 4:
+                raise SightlinkError(f"{label}: a ring has fewer than 4 positions")
+            if list(ring[0][:2]) != list(ring[-1][:2]):
+                raise SightlinkError(f"{label}: a ring is not closed (first and last positions differ)")
+    try:
+        return shape(geom)
+    except Exception as exc:  # shapely reports malformed coordinates in several ways
+        raise SightlinkError(f"{label}: malformed geometry ({_first_line(exc)})") from None
+
+
+def _check_coordinates(coords: Any, label: str) -> None:
+    """Every leaf is a 2- or 3-vector of finite numbers."""
+    stack = [coords]
+    while stack:
+        c = stack.pop()
+        if not isinstance(c, list):
+            raise SightlinkError(f"{label}: coordinates are not nested lists")
+        if c and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in c):
+            if len(c) < 2 or not all(math.isfinite(v) for v in c):
+                raise SightlinkError(f"{label}: bad position {c} (needs finite x, y)")
+        else:
+            stack.extend(c)
+
+
+def _check_polygon(poly: Any, label: str) -> None:
+    if not isinstance(poly, (Polygon, MultiPolygon)):
+        raise SightlinkError(f"{label}: not a polygon")
+    if poly.is_empty or poly.area <= 0:
+        raise SightlinkError(f"{label}: polygon has no area")
+    coords = shapely.get_coordinates(poly)
+    if not np.isfinite(coords).all():
+        raise SightlinkError(f"{label}: non-finite coordinate")
+    if not poly.is_valid:
+        reason = explain_validity(poly)
+        kind = "self-intersecting ring" if "Self-intersection" in reason or "Ring Self" in reason else "invalid polygon"
+        raise SightlinkError(f"{label}: {kind} ({reason})")
+
+
+def _polygons(geom) -> list[Polygon]:
+    if geom is None or geom.is_empty:
+        return []
+    if isinstance(geom, Polygon):
+        return [geom]
+    if isinstance(geom, MultiPolygon):
+        return list(geom.geoms)
+    if hasattr(geom, "geoms"):
+        return [p for g in geom.geoms for p in _polygons(g)]
+    return []
+
+
+def _merge(parts: list[Polygon], props: list[dict]) -> tuple[list[Polygon], list[dict]]:
+    """Union overlapping obstacles; a merged obstacle keeps the largest of each numeric property."""
+    if not parts:
+        return [], []
+    merged = _polygons(shapely.union_all(parts))
+    if len(merged) == len(parts):
+        return parts, props  # nothing overlapped: keep the input order and properties
+    tree = shapely.STRtree(parts)
+    out_props = []
+    for m in merged:
+        members = [int(i) for i in tree.query(m, predicate="intersects") if parts[int(i)].intersection(m).area > 0]
+        combined: dict = {}
+        for i in members:
+            for k, v in props[i].items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and isinstance(combined.get(k), (int, float)):
+                    combined[k] = max(combined[k], v)
+                else:
+                    combined.setdefault(k, v)
+        out_props.append(combined)
+    return merged, out_props
+
+
+def _dedupe_ring(pts: np.ndarray) -> np.ndarray:
+    """Drop repeated consecutive vertices of an open ring (they make zero-length edges)."""
+    keep = np.any(pts != np.roll(pts, 1, axis=0), axis=1)
+    return pts[keep] if keep.any() else pts[:1]
+
+
+def _origin(value: Any, name: str) -> Origin | None:
+    if value is None:
+        return None
+    try:
+        if isinstance(value, dict):
+            return Origin(float(value["lat"]), float(value["lon"]), float(value.get("alt", 0.0)))
+        if isinstance(value, (list, tuple)) and len(value) in (2, 3):
+            return Origin(*(float(v) for v in value))
+    except (KeyError, TypeError, ValueError):
+        pass
+    raise SightlinkError(f"{name}: origin must be {{'lat': .., 'lon': .., 'alt': ..}} or [lat, lon, alt]")
+
+
+def _finite_number(v: Any, label: str) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise SightlinkError(f"{label}: not a number ({v!r})") from None
+    if not math.isfinite(f):
+        raise SightlinkError(f"{label}: not finite ({v!r})")
+    return f
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0]
