@@ -130,24 +130,26 @@ class FleetClient:
     async def _deliver(self, order: RelocationOrder, reply_timeout: float) -> OrderOutcome | None:
         """Send every part; None once the order is acked complete, else the outcome."""
         self.last_frames = []
+
+        def done(status: str, **fields) -> OrderOutcome:
+            return OrderOutcome(order.vehicle_id, order.order_id, status, total=len(order.waypoints), **fields)
+
         for part in codec.split_order(order):
             reply = await self._ask(order.vehicle_id, lambda: self.signer.seal(part), reply_timeout)
             if reply is None:
-                return OrderOutcome(order.vehicle_id, order.order_id, "no_reply")
+                return done("no_reply")
             if not reply.ok:
-                return OrderOutcome(order.vehicle_id, order.order_id, "dropped",
-                                    reason=reply.payload.decode("utf-8", "replace"))
+                return done("dropped", reason=reply.payload.decode("utf-8", "replace"))
             frame = self.verifier.decode(reply.payload)
             msg = None if isinstance(frame, Rejection) else frame.message
             if isinstance(msg, OrderRefusal) and msg.order_id == order.order_id:
-                return OrderOutcome(order.vehicle_id, order.order_id, "refused",
-                                    reason=msg.reason.name.lower(), index=msg.index)
+                return done("refused", reason=msg.reason.name.lower(), index=msg.index)
             if not (isinstance(msg, OrderAck) and msg.order_id == order.order_id):
                 reason = frame.reason.value if isinstance(frame, Rejection) else "unexpected reply"
-                return OrderOutcome(order.vehicle_id, order.order_id, "dropped", reason=f"reply: {reason}")
+                return done("dropped", reason=f"reply: {reason}")
             if msg.complete:
                 return None
-        return OrderOutcome(order.vehicle_id, order.order_id, "refused", reason="bad_parts")
+        return done("dropped", reason="no final ack")
 
     async def _ask(self, vehicle_id: int, seal: Callable[[], bytes], timeout: float) -> Reply | None:
         """One reply to a freshly sealed frame, retrying while nobody is listening yet."""

@@ -17,6 +17,10 @@ from planning.errors import SightlinkError
 #: command modules, in the order `--help` lists them
 COMMANDS = [
     "groundstation.cmd_visibility",
+    "groundstation.cmd_relay",
+    "groundstation.cmd_fleet",
+    "groundstation.cmd_network",
+    "groundstation.cmd_plan_path",
 ]
 
 

@@ -276,18 +276,41 @@ def patrol_tour(world: World, nodes: list[BaseGeometry], planner: MotionPlanner
     # an unreachable pair (free space in pieces) must still be a number for Christofides
     big = 1e3 * (float(cost[np.isfinite(cost)].max(initial=0.0)) + 1.0)
     order, tour_cost = _tour_order(np.where(np.isfinite(cost), cost, big))
-    p = np.asarray(nodes[order[0]].point_on_surface().coords[0], dtype=float)
+    first = nodes[order[0]]
+    starts = [np.asarray(first.point_on_surface().coords[0], dtype=float)]
+    for other in (nodes[order[1]], nodes[order[-2]]):
+        # where the first polygon meets a neighbour on the tour a leg costs nothing
+        meet = polygon_parts(first.intersection(other))
+        if meet:
+            starts.append(np.asarray(max(meet, key=lambda g: g.area).point_on_surface().coords[0]))
+    best: tuple[np.ndarray | None, float] = (None, np.inf)
+    tried = 0
+    while starts and tried < 4:
+        path, length = _realise(planner, nodes, order, starts.pop(0))
+        tried += 1
+        if path is not None and length < best[1] - 1e-9:
+            best = (path, length)
+            if len(path) > 1:  # the tour closes inside the first polygon: start there next
+                starts.append(path[-1])
+    if best[0] is None:
+        log.warning("patrol: some polygon is unreachable")
+    return order, best[0], float(best[1]), tour_cost
+
+
+def _realise(planner: MotionPlanner, nodes: list[BaseGeometry], order: tuple[int, ...],
+             start: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """Leg by leg from `start` into each polygon of the tour in turn; (path, length)."""
+    p = np.asarray(start, dtype=float)
     path = [p]
     length = 0.0
     for v in order[1:]:
         leg = planner(p, nodes[v])
         if leg is None:
-            log.warning("patrol: polygon %d unreachable", v)
-            return order, None, np.inf, tour_cost
+            return None, np.inf
         path.extend(leg.path[1:])
         length += leg.cost
         p = leg.path[-1]
-    return order, np.asarray(path), float(length), tour_cost
+    return np.asarray(path), length
 
 
 def place(world: World, units, vehicles: int, *, range: float | None = None,

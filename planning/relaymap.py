@@ -246,12 +246,18 @@ class CommunicationMap:
         direct = float(link_costs(self.world, self.model, s[None], r[None])[0])
         best, last = direct, -1
         if k > 0:
-            to_unit = link_costs(self.world, self.model, P, np.broadcast_to(r, P.shape))
-            total = self.dist[k - 1] + to_unit
-            u = int(np.argmin(total))
-            # prefer the direct link on (near) ties: fewer relays for the same cost
-            if total[u] < direct * (1 - _TIE):
-                best, last = float(total[u]), u
+            at = self._node_at(r)
+            if at >= 0:
+                # a unit on a grid node is in the map already (dissertation's chain extraction)
+                if self.dist[k, at] < direct * (1 - _TIE) and self.parent[k, at] >= 0:
+                    best, last = float(self.dist[k, at]), int(self.parent[k, at])
+            else:
+                to_unit = link_costs(self.world, self.model, P, np.broadcast_to(r, P.shape))
+                total = self.dist[k - 1] + to_unit
+                u = int(np.argmin(total))
+                # prefer the direct link on (near) ties: fewer relays for the same cost
+                if total[u] < direct * (1 - _TIE):
+                    best, last = float(total[u]), u
         if not math.isfinite(best):
             return Chain(self.operator, (float(r[0]), float(r[1])), k, False, math.inf,
                          np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 2, 2)), np.zeros(0))
@@ -268,6 +274,23 @@ class CommunicationMap:
         costs = link_costs(self.world, self.model, links[:, 0], links[:, 1])
         return Chain(self.operator, (float(r[0]), float(r[1])), k, True, float(costs.sum()),
                      relays, nodes, links, costs)
+
+    def _node_at(self, r: np.ndarray) -> int:
+        """Index of the grid node at position r (within the world's tolerance), else -1."""
+        g = self.grid
+        c = np.floor((r - np.asarray(g.corner)) / g.step).astype(np.int64)
+        lookup = self._cell_lookup()
+        i = lookup.get((int(c[0]), int(c[1])), -1)
+        if i >= 0 and np.hypot(*(g.points[i] - r)) <= self.world.tol:
+            return i
+        return -1
+
+    def _cell_lookup(self) -> dict:
+        cache = self.__dict__.get("_lookup")
+        if cache is None:
+            cache = {(int(a), int(b)): i for i, (a, b) in enumerate(self.grid.cells)}
+            object.__setattr__(self, "_lookup", cache)
+        return cache
 
     def shadow(self, k: int) -> np.ndarray:
         """Indices of the grid nodes that k relays cannot serve: Φ^k of eq. (2.8)."""

@@ -89,7 +89,10 @@ class TreeCosts:
 
 def tree_costs(world, operator, units, model: LinkModel, points: np.ndarray,
                grid_grid: np.ndarray | None = None, progress=None) -> TreeCosts:
-    """Every link cost of the tree problem on grid `points` (checks positions are free)."""
+    """Every link cost of the tree problem on grid `points` (checks positions are free).
+
+    `progress`, if given, is called as progress(stage, fraction) while the grid costs are built.
+    """
     from planning.world import require_free
 
     s = require_free(world, operator, "operator")[0]
@@ -101,7 +104,8 @@ def tree_costs(world, operator, units, model: LinkModel, points: np.ndarray,
     gi, ui = np.meshgrid(np.arange(n), np.arange(p), indexing="ij")
     grid_unit = link_costs(world, model, P[gi.ravel()], U[ui.ravel()]).reshape(n, p)
     if grid_grid is None:
-        grid_grid = cost_matrix(world, model, P, progress=progress)
+        grid_grid = cost_matrix(world, model, P,
+                                progress=(lambda f: progress("link costs", f)) if progress else None)
     return TreeCosts(op_grid, op_unit, grid_unit, grid_grid)
 
 

@@ -255,16 +255,16 @@ class World:
         for i, c in enumerate(contours):
             if hier[i][3] != -1:
                 continue  # a hole; handled with its parent
-            pts = to_world(c)
-            outer = shapely.LineString(pts).buffer(**grow) if len(pts) > 1 else shapely.Point(pts[0]).buffer(**grow)
-            if len(pts) >= 3:
-                outer = outer.union(Polygon(pts).buffer(**grow))
+            outer = _cells_outline(to_world(c), grow)
             child = hier[i][2]
             while child != -1:
-                hole = to_world(contours[child])
-                if len(hole) >= 3:
-                    # a free region inside: shrink back to the cell edges of the free cells
-                    outer = outer.difference(Polygon(hole).buffer(-res / 2, join_style="mitre"))
+                # a hole's contour runs over the blocked cells around it and cuts its corners;
+                # trace the free cells it encloses instead, and grow them to their cell edges
+                canvas = np.zeros_like(mask)
+                cv2.drawContours(canvas, contours, child, 1, thickness=cv2.FILLED)
+                canvas &= 1 - mask
+                for free_c in cv2.findContours(canvas, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]:
+                    outer = outer.difference(_cells_outline(to_world(free_c), grow))
                 child = hier[child][0]
             polys.extend(_polygons(outer))
         box = shapely.box(0, 0, w * res, h * res)
@@ -527,8 +527,9 @@ def _check_coordinates(coords: Any, label: str) -> None:
         c = stack.pop()
         if not isinstance(c, list):
             raise SightlinkError(f"{label}: coordinates are not nested lists")
-        if c and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in c):
-            if len(c) < 2 or not all(math.isfinite(v) for v in c):
+        if c and not isinstance(c[0], list):  # a position
+            numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in c)
+            if not numbers or len(c) < 2 or not all(math.isfinite(v) for v in c):
                 raise SightlinkError(f"{label}: bad position {c} (needs finite x, y)")
         else:
             stack.extend(c)
@@ -537,8 +538,6 @@ def _check_coordinates(coords: Any, label: str) -> None:
 def _check_polygon(poly: Any, label: str) -> None:
     if not isinstance(poly, (Polygon, MultiPolygon)):
         raise SightlinkError(f"{label}: not a polygon")
-    if poly.is_empty or poly.area <= 0:
-        raise SightlinkError(f"{label}: polygon has no area")
     coords = shapely.get_coordinates(poly)
     if not np.isfinite(coords).all():
         raise SightlinkError(f"{label}: non-finite coordinate")
@@ -546,6 +545,8 @@ def _check_polygon(poly: Any, label: str) -> None:
         reason = explain_validity(poly)
         kind = "self-intersecting ring" if "Self-intersection" in reason or "Ring Self" in reason else "invalid polygon"
         raise SightlinkError(f"{label}: {kind} ({reason})")
+    if poly.is_empty or poly.area <= 0:
+        raise SightlinkError(f"{label}: polygon has no area")
 
 
 def _polygons(geom) -> list[Polygon]:
@@ -582,6 +583,15 @@ def _merge(parts: list[Polygon], props: list[dict]) -> tuple[list[Polygon], list
     return merged, out_props
 
 
+def _cells_outline(centres: np.ndarray, grow: dict):
+    """The region covered by the cells whose centres a contour runs through, and inside it."""
+    line = shapely.LineString(centres) if len(centres) > 1 else shapely.Point(centres[0])
+    region = line.buffer(**grow)
+    if len(centres) >= 3:
+        region = region.union(shapely.make_valid(Polygon(centres)).buffer(**grow))
+    return region
+
+
 def _dedupe_ring(pts: np.ndarray) -> np.ndarray:
     """Drop repeated consecutive vertices of an open ring (they make zero-length edges)."""
     keep = np.any(pts != np.roll(pts, 1, axis=0), axis=1)
@@ -596,6 +606,8 @@ def _origin(value: Any, name: str) -> Origin | None:
             return Origin(float(value["lat"]), float(value["lon"]), float(value.get("alt", 0.0)))
         if isinstance(value, (list, tuple)) and len(value) in (2, 3):
             return Origin(*(float(v) for v in value))
+    except SightlinkError as exc:
+        raise SightlinkError(f"{name}: {exc}") from None
     except (KeyError, TypeError, ValueError):
         pass
     raise SightlinkError(f"{name}: origin must be {{'lat': .., 'lon': .., 'alt': ..}} or [lat, lon, alt]")

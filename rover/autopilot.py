@@ -786,9 +786,9 @@ class Autopilot:
         return int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
 
     def _recent_text(self, since: float) -> str:
-        # a STATUSTEXT that came with (or just before) the refusal explains it
+        # a STATUSTEXT that arrived after the command was sent explains its refusal
         with self._cond:
-            return self._state.status_text if self._text_time >= since - 0.5 else ""
+            return self._state.status_text if self._text_time >= since else ""
 
     def _send(self, method: str, *args) -> None:
         with self._send_lock:
@@ -870,7 +870,7 @@ class Autopilot:
             except (OSError, EOFError, ValueError) as exc:
                 log.warning("autopilot %s: link error: %s", self.address, exc)
                 self._disconnect()
-                self._lost(now)
+                self._lost(str(exc))
                 next_attempt = now + self.reconnect_delay
                 continue
             if data:
@@ -896,15 +896,14 @@ class Autopilot:
     def _check_link(self, now: float) -> None:
         s = self._state
         if s.connected and now - s.last_heartbeat > self.link_timeout:
-            self._lost(now)
+            self._lost(f"no heartbeat for {now - s.last_heartbeat:.1f} s")
             if self._kind in ("tcp", "serial") and self._link is not None:
                 # a half-open TCP connection never reports EOF: reopen it
                 self._disconnect()
 
-    def _lost(self, now: float) -> None:
+    def _lost(self, reason: str) -> None:
         if self._state.connected:
-            log.warning("autopilot %s: link lost (no heartbeat for %.1f s)", self.address,
-                        now - self._state.last_heartbeat)
+            log.warning("autopilot %s: link lost (%s)", self.address, reason)
             self._update(connected=False, link_losses=self._state.link_losses + 1)
 
     def _handle(self, msg) -> None:

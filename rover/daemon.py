@@ -37,7 +37,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from comms.auth import Signer, Verifier, now_ms
-from comms.codec import PartsMismatch, Pending, Reassembler, Rejection
+from comms.codec import WAYPOINTS_PER_PART, PartsMismatch, Pending, Reassembler, Rejection
 from comms.messages import (
     Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, ProgressStatus, RefusalReason,
     RelocationOrder, VehicleState,
@@ -296,7 +296,7 @@ class RoverDaemon:
                  path_length((s.x, s.y), order.waypoints))
         self._order = order
         self._order_task = asyncio.create_task(self._drive(order), name=f"order {order.order_id}")
-        parts = -(-len(order.waypoints) // 3)
+        parts = -(-len(order.waypoints) // WAYPOINTS_PER_PART)
         return self._sealed(OrderAck(order.order_id, self.me, parts, parts, True))
 
     def _start(self, order: RelocationOrder) -> None:
@@ -343,16 +343,18 @@ class RoverDaemon:
                 if not s.connected:
                     log.error("order %d failed: autopilot link lost", order.order_id)
                     break
-                if s.mode not in (ApMode.AUTO if mission else ApMode.GUIDED,):
+                last = reached == len(points) - 1
+                done = reached
+                if s.distance_to_xy(*points[reached]) <= tol and (last or not mission):
+                    done = reached + 1
+                elif mission:
+                    # the autopilot moves on by itself; MISSION_CURRENT = k+1 while heading to waypoint k
+                    done = max(reached, min(s.mission_current - 1, len(points) - 1))
+                if done == reached and s.mode != (ApMode.AUTO if mission else ApMode.GUIDED):
                     log.warning("order %d aborted: autopilot left %s for %s", order.order_id,
                                 "AUTO" if mission else "GUIDED", s.mode_name)
                     status = ProgressStatus.ABORTED
                     break
-                done = s.mission_reached if mission else reached
-                if mission:
-                    done = max(reached, min(s.mission_reached, len(points)))
-                elif s.distance_to_xy(*points[reached]) <= tol:
-                    done = reached + 1
                 if done > reached:
                     reached = done
                     log.info("order %d: waypoint %d of %d reached", order.order_id, reached, len(points))

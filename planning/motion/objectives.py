@@ -223,13 +223,23 @@ class Objective:
         equal weights summing to 1.
     resolution : float
         Sampling step along motions for the non-additive and exposure components.
+    nonadditive : str
+        How a non-additive label combines with its parent's: ``"length"`` (default) is the
+        length-weighted mean over the path from the root, so a node's visibility label *is*
+        the visibility cost of its branch; ``"eq59"`` is eq. 5.9's plain average of the
+        parent's label and the arc value. Eq. 5.9 halves the weight of everything before the
+        last motion at every step, so a goal node's label cannot tell a path that watched
+        the unit early from one that never did; the length-weighted rule keeps eq. 5.9's
+        parent/arc structure and fixes that. Needs a :class:`Length` component (otherwise
+        eq. 5.9 is used).
     floors : array, optional
         Smallest normaliser of each component in eq. 5.7, so a zero utopia value (the root's
         zero length, a unit always in sight) cannot divide by zero; default each
         component's ``scale`` times 0.05.
     """
 
-    def __init__(self, components, method: str = "pareto", weights=None, resolution: float = 0.5, floors=None):
+    def __init__(self, components, method: str = "pareto", weights=None, resolution: float = 0.5, floors=None,
+                 nonadditive: str = "length"):
         if method not in ("pareto", "weighted", "tchebycheff"):
             raise ValueError(f"unknown objective method {method!r}")
         self.components = tuple(components)
@@ -247,6 +257,10 @@ class Objective:
         self.resolution = float(resolution)
         self.floors = self.scales * 0.05 if floors is None else np.asarray(floors, float)
         self._needs_samples = any(c.needs_samples for c in self.components)
+        if nonadditive not in ("length", "eq59"):
+            raise ValueError(f"nonadditive must be 'length' or 'eq59', got {nonadditive!r}")
+        lengths = [i for i, c in enumerate(self.components) if isinstance(c, Length)]
+        self._len = lengths[0] if lengths and nonadditive == "length" else None
         #: the planner may use steering lengths directly as arc costs
         self.length_only = self.m == 1 and isinstance(self.components[0], Length)
 
@@ -264,7 +278,14 @@ class Objective:
 
     def combine(self, parent: np.ndarray, arc: np.ndarray) -> np.ndarray:
         """Label of a child from its parent's label and the arc cost (eq. 5.8, 5.9)."""
-        return np.where(self.additive, parent + arc, 0.5 * (parent + arc))
+        if self._len is None or self.additive.all():
+            return np.where(self.additive, parent + arc, 0.5 * (parent + arc))
+        wp = parent[..., self._len : self._len + 1]
+        wa = arc[..., self._len : self._len + 1]
+        tot = wp + wa
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(tot > 0, (parent * wp + arc * wa) / np.where(tot > 0, tot, 1.0), arc)
+        return np.where(self.additive, parent + arc, mean)
 
     def root_cost(self, steering_at_root: Steering) -> np.ndarray:
         """Label of the root: zero additive costs, in-place non-additive values at the start."""

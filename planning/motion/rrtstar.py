@@ -260,7 +260,7 @@ class RRTStar:
     def adjust_cost(self, node: int, delta: np.ndarray) -> None:
         """Add ``delta`` to a node's label and propagate it (Algorithm 15, lines 9-16)."""
         self.adjust[node] += delta
-        self.cost[node] = np.maximum(self.cost[node] + delta, 0.0)
+        self.cost[node] += delta
         self._propagate(node)
 
     def remove_subtree(self, node: int) -> int:

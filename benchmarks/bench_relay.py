@@ -1,0 +1,161 @@
+"""Relay chains and trees (dissertation ch. 2) beside the dissertation's Table 2.1.
+
+Figures (LoS model on the `urban` world unless noted; M = 5 relays):
+
+- building the communication map on ≈ 1,089 grid nodes (target ≤ 0.5 s) and each further
+  chain (target ≤ 1 ms), against a straightforward implementation of Algorithm 1: the
+  layered graph as per-layer adjacency lists and the breadth-first search with the h table,
+  in plain Python, on the same link costs;
+- building the map on ≈ 10,000 nodes (target ≤ 15 s; full run only);
+- the exact relay tree for 4 units and M = 4 on ≈ 1,089 nodes (target ≤ 5 s), against
+  Algorithm 2, whose time is measured on a sample of relay sets and scaled to all C(n, 4) of them.
+
+Table 2.1 of the dissertation for 1,089 nodes: 85.01 s to build 𝒢 + 14.07 s for M_c^s, then
+0.012 s per chain; Burdakov et al.: 23.03 + 14.51 s, then 14.87 s per re-run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+
+import numpy as np
+
+from common import best_of, row
+from planning.linkmodel import LinkModel, cost_matrix
+from planning.relaymap import CommunicationMap, make_grid
+from planning.relaytree import _arborescence, _digraph, relay_tree, tree_costs
+from planning.world import load_world
+
+# grid steps giving ≈ 1,089 and ≈ 10,000 nodes on the urban world (1,110 and 10,098)
+STEP_1089 = 5.2173913
+STEP_10K = 1.7391304
+
+
+def reference_algorithm1(c0: np.ndarray, C: np.ndarray, M: int):
+    """Algorithm 1 as printed: layered graph (adjacency lists per layer), BFS with the h table.
+
+    Returns h (best cost per node over all layers) and the per-layer parent dictionaries.
+    """
+    n = len(c0)
+    # calculateGraph: the neighbours of every node, as the layered graph's edges (eq. 2.7)
+    neighbours = [[(int(v), float(C[u, v])) for v in np.flatnonzero(np.isfinite(C[u]))] for u in range(n)]
+    root = [(int(v), float(c0[v])) for v in np.flatnonzero(np.isfinite(c0))]
+    h = [math.inf] * n
+    parent = [dict() for _ in range(M + 1)]
+    cost = [dict() for _ in range(M + 1)]
+    queue = deque()
+    for v, c in root:  # layer l_1
+        if c < h[v]:
+            h[v] = c
+            cost[0][v] = c
+            parent[0][v] = -1
+            queue.append((0, v))
+    while queue:
+        layer, u = queue.popleft()
+        if layer == M:
+            continue
+        uc = cost[layer][u]
+        nxt_cost, nxt_parent = cost[layer + 1], parent[layer + 1]
+        for v, c in neighbours[u]:
+            if uc + c < h[v]:
+                h[v] = uc + c
+                nxt_cost[v] = uc + c
+                nxt_parent[v] = u
+                queue.append((layer + 1, v))
+    return np.array(h), parent
+
+
+def reference_chain(parent, node: int, k: int) -> list[int]:
+    """The dissertation's chain extraction for a unit on a grid node: highest layer ≤ k, backtrack."""
+    for layer in range(k, -1, -1):
+        if node in parent[layer]:
+            out, v = [], node
+            while layer > 0:
+                v = parent[layer][v]
+                out.append(v)
+                layer -= 1
+            return out[::-1]
+    return []
+
+
+def _units(world, n, seed):
+    rng = np.random.default_rng(seed)
+    x0, y0, x1, y1 = world.bounds
+    pts = rng.uniform([x0, y0], [x1, y1], size=(4 * n, 2))
+    return pts[world.contains(pts)][:n]
+
+
+def main(quick: bool = False) -> None:
+    world = load_world("urban")
+    model = LinkModel("los")
+    operator = (10.0, 10.0)
+    M = 5
+    grid = make_grid(world, STEP_1089)
+    print(f"  urban world, {grid.n} grid nodes, LoS model, M = {M}")
+
+    t_build = best_of(lambda: CommunicationMap.build(world, operator, model, grid, M), 1 if quick else 3)
+    t0 = time.perf_counter()
+    C = cost_matrix(world, model, grid.points)
+    t_costs = time.perf_counter() - t0
+    cmap = CommunicationMap.build(world, operator, model, grid, M, costs=C)
+    t_relax = best_of(lambda: CommunicationMap.build(world, operator, model, grid, M, costs=C), 3)
+    c0 = cmap.dist[0]
+    t0 = time.perf_counter()
+    h, ref_parent = reference_algorithm1(c0, C, M)
+    t_ref = time.perf_counter() - t0
+    agree = np.allclose(np.where(np.isfinite(h), h, -1), np.where(np.isfinite(cmap.dist[M]), cmap.dist[M], -1))
+    row("link costs (n² LoS pairs, shared by both)", t_costs, "s")
+    row("Algorithm 1 search: min-plus layers", t_relax, "s", t_ref, None)
+    row("map build total (link costs + layers)", t_build, "s", t_costs + t_ref, "<= 0.5 s")
+    print(f"  reference and map agree on every node's cost: {'yes' if agree else 'NO'}")
+
+    # chains: units on grid nodes (the dissertation's case) and anywhere in free space
+    rng = np.random.default_rng(5)
+    nodes = rng.integers(0, grid.n, 200)
+    ks = rng.integers(0, M + 1, 200)
+    t_grid = best_of(lambda: [cmap.chain(grid.points[v], int(k)) for v, k in zip(nodes, ks)], 3) / len(nodes)
+    t_refc = best_of(lambda: [reference_chain(ref_parent, int(v), int(k)) for v, k in zip(nodes, ks)], 3) / len(nodes)
+    units = _units(world, 200, 6)
+    t_any = best_of(lambda: [cmap.chain(u, int(k)) for u, k in zip(units, ks)], 3) / len(units)
+    row("chain, unit on a grid node", t_grid * 1e3, "ms", t_refc * 1e3, "<= 1 ms")
+    row("chain, unit anywhere (one pass of n link costs)", t_any * 1e3, "ms", None, "<= 1 ms")
+
+    for kind in ("radio", "logdistance"):
+        t = best_of(lambda: CommunicationMap.build(world, operator, LinkModel(kind), grid, M), 1)
+        row(f"map build, {kind} model", t, "s")
+
+    # exact tree: 4 units, M = 4
+    tunits = np.array([[230.0, 170.0], [200.0, 20.0], [20.0, 170.0], [130.0, 120.0]])
+    t0 = time.perf_counter()
+    costs = tree_costs(world, operator, tunits, model, grid.points, grid_grid=C)
+    tree = relay_tree(world, operator, tunits, model, grid.points, 4, "exact", costs)
+    t_tree = time.perf_counter() - t0 + t_costs
+    sample = 50 if quick else 300
+    picks = [rng.choice(grid.n, 4, replace=False) for _ in range(sample)]
+    t0 = time.perf_counter()
+    for s in picks:
+        _arborescence(_digraph(costs, s))
+    per_set = (time.perf_counter() - t0) / sample
+    sets = math.comb(grid.n, 4)
+    row(f"exact tree, 4 units, M = 4 (cost {tree.cost:.4g}, {tree.relays_used} relays)", t_tree, "s",
+        per_set * sets, "<= 5 s")
+    print(f"  (Algorithm 2 estimate: {sets:.3g} relay sets × {per_set * 1e3:.2f} ms each)")
+
+    if not quick:
+        big = make_grid(world, STEP_10K)
+        t0 = time.perf_counter()
+        CommunicationMap.build(world, operator, model, big, M)
+        t_big = time.perf_counter() - t0
+        # plain-Python Algorithm 1 grows with the n² edges per layer: scaled from the 1,089 run
+        row(f"map build, {big.n} nodes (reference scaled by n²)", t_big, "s",
+            (t_costs + t_ref) * (big.n / grid.n) ** 2, "<= 15 s")
+    print("  dissertation, 1,089 nodes: build 85.01 + 14.07 s, chain 0.012 s; "
+          "Burdakov et al. 23.03 + 14.51 s, re-run 14.87 s")
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(quick="--quick" in sys.argv)

@@ -1,0 +1,201 @@
+"""`sightlink-gs fleet status|goto`: watch the fleet and send signed relocation orders over Zenoh.
+
+    sightlink-gs fleet status --connect tcp/10.0.0.5:7447 --key-file fleet.key --fleet demo --once
+    sightlink-gs fleet goto 3 40,12.5 --config gs.toml --json
+
+Connection settings come from `--config` (a TOML file: `fleet`, `key_file` or `key_hex`,
+`sender`, and a `[zenoh]` table with `mode`, `listen`, `connect`, as in the rover's file),
+overridden by flags. The order flow itself is `comms.fleet.FleetClient`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from comms.auth import load_key, parse_key
+from comms.fleet import GROUND_STATION_ID, OrderOutcome, fleet_client, state_json
+from comms.messages import Link, VehicleState
+from comms.transport import FleetKeys
+from comms.zenoh_transport import ZenohSettings, endpoints
+from groundstation.args import point, positive
+from planning.errors import SightlinkError
+
+
+@dataclass(frozen=True)
+class Connection:
+    fleet: str
+    key: bytes
+    zenoh: ZenohSettings
+    sender: int
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("fleet", help="fleet status and signed go-to orders (Zenoh)",
+                              description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="fleet_command", required=True, parser_class=type(p))
+
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", help="ground-station TOML file (fleet, key_file, sender, [zenoh])")
+    common.add_argument("--fleet", help="fleet name (key expressions sightlink/@v1/<fleet>/...)")
+    common.add_argument("--key-file", help="fleet key file (hex)")
+    common.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable, or comma-separated)")
+    common.add_argument("--listen", action="append", metavar="ENDPOINT", help="zenoh endpoint to listen on")
+    common.add_argument("--sender", type=int, help=f"this ground station's id (default {GROUND_STATION_ID})")
+    common.add_argument("--json", action="store_true", help="print JSON instead of text")
+
+    st = sub.add_parser("status", parents=[common], help="table of the vehicles heard on Zenoh")
+    when = st.add_mutually_exclusive_group()
+    when.add_argument("--once", action="store_true", help="listen 2 s, print one table, exit")
+    when.add_argument("--duration", type=positive, metavar="S", help="listen S seconds, print one table, exit")
+    st.set_defaults(handler=_status)
+
+    go = sub.add_parser("goto", parents=[common], help="send VEHICLE a signed order through waypoints X,Y ...",
+                        description="Send a signed relocation order and print its outcome. "
+                                    "Use `--` before waypoints with a negative x.")
+    go.add_argument("vehicle", type=int, help="vehicle id")
+    go.add_argument("waypoints", type=point, nargs="+", metavar="X,Y", help="waypoint(s), metres, local frame")
+    go.add_argument("--expiry", type=positive, default=30.0, metavar="S", help="order void after S seconds (30)")
+    go.add_argument("--reply-timeout", type=positive, default=5.0, metavar="S", help="wait S s for the ack (5)")
+    go.add_argument("--timeout", type=positive, default=300.0, metavar="S", help="wait S s for arrival (300)")
+    go.add_argument("--no-wait", action="store_true", help="return once the vehicle has accepted the order")
+    go.set_defaults(handler=_goto)
+
+
+def connection(args: argparse.Namespace) -> Connection:
+    """Settings from --config, overridden by flags."""
+    conf: dict = {}
+    base = Path.cwd()
+    if args.config:
+        path = Path(args.config)
+        try:
+            conf = tomllib.loads(path.read_text())
+        except OSError as exc:
+            raise SightlinkError(f"cannot read {path}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise SightlinkError(f"{path}: not valid TOML: {exc}") from None
+        base = path.parent
+        unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh"}
+        if unknown:
+            raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}")
+    zconf = conf.get("zenoh", {})
+    if not isinstance(zconf, dict) or set(zconf) - {"mode", "listen", "connect"}:
+        raise SightlinkError("[zenoh] takes mode, listen and connect")
+    fleet = args.fleet or conf.get("fleet")
+    if not fleet:
+        raise SightlinkError("no fleet name: pass --fleet or set fleet in --config")
+    FleetKeys(str(fleet))
+    if args.key_file:
+        key = load_key(args.key_file)
+    elif "key_file" in conf:
+        key_path = Path(conf["key_file"])
+        key = load_key(key_path if key_path.is_absolute() else base / key_path)
+    elif "key_hex" in conf:
+        key = parse_key(str(conf["key_hex"]), "key_hex")
+    elif os.environ.get("SIGHTLINK_FLEET_KEY"):
+        key = parse_key(os.environ["SIGHTLINK_FLEET_KEY"], "SIGHTLINK_FLEET_KEY")
+    else:
+        raise SightlinkError("no fleet key: pass --key-file, set key_file in --config, or SIGHTLINK_FLEET_KEY")
+    connect = endpoints(",".join(args.connect)) if args.connect else endpoints(zconf.get("connect", []))
+    listen = endpoints(",".join(args.listen)) if args.listen else endpoints(zconf.get("listen", []))
+    settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"))
+    sender = args.sender if args.sender is not None else conf.get("sender", GROUND_STATION_ID)
+    if not isinstance(sender, int) or not 0 <= sender <= 0xFFFF:
+        raise SightlinkError(f"sender id must be in 0..65535, got {sender!r}")
+    return Connection(str(fleet), key, settings, sender)
+
+
+# --------------------------------------------------------------------------- status
+def _status(args: argparse.Namespace) -> int:
+    conn = connection(args)
+    duration = 2.0 if args.once else args.duration
+    return asyncio.run(_watch(conn, duration, args.json))
+
+
+async def _watch(conn: Connection, duration: float | None, as_json: bool) -> int:
+    heard: dict[int, tuple[VehicleState, float]] = {}
+
+    def on_state(state: VehicleState) -> None:
+        heard[state.vehicle_id] = (state, time.monotonic())
+
+    async with fleet_client(conn.fleet, conn.key, conn.zenoh, conn.sender) as client:
+        if duration is not None:
+            await client.collect_states(duration, on_state)
+            _print_states(heard, as_json, conn)
+            return 0
+        live = sys.stdout.isatty() and not as_json
+        try:
+            while True:
+                await client.collect_states(1.0, on_state)
+                if live:
+                    sys.stdout.write("\x1b[H\x1b[2J")
+                _print_states(heard, as_json, conn)
+                sys.stdout.flush()
+        except (KeyboardInterrupt, asyncio.CancelledError):
+            return 0
+
+
+def _print_states(heard: dict[int, tuple[VehicleState, float]], as_json: bool, conn: Connection) -> None:
+    now = time.monotonic()
+    rows = [(s, now - t) for _, (s, t) in sorted(heard.items())]
+    if as_json:
+        vehicles = [{**state_json(s), "age_s": round(age, 3)} for s, age in rows]
+        print(json.dumps({"fleet": conn.fleet, "vehicles": vehicles}))
+        return
+    print(f"fleet {conn.fleet}: {len(rows)} vehicle(s)")
+    header = f"{'id':>5} {'mode':<7} {'armed':<5} {'x':>9} {'y':>9} {'hdg':>6} {'batt':>5} " \
+             f"{'links':<18} {'order':>10} {'lost':>4} {'rej':>5} {'age':>5}"
+    print(header)
+    for s, age in rows:
+        links = ",".join(link.name.lower() for link in Link if link and link in s.links) or "-"
+        batt = "-" if s.battery_pct is None else f"{s.battery_pct}%"
+        order = str(s.order_id) if s.order_id else "-"
+        print(f"{s.vehicle_id:>5} {s.mode.name:<7} {'yes' if s.armed else 'no':<5} {s.x:>9.2f} {s.y:>9.2f} "
+              f"{s.heading:>6.1f} {batt:>5} {links:<18} {order:>10} {s.autopilot_link_losses:>4} "
+              f"{s.rejected:>5} {age:>5.1f}")
+
+
+# --------------------------------------------------------------------------- goto
+def _goto(args: argparse.Namespace) -> int:
+    conn = connection(args)
+    if not 0 <= args.vehicle <= 0xFFFF:
+        raise SightlinkError(f"vehicle id must be in 0..65535, got {args.vehicle}")
+    outcome = asyncio.run(_send(conn, args))
+    if args.json:
+        print(json.dumps(outcome.to_json()))
+    else:
+        print(describe(outcome))
+    return 0 if outcome.status in ("arrived", "accepted") else 1
+
+
+async def _send(conn: Connection, args: argparse.Namespace) -> OrderOutcome:
+    def on_progress(p) -> None:
+        if not args.json and sys.stderr.isatty():
+            print(f"  {p.status.name.lower()}: {p.reached}/{p.total} waypoints, {p.remaining_m:.1f} m to go",
+                  file=sys.stderr)
+
+    async with fleet_client(conn.fleet, conn.key, conn.zenoh, conn.sender) as client:
+        return await client.send_order(args.vehicle, args.waypoints, expiry_s=args.expiry,
+                                       reply_timeout=args.reply_timeout, wait=not args.no_wait,
+                                       arrive_timeout=args.timeout, on_progress=on_progress)
+
+
+def describe(o: OrderOutcome) -> str:
+    """One line for an outcome."""
+    head = f"vehicle {o.vehicle_id} order {o.order_id}: {o.status}"
+    if o.status == "refused":
+        return f"{head} ({o.reason}, index {o.index})"
+    if o.status == "dropped":
+        return f"{head} by the vehicle ({o.reason}; check the fleet key and clocks)"
+    if o.status == "no_reply":
+        return f"{head} (nobody answered on the vehicle's order key within the timeout)"
+    where = f" at ({o.state.x:.2f}, {o.state.y:.2f})" if o.state is not None else ""
+    return f"{head}{where}, {o.reached}/{o.total} waypoints, {o.elapsed_s:.1f} s"

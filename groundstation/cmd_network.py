@@ -1,0 +1,288 @@
+"""`check`, `recover`, `place`: line-of-sight networks of vehicles and units (chapter 3).
+
+Positions come from repeated `--vehicle X,Y` / `--unit X,Y` flags and/or `--state FILE`.
+Indices in the output follow the order: the state file's entries first, then the flags.
+
+State file (JSON)::
+
+    {"vehicles": [{"id": "rover-1", "x": 12.0, "y": 30.5, "heading": 0.0}, ...],
+     "units":    [{"id": "unit-7", "x": 80.0, "y": 41.0}, ...],
+     "operator": {"x": 0.0, "y": 0.0}}
+
+`id` is optional (default: the index as text), `heading` (radians) and `operator` are
+optional and unused here. Unknown keys are ignored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from shapely.geometry import mapping
+
+from groundstation.args import point, positive
+from planning.errors import SightlinkError
+from planning.network import NetworkCheck, check_network
+from planning.placement import Placement, place
+from planning.recovery import Move, Recovery, recover
+from planning.world import load_world
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("check", help="is the line-of-sight network valid? (Algorithm 3)",
+                              description="Check that every unit is seen by a vehicle and the "
+                              "vehicles form one connected relay network.")
+    _state_args(p)
+    p.set_defaults(handler=run_check)
+
+    p = subparsers.add_parser("recover", help="single-vehicle moves that reconnect strayed "
+                              "units (Algorithm 5)", description="For each disconnected unit, "
+                              "the cheapest vehicle move that makes the network valid again.")
+    _state_args(p)
+    p.set_defaults(handler=run_recover)
+
+    p = subparsers.add_parser("place", help="regions for N vehicles serving the units, and a "
+                              "patrol (Algorithm 6)", description="Decompose free space by the "
+                              "units' visibility polygons, choose regions by greedy set cover, "
+                              "assign vehicles and plan a patrol for the last vehicle.")
+    _common(p)
+    p.add_argument("--unit", type=point, action="append", default=[], metavar="X,Y",
+                   help="a unit position (repeat)")
+    p.add_argument("--state", metavar="STATE.json", help="units from a state file (see docs)")
+    p.add_argument("--vehicles", type=int, required=True, metavar="N",
+                   help="number of vehicles available")
+    p.set_defaults(handler=run_place)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("world", help="built-in world name, GeoJSON file or map_server YAML")
+    p.add_argument("--range", type=positive, default=None, metavar="R",
+                   help="line-of-sight range in metres (default: unlimited)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the result to a PNG file")
+
+
+def _state_args(p: argparse.ArgumentParser) -> None:
+    _common(p)
+    p.add_argument("--vehicle", type=point, action="append", default=[], metavar="X,Y",
+                   help="a vehicle position (repeat)")
+    p.add_argument("--unit", type=point, action="append", default=[], metavar="X,Y",
+                   help="a unit position (repeat)")
+    p.add_argument("--state", metavar="STATE.json",
+                   help="vehicles and units from a state file (format in the module docs)")
+
+
+# --------------------------------------------------------------------------- input
+
+
+def _entries(obj: dict, key: str, path: str) -> tuple[list[str], list[tuple[float, float]]]:
+    items = obj.get(key, [])
+    if not isinstance(items, list):
+        raise SightlinkError(f"{path}: '{key}' must be a list")
+    ids, xy = [], []
+    for k, item in enumerate(items):
+        if not isinstance(item, dict):
+            raise SightlinkError(f"{path}: {key}[{k}] must be an object with x and y")
+        try:
+            x, y = float(item["x"]), float(item["y"])
+        except KeyError as exc:
+            raise SightlinkError(f"{path}: {key}[{k}] has no '{exc.args[0]}'") from None
+        except (TypeError, ValueError):
+            raise SightlinkError(f"{path}: {key}[{k}] x and y must be numbers") from None
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise SightlinkError(f"{path}: {key}[{k}] has a non-finite coordinate")
+        ids.append(str(item.get("id", k)))
+        xy.append((x, y))
+    return ids, xy
+
+
+def read_state(path: str | None) -> dict[str, tuple[list[str], list[tuple[float, float]]]]:
+    """Vehicles and units (ids, positions) of a state file; empty lists without one."""
+    if path is None:
+        return {"vehicles": ([], []), "units": ([], [])}
+    try:
+        obj = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise SightlinkError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SightlinkError(f"{path}: cannot read: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise SightlinkError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(obj, dict):
+        raise SightlinkError(f"{path}: expected a JSON object with 'vehicles' and 'units'")
+    return {key: _entries(obj, key, path) for key in ("vehicles", "units")}
+
+
+def _positions(state, key: str, flags: list) -> tuple[list[str], np.ndarray]:
+    ids, xy = state[key]
+    ids = list(ids) + [str(len(ids) + k) for k in range(len(flags))]
+    pts = np.asarray(list(xy) + [tuple(f) for f in flags], dtype=float).reshape(-1, 2)
+    if len(set(ids)) != len(ids):
+        raise SightlinkError(f"duplicate {key[:-1]} ids: {sorted(i for i in set(ids) if ids.count(i) > 1)}")
+    return ids, pts
+
+
+def _load(args) -> tuple[Any, list[str], np.ndarray, list[str], np.ndarray]:
+    world = load_world(args.world)
+    state = read_state(args.state)
+    vid, q = _positions(state, "vehicles", args.vehicle)
+    uid, r = _positions(state, "units", args.unit)
+    if len(q) == 0:
+        raise SightlinkError("no vehicles: give --vehicle X,Y or --state FILE")
+    return world, vid, q, uid, r
+
+
+def _xy(a) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+# --------------------------------------------------------------------------- check
+
+
+def check_json(result: NetworkCheck, vid: list[str], uid: list[str], rng) -> dict:
+    return {
+        "valid": result.valid,
+        "relay_connected": result.relay_connected,
+        "union_connected": result.union_connected,
+        "lambda2_relay": result.lambda2_relay,
+        "lambda2_union": result.lambda2_union,
+        "disconnected_units": list(result.disconnected_units),
+        "hard_constrained": {str(i): list(h) for i, h in enumerate(result.hard_constrained)},
+        "components": [list(c) for c in result.components],
+        "vehicle_ids": vid,
+        "unit_ids": uid,
+        "range": rng,
+    }
+
+
+def _lam(v: float | None) -> str:
+    return "undefined (one node)" if v is None else f"{v:.4f}"
+
+
+def run_check(args) -> int:
+    world, vid, q, uid, r = _load(args)
+    result = check_network(world, q, r, range=args.range)
+    if args.plot:
+        from groundstation.plot_network import plot_check
+        plot_check(world, q, r, result, args.plot, range=args.range)
+    if args.json:
+        print(json.dumps(check_json(result, vid, uid, args.range)))
+    else:
+        print(f"valid: {'yes' if result.valid else 'no'}")
+        print(f"relay network: {'connected' if result.relay_connected else 'disconnected'}, "
+              f"λ₂(G_A) = {_lam(result.lambda2_relay)}, λ₂(G) = {_lam(result.lambda2_union)}")
+        print("components: " + "; ".join(",".join(vid[i] for i in c) for c in result.components))
+        d = result.disconnected_units
+        print(f"disconnected units: {', '.join(uid[j] for j in d) if d else 'none'}")
+        for i, h in enumerate(result.hard_constrained):
+            if h:
+                print(f"vehicle {vid[i]} alone sees: {', '.join(uid[j] for j in h)}")
+    return 0
+
+
+# --------------------------------------------------------------------------- recover
+
+
+def _move_json(m: Move) -> dict:
+    return {
+        "unit": m.unit,
+        "vehicle": m.vehicle,
+        "goal_region": mapping(m.goal_region),
+        "goal": _xy(m.goal),
+        "path": _xy(m.path),
+        "motion_cost": float(m.motion_cost),
+    }
+
+
+def recover_json(res: Recovery, vid: list[str], uid: list[str], rng) -> dict:
+    first = _move_json(res.moves[0]) if res.moves else {
+        "unit": None, "vehicle": None, "goal_region": None, "goal": None, "path": None,
+        "motion_cost": None}
+    return {
+        "recoverable": res.recoverable,
+        **first,
+        "remaining": list(res.remaining),
+        "moves": [_move_json(m) for m in res.moves],
+        "valid_before": res.initial.valid,
+        "vehicles_after": _xy(res.vehicles),
+        "vehicle_ids": vid,
+        "unit_ids": uid,
+        "range": rng,
+    }
+
+
+def run_recover(args) -> int:
+    world, vid, q, uid, r = _load(args)
+    res = recover(world, q, r, range=args.range)
+    if args.plot:
+        from groundstation.plot_network import plot_recovery
+        plot_recovery(world, q, r, res, args.plot, range=args.range)
+    if args.json:
+        print(json.dumps(recover_json(res, vid, uid, args.range)))
+        return 0
+    if res.initial.valid:
+        print("the network is already valid: nothing to move")
+        return 0
+    for m in res.moves:
+        what = f"unit {uid[m.unit]}" if m.unit is not None else "the relay network"
+        print(f"move vehicle {vid[m.vehicle]} to ({m.goal[0]:.2f}, {m.goal[1]:.2f}) for {what}: "
+              f"path of {len(m.path)} points, cost {m.motion_cost:.2f}, goal region "
+              f"{m.goal_region.area:.1f} m²")
+    if res.remaining:
+        print("no single-vehicle move reconnects: " + ", ".join(uid[j] for j in res.remaining))
+    print(f"recoverable: {'yes' if res.recoverable else 'no'}")
+    return 0
+
+
+# --------------------------------------------------------------------------- place
+
+
+def place_json(pl: Placement, uid: list[str], rng) -> dict:
+    patrol = pl.patrol
+    return {
+        "regions": [mapping(g.polygon) for g in pl.regions],
+        "covers": [list(g.covers) for g in pl.regions],
+        "scores": [g.score for g in pl.regions],
+        "case": pl.case,
+        "assignments": [{"vehicle": a.vehicle, "region": a.region, "goal": _xy(a.goal),
+                         "patrol": a.patrol} for a in pl.assignments],
+        "components": [list(c) for c in pl.components],
+        "patrol": _xy(patrol.path) if patrol is not None and patrol.path is not None else None,
+        "patrol_cost": None if patrol is None or not math.isfinite(patrol.cost) else patrol.cost,
+        "patrol_nodes": None if patrol is None else [
+            {"kind": kind, "members": list(members)} for kind, members in
+            (patrol.node_kind[v] for v in patrol.order[:-1])],
+        "unit_ids": uid,
+        "range": rng,
+    }
+
+
+def run_place(args) -> int:
+    world = load_world(args.world)
+    state = read_state(args.state)
+    uid, r = _positions(state, "units", args.unit)
+    if len(r) == 0:
+        raise SightlinkError("no units: give --unit X,Y or --state FILE")
+    pl = place(world, r, args.vehicles, range=args.range)
+    if args.plot:
+        from groundstation.plot_network import plot_placement
+        plot_placement(world, r, pl, args.plot)
+    if args.json:
+        print(json.dumps(place_json(pl, uid, args.range)))
+        return 0
+    print(f"{len(pl.faces)} faces, {len(pl.regions)} regions chosen (case: {pl.case})")
+    for k, g in enumerate(pl.regions):
+        print(f"region {k}: serves {', '.join(uid[j] for j in g.covers)} "
+              f"({g.polygon.area:.1f} m²)")
+    for a in pl.assignments:
+        role = "patrols" if a.patrol else f"stands in region {a.region}"
+        print(f"vehicle {a.vehicle} {role}, at ({a.goal[0]:.2f}, {a.goal[1]:.2f})")
+    if pl.patrol is not None:
+        cost = pl.patrol.cost
+        print(f"patrol: {len(pl.patrol.order) - 1} polygons, "
+              f"{'unreachable' if not math.isfinite(cost) else f'{cost:.1f} m'}")
+    return 0

@@ -1,0 +1,175 @@
+"""`sightlink-gs plan-path`: a car-like (or point) vehicle's path by RRT* or multi-objective RRT*.
+
+    sightlink-gs plan-path WORLD --start X,Y,HEADING --goal X,Y[,RADIUS]
+        [--observe X,Y ...] [--sight-range R] [--avoid X,Y,REACH,RANGE ...]
+        [--vehicle dubins|reedsshepp|point] [--turning-radius R] [--radius R]
+        [--method multi|rrtstar|weighted|tchebycheff] (--iterations K | --time S)
+        [--seed N] [--step M] [--json] [--plot FILE.png] [--qgc-plan FILE.plan]
+
+HEADING is in degrees counter-clockwise from east (the x axis); the path's headings are too.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+import shapely
+
+from groundstation.args import floats, positive
+from planning.errors import SightlinkError
+from planning.motion.multiobjective import METHODS, Adversary, plan_path
+from planning.motion.rrtstar import GoalRegion
+from planning.motion.statespace import make_space
+from planning.motion.validity import ValidityChecker
+from planning.world import as_points, load_world, require_free
+
+
+def _nonneg(text: str) -> float:
+    value = floats(1, 1, "a number")(text)[0]
+    if value < 0:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "plan-path", help="RRT* / multi-objective RRT* path for a Dubins, Reeds-Shepp or point vehicle",
+        description="Plan a path a car can drive from a start pose to a goal region, optionally keeping "
+                    "units in sight (--observe) and out of adversaries' reach (--avoid).")
+    p.add_argument("world", help="GeoJSON file, map_server YAML, or built-in name (field, urban, cluttered)")
+    p.add_argument("--start", required=True, type=floats(3, 3, "X,Y,HEADING"), metavar="X,Y,HEADING",
+                   help="start pose: metres, heading in degrees counter-clockwise from east")
+    p.add_argument("--goal", required=True, type=floats(2, 3, "X,Y[,RADIUS]"), metavar="X,Y[,RADIUS]",
+                   help="goal region: a disc (default radius 2 m), any heading")
+    p.add_argument("--observe", action="append", default=[], type=floats(2, 2, "X,Y"), metavar="X,Y",
+                   help="a unit the vehicle should keep in sight (repeatable)")
+    p.add_argument("--sight-range", type=positive, default=50.0, metavar="R",
+                   help="LoS range for observing units (m, default 50)")
+    p.add_argument("--avoid", action="append", default=[], type=floats(4, 4, "X,Y,REACH,RANGE"),
+                   metavar="X,Y,REACH,RANGE", help="an adversary: position, how far it moves (d_e), firing range (r_vis)")
+    p.add_argument("--vehicle", choices=("dubins", "reedsshepp", "point"), default="dubins")
+    p.add_argument("--turning-radius", type=positive, default=3.0, metavar="R", help="minimum turning radius (m, default 3)")
+    p.add_argument("--radius", type=_nonneg, default=0.0, metavar="R", help="vehicle radius: clearance kept from obstacles (m)")
+    p.add_argument("--method", choices=METHODS, default="multi",
+                   help="multi (Pareto, the dissertation's), rrtstar (length only), weighted, tchebycheff")
+    budget = p.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--iterations", type=_count, metavar="K", help="number of RRT* iterations")
+    budget.add_argument("--time", type=positive, metavar="S", help="planning time budget in seconds")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--step", type=positive, metavar="M", help="longest extension per iteration (m)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the tree and the path")
+    p.add_argument("--qgc-plan", metavar="FILE.plan", help="write the path as a QGroundControl mission")
+    p.set_defaults(handler=run)
+
+
+def run(args) -> int:
+    world = load_world(args.world)
+    space = make_space(args.vehicle, args.turning_radius)
+    validity = ValidityChecker(world, space, args.radius)
+    sx, sy, sh = args.start
+    start = np.array([sx, sy, math.radians(sh)])
+    require_free(world, [start[:2]], "start")
+    if not validity.states_valid(start[None])[0]:
+        raise SightlinkError(f"start ({sx:g}, {sy:g}) is closer than the vehicle radius {args.radius:g} m to an obstacle or the boundary")
+    gx, gy = args.goal[:2]
+    g_radius = args.goal[2] if len(args.goal) == 3 else 2.0
+    if g_radius <= 0:
+        raise SightlinkError(f"goal radius must be > 0, got {g_radius:g}")
+    require_free(world, [(gx, gy)], "goal")
+    if not validity.states_valid(np.array([[gx, gy, 0.0]]))[0]:
+        raise SightlinkError(f"goal ({gx:g}, {gy:g}) is closer than the vehicle radius {args.radius:g} m to an obstacle or the boundary")
+    goal = GoalRegion.point(gx, gy, g_radius)
+    units = require_free(world, args.observe, "observed unit") if args.observe else np.zeros((0, 2))
+    adversaries = []
+    for i, (ax_, ay, reach, rng_) in enumerate(args.avoid):
+        as_points([(ax_, ay)], f"adversary {i}")
+        if reach < 0 or rng_ <= 0:
+            raise SightlinkError(f"adversary {i}: reach must be >= 0 and range > 0, got {reach:g}, {rng_:g}")
+        adversaries.append(Adversary(ax_, ay, reach, rng_))
+
+    stop = None
+    t0 = time.perf_counter()
+    if args.time is not None:
+        deadline = t0 + args.time
+        stop = lambda _i: time.perf_counter() >= deadline  # noqa: E731 - the CLI owns the clock
+    sol, report, planner = plan_path(
+        world, start, goal, vehicle=args.vehicle, turning_radius=args.turning_radius, radius=args.radius,
+        method=args.method, units=units, sight_range=args.sight_range, adversaries=adversaries,
+        iterations=args.iterations, stop=stop, seed=args.seed, step=args.step)
+    elapsed = time.perf_counter() - t0
+
+    if args.plot:
+        from groundstation.plot_motion import plot_plan
+
+        title = f"{world.name}: {args.method} ({args.vehicle}), {planner.iterations} iterations"
+        where = plot_plan(args.plot, world, [planner], [sol], [goal], [start], units, args.sight_range, adversaries,
+                          title=title)
+    if args.qgc_plan:
+        if not sol.found:
+            raise SightlinkError("no path to write: none was found within the budget")
+        _write_qgc(args.qgc_plan, world, sol.poses)
+
+    path = [[float(x), float(y), math.degrees(h)] for x, y, h in sol.poses] if sol.found else []
+    out = {
+        "found": sol.found,
+        "path": path,
+        "length": report.length if sol.found else None,
+        "visibility_cost": report.visibility_cost,
+        "per_unit_visibility_cost": list(report.per_unit),
+        "exposure": report.exposure,
+        "iterations": planner.iterations,
+        "nodes": planner.n,
+        "time_s": elapsed,
+        "method": args.method,
+        "vehicle": args.vehicle,
+        "max_curvature": sol.curvature if sol.found else None,
+    }
+    if args.json:
+        print(json.dumps(out))
+    elif sol.found:
+        extra = ""
+        if report.visibility_cost is not None:
+            extra += f", visibility cost {report.visibility_cost:.3f}"
+        if report.exposure is not None:
+            extra += f", exposure {report.exposure:.1f} m"
+        print(f"path found: length {report.length:.2f} m{extra}; {planner.iterations} iterations in {elapsed:.2f} s, "
+              f"{len(path)} poses")
+    else:
+        print(f"no path found in {planner.iterations} iterations ({elapsed:.2f} s)")
+    if args.plot and not args.json:
+        print(f"picture written to {where}")
+    return 0
+
+
+def _write_qgc(path: str, world, poses: np.ndarray) -> None:
+    from groundstation.qgc import write_plan
+
+    if world.origin is None:
+        raise SightlinkError(f"--qgc-plan needs the world's geographic origin; world '{world.name}' has none")
+    # a rover drives straight between waypoints: keep the sampled path's shape within 5 cm
+    line = shapely.LineString(poses[:, :2]) if len(poses) > 1 else None
+    xy = np.asarray(line.simplify(0.05).coords) if line is not None else poses[:, :2]
+    latlons = world.to_geo(xy)
+    home = world.to_geo(poses[:1, :2])[0]
+    try:
+        write_plan(path, [tuple(map(float, ll)) for ll in latlons], (float(home[0]), float(home[1]), float(world.origin.alt)))
+    except OSError as exc:
+        raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None

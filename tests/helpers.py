@@ -1,0 +1,114 @@
+"""Random worlds and independent references for the tests.
+
+The references here use shapely's exact predicates one segment at a time: slow, simple and
+independent of sightlink's vectorised kernel.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import shapely
+from hypothesis import strategies as st
+from shapely.geometry import LineString, Polygon
+
+from planning.world import World
+
+
+def random_world(seed: int, n_obstacles: int = 6, size: float = 100.0, grid: bool = False) -> World:
+    """A square world with random non-overlapping obstacles.
+
+    `grid=True` snaps every vertex to whole metres and uses axis-aligned and 45° shapes, so
+    that collinear vertices, grazing lines and shared directions are common.
+    """
+    rng = np.random.default_rng(seed)
+    placed: list[Polygon] = []
+    tries = 0
+    while len(placed) < n_obstacles and tries < 500:
+        tries += 1
+        if grid:
+            x, y = rng.integers(5, int(size) - 15, size=2).astype(float)
+            w, h = rng.integers(2, 12, size=2).astype(float)
+            kind = rng.integers(0, 3)
+            if kind == 0:
+                poly = shapely.box(x, y, x + w, y + h)
+            elif kind == 1:  # L-shape: a reflex vertex
+                poly = Polygon([(x, y), (x + w, y), (x + w, y + 2), (x + 2, y + 2), (x + 2, y + h), (x, y + h)])
+            else:  # 45-degree diamond with a collinear extra vertex
+                poly = Polygon([(x + 3, y), (x + 6, y + 3), (x + 3, y + 6), (x, y + 3), (x + 1.5, y + 1.5)])
+        else:
+            c = rng.uniform(8, size - 8, size=2)
+            n = int(rng.integers(3, 8))
+            ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+            rad = rng.uniform(2, 9, n)
+            poly = Polygon(np.column_stack([c[0] + rad * np.cos(ang), c[1] + rad * np.sin(ang)]))
+        if not poly.is_valid or poly.area < 1:
+            continue
+        if not shapely.box(0, 0, size, size).contains(poly):
+            continue
+        if any(poly.intersects(p) for p in placed):
+            continue
+        placed.append(poly)
+    return World.from_polygons(shapely.box(0, 0, size, size), placed, name=f"random-{seed}")
+
+
+def free_points(world: World, n: int, rng: np.random.Generator, grid: bool = False) -> np.ndarray:
+    x0, y0, x1, y1 = world.bounds
+    out = []
+    while sum(len(o) for o in out) < n:
+        if grid:
+            pts = rng.integers(int(x0), int(x1) + 1, size=(4 * n, 2)).astype(float)
+        else:
+            pts = rng.uniform([x0, y0], [x1, y1], size=(4 * n, 2))
+        out.append(pts[world.contains(pts)])
+    return np.concatenate(out)[:n]
+
+
+def ref_visible(world: World, p, q, range: float | None = None) -> bool:
+    """DESIGN.md's definition, literally: the closed segment lies in closed free space."""
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    if range is not None and np.hypot(*(q - p)) > range:
+        return False
+    if np.allclose(p, q):
+        return bool(world.free_space.covers(shapely.Point(p)))
+    return bool(world.free_space.covers(LineString([p, q])))
+
+
+def ref_blocked_length(world: World, a, b) -> float:
+    line = LineString([a, b])
+    total = 0.0
+    for ob in world.obstacles:
+        inside = line.intersection(ob).length
+        along = line.intersection(ob.boundary).length
+        total += inside - along
+    return total
+
+
+seeds = st.integers(min_value=0, max_value=2**31 - 1)
+
+
+def run_cli(*args: str, prog: str = "groundstation.cli", timeout: float = 120, **kw) -> subprocess.CompletedProcess:
+    """Run a sightlink CLI in a subprocess, as a user would."""
+    env = dict(os.environ, MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, "-m", prog, *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, **kw)
+
+
+def assert_user_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    """Exit status 2, one line on stderr naming the problem, no traceback."""
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    err = proc.stderr.strip()
+    assert "Traceback" not in err, err
+    assert len(err.splitlines()) == 1, err
+    for n in needles:
+        assert n.lower() in err.lower(), (n, err)
+
+
+def write_json(path, obj) -> str:
+    with open(path, "w") as f:
+        json.dump(obj, f)
+    return str(path)

@@ -1,0 +1,436 @@
+"""rover.autopilot against the MAVLink rover simulator in a real subprocess, over loopback.
+
+Positions are checked with a haversine distance written here (independent of
+planning.geo); wire formats are checked against a hand-made autopilot on a raw socket and
+the values documented for ArduPilot Rover. The last class drives real ArduPilot SITL when
+ARDUPILOT_SITL_BIN (and ARDUPILOT_SITL_DEFAULTS) are set.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from types import SimpleNamespace
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from rover.autopilot import (Autopilot, AutopilotTimeout, CommandRejected, Mode,
+                             MissionUploadFailed, TYPE_MASK_POSITION_ONLY)
+
+HOME = (47.3977, 8.5456, 488.0)
+ORIGIN = SimpleNamespace(lat=HOME[0], lon=HOME[1], alt=HOME[2])
+
+
+def haversine(lat1, lon1, lat2, lon2) -> float:
+    """Great-circle metres on a 6371008.8 m sphere (an independent reference)."""
+    r = 6371008.8
+    p1, p2 = math.radians(lat1), math.radians(lat2)
+    dp, dl = p2 - p1, math.radians(lon2 - lon1)
+    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    return 2 * r * math.asin(math.sqrt(a))
+
+
+def offset(lat, lon, east, north):
+    """(lat, lon) `east`, `north` metres away, on the same sphere."""
+    r = 6371008.8
+    return (lat + math.degrees(north / r),
+            lon + math.degrees(east / (r * math.cos(math.radians(lat)))))
+
+
+class Sim:
+    """A `sightlink-sim vehicle` subprocess; `addresses` are what it printed."""
+
+    def __init__(self, *args: str, listen=("tcp:127.0.0.1:0",)):
+        cmd = [sys.executable, "-m", "sim.cli", "-v", "vehicle",
+               "--home", ",".join(map(str, HOME)), "--speedup", "8", *args]
+        for spec in listen:
+            cmd += ["--listen", spec]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.addresses = []
+        for _ in listen:
+            line = self.proc.stdout.readline()
+            assert line.startswith("listening "), (line, self.proc.stderr.read())
+            self.addresses.append(line.split()[1])
+        self.address = self.addresses[0]
+
+    def stop(self) -> tuple[int, str]:
+        """SIGTERM; returns (exit status, stderr)."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            _, err = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate()
+        return self.proc.returncode, err
+
+
+@pytest.fixture
+def sims():
+    started: list[Sim] = []
+
+    def start(*args, **kwargs) -> Sim:
+        sim = Sim(*args, **kwargs)
+        started.append(sim)
+        return sim
+
+    yield start
+    for sim in started:
+        sim.stop()
+
+
+def connect(address: str, **kwargs) -> Autopilot:
+    kwargs.setdefault("origin", ORIGIN)
+    kwargs.setdefault("link_timeout", 1.5)
+    return Autopilot(address, **kwargs)
+
+
+# --------------------------------------------------------------------------- simulator
+def test_heartbeat_telemetry_and_clean_sigterm(sims):
+    sim = sims("--heading", "90", "--battery", "80")
+    with connect(sim.address) as ap:
+        s = ap.wait_connected(5)
+        assert s.system_id == 1 and s.mode == Mode.HOLD and not s.armed
+        s = ap.wait(lambda s: s.has_position and s.battery_remaining is not None
+                    and s.heading is not None, 5)
+        assert haversine(s.lat, s.lon, HOME[0], HOME[1]) < 0.05
+        assert abs(s.x) < 0.05 and abs(s.y) < 0.05
+        assert s.heading == pytest.approx(90.0, abs=0.5)
+        assert 79 <= s.battery_remaining <= 80
+        assert 10.5 < s.battery_voltage < 12.6
+        first = s.last_heartbeat
+        ap.wait(lambda s: s.last_heartbeat > first, 3)  # heartbeats keep coming
+    status, err = sim.stop()
+    assert status == 0, err
+    assert "Traceback" not in err
+
+
+def test_mode_changes_and_arming(sims):
+    sim = sims("--arm-delay", "4")  # 4 simulated seconds = 0.5 s at speed-up 8
+    with connect(sim.address) as ap:
+        ap.wait_connected(5)
+        for mode in (Mode.GUIDED, Mode.MANUAL, Mode.RTL, Mode.HOLD):
+            ap.set_mode(mode)
+            assert ap.state.mode == mode
+        with pytest.raises(CommandRejected) as info:
+            ap.arm()
+        assert info.value.command == mav.MAV_CMD_COMPONENT_ARM_DISARM
+        assert info.value.result == mav.MAV_RESULT_FAILED
+        assert "Position Estimate" in info.value.text
+        assert not ap.state.armed
+        ap.arm(retry_for=10)
+        assert ap.state.armed
+        ap.disarm()
+        assert not ap.state.armed
+
+
+def test_rejected_commands_raise_typed_errors(sims):
+    sim = sims()
+    with connect(sim.address) as ap:
+        ap.wait_connected(5)
+        with pytest.raises(CommandRejected) as info:
+            ap.set_mode(Mode.AUTO)  # no mission on board
+        assert (info.value.command, info.value.result) == (mav.MAV_CMD_DO_SET_MODE,
+                                                           mav.MAV_RESULT_FAILED)
+        with pytest.raises(CommandRejected) as info:
+            ap.set_mode(99)
+        assert info.value.result == mav.MAV_RESULT_FAILED
+        with pytest.raises(CommandRejected) as info:
+            ap.command_long(mav.MAV_CMD_DO_SET_SERVO, 1, 1500)
+        assert info.value.result == mav.MAV_RESULT_UNSUPPORTED
+        assert info.value.command_name == "MAV_CMD_DO_SET_SERVO"
+        assert ap.state.mode == Mode.HOLD  # nothing changed
+
+
+def test_guided_goto_reaches_target(sims):
+    sim = sims()
+    target = offset(HOME[0], HOME[1], east=-35.0, north=20.0)
+    with connect(sim.address) as ap:
+        ap.wait_position(5)
+        ap.set_mode(Mode.GUIDED)
+        ap.arm()
+        ap.goto(*target)
+        s = ap.wait(lambda s: haversine(s.lat, s.lon, *target) < 1.0 and s.groundspeed < 0.05, 30,
+                    "arrival")
+        assert s.mode == Mode.GUIDED
+        # the local frame (planning.geo) agrees with the spherical reference
+        assert math.hypot(s.x + 35.0, s.y - 20.0) < 1.05
+        time.sleep(0.3)
+        assert haversine(ap.state.lat, ap.state.lon, *target) < 1.0  # it stays there
+
+
+def test_goto_outside_guided_switches_mode_and_hold_stops(sims):
+    sim = sims()
+    with connect(sim.address) as ap:
+        ap.wait_position(5)
+        ap.arm()
+        ap.goto_xy(0.0, 200.0)  # in HOLD: goto switches to GUIDED first
+        assert ap.state.mode == Mode.GUIDED
+        ap.wait(lambda s: s.y is not None and s.y > 5.0, 20)
+        ap.hold()
+        s = ap.wait(lambda s: s.groundspeed == 0.0, 10)
+        time.sleep(0.3)
+        assert ap.state.distance_to_xy(s.x, s.y) < 0.01
+        ap.rtl()
+        ap.wait(lambda s: s.distance_to_xy(0.0, 0.0) < 1.0 and s.groundspeed == 0.0, 30, "home")
+
+
+def test_mission_upload_over_lossy_link_and_auto(sims):
+    sim = sims("--drop-rate", "0.3", "--seed", "7")
+    square = [(25.0, 0.0), (25.0, 25.0), (0.0, 25.0), (-10.0, 10.0), (0.0, 0.0)]
+    with connect(sim.address) as ap:
+        ap.wait_position(5)
+        n = ap.upload_mission_xy(square, item_timeout=0.4, timeout=30)
+        assert n == len(square)
+        items = ap.download_mission()
+        assert [it.seq for it in items] == list(range(n + 1))
+        for it, (x, y) in zip(items[1:], square):
+            lat, lon = offset(HOME[0], HOME[1], x, y)
+            # sphere vs ellipsoid radii differ by < 0.4 %; the 1e-7° encoding by ~1 cm
+            assert haversine(it.lat, it.lon, lat, lon) < 0.004 * math.hypot(x, y) + 0.02
+            assert it.command == mav.MAV_CMD_NAV_WAYPOINT
+        track = []
+        remove = ap.add_listener(lambda s: track.append((s.lat, s.lon, s.mission_reached)))
+        ap.arm()
+        ap.start_mission()
+        s = ap.wait(lambda s: s.mission_reached == n, 60, "the last waypoint")
+        remove()
+        assert s.mode == Mode.AUTO
+        reached = [r for _, _, r in track]
+        assert sorted(set(reached) - {-1}) == list(range(1, n + 1))
+        assert reached == sorted(reached)  # in order
+        for x, y in square:  # the vehicle came within the waypoint radius of each
+            lat, lon = offset(HOME[0], HOME[1], x, y)
+            assert min(haversine(a, b, lat, lon) for a, b, _ in track if a is not None) < 2.5
+    status, err = sim.stop()
+    dropped = int(re.search(r"(\d+) mission messages dropped", err).group(1))
+    assert status == 0 and dropped > 0  # the retries were really needed
+
+
+def test_mission_upload_without_retries_fails_on_lossy_link(sims):
+    sim = sims("--drop-rate", "0.5", "--seed", "1")
+    with connect(sim.address) as ap:
+        ap.wait_connected(5)
+        with pytest.raises(MissionUploadFailed):
+            ap.upload_mission_xy([(i, i) for i in range(12)], item_timeout=0.2, item_retries=0)
+
+
+def test_udp_link(sims):
+    sim = sims(listen=("udp:127.0.0.1:0",))
+    port = sim.address.rsplit(":", 1)[1]
+    # the simulator only talks to UDP peers it has heard: our 1 Hz heartbeat opens the link
+    with connect(f"udpout:127.0.0.1:{port}") as ap:
+        ap.wait_position(5)
+        ap.set_mode(Mode.GUIDED)
+        ap.arm()
+        ap.goto_xy(6.0, 8.0)
+        ap.wait(lambda s: s.distance_to_xy(6.0, 8.0) < 1.0, 20)
+
+
+def test_two_clients_and_async_stream(sims):
+    sim = sims()
+
+    async def watch(ap: Autopilot) -> list:
+        seen = []
+        async for s in ap.telemetry():
+            seen.append(s)
+            if s.mode == Mode.RTL:
+                break
+        return seen
+
+    with connect(sim.address) as a, connect(sim.address, source_system=254) as b:
+        a.wait_connected(5)
+        b.wait_connected(5)
+
+        async def scenario():
+            task = asyncio.create_task(watch(b))
+            await asyncio.to_thread(a.set_mode, Mode.RTL)  # one client commands...
+            seen = await asyncio.wait_for(task, 5)          # ...the other sees it
+            s = await b.wait_async(lambda s: s.mode == Mode.RTL, 1)
+            return seen, s
+
+        seen, s = asyncio.run(scenario())
+        assert seen[-1].mode == Mode.RTL and s.mode == Mode.RTL
+        assert all(x.connected for x in seen)
+
+
+def test_link_loss_and_reconnection(sims):
+    sim = sims()
+    with connect(sim.address, link_timeout=1.0, reconnect_delay=0.2) as ap:
+        ap.wait_connected(5)
+        sim.proc.kill()
+        sim.proc.wait()
+        s = ap.wait(lambda s: not s.connected, 5, "the link loss")
+        assert s.link_losses == 1
+        with pytest.raises(AutopilotTimeout):
+            ap.wait_connected(0.5)
+        again = sims(listen=(sim.address,))  # same port
+        s = ap.wait_connected(10)
+        assert s.reconnects >= 1 and s.link_losses == 1
+        ap.set_mode(Mode.GUIDED)  # and commands work again
+        assert ap.state.mode == Mode.GUIDED
+        assert again.stop()[0] == 0
+
+
+def test_bad_arguments(sims):
+    from planning.errors import SightlinkError
+
+    for bad in ("serial0", "tcp:127.0.0.1", "tcp:host:99999", "udp::5"):
+        with pytest.raises(SightlinkError):
+            Autopilot(bad)
+    with pytest.raises(SightlinkError):
+        Autopilot("tcp:127.0.0.1:9").goto_xy(1.0, 2.0)  # no origin
+    with pytest.raises(SightlinkError):
+        connect("tcp:127.0.0.1:9").goto(float("nan"), 8.0)
+    bad = subprocess.run([sys.executable, "-m", "sim.cli", "vehicle", "--home", "47,8",
+                          "--listen", "tcp:0.0.0.0:0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "loopback" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "sim.cli", "vehicle", "--home", "nan,8",
+                          "--listen", "tcp:127.0.0.1:0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+# --------------------------------------------------------------------------- wire format
+class FakeAutopilot:
+    """A hand-made MAVLink peer on a raw TCP socket: records what it receives, acks nothing
+    unless told to."""
+
+    def __init__(self):
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.received: list = []
+        self.conn = None
+        self.enc = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self):
+        self.conn, _ = self.server.accept()
+        parser = mav.MAVLink(None)
+        self.send(self.enc.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER,
+                                            mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, 4, 3))
+        while True:
+            try:
+                data = self.conn.recv(4096)
+            except OSError:
+                return
+            if not data:
+                return
+            for msg in parser.parse_buffer(data) or []:
+                self.received.append(msg)
+
+    def send(self, msg):
+        self.conn.sendall(msg.pack(self.enc))
+        self.enc.seq = (self.enc.seq + 1) % 256
+
+    def close(self):
+        if self.conn:
+            self.conn.close()
+        self.server.close()
+
+
+def test_wire_format_against_a_raw_peer():
+    fake = FakeAutopilot()
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, command_retries=2) as ap:
+            s = ap.wait_connected(5)
+            assert s.system_id == 7
+            with pytest.raises(AutopilotTimeout):
+                ap.command_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)  # never acked
+            # the heartbeat says HOLD, so goto first asks for GUIDED; pretend it worked
+            fake.send(fake.enc.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER,
+                                                mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, 15, 3))
+            ap.wait(lambda s: s.mode == Mode.GUIDED, 2)
+            ap.goto(47.1234567, -122.7654321)
+            time.sleep(2.2)  # long enough for two 1 Hz ground-station heartbeats
+        msgs = list(fake.received)
+    finally:
+        fake.close()
+    hb = [m for m in msgs if m.get_type() == "HEARTBEAT"]
+    assert len(hb) >= 2 and all(m.type == mav.MAV_TYPE_GCS for m in hb)
+    assert all(m.get_msgbuf()[0] == 0xFD for m in msgs)  # MAVLink 2 frames
+    cmds = [m for m in msgs if m.get_type() == "COMMAND_LONG"]
+    assert [m.confirmation for m in cmds] == [0, 1, 2]  # re-sent, confirmation counted up
+    assert all(m.target_system == 7 and m.command == 400 and m.param1 == 1 for m in cmds)
+    (target,) = [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
+    # ArduPilot Rover guided mode "use position": 0b110111111100 (x, y used; rest ignored)
+    assert target.type_mask == 0b110111111100 == 3580 == TYPE_MASK_POSITION_ONLY
+    assert target.coordinate_frame == 6  # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    assert (target.lat_int, target.lon_int) == (471234567, -1227654321)
+    assert target.target_system == 7
+
+
+# --------------------------------------------------------------------------- ArduPilot SITL
+SITL_BIN = os.environ.get("ARDUPILOT_SITL_BIN")
+SITL_DEFAULTS = os.environ.get("ARDUPILOT_SITL_DEFAULTS")
+
+
+def _sitl_skip_reason() -> str | None:
+    if not SITL_BIN:
+        return "ARDUPILOT_SITL_BIN is not set (path to an ardurover SITL binary)"
+    if not os.access(SITL_BIN, os.X_OK):
+        return f"ARDUPILOT_SITL_BIN={SITL_BIN} is not an executable"
+    if SITL_DEFAULTS and not os.path.exists(SITL_DEFAULTS):
+        return f"ARDUPILOT_SITL_DEFAULTS={SITL_DEFAULTS} does not exist"
+    if shutil.which("unshare") is None or subprocess.run(
+            ["unshare", "-rn", "true"], capture_output=True).returncode != 0:
+        return "ardurover listens on all interfaces; `unshare -rn` (a loopback-only namespace) is unavailable"
+    return None
+
+
+# Runs inside a network namespace that has only loopback, because ardurover binds every
+# interface: starts ardurover there, drives one go-to and prints the outcome as JSON.
+_SITL_DRIVER = textwrap.dedent("""
+    import json, math, subprocess, sys, time
+    from rover.autopilot import Autopilot, Mode
+    sitl_bin, defaults, home, target = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4]
+    cmd = [sitl_bin, "--model", "rover", "--speedup", "5", "-I0", "--home", home, "-w"]
+    if defaults:
+        cmd += ["--defaults", defaults]
+    sitl = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        lat, lon = map(float, target.split(","))
+        with Autopilot("tcp:127.0.0.1:5760", link_timeout=10) as ap:
+            ap.wait_connected(60)
+            ap.wait_position(120)
+            ap.set_mode(Mode.GUIDED)
+            ap.arm(retry_for=180)      # "Arm: Need Position Estimate" until the EKF uses GPS
+            ap.goto(lat, lon)
+            def near(s):
+                dy = math.radians(s.lat - lat) * 6371008.8
+                dx = math.radians(s.lon - lon) * 6371008.8 * math.cos(math.radians(lat))
+                return math.hypot(dx, dy) < 4.0
+            s = ap.wait(near, 120, "arrival")
+            print(json.dumps({"lat": s.lat, "lon": s.lon, "mode": s.mode}))
+    finally:
+        sitl.terminate()
+        sitl.wait(10)
+""")
+
+
+class TestArduPilotSITL:
+    @pytest.mark.skipif(_sitl_skip_reason() is not None, reason=str(_sitl_skip_reason()))
+    @pytest.mark.timeout(400)
+    def test_guided_goto(self):
+        target = offset(HOME[0], HOME[1], east=30.0, north=0.0)
+        home = ",".join(map(str, HOME)) + ",0"
+        script = ["sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable, "-c",
+                  _SITL_DRIVER, SITL_BIN, SITL_DEFAULTS or "", home, f"{target[0]},{target[1]}"]
+        out = subprocess.run(["unshare", "-rn", *script], capture_output=True, text=True,
+                             timeout=380, cwd=os.path.dirname(os.path.dirname(os.path.dirname(
+                                 os.path.abspath(__file__)))))
+        assert out.returncode == 0, out.stderr[-2000:]
+        result = json.loads(out.stdout.strip().splitlines()[-1])
+        assert haversine(result["lat"], result["lon"], *target) < 4.0
+        assert result["mode"] == Mode.GUIDED

@@ -1,0 +1,207 @@
+"""Algorithm 5 (planning.recovery): exact regions, soundness, completeness, shortest paths.
+
+References: shapely LoS and BFS (test_network_brute), a dense grid of single moves, and a
+networkx visibility graph over densely sampled goal-region boundary points.
+"""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings, strategies as st
+from shapely.geometry import Point, box
+
+from planning.errors import SightlinkError
+from planning.network import check_network
+from planning.recovery import VisibilityGraphPlanner, feasible_region, recover
+from planning.world import World
+from test_network_brute import (
+    bfs_components,
+    brute_valid,
+    free_points,
+    los,
+    path_is_free,
+    path_length,
+    random_world,
+    sample_in,
+)
+
+GRID = np.stack(np.meshgrid(np.linspace(0.5, 99.5, 56), np.linspace(0.5, 99.5, 56)), -1).reshape(-1, 2)
+
+
+def _grid_feasible(free, q, r, i, ignore, rad):
+    """(G,) bool: moving vehicle i to each grid point gives a valid state (brute force)."""
+    pts = GRID[shapely.contains_xy(free, GRID[:, 0], GRID[:, 1])]
+    others = [k for k in range(len(q)) if k != i]
+    vo = los(free, q[others], q[others], rad)
+    np.fill_diagonal(vo, False)
+    seen = los(free, q[others], r, rad).any(axis=0) if others else np.zeros(len(r), bool)
+    pu = los(free, pts, r, rad)
+    pv = los(free, pts, q[others], rad)
+    need = np.array([j not in ignore for j in range(len(r))], bool)
+    ok = np.zeros(len(pts), bool)
+    for g in range(len(pts)):
+        if not np.all((seen | pu[g])[need]):
+            continue
+        adj = np.zeros((len(q), len(q)), bool)
+        adj[:-1, :-1] = vo
+        adj[-1, :-1] = adj[:-1, -1] = pv[g]
+        ok[g] = len(bfs_components(adj)) == 1
+    return pts, ok
+
+
+def _state(seed, n, m):
+    rng = np.random.default_rng(seed)
+    world, free = random_world(rng)
+    q = free_points(free, n, rng)
+    r = free_points(free, m, rng)
+    return rng, world, free, q, r
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 5), m=st.integers(1, 6),
+       ranged=st.booleans())
+def test_feasible_region_is_exact_on_a_grid(seed, n, m, ranged):
+    rng, world, free, q, r = _state(seed, n, m)
+    rad = float(rng.uniform(30, 90)) if ranged else None
+    chk = check_network(world, q, r, range=rad)
+    target = int(rng.integers(0, m))
+    ignore = set(chk.disconnected_units) - {target}
+    for i in range(n):
+        region = feasible_region(world, q, r, i, [target], range=rad, check=chk)
+        pts, ok = _grid_feasible(free, q, r, i, ignore, rad)
+        # points within 1 mm of the region's outline are round-off territory
+        far = shapely.distance(region.boundary, shapely.points(pts)) > 1e-3 if not region.is_empty \
+            else np.ones(len(pts), bool)
+        inside = shapely.contains_xy(region, pts[:, 0], pts[:, 1]) if not region.is_empty \
+            else np.zeros(len(pts), bool)
+        assert np.array_equal(inside[far], ok[far]), f"vehicle {i}"
+
+
+def _replay_check(world, free, q0, r, res, rad, rng):
+    """Every move is sound: sampled goal-region points (and the goal) give a valid state."""
+    q = q0.copy()
+    for mv in res.moves:
+        before = check_network(world, q, r, range=rad)
+        ignore = set(before.disconnected_units) - ({mv.unit} if mv.unit is not None else set())
+        assert np.allclose(mv.path[0], q[mv.vehicle])
+        assert np.allclose(mv.path[-1], mv.goal)
+        assert mv.goal_region.distance(Point(mv.goal)) < 1e-9
+        assert path_is_free(free, mv.path)
+        assert mv.motion_cost == pytest.approx(path_length(mv.path), abs=1e-6)
+        for p in np.vstack([sample_in(mv.goal_region, 25, rng), mv.goal[None, :]]):
+            trial = q.copy()
+            trial[mv.vehicle] = p
+            assert brute_valid(free, trial, r, rad, ignore), (mv.vehicle, p)
+        q[mv.vehicle] = mv.goal
+    assert np.allclose(q, res.vehicles)
+    assert res.recoverable == brute_valid(free, q, r, rad)
+    final = check_network(world, q, r, range=rad)
+    assert set(res.remaining) == set(final.disconnected_units)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 6), m=st.integers(1, 8),
+       ranged=st.booleans(), piece=st.sampled_from(["largest", "cheapest"]))
+def test_recovery_is_sound(seed, n, m, ranged, piece):
+    rng, world, free, q, r = _state(seed, n, m)
+    rad = float(rng.uniform(30, 90)) if ranged else None
+    res = recover(world, q, r, range=rad, piece=piece)
+    _replay_check(world, free, q, r, res, rad, rng)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 5), m=st.integers(1, 6))
+def test_recovery_is_complete_against_grid_search(seed, n, m):
+    rng, world, free, q, r = _state(seed, n, m)
+    chk = check_network(world, q, r)
+    if not chk.disconnected_units:
+        return
+    j = chk.disconnected_units[0]
+    ignore = set(chk.disconnected_units) - {j}
+    exists = any(_grid_feasible(free, q, r, i, ignore, None)[1].any() for i in range(n))
+    res = recover(world, q, r)
+    served_first = bool(res.moves) and res.moves[0].unit == j
+    if exists:
+        assert served_first, "a single move exists on the grid but recovery found none"
+    if not served_first:
+        # no move at all for j: the exact regions are empty for every vehicle
+        assert all(feasible_region(world, q, r, i, [j], check=chk).area < 1e-6 for i in range(n))
+
+
+def test_cut_vertex_can_repair():
+    """Vehicle 1 is the only link between vehicles 0 and 2 (a cut vertex of G_A), so the
+    dissertation's candidate filter drops it; yet a short move of vehicle 1 to a spot that
+    sees both sides and the unit repairs the network, far cheaper than anything else."""
+    world = World.from_polygons(box(0, 0, 100, 100), [
+        box(48, 0, 52, 60),        # wall between vehicles 0 and 2
+        box(0, 20, 42, 24),        # shelves: units 0 and 1 are seen only from below them
+        box(58, 20, 100, 24),
+        box(62, 88, 66, 94),       # hides unit 2 from vehicle 1
+    ])
+    free = box(0, 0, 100, 100).difference(shapely.union_all(list(world.obstacles)))
+    q = np.array([[44.0, 10.0], [50.0, 90.0], [56.0, 10.0]])
+    r = np.array([[5.0, 5.0], [95.0, 5.0], [95.0, 95.0]])
+    chk = check_network(world, q, r)
+    assert chk.relay[0, 1] and chk.relay[1, 2] and not chk.relay[0, 2]
+    assert chk.disconnected_units == (2,)
+    assert chk.hard_constrained == ((0,), (), (1,))
+    res = recover(world, q, r)
+    assert res.recoverable
+    assert [m.vehicle for m in res.moves] == [1]
+    assert res.moves[0].motion_cost < 10.0
+    _replay_check(world, free, q, r, res, None, np.random.default_rng(0))
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_planner_is_shortest_against_sampled_visibility_graph(seed):
+    rng = np.random.default_rng(seed)
+    world, free = random_world(rng)
+    s = free_points(free, 1, rng)[0]
+    c = free_points(free, 1, rng)[0]
+    goal = box(*(c - rng.uniform(2, 10)), *(c + rng.uniform(2, 10))).intersection(free)
+    goal = max(getattr(goal, "geoms", [goal]), key=lambda g: g.area)
+    plan = VisibilityGraphPlanner(world)(s, goal)
+    assert plan is not None
+    assert path_is_free(free, plan.path)
+    assert goal.distance(Point(plan.path[-1])) < 1e-7
+    assert plan.cost == pytest.approx(path_length(plan.path), abs=1e-9)
+    # reference: visibility graph over start, world vertices and dense goal-outline samples
+    ring = goal.exterior
+    samples = np.array([ring.interpolate(t).coords[0] for t in np.arange(0, ring.length, 0.25)])
+    verts = np.unique(np.asarray(world.vertices), axis=0)
+    nodes = np.vstack([s[None, :], verts, samples])
+    vis = los(free, nodes, nodes)
+    d = np.hypot(*(nodes[:, None, :] - nodes[None, :, :]).transpose(2, 0, 1))
+    g = nx.Graph()
+    g.add_weighted_edges_from((a, b, d[a, b]) for a, b in zip(*np.nonzero(np.triu(vis, 1))))
+    lengths = nx.single_source_dijkstra_path_length(g, 0)
+    if goal.covers(Point(s)):
+        ref = 0.0
+    else:
+        ref = min(lengths.get(k, np.inf) for k in range(1 + len(verts), len(nodes)))
+    assert plan.cost <= ref + 1e-6
+
+
+def test_region_cost_bounds():
+    world = World.from_polygons(box(0, 0, 100, 100), [box(40, 0, 60, 80)])
+    planner = VisibilityGraphPlanner(world)
+    a, b = box(5, 5, 15, 15), box(85, 5, 95, 15)
+    # around the wall's top corners (40, 80) and (60, 80): 15→80 up, across 20, down
+    expected = np.hypot(25, 65) + 20 + np.hypot(25, 65)
+    assert planner.region_cost(a, b) == pytest.approx(expected, rel=1e-9)
+    assert planner.region_cost(a, box(10, 10, 30, 30)) == 0.0
+    assert planner.region_cost(a, box(20, 5, 30, 15)) == pytest.approx(5.0)
+
+
+def test_already_valid_needs_no_move_and_bad_piece_raises():
+    world = World.from_polygons(box(0, 0, 10, 10), [])
+    res = recover(world, [[1, 1]], [[9, 9]])
+    assert res.recoverable and res.moves == () and res.remaining == ()
+    with pytest.raises(SightlinkError, match="piece"):
+        recover(world, [[1, 1]], [[9, 9]], piece="smallest")
+    with pytest.raises(SightlinkError, match="free space"):
+        recover(World.from_polygons(box(0, 0, 10, 10), [box(4, 4, 6, 6)]), [[5, 5]], [[1, 1]])

@@ -1,0 +1,261 @@
+"""Link models and the communication map (Algorithm 1) against brute-force references.
+
+The references evaluate every link with shapely one segment at a time (helpers.ref_visible,
+per-obstacle intersection lengths) and run a plain hop-limited Bellman–Ford over dicts: no
+code of planning.linkmodel / planning.relaymap / planning.visibility is used to get them.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+from shapely.geometry import LineString
+
+from helpers import free_points, random_world, ref_visible
+from planning.errors import SightlinkError
+from planning.linkmodel import LinkModel, cost_matrix, link_costs
+from planning.relaymap import CommunicationMap, make_grid
+from planning.world import World
+
+MODELS = {
+    "los": LinkModel("los", alpha=1.0, range=45.0),
+    "radio": LinkModel("radio", alpha=0.5, gamma=25.0, range=38.0),
+    # budget 81.3 dB: ≈ 45 m in the open, much less through obstacles
+    "logdistance": LinkModel("logdistance", pl0_db=40.0, exponent=2.5, tx_power_dbm=20.0, antenna_gain_db=0.0,
+                             sensitivity_dbm=-61.3, attenuation_db_per_m=1.5),
+}
+
+
+def world_for(seed: int, kind: str) -> World:
+    w = random_world(seed, n_obstacles=4)
+    if kind != "logdistance":
+        return w
+    rng = np.random.default_rng(seed + 7)
+    props = [({"attenuation_db_per_m": float(rng.uniform(0.2, 3.0))} if rng.random() < 0.7 else {})
+             for _ in w.obstacles]
+    return World.from_polygons(w.boundary, w.obstacles, properties=props, name=w.name)
+
+
+# ---------------------------------------------------------------------- references
+def ref_cost(world: World, model: LinkModel, a, b) -> float:
+    """f_C of one link, straight from the definitions (eq. 2.1–2.3 and linkmodel's docstring)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = float(np.hypot(*(b - a)))
+    if model.range is not None and not d < model.range:
+        return math.inf
+    if model.kind == "los":
+        return model.alpha * d * d if ref_visible(world, a, b) else math.inf
+    inside = []
+    line = LineString([a, b]) if d > 0 else None
+    for ob in world.obstacles:
+        inside.append(0.0 if line is None else line.intersection(ob).length - line.intersection(ob.boundary).length)
+    if model.kind == "radio":
+        return model.alpha * d * d + model.gamma * sum(inside)
+    att = [float(p.get("attenuation_db_per_m", model.attenuation_db_per_m)) for p in world.obstacle_properties]
+    loss = model.pl0_db + 10 * model.exponent * math.log10(max(d, model.d0) / model.d0)
+    loss += sum(x * y for x, y in zip(inside, att))
+    budget = model.tx_power_dbm + model.antenna_gain_db - model.sensitivity_dbm
+    return 10 ** ((loss - budget) / 10) if loss <= budget else math.inf
+
+
+def ref_chain_cost(world, model, s, P, r, k) -> float:
+    """Hop-limited Bellman–Ford: least cost s → (≤ k grid relays) → r, plain Python."""
+    n = len(P)
+    c_s = [ref_cost(world, model, s, P[i]) for i in range(n)]
+    c_r = [ref_cost(world, model, P[i], r) for i in range(n)]
+    c = [[ref_cost(world, model, P[i], P[j]) if i != j else math.inf for j in range(n)] for i in range(n)]
+    best = ref_cost(world, model, s, r)
+    d = list(c_s)  # chains ending at grid node v with at most 0 relays before it
+    for hop in range(k):
+        best = min(best, min(d[u] + c_r[u] for u in range(n)))
+        d = [min([d[v]] + [d[u] + c[u][v] for u in range(n)]) for v in range(n)]
+    return best
+
+
+def ref_hops(world, model, s, P) -> list[float]:
+    """Fewest links from the operator to each grid node (breadth first over finite links)."""
+    n = len(P)
+    hops = [math.inf] * n
+    frontier = [i for i in range(n) if math.isfinite(ref_cost(world, model, s, P[i]))]
+    for i in frontier:
+        hops[i] = 1
+    h = 1
+    while frontier:
+        h += 1
+        nxt = []
+        for u in frontier:
+            for v in range(n):
+                if hops[v] == math.inf and math.isfinite(ref_cost(world, model, P[u], P[v])):
+                    hops[v] = h
+                    nxt.append(v)
+        frontier = nxt
+    return hops
+
+
+# ---------------------------------------------------------------------- link models
+@pytest.mark.parametrize("kind", list(MODELS))
+@pytest.mark.parametrize("seed", [1, 2])
+def test_link_costs_match_reference(kind, seed):
+    world = world_for(seed, kind)
+    model = MODELS[kind]
+    rng = np.random.default_rng(seed)
+    A = free_points(world, 60, rng)
+    B = free_points(world, 60, rng)
+    got = link_costs(world, model, A, B)
+    want = np.array([ref_cost(world, model, a, b) for a, b in zip(A, B)])
+    assert np.array_equal(np.isfinite(got), np.isfinite(want))
+    fin = np.isfinite(want)
+    assert fin.any() and (~fin).any()  # the case exercises both
+    np.testing.assert_allclose(got[fin], want[fin], rtol=1e-9, atol=1e-9)
+    # the matrix form agrees with the pair form, both symmetric and rectangular
+    M = cost_matrix(world, model, A[:20])
+    R = cost_matrix(world, model, A[:20], B[:15])
+    for i in range(20):
+        for j in range(15):
+            assert np.isclose(R[i, j], ref_cost(world, model, A[i], B[j]), rtol=1e-9) or (
+                math.isinf(R[i, j]) and math.isinf(ref_cost(world, model, A[i], B[j])))
+        for j in range(20):
+            want_ij = math.inf if i == j else ref_cost(world, model, A[i], A[j])
+            assert (math.isinf(M[i, j]) and math.isinf(want_ij)) or np.isclose(M[i, j], want_ij, rtol=1e-9)
+
+
+def test_logdistance_uses_obstacle_property():
+    w = random_world(3, n_obstacles=3)
+    lo = World.from_polygons(w.boundary, w.obstacles, properties=[{"attenuation_db_per_m": 0.1}] * len(w.obstacles))
+    hi = World.from_polygons(w.boundary, w.obstacles, properties=[{"attenuation_db_per_m": 5.0}] * len(w.obstacles))
+    ob = w.obstacles[0]
+    c = np.asarray(ob.centroid.coords[0])
+    span = np.array([ob.bounds[2] - ob.bounds[0] + 4, 0]) / 2
+    a, b = c - span, c + span
+    if not (w.contains(np.array([a, b])).all()):
+        pytest.skip("segment end inside another obstacle")
+    m = LinkModel("logdistance", sensitivity_dbm=-200)
+    assert link_costs(hi, m, a, b)[0] > link_costs(lo, m, a, b)[0]
+    np.testing.assert_allclose(link_costs(hi, m, a, b), ref_cost(hi, m, a, b), rtol=1e-9)
+
+
+# ---------------------------------------------------------------------- chains
+def _setup(seed, kind, step=14.0, M=3):
+    world = world_for(seed, kind)
+    model = MODELS[kind]
+    grid = make_grid(world, step)
+    rng = np.random.default_rng(100 + seed)
+    s = free_points(world, 1, rng)[0]
+    cmap = CommunicationMap.build(world, s, model, grid, M)
+    return world, model, grid, s, cmap, rng
+
+
+@pytest.mark.parametrize("kind", list(MODELS))
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_chain_costs_match_bellman_ford(kind, seed):
+    world, model, grid, s, cmap, rng = _setup(seed, kind)
+    units = np.vstack([free_points(world, 3, rng), grid.points[rng.integers(0, grid.n, 2)]])
+    seen_feasible = seen_infeasible = False
+    for r in units:
+        for k in range(cmap.max_relays + 1):
+            chain = cmap.chain(r, k)
+            want = ref_chain_cost(world, model, s, grid.points, r, k)
+            assert chain.feasible == math.isfinite(want), (r, k)
+            seen_feasible |= chain.feasible
+            seen_infeasible |= not chain.feasible
+            if not chain.feasible:
+                assert chain.relays_used == 0 and math.isinf(chain.cost)
+                continue
+            assert np.isclose(chain.cost, want, rtol=1e-9), (r, k, chain.cost, want)
+            # the chain itself: ≤ k distinct grid relays, links that join up, costs that add up
+            assert chain.relays_used <= k
+            assert len(set(chain.relay_nodes.tolist())) == chain.relays_used
+            np.testing.assert_array_equal(chain.relays, grid.points[chain.relay_nodes])
+            stops = np.vstack([s, chain.relays, r])
+            np.testing.assert_allclose(chain.links[:, 0], stops[:-1])
+            np.testing.assert_allclose(chain.links[:, 1], stops[1:])
+            ref_links = [ref_cost(world, model, a, b) for a, b in chain.links]
+            np.testing.assert_allclose(chain.link_costs, ref_links, rtol=1e-9)
+            assert np.isclose(sum(ref_links), want, rtol=1e-9)
+    assert seen_feasible
+
+
+@pytest.mark.parametrize("kind", list(MODELS))
+def test_shadow_matches_breadth_first_hops(kind):
+    world, model, grid, s, cmap, _ = _setup(8, kind, step=12.0)
+    hops = ref_hops(world, model, s, grid.points)
+    for k in range(cmap.max_relays + 1):
+        want = {i for i, h in enumerate(hops) if h > k + 1}
+        assert set(cmap.shadow(k).tolist()) == want, k
+    assert len(cmap.shadow(0)) > 0  # the ranges make the case non-trivial
+
+
+def test_more_relays_never_cost_more():
+    world, model, grid, s, cmap, rng = _setup(9, "los", M=4)
+    for r in free_points(world, 5, rng):
+        costs = [cmap.chain(r, k).cost for k in range(5)]
+        assert all(b <= a * (1 + 1e-12) for a, b in zip(costs, costs[1:]))
+
+
+# ---------------------------------------------------------------------- reuse
+@pytest.mark.parametrize("kind", list(MODELS))
+def test_saved_map_gives_the_same_chains_as_rebuilding(kind):
+    world, model, grid, s, cmap, rng = _setup(10, kind)
+    buf = io.BytesIO()
+    cmap.save(buf)
+    buf.seek(0)
+    loaded = CommunicationMap.load(buf)  # the world comes from the file
+    buf.seek(0)
+    checked = CommunicationMap.load(buf, world=world)
+    rebuilt = CommunicationMap.build(world, s, model, make_grid(world, grid.step), cmap.max_relays)
+    assert loaded.model == model and loaded.max_relays == cmap.max_relays
+    for r in free_points(world, 6, rng):
+        for k in range(cmap.max_relays + 1):
+            a, b, c = loaded.chain(r, k), checked.chain(r, k), rebuilt.chain(r, k)
+            assert a.feasible == b.feasible == c.feasible
+            if a.feasible:
+                assert a.cost == b.cost == c.cost
+                np.testing.assert_array_equal(a.relays, c.relays)
+
+
+def test_saved_map_refuses_other_world_and_damage():
+    world, model, grid, s, cmap, _ = _setup(11, "los")
+    buf = io.BytesIO()
+    cmap.save(buf)
+    data = buf.getvalue()
+    with pytest.raises(SightlinkError, match="built for world"):
+        CommunicationMap.load(io.BytesIO(data), world=random_world(12))
+    for bad in (data[: len(data) // 2], b"not a map at all", b""):
+        with pytest.raises(SightlinkError):
+            CommunicationMap.load(io.BytesIO(bad))
+    arrays = cmap.to_arrays()
+    arrays["dist"] = arrays["dist"][:, :-1]
+    with pytest.raises(SightlinkError, match="damaged"):
+        CommunicationMap.from_arrays(arrays)
+
+
+def test_bad_inputs():
+    world, model, grid, s, cmap, _ = _setup(13, "los")
+    with pytest.raises(SightlinkError, match="at most 3"):
+        cmap.chain(s, 4)
+    inside = np.asarray(world.obstacles[0].representative_point().coords[0])
+    with pytest.raises(SightlinkError, match="free space"):
+        cmap.chain(inside, 1)
+    with pytest.raises(SightlinkError, match="free space"):
+        CommunicationMap.build(world, inside, model, grid, 2)
+    for step in (0, -1, float("nan"), float("inf")):
+        with pytest.raises(SightlinkError, match="step"):
+            make_grid(world, step)
+    with pytest.raises(SightlinkError, match="200,000"):
+        make_grid(world, 0.2)  # 250,000 cells, most of them free
+    with pytest.raises(SightlinkError):
+        LinkModel("sonar")
+
+
+def test_grid_tiles_the_bounding_box_from_its_min_corner():
+    world = random_world(14, n_obstacles=3)
+    g = make_grid(world, 7.0)
+    x0, y0, x1, y1 = world.bounds
+    nx, ny = math.ceil((x1 - x0) / 7.0), math.ceil((y1 - y0) / 7.0)
+    centres = np.array([(x0 + (i + 0.5) * 7.0, y0 + (j + 0.5) * 7.0) for j in range(ny) for i in range(nx)])
+    free = np.array([bool(world.free_space.covers(__import__("shapely").Point(c))) for c in centres])
+    got = {tuple(p) for p in np.round(g.points, 9)}
+    assert got == {tuple(p) for p in np.round(centres[free], 9)}
