@@ -76,6 +76,7 @@ class _Kernel:
     eu: np.ndarray  # (E, 2) unit edge vectors
     length: np.ndarray  # (E,)
     nxt: np.ndarray  # (E,) index of the edge (and vertex) that follows
+    prev: np.ndarray  # (E,) index of the edge that precedes
     cross_ae: np.ndarray  # (E,) cross(a, e)
     w_out: np.ndarray  # (V, 2) unit direction of the outgoing edge at each vertex
     w_in: np.ndarray  # (V, 2) unit direction back along the incoming edge
@@ -99,7 +100,7 @@ def _kernel(world: World) -> _Kernel:
         w_in = -eu[prev]
         c = _cross(w_out, w_in)
         kind = np.where(c > _ANG_EPS, 1, np.where(c < -_ANG_EPS, -1, 0)).astype(np.int8)
-        k = _Kernel(a, e, eu, length, world.edge_next.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
+        k = _Kernel(a, e, eu, length, world.edge_next.copy(), prev.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
         _KERNELS[world] = k
     return k
 
@@ -254,7 +255,10 @@ class _Fan:
 def _fan(k: _Kernel, p: np.ndarray) -> _Fan:
     w = k.a - p
     dist = np.hypot(w[:, 0], w[:, 1])
-    far = dist > k.tol
+    # a vertex whose two edges both turn their blocked side towards p is hidden by its own
+    # wedge: the segment from p arrives at it from inside blocked space
+    back = _cross(k.e, p - k.a) > k.tol
+    far = (dist > k.tol) & ~(back & back[k.prev])
     ang = np.arctan2(w[far, 1], w[far, 0])
     dist = dist[far]
     order = np.argsort(ang)
