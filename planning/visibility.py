@@ -119,47 +119,75 @@ def _in_wedge(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.where(kind > 0, convex, np.where(kind < 0, reflex, c1 > _ANG_EPS))
 
 
-def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, one_origin: bool = False) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class _View:
+    """What one origin can possibly hit first, found once for a fan of rays from it.
+
+    A ray enters blocked space only through an edge whose free (right) side faces the origin
+    (`front`), and through a vertex with such an edge (`cols`): a vertex whose two edges both
+    turn their blocked side towards the origin lies in its own wedge's shadow, so the ray is
+    already blocked when it gets there.
+    """
+
+    p: np.ndarray
+    cols: np.ndarray  # vertices to test
+    front: np.ndarray  # edges to test
+    fa: np.ndarray  # column of each front edge's start
+    fb: np.ndarray  # column of each front edge's end
+    on_edge: np.ndarray  # edges whose interior holds the origin
+
+
+def _view(k: _Kernel, p: np.ndarray) -> _View:
+    facing = _cross(k.eu, p - k.a)  # signed distance of p from each edge's line, > 0 blocked side
+    front = facing < -k.tol
+    online = np.abs(facing) <= k.tol
+    cols = np.flatnonzero(front | front[k.prev] | online | online[k.prev])
+    where = np.full(len(k.a), -1, dtype=np.int64)
+    where[cols] = np.arange(len(cols))
+    fe = np.flatnonzero(front)
+    proj = (k.eu * (p - k.a)).sum(axis=1)
+    on_edge = np.flatnonzero(online & (proj > k.tol) & (proj < k.length - k.tol))
+    return _View(p, cols, fe, where[fe], where[k.nxt[fe]], on_edge)
+
+
+def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | None = None) -> tuple[np.ndarray, np.ndarray]:
     """First-block distance for rays origin[i] + t·d[i] (d unit), and the edge crossed there.
 
     The edge is -1 when the ray is blocked at its start or through a vertex rather than by a
-    proper crossing. `one_origin` says all origins are equal (a fan of rays), which lets the
-    start-on-edge test run once.
+    proper crossing. With a `view`, every ray starts at view.p and only what it can hit first
+    is tested.
     """
-    n = len(origin)
+    n = len(d)
     t_best = np.full(n, np.inf)
     e_best = np.full(n, -1, dtype=np.int64)
     nv = len(k.a)
     step = max(1, _CHUNK_ELEMENTS // max(nv, 1))
     tol = k.tol
-    ax, ay = k.a[None, :, 0], k.a[None, :, 1]
+    if view is not None:
+        verts = k.a[view.cols]
+        fe, fa, fb = view.front, view.fa, view.fb
+    else:
+        verts = k.a
+        fe, fa, fb = np.arange(nv), np.arange(nv), k.nxt
+    vx, vy = verts[None, :, 0], verts[None, :, 1]
     for s in range(0, n, step):
-        o, dd = origin[s : s + step], d[s : s + step]
-        m = len(o)
+        dd = d[s : s + step]
+        m = len(dd)
+        oo = view.p[None, :] if view is not None else origin[s : s + step]
         dx, dy = dd[:, 0:1], dd[:, 1:2]
-        oo = o[:1] if one_origin else o
-        wx, wy = ax - oo[:, 0:1], ay - oo[:, 1:2]  # vertices relative to the origin(s)
-        # side of every vertex w.r.t. every ray line (cross(d, v - o)); the dense part
-        side = dx * wy
-        side -= dy * wx
+        # side of every vertex w.r.t. every ray line, cross(d, v - o): the dense part
+        side = dx * (vy - oo[:, 1:2])
+        side -= dy * (vx - oo[:, 0:1])
         pos, neg = side > tol, side < -tol
-        # (a) proper crossings. A ray enters blocked space only through an edge whose free
-        # (right) side faces its origin; with one origin the others are culled up front.
-        if one_origin:
-            fe = np.flatnonzero(_cross(k.e, oo[0] - k.a) < -tol)
-            fn = k.nxt[fe]
-            proper = pos[:, fe] & neg[:, fn]
-            proper |= neg[:, fe] & pos[:, fn]
-            ri, ej = np.nonzero(proper)
-            ei = fe[ej]
-        else:
-            proper = pos & neg[:, k.nxt]
-            proper |= neg & pos[:, k.nxt]
-            ri, ei = np.nonzero(proper)
-        # distance cross(a - o, e) / cross(d, e); few crossings per ray
-        orow = np.zeros(len(ri), dtype=np.int64) if one_origin else ri
+
+        # (a) proper crossings, few per ray: distance cross(a - o, e) / cross(d, e)
+        proper = pos[:, fa] & neg[:, fb]
+        proper |= neg[:, fa] & pos[:, fb]
+        ri, ej = np.nonzero(proper)
+        ei = fe[ej]
+        orow = np.zeros(len(ri), dtype=np.int64) if view is not None else ri
         num = _cross(k.a[ei] - oo[orow], k.e[ei])
-        t = num / (side[ri, k.nxt[ei]] - side[ri, ei])
+        t = num / (side[ri, fb[ej]] - side[ri, fa[ej]])
         ahead = t > tol
         ri, ei, t = ri[ahead], ei[ahead], t[ahead]
         t_min = np.full(m, np.inf)
@@ -169,8 +197,9 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, one_origin: bool 
         e_idx[ri[first]] = ei[first]
 
         # (b) through vertices on the ray line, (c) starting at a vertex
-        ri, vi = np.nonzero(~(pos | neg))
-        orow = np.zeros(len(ri), dtype=np.int64) if one_origin else ri
+        ri, cj = np.nonzero(~(pos | neg))
+        vi = view.cols[cj] if view is not None else cj
+        orow = np.zeros(len(ri), dtype=np.int64) if view is not None else ri
         at = (dd[ri] * (k.a[vi] - oo[orow])).sum(axis=1)
         front = at >= -tol
         ri, vi, at = ri[front], vi[front], at[front]
@@ -181,16 +210,18 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, one_origin: bool 
             np.minimum.at(t_vertex, ri[hit], np.maximum(at[hit], 0.0))
 
         # (c) starting on an edge's interior, pointing into the blocked side
-        perp = k.eu[None, :, 0] * (oo[:, 1:2] - ay) - k.eu[None, :, 1] * (oo[:, 0:1] - ax)
-        proj = k.eu[None, :, 0] * (oo[:, 0:1] - ax) + k.eu[None, :, 1] * (oo[:, 1:2] - ay)
-        on_edge = (np.abs(perp) <= tol) & (proj > tol) & (proj < k.length[None, :] - tol)
-        ri, ej = np.nonzero(on_edge)
         start_blocked = np.zeros(m, dtype=bool)
-        if len(ri):
-            if one_origin:
-                into = (k.eu[None, ej, 0] * dy - k.eu[None, ej, 1] * dx) > _ANG_EPS
-                start_blocked = into.any(axis=1)
-            else:
+        if view is not None:
+            if len(view.on_edge):
+                ej = view.on_edge
+                start_blocked = ((k.eu[None, ej, 0] * dy - k.eu[None, ej, 1] * dx) > _ANG_EPS).any(axis=1)
+        else:
+            ax, ay = k.a[None, :, 0], k.a[None, :, 1]
+            perp = k.eu[None, :, 0] * (oo[:, 1:2] - ay) - k.eu[None, :, 1] * (oo[:, 0:1] - ax)
+            proj = k.eu[None, :, 0] * (oo[:, 0:1] - ax) + k.eu[None, :, 1] * (oo[:, 1:2] - ay)
+            on_edge = (np.abs(perp) <= tol) & (proj > tol) & (proj < k.length[None, :] - tol)
+            ri, ej = np.nonzero(on_edge)
+            if len(ri):
                 into = _cross(k.eu[ej], dd[ri]) > _ANG_EPS
                 start_blocked[ri[into]] = True
 
@@ -253,20 +284,18 @@ class _Fan:
 
 
 def _fan(k: _Kernel, p: np.ndarray) -> _Fan:
-    w = k.a - p
+    view = _view(k, p)
+    w = k.a[view.cols] - p
     dist = np.hypot(w[:, 0], w[:, 1])
-    # a vertex whose two edges both turn their blocked side towards p is hidden by its own
-    # wedge: the segment from p arrives at it from inside blocked space
-    back = _cross(k.e, p - k.a) > k.tol
-    far = (dist > k.tol) & ~(back & back[k.prev])
+    far = dist > k.tol
     ang = np.arctan2(w[far, 1], w[far, 0])
     dist = dist[far]
     order = np.argsort(ang)
     ang, dist = ang[order], dist[order]
-    # rays through every vertex; only the vertices they reach can change the first edge hit,
-    # so only those directions are critical
+    # rays through every vertex it may see; only the vertices they reach can change the first
+    # edge hit, so only those directions are critical
     dirs = np.column_stack([np.cos(ang), np.sin(ang)])
-    t, _ = _ray_events(k, np.broadcast_to(p, dirs.shape), dirs, one_origin=True)
+    t, _ = _ray_events(k, p, dirs, view)
     seen = dist <= t + k.tol
     ang, dirs, t = ang[seen], dirs[seen], t[seen]
     if len(ang) > 1:
@@ -278,7 +307,7 @@ def _fan(k: _Kernel, p: np.ndarray) -> _Fan:
     nxt[-1] += 2 * np.pi
     mid = (ang + nxt) / 2
     mdirs = np.column_stack([np.cos(mid), np.sin(mid)])
-    tg, eg = _ray_events(k, np.broadcast_to(p, mdirs.shape), mdirs, one_origin=True)
+    tg, eg = _ray_events(k, p, mdirs, view)
     return _Fan(p, ang, dirs, t, eg, tg)
 
 
