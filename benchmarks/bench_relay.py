@@ -28,9 +28,10 @@ from planning.relaymap import CommunicationMap, make_grid
 from planning.relaytree import _arborescence, _digraph, relay_tree, tree_costs
 from planning.world import load_world
 
-# grid steps giving ≈ 1,089 and ≈ 10,000 nodes on the urban world (1,110 and 10,098)
-STEP_1089 = 5.2173913
-STEP_10K = 1.7391304
+# grid steps giving ≈ 1,089 and ≈ 10,000 nodes on the urban world (1,103 and 10,012); chosen
+# so that no cell centre lies within the world's tolerance of an obstacle edge
+STEP_1089 = 5.21
+STEP_10K = 1.735
 
 
 def reference_algorithm1(c0: np.ndarray, C: np.ndarray, M: int):

@@ -105,9 +105,6 @@ class Rejection:
     reason: RejectReason
     detail: str = ""
 
-    def __bool__(self) -> bool:  # a rejection is never a usable result
-        return False
-
 
 @dataclass(frozen=True)
 class Frame:
@@ -283,12 +280,12 @@ def _all_finite(*values: float) -> bool:
 
 
 def _decode_state(body: bytes) -> VehicleState | Rejection:
-    if (r := _need(body, _STATE.size, "vehicle state", exact=False)):
+    if (r := _need(body, _STATE.size, "vehicle state", exact=False)) is not None:
         return r
     (vid, x, y, heading, mode, flags, battery, voltage, order, reconnects, rejected,
      counts) = _STATE.unpack_from(body)
     n_vehicles, n_units = counts >> 4, counts & 0xF
-    if (r := _need(body, _STATE.size + 2 * (n_vehicles + n_units), "vehicle state")):
+    if (r := _need(body, _STATE.size + 2 * (n_vehicles + n_units), "vehicle state")) is not None:
         return r
     if n_vehicles + n_units > MAX_SEEN or not _all_finite(x, y) or heading >= 36000 \
             or flags >> 6 or mode not in Mode._value2member_map_ or battery > 100 and battery != 255:
@@ -304,7 +301,7 @@ def _decode_state(body: bytes) -> VehicleState | Rejection:
 
 
 def _decode_beacon(body: bytes) -> UnitBeacon | Rejection:
-    if (r := _need(body, _BEACON.size, "unit beacon")):
+    if (r := _need(body, _BEACON.size, "unit beacon")) is not None:
         return r
     uid, x, y, fix = _BEACON.unpack(body)
     if not _all_finite(x, y):
@@ -313,7 +310,7 @@ def _decode_beacon(body: bytes) -> UnitBeacon | Rejection:
 
 
 def _decode_part(body: bytes) -> OrderPart | Rejection:
-    if (r := _need(body, _PART.size + _POINT.size, "order part", exact=False)):
+    if (r := _need(body, _PART.size + _POINT.size, "order part", exact=False)) is not None:
         return r
     order, vid, expiry, part, parts = _PART.unpack_from(body)
     rest = len(body) - _PART.size
@@ -329,7 +326,7 @@ def _decode_part(body: bytes) -> OrderPart | Rejection:
 
 
 def _decode_ack(body: bytes) -> OrderAck | Rejection:
-    if (r := _need(body, _ACK.size, "order ack")):
+    if (r := _need(body, _ACK.size, "order ack")) is not None:
         return r
     order, vid, received, parts, complete = _ACK.unpack(body)
     if complete > 1 or received > parts:
@@ -338,7 +335,7 @@ def _decode_ack(body: bytes) -> OrderAck | Rejection:
 
 
 def _decode_progress(body: bytes) -> OrderProgress | Rejection:
-    if (r := _need(body, _PROGRESS.size, "order progress")):
+    if (r := _need(body, _PROGRESS.size, "order progress")) is not None:
         return r
     order, vid, status, reached, total, remaining = _PROGRESS.unpack(body)
     if status not in ProgressStatus._value2member_map_ or not math.isfinite(remaining) \
@@ -348,7 +345,7 @@ def _decode_progress(body: bytes) -> OrderProgress | Rejection:
 
 
 def _decode_refusal(body: bytes) -> OrderRefusal | Rejection:
-    if (r := _need(body, _REFUSAL.size, "order refusal")):
+    if (r := _need(body, _REFUSAL.size, "order refusal")) is not None:
         return r
     order, vid, reason, index = _REFUSAL.unpack(body)
     if reason not in RefusalReason._value2member_map_:

@@ -93,7 +93,7 @@ class FleetClient:
         self.last_frames: list[bytes] = []
 
     async def send_order(self, vehicle_id: int, waypoints: Sequence[tuple[float, float]], *,
-                         expiry_s: float = 30.0, reply_timeout: float = 5.0, wait: bool = True,
+                         expiry_s: float = 30.0, reply_timeout: float = 15.0, wait: bool = True,
                          arrive_timeout: float = 300.0, order_id: int | None = None,
                          on_progress: Callable[[OrderProgress], None] | None = None) -> OrderOutcome:
         """Send an order and await its outcome (arrival when `wait`, else the final ack)."""
@@ -138,6 +138,8 @@ class FleetClient:
             reply = await self._ask(order.vehicle_id, lambda: self.signer.seal(part), reply_timeout)
             if reply is None:
                 return done("no_reply")
+            if not reply.ok and reply.payload == b"Timeout":  # zenoh's own: the handler took too long
+                return done("no_reply", reason="the vehicle did not answer in time")
             if not reply.ok:
                 return done("dropped", reason=reply.payload.decode("utf-8", "replace"))
             frame = self.verifier.decode(reply.payload)

@@ -30,7 +30,7 @@ from planning.errors import SightlinkError
 
 log = logging.getLogger(__name__)
 
-_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+):\d{1,5}(#\S*)?|unixsock-stream/\S+")
 
 
 @dataclass(frozen=True)

@@ -64,7 +64,8 @@ def register(subparsers) -> None:
     go.add_argument("vehicle", type=int, help="vehicle id")
     go.add_argument("waypoints", type=point, nargs="+", metavar="X,Y", help="waypoint(s), metres, local frame")
     go.add_argument("--expiry", type=positive, default=30.0, metavar="S", help="order void after S seconds (30)")
-    go.add_argument("--reply-timeout", type=positive, default=5.0, metavar="S", help="wait S s for the ack (5)")
+    go.add_argument("--reply-timeout", type=positive, default=15.0, metavar="S",
+                    help="wait S s for the vehicle to take the order (15; arming can take a while)")
     go.add_argument("--timeout", type=positive, default=300.0, metavar="S", help="wait S s for arrival (300)")
     go.add_argument("--no-wait", action="store_true", help="return once the vehicle has accepted the order")
     go.set_defaults(handler=_goto)
@@ -117,7 +118,10 @@ def connection(args: argparse.Namespace) -> Connection:
 def _status(args: argparse.Namespace) -> int:
     conn = connection(args)
     duration = 2.0 if args.once else args.duration
-    return asyncio.run(_watch(conn, duration, args.json))
+    try:
+        return asyncio.run(_watch(conn, duration, args.json))
+    except KeyboardInterrupt:  # the way out of the live table
+        return 0
 
 
 async def _watch(conn: Connection, duration: float | None, as_json: bool) -> int:
@@ -132,15 +136,12 @@ async def _watch(conn: Connection, duration: float | None, as_json: bool) -> int
             _print_states(heard, as_json, conn)
             return 0
         live = sys.stdout.isatty() and not as_json
-        try:
-            while True:
-                await client.collect_states(1.0, on_state)
-                if live:
-                    sys.stdout.write("\x1b[H\x1b[2J")
-                _print_states(heard, as_json, conn)
-                sys.stdout.flush()
-        except (KeyboardInterrupt, asyncio.CancelledError):
-            return 0
+        while True:  # until Ctrl-C
+            await client.collect_states(1.0, on_state)
+            if live:
+                sys.stdout.write("\x1b[H\x1b[2J")
+            _print_states(heard, as_json, conn)
+            sys.stdout.flush()
 
 
 def _print_states(heard: dict[int, tuple[VehicleState, float]], as_json: bool, conn: Connection) -> None:

@@ -32,29 +32,40 @@ from planning.recovery import Move, Recovery, recover
 from planning.world import load_world
 
 
+STATE_HELP = """state file (--state), JSON; indices follow its order, then the flags':
+  {"vehicles": [{"id": "rover-1", "x": 12.0, "y": 30.5, "heading": 0.0}, ...],
+   "units":    [{"id": "unit-7", "x": 80.0, "y": 41.0}, ...]}
+  id is optional (default: the index); heading and other keys are ignored."""
+
+
 def register(subparsers) -> None:
+    kw = dict(epilog=STATE_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p = subparsers.add_parser("check", help="is the line-of-sight network valid? (Algorithm 3)",
                               description="Check that every unit is seen by a vehicle and the "
-                              "vehicles form one connected relay network.")
+                              "vehicles form one connected relay network.", **kw)
     _state_args(p)
     p.set_defaults(handler=run_check)
 
     p = subparsers.add_parser("recover", help="single-vehicle moves that reconnect strayed "
                               "units (Algorithm 5)", description="For each disconnected unit, "
-                              "the cheapest vehicle move that makes the network valid again.")
+                              "the cheapest vehicle move that makes the network valid again.",
+                              **kw)
     _state_args(p)
+    p.add_argument("--piece", choices=("largest", "cheapest"), default="largest",
+                   help="goal region of a vehicle: the largest piece of its region (eq. 3.9, "
+                   "default) or the piece cheapest to reach")
     p.set_defaults(handler=run_recover)
 
     p = subparsers.add_parser("place", help="regions for N vehicles serving the units, and a "
                               "patrol (Algorithm 6)", description="Decompose free space by the "
                               "units' visibility polygons, choose regions by greedy set cover, "
-                              "assign vehicles and plan a patrol for the last vehicle.")
+                              "assign vehicles and plan a patrol for the last vehicle.", **kw)
     _common(p)
     p.add_argument("--unit", type=point, action="append", default=[], metavar="X,Y",
                    help="a unit position (repeat)")
-    p.add_argument("--state", metavar="STATE.json", help="units from a state file (see docs)")
-    p.add_argument("--vehicles", type=int, required=True, metavar="N",
-                   help="number of vehicles available")
+    p.add_argument("--state", metavar="STATE.json", help="units (and the vehicle count) from a state file (format below)")
+    p.add_argument("--vehicles", type=int, metavar="N",
+                   help="number of vehicles available (default: as many as the state file lists)")
     p.set_defaults(handler=run_place)
 
 
@@ -73,7 +84,7 @@ def _state_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unit", type=point, action="append", default=[], metavar="X,Y",
                    help="a unit position (repeat)")
     p.add_argument("--state", metavar="STATE.json",
-                   help="vehicles and units from a state file (format in the module docs)")
+                   help="vehicles and units from a state file (format below)")
 
 
 # --------------------------------------------------------------------------- input
@@ -217,7 +228,7 @@ def recover_json(res: Recovery, vid: list[str], uid: list[str], rng) -> dict:
 
 def run_recover(args) -> int:
     world, vid, q, uid, r = _load(args)
-    res = recover(world, q, r, range=args.range)
+    res = recover(world, q, r, range=args.range, piece=args.piece)
     if args.plot:
         from groundstation.plot_network import plot_recovery
         plot_recovery(world, q, r, res, args.plot, range=args.range)
@@ -267,7 +278,10 @@ def run_place(args) -> int:
     uid, r = _positions(state, "units", args.unit)
     if len(r) == 0:
         raise SightlinkError("no units: give --unit X,Y or --state FILE")
-    pl = place(world, r, args.vehicles, range=args.range)
+    n = args.vehicles if args.vehicles is not None else len(state["vehicles"][0])
+    if n == 0:
+        raise SightlinkError("how many vehicles? give --vehicles N (or a state file with vehicles)")
+    pl = place(world, r, n, range=args.range)
     if args.plot:
         from groundstation.plot_network import plot_placement
         plot_placement(world, r, pl, args.plot)
@@ -283,6 +297,11 @@ def run_place(args) -> int:
         print(f"vehicle {a.vehicle} {role}, at ({a.goal[0]:.2f}, {a.goal[1]:.2f})")
     if pl.patrol is not None:
         cost = pl.patrol.cost
-        print(f"patrol: {len(pl.patrol.order) - 1} polygons, "
-              f"{'unreachable' if not math.isfinite(cost) else f'{cost:.1f} m'}")
+        if not math.isfinite(cost):
+            print(f"patrol: {len(pl.patrol.order) - 1} polygons, some unreachable")
+        elif cost == 0.0:
+            print("patrol: one spot sees every component and region: the last vehicle stands "
+                  "there as a static relay")
+        else:
+            print(f"patrol: {len(pl.patrol.order) - 1} polygons, tour of {cost:.1f} m")
     return 0

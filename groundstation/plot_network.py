@@ -122,6 +122,8 @@ def plot_placement(world: World, units, pl: Placement, path: str) -> str:
     points(ax2, r, "unit", annotate=True)
     static = np.array([a.goal for a in pl.assignments if not a.patrol]).reshape(-1, 2)
     points(ax2, static, "vehicle")
+    rover = [a.goal for a in pl.assignments if a.patrol]
+    points(ax2, rover, "relay", label="patrol vehicle")
     if pl.patrol is not None and pl.patrol.path is not None:
         p = pl.patrol.path
         ax2.plot(p[:, 0], p[:, 1], color=COLOURS["path"], lw=2, zorder=5,

@@ -108,6 +108,19 @@ class LinkModel:
         }[self.kind]
         return {k: getattr(self, k) for k in keys}
 
+    def free_cost(self, d: np.ndarray) -> np.ndarray:
+        """f_C of a segment of length d with no obstacle on it: a lower bound of every f_C
+        of that length (obstacles only add loss), exact for a clear line of sight."""
+        d = np.asarray(d, dtype=float)
+        if self.kind == "logdistance":
+            loss = self.pl0_db + 10.0 * self.exponent * np.log10(np.maximum(d, self.d0) / self.d0)
+            cost = np.where(loss <= self.budget_db, 10.0 ** ((loss - self.budget_db) / 10.0), np.inf)
+        else:
+            cost = self.alpha * d * d
+        if self.range is not None:
+            cost = np.where(d < self.range, cost, np.inf)
+        return cost
+
     @classmethod
     def from_params(cls, params: dict) -> "LinkModel":
         known = {f.name for f in dataclasses.fields(cls)}
@@ -178,6 +191,15 @@ def link_costs(world, model: LinkModel, A: np.ndarray, B: np.ndarray) -> np.ndar
     return np.where(ok, cost, np.inf)
 
 
+def link_costs_from(world, model: LinkModel, p: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """(M,) f_C(p, Q[j]) from one point to many; for `los` one visibility structure of p."""
+    p = np.asarray(p, dtype=float).reshape(2)
+    Q = np.asarray(Q, dtype=float).reshape(-1, 2)
+    if model.kind != "los":
+        return link_costs(world, model, np.broadcast_to(p, Q.shape), Q)
+    return cost_matrix(world, model, p[None], Q)[0]
+
+
 def cost_matrix(
     world,
     model: LinkModel,
@@ -188,8 +210,8 @@ def cost_matrix(
     """(len P, len Q) matrix of f_C(P[i], Q[j]); `Q=None` means Q = P (symmetric, diagonal inf).
 
     For `los` the visibility of whole row blocks is asked at once with
-    :func:`planning.visibility.visible` (one visibility polygon per origin); the other models
-    evaluate blocks of pairs. With Q = P only the upper triangle is computed (f_C is symmetric).
+    :func:`planning.visibility.visible` (one angular structure per origin); the other
+    models evaluate blocks of pairs. With Q = P only the upper triangle is computed (f_C is symmetric).
     `progress`, if given, is called with the finished fraction in [0, 1].
     """
     from planning.visibility import visible
@@ -202,6 +224,8 @@ def cost_matrix(
     if n == 0 or m == 0:
         return out
     rows = max(1, _BLOCK_PAIRS // m)
+    if symmetric:  # thin row blocks: the triangle, not the square, gets computed
+        rows = min(rows, 64)
     total = n * (n + 1) / 2 if symmetric else float(n * m)
     done = 0.0
     for i0 in range(0, n, rows):
@@ -222,8 +246,12 @@ def cost_matrix(
         done += (i1 - i0) * (m - j0) if not symmetric else (i1 - i0) * (n - i0) - (i1 - i0) ** 2 / 2
         if progress is not None:
             progress(min(1.0, done / total))
-    if symmetric:
-        lower = np.tril_indices(n, -1)
-        out[lower] = out.T[lower]
+    if symmetric:  # mirror the upper triangle block by block (no n²-sized index arrays)
+        for i0 in range(0, n, rows):
+            i1 = min(n, i0 + rows)
+            out[i0:i1, :i0] = out[:i0, i0:i1].T
+            diag = out[i0:i1, i0:i1]
+            low = np.tril_indices(i1 - i0, -1)
+            diag[low] = diag.T[low]
         np.fill_diagonal(out, np.inf)  # a relay never links to itself
     return out

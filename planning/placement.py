@@ -9,9 +9,9 @@ vehicle, let one vehicle patrol a tour that touches every piece.
 Reference: Algorithm 6, eq. 3.10–3.13 and §3.7.3 of the dissertation.
 
 1. Visibility polygons V(B_1)..V(B_m) of all units (capped by the range disk if given).
-2. Their arrangement: the boundaries are noded together and polygonized into faces; a face
-   lies wholly inside or outside each V(B_c), so its label y_P (eq. 3.10) comes from one
-   interior point.
+2. Their arrangement into faces by successive overlay (each face split by each polygon), so
+   that every face lies wholly inside or outside each V(B_c) and carries its label y_P
+   (eq. 3.10) by construction.
 3. Greedy set cover: pick the label covering most uncovered units. As the dissertation says,
    the candidates contain the original polygons and the split ones; here the candidate for a
    face with label y is the whole connected piece of ⋂_{c ∈ y} V(B_c) holding that face,
@@ -27,8 +27,9 @@ Reference: Algorithm 6, eq. 3.10–3.13 and §3.7.3 of the dissertation.
    then realised leg by leg by the motion planner as a collision-free path touching each.
 
 Regions are shrunk by 1e-6 of the world's extent (as in recovery) so every point of a
-returned region sees its label despite round-off; the goal point of a vehicle is the pole
-of inaccessibility of its region.
+returned region sees its label despite round-off. A vehicle's goal point is the deepest
+point of its region, or, when that helps, another point of the region that sees more of
+the vehicles placed before it (fewer components of G_A, so a shorter or no patrol).
 
 Complexity: m visibility polygons; the arrangement has O(c²m⁴) faces in the worst case
 (§3.7.2), in practice far fewer; the set cover is O(m·|F|·min(m, |F|)); the component
@@ -49,6 +50,7 @@ from shapely.ops import polylabel
 
 from planning.errors import SightlinkError
 from planning.network import components_of, relay_adjacency, validate_range
+from planning.visibility import visible
 from planning.recovery import (
     MotionPlanner,
     VisibilityCache,
@@ -154,19 +156,51 @@ class Placement:
 
 
 def decompose(visibility: list[BaseGeometry]) -> list[Face]:
-    """Faces of the arrangement of the polygons and their labels; unlabelled faces dropped."""
-    if not visibility:
+    """Faces of the arrangement of the polygons, each with its label y_P (eq. 3.10).
+
+    Built by successive overlay: every face met by the next polygon V splits into F ∩ V
+    (label + that unit) and F − V, and V's part outside all earlier polygons is a new face.
+    Labels are thus exact by construction (no point-in-polygon guess on thin faces), and
+    the faces tile the union of the polygons; slivers of round-off size are dropped.
+    """
+    vis = [v for v in visibility]
+    if not vis:
         return []
-    lines = shapely.union_all([shapely.boundary(v) for v in visibility])  # noded
-    faces = [f for f in shapely.get_parts(shapely.polygonize(shapely.get_parts(lines)))
-             if isinstance(f, Polygon) and f.area > 0]
-    if not faces:
-        return []
-    inner = shapely.point_on_surface(np.asarray(faces, dtype=object))
-    x, y = shapely.get_x(inner), shapely.get_y(inner)
-    labels = np.stack([shapely.contains_xy(v, x, y) for v in visibility], axis=1)
-    return [Face(f, tuple(int(c) for c in np.flatnonzero(lab)))
-            for f, lab in zip(faces, labels) if lab.any()]
+    x0, y0, x1, y1 = shapely.total_bounds(np.asarray(vis, dtype=object))
+    tiny = 1e-12 * max(x1 - x0, y1 - y0, 1.0) ** 2
+    faces: list[Polygon] = []
+    labels: list[tuple[int, ...]] = []
+    covered = None
+    for c, v in enumerate(vis):
+        if v.is_empty:
+            continue
+        new_faces, new_labels = [], []
+        if faces:
+            arr = np.asarray(faces, dtype=object)
+            meets = shapely.intersects(arr, v)
+            inside = shapely.intersection(arr[meets], v)
+            outside = shapely.difference(arr[meets], v)
+            for k, f in enumerate(faces):
+                if not meets[k]:
+                    new_faces.append(f)
+                    new_labels.append(labels[k])
+            for k, i, o in zip(np.flatnonzero(meets), inside, outside):
+                for part in polygon_parts(i):
+                    if part.area > tiny:
+                        new_faces.append(part)
+                        new_labels.append(labels[k] + (c,))
+                for part in polygon_parts(o):
+                    if part.area > tiny:
+                        new_faces.append(part)
+                        new_labels.append(labels[k])
+        rest = v if covered is None else v.difference(covered)
+        for part in polygon_parts(rest):
+            if part.area > tiny:
+                new_faces.append(part)
+                new_labels.append((c,))
+        covered = v if covered is None else covered.union(v)
+        faces, labels = new_faces, new_labels
+    return [Face(f, lab) for f, lab in zip(faces, labels)]
 
 
 def _score(region: BaseGeometry, label: tuple[int, ...], units: np.ndarray,
@@ -236,6 +270,31 @@ def _goal_point(region: Polygon, margin: float) -> np.ndarray:
     return np.array([p.x, p.y])
 
 
+def _goal_points(world: World, regions: list[Region], margin: float, rng_range: float | None,
+                 samples: int = 32) -> np.ndarray:
+    """One goal point per region, chosen so that the placed vehicles see each other.
+
+    Regions are taken in score order; the first gets its deepest point, each next one the
+    candidate (its deepest point, then `samples` points spread over it) that sees the most
+    goal points placed so far — so that G_A among the placed vehicles has few components.
+    """
+    rng = np.random.default_rng(0)  # fixed: the same input gives the same placement
+    goals: list[np.ndarray] = []
+    for g in regions:
+        cands = [_goal_point(g.polygon, margin)]
+        x0, y0, x1, y1 = g.polygon.bounds
+        pts = rng.uniform((x0, y0), (x1, y1), (8 * samples, 2))
+        pts = pts[shapely.contains_xy(g.polygon, pts[:, 0], pts[:, 1])][:samples]
+        cands = np.vstack([cands, pts])
+        if goals:
+            seen = np.asarray(visible(world, cands, np.asarray(goals), range=rng_range), bool)
+            best = int(np.argmax(seen.sum(axis=1)))  # ties keep the deepest point (index 0)
+        else:
+            best = 0
+        goals.append(cands[best])
+    return np.asarray(goals, dtype=float).reshape(-1, 2)
+
+
 def _tour_order(cost: np.ndarray) -> tuple[tuple[int, ...], float]:
     """Closed tour over all nodes by Christofides on the complete cost graph."""
     k = len(cost)
@@ -255,7 +314,7 @@ def _tour_order(cost: np.ndarray) -> tuple[tuple[int, ...], float]:
     return tuple(int(v) for v in c), float(sum(cost[a, b] for a, b in zip(c, c[1:])))
 
 
-def patrol_tour(world: World, nodes: list[BaseGeometry], planner: MotionPlanner
+def patrol_tour(nodes: list[BaseGeometry], planner: MotionPlanner
                 ) -> tuple[tuple[int, ...], np.ndarray | None, float, float]:
     """Christofides order over `nodes` and a closed path touching each (eq. 3.12–3.13).
 
@@ -347,9 +406,9 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
     if int(vehicles) != vehicles or vehicles < 1:
         raise SightlinkError(f"the number of vehicles must be a whole number >= 1, got {vehicles}")
     n = int(vehicles)
-    rng = validate_range(range)
+    rad = validate_range(range)
     margin = region_margin(world)
-    polys = VisibilityCache(world, rng)
+    polys = VisibilityCache(world, rad)
     vis = [polys(p) for p in r]
     faces = decompose(vis)
     minx, miny, maxx, maxy = world.bounds
@@ -365,10 +424,9 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
         case, placed = "static", k
     else:
         case, placed = "patrol", n - 1
-    goals = np.array([_goal_point(regions[i].polygon, margin) for i in np.arange(placed)]
-                     ).reshape(-1, 2)
+    goals = _goal_points(world, regions[:placed], margin, rad)
     assignments = [Assignment(i, i, goals[i]) for i in np.arange(placed).tolist()]
-    comps = components_of(relay_adjacency(world, goals, rng)) if placed else ()
+    comps = components_of(relay_adjacency(world, goals, rad)) if placed else ()
     uncovered = list(np.arange(placed, k).tolist())
     nodes: list[BaseGeometry] = []
     kinds: list[tuple[str, tuple[int, ...]]] = []
@@ -383,7 +441,7 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
     patrol = None
     if len(nodes) > 1 and placed < n:
         planner = planner or VisibilityGraphPlanner(world)
-        order, path, length, tour_cost = patrol_tour(world, nodes, planner)
+        order, path, length, tour_cost = patrol_tour(nodes, planner)
         patrol = Patrol(tuple(nodes), tuple(kinds), order, path, length, tour_cost)
         start = path[0] if path is not None else np.asarray(nodes[order[0]].point_on_surface().coords[0])
         assignments.append(Assignment(placed, None, np.asarray(start, dtype=float), patrol=True))

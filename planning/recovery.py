@@ -8,8 +8,8 @@ cheapest motion. Several disconnected units are handled in turn, the state updat
 every move.
 
 Reference: Algorithm 5 and eq. 3.8–3.9 of the dissertation (§3.6). The dissertation drops
-every vehicle whose removal disconnects G_A and then asks that X_G see "at least one other
-vehicle"; both are conservative or unsound in corner cases. Here the region is exact. For
+every vehicle whose removal disconnects G_A, and builds X_G from one other vehicle k at a
+time (V(r_j) ∩ V(q_k) ∩ V(H_i)); both are conservative. Here the region is exact. For
 vehicle i and target units T, moving i to p gives a valid state (up to the units of D
 outside T, still unseen) iff
 
@@ -23,7 +23,14 @@ candidates too. Units seen by another vehicle stay seen because the others do no
 Recovery is therefore complete (it reports no single-vehicle move only when the exact
 region is empty for every vehicle, up to sets of zero area) and sound (the returned goal
 region lies inside the exact region; it is shrunk by a margin of 1e-6 of the world's extent
-so that round-off at its edges cannot turn a goal point invalid).
+so that round-off at its edges cannot turn a goal point invalid). With a range, the kernel
+draws each range disc as an inscribed 256-gon, so regions lie inside the exact ones by at
+most 7.5e-5·R along the circles: still sound, complete up to that sliver.
+
+Units are taken in index order; a unit that an earlier move already brought into sight is
+skipped. If G_A itself is split (outside the dissertation's setting), every move must also
+rejoin it; when no unit's move can, one move that only rejoins G_A is tried and the failed
+units are tried again after it.
 
 As in eq. 3.9 the goal region of a vehicle is the largest piece of its region (or, with
 ``piece="cheapest"``, the piece cheapest to reach). Motion cost comes from a planner
@@ -55,10 +62,9 @@ from planning.errors import SightlinkError
 from planning.network import (
     NetworkCheck,
     components_of,
-    coverage,
     evaluate_graphs,
+    graph_edges,
     prepare_state,
-    relay_adjacency,
     validate_range,
 )
 from planning.visibility import visibility_polygon, visible, visible_pairs
@@ -70,6 +76,7 @@ __all__ = [
     "PlannedPath",
     "MotionPlanner",
     "VisibilityGraphPlanner",
+    "CarLikePlanner",
     "Candidate",
     "Move",
     "Recovery",
@@ -280,6 +287,39 @@ class VisibilityGraphPlanner:
         return best
 
 
+class CarLikePlanner:
+    """The car-like RRT* of `planning.motion` (Dubins or Reeds-Shepp) as a `MotionPlanner`.
+
+    Slower than the visibility graph and not exact (a sampling planner within an iteration
+    budget), but its paths respect the vehicle's turning radius, as the dissertation's
+    recovery experiments do (§3.8.2). `start` may carry a heading as a third value.
+    """
+
+    def __init__(self, world: World, *, vehicle: str = "dubins", turning_radius: float = 3.0,
+                 radius: float = 0.0, iterations: int = 1500, seed: int = 0,
+                 heading: float = 0.0) -> None:
+        self.world = world
+        self.options = dict(vehicle=vehicle, turning_radius=turning_radius, radius=radius,
+                            method="rrtstar", iterations=iterations, seed=seed)
+        self.heading = heading
+
+    def __call__(self, start: np.ndarray, goal: BaseGeometry) -> PlannedPath | None:
+        from planning.motion import GoalRegion, plan_path  # only when this planner is used
+
+        s = np.asarray(start, dtype=float).ravel()
+        pose = s[:3] if len(s) >= 3 else np.array([s[0], s[1], self.heading])
+        polys = polygon_parts(goal)
+        if not polys:
+            return None
+        if shapely.union_all(polys).covers(shapely.Point(pose[:2])):
+            return PlannedPath(pose[None, :2].copy(), 0.0)
+        region = max(polys, key=lambda p: p.area)
+        sol, _, _ = plan_path(self.world, pose, GoalRegion.region(region), **self.options)
+        if not sol.found:
+            return None
+        return PlannedPath(np.asarray(sol.poses, dtype=float)[:, :2], float(sol.length))
+
+
 # --------------------------------------------------------------------------- regions
 
 
@@ -320,7 +360,7 @@ def feasible_region(world: World, vehicles: np.ndarray, units: np.ndarray, vehic
     r = np.asarray(units, dtype=float).reshape(-1, 2)
     rng = validate_range(range)
     if check is None:
-        check = evaluate_graphs(relay_adjacency(world, q, rng), coverage(world, q, r, rng))
+        check = evaluate_graphs(*graph_edges(world, q, r, rng))
     vis = polygons or VisibilityCache(world, rng)
     need_units = sorted(set(int(t) for t in targets) | set(check.hard_constrained[vehicle]))
     others = [k for k in np.arange(len(q)).tolist() if k != vehicle]
@@ -477,7 +517,7 @@ def recover(world: World, vehicles, units, *, range: float | None = None,
     margin = region_margin(world)
 
     def state() -> NetworkCheck:
-        return evaluate_graphs(relay_adjacency(world, q, rng), coverage(world, q, r, rng))
+        return evaluate_graphs(*graph_edges(world, q, r, rng))
 
     initial = check = state()
     moves: list[Move] = []

@@ -42,18 +42,22 @@ from typing import BinaryIO, Callable
 import numpy as np
 
 from planning.errors import SightlinkError
-from planning.linkmodel import LinkModel, cost_matrix, link_costs
+from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 
 log = logging.getLogger(__name__)
 
 #: a grid with more nodes than this needs `force=True` (`--force` on the CLI)
 MAX_NODES = 200_000
 
+#: largest n×n link-cost matrix kept in memory while building (float64 bytes); beyond it the
+#: rows are recomputed for every layer (slower, memory O(n))
+DENSE_BYTES = 2 << 30
+
 #: format tag of saved maps
 MAP_FORMAT = "sightlink-communication-map/1"
 
-#: cost-matrix rows per min-plus block (bounds the (rows, n) temporaries)
-_RELAX_PAIRS = 1 << 22
+#: cost-matrix entries per min-plus block (bounds the temporaries)
+_RELAX_PAIRS = 1 << 20
 
 #: relative margin a longer chain must win by; ties keep the chain with fewer relays
 _TIE = 1e-12
@@ -193,7 +197,7 @@ class CommunicationMap:
         world, operator : the world and the operator's position (in free space).
         model : link cost model; grid : from :func:`make_grid`; max_relays : M ≥ 0.
         progress : optional callback(stage, fraction) for long builds.
-        costs : optional precomputed (n, n) grid cost matrix (diagonal inf).
+        costs : optional precomputed (n, n) grid cost matrix (symmetric, diagonal inf).
 
         Raises
         ------
@@ -206,10 +210,18 @@ class CommunicationMap:
         M = _check_relays(max_relays, "max relays")
         P = grid.points
         n = len(P)
-        c0 = link_costs(world, model, np.broadcast_to(s, P.shape), P)
+        c0 = link_costs_from(world, model, s, P)
+        stream = False
         if M > 0 and costs is None:
-            log.info("communication map: link costs for %d grid nodes (%d pairs)", n, n * (n - 1) // 2)
-            costs = cost_matrix(world, model, P, progress=(lambda f: progress("link costs", f)) if progress else None)
+            if n * n * 8 <= DENSE_BYTES:
+                log.info("communication map: link costs for %d grid nodes (%d pairs)", n, n * (n - 1) // 2)
+                costs = cost_matrix(world, model, P,
+                                    progress=(lambda f: progress("link costs", f)) if progress else None)
+            else:
+                # too big to hold: evaluate the rows each layer needs, M times over
+                log.warning("communication map: %d nodes, link costs recomputed per layer (no %.1f GB matrix)",
+                            n, n * n * 8 / 1e9)
+                stream = True
         dist = np.empty((M + 1, n))
         parent = np.full((M + 1, n), -1, dtype=np.int32)
         dist[0] = c0
@@ -217,7 +229,13 @@ class CommunicationMap:
         for k in range(1, M + 1):
             dist[k] = dist[k - 1]
             parent[k] = parent[k - 1]
-            _relax(dist[k - 1], costs, frontier, dist[k], parent[k])
+            if stream:
+                def block(v0, v1, F, _P=P):
+                    return cost_matrix(world, model, _P[v0:v1], _P[F])
+                _relax(dist[k - 1], block, frontier, dist[k], parent[k],
+                       progress=(lambda f, k=k: progress(f"layer {k + 1} of {M + 1}", f)) if progress else None)
+            else:
+                _relax(dist[k - 1], costs, frontier, dist[k], parent[k])
             frontier = np.flatnonzero(dist[k] < dist[k - 1])
             log.info("communication map: layer %d, %d nodes improved", k + 1, len(frontier))
             if progress:
@@ -243,21 +261,16 @@ class CommunicationMap:
                                  f"{self.max_relays}; rebuild it with --relays {k}")
         s = np.asarray(self.operator)
         P = self.grid.points
-        direct = float(link_costs(self.world, self.model, s[None], r[None])[0])
-        best, last = direct, -1
-        if k > 0:
-            at = self._node_at(r)
-            if at >= 0:
-                # a unit on a grid node is in the map already (dissertation's chain extraction)
-                if self.dist[k, at] < direct * (1 - _TIE) and self.parent[k, at] >= 0:
-                    best, last = float(self.dist[k, at]), int(self.parent[k, at])
-            else:
-                to_unit = link_costs(self.world, self.model, P, np.broadcast_to(r, P.shape))
-                total = self.dist[k - 1] + to_unit
-                u = int(np.argmin(total))
-                # prefer the direct link on (near) ties: fewer relays for the same cost
-                if total[u] < direct * (1 - _TIE):
-                    best, last = float(total[u]), u
+        at = self._node_at(r)
+        if at >= 0:
+            # a unit on a grid node is in the map already (the dissertation's chain extraction)
+            best, last = float(self.dist[0, at]), -1
+            if k > 0 and self.dist[k, at] < best * (1 - _TIE) and self.parent[k, at] >= 0:
+                best, last = float(self.dist[k, at]), int(self.parent[k, at])
+        elif k > 0:
+            best, last = self._best_last_relay(r, k)
+        else:
+            best, last = float(link_costs(self.world, self.model, s[None], r[None])[0]), -1
         if not math.isfinite(best):
             return Chain(self.operator, (float(r[0]), float(r[1])), k, False, math.inf,
                          np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 2, 2)), np.zeros(0))
@@ -274,6 +287,44 @@ class CommunicationMap:
         costs = link_costs(self.world, self.model, links[:, 0], links[:, 1])
         return Chain(self.operator, (float(r[0]), float(r[1])), k, True, float(costs.sum()),
                      relays, nodes, links, costs)
+
+    def _best_last_relay(self, r: np.ndarray, k: int) -> tuple[float, int]:
+        """min_u dist[k-1, u] + f_C(u, r) against the direct link f_C(s, r), best first.
+
+        f_C(u, r) ≥ model.free_cost(|u r|), so nodes are tried in order of that lower bound
+        and the search stops once the bound reaches the best chain found: exact, and usually
+        a few dozen link tests instead of n. Deep in a shadow, the rest are done in one pass.
+        Returns (cost, last relay node or -1 for the direct link).
+        """
+        P = self.grid.points
+        prev = self.dist[k - 1]
+        lb = prev + self.model.free_cost(np.hypot(*(P - r).T))
+        order = np.argsort(lb, kind="stable")
+        order = order[: int(np.searchsorted(lb[order], np.inf, side="left"))]
+        # the direct link and the most promising relays in one vectorised call
+        idx = order[:16]
+        c = link_costs(self.world, self.model, np.vstack([P[idx], self.operator]), np.broadcast_to(r, (len(idx) + 1, 2)))
+        best, last = float(c[-1]), -1
+        exact = prev[idx] + c[:-1]
+        if len(idx):
+            j = int(np.argmin(exact))
+            if exact[j] < best * (1 - _TIE):  # prefer fewer relays on near ties
+                best, last = float(exact[j]), int(idx[j])
+        i, batch = len(idx), 64
+        while i < len(order) and lb[order[i]] < best * (1 - _TIE):
+            if i + batch > len(order) // 4:  # many candidates: one vectorised pass over the rest
+                idx = order[i:]
+                exact = prev[idx] + link_costs_from(self.world, self.model, r, P[idx])
+            else:
+                idx = order[i:i + batch]
+                exact = prev[idx] + link_costs(self.world, self.model, P[idx], np.broadcast_to(r, (len(idx), 2)))
+            j = int(np.argmin(exact))
+            # prefer fewer relays (the direct link, or an earlier candidate) on near ties
+            if exact[j] < best * (1 - _TIE):
+                best, last = float(exact[j]), int(idx[j])
+            i += len(idx)
+            batch *= 4
+        return best, last
 
     def _node_at(self, r: np.ndarray) -> int:
         """Index of the grid node at position r (within the world's tolerance), else -1."""
@@ -387,15 +438,35 @@ def _check_relays(k, what: str) -> int:
     return int(k)
 
 
-def _relax(prev: np.ndarray, costs: np.ndarray, rows: np.ndarray, out: np.ndarray, parent: np.ndarray) -> None:
-    """One min-plus layer: out[v] = min(out[v], min_{u in rows} prev[u] + costs[u, v]), in place."""
-    n = costs.shape[1]
-    block = max(1, _RELAX_PAIRS // max(n, 1))
-    for b0 in range(0, len(rows), block):
-        r = rows[b0:b0 + block]
-        cand = prev[r, None] + costs[r]
-        arg = np.argmin(cand, axis=0)
-        best = cand[arg, np.arange(n)]
-        better = best < out * (1 - _TIE)
-        out[better] = best[better]
-        parent[better] = r[arg[better]]
+def _relax(prev: np.ndarray, costs, rows: np.ndarray, out: np.ndarray, parent: np.ndarray,
+           progress: Callable[[float], None] | None = None) -> None:
+    """One min-plus layer, in place: out[v] = min(out[v], min_{u in rows} prev[u] + costs[u, v]).
+
+    f_C is symmetric, so costs[u, v] is read as costs[v, u]: each block of v is a contiguous
+    slab of rows reduced along its rows, several times faster than reducing down columns.
+    `costs` is the (n, n) matrix, or a function (v0, v1, rows) -> costs[v0:v1, rows].
+    """
+    n = len(prev)
+    if len(rows) == 0:
+        return
+    dense = not callable(costs) and len(rows) > n // 2
+    pu = np.full(n, np.inf) if dense else prev[rows]
+    if dense:
+        pu[rows] = prev[rows]
+    width = n if dense else len(rows)
+    block = max(1, _RELAX_PAIRS // width)
+    for v0 in range(0, n, block):
+        v1 = min(n, v0 + block)
+        if callable(costs):
+            slab = costs(v0, v1, rows)
+        else:
+            slab = costs[v0:v1] if dense else costs[v0:v1][:, rows]
+        b = slab + pu[None, :]
+        arg = np.argmin(b, axis=1)
+        best = b[np.arange(v1 - v0), arg]
+        cur = out[v0:v1]
+        better = best < cur * (1 - _TIE)
+        cur[better] = best[better]
+        parent[v0:v1][better] = arg[better] if dense else rows[arg[better]]
+        if progress is not None:
+            progress(v1 / n)

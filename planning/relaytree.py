@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planning.errors import SightlinkError
-from planning.linkmodel import LinkModel, cost_matrix, link_costs
+from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 
 log = logging.getLogger(__name__)
 
@@ -99,11 +99,15 @@ def tree_costs(world, operator, units, model: LinkModel, points: np.ndarray,
     U = require_free(world, units, "unit")
     P = np.asarray(points, dtype=float)
     n, p = len(P), len(U)
-    op_grid = link_costs(world, model, np.broadcast_to(s, P.shape), P)
+    op_grid = link_costs_from(world, model, s, P)
     op_unit = link_costs(world, model, np.broadcast_to(s, U.shape), U)
-    gi, ui = np.meshgrid(np.arange(n), np.arange(p), indexing="ij")
-    grid_unit = link_costs(world, model, P[gi.ravel()], U[ui.ravel()]).reshape(n, p)
+    grid_unit = np.column_stack([link_costs_from(world, model, u, P) for u in U]).reshape(n, p)
     if grid_grid is None:
+        from planning.relaymap import DENSE_BYTES
+
+        if n * n * 8 > DENSE_BYTES:
+            raise SightlinkError(f"a relay tree on {n:,} grid nodes needs {n * n * 8 / 1e9:.1f} GB of link costs; "
+                                 f"use a larger --grid step")
         grid_grid = cost_matrix(world, model, P,
                                 progress=(lambda f: progress("link costs", f)) if progress else None)
     return TreeCosts(op_grid, op_unit, grid_unit, grid_grid)
@@ -131,6 +135,10 @@ def relay_tree(world, operator, units, model: LinkModel, points: np.ndarray, max
         raise SightlinkError("a relay tree needs at least one unit")
     if costs is None:
         costs = tree_costs(world, operator, U, model, points, progress=progress)
+    n = len(np.asarray(points).reshape(-1, 2))
+    if method == "exact" and (1 << len(U)) * (max_relays + 1) * (n + 1) * 25 > (2 << 30):
+        raise SightlinkError(f"the exact tree for {len(U)} units, {max_relays} relays and {n:,} nodes needs "
+                             f"more than 2 GB; use fewer units or relays, or a larger --grid step")
     solve = relay_tree_exact if method == "exact" else relay_tree_enumerate
     edges = solve(costs, int(max_relays))
     return _make_tree(world, model, operator, U, np.asarray(points, float), int(max_relays), method, edges, costs)

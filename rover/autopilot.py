@@ -42,8 +42,14 @@ calls back in the reader thread on every snapshot change (keep the callback quic
 API summary
 -----------
 ``Autopilot(address, *, baud=57600, origin=None, link_timeout=3.0, command_timeout=1.0,
-command_retries=3, reconnect_delay=0.5, source_system=255, source_component=190,
-target_system=None, target_component=1)``
+command_retries=3, reconnect_delay=0.5, heartbeat_interval=1.0, source_system=255,
+source_component=190, target_system=None, target_component=1)``; `origin` is the world's
+`planning.world.Origin` (needed only for the ``*_xy`` calls and `Telemetry.x/y`).
+
+`Telemetry` (frozen): ``connected, system_id, mode, mode_name, armed, lat, lon, alt, x, y,
+heading, groundspeed, battery_voltage, battery_remaining, mission_current,
+mission_reached, status_text, last_heartbeat, link_losses, reconnects``,
+``has_position``, ``distance_to_xy(x, y)``; None where not reported yet.
 
 - ``open()`` / ``close()`` / ``with``: start / stop the reader thread and the link.
 - ``state -> Telemetry``: the latest snapshot (never blocks).
@@ -66,9 +72,11 @@ autopilot's last STATUSTEXT, e.g. "Arm: Need Position Estimate"), `MissionUpload
 no origin for a local-frame call, a malformed address) raise `planning.errors.SightlinkError`.
 
 Link loss: no HEARTBEAT from the autopilot for `link_timeout` seconds sets
-``state.connected`` False and counts ``state.link_losses``; a TCP link (or a serial port
-that errors) is then closed and reopened every `reconnect_delay` seconds until heartbeats
-return (``state.reconnects`` counts reopenings). UDP needs no reopening.
+``state.connected`` False and counts ``state.link_losses``; a TCP or serial link is then
+closed and reopened every `reconnect_delay` seconds until heartbeats return
+(``state.reconnects`` counts reopenings; EOF or an I/O error counts as a loss at once).
+A UDP socket stays open: heartbeats simply resume. Commands during a loss raise `LinkDown`
+or `AutopilotTimeout`.
 
 MAVLink 2 is used regardless of the ``MAVLINK20`` environment variable because this
 module takes the v2.0 ``ardupilotmega`` dialect directly (it never imports
@@ -92,8 +100,8 @@ from collections.abc import AsyncIterator, Callable, Iterable, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from planning import geo
 from planning.errors import SightlinkError
+from planning.world import Origin
 
 log = logging.getLogger(__name__)
 
@@ -371,8 +379,9 @@ class Autopilot:
     ----------
     address : str
         ``/dev/...`` (serial, with `baud`), ``tcp:H:P``, ``udpin:H:P``/``udp:H:P``, ``udpout:H:P``.
-    origin : object with ``lat`` and ``lon`` (e.g. `planning.world.Origin`), optional
-        Anchors the local frame for `Telemetry.x/y`, `goto_xy`, `upload_mission_xy`.
+    origin : planning.world.Origin, optional
+        The world's origin (anything with lat, lon[, alt] is converted to one). Anchors
+        the local frame for `Telemetry.x/y`, `goto_xy`, `upload_mission_xy`.
     link_timeout : float
         Seconds without a HEARTBEAT after which the link counts as lost.
     command_timeout, command_retries : float, int
@@ -391,9 +400,9 @@ class Autopilot:
                  target_system: int | None = None, target_component: int = 1):
         self.address = address
         self._kind, self._factory = parse_address(address, baud)
-        self.origin = origin
-        if origin is not None:
-            geo.to_geo(origin.lat, origin.lon, (0.0, 0.0))  # validates the origin once
+        if origin is not None and not isinstance(origin, Origin):
+            origin = Origin(float(origin.lat), float(origin.lon), float(getattr(origin, "alt", 0.0)))
+        self.origin: Origin | None = origin
         self.link_timeout = float(link_timeout)
         self.command_timeout = float(command_timeout)
         self.command_retries = int(command_retries)
@@ -526,18 +535,16 @@ class Autopilot:
     # ---------------------------------------------------------------- frames
     def to_xy(self, lat: float, lon: float) -> tuple[float, float]:
         """WGS84 degrees → local metres via the origin."""
-        origin = self._need_origin()
-        x, y = geo.from_geo(origin.lat, origin.lon, (lat, lon))
+        x, y = self._need_origin().from_geo((lat, lon))[0]
         return float(x), float(y)
 
     def to_latlon(self, x: float, y: float) -> tuple[float, float]:
         """Local metres → WGS84 degrees via the origin."""
-        origin = self._need_origin()
         _finite((x, y), "local point")
-        lat, lon = geo.to_geo(origin.lat, origin.lon, (x, y))
+        lat, lon = self._need_origin().to_geo((x, y))[0]
         return float(lat), float(lon)
 
-    def _need_origin(self):
+    def _need_origin(self) -> Origin:
         if self.origin is None:
             raise SightlinkError("the world has no origin: local coordinates cannot be mapped "
                                  "to latitude/longitude")
@@ -932,16 +939,21 @@ class Autopilot:
             if msg.lat == 0 and msg.lon == 0:
                 return  # ArduPilot's "no position yet"
             lat, lon = msg.lat / 1e7, msg.lon / 1e7
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                self.bad_messages += 1
+                return
             changes = dict(lat=lat, lon=lon, alt=msg.relative_alt / 1000.0,
                            groundspeed=math.hypot(msg.vx, msg.vy) / 100.0)
             if msg.hdg != 65535:
                 changes["heading"] = msg.hdg / 100.0
             if self.origin is not None:
-                x, y = geo.from_geo(self.origin.lat, self.origin.lon, (lat, lon))
+                x, y = self.origin.from_geo((lat, lon))[0]
                 changes.update(x=float(x), y=float(y))
             self._update(**changes)
         elif kind == "VFR_HUD":
-            self._update(heading=float(msg.heading % 360), groundspeed=float(msg.groundspeed))
+            speed = float(msg.groundspeed)
+            self._update(heading=float(msg.heading % 360),
+                         groundspeed=speed if math.isfinite(speed) else None)
         elif kind == "SYS_STATUS":
             self._update(battery_voltage=None if msg.voltage_battery == 65535 else msg.voltage_battery / 1000.0,
                          battery_remaining=None if msg.battery_remaining < 0 else int(msg.battery_remaining))

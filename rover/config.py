@@ -8,9 +8,11 @@ The world itself is loaded by the daemon (`planning.world.load_world`), not here
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -108,7 +110,11 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     if ("key_file" in sec) == ("key_hex" in sec):
         raise fail("security", "set exactly one of key_file and key_hex")
     if "key_file" in sec:
-        key_path = Path(sec["key_file"])
+        # "$CREDENTIALS_DIRECTORY/fleet.key" under systemd's LoadCredential
+        expanded = os.path.expandvars(sec["key_file"])
+        if "$" in expanded:
+            raise fail("security.key_file", f"{sec['key_file']!r} names an unset environment variable")
+        key_path = Path(expanded)
         key = load_key(key_path if key_path.is_absolute() or base is None else base / key_path)
     else:
         key = parse_key(sec["key_hex"], f"{source}: security.key_hex")
@@ -191,3 +197,35 @@ def _positive(value, key: str, fail, zero: bool = False):
     if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
         raise fail(key, f"must be {'>= 0' if zero else '> 0'}, got {value!r}")
     return value
+
+
+def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_file: str | None = None,
+                key_hex: str | None = None, listen: Sequence[str] = (), connect: Sequence[str] = (),
+                state_rate_hz: float = 2.0, link_timeout_s: float | None = None, **orders: Any) -> str:
+    """A rover.toml for scripts that start daemons (the demo, tests); `orders` go to [orders].
+
+    The text is validated by parsing it back before it is returned.
+    """
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)  # a JSON string is a valid TOML basic string
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    security = {"key_file": key_file} if key_file is not None else {"key_hex": key_hex}
+    lines = [f"vehicle_id = {vehicle_id}", f"fleet = {value(fleet)}", f"world = {value(world)}",
+             f"state_rate_hz = {value(float(state_rate_hz))}", "", "[security]",
+             *(f"{k} = {value(v)}" for k, v in security.items() if v is not None), "", "[autopilot]",
+             f"address = {value(autopilot)}",
+             *([f"link_timeout_s = {value(float(link_timeout_s))}"] if link_timeout_s is not None else []),
+             "", "[zenoh]", f"listen = {value(list(listen))}",
+             f"connect = {value(list(connect))}"]
+    if orders:
+        lines += ["", "[orders]", *(f"{k} = {value(v)}" for k, v in orders.items())]
+    text = "\n".join(lines) + "\n"
+    if key_file is None:
+        parse_config(tomllib.loads(text), source="config_text")
+    return text

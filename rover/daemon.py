@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import faulthandler
 import logging
 import math
 import os
@@ -111,8 +112,13 @@ class Notifier:
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                self._sock.setblocking(False)
+            # never block the loop: a receiver that does not read must not stall the daemon
             self._sock.sendto("\n".join(lines).encode(), self._address)
             return True
+        except BlockingIOError:
+            log.warning("sd_notify: %r is not reading; dropped %s", self._address, lines)
+            return False
         except OSError as exc:
             log.warning("sd_notify to %r failed: %s", self._address, exc)
             return False
@@ -233,7 +239,9 @@ class RoverDaemon:
             state = self.state()
             up = Link.ZENOH in state.links
             if up != was_up:
-                log.log(logging.INFO if up else logging.WARNING, "zenoh %s", "connected" if up else "has no peers")
+                # no peers at start is normal; losing them afterwards is worth a warning
+                log.log(logging.WARNING if was_up else logging.INFO, "zenoh %s",
+                        "connected" if up else "has no peers")
                 was_up = up
             await self._publish(self.keys.state(self.me), state)
             await asyncio.sleep(period)
@@ -363,7 +371,10 @@ class RoverDaemon:
                     next_report = 0.0
                 now = time.monotonic()
                 if now >= next_report and reached < len(points):
-                    await self._progress(order, ProgressStatus.EN_ROUTE, reached, self._remaining(s, points, reached))
+                    remaining = self._remaining(s, points, reached)
+                    log.debug("order %d: %d/%d reached, %.1f m to go, mode %s", order.order_id, reached,
+                              len(points), remaining, s.mode_name)
+                    await self._progress(order, ProgressStatus.EN_ROUTE, reached, remaining)
                     next_report = now + period
                 await asyncio.sleep(0.05)
             else:
@@ -420,6 +431,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("-v", "--verbose", action="store_true", help="log details")
     parser.add_argument("--check", action="store_true", help="validate the configuration and the world, then exit")
     args = parser.parse_args(argv)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1` dumps every thread's stack
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
     try:

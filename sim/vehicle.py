@@ -46,8 +46,8 @@ import time
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from groundstation.args import floats, positive
-from planning import geo
 from planning.errors import SightlinkError
+from planning.world import Origin
 
 log = logging.getLogger(__name__)
 mav = mavlink
@@ -116,6 +116,15 @@ class Bicycle:
         return arrived
 
 
+def _whole(value: float) -> int:
+    """A float command parameter as an int; -1 (invalid everywhere here) when not whole."""
+    return int(value) if math.isfinite(value) and value == int(value) else -1
+
+
+def _valid_latlon(lat: float, lon: float) -> bool:
+    return math.isfinite(lat) and math.isfinite(lon) and abs(lat) < 90.0 and abs(lon) <= 180.0
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -163,6 +172,7 @@ class RoverSim:
                  sysid: int = 1, drop_rate: float = 0.0, seed: int = 0,
                  arm_delay: float = 0.0, battery: float = 100.0):
         self.home = home
+        self.origin = Origin(*home)  # the local frame is centred on home
         self.params = params
         self.speedup = speedup
         self.sysid = sysid
@@ -180,7 +190,8 @@ class RoverSim:
         self.mission_done = False
         self._rx: dict | None = None          # upload in progress
         self._last_upload: tuple | None = None  # (client, count) of the last finished upload
-        self.dropped = 0
+        self.dropped = 0   # mission messages lost on purpose (--drop-rate)
+        self.rejected = 0  # messages that could not be handled
         self.enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.sel = selectors.DefaultSelector()
         self.clients: list[_Client] = []
@@ -329,8 +340,10 @@ class RoverSim:
                 continue
             try:
                 self._handle(client, msg)
-            except Exception:  # one bad message must not stop the vehicle
-                log.exception("handling %s failed", msg.get_type())
+            except Exception as exc:  # one bad message must not stop the vehicle
+                self.rejected += 1
+                log.error("dropped a %s from %s: %r", msg.get_type(), client.name, exc)
+                log.debug("details", exc_info=True)
 
     def _lose(self) -> bool:
         if self.drop_rate > 0 and self.rng.random() < self.drop_rate:
@@ -370,7 +383,7 @@ class RoverSim:
             mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY))
 
     def _send_pos(self) -> None:
-        lat, lon = geo.to_geo(self.home[0], self.home[1], (self.body.x, self.body.y))
+        lat, lon = self.origin.to_geo((self.body.x, self.body.y))[0]
         hdg = math.degrees(self.body.heading) % 360.0
         ve = self.body.speed * math.sin(self.body.heading)
         vn = self.body.speed * math.cos(self.body.heading)
@@ -439,8 +452,10 @@ class RoverSim:
                                                  | mav.POSITION_TARGET_TYPEMASK_Y_IGNORE)
             frames = (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT,
                       mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
-            if self.mode == GUIDED and uses_position and msg.coordinate_frame in frames:
-                x, y = geo.from_geo(self.home[0], self.home[1], (msg.lat_int / 1e7, msg.lon_int / 1e7))
+            lat, lon = msg.lat_int / 1e7, msg.lon_int / 1e7
+            if (self.mode == GUIDED and uses_position and msg.coordinate_frame in frames
+                    and _valid_latlon(lat, lon)):
+                x, y = self.origin.from_geo((lat, lon))[0]
                 self.target = (float(x), float(y))
                 log.info("guided target %.1f, %.1f", x, y)
         elif kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
@@ -452,11 +467,12 @@ class RoverSim:
     def _command(self, client: _Client, msg) -> int:
         cmd = msg.command
         if cmd == mav.MAV_CMD_DO_SET_MODE:
-            if not int(msg.param1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            flags = _whole(msg.param1)
+            if flags < 0 or not flags & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return mav.MAV_RESULT_UNSUPPORTED
-            return self._set_mode(int(msg.param2))
+            return self._set_mode(_whole(msg.param2))
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = int(msg.param2) == _ARM_DISARM_FORCE
+            force = _whole(msg.param2) == _ARM_DISARM_FORCE
             if msg.param1 == 1.0:
                 if not force and self.sim_time < self.arm_delay:
                     self._text(client, mav.MAV_SEVERITY_CRITICAL, "Arm: Need Position Estimate")
@@ -472,13 +488,13 @@ class RoverSim:
         if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self._set_mode(RTL)
         if cmd == mav.MAV_CMD_MISSION_START:
-            first = int(msg.param1)
+            first = _whole(msg.param1)
             if 1 <= first < len(self.mission):
                 self.current = first
                 self.mission_done = False
             return self._set_mode(AUTO)
         if cmd == mav.MAV_CMD_DO_SET_MISSION_CURRENT:
-            seq = int(msg.param1)
+            seq = _whole(msg.param1)
             if not 0 <= seq < len(self.mission):
                 return mav.MAV_RESULT_DENIED
             self.current, self.mission_done = max(seq, 1), False
@@ -521,6 +537,11 @@ class RoverSim:
                                  mav.MAV_FRAME_MISSION):
                 self._rx = None
                 self._ack(client, mav.MAV_MISSION_UNSUPPORTED_FRAME)
+                return
+            if msg.seq > 0 and not (_valid_latlon(msg.x / scale, msg.y / scale)
+                                    and math.isfinite(msg.z)):
+                self._rx = None
+                self._ack(client, mav.MAV_MISSION_INVALID_PARAM5_X)
                 return
             rx["items"].append(_Item(msg.seq, msg.command, msg.frame, msg.x / scale,
                                      msg.y / scale, msg.z))
@@ -608,7 +629,7 @@ class RoverSim:
             if item.command != mav.MAV_CMD_NAV_WAYPOINT:
                 self._advance()  # DO_ items and the like: nothing to drive
                 return
-            x, y = geo.from_geo(self.home[0], self.home[1], (item.lat, item.lon))
+            x, y = self.origin.from_geo((item.lat, item.lon))[0]
             target, radius = (float(x), float(y)), self.params.wp_radius
         if not self.armed:
             target = None
@@ -656,7 +677,7 @@ def register(subparsers) -> None:
 
 def run_vehicle(args: argparse.Namespace) -> int:
     home = tuple(args.home) + ((0.0,) if len(args.home) == 2 else ())
-    geo.to_geo(home[0], home[1], (0.0, 0.0))  # validates the home position
+    Origin(*home)  # validates the home position
     if not 0.0 <= args.drop_rate < 1.0:
         raise SightlinkError(f"--drop-rate must be in [0, 1), got {args.drop_rate}")
     if not 1 <= args.sysid <= 250:

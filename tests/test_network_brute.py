@@ -48,7 +48,7 @@ def free_points(free, n: int, rng: np.random.Generator, clearance: float = 1e-3)
     return np.asarray(out[:n]).reshape(-1, 2)
 
 
-def los(free, p, q, range: float | None = None) -> np.ndarray:
+def los(free, p, q, rad: float | None = None) -> np.ndarray:
     """(N, M) closed-segment line of sight, by shapely covers."""
     p = np.asarray(p, float).reshape(-1, 2)
     q = np.asarray(q, float).reshape(-1, 2)
@@ -59,8 +59,8 @@ def los(free, p, q, range: float | None = None) -> np.ndarray:
     same = np.all(a == b, axis=1)
     geoms = np.where(same, shapely.points(a), shapely.linestrings(np.stack([a, b], axis=1)))
     ok = shapely.covers(free, geoms)
-    if range is not None:
-        ok &= np.hypot(*(a - b).T) <= range
+    if rad is not None:
+        ok &= np.hypot(*(a - b).T) <= rad
     return ok.reshape(len(p), len(q))
 
 
@@ -84,12 +84,12 @@ def bfs_components(adj: np.ndarray) -> list[set[int]]:
     return comps
 
 
-def brute_valid(free, q, r, range=None, ignore=()) -> bool:
+def brute_valid(free, q, r, rad=None, ignore=()) -> bool:
     """Valid (every unit but `ignore` seen, vehicles connected) by brute force."""
     q = np.asarray(q, float).reshape(-1, 2)
     r = np.asarray(r, float).reshape(-1, 2)
-    vv = los(free, q, q, range)
-    vu = los(free, q, r, range)
+    vv = los(free, q, q, rad)
+    vu = los(free, q, r, rad)
     need = [j for j in range(len(r)) if j not in set(ignore)]
     if need and not vu[:, need].any(axis=0).all():
         return False
@@ -120,3 +120,32 @@ def path_is_free(free, path: np.ndarray) -> bool:
 def path_length(path: np.ndarray) -> float:
     path = np.asarray(path, float).reshape(-1, 2)
     return float(np.sum(np.hypot(*np.diff(path, axis=0).T)))
+
+
+def strayed_state(rng: np.random.Generator, n: int, m: int, rad: float | None = None,
+                  strays: int = 1, k: int | None = None):
+    """A world and a state that was valid until `strays` units wandered out of sight.
+
+    Vehicles are drawn until they form one relay network, units until a vehicle sees them,
+    then `strays` units are redrawn until no vehicle sees them (best effort: a few hundred
+    draws each). Returns (world, free, q, r).
+    """
+    world, free = random_world(rng, k if k is not None else int(rng.integers(3, 10)))
+    q = free_points(free, n, rng)
+    for _ in range(200):
+        vv = los(free, q, q, rad)
+        if len(bfs_components(vv)) == 1:
+            break
+        q = free_points(free, n, rng)
+    r = np.zeros((m, 2))
+    for j in range(m):
+        for _ in range(200):
+            r[j] = free_points(free, 1, rng)[0]
+            if los(free, q, r[j], rad).any():
+                break
+    for j in rng.permutation(m)[:strays]:
+        for _ in range(200):
+            r[j] = free_points(free, 1, rng)[0]
+            if not los(free, q, r[j], rad).any():
+                break
+    return world, free, q, r

@@ -26,6 +26,7 @@ from test_network_brute import (
     path_length,
     random_world,
     sample_in,
+    strayed_state,
 )
 
 GRID = np.stack(np.meshgrid(np.linspace(0.5, 99.5, 56), np.linspace(0.5, 99.5, 56)), -1).reshape(-1, 2)
@@ -52,11 +53,10 @@ def _grid_feasible(free, q, r, i, ignore, rad):
     return pts, ok
 
 
-def _state(seed, n, m):
+def _state(seed, n, m, rad=None):
+    """A state where one or two units strayed from an otherwise valid network."""
     rng = np.random.default_rng(seed)
-    world, free = random_world(rng)
-    q = free_points(free, n, rng)
-    r = free_points(free, m, rng)
+    world, free, q, r = strayed_state(rng, n, m, rad, strays=int(rng.integers(1, 3)))
     return rng, world, free, q, r
 
 
@@ -64,19 +64,25 @@ def _state(seed, n, m):
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 5), m=st.integers(1, 6),
        ranged=st.booleans())
 def test_feasible_region_is_exact_on_a_grid(seed, n, m, ranged):
-    rng, world, free, q, r = _state(seed, n, m)
-    rad = float(rng.uniform(30, 90)) if ranged else None
+    rad = 25.0 + seed % 40 if ranged else None
+    rng, world, free, q, r = _state(seed, n, m, rad)
     chk = check_network(world, q, r, range=rad)
-    target = int(rng.integers(0, m))
-    ignore = set(chk.disconnected_units) - {target}
+    d = chk.disconnected_units
+    targets = [d[int(rng.integers(0, len(d)))]] if d else []  # recovery only targets units of D
+    ignore = set(d) - set(targets)
     for i in range(n):
-        region = feasible_region(world, q, r, i, [target], range=rad, check=chk)
+        region = feasible_region(world, q, r, i, targets, range=rad, check=chk)
         pts, ok = _grid_feasible(free, q, r, i, ignore, rad)
         # points within 1 mm of the region's outline are round-off territory
         far = shapely.distance(region.boundary, shapely.points(pts)) > 1e-3 if not region.is_empty \
             else np.ones(len(pts), bool)
         inside = shapely.contains_xy(region, pts[:, 0], pts[:, 1]) if not region.is_empty \
             else np.zeros(len(pts), bool)
+        if rad is not None:
+            # the kernel draws range discs as inscribed 256-gons: 7.5e-5·R inside the circle
+            ends = np.vstack([q, r])
+            gap = np.abs(np.hypot(*(pts[:, None, :] - ends[None, :, :]).transpose(2, 0, 1)) - rad)
+            far &= gap.min(axis=1) > 1e-4 * rad
         assert np.array_equal(inside[far], ok[far]), f"vehicle {i}"
 
 
@@ -106,29 +112,32 @@ def _replay_check(world, free, q0, r, res, rad, rng):
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 6), m=st.integers(1, 8),
        ranged=st.booleans(), piece=st.sampled_from(["largest", "cheapest"]))
 def test_recovery_is_sound(seed, n, m, ranged, piece):
-    rng, world, free, q, r = _state(seed, n, m)
-    rad = float(rng.uniform(30, 90)) if ranged else None
+    rad = 25.0 + seed % 40 if ranged else None
+    rng, world, free, q, r = _state(seed, n, m, rad)
     res = recover(world, q, r, range=rad, piece=piece)
     _replay_check(world, free, q, r, res, rad, rng)
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 5), m=st.integers(1, 6))
-def test_recovery_is_complete_against_grid_search(seed, n, m):
-    rng, world, free, q, r = _state(seed, n, m)
-    chk = check_network(world, q, r)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 5), m=st.integers(1, 7),
+       ranged=st.booleans())
+def test_recovery_is_complete_against_grid_search(seed, n, m, ranged):
+    rad = 25.0 + seed % 40 if ranged else None
+    rng, world, free, q, r = _state(seed, n, m, rad)
+    chk = check_network(world, q, r, range=rad)
     if not chk.disconnected_units:
         return
     j = chk.disconnected_units[0]
     ignore = set(chk.disconnected_units) - {j}
-    exists = any(_grid_feasible(free, q, r, i, ignore, None)[1].any() for i in range(n))
-    res = recover(world, q, r)
+    exists = any(_grid_feasible(free, q, r, i, ignore, rad)[1].any() for i in range(n))
+    res = recover(world, q, r, range=rad)
     served_first = bool(res.moves) and res.moves[0].unit == j
     if exists:
         assert served_first, "a single move exists on the grid but recovery found none"
     if not served_first:
         # no move at all for j: the exact regions are empty for every vehicle
-        assert all(feasible_region(world, q, r, i, [j], check=chk).area < 1e-6 for i in range(n))
+        assert all(feasible_region(world, q, r, i, [j], range=rad, check=chk).area < 1e-6
+                   for i in range(n))
 
 
 def test_cut_vertex_can_repair():
@@ -187,14 +196,16 @@ def test_planner_is_shortest_against_sampled_visibility_graph(seed):
 
 
 def test_region_cost_bounds():
-    world = World.from_polygons(box(0, 0, 100, 100), [box(40, 0, 60, 80)])
+    world = World.from_polygons(box(0, 0, 100, 100), [box(40, 10, 60, 80)])
     planner = VisibilityGraphPlanner(world)
-    a, b = box(5, 5, 15, 15), box(85, 5, 95, 15)
-    # around the wall's top corners (40, 80) and (60, 80): 15→80 up, across 20, down
-    expected = np.hypot(25, 65) + 20 + np.hypot(25, 65)
+    a, b = box(5, 40, 15, 50), box(85, 40, 95, 50)
+    # round the wall's corners: (15, 40) → (40, 10) → (60, 10) → (85, 40), or the same on top
+    expected = np.hypot(25, 30) + 20 + np.hypot(25, 30)
     assert planner.region_cost(a, b) == pytest.approx(expected, rel=1e-9)
-    assert planner.region_cost(a, box(10, 10, 30, 30)) == 0.0
-    assert planner.region_cost(a, box(20, 5, 30, 15)) == pytest.approx(5.0)
+    assert planner.region_cost(a, box(10, 45, 30, 60)) == 0.0
+    assert planner.region_cost(a, box(20, 40, 30, 50)) == pytest.approx(5.0)
+    # the lower bound: never shorter than the straight-line gap
+    assert planner.region_cost(a, b) >= a.distance(b)
 
 
 def test_already_valid_needs_no_move_and_bad_piece_raises():
@@ -205,3 +216,35 @@ def test_already_valid_needs_no_move_and_bad_piece_raises():
         recover(world, [[1, 1]], [[9, 9]], piece="smallest")
     with pytest.raises(SightlinkError, match="free space"):
         recover(World.from_polygons(box(0, 0, 10, 10), [box(4, 4, 6, 6)]), [[5, 5]], [[1, 1]])
+
+
+def test_split_relay_network_is_rejoined_by_one_move():
+    # no unit is lost, but the wall splits the vehicles: one of them must move into sight
+    world = World.from_polygons(box(0, 0, 100, 100), [box(45, 0, 55, 60)])
+    free = box(0, 0, 100, 100).difference(box(45, 0, 55, 60))
+    q = np.array([[20.0, 20.0], [80.0, 20.0]])
+    r = np.array([[10.0, 10.0], [90.0, 10.0]])
+    res = recover(world, q, r)
+    assert not res.initial.relay_connected and res.initial.disconnected_units == ()
+    assert res.recoverable and len(res.moves) == 1 and res.moves[0].unit is None
+    _replay_check(world, free, q, r, res, None, np.random.default_rng(1))
+
+
+def test_car_like_rrtstar_plugs_in_as_the_planner():
+    from planning.recovery import CarLikePlanner
+
+    world = World.from_polygons(box(0, 0, 100, 100), [box(45, 0, 55, 60)])
+    free = box(0, 0, 100, 100).difference(box(45, 0, 55, 60))
+    q = np.array([[20.0, 20.0], [80.0, 20.0]])
+    r = np.array([[10.0, 10.0], [90.0, 10.0]])
+    res = recover(world, q, r, planner=CarLikePlanner(world, iterations=400, seed=1))
+    assert res.recoverable and len(res.moves) == 1
+    mv = res.moves[0]
+    assert mv.goal_region.distance(Point(mv.goal)) < 1e-6
+    # the RRT* path ends inside the goal region, so the moved state is valid
+    trial = q.copy()
+    trial[mv.vehicle] = mv.goal
+    assert brute_valid(free, trial, r)
+    # and its cost is no shorter than the exact shortest path for a point robot
+    exact = recover(world, q, r).moves[0].motion_cost
+    assert mv.motion_cost >= exact - 1e-6

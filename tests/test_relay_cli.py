@@ -170,3 +170,36 @@ def test_other_bad_input(tmp_path):
     assert run_cli("relay-tree", "urban", "--operator", OP, "--unit", UNIT, "--relays", "-1").returncode == 2
     assert_user_error(run_cli("relay-tree", "urban", "--operator", OP, "--unit", UNIT, "--relays", "3",
                               "--grid", "5", "--method", "enumerate"), "enumerate")
+
+
+def test_progress_only_on_a_terminal(tmp_path):
+    """stderr on a pseudo-terminal gets progress; stdout keeps pure JSON."""
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    master, slave = pty.openpty()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "groundstation.cli", "relay-map", "urban", "--operator", OP,
+                               "--relays", "2", "--grid", "10", "--save", str(tmp_path / "m.npz"), "--json"],
+                              stdout=subprocess.PIPE, stderr=slave, timeout=120)
+        os.close(slave)
+        slave = -1
+        chunks = []
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:
+                break
+            if not data:
+                break
+            chunks.append(data)
+    finally:
+        if slave >= 0:
+            os.close(slave)
+        os.close(master)
+    assert proc.returncode == 0
+    json.loads(proc.stdout)  # untouched by progress
+    err = b"".join(chunks).decode(errors="replace")
+    assert "link costs" in err and "%" in err

@@ -259,3 +259,15 @@ def test_grid_tiles_the_bounding_box_from_its_min_corner():
     free = np.array([bool(world.free_space.covers(__import__("shapely").Point(c))) for c in centres])
     got = {tuple(p) for p in np.round(g.points, 9)}
     assert got == {tuple(p) for p in np.round(centres[free], 9)}
+
+
+def test_streaming_build_equals_dense_build(monkeypatch):
+    import planning.relaymap as rm
+
+    world, model, grid, s, cmap, rng = _setup(15, "radio")
+    monkeypatch.setattr(rm, "DENSE_BYTES", 0)
+    streamed = CommunicationMap.build(world, s, model, grid, cmap.max_relays)
+    np.testing.assert_array_equal(np.isfinite(streamed.dist), np.isfinite(cmap.dist))
+    np.testing.assert_allclose(streamed.dist[np.isfinite(cmap.dist)], cmap.dist[np.isfinite(cmap.dist)], rtol=1e-12)
+    for r in free_points(world, 4, rng):
+        assert np.isclose(streamed.chain(r, 2).cost, cmap.chain(r, 2).cost, rtol=1e-12) or not cmap.chain(r, 2).feasible

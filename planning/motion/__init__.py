@@ -1,0 +1,31 @@
+"""Motion planning for car-like vehicles (dissertation ch. 5), split as OMPL splits it.
+
+- :mod:`~planning.motion.statespace`: point, Dubins and Reeds-Shepp steering (exact shortest paths);
+- :mod:`~planning.motion.validity`: whole-motion validity against a World for a vehicle radius;
+- :mod:`~planning.motion.objectives`: scalar and vector cost objectives (eq. 5.1-5.11);
+- :mod:`~planning.motion.rrtstar`: RRT* with goal regions, rewiring and shortcutting (Alg. 11-13);
+- :mod:`~planning.motion.multiobjective`: missions: observed units, adversaries (Alg. 14),
+  cooperating vehicles (Alg. 15), and the scalarised baselines.
+"""
+
+from planning.motion.multiobjective import (
+    METHODS,
+    Adversary,
+    PathReport,
+    make_objective,
+    plan_adversarial,
+    plan_cooperative,
+    plan_path,
+    report_path,
+)
+from planning.motion.objectives import Clearance, Exposure, Length, Objective, PathLength, Time, Visibility
+from planning.motion.rrtstar import GoalRegion, RRTStar, Solution, shortcut
+from planning.motion.statespace import DubinsSpace, PointSpace, ReedsSheppSpace, StateSpace, Steering, make_space
+from planning.motion.validity import ValidityChecker
+
+__all__ = [
+    "METHODS", "Adversary", "PathReport", "make_objective", "plan_adversarial", "plan_cooperative",
+    "plan_path", "report_path", "Clearance", "Exposure", "Length", "Objective", "PathLength", "Time",
+    "Visibility", "GoalRegion", "RRTStar", "Solution", "shortcut", "DubinsSpace", "PointSpace",
+    "ReedsSheppSpace", "StateSpace", "Steering", "make_space", "ValidityChecker",
+]

@@ -41,6 +41,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from planning.motion.statespace import Steering
 from planning.world import World
@@ -82,6 +83,33 @@ def _samples(steering: Steering, resolution: float) -> Samples:
 
 def _per_motion(samples: Samples, values: np.ndarray, k: int) -> np.ndarray:
     return np.bincount(samples.which, weights=samples.weight * values, minlength=k)
+
+
+class SightTest:
+    """Who sees a source point within a range: the exact visibility polygon, built once.
+
+    Testing many points against the source's visibility polygon (shapely, prepared) is one
+    vectorised call, where a LoS query per batch would rebuild the source's angular fan
+    every time. Points on the polygon's boundary count as seen (grazing LoS is visible).
+    """
+
+    def __init__(self, world: World, source, sight_range: float | None):
+        from planning.visibility import visibility_polygon
+
+        self.source = np.asarray(source, float).reshape(2)
+        self.sight_range = sight_range
+        self.polygon = visibility_polygon(world, self.source)
+        shapely.prepare(self.polygon)
+
+    def seen(self, xy: np.ndarray) -> np.ndarray:
+        """(P,) True where the source is in LoS of a point (within range)."""
+        ok = np.ones(len(xy), bool)
+        if self.sight_range is not None:
+            ok = np.hypot(xy[:, 0] - self.source[0], xy[:, 1] - self.source[1]) <= self.sight_range
+        if ok.any():
+            idx = np.flatnonzero(ok)
+            ok[idx] = shapely.intersects_xy(self.polygon, xy[idx, 0], xy[idx, 1])
+        return ok
 
 
 class Component:
@@ -132,17 +160,15 @@ class Exposure(Component):
         self.adversaries = np.asarray(adversaries, float).reshape(-1, 2)
         self.ranges = np.broadcast_to(np.asarray(ranges, float), (len(self.adversaries),)).copy()
         self.scale = float(scale)
+        self._tests = None
 
     def seen(self, xy: np.ndarray) -> np.ndarray:
         """(P,) True where a point is in LoS of some adversary within its range."""
-        from planning.visibility import visible
-
+        if self._tests is None:
+            self._tests = [SightTest(self.world, a, r) for a, r in zip(self.adversaries, self.ranges)]
         out = np.zeros(len(xy), bool)
-        for a, r in zip(self.adversaries, self.ranges):
-            close = np.hypot(xy[:, 0] - a[0], xy[:, 1] - a[1]) <= r
-            if close.any():
-                idx = np.flatnonzero(close)
-                out[idx] |= visible(self.world, xy[idx], a[None, :])[:, 0]
+        for t in self._tests:
+            out |= t.seen(xy)
         return out
 
     def local(self, steering, samples):
@@ -162,19 +188,13 @@ class Visibility(Component):
         self.unit = np.asarray(unit, float).reshape(1, 2)
         self.sight_range = sight_range
         self.scale = float(scale)
+        self._test = None
 
     def unseen(self, xy: np.ndarray) -> np.ndarray:
         """(P,) True where the unit is not in LoS (within range) of a point."""
-        from planning.visibility import visible
-
-        out = np.ones(len(xy), bool)
-        close = np.ones(len(xy), bool)
-        if self.sight_range is not None:
-            close = np.hypot(xy[:, 0] - self.unit[0, 0], xy[:, 1] - self.unit[0, 1]) <= self.sight_range
-        if close.any():
-            idx = np.flatnonzero(close)
-            out[idx] = ~visible(self.world, xy[idx], self.unit)[:, 0]
-        return out
+        if self._test is None:
+            self._test = SightTest(self.world, self.unit, self.sight_range)
+        return ~self._test.seen(xy)
 
     def local(self, steering, samples):
         return _per_motion(samples, self.unseen(samples.poses[:, :2]).astype(float), len(steering))
@@ -261,6 +281,8 @@ class Objective:
             raise ValueError(f"nonadditive must be 'length' or 'eq59', got {nonadditive!r}")
         lengths = [i for i, c in enumerate(self.components) if isinstance(c, Length)]
         self._len = lengths[0] if lengths and nonadditive == "length" else None
+        #: index of the (first) length component, for the planner's cheap screens
+        self.length_index = lengths[0] if lengths else None
         #: the planner may use steering lengths directly as arc costs
         self.length_only = self.m == 1 and isinstance(self.components[0], Length)
 
@@ -315,15 +337,16 @@ class Objective:
             score = score + (self.weights * arcs / cstar).sum(axis=1)
         return score
 
-    def parent_order(self, labels: np.ndarray, arcs: np.ndarray) -> np.ndarray:
+    def parent_order(self, labels: np.ndarray, arcs: np.ndarray, front_only: bool = False) -> np.ndarray:
         """Candidate parents in order of preference (indices into the K candidates).
 
         ``labels`` (K, m) are the candidates' labels, ``arcs`` (K, m) the arc costs to the
         new node. For ``pareto`` only the non-dominated candidates are returned (eq. 5.4),
-        best first by eq. 5.7; otherwise all, by the scalarised new label.
+        best first by eq. 5.7 (``front_only``: the candidates already are the front);
+        otherwise all, by the scalarised new label.
         """
         if self.method == "pareto" and self.m > 1:
-            front = np.flatnonzero(pareto_front(labels))
+            front = np.arange(len(labels)) if front_only else np.flatnonzero(pareto_front(labels))
             score = self._normalised(labels[front], arcs[front])
             return front[np.argsort(score, kind="stable")]
         return np.argsort(self.scalarise(self.combine(labels, arcs)), kind="stable")

@@ -39,7 +39,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from planning.motion.objectives import Objective
+from planning.motion.objectives import Objective, pareto_front
 from planning.motion.statespace import StateSpace, Steering
 from planning.motion.validity import ValidityChecker
 
@@ -346,34 +346,36 @@ class RRTStar:
             if not (cand[keep] == i_near).any():
                 keep = np.r_[keep[:-1], np.flatnonzero(cand == i_near)[0]]
             cand, st_in = cand[keep], st_in.take(keep)
-        arcs = st_in.length[:, None] if obj.length_only else obj.motion_cost(st_in)
         labels = self.cost[cand]
         if obj.method == "pareto" and obj.m > 1:
-            # the near set of Alg. 12 is obstacle-aware: filter by validity, then Pareto
+            # the near set of Alg. 12 is obstacle-aware: filter by validity, then the Pareto
+            # front of the labels (eq. 5.4); arc costs are needed for the front only
             ok = val.motions_valid(st_in)
             if not ok.any():
                 return None
             good = np.flatnonzero(ok)
-            order = obj.parent_order(labels[good], arcs[good])
-            best = int(good[order[0]])
+            front = good[pareto_front(labels[good])]
+            arc_front = obj.motion_cost(st_in.take(front))
+            j = int(obj.parent_order(labels[front], arc_front, front_only=True)[0])
+            best, arc_best = int(front[j]), arc_front[j]
             valid_in = ok
         else:
+            arcs = st_in.length[:, None] if obj.length_only else obj.motion_cost(st_in)
             order = obj.parent_order(labels, arcs)
             best = -1
             valid_in = np.zeros(len(cand), bool)
-            checked = np.zeros(len(cand), bool)
             # lazy collision checks in small chunks, best candidates first
             for s in range(0, len(order), 4):
                 chunk = order[s : s + 4]
                 ok = val.motions_valid(st_in.take(chunk))
                 valid_in[chunk] = ok
-                checked[chunk] = True
                 if ok.any():
                     best = int(chunk[np.argmax(ok)])
                     break
             if best < 0:
                 return None
-        new = self._insert(x_new, int(cand[best]), arcs[best])
+            arc_best = arcs[best]
+        new = self._insert(x_new, int(cand[best]), arc_best)
         self._rewire(new, cand, st_in, valid_in)
         return new
 
@@ -386,8 +388,19 @@ class RRTStar:
             return
         x_new = self.states[new]
         st_out = space.steer(x_new, self.states[others])
-        arcs = st_out.length[:, None] if obj.length_only else obj.motion_cost(st_out)
-        mask = obj.rewire_mask(self.cost[new], arcs, self.cost[others], self.cost[self.parent[others]])
+        labels = self.cost[others]
+        if obj.length_only:
+            arcs = st_out.length[:, None]
+        else:
+            if obj.length_index is not None and obj.method == "pareto":
+                # eq. 5.10 on length alone rules most neighbours out before the costly arcs
+                li = obj.length_index
+                keep = np.flatnonzero(self.cost[new, li] + st_out.length <= labels[:, li] + 1e-9)
+                if keep.size == 0:
+                    return
+                others, st_out, labels = others[keep], st_out.take(keep), labels[keep]
+            arcs = obj.motion_cost(st_out)
+        mask = obj.rewire_mask(self.cost[new], arcs, labels, self.cost[self.parent[others]])
         if not mask.any():
             return
         sel = np.flatnonzero(mask)
@@ -456,7 +469,9 @@ class RRTStar:
                             np.full(self.objective.m, np.nan), names, self.iterations, self.n)
         states = self.branch(b)
         if shortcut_path and len(states) > 2:
-            states = shortcut(self.space, self.validity, self.objective, states, self.rng)
+            # its own generator, so asking for a solution does not change later iterations
+            states = shortcut(self.space, self.validity, self.objective, states,
+                              np.random.default_rng(self.iterations))
         return make_solution(self.space, self.objective, states, resolution, self.iterations, self.n)
 
 
@@ -476,7 +491,7 @@ def make_solution(space: StateSpace, objective: Objective, states: np.ndarray, r
 
 
 def shortcut(space: StateSpace, validity: ValidityChecker, objective: Objective, states: np.ndarray,
-             rng: np.random.Generator, attempts: int = 60) -> np.ndarray:
+             rng: np.random.Generator, attempts: int = 150) -> np.ndarray:
     """Shorten a path by re-steering between its waypoints, keeping the motion constraints.
 
     Greedy pass: from each waypoint, the farthest later waypoint reachable by one valid

@@ -100,14 +100,20 @@ class Steering:
         """Sample every motion at spacing <= ``resolution`` including both end poses.
 
         Returns ``(poses (P, 3), motion (P,))``: the samples of motion k are consecutive,
-        in travel order, and start with its start pose.
+        in travel order, and start with its start pose. The last result is memoised, as the
+        validity checker and the objective sample the same batch.
         """
+        memo = self.__dict__.get("_memo")
+        if memo is not None and memo[0] == resolution:
+            return memo[1], memo[2]
         total = self.length
         n = np.maximum(np.ceil(total / resolution).astype(int), 1) + 1
         which = np.repeat(np.arange(len(self)), n)
         first = np.cumsum(n) - n
         frac = (np.arange(which.shape[0]) - first[which]) / (n[which] - 1)
-        return self.poses_at(frac * total[which], which), which
+        poses = self.poses_at(frac * total[which], which)
+        object.__setattr__(self, "_memo", (resolution, poses, which))
+        return poses, which
 
     def max_curvature(self) -> float:
         """The largest |curvature| used by any segment of non-zero length (0 for lines)."""
@@ -219,42 +225,42 @@ class DubinsSpace(StateSpace):
         be = _mod2pi(b[:, 2] - th)
         sa, sb, ca, cb = np.sin(al), np.sin(be), np.cos(al), np.cos(be)
         cab = np.cos(al - be)
-        out = np.full((a.shape[0], 6, 3), np.nan)
+        out = np.empty((a.shape[0], 6, 3))
         with np.errstate(invalid="ignore"):
-            # LSL
-            p2 = 2 + d * d - 2 * cab + 2 * d * (sa - sb)
-            tmp = np.arctan2(cb - ca, d + sa - sb)
-            ok = p2 >= 0
-            out[ok, 0] = np.stack([_mod2pi(-al + tmp), np.sqrt(p2), _mod2pi(be - tmp)], 1)[ok]
-            # RSR
-            p2 = 2 + d * d - 2 * cab + 2 * d * (sb - sa)
-            tmp = np.arctan2(ca - cb, d - sa + sb)
-            ok = p2 >= 0
-            out[ok, 1] = np.stack([_mod2pi(al - tmp), np.sqrt(p2), _mod2pi(-be + tmp)], 1)[ok]
+            d2 = d * d
+            # round-off near p = 0 or |cos| = 1 must not drop a word: small tolerances
+            # LSL, RSR
+            for w, sgn in ((0, 1.0), (1, -1.0)):
+                p2 = 2 + d2 - 2 * cab + 2 * sgn * d * (sa - sb)
+                tmp = np.arctan2(sgn * (cb - ca), d + sgn * (sa - sb))
+                out[:, w, 0] = _mod2pi(sgn * (-al + tmp))
+                out[:, w, 1] = np.sqrt(np.maximum(p2, 0))
+                out[:, w, 2] = _mod2pi(sgn * (be - tmp))
+                out[p2 < -1e-9, w] = np.nan
             # LSR
-            p2 = -2 + d * d + 2 * cab + 2 * d * (sa + sb)
-            p = np.sqrt(p2)
+            p2 = -2 + d2 + 2 * cab + 2 * d * (sa + sb)
+            p = np.sqrt(np.maximum(p2, 0))
             tmp = np.arctan2(-ca - cb, d + sa + sb) - np.arctan2(-2.0, p)
-            ok = p2 >= 0
-            out[ok, 2] = np.stack([_mod2pi(-al + tmp), p, _mod2pi(-be + tmp)], 1)[ok]
+            out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = _mod2pi(-al + tmp), p, _mod2pi(-be + tmp)
+            out[p2 < -1e-9, 2] = np.nan
             # RSL
-            p2 = -2 + d * d + 2 * cab - 2 * d * (sa + sb)
-            p = np.sqrt(p2)
+            p2 = -2 + d2 + 2 * cab - 2 * d * (sa + sb)
+            p = np.sqrt(np.maximum(p2, 0))
             tmp = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2.0, p)
-            ok = p2 >= 0
-            out[ok, 3] = np.stack([_mod2pi(al - tmp), p, _mod2pi(be - tmp)], 1)[ok]
+            out[:, 3, 0], out[:, 3, 1], out[:, 3, 2] = _mod2pi(al - tmp), p, _mod2pi(be - tmp)
+            out[p2 < -1e-9, 3] = np.nan
             # RLR
-            c = (6 - d * d + 2 * cab + 2 * d * (sa - sb)) / 8
-            ok = np.abs(c) <= 1
-            p = _mod2pi(TWO_PI - np.arccos(c))
+            c = (6 - d2 + 2 * cab + 2 * d * (sa - sb)) / 8
+            p = _mod2pi(TWO_PI - np.arccos(np.clip(c, -1, 1)))
             t = _mod2pi(al - np.arctan2(ca - cb, d - sa + sb) + p / 2)
-            out[ok, 4] = np.stack([t, p, _mod2pi(al - be - t + p)], 1)[ok]
+            out[:, 4, 0], out[:, 4, 1], out[:, 4, 2] = t, p, _mod2pi(al - be - t + p)
+            out[np.abs(c) > 1 + 1e-9, 4] = np.nan
             # LRL
-            c = (6 - d * d + 2 * cab + 2 * d * (sb - sa)) / 8
-            ok = np.abs(c) <= 1
-            p = _mod2pi(TWO_PI - np.arccos(c))
+            c = (6 - d2 + 2 * cab + 2 * d * (sb - sa)) / 8
+            p = _mod2pi(TWO_PI - np.arccos(np.clip(c, -1, 1)))
             t = _mod2pi(-al - np.arctan2(ca - cb, d + sa - sb) + p / 2)
-            out[ok, 5] = np.stack([t, p, _mod2pi(be - al - t + p)], 1)[ok]
+            out[:, 5, 0], out[:, 5, 1], out[:, 5, 2] = t, p, _mod2pi(be - al - t + p)
+            out[np.abs(c) > 1 + 1e-9, 5] = np.nan
         return out
 
     _KINDS = np.array([[{"L": 1, "S": 0, "R": -1}[c] for c in w] for w in WORDS], np.int8)
@@ -262,8 +268,8 @@ class DubinsSpace(StateSpace):
     def steer(self, a: np.ndarray, b: np.ndarray) -> Steering:
         a, b = _as_batch(a, b)
         w = self.word_lengths(a, b)
-        total = np.nansum(w, axis=2)
-        total[np.isnan(w).any(axis=2)] = np.inf
+        total = w.sum(axis=2)
+        total[np.isnan(total)] = np.inf
         best = np.argmin(total, axis=1)
         rows = np.arange(a.shape[0])
         return Steering(a.copy(), self._KINDS[best], w[rows, best] * self.radius, self.radius)

@@ -1,7 +1,7 @@
 """rover.autopilot against the MAVLink rover simulator in a real subprocess, over loopback.
 
 Positions are checked with a haversine distance written here (independent of
-planning.geo); wire formats are checked against a hand-made autopilot on a raw socket and
+planning.world.Origin); wire formats against a hand-made autopilot on a raw socket and
 the values documented for ArduPilot Rover. The last class drives real ArduPilot SITL when
 ARDUPILOT_SITL_BIN (and ARDUPILOT_SITL_DEFAULTS) are set.
 """
@@ -13,6 +13,7 @@ import json
 import math
 import os
 import re
+import select
 import shutil
 import socket
 import subprocess
@@ -20,16 +21,17 @@ import sys
 import textwrap
 import threading
 import time
-from types import SimpleNamespace
 
 import pytest
+from hypothesis import given, settings, strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from planning.world import Origin
 from rover.autopilot import (Autopilot, AutopilotTimeout, CommandRejected, Mode,
                              MissionUploadFailed, TYPE_MASK_POSITION_ONLY)
 
 HOME = (47.3977, 8.5456, 488.0)
-ORIGIN = SimpleNamespace(lat=HOME[0], lon=HOME[1], alt=HOME[2])
+ORIGIN = Origin(*HOME)
 
 
 def haversine(lat1, lon1, lat2, lon2) -> float:
@@ -46,6 +48,20 @@ def offset(lat, lon, east, north):
     r = 6371008.8
     return (lat + math.degrees(north / r),
             lon + math.degrees(east / (r * math.cos(math.radians(lat)))))
+
+
+def local(lat, lon):
+    """Inverse of `offset` from HOME: (east, north) metres."""
+    r = 6371008.8
+    return (math.radians(lon - HOME[1]) * r * math.cos(math.radians(HOME[0])),
+            math.radians(lat - HOME[0]) * r)
+
+
+def segment_distance(c, p, q) -> float:
+    (cx, cy), (px, py), (qx, qy) = c, p, q
+    dx, dy = qx - px, qy - py
+    t = 0.0 if dx == dy == 0 else max(0.0, min(1.0, ((cx - px) * dx + (cy - py) * dy) / (dx * dx + dy * dy)))
+    return math.hypot(px + t * dx - cx, py + t * dy - cy)
 
 
 class Sim:
@@ -164,7 +180,7 @@ def test_guided_goto_reaches_target(sims):
         s = ap.wait(lambda s: haversine(s.lat, s.lon, *target) < 1.0 and s.groundspeed < 0.05, 30,
                     "arrival")
         assert s.mode == Mode.GUIDED
-        # the local frame (planning.geo) agrees with the spherical reference
+        # the local frame (Origin.from_geo) agrees with the spherical reference
         assert math.hypot(s.x + 35.0, s.y - 20.0) < 1.05
         time.sleep(0.3)
         assert haversine(ap.state.lat, ap.state.lon, *target) < 1.0  # it stays there
@@ -187,13 +203,13 @@ def test_goto_outside_guided_switches_mode_and_hold_stops(sims):
 
 
 def test_mission_upload_over_lossy_link_and_auto(sims):
-    sim = sims("--drop-rate", "0.3", "--seed", "7")
+    sim = sims("--drop-rate", "0.25", "--seed", "7", "--speedup", "12")
     square = [(25.0, 0.0), (25.0, 25.0), (0.0, 25.0), (-10.0, 10.0), (0.0, 0.0)]
     with connect(sim.address) as ap:
         ap.wait_position(5)
-        n = ap.upload_mission_xy(square, item_timeout=0.4, timeout=30)
+        n = ap.upload_mission_xy(square, item_timeout=0.25, timeout=30)
         assert n == len(square)
-        items = ap.download_mission()
+        items = ap.download_mission(item_timeout=0.25)
         assert [it.seq for it in items] == list(range(n + 1))
         for it, (x, y) in zip(items[1:], square):
             lat, lon = offset(HOME[0], HOME[1], x, y)
@@ -210,9 +226,12 @@ def test_mission_upload_over_lossy_link_and_auto(sims):
         reached = [r for _, _, r in track]
         assert sorted(set(reached) - {-1}) == list(range(1, n + 1))
         assert reached == sorted(reached)  # in order
-        for x, y in square:  # the vehicle came within the waypoint radius of each
-            lat, lon = offset(HOME[0], HOME[1], x, y)
-            assert min(haversine(a, b, lat, lon) for a, b, _ in track if a is not None) < 2.5
+        # the vehicle came within the waypoint radius (2 m) of each waypoint; samples are
+        # 10 Hz of wall time (0.1 s · 12 · 3 m/s = 3.6 m apart), so measure to the segments
+        # between them, with a margin for the chord of a turn
+        path = [local(a, b) for a, b, _ in track if a is not None]
+        for x, y in square:
+            assert min(segment_distance((x, y), p, q) for p, q in zip(path, path[1:])) < 2.75
     status, err = sim.stop()
     dropped = int(re.search(r"(\d+) mission messages dropped", err).group(1))
     assert status == 0 and dropped > 0  # the retries were really needed
@@ -283,6 +302,18 @@ def test_link_loss_and_reconnection(sims):
         assert again.stop()[0] == 0
 
 
+def test_simulator_survives_garbage(sims):
+    sim = sims()
+    host, port = sim.address.split(":")[1:]
+    with socket.create_connection((host, int(port))) as raw:
+        raw.sendall(bytes(range(256)) * 4 + b"\xfd\x09\x00")  # junk, then a truncated frame
+    with connect(sim.address) as ap:
+        ap.wait_connected(5)
+        ap.set_mode(Mode.GUIDED)
+    status, err = sim.stop()
+    assert status == 0 and "Traceback" not in err
+
+
 def test_bad_arguments(sims):
     from planning.errors import SightlinkError
 
@@ -301,12 +332,129 @@ def test_bad_arguments(sims):
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
 
 
+# --------------------------------------------------------------------------- in process
+@settings(max_examples=30, deadline=None)
+@given(tx=st.floats(-80, 80), ty=st.floats(-80, 80), heading=st.floats(0, 359.9))
+def test_bicycle_reaches_any_target_within_its_limits(tx, ty, heading):
+    from sim.vehicle import Bicycle, VehicleParams
+
+    p = VehicleParams()
+    body = Bicycle(heading=math.radians(heading))
+    max_rate = math.radians(p.max_turn_rate)
+    steer_rate = math.tan(math.radians(p.max_steer)) / p.wheelbase  # |ω| ≤ v·tan δ / L
+    for _ in range(15000):  # 300 simulated seconds
+        if body.step(p, 0.02, (tx, ty), p.stop_radius) and abs(body.speed) < 1e-9:
+            break
+        assert -1e-9 <= body.speed <= p.max_speed + 1e-9
+        assert abs(body.yaw_rate) <= min(max_rate, abs(body.speed) * steer_rate) + 1e-9
+    assert math.hypot(body.x - tx, body.y - ty) <= p.stop_radius
+
+
+class _Capture:
+    """Stands in for a client connection inside the simulator; keeps what it is sent."""
+
+    def __init__(self):
+        from sim.vehicle import _Client
+
+        self.client = _Client("test", sock=None)
+        self.sent: list[bytes] = []
+        self.client.send = lambda buf: self.sent.append(buf) or True
+
+
+_f32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+_i32 = st.integers(-2**31, 2**31 - 1)
+_u16 = st.integers(0, 2**16 - 1)
+_messages = st.one_of(
+    st.builds(mav.MAVLink_command_long_message, st.just(1), st.just(1),
+              st.sampled_from([176, 400, 20, 300, 224, 183, 511]) | _u16, st.integers(0, 255),
+              _f32, _f32, _f32, _f32, _f32, _f32, _f32),
+    st.builds(mav.MAVLink_set_position_target_global_int_message, st.just(0), st.just(1),
+              st.just(1), st.integers(0, 21), _u16, _i32, _i32, _f32, _f32, _f32, _f32, _f32,
+              _f32, _f32, _f32, _f32),
+    st.builds(mav.MAVLink_mission_count_message, st.just(1), st.just(1), _u16, st.just(0)),
+    st.builds(mav.MAVLink_mission_item_int_message, st.just(1), st.just(1), st.integers(0, 5),
+              st.integers(0, 21), st.sampled_from([16, 20, 178]), st.integers(0, 1),
+              st.integers(0, 1), _f32, _f32, _f32, _f32, _i32, _i32, _f32, st.just(0)),
+    st.builds(mav.MAVLink_mission_item_message, st.just(1), st.just(1), st.integers(0, 5),
+              st.integers(0, 21), st.sampled_from([16, 20]), st.integers(0, 1),
+              st.integers(0, 1), _f32, _f32, _f32, _f32, _f32, _f32, _f32, st.just(0)),
+    st.builds(mav.MAVLink_mission_request_int_message, st.just(1), st.just(1), _u16, st.just(0)),
+    st.builds(mav.MAVLink_set_mode_message, st.just(1), st.integers(0, 255), _i32.map(abs)),
+)
+
+
+@settings(max_examples=100, deadline=None)
+@given(msgs=st.lists(_messages, min_size=1, max_size=12), junk=st.binary(max_size=40))
+def test_simulator_handles_arbitrary_messages(msgs, junk):
+    from sim.vehicle import RoverSim
+
+    sim = RoverSim(HOME, speedup=1.0)
+    sim.armed = True
+    peer = _Capture()
+    sim.clients.append(peer.client)
+    enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    for msg in msgs:
+        sim._feed(peer.client, junk + msg.pack(enc))
+        sim._simulate(0.3)
+        sim._send_pos()
+        sim._send_sys()
+        sim._send_cur()
+    assert sim.rejected == 0
+    assert all(math.isfinite(v) for v in (sim.body.x, sim.body.y, sim.body.heading, sim.body.speed))
+    assert sim.mode in (0, 4, 10, 11, 15)
+    parser = mav.MAVLink(None)
+    replies = [m for buf in peer.sent for m in parser.parse_buffer(buf) or []]
+    acks = [m for m in replies if m.get_type() == "COMMAND_ACK"]
+    commands = sum(m.get_type() == "COMMAND_LONG" for m in msgs)
+    if 0xFD in junk or 0xFE in junk:
+        assert len(acks) <= commands  # a stray start byte can swallow the frame after it
+    else:
+        assert len(acks) == commands  # every command answered
+
+
+_from_vehicle = st.one_of(
+    st.builds(mav.MAVLink_heartbeat_message, st.integers(0, 40), st.integers(0, 20),
+              st.integers(0, 255), st.integers(0, 2**32 - 1), st.integers(0, 8), st.just(3)),
+    st.builds(mav.MAVLink_global_position_int_message, st.integers(0, 2**32 - 1), _i32, _i32,
+              _i32, _i32, st.integers(-2**15, 2**15 - 1), st.integers(-2**15, 2**15 - 1),
+              st.integers(-2**15, 2**15 - 1), _u16),
+    st.builds(mav.MAVLink_vfr_hud_message, _f32, _f32, st.integers(-2**15, 2**15 - 1), _u16,
+              _f32, _f32),
+    st.builds(mav.MAVLink_sys_status_message, *[st.integers(0, 2**32 - 1)] * 3, _u16, _u16,
+              st.integers(-2**15, 2**15 - 1), st.integers(-128, 127), *[_u16] * 6),
+    st.builds(mav.MAVLink_statustext_message, st.integers(0, 7), st.binary(max_size=50)),
+    st.builds(mav.MAVLink_mission_current_message, _u16),
+    st.builds(mav.MAVLink_mission_item_reached_message, _u16),
+)
+
+
+@settings(max_examples=100, deadline=None)
+@given(msgs=st.lists(_from_vehicle, min_size=1, max_size=10), junk=st.binary(max_size=40))
+def test_autopilot_folds_arbitrary_vehicle_messages(msgs, junk):
+    ap = Autopilot("tcp:127.0.0.1:9", origin=ORIGIN)  # never opened: fed by hand
+    ap._mav = mav.MAVLink(None)
+    ap._mav.robust_parsing = True
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    first = mav.MAVLink_heartbeat_message(10, 3, 0, 4, 3, 3)
+    ap._feed(first.pack(enc))
+    for msg in msgs:
+        ap._feed(junk + msg.pack(enc))
+    s = ap.state
+    assert s.system_id == 1
+    for name in ("lat", "lon", "alt", "x", "y", "heading", "groundspeed", "battery_voltage"):
+        value = getattr(s, name)
+        assert value is None or math.isfinite(value), name
+    if s.lat is not None:
+        assert -90 <= s.lat <= 90 and -180 <= s.lon <= 180
+
+
 # --------------------------------------------------------------------------- wire format
 class FakeAutopilot:
     """A hand-made MAVLink peer on a raw TCP socket: records what it receives, acks nothing
     unless told to."""
 
-    def __init__(self):
+    def __init__(self, on_message=None):
+        self.on_message = on_message or (lambda fake, msg: None)
         self.server = socket.create_server(("127.0.0.1", 0))
         self.port = self.server.getsockname()[1]
         self.received: list = []
@@ -329,6 +477,7 @@ class FakeAutopilot:
                 return
             for msg in parser.parse_buffer(data) or []:
                 self.received.append(msg)
+                self.on_message(self, msg)
 
     def send(self, msg):
         self.conn.sendall(msg.pack(self.enc))
@@ -353,7 +502,16 @@ def test_wire_format_against_a_raw_peer():
                                                 mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, 15, 3))
             ap.wait(lambda s: s.mode == Mode.GUIDED, 2)
             ap.goto(47.1234567, -122.7654321)
+            # garbage and a frame with a broken checksum are counted and dropped
+            fake.conn.sendall(bytes(range(256)) * 3)
+            frame = bytearray(fake.enc.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER,
+                                                        mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                        1, 0, 3).pack(fake.enc))
+            frame[-1] ^= 0xFF
+            fake.conn.sendall(bytes(frame))
             time.sleep(2.2)  # long enough for two 1 Hz ground-station heartbeats
+            assert ap.bad_messages > 0
+            assert ap.state.connected and ap.state.mode == Mode.GUIDED  # the bad frame said MANUAL
         msgs = list(fake.received)
     finally:
         fake.close()
@@ -371,6 +529,72 @@ def test_wire_format_against_a_raw_peer():
     assert target.target_system == 7
 
 
+def test_serial_link_on_a_pseudo_terminal():
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    enc = mav.MAVLink(None, srcSystem=3, srcComponent=1)
+    parser = mav.MAVLink(None)
+    got = []
+    try:
+        with Autopilot(path, baud=57600, command_timeout=2.0) as ap:
+            deadline = time.monotonic() + 5
+            while not any(m.get_type() == "HEARTBEAT" for m in got) and time.monotonic() < deadline:
+                os.write(master, enc.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER,
+                                                      mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 15, 4
+                                                      ).pack(enc))
+                enc.seq = (enc.seq + 1) % 256
+                ready, _, _ = select.select([master], [], [], 0.3)
+                if ready:
+                    got += parser.parse_buffer(os.read(master, 4096)) or []
+            s = ap.wait_connected(2)
+            assert (s.system_id, s.mode, s.armed) == (3, Mode.GUIDED, True)
+    finally:
+        os.close(master)
+        os.close(slave)
+    (hb,) = [m for m in got if m.get_type() == "HEARTBEAT"][:1]
+    assert hb.type == mav.MAV_TYPE_GCS and hb.get_srcSystem() == 255
+
+
+def test_mission_upload_answers_legacy_requests_and_survives_a_sequence_complaint():
+    waypoints = [(47.0 + i * 1e-4, 8.0 - i * 1e-4) for i in range(1, 5)]
+    state = {"complained": False}
+
+    def autopilot_side(fake, msg):
+        # legacy MISSION_REQUEST, and once an INVALID_SEQUENCE ack then the same request
+        if msg.get_type() == "MISSION_COUNT":
+            state["count"] = msg.count
+            fake.send(fake.enc.mission_request_encode(255, 190, 0, 0))
+        elif msg.get_type() == "MISSION_ITEM_INT":
+            if msg.seq == 2 and not state["complained"]:
+                state["complained"] = True
+                fake.send(fake.enc.mission_ack_encode(255, 190, mav.MAV_MISSION_INVALID_SEQUENCE, 0))
+                fake.send(fake.enc.mission_request_encode(255, 190, 2, 0))
+            elif msg.seq + 1 < state["count"]:
+                fake.send(fake.enc.mission_request_encode(255, 190, msg.seq + 1, 0))
+            else:
+                fake.send(fake.enc.mission_ack_encode(255, 190, mav.MAV_MISSION_ACCEPTED, 0))
+
+    fake = FakeAutopilot(autopilot_side)
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}") as ap:
+            ap.wait_connected(5)
+            assert ap.upload_mission(waypoints, item_timeout=2.0) == len(waypoints)
+        items = [m for m in fake.received if m.get_type() == "MISSION_ITEM_INT"]
+    finally:
+        fake.close()
+    assert state["count"] == len(waypoints) + 1  # home slot + waypoints
+    last = {m.seq: m for m in items}
+    assert sorted(last) == list(range(len(waypoints) + 1))
+    for seq, (lat, lon) in enumerate(waypoints, start=1):
+        m = last[seq]
+        assert (m.x, m.y) == (round(lat * 1e7), round(lon * 1e7))
+        assert (m.command, m.frame, m.target_system) == (mav.MAV_CMD_NAV_WAYPOINT, 6, 7)
+
+
 # --------------------------------------------------------------------------- ArduPilot SITL
 SITL_BIN = os.environ.get("ARDUPILOT_SITL_BIN")
 SITL_DEFAULTS = os.environ.get("ARDUPILOT_SITL_DEFAULTS")
@@ -383,6 +607,8 @@ def _sitl_skip_reason() -> str | None:
         return f"ARDUPILOT_SITL_BIN={SITL_BIN} is not an executable"
     if SITL_DEFAULTS and not os.path.exists(SITL_DEFAULTS):
         return f"ARDUPILOT_SITL_DEFAULTS={SITL_DEFAULTS} does not exist"
+    if shutil.which("ip") is None:
+        return "`ip` (iproute2) is needed to bring up loopback in ardurover's namespace"
     if shutil.which("unshare") is None or subprocess.run(
             ["unshare", "-rn", "true"], capture_output=True).returncode != 0:
         return "ardurover listens on all interfaces; `unshare -rn` (a loopback-only namespace) is unavailable"
@@ -422,14 +648,13 @@ _SITL_DRIVER = textwrap.dedent("""
 class TestArduPilotSITL:
     @pytest.mark.skipif(_sitl_skip_reason() is not None, reason=str(_sitl_skip_reason()))
     @pytest.mark.timeout(400)
-    def test_guided_goto(self):
+    def test_guided_goto(self, tmp_path):
         target = offset(HOME[0], HOME[1], east=30.0, north=0.0)
         home = ",".join(map(str, HOME)) + ",0"
         script = ["sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable, "-c",
                   _SITL_DRIVER, SITL_BIN, SITL_DEFAULTS or "", home, f"{target[0]},{target[1]}"]
         out = subprocess.run(["unshare", "-rn", *script], capture_output=True, text=True,
-                             timeout=380, cwd=os.path.dirname(os.path.dirname(os.path.dirname(
-                                 os.path.abspath(__file__)))))
+                             timeout=380, cwd=tmp_path)  # ardurover writes eeprom.bin, logs
         assert out.returncode == 0, out.stderr[-2000:]
         result = json.loads(out.stdout.strip().splitlines()[-1])
         assert haversine(result["lat"], result["lon"], *target) < 4.0

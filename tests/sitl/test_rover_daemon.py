@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from comms.messages import RelocationOrder
 from comms.zenoh_transport import ZenohSettings
 from planning.world import load_world
 from rover.autopilot import Autopilot, Mode
+from rover.config import config_text
 
 WORLD = "field"  # 100 m square, one obstacle spanning (36..70, 30..68)
 START = (10.0, 10.0)
@@ -52,7 +54,7 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
 class Rig:
     """One simulator + one daemon, and ways to look at and talk to them."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, method: str = "guided") -> None:
         self.tmp = tmp
         self.sim_port = free_port()
         self.zenoh_port = free_port()
@@ -65,26 +67,18 @@ class Rig:
         self.home = f"{lat:.8f},{lon:.8f},{world.origin.alt}"
         self.origin = world.origin
         self.config = tmp / "rover.toml"
-        self.config.write_text(f"""
-vehicle_id = 1
-fleet = "{FLEET}"
-world = "{WORLD}"
-state_rate_hz = 5
-[security]
-key_file = "fleet.key"
-[autopilot]
-address = "tcp:127.0.0.1:{self.sim_port}"
-link_timeout_s = 1.5
-[zenoh]
-listen = ["tcp/127.0.0.1:{self.zenoh_port}"]
-[orders]
-arrival_tolerance_m = 1.0
-""")
+        self.config.write_text(config_text(
+            1, FLEET, WORLD, f"tcp:127.0.0.1:{self.sim_port}", key_file="fleet.key",
+            listen=[f"tcp/127.0.0.1:{self.zenoh_port}"], state_rate_hz=5, link_timeout_s=1.5,
+            arrival_tolerance_m=1.0, method=method))
         self.notify_path = str(tmp / "notify.sock")
         self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.notify.bind(self.notify_path)
         self.notify.settimeout(0.2)
         self.notices: list[str] = []
+        self._draining = True
+        self._drainer = threading.Thread(target=self._drain, daemon=True)
+        self._drainer.start()
         self.sim: subprocess.Popen | None = None
         self.daemon: subprocess.Popen | None = None
         self.observer: Autopilot | None = None
@@ -99,7 +93,7 @@ arrival_tolerance_m = 1.0
     def start_daemon(self) -> None:
         env = {**os.environ, "NOTIFY_SOCKET": self.notify_path, "WATCHDOG_USEC": "1000000"}
         self.daemon = subprocess.Popen(
-            [sys.executable, "-m", "rover.daemon", "--config", str(self.config)],
+            [sys.executable, "-m", "rover.daemon", "-v", "--config", str(self.config)],
             stdout=subprocess.DEVNULL, stderr=open(self.tmp / "rover.log", "ab"), env=env)
 
     def stop(self) -> None:
@@ -112,14 +106,23 @@ arrival_tolerance_m = 1.0
                     proc.kill()
         if self.observer is not None:
             self.observer.close()
+        self._draining = False
+        self._drainer.join()
         self.notify.close()
 
-    def read_notices(self) -> list[str]:
-        while True:
+    def _drain(self) -> None:
+        # read sd_notify datagrams as systemd would, so the daemon's queue never fills
+        while self._draining:
             try:
                 self.notices += self.notify.recv(4096).decode().split("\n")
             except (TimeoutError, socket.timeout):
-                return self.notices
+                continue
+            except OSError:
+                return
+
+    def read_notices(self) -> list[str]:
+        time.sleep(0.3)
+        return list(self.notices)
 
     # looking ----------------------------------------------------------------
     def watch(self) -> Autopilot:
@@ -311,3 +314,24 @@ def test_sigterm_holds_the_vehicle(rig):
     time.sleep(0.5)  # let it brake
     assert still(rig) < 0.05
     assert "STOPPING=1" in rig.read_notices()
+
+
+def test_mission_upload_order(tmp_path):
+    r = Rig(tmp_path, method="mission")
+    try:
+        r.start_sim()
+        r.watch()
+        r.start_daemon()
+        wait_for(lambda: (st := r.status()) and "autopilot" in st["links"], 30, "the daemon's first state")
+        points = [(20.0, 30.0), (15.0, 50.0), (25.0, 70.0), (30.0, 85.0)]
+        out = r.gs("goto", "1", *(f"{x},{y}" for x, y in points), "--json")
+        outcome = json.loads(out.stdout)
+        assert outcome["status"] == "arrived" and outcome["reached"] == 4, out.stdout + out.stderr
+        assert math.dist(r.position(), points[-1]) <= 1.3
+        # the autopilot holds the mission we sent: read it back independently (item 0 is home)
+        items = r.watch().download_mission()
+        got = [r.watch().to_xy(i.lat, i.lon) for i in items[1:]]
+        assert len(got) == 4
+        assert all(math.dist(a, b) < 0.05 for a, b in zip(got, points))
+    finally:
+        r.stop()

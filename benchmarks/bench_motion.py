@@ -1,0 +1,165 @@
+"""RRT* on the urban world: iterations per second and best cost after 1 s and 5 s.
+
+Reference: OMPL's RRTstar (PyPI ``ompl``, a benchmark-only extra) on the same world,
+start, goal region, steering range and time budget, in the same process; a Python state
+validity function (shapely) with a motion-checking resolution of 0.5 m. Both costs are
+compared with the true optimum for a point robot: the visibility-graph shortest path.
+A Dubins run is reported beside OMPL's DubinsStateSpace.
+
+    python benchmarks/bench_motion.py [--quick]
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import networkx as nx
+import numpy as np
+import shapely
+
+from planning.motion.objectives import PathLength
+from planning.motion.rrtstar import GoalRegion, RRTStar
+from planning.motion.statespace import make_space
+from planning.motion.validity import ValidityChecker
+from planning.visibility import visible
+from planning.world import load_world
+
+START = (10.0, 10.0, 0.0)
+GOAL = (230.0, 170.0)
+TOL = 2.0
+
+
+def visibility_graph_length(world, a, b) -> float:
+    V = np.vstack([a, b, world.vertices])
+    vis = visible(world, V, V)
+    d = np.hypot(*(V[:, None, :] - V[None, :, :]).transpose(2, 0, 1))
+    g = nx.Graph()
+    i, j = np.nonzero(np.triu(vis, 1))
+    g.add_weighted_edges_from(zip(i.tolist(), j.tolist(), d[i, j].tolist()))
+    return nx.shortest_path_length(g, 0, 1, weight="weight")
+
+
+def ours(world, kind, budgets, seed, step):
+    space = make_space(kind, 3.0)
+    p = RRTStar(space, ValidityChecker(world, space, 0.0), PathLength(), np.array(START),
+                GoalRegion.point(*GOAL, TOL), np.random.default_rng(seed), step=step)
+    out = []
+    t0 = time.perf_counter()
+    for b in budgets:
+        p.solve(stop=lambda _i, b=b: time.perf_counter() - t0 >= b)
+        out.append((p.iterations, float(p.best_cost()[0])))
+    t1 = time.perf_counter()
+    shortcut = p.solution().length
+    return out, shortcut, time.perf_counter() - t1
+
+
+def run_ompl(world, kind, budgets, seed, step):
+    from ompl import base as ob, geometric as og, util as ou
+
+    ou.setLogLevel(ou.LOG_ERROR)
+    ou.RNG.setSeed(seed)
+    x0, y0, x1, y1 = world.bounds
+    if kind == "point":
+        space = ob.RealVectorStateSpace(2)
+        bounds = ob.RealVectorBounds(2)
+        bounds.setLow(0, x0); bounds.setHigh(0, x1); bounds.setLow(1, y0); bounds.setHigh(1, y1)  # noqa: E702
+        space.setBounds(bounds)
+    else:
+        space = ob.DubinsStateSpace(3.0, False)
+        bounds = ob.RealVectorBounds(2)
+        bounds.setLow(0, x0); bounds.setHigh(0, x1); bounds.setLow(1, y0); bounds.setHigh(1, y1)  # noqa: E702
+        space.setBounds(bounds)
+    free = world.free_space
+    shapely.prepare(free)
+
+    def xy(s):
+        return (s[0], s[1]) if kind == "point" else (s.getX(), s.getY())
+
+    def valid(s):
+        x, y = xy(s)
+        return bool(shapely.intersects_xy(free, x, y))
+
+    ss = og.SimpleSetup(space)
+    ss.setStateValidityChecker(valid)
+    si = ss.getSpaceInformation()
+    si.setStateValidityCheckingResolution(0.5 / space.getMaximumExtent())
+    start, goal = space.allocState(), space.allocState()
+    if kind == "point":
+        start[0], start[1] = START[:2]
+        goal[0], goal[1] = GOAL
+    else:
+        start.setX(START[0]); start.setY(START[1]); start.setYaw(START[2])  # noqa: E702
+        goal.setX(GOAL[0]); goal.setY(GOAL[1]); goal.setYaw(0.0)  # noqa: E702
+    ss.setStartAndGoalStates(start, goal, TOL)
+    ss.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
+    planner = og.RRTstar(si)
+    planner.setRange(step)
+    ss.setPlanner(planner)
+    ss.setup()
+    out = []
+    spent = 0.0
+    for b in budgets:
+        ss.solve(b - spent)
+        spent = b
+        pdef = ss.getProblemDefinition()
+        cost = pdef.getSolutionPath().length() if pdef.hasExactSolution() else math.inf
+        out.append((planner.numIterations(), cost))
+    return out
+
+
+def main(quick: bool = False) -> dict:
+    world = load_world("urban")
+    x0, y0, x1, y1 = world.bounds
+    step = math.hypot(x1 - x0, y1 - y0) / 20
+    budgets = (0.5, 1.0) if quick else (1.0, 5.0)
+    seeds = (0,) if quick else (0, 1, 2)
+    opt = visibility_graph_length(world, np.array(START[:2]), np.array(GOAL)) - TOL
+    print(f"urban world, start {START[:2]} -> goal {GOAL} (tolerance {TOL} m), steering range {step:.1f} m")
+    print(f"visibility-graph optimum (point robot): {opt:.2f} m")
+    try:
+        import ompl  # noqa: F401
+
+        have_ompl = True
+    except ImportError:
+        have_ompl = False
+        print("OMPL is not installed (pip install ompl): reference runs skipped")
+    figures = {}
+    for kind in ("point", "dubins"):
+        rows = {"ours": [], "ompl": []}
+        shortcut = []
+        for seed in seeds:
+            o, sc, _ = ours(world, kind, budgets, seed, step)
+            rows["ours"].append(o)
+            shortcut.append(sc)
+            if have_ompl:
+                rows["ompl"].append(run_ompl(world, kind, budgets, seed, step))
+        print(f"\n{kind} robot, {len(seeds)} seed(s)")
+        print(f"{'':10s}" + "".join(f"{f'it/s @{b:g}s':>14s}{f'cost @{b:g}s':>14s}" for b in budgets))
+        for name, rr in rows.items():
+            if not rr:
+                continue
+            cells = ""
+            for k, b in enumerate(budgets):
+                its = np.mean([r[k][0] for r in rr]) / b
+                cost = np.mean([r[k][1] for r in rr])
+                cells += f"{its:14.0f}{cost:14.2f}"
+                figures[(kind, name, b)] = (its, cost)
+            print(f"{name:10s}{cells}")
+        print(f"ours after shortcutting at {budgets[-1]:g} s: {np.mean(shortcut):.2f}")
+        figures[(kind, "ours-shortcut", budgets[-1])] = (0, float(np.mean(shortcut)))
+        for b in budgets:
+            c = figures[(kind, "ours", b)][1]
+            line = f"  @{b:g}s: ours/optimum {c / opt:.3f}" if kind == "point" else f"  @{b:g}s:"
+            if have_ompl:
+                co = figures[(kind, "ompl", b)][1]
+                line += f"  ours/OMPL cost {c / co:.3f}  OMPL/ours it/s {figures[(kind, 'ompl', b)][0] / figures[(kind, 'ours', b)][0]:.1f}"
+                if kind == "point":
+                    line += f"  OMPL/optimum {co / opt:.3f}"
+            print(line)
+    return figures
+
+
+if __name__ == "__main__":
+    main("--quick" in sys.argv)

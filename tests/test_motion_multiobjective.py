@@ -1,0 +1,141 @@
+"""Multi-objective RRT* (Alg. 11-15): the Pareto rules by hand, and missions on real worlds."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from planning.motion.multiobjective import Adversary, make_objective, plan_cooperative, plan_path
+from planning.motion.objectives import Length, Objective, Visibility, pareto_front
+from planning.motion.rrtstar import GoalRegion, RRTStar
+from planning.motion.statespace import make_space
+from planning.motion.validity import ValidityChecker
+from planning.visibility import visible
+from planning.world import load_world
+
+
+def test_pareto_front_matches_brute_force():
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        c = rng.integers(0, 4, (12, 3)).astype(float)  # many ties
+        want = []
+        for i in range(len(c)):
+            dominated = any((c[j] <= c[i]).all() and (c[j] < c[i]).any() for j in range(len(c)) if j != i)
+            want.append(not dominated)
+        np.testing.assert_array_equal(pareto_front(c), want)
+
+
+def _objective(method="pareto"):
+    world = load_world("field")
+    return Objective([Length(), Visibility(world, (50, 85), 50)], method=method, floors=[1e-6, 1e-6])
+
+
+def test_choose_parent_by_eq_5_7_by_hand():
+    obj = _objective()
+    labels = np.array([[10.0, 0.5], [12.0, 0.2], [15.0, 0.6]])  # the third is dominated by the first
+    arcs = np.array([[2.0, 0.4], [1.0, 0.3], [0.5, 0.0]])
+    order = obj.parent_order(labels, arcs)
+    assert set(order.tolist()) == {0, 1}
+    # L* = (10, 0.2), C* = (1, 0.3) over the front; alpha = (1/2, 1/2)
+    s0 = 0.5 * (10 / 10 + 2 / 1) + 0.5 * (0.5 / 0.2 + 0.4 / 0.3)
+    s1 = 0.5 * (12 / 10 + 1 / 1) + 0.5 * (0.2 / 0.2 + 0.3 / 0.3)
+    assert (s1 < s0) and order[0] == 1
+
+
+def test_rewire_by_eq_5_10_and_5_11_by_hand():
+    obj = _objective()
+    new = np.array([5.0, 0.3])
+    arcs = np.array([[1.0, 0.1], [1.0, 0.1], [4.0, 0.1]])
+    labels = np.array([[7.0, 0.4], [7.0, 0.4], [7.0, 0.4]])
+    parents = np.array([[4.0, 0.5], [4.0, 0.2], [4.0, 0.5]])
+    # 0: 6 <= 7 and 0.3 <= 0.5 -> rewire; 1: the parent sees better (0.2 < 0.3); 2: 9 > 7
+    np.testing.assert_array_equal(obj.rewire_mask(new, arcs, labels, parents), [True, False, False])
+
+
+def test_scalarisations_by_hand():
+    w = _objective("weighted")
+    t = _objective("tchebycheff")
+    c = np.array([[100.0, 0.2], [50.0, 0.9]])
+    np.testing.assert_allclose(w.scalarise(c), [0.5 * 100 + 0.5 * 0.2, 0.5 * 50 + 0.5 * 0.9])
+    np.testing.assert_allclose(t.scalarise(c), [50.0, 25.0])
+
+
+def test_labels_are_branch_costs():
+    """With the length-weighted rule a node's visibility label is its branch's visibility cost."""
+    world = load_world("field")
+    space = make_space("dubins", 3.0)
+    obj = make_objective(world, "multi", np.array([[50.0, 85.0]]), 50.0, length_scale=80)
+    p = RRTStar(space, ValidityChecker(world, space, 0.0), obj, np.array([10.0, 10.0, 0.0]),
+                GoalRegion.point(90, 10, 4), np.random.default_rng(1))
+    p.solve(iterations=150)
+    for v in np.random.default_rng(0).choice(np.arange(1, p.n), 10, replace=False):
+        s = p.branch(int(v))
+        c = obj.path_cost(space.steer(s[:-1], s[1:]))
+        np.testing.assert_allclose(p.cost[v], c, rtol=1e-9, atol=1e-9)
+
+
+SINGLE_UNIT = dict(start=np.array([10.0, 10.0, 0.0]), goal=GoalRegion.point(90, 10, 4),
+                   units=np.array([[50.0, 85.0]]), sight_range=50.0)
+
+
+def test_multi_objective_sees_the_unit_more_than_plain_rrtstar():
+    world = load_world("field")
+    vis = {"multi": [], "rrtstar": []}
+    for method, seed in itertools.product(vis, range(3)):
+        sol, rep, _ = plan_path(world, SINGLE_UNIT["start"], SINGLE_UNIT["goal"], vehicle="dubins",
+                                turning_radius=3.0, method=method, units=SINGLE_UNIT["units"],
+                                sight_range=50.0, iterations=400, seed=seed)
+        assert rep.found
+        assert world.contains(sol.poses[:, :2]).all()
+        vis[method].append(rep.visibility_cost)
+    assert np.mean(vis["multi"]) < np.mean(vis["rrtstar"]) - 0.2
+
+
+@pytest.mark.parametrize("method", ["weighted", "tchebycheff"])
+def test_scalarised_baselines_run_in_the_same_tree_code(method):
+    world = load_world("field")
+    sol, rep, planner = plan_path(world, SINGLE_UNIT["start"], SINGLE_UNIT["goal"], vehicle="point",
+                                  method=method, units=SINGLE_UNIT["units"], sight_range=50.0,
+                                  iterations=300, seed=0)
+    assert type(planner) is RRTStar and planner.objective.method == method
+    assert rep.found and 0.0 <= rep.visibility_cost <= 1.0
+    assert SINGLE_UNIT["goal"].contains(sol.poses[-1:])[0]
+
+
+def test_adversary_trees_keep_the_vehicle_out_of_sight():
+    world = load_world("field")
+    adv = [Adversary(50.0, 15.0, 6.0, 14.0)]
+    start, goal = np.array([10.0, 10.0, 0.0]), GoalRegion.point(90, 10, 4)
+    sol, rep, planner = plan_path(world, start, goal, vehicle="dubins", method="multi",
+                                  adversaries=adv, iterations=700, seed=1)
+    _, plain, _ = plan_path(world, start, goal, vehicle="dubins", method="rrtstar",
+                            adversaries=adv, iterations=700, seed=1)
+    assert rep.found and plain.found
+    assert rep.exposure < plain.exposure
+    # no live vehicle node is within range of, and seen by, the adversary's start
+    alive = planner.states[: planner.n][planner.alive[: planner.n]]
+    close = np.hypot(alive[:, 0] - 50, alive[:, 1] - 15) <= 14.0
+    seen = visible(world, alive[close, :2], np.array([[50.0, 15.0]]))[:, 0]
+    assert close.sum() == 0 or not seen.any()
+
+
+def test_cooperative_rewards_propagate_down_the_tree():
+    world = load_world("field")
+    space = make_space("point")
+    val = ValidityChecker(world, space, 0.0)
+
+    def one(start, goal, unit, seed):
+        obj = make_objective(world, "multi", np.array([unit]), 50.0, length_scale=80)
+        return RRTStar(space, val, obj, np.array(start), goal, np.random.default_rng(seed))
+
+    a = one((10.0, 10.0, 0.0), GoalRegion.point(90, 90, 4), (20.0, 80.0), 1)
+    b = one((90.0, 10.0, 0.0), GoalRegion.point(10, 90, 4), (80.0, 80.0), 2)
+    seen = plan_cooperative(a, b, iterations=200, sight_range=60.0)
+    assert 0 < seen < 200
+    for p in (a, b):
+        assert np.abs(p.adjust[: p.n]).sum() > 0
+        for v in range(1, p.n):
+            want = p.objective.combine(p.cost[p.parent[v]], p.arc[v]) + p.adjust[v]
+            np.testing.assert_allclose(p.cost[v], want, atol=1e-9)
