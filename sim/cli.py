@@ -7,12 +7,9 @@ stderr and exit 2.
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import logging
 import sys
 
-from planning.errors import SightlinkError
+from groundstation.cli import build_parser, run
 
 #: subcommand modules, in the order `--help` lists them
 SUBCOMMANDS = [
@@ -20,34 +17,8 @@ SUBCOMMANDS = [
 ]
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports usage errors as one line and exit 2, like SightlinkError."""
-
-    def error(self, message: str) -> None:  # pragma: no cover - argparse calls it
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="sightlink-sim", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for name in SUBCOMMANDS:
-        importlib.import_module(name).register(sub)
-    return parser
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.handler(args) or 0)
-    except SightlinkError as exc:
-        print(f"sightlink-sim: error: {exc}", file=sys.stderr)
-        return 2
-    except BrokenPipeError:
-        return 0
+    return run(build_parser("sightlink-sim", "sightlink simulators that stand in for the hardware.", SUBCOMMANDS), argv)
 
 
 if __name__ == "__main__":
