@@ -25,7 +25,7 @@ from comms.zenoh_transport import ZenohSettings, ZenohTransport
 from planning.world import load_world
 from rover.autopilot import Mode as ApMode
 from rover.autopilot import Telemetry
-from rover.config import OrderConfig, parse_config
+from rover.config import parse_config
 from rover.daemon import RoverDaemon
 
 ROVERS = 10
@@ -79,7 +79,6 @@ async def _run(quick: bool) -> dict:
             "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]},
             "orders": {"hold_on_arrival": False},
         })
-        config = dataclasses.replace(config, orders=dataclasses.replace(config.orders, progress_rate_hz=1.0))
         ap = InstantAutopilot(10.0 + i, 10.0)
         d = RoverDaemon(config, world, ap, ZenohTransport(config.zenoh))  # type: ignore[arg-type]
         daemons.append(d)

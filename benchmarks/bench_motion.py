@@ -29,6 +29,7 @@ from planning.world import load_world
 START = (10.0, 10.0, 0.0)
 GOAL = (230.0, 170.0)
 TOL = 2.0
+_SEEDED: list[int] = []
 
 
 def visibility_graph_length(world, a, b) -> float:
@@ -59,7 +60,10 @@ def run_ompl(world, kind, budgets, seed, step):
     from ompl import base as ob, geometric as og, util as ou
 
     ou.setLogLevel(ou.LOG_ERROR)
-    ou.RNG.setSeed(seed)
+    if not _SEEDED:
+        # OMPL takes one seed per process; later runs continue that random stream
+        ou.RNG.setSeed(seed)
+        _SEEDED.append(seed)
     x0, y0, x1, y1 = world.bounds
     if kind == "point":
         space = ob.RealVectorStateSpace(2)
@@ -143,8 +147,11 @@ def main(quick: bool = False) -> dict:
             cells = ""
             for k, b in enumerate(budgets):
                 its = np.mean([r[k][0] for r in rr]) / b
-                cost = np.mean([r[k][1] for r in rr])
-                cells += f"{its:14.0f}{cost:14.2f}"
+                costs = np.array([r[k][1] for r in rr])
+                found = np.isfinite(costs)
+                cost = float(np.mean(costs[found])) if found.all() else math.inf
+                text = f"{cost:.2f}" if found.all() else f"{found.sum()}/{len(costs)} found"
+                cells += f"{its:14.0f}{text:>14s}"
                 figures[(kind, name, b)] = (its, cost)
             print(f"{name:10s}{cells}")
         print(f"ours after shortcutting at {budgets[-1]:g} s: {np.mean(shortcut):.2f}")
@@ -154,7 +161,8 @@ def main(quick: bool = False) -> dict:
             line = f"  @{b:g}s: ours/optimum {c / opt:.3f}" if kind == "point" else f"  @{b:g}s:"
             if have_ompl:
                 co = figures[(kind, "ompl", b)][1]
-                line += f"  ours/OMPL cost {c / co:.3f}  OMPL/ours it/s {figures[(kind, 'ompl', b)][0] / figures[(kind, 'ours', b)][0]:.1f}"
+                ratio = c / co if math.isfinite(c) and math.isfinite(co) else math.nan
+                line += f"  ours/OMPL cost {ratio:.3f}  OMPL/ours it/s {figures[(kind, 'ompl', b)][0] / figures[(kind, 'ours', b)][0]:.1f}"
                 if kind == "point":
                     line += f"  OMPL/optimum {co / opt:.3f}"
             print(line)

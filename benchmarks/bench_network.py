@@ -6,6 +6,8 @@
 - Recovery with 10 vehicles on the urban world (target ≤ 1 s), against a dense-grid search
   of single moves (4 m grid, shapely LoS per segment, networkx connectivity per candidate)
   that answers only "which grid points work" — no exact region, no path.
+- The same on the cluttered world (270 obstacle vertices) with a 40 m range and three
+  strayed units, against the grid search at 8 m.
 - Placement for 12 units on the urban world (target ≤ 5 s), against a grid set cover: label
   every point of a 2 m grid with the units it sees (shapely per segment) and cover greedily.
 """
@@ -34,9 +36,11 @@ def _free_points(world, n, rng):
     return out[:n]
 
 
-def _shapely_los(free, p, q) -> np.ndarray:
-    return np.array([[free.covers(LineString([a, b])) if not np.array_equal(a, b) else True
-                      for b in q] for a in p], bool)
+def _shapely_los(free, p, q, rad=None) -> np.ndarray:
+    near = np.ones((len(p), len(q)), bool) if rad is None else \
+        np.hypot(*(p[:, None, :] - q[None, :, :]).transpose(2, 0, 1)) <= rad
+    return np.array([[bool(near[i, j]) and (np.array_equal(a, b) or free.covers(LineString([a, b])))
+                      for j, b in enumerate(q)] for i, a in enumerate(p)], bool)
 
 
 def _reference_check(free, q, r) -> bool:
@@ -73,20 +77,20 @@ def _strayed(world, n, m, rng, rad=None):
             return q, r
 
 
-def _reference_recovery(free, world, q, r, unit, step):
+def _reference_recovery(free, world, q, r, unit, step, rad=None):
     x0, y0, x1, y1 = world.bounds
     g = np.stack(np.meshgrid(np.arange(x0, x1, step), np.arange(y0, y1, step)), -1).reshape(-1, 2)
     g = g[world.contains(g)]
-    vu = _shapely_los(free, q, r)
-    vv = _shapely_los(free, q, q)
+    vu = _shapely_los(free, q, r, rad)
+    vv = _shapely_los(free, q, q, rad)
     found = 0
     for i in range(len(q)):
         others = [k for k in range(len(q)) if k != i]
         seen = vu[others].any(axis=0)
         seen[unit] = False
         need = [j for j in range(len(r)) if vu[:, j].any() or j == unit]
-        gu = _shapely_los(free, g, r[need])
-        gv = _shapely_los(free, g, q[others])
+        gu = _shapely_los(free, g, r[need], rad)
+        gv = _shapely_los(free, g, q[others], rad)
         base = nx.Graph()
         base.add_nodes_from(others)
         base.add_edges_from((others[a], others[b]) for a, b in zip(*np.nonzero(np.triu(vv[np.ix_(others, others)], 1))))
@@ -137,6 +141,19 @@ def main(quick: bool = False) -> None:
         t_ref, "<= 1 s")
     print(f"    (of which the visibility-graph planner set-up: {t_planner * 1e3:.1f} ms; "
           f"reference = {step:g} m grid of single moves)")
+
+    # a harder world: 270 obstacle vertices, a 40 m range, three strayed units
+    clut = load_world("cluttered")
+    cfree = shapely.from_wkb(shapely.to_wkb(clut.free_space))
+    shapely.prepare(cfree)
+    q, r = _strayed(clut, 10, 20, rng, rad=40.0)
+    r[1], r[2] = _free_points(clut, 1, rng)[0], _free_points(clut, 1, rng)[0]
+    t = best_of(lambda: recover(clut, q, r, range=40.0), 1 if quick else 3)
+    res = recover(clut, q, r, range=40.0)
+    step = 8.0
+    t_ref = best_of(lambda: _reference_recovery(cfree, clut, q, r, 0, step, 40.0), 1)
+    row(f"recovery, cluttered, range 40 ({len(res.moves)} moves, {len(res.remaining)} left)",
+        t, "s", t_ref, "<= 1 s")
 
     units = _free_points(world, 12, rng)
     t = best_of(lambda: place(world, units, 3), 1 if quick else 3)

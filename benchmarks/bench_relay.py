@@ -17,13 +17,14 @@ Table 2.1 of the dissertation for 1,089 nodes: 85.01 s to build 𝒢 + 14.07 s f
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 
 import numpy as np
 
 from common import best_of, row
-from planning.linkmodel import LinkModel, cost_matrix
+from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 from planning.relaymap import CommunicationMap, make_grid
 from planning.relaytree import _arborescence, _digraph, relay_tree, tree_costs
 from planning.world import load_world
@@ -65,11 +66,12 @@ def reference_algorithm1(c0: np.ndarray, C: np.ndarray, M: int):
                 nxt_cost[v] = uc + c
                 nxt_parent[v] = u
                 queue.append((layer + 1, v))
-    return np.array(h), parent
+    return np.array(h), parent, cost
 
 
-def reference_chain(parent, node: int, k: int) -> list[int]:
-    """The dissertation's chain extraction for a unit on a grid node: highest layer ≤ k, backtrack."""
+def reference_chain(world, model, operator, P, parent, node: int, k: int):
+    """The dissertation's chain extraction for a unit on a grid node: highest layer ≤ k,
+    backtrack; then the link costs of the chain (as the map's chain reports them)."""
     for layer in range(k, -1, -1):
         if node in parent[layer]:
             out, v = [], node
@@ -77,8 +79,26 @@ def reference_chain(parent, node: int, k: int) -> list[int]:
                 v = parent[layer][v]
                 out.append(v)
                 layer -= 1
-            return out[::-1]
-    return []
+            stops = np.vstack([operator, P[out[::-1]], P[node]])
+            return out[::-1], link_costs(world, model, stops[:-1], stops[1:])
+    return [], None
+
+
+def reference_chain_anywhere(world, model, operator, P, cost, parent, r, k: int):
+    """A unit off the grid: link costs from every node (vectorised), the best last relay by a
+    plain loop over the per-layer costs, then backtracking."""
+    c = link_costs_from(world, model, r, P)
+    best, last, layer_of = float(link_costs(world, model, np.asarray(operator)[None], r[None])[0]), -1, -1
+    for layer in range(k):
+        for u, cu in cost[layer].items():
+            if cu + c[u] < best:
+                best, last, layer_of = cu + c[u], u, layer
+    out, v, layer = [], last, layer_of
+    while v >= 0:
+        out.append(v)
+        v = parent[layer][v]
+        layer -= 1
+    return out[::-1], best
 
 
 def _units(world, n, seed):
@@ -94,7 +114,8 @@ def main(quick: bool = False) -> None:
     operator = (10.0, 10.0)
     M = 5
     grid = make_grid(world, STEP_1089)
-    print(f"  urban world, {grid.n} grid nodes, LoS model, M = {M}")
+    print(f"  urban world, {grid.n} grid nodes, LoS model, M = {M}; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     t_build = best_of(lambda: CommunicationMap.build(world, operator, model, grid, M), 1 if quick else 3)
     t0 = time.perf_counter()
@@ -104,7 +125,7 @@ def main(quick: bool = False) -> None:
     t_relax = best_of(lambda: CommunicationMap.build(world, operator, model, grid, M, costs=C), 3)
     c0 = cmap.dist[0]
     t0 = time.perf_counter()
-    h, ref_parent = reference_algorithm1(c0, C, M)
+    h, ref_parent, ref_cost = reference_algorithm1(c0, C, M)
     t_ref = time.perf_counter() - t0
     agree = np.allclose(np.where(np.isfinite(h), h, -1), np.where(np.isfinite(cmap.dist[M]), cmap.dist[M], -1))
     row("link costs (n² LoS pairs, shared by both)", t_costs, "s")
@@ -117,11 +138,19 @@ def main(quick: bool = False) -> None:
     nodes = rng.integers(0, grid.n, 200)
     ks = rng.integers(0, M + 1, 200)
     t_grid = best_of(lambda: [cmap.chain(grid.points[v], int(k)) for v, k in zip(nodes, ks)], 3) / len(nodes)
-    t_refc = best_of(lambda: [reference_chain(ref_parent, int(v), int(k)) for v, k in zip(nodes, ks)], 3) / len(nodes)
+    P = grid.points
+    t_refc = best_of(lambda: [reference_chain(world, model, operator, P, ref_parent, int(v), int(k))
+                              for v, k in zip(nodes, ks)], 3) / len(nodes)
     units = _units(world, 200, 6)
     t_any = best_of(lambda: [cmap.chain(u, int(k)) for u, k in zip(units, ks)], 3) / len(units)
+    t_refa = best_of(lambda: [reference_chain_anywhere(world, model, operator, P, ref_cost, ref_parent, u, int(k))
+                              for u, k in zip(units[:50], ks[:50])], 1) / 50
+    same = all(np.isclose(cmap.chain(u, int(k)).cost, reference_chain_anywhere(
+        world, model, operator, P, ref_cost, ref_parent, u, int(k))[1]) or not cmap.chain(u, int(k)).feasible
+        for u, k in zip(units[:20], ks[:20]))
     row("chain, unit on a grid node", t_grid * 1e3, "ms", t_refc * 1e3, "<= 1 ms")
-    row("chain, unit anywhere (one pass of n link costs)", t_any * 1e3, "ms", None, "<= 1 ms")
+    row("chain, unit anywhere in free space", t_any * 1e3, "ms", t_refa * 1e3, "<= 1 ms")
+    print(f"  reference and map agree on the chains' costs: {'yes' if same else 'NO'}")
 
     for kind in ("radio", "logdistance"):
         t = best_of(lambda: CommunicationMap.build(world, operator, LinkModel(kind), grid, M), 1)
@@ -147,8 +176,12 @@ def main(quick: bool = False) -> None:
     if not quick:
         big = make_grid(world, STEP_10K)
         t0 = time.perf_counter()
-        CommunicationMap.build(world, operator, model, big, M)
+        Cb = cost_matrix(world, model, big.points)
+        t_bc = time.perf_counter() - t0
+        CommunicationMap.build(world, operator, model, big, M, costs=Cb)
         t_big = time.perf_counter() - t0
+        del Cb
+        row(f"link costs, {big.n} nodes ({big.n * (big.n - 1) // 2:,} LoS pairs)", t_bc, "s")
         # plain-Python Algorithm 1 grows with the n² edges per layer: scaled from the 1,089 run
         row(f"map build, {big.n} nodes (reference scaled by n²)", t_big, "s",
             (t_costs + t_ref) * (big.n / grid.n) ** 2, "<= 15 s")

@@ -19,20 +19,18 @@ import time
 
 import numpy as np
 
+from planning.motion.casestudies import CASE2
 from planning.motion.multiobjective import make_objective, report_path
-from planning.motion.rrtstar import GoalRegion, RRTStar
+from planning.motion.rrtstar import RRTStar
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
 from planning.world import load_world
 
 METHODS = ("multi", "weighted", "tchebycheff", "rrtstar")
-UNITS = np.array([[20.0, 78.0], [82.0, 20.0]])
-SIGHT = 40.0
-VEHICLES = (
-    (np.array([5.0, 40.0, 0.0]), GoalRegion.point(95.0, 62.0, 4.0)),
-    (np.array([45.0, 5.0, np.pi / 2]), GoalRegion.point(58.0, 95.0, 4.0)),
-)
-TURNING = 3.0
+UNITS = CASE2.vehicles[0].units
+SIGHT = CASE2.sight_range
+VEHICLES = tuple((v.start, v.goal) for v in CASE2.vehicles)
+TURNING = CASE2.turning_radius
 
 
 def run(world, method, vehicle, seed, checkpoints):
@@ -60,6 +58,7 @@ def main(quick: bool = False, seeds: int | None = None, json_path: str | None = 
         for v in range(len(VEHICLES)):
             runs = np.array([run(world, method, v, seed, checkpoints) for seed in range(n_seeds)])  # (S, C, 2)
             results[(method, v)] = runs
+            print(f"  {method} A{v + 1}: {n_seeds} seeds done at {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     elapsed = time.perf_counter() - t0
     print(f"Table 5.1-like: field world, 2 Dubins vehicles (r = {TURNING} m), units {UNITS.tolist()}, "
           f"sight range {SIGHT} m, {n_seeds} seeds per method ({elapsed:.0f} s)")

@@ -88,24 +88,36 @@ class FleetClient:
         self.transport = transport
         self.keys = keys
         self.signer = Signer(key, sender)
-        self.verifier = Verifier(key, window_ms=window_ms)
+        self._key, self._window_ms = key, window_ms
+        self.verifier = self.new_verifier()  # for replies
         #: the frames sent for the last order (tests replay them)
         self.last_frames: list[bytes] = []
 
+    def new_verifier(self) -> Verifier:
+        """A verifier for one stream: concurrent subscriptions that receive the same frame must
+        not take each other's copy for a replay."""
+        return Verifier(self._key, window_ms=self._window_ms)
+
     async def send_order(self, vehicle_id: int, waypoints: Sequence[tuple[float, float]], *,
                          expiry_s: float = 30.0, reply_timeout: float = 15.0, wait: bool = True,
-                         arrive_timeout: float = 300.0, order_id: int | None = None,
+                         arrive_timeout: float = 300.0, order_id: int | None = None, state_wait: float = 1.5,
                          on_progress: Callable[[OrderProgress], None] | None = None) -> OrderOutcome:
-        """Send an order and await its outcome (arrival when `wait`, else the final ack)."""
+        """Send an order and await its outcome (arrival when `wait`, else the final ack).
+
+        The outcome's `state` is the vehicle's latest state; after an order's end the client
+        waits up to `state_wait` seconds for a state sent after it.
+        """
         t0 = time.monotonic()
         order = RelocationOrder(order_id if order_id is not None else secrets.randbits(32) | 1,
                                 vehicle_id, tuple((float(x), float(y)) for x, y in waypoints),
                                 now_ms() + int(expiry_s * 1000))
         progress: asyncio.Queue[OrderProgress] = asyncio.Queue()
         last_state: list[VehicleState] = []
+        fresh = asyncio.Event()  # a state arrived since it was last cleared
+        verifier = self.new_verifier()
 
         def on_sample(key: str, data: bytes) -> None:
-            frame = self.verifier.decode(data)
+            frame = verifier.decode(data)
             if isinstance(frame, Rejection) or frame.sender != vehicle_id:
                 return
             msg = frame.message
@@ -113,6 +125,7 @@ class FleetClient:
                 progress.put_nowait(msg)
             elif isinstance(msg, VehicleState):
                 last_state[:] = [msg]
+                fresh.set()
 
         subs = [self.transport.subscribe(self.keys.progress(vehicle_id), on_sample),
                 self.transport.subscribe(self.keys.state(vehicle_id), on_sample)]
@@ -122,10 +135,16 @@ class FleetClient:
                 outcome = OrderOutcome(vehicle_id, order.order_id, "accepted", total=len(order.waypoints))
             if outcome is None:
                 outcome = await self._follow(order, progress, arrive_timeout, on_progress)
+                outcome = _with(outcome, elapsed_s=time.monotonic() - t0)
+                # report where the vehicle is after the end, not the state just before it
+                fresh.clear()
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(fresh.wait(), state_wait)
         finally:
             for sub in subs:
                 sub.close()
-        return _with(outcome, elapsed_s=time.monotonic() - t0, state=last_state[0] if last_state else None)
+        elapsed = outcome.elapsed_s or time.monotonic() - t0
+        return _with(outcome, elapsed_s=elapsed, state=last_state[0] if last_state else None)
 
     async def _deliver(self, order: RelocationOrder, reply_timeout: float) -> OrderOutcome | None:
         """Send every part; None once the order is acked complete, else the outcome."""
@@ -199,9 +218,10 @@ class FleetClient:
                              on_state: Callable[[VehicleState], None] | None = None) -> dict[int, VehicleState]:
         """The latest authenticated state of every vehicle heard within `duration` seconds."""
         states: dict[int, VehicleState] = {}
+        verifier = self.new_verifier()
 
         def on_sample(key: str, data: bytes) -> None:
-            frame = self.verifier.decode(data)
+            frame = verifier.decode(data)
             if isinstance(frame, Rejection) or not isinstance(frame.message, VehicleState):
                 return
             if frame.message.vehicle_id != frame.sender:

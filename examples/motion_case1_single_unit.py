@@ -19,13 +19,12 @@ import numpy as np  # noqa: E402
 
 from groundstation import plot  # noqa: E402
 from groundstation.plot_motion import draw_goal, draw_path, draw_start, draw_tree, draw_units  # noqa: E402
-from planning.motion import GoalRegion, RRTStar, ValidityChecker, make_objective, make_space, report_path  # noqa: E402
+from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, report_path  # noqa: E402
+from planning.motion.casestudies import CASE1  # noqa: E402
 from planning.world import load_world  # noqa: E402
 
-START = np.array([10.0, 10.0, 0.0])
-GOAL = GoalRegion.point(90.0, 10.0, 4.0)
-UNIT = np.array([[50.0, 85.0]])
-SIGHT = 50.0
+START, GOAL, UNIT = CASE1.vehicles[0].start, CASE1.vehicles[0].goal, CASE1.vehicles[0].units
+SIGHT = CASE1.sight_range
 
 
 def main(out_dir: str = ".", quick: bool = False) -> dict:

@@ -15,15 +15,12 @@ import sys
 import numpy as np
 
 from groundstation.plot_motion import plot_plan
-from planning.motion import Adversary, GoalRegion, RRTStar, ValidityChecker, make_objective, make_space
-from planning.motion import plan_adversarial, report_path
+from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, plan_adversarial, report_path
+from planning.motion.casestudies import CASE3
 from planning.world import load_world
 
-START = np.array([50.0, 4.0, np.pi / 2])
-GOAL = GoalRegion.point(50.0, 95.0, 4.0)
-UNITS = np.array([[15.0, 50.0], [85.0, 70.0]])
-ADVERSARIES = [Adversary(20.0, 20.0, 5.0, 12.0), Adversary(85.0, 45.0, 5.0, 12.0)]
-SIGHT = 40.0
+START, GOAL, UNITS = CASE3.vehicles[0].start, CASE3.vehicles[0].goal, CASE3.vehicles[0].units
+ADVERSARIES, SIGHT = list(CASE3.adversaries), CASE3.sight_range
 
 
 def main(out_dir: str = ".", quick: bool = False) -> dict:
@@ -36,8 +33,10 @@ def main(out_dir: str = ".", quick: bool = False) -> dict:
     enemies = plan_adversarial(p, ADVERSARIES, rng, iterations=iterations)
     sol = p.solution()
     rep = report_path(world, space, sol, UNITS, SIGHT, ADVERSARIES)
+    vis = f"{rep.visibility_cost:.3f}" if rep.found else "-"
+    exp = f"{rep.exposure:.1f}" if rep.found else "-"
     print(f"Algorithm 14, {iterations} iterations: found {rep.found}, length {rep.length:.1f} m, "
-          f"visibility cost {rep.visibility_cost}, exposure {rep.exposure} m, "
+          f"visibility cost {vis}, exposure {exp} m, "
           f"{int(p.alive[:p.n].sum())} of {p.n} vehicle nodes alive")
     where = plot_plan(os.path.join(out_dir, "motion_case3.png"), world, [p], [sol], [GOAL], [START], UNITS, SIGHT,
                       ADVERSARIES, enemy_trees=enemies,

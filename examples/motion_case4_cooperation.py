@@ -22,14 +22,14 @@ import numpy as np  # noqa: E402
 
 from groundstation import plot  # noqa: E402
 from groundstation.plot_motion import draw_goal, draw_path, draw_start, draw_tree, draw_units  # noqa: E402
-from planning.motion import GoalRegion, RRTStar, ValidityChecker, make_objective, make_space  # noqa: E402
+from planning.motion import RRTStar, ValidityChecker, make_objective, make_space  # noqa: E402
 from planning.motion import plan_cooperative, report_path  # noqa: E402
+from planning.motion.casestudies import CASE4  # noqa: E402
 from planning.visibility import visible_pairs  # noqa: E402
 from planning.world import load_world  # noqa: E402
 
-VEHICLES = ((np.array([5.0, 20.0, 0.0]), GoalRegion.point(95.0, 30.0, 4.0), np.array([[30.0, 5.0]])),
-            (np.array([5.0, 80.0, 0.0]), GoalRegion.point(95.0, 80.0, 4.0), np.array([[40.0, 95.0]])))
-SIGHT = 45.0
+VEHICLES = tuple((v.start, v.goal, v.units) for v in CASE4.vehicles)
+SIGHT = CASE4.sight_range
 
 
 def mutual_visibility(world, a: np.ndarray, b: np.ndarray, sight: float) -> float:

@@ -24,7 +24,7 @@ from planning.motion.multiobjective import METHODS, Adversary, plan_path
 from planning.motion.rrtstar import GoalRegion
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
-from planning.world import as_points, load_world, require_free
+from planning.world import load_world, require_free
 
 
 def _nonneg(text: str) -> float:
@@ -100,7 +100,7 @@ def run(args) -> int:
     units = require_free(world, args.observe, "observed unit") if args.observe else np.zeros((0, 2))
     adversaries = []
     for i, (ax_, ay, reach, rng_) in enumerate(args.avoid):
-        as_points([(ax_, ay)], f"adversary {i}")
+        require_free(world, [(ax_, ay)], f"adversary {i}")
         if reach < 0 or rng_ <= 0:
             raise SightlinkError(f"adversary {i}: reach must be >= 0 and range > 0, got {reach:g}, {rng_:g}")
         adversaries.append(Adversary(ax_, ay, reach, rng_))

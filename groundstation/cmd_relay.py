@@ -38,7 +38,7 @@ def register(subparsers) -> None:
                               description="Build the communication map of an operator position once and "
                                           "save it, so that relay-chain answers any unit position quickly.")
     p.add_argument("world", help="world: built-in name or GeoJSON / map_server YAML file")
-    p.add_argument("--operator", type=point, required=True, metavar="X,Y")
+    p.add_argument("--operator", type=point, required=True, metavar="X,Y", help="operator position")
     p.add_argument("--relays", type=_count, required=True, metavar="M", help="most relays a chain may use")
     _grid_flags(p)
     _model_flags(p)
@@ -50,10 +50,10 @@ def register(subparsers) -> None:
                               description="The least-cost chain of at most K relays from the operator "
                                           "to a unit (eq. 2.4), from a saved map or built on the spot.")
     p.add_argument("world", nargs="?", help="world (not needed with --map)")
-    p.add_argument("--operator", type=point, metavar="X,Y")
+    p.add_argument("--operator", type=point, metavar="X,Y", help="operator position (not needed with --map)")
     p.add_argument("--map", metavar="MAP.npz", help="a map saved by relay-map")
-    p.add_argument("--unit", type=point, required=True, metavar="X,Y")
-    p.add_argument("--relays", type=_count, required=True, metavar="K")
+    p.add_argument("--unit", type=point, required=True, metavar="X,Y", help="unit position, anywhere in free space")
+    p.add_argument("--relays", type=_count, required=True, metavar="K", help="most relays the chain may use")
     _grid_flags(p)
     _model_flags(p)
     _output_flags(p)
@@ -63,10 +63,10 @@ def register(subparsers) -> None:
                               description="The least-cost tree of at most M relays rooted at the operator "
                                           "with every unit as a leaf (eq. 2.5).")
     p.add_argument("world", help="world: built-in name or GeoJSON / map_server YAML file")
-    p.add_argument("--operator", type=point, required=True, metavar="X,Y")
+    p.add_argument("--operator", type=point, required=True, metavar="X,Y", help="operator position (the root)")
     p.add_argument("--unit", type=point, action="append", required=True, metavar="X,Y",
                    help="a unit position; repeat for each unit")
-    p.add_argument("--relays", type=_count, required=True, metavar="M")
+    p.add_argument("--relays", type=_count, required=True, metavar="M", help="most relays the tree may use")
     p.add_argument("--method", choices=("exact", "enumerate"), default="exact",
                    help="exact: subset DP (default); enumerate: Algorithm 2, small grids only")
     _grid_flags(p)
@@ -105,15 +105,15 @@ def _grid_flags(p) -> None:
 def _model_flags(p) -> None:
     g = p.add_argument_group("link model")
     g.add_argument("--model", choices=("los", "radio", "logdistance"), help="link cost model (default los)")
-    g.add_argument("--alpha", type=positive, help="free-space loss coefficient α (default 1)")
-    g.add_argument("--gamma", type=_number, help="obstacle weight γ per metre, radio model (default 10)")
-    g.add_argument("--range", type=positive, help="no link at or beyond this distance (default none)")
-    g.add_argument("--pl0", type=_number, help="logdistance: loss at 1 m in dB (default 40)")
-    g.add_argument("--exponent", type=positive, help="logdistance: path-loss exponent n (default 2.5)")
-    g.add_argument("--tx-power", type=_number, help="logdistance: transmit power dBm (default 20)")
-    g.add_argument("--antenna-gain", type=_number, help="logdistance: both antennas' gain dB (default 4)")
-    g.add_argument("--sensitivity", type=_number, help="logdistance: receiver sensitivity dBm (default -100)")
-    g.add_argument("--attenuation", type=_number,
+    g.add_argument("--alpha", type=positive, metavar="A", help="free-space loss coefficient α (default 1)")
+    g.add_argument("--gamma", type=_number, metavar="G", help="obstacle weight γ per metre, radio model (default 10)")
+    g.add_argument("--range", type=positive, metavar="METRES", help="no link at or beyond this distance (default none)")
+    g.add_argument("--pl0", type=_number, metavar="DB", help="logdistance: loss at 1 m in dB (default 40)")
+    g.add_argument("--exponent", type=positive, metavar="N", help="logdistance: path-loss exponent n (default 2.5)")
+    g.add_argument("--tx-power", type=_number, metavar="DBM", help="logdistance: transmit power dBm (default 20)")
+    g.add_argument("--antenna-gain", type=_number, metavar="DB", help="logdistance: both antennas' gain dB (default 4)")
+    g.add_argument("--sensitivity", type=_number, metavar="DBM", help="logdistance: receiver sensitivity dBm (default -100)")
+    g.add_argument("--attenuation", type=_number, metavar="DB_PER_M",
                    help="logdistance: dB/m inside obstacles without attenuation_db_per_m (default 1)")
 
 
@@ -275,14 +275,16 @@ def run_tree(args) -> int:
             raise SightlinkError(f"--method enumerate would try {sets:.3g} relay sets on {grid.n} nodes; "
                                  f"use --method exact or a coarser --grid")
     progress = _Progress("relay tree")
+    # with no relays the grid plays no part: skip its n² link costs
+    points = grid.points if args.relays > 0 else grid.points[:0]
     t = time.perf_counter()
     try:
-        costs = tree_costs(world, args.operator, units, model, grid.points, progress=progress)
+        costs = tree_costs(world, args.operator, units, model, points, progress=progress)
     finally:
         progress.done()
     timing["costs"] = time.perf_counter() - t
     t = time.perf_counter()
-    tree = relay_tree(world, args.operator, units, model, grid.points, args.relays, args.method, costs)
+    tree = relay_tree(world, args.operator, units, model, points, args.relays, args.method, costs)
     timing["tree"] = time.perf_counter() - t
     out = _result_json(tree, model, grid, timing)
     out.update(units=units.tolist(), operator=list(tree.operator), max_relays=tree.max_relays, method=tree.method)
@@ -292,7 +294,8 @@ def run_tree(args) -> int:
 
     shadow = np.zeros(0, np.int64)
     if args.plot:  # the plot shades the nodes that M relays cannot serve as a unit
-        cmap = CommunicationMap.build(world, args.operator, model, grid, args.relays, costs=costs.grid_grid)
+        cmap = CommunicationMap.build(world, args.operator, model, grid, args.relays,
+                                      costs=costs.grid_grid if args.relays > 0 else None)
         shadow = cmap.shadow(args.relays)
     _outputs(args, world, model, grid.points, shadow, tree, [tuple(u) for u in units])
     if args.json:
@@ -357,33 +360,16 @@ def _outputs(args, world, model, points, shadow, res, units) -> None:
 
 
 def _write_qgc(path: str, world, res) -> None:
-    try:
-        from groundstation.qgc import write_plan
-    except ImportError:  # the shared writer is not there yet: same format, kept here
-        write_plan = _write_plan
+    from groundstation.qgc import write_plan
+
     if world.origin is None:
         raise SightlinkError(f"--qgc-plan needs the world's geographic origin; world '{world.name}' has none")
     latlons = world.to_geo(res.relays.reshape(-1, 2)) if res.relays_used else np.zeros((0, 2))
     home = world.to_geo(np.asarray(res.operator, float).reshape(1, 2))[0]
     try:
-        write_plan(path, [tuple(map(float, ll)) for ll in latlons], (float(home[0]), float(home[1])))
+        write_plan(path, [tuple(map(float, ll)) for ll in latlons],
+                   (float(home[0]), float(home[1]), float(world.origin.alt)))
     except OSError as exc:
         raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
-
-
-def _write_plan(path, latlons, home, alt: float = 0.0) -> None:
-    """QGroundControl `.plan` (JSON) with one waypoint (MAV_CMD_NAV_WAYPOINT) per position."""
-    items = [{
-        "type": "SimpleItem", "autoContinue": True, "command": 16, "doJumpId": i + 1, "frame": 3,
-        "params": [0, 0, 0, None, float(lat), float(lon), alt], "AMSLAltAboveTerrain": None, "Altitude": alt,
-        "AltitudeMode": 1,
-    } for i, (lat, lon) in enumerate(latlons)]
-    plan = {
-        "fileType": "Plan", "version": 1, "groundStation": "sightlink",
-        "mission": {"version": 2, "firmwareType": 3, "vehicleType": 10, "cruiseSpeed": 1,
-                    "hoverSpeed": 1, "items": items,
-                    "plannedHomePosition": [float(home[0]), float(home[1]), alt]},
-        "geoFence": {"version": 2, "circles": [], "polygons": []},
-        "rallyPoints": {"version": 2, "points": []},
-    }
-    Path(path).write_text(json.dumps(plan, indent=2))
+    except ValueError as exc:
+        raise SightlinkError(f"cannot write {path}: {exc}") from None

@@ -51,7 +51,7 @@ def plot_check(world: World, vehicles, units, check: NetworkCheck, path: str,
              f"λ₂(G_A) = {_lam(check.lambda2_relay)}, λ₂(G) = {_lam(check.lambda2_union)}")
     fig, ax = figure(world, title)
     _network(ax, q, r, check)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="best", fontsize=7)
     return save(fig, path)
 
 
@@ -81,7 +81,7 @@ def plot_recovery(world: World, vehicles, units, res: Recovery, path: str,
         ax.scatter(res.vehicles[moved, 0], res.vehicles[moved, 1], marker="^", s=70,
                    facecolors="white", edgecolors=COLOURS["vehicle"], lw=1.5, zorder=6,
                    label="after moving")
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="best", fontsize=7)
     return save(fig, path)
 
 
@@ -107,6 +107,14 @@ def plot_placement(world: World, units, pl: Placement, path: str) -> str:
                         zorder=8)
     points(ax, r, "unit", annotate=True)
     if pl.patrol is not None:
+        # the component graph G_A^CC (Fig. 3.5c): motion costs between the polygons
+        anchors = [np.asarray(n.representative_point().coords[0]) for n in pl.patrol.nodes]
+        for a in range(len(anchors)):
+            for b in range(a + 1, len(anchors)):
+                (xa, ya), (xb, yb) = anchors[a], anchors[b]
+                ax2.plot([xa, xb], [ya, yb], color="grey", lw=0.6, ls="--", zorder=4)
+                ax2.annotate(f"{pl.patrol.costs[a, b]:.0f}", ((xa + xb) / 2, (ya + yb) / 2),
+                             fontsize=6, color="dimgrey", zorder=8)
         for node, (kind, _) in zip(pl.patrol.nodes, pl.patrol.node_kind):
             if kind == "component":
                 ax2.add_patch(polygon_patch(node, facecolor=COLOURS["visible"], alpha=0.2,
@@ -128,5 +136,5 @@ def plot_placement(world: World, units, pl: Placement, path: str) -> str:
         p = pl.patrol.path
         ax2.plot(p[:, 0], p[:, 1], color=COLOURS["path"], lw=2, zorder=5,
                  label=f"patrol ({pl.patrol.cost:.1f} m)")
-        ax2.legend(loc="upper right", fontsize=7)
+        ax2.legend(loc="best", fontsize=7)
     return save(fig, path)

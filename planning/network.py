@@ -47,6 +47,7 @@ __all__ = [
     "validate_range",
     "evaluate_graphs",
     "prepare_state",
+    "as_points_or_empty",
 ]
 
 
@@ -158,7 +159,9 @@ def laplacian_lambda2(adj: np.ndarray, connected: bool | None = None) -> float |
     # only the second-smallest eigenvalue: LAPACK's selected-eigenvalue driver, ~4x faster
     lam = float(eigh(lap, eigvals_only=True, subset_by_index=[1, 1])[0])
     # a disconnected graph's λ₂ is 0 up to round-off: report exactly 0
-    return 0.0 if abs(lam) < 1e-9 * max(1.0, float(a.sum(axis=1).max())) else lam
+    if abs(lam) < 1e-9 * max(1.0, float(a.sum(axis=1).max())):
+        return 0.0
+    return float(f"{lam:.12g}")  # 2 rather than 1.9999999999999998: round-off is not news
 
 
 def components_of(adj: np.ndarray) -> tuple[tuple[int, ...], ...]:
@@ -231,11 +234,19 @@ def check_network(world: World, vehicles, units, range: float | None = None) -> 
 
 def prepare_state(world: World, vehicles, units) -> tuple[np.ndarray, np.ndarray]:
     """Validated (n, 2) vehicle and (m, 2) unit arrays in free space; n >= 1."""
-    q = as_points(vehicles, "vehicle") if np.size(vehicles) else np.zeros((0, 2))
-    r = as_points(units, "unit") if np.size(units) else np.zeros((0, 2))
+    q, r = as_points_or_empty(vehicles, "vehicle"), as_points_or_empty(units, "unit")
     if len(q) == 0:
         raise SightlinkError("at least one vehicle is needed")
     require_free(world, q, "vehicle")
     if len(r):
         require_free(world, r, "unit")
     return q, r
+
+
+def as_points_or_empty(value, what: str) -> np.ndarray:
+    """`as_points`, but an empty list is (0, 2) rather than an error."""
+    try:
+        empty = len(value) == 0
+    except TypeError:
+        empty = False
+    return np.zeros((0, 2)) if empty else as_points(value, what)

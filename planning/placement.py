@@ -49,7 +49,7 @@ from shapely.geometry.base import BaseGeometry
 from shapely.ops import polylabel
 
 from planning.errors import SightlinkError
-from planning.network import components_of, relay_adjacency, validate_range
+from planning.network import as_points_or_empty, components_of, relay_adjacency, validate_range
 from planning.visibility import visible
 from planning.recovery import (
     MotionPlanner,
@@ -59,7 +59,7 @@ from planning.recovery import (
     polygon_parts,
     region_margin,
 )
-from planning.world import World, as_points, require_free
+from planning.world import World, require_free
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +120,8 @@ class Patrol:
     `nodes` are the component polygons P_C (eq. 3.12) then the uncovered regions Γ^U;
     `node_kind[k]` says which ("component" with the vehicle indices, or "region" with the
     region index). `path` is the realised closed collision-free path (None if a leg was
-    unreachable), `cost` its length and `tour_cost` the Christofides tour on the costs.
+    unreachable), `cost` its length and `tour_cost` the Christofides tour on `costs`, the
+    motion costs between the polygons (the component graph G_A^CC, eq. 3.13).
     """
 
     nodes: tuple[BaseGeometry, ...]
@@ -129,6 +130,7 @@ class Patrol:
     path: np.ndarray | None
     cost: float
     tour_cost: float
+    costs: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -315,23 +317,22 @@ def _tour_order(cost: np.ndarray) -> tuple[tuple[int, ...], float]:
 
 
 def patrol_tour(nodes: list[BaseGeometry], planner: MotionPlanner
-                ) -> tuple[tuple[int, ...], np.ndarray | None, float, float]:
+                ) -> tuple[tuple[int, ...], np.ndarray | None, float, float, np.ndarray]:
     """Christofides order over `nodes` and a closed path touching each (eq. 3.12–3.13).
 
-    Returns (order, path or None, realised length, tour cost).
+    Returns (order, path or None, realised length, tour cost, the cost matrix).
     """
     k = len(nodes)
-    cost = np.zeros((k, k))
-    region_cost = getattr(planner, "region_cost", None)
-    for a in range(k):
-        for b in range(a + 1, k):
-            if region_cost is not None:
-                c = region_cost(nodes[a], nodes[b])
-            else:  # a planner without set-to-set costs: from a point of a into b
+    region_costs = getattr(planner, "region_costs", None)
+    if region_costs is not None:
+        cost = np.asarray(region_costs(nodes), dtype=float)
+    else:  # a planner without set-to-set costs: from a point of one polygon into the other
+        cost = np.zeros((k, k))
+        for a in range(k):
+            for b in range(a + 1, k):
                 start = np.asarray(nodes[a].point_on_surface().coords[0])
                 plan = planner(start, nodes[b])
-                c = plan.cost if plan is not None else np.inf
-            cost[a, b] = cost[b, a] = c
+                cost[a, b] = cost[b, a] = plan.cost if plan is not None else np.inf
     # an unreachable pair (free space in pieces) must still be a number for Christofides
     big = 1e3 * (float(cost[np.isfinite(cost)].max(initial=0.0)) + 1.0)
     order, tour_cost = _tour_order(np.where(np.isfinite(cost), cost, big))
@@ -353,7 +354,7 @@ def patrol_tour(nodes: list[BaseGeometry], planner: MotionPlanner
                 starts.append(path[-1])
     if best[0] is None:
         log.warning("patrol: some polygon is unreachable")
-    return order, best[0], float(best[1]), tour_cost
+    return order, best[0], float(best[1]), tour_cost, cost
 
 
 def _realise(planner: MotionPlanner, nodes: list[BaseGeometry], order: tuple[int, ...],
@@ -399,7 +400,7 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
     SightlinkError
         No units, n < 1, a unit outside free space, a bad range.
     """
-    r = as_points(units, "unit") if np.size(units) else np.zeros((0, 2))
+    r = as_points_or_empty(units, "unit")
     if len(r) == 0:
         raise SightlinkError("at least one unit is needed")
     require_free(world, r, "unit")
@@ -441,8 +442,8 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
     patrol = None
     if len(nodes) > 1 and placed < n:
         planner = planner or VisibilityGraphPlanner(world)
-        order, path, length, tour_cost = patrol_tour(nodes, planner)
-        patrol = Patrol(tuple(nodes), tuple(kinds), order, path, length, tour_cost)
+        order, path, length, tour_cost, costs = patrol_tour(nodes, planner)
+        patrol = Patrol(tuple(nodes), tuple(kinds), order, path, length, tour_cost, costs)
         start = path[0] if path is not None else np.asarray(nodes[order[0]].point_on_surface().coords[0])
         assignments.append(Assignment(placed, None, np.asarray(start, dtype=float), patrol=True))
     elif len(nodes) > 1:

@@ -210,10 +210,11 @@ class VisibilityGraphPlanner:
         rest = np.flatnonzero(~inside)
         if len(rest) and len(edges):
             cand = _closest_on_edges(nodes[rest], edges)              # (r, K, 2)
-            src = np.repeat(nodes[rest], edges.shape[0], axis=0)
-            ok = np.asarray(visible_pairs(self.world, src, cand.reshape(-1, 2)), bool)
-            d = np.where(ok.reshape(len(rest), -1),
-                         np.linalg.norm(cand - nodes[rest][:, None, :], axis=2), np.inf)
+            # one visibility fan per node answers all its K candidates at once, several
+            # times faster than K separate segment tests
+            ok = np.stack([np.asarray(visible(self.world, nodes[i][None, :], cand[k]), bool)[0]
+                           for k, i in enumerate(rest)])
+            d = np.where(ok, np.linalg.norm(cand - nodes[rest][:, None, :], axis=2), np.inf)
             k = np.argmin(d, axis=1)
             best[rest] = d[np.arange(len(rest)), k]
             point[rest] = cand[np.arange(len(rest)), k]
@@ -260,30 +261,65 @@ class VisibilityGraphPlanner:
         """Length of the straight visible leg from every world vertex to `region` (inf: none)."""
         return self._last_leg(self.nodes, region, _region_edges(region))[0]
 
+    def region_costs(self, regions: list[BaseGeometry]) -> np.ndarray:
+        """(k, k) lengths of the shortest collision-free paths between the regions.
+
+        A shortest path from region a to region b is either one straight visible leg, or
+        a straight leg from a to a first world vertex, graph edges, and a straight leg from
+        a last world vertex to b; both are evaluated exactly (as in `__call__`).
+        """
+        k = len(regions)
+        near: dict[int, np.ndarray] = {}
+
+        def dist(i: int) -> np.ndarray:  # computed once per region, and only if needed
+            if i not in near:
+                near[i] = self.node_distances(regions[i]) if len(self.nodes) else np.zeros(0)
+            return near[i]
+
+        cost = np.zeros((k, k))
+        for a in range(k):
+            for b in range(a + 1, k):
+                if not regions[a].intersects(regions[b]):
+                    cost[a, b] = cost[b, a] = self._pair_cost(regions[a], regions[b],
+                                                              dist(a), dist(b))
+        return cost
+
     def region_cost(self, a: BaseGeometry, b: BaseGeometry) -> float:
         """Length of the shortest collision-free path from some point of `a` to some of `b`."""
+        return float(self.region_costs([a, b])[0, 1])
+
+    def _pair_cost(self, a: BaseGeometry, b: BaseGeometry, da: np.ndarray, db: np.ndarray
+                   ) -> float:
         if a.intersects(b):
             return 0.0
         best = np.inf
-        if len(self.nodes):
-            da, db = self.node_distances(a), self.node_distances(b)
-            ia, ib = np.flatnonzero(np.isfinite(da)), np.flatnonzero(np.isfinite(db))
-            if len(ia) and len(ib):
-                best = float((da[ia, None] + self._dist[np.ix_(ia, ib)] + db[None, ib]).min())
+        ia, ib = np.flatnonzero(np.isfinite(da)), np.flatnonzero(np.isfinite(db))
+        if len(ia) and len(ib):
+            best = float((da[ia, None] + self._dist[np.ix_(ia, ib)] + db[None, ib]).min())
+        if best <= a.distance(b):
+            return best  # no straight leg can be shorter than the gap
         # a straight leg with no bend: one end is a vertex of one region, the other the
-        # clamped projection onto an edge of the other region
+        # clamped projection onto an edge of the other; test the candidates shortest first
+        # and stop at the first visible one
+        src, dst = [], []
         for p, q in ((a, b), (b, a)):
             verts = _region_edges(p)[:, 0, :]
             edges = _region_edges(q)
             if len(verts) and len(edges):
                 cand = _closest_on_edges(verts, edges)
-                d = np.linalg.norm(cand - verts[:, None, :], axis=2)
-                mask = d < best
-                if mask.any():
-                    src = np.broadcast_to(verts[:, None, :], cand.shape)[mask]
-                    ok = np.asarray(visible_pairs(self.world, src, cand[mask]), bool)
-                    if ok.any():
-                        best = min(best, float(d[mask][ok].min()))
+                src.append(np.broadcast_to(verts[:, None, :], cand.shape).reshape(-1, 2))
+                dst.append(cand.reshape(-1, 2))
+        if not src:
+            return best
+        src, dst = np.concatenate(src), np.concatenate(dst)
+        d = np.linalg.norm(dst - src, axis=1)
+        keep = np.flatnonzero(d < best)
+        keep = keep[np.argsort(d[keep], kind="stable")]
+        for c in range(0, len(keep), 256):
+            batch = keep[c:c + 256]
+            ok = np.asarray(visible_pairs(self.world, src[batch], dst[batch]), bool)
+            if ok.any():
+                return min(best, float(d[batch][ok].min()))
         return best
 
 

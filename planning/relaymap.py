@@ -37,12 +37,16 @@ import json
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import BinaryIO, Callable
+from typing import TYPE_CHECKING, BinaryIO, Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from planning.errors import SightlinkError
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
+
+if TYPE_CHECKING:
+    from planning.world import World
 
 log = logging.getLogger(__name__)
 
@@ -84,13 +88,13 @@ class Grid:
         return len(self.points)
 
 
-def default_step(world) -> float:
+def default_step(world: World) -> float:
     """The default grid step: the longer side of the bounding box over 32 (≈ 1,000 cells)."""
     minx, miny, maxx, maxy = world.bounds
     return max(maxx - minx, maxy - miny) / 32.0
 
 
-def make_grid(world, step: float | None = None, *, force: bool = False, max_nodes: int = MAX_NODES) -> Grid:
+def make_grid(world: World, step: float | None = None, *, force: bool = False, max_nodes: int = MAX_NODES) -> Grid:
     """The grid of `world` with cell side `step` (default :func:`default_step`).
 
     Raises
@@ -131,7 +135,7 @@ def make_grid(world, step: float | None = None, *, force: bool = False, max_node
                 points=points, cells=cells.astype(np.int64))
 
 
-def world_hash(world) -> str:
+def world_hash(world: World) -> str:
     """Hash of what a map depends on in the world: geometry and obstacle properties."""
     h = hashlib.sha256(world.digest.encode())
     h.update(json.dumps(list(world.obstacle_properties), sort_keys=True, default=str).encode())
@@ -170,7 +174,7 @@ class CommunicationMap:
     are (M+1, n) arrays as described in the module docstring.
     """
 
-    world: object = field(repr=False)
+    world: World = field(repr=False)
     operator: tuple[float, float]
     model: LinkModel
     grid: Grid = field(repr=False)
@@ -182,8 +186,8 @@ class CommunicationMap:
     @classmethod
     def build(
         cls,
-        world,
-        operator,
+        world: World,
+        operator: ArrayLike,
         model: LinkModel,
         grid: Grid,
         max_relays: int,
@@ -212,6 +216,8 @@ class CommunicationMap:
         n = len(P)
         c0 = link_costs_from(world, model, s, P)
         stream = False
+        if costs is not None and np.shape(costs) != (n, n):
+            raise ValueError(f"costs must be an ({n}, {n}) matrix, got {np.shape(costs)}")
         if M > 0 and costs is None:
             if n * n * 8 <= DENSE_BYTES:
                 log.info("communication map: link costs for %d grid nodes (%d pairs)", n, n * (n - 1) // 2)
@@ -231,7 +237,9 @@ class CommunicationMap:
             parent[k] = parent[k - 1]
             if stream:
                 def block(v0, v1, F, _P=P):
-                    return cost_matrix(world, model, _P[v0:v1], _P[F])
+                    c = cost_matrix(world, model, _P[v0:v1], _P[F])
+                    c[F[None, :] == np.arange(v0, v1)[:, None]] = np.inf  # no link to itself
+                    return c
                 _relax(dist[k - 1], block, frontier, dist[k], parent[k],
                        progress=(lambda f, k=k: progress(f"layer {k + 1} of {M + 1}", f)) if progress else None)
             else:
@@ -244,7 +252,7 @@ class CommunicationMap:
                    max_relays=M, dist=dist, parent=parent)
 
     # ------------------------------------------------------------------ queries
-    def chain(self, unit, k: int | None = None) -> Chain:
+    def chain(self, unit: ArrayLike, k: int | None = None) -> Chain:
         """The optimal chain to `unit` (any position in free space) with at most k ≤ M relays.
 
         Raises
@@ -252,16 +260,21 @@ class CommunicationMap:
         SightlinkError
             unit outside free space, k < 0 or k > M.
         """
-        from planning.world import require_free
+        from planning.world import as_points, require_free
 
-        r = require_free(self.world, unit, "unit")[0]
+        pts = as_points(unit, "unit")
+        if len(pts) != 1:
+            raise SightlinkError(f"a chain serves one unit, got {len(pts)} positions")
+        r = pts[0]
+        at = self._node_at(r)
+        if at < 0:  # grid nodes are in free space by construction
+            require_free(self.world, r, "unit")
         k = self.max_relays if k is None else _check_relays(k, "relays")
         if k > self.max_relays:
             raise SightlinkError(f"{k} relays asked but the communication map was built for at most "
                                  f"{self.max_relays}; rebuild it with --relays {k}")
         s = np.asarray(self.operator)
         P = self.grid.points
-        at = self._node_at(r)
         if at >= 0:
             # a unit on a grid node is in the map already (the dissertation's chain extraction)
             best, last = float(self.dist[0, at]), -1

@@ -39,10 +39,16 @@ import logging
 import math
 from dataclasses import dataclass, field
 
+from typing import TYPE_CHECKING, Callable
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from planning.errors import SightlinkError
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
+
+if TYPE_CHECKING:
+    from planning.world import World
 
 log = logging.getLogger(__name__)
 
@@ -87,8 +93,8 @@ class TreeCosts:
     grid_grid: np.ndarray
 
 
-def tree_costs(world, operator, units, model: LinkModel, points: np.ndarray,
-               grid_grid: np.ndarray | None = None, progress=None) -> TreeCosts:
+def tree_costs(world: World, operator: ArrayLike, units: ArrayLike, model: LinkModel, points: np.ndarray,
+               grid_grid: np.ndarray | None = None, progress: Callable[[str, float], None] | None = None) -> TreeCosts:
     """Every link cost of the tree problem on grid `points` (checks positions are free).
 
     `progress`, if given, is called as progress(stage, fraction) while the grid costs are built.
@@ -113,8 +119,9 @@ def tree_costs(world, operator, units, model: LinkModel, points: np.ndarray,
     return TreeCosts(op_grid, op_unit, grid_unit, grid_grid)
 
 
-def relay_tree(world, operator, units, model: LinkModel, points: np.ndarray, max_relays: int,
-               method: str = "exact", costs: TreeCosts | None = None, progress=None) -> Tree:
+def relay_tree(world: World, operator: ArrayLike, units: ArrayLike, model: LinkModel, points: np.ndarray,
+               max_relays: int, method: str = "exact", costs: TreeCosts | None = None,
+               progress: Callable[[str, float], None] | None = None) -> Tree:
     """The least-cost relay tree (Problem 2) on grid `points` with at most `max_relays` relays.
 
     `method` is ``exact`` (:func:`relay_tree_exact`) or ``enumerate`` (Algorithm 2).
@@ -328,7 +335,7 @@ def _minplus_rows(C: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 # ---------------------------------------------------------------------- result
-def _make_tree(world, model, operator, U, P, M, method, edges, costs: TreeCosts) -> Tree:
+def _make_tree(world: World, model, operator, U, P, M, method, edges, costs: TreeCosts) -> Tree:
     s = np.asarray(operator, float).reshape(2)
     op = (float(s[0]), float(s[1]))
     if edges is None:

@@ -149,6 +149,7 @@ class RoverDaemon:
         self.published = 0
         self._order: RelocationOrder | None = None
         self._order_task: asyncio.Task | None = None
+        self._order_lock = asyncio.Lock()
         self._transport_up = False
         self._alive = time.monotonic()
 
@@ -236,14 +237,17 @@ class RoverDaemon:
         was_up = None
         while not stop.is_set():
             self._alive = time.monotonic()
-            state = self.state()
-            up = Link.ZENOH in state.links
-            if up != was_up:
-                # no peers at start is normal; losing them afterwards is worth a warning
-                log.log(logging.WARNING if was_up else logging.INFO, "zenoh %s",
-                        "connected" if up else "has no peers")
-                was_up = up
-            await self._publish(self.keys.state(self.me), state)
+            try:
+                state = self.state()
+                up = Link.ZENOH in state.links
+                if up != was_up:
+                    # no peers at start is normal; losing them afterwards is worth a warning
+                    log.log(logging.WARNING if was_up else logging.INFO, "zenoh %s",
+                            "connected" if up else "has no peers")
+                    was_up = up
+                await self._publish(self.keys.state(self.me), state)
+            except Exception:  # noqa: BLE001 - a bad reading must not end the state stream
+                log.exception("vehicle state not published")
             await asyncio.sleep(period)
 
     async def _publish(self, key: str, message) -> None:
@@ -271,7 +275,8 @@ class RoverDaemon:
             return self._sealed(OrderAck(part.order_id, self.me, got.received, got.parts, False))
         if isinstance(got, PartsMismatch):
             return self._refuse(part.order_id, RefusalReason.BAD_PARTS)
-        return await self._accept(got)
+        async with self._order_lock:  # one order at a time reaches the autopilot
+            return await self._accept(got)
 
     def _sealed(self, message) -> Reply:
         return Reply(self.signer.seal(message))

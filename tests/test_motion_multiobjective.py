@@ -139,3 +139,31 @@ def test_cooperative_rewards_propagate_down_the_tree():
         for v in range(1, p.n):
             want = p.objective.combine(p.cost[p.parent[v]], p.arc[v]) + p.adjust[v]
             np.testing.assert_allclose(p.cost[v], want, atol=1e-9)
+
+
+def test_sight_test_agrees_with_the_los_kernel():
+    from planning.motion.objectives import SightTest
+
+    world = load_world("urban")
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 240, (3000, 2)) * [1, 0.75]
+    pts = pts[world.contains(pts)]
+    unit = np.array([120.0, 110.0])
+    test = SightTest(world, unit, 60.0)
+    ours = test.seen(pts)
+    ref = visible(world, pts, unit[None])[:, 0] & (np.hypot(*(pts - unit).T) <= 60.0)
+    assert ours.any() and (ours == ref).mean() > 0.999
+
+
+def test_time_and_clearance_components_by_hand():
+    from planning.motion.objectives import Clearance, Time
+
+    world = load_world("field")
+    rs = make_space("reedsshepp", 2.0)
+    back = rs.steer(np.array([10.0, 10.0, 0.0]), np.array([4.0, 10.0, 0.0]))  # 6 m straight back
+    assert Time(speed=2.0, reverse_factor=2.0).local(back, None)[0] == pytest.approx(6.0)
+    val = ValidityChecker(world, rs, 0.0)
+    obj = Objective([Length(), Clearance(val, scale=5.0)], method="weighted")
+    c = obj.motion_cost(back)[0]
+    # the closest point of the motion to the boundary is at 4 m from x = 0
+    assert c[0] == pytest.approx(6.0) and c[1] == pytest.approx(5.0 / (5.0 + 4.0), abs=1e-6)

@@ -110,11 +110,14 @@ def sample_in(poly, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.asarray(out[:n]).reshape(-1, 2)
 
 
-def path_is_free(free, path: np.ndarray) -> bool:
+def path_is_free(free, path: np.ndarray, tol: float = 1e-7) -> bool:
+    """Every leg in free space. Shortest paths run along obstacle edges, where a floating
+    point segment strays 1e-15 m into the obstacle: so free space is widened by `tol`."""
     path = np.asarray(path, float).reshape(-1, 2)
+    wide = free.buffer(tol)
     if len(path) == 1:
-        return bool(free.covers(Point(path[0])))
-    return all(los(free, a, b)[0, 0] for a, b in zip(path[:-1], path[1:]))
+        return bool(wide.covers(Point(path[0])))
+    return bool(shapely.covers(wide, shapely.linestrings(np.stack([path[:-1], path[1:]], 1))).all())
 
 
 def path_length(path: np.ndarray) -> float:
@@ -149,3 +152,36 @@ def strayed_state(rng: np.random.Generator, n: int, m: int, rad: float | None = 
             if not los(free, q, r[j], rad).any():
                 break
     return world, free, q, r
+
+
+def chained_fleet(free, bounds, n: int, m: int, rad: float | None, strays: int,
+                  rng: np.random.Generator):
+    """Vehicles drawn one by one, each in sight of an earlier one (a connected relay
+    network), units each in sight of some vehicle, then `strays` units redrawn out of sight."""
+    x0, y0, x1, y1 = bounds
+
+    def draw():
+        while True:
+            p = rng.uniform((x0, y0), (x1, y1))
+            if free.buffer(-1e-3).contains(Point(p)):
+                return p
+
+    q = [draw()]
+    while len(q) < n:
+        p = draw()
+        if los(free, p, np.asarray(q), rad).any():
+            q.append(p)
+    q = np.asarray(q)
+    r = []
+    while len(r) < m:
+        p = draw()
+        if los(free, q, p, rad).any():
+            r.append(p)
+    r = np.asarray(r)
+    for j in range(strays):
+        for _ in range(500):
+            p = draw()
+            if not los(free, q, p, rad).any():
+                r[j] = p
+                break
+    return q, r

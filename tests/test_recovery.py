@@ -20,6 +20,7 @@ from planning.world import World
 from test_network_brute import (
     bfs_components,
     brute_valid,
+    chained_fleet,
     free_points,
     los,
     path_is_free,
@@ -248,3 +249,17 @@ def test_car_like_rrtstar_plugs_in_as_the_planner():
     # and its cost is no shorter than the exact shortest path for a point robot
     exact = recover(world, q, r).moves[0].motion_cost
     assert mv.motion_cost >= exact - 1e-6
+
+
+@pytest.mark.parametrize("name,rad,seed", [("cluttered", 40.0, 11), ("urban", None, 12),
+                                           ("urban", 60.0, 13)])
+def test_recovery_on_builtin_worlds_is_sound(name, rad, seed):
+    from planning.world import load_world
+
+    world = load_world(name)
+    free = world.free_space
+    rng = np.random.default_rng(seed)
+    q, r = chained_fleet(free, world.bounds, 6, 12, rad, 3, rng)
+    res = recover(world, q, r, range=rad)
+    assert res.initial.disconnected_units
+    _replay_check(world, free, q, r, res, rad, rng)

@@ -61,12 +61,28 @@ def ref_cost(world: World, model: LinkModel, a, b) -> float:
     return 10 ** ((loss - budget) / 10) if loss <= budget else math.inf
 
 
+_REF_GRAPHS: dict = {}
+
+
+def ref_graph(world, model, s, P):
+    """Reference link costs operator → grid and grid ↔ grid, memoised per case."""
+    key = (id(world), model, tuple(s), len(P))
+    if key not in _REF_GRAPHS:
+        n = len(P)
+        c_s = [ref_cost(world, model, s, P[i]) for i in range(n)]
+        c = [[math.inf] * n for _ in range(n)]
+        for i in range(n):
+            for j in range(i + 1, n):
+                c[i][j] = c[j][i] = ref_cost(world, model, P[i], P[j])
+        _REF_GRAPHS[key] = (world, c_s, c)  # the world is kept so that its id stays unique
+    return _REF_GRAPHS[key][1:]
+
+
 def ref_chain_cost(world, model, s, P, r, k) -> float:
     """Hop-limited Bellman–Ford: least cost s → (≤ k grid relays) → r, plain Python."""
     n = len(P)
-    c_s = [ref_cost(world, model, s, P[i]) for i in range(n)]
+    c_s, c = ref_graph(world, model, s, P)
     c_r = [ref_cost(world, model, P[i], r) for i in range(n)]
-    c = [[ref_cost(world, model, P[i], P[j]) if i != j else math.inf for j in range(n)] for i in range(n)]
     best = ref_cost(world, model, s, r)
     d = list(c_s)  # chains ending at grid node v with at most 0 relays before it
     for hop in range(k):
@@ -78,8 +94,9 @@ def ref_chain_cost(world, model, s, P, r, k) -> float:
 def ref_hops(world, model, s, P) -> list[float]:
     """Fewest links from the operator to each grid node (breadth first over finite links)."""
     n = len(P)
+    c_s, c = ref_graph(world, model, s, P)
     hops = [math.inf] * n
-    frontier = [i for i in range(n) if math.isfinite(ref_cost(world, model, s, P[i]))]
+    frontier = [i for i in range(n) if math.isfinite(c_s[i])]
     for i in frontier:
         hops[i] = 1
     h = 1
@@ -88,7 +105,7 @@ def ref_hops(world, model, s, P) -> list[float]:
         nxt = []
         for u in frontier:
             for v in range(n):
-                if hops[v] == math.inf and math.isfinite(ref_cost(world, model, P[u], P[v])):
+                if hops[v] == math.inf and math.isfinite(c[u][v]):
                     hops[v] = h
                     nxt.append(v)
         frontier = nxt
@@ -271,3 +288,19 @@ def test_streaming_build_equals_dense_build(monkeypatch):
     np.testing.assert_allclose(streamed.dist[np.isfinite(cmap.dist)], cmap.dist[np.isfinite(cmap.dist)], rtol=1e-12)
     for r in free_points(world, 4, rng):
         assert np.isclose(streamed.chain(r, 2).cost, cmap.chain(r, 2).cost, rtol=1e-12) or not cmap.chain(r, 2).feasible
+
+
+@pytest.mark.parametrize("kind", list(MODELS))
+@pytest.mark.parametrize("seed", [2, 3])
+def test_chains_in_degenerate_worlds(kind, seed):
+    """Whole-metre vertices and grid centres in line with them: grazing lines everywhere."""
+    world = random_world(seed, n_obstacles=5, grid=True)
+    model = MODELS[kind]
+    grid = make_grid(world, 10.0)
+    rng = np.random.default_rng(seed)
+    s = free_points(world, 1, rng, grid=True)[0]
+    cmap = CommunicationMap.build(world, s, model, grid, 2)
+    for r in free_points(world, 3, rng, grid=True):
+        for k in range(3):
+            got, want = cmap.chain(r, k).cost, ref_chain_cost(world, model, s, grid.points, r, k)
+            assert (math.isinf(got) and math.isinf(want)) or np.isclose(got, want, rtol=1e-9), (r, k)

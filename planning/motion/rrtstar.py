@@ -288,21 +288,30 @@ class RRTStar:
         return idx[self.alive[idx]]
 
     def nearest(self, x: np.ndarray) -> tuple[int, Steering]:
-        """The node whose steering length *to* x is smallest, and that steering."""
-        cand = self._candidates(x, 8 if self.space.kind != "point" else 1)
+        """The node whose steering length *to* x is smallest, and that steering.
+
+        The Euclidean distance is a lower bound of every steering length: the exact lengths
+        of the 32 Euclidean-nearest nodes are computed, and, while some node further out
+        could still be closer in steering length, up to 256 nearest in all (beyond that the
+        answer is the best of those 256, a bounded-cost approximation).
+        """
+        if self.space.kind == "point":
+            cand = self._candidates(x, 1)
+            st = self.space.steer(self.states[cand], x)
+            return int(cand[0]), st
+        cand = self._candidates(x, 32)
         st = self.space.steer(self.states[cand], x)
-        length = st.length
-        j = int(np.argmin(length))
-        if self.space.kind != "point":
-            # Euclidean distance is a lower bound: every node closer than the best exact
-            # length is a candidate
-            more = self._index.ball(self.states, self.n, x[:2], float(length[j]))
-            more = more[self.alive[more]]
-            more = np.setdiff1d(more, cand)
+        j = int(np.argmin(st.length))
+        best = float(st.length[j])
+        far = np.hypot(*(self.states[cand[-1], :2] - x[:2]))
+        if len(cand) == 32 and far < best:
+            more = self._candidates(x, 256)
+            more = more[np.hypot(*(self.states[more, :2] - x[:2]).T) < best]
+            more = more[~np.isin(more, cand)]
             if more.size:
                 st2 = self.space.steer(self.states[more], x)
                 j2 = int(np.argmin(st2.length))
-                if st2.length[j2] < length[j]:
+                if st2.length[j2] < best:
                     return int(more[j2]), st2.take([j2])
         return int(cand[j]), st.take([j])
 

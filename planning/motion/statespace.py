@@ -387,20 +387,30 @@ _CODE = {"L": LEFT, "S": STRAIGHT, "R": RIGHT}
 
 
 def _rs_candidates(x, y, phi):
-    """Yield (ok, kinds tuple, lengths list) for every Reeds-Shepp candidate word."""
+    """Yield (ok, kinds tuple, lengths list) for every Reeds-Shepp candidate word.
+
+    Each primitive is evaluated once on all its symmetric variants stacked together.
+    """
+    K = x.shape[0]
     xb = x * np.cos(phi) + y * np.sin(phi)
     yb = x * np.sin(phi) - y * np.cos(phi)
     for prim, word, backwards in _RS_PRIMITIVES:
-        for back in (False, True) if backwards else (False,):
+        combos = [(back, flip, refl) for back in ((False, True) if backwards else (False,))
+                  for flip, refl in ((False, False), (True, False), (False, True), (True, True))]
+        X, Y, P = [], [], []
+        for back, flip, refl in combos:
             bx, by = (xb, yb) if back else (x, y)
-            for flip, refl in ((False, False), (True, False), (False, True), (True, True)):
-                ok, segs = prim(-bx if flip else bx, -by if refl else by, -phi if flip != refl else phi)
-                kinds = [_CODE[c] * (-1 if refl else 1) for c in word]
-                if flip:
-                    segs = [-s for s in segs]
-                if back:
-                    kinds, segs = kinds[::-1], segs[::-1]
-                yield ok, kinds, segs
+            X.append(-bx if flip else bx)
+            Y.append(-by if refl else by)
+            P.append(-phi if flip != refl else phi)
+        ok, segs = prim(np.concatenate(X), np.concatenate(Y), np.concatenate(P))
+        for i, (back, flip, refl) in enumerate(combos):
+            sl = slice(i * K, (i + 1) * K)
+            kinds = [_CODE[c] * (-1 if refl else 1) for c in word]
+            part = [(-sg[sl] if flip else sg[sl]) for sg in segs]
+            if back:
+                kinds, part = kinds[::-1], part[::-1]
+            yield ok[sl], kinds, part
 
 
 class ReedsSheppSpace(StateSpace):
@@ -424,21 +434,18 @@ class ReedsSheppSpace(StateSpace):
         y = (-s * dx + c * dy) / r
         phi = b[:, 2] - a[:, 2]
         K = a.shape[0]
-        best = np.full(K, np.inf)
+        with np.errstate(invalid="ignore"):
+            cands = list(_rs_candidates(x, y, phi))
+        totals = np.stack([np.where(ok, sum(np.abs(sg) for sg in segs), np.inf) for ok, _, segs in cands])
+        win = np.argmin(totals, axis=0)  # first shortest candidate per pair
         kinds = np.zeros((K, 5), np.int8)
         lengths = np.zeros((K, 5))
-        with np.errstate(invalid="ignore"):
-            for ok, ks, segs in _rs_candidates(x, y, phi):
-                total = sum(np.abs(sg) for sg in segs)
-                better = ok & (total < best)
-                if not better.any():
-                    continue
-                best[better] = total[better]
-                n = len(ks)
-                kinds[better] = 0
-                kinds[better, :n] = ks
-                lengths[better] = 0.0
-                lengths[better, :n] = np.stack(segs, 1)[better]
+        for c in np.unique(win):
+            rows = np.flatnonzero(win == c)
+            _, ks, segs = cands[c]
+            n = len(ks)
+            kinds[rows, :n] = ks
+            lengths[rows, :n] = np.stack([sg[rows] for sg in segs], 1)
         return Steering(a.copy(), kinds, lengths * r, r)
 
 

@@ -58,6 +58,7 @@ class Rig:
         self.tmp = tmp
         self.sim_port = free_port()
         self.zenoh_port = free_port()
+        self.gs_port = free_port()  # a ground station that listens; the daemon connects to it
         self.key = os.urandom(32)
         self.key_file = tmp / "fleet.key"
         self.key_file.write_text(self.key.hex())
@@ -69,7 +70,8 @@ class Rig:
         self.config = tmp / "rover.toml"
         self.config.write_text(config_text(
             1, FLEET, WORLD, f"tcp:127.0.0.1:{self.sim_port}", key_file="fleet.key",
-            listen=[f"tcp/127.0.0.1:{self.zenoh_port}"], state_rate_hz=5, link_timeout_s=1.5,
+            listen=[f"tcp/127.0.0.1:{self.zenoh_port}"], connect=[f"tcp/127.0.0.1:{self.gs_port}"],
+            state_rate_hz=5, link_timeout_s=1.5,
             arrival_tolerance_m=1.0, method=method))
         self.notify_path = str(tmp / "notify.sock")
         self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -137,9 +139,11 @@ class Rig:
         s = self.watch().state
         return s.x, s.y
 
-    def gs(self, *args: str, key_file: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-        cmd = [sys.executable, "-m", "groundstation.cli", "fleet", *args,
-               "--connect", f"tcp/127.0.0.1:{self.zenoh_port}", "--fleet", FLEET,
+    def gs(self, *args: str, key_file: Path | None = None, timeout: float = 120,
+           listen: bool = False) -> subprocess.CompletedProcess:
+        where = (["--listen", f"tcp/127.0.0.1:{self.gs_port}"] if listen
+                 else ["--connect", f"tcp/127.0.0.1:{self.zenoh_port}"])
+        cmd = [sys.executable, "-m", "groundstation.cli", "fleet", *args, *where, "--fleet", FLEET,
                "--key-file", str(key_file or self.key_file)]
         return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
@@ -284,6 +288,31 @@ def test_fleet_status_table(rig):
     lines = out.stdout.splitlines()
     assert lines[0] == f"fleet {FLEET}: 1 vehicle(s)"
     assert lines[2].split()[0] == "1"
+
+
+def test_one_client_can_follow_an_order_and_watch_the_fleet_at_once(rig):
+    x, y = rig.position()
+
+    async def both(client):
+        watching = asyncio.create_task(client.collect_states(2.5))
+        outcome = await client.send_order(1, [(x, y + 3.0)], arrive_timeout=60)
+        return outcome, await watching
+
+    outcome, states = rig.client(both)
+    assert outcome.status == "arrived" and outcome.state is not None
+    assert math.dist((outcome.state.x, outcome.state.y), (x, y + 3.0)) <= 1.3
+    assert 1 in states
+
+
+def test_zenoh_link_loss_is_survived(rig):
+    # a ground station that listens, goes away and comes back: the daemon reconnects to it
+    for _ in range(2):
+        out = rig.gs("status", "--duration", "4", "--json", listen=True, timeout=30)
+        vehicles = json.loads(out.stdout)["vehicles"]
+        assert [v["vehicle_id"] for v in vehicles] == [1], out.stdout + out.stderr
+        assert "zenoh" in vehicles[0]["links"]
+        time.sleep(1.0)
+    assert rig.daemon.poll() is None
 
 
 def test_simulator_restart_is_survived(rig):
