@@ -7,7 +7,7 @@
   of single moves (4 m grid, shapely LoS per segment, networkx connectivity per candidate)
   that answers only "which grid points work" — no exact region, no path.
 - The same on the cluttered world (270 obstacle vertices) with a 40 m range and three
-  strayed units, against the grid search at 8 m.
+  strayed units, against the same grid search.
 - Placement for 12 units on the urban world (target ≤ 5 s), against a grid set cover: label
   every point of a 2 m grid with the units it sees (shapely per segment) and cover greedily.
 """
@@ -150,7 +150,7 @@ def main(quick: bool = False) -> None:
     r[1], r[2] = _free_points(clut, 1, rng)[0], _free_points(clut, 1, rng)[0]
     t = best_of(lambda: recover(clut, q, r, range=40.0), 1 if quick else 3)
     res = recover(clut, q, r, range=40.0)
-    step = 8.0
+    step = 8.0 if quick else 4.0
     t_ref = best_of(lambda: _reference_recovery(cfree, clut, q, r, 0, step, 40.0), 1)
     row(f"recovery, cluttered, range 40 ({len(res.moves)} moves, {len(res.remaining)} left)",
         t, "s", t_ref, "<= 1 s")

@@ -195,7 +195,7 @@ def link_costs(world: World, model: LinkModel, A: np.ndarray, B: np.ndarray) -> 
 
 
 #: from this many query points per origin on, line of sight goes through V(p) (see _los_row)
-_POLYGON_FROM = 2000
+_POLYGON_FROM = 3000
 
 
 def _near_outline(world: World, P: np.ndarray) -> np.ndarray:
@@ -249,7 +249,7 @@ def _los_upper(world: World, P: np.ndarray, i0: int, i1: int, free: np.ndarray, 
         if not free[i] or j0 >= len(P):
             continue
         q = P[j0:]
-        if near[i] or len(q) < _POLYGON_FROM:
+        if near[i]:
             row = visible(world, P[i][None], q)[0]
         else:
             row = _los_row(world, P[i], q, near[j0:])
@@ -305,7 +305,10 @@ def cost_matrix(
         if model.kind == "los":
             diff = Pi[:, None, :] - Qj[None, :, :]
             d2 = np.einsum("ijk,ijk->ij", diff, diff)
-            ok = _los_upper(world, P, i0, i1, free, near) if polygons else visible(world, Pi, Qj)
+            if polygons and n - i1 >= _POLYGON_FROM:
+                ok = _los_upper(world, P, i0, i1, free, near)
+            else:
+                ok = visible(world, Pi, Qj)
             if model.range is not None:
                 ok &= d2 < model.range * model.range
             block = np.where(ok, model.alpha * d2, np.inf)

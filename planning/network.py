@@ -157,7 +157,7 @@ def laplacian_lambda2(adj: np.ndarray, connected: bool | None = None) -> float |
         return 0.0
     lap = np.diag(a.sum(axis=1)) - a
     # only the second-smallest eigenvalue: LAPACK's selected-eigenvalue driver, ~4x faster
-    lam = float(eigh(lap, eigvals_only=True, subset_by_index=[1, 1])[0])
+    lam = float(eigh(lap, eigvals_only=True, subset_by_index=[1, 1], driver="evx")[0])
     # a disconnected graph's λ₂ is 0 up to round-off: report exactly 0
     if abs(lam) < 1e-9 * max(1.0, float(a.sum(axis=1).max())):
         return 0.0

@@ -32,7 +32,7 @@ point of its region, or, when that helps, another point of the region that sees 
 the vehicles placed before it (fewer components of G_A, so a shorter or no patrol).
 
 Complexity: m visibility polygons; the arrangement has O(c²m⁴) faces in the worst case
-(§3.7.2), in practice far fewer; the set cover is O(m·|F|·min(m, |F|)); the component
+(§3.7.2), in practice far fewer, built with O(m·|F|) polygon overlays; the set cover is O(m·|F|·min(m, |F|)); the component
 graph needs O(κ²) planner region-to-region costs; Christofides is O(κ³).
 """
 
@@ -50,7 +50,6 @@ from shapely.ops import polylabel
 
 from planning.errors import SightlinkError
 from planning.network import as_points_or_empty, components_of, relay_adjacency, validate_range
-from planning.visibility import visible
 from planning.recovery import (
     MotionPlanner,
     VisibilityCache,
@@ -59,6 +58,7 @@ from planning.recovery import (
     polygon_parts,
     region_margin,
 )
+from planning.visibility import visible
 from planning.world import World, require_free
 
 log = logging.getLogger(__name__)
@@ -404,8 +404,12 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
     if len(r) == 0:
         raise SightlinkError("at least one unit is needed")
     require_free(world, r, "unit")
-    if int(vehicles) != vehicles or vehicles < 1:
-        raise SightlinkError(f"the number of vehicles must be a whole number >= 1, got {vehicles}")
+    try:
+        whole = float(vehicles) == int(vehicles) and vehicles >= 1
+    except (TypeError, ValueError, OverflowError):  # not a number, NaN, infinity
+        whole = False
+    if not whole:
+        raise SightlinkError(f"the number of vehicles must be a whole number >= 1, got {vehicles!r}")
     n = int(vehicles)
     rad = validate_range(range)
     margin = region_margin(world)

@@ -482,6 +482,20 @@ class Recovery:
     final: NetworkCheck
 
 
+def _plan_into(planner: MotionPlanner, start: np.ndarray, piece: Polygon, margin: float
+               ) -> PlannedPath | None:
+    """The planner's path into `piece`, or None; a path that stops outside the piece (a
+    plugged-in planner's tolerance) is accepted only within half the margin, which keeps
+    its end inside the exact region."""
+    plan = planner(start, piece)
+    if plan is None or len(plan.path) == 0:
+        return None
+    if piece.distance(shapely.Point(plan.path[-1])) > 0.5 * margin:
+        log.warning("planner stopped outside the goal region; treating it as unreachable")
+        return None
+    return plan
+
+
 def _best_move(world: World, q: np.ndarray, r: np.ndarray, unit: int | None,
                check: NetworkCheck, rng: float | None, planner: MotionPlanner,
                polygons: VisibilityCache, piece: str, margin: float) -> Move | None:
@@ -493,18 +507,13 @@ def _best_move(world: World, q: np.ndarray, r: np.ndarray, unit: int | None,
                                  polygons=polygons)
         pieces = goal_pieces(region, margin)
         chosen, plan = None, None
-        if piece == "largest":
-            # eq. 3.9 keeps the largest piece; an unreachable piece gives way to the next
-            for p in pieces:
-                plan = planner(q[i], p)
-                if plan is not None:
-                    chosen = p
+        for p in pieces:
+            pl = _plan_into(planner, q[i], p, margin)
+            if pl is not None and (plan is None or pl.cost < plan.cost):
+                chosen, plan = p, pl
+                if piece == "largest":
+                    # eq. 3.9 keeps the largest piece; an unreachable one gives way to the next
                     break
-        else:
-            for p in pieces:
-                pl = planner(q[i], p)
-                if pl is not None and (plan is None or pl.cost < plan.cost):
-                    chosen, plan = p, pl
         cands.append(Candidate(i, region, chosen, plan.cost if plan else np.inf,
                                plan.path if plan else None))
         log.debug("unit %s: vehicle %d region area %.3g, %d pieces, cost %s", unit, i,

@@ -45,6 +45,7 @@ __all__ = [
     "World",
     "as_points",
     "builtin_worlds",
+    "inflate",
     "load_world",
     "require_free",
 ]
@@ -460,6 +461,27 @@ def require_free(world: World, points: Any, what: str = "point") -> np.ndarray:
         label = what if len(pts) == 1 else f"{what} {i}"
         raise SightlinkError(f"{label} at ({x:g}, {y:g}) is not in free space: it is {where} of world '{world.name}'")
     return pts
+
+
+def inflate(world: World, clearance: float) -> World:
+    """The world a disc of radius `clearance` sees as a point: obstacles grown and the
+    boundary shrunk by it (configuration space), with mitred corners, which overshoot and so
+    keep at least `clearance` everywhere. Where the shrunk boundary splits, the largest piece
+    is kept.
+    """
+    if not (math.isfinite(clearance) and clearance >= 0):
+        raise SightlinkError(f"clearance must be a finite number >= 0, got {clearance}")
+    if clearance == 0:
+        return world
+    boundary = _polygons(world.boundary.buffer(-clearance, join_style="mitre"))
+    if not boundary:
+        raise SightlinkError(f"world '{world.name}' has no room for a vehicle of clearance {clearance:g} m")
+    inner = max(boundary, key=lambda p: p.area)
+    grown = [shapely.intersection(ob.buffer(clearance, join_style="mitre", mitre_limit=2.0), inner)
+             for ob in world.obstacles]
+    parts = [(p, props) for g, props in zip(grown, world.obstacle_properties) for p in _polygons(g) if p.area > 0]
+    return World.from_polygons(inner, [p for p, _ in parts], [props for _, props in parts],
+                               origin=world.origin, name=f"{world.name}+{clearance:g}m")
 
 
 # -------------------------------------------------------------------- helpers

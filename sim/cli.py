@@ -14,6 +14,7 @@ from groundstation.cli import build_parser, run
 #: subcommand modules, in the order `--help` lists them
 SUBCOMMANDS = [
     "sim.vehicle",
+    "sim.demo",
 ]
 
 

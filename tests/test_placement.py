@@ -147,6 +147,8 @@ def test_christofides_order_small_cases():
     ([], 1, "at least one unit"),
     ([[1.0, 1.0]], 0, ">= 1"),
     ([[1.0, 1.0]], 1.5, "whole number"),
+    ([[1.0, 1.0]], float("nan"), "whole number"),
+    ([[1.0, 1.0]], "two", "whole number"),
 ])
 def test_bad_input_raises(units, n, needle):
     world = World.from_polygons(box(0, 0, 10, 10), [box(4, 4, 6, 6)])
