@@ -166,7 +166,8 @@ def main(quick: bool = False) -> dict:
                 if kind == "point":
                     line += f"  OMPL/optimum {co / opt:.3f}"
             print(line)
-    return figures
+    # plain string keys, so callers can serialise the figures
+    return {f"{k}/{n}/{b:g}s": {"iterations_per_s": v[0], "cost": v[1]} for (k, n, b), v in figures.items()}
 
 
 if __name__ == "__main__":

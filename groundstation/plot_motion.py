@@ -74,5 +74,5 @@ def plot_plan(path, world, planners, solutions, goals, starts, units=(), sight_r
             draw_path(ax, sol.poses, colours[i % 4], label=f"vehicle {i + 1}" if len(planners) > 1 else "path")
     draw_units(ax, np.asarray(units, float).reshape(-1, 2), sight_range)
     draw_adversaries(ax, adversaries)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="best", fontsize=7, framealpha=0.8)
     return plot.save(fig, path)

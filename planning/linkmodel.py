@@ -287,7 +287,7 @@ def cost_matrix(
     symmetric = Q is None
     Q = P if symmetric else np.asarray(Q, dtype=float).reshape(-1, 2)
     n, m = len(P), len(Q)
-    out = np.full((n, m), np.inf)
+    out = np.empty((n, m))  # every entry is written below; filling first would touch n² twice
     if n == 0 or m == 0:
         return out
     polygons = model.kind == "los" and symmetric and n > _POLYGON_FROM

@@ -14,7 +14,7 @@ from hypothesis import given, settings, strategies as st
 from shapely.geometry import Point, box
 
 from planning.errors import SightlinkError
-from planning.network import check_network
+from planning.network import check_network, laplacian_lambda2
 from planning.recovery import VisibilityGraphPlanner, feasible_region, recover
 from planning.world import World
 from test_network_brute import (
@@ -143,13 +143,14 @@ def test_recovery_is_complete_against_grid_search(seed, n, m, ranged):
 
 def test_cut_vertex_can_repair():
     """Vehicle 1 is the only link between vehicles 0 and 2 (a cut vertex of G_A), so the
-    dissertation's candidate filter drops it; yet a short move of vehicle 1 to a spot that
-    sees both sides and the unit repairs the network, far cheaper than anything else."""
+    dissertation's candidate filter drops it; yet it is the only vehicle that can repair the
+    network, from a spot that sees both sides and the unit."""
     world = World.from_polygons(box(0, 0, 100, 100), [
         box(48, 0, 52, 60),        # wall between vehicles 0 and 2
         box(0, 20, 42, 24),        # shelves: units 0 and 1 are seen only from below them
         box(58, 20, 100, 24),
         box(62, 88, 66, 94),       # hides unit 2 from vehicle 1
+        box(60, 40, 100, 44),      # hides unit 2 from the gap beside vehicle 2's shelf
     ])
     free = box(0, 0, 100, 100).difference(shapely.union_all(list(world.obstacles)))
     q = np.array([[44.0, 10.0], [50.0, 90.0], [56.0, 10.0]])
@@ -158,10 +159,15 @@ def test_cut_vertex_can_repair():
     assert chk.relay[0, 1] and chk.relay[1, 2] and not chk.relay[0, 2]
     assert chk.disconnected_units == (2,)
     assert chk.hard_constrained == ((0,), (), (1,))
+    # the dissertation's line 6: λ₂ of G_A without vehicle 1 is 0, so vehicle 1 is dropped
+    assert laplacian_lambda2(chk.relay[np.ix_([0, 2], [0, 2])]) == 0.0
+    # the exact regions: nobody but vehicle 1 can do it (checked on a grid by brute force)
+    for i in (0, 2):
+        assert feasible_region(world, q, r, i, [2], check=chk).is_empty
+        assert not _grid_feasible(free, q, r, i, set(), None)[1].any()
     res = recover(world, q, r)
     assert res.recoverable
     assert [m.vehicle for m in res.moves] == [1]
-    assert res.moves[0].motion_cost < 10.0
     _replay_check(world, free, q, r, res, None, np.random.default_rng(0))
 
 
