@@ -121,7 +121,7 @@ def run(args) -> int:
 
         title = f"{world.name}: {args.method} ({args.vehicle}), {planner.iterations} iterations"
         where = plot_plan(args.plot, world, [planner], [sol], [goal], [start], units, args.sight_range, adversaries,
-                          title=title)
+                          enemy_trees=planner.enemy_trees, title=title)
     if args.qgc_plan:
         if not sol.found:
             raise SightlinkError("no path to write: none was found within the budget")

@@ -417,7 +417,8 @@ class CommunicationMap:
         n = len(points)
         if (points.shape != (n, 2) or cells.shape != (n, 2) or dist.shape != (M + 1, n)
                 or parent.shape != (M + 1, n) or M < 0 or np.isnan(dist).any()
-                or (parent < -1).any() or (parent >= n).any() or len(operator) != 2):
+                or (parent < -1).any() or (parent >= n).any() or (parent[:1] != -1).any()
+                or (dist < 0).any() or len(operator) != 2):
             raise SightlinkError("communication map is damaged: its arrays do not fit together")
         if world_hash(stored) != meta["world_hash"]:
             raise SightlinkError("communication map is damaged: its world does not match its hash")

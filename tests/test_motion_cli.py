@@ -71,3 +71,20 @@ def test_bad_input_exits_2():
     assert_user_error(run_cli(*BASE, "--iterations", "0"))
     assert_user_error(run_cli(*BASE))  # no budget
     assert_user_error(run_cli(*BASE, "--iterations", "5", "--avoid", "20,20,-1,5"), "adversary")
+
+
+def test_qgc_writer_rejects_bad_positions(tmp_path):
+    import pytest
+
+    from groundstation.qgc import plan_document, write_plan
+
+    doc = plan_document([(45.0, -75.0), (45.001, -75.001, 2.0)], (45.0, -75.0, 60.0))
+    items = doc["mission"]["items"]
+    assert [it["doJumpId"] for it in items] == [1, 2]
+    assert items[1]["params"] == [0, 0, 0, None, 45.001, -75.001, 2.0]
+    assert doc["mission"]["plannedHomePosition"] == [45.0, -75.0, 60.0]
+    for bad in ([(95.0, 0.0)], [(float("nan"), 0.0)], [(1.0,)]):
+        with pytest.raises(ValueError):
+            plan_document(bad, (45.0, -75.0))
+    with pytest.raises(OSError):
+        write_plan(tmp_path / "missing" / "x.plan", [(45.0, -75.0)], (45.0, -75.0))

@@ -243,10 +243,11 @@ def test_saved_map_refuses_other_world_and_damage():
     for bad in (data[: len(data) // 2], b"not a map at all", b""):
         with pytest.raises(SightlinkError):
             CommunicationMap.load(io.BytesIO(bad))
-    arrays = cmap.to_arrays()
-    arrays["dist"] = arrays["dist"][:, :-1]
-    with pytest.raises(SightlinkError, match="damaged"):
-        CommunicationMap.from_arrays(arrays)
+    for key, forge in (("dist", lambda a: a[:, :-1]), ("parent", lambda a: a + 1), ("dist", lambda a: -a)):
+        arrays = cmap.to_arrays()
+        arrays[key] = forge(arrays[key])
+        with pytest.raises(SightlinkError, match="damaged"):
+            CommunicationMap.from_arrays(arrays)
 
 
 def test_bad_inputs():

@@ -243,7 +243,7 @@ def plan_path(world: World, start: np.ndarray, goal: GoalRegion, *, vehicle: str
     rng = np.random.default_rng(seed)
     planner = RRTStar(space, validity, objective, start, goal, rng, step=step)
     if adversaries and method == "multi":
-        plan_adversarial(planner, adversaries, rng, iterations=iterations, stop=stop)
+        planner.enemy_trees = plan_adversarial(planner, adversaries, rng, iterations=iterations, stop=stop)
     else:
         planner.solve(iterations=iterations, stop=stop)
     sol = planner.solution(shortcut_path=shortcut, resolution=resolution)

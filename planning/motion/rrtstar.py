@@ -218,6 +218,8 @@ class RRTStar:
         self.iterations = 0
         self.rewires = 0
         self._index = _NodeIndex()
+        #: adversaries' trees when grown by Algorithm 14 (for pictures)
+        self.enemy_trees: list[RRTStar] = []
 
     # -------------------------------------------------------------- tree storage
     def _grow(self) -> None:

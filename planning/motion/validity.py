@@ -138,7 +138,16 @@ class ValidityChecker:
         if need == 0.0:
             from planning.visibility import visible_pairs
 
-            bad[which[~visible_pairs(self.world, a, b)]] = True
+            # a piece whose box meets no edge's box crosses no edge: it stays in the free
+            # face its (valid) start is in, so only the others go to the LoS kernel
+            lo, hi = np.minimum(a, b), np.maximum(a, b)
+            touch = (
+                (self._ehi[None, :, 0] >= lo[:, None, 0]) & (self._elo[None, :, 0] <= hi[:, None, 0])
+                & (self._ehi[None, :, 1] >= lo[:, None, 1]) & (self._elo[None, :, 1] <= hi[:, None, 1])
+            ).any(axis=1)
+            if touch.any():
+                t = np.flatnonzero(touch)
+                bad[which[t[~visible_pairs(self.world, a[t], b[t])]]] = True
             return ~bad
         # the end state must be inside (clearance alone cannot tell inside from outside)
         ends = b[np.r_[which[1:] != which[:-1], True]]
