@@ -32,8 +32,11 @@ Method
     O(N·E), in chunks.
 
 Tolerance
-    ``world.tol`` (1e-9 of the world's extent): a point within tol of an edge's line is on it,
-    and a segment whose length exceeds the first-block distance by at most tol is visible.
+    ``world.tol`` (1e-9 of the world's extent). A point within tol of an edge is on it (and is
+    moved onto it before any test); a vertex within tol of a segment touches it; a segment is
+    blocked only where it gets more than tol deep into blocked space. Every test — the
+    paired one, the matrix one and the polygon — decides by these same rules, so
+    ``visible(P, Q)`` equals ``visible(Q, P).T`` and agrees with ``visible_pairs`` exactly.
     Directions are compared with an angular tolerance of 1e-12 rad.
 
 Complexity
@@ -109,14 +112,55 @@ def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
-def _in_wedge(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Whether direction d[i] lies strictly inside the blocked wedge at vertex vtx[i]."""
+def _wedge_depth(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """How far direction d[i] points into the blocked wedge at vertex vtx[i]: the sine of its
+    angle to the nearer side of the wedge, > 0 inside, ≤ 0 outside."""
     w1, w0, kind = k.w_out[vtx], k.w_in[vtx], k.w_kind[vtx]
     c1 = _cross(w1, d)  # > 0: d is counter-clockwise of the outgoing edge
     c0 = _cross(d, w0)  # > 0: d is clockwise of the incoming edge (reversed)
-    convex = (c1 > _ANG_EPS) & (c0 > _ANG_EPS)
-    reflex = (c1 > _ANG_EPS) | (c0 > _ANG_EPS)
-    return np.where(kind > 0, convex, np.where(kind < 0, reflex, c1 > _ANG_EPS))
+    return np.where(kind > 0, np.minimum(c1, c0), np.where(kind < 0, np.maximum(c1, c0), c1))
+
+
+def _in_wedge(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Whether direction d[i] lies strictly inside the blocked wedge at vertex vtx[i]."""
+    return _wedge_depth(k, vtx, d) > _ANG_EPS
+
+
+def _start_depth_distance(depth: np.ndarray, tol: float) -> np.ndarray:
+    """Where a ray that leaves the outline into blocked space at angle sin⁻¹(depth) is more
+    than tol deep: a ray that stays within tol of the outline still runs along it."""
+    with np.errstate(divide="ignore"):
+        return np.where(depth > 0, tol / np.maximum(depth, 0.0), np.inf)
+
+
+def _snap(k: _Kernel, pts: np.ndarray) -> np.ndarray:
+    """Points within tol of an edge moved onto it (onto the vertex when near one).
+
+    Within tol a point is on the outline; moving it there exactly keeps the directions from it
+    along its edge exact too, so a point a hair inside an edge still sees along that edge.
+    """
+    out = pts.copy()
+    step = max(1, _CHUNK_ELEMENTS // max(len(k.a), 1))
+    for s in range(0, len(pts), step):
+        p = pts[s : s + step]
+        rx, ry = p[:, 0:1] - k.a[None, :, 0], p[:, 1:2] - k.a[None, :, 1]
+        perp = np.abs(k.eu[None, :, 0] * ry - k.eu[None, :, 1] * rx)
+        proj = k.eu[None, :, 0] * rx + k.eu[None, :, 1] * ry
+        near = (perp <= k.tol) & (proj >= -k.tol) & (proj <= k.length[None, :] + k.tol)
+        rows = np.flatnonzero(near.any(axis=1))
+        if not len(rows):
+            continue
+        score = np.where(near[rows], perp[rows], np.inf)
+        e = np.argmin(score, axis=1)
+        t = np.clip(proj[rows, e], 0.0, k.length[e])
+        snapped = k.a[e] + t[:, None] * k.eu[e]
+        # near an end of the edge: the vertex itself
+        at_start = t <= k.tol
+        at_end = t >= k.length[e] - k.tol
+        snapped[at_start] = k.a[e[at_start]]
+        snapped[at_end] = k.a[k.nxt[e[at_end]]]
+        out[s + rows] = snapped
+    return out
 
 
 @dataclass(frozen=True)
@@ -206,15 +250,18 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | Non
         t_vertex = np.full(m, np.inf)
         if len(ri):
             dv = dd[ri]
-            hit = _in_wedge(k, vi, dv) | (_in_wedge(k, vi, -dv) & (at > tol))
-            np.minimum.at(t_vertex, ri[hit], np.maximum(at[hit], 0.0))
+            start = at <= tol
+            tv = np.where(_in_wedge(k, vi, dv) | (_in_wedge(k, vi, -dv) & ~start), at, np.inf)
+            tv[start] = _start_depth_distance(_wedge_depth(k, vi[start], dv[start]), tol)
+            np.minimum.at(t_vertex, ri, tv)
 
         # (c) starting on an edge's interior, pointing into the blocked side
-        start_blocked = np.zeros(m, dtype=bool)
+        t_start = np.full(m, np.inf)
         if view is not None:
             if len(view.on_edge):
                 ej = view.on_edge
-                start_blocked = ((k.eu[None, ej, 0] * dy - k.eu[None, ej, 1] * dx) > _ANG_EPS).any(axis=1)
+                depth = k.eu[None, ej, 0] * dy - k.eu[None, ej, 1] * dx
+                t_start = _start_depth_distance(depth, tol).min(axis=1)
         else:
             ax, ay = k.a[None, :, 0], k.a[None, :, 1]
             perp = k.eu[None, :, 0] * (oo[:, 1:2] - ay) - k.eu[None, :, 1] * (oo[:, 0:1] - ax)
@@ -222,11 +269,11 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | Non
             on_edge = (np.abs(perp) <= tol) & (proj > tol) & (proj < k.length[None, :] - tol)
             ri, ej = np.nonzero(on_edge)
             if len(ri):
-                into = _cross(k.eu[ej], dd[ri]) > _ANG_EPS
-                start_blocked[ri[into]] = True
+                np.minimum.at(t_start, ri, _start_depth_distance(_cross(k.eu[ej], dd[ri]), tol))
 
-        t_all = np.where(start_blocked, 0.0, np.minimum(t_min, t_vertex))
-        e_all = np.where(~start_blocked & (t_min < t_vertex), e_idx, -1)
+        t_other = np.minimum(t_vertex, t_start)
+        t_all = np.minimum(t_min, t_other)
+        e_all = np.where(t_min < t_other, e_idx, -1)
         t_best[s : s + step] = t_all
         e_best[s : s + step] = e_all
     return t_best, e_best
@@ -241,14 +288,17 @@ def first_block(world: World, origins: np.ndarray, directions: np.ndarray) -> np
 
     Returns
     -------
-    (N,) distances in metres (0 for a ray that starts on an edge pointing into an obstacle).
+    (N,) distances in metres. Blocked means more than tol deep, so a ray that starts on the
+    outline and leaves it into blocked space at angle φ is stopped at tol / sin φ (about tol
+    when it points straight in).
     """
     o = as_points(origins, "ray origin")
     d = as_points(directions, "ray direction")
     norm = np.hypot(d[:, 0], d[:, 1])
     if (norm == 0).any():
         raise SightlinkError("ray direction of zero length")
-    return _ray_events(_kernel(world), o, d / norm[:, None])[0]
+    k = _kernel(world)
+    return _ray_events(k, _snap(k, o), d / norm[:, None])[0]
 
 
 def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | None = None) -> np.ndarray:
@@ -258,9 +308,10 @@ def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | Non
     if a.shape != b.shape:
         raise SightlinkError(f"segment starts and ends differ in number: {len(a)} vs {len(b)}")
     k = _kernel(world)
+    ok = world.contains(a) & world.contains(b)
+    a, b = _snap(k, a), _snap(k, b)
     w = b - a
     length = np.hypot(w[:, 0], w[:, 1])
-    ok = world.contains(a) & world.contains(b)
     if range is not None:
         ok &= length <= range
     test = ok & (length > k.tol)
@@ -279,8 +330,10 @@ class _Fan:
     angles: np.ndarray  # (K,) sorted, in (-pi, pi]
     dirs: np.ndarray  # (K, 2) unit
     t_crit: np.ndarray  # (K,) first block along each critical direction
+    v_dist: np.ndarray  # (K,) distance to the vertex that makes each direction critical
     gap_edge: np.ndarray  # (K,) edge bounding the gap (angles[k], angles[k+1]), or -1
     gap_t: np.ndarray  # (K,) the gap's distance where gap_edge is -1
+    view: "_View"
 
 
 def _fan(k: _Kernel, p: np.ndarray) -> _Fan:
@@ -297,18 +350,23 @@ def _fan(k: _Kernel, p: np.ndarray) -> _Fan:
     dirs = np.column_stack([np.cos(ang), np.sin(ang)])
     t, _ = _ray_events(k, p, dirs, view)
     seen = dist <= t + k.tol
-    ang, dirs, t = ang[seen], dirs[seen], t[seen]
+    ang, dirs, t, dist = ang[seen], dirs[seen], t[seen], dist[seen]
     if len(ang) > 1:
+        # vertices in one direction make one critical direction; the nearest one matters most
         keep = np.concatenate([[True], np.diff(ang) > _ANG_EPS])
-        if ang[-1] - ang[0] > 2 * np.pi - _ANG_EPS:
-            keep[-1] = False
+        dist = np.minimum.reduceat(dist, np.flatnonzero(keep))
+        if ang[-1] - ang[0] > 2 * np.pi - _ANG_EPS and keep.sum() > 1:
+            last = np.flatnonzero(keep)[-1]
+            dist[0] = min(dist[0], dist[-1])
+            keep[last] = False
+            dist = dist[:-1]
         ang, dirs, t = ang[keep], dirs[keep], t[keep]
     nxt = np.roll(ang, -1)
     nxt[-1] += 2 * np.pi
     mid = (ang + nxt) / 2
     mdirs = np.column_stack([np.cos(mid), np.sin(mid)])
     tg, eg = _ray_events(k, p, mdirs, view)
-    return _Fan(p, ang, dirs, t, eg, tg)
+    return _Fan(p, ang, dirs, t, dist, eg, tg, view)
 
 
 def _gap_distance(k: _Kernel, fan: _Fan, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -334,10 +392,20 @@ def _visible_from(k: _Kernel, fan: _Fan, q: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         d = w / length[:, None]
     reach = _gap_distance(k, fan, gap, d)
-    # on (within tol of) a critical direction: that ray's own first block decides
+    # a segment within tol of a neighbouring critical ray where it matters — at the ray's
+    # vertex, if the segment reaches it, or at its own end — touches that vertex or runs
+    # along the ray; the gap's edge does not decide it
+    near = np.zeros(len(q), dtype=bool)
     for c in (gap, (gap + 1) % K):
-        on = (np.abs(_cross(fan.dirs[c], w)) <= k.tol) & ((fan.dirs[c] * w).sum(axis=1) >= 0)
-        reach = np.where(on, fan.t_crit[c], reach)
+        at_end = np.abs(_cross(fan.dirs[c], w))  # offset of q from the ray
+        with np.errstate(invalid="ignore", divide="ignore"):
+            at_vertex = at_end * fan.v_dist[c] / length
+        near |= ((at_end <= k.tol) | ((at_vertex <= k.tol) & (fan.v_dist[c] <= length + k.tol))) \
+            & ((fan.dirs[c] * w).sum(axis=1) >= 0)
+    # those few segments get the ray test along their own direction
+    near &= length > k.tol
+    if near.any():
+        reach[near] = _ray_events(k, fan.p, d[near], fan.view)[0]
     return (length <= reach + k.tol) | (length <= k.tol)
 
 
@@ -364,6 +432,7 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     fp, fq = world.contains(p), world.contains(q)
     if not fq.any():
         return out
+    p, q = _snap(k, p), _snap(k, q)
     qi = np.flatnonzero(fq)
     for i in np.flatnonzero(fp):
         row = _visible_from(k, _fan(k, p[i]), q[qi])
@@ -389,12 +458,14 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) 
         x, y = p[0]
         raise SightlinkError(f"observer at ({x:g}, {y:g}) is not in free space of world '{world.name}'")
     k = _kernel(world)
-    fan = _fan(k, p[0])
+    fan = _fan(k, _snap(k, p)[0])
     K = len(fan.angles)
     gaps = np.arange(K)
     r_plus = _gap_distance(k, fan, gaps, fan.dirs)
     r_minus = _gap_distance(k, fan, (gaps - 1) % K, fan.dirs)
     r = np.column_stack([r_minus, r_plus]).reshape(-1)
+    # a ray that leaves p into blocked space is stopped within a few tol: that is p itself
+    r[r <= 10 * k.tol] = 0.0
     d = np.repeat(fan.dirs, 2, axis=0)
     pts = fan.p + r[:, None] * d
     # drop repeats (a vertex reached from both sides, runs of the observer itself)

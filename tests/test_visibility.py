@@ -189,8 +189,26 @@ def test_blocked_length_matches_shapely(seed, grid):
     np.testing.assert_array_equal(got <= 1e-9, visible_pairs(world, a, b))
 
 
-def test_first_block_from_an_edge_into_the_obstacle_is_zero():
+def test_first_block_from_an_edge_into_the_obstacle_is_immediate():
     world = World.from_polygons(shapely.box(0, 0, 10, 10), [shapely.box(4, 4, 6, 6)])
-    o = np.array([[5.0, 4.0], [5.0, 4.0], [4.0, 4.0], [4.0, 4.0]])
-    d = np.array([[0.0, 1.0], [0.0, -1.0], [1.0, 1.0], [-1.0, 0.0]])
-    np.testing.assert_allclose(first_block(world, o, d), [0.0, 4.0, 0.0, 4.0])
+    o = np.array([[5.0, 4.0], [5.0, 4.0], [4.0, 4.0], [4.0, 4.0], [5.0, 4.0 - 1e-9]])
+    d = np.array([[0.0, 1.0], [0.0, -1.0], [1.0, 1.0], [-1.0, 0.0], [0.0, 1.0]])
+    t = first_block(world, o, d)
+    np.testing.assert_allclose(t[[1, 3]], [4.0, 4.0])
+    assert (t[[0, 2, 4]] <= 10 * world.tol).all()
+
+
+def test_matrix_pairs_and_reverse_agree_on_near_degenerate_grids():
+    """Grid points a hair off the outline, segments a hair off vertices: one decision."""
+    from planning.relaymap import make_grid
+
+    for name, step in [("urban", 5.2173913), ("urban", 6.0), ("field", 2.0)]:
+        world = load_world(name)
+        pts = make_grid(world, step).points
+        rng = np.random.default_rng(1)
+        pts = pts[rng.choice(len(pts), size=min(500, len(pts)), replace=False)]
+        m = visible(world, pts, pts)
+        np.testing.assert_array_equal(m, m.T)
+        i, j = np.triu_indices(len(pts), 1)
+        np.testing.assert_array_equal(visible_pairs(world, pts[i], pts[j]), m[i, j])
+        np.testing.assert_array_equal(visible_pairs(world, pts[j], pts[i]), m[i, j])

@@ -5,7 +5,8 @@ Problem
     dissertation). A motion from x to y has an arc cost vector c(x, y). Additive components
     (length, time, exposure) accumulate, l(y) = l(x) + c(x, y) (eq. 5.8); non-additive ones
     (visibility of a unit, clearance) are computed in place for the motion and averaged with
-    the parent's label, l(y) = (l(x) + c(x, y)) / 2 (eq. 5.9).
+    the parent's label: eq. 5.9's l(y) = (l(x) + c(x, y)) / 2 on request, by default the
+    mean weighted by length (so a node's label is its branch's cost; see :class:`Objective`).
 
 Definitions (the numbers every method reports)
     - length: metres driven (reversing counts as driving).
@@ -18,8 +19,8 @@ Definitions (the numbers every method reports)
 
 Interface (as OMPL's ``OptimizationObjective``: the planner never adds or compares costs)
     ``motion_cost`` (arc costs of a batch of motions), ``combine`` (eq. 5.8/5.9),
-    ``identity``/``root_cost``, ``infinite``, ``is_better``, ``choose_parent`` (which candidate
-    parent; eq. 5.2-5.7 for the Pareto method), ``rewire_mask`` (which neighbours take the
+    ``identity``/``root_cost``, ``infinite``, ``is_better``, ``parent_order`` (ChooseParent:
+    candidate parents best first; eq. 5.2-5.7 for the Pareto method), ``rewire_mask`` (which neighbours take the
     new node as parent; eq. 5.10-5.11), ``select`` (which goal node is the solution) and
     ``path_cost`` (a whole path's cost vector, from which the reported numbers come).
 
@@ -46,6 +47,7 @@ from planning.motion.statespace import Steering
 from planning.world import World
 
 __all__ = [
+    "SightTest",
     "Component",
     "Length",
     "Time",
