@@ -23,11 +23,40 @@ def floats(n_min: int, n_max: int, form: str):
     return parse
 
 
+def number(text: str) -> float:
+    """A finite number."""
+    return _floats(text, 1, "a number")[0]
+
+
 def positive(text: str) -> float:
-    value = _floats(text, 1, "a number")[0]
+    """A finite number > 0."""
+    value = number(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return value
+
+
+def nonnegative(text: str) -> float:
+    """A finite number >= 0."""
+    value = number(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def count(minimum: int = 0):
+    """An argparse type for a whole number >= `minimum`."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
 
 
 def _floats(text: str, n: int, form: str) -> list[float]:

@@ -18,34 +18,13 @@ import time
 import numpy as np
 import shapely
 
-from groundstation.args import floats, positive
+from groundstation.args import count, floats, nonnegative, positive
 from planning.errors import SightlinkError
 from planning.motion.multiobjective import METHODS, Adversary, plan_path
 from planning.motion.rrtstar import GoalRegion
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
 from planning.world import load_world, require_free
-
-
-def _nonneg(text: str) -> float:
-    value = floats(1, 1, "a number")(text)[0]
-    if value < 0:
-        import argparse
-
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
-
-
-def _count(text: str) -> int:
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
 
 
 def register(sub) -> None:
@@ -66,11 +45,11 @@ def register(sub) -> None:
                    metavar="X,Y,REACH,RANGE", help="an adversary: position, how far it moves (d_e), firing range (r_vis)")
     p.add_argument("--vehicle", choices=("dubins", "reedsshepp", "point"), default="dubins")
     p.add_argument("--turning-radius", type=positive, default=3.0, metavar="R", help="minimum turning radius (m, default 3)")
-    p.add_argument("--radius", type=_nonneg, default=0.0, metavar="R", help="vehicle radius: clearance kept from obstacles (m)")
+    p.add_argument("--radius", type=nonnegative, default=0.0, metavar="R", help="vehicle radius: clearance kept from obstacles (m)")
     p.add_argument("--method", choices=METHODS, default="multi",
                    help="multi (Pareto, the dissertation's), rrtstar (length only), weighted, tchebycheff")
     budget = p.add_mutually_exclusive_group(required=True)
-    budget.add_argument("--iterations", type=_count, metavar="K", help="number of RRT* iterations")
+    budget.add_argument("--iterations", type=count(1), metavar="K", help="number of RRT* iterations")
     budget.add_argument("--time", type=positive, metavar="S", help="planning time budget in seconds")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--step", type=positive, metavar="M", help="longest extension per iteration (m)")

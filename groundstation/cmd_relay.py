@@ -12,7 +12,6 @@ Model flags: --model los|radio|logdistance, --alpha, --gamma, --range, and for l
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation.args import point, positive
+from groundstation.args import count, number, point, positive
 from planning.errors import SightlinkError
 
 _MODEL_DEFAULTS = {
@@ -39,7 +38,7 @@ def register(subparsers) -> None:
                                           "save it, so that relay-chain answers any unit position quickly.")
     p.add_argument("world", help="world: built-in name or GeoJSON / map_server YAML file")
     p.add_argument("--operator", type=point, required=True, metavar="X,Y", help="operator position")
-    p.add_argument("--relays", type=_count, required=True, metavar="M", help="most relays a chain may use")
+    p.add_argument("--relays", type=count(0), required=True, metavar="M", help="most relays a chain may use")
     _grid_flags(p)
     _model_flags(p)
     p.add_argument("--save", required=True, metavar="MAP.npz", help="where to write the map")
@@ -53,7 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--operator", type=point, metavar="X,Y", help="operator position (not needed with --map)")
     p.add_argument("--map", metavar="MAP.npz", help="a map saved by relay-map")
     p.add_argument("--unit", type=point, required=True, metavar="X,Y", help="unit position, anywhere in free space")
-    p.add_argument("--relays", type=_count, required=True, metavar="K", help="most relays the chain may use")
+    p.add_argument("--relays", type=count(0), required=True, metavar="K", help="most relays the chain may use")
     _grid_flags(p)
     _model_flags(p)
     _output_flags(p)
@@ -66,7 +65,7 @@ def register(subparsers) -> None:
     p.add_argument("--operator", type=point, required=True, metavar="X,Y", help="operator position (the root)")
     p.add_argument("--unit", type=point, action="append", required=True, metavar="X,Y",
                    help="a unit position; repeat for each unit")
-    p.add_argument("--relays", type=_count, required=True, metavar="M", help="most relays the tree may use")
+    p.add_argument("--relays", type=count(0), required=True, metavar="M", help="most relays the tree may use")
     p.add_argument("--method", choices=("exact", "enumerate"), default="exact",
                    help="exact: subset DP (default); enumerate: Algorithm 2, small grids only")
     _grid_flags(p)
@@ -75,29 +74,9 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run_tree)
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _number(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
-
-
 def _grid_flags(p) -> None:
     # STEP is checked by make_grid so that STEP <= 0 gets the project's one-line error
-    p.add_argument("--grid", type=_number, metavar="STEP",
+    p.add_argument("--grid", type=number, metavar="STEP",
                    help="grid cell side in metres (default: longer side of the world / 32)")
     p.add_argument("--force", action="store_true", help="allow grids over 200,000 nodes")
 
@@ -106,14 +85,14 @@ def _model_flags(p) -> None:
     g = p.add_argument_group("link model")
     g.add_argument("--model", choices=("los", "radio", "logdistance"), help="link cost model (default los)")
     g.add_argument("--alpha", type=positive, metavar="A", help="free-space loss coefficient α (default 1)")
-    g.add_argument("--gamma", type=_number, metavar="G", help="obstacle weight γ per metre, radio model (default 10)")
+    g.add_argument("--gamma", type=number, metavar="G", help="obstacle weight γ per metre, radio model (default 10)")
     g.add_argument("--range", type=positive, metavar="METRES", help="no link at or beyond this distance (default none)")
-    g.add_argument("--pl0", type=_number, metavar="DB", help="logdistance: loss at 1 m in dB (default 40)")
+    g.add_argument("--pl0", type=number, metavar="DB", help="logdistance: loss at 1 m in dB (default 40)")
     g.add_argument("--exponent", type=positive, metavar="N", help="logdistance: path-loss exponent n (default 2.5)")
-    g.add_argument("--tx-power", type=_number, metavar="DBM", help="logdistance: transmit power dBm (default 20)")
-    g.add_argument("--antenna-gain", type=_number, metavar="DB", help="logdistance: both antennas' gain dB (default 4)")
-    g.add_argument("--sensitivity", type=_number, metavar="DBM", help="logdistance: receiver sensitivity dBm (default -100)")
-    g.add_argument("--attenuation", type=_number, metavar="DB_PER_M",
+    g.add_argument("--tx-power", type=number, metavar="DBM", help="logdistance: transmit power dBm (default 20)")
+    g.add_argument("--antenna-gain", type=number, metavar="DB", help="logdistance: both antennas' gain dB (default 4)")
+    g.add_argument("--sensitivity", type=number, metavar="DBM", help="logdistance: receiver sensitivity dBm (default -100)")
+    g.add_argument("--attenuation", type=number, metavar="DB_PER_M",
                    help="logdistance: dB/m inside obstacles without attenuation_db_per_m (default 1)")
 
 

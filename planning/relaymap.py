@@ -111,7 +111,7 @@ def make_grid(world: World, step: float | None = None, *, force: bool = False, m
     nx = max(1, math.ceil((maxx - minx) / step - 1e-9))
     ny = max(1, math.ceil((maxy - miny) / step - 1e-9))
     cells_total = nx * ny
-    too_many = f"use a larger --grid step or --force"
+    too_many = "use a larger --grid step or --force"
     # counting free cells needs a point test per cell: refuse absurd tilings before trying
     if not force and cells_total > 50 * max_nodes:
         raise SightlinkError(f"grid step {step:g} gives {cells_total:,} cells, far over the limit of "
