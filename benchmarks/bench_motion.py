@@ -15,31 +15,21 @@ import math
 import sys
 import time
 
-import networkx as nx
 import numpy as np
 import shapely
+from shapely.geometry import Point
 
 from planning.motion.objectives import PathLength
 from planning.motion.rrtstar import GoalRegion, RRTStar
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
-from planning.visibility import visible
+from planning.recovery import VisibilityGraphPlanner
 from planning.world import load_world
 
 START = (10.0, 10.0, 0.0)
 GOAL = (230.0, 170.0)
 TOL = 2.0
 _SEEDED: list[int] = []
-
-
-def visibility_graph_length(world, a, b) -> float:
-    V = np.vstack([a, b, world.vertices])
-    vis = visible(world, V, V)
-    d = np.hypot(*(V[:, None, :] - V[None, :, :]).transpose(2, 0, 1))
-    g = nx.Graph()
-    i, j = np.nonzero(np.triu(vis, 1))
-    g.add_weighted_edges_from(zip(i.tolist(), j.tolist(), d[i, j].tolist()))
-    return nx.shortest_path_length(g, 0, 1, weight="weight")
 
 
 def ours(world, kind, budgets, seed, step):
@@ -119,7 +109,8 @@ def main(quick: bool = False) -> dict:
     step = math.hypot(x1 - x0, y1 - y0) / 20
     budgets = (0.5, 1.0) if quick else (1.0, 5.0)
     seeds = (0,) if quick else (0, 1, 2)
-    opt = visibility_graph_length(world, np.array(START[:2]), np.array(GOAL)) - TOL
+    # the exact optimum to the goal disc: shortest path through the visibility graph
+    opt = VisibilityGraphPlanner(world)(np.array(START[:2]), Point(GOAL).buffer(TOL, quad_segs=256)).cost
     print(f"urban world, start {START[:2]} -> goal {GOAL} (tolerance {TOL} m), steering range {step:.1f} m")
     print(f"visibility-graph optimum (point robot): {opt:.2f} m")
     try:

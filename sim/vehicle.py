@@ -48,6 +48,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from groundstation.args import floats, positive
 from planning.errors import SightlinkError
 from planning.world import Origin
+from rover.autopilot import MissionItem
 
 log = logging.getLogger(__name__)
 mav = mavlink
@@ -129,16 +130,6 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@dataclasses.dataclass
-class _Item:
-    seq: int
-    command: int
-    frame: int
-    lat: float
-    lon: float
-    alt: float
-
-
 class _Client:
     """One peer: a TCP connection or a UDP address; each has its own parser."""
 
@@ -185,7 +176,7 @@ class RoverSim:
         self.battery = battery / 100.0
         self.sim_time = 0.0
         self.target: tuple[float, float] | None = None  # GUIDED target, local metres
-        self.mission: list[_Item] = []
+        self.mission: list[MissionItem] = []
         self.current = 0
         self.mission_done = False
         self._rx: dict | None = None          # upload in progress
@@ -543,12 +534,12 @@ class RoverSim:
                 self._rx = None
                 self._ack(client, mav.MAV_MISSION_INVALID_PARAM5_X)
                 return
-            rx["items"].append(_Item(msg.seq, msg.command, msg.frame, msg.x / scale,
+            rx["items"].append(MissionItem(msg.seq, msg.command, msg.frame, msg.x / scale,
                                      msg.y / scale, msg.z))
             rx["retries"] = 0
         if len(rx["items"]) == rx["count"]:
             items = rx["items"]
-            items[0] = _Item(0, mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_FRAME_GLOBAL, *self.home)
+            items[0] = MissionItem(0, mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_FRAME_GLOBAL, *self.home)
             self.mission, self.current, self.mission_done = items, 1, False
             self._rx = None
             self._last_upload = (client, rx["count"])
