@@ -26,10 +26,16 @@ Method
     between two obstacles touching at a point) have no area and are left out.
 
     ``visible(P, Q)`` for N×M pairs builds this angular structure once per point of the
-    smaller set and answers the other set by binary search on angle, so the cost is
-    O(min(N, M)·V·E + N·M·log V) instead of O(N·M·E) for testing every segment against every
-    edge. ``visible_pairs`` (independent segments) tests every segment against every edge,
-    O(N·E), in chunks.
+    smaller set and answers the other set by locating each direction among the critical ones,
+    so the cost is O(min(N, M)·V·E + N·M) instead of O(N·M·E) for testing every segment
+    against every edge. For few edges the cost is numpy's per-call overhead, so the points are
+    taken in blocks: one block's fans are built together from flat per-(origin, vertex)
+    arrays, and its N_b×M directions are located at once through a table over angular bins
+    (the bin is monotone in the angle, so only directions sharing a bin with a critical angle
+    are compared with it; the decision equals a binary search). A segment within tol of a
+    critical ray gets the exact ray test; the few that can be are found first by a bound on
+    their angle to it. ``visible_pairs`` (independent segments) tests every segment against
+    every edge, O(N·E), in chunks.
 
 Tolerance
     ``world.tol`` (1e-9 of the world's extent). A point within tol of an edge is on it (and is
@@ -41,11 +47,13 @@ Tolerance
 
 Complexity
     first_block: O(N·(V + E)) time, O(chunk·V) memory. visibility_polygon: O(V·E).
-    visible: O(min(N, M)·V·E + N·M·log V). blocked_length: O(N·E).
+    visible: O(min(N, M)·V·E + N·M) time, O(block·(V + bins) + M) memory beyond the result.
+    blocked_length: O(N·E).
 """
 
 from __future__ import annotations
 
+import builtins
 import weakref
 from dataclasses import dataclass
 
@@ -68,6 +76,8 @@ __all__ = [
 _ANG_EPS = 1e-12
 #: float64 elements per temporary array in one chunk of rays
 _CHUNK_ELEMENTS = 1 << 21
+#: vertex tests per chunk of a block's fan rays (small enough to stay in cache)
+_FAN_CHUNK = 1 << 15
 
 
 @dataclass(frozen=True)
@@ -164,8 +174,8 @@ def _snap(k: _Kernel, pts: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _View:
-    """What one origin can possibly hit first, found once for a fan of rays from it.
+class _Views:
+    """What each origin of a block can possibly hit first, found once for its fans of rays.
 
     A ray enters blocked space only through an edge whose free (right) side faces the origin
     (`front`), and through a vertex with such an edge (`cols`): a vertex whose two edges both
@@ -173,33 +183,29 @@ class _View:
     already blocked when it gets there.
     """
 
-    p: np.ndarray
-    cols: np.ndarray  # vertices to test
-    front: np.ndarray  # edges to test
-    fa: np.ndarray  # column of each front edge's start
-    fb: np.ndarray  # column of each front edge's end
-    on_edge: np.ndarray  # edges whose interior holds the origin
+    p: np.ndarray  # (B, 2) origins
+    cols: np.ndarray  # (B, V) vertices to test
+    front: np.ndarray  # (B, E) edges to test
+    on_edge: np.ndarray  # (B, E) edges whose interior holds the origin
 
 
-def _view(k: _Kernel, p: np.ndarray) -> _View:
-    facing = _cross(k.eu, p - k.a)  # signed distance of p from each edge's line, > 0 blocked side
+def _views(k: _Kernel, p: np.ndarray) -> _Views:
+    rx = p[:, None, 0] - k.a[None, :, 0]
+    ry = p[:, None, 1] - k.a[None, :, 1]
+    facing = k.eu[None, :, 0] * ry - k.eu[None, :, 1] * rx  # signed distance from each edge's line, > 0 blocked side
     front = facing < -k.tol
     online = np.abs(facing) <= k.tol
-    cols = np.flatnonzero(front | front[k.prev] | online | online[k.prev])
-    where = np.full(len(k.a), -1, dtype=np.int64)
-    where[cols] = np.arange(len(cols))
-    fe = np.flatnonzero(front)
-    proj = (k.eu * (p - k.a)).sum(axis=1)
-    on_edge = np.flatnonzero(online & (proj > k.tol) & (proj < k.length - k.tol))
-    return _View(p, cols, fe, where[fe], where[k.nxt[fe]], on_edge)
+    cols = front | front[:, k.prev] | online | online[:, k.prev]
+    proj = k.eu[None, :, 0] * rx + k.eu[None, :, 1] * ry
+    on_edge = online & (proj > k.tol) & (proj < k.length[None, :] - k.tol)
+    return _Views(p, cols, front, on_edge)
 
 
-def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First-block distance for rays origin[i] + t·d[i] (d unit), and the edge crossed there.
 
     The edge is -1 when the ray is blocked at its start or through a vertex rather than by a
-    proper crossing. With a `view`, every ray starts at view.p and only what it can hit first
-    is tested.
+    proper crossing.
     """
     n = len(d)
     t_best = np.full(n, np.inf)
@@ -207,17 +213,13 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | Non
     nv = len(k.a)
     step = max(1, _CHUNK_ELEMENTS // max(nv, 1))
     tol = k.tol
-    if view is not None:
-        verts = k.a[view.cols]
-        fe, fa, fb = view.front, view.fa, view.fb
-    else:
-        verts = k.a
-        fe, fa, fb = np.arange(nv), np.arange(nv), k.nxt
+    verts = k.a
+    fe, fa, fb = np.arange(nv), np.arange(nv), k.nxt
     vx, vy = verts[None, :, 0], verts[None, :, 1]
     for s in range(0, n, step):
         dd = d[s : s + step]
         m = len(dd)
-        oo = view.p[None, :] if view is not None else origin[s : s + step]
+        oo = origin[s : s + step]
         dx, dy = dd[:, 0:1], dd[:, 1:2]
         # side of every vertex w.r.t. every ray line, cross(d, v - o): the dense part
         side = dx * (vy - oo[:, 1:2])
@@ -229,8 +231,7 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | Non
         proper |= neg[:, fa] & pos[:, fb]
         ri, ej = np.nonzero(proper)
         ei = fe[ej]
-        orow = np.zeros(len(ri), dtype=np.int64) if view is not None else ri
-        num = _cross(k.a[ei] - oo[orow], k.e[ei])
+        num = _cross(k.a[ei] - oo[ri], k.e[ei])
         t = num / (side[ri, fb[ej]] - side[ri, fa[ej]])
         ahead = t > tol
         ri, ei, t = ri[ahead], ei[ahead], t[ahead]
@@ -242,9 +243,8 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | Non
 
         # (b) through vertices on the ray line, (c) starting at a vertex
         ri, cj = np.nonzero(~(pos | neg))
-        vi = view.cols[cj] if view is not None else cj
-        orow = np.zeros(len(ri), dtype=np.int64) if view is not None else ri
-        at = (dd[ri] * (k.a[vi] - oo[orow])).sum(axis=1)
+        vi = cj
+        at = (dd[ri] * (k.a[vi] - oo[ri])).sum(axis=1)
         front = at >= -tol
         ri, vi, at = ri[front], vi[front], at[front]
         t_vertex = np.full(m, np.inf)
@@ -257,25 +257,115 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray, view: _View | Non
 
         # (c) starting on an edge's interior, pointing into the blocked side
         t_start = np.full(m, np.inf)
-        if view is not None:
-            if len(view.on_edge):
-                ej = view.on_edge
-                depth = k.eu[None, ej, 0] * dy - k.eu[None, ej, 1] * dx
-                t_start = _start_depth_distance(depth, tol).min(axis=1)
-        else:
-            ax, ay = k.a[None, :, 0], k.a[None, :, 1]
-            perp = k.eu[None, :, 0] * (oo[:, 1:2] - ay) - k.eu[None, :, 1] * (oo[:, 0:1] - ax)
-            proj = k.eu[None, :, 0] * (oo[:, 0:1] - ax) + k.eu[None, :, 1] * (oo[:, 1:2] - ay)
-            on_edge = (np.abs(perp) <= tol) & (proj > tol) & (proj < k.length[None, :] - tol)
-            ri, ej = np.nonzero(on_edge)
-            if len(ri):
-                np.minimum.at(t_start, ri, _start_depth_distance(_cross(k.eu[ej], dd[ri]), tol))
+        ax, ay = k.a[None, :, 0], k.a[None, :, 1]
+        perp = k.eu[None, :, 0] * (oo[:, 1:2] - ay) - k.eu[None, :, 1] * (oo[:, 0:1] - ax)
+        proj = k.eu[None, :, 0] * (oo[:, 0:1] - ax) + k.eu[None, :, 1] * (oo[:, 1:2] - ay)
+        on_edge = (np.abs(perp) <= tol) & (proj > tol) & (proj < k.length[None, :] - tol)
+        ri, ej = np.nonzero(on_edge)
+        if len(ri):
+            np.minimum.at(t_start, ri, _start_depth_distance(_cross(k.eu[ej], dd[ri]), tol))
 
         t_other = np.minimum(t_vertex, t_start)
         t_all = np.minimum(t_min, t_other)
         e_all = np.where(t_min < t_other, e_idx, -1)
         t_best[s : s + step] = t_all
         e_best[s : s + step] = e_all
+    return t_best, e_best
+
+
+def _fan_rays(k: _Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_ray_events` for rays views.p[ro[i]] + t·d[i] (d unit, ro sorted) testing, for each
+    ray, only what its origin can hit first.
+
+    A chunk of rays is tested against the union of its origins' vertices and front edges at
+    once; each origin's own masks pick its part, so every ray sees exactly the numbers a test
+    of that origin alone would.
+    """
+    n = len(d)
+    t_best = np.full(n, np.inf)
+    e_best = np.full(n, -1, dtype=np.int64)
+    if not n:
+        return t_best, e_best
+    tol = k.tol
+    where = np.full(len(k.a), -1, dtype=np.int64)
+    # chunks of whole origins (ro is sorted), about _FAN_CHUNK vertex tests each
+    ends = np.flatnonzero(np.diff(ro)) + 1
+    per_ray = views.cols.sum(axis=1)[ro]
+    budget = np.cumsum(per_ray) // _FAN_CHUNK
+    cuts = ends[np.flatnonzero(np.diff(budget[np.append(ends - 1, n - 1)]))] if len(ends) else ends
+    bounds = np.concatenate([[0], cuts, [n]])
+    # and no chunk longer than the general path's
+    cap = max(1, _CHUNK_ELEMENTS // max(len(k.a), 1))
+    long = [np.arange(a, b, cap) for a, b in zip(bounds[:-1], bounds[1:]) if b - a > cap]
+    bounds = np.unique(np.concatenate([bounds, *long]))
+    for s, s_end in zip(bounds[:-1], bounds[1:]):
+        dd = d[s:s_end]
+        o = ro[s:s_end]
+        m = len(dd)
+        oo = views.p[o]
+        # what the chunk's origins may hit; with several, each one's masks pick its part
+        single = o[0] == o[-1]
+        used = slice(o[0], o[-1] + 1)
+        cu = np.flatnonzero(views.cols[used].any(axis=0))
+        fe = np.flatnonzero(views.front[used].any(axis=0))
+        oe = np.flatnonzero(views.on_edge[used].any(axis=0))
+        where[cu] = np.arange(len(cu))
+        fa, fb = where[fe], where[k.nxt[fe]]
+        vx, vy = k.a[None, cu, 0], k.a[None, cu, 1]
+        dx, dy = dd[:, 0:1], dd[:, 1:2]
+        # side of every vertex w.r.t. every ray line, cross(d, v - o): the dense part
+        side = dx * (vy - oo[:, 1:2])
+        side -= dy * (vx - oo[:, 0:1])
+        pos, neg = side > tol, side < -tol
+
+        # (a) proper crossings of the origin's front edges
+        proper = pos[:, fa] & neg[:, fb]
+        proper |= neg[:, fa] & pos[:, fb]
+        if not single:
+            proper &= views.front[used][o - o[0]][:, fe]
+        ri, ej = np.nonzero(proper)
+        ei = fe[ej]
+        num = _cross(k.a[ei] - oo[ri], k.e[ei])
+        t = num / (side[ri, fb[ej]] - side[ri, fa[ej]])
+        ahead = t > tol
+        ri, ei, t = ri[ahead], ei[ahead], t[ahead]
+        t_min = np.full(m, np.inf)
+        np.minimum.at(t_min, ri, t)
+        e_idx = np.full(m, -1, dtype=np.int64)
+        first = t == t_min[ri]
+        e_idx[ri[first]] = ei[first]
+
+        # (b) through the origin's vertices on the ray line, (c) starting at a vertex
+        on_line = ~(pos | neg)
+        if not single:
+            on_line &= views.cols[used][o - o[0]][:, cu]
+        ri, cj = np.nonzero(on_line)
+        vi = cu[cj]
+        at = (dd[ri] * (k.a[vi] - oo[ri])).sum(axis=1)
+        ahead = at >= -tol
+        ri, vi, at = ri[ahead], vi[ahead], at[ahead]
+        t_vertex = np.full(m, np.inf)
+        if len(ri):
+            dv = dd[ri]
+            start = at <= tol
+            tv = np.where(_in_wedge(k, vi, dv) | (_in_wedge(k, vi, -dv) & ~start), at, np.inf)
+            tv[start] = _start_depth_distance(_wedge_depth(k, vi[start], dv[start]), tol)
+            np.minimum.at(t_vertex, ri, tv)
+
+        # (c) starting on an edge's interior, pointing into the blocked side
+        t_start = np.full(m, np.inf)
+        if len(oe):
+            ri, j = np.nonzero(views.on_edge[used][o - o[0]][:, oe])
+            if len(ri):
+                ej = oe[j]
+                depth = k.eu[ej, 0] * dd[ri, 1] - k.eu[ej, 1] * dd[ri, 0]
+                np.minimum.at(t_start, ri, _start_depth_distance(depth, tol))
+
+        t_other = np.minimum(t_vertex, t_start)
+        t_all = np.minimum(t_min, t_other)
+        e_all = np.where(t_min < t_other, e_idx, -1)
+        t_best[s:s_end] = t_all
+        e_best[s:s_end] = e_all
     return t_best, e_best
 
 
@@ -322,91 +412,217 @@ def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | Non
     return ok
 
 
+#: origins whose fans are built together
+_BLOCK = 64
+#: pairs answered together (small enough for the temporaries to stay in cache)
+_ANSWER_ELEMENTS = 1 << 16
+#: angular bins of the gap lookup table
+_BINS = 2048
+_BIN_SCALE = _BINS / (2 * np.pi)
+
+
 @dataclass(frozen=True)
-class _Fan:
-    """The angular structure of V(p): critical directions and the boundary over each gap."""
+class _Fans:
+    """The angular structure of V(p) for each origin p of a block: critical directions and the
+    boundary over each gap. Origin o owns entries start[o]:start[o + 1] of the flat arrays."""
 
-    p: np.ndarray
-    angles: np.ndarray  # (K,) sorted, in (-pi, pi]
+    views: _Views
+    start: np.ndarray  # (B + 1,)
+    owner: np.ndarray  # (K,) origin of each entry
+    angles: np.ndarray  # (K,) sorted per origin, in (-pi, pi]
     dirs: np.ndarray  # (K, 2) unit
-    t_crit: np.ndarray  # (K,) first block along each critical direction
     v_dist: np.ndarray  # (K,) distance to the vertex that makes each direction critical
-    gap_edge: np.ndarray  # (K,) edge bounding the gap (angles[k], angles[k+1]), or -1
+    nxt: np.ndarray  # (K,) the next critical angle of the origin (+2π after its last)
+    gap_edge: np.ndarray  # (K,) edge bounding the gap (angles[k], nxt[k]), or -1
     gap_t: np.ndarray  # (K,) the gap's distance where gap_edge is -1
-    view: "_View"
 
 
-def _fan(k: _Kernel, p: np.ndarray) -> _Fan:
-    view = _view(k, p)
-    w = k.a[view.cols] - p
+def _fans(k: _Kernel, p: np.ndarray) -> _Fans:
+    """The fans of the free, snapped origins p (B, 2), built together."""
+    tol = k.tol
+    B = len(p)
+    views = _views(k, p)
+    o, v = np.nonzero(views.cols)
+    w = k.a[v] - p[o]
     dist = np.hypot(w[:, 0], w[:, 1])
-    far = dist > k.tol
-    ang = np.arctan2(w[far, 1], w[far, 0])
-    dist = dist[far]
-    order = np.argsort(ang)
-    ang, dist = ang[order], dist[order]
+    far = dist > tol
+    o, w, dist = o[far], w[far], dist[far]
+    ang = np.arctan2(w[:, 1], w[:, 0])
+    order = np.lexsort((ang, o))
+    o, ang, dist = o[order], ang[order], dist[order]
     # rays through every vertex it may see; only the vertices they reach can change the first
     # edge hit, so only those directions are critical
     dirs = np.column_stack([np.cos(ang), np.sin(ang)])
-    t, _ = _ray_events(k, p, dirs, view)
-    seen = dist <= t + k.tol
-    ang, dirs, t, dist = ang[seen], dirs[seen], t[seen], dist[seen]
-    if len(ang) > 1:
-        # vertices in one direction make one critical direction; the nearest one matters most
-        keep = np.concatenate([[True], np.diff(ang) > _ANG_EPS])
-        dist = np.minimum.reduceat(dist, np.flatnonzero(keep))
-        if ang[-1] - ang[0] > 2 * np.pi - _ANG_EPS and keep.sum() > 1:
-            last = np.flatnonzero(keep)[-1]
-            dist[0] = min(dist[0], dist[-1])
-            keep[last] = False
-            dist = dist[:-1]
-        ang, dirs, t = ang[keep], dirs[keep], t[keep]
-    nxt = np.roll(ang, -1)
-    nxt[-1] += 2 * np.pi
+    t, _ = _fan_rays(k, views, o, dirs)
+    seen = dist <= t + tol
+    o, ang, dirs, dist = o[seen], ang[seen], dirs[seen], dist[seen]
+    n_seen = np.bincount(o, minlength=B)
+    if (n_seen == 0).any():
+        raise RuntimeError("a free point sees no vertex of the world")
+    s_end = np.cumsum(n_seen)
+    s_start = s_end - n_seen
+    # vertices in one direction make one critical direction; the nearest one matters most
+    keep = np.ones(len(ang), dtype=bool)
+    keep[1:] = (o[1:] != o[:-1]) | (np.diff(ang) > _ANG_EPS)
+    heads = np.flatnonzero(keep)
+    dist = np.minimum.reduceat(dist, heads)
+    n_dir = np.bincount(o[heads], minlength=B)
+    d_end = np.cumsum(n_dir)
+    d_start = d_end - n_dir
+    # the first and last directions of an origin may be one across ±π
+    wrap = np.flatnonzero((n_seen > 1) & (n_dir > 1))
+    wrap = wrap[ang[s_end[wrap] - 1] - ang[s_start[wrap]] > 2 * np.pi - _ANG_EPS]
+    keep_dir = np.ones(len(heads), dtype=bool)
+    if len(wrap):
+        dist[d_start[wrap]] = np.minimum(dist[d_start[wrap]], dist[d_end[wrap] - 1])
+        keep_dir[d_end[wrap] - 1] = False
+    heads = heads[keep_dir]
+    ang, dirs, o, dist = ang[heads], dirs[heads], o[heads], dist[keep_dir]
+    K = np.bincount(o, minlength=B)
+    start = np.zeros(B + 1, dtype=np.int64)
+    np.cumsum(K, out=start[1:])
+    nxt = np.empty_like(ang)
+    nxt[:-1] = ang[1:]
+    nxt[start[1:] - 1] = ang[start[:-1]] + 2 * np.pi
     mid = (ang + nxt) / 2
     mdirs = np.column_stack([np.cos(mid), np.sin(mid)])
-    tg, eg = _ray_events(k, p, mdirs, view)
-    return _Fan(p, ang, dirs, t, dist, eg, tg, view)
+    tg, eg = _fan_rays(k, views, o, mdirs)
+    return _Fans(views, start, o, ang, dirs, dist, nxt, eg, tg)
 
 
-def _gap_distance(k: _Kernel, fan: _Fan, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Distance from p to the visible boundary in direction d[i], inside gap[i]."""
-    edge = fan.gap_edge[gap]
+def _gap_distance(k: _Kernel, fans: _Fans, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Distance from the gap's origin to the visible boundary in direction d[i], inside gap[i]."""
+    edge = fans.gap_edge[gap]
     has = edge >= 0
-    out = fan.gap_t[gap].copy()
+    out = fans.gap_t[gap].copy()
     if has.any():
         ei = edge[has]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = _cross(k.a[ei] - fan.p, k.e[ei]) / _cross(d[has], k.e[ei])
-        out[has] = np.where(np.isfinite(t) & (t >= 0), t, fan.gap_t[gap][has])
+            t = _cross(k.a[ei] - fans.views.p[fans.owner[gap[has]]], k.e[ei]) / _cross(d[has], k.e[ei])
+        out[has] = np.where(np.isfinite(t) & (t >= 0), t, fans.gap_t[gap][has])
     return out
 
 
-def _visible_from(k: _Kernel, fan: _Fan, q: np.ndarray) -> np.ndarray:
-    """(M,) whether p sees each q, by binary search on angle; p assumed free."""
-    w = q - fan.p
-    length = np.hypot(w[:, 0], w[:, 1])
-    K = len(fan.angles)
-    theta = np.arctan2(w[:, 1], w[:, 0])
-    gap = (np.searchsorted(fan.angles, theta, side="right") - 1) % K
-    with np.errstate(invalid="ignore", divide="ignore"):
-        d = w / length[:, None]
-    reach = _gap_distance(k, fan, gap, d)
+@dataclass(frozen=True)
+class _Lookup:
+    """Per-gap numbers for answering many targets of a block's origins.
+
+    Entry 0 of origin o is its last gap seen from below −π, entries 1..K its gaps in order, so
+    the entry of a direction θ is start[o] + o + (number of critical angles ≤ θ). That number
+    is read from a table over angular bins: the bin of an angle is monotone in the angle, so
+    every critical angle in a lower bin is < θ and every one in a higher bin is > θ; only the
+    few θ that share a bin with a critical angle are compared with it.
+    """
+
+    base: np.ndarray  # (B, BINS + 1) entry of θ, counting the critical angles in lower bins
+    count: np.ndarray  # (B, BINS + 1) critical angles in each bin
+    first: np.ndarray  # (B, BINS + 1) index of the first of them
+    gap: np.ndarray  # (n,) the gap (index into _Fans) of each entry
+    nxt_crit: np.ndarray  # (n,) the critical direction that closes it
+    lo: np.ndarray  # (n,) angles bounding the entry
+    hi: np.ndarray
+    v_near: np.ndarray  # (n,) nearer of the two vertices, 0 for gaps over ~π wide
+    num: np.ndarray  # (n,) cross(a − p, e) of the gap's edge (0 without edge)
+    ex: np.ndarray  # (n,) the gap's edge vector (0 without edge)
+    ey: np.ndarray
+    gap_t: np.ndarray  # (n,)
+
+
+def _bin(theta: np.ndarray) -> np.ndarray:
+    x = theta + np.pi
+    x *= _BIN_SCALE
+    return x.astype(np.intp)
+
+
+def _lookup(k: _Kernel, fans: _Fans) -> _Lookup:
+    B = len(fans.start) - 1
+    K = np.diff(fans.start)
+    e_start = fans.start[:-1] + np.arange(B)
+    n = len(fans.angles) + B
+    eo = np.repeat(np.arange(B), K + 1)
+    j = np.arange(n) - e_start[eo]
+    Ko, so = K[eo], fans.start[:-1][eo]
+    gap = so + (j - 1) % Ko
+    closing = so + j % Ko
+    lo = np.where(j == 0, fans.angles[gap] - 2 * np.pi, fans.angles[gap])
+    hi = np.where(j == 0, fans.angles[closing], fans.nxt[gap])
+    v_near = np.minimum(fans.v_dist[gap], fans.v_dist[closing])
+    v_near[hi - lo > 3.0] = 0.0  # near π wide: the sine bound below does not hold; test all
+    edge = fans.gap_edge[gap]
+    has = edge >= 0
+    ei = edge[has]
+    num = np.zeros(n)
+    num[has] = _cross(k.a[ei] - fans.views.p[eo[has]], k.e[ei])
+    ex, ey = np.zeros(n), np.zeros(n)
+    ex[has], ey[has] = k.e[ei, 0], k.e[ei, 1]
+    cb = _bin(fans.angles)
+    count = np.bincount(fans.owner * (_BINS + 1) + cb, minlength=B * (_BINS + 1)).reshape(B, _BINS + 1)
+    below = np.cumsum(count, axis=1) - count
+    base = below + e_start[:, None]
+    first = below + fans.start[:-1, None]
+    return _Lookup(base, count, first, gap, closing, lo, hi, v_near, num, ex, ey, fans.gap_t[gap])
+
+
+def _fans_visible(k: _Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np.ndarray,
+                  range: float | None) -> np.ndarray:
+    """(len(rows), M) whether origins `rows` of the block see each free, snapped q."""
+    tol = k.tol
+    p = fans.views.p[rows]
+    wx = q[None, :, 0] - p[:, None, 0]
+    wy = q[None, :, 1] - p[:, None, 1]
+    length = np.hypot(wx, wy)
+    theta = np.arctan2(wy, wx)
+    cell = _bin(theta)
+    cell += (rows * (_BINS + 1))[:, None]
+    entry = look.base.take(cell)
+    # the few directions that share a bin with critical angles: count those ≤ θ
+    tie = np.flatnonzero(look.count.take(cell))
+    if len(tie):
+        c = cell.flat[tie]
+        cnt, at, th = look.count.flat[c], look.first.flat[c], theta.flat[tie]
+        add = np.zeros(len(tie), dtype=entry.dtype)
+        for i in np.arange(cnt.max()):
+            inside = i < cnt
+            add += inside & (fans.angles[np.where(inside, at + i, 0)] <= th)
+        entry.flat[tie] += add
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dx, dy = wx / length, wy / length
+        den = dx * look.ey.take(entry)
+        den -= dy * look.ex.take(entry)
+        t = look.num.take(entry) / den
+    # the gap's edge decides where it is hit ahead; otherwise the gap's own distance does
+    on_edge = (t >= 0) & (t < np.inf)
+    vis = np.where(on_edge, length <= t + tol, length <= look.gap_t.take(entry) + tol)
     # a segment within tol of a neighbouring critical ray where it matters — at the ray's
     # vertex, if the segment reaches it, or at its own end — touches that vertex or runs
-    # along the ray; the gap's edge does not decide it
-    near = np.zeros(len(q), dtype=bool)
-    for c in (gap, (gap + 1) % K):
-        at_end = np.abs(_cross(fan.dirs[c], w))  # offset of q from the ray
-        with np.errstate(invalid="ignore", divide="ignore"):
-            at_vertex = at_end * fan.v_dist[c] / length
-        near |= ((at_end <= k.tol) | ((at_vertex <= k.tol) & (fan.v_dist[c] <= length + k.tol))) \
-            & ((fan.dirs[c] * w).sum(axis=1) >= 0)
-    # those few segments get the ray test along their own direction
-    near &= length > k.tol
-    if near.any():
-        reach[near] = _ray_events(k, fan.p, d[near], fan.view)[0]
-    return (length <= reach + k.tol) | (length <= k.tol)
+    # along the ray; the gap's edge does not decide it. Such a segment is within
+    # 2·tol / min(|pq|, |pv|) rad of the ray (sin x ≥ 2x/π): only those are examined.
+    off = np.minimum(theta - look.lo.take(entry), look.hi.take(entry) - theta)
+    off -= 1e-12
+    off *= np.minimum(length, look.v_near.take(entry))
+    cand = np.flatnonzero((off <= 2 * tol) & (length > tol))
+    if len(cand):
+        e = entry.flat[cand]
+        w = np.column_stack([wx.flat[cand], wy.flat[cand]])
+        ln = length.flat[cand]
+        near = np.zeros(len(cand), dtype=bool)
+        for c in (look.gap[e], look.nxt_crit[e]):
+            at_end = np.abs(_cross(fans.dirs[c], w))  # offset of q from the ray
+            with np.errstate(invalid="ignore", divide="ignore"):
+                at_vertex = at_end * fans.v_dist[c] / ln
+            near |= ((at_end <= tol) | ((at_vertex <= tol) & (fans.v_dist[c] <= ln + tol))) \
+                & ((fans.dirs[c] * w).sum(axis=1) >= 0)
+        # those few segments get the ray test along their own direction
+        if near.any():
+            sel = cand[near]
+            r = sel // q.shape[0]
+            d = np.column_stack([dx.flat[sel], dy.flat[sel]])
+            reach = _fan_rays(k, fans.views, rows[r], d)[0]
+            vis.flat[sel] = length.flat[sel] <= reach + tol
+    vis |= length <= tol
+    if range is not None:
+        vis &= length <= range
+    return vis
 
 
 def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = None) -> np.ndarray:
@@ -434,11 +650,23 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
         return out
     p, q = _snap(k, p), _snap(k, q)
     qi = np.flatnonzero(fq)
-    for i in np.flatnonzero(fp):
-        row = _visible_from(k, _fan(k, p[i]), q[qi])
-        if range is not None:
-            row &= np.hypot(*(q[qi] - p[i]).T) <= range
-        out[i, qi] = row
+    qs = q[qi]
+    every_q = len(qi) == len(q)
+    pi = np.flatnonzero(fp)
+    rows_per_step = max(1, _ANSWER_ELEMENTS // len(qi))
+    cols_per_step = min(len(qi), _ANSWER_ELEMENTS)
+    for s in builtins.range(0, len(pi), _BLOCK):
+        block = pi[s : s + _BLOCK]
+        fans = _fans(k, p[block])
+        look = _lookup(k, fans)
+        for r in builtins.range(0, len(block), rows_per_step):
+            rows = np.arange(r, min(r + rows_per_step, len(block)))
+            for c in builtins.range(0, len(qi), cols_per_step):
+                vis = _fans_visible(k, fans, look, rows, qs[c : c + cols_per_step], range)
+                if every_q:
+                    out[block[rows], c : c + cols_per_step] = vis
+                else:
+                    out[np.ix_(block[rows], qi[c : c + cols_per_step])] = vis
     return out
 
 
@@ -458,7 +686,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) 
         x, y = p[0]
         raise SightlinkError(f"observer at ({x:g}, {y:g}) is not in free space of world '{world.name}'")
     k = _kernel(world)
-    fan = _fan(k, _snap(k, p)[0])
+    fan = _fans(k, _snap(k, p))
     K = len(fan.angles)
     gaps = np.arange(K)
     r_plus = _gap_distance(k, fan, gaps, fan.dirs)
@@ -467,7 +695,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) 
     # a ray that leaves p into blocked space is stopped within a few tol: that is p itself
     r[r <= 10 * k.tol] = 0.0
     d = np.repeat(fan.dirs, 2, axis=0)
-    pts = fan.p + r[:, None] * d
+    pts = fan.views.p[0] + r[:, None] * d
     # drop repeats (a vertex reached from both sides, runs of the observer itself)
     keep = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T) > k.tol
     pts = pts[keep] if keep.any() else pts[:1]
