@@ -194,69 +194,6 @@ def link_costs(world: World, model: LinkModel, A: np.ndarray, B: np.ndarray) -> 
     return np.where(ok, cost, np.inf)
 
 
-#: from this many query points per origin on, line of sight goes through V(p) (see _los_row)
-_POLYGON_FROM = 3000
-
-
-def _near_outline(world: World, P: np.ndarray) -> np.ndarray:
-    """(N,) points within 100·tol of an edge of the boundary or an obstacle."""
-    import shapely
-
-    rings = [world.boundary.exterior] + [r for ob in world.obstacles for r in (ob.exterior, *ob.interiors)]
-    outline = shapely.union_all(rings)
-    return shapely.distance(outline, shapely.points(P)) <= 100 * world.tol
-
-
-def _los_row(world: World, p: np.ndarray, q: np.ndarray, near_q: np.ndarray) -> np.ndarray:
-    """(M,) line of sight from one free, non-degenerate point p to the free points q.
-
-    Cheaper than :func:`planning.visibility.visible` for many q: the exact visibility
-    polygon V(p) is built once and every q tested against it (grown by the world's
-    tolerance) in one shapely call. The points where a polygon test could differ from the
-    segment test — in line with p and a vertex (shadow rays, zero-width spikes) or next to an
-    outline (`near_q`) — are decided by :func:`planning.visibility.visible` itself.
-    """
-    import shapely
-
-    from planning.visibility import visibility_polygon, visible
-
-    poly = shapely.buffer(visibility_polygon(world, p), world.tol, quad_segs=2)
-    row = shapely.intersects_xy(poly, q[:, 0], q[:, 1])
-    wv = world.vertices - p
-    va = np.arctan2(wv[:, 1], wv[:, 0])[np.hypot(wv[:, 0], wv[:, 1]) > world.tol]
-    again = near_q.copy()
-    if len(va):
-        va = np.sort(va)
-        w = q - p
-        qa = np.arctan2(w[:, 1], w[:, 0])
-        k = np.searchsorted(va, qa)
-        gap = np.minimum(np.abs(qa - va[k % len(va)]), np.abs(qa - va[k - 1]))
-        gap = np.minimum(gap, 2 * np.pi - gap)
-        again |= gap * np.hypot(w[:, 0], w[:, 1]) <= 100 * world.tol
-    idx = np.flatnonzero(again)
-    if len(idx):  # rare: these few go through the fan of p, exactly as `visible` decides
-        row[idx] = visible(world, p[None], q[idx])[0]
-    return row
-
-
-def _los_upper(world: World, P: np.ndarray, i0: int, i1: int, free: np.ndarray, near: np.ndarray) -> np.ndarray:
-    """Rows i0..i1 of the LoS matrix of P against P[i0:], filled for columns j > i only."""
-    from planning.visibility import visible
-
-    out = np.zeros((i1 - i0, len(P) - i0), dtype=bool)
-    for i in range(i0, i1):
-        j0 = i + 1
-        if not free[i] or j0 >= len(P):
-            continue
-        q = P[j0:]
-        if near[i]:
-            row = visible(world, P[i][None], q)[0]
-        else:
-            row = _los_row(world, P[i], q, near[j0:])
-        out[i - i0, j0 - i0:] = row & free[j0:]
-    return out
-
-
 def link_costs_from(world: World, model: LinkModel, p: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """(M,) f_C(p, Q[j]) from one point to many; for `los` one visibility structure of p."""
     p = np.asarray(p, dtype=float).reshape(2)
@@ -276,9 +213,9 @@ def cost_matrix(
     """(len P, len Q) matrix of f_C(P[i], Q[j]); `Q=None` means Q = P (symmetric, diagonal inf).
 
     For `los` the visibility of whole row blocks is asked at once with
-    :func:`planning.visibility.visible` (one angular structure per origin), or for large
-    symmetric sets row by row through each origin's visibility polygon (:func:`_los_row`,
-    same answers, a few times faster per pair); the other models evaluate blocks of pairs. With Q = P only the upper triangle is computed (f_C is symmetric).
+    :func:`planning.visibility.visible` (one angular structure per origin); the other models
+    evaluate blocks of pairs. With Q = P only the upper triangle is computed (f_C is
+    symmetric).
     `progress`, if given, is called with the finished fraction in [0, 1].
     """
     from planning.visibility import visible
@@ -290,9 +227,6 @@ def cost_matrix(
     out = np.empty((n, m))  # every entry is written below; filling first would touch n² twice
     if n == 0 or m == 0:
         return out
-    polygons = model.kind == "los" and symmetric and n > _POLYGON_FROM
-    if polygons:
-        free, near = world.contains(P), _near_outline(world, P)
     rows = max(1, _BLOCK_PAIRS // m)
     if symmetric:  # thin row blocks: the triangle, not the square, gets computed
         rows = min(rows, 64)
@@ -305,10 +239,7 @@ def cost_matrix(
         if model.kind == "los":
             diff = Pi[:, None, :] - Qj[None, :, :]
             d2 = np.einsum("ijk,ijk->ij", diff, diff)
-            if polygons and n - i1 >= _POLYGON_FROM:
-                ok = _los_upper(world, P, i0, i1, free, near)
-            else:
-                ok = visible(world, Pi, Qj)
+            ok = visible(world, Pi, Qj)
             if model.range is not None:
                 ok &= d2 < model.range * model.range
             block = np.where(ok, model.alpha * d2, np.inf)

@@ -305,24 +305,3 @@ def test_chains_in_degenerate_worlds(kind, seed):
         for k in range(3):
             got, want = cmap.chain(r, k).cost, ref_chain_cost(world, model, s, grid.points, r, k)
             assert (math.isinf(got) and math.isinf(want)) or np.isclose(got, want, rtol=1e-9), (r, k)
-
-
-@pytest.mark.parametrize("seed", [16, 17, 18, 19])
-def test_polygon_line_of_sight_equals_visible(monkeypatch, seed):
-    """The per-origin visibility-polygon path of cost_matrix (large grids) gives `visible`'s answers."""
-    import planning.linkmodel as lm
-    from planning.visibility import visible
-    from planning.world import load_world
-
-    if seed == 19:  # cell centres within 1e-7 m of obstacle edges: the kernel's hardest cases
-        world = load_world("urban")
-        P = make_grid(world, 5.2173913).points[::3]
-    else:
-        world = random_world(seed, n_obstacles=6, grid=seed % 2 == 0)
-        P = np.vstack([make_grid(world, 6.0).points, free_points(world, 40, np.random.default_rng(seed))])
-    monkeypatch.setattr(lm, "_POLYGON_FROM", 1)
-    got = np.isfinite(cost_matrix(world, LinkModel("los"), P))
-    want = visible(world, P, P)
-    iu = np.triu_indices(len(P), 1)
-    assert np.array_equal(got[iu], want[iu])
-    assert np.array_equal(got, got.T)
