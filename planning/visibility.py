@@ -201,6 +201,54 @@ def _views(k: _Kernel, p: np.ndarray) -> _Views:
     return _Views(p, cols, front, on_edge)
 
 
+def _crossing_block(k: _Kernel, side: np.ndarray, ri: np.ndarray, ej: np.ndarray, fe: np.ndarray,
+                    fa: np.ndarray, fb: np.ndarray, oo: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """(a) The nearest proper crossing ahead of each of m rays, and its edge (-1: none).
+
+    (ri, ej) are the (ray, tested edge) pairs whose edge ends lie strictly on opposite sides
+    of the ray line; edge ej is world edge fe[ej], its ends are columns fa[ej], fb[ej] of
+    `side`. Distance cross(a − o, e) / cross(d, e), with cross(d, e) the difference of sides.
+    """
+    ei = fe[ej]
+    num = _cross(k.a[ei] - oo[ri], k.e[ei])
+    t = num / (side[ri, fb[ej]] - side[ri, fa[ej]])
+    ahead = t > k.tol
+    ri, ei, t = ri[ahead], ei[ahead], t[ahead]
+    t_min = np.full(m, np.inf)
+    np.minimum.at(t_min, ri, t)
+    e_idx = np.full(m, -1, dtype=np.int64)
+    first = t == t_min[ri]
+    e_idx[ri[first]] = ei[first]
+    return t_min, e_idx
+
+
+def _vertex_block(k: _Kernel, dd: np.ndarray, oo: np.ndarray, ri: np.ndarray, vi: np.ndarray, m: int) -> np.ndarray:
+    """(b) and (c): where each of m rays first enters a blocked wedge at a vertex on its line.
+
+    (ri, vi) are the (ray, vertex) pairs with the vertex within tol of the ray line. A vertex
+    ahead blocks where the ray (or its way in) lies strictly inside its wedge; the vertex the
+    ray starts at blocks once the ray is more than tol deep.
+    """
+    at = (dd[ri] * (k.a[vi] - oo[ri])).sum(axis=1)
+    ahead = at >= -k.tol
+    ri, vi, at = ri[ahead], vi[ahead], at[ahead]
+    t_vertex = np.full(m, np.inf)
+    if len(ri):
+        dv = dd[ri]
+        start = at <= k.tol
+        tv = np.where(_in_wedge(k, vi, dv) | (_in_wedge(k, vi, -dv) & ~start), at, np.inf)
+        tv[start] = _start_depth_distance(_wedge_depth(k, vi[start], dv[start]), k.tol)
+        np.minimum.at(t_vertex, ri, tv)
+    return t_vertex
+
+
+def _first_event(t_min: np.ndarray, e_idx: np.ndarray, t_vertex: np.ndarray, t_start: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The first of the three kinds of event; the edge only where a proper crossing came first."""
+    t_other = np.minimum(t_vertex, t_start)
+    return np.minimum(t_min, t_other), np.where(t_min < t_other, e_idx, -1)
+
+
 def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First-block distance for rays origin[i] + t·d[i] (d unit), and the edge crossed there.
 
@@ -230,30 +278,11 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarr
         proper = pos[:, fa] & neg[:, fb]
         proper |= neg[:, fa] & pos[:, fb]
         ri, ej = np.nonzero(proper)
-        ei = fe[ej]
-        num = _cross(k.a[ei] - oo[ri], k.e[ei])
-        t = num / (side[ri, fb[ej]] - side[ri, fa[ej]])
-        ahead = t > tol
-        ri, ei, t = ri[ahead], ei[ahead], t[ahead]
-        t_min = np.full(m, np.inf)
-        np.minimum.at(t_min, ri, t)
-        e_idx = np.full(m, -1, dtype=np.int64)
-        first = t == t_min[ri]
-        e_idx[ri[first]] = ei[first]
+        t_min, e_idx = _crossing_block(k, side, ri, ej, fe, fa, fb, oo, m)
 
         # (b) through vertices on the ray line, (c) starting at a vertex
-        ri, cj = np.nonzero(~(pos | neg))
-        vi = cj
-        at = (dd[ri] * (k.a[vi] - oo[ri])).sum(axis=1)
-        front = at >= -tol
-        ri, vi, at = ri[front], vi[front], at[front]
-        t_vertex = np.full(m, np.inf)
-        if len(ri):
-            dv = dd[ri]
-            start = at <= tol
-            tv = np.where(_in_wedge(k, vi, dv) | (_in_wedge(k, vi, -dv) & ~start), at, np.inf)
-            tv[start] = _start_depth_distance(_wedge_depth(k, vi[start], dv[start]), tol)
-            np.minimum.at(t_vertex, ri, tv)
+        ri, vi = np.nonzero(~(pos | neg))
+        t_vertex = _vertex_block(k, dd, oo, ri, vi, m)
 
         # (c) starting on an edge's interior, pointing into the blocked side
         t_start = np.full(m, np.inf)
@@ -265,9 +294,7 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarr
         if len(ri):
             np.minimum.at(t_start, ri, _start_depth_distance(_cross(k.eu[ej], dd[ri]), tol))
 
-        t_other = np.minimum(t_vertex, t_start)
-        t_all = np.minimum(t_min, t_other)
-        e_all = np.where(t_min < t_other, e_idx, -1)
+        t_all, e_all = _first_event(t_min, e_idx, t_vertex, t_start)
         t_best[s : s + step] = t_all
         e_best[s : s + step] = e_all
     return t_best, e_best
@@ -324,33 +351,14 @@ def _fan_rays(k: _Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple
         if not single:
             proper &= views.front[used][o - o[0]][:, fe]
         ri, ej = np.nonzero(proper)
-        ei = fe[ej]
-        num = _cross(k.a[ei] - oo[ri], k.e[ei])
-        t = num / (side[ri, fb[ej]] - side[ri, fa[ej]])
-        ahead = t > tol
-        ri, ei, t = ri[ahead], ei[ahead], t[ahead]
-        t_min = np.full(m, np.inf)
-        np.minimum.at(t_min, ri, t)
-        e_idx = np.full(m, -1, dtype=np.int64)
-        first = t == t_min[ri]
-        e_idx[ri[first]] = ei[first]
+        t_min, e_idx = _crossing_block(k, side, ri, ej, fe, fa, fb, oo, m)
 
         # (b) through the origin's vertices on the ray line, (c) starting at a vertex
         on_line = ~(pos | neg)
         if not single:
             on_line &= views.cols[used][o - o[0]][:, cu]
         ri, cj = np.nonzero(on_line)
-        vi = cu[cj]
-        at = (dd[ri] * (k.a[vi] - oo[ri])).sum(axis=1)
-        ahead = at >= -tol
-        ri, vi, at = ri[ahead], vi[ahead], at[ahead]
-        t_vertex = np.full(m, np.inf)
-        if len(ri):
-            dv = dd[ri]
-            start = at <= tol
-            tv = np.where(_in_wedge(k, vi, dv) | (_in_wedge(k, vi, -dv) & ~start), at, np.inf)
-            tv[start] = _start_depth_distance(_wedge_depth(k, vi[start], dv[start]), tol)
-            np.minimum.at(t_vertex, ri, tv)
+        t_vertex = _vertex_block(k, dd, oo, ri, cu[cj], m)
 
         # (c) starting on an edge's interior, pointing into the blocked side
         t_start = np.full(m, np.inf)
@@ -361,9 +369,7 @@ def _fan_rays(k: _Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple
                 depth = k.eu[ej, 0] * dd[ri, 1] - k.eu[ej, 1] * dd[ri, 0]
                 np.minimum.at(t_start, ri, _start_depth_distance(depth, tol))
 
-        t_other = np.minimum(t_vertex, t_start)
-        t_all = np.minimum(t_min, t_other)
-        e_all = np.where(t_min < t_other, e_idx, -1)
+        t_all, e_all = _first_event(t_min, e_idx, t_vertex, t_start)
         t_best[s:s_end] = t_all
         e_best[s:s_end] = e_all
     return t_best, e_best
