@@ -732,7 +732,14 @@ def blocked_length_by_obstacle(world: World, a: np.ndarray, b: np.ndarray) -> np
     The segment is cut at every point where it meets an obstacle's outline (crossings,
     touching vertices, and the ends of runs along edges); each piece lies wholly inside or
     outside the obstacle, decided at its midpoint. Pieces that run along an edge are outside.
-    O(N·E).
+
+    Most segments only cross edges properly: no vertex of the obstacle within a few tol of
+    the segment, and neither end within a few tol of an edge. Then each crossing enters or
+    leaves the interior according to the side of the edge it comes from (the blocked side is
+    on the left of every edge), whether the start is inside follows from the parity of
+    crossings of the ray beyond it, and the inside length is Σ s(leaving) − Σ s(entering)
+    (+1 if the end is inside) — no sorting and no point-in-polygon test. Only the other
+    segments take the cut-and-classify path. O(N·E).
     """
     a = as_points(a, "segment start")
     b = as_points(b, "segment end")
@@ -740,22 +747,70 @@ def blocked_length_by_obstacle(world: World, a: np.ndarray, b: np.ndarray) -> np
     if not len(world.obstacles) or not len(a):
         return out
     k = _kernel(world)
+    tol = k.tol
     owner = world.obstacle_edge_owner
     d = b - a
     dd = (d * d).sum(axis=1)
     length = np.sqrt(dd)
-    step = max(1, _CHUNK_ELEMENTS // 16)
+    # contiguous bounding-box coordinates, widened by tol, for a cheap per-obstacle prefilter
+    x0, y0 = np.minimum(a, b).T - tol
+    x1, y1 = np.maximum(a, b).T + tol
+    x0, y0, x1, y1 = (np.ascontiguousarray(z) for z in (x0, y0, x1, y1))
+    live = length > tol
     for i, ob in enumerate(world.obstacles):
         ei = np.flatnonzero(owner == i)
         ea, ee = k.a[ei], k.e[ei]
-        lo, hi = np.asarray(ob.bounds[:2]), np.asarray(ob.bounds[2:])
+        # local index of the vertex that ends each edge (rings of one obstacle are contiguous)
+        nxt = np.searchsorted(ei, k.nxt[ei])
+        ex, ey = ee[None, :, 0], ee[None, :, 1]
+        elen = np.hypot(ee[:, 0], ee[:, 1])[None, :]
+        bx0, by0, bx1, by1 = ob.bounds
         # segments whose bounding box misses the obstacle's cannot enter it
-        near = np.flatnonzero(
-            (np.minimum(a, b) <= hi + k.tol).all(axis=1) & (np.maximum(a, b) >= lo - k.tol).all(axis=1) & (length > k.tol)
-        )
-        for s in range(0, len(near), step):
-            idx = near[s : s + step]
-            out[idx, i] = _inside_length(k, ob, a[idx], d[idx], dd[idx], ea, ee)
+        near = np.flatnonzero((x0 <= bx1) & (x1 >= bx0) & (y0 <= by1) & (y1 >= by0) & live)
+        step = max(1, _CHUNK_ELEMENTS // max(16, 2 * len(ei)))
+        for s0 in range(0, len(near), step):
+            idx = near[s0 : s0 + step]
+            ax, ay = a[idx, 0:1], a[idx, 1:2]
+            dx, dy = d[idx, 0:1], d[idx, 1:2]
+            rx, ry = ea[None, :, 0] - ax, ea[None, :, 1] - ay  # vertex relative to segment start
+            c = dx * ry - dy * rx  # |d| × signed distance of each vertex from the segment's line
+            m = 4 * tol * length[idx, None]
+            # the obstacle lies more than a few tol to one side of the line: nothing to add
+            hit = np.flatnonzero((c.min(axis=1) <= m[:, 0]) & (c.max(axis=1) >= -m[:, 0]))
+            if not len(hit):
+                continue
+            idx, rx, ry, c, m = idx[hit], rx[hit], ry[hit], c[hit], m[hit]
+            dx, dy = dx[hit], dy[hit]
+            # a vertex within a few tol of the line (touching, grazing, a run along an edge)
+            # takes the exact path; otherwise an edge can come near the segment only by
+            # crossing its line, and its ends lie on strictly different sides of it (sides are
+            # taken per vertex, so the two edges at a vertex agree)
+            bad = (np.abs(c) <= m).any(axis=1)
+            side = c > 0
+            straddle = side != side[:, nxt]
+            denom = dx * ey - dy * ex
+            num = rx * ey - ry * ex  # |e| × signed distance of the segment start from the edge's line
+            # a segment end within a few tol of a crossing edge's line takes the exact path
+            me = 4 * tol * elen
+            bad |= (straddle & ((np.abs(num) <= me) | (np.abs(num - denom) <= me))).any(axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = num / denom  # along the segment, as in the exact path
+            s = np.where(straddle, s, np.nan)
+            bad |= (straddle & ~np.isfinite(s)).any(axis=1)
+            ahead = s > 0
+            # the parity of crossings of the ray beyond the start says whether it is inside
+            inside_a = (ahead.sum(axis=1) & 1).astype(bool)
+            on_seg = ahead & (s < 1)
+            inside_b = inside_a ^ (on_seg.sum(axis=1) & 1).astype(bool)
+            # entering where the segment comes from the edge's right (free) side
+            signed = np.where(on_seg, np.where(denom < 0, -s, s), 0.0).sum(axis=1)
+            frac = signed + inside_b
+            res = frac * length[idx]
+            if bad.any():
+                j = np.flatnonzero(bad)
+                jj = idx[j]
+                res[j] = _inside_length(k, ob, a[jj], d[jj], dd[jj], ea, ee)
+            out[idx, i] = res
     return out
 
 
