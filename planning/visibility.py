@@ -62,7 +62,7 @@ import shapely
 from shapely.geometry import Polygon
 
 from planning.errors import SightlinkError
-from planning.world import World, as_points
+from planning.world import World, as_points, polygons_of
 
 __all__ = [
     "blocked_length",
@@ -249,6 +249,19 @@ def _first_event(t_min: np.ndarray, e_idx: np.ndarray, t_vertex: np.ndarray, t_s
     return np.minimum(t_min, t_other), np.where(t_min < t_other, e_idx, -1)
 
 
+def _sides(dd: np.ndarray, oo: np.ndarray, vx: np.ndarray, vy: np.ndarray, fa: np.ndarray, fb: np.ndarray,
+           tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Side of every vertex w.r.t. every ray line, cross(d, v − o) — the dense part — and which
+    of them lie within tol of the line; plus the edges (ends in columns fa, fb) whose ends lie
+    strictly on opposite sides, the candidates for a proper crossing."""
+    side = dd[:, 0:1] * (vy - oo[:, 1:2])
+    side -= dd[:, 1:2] * (vx - oo[:, 0:1])
+    pos, neg = side > tol, side < -tol
+    proper = pos[:, fa] & neg[:, fb]
+    proper |= neg[:, fa] & pos[:, fb]
+    return side, ~(pos | neg), proper
+
+
 def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First-block distance for rays origin[i] + t·d[i] (d unit), and the edge crossed there.
 
@@ -268,20 +281,14 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarr
         dd = d[s : s + step]
         m = len(dd)
         oo = origin[s : s + step]
-        dx, dy = dd[:, 0:1], dd[:, 1:2]
-        # side of every vertex w.r.t. every ray line, cross(d, v - o): the dense part
-        side = dx * (vy - oo[:, 1:2])
-        side -= dy * (vx - oo[:, 0:1])
-        pos, neg = side > tol, side < -tol
+        side, on_line, proper = _sides(dd, oo, vx, vy, fa, fb, tol)
 
         # (a) proper crossings, few per ray: distance cross(a - o, e) / cross(d, e)
-        proper = pos[:, fa] & neg[:, fb]
-        proper |= neg[:, fa] & pos[:, fb]
         ri, ej = np.nonzero(proper)
         t_min, e_idx = _crossing_block(k, side, ri, ej, fe, fa, fb, oo, m)
 
         # (b) through vertices on the ray line, (c) starting at a vertex
-        ri, vi = np.nonzero(~(pos | neg))
+        ri, vi = np.nonzero(on_line)
         t_vertex = _vertex_block(k, dd, oo, ri, vi, m)
 
         # (c) starting on an edge's interior, pointing into the blocked side
@@ -339,22 +346,15 @@ def _fan_rays(k: _Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple
         where[cu] = np.arange(len(cu))
         fa, fb = where[fe], where[k.nxt[fe]]
         vx, vy = k.a[None, cu, 0], k.a[None, cu, 1]
-        dx, dy = dd[:, 0:1], dd[:, 1:2]
-        # side of every vertex w.r.t. every ray line, cross(d, v - o): the dense part
-        side = dx * (vy - oo[:, 1:2])
-        side -= dy * (vx - oo[:, 0:1])
-        pos, neg = side > tol, side < -tol
+        side, on_line, proper = _sides(dd, oo, vx, vy, fa, fb, tol)
 
         # (a) proper crossings of the origin's front edges
-        proper = pos[:, fa] & neg[:, fb]
-        proper |= neg[:, fa] & pos[:, fb]
         if not single:
             proper &= views.front[used][o - o[0]][:, fe]
         ri, ej = np.nonzero(proper)
         t_min, e_idx = _crossing_block(k, side, ri, ej, fe, fa, fb, oo, m)
 
         # (b) through the origin's vertices on the ray line, (c) starting at a vertex
-        on_line = ~(pos | neg)
         if not single:
             on_line &= views.cols[used][o - o[0]][:, cu]
         ri, cj = np.nonzero(on_line)
@@ -716,8 +716,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) 
 def _largest_polygonal(geom) -> Polygon:
     if isinstance(geom, Polygon):
         return geom
-    polys = [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
-    polys += [h for g in getattr(geom, "geoms", []) for h in getattr(g, "geoms", []) if isinstance(h, Polygon)]
+    polys = polygons_of(geom)
     if not polys:
         return Polygon()
     merged = shapely.union_all(polys)

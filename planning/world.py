@@ -138,7 +138,7 @@ class World:
             _check_polygon(ob, label)
             if not outer.covers(ob):
                 raise SightlinkError(f"{label} lies (partly) outside the boundary")
-            for poly in _polygons(ob):
+            for poly in polygons_of(ob):
                 parts.append(poly)
                 part_props.append(dict(props))
         merged, merged_props = _merge(parts, part_props)
@@ -267,10 +267,10 @@ class World:
                 for free_c in cv2.findContours(canvas, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]:
                     outer = outer.difference(_cells_outline(to_world(free_c), grow))
                 child = hier[child][0]
-            polys.extend(_polygons(outer))
+            polys.extend(polygons_of(outer))
         box = shapely.box(0, 0, w * res, h * res)
         obstacles = [p for p in (shapely.intersection(box, poly) for poly in polys) if not p.is_empty]
-        obstacles = [g for p in obstacles for g in _polygons(p) if g.area > 1e-12]
+        obstacles = [g for p in obstacles for g in polygons_of(p) if g.area > 1e-12]
 
         def place(g):
             g = shapely.affinity.rotate(g, yaw, origin=(0, 0), use_radians=True)
@@ -278,7 +278,7 @@ class World:
 
         boundary = place(box)
         merged = shapely.union_all([place(o) for o in obstacles]) if obstacles else None
-        merged_polys = _polygons(merged) if merged is not None else []
+        merged_polys = polygons_of(merged) if merged is not None else []
         # obstacles covering the whole map leave no free space: that is a broken map
         if merged is not None and merged.area >= boundary.area * (1 - 1e-9):
             raise SightlinkError(f"{path}: the map has no free cells")
@@ -473,13 +473,13 @@ def inflate(world: World, clearance: float) -> World:
         raise SightlinkError(f"clearance must be a finite number >= 0, got {clearance}")
     if clearance == 0:
         return world
-    boundary = _polygons(world.boundary.buffer(-clearance, join_style="mitre"))
+    boundary = polygons_of(world.boundary.buffer(-clearance, join_style="mitre"))
     if not boundary:
         raise SightlinkError(f"world '{world.name}' has no room for a vehicle of clearance {clearance:g} m")
     inner = max(boundary, key=lambda p: p.area)
     grown = [shapely.intersection(ob.buffer(clearance, join_style="mitre", mitre_limit=2.0), inner)
              for ob in world.obstacles]
-    parts = [(p, props) for g, props in zip(grown, world.obstacle_properties) for p in _polygons(g) if p.area > 0]
+    parts = [(p, props) for g, props in zip(grown, world.obstacle_properties) for p in polygons_of(g) if p.area > 0]
     return World.from_polygons(inner, [p for p, _ in parts], [props for _, props in parts],
                                origin=world.origin, name=f"{world.name}+{clearance:g}m")
 
@@ -571,7 +571,8 @@ def _check_polygon(poly: Any, label: str) -> None:
         raise SightlinkError(f"{label}: polygon has no area")
 
 
-def _polygons(geom) -> list[Polygon]:
+def polygons_of(geom) -> list[Polygon]:
+    """The polygons of a geometry: itself, a MultiPolygon's parts, a collection's polygonal parts."""
     if geom is None or geom.is_empty:
         return []
     if isinstance(geom, Polygon):
@@ -579,7 +580,7 @@ def _polygons(geom) -> list[Polygon]:
     if isinstance(geom, MultiPolygon):
         return list(geom.geoms)
     if hasattr(geom, "geoms"):
-        return [p for g in geom.geoms for p in _polygons(g)]
+        return [p for g in geom.geoms for p in polygons_of(g)]
     return []
 
 
@@ -587,7 +588,7 @@ def _merge(parts: list[Polygon], props: list[dict]) -> tuple[list[Polygon], list
     """Union overlapping obstacles; a merged obstacle keeps the largest of each numeric property."""
     if not parts:
         return [], []
-    merged = _polygons(shapely.union_all(parts))
+    merged = polygons_of(shapely.union_all(parts))
     if len(merged) == len(parts):
         return parts, props  # nothing overlapped: keep the input order and properties
     tree = shapely.STRtree(parts)
