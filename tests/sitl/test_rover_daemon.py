@@ -183,6 +183,14 @@ def still(rig: Rig, seconds: float = 0.6) -> float:
     return math.dist(a, b)
 
 
+def settle(rig: Rig, timeout: float = 15.0) -> None:
+    """Wait until the vehicle is at rest: the rig is shared, and a previous test's drive may
+    still be braking when the next one starts."""
+    deadline = time.monotonic() + timeout
+    while still(rig, 0.3) >= 0.01:
+        assert time.monotonic() < deadline, "the vehicle never came to rest"
+
+
 def test_systemd_ready_and_watchdog(rig):
     time.sleep(1.2)  # WATCHDOG_USEC = 1 s: pings every 0.5 s
     notices = rig.read_notices()
@@ -214,6 +222,7 @@ def test_multi_waypoint_order_in_parts(rig):
 
 
 def _refused_without_moving(rig, run) -> dict:
+    settle(rig)
     before = rig.position()
     rejected_before = rig.status()["rejected"]
     result = run()
