@@ -19,14 +19,36 @@ MAX_ID = 0xFFFF
 
 
 class Mode(enum.IntEnum):
-    """Autopilot mode as reported in a vehicle state (ArduPilot Rover names)."""
+    """Autopilot mode: ArduPilot Rover's custom mode numbers (HEARTBEAT.custom_mode).
 
-    UNKNOWN = 0
-    MANUAL = 1
-    HOLD = 2
-    AUTO = 3
-    RTL = 4
-    GUIDED = 5
+    The one mode enum of the product: the autopilot link, the daemon, the wire format and the
+    simulator all use it (docs/conventions.md). UNKNOWN is a mode the link does not know, or
+    no link at all.
+    """
+
+    MANUAL = 0
+    ACRO = 1
+    STEERING = 3
+    HOLD = 4
+    LOITER = 5
+    FOLLOW = 6
+    SIMPLE = 7
+    DOCK = 8
+    CIRCLE = 9
+    AUTO = 10
+    RTL = 11
+    SMART_RTL = 12
+    GUIDED = 15
+    INITIALISING = 16
+    UNKNOWN = 255
+
+    @classmethod
+    def from_number(cls, number: int | None) -> "Mode":
+        """The mode with ArduPilot number `number`; UNKNOWN for None or a number not listed."""
+        try:
+            return cls(number)
+        except ValueError:
+            return cls.UNKNOWN
 
     @classmethod
     def from_name(cls, name: str | None) -> "Mode":

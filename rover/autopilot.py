@@ -88,7 +88,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import enum
 import logging
 import math
 import queue
@@ -100,6 +99,7 @@ from collections.abc import AsyncIterator, Callable, Iterable, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from comms.messages import Mode
 from planning.errors import SightlinkError
 from planning.world import Origin
 
@@ -108,24 +108,12 @@ log = logging.getLogger(__name__)
 mav = mavlink  # the dialect module: enums and message classes
 
 
-class Mode(enum.IntEnum):
-    """ArduPilot Rover custom modes (HEARTBEAT.custom_mode)."""
-
-    MANUAL = 0
-    HOLD = 4
-    AUTO = 10
-    RTL = 11
-    GUIDED = 15
-
-
 def mode_name(mode: int | None) -> str:
     """'GUIDED' for 15, 'MODE7' for an unknown number, 'UNKNOWN' for None."""
     if mode is None:
         return "UNKNOWN"
-    try:
-        return Mode(mode).name
-    except ValueError:
-        return f"MODE{mode}"
+    known = Mode.from_number(mode)
+    return known.name if known is not Mode.UNKNOWN else f"MODE{mode}"
 
 
 #: SET_POSITION_TARGET_*: use x/y position only. Bits set = ignored: z (bit 2), velocity

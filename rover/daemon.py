@@ -49,7 +49,6 @@ from planning.errors import SightlinkError
 from planning.visibility import visible_pairs
 from planning.world import World, load_world
 from rover.autopilot import Autopilot, AutopilotError, Telemetry
-from rover.autopilot import Mode as ApMode
 from rover.config import DEFAULT_PATH, RoverConfig, load_config
 
 log = logging.getLogger(__name__)
@@ -227,7 +226,7 @@ class RoverDaemon:
         return VehicleState(
             vehicle_id=self.me, x=s.x if s.x is not None else 0.0, y=s.y if s.y is not None else 0.0,
             heading=s.heading if s.heading is not None and math.isfinite(s.heading) else 0.0,
-            mode=Mode.from_name(s.mode_name), armed=s.armed, battery_pct=battery, voltage=voltage,
+            mode=Mode.from_number(s.mode), armed=s.armed, battery_pct=battery, voltage=voltage,
             links=links, order_id=self._order.order_id if self._order is not None else 0,
             autopilot_link_losses=s.link_losses, rejected=self.verifier.rejected + self.dropped,
         )
@@ -318,7 +317,7 @@ class RoverDaemon:
         if cfg.orders.method == "mission":
             ap.upload_mission_xy(order.waypoints)
         else:
-            ap.set_mode(ApMode.GUIDED)
+            ap.set_mode(Mode.GUIDED)
         if cfg.autopilot.arm and not ap.state.armed:
             ap.arm(retry_for=cfg.autopilot.arm_retry_s)
         if cfg.orders.method == "mission":
@@ -363,7 +362,7 @@ class RoverDaemon:
                 elif mission:
                     # the autopilot moves on by itself; MISSION_CURRENT = k+1 while heading to waypoint k
                     done = max(reached, min(s.mission_current - 1, len(points) - 1))
-                if done == reached and s.mode != (ApMode.AUTO if mission else ApMode.GUIDED):
+                if done == reached and s.mode != (Mode.AUTO if mission else Mode.GUIDED):
                     log.warning("order %d aborted: autopilot left %s for %s", order.order_id,
                                 "AUTO" if mission else "GUIDED", s.mode_name)
                     status = ProgressStatus.ABORTED

@@ -48,16 +48,17 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from groundstation.args import floats, positive
 from planning.errors import SightlinkError
 from planning.world import Origin
-from rover.autopilot import MissionItem
+from comms.messages import Mode
+from rover.autopilot import FORCE_ARM_MAGIC, MissionItem
 
 log = logging.getLogger(__name__)
 mav = mavlink
 
-MODES = {0: "MANUAL", 4: "HOLD", 10: "AUTO", 11: "RTL", 15: "GUIDED"}
-MANUAL, HOLD, AUTO, RTL, GUIDED = 0, 4, 10, 11, 15
+#: the modes this simulator flies; ArduPilot refuses the others as unsupported
+MODES = {m.value: m.name for m in (Mode.MANUAL, Mode.HOLD, Mode.AUTO, Mode.RTL, Mode.GUIDED)}
+MANUAL, HOLD, AUTO, RTL, GUIDED = Mode.MANUAL, Mode.HOLD, Mode.AUTO, Mode.RTL, Mode.GUIDED
 MISSION_MESSAGES = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
                               "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"})
-_ARM_DISARM_FORCE = 21196
 
 
 @dataclasses.dataclass(frozen=True)
@@ -463,7 +464,7 @@ class RoverSim:
                 return mav.MAV_RESULT_UNSUPPORTED
             return self._set_mode(_whole(msg.param2))
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = _whole(msg.param2) == _ARM_DISARM_FORCE
+            force = _whole(msg.param2) == FORCE_ARM_MAGIC
             if msg.param1 == 1.0:
                 if not force and self.sim_time < self.arm_delay:
                     self._text(client, mav.MAV_SEVERITY_CRITICAL, "Arm: Need Position Estimate")
