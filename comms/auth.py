@@ -1,4 +1,11 @@
-"""Authentication of frames: HMAC-SHA256 under the fleet key, and replay protection.
+"""Authentication of frames: HMAC-SHA256 under keys that bind roles, and replay protection.
+
+Keys: the ground station holds the fleet master key; everything else is derived from it
+with HKDF-SHA256 (RFC 5869): the fleet key (`fleet_key`) signs what every member may say
+to everyone (vehicle states, unit beacons), and each vehicle's order key
+(`order_key(master, vehicle_id)`) signs the orders to that vehicle and its answers. A rover
+holds the fleet key and its own order key only, so a captured rover can neither move
+another vehicle nor derive its key.
 
 Every frame (layout in `comms.codec`) carries its sender id, a sequence number and a
 millisecond timestamp in the header, and ends with `TAG_SIZE` = 12 bytes of
@@ -11,6 +18,11 @@ Inside the window, each (timestamp, sequence) pair of a sender is accepted once;
 with the window this rejects every replay without needing senders to persist counters
 across restarts. The remembered pairs per sender are capped; when the cap evicts a pair,
 every frame not newer than it is treated as a replay, so eviction never reopens a hole.
+The window's old edge follows the newest time the receiver has ever seen (its clock's
+high-water mark), not the clock itself, so a receiver whose clock steps back does not
+reopen the window for frames it already forgot. With a `ReplayStore` the high-water mark
+and the remembered pairs survive a restart (a file in the daemon's state directory,
+replaced atomically after every accepted frame).
 
 `Verifier.decode` never raises: it returns a `comms.codec.Frame` or a `comms.codec.Rejection`
 (truncated, oversize, wrong version, bad tag, bad bytes, stale, replay) and counts it.
@@ -23,8 +35,10 @@ from __future__ import annotations
 import collections
 import hashlib
 import hmac
+import json
 import logging
 import os
+import stat
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +47,7 @@ from comms import codec
 from comms.codec import FORMAT_VERSION, HEADER_SIZE, MAX_FRAME, TAG_SIZE, Frame, RejectReason, Rejection
 from comms.messages import Message
 from planning.errors import SightlinkError
+from planning.inputs import loads_json, read_text
 
 log = logging.getLogger(__name__)
 
@@ -66,20 +81,59 @@ def parse_key(text: str, source: str = "fleet key") -> bytes:
         raise SightlinkError(f"{source}: {exc}") from None
 
 
-def load_key(path: str | os.PathLike) -> bytes:
-    """Read a hex fleet key file (e.g. made by `openssl rand -hex 32 > fleet.key`)."""
+#: largest key file read (a hex key with comments fits easily)
+MAX_KEY_FILE = 4096
+
+
+def load_key(path: str | os.PathLike, what: str = "key file") -> bytes:
+    """Read a hex key file (e.g. made by `openssl rand -hex 32 > fleet.key`).
+
+    A file that its group or others may read or write is refused: a key others can read is
+    no longer a secret, and a warning is easy to miss.
+    """
     p = Path(path)
+    text = read_text(p, what=what, max_bytes=MAX_KEY_FILE)
     try:
-        text = p.read_text()
+        mode = os.stat(p).st_mode
     except OSError as exc:
-        raise SightlinkError(f"cannot read the fleet key file {p}: {exc.strerror}") from None
-    if p.stat().st_mode & 0o077:
-        log.warning("fleet key file %s is readable by others; chmod 600 it", p)
-    return parse_key(text, str(p))
+        raise SightlinkError(f"{what} {p}: {exc.strerror}") from None
+    if mode & 0o077:
+        raise SightlinkError(f"{what} {p}: mode {stat.S_IMODE(mode):04o} lets group or others read or "
+                             f"write it; chmod 600 {p}")
+    return parse_key(text, f"{what} {p}")
+
+
+def write_key(path: str | os.PathLike, key: bytes) -> None:
+    """Write a key as hex to a new file of mode 0600 (never over an existing file)."""
+    fd = os.open(os.fspath(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
 
 
 def generate_key() -> bytes:
     return os.urandom(32)
+
+
+def hkdf(master: bytes, info: bytes, length: int = 32, salt: bytes = b"sightlink fleet keys v1") -> bytes:
+    """HKDF-SHA256 (RFC 5869): extract with `salt`, expand with `info`."""
+    prk = hmac.new(salt, master, hashlib.sha256).digest()
+    out, block = b"", b""
+    for counter in range(1, -(-length // 32) + 1):
+        block = hmac.new(prk, block + info + bytes([counter]), hashlib.sha256).digest()
+        out += block
+    return out[:length]
+
+
+def fleet_key(master: bytes) -> bytes:
+    """The key every fleet member holds: states and beacons."""
+    return hkdf(check_key(master), b"fleet")
+
+
+def order_key(master: bytes, vehicle_id: int) -> bytes:
+    """The key only the ground station and vehicle `vehicle_id` hold: its orders and answers."""
+    if not 0 <= vehicle_id <= 0xFFFF:
+        raise SightlinkError(f"vehicle id must be in 0..65535, got {vehicle_id}")
+    return hkdf(check_key(master), b"order:%d" % vehicle_id)
 
 
 class Signer:
@@ -102,15 +156,55 @@ class Signer:
         return frame + tag(self._key, frame)
 
 
-class Verifier:
-    """Checks frames from any fleet member and remembers what it accepted.
+class ReplayStore:
+    """What a `Verifier` remembers, kept in one JSON file that is replaced atomically."""
 
-    `counts` tallies rejections by reason; `accepted` counts frames let through.
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+
+    def load(self) -> tuple[int, dict[int, list[tuple[int, int]]], dict[int, tuple[int, int]]]:
+        """(high-water ms, seen pairs per sender, floor per sender); empty when there is no file."""
+        if not self.path.exists():
+            return 0, {}, {}
+        data = loads_json(read_text(self.path, what="replay memory", max_bytes=8 << 20),
+                          what=f"replay memory {self.path}", max_depth=8)
+        try:
+            high = int(data["high_water_ms"])
+            seen = {int(k): [(int(t), int(q)) for t, q in v] for k, v in data["seen"].items()}
+            floor = {int(k): (int(v[0]), int(v[1])) for k, v in data["floor"].items()}
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise SightlinkError(f"replay memory {self.path}: not the expected layout; "
+                                 f"remove it only if the fleet key is also replaced") from None
+        return high, seen, floor
+
+    def save(self, high: int, seen: dict, floor: dict) -> None:
+        data = {"high_water_ms": high, "seen": {str(k): [list(p) for p in v] for k, v in seen.items()},
+                "floor": {str(k): list(v) for k, v in floor.items()}}
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+
+class Verifier:
+    """Checks frames and remembers what it accepted.
+
+    `key` is one key for every sender, or a function from the sender id to its key (None:
+    nobody with that id may speak here, dropped as BAD_TAG). `counts` tallies rejections by
+    reason; `accepted` counts frames let through. With `store`, the memory survives restarts.
     """
 
-    def __init__(self, key: bytes, window_ms: int = 30_000, max_remembered: int = 4096,
-                 clock: Callable[[], int] = now_ms) -> None:
-        self._key = check_key(key)
+    def __init__(self, key: bytes | Callable[[int], bytes | None], window_ms: int = 30_000,
+                 max_remembered: int = 4096, clock: Callable[[], int] = now_ms,
+                 store: ReplayStore | None = None) -> None:
+        if callable(key):
+            self._key_for = key
+        else:
+            fixed = check_key(key)
+            self._key_for = lambda sender: fixed
         self.window_ms = window_ms
         self.max_remembered = max_remembered
         self._clock = clock
@@ -118,6 +212,11 @@ class Verifier:
         # and the newest pair ever evicted (anything not newer is a replay)
         self._seen: dict[int, collections.OrderedDict[tuple[int, int], None]] = {}
         self._floor: dict[int, tuple[int, int]] = {}
+        self._high = 0  # the newest receiver time ever seen, ms
+        self._store = store
+        if store is not None:
+            self._high, seen, self._floor = store.load()
+            self._seen = {k: collections.OrderedDict((tuple(p), None) for p in v) for k, v in seen.items()}
         self.counts: collections.Counter[RejectReason] = collections.Counter()
         self.accepted = 0
 
@@ -147,12 +246,14 @@ class Verifier:
         if data[0] != FORMAT_VERSION:
             return Rejection(RejectReason.WRONG_VERSION, f"version {data[0]}")
         body, mac = data[:-TAG_SIZE], data[-TAG_SIZE:]
-        if not hmac.compare_digest(mac, tag(self._key, body)):
-            return Rejection(RejectReason.BAD_TAG, "tag does not match the fleet key")
+        key = self._key_for(int.from_bytes(data[2:4], "little"))
+        if key is None or not hmac.compare_digest(mac, tag(key, body)):
+            return Rejection(RejectReason.BAD_TAG, "tag does not match the key")
         frame = codec.decode(body)
         if isinstance(frame, Rejection):
             return frame
-        if abs(now - frame.timestamp_ms) > self.window_ms:
+        high = max(self._high, now)
+        if frame.timestamp_ms > now + self.window_ms or frame.timestamp_ms < high - self.window_ms:
             return Rejection(RejectReason.STALE, f"timestamp {frame.timestamp_ms - now:+d} ms from now")
         stamp = (frame.timestamp_ms, frame.seq)
         seen = self._seen.setdefault(frame.sender, collections.OrderedDict())
@@ -160,7 +261,10 @@ class Verifier:
         if stamp in seen or floor is not None and stamp <= floor:
             return Rejection(RejectReason.REPLAY, f"sender {frame.sender} seq {frame.seq}")
         seen[stamp] = None
-        self._prune(frame.sender, seen, now)
+        self._high = high
+        self._prune(frame.sender, seen, high)
+        if self._store is not None:
+            self._store.save(self._high, {k: list(v) for k, v in self._seen.items()}, self._floor)
         return frame
 
     def _prune(self, sender: int, seen: collections.OrderedDict, now: int) -> None:

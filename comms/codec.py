@@ -23,11 +23,13 @@ NP from its module and refuse to start when NP < MAX_FRAME. That leaves `MAX_BOD
 
 Bodies and their largest encodings (body / whole frame):
 
-    VehicleState  (1) <H f f H B B B H I B H B + u16 ids   25 + 2·7 = 39 / 65 bytes
-        vehicle, x, y, heading (0.01°), mode, flags (bit 0 armed, bits 1-5 Link), battery %
-        (255 unknown), voltage (0.01 V, 65535 unknown), order id, autopilot link losses,
-        rejected frames, counts (high nibble vehicles, low nibble units), then the ids;
-        at most MAX_SEEN = 7 seen ids in all.
+    VehicleState  (1) <H f f H B B B H I B H B B B + u16 ids  27 + 2·6 = 39 / 65 bytes
+        vehicle, x, y, yaw (ENU, 0.01°, 65535 unknown), mode, flags (bit 0 armed, bits 1-5
+        Link, bit 6 position known, bit 7 armed known), battery % (255 unknown), voltage
+        (0.01 V, 65535 unknown), order id, autopilot link losses, rejected frames, counts
+        (high nibble vehicles, low nibble units), position age and heartbeat age (0.1 s,
+        255 unknown, saturating at 254), then the ids; at most MAX_SEEN = 6 seen ids in all.
+        An unknown position travels as (0, 0) with bit 6 clear and decodes as None.
     UnitBeacon    (2) <H f f B                              11 / 37 bytes
     OrderPart     (3) <I H 6s B B + WAYPOINTS_PER_PART·(f f) 14 + 8·3 = 38 / 64 bytes
         order, vehicle, expiry ms (48 bits), part, parts, waypoints (x, y float32)
@@ -59,17 +61,19 @@ from comms.messages import (
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+#: 2: ENU yaw instead of a compass heading, position/armed known flags and ages in
+#: VehicleState, STALLED / TIMED_OUT / BLOCKED progress
+FORMAT_VERSION = 2
 MAX_FRAME = 66
 TAG_SIZE = 12
 HEADER = struct.Struct("<BBHI6s")
 HEADER_SIZE = HEADER.size  # 14
 MAX_BODY = MAX_FRAME - HEADER_SIZE - TAG_SIZE  # 40
-MAX_SEEN = 7
+MAX_SEEN = 6
 WAYPOINTS_PER_PART = 3
 MAX_PARTS = 255
 
-_STATE = struct.Struct("<HffHBBBHIBHB")
+_STATE = struct.Struct("<HffHBBBHIBHBBB")
 _BEACON = struct.Struct("<HffB")
 _PART = struct.Struct("<IH6sBB")
 _POINT = struct.Struct("<ff")
@@ -141,14 +145,22 @@ def _encode_state(m: VehicleState) -> bytes:
     battery = 255 if m.battery_pct is None else _check_uint(int(m.battery_pct), 8, "battery", hi=100)
     voltage = 0xFFFF if m.voltage is None else round(_finite(m.voltage, "voltage") * 100)
     _check_uint(voltage, 16, "voltage")
-    heading = round(_finite(m.heading, "heading") % 360.0 * 100) % 36000
+    yaw = 0xFFFF if m.yaw_deg is None else round(_finite(m.yaw_deg, "yaw") % 360.0 * 100) % 36000
     _check_uint(m.order_id, 32, "order id")
-    flags = int(bool(m.armed)) | (int(m.links) << 1)
+    known = m.x is not None and m.y is not None
+    x, y = (_f32(m.x, "x"), _f32(m.y, "y")) if known else (0.0, 0.0)
+    flags = int(bool(m.armed)) | (int(m.links) << 1) | (int(known) << 6) | (int(m.armed is not None) << 7)
     return _STATE.pack(
-        m.vehicle_id, _f32(m.x, "x"), _f32(m.y, "y"), heading, int(Mode(m.mode)), flags, battery,
+        m.vehicle_id, x, y, yaw, int(Mode(m.mode)), flags, battery,
         voltage, m.order_id, min(int(m.autopilot_link_losses), 255), min(int(m.rejected), 0xFFFF),
-        (len(m.seen_vehicles) << 4) | len(m.seen_units),
+        (len(m.seen_vehicles) << 4) | len(m.seen_units), _age(m.position_age_s), _age(m.heartbeat_age_s),
     ) + struct.pack(f"<{len(seen)}H", *seen)
+
+
+def _age(seconds: float | None) -> int:
+    if seconds is None:
+        return 255
+    return min(254, max(0, round(_finite(seconds, "age") * 10)))
 
 
 def _encode_beacon(m: UnitBeacon) -> bytes:
@@ -282,19 +294,24 @@ def _all_finite(*values: float) -> bool:
 def _decode_state(body: bytes) -> VehicleState | Rejection:
     if (r := _need(body, _STATE.size, "vehicle state", exact=False)) is not None:
         return r
-    (vid, x, y, heading, mode, flags, battery, voltage, order, reconnects, rejected,
-     counts) = _STATE.unpack_from(body)
+    (vid, x, y, yaw, mode, flags, battery, voltage, order, reconnects, rejected,
+     counts, position_age, heartbeat_age) = _STATE.unpack_from(body)
     n_vehicles, n_units = counts >> 4, counts & 0xF
     if (r := _need(body, _STATE.size + 2 * (n_vehicles + n_units), "vehicle state")) is not None:
         return r
-    if n_vehicles + n_units > MAX_SEEN or not _all_finite(x, y) or heading >= 36000 \
-            or flags >> 6 or mode not in Mode._value2member_map_ or battery > 100 and battery != 255:
+    if n_vehicles + n_units > MAX_SEEN or not _all_finite(x, y) or 36000 <= yaw < 0xFFFF \
+            or mode not in Mode._value2member_map_ or battery > 100 and battery != 255:
         return _bad("vehicle state: field out of range")
     ids = struct.unpack_from(f"<{n_vehicles + n_units}H", body, _STATE.size)
+    known = bool(flags & 0x40)
     return VehicleState(
-        vehicle_id=vid, x=x, y=y, heading=heading / 100.0, mode=Mode(mode), armed=bool(flags & 1),
+        vehicle_id=vid, x=x if known else None, y=y if known else None,
+        yaw_deg=None if yaw == 0xFFFF else yaw / 100.0, mode=Mode(mode),
+        armed=bool(flags & 1) if flags & 0x80 else None,
+        position_age_s=None if position_age == 255 else position_age / 10.0,
+        heartbeat_age_s=None if heartbeat_age == 255 else heartbeat_age / 10.0,
         battery_pct=None if battery == 255 else battery,
-        voltage=None if voltage == 0xFFFF else voltage / 100.0, links=Link(flags >> 1),
+        voltage=None if voltage == 0xFFFF else voltage / 100.0, links=Link((flags >> 1) & 0x1F),
         order_id=order, autopilot_link_losses=reconnects, rejected=rejected,
         seen_vehicles=ids[:n_vehicles], seen_units=ids[n_vehicles:],
     )

@@ -1,12 +1,15 @@
 """The ground station's side of the order flow, as a small API for the CLI and for scripts.
 
-    async with fleet_client("demo", key, ZenohSettings(connect=("tcp/127.0.0.1:7447",))) as fleet:
+    async with fleet_client("demo", master_key, ZenohSettings(connect=("tcp/127.0.0.1:7447",))) as fleet:
         outcome = await fleet.send_order(3, [(40.0, 12.5)])
         states = await fleet.collect_states(2.0)
 
-or, without asyncio, `goto(...)` and `status(...)`. An order is split into parts
+or, without asyncio, `goto(...)` and `status(...)`. The ground station holds the fleet master
+key and derives the rest (`comms.auth`): an order to vehicle v is signed with v's order key,
+which only v and the ground station hold, and v's answers and progress must be signed with
+it too; vehicle states are checked with the fleet key. An order is split into parts
 (`comms.codec.split_order`), each part signed and sent as a request to the vehicle's order
-key; the vehicle answers every part with a signed OrderAck, or refuses with a signed
+key expression; the vehicle answers every part with a signed OrderAck, or refuses with a signed
 OrderRefusal, or (for a frame it could not authenticate) with an error reply naming why.
 After the final ack the client follows the vehicle's OrderProgress until the order arrives,
 fails or is aborted, or until `arrive_timeout`.
@@ -24,7 +27,7 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import asdict, dataclass
 
 from comms import codec
-from comms.auth import Signer, Verifier, now_ms
+from comms.auth import Signer, Verifier, check_key, fleet_key, now_ms, order_key
 from comms.codec import Rejection
 from comms.messages import (
     OrderAck, OrderProgress, OrderRefusal, ProgressStatus, RelocationOrder, VehicleState,
@@ -81,22 +84,44 @@ def state_json(state: VehicleState) -> dict:
 
 
 class FleetClient:
-    """Sends signed orders and watches the fleet through an open `Transport`."""
+    """Sends signed orders and watches the fleet through an open `Transport`.
 
-    def __init__(self, transport: Transport, keys: FleetKeys, key: bytes,
+    `master_key` is the fleet master key (`comms.auth`); the client derives the fleet key
+    and each vehicle's order key from it.
+    """
+
+    def __init__(self, transport: Transport, keys: FleetKeys, master_key: bytes,
                  sender: int = GROUND_STATION_ID, window_ms: int = 30_000) -> None:
         self.transport = transport
         self.keys = keys
-        self.signer = Signer(key, sender)
-        self._key, self._window_ms = key, window_ms
-        self.verifier = self.new_verifier()  # for replies
+        self.sender = sender
+        self._master = check_key(master_key)
+        self._fleet_key = fleet_key(self._master)
+        self._window_ms = window_ms
+        self._signers: dict[int, Signer] = {}
+        self._replies: dict[int, Verifier] = {}
         #: the frames sent for the last order (tests replay them)
         self.last_frames: list[bytes] = []
 
-    def new_verifier(self) -> Verifier:
-        """A verifier for one stream: concurrent subscriptions that receive the same frame must
-        not take each other's copy for a replay."""
-        return Verifier(self._key, window_ms=self._window_ms)
+    def signer(self, vehicle_id: int) -> Signer:
+        """Seals orders for `vehicle_id` under its order key."""
+        if vehicle_id not in self._signers:
+            self._signers[vehicle_id] = Signer(order_key(self._master, vehicle_id), self.sender)
+        return self._signers[vehicle_id]
+
+    def reply_verifier(self, vehicle_id: int) -> Verifier:
+        if vehicle_id not in self._replies:
+            self._replies[vehicle_id] = self.new_verifier(vehicle_id)
+        return self._replies[vehicle_id]
+
+    def new_verifier(self, vehicle_id: int | None = None) -> Verifier:
+        """A verifier for one stream (concurrent subscriptions that receive the same frame must
+        not take each other's copy for a replay): of `vehicle_id`'s order answers and
+        progress, or with None of vehicle states (fleet key)."""
+        if vehicle_id is None:
+            return Verifier(self._fleet_key, window_ms=self._window_ms)
+        key = order_key(self._master, vehicle_id)
+        return Verifier(lambda sender: key if sender == vehicle_id else None, window_ms=self._window_ms)
 
     async def send_order(self, vehicle_id: int, waypoints: Sequence[tuple[float, float]], *,
                          expiry_s: float = 30.0, reply_timeout: float = 15.0, wait: bool = True,
@@ -114,21 +139,27 @@ class FleetClient:
         progress: asyncio.Queue[OrderProgress] = asyncio.Queue()
         last_state: list[VehicleState] = []
         fresh = asyncio.Event()  # a state arrived since it was last cleared
-        verifier = self.new_verifier()
+        progress_check = self.new_verifier(vehicle_id)
+        state_check = self.new_verifier()
 
-        def on_sample(key: str, data: bytes) -> None:
-            frame = verifier.decode(data)
+        def on_progress_sample(key: str, data: bytes) -> None:
+            frame = progress_check.decode(data)
             if isinstance(frame, Rejection) or frame.sender != vehicle_id:
                 return
             msg = frame.message
             if isinstance(msg, OrderProgress) and msg.order_id == order.order_id:
                 progress.put_nowait(msg)
-            elif isinstance(msg, VehicleState):
-                last_state[:] = [msg]
+
+        def on_state_sample(key: str, data: bytes) -> None:
+            frame = state_check.decode(data)
+            if isinstance(frame, Rejection) or frame.sender != vehicle_id:
+                return
+            if isinstance(frame.message, VehicleState) and frame.message.vehicle_id == vehicle_id:
+                last_state[:] = [frame.message]
                 fresh.set()
 
-        subs = [self.transport.subscribe(self.keys.progress(vehicle_id), on_sample),
-                self.transport.subscribe(self.keys.state(vehicle_id), on_sample)]
+        subs = [self.transport.subscribe(self.keys.progress(vehicle_id), on_progress_sample),
+                self.transport.subscribe(self.keys.state(vehicle_id), on_state_sample)]
         try:
             outcome = await self._deliver(order, reply_timeout)
             if outcome is None and not wait:
@@ -154,14 +185,15 @@ class FleetClient:
             return OrderOutcome(order.vehicle_id, order.order_id, status, total=len(order.waypoints), **fields)
 
         for part in codec.split_order(order):
-            reply = await self._ask(order.vehicle_id, lambda: self.signer.seal(part), reply_timeout)
+            reply = await self._ask(order.vehicle_id, lambda: self.signer(order.vehicle_id).seal(part),
+                                    reply_timeout)
             if reply is None:
                 return done("no_reply")
             if not reply.ok and reply.payload == b"Timeout":  # zenoh's own: the handler took too long
                 return done("no_reply", reason="the vehicle did not answer in time")
             if not reply.ok:
                 return done("dropped", reason=reply.payload.decode("utf-8", "replace"))
-            frame = self.verifier.decode(reply.payload)
+            frame = self.reply_verifier(order.vehicle_id).decode(reply.payload)
             msg = None if isinstance(frame, Rejection) else frame.message
             if isinstance(msg, OrderRefusal) and msg.order_id == order.order_id:
                 return done("refused", reason=msg.reason.name.lower(), index=msg.index)
@@ -250,7 +282,7 @@ def _with(outcome: OrderOutcome, **changes) -> OrderOutcome:
 
 
 @contextlib.asynccontextmanager
-async def fleet_client(fleet: str, key: bytes, settings: ZenohSettings,
+async def fleet_client(fleet: str, master_key: bytes, settings: ZenohSettings,
                        sender: int = GROUND_STATION_ID, connect_timeout: float = 5.0) -> AsyncIterator[FleetClient]:
     """An open FleetClient over Zenoh; waits up to `connect_timeout` s for a first peer."""
     transport = ZenohTransport(settings)
@@ -258,7 +290,7 @@ async def fleet_client(fleet: str, key: bytes, settings: ZenohSettings,
         deadline = time.monotonic() + connect_timeout
         while not transport.connected() and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
-        yield FleetClient(transport, FleetKeys(fleet), key, sender)
+        yield FleetClient(transport, FleetKeys(fleet), master_key, sender)
 
 
 def goto(vehicle_id: int, waypoints: Sequence[tuple[float, float]], *, fleet: str, key: bytes,

@@ -3,8 +3,8 @@
 Plain frozen dataclasses, independent of how they travel: `comms.codec` packs them into
 compact versioned frames, `comms.auth` signs those frames, and a `comms.transport.Transport`
 carries them. Coordinates are the world's local metric frame (x east, y north, metres);
-headings are compass degrees (0 = north, clockwise, in [0, 360)); times are milliseconds
-since the Unix epoch.
+angles are ENU yaw in degrees (`yaw_deg`: counter-clockwise from east, in [0, 360);
+docs/conventions.md); times are milliseconds since the Unix epoch, ages seconds.
 
 Vehicle, unit and ground-station identities share one 16-bit id space (`sender` in a frame).
 """
@@ -74,7 +74,11 @@ class Link(enum.IntFlag):
 class VehicleState:
     """What a rover tells everyone about itself, a few times a second.
 
-    `battery_pct` is None when the autopilot does not know it; `voltage` likewise (volts).
+    Honest about what it does not know: `x`, `y` (and `yaw_deg`) are None before the first
+    fix and while the autopilot link is down, `mode` is UNKNOWN and `armed` None without a
+    link. `position_age_s` is how old the position is and `heartbeat_age_s` how old mode and
+    armed are (None: unknown; the wire saturates at 25.4 s). `battery_pct` is None when the
+    autopilot does not know it; `voltage` likewise (volts).
     `seen_vehicles` / `seen_units` are the ids the rover currently has line of sight to.
     `autopilot_link_losses` counts autopilot links lost (and then sought again) since the daemon started
     (saturating at 255); `rejected` counts frames the rover dropped (forged, replayed,
@@ -82,11 +86,13 @@ class VehicleState:
     """
 
     vehicle_id: int
-    x: float
-    y: float
-    heading: float
+    x: float | None
+    y: float | None
+    yaw_deg: float | None = None
     mode: Mode = Mode.UNKNOWN
-    armed: bool = False
+    armed: bool | None = None
+    position_age_s: float | None = None
+    heartbeat_age_s: float | None = None
     battery_pct: int | None = None
     voltage: float | None = None
     links: Link = Link.NONE
@@ -134,9 +140,9 @@ class OrderPart:
 
 @dataclass(frozen=True)
 class OrderAck:
-    """Receipt of an order. `complete` is True once every part has arrived, the path passed
-    the rover's checks and the autopilot took it; before that it acknowledges `parts_received`
-    of `parts`."""
+    """Receipt of an order. `complete` is True once every part has arrived and the path
+    passed the rover's checks (it is sent before arming; what the autopilot then does is
+    reported by OrderProgress); before that it acknowledges `parts_received` of `parts`."""
 
     order_id: int
     vehicle_id: int
@@ -146,10 +152,16 @@ class OrderAck:
 
 
 class ProgressStatus(enum.IntEnum):
+    """Where an accepted order stands; every status but EN_ROUTE is final, and after every
+    final status but ARRIVED the rover has put the vehicle in HOLD."""
+
     EN_ROUTE = 0
     ARRIVED = 1
-    ABORTED = 2  # replaced by a newer order, or the daemon stopped
-    FAILED = 3  # the autopilot refused or lost the vehicle
+    ABORTED = 2  # replaced by a newer order, the daemon stopped, or the autopilot left the mode
+    FAILED = 3  # the autopilot refused (mode, arming, upload) or the link to it was lost
+    STALLED = 4  # no progress along the path for the configured time
+    TIMED_OUT = 5  # past the order's deadline (from its length and the vehicle's speed)
+    BLOCKED = 6  # the next leg, checked from where the vehicle really is, is not clear
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,12 @@ they open (gossip over those). Key expressions are those of `comms.transport.Fle
     sightlink/@v1/<fleet>/vehicle/<id>/state | order | progress
     sightlink/@v1/<fleet>/unit/<id>/beacon
 
+TLS with mutual authentication: with a `TlsSettings` (a CA certificate, this node's
+certificate and private key, PEM files) every `tls/...` endpoint authenticates both ends
+against the CA, so only nodes holding a certificate the fleet's CA signed can join; plain
+`tcp/...` endpoints are refused in that case, so a configuration cannot fall back to them by
+mistake. Zenoh reads the files itself when the session opens.
+
 Zenoh calls back from its own threads; every callback is handed to the asyncio loop that
 opened the transport (`call_soon_threadsafe`), and a query is answered from that loop once
 its handler finishes, then finalised, so a requester waits only as long as the handler runs.
@@ -34,13 +40,36 @@ _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+)
 
 
 @dataclass(frozen=True)
+class TlsSettings:
+    """PEM files for TLS with mutual authentication: the fleet's CA, and this node's
+    certificate and private key (used both to listen and to connect)."""
+
+    ca_certificate: str
+    certificate: str
+    private_key: str
+    verify_name: bool = True
+
+    def __post_init__(self) -> None:
+        from planning.inputs import read_bytes
+
+        for what, path in (("TLS CA certificate", self.ca_certificate), ("TLS certificate", self.certificate),
+                           ("TLS private key", self.private_key)):
+            read_bytes(path, what=what, max_bytes=1 << 20)  # a regular file that exists, now
+        import os
+        if os.stat(self.private_key).st_mode & 0o077:
+            raise SightlinkError(f"TLS private key {self.private_key}: readable by group or others; "
+                                 f"chmod 600 it")
+
+
+@dataclass(frozen=True)
 class ZenohSettings:
     """Where a session listens and what it connects to (Zenoh endpoint strings, e.g.
-    `tcp/127.0.0.1:7447`). `mode` is "peer" or "client"."""
+    `tcp/127.0.0.1:7447`). `mode` is "peer" or "client"; `tls` turns on mutual TLS."""
 
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     mode: str = "peer"
+    tls: TlsSettings | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client"):
@@ -52,6 +81,11 @@ class ZenohSettings:
             raise SightlinkError("a zenoh client cannot listen; use mode 'peer'")
         if not self.listen and not self.connect:
             raise SightlinkError("zenoh needs at least one listen or connect endpoint")
+        if self.tls is not None:
+            plain = [e for e in (*self.listen, *self.connect) if not e.startswith("tls/")]
+            if plain:
+                raise SightlinkError(f"with TLS configured every zenoh endpoint must be tls/..., "
+                                     f"got {plain[0]!r}")
 
     def config(self) -> zenoh.Config:
         conf = zenoh.Config()
@@ -60,6 +94,14 @@ class ZenohSettings:
         if self.mode == "peer":
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.tls is not None:
+            t = self.tls
+            for key, value in (("root_ca_certificate", t.ca_certificate), ("listen_certificate", t.certificate),
+                               ("listen_private_key", t.private_key), ("connect_certificate", t.certificate),
+                               ("connect_private_key", t.private_key)):
+                conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+            conf.insert_json5("transport/link/tls/enable_mtls", "true")
+            conf.insert_json5("transport/link/tls/verify_name_on_connect", json.dumps(t.verify_name))
         return conf
 
 

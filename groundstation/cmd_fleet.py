@@ -1,11 +1,15 @@
-"""`sightlink-gs fleet status|goto`: watch the fleet and send signed relocation orders over Zenoh.
+"""`sightlink-gs fleet status|goto|keys`: watch the fleet, send signed orders, make rover keys.
 
-    sightlink-gs fleet status --connect tcp/10.0.0.5:7447 --key-file fleet.key --fleet demo --once
+    sightlink-gs fleet status --connect tcp/10.0.0.5:7447 --key-file master.key --fleet demo --once
     sightlink-gs fleet goto 3 40,12.5 --config gs.toml --json
+    sightlink-gs fleet keys 3 --key-file master.key --out /media/rover3/
 
-Connection settings come from `--config` (a TOML file: `fleet`, `key_file` or `key_hex`,
-`sender`, and a `[zenoh]` table with `mode`, `listen`, `connect`, as in the rover's file),
-overridden by flags. The order flow itself is `comms.fleet.FleetClient`.
+The ground station holds the fleet master key (`--key-file`); `keys` derives what rover N
+holds, the fleet key and its own order key (`comms.auth`), into `fleet.key` and `order.key`
+(mode 0600; existing files are never overwritten). Connection settings come from `--config`
+(a TOML file: `fleet`, `key_file` or `key_hex`, `sender`, and a `[zenoh]` table with `mode`,
+`listen`, `connect` and optionally `tls_ca_file`, `tls_cert_file`, `tls_key_file`, as in the
+rover's file), overridden by flags. The order flow itself is `comms.fleet.FleetClient`.
 """
 
 from __future__ import annotations
@@ -16,17 +20,17 @@ import json
 import os
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from comms.auth import load_key, parse_key
+from comms.auth import fleet_key, load_key, order_key, parse_key, write_key
 from comms.fleet import GROUND_STATION_ID, OrderOutcome, fleet_client, state_json
 from comms.messages import Link, VehicleState
 from comms.transport import FleetKeys
-from comms.zenoh_transport import ZenohSettings, endpoints
+from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
 from groundstation.args import point, positive
 from planning.errors import SightlinkError
+from planning.inputs import read_toml
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,7 @@ def register(subparsers) -> None:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", help="ground-station TOML file (fleet, key_file, sender, [zenoh])")
     common.add_argument("--fleet", help="fleet name (key expressions sightlink/@v1/<fleet>/...)")
-    common.add_argument("--key-file", help="fleet key file (hex)")
+    common.add_argument("--key-file", help="fleet master key file (hex, mode 0600)")
     common.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable, or comma-separated)")
     common.add_argument("--listen", action="append", metavar="ENDPOINT", help="zenoh endpoint to listen on")
@@ -70,6 +74,14 @@ def register(subparsers) -> None:
     go.add_argument("--no-wait", action="store_true", help="return once the vehicle has accepted the order")
     go.set_defaults(handler=_goto)
 
+    ks = sub.add_parser("keys", help="write the fleet key and vehicle N's order key, derived from the master key",
+                        description="Derive what rover VEHICLE holds from the fleet master key: fleet.key "
+                                    "and order.key in --out (mode 0600, never overwritten).")
+    ks.add_argument("vehicle", type=int, help="vehicle id")
+    ks.add_argument("--key-file", required=True, help="fleet master key file (hex, mode 0600)")
+    ks.add_argument("--out", required=True, help="directory to write fleet.key and order.key into")
+    ks.set_defaults(handler=_keys)
+
 
 def connection(args: argparse.Namespace) -> Connection:
     """Settings from --config, overridden by flags."""
@@ -77,28 +89,24 @@ def connection(args: argparse.Namespace) -> Connection:
     base = Path.cwd()
     if args.config:
         path = Path(args.config)
-        try:
-            conf = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise SightlinkError(f"cannot read {path}: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise SightlinkError(f"{path}: not valid TOML: {exc}") from None
+        conf = read_toml(path, what="ground-station configuration", max_bytes=1 << 20)
         base = path.parent
         unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh"}
         if unknown:
             raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}")
     zconf = conf.get("zenoh", {})
-    if not isinstance(zconf, dict) or set(zconf) - {"mode", "listen", "connect"}:
-        raise SightlinkError("[zenoh] takes mode, listen and connect")
+    tls_keys = ("tls_ca_file", "tls_cert_file", "tls_key_file")
+    if not isinstance(zconf, dict) or set(zconf) - {"mode", "listen", "connect", *tls_keys}:
+        raise SightlinkError("[zenoh] takes mode, listen, connect, tls_ca_file, tls_cert_file and tls_key_file")
     fleet = args.fleet or conf.get("fleet")
     if not fleet:
         raise SightlinkError("no fleet name: pass --fleet or set fleet in --config")
     FleetKeys(str(fleet))
     if args.key_file:
-        key = load_key(args.key_file)
+        key = load_key(args.key_file, "fleet master key file")
     elif "key_file" in conf:
-        key_path = Path(conf["key_file"])
-        key = load_key(key_path if key_path.is_absolute() else base / key_path)
+        key_path = Path(str(conf["key_file"]))
+        key = load_key(key_path if key_path.is_absolute() else base / key_path, "fleet master key file")
     elif "key_hex" in conf:
         key = parse_key(str(conf["key_hex"]), "key_hex")
     elif os.environ.get("SIGHTLINK_FLEET_KEY"):
@@ -107,7 +115,13 @@ def connection(args: argparse.Namespace) -> Connection:
         raise SightlinkError("no fleet key: pass --key-file, set key_file in --config, or SIGHTLINK_FLEET_KEY")
     connect = endpoints(",".join(args.connect)) if args.connect else endpoints(zconf.get("connect", []))
     listen = endpoints(",".join(args.listen)) if args.listen else endpoints(zconf.get("listen", []))
-    settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"))
+    tls = None
+    if any(k in zconf for k in tls_keys):
+        if not all(k in zconf for k in tls_keys):
+            raise SightlinkError("[zenoh]: tls_ca_file, tls_cert_file and tls_key_file go together")
+        tls = TlsSettings(*(str(Path(zconf[k]) if Path(zconf[k]).is_absolute() else base / zconf[k])
+                            for k in tls_keys))
+    settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"), tls=tls)
     sender = args.sender if args.sender is not None else conf.get("sender", GROUND_STATION_ID)
     if not isinstance(sender, int) or not 0 <= sender <= 0xFFFF:
         raise SightlinkError(f"sender id must be in 0..65535, got {sender!r}")
@@ -152,16 +166,21 @@ def _print_states(heard: dict[int, tuple[VehicleState, float]], as_json: bool, c
         print(json.dumps({"fleet": conn.fleet, "vehicles": vehicles}))
         return
     print(f"fleet {conn.fleet}: {len(rows)} vehicle(s)")
-    header = f"{'id':>5} {'mode':<7} {'armed':<5} {'x':>9} {'y':>9} {'hdg':>6} {'batt':>5} " \
+    header = f"{'id':>5} {'mode':<7} {'armed':<5} {'x':>9} {'y':>9} {'yaw':>6} {'pos_age':>7} {'batt':>5} " \
              f"{'links':<18} {'order':>10} {'lost':>4} {'rej':>5} {'age':>5}"
     print(header)
+
+    def num(v: float | None, width: int, digits: int) -> str:
+        return f"{'-':>{width}}" if v is None else f"{v:>{width}.{digits}f}"
+
     for s, age in rows:
         links = ",".join(link.name.lower() for link in Link if link and link in s.links) or "-"
         batt = "-" if s.battery_pct is None else f"{s.battery_pct}%"
         order = str(s.order_id) if s.order_id else "-"
-        print(f"{s.vehicle_id:>5} {s.mode.name:<7} {'yes' if s.armed else 'no':<5} {s.x:>9.2f} {s.y:>9.2f} "
-              f"{s.heading:>6.1f} {batt:>5} {links:<18} {order:>10} {s.autopilot_link_losses:>4} "
-              f"{s.rejected:>5} {age:>5.1f}")
+        armed = "?" if s.armed is None else ("yes" if s.armed else "no")
+        print(f"{s.vehicle_id:>5} {s.mode.name:<7} {armed:<5} {num(s.x, 9, 2)} {num(s.y, 9, 2)} "
+              f"{num(s.yaw_deg, 6, 1)} {num(s.position_age_s, 7, 1)} {batt:>5} {links:<18} {order:>10} "
+              f"{s.autopilot_link_losses:>4} {s.rejected:>5} {age:>5.1f}")
 
 
 # --------------------------------------------------------------------------- goto
@@ -189,6 +208,28 @@ async def _send(conn: Connection, args: argparse.Namespace) -> OrderOutcome:
                                        arrive_timeout=args.timeout, on_progress=on_progress)
 
 
+# --------------------------------------------------------------------------- keys
+def _keys(args: argparse.Namespace) -> int:
+    if not 1 <= args.vehicle <= 0xFEFF:
+        raise SightlinkError(f"vehicle id must be in 1..65279, got {args.vehicle}")
+    master = load_key(args.key_file, "fleet master key file")
+    out = Path(args.out)
+    if not out.is_dir():
+        raise SightlinkError(f"--out {out}: not a directory")
+    targets = [(out / "fleet.key", fleet_key(master)), (out / "order.key", order_key(master, args.vehicle))]
+    for path, _ in targets:
+        if path.exists():
+            raise SightlinkError(f"{path} exists; remove it first (keys are never overwritten)")
+    for path, key in targets:
+        try:
+            write_key(path, key)
+        except OSError as exc:
+            raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
+    print(f"vehicle {args.vehicle}: wrote {targets[0][0]} and {targets[1][0]} (mode 0600); in its rover.toml "
+          f"set fleet_key_file and order_key_file")
+    return 0
+
+
 def describe(o: OrderOutcome) -> str:
     """One line for an outcome."""
     head = f"vehicle {o.vehicle_id} order {o.order_id}: {o.status}"
@@ -198,5 +239,5 @@ def describe(o: OrderOutcome) -> str:
         return f"{head} by the vehicle ({o.reason}; check the fleet key and clocks)"
     if o.status == "no_reply":
         return f"{head} (nobody answered on the vehicle's order key within the timeout)"
-    where = f" at ({o.state.x:.2f}, {o.state.y:.2f})" if o.state is not None else ""
+    where = f" at ({o.state.x:.2f}, {o.state.y:.2f})" if o.state is not None and o.state.x is not None else ""
     return f"{head}{where}, {o.reached}/{o.total} waypoints, {o.elapsed_s:.1f} s"

@@ -1,23 +1,35 @@
-"""`sightlink-rover`: the vehicle daemon. Autopilot + Zenoh, signed orders, safety checks.
+"""`sightlink-rover`: the vehicle daemon — the order state machine behind a thin I/O shell.
 
     sightlink-rover --config /etc/sightlink/rover.toml
+    sightlink-rover --config /etc/sightlink/rover.toml --check     # configuration + autopilot parameters
+    sightlink-rover detect IMAGE ...                               # camera unit detection (rover.detect)
 
-One asyncio loop (`RoverDaemon.run`) does everything: it publishes the vehicle's state
-(`comms.messages.VehicleState`) at `state_rate_hz`; answers order parts on its order key
-(`comms.transport.FleetKeys.order`) and accepts only frames that authenticate under the
-fleet key, are fresh and not replayed (`comms.auth.Verifier`); checks every reassembled path
-against the world before anything reaches the autopilot (`check_path`: each waypoint in
-free space, inside the boundary, each leg — the first from the vehicle — in line of sight,
-i.e. clear of obstacles) and refuses with a reason otherwise; drives the autopilot
-(`rover.autopilot.Autopilot`; GUIDED go-to per waypoint, or a mission upload and AUTO) and
-publishes OrderProgress until arrival.
+One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the pure
+`rover.orders.OrderMachine`; this module only feeds it events and carries out its effects:
 
-Links come and go: the autopilot link reopens by itself (`Autopilot` retries) and a lost
-link fails the running order; the Zenoh session reconnects its endpoints by itself. Both
-are reported in every state message (`Link` flags, link-loss count). The daemon tells
-systemd READY=1 once both are set up and pings WATCHDOG=1 at half of `WATCHDOG_USEC`
-while its loop is alive (`Notifier`: the NOTIFY_SOCKET datagram protocol, no library).
-SIGTERM/SIGINT: abort the order, HOLD the vehicle, close both links, exit 0.
+- order parts arrive as requests on the vehicle's order key (`comms.transport.FleetKeys`);
+  only frames signed with this vehicle's order key, fresh and never seen before are let
+  through (`comms.auth.Verifier`, its memory kept in the state directory so a restart or a
+  clock step does not reopen it); they are reassembled and handed to the machine, whose
+  reply (ack or refusal) is signed and returned at once — before arming;
+- telemetry is consumed as it arrives (`async for s in autopilot.telemetry()`);
+- effects that touch the autopilot run one after the other in a worker; a start runs under
+  a `Ticket` that the machine's CancelStart cancels for good; Hold always goes out;
+- accepted and ended orders are journaled (`rover.journal`); a daemon that finds an
+  unfinished order or a moving vehicle at start holds it;
+- the vehicle state (`comms.messages.VehicleState`, signed with the fleet key) is published
+  at `state_rate_hz`, honest about ages and about what it does not know;
+- drops are counted per reason and logged as a rate-limited summary (`rover.drops`).
+
+Later protocols plug in through `add_handler(key, handler)` (more request keys) and
+`add_periodic(name, period, fn)` (more periodic tasks).
+
+The daemon is the autopilot's ground station: its heartbeats (system id
+`autopilot.source_system`, ArduPilot's MAV_GCS_SYSID) keep the autopilot's GCS failsafe
+quiet; if the daemon dies they stop, and with FS_GCS_ENABLE set the autopilot holds the
+vehicle itself. At start it uploads the world as the autopilot's geofence
+(`autopilot.fence`). systemd: READY=1 once set up, WATCHDOG=1 at half of `WATCHDOG_USEC`
+while the loop is alive. SIGTERM/SIGINT: end the order, HOLD, close the links, exit 0.
 Bad configuration: one line on stderr, exit 2.
 """
 
@@ -33,56 +45,31 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 
-import numpy as np
-
-from comms.auth import Signer, Verifier, now_ms
-from comms.codec import WAYPOINTS_PER_PART, PartsMismatch, Pending, Reassembler, Rejection
-from comms.messages import (
-    Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, ProgressStatus, RefusalReason,
-    RelocationOrder, VehicleState,
-)
-from comms.transport import FleetKeys, Reply, Transport, TransportError
+from comms.auth import ReplayStore, Signer, Verifier, now_ms
+from comms.codec import PartsMismatch, Pending, Reassembler, Rejection
+from comms.messages import Link, Mode, OrderAck, OrderPart, OrderRefusal, RefusalReason, VehicleState
+from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
-from planning.visibility import visible_pairs
 from planning.world import World, load_world
-from rover.autopilot import Autopilot, AutopilotError, Telemetry
+from rover.autopilot import Autopilot, AutopilotError, Ticket
+from rover.autopilot.telemetry import Telemetry
 from rover.config import DEFAULT_PATH, RoverConfig, load_config
+from rover.drops import Drops
+from rover.journal import OrderJournal
+from rover.orders import (
+    CancelStart, Effect, Goto, Hold, Journal, Limits, OrderMachine, Publish, Start, check_path, path_length,
+)
 
 log = logging.getLogger(__name__)
 
+__all__ = ["RoverDaemon", "Notifier", "main", "cli", "check_path", "path_length"]
 
-# --------------------------------------------------------------------------- safety check
-def check_path(world: World, start: Sequence[float], waypoints: Sequence[Sequence[float]]
-               ) -> tuple[RefusalReason, int] | None:
-    """Why the path start → waypoints[0] → … may not be driven, or None when it may.
-
-    Waypoint k must be finite and in closed free space (OUTSIDE_BOUNDARY or
-    WAYPOINT_IN_OBSTACLE, index k); leg k, from waypoint k-1 (the vehicle for k = 0) to
-    waypoint k, must be a line of sight (LEG_BLOCKED, index k). Waypoints are checked before
-    legs, so the reason names the most specific fault. O(n · E) for n waypoints, E world edges.
-    """
-    pts = np.asarray(waypoints, dtype=float).reshape(-1, 2)
-    finite = np.isfinite(pts).all(axis=1)
-    if not finite.all():
-        return RefusalReason.BAD_WAYPOINT, int(np.argmin(finite))
-    inside = world.contains(pts)
-    if not inside.all():
-        k = int(np.argmin(inside))
-        in_obstacle = world.obstacle_index(pts[k:k + 1])[0] >= 0
-        return (RefusalReason.WAYPOINT_IN_OBSTACLE if in_obstacle else RefusalReason.OUTSIDE_BOUNDARY), k
-    starts = np.vstack([np.asarray(start, dtype=float).reshape(1, 2), pts[:-1]])
-    clear = visible_pairs(world, starts, pts)
-    if not clear.all():
-        return RefusalReason.LEG_BLOCKED, int(np.argmin(clear))
-    return None
-
-
-def path_length(start: Sequence[float], waypoints: Sequence[Sequence[float]]) -> float:
-    pts = np.vstack([np.asarray(start, float).reshape(1, 2), np.asarray(waypoints, float).reshape(-1, 2)])
-    return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+#: groundspeed above which a vehicle found at start counts as moving
+MOVING_M_S = 0.2
 
 
 # --------------------------------------------------------------------------- systemd
@@ -128,6 +115,13 @@ class Notifier:
             self._sock = None
 
 
+@dataclass
+class _Periodic:
+    name: str
+    period: float
+    fn: Callable[[float], Awaitable[None] | None]
+
+
 # --------------------------------------------------------------------------- the daemon
 class RoverDaemon:
     """One vehicle's runtime; `run(stop)` until `stop` is set. See the module docstring."""
@@ -141,25 +135,57 @@ class RoverDaemon:
         self.notifier = notifier or Notifier({})
         self.keys = FleetKeys(config.fleet)
         self.me = config.vehicle_id
-        self.signer = Signer(config.key, self.me)
-        self.verifier = Verifier(config.key, window_ms=int(config.window_s * 1000))
+        self.state_signer = Signer(config.fleet_key, self.me)
+        self.order_signer = Signer(config.order_key, self.me)
+        state_dir = config.state_directory
+        if state_dir is not None:
+            os.makedirs(state_dir, mode=0o700, exist_ok=True)
+        store = ReplayStore(os.path.join(state_dir, "replay.json")) if state_dir else None
+        self.verifier = Verifier(config.order_key, window_ms=int(config.window_s * 1000), store=store)
+        self.journal = OrderJournal(state_dir)
         self.reassembler = Reassembler()
-        self.dropped = 0  # frames dropped after authenticating (not an order part, ...)
+        self.drops = Drops()
+        self.machine = OrderMachine(self.me, world, config.orders, arm=config.autopilot.arm)
         self.published = 0
-        self._order: RelocationOrder | None = None
-        self._order_task: asyncio.Task | None = None
-        self._order_lock = asyncio.Lock()
+        self._handlers: list[tuple[str, Handler]] = [(self.keys.order(self.me), self._on_order)]
+        self._periodic: list[_Periodic] = [
+            _Periodic("state", 1.0 / config.state_rate_hz, self._publish_state),
+            _Periodic("orders", 0.1, self._tick),
+            _Periodic("drops", 1.0, lambda now: self.drops.summary(now) and None),
+        ]
+        self._work: asyncio.Queue[Effect] | None = None
+        self._ticket: tuple[int, Ticket] | None = None
         self._transport_up = False
         self._alive = time.monotonic()
 
+    # -------------------------------------------------------------- extension points
+    def add_handler(self, key: str, handler: Handler) -> None:
+        """Answer requests on `key` too (before `run`)."""
+        self._handlers.append((key, handler))
+
+    def add_periodic(self, name: str, period: float, fn: Callable[[float], Awaitable[None] | None]) -> None:
+        """Call `fn(monotonic_now)` every `period` seconds while the daemon runs (before `run`)."""
+        self._periodic.append(_Periodic(name, period, fn))
+
     # -------------------------------------------------------------- lifecycle
     async def run(self, stop: asyncio.Event) -> None:
+        if self.config.state_directory is None:
+            log.warning("no state directory: replay memory and the order journal do not survive a restart")
+        if self.config.master_key_on_board:
+            log.warning("this rover holds the fleet master key: fine on a bench, but a captured rover "
+                        "could then move every vehicle (use fleet_key_file and order_key_file)")
+        self._work = asyncio.Queue()
+        workers = [asyncio.create_task(self._worker(), name="autopilot worker"),
+                   asyncio.create_task(self._telemetry_loop(stop), name="telemetry"),
+                   asyncio.create_task(self._startup(stop), name="startup")]
         await self._open_transport(stop)
         if stop.is_set():
+            await self._stop_tasks(workers)
             return
-        self.transport.serve(self.keys.order(self.me), self._on_order)
-        tasks = [asyncio.create_task(self._state_loop(stop), name="state"),
-                 asyncio.create_task(self._watchdog_loop(stop), name="watchdog")]
+        for key, handler in self._handlers:
+            self.transport.serve(key, handler)
+        tasks = [asyncio.create_task(self._every(p, stop), name=p.name) for p in self._periodic]
+        tasks.append(asyncio.create_task(self._watchdog_loop(stop), name="watchdog"))
         self.notifier.notify("READY=1", f"STATUS=vehicle {self.me} in fleet {self.config.fleet}")
         log.info("vehicle %d ready (fleet %s, world %s)", self.me, self.config.fleet, self.world.name)
         try:
@@ -167,9 +193,13 @@ class RoverDaemon:
         finally:
             self.notifier.notify("STOPPING=1")
             await self._shutdown()
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            await self._stop_tasks(tasks + workers)
+
+    @staticmethod
+    async def _stop_tasks(tasks: list[asyncio.Task]) -> None:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
 
     async def _open_transport(self, stop: asyncio.Event) -> None:
         delay = 0.5
@@ -188,70 +218,191 @@ class RoverDaemon:
 
     async def _shutdown(self) -> None:
         log.info("stopping: holding the vehicle")
-        await self._cancel_order(ProgressStatus.ABORTED)
-        if self.autopilot.state.connected:
-            try:
-                await asyncio.wait_for(asyncio.to_thread(self.autopilot.hold), 5.0)
-                log.info("vehicle in HOLD")
-            except (AutopilotError, asyncio.TimeoutError) as exc:
-                log.error("could not HOLD the vehicle: %s", exc)
+        effects = self.machine.shutdown()
+        if self.autopilot.state.connected and not any(isinstance(e, Hold) for e in effects):
+            effects.append(Hold("the daemon is stopping"))  # whatever the vehicle was doing
+        await self._apply(effects)
+        await self._drain(6.0)
         try:
             await self.transport.close()
         except Exception:  # noqa: BLE001 - closing must not stop the autopilot from closing
             log.exception("closing zenoh failed")
         await asyncio.to_thread(self.autopilot.close)
 
+    async def _drain(self, timeout: float) -> None:
+        if self._work is not None:
+            try:
+                await asyncio.wait_for(self._work.join(), timeout)
+            except asyncio.TimeoutError:
+                log.error("autopilot commands still pending after %.0f s", timeout)
+
+    async def _every(self, p: _Periodic, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            now = time.monotonic()
+            try:
+                result = p.fn(now)
+                if asyncio.iscoroutine(result):
+                    await result
+            except Exception:  # noqa: BLE001 - a periodic task's bug must not end the daemon
+                log.exception("periodic task %s failed", p.name)
+            await asyncio.sleep(max(0.0, p.period - (time.monotonic() - now)))
+
     async def _watchdog_loop(self, stop: asyncio.Event) -> None:
         interval = self.notifier.watchdog_interval
         if interval is None:
             return
         while not stop.is_set():
-            # ping only while the state loop keeps running: a stuck daemon gets restarted
+            # ping only while the state task keeps running: a stuck daemon gets restarted
             if time.monotonic() - self._alive < 2 * interval + 2.0 / self.config.state_rate_hz:
                 self.notifier.notify("WATCHDOG=1")
             await asyncio.sleep(interval)
 
+    # -------------------------------------------------------------- the autopilot side
+    async def _telemetry_loop(self, stop: asyncio.Event) -> None:
+        async for snapshot in self.autopilot.telemetry():
+            await self._apply(self.machine.telemetry(snapshot, time.monotonic()))
+
+    async def _startup(self, stop: asyncio.Event) -> None:
+        """Once the autopilot is heard: hold a vehicle left driving, read its limits, upload the fence."""
+        ap = self.autopilot
+        unfinished = self.journal.unfinished()
+        async for s in ap.telemetry():
+            if s.connected:
+                break
+        try:  # the first position (and speed) comes shortly after the first heartbeat
+            s = await ap.wait_async(lambda s: s.has_position or not s.connected, 2.0)
+        except AutopilotError:
+            s = ap.state
+        moving = bool(s.armed) and (s.mode in (Mode.GUIDED, Mode.AUTO) or (s.groundspeed or 0.0) > MOVING_M_S)
+        if unfinished is not None or moving:
+            why = (f"order {unfinished['order_id']} was under way when the daemon stopped" if unfinished
+                   else f"the vehicle is armed in {s.mode_name} without an order")
+            log.warning("at start: %s; holding the vehicle", why)
+            await self._apply([Hold(why)])
+            if unfinished is not None:
+                self.journal.record("ended", unfinished["order_id"], status="aborted",
+                                    why="the daemon restarted")
+        try:
+            values = await asyncio.to_thread(ap.params.get_many, ["WP_RADIUS", "WP_SPEED"])
+        except AutopilotError as exc:
+            log.warning("autopilot parameters not read (%s); using the configured fallbacks", exc)
+            values = {}
+        cfg = self.config.orders
+        radius = values.get("WP_RADIUS")
+        speed = values.get("WP_SPEED")
+        limits = Limits(radius if radius is not None and radius > 0 else cfg.arrival_tolerance_m,
+                        speed if speed is not None and speed > 0 else cfg.speed_m_s)
+        self.machine.set_limits(limits)
+        log.info("arrival radius %.2f m (%s), speed %.2f m/s (%s)", limits.wp_radius_m,
+                 "WP_RADIUS" if radius else "orders.arrival_tolerance_m", limits.speed_m_s,
+                 "WP_SPEED" if speed else "orders.speed_m_s")
+        if self.config.autopilot.fence:
+            try:
+                n = await asyncio.to_thread(ap.upload_fence_world, self.world, item_timeout=0.5,
+                                            item_retries=4, timeout=15.0)
+                log.info("world %s uploaded as the autopilot's fence (%d vertices)", self.world.name, n)
+            except AutopilotError as exc:
+                log.warning("fence not uploaded: %s", exc)
+
+    async def _apply(self, effects: list[Effect]) -> None:
+        for e in effects:
+            if isinstance(e, CancelStart):
+                if self._ticket is not None and self._ticket[0] == e.order_id:
+                    await asyncio.to_thread(self._ticket[1].cancel)  # waits for a send under way
+                    self._ticket = None
+            elif isinstance(e, Publish):
+                await self._publish(self.keys.progress(self.me), self.order_signer.seal(e.message))
+            elif isinstance(e, Journal):
+                try:
+                    self.journal.record(e.event, e.order_id, **e.fields)
+                except SightlinkError as exc:
+                    log.error("%s", exc)
+            else:
+                if isinstance(e, Start):
+                    self._ticket = (e.order_id, self.autopilot.ticket())
+                self._work.put_nowait(e)
+
+    async def _worker(self) -> None:
+        """Carry out autopilot effects one after the other."""
+        ap = self.autopilot
+        while True:
+            e = await self._work.get()
+            try:
+                if isinstance(e, Hold):
+                    try:
+                        await asyncio.wait_for(asyncio.to_thread(ap.hold), 5.0)
+                        log.info("vehicle in HOLD (%s)", e.reason)
+                    except (AutopilotError, asyncio.TimeoutError) as exc:
+                        log.error("could not HOLD the vehicle (%s): %s", e.reason, exc or "timeout")
+                elif isinstance(e, Goto):
+                    ticket = self._ticket[1] if self._ticket and self._ticket[0] == e.order_id else None
+                    try:
+                        await asyncio.to_thread(ap.goto_xy, *e.target, ticket=ticket)
+                    except AutopilotError as exc:
+                        log.error("order %d: next target not sent: %s", e.order_id, exc)
+                elif isinstance(e, Start):
+                    ticket = self._ticket[1] if self._ticket and self._ticket[0] == e.order_id else None
+                    if ticket is None or ticket.cancelled:
+                        continue
+                    error = None
+                    try:
+                        await asyncio.to_thread(self._start, e, ticket)
+                    except AutopilotError as exc:
+                        error = str(exc) or type(exc).__name__
+                    await self._apply(self.machine.started(e.order_id, error, time.monotonic()))
+            except Exception:  # noqa: BLE001 - the worker must survive any one effect
+                log.exception("autopilot effect %s failed", type(e).__name__)
+            finally:
+                self._work.task_done()
+
+    def _start(self, e: Start, ticket: Ticket) -> None:
+        """Blocking, in a thread: hand the order to the autopilot under `ticket`."""
+        ap, cfg = self.autopilot, self.config
+        if e.method == "mission":
+            ap.upload_mission_xy(e.waypoints, ticket=ticket)
+        else:
+            ap.set_mode(Mode.GUIDED, ticket=ticket)
+        if e.arm and not ap.state.armed:
+            ap.arm(retry_for=cfg.autopilot.arm_retry_s, ticket=ticket)
+        if e.method == "mission":
+            ap.start_mission(ticket=ticket)
+        else:
+            ap.goto_xy(*e.target, ticket=ticket)
+
+    async def _tick(self, now: float) -> None:
+        await self._apply(self.machine.tick(now))
+
     # -------------------------------------------------------------- state
-    def state(self) -> VehicleState:
-        s = self.autopilot.state
+    def state(self, now: float | None = None) -> VehicleState:
+        now = time.monotonic() if now is None else now
+        s: Telemetry = self.autopilot.state
         links = Link.NONE
         if s.connected:
             links |= Link.AUTOPILOT
-        if s.has_position:
+        if s.connected and s.has_position:
             links |= Link.GPS
         if self._transport_up and self.transport.connected():
             links |= Link.ZENOH
         battery = s.battery_remaining if s.battery_remaining is not None and 0 <= s.battery_remaining <= 100 else None
         voltage = s.battery_voltage if s.battery_voltage is not None and 0 <= s.battery_voltage < 655 else None
+        known = s.connected and s.x is not None and s.y is not None
+        yaw = s.yaw_deg if s.yaw_deg is not None and math.isfinite(s.yaw_deg) else None
         return VehicleState(
-            vehicle_id=self.me, x=s.x if s.x is not None else 0.0, y=s.y if s.y is not None else 0.0,
-            heading=s.heading if s.heading is not None and math.isfinite(s.heading) else 0.0,
-            mode=Mode.from_number(s.mode), armed=s.armed, battery_pct=battery, voltage=voltage,
-            links=links, order_id=self._order.order_id if self._order is not None else 0,
-            autopilot_link_losses=s.link_losses, rejected=self.verifier.rejected + self.dropped,
+            vehicle_id=self.me, x=s.x if known else None, y=s.y if known else None,
+            yaw_deg=yaw if known else None, mode=Mode.from_number(s.mode) if s.connected else Mode.UNKNOWN,
+            armed=s.armed if s.connected else None, position_age_s=s.position_age(now) if known else None,
+            heartbeat_age_s=s.heartbeat_age(now), battery_pct=battery, voltage=voltage,
+            links=links, order_id=self.machine.order_id, autopilot_link_losses=s.link_losses,
+            rejected=min(self.drops.total, 0xFFFF),
         )
 
-    async def _state_loop(self, stop: asyncio.Event) -> None:
-        period = 1.0 / self.config.state_rate_hz
-        was_up = None
-        while not stop.is_set():
-            self._alive = time.monotonic()
-            try:
-                state = self.state()
-                up = Link.ZENOH in state.links
-                if up != was_up:
-                    # no peers at start is normal; losing them afterwards is worth a warning
-                    log.log(logging.WARNING if was_up else logging.INFO, "zenoh %s",
-                            "connected" if up else "has no peers")
-                    was_up = up
-                await self._publish(self.keys.state(self.me), state)
-            except Exception:  # noqa: BLE001 - a bad reading must not end the state stream
-                log.exception("vehicle state not published")
-            await asyncio.sleep(period)
+    async def _publish_state(self, now: float) -> None:
+        self._alive = now
+        await self._publish(self.keys.state(self.me), self.state_signer.seal(self.state(now)))
 
-    async def _publish(self, key: str, message) -> None:
+    async def _publish(self, key: str, frame: bytes) -> None:
         try:
-            await self.transport.publish(key, self.signer.seal(message))
+            await self.transport.publish(key, frame)
             self.published += 1
         except TransportError as exc:
             log.warning("%s", exc)
@@ -260,163 +411,51 @@ class RoverDaemon:
     async def _on_order(self, key: str, payload: bytes) -> Reply | None:
         frame = self.verifier.decode(payload)
         if isinstance(frame, Rejection):
-            log.warning("order frame dropped: %s (%s)", frame.reason.value, frame.detail)
+            self.drops.count(frame.reason.value, frame.detail)
             return Reply(frame.reason.value.encode(), ok=False)
         part = frame.message
         if not isinstance(part, OrderPart):
-            self.dropped += 1
-            log.warning("dropped a %s on the order key", type(part).__name__)
+            self.drops.count("not an order part", type(part).__name__)
             return Reply(b"not an order part", ok=False)
         if part.vehicle_id != self.me:
-            return self._refuse(part.order_id, RefusalReason.WRONG_VEHICLE)
+            return self._sealed(OrderRefusal(part.order_id, self.me, RefusalReason.WRONG_VEHICLE))
         got = self.reassembler.add(frame.sender, part, now_ms())
         if isinstance(got, Pending):
             return self._sealed(OrderAck(part.order_id, self.me, got.received, got.parts, False))
         if isinstance(got, PartsMismatch):
-            return self._refuse(part.order_id, RefusalReason.BAD_PARTS)
-        async with self._order_lock:  # one order at a time reaches the autopilot
-            return await self._accept(got)
+            self.drops.count("parts mismatch", got.detail)
+            return self._sealed(OrderRefusal(part.order_id, self.me, RefusalReason.BAD_PARTS))
+        reply, effects = self.machine.order(got, frame.sender, time.monotonic(), now_ms())
+        await self._apply(effects)
+        return self._sealed(reply)
 
     def _sealed(self, message) -> Reply:
-        return Reply(self.signer.seal(message))
-
-    def _refuse(self, order_id: int, reason: RefusalReason, index: int = 0) -> Reply:
-        log.warning("order %d refused: %s (index %d)", order_id, reason.name, index)
-        return self._sealed(OrderRefusal(order_id, self.me, reason, min(index, 0xFFFF)))
-
-    async def _accept(self, order: RelocationOrder) -> Reply:
-        cfg = self.config.orders
-        if order.expiry_ms < now_ms():
-            return self._refuse(order.order_id, RefusalReason.EXPIRED)
-        if len(order.waypoints) > cfg.max_waypoints:
-            return self._refuse(order.order_id, RefusalReason.TOO_MANY_WAYPOINTS, cfg.max_waypoints)
-        s = self.autopilot.state
-        if not s.connected:
-            return self._refuse(order.order_id, RefusalReason.AUTOPILOT_DOWN)
-        if s.x is None or s.y is None:
-            return self._refuse(order.order_id, RefusalReason.NO_POSITION)
-        verdict = check_path(self.world, (s.x, s.y), order.waypoints)
-        if verdict is not None:
-            return self._refuse(order.order_id, *verdict)
-        await self._cancel_order(ProgressStatus.ABORTED)
-        try:
-            await asyncio.wait_for(asyncio.to_thread(self._start, order), cfg.start_timeout_s)
-        except (AutopilotError, asyncio.TimeoutError) as exc:
-            log.error("order %d: autopilot did not take it: %s", order.order_id, exc or "timeout")
-            return self._refuse(order.order_id, RefusalReason.AUTOPILOT_REJECTED)
-        log.info("order %d accepted: %d waypoints, %.1f m", order.order_id, len(order.waypoints),
-                 path_length((s.x, s.y), order.waypoints))
-        self._order = order
-        self._order_task = asyncio.create_task(self._drive(order), name=f"order {order.order_id}")
-        parts = -(-len(order.waypoints) // WAYPOINTS_PER_PART)
-        return self._sealed(OrderAck(order.order_id, self.me, parts, parts, True))
-
-    def _start(self, order: RelocationOrder) -> None:
-        """Blocking: hand the order to the autopilot (run in a thread)."""
-        ap, cfg = self.autopilot, self.config
-        if cfg.orders.method == "mission":
-            ap.upload_mission_xy(order.waypoints)
-        else:
-            ap.set_mode(Mode.GUIDED)
-        if cfg.autopilot.arm and not ap.state.armed:
-            ap.arm(retry_for=cfg.autopilot.arm_retry_s)
-        if cfg.orders.method == "mission":
-            ap.start_mission()
-        else:
-            ap.goto_xy(*order.waypoints[0])
-
-    async def _cancel_order(self, status: ProgressStatus) -> None:
-        task, order = self._order_task, self._order
-        self._order_task = self._order = None
-        if task is not None and not task.done():
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
-            if order is not None:
-                await self._progress(order, status, 0, math.inf)
-
-    async def _progress(self, order: RelocationOrder, status: ProgressStatus, reached: int, remaining: float) -> None:
-        remaining = remaining if math.isfinite(remaining) else 0.0
-        await self._publish(self.keys.progress(self.me),
-                            OrderProgress(order.order_id, self.me, status, reached, len(order.waypoints), remaining))
-
-    async def _drive(self, order: RelocationOrder) -> None:
-        """Follow the order to its end, publishing progress; runs as a task."""
-        cfg = self.config.orders
-        tol = cfg.arrival_tolerance_m
-        points = order.waypoints
-        mission = cfg.method == "mission"
-        period = 1.0 / cfg.progress_rate_hz
-        reached = 0
-        next_report = 0.0
-        status = ProgressStatus.FAILED
-        try:
-            while reached < len(points):
-                s = self.autopilot.state
-                if not s.connected:
-                    log.error("order %d failed: autopilot link lost", order.order_id)
-                    break
-                last = reached == len(points) - 1
-                done = reached
-                if s.distance_to_xy(*points[reached]) <= tol and (last or not mission):
-                    done = reached + 1
-                elif mission:
-                    # the autopilot moves on by itself; MISSION_CURRENT = k+1 while heading to waypoint k
-                    done = max(reached, min(s.mission_current - 1, len(points) - 1))
-                if done == reached and s.mode != (Mode.AUTO if mission else Mode.GUIDED):
-                    log.warning("order %d aborted: autopilot left %s for %s", order.order_id,
-                                "AUTO" if mission else "GUIDED", s.mode_name)
-                    status = ProgressStatus.ABORTED
-                    break
-                if done > reached:
-                    reached = done
-                    log.info("order %d: waypoint %d of %d reached", order.order_id, reached, len(points))
-                    if reached < len(points) and not mission:
-                        await asyncio.to_thread(self.autopilot.goto_xy, *points[reached])
-                    next_report = 0.0
-                now = time.monotonic()
-                if now >= next_report and reached < len(points):
-                    remaining = self._remaining(s, points, reached)
-                    log.debug("order %d: %d/%d reached, %.1f m to go, mode %s", order.order_id, reached,
-                              len(points), remaining, s.mode_name)
-                    await self._progress(order, ProgressStatus.EN_ROUTE, reached, remaining)
-                    next_report = now + period
-                await asyncio.sleep(0.05)
-            else:
-                status = ProgressStatus.ARRIVED
-                if cfg.hold_on_arrival:
-                    await asyncio.to_thread(self.autopilot.hold)
-        except AutopilotError as exc:
-            log.error("order %d failed: %s", order.order_id, exc)
-        s = self.autopilot.state
-        if status == ProgressStatus.ARRIVED:
-            log.info("order %d arrived at (%.2f, %.2f)", order.order_id, s.x, s.y)
-        await self._progress(order, status, reached, self._remaining(s, points, reached))
-        if self._order is order:
-            self._order = None
-            self._order_task = None
-
-    @staticmethod
-    def _remaining(s: Telemetry, points, reached: int) -> float:
-        if reached >= len(points):
-            return 0.0
-        if s.x is None or s.y is None:
-            return math.inf
-        return path_length((s.x, s.y), points[reached:])
+        return Reply(self.order_signer.seal(message))
 
 
 # --------------------------------------------------------------------------- entry points
-async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
-    """Run the daemon for `config` until SIGTERM/SIGINT (or `stop`). Returns the exit status."""
+def open_autopilot(config: RoverConfig, world: World) -> Autopilot:
+    ap = config.autopilot
+    return Autopilot(ap.address, baud=ap.baud, origin=world.origin, link_timeout=ap.link_timeout_s,
+                     command_timeout=ap.command_timeout_s, command_retries=ap.command_retries,
+                     source_system=ap.source_system, signing_key=ap.signing_key)
+
+
+def _world(config: RoverConfig) -> World:
     world = load_world(config.world)
     if world.origin is None:
         raise SightlinkError(f"world {world.name!r} has no origin (lat, lon); the autopilot needs one")
+    return world
+
+
+async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
+    """Run the daemon for `config` until SIGTERM/SIGINT (or `stop`). Returns the exit status."""
+    world = _world(config)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    ap_cfg = config.autopilot
-    autopilot = Autopilot(ap_cfg.address, baud=ap_cfg.baud, origin=world.origin,
-                          link_timeout=ap_cfg.link_timeout_s, command_timeout=ap_cfg.command_timeout_s)
+    autopilot = open_autopilot(config, world)
     notifier = Notifier()
     autopilot.open()
     daemon = RoverDaemon(config, world, autopilot, ZenohTransport(config.zenoh), notifier)
@@ -430,20 +469,39 @@ async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
 
 
 def cli(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["detect"]:
+        try:
+            from rover.detect import main as detect_main
+        except ImportError as exc:
+            print(f"sightlink-rover: error: detection is not available in this installation ({exc})",
+                  file=sys.stderr)
+            return 2
+        return detect_main(argv[1:])
     parser = argparse.ArgumentParser(prog="sightlink-rover", description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=DEFAULT_PATH, help=f"rover TOML configuration (default {DEFAULT_PATH})")
     parser.add_argument("-v", "--verbose", action="store_true", help="log details")
-    parser.add_argument("--check", action="store_true", help="validate the configuration and the world, then exit")
+    parser.add_argument("--check", action="store_true",
+                        help="validate the configuration and the world, read the autopilot's parameters "
+                             "and say what is missing, then exit (0 all set, 1 something missing)")
+    parser.add_argument("--offline", action="store_true", help="with --check: do not contact the autopilot")
+    parser.add_argument("--check-timeout", type=float, default=10.0, metavar="S",
+                        help="with --check: wait S s for the autopilot (10)")
     args = parser.parse_args(argv)
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1` dumps every thread's stack
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
+        if not (math.isfinite(args.check_timeout) and 0 < args.check_timeout <= 600):
+            raise SightlinkError(f"--check-timeout must be in (0, 600], got {args.check_timeout}")
         config = load_config(args.config)
         if args.check:
-            world = load_world(config.world)
+            world = _world(config)
             print(f"{args.config}: vehicle {config.vehicle_id}, fleet {config.fleet}, world {world.name}: ok")
-            return 0
+            if args.offline:
+                return 0
+            from rover.check import check_autopilot
+            return check_autopilot(config, world, timeout=args.check_timeout)
         return asyncio.run(main(config))
     except SightlinkError as exc:
         print(f"sightlink-rover: error: {exc}", file=sys.stderr)

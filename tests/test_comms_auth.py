@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 from comms import codec
 from comms.auth import Signer, Verifier, load_key, parse_key
 from comms.codec import TAG_SIZE, Frame, RejectReason, Rejection
-from comms.messages import OrderPart, UnitBeacon, VehicleState
+from comms.messages import OrderAck, OrderPart, UnitBeacon, VehicleState
 from planning.errors import SightlinkError
 
 KEY = bytes(range(32))
@@ -162,5 +162,48 @@ def test_keys(tmp_path):
     path.write_text(KEY.hex() + "\n")
     path.chmod(0o600)
     assert load_key(path) == KEY
-    with pytest.raises(SightlinkError, match="cannot read"):
+    with pytest.raises(SightlinkError, match="no such file"):
         load_key(tmp_path / "missing.key")
+    # (#9 keys) a key others may read is refused, not warned about
+    for mode in (0o644, 0o640, 0o606):
+        path.chmod(mode)
+        with pytest.raises(SightlinkError, match="lets group or others"):
+            load_key(path)
+    os.mkfifo(tmp_path / "fifo.key")
+    with pytest.raises(SightlinkError, match="not a regular file"):
+        load_key(tmp_path / "fifo.key")
+
+
+def test_hkdf_matches_rfc5869_and_binds_roles():
+    from comms.auth import fleet_key, hkdf, order_key
+    # RFC 5869, test case 1
+    ikm = bytes.fromhex("0b" * 22)
+    okm = hkdf(ikm, bytes.fromhex("f0f1f2f3f4f5f6f7f8f9"), 42, salt=bytes.fromhex("000102030405060708090a0b0c"))
+    assert okm.hex() == ("3cb25f25faacd57a90434f64d0362f2a2d2d0a90cf1a5a4c5db02d56ecc4c5bf"
+                         "34007208d5b887185865")
+    keys = {fleet_key(KEY), *(order_key(KEY, v) for v in range(1, 50))}
+    assert len(keys) == 50  # every role and vehicle its own key
+    # a frame sealed with vehicle 3's order key does not verify as vehicle 4's
+    frame = Signer(order_key(KEY, 3), 0xFF00).seal(OrderAck(1, 3, 1, 1, True))
+    assert isinstance(Verifier(order_key(KEY, 4)).decode(frame), Rejection)
+    assert not isinstance(Verifier(order_key(KEY, 3)).decode(frame), Rejection)
+
+
+def test_replay_memory_survives_a_restart_and_a_clock_step_back(tmp_path):
+    # (#4) the same recorded frame: after a restart of the receiver, and after its clock
+    # stepped back 21 s, it is still a replay (or stale), never accepted again
+    from comms.auth import ReplayStore
+    t = [1_700_000_000_000]
+    frame = Signer(KEY, 9, clock=lambda: t[0]).seal(OrderAck(1, 2, 1, 1, True))
+    first = Verifier(KEY, clock=lambda: t[0], store=ReplayStore(tmp_path / "replay.json"))
+    assert not isinstance(first.decode(frame), Rejection)
+    t[0] += 25_000
+    restarted = Verifier(KEY, clock=lambda: t[0], store=ReplayStore(tmp_path / "replay.json"))
+    assert restarted.decode(frame).reason == RejectReason.REPLAY
+    t[0] += 20_000  # now 45 s after the frame: stale
+    assert restarted.decode(frame).reason == RejectReason.STALE
+    t[0] -= 21_000  # the clock steps back: the frame is inside the window again
+    again = Verifier(KEY, clock=lambda: t[0], store=ReplayStore(tmp_path / "replay.json"))
+    assert again.decode(frame).reason in (RejectReason.REPLAY, RejectReason.STALE)
+    # without a store (the old behaviour) the restarted receiver takes it
+    assert not isinstance(Verifier(KEY, clock=lambda: t[0]).decode(frame), Rejection)

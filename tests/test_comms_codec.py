@@ -30,10 +30,13 @@ def states(draw):
     n = draw(st.integers(0, MAX_SEEN))
     k = draw(st.integers(0, n))
     ids = draw(st.lists(u16, min_size=n, max_size=n))
+    known = draw(st.booleans())
+    age = st.none() | st.integers(0, 254).map(lambda v: v / 10.0)
     return VehicleState(
-        vehicle_id=draw(u16), x=draw(f32), y=draw(f32),
-        heading=draw(st.integers(0, 35999)) / 100.0, mode=draw(st.sampled_from(Mode)),
-        armed=draw(st.booleans()), battery_pct=draw(st.none() | st.integers(0, 100)),
+        vehicle_id=draw(u16), x=draw(f32) if known else None, y=draw(f32) if known else None,
+        yaw_deg=draw(st.none() | st.integers(0, 35999).map(lambda v: v / 100.0)), mode=draw(st.sampled_from(Mode)),
+        armed=draw(st.none() | st.booleans()), position_age_s=draw(age), heartbeat_age_s=draw(age),
+        battery_pct=draw(st.none() | st.integers(0, 100)),
         voltage=draw(st.none() | st.integers(0, 65534).map(lambda v: v / 100.0)),
         links=Link(draw(st.integers(0, 31))), order_id=draw(u32),
         autopilot_link_losses=draw(st.integers(0, 255)), rejected=draw(u16),
@@ -76,7 +79,7 @@ def test_header_layout_matches_the_documented_offsets():
 
 
 LARGEST = {
-    VehicleState: VehicleState(1, 1.0, 2.0, 3.0, seen_vehicles=(1, 2, 3), seen_units=(4, 5, 6, 7)),
+    VehicleState: VehicleState(1, 1.0, 2.0, 3.0, seen_vehicles=(1, 2, 3), seen_units=(4, 5, 6)),
     UnitBeacon: UnitBeacon(1, 1.0, 2.0),
     OrderPart: OrderPart(1, 2, 3, 0, 1, ((1.0, 2.0),) * WAYPOINTS_PER_PART),
     OrderAck: OrderAck(1, 2, 1, 1, True),
@@ -117,10 +120,19 @@ def test_encoder_refuses_out_of_range_values(bad):
         frame_of(bad)
 
 
+def test_unknown_position_and_ages_travel_as_unknown():
+    # (#6) a state before any fix, or with the link down, says so instead of (0, 0)
+    blind = VehicleState(4, None, None, None, Mode.UNKNOWN, None)
+    got = codec.decode(frame_of(blind)).message
+    assert (got.x, got.y, got.yaw_deg, got.armed, got.position_age_s, got.heartbeat_age_s) == (None,) * 6
+    aged = codec.decode(frame_of(VehicleState(4, 1.0, 2.0, 90.0, Mode.HOLD, False, 3.04, 99.0))).message
+    assert (aged.position_age_s, aged.heartbeat_age_s, aged.yaw_deg) == (3.0, 25.4, 90.0)
+
+
 def test_specific_rejections():
     good = frame_of(OrderAck(1, 2, 1, 1, True))
     assert codec.decode(good[:5]).reason == RejectReason.TRUNCATED
-    assert codec.decode(bytes([2]) + good[1:]).reason == RejectReason.WRONG_VERSION
+    assert codec.decode(bytes([1]) + good[1:]).reason == RejectReason.WRONG_VERSION  # the old format
     assert codec.decode(good[:1] + bytes([99]) + good[2:]).reason == RejectReason.UNKNOWN_TYPE
     assert codec.decode(good[:-1]).reason == RejectReason.TRUNCATED
     assert codec.decode(good + b"\0").reason == RejectReason.BAD_BYTES

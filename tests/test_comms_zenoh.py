@@ -120,3 +120,107 @@ def test_link_loss_is_reported_and_the_session_reconnects():
         return seen
 
     assert asyncio.run(run()) == [False, True, True, True]
+
+
+# ------------------------------------------------------------------ TLS with mutual authentication
+
+
+def _certificates(tmp, names=("rover", "gs"), ca_name="fleet CA"):
+    """A CA and one certificate per name (SAN 127.0.0.1 and localhost), PEM files in `tmp`."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name_x = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ca_name)])
+    ca = (x509.CertificateBuilder().subject_name(ca_name_x).issuer_name(ca_name_x).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(hours=1))
+          .not_valid_after(now + datetime.timedelta(days=1))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    ca_path = tmp / f"{ca_name.replace(' ', '_')}.pem"
+    ca_path.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    out = {"ca": str(ca_path)}
+    for name in names:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+                .issuer_name(ca_name_x).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(now - datetime.timedelta(hours=1)).not_valid_after(now + datetime.timedelta(days=1))
+                .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
+                                                            x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                               critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        (tmp / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        kp = tmp / f"{name}.key"
+        kp.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                         serialization.NoEncryption()))
+        kp.chmod(0o600)
+        out[name] = (str(tmp / f"{name}.pem"), str(kp))
+    return out
+
+
+def test_tls_with_mutual_authentication(tmp_path):
+    pytest.importorskip("cryptography")
+    from comms.zenoh_transport import TlsSettings
+
+    certs = _certificates(tmp_path)
+    other = _certificates(tmp_path, names=("intruder",), ca_name="other CA")
+    port = free_port()
+    keys = FleetKeys("tls")
+
+    async def reachable(settings) -> bool:
+        client = ZenohTransport(settings)
+        await client.open()
+        try:
+            for _ in range(40):
+                if client.connected():
+                    replies = await client.request(keys.order(1), b"ping", timeout=1.0)
+                    return [r.payload for r in replies] == [b"pong"]
+                await asyncio.sleep(0.05)
+            return False
+        finally:
+            await client.close()
+
+    async def run():
+        server = ZenohTransport(ZenohSettings(listen=(f"tls/127.0.0.1:{port}",),
+                                              tls=TlsSettings(certs["ca"], *certs["rover"])))
+        await server.open()
+
+        async def pong(key, payload):
+            return Reply(b"pong")
+
+        server.serve(keys.order(1), pong)
+        try:
+            endpoint = (f"tls/127.0.0.1:{port}",)
+            good = await reachable(ZenohSettings(connect=endpoint, tls=TlsSettings(certs["ca"], *certs["gs"])))
+            # a certificate from another CA, and a client without any certificate, are refused
+            foreign = await reachable(ZenohSettings(connect=endpoint,
+                                                    tls=TlsSettings(certs["ca"], *other["intruder"])))
+            plain = await reachable(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+            return good, foreign, plain
+        finally:
+            await server.close()
+
+    good, foreign, plain = asyncio.run(run())
+    assert good and not foreign and not plain
+
+
+def test_tls_settings_are_checked(tmp_path):
+    pytest.importorskip("cryptography")
+    import os
+
+    from comms.zenoh_transport import TlsSettings
+
+    certs = _certificates(tmp_path, names=("rover",))
+    with pytest.raises(SightlinkError, match="must be tls/"):
+        ZenohSettings(listen=("tcp/127.0.0.1:7447",), tls=TlsSettings(certs["ca"], *certs["rover"]))
+    with pytest.raises(SightlinkError, match="no such file"):
+        TlsSettings(str(tmp_path / "missing.pem"), *certs["rover"])
+    os.chmod(certs["rover"][1], 0o644)
+    with pytest.raises(SightlinkError, match="readable by group or others"):
+        TlsSettings(certs["ca"], *certs["rover"])

@@ -20,27 +20,35 @@ from planning.errors import SightlinkError
 from planning.world import load_world
 from rover.config import load_config, parse_config
 from rover.daemon import Notifier, check_path
+import unitfiles
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "systemd" / "rover.example.toml"
 UNIT = REPO / "systemd" / "sightlink-rover.service"
 
 
-def minimal(**changes) -> dict:
+def minimal(_changes: dict | None = None, **changes) -> dict:
     doc = {"vehicle_id": 3, "fleet": "f", "world": "field", "security": {"key_hex": "ab" * 16},
            "autopilot": {"address": "tcp:127.0.0.1:5760"}, "zenoh": {"listen": ["tcp/127.0.0.1:7447"]}}
-    for key, value in changes.items():
+    for key, value in {**(_changes or {}), **changes}.items():
         section, _, name = key.rpartition(".")
         (doc.setdefault(section, {}) if section else doc)[name] = value
     return doc
 
 
+def write_keys(where: Path, mode: int = 0o600) -> None:
+    for name in ("fleet.key", "order.key"):
+        (where / name).write_text(os.urandom(32).hex())
+        (where / name).chmod(mode)
+
+
 def test_example_configuration_loads(tmp_path, monkeypatch):
-    (tmp_path / "fleet.key").write_text(os.urandom(32).hex())
-    (tmp_path / "fleet.key").chmod(0o600)
+    write_keys(tmp_path)
     monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(tmp_path))
     config = load_config(EXAMPLE)
     assert config.vehicle_id == 1 and config.fleet == "demo"
+    assert config.order_key == bytes.fromhex((tmp_path / "order.key").read_text())
+    assert not config.master_key_on_board
     assert config.zenoh.listen and config.autopilot.address == "/dev/serial0"
     # every key of the example is documented by a comment just above it
     lines = EXAMPLE.read_text().splitlines()
@@ -62,11 +70,40 @@ def test_example_configuration_loads(tmp_path, monkeypatch):
     ({"orders.method": "teleport"}, "orders.method: must be 'guided' or 'mission'"),
     ({"orders.hold_on_arrival": 1}, "orders.hold_on_arrival: expected bool"),
     ({"security.key_hex": "abcd"}, "at least 16 bytes"),
-    ({"security.key_file": "x.key"}, "exactly one of key_file and key_hex"),
+    ({"security.key_file": "x.key"}, "security: set fleet_key_file and order_key_file, or (bench only)"),
+    ({"security.order_key_file": "o.key"}, "security: set fleet_key_file and order_key_file, or (bench only)"),
+    ({"orders.clearance_m": -1}, "orders.clearance_m: must be >= 0"),
+    ({"orders.deadline_factor": 0.5}, "orders.deadline_factor: must be >= 1"),
+    ({"zenoh.tls_ca_file": "ca.pem"}, "tls_ca_file, tls_cert_file and tls_key_file go together"),
+    ({"autopilot.source_system": 256}, "autopilot.source_system: at most 255"),
+    # a start that may outlast its timeout: the refusal would race the start (#2)
+    ({"autopilot.arm_retry_s": 30.0, "orders.start_timeout_s": 10.0}, "orders.start_timeout_s: must exceed"),
 ])
 def test_bad_configuration_names_the_key(change, message):
     with pytest.raises(SightlinkError, match=re.escape(message)):
-        parse_config(minimal(**change), source="rover.toml")
+        parse_config(minimal(change), source="rover.toml")
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o660])
+def test_key_files_readable_by_others_are_refused(tmp_path, mode):
+    write_keys(tmp_path)
+    (tmp_path / "order.key").chmod(mode)
+    doc = minimal()
+    doc["security"] = {"fleet_key_file": "fleet.key", "order_key_file": "order.key"}
+    with pytest.raises(SightlinkError, match=r"security.order_key_file: .*mode 0\d+ lets group or others"):
+        parse_config(doc, source="rover.toml", base=tmp_path)
+    (tmp_path / "order.key").chmod(0o600)
+    config = parse_config(doc, source="rover.toml", base=tmp_path)
+    assert config.fleet_key == bytes.fromhex((tmp_path / "fleet.key").read_text())
+
+
+def test_bench_master_key_derives_this_vehicles_keys():
+    from comms.auth import fleet_key, order_key
+    config = parse_config(minimal())
+    master = bytes.fromhex("ab" * 16)
+    assert config.master_key_on_board
+    assert (config.fleet_key, config.order_key) == (fleet_key(master), order_key(master, 3))
+    assert order_key(master, 3) != order_key(master, 4) != fleet_key(master)
 
 
 def test_missing_required_key_and_bad_toml(tmp_path):
@@ -78,6 +115,10 @@ def test_missing_required_key_and_bad_toml(tmp_path):
     bad.write_text("vehicle_id = \n")
     with pytest.raises(SightlinkError, match="not valid TOML"):
         load_config(bad)
+    (tmp_path / "fifo.toml").unlink(missing_ok=True)
+    os.mkfifo(tmp_path / "fifo.toml")
+    with pytest.raises(SightlinkError, match="not a regular file"):
+        load_config(tmp_path / "fifo.toml")
 
 
 # ------------------------------------------------------------------ the path check
@@ -152,34 +193,37 @@ def test_notifier_speaks_the_datagram_protocol_and_never_blocks(tmp_path):
 # ------------------------------------------------------------------ systemd unit
 
 
-def _unit_for_this_machine(tmp_path) -> Path:
-    # ExecStart must name an existing executable for verify; point it at this install's script
-    exe = shutil.which("sightlink-rover") or str(Path(sys.executable).parent / "sightlink-rover")
-    unit = tmp_path / "sightlink-rover.service"
-    unit.write_text(UNIT.read_text().replace("/usr/local/bin/sightlink-rover", exe))
-    return unit
-
-
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
 def test_systemd_unit_verifies_cleanly(tmp_path):
-    unit = _unit_for_this_machine(tmp_path)
-    out = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stderr == "", out.stderr
-    text = UNIT.read_text()
-    for directive in ["Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
-                      "ProtectSystem=strict", "ProtectHome=yes", "PrivateTmp=yes", "NoNewPrivileges=yes",
-                      "DevicePolicy=closed", "DeviceAllow=/dev/serial0 rw", "DeviceAllow=/dev/video0 rw",
-                      "--config /etc/sightlink/rover.toml"]:
-        assert directive in text
+    unit = unitfiles.for_this_machine(UNIT, tmp_path)
+    assert unitfiles.verify_errors(unit) == ""
+    d = unitfiles.directives(UNIT)
+    for key, value in [("Type", "notify"), ("Restart", "on-failure"), ("DynamicUser", "yes"),
+                       ("ProtectSystem", "strict"), ("ProtectHome", "yes"), ("PrivateTmp", "yes"),
+                       ("NoNewPrivileges", "yes"), ("DevicePolicy", "closed"), ("DeviceAllow", "/dev/serial0 rw"),
+                       ("DeviceAllow", "/dev/video0 rw"), ("StateDirectory", "sightlink-rover"),
+                       ("LoadCredential", "order.key:/etc/sightlink/order.key"),
+                       ("SystemCallErrorNumber", "EPERM")]:
+        assert value in d.get(key, []), (key, value)
+    assert "--config /etc/sightlink/rover.toml" in d["ExecStart"][0]
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
 def test_systemd_unit_exposure_is_low(tmp_path):
-    unit = _unit_for_this_machine(tmp_path)
-    out = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(unit)],
-                         capture_output=True, text=True, timeout=60)
-    level = float(re.search(r"Overall exposure level for \S+: ([\d.]+)", out.stdout).group(1))
-    assert level <= 3.0  # systemd calls < 4 "OK"; the default for a bare service is 9.6
+    # systemd calls < 4 "OK"; the default for a bare service is 9.6
+    assert unitfiles.exposure(unitfiles.for_this_machine(UNIT, tmp_path)) <= 2.0
+
+
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
+def test_numpy_imports_under_the_units_system_call_filter():
+    # (#7) without SystemCallErrorNumber= the filter kills the process (SIGSYS) when OpenBLAS
+    # calls mbind during `import numpy`; the daemon's own start under the filter is in
+    # tests/sitl/test_rover_daemon.py
+    pytest.importorskip("pyseccomp")
+    proc = unitfiles.popen_under_filter(UNIT, [sys.executable, "-c", "import numpy, zenoh; print('ok')"],
+                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and out == b"ok\n", (proc.returncode, err[-500:])
 
 
 # ------------------------------------------------------------------ CLI errors
@@ -191,30 +235,38 @@ def run(*cmd: str) -> subprocess.CompletedProcess:
 
 def test_rover_cli_bad_config_is_one_line_and_exit_2(tmp_path):
     out = run("rover.daemon", "--config", str(tmp_path / "missing.toml"))
-    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "cannot read" in out.stderr
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "no such file" in out.stderr
     cfg = tmp_path / "rover.toml"
     cfg.write_text(EXAMPLE.read_text().replace("$CREDENTIALS_DIRECTORY/", ""))
-    out = run("rover.daemon", "--config", str(cfg), "--check")
+    out = run("rover.daemon", "--config", str(cfg), "--check", "--offline")
     assert out.returncode == 2 and "fleet.key" in out.stderr and "Traceback" not in out.stderr
+    # (defect: keys readable by others were only warned about) a key file others can read: exit 2
+    write_keys(tmp_path, mode=0o644)
+    out = run("rover.daemon", "--config", str(cfg), "--check", "--offline")
+    assert out.returncode == 2 and "lets group or others" in out.stderr and out.stderr.count("\n") == 1
 
 
 def test_rover_cli_check_accepts_a_good_config(tmp_path):
-    key = tmp_path / "fleet.key"
-    key.write_text(os.urandom(32).hex())
-    key.chmod(0o600)
+    write_keys(tmp_path)
     doc = tomllib.loads(EXAMPLE.read_text())
     cfg = tmp_path / "rover.toml"
     cfg.write_text(EXAMPLE.read_text().replace("$CREDENTIALS_DIRECTORY/", "")
                    .replace(f'world = "{doc["world"]}"', 'world = "urban"'))
-    out = run("rover.daemon", "--config", str(cfg), "--check")
+    out = run("rover.daemon", "--config", str(cfg), "--check", "--offline")
     assert out.returncode == 0, out.stderr
     assert "world urban: ok" in out.stdout
+
+
+def test_rover_cli_detect_dispatch_fails_cleanly_or_runs():
+    out = run("rover.daemon", "detect", "--help")
+    assert "Traceback" not in out.stderr
+    assert out.returncode == 0 or (out.returncode == 2 and out.stderr.count("\n") == 1)
 
 
 @pytest.mark.parametrize("args, message", [
     (["goto", "1", "3,4", "--fleet", "f", "--connect", "tcp/127.0.0.1:1"], "no fleet key"),
     (["goto", "1", "nan,4", "--fleet", "f"], "finite"),
-    (["status", "--once", "--fleet", "f", "--key-file", "/nonexistent/k"], "cannot read the fleet key"),
+    (["status", "--once", "--fleet", "f", "--key-file", "/nonexistent/k"], "fleet master key file /nonexistent/k: no such file"),
     (["status", "--once", "--key-file", "/nonexistent/k"], "no fleet name"),
 ])
 def test_fleet_cli_bad_input_is_one_line_and_exit_2(args, message, monkeypatch):
@@ -246,4 +298,5 @@ def test_config_text_round_trips():
     assert (config.vehicle_id, config.world, config.state_rate_hz) == (4, "urban", 4.0)
     assert config.zenoh.connect == ("tcp/127.0.0.1:7447",) and config.zenoh.listen == ()
     assert (config.orders.method, config.orders.hold_on_arrival) == ("mission", False)
-    assert config.key == bytes.fromhex("cd" * 16)
+    from comms.auth import order_key
+    assert config.order_key == order_key(bytes.fromhex("cd" * 16), 4)

@@ -119,10 +119,11 @@ def test_heartbeat_telemetry_and_clean_sigterm(sims):
         s = ap.wait_connected(5)
         assert s.system_id == 1 and s.mode == Mode.HOLD and not s.armed
         s = ap.wait(lambda s: s.has_position and s.battery_remaining is not None
-                    and s.heading is not None, 5)
+                    and s.yaw_deg is not None, 5)
         assert haversine(s.lat, s.lon, HOME[0], HOME[1]) < 0.05
         assert abs(s.x) < 0.05 and abs(s.y) < 0.05
-        assert s.heading == pytest.approx(90.0, abs=0.5)
+        # compass 90 (east) is ENU yaw 0: converted at the MAVLink edge
+        assert min(s.yaw_deg, 360 - s.yaw_deg) == pytest.approx(0.0, abs=0.5)
         assert 79 <= s.battery_remaining <= 80
         assert 10.5 < s.battery_voltage < 12.6
         first = s.last_heartbeat
@@ -432,16 +433,16 @@ _from_vehicle = st.one_of(
 @given(msgs=st.lists(_from_vehicle, min_size=1, max_size=10), junk=st.binary(max_size=40))
 def test_autopilot_folds_arbitrary_vehicle_messages(msgs, junk):
     ap = Autopilot("tcp:127.0.0.1:9", origin=ORIGIN)  # never opened: fed by hand
-    ap._mav = mav.MAVLink(None)
-    ap._mav.robust_parsing = True
+    ap.link._mav = mav.MAVLink(None)
+    ap.link._mav.robust_parsing = True
     enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
     first = mav.MAVLink_heartbeat_message(10, 3, 0, 4, 3, 3)
-    ap._feed(first.pack(enc))
+    ap.link.feed(first.pack(enc))
     for msg in msgs:
-        ap._feed(junk + msg.pack(enc))
+        ap.link.feed(junk + msg.pack(enc))
     s = ap.state
     assert s.system_id == 1
-    for name in ("lat", "lon", "alt", "x", "y", "heading", "groundspeed", "battery_voltage"):
+    for name in ("lat", "lon", "alt", "x", "y", "yaw_deg", "groundspeed", "battery_voltage"):
         value = getattr(s, name)
         assert value is None or math.isfinite(value), name
     if s.lat is not None:
