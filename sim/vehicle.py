@@ -218,6 +218,19 @@ class RoverSim:
                 sock.bind((host, int(port_text)))
             except OSError as exc:
                 raise SightlinkError(f"cannot listen on {spec}: {exc.strerror}") from None
+        return self._serve(kind, sock)
+
+    def listen_fd(self, fd: int) -> str:
+        """Serve an inherited TCP listening socket (a test harness holds its port across restarts)."""
+        try:
+            sock = socket.socket(fileno=fd)
+        except OSError as exc:
+            raise SightlinkError(f"--listen-fd {fd}: {exc.strerror}") from None
+        if sock.type != socket.SOCK_STREAM or not ipaddress.ip_address(sock.getsockname()[0]).is_loopback:
+            raise SightlinkError(f"--listen-fd {fd} must be a TCP socket listening on loopback")
+        return self._serve("tcp", sock)
+
+    def _serve(self, kind: str, sock: socket.socket) -> str:
         sock.setblocking(False)
         self.sel.register(sock, selectors.EVENT_READ, (kind, None))
         self.listeners.append((kind, sock))
@@ -396,6 +409,15 @@ class RoverSim:
         self._broadcast(self.enc.sys_status_encode(
             sensors, sensors, sensors, 100, round(volts * 1000), round(amps * 100),
             round(self.battery * 100), 0, 0, 0, 0, 0, 0))
+        self._broadcast(self.enc.ekf_status_report_encode(self._ekf_flags(), 0, 0, 0, 0, 0))
+
+    def _ekf_flags(self) -> int:
+        """EKF_STATUS_REPORT flags: a full estimate once the position estimate is there."""
+        if self.sim_time < self.arm_delay:
+            return mav.EKF_ATTITUDE | mav.EKF_CONST_POS_MODE
+        return (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT
+                | mav.EKF_POS_HORIZ_REL | mav.EKF_POS_HORIZ_ABS | mav.EKF_POS_VERT_ABS
+                | mav.EKF_PRED_POS_HORIZ_REL | mav.EKF_PRED_POS_HORIZ_ABS)
 
     def _send_cur(self) -> None:
         state = mav.MISSION_STATE_NO_MISSION if len(self.mission) <= 1 else (
@@ -648,8 +670,10 @@ def register(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--home", type=floats(2, 3, "LAT,LON[,ALT]"), required=True,
                    help="home position LAT,LON[,ALT] in degrees and metres")
-    p.add_argument("--listen", action="append", required=True, metavar="tcp:127.0.0.1:PORT",
+    p.add_argument("--listen", action="append", default=[], metavar="tcp:127.0.0.1:PORT",
                    help="endpoint to serve (repeatable; udp:127.0.0.1:PORT too; port 0 = any)")
+    p.add_argument("--listen-fd", action="append", type=int, default=[], metavar="FD",
+                   help="serve an inherited TCP socket already listening on loopback (repeatable)")
     p.add_argument("--speedup", type=positive, default=1.0, help="simulated seconds per second")
     p.add_argument("--heading", type=float, default=0.0, help="initial heading, degrees from north")
     p.add_argument("--max-speed", type=positive, default=VehicleParams.max_speed, help="m/s")
@@ -663,11 +687,15 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed for --drop-rate")
     p.add_argument("--arm-delay", type=float, default=0.0,
                    help="simulated seconds before arming is allowed (like a GPS warm-up)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set an autopilot parameter at start (repeatable)")
     p.add_argument("--battery", type=float, default=100.0, help="initial battery charge, %%")
     p.set_defaults(handler=run_vehicle)
 
 
 def run_vehicle(args: argparse.Namespace) -> int:
+    if not args.listen and not args.listen_fd:
+        raise SightlinkError("give at least one --listen or --listen-fd")
     home = tuple(args.home) + ((0.0,) if len(args.home) == 2 else ())
     Origin(*home)  # validates the home position
     if not 0.0 <= args.drop_rate < 1.0:
@@ -686,6 +714,8 @@ def run_vehicle(args: argparse.Namespace) -> int:
     try:
         for spec in args.listen:
             print(f"listening {sim.listen(spec)}", flush=True)
+        for fd in args.listen_fd:
+            print(f"listening {sim.listen_fd(fd)}", flush=True)
         signal.signal(signal.SIGTERM, sim.stop)
         signal.signal(signal.SIGINT, sim.stop)
         sim.run()
