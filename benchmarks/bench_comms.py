@@ -3,8 +3,9 @@
 Ten `rover.daemon.RoverDaemon`s, each with its own Zenoh session listening on 127.0.0.1,
 and one ground-station `comms.fleet.FleetClient` connected to all of them, all in this
 process. A rover's autopilot is a stand-in that accepts every command at once, so the
-figures are those of the messaging path: seal → Zenoh query → verify → reassemble → world
-check → (autopilot) → signed ack → verify. The reference is a bare Zenoh query on the same
+figures are those of the messaging path: seal → Zenoh query → verify (and the replay memory
+written to the state directory) → reassemble → world check in the grown world → journal →
+signed ack → verify. The ack comes before arming, so the autopilot is not on this path. The reference is a bare Zenoh query on the same
 sessions to a queryable that echoes its payload, with no codec or signing.
 
 Target: p95 order-to-ack ≤ 50 ms.
@@ -13,9 +14,11 @@ Target: p95 order-to-ack ≤ 50 ms.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import socket
 import statistics
+import tempfile
 import time
 
 from comms.fleet import FleetClient
@@ -23,7 +26,7 @@ from comms.messages import Link
 from comms.transport import FleetKeys, Reply
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
 from planning.world import load_world
-from rover.autopilot import Mode as ApMode
+from comms.messages import Mode as ApMode
 from rover.autopilot import Telemetry
 from rover.config import parse_config
 from rover.daemon import RoverDaemon
@@ -34,20 +37,55 @@ KEY = bytes(range(32))
 
 
 class InstantAutopilot:
-    """Accepts every command at once; the vehicle teleports to each target."""
+    """Accepts every command at once; the vehicle teleports to each target. Its telemetry is
+    always fresh (ages of zero) and arrives as one snapshot per change."""
+
+    class _Params:
+        def get_many(self, names, **_):
+            return {n: {"WP_RADIUS": 2.0, "WP_SPEED": 2.0}.get(n) for n in names}
+
+    class _Ticket:
+        cancelled = False
+
+        def cancel(self) -> None:
+            self.cancelled = True
 
     def __init__(self, x: float, y: float) -> None:
-        self.state = Telemetry(connected=True, system_id=1, mode=ApMode.HOLD, lat=0.0, lon=0.0, x=x, y=y,
-                               heading=0.0, battery_remaining=90, battery_voltage=12.4)
+        self._state = Telemetry(connected=True, system_id=1, mode=ApMode.HOLD, armed=False, lat=0.0, lon=0.0,
+                                x=x, y=y, yaw_deg=0.0, battery_remaining=90, battery_voltage=12.4)
+        self.params = self._Params()
+        self._changed: asyncio.Event | None = None
 
-    def set_mode(self, mode) -> None:
-        self.state = dataclasses.replace(self.state, mode=int(mode))
+    @property
+    def state(self) -> Telemetry:
+        now = time.monotonic()
+        return dataclasses.replace(self._state, last_heartbeat=now, position_time=now)
+
+    def _set(self, **changes) -> None:
+        self._state = dataclasses.replace(self._state, **changes)
+
+    async def telemetry(self):
+        while True:
+            yield self.state
+            await asyncio.sleep(0.1)
+
+    async def wait_async(self, predicate, timeout, what=""):
+        return self.state
+
+    def ticket(self):
+        return self._Ticket()
+
+    def upload_fence_world(self, world, **_) -> int:
+        return 0
+
+    def set_mode(self, mode, **_) -> None:
+        self._set(mode=int(mode))
 
     def arm(self, **_) -> None:
-        self.state = dataclasses.replace(self.state, armed=True)
+        self._set(armed=True)
 
-    def goto_xy(self, x: float, y: float) -> None:
-        self.state = dataclasses.replace(self.state, mode=ApMode.GUIDED, x=x, y=y)
+    def goto_xy(self, x: float, y: float, **_) -> None:
+        self._set(mode=ApMode.GUIDED, x=x, y=y)
 
     def hold(self) -> None:
         self.set_mode(ApMode.HOLD)
@@ -72,9 +110,11 @@ async def _run(quick: bool) -> dict:
     ports = [_port() for _ in range(ROVERS)]
     stop = asyncio.Event()
     daemons, tasks = [], []
+    state_root = tempfile.TemporaryDirectory(prefix="bench-comms-")
     for i, port in enumerate(ports):
         config = parse_config({
             "vehicle_id": i + 1, "fleet": FLEET, "world": "field", "state_rate_hz": 10,
+            "state_directory": f"{state_root.name}/rover{i + 1}",
             "security": {"key_hex": KEY.hex()}, "autopilot": {"address": "tcp:127.0.0.1:9"},
             "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]},
             "orders": {"hold_on_arrival": False},
@@ -160,7 +200,7 @@ async def _run(quick: bool) -> dict:
     t_end = time.monotonic() + burst
     while time.monotonic() < t_end:
         for _ in range(50):
-            await sender.transport.publish(keys.state(1), sender.signer.seal(sender.state()))
+            await sender.transport.publish(keys.state(1), sender.state_signer.seal(sender.state()))
             sent += 1
         await asyncio.sleep(0)
     await collector
@@ -186,6 +226,8 @@ async def _run(quick: bool) -> dict:
     stop.set()
     await asyncio.gather(*tasks, return_exceptions=True)
     await gs.close()
+    with contextlib.suppress(OSError):
+        state_root.cleanup()
     return {
         "orders": n_orders, "ack_p50_ms": statistics.median(ack_ms), "ack_p95_ms": _percentile(ack_ms, 0.95),
         "ref_p50_ms": statistics.median(ref_ms), "ref_p95_ms": _percentile(ref_ms, 0.95),

@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 GROUND_STATION_ID = 0xFF00
 
 #: outcome statuses: the order's fate as far as the ground station knows it
-STATUSES = ("arrived", "accepted", "refused", "aborted", "failed", "dropped", "no_reply", "timeout")
+STATUSES = ("arrived", "accepted", "refused", "aborted", "failed", "stalled", "timed_out", "blocked",
+            "dropped", "no_reply", "timeout")
 
 
 @dataclass(frozen=True)
@@ -50,8 +51,9 @@ class OrderOutcome:
 
     `status` is one of STATUSES: `arrived` (the vehicle reported arrival), `accepted` (acked,
     not waited for), `refused` (the vehicle refused; `reason` is the RefusalReason name in
-    lower case and `index` the waypoint or leg), `aborted` / `failed` (reported by the vehicle
-    after accepting), `dropped` (the vehicle could not authenticate the frame; `reason` is
+    lower case and `index` the waypoint or leg), `aborted` / `failed` / `stalled` / `timed_out` /
+    `blocked` (reported by the vehicle after accepting; see `comms.messages.ProgressStatus`),
+    `dropped` (the vehicle could not authenticate the frame; `reason` is
     its rejection, e.g. "bad tag"), `no_reply` (nobody answered on the vehicle's order key),
     `timeout` (accepted but no arrival within the wait).
     """

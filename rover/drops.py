@@ -19,7 +19,8 @@ class Drops:
         self.log = logger
         self.totals: collections.Counter[str] = collections.Counter()
         self._window: collections.Counter[str] = collections.Counter()
-        self._since: float | None = None
+        self._since: float | None = None  # when the last summary was logged
+        self._last_line = -float("inf")
 
     @property
     def total(self) -> int:
@@ -31,15 +32,16 @@ class Drops:
         self.log.debug("dropped a frame: %s %s", reason, detail)
 
     def summary(self, now: float) -> str | None:
-        """Log (and return) the summary line if one is due."""
+        """Log (and return) the summary line if one is due: at once after a quiet interval,
+        then at most once per `interval_s`."""
         if self._since is None:
             self._since = now
-        if not self._window or now - self._since < self.interval_s:
+        if not self._window or now - self._last_line < self.interval_s:
             return None
         n = sum(self._window.values())
         parts = ", ".join(f"{reason} {k}" for reason, k in self._window.most_common())
         line = f"dropped {n} frame{'s' if n != 1 else ''} in {now - self._since:.1f} s: {parts}"
         self.log.warning("%s", line)
         self._window.clear()
-        self._since = now
+        self._since = self._last_line = now
         return line

@@ -280,3 +280,23 @@ def test_mission_method_grows_the_world_by_wp_radius_and_arrives_on_the_last_ite
     effects = m.telemetry(snap(20.0, 59.0, t=T0 + 9, mode=Mode.AUTO, reached=2, mission_reached=2,
                                mission_current=2), T0 + 9)
     assert statuses(effects) == [ProgressStatus.ARRIVED]
+
+
+def test_drops_are_summarised_not_logged_one_by_one(caplog):
+    # (#8) 21k dropped frames were 21k log lines
+    import logging
+
+    from rover.drops import Drops
+    d = Drops(interval_s=10.0)
+    lines = []
+    with caplog.at_level(logging.WARNING, logger="rover.drops"):
+        for k in range(21_000):
+            d.count("bad tag" if k % 7 else "replay")
+            if k % 100 == 0:
+                line = d.summary(T0 + k * 0.001)  # 21 s of flood
+                if line:
+                    lines.append(line)
+        lines.append(d.summary(T0 + 40.0))
+    assert d.total == 21_000 and d.totals["replay"] == 3000
+    assert 2 <= len([r for r in caplog.records if r.name == "rover.drops"]) <= 4
+    assert sum(int(line.split()[1]) for line in lines if line) == 21_000

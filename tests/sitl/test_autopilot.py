@@ -660,3 +660,46 @@ class TestArduPilotSITL:
         result = json.loads(out.stdout.strip().splitlines()[-1])
         assert haversine(result["lat"], result["lon"], *target) < 4.0
         assert result["mode"] == Mode.GUIDED
+
+
+# --------------------------------------------------------------------------- cancellable sends
+
+
+def test_a_cancelled_ticket_sends_nothing_more(sims):
+    # (#2) a start cut off by its timeout must not arm or send a target afterwards: arming is
+    # refused for a while, the ticket is cancelled during the retries, and no further
+    # COMMAND_LONG leaves the link (counted by the simulator's observer... and by our sends)
+    from rover.autopilot import Cancelled
+    sim = sims("--arm-delay", "1000")
+    with connect(sim.address) as ap:
+        ap.wait_position(5)
+        sent: list[str] = []
+        real_send = ap.link.send
+
+        def counting_send(method, *args, ticket=None):
+            real_send(method, *args, ticket=ticket)
+            if ticket is not None:
+                sent.append(method)
+
+        ap.link.send = counting_send
+        ticket = ap.ticket()
+        done = threading.Event()
+        errors: list[BaseException] = []
+
+        def start() -> None:
+            try:
+                ap.arm(retry_for=60, ticket=ticket)
+            except BaseException as exc:  # noqa: BLE001 - recorded for the assertion
+                errors.append(exc)
+            done.set()
+
+        threading.Thread(target=start, daemon=True).start()
+        ap.wait(lambda s: "Need Position" in s.status_text, 5)
+        ticket.cancel()
+        n = len(sent)
+        assert done.wait(3), "the arming retries did not stop"
+        assert isinstance(errors[0], Cancelled)
+        assert len(sent) == n
+        with pytest.raises(Cancelled):
+            ap.goto_xy(5.0, 5.0, ticket=ticket)
+        assert len(sent) == n and not ap.state.armed

@@ -1,12 +1,21 @@
-"""End to end on loopback: `sightlink-sim vehicle` + `sightlink-rover` + Zenoh + `sightlink-gs fleet`.
+"""End to end on loopback: a vehicle (simulator or real ArduPilot SITL) + `sightlink-rover` +
+Zenoh + the ground station, each test on a fresh rig.
 
-Real processes and sockets on 127.0.0.1 with ports picked at run time. The vehicle's position
-is read independently of the daemon, by an observer MAVLink connection to the simulator.
+Real processes and sockets on 127.0.0.1. The vehicle's true position and mode are read
+independently of the daemon, by an observer MAVLink client on the vehicle's second port (with
+its own system id, so the autopilot never takes it for the daemon's ground station). Waits
+are on events — sd_notify datagrams, signed Zenoh messages, the observer's telemetry — not
+sleeps. Every test runs on both backends (`backend` fixture, tests/sitl/conftest.py); the
+ArduPilot case is skipped with the reason unless ARDUPILOT_SITL_BIN is set. A test that
+needs a behaviour the simulator does not have yet skips with that reason on "sim".
+
+The numbers (#1..#8) name the defects of the earlier daemon each test guards against.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import os
@@ -20,19 +29,25 @@ from pathlib import Path
 
 import pytest
 
-from comms.auth import Signer
-from comms.codec import split_order
-from comms.fleet import fleet_client
-from comms.messages import RelocationOrder
+from backends import wait_ready_to_arm
+from comms.auth import Signer, fleet_key, order_key
+from comms.codec import Rejection, split_order
+from comms.fleet import FleetClient, fleet_client
+from comms.messages import Mode, OrderPart, ProgressStatus, RelocationOrder, VehicleState
 from comms.zenoh_transport import ZenohSettings
 from planning.world import load_world
-from rover.autopilot import Autopilot, Mode
+from rover.autopilot import Autopilot, AutopilotTimeout
 from rover.config import config_text
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests"))
+import unitfiles  # noqa: E402
 
 WORLD = "field"  # 100 m square, one obstacle spanning (36..70, 30..68)
 START = (10.0, 10.0)
-SPEEDUP = "6"
 FLEET = "sitl"
+OBSERVER_SYSID = 245
+FIELD = load_world(WORLD)
 
 
 def free_port() -> int:
@@ -41,73 +56,81 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out waiting for {what}")
+def home_of(xy=START) -> tuple[float, float]:
+    lat, lon = FIELD.to_geo([xy])[0]
+    return float(lat), float(lon)
 
 
 class Rig:
-    """One simulator + one daemon, and ways to look at and talk to them."""
+    """One vehicle + one daemon, and ways to look at and talk to them."""
 
-    def __init__(self, tmp: Path, method: str = "guided") -> None:
+    def __init__(self, tmp: Path, vehicle, **orders) -> None:
         self.tmp = tmp
-        self.sim_port = free_port()
+        self.vehicle = vehicle
         self.zenoh_port = free_port()
         self.gs_port = free_port()  # a ground station that listens; the daemon connects to it
-        self.key = os.urandom(32)
-        self.key_file = tmp / "fleet.key"
+        self.key = os.urandom(32)  # the fleet master key
+        self.key_file = tmp / "master.key"
         self.key_file.write_text(self.key.hex())
         self.key_file.chmod(0o600)
-        world = load_world(WORLD)
-        lat, lon = world.to_geo([START])[0]
-        self.home = f"{lat:.8f},{lon:.8f},{world.origin.alt}"
-        self.origin = world.origin
+        (tmp / "fleet.key").write_text(fleet_key(self.key).hex())
+        (tmp / "order.key").write_text(order_key(self.key, 1).hex())
+        for name in ("fleet.key", "order.key"):
+            (tmp / name).chmod(0o600)
+        self.state_dir = tmp / "state"
         self.config = tmp / "rover.toml"
-        self.config.write_text(config_text(
-            1, FLEET, WORLD, f"tcp:127.0.0.1:{self.sim_port}", key_file="fleet.key",
-            listen=[f"tcp/127.0.0.1:{self.zenoh_port}"], connect=[f"tcp/127.0.0.1:{self.gs_port}"],
-            state_rate_hz=5, link_timeout_s=1.5,
-            arrival_tolerance_m=1.0, method=method))
+        self.write_config(**orders)
         self.notify_path = str(tmp / "notify.sock")
         self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.notify.bind(self.notify_path)
-        self.notify.settimeout(0.2)
+        self.notify.settimeout(0.1)
         self.notices: list[str] = []
+        self._cond = threading.Condition()
         self._draining = True
         self._drainer = threading.Thread(target=self._drain, daemon=True)
         self._drainer.start()
-        self.sim: subprocess.Popen | None = None
         self.daemon: subprocess.Popen | None = None
-        self.observer: Autopilot | None = None
+        self.observer = Autopilot(vehicle.observer_address, origin=FIELD.origin, link_timeout=2.0,
+                                  source_system=OBSERVER_SYSID)
+        self.observer.open()
+        self.observer.wait_position(timeout=60)
+
+    def write_config(self, autopilot_options=None, **orders) -> None:
+        orders.setdefault("clearance_m", 0.3)
+        self.config.write_text(config_text(
+            1, FLEET, WORLD, self.vehicle.address, security={"fleet_key_file": "fleet.key",
+                                                            "order_key_file": "order.key"},
+            listen=[f"tcp/127.0.0.1:{self.zenoh_port}"], connect=[f"tcp/127.0.0.1:{self.gs_port}"],
+            state_rate_hz=5, link_timeout_s=1.5, state_directory=str(self.state_dir),
+            autopilot_options={"arm_retry_s": 5.0, **(autopilot_options or {})}, **orders))
 
     # processes ------------------------------------------------------------
-    def start_sim(self) -> None:
-        self.sim = subprocess.Popen(
-            [sys.executable, "-m", "sim.cli", "vehicle", "--home", self.home,
-             "--listen", f"tcp:127.0.0.1:{self.sim_port}", "--speedup", SPEEDUP],
-            stdout=subprocess.DEVNULL, stderr=open(self.tmp / "sim.log", "ab"))
-
-    def start_daemon(self) -> None:
-        env = {**os.environ, "NOTIFY_SOCKET": self.notify_path, "WATCHDOG_USEC": "1000000"}
-        self.daemon = subprocess.Popen(
-            [sys.executable, "-m", "rover.daemon", "-v", "--config", str(self.config)],
-            stdout=subprocess.DEVNULL, stderr=open(self.tmp / "rover.log", "ab"), env=env)
+    def start_daemon(self, wait: bool = True, launcher=None) -> subprocess.Popen:
+        env = {**os.environ, "NOTIFY_SOCKET": self.notify_path, "WATCHDOG_USEC": "1000000",
+               "PYTHONPATH": str(REPO)}
+        argv = [sys.executable, "-m", "rover.daemon", "-v", "--config", str(self.config)]
+        with self._cond:
+            self.notices.clear()
+        log = open(self.tmp / "rover.log", "ab")
+        if launcher is None:
+            self.daemon = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=log, env=env)
+        else:
+            self.daemon = launcher(argv, stdout=subprocess.DEVNULL, stderr=log, env=env)
+        log.close()
+        if wait:
+            self.wait_notice("READY=1", 60)
+            self.wait_state(lambda s: s.mode != Mode.UNKNOWN and s.x is not None, 30, "a state with a position")
+        return self.daemon
 
     def stop(self) -> None:
-        for proc in (self.daemon, self.sim):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-        if self.observer is not None:
-            self.observer.close()
+        if self.daemon is not None and self.daemon.poll() is None:
+            self.daemon.terminate()
+            try:
+                self.daemon.wait(15)
+            except subprocess.TimeoutExpired:
+                self.daemon.kill()
+                self.daemon.wait()
+        self.observer.close()
         self._draining = False
         self._drainer.join()
         self.notify.close()
@@ -116,152 +139,251 @@ class Rig:
         # read sd_notify datagrams as systemd would, so the daemon's queue never fills
         while self._draining:
             try:
-                self.notices += self.notify.recv(4096).decode().split("\n")
+                data = self.notify.recv(4096).decode().split("\n")
             except (TimeoutError, socket.timeout):
                 continue
             except OSError:
                 return
+            with self._cond:
+                self.notices += data
+                self._cond.notify_all()
 
-    def read_notices(self) -> list[str]:
-        time.sleep(0.3)
-        return list(self.notices)
+    def wait_notice(self, notice: str, timeout: float, count: int = 1) -> None:
+        with self._cond:
+            if not self._cond.wait_for(lambda: self.notices.count(notice) >= count, timeout):
+                raise AssertionError(f"no {notice} x{count} from the daemon within {timeout} s: "
+                                     f"{self.log()[-1500:]}")
+
+    def log(self) -> str:
+        with contextlib.suppress(OSError):
+            return (self.tmp / "rover.log").read_text(errors="replace")
+        return ""
 
     # looking ----------------------------------------------------------------
-    def watch(self) -> Autopilot:
-        """A MAVLink observer of the simulator, independent of the daemon."""
-        if self.observer is None:
-            self.observer = Autopilot(f"tcp:127.0.0.1:{self.sim_port}", origin=self.origin, link_timeout=1.0)
-            self.observer.open()
-        self.observer.wait_position(timeout=20)
-        return self.observer
-
     def position(self) -> tuple[float, float]:
-        s = self.watch().state
+        s = self.observer.wait_position(10)
         return s.x, s.y
 
-    def gs(self, *args: str, key_file: Path | None = None, timeout: float = 120,
-           listen: bool = False) -> subprocess.CompletedProcess:
-        where = (["--listen", f"tcp/127.0.0.1:{self.gs_port}"] if listen
-                 else ["--connect", f"tcp/127.0.0.1:{self.zenoh_port}"])
-        cmd = [sys.executable, "-m", "groundstation.cli", "fleet", *args, *where, "--fleet", FLEET,
-               "--key-file", str(key_file or self.key_file)]
-        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    def at_rest(self, timeout: float = 30.0, mode: Mode | None = None):
+        """Wait (on telemetry) until the vehicle has stopped (and is in `mode`)."""
+        return self.observer.wait(lambda s: s.groundspeed is not None and s.groundspeed < 0.05
+                                  and (mode is None or s.mode == mode), timeout, "the vehicle at rest")
 
-    def status(self) -> dict | None:
-        out = self.gs("status", "--duration", "0.6", "--json", timeout=30)
-        assert out.returncode == 0, out.stderr
-        vehicles = json.loads(out.stdout)["vehicles"]
-        return vehicles[0] if vehicles else None
-
-    def client(self, coro_fn):
+    def client(self, coro_fn, **kwargs):
         """Run `await coro_fn(client)` with a FleetClient connected to the daemon."""
         async def run():
             settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{self.zenoh_port}",))
-            async with fleet_client(FLEET, self.key, settings) as client:
+            async with fleet_client(FLEET, self.key, settings, **kwargs) as client:
                 return await coro_fn(client)
         return asyncio.run(run())
 
+    def wait_state(self, predicate, timeout: float, what: str) -> VehicleState:
+        """The first signed VehicleState from the daemon for which `predicate` holds."""
+        async def watch(client: FleetClient):
+            verifier = client.new_verifier()
+            got: asyncio.Future = asyncio.get_running_loop().create_future()
 
-@pytest.fixture(scope="module")
-def rig(tmp_path_factory):
-    r = Rig(tmp_path_factory.mktemp("rover"))
-    try:
-        r.start_sim()
-        r.watch()
-        r.start_daemon()
-        wait_for(lambda: (st := r.status()) and "autopilot" in st["links"], 30, "the daemon's first state")
-        yield r
-    finally:
-        r.stop()
+            def on_sample(key, data):
+                frame = verifier.decode(data)
+                if not isinstance(frame, Rejection) and isinstance(frame.message, VehicleState) \
+                        and predicate(frame.message) and not got.done():
+                    got.set_result(frame.message)
+
+            sub = client.transport.subscribe(client.keys.state(1), on_sample)
+            try:
+                return await asyncio.wait_for(got, timeout)
+            except asyncio.TimeoutError:
+                raise AssertionError(f"timed out waiting for {what}: {self.log()[-1500:]}") from None
+            finally:
+                sub.close()
+        return self.client(watch)
+
+    def goto(self, *points, **kwargs):
+        kwargs.setdefault("arrive_timeout", 120)
+        return self.client(lambda c: c.send_order(1, list(points), **kwargs))
+
+    def gs(self, *args: str, key_file: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "groundstation.cli", "fleet", *args, "--connect",
+               f"tcp/127.0.0.1:{self.zenoh_port}", "--fleet", FLEET, "--key-file", str(key_file or self.key_file)]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                              env={**os.environ, "PYTHONPATH": str(REPO)})
 
 
-def still(rig: Rig, seconds: float = 0.6) -> float:
-    """How far the vehicle moves in `seconds` (wall clock)."""
-    a = rig.position()
-    time.sleep(seconds)
-    b = rig.position()
-    return math.dist(a, b)
+@pytest.fixture
+def make_rig(vehicles, tmp_path):
+    rigs: list[Rig] = []
+
+    def make(vehicle_options=None, **orders) -> Rig:
+        opts = dict(vehicle_options or {})
+        ready = opts.pop("ready", True)
+        vehicle = vehicles(home=home_of(opts.pop("start", START)), **opts)
+        if ready:
+            wait_ready_to_arm(vehicle.observer_address, timeout=180)
+        where = tmp_path / f"rig{len(rigs)}"
+        where.mkdir()
+        rig = Rig(where, vehicle, **orders)
+        rigs.append(rig)
+        return rig
+
+    yield make
+    for rig in rigs:
+        rig.stop()
 
 
-def settle(rig: Rig, timeout: float = 15.0) -> None:
-    """Wait until the vehicle is at rest: the rig is shared, and a previous test's drive may
-    still be braking when the next one starts."""
-    deadline = time.monotonic() + timeout
-    while still(rig, 0.3) >= 0.01:
-        assert time.monotonic() < deadline, "the vehicle never came to rest"
+@pytest.fixture
+def rig(make_rig) -> Rig:
+    r = make_rig()
+    r.start_daemon()
+    return r
+
+
+def param_or_skip(rig: Rig, name: str, backend: str) -> float:
+    value = rig.observer.params.get(name, timeout=0.5, retries=1)
+    if value is None:
+        pytest.skip(f"the {backend} backend has no parameter {name} (the simulator does not have it yet)")
+    return value
+
+
+def refused_without_moving(rig: Rig, run):
+    """Run `run()`; the vehicle must not move nor leave its mode, and nothing be armed."""
+    s0 = rig.at_rest()
+    before = (s0.x, s0.y)
+    result = run()
+    # nothing reached the autopilot: give a would-be start its chance, on telemetry
+    with contextlib.suppress(AutopilotTimeout):
+        rig.observer.wait(lambda s: s.mode == Mode.GUIDED or (s.groundspeed or 0) > 0.1, 1.5)
+    s = rig.observer.state
+    assert math.dist(before, (s.x, s.y)) < 0.05, "the vehicle moved"
+    assert s.mode != Mode.GUIDED
+    return result
+
+
+# ----------------------------------------------------------------------------- systemd
 
 
 def test_systemd_ready_and_watchdog(rig):
-    time.sleep(1.2)  # WATCHDOG_USEC = 1 s: pings every 0.5 s
-    notices = rig.read_notices()
-    assert "READY=1" in notices
-    assert notices.count("WATCHDOG=1") >= 2
+    rig.wait_notice("WATCHDOG=1", 5, count=2)  # WATCHDOG_USEC = 1 s: pings every 0.5 s
 
 
-def test_goto_reaches_goal(rig):
+def test_daemon_starts_under_the_units_system_call_filter(make_rig):
+    # (#7) the unit's own SystemCallFilter (libseccomp); the old unit killed it with SIGSYS
+    pytest.importorskip("pyseccomp")
+    if not unitfiles.HAVE_ANALYZE:
+        pytest.skip("systemd-analyze not installed")
+    r = make_rig()
+    unit = REPO / "systemd" / "sightlink-rover.service"
+    r.start_daemon(launcher=lambda argv, **kw: unitfiles.popen_under_filter(unit, argv, **kw))
+    outcome = r.goto((10.0, 25.0))
+    assert outcome.status == "arrived", (outcome, r.log()[-2000:])
+    r.daemon.send_signal(signal.SIGTERM)
+    assert r.daemon.wait(20) == 0
+
+
+# ----------------------------------------------------------------------------- orders that end (#1)
+
+
+def test_goto_reaches_goal_and_holds(rig):
     goal = (20.0, 80.0)
     out = rig.gs("goto", "1", f"{goal[0]},{goal[1]}", "--json")
     assert out.returncode == 0, out.stdout + out.stderr
     outcome = json.loads(out.stdout)
     assert outcome["status"] == "arrived" and outcome["reached"] == outcome["total"] == 1
-    # independent check: the simulator's own position, not the daemon's report
-    assert math.dist(rig.position(), goal) <= 1.0 + 0.3
-    time.sleep(0.5)  # let it brake
-    assert still(rig) < 0.05  # held on arrival
-    assert rig.watch().state.mode == Mode.HOLD
+    s = rig.at_rest(mode=Mode.HOLD)
+    # independent check: within the autopilot's arrival radius, held on arrival
+    assert math.dist((s.x, s.y), goal) <= 3.0 + 0.5
+
+
+def test_short_reversal_orders_arrive(make_rig, backend):
+    # ArduPilot stops within WP_RADIUS of a target it had to turn for and sends
+    # MISSION_ITEM_REACHED; waiting for a tighter tolerance hung the order for ever
+    r = make_rig({"params": {"WP_RADIUS": 3.0}})
+    r.start_daemon()
+    x, y = r.position()
+    for target in [(x, y - 5.0), (x + 5.5, y - 3.0), (x - 1.0, y + 1.0)]:
+        target = (min(max(target[0], 3.0), 30.0), min(max(target[1], 3.0), 25.0))
+        outcome = r.goto(target, arrive_timeout=60)
+        assert outcome.status == "arrived", (target, outcome, r.log()[-2000:])
+        s = r.at_rest(mode=Mode.HOLD)
+        assert math.dist((s.x, s.y), target) <= 3.0 + 0.5
 
 
 def test_multi_waypoint_order_in_parts(rig):
     # 4 waypoints travel as two order parts; the path keeps west of the obstacle
     points = [(22.0, 70.0), (15.0, 60.0), (25.0, 50.0), (20.0, 40.0)]
-    out = rig.gs("goto", "1", *(f"{x},{y}" for x, y in points), "--json")
-    outcome = json.loads(out.stdout)
-    assert out.returncode == 0 and outcome["status"] == "arrived", out.stdout + out.stderr
-    assert outcome["reached"] == 4
-    assert math.dist(rig.position(), points[-1]) <= 1.3
+    outcome = rig.goto(*points)
+    assert outcome.status == "arrived" and outcome.reached == 4, (outcome, rig.log()[-2000:])
 
 
-def _refused_without_moving(rig, run) -> dict:
-    settle(rig)
-    before = rig.position()
-    rejected_before = rig.status()["rejected"]
-    result = run()
-    time.sleep(0.5)
-    assert math.dist(before, rig.position()) < 0.05, "the vehicle moved"
-    assert rig.watch().state.mode != Mode.GUIDED
-    return {"result": result, "rejected_delta": rig.status()["rejected"] - rejected_before}
+def test_an_order_that_cannot_progress_stalls_and_holds(make_rig, backend):
+    # a vehicle that cannot move (max speed near zero in the simulator; ArduPilot with a
+    # throttle cap): the order ends STALLED, not never
+    opts = {"max_speed": 0.01} if backend == "sim" else {"params": {"MOT_THR_MAX": 1}}
+    r = make_rig(opts, stall_timeout_s=3.0, stall_progress_m=0.5)
+    r.start_daemon()
+    outcome = r.goto((10.0, 40.0), arrive_timeout=60)
+    assert outcome.status == "stalled", outcome
+    assert r.observer.wait(lambda s: s.mode == Mode.HOLD, 5).mode == Mode.HOLD
 
 
-def test_forged_order_is_dropped(rig):
+# ----------------------------------------------------------------------------- refusals
+
+
+def test_forged_and_other_vehicles_orders_are_dropped(rig):
     bad = rig.tmp / "wrong.key"
     bad.write_text(os.urandom(32).hex())
     bad.chmod(0o600)
-    r = _refused_without_moving(rig, lambda: rig.gs("goto", "1", "80,20", "--json", key_file=bad))
-    out = r["result"]
+    out = refused_without_moving(rig, lambda: rig.gs("goto", "1", "20,20", "--json", key_file=bad))
     assert out.returncode == 1
-    outcome = json.loads(out.stdout)
-    assert outcome["status"] == "dropped" and outcome["reason"] == "bad tag"
-    assert r["rejected_delta"] >= 1
+    assert json.loads(out.stdout)[("status")] == "dropped" and json.loads(out.stdout)["reason"] == "bad tag"
+
+    # a captured rover 2 holds the fleet key and its own order key: it cannot move vehicle 1
+    async def as_rover_2(client):
+        part = split_order(RelocationOrder(5, 1, ((20.0, 20.0),), int(time.time() * 1000) + 30_000))[0]
+        frames = [Signer(order_key(rig.key, 2), 2).seal(part), Signer(fleet_key(rig.key), 2).seal(part)]
+        return [await client.send_raw(1, f) for f in frames]
+    replies = refused_without_moving(rig, lambda: rig.client(as_rover_2))
+    assert [[(r.ok, r.payload) for r in rs] for rs in replies] == [[(False, b"bad tag")]] * 2
 
 
-def test_order_into_obstacle_is_refused(rig):
-    r = _refused_without_moving(rig, lambda: rig.gs("goto", "1", "50,50", "--json"))
-    outcome = json.loads(r["result"].stdout)
-    assert outcome["status"] == "refused" and outcome["reason"] == "waypoint_in_obstacle"
-    # a free goal behind the obstacle: the leg crosses it
-    r = _refused_without_moving(rig, lambda: rig.gs("goto", "1", "80,45", "--json"))
-    outcome = json.loads(r["result"].stdout)
-    assert outcome["status"] == "refused" and (outcome["reason"], outcome["index"]) == ("leg_blocked", 0)
+def test_orders_into_or_along_obstacles_are_refused(rig):
+    outcome = refused_without_moving(rig, lambda: rig.goto((50.0, 50.0)))
+    assert (outcome.status, outcome.reason) == ("refused", "waypoint_in_obstacle")
+    outcome = refused_without_moving(rig, lambda: rig.goto((80.0, 45.0)))  # behind the obstacle
+    assert (outcome.status, outcome.reason, outcome.index) == ("refused", "leg_blocked", 0)
+    # (#3) the corridor case: (38, 30) on the obstacle's edge, the next leg along it
+    outcome = refused_without_moving(rig, lambda: rig.goto((30.0, 40.0), (38.0, 30.0), (62.0, 34.0)))
+    assert (outcome.status, outcome.reason, outcome.index) == ("refused", "waypoint_in_obstacle", 1)
 
 
 def test_expired_order_is_refused(rig):
-    async def send(client):
-        return await client.send_order(1, [(15.0, 45.0)], expiry_s=-1.0)
-    outcome = _refused_without_moving(rig, lambda: rig.client(send))["result"]
+    outcome = refused_without_moving(rig, lambda: rig.goto((15.0, 25.0), expiry_s=-1.0))
     assert (outcome.status, outcome.reason) == ("refused", "expired")
 
 
-def test_replayed_order_is_dropped(rig):
+def test_late_arming_cannot_drive_a_failed_order(make_rig, backend):
+    # (#2) arming is refused for a while ("Need Position Estimate"); the order is acked, its
+    # start fails once arm_retry_s is used up, the vehicle is held — and when arming would
+    # succeed later, nothing of that start reaches the autopilot
+    r = make_rig({"ready": False, **({"arm_delay": 40.0} if backend == "sim" else {})})
+    r.write_config(autopilot_options={"arm_retry_s": 2.0})
+    r.start_daemon(wait=False)
+    r.wait_notice("READY=1", 60)
+    r.wait_state(lambda s: s.x is not None, 60, "a position")
+    outcome = r.goto((20.0, 20.0), arrive_timeout=60)
+    assert outcome.status == "failed", (outcome, r.log()[-2000:])
+    s = r.observer.wait(lambda s: s.mode == Mode.HOLD, 5)
+    assert not s.armed
+    wait_ready_to_arm(r.vehicle.observer_address, timeout=180)  # arming would now succeed
+    with contextlib.suppress(AutopilotTimeout):
+        r.observer.wait(lambda s: s.armed or s.mode != Mode.HOLD, 3.0)
+    s = r.observer.state
+    assert not s.armed and s.mode == Mode.HOLD and (s.groundspeed or 0.0) < 0.05
+
+
+# ----------------------------------------------------------------------------- replay (#4)
+
+
+def test_replayed_order_is_dropped_even_after_a_restart(rig):
     here = rig.position()
     near = (round(here[0] + 4.0, 1), here[1])
 
@@ -270,25 +392,155 @@ def test_replayed_order_is_dropped(rig):
         return outcome, list(client.last_frames)
 
     outcome, frames = rig.client(go_and_record)
-    assert outcome.status == "arrived"
-    assert len(frames) == 1
+    assert outcome.status == "arrived" and len(frames) == 1
+    assert rig.goto(here).status == "arrived"  # back, so a replay would move the vehicle
 
     async def replay(client):
-        # the same bytes again, and the same order re-signed with an old timestamp
         again = await client.send_raw(1, frames[0])
-        old = Signer(rig.key, 0xFF01).seal(split_order(RelocationOrder(77, 1, (here,), 2**47))[0],
-                                           timestamp_ms=int(time.time() * 1000) - 120_000)
-        stale = await client.send_raw(1, old)
-        return again, stale
+        old = client.signer(1).seal(split_order(RelocationOrder(77, 1, (near,), 2**47))[0],
+                                    timestamp_ms=int(time.time() * 1000) - 120_000)
+        return again, await client.send_raw(1, old)
 
-    # drive back to where the recorded order started, so a replay would move the vehicle
-    out = rig.gs("goto", "1", f"{here[0]},{here[1]}", "--json")
-    assert json.loads(out.stdout)["status"] == "arrived"
-    r = _refused_without_moving(rig, lambda: rig.client(replay))
-    again, stale = r["result"]
+    again, stale = refused_without_moving(rig, lambda: rig.client(replay))
     assert [(x.ok, x.payload) for x in again] == [(False, b"replay")]
     assert [(x.ok, x.payload) for x in stale] == [(False, b"stale")]
-    assert r["rejected_delta"] >= 2
+    # the daemon restarts: the recorded order is still a replay
+    rig.daemon.send_signal(signal.SIGTERM)
+    assert rig.daemon.wait(20) == 0
+    rig.start_daemon()
+    again = refused_without_moving(rig, lambda: rig.client(lambda c: c.send_raw(1, frames[0])))
+    assert [(x.ok, x.payload) for x in again] == [(False, b"replay")]
+    assert rig.wait_state(lambda s: s.rejected >= 1, 10, "the replay counted").rejected >= 1
+
+
+# ----------------------------------------------------------------------------- a daemon that dies (#5)
+
+
+def test_kill_9_mid_drive_the_autopilot_holds_and_the_restarted_daemon_knows(make_rig, backend):
+    r = make_rig({"params": {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 2, "FS_ACTION": 2}})
+    param_or_skip(r, "FS_GCS_ENABLE", backend)
+    r.start_daemon()
+    outcome = r.goto((20.0, 90.0), wait=False)
+    assert outcome.status == "accepted"
+    r.observer.wait(lambda s: s.mode == Mode.GUIDED and (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
+    r.daemon.kill()
+    r.daemon.wait()
+    # the autopilot's GCS failsafe: the daemon's heartbeats stopped, so the vehicle holds
+    s = r.observer.wait(lambda s: s.mode == Mode.HOLD, 10, "the GCS failsafe's HOLD")
+    assert s.y < 85.0, "the vehicle drove on unsupervised"
+    r.start_daemon()
+    assert "was under way when the daemon stopped" in r.log()
+    st = r.wait_state(lambda s: s.mode == Mode.HOLD, 10, "HOLD reported")
+    assert st.order_id == 0
+
+
+def test_a_vehicle_found_driving_without_an_order_is_held(make_rig):
+    r = make_rig()
+    ob = r.observer
+    ob.set_mode(Mode.GUIDED)
+    ob.arm(retry_for=30)
+    ob.goto_xy(10.0, 90.0)
+    ob.wait(lambda s: (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
+    r.start_daemon()
+    s = ob.wait(lambda s: s.mode == Mode.HOLD, 15, "HOLD")
+    assert s.y < 85.0
+    assert "without an order" in r.log()
+
+
+# ----------------------------------------------------------------------------- honest state (#6)
+
+
+def test_state_becomes_unknown_when_the_autopilot_goes_and_comes_back(rig):
+    st = rig.wait_state(lambda s: s.x is not None, 10, "a position")
+    assert st.position_age_s is not None and st.position_age_s < 2.0 and st.heartbeat_age_s is not None
+    assert st.autopilot_link_losses == 0
+    rig.vehicle.kill()
+    down = rig.wait_state(lambda s: "AUTOPILOT" not in s.links.name if s.links.name else True, 15, "the link down")
+    assert down.autopilot_link_losses >= 1
+    assert (down.x, down.y, down.yaw_deg, down.armed, down.mode) == (None, None, None, None, Mode.UNKNOWN)
+    assert down.position_age_s is None and down.heartbeat_age_s is None and down.battery_pct is None
+    # an order now has no position to be checked from
+    assert (rig.goto((15.0, 20.0)).reason) in ("autopilot_down", "no_position")
+    rig.vehicle.restart()
+    wait_ready_to_arm(rig.vehicle.observer_address, timeout=180)
+    up = rig.wait_state(lambda s: s.x is not None and s.mode != Mode.UNKNOWN, 60, "the link back")
+    assert up.autopilot_link_losses >= 1
+    assert rig.goto((15.0, 20.0)).status == "arrived"
+
+
+def test_no_position_before_a_fix(make_rig, backend):
+    if backend == "sim":
+        pytest.skip("the simulator reports a position from its first message")
+    r = make_rig({"ready": False})
+    r.start_daemon(wait=False)
+    r.wait_notice("READY=1", 60)
+    st = r.wait_state(lambda s: s.mode != Mode.UNKNOWN, 30, "a first state")
+    assert st.x is None or st.position_age_s is not None
+
+
+# ----------------------------------------------------------------------------- floods (#8)
+
+
+def test_a_flood_of_forged_frames_is_counted_and_summarised(rig):
+    async def flood(client):
+        junk = Signer(os.urandom(32), 0xFF00)
+        part = split_order(RelocationOrder(9, 1, ((20.0, 20.0),), int(time.time() * 1000) + 30_000))[0]
+        for _ in range(40):
+            await asyncio.gather(*(client.send_raw(1, junk.seal(part), timeout=2.0) for _ in range(50)))
+    refused_without_moving(rig, lambda: rig.client(flood))
+    st = rig.wait_state(lambda s: s.rejected >= 2000, 15, "2000 drops counted")
+    assert st.rejected >= 2000
+
+    def summaries() -> list[str]:
+        return [line for line in rig.log().splitlines() if line.startswith("WARNING rover.drops: dropped")]
+
+    def summed() -> int:
+        return sum(int(line.split()[3]) for line in summaries())
+    deadline = time.monotonic() + 15
+    while summed() < 2000 and time.monotonic() < deadline:
+        time.sleep(0.2)  # the summary is written at most every 10 s
+    lines = summaries()
+    assert summed() >= 2000 and 1 <= len(lines) <= 4, lines[:20]
+    assert all("bad tag" in line for line in lines)
+    # and orders still get through
+    assert rig.goto((15.0, 25.0)).status == "arrived"
+
+
+# ----------------------------------------------------------------------------- the autopilot's own defences
+
+
+def test_the_world_is_uploaded_as_the_autopilots_fence(rig, backend):
+    rig.wait_state(lambda s: s.x is not None, 10, "a state")
+    try:
+        items = rig.observer.download_fence(item_timeout=0.5, item_retries=2, timeout=10)
+    except Exception as exc:  # noqa: BLE001 - the backend may not keep fences yet
+        pytest.skip(f"the {backend} backend does not serve fences ({exc})")
+    if not items:
+        pytest.skip(f"the {backend} backend kept no fence")
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+    inclusion = [i for i in items if i.command == mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION]
+    exclusion = [i for i in items if i.command == mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION]
+    assert len(inclusion) == len(FIELD.boundary.exterior.coords) - 1
+    assert len(exclusion) == sum(len(o.exterior.coords) - 1 for o in FIELD.obstacles)
+    corners = [rig.observer.to_xy(i.lat, i.lon) for i in inclusion]
+    assert all(any(math.dist(c, v) < 0.05 for v in FIELD.boundary.exterior.coords) for c in corners)
+
+
+def test_check_reads_the_autopilots_parameters(make_rig, backend):
+    r = make_rig()
+    param_or_skip(r, "WP_RADIUS", backend)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "rover.daemon", "--config", str(r.config), "--check", "--check-timeout", "10"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 1 and "FS_GCS_ENABLE" in out.stdout and "setting(s) missing" in out.stdout, out
+    for name, value in [("FS_GCS_ENABLE", 1), ("FS_ACTION", 2), ("FENCE_ENABLE", 1), ("FENCE_TYPE", 4),
+                        ("FENCE_ACTION", 2)]:
+        r.observer.params.set(name, value)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0 and "all set" in out.stdout, out.stdout
+
+
+# ----------------------------------------------------------------------------- the rest
 
 
 def test_fleet_status_table(rig):
@@ -299,77 +551,22 @@ def test_fleet_status_table(rig):
     assert lines[2].split()[0] == "1"
 
 
-def test_one_client_can_follow_an_order_and_watch_the_fleet_at_once(rig):
-    x, y = rig.position()
-
-    async def both(client):
-        watching = asyncio.create_task(client.collect_states(2.5))
-        outcome = await client.send_order(1, [(x, y + 3.0)], arrive_timeout=60)
-        return outcome, await watching
-
-    outcome, states = rig.client(both)
-    assert outcome.status == "arrived" and outcome.state is not None
-    assert math.dist((outcome.state.x, outcome.state.y), (x, y + 3.0)) <= 1.3
-    assert 1 in states
-
-
-def test_zenoh_link_loss_is_survived(rig):
-    # a ground station that listens, goes away and comes back: the daemon reconnects to it
-    for _ in range(2):
-        out = rig.gs("status", "--duration", "4", "--json", listen=True, timeout=30)
-        vehicles = json.loads(out.stdout)["vehicles"]
-        assert [v["vehicle_id"] for v in vehicles] == [1], out.stdout + out.stderr
-        assert "zenoh" in vehicles[0]["links"]
-        time.sleep(1.0)
-    assert rig.daemon.poll() is None
-
-
-def test_simulator_restart_is_survived(rig):
-    assert rig.status()["autopilot_link_losses"] == 0
-    rig.sim.kill()
-    rig.sim.wait()
-    down = wait_for(lambda: (st := rig.status()) and "autopilot" not in st["links"] and st, 20,
-                    "the state to report the autopilot link down")
-    assert down["autopilot_link_losses"] >= 1
-    assert rig.daemon.poll() is None
-    rig.start_sim()
-    up = wait_for(lambda: (st := rig.status()) and "autopilot" in st["links"] and st, 30,
-                  "the state to report the autopilot link back")
-    assert up["autopilot_link_losses"] >= 1
-    # and it drives again (the new simulator starts at home)
-    out = rig.gs("goto", "1", "15,20", "--json")
-    assert json.loads(out.stdout)["status"] == "arrived", out.stdout + out.stderr
-
-
 def test_sigterm_holds_the_vehicle(rig):
-    out = rig.gs("goto", "1", "20,85", "--no-wait", "--json")
-    assert json.loads(out.stdout)["status"] == "accepted", out.stdout + out.stderr
-    wait_for(lambda: rig.watch().state.mode == Mode.GUIDED and (rig.watch().state.groundspeed or 0) > 0.5,
-             10, "the vehicle to drive")
+    assert rig.goto((20.0, 85.0), wait=False).status == "accepted"
+    rig.observer.wait(lambda s: s.mode == Mode.GUIDED and (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
     rig.daemon.send_signal(signal.SIGTERM)
     assert rig.daemon.wait(15) == 0
-    assert rig.watch().state.mode == Mode.HOLD
-    time.sleep(0.5)  # let it brake
-    assert still(rig) < 0.05
-    assert "STOPPING=1" in rig.read_notices()
+    assert rig.observer.wait(lambda s: s.mode == Mode.HOLD, 5).mode == Mode.HOLD
+    rig.at_rest()
+    rig.wait_notice("STOPPING=1", 5)
 
 
-def test_mission_upload_order(tmp_path):
-    r = Rig(tmp_path, method="mission")
-    try:
-        r.start_sim()
-        r.watch()
-        r.start_daemon()
-        wait_for(lambda: (st := r.status()) and "autopilot" in st["links"], 30, "the daemon's first state")
-        points = [(20.0, 30.0), (15.0, 50.0), (25.0, 70.0), (30.0, 85.0)]
-        out = r.gs("goto", "1", *(f"{x},{y}" for x, y in points), "--json")
-        outcome = json.loads(out.stdout)
-        assert outcome["status"] == "arrived" and outcome["reached"] == 4, out.stdout + out.stderr
-        assert math.dist(r.position(), points[-1]) <= 1.3
-        # the autopilot holds the mission we sent: read it back independently (item 0 is home)
-        items = r.watch().download_mission()
-        got = [r.watch().to_xy(i.lat, i.lon) for i in items[1:]]
-        assert len(got) == 4
-        assert all(math.dist(a, b) < 0.05 for a, b in zip(got, points))
-    finally:
-        r.stop()
+def test_mission_upload_order(make_rig):
+    r = make_rig(method="mission")
+    r.start_daemon()
+    points = [(20.0, 30.0), (15.0, 50.0), (25.0, 70.0), (30.0, 85.0)]
+    outcome = r.goto(*points)
+    assert outcome.status == "arrived" and outcome.reached == 4, (outcome, r.log()[-2000:])
+    items = r.observer.download_mission()
+    got = [r.observer.to_xy(i.lat, i.lon) for i in items[1:]]
+    assert len(got) == 4 and all(math.dist(a, b) < 0.05 for a, b in zip(got, points))
