@@ -703,3 +703,126 @@ def test_a_cancelled_ticket_sends_nothing_more(sims):
         with pytest.raises(Cancelled):
             ap.goto_xy(5.0, 5.0, ticket=ticket)
         assert len(sent) == n and not ap.state.armed
+
+
+# --------------------------------------------------------------------------- parameters, fences, signing
+
+
+class ServingAutopilot(FakeAutopilot):
+    """A raw peer that answers parameter reads and takes fence uploads (ArduPilot's way)."""
+
+    def __init__(self, params: dict[str, float], signing_key: bytes | None = None):
+        self.params = dict(params)
+        self.fence: dict[int, object] = {}
+        self.fence_count = 0
+        self.key = signing_key
+        super().__init__(on_message=ServingAutopilot._answer)
+        if signing_key is not None:
+            self.enc.signing.secret_key = signing_key
+            self.enc.signing.sign_outgoing = True
+            self.enc.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+
+    def _serve(self):
+        if self.key is None:
+            return super()._serve()
+        # the same as FakeAutopilot, with a parser that accepts signed frames only
+        self.conn, _ = self.server.accept()
+        parser = mav.MAVLink(None)
+        parser.signing.secret_key = self.key
+        parser.robust_parsing = True
+        self.send(self.enc.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, 4, 3))
+        while True:
+            try:
+                data = self.conn.recv(4096)
+            except OSError:
+                return
+            if not data:
+                return
+            for msg in parser.parse_buffer(data) or []:
+                if msg.get_type() != "BAD_DATA":
+                    self.received.append(msg)
+                    self.on_message(self, msg)
+
+    def _answer(self, msg):
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_READ":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            if name in self.params:  # ArduPilot says nothing about a parameter it lacks
+                self.send(self.enc.param_value_encode(name.encode(), self.params[name], mav.MAV_PARAM_TYPE_REAL32,
+                                                      len(self.params), 0))
+        elif kind == "PARAM_SET":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            self.params[name] = msg.param_value
+            self.send(self.enc.param_value_encode(name.encode(), msg.param_value, mav.MAV_PARAM_TYPE_REAL32,
+                                                  len(self.params), 0))
+        elif kind == "MISSION_COUNT" and msg.mission_type == mav.MAV_MISSION_TYPE_FENCE:
+            self.fence_count, self.fence = msg.count, {}
+            self.send(self.enc.mission_request_int_encode(255, 190, 0, mav.MAV_MISSION_TYPE_FENCE))
+        elif kind == "MISSION_ITEM_INT" and msg.mission_type == mav.MAV_MISSION_TYPE_FENCE:
+            self.fence[msg.seq] = msg
+            if len(self.fence) < self.fence_count:
+                self.send(self.enc.mission_request_int_encode(255, 190, msg.seq + 1, mav.MAV_MISSION_TYPE_FENCE))
+            else:
+                self.send(self.enc.mission_ack_encode(255, 190, mav.MAV_MISSION_ACCEPTED, mav.MAV_MISSION_TYPE_FENCE))
+
+
+def test_parameter_protocol_reads_sets_and_reports_missing_ones():
+    fake = ServingAutopilot({"WP_RADIUS": 2.5, "WP_SPEED": 2.0, "FS_GCS_ENABLE": 0.0})
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, command_retries=1) as ap:
+            ap.wait_connected(5)
+            got = ap.params.get_many(["WP_RADIUS", "FS_GCS_ENABLE", "NO_SUCH_PARAM"])
+            assert got == {"WP_RADIUS": 2.5, "FS_GCS_ENABLE": 0.0, "NO_SUCH_PARAM": None}
+            ap.params.set("FS_GCS_ENABLE", 1)
+            assert fake.params["FS_GCS_ENABLE"] == 1.0 and ap.params.get("FS_GCS_ENABLE") == 1.0
+    finally:
+        fake.close()
+
+
+def test_world_uploads_as_a_polygon_fence():
+    from planning.world import load_world
+    world = load_world("field")
+    fake = ServingAutopilot({})
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", origin=world.origin, command_timeout=0.2) as ap:
+            ap.wait_connected(5)
+            n = ap.upload_fence_world(world, item_timeout=0.3)
+    finally:
+        fake.close()
+    items = [fake.fence[k] for k in sorted(fake.fence)]
+    assert n == len(items) == fake.fence_count
+    inclusion = [i for i in items if i.command == mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION]
+    exclusion = [i for i in items if i.command == mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION]
+    ring = list(world.boundary.exterior.coords)[:-1]
+    assert len(inclusion) == len(ring) and all(i.param1 == len(ring) for i in inclusion)
+    assert len(exclusion) == sum(len(o.exterior.coords) - 1 for o in world.obstacles)
+    back = [tuple(world.from_geo([(i.x / 1e7, i.y / 1e7)])[0]) for i in inclusion]
+    assert all(math.dist(a, b) < 0.05 for a, b in zip(back, ring))
+
+
+def test_mavlink2_signing_both_ways():
+    key = os.urandom(32)
+    fake = ServingAutopilot({"WP_RADIUS": 2.0}, signing_key=key)
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, signing_key=key) as ap:
+            ap.wait_connected(5)
+            assert ap.params.get("WP_RADIUS") == 2.0  # our signed request was accepted
+            # an unsigned frame claiming to be the autopilot is dropped
+            plain = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+            fake.conn.sendall(plain.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                     1, 15, 3).pack(plain))
+            ap.wait(lambda s: ap.link.signature_rejects > 0, 3)
+            assert ap.state.mode == Mode.HOLD
+    finally:
+        fake.close()
+    assert fake.received and all(m.get_signed() for m in fake.received)
+    # without the key the peer hears nothing it accepts, and we accept nothing it sends
+    fake = ServingAutopilot({}, signing_key=key)
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, signing_key=os.urandom(32)) as ap:
+            with pytest.raises(AutopilotTimeout):
+                ap.wait_connected(1.5)
+            assert ap.link.signature_rejects > 0
+    finally:
+        fake.close()
+    assert fake.received == []
