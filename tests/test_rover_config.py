@@ -300,3 +300,28 @@ def test_config_text_round_trips():
     assert (config.orders.method, config.orders.hold_on_arrival) == ("mission", False)
     from comms.auth import order_key
     assert config.order_key == order_key(bytes.fromhex("cd" * 16), 4)
+
+
+def test_fleet_keys_derives_what_a_rover_holds(tmp_path):
+    from comms.auth import fleet_key, order_key
+    master = os.urandom(32)
+    (tmp_path / "master.key").write_text(master.hex())
+    (tmp_path / "master.key").chmod(0o600)
+    out_dir = tmp_path / "rover5"
+    out_dir.mkdir()
+    out = run("groundstation.cli", "fleet", "keys", "5", "--key-file", str(tmp_path / "master.key"),
+              "--out", str(out_dir))
+    assert out.returncode == 0, out.stderr
+    assert bytes.fromhex((out_dir / "order.key").read_text()) == order_key(master, 5)
+    assert bytes.fromhex((out_dir / "fleet.key").read_text()) == fleet_key(master)
+    assert all((out_dir / n).stat().st_mode & 0o777 == 0o600 for n in ("fleet.key", "order.key"))
+    # never over existing files
+    again = run("groundstation.cli", "fleet", "keys", "5", "--key-file", str(tmp_path / "master.key"),
+                "--out", str(out_dir))
+    assert again.returncode == 2 and "exists" in again.stderr and again.stderr.count("\n") == 1
+    # and a rover configured with them loads
+    doc = minimal()
+    doc["security"] = {"fleet_key_file": "rover5/fleet.key", "order_key_file": "rover5/order.key"}
+    doc["vehicle_id"] = 5
+    config = parse_config(doc, base=tmp_path)
+    assert config.order_key == order_key(master, 5) and not config.master_key_on_board

@@ -300,3 +300,35 @@ def test_drops_are_summarised_not_logged_one_by_one(caplog):
     assert d.total == 21_000 and d.totals["replay"] == 3000
     assert 2 <= len([r for r in caplog.records if r.name == "rover.drops"]) <= 4
     assert sum(int(line.split()[1]) for line in lines if line) == 21_000
+
+
+# ----------------------------------------------------------------------------- honest state (#6)
+
+
+class _Quiet:
+    """Enough of a transport and an autopilot for `RoverDaemon.state()`."""
+
+    def __init__(self, telemetry: Telemetry) -> None:
+        self.state = telemetry
+
+    def connected(self) -> bool:
+        return False
+
+
+@pytest.mark.parametrize("telemetry", [
+    Telemetry(connected=True, system_id=1, mode=0, armed=False, last_heartbeat=T0),  # before any fix
+    Telemetry(connected=False, link_losses=1),  # the link went: everything the autopilot said is unknown
+])
+def test_the_state_never_reports_a_position_it_does_not_have(telemetry, tmp_path):
+    from rover.config import parse_config
+    from rover.daemon import RoverDaemon
+    config = parse_config({"vehicle_id": 2, "fleet": "f", "world": "field", "state_directory": str(tmp_path),
+                           "security": {"key_hex": "ab" * 16}, "autopilot": {"address": "tcp:127.0.0.1:9"},
+                           "zenoh": {"listen": ["tcp/127.0.0.1:7447"]}})
+    d = RoverDaemon(config, WORLD, _Quiet(telemetry), _Quiet(telemetry))
+    st = d.state(T0 + 1)
+    assert (st.x, st.y, st.yaw_deg, st.position_age_s) == (None, None, None, None)
+    if telemetry.connected:
+        assert st.mode == Mode.MANUAL and st.armed is False and st.heartbeat_age_s == pytest.approx(1.0)
+    else:
+        assert st.mode == Mode.UNKNOWN and st.armed is None and st.heartbeat_age_s is None
