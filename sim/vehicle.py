@@ -4,29 +4,54 @@ The vehicle is a kinematic bicycle (wheelbase L, steering limit, maximum speed,
 acceleration and turn rate) driven by a simple controller toward the current target: steer
 in proportion to the bearing error, slow down for large errors and near the target, and
 drive straight when the target lies inside the minimum turning circle (so it never orbits).
+Each simulation step is O(fence vertices); the daemon's tests all run on it.
 
-It speaks the ArduPilot Rover subset the product uses:
-- HEARTBEAT (GROUND_ROVER, ARDUPILOTMEGA, custom modes MANUAL 0, HOLD 4, AUTO 10, RTL 11,
-  GUIDED 15, armed flag in base_mode) at 1 Hz and at once after a mode or arming change;
-  GLOBAL_POSITION_INT, ATTITUDE, VFR_HUD at 10 Hz; SYS_STATUS (a slowly draining battery)
-  at 2 Hz; MISSION_CURRENT at 1 Hz (rates in wall-clock time, whatever the speed-up).
+It copies ArduPilot Rover (4.8-dev, with SITL's rover.parm) where the product depends on it;
+the values and rules are ArduPilot's own (sim/ardupilot.py says where each comes from):
+- Boot: mode INITIALISING (16) for `--boot-time` simulated seconds, messages received
+  meanwhile handled after it, then INITIAL_MODE (MANUAL). Arming is refused with
+  "Arm: Need Position Estimate" until `--arm-delay` simulated seconds (the EKF's wait for
+  GPS), unless forced; EKF_STATUS_REPORT shows when the estimate is there.
+- HEARTBEAT at 1 Hz (and at once after a mode or arming change). Streams per link at
+  1 Hz until REQUEST_DATA_STREAM or MAV_CMD_SET_MESSAGE_INTERVAL asks otherwise:
+  SYS_STATUS, MISSION_CURRENT, GPS_RAW_INT, FENCE_STATUS, GLOBAL_POSITION_INT, ATTITUDE,
+  VFR_HUD, EKF_STATUS_REPORT. All rates, like every time here, are simulated time, as in
+  SITL, whose clock is the simulation's.
+- Parameters (PARAM_REQUEST_READ by name or index, PARAM_REQUEST_LIST, PARAM_SET →
+  PARAM_VALUE to every link): WP_RADIUS, WP_SPEED, CRUISE_SPEED, FS_*, MAV_GCS_SYSID,
+  FENCE_*, AVOID_* …; an unknown name gets PARAM_ERROR (DOES_NOT_EXIST), never a value.
+- GUIDED: SET_POSITION_TARGET_GLOBAL_INT (position type mask, GUIDED only, else ignored).
+  The target counts as reached within WP_RADIUS or past the finish line through it; then
+  MISSION_ITEM_REACHED(0), the vehicle stops there and stays in GUIDED, so a short order
+  that needs a turn stops short, as the real one does.
+- Fence: polygon inclusion/exclusion and circles uploaded over the mission protocol with
+  mission type FENCE (and downloadable), active with FENCE_ENABLE (plus the FENCE_RADIUS
+  circle when FENCE_TYPE has it). Simple avoidance (AVOID_ENABLE bit 0) slows the vehicle
+  to stop FENCE_MARGIN short of the fence ahead, so a GUIDED target outside is never
+  reached; a breach while armed takes FENCE_ACTION (RTL, else HOLD; no SmartRTL here).
+- GCS failsafe: with FS_GCS_ENABLE, once heartbeats from MAV_GCS_SYSID (seen at least
+  once) stop for FS_GCS_TIMEOUT, and FS_TIMEOUT more, "GCS Failsafe" and FS_ACTION
+  (HOLD by default); not from HOLD or RTL; "GCS Failsafe Cleared" when they come back.
+- MAVLink 2 signing: SETUP_SIGNING (refused while armed) sets the key for every link;
+  from then on unsigned or badly signed messages are dropped (except RADIO_STATUS), and
+  everything sent is signed. ArduPilot also takes unsigned messages on SERIAL0, its USB
+  port; this simulator has no such port.
 - COMMAND_LONG → COMMAND_ACK: DO_SET_MODE (unknown mode, or AUTO without a mission →
-  FAILED), COMPONENT_ARM_DISARM (refused with "Arm: Need Position Estimate" until
-  `--arm-delay` simulated seconds have passed, unless forced), NAV_RETURN_TO_LAUNCH,
-  MISSION_START, DO_SET_MISSION_CURRENT; anything else → UNSUPPORTED. SET_MODE too.
-- SET_POSITION_TARGET_GLOBAL_INT, obeyed in GUIDED only and only when the type_mask uses
-  the position (as ArduPilot, it is silently ignored otherwise).
+  FAILED), COMPONENT_ARM_DISARM, NAV_RETURN_TO_LAUNCH, MISSION_START,
+  DO_SET_MISSION_CURRENT, SET_MESSAGE_INTERVAL; anything else → UNSUPPORTED. SET_MODE too.
 - The mission protocol, server side: MISSION_COUNT → MISSION_REQUEST_INT … → MISSION_ACK
   (re-requests after a silence; a duplicate item is answered with the next request),
   MISSION_REQUEST_LIST download, MISSION_CLEAR_ALL, MISSION_SET_CURRENT. Item 0 is home.
-  AUTO drives the NAV_WAYPOINT items from seq 1, sending MISSION_ITEM_REACHED and
-  MISSION_CURRENT; at the end it stops. HOLD stops; RTL drives home and stops there.
+  AUTO drives the NAV_WAYPOINT items from seq 1 (each reached within WP_RADIUS), sending
+  MISSION_ITEM_REACHED and MISSION_CURRENT; at the end it stops. HOLD stops; RTL drives
+  home and stops there.
 - `--drop-rate P --seed S` drops each mission-protocol message (both directions) with
   probability P from a seeded generator: the lossy serial link uploads must survive.
 
 It listens on 127.0.0.1 only: TCP (several clients at once; each reply goes to the client
-that asked, telemetry to all) and optionally UDP (clients are learned from what they send).
-SIGTERM or SIGINT stops it cleanly with status 0.
+that asked, telemetry to all), optionally UDP (clients are learned from what they send), or
+TCP sockets inherited already listening (`--listen-fd`, so a test harness keeps the port
+across a restart). SIGTERM or SIGINT stops it cleanly with status 0.
 """
 
 from __future__ import annotations
@@ -50,6 +75,7 @@ from planning.errors import SightlinkError
 from planning.world import Origin
 from comms.messages import Mode
 from rover.autopilot import FORCE_ARM_MAGIC, MissionItem
+from sim import ardupilot as ap
 
 log = logging.getLogger(__name__)
 mav = mavlink
@@ -57,6 +83,9 @@ mav = mavlink
 #: the modes this simulator flies; ArduPilot refuses the others as unsupported
 MODES = {m.value: m.name for m in (Mode.MANUAL, Mode.HOLD, Mode.AUTO, Mode.RTL, Mode.GUIDED)}
 MANUAL, HOLD, AUTO, RTL, GUIDED = Mode.MANUAL, Mode.HOLD, Mode.AUTO, Mode.RTL, Mode.GUIDED
+INITIALISING = 16  # ArduPilot Rover's mode number while it boots; never settable
+#: unsigned messages ArduPilot still takes once signing is on (GCS_Signing.cpp accept_list)
+UNSIGNED_OK = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS, mavlink.MAVLINK_MSG_ID_RADIO})
 MISSION_MESSAGES = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
                               "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"})
 
@@ -70,8 +99,8 @@ class VehicleParams:
     max_accel: float = 2.0           # m/s²
     wheelbase: float = 0.5           # m
     max_steer: float = 35.0          # deg
-    wp_radius: float = 2.0           # m: an AUTO waypoint counts as reached within this
-    stop_radius: float = 0.3         # m: a GUIDED/RTL target counts as reached within this
+    wp_radius: float = 3.0           # m: initial WP_RADIUS (rover.parm's value for SITL)
+    stop_radius: float = 0.3         # m: an RTL target counts as reached within this
 
 
 @dataclasses.dataclass
@@ -85,8 +114,12 @@ class Bicycle:
     yaw_rate: float = 0.0
 
     def step(self, p: VehicleParams, dt: float, target: tuple[float, float] | None,
-             stop_radius: float) -> bool:
-        """Advance by `dt` s toward `target` (None = stop); True when within `stop_radius`."""
+             stop_radius: float, speed_limit: float = math.inf) -> bool:
+        """Advance by `dt` s toward `target` (None = stop); True when within `stop_radius`.
+
+        `speed_limit` caps the speed (fence avoidance); at a cap near zero the vehicle does
+        not turn either, as ArduPilot's simple avoidance stops it (Rover/mode.cpp).
+        """
         steer = 0.0
         want = 0.0
         arrived = False
@@ -107,6 +140,9 @@ class Bicycle:
                 # brake so as to stop at the target; creep while the bearing is far off
                 want = min(p.max_speed, math.sqrt(2.0 * p.max_accel * 0.5 * dist))
                 want *= max(0.2, math.cos(err)) if not inside_circle else 0.5
+                want = min(want, speed_limit)
+                if speed_limit < 0.05:
+                    steer = 0.0
         dv = max(-p.max_accel * dt, min(p.max_accel * dt, want - self.speed))
         self.speed += dv
         rate = self.speed / p.wheelbase * math.tan(steer)
@@ -142,6 +178,8 @@ class _Client:
         self.parser.robust_parsing = True
         self.last_seen = time.monotonic()
         self.parser_src = (255, 0)  # (system, component) of the ground station, once heard
+        self.rates = dict(ap.DEFAULT_RATES)  # Hz per streamed message, as ArduPilot per channel
+        self.next_at: dict[str, float] = {}
 
     def send(self, buf: bytes) -> bool:
         try:
@@ -162,7 +200,8 @@ class RoverSim:
     def __init__(self, home: tuple[float, float, float], *, heading: float = 0.0,
                  speedup: float = 1.0, params: VehicleParams = VehicleParams(),
                  sysid: int = 1, drop_rate: float = 0.0, seed: int = 0,
-                 arm_delay: float = 0.0, battery: float = 100.0):
+                 arm_delay: float = 0.0, battery: float = 100.0, boot_time: float = 0.0,
+                 param_values: dict[str, float] | None = None):
         self.home = home
         self.origin = Origin(*home)  # the local frame is centred on home
         self.params = params
@@ -172,8 +211,28 @@ class RoverSim:
         self.rng = random.Random(seed)
         self.arm_delay = arm_delay
         self.body = Bicycle(heading=math.radians(heading % 360.0))
-        self.mode = HOLD
+        self.boot_time = boot_time
+        self.mode = INITIALISING
         self.armed = False
+        self.param = {name: ap.param_value(name, v) for name, (v, _) in ap.PARAMETERS.items()}
+        self.param["MAV_SYSID"] = float(sysid)
+        self.param["WP_RADIUS"] = params.wp_radius
+        for name, value in (param_values or {}).items():
+            if name not in self.param:
+                raise SightlinkError(f"unknown parameter {name!r}")
+            self.param[name] = ap.param_value(name, value)
+        self.fence_items: list = []   # MISSION_ITEM_INT as uploaded with mission type FENCE
+        self.fence = ap.Fence()
+        self.fence_breached = False
+        self.guided_origin = (0.0, 0.0)
+        self.guided_reached = False
+        self.gcs_seen: float | None = None  # sim time of the last heartbeat from MAV_GCS_SYSID
+        self.failsafe_since: float | None = None
+        self.failsafe_triggered = False
+        self.signing_key: bytes | None = None
+        self._signing_timestamp = 0
+        self._fence_rx: dict | None = None
+        self._pending: list = []  # messages that came while INITIALISING
         self.battery = battery / 100.0
         self.sim_time = 0.0
         self.target: tuple[float, float] | None = None  # GUIDED target, local metres
@@ -185,6 +244,7 @@ class RoverSim:
         self.dropped = 0   # mission messages lost on purpose (--drop-rate)
         self.rejected = 0  # messages that could not be handled
         self.enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self._boot()
         self.sel = selectors.DefaultSelector()
         self.clients: list[_Client] = []
         self.listeners: list[tuple[str, socket.socket]] = []
@@ -254,8 +314,7 @@ class RoverSim:
     def run(self, tick: float = 0.02) -> None:
         """Serve and simulate until `stop()`."""
         last = time.monotonic()
-        next_at = {"hb": 0.0, "pos": 0.0, "sys": 0.0, "cur": 0.0}
-        periods = {"hb": 1.0, "pos": 0.1, "sys": 0.5, "cur": 1.0}
+        next_hb = 0.0
         while self._running:
             for key, events in self.sel.select(timeout=tick):
                 self._on_readable(key.fileobj, key.data)
@@ -263,13 +322,12 @@ class RoverSim:
             # a stall (debugger, overloaded machine) must not teleport the vehicle
             self._simulate(min(now - last, 0.25) * self.speedup)
             last = now
-            if self._heartbeat_now:
+            # rates are in simulated time, as ArduPilot SITL's (its clock is the simulation's)
+            if self._heartbeat_now or self.sim_time >= next_hb:
                 self._heartbeat_now = False
-                next_at["hb"] = 0.0
-            for name, period in periods.items():
-                if now >= next_at[name]:
-                    next_at[name] = now + period
-                    getattr(self, f"_send_{name}")()
+                next_hb = self.sim_time + 1.0
+                self._send_hb()
+            self._send_streams(self.sim_time)
             self._expire_udp(now)
             self._upload_watchdog(now)
 
@@ -283,6 +341,7 @@ class RoverSim:
             conn.setblocking(False)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             client = _Client(f"tcp {addr[0]}:{addr[1]}", conn)
+            self._apply_signing(client.parser)
             self.clients.append(client)
             self.sel.register(conn, selectors.EVENT_READ, ("tcpc", client))
             log.info("client %s connected", client.name)
@@ -308,6 +367,7 @@ class RoverSim:
         client = next((c for c in self.clients if c.addr == addr and c.sock is sock), None)
         if client is None:
             client = _Client(f"udp {addr[0]}:{addr[1]}", sock, addr)
+            self._apply_signing(client.parser)
             self.clients.append(client)
             log.info("client %s seen", client.name)
         client.last_seen = time.monotonic()
@@ -343,12 +403,19 @@ class RoverSim:
                 continue
             if msg.get_type() in MISSION_MESSAGES and self._lose():
                 continue
-            try:
-                self._handle(client, msg)
-            except Exception as exc:  # one bad message must not stop the vehicle
-                self.rejected += 1
-                log.error("dropped a %s from %s: %r", msg.get_type(), client.name, exc)
-                log.debug("details", exc_info=True)
+            if self.mode == INITIALISING:
+                # ArduPilot's main loop is not running yet: messages wait until it is
+                self._pending.append((client, msg))
+                continue
+            self._dispatch(client, msg)
+
+    def _dispatch(self, client: _Client, msg) -> None:
+        try:
+            self._handle(client, msg)
+        except Exception as exc:  # one bad message must not stop the vehicle
+            self.rejected += 1
+            log.error("dropped a %s from %s: %r", msg.get_type(), client.name, exc)
+            log.debug("details", exc_info=True)
 
     def _lose(self) -> bool:
         if self.drop_rate > 0 and self.rng.random() < self.drop_rate:
@@ -383,48 +450,98 @@ class RoverSim:
             base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
         if self.mode in (AUTO, GUIDED, RTL):
             base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        state = (mav.MAV_STATE_BOOT if self.mode == INITIALISING else
+                 mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY)
         self._broadcast(self.enc.heartbeat_encode(
-            mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode,
-            mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY))
+            mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, state))
 
-    def _send_pos(self) -> None:
+    def _send_streams(self, now: float) -> None:
+        """Each client gets each message at its own rate (ArduPilot's rates are per channel)."""
+        built: dict[str, object] = {}
+        for client in list(self.clients):
+            for name, rate in client.rates.items():
+                if rate <= 0 or now < client.next_at.get(name, 0.0):
+                    continue
+                client.next_at[name] = max(now, client.next_at.get(name, now)) + 1.0 / rate
+                if client.next_at[name] < now:  # fell behind: do not burst to catch up
+                    client.next_at[name] = now + 1.0 / rate
+                if name not in built:
+                    built[name] = getattr(self, "_msg_" + name.lower())()
+                self._reply(client, built[name])
+                if client not in self.clients:
+                    break
+
+    def _msg_global_position_int(self):
         lat, lon = self.origin.to_geo((self.body.x, self.body.y))[0]
         hdg = math.degrees(self.body.heading) % 360.0
         ve = self.body.speed * math.sin(self.body.heading)
         vn = self.body.speed * math.cos(self.body.heading)
-        self._broadcast(self.enc.global_position_int_encode(
+        return self.enc.global_position_int_encode(
             self._boot_ms(), round(lat * 1e7), round(lon * 1e7), round(self.home[2] * 1000), 0,
-            round(vn * 100), round(ve * 100), 0, round(hdg * 100) % 36000))
-        yaw = _wrap(self.body.heading)
-        self._broadcast(self.enc.attitude_encode(self._boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0,
-                                                 self.body.yaw_rate))
-        self._broadcast(self.enc.vfr_hud_encode(0.0, abs(self.body.speed), round(hdg) % 360,
-                                                round(100 * abs(self.body.speed) / self.params.max_speed),
-                                                self.home[2], 0.0))
+            round(vn * 100), round(ve * 100), 0, round(hdg * 100) % 36000)
 
-    def _send_sys(self) -> None:
+    def _msg_attitude(self):
+        return self.enc.attitude_encode(self._boot_ms(), 0.0, 0.0, _wrap(self.body.heading), 0.0,
+                                        0.0, self.body.yaw_rate)
+
+    def _msg_vfr_hud(self):
+        hdg = math.degrees(self.body.heading) % 360.0
+        return self.enc.vfr_hud_encode(0.0, abs(self.body.speed), round(hdg) % 360,
+                                       round(100 * abs(self.body.speed) / self.params.max_speed),
+                                       self.home[2], 0.0)
+
+    def _msg_sys_status(self):
         sensors = mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         volts = 10.5 + 2.1 * self.battery
         amps = 0.5 + 2.0 * abs(self.body.speed)
-        self._broadcast(self.enc.sys_status_encode(
+        return self.enc.sys_status_encode(
             sensors, sensors, sensors, 100, round(volts * 1000), round(amps * 100),
-            round(self.battery * 100), 0, 0, 0, 0, 0, 0))
-        self._broadcast(self.enc.ekf_status_report_encode(self._ekf_flags(), 0, 0, 0, 0, 0))
+            round(self.battery * 100), 0, 0, 0, 0, 0, 0)
+
+    def _msg_gps_raw_int(self):
+        lat, lon = self.origin.to_geo((self.body.x, self.body.y))[0]
+        fix = mav.GPS_FIX_TYPE_3D_FIX if self._estimate() else mav.GPS_FIX_TYPE_NO_FIX
+        return self.enc.gps_raw_int_encode(
+            int(self.sim_time * 1e6), fix, round(lat * 1e7), round(lon * 1e7),
+            round(self.home[2] * 1000), 100, 100, round(abs(self.body.speed) * 100),
+            round(math.degrees(self.body.heading) % 360.0 * 100) % 36000, 10)
+
+    def _msg_fence_status(self):
+        return self.enc.fence_status_encode(int(self.fence_breached), 0,
+                                            mav.FENCE_BREACH_BOUNDARY if self.fence_breached else 0,
+                                            0)
+
+    def _msg_ekf_status_report(self):
+        return self.enc.ekf_status_report_encode(self._ekf_flags(), 0, 0, 0, 0, 0)
+
+    def _estimate(self) -> bool:
+        """A position estimate, as Rover's ekf_position_ok() wants (after `--arm-delay`)."""
+        return self.mode != INITIALISING and self.sim_time >= self.arm_delay
 
     def _ekf_flags(self) -> int:
         """EKF_STATUS_REPORT flags: a full estimate once the position estimate is there."""
-        if self.sim_time < self.arm_delay:
+        if not self._estimate():
             return mav.EKF_ATTITUDE | mav.EKF_CONST_POS_MODE
         return (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT
                 | mav.EKF_POS_HORIZ_REL | mav.EKF_POS_HORIZ_ABS | mav.EKF_POS_VERT_ABS
                 | mav.EKF_PRED_POS_HORIZ_REL | mav.EKF_PRED_POS_HORIZ_ABS)
 
-    def _send_cur(self) -> None:
+    def _msg_mission_current(self):
         state = mav.MISSION_STATE_NO_MISSION if len(self.mission) <= 1 else (
             mav.MISSION_STATE_COMPLETE if self.mission_done else
             mav.MISSION_STATE_ACTIVE if self.mode == AUTO else mav.MISSION_STATE_PAUSED)
-        self._broadcast(self.enc.mission_current_encode(self.current, max(len(self.mission) - 1, 0),
-                                                        state))
+        return self.enc.mission_current_encode(self.current, max(len(self.mission) - 1, 0), state)
+
+    def _send_cur(self) -> None:
+        self._broadcast(self._msg_mission_current())
+
+    def _send_pos(self) -> None:
+        for name in ("GLOBAL_POSITION_INT", "ATTITUDE", "VFR_HUD"):
+            self._broadcast(getattr(self, "_msg_" + name.lower())())
+
+    def _send_sys(self) -> None:
+        for name in ("SYS_STATUS", "EKF_STATUS_REPORT"):
+            self._broadcast(getattr(self, "_msg_" + name.lower())())
 
     def _text(self, client: _Client | None, severity: int, text: str) -> None:
         msg = self.enc.statustext_encode(severity, text.encode()[:50])
@@ -434,8 +551,20 @@ class RoverSim:
             self._reply(client, msg)
 
     # ---------------------------------------------------------------- behaviour
+    def _boot(self) -> None:
+        """INITIALISING for `boot_time` simulated seconds, then INITIAL_MODE (MANUAL)."""
+        if self.mode == INITIALISING and self.sim_time >= self.boot_time:
+            mode = int(self.param["INITIAL_MODE"])
+            self.mode = mode if mode in MODES else MANUAL
+            self._heartbeat_now = True
+            log.info("initialised; mode %s", MODES[self.mode])
+            pending, self._pending = self._pending, []
+            for client, msg in pending:
+                if client in self.clients:
+                    self._dispatch(client, msg)
+
     def _set_mode(self, mode: int) -> int:
-        if mode not in MODES:
+        if mode not in MODES or self.mode == INITIALISING:
             return mav.MAV_RESULT_FAILED
         if mode == AUTO and len(self.mission) <= 1:
             return mav.MAV_RESULT_FAILED  # ArduPilot: "no mission"
@@ -445,6 +574,7 @@ class RoverSim:
             self.mission_done = False
         if mode == GUIDED and self.mode != GUIDED:
             self.target = None  # hold where it is until told where to go
+
         if mode != self.mode:
             log.info("mode %s -> %s", MODES[self.mode], MODES[mode])
         self.mode = mode
@@ -453,7 +583,21 @@ class RoverSim:
 
     def _handle(self, client: _Client, msg) -> None:
         kind = msg.get_type()
-        if kind == "COMMAND_LONG":
+        if kind == "HEARTBEAT":
+            if self._is_gcs(msg.get_srcSystem()):
+                self.gcs_seen = self.sim_time
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
+            getattr(self, "_on_" + kind.lower())(client, msg)
+        elif kind == "REQUEST_DATA_STREAM":
+            rate = msg.req_message_rate if msg.start_stop else 0
+            for stream, names in ap.STREAMS.items():
+                if msg.req_stream_id in (mav.MAV_DATA_STREAM_ALL, stream):
+                    for name in names:
+                        client.rates[name] = float(rate)
+                        client.next_at.pop(name, None)
+        elif kind == "SETUP_SIGNING":
+            self._setup_signing(client, msg)
+        elif kind == "COMMAND_LONG":
             result = self._command(client, msg)
             self._reply(client, self.enc.command_ack_encode(msg.command, result, 0, 0,
                                                             msg.get_srcSystem(),
@@ -471,12 +615,18 @@ class RoverSim:
                     and _valid_latlon(lat, lon)):
                 x, y = self.origin.from_geo((lat, lon))[0]
                 self.target = (float(x), float(y))
+                # AR_WPNav: the leg starts where the vehicle is; reached is judged afresh
+                self.guided_origin = (self.body.x, self.body.y)
+                self.guided_reached = False
                 log.info("guided target %.1f, %.1f", x, y)
         elif kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
                       "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL",
                       "MISSION_SET_CURRENT"):
-            if getattr(msg, "mission_type", 0) == mav.MAV_MISSION_TYPE_MISSION:
+            mission_type = getattr(msg, "mission_type", 0)
+            if mission_type == mav.MAV_MISSION_TYPE_MISSION:
                 getattr(self, "_on_" + kind.lower())(client, msg)
+            elif mission_type == mav.MAV_MISSION_TYPE_FENCE:
+                self._on_fence(client, msg)
 
     def _command(self, client: _Client, msg) -> int:
         cmd = msg.command
@@ -488,7 +638,7 @@ class RoverSim:
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             force = _whole(msg.param2) == FORCE_ARM_MAGIC
             if msg.param1 == 1.0:
-                if not force and self.sim_time < self.arm_delay:
+                if not force and not self._estimate():
                     self._text(client, mav.MAV_SEVERITY_CRITICAL, "Arm: Need Position Estimate")
                     return mav.MAV_RESULT_FAILED
                 self.armed = True
@@ -501,6 +651,15 @@ class RoverSim:
             return mav.MAV_RESULT_ACCEPTED
         if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self._set_mode(RTL)
+        if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            name = ap.MESSAGE_IDS.get(_whole(msg.param1))
+            if name is None:
+                return mav.MAV_RESULT_FAILED
+            interval = msg.param2  # µs; 0 = the default rate, -1 = off
+            client.rates[name] = (ap.DEFAULT_RATES[name] if interval == 0 else
+                                  0.0 if interval < 0 else 1e6 / interval)
+            client.next_at.pop(name, None)
+            return mav.MAV_RESULT_ACCEPTED
         if cmd == mav.MAV_CMD_MISSION_START:
             first = _whole(msg.param1)
             if 1 <= first < len(self.mission):
@@ -514,6 +673,209 @@ class RoverSim:
             self.current, self.mission_done = max(seq, 1), False
             return mav.MAV_RESULT_ACCEPTED
         return mav.MAV_RESULT_UNSUPPORTED
+
+    def _is_gcs(self, sysid: int) -> bool:
+        """GCS::sysid_is_gcs: MAV_GCS_SYSID, or the range up to MAV_GCS_SYSID_HI."""
+        low, high = int(self.param["MAV_GCS_SYSID"]), int(self.param["MAV_GCS_SYSID_HI"])
+        return sysid == low if high <= low else low <= sysid <= high
+
+    # parameter protocol (GCS_Param.cpp) -----------------------------------
+    def _param_value(self, name: str, index: int):
+        return self.enc.param_value_encode(name.encode(), self.param[name],
+                                           ap.PARAMETERS[name][1], len(self.param), index)
+
+    def _param_error(self, client: _Client, msg, name: str, index: int, error: int) -> None:
+        self._reply(client, self.enc.param_error_encode(
+            msg.get_srcSystem(), msg.get_srcComponent(), name.encode()[:16], index, error))
+
+    def _on_param_request_read(self, client: _Client, msg) -> None:
+        names = list(self.param)
+        if msg.param_index >= 0:
+            if msg.param_index >= len(names):
+                self._param_error(client, msg, "", msg.param_index, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+                return
+            name = names[msg.param_index]
+        else:
+            name = msg.param_id
+            if name not in self.param:  # this version answers PARAM_ERROR, not silence
+                self._param_error(client, msg, name, -1, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+                return
+        self._reply(client, self._param_value(name, names.index(name)))
+
+    def _on_param_request_list(self, client: _Client, msg) -> None:
+        for index, name in enumerate(self.param):
+            self._reply(client, self._param_value(name, index))
+
+    def _on_param_set(self, client: _Client, msg) -> None:
+        name = msg.param_id
+        if name not in self.param:
+            self._param_error(client, msg, name, -1, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+            return
+        if not math.isfinite(msg.param_value):
+            self._param_error(client, msg, name, -1, mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
+            return
+        self.param[name] = ap.param_value(name, msg.param_value)
+        log.info("parameter %s = %g", name, self.param[name])
+        self._broadcast(self._param_value(name, 65535))  # to every link, index -1 as uint16
+
+    # MAVLink 2 signing (GCS_Signing.cpp) -----------------------------------
+    def _setup_signing(self, client: _Client, msg) -> None:
+        if self.armed:
+            self._text(None, mav.MAV_SEVERITY_WARNING, "ERROR: Won't setup signing when armed")
+            return
+        key = bytes(msg.secret_key)
+        self.signing_key = None if not any(key) and msg.initial_timestamp == 0 else key
+        self._signing_timestamp = msg.initial_timestamp
+        for parser in [self.enc] + [c.parser for c in self.clients]:
+            self._apply_signing(parser)
+        log.info("signing %s", "on" if self.signing_key else "off")
+
+    def _apply_signing(self, parser) -> None:
+        sig = parser.signing
+        if self.signing_key is None:
+            sig.secret_key, sig.sign_outgoing, sig.allow_unsigned_callback = None, False, None
+            return
+        sig.secret_key = self.signing_key
+        sig.sign_outgoing = True
+        sig.link_id = 0
+        sig.timestamp = max(sig.timestamp, self._signing_timestamp)
+        sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id in UNSIGNED_OK
+
+    # fence over the mission protocol (mission type FENCE) --------------------
+    def _fence_reply(self, client: _Client, msg, kind: str, *args) -> None:
+        self._reply(client, getattr(self.enc, kind + "_encode")(
+            msg.get_srcSystem(), msg.get_srcComponent(), *args, mav.MAV_MISSION_TYPE_FENCE))
+
+    def _on_fence(self, client: _Client, msg) -> None:
+        kind = msg.get_type()
+        if kind == "MISSION_COUNT":
+            if msg.count == 0:
+                self._set_fence([])
+                self._fence_reply(client, msg, "mission_ack", mav.MAV_MISSION_ACCEPTED)
+                return
+            self._fence_rx = {"client": client, "count": msg.count, "items": []}
+            self._fence_reply(client, msg, "mission_request_int", 0)
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            rx = getattr(self, "_fence_rx", None)
+            if rx is None or rx["client"] is not client:
+                return
+            if msg.seq == len(rx["items"]):
+                allowed = ap.FENCE_VERTEX_COMMANDS + ap.FENCE_CIRCLE_COMMANDS + (
+                    mav.MAV_CMD_NAV_FENCE_RETURN_POINT,)
+                scale = 1e7 if kind == "MISSION_ITEM_INT" else 1.0
+                if msg.command not in allowed or not _valid_latlon(msg.x / scale, msg.y / scale):
+                    self._fence_rx = None
+                    self._fence_reply(client, msg, "mission_ack", mav.MAV_MISSION_INVALID)
+                    return
+                rx["items"].append((msg.command, msg.param1, msg.x / scale, msg.y / scale))
+            if len(rx["items"]) < rx["count"]:
+                self._fence_reply(client, msg, "mission_request_int", len(rx["items"]))
+                return
+            self._fence_rx = None
+            ok = self._set_fence(rx["items"])
+            self._fence_reply(client, msg, "mission_ack",
+                              mav.MAV_MISSION_ACCEPTED if ok else mav.MAV_MISSION_INVALID)
+        elif kind == "MISSION_REQUEST_LIST":
+            self._fence_reply(client, msg, "mission_count", len(self.fence_items))
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            if not 0 <= msg.seq < len(self.fence_items):
+                self._fence_reply(client, msg, "mission_ack", mav.MAV_MISSION_INVALID_SEQUENCE)
+                return
+            command, p1, lat, lon = self.fence_items[msg.seq]
+            self._fence_reply(client, msg, "mission_item_int", msg.seq, mav.MAV_FRAME_GLOBAL,
+                              command, 0, 1, p1, 0, 0, 0, round(lat * 1e7), round(lon * 1e7), 0.0)
+        elif kind == "MISSION_CLEAR_ALL":
+            self._set_fence([])
+            self._fence_reply(client, msg, "mission_ack", mav.MAV_MISSION_ACCEPTED)
+
+    def _set_fence(self, items: list) -> bool:
+        """Store a fence if its polygons are whole (each vertex says its polygon's size)."""
+        fence = ap.Fence()
+        i = 0
+        while i < len(items):
+            command, p1, lat, lon = items[i]
+            local = tuple(float(v) for v in self.origin.from_geo((lat, lon))[0])
+            if command in ap.FENCE_VERTEX_COMMANDS:
+                n = int(p1)
+                group = items[i:i + n]
+                if n < 3 or len(group) < n or any(g[0] != command or int(g[1]) != n for g in group):
+                    return False
+                poly = [tuple(float(v) for v in self.origin.from_geo((g[2], g[3]))[0]) for g in group]
+                (fence.inclusions if command == ap.FENCE_VERTEX_COMMANDS[0] else fence.exclusions).append(poly)
+                i += n
+                continue
+            if command in ap.FENCE_CIRCLE_COMMANDS:
+                if not p1 > 0:
+                    return False
+                (fence.circles_in if command == ap.FENCE_CIRCLE_COMMANDS[0] else fence.circles_out).append((local, float(p1)))
+            i += 1
+        self.fence_items, self.fence = list(items), fence
+        log.info("fence of %d items", len(items))
+        return True
+
+    def _fence_enabled(self) -> bool:
+        return self.param["FENCE_ENABLE"] == 1
+
+    def _outside_fence(self, p: tuple[float, float]) -> bool:
+        kinds = int(self.param["FENCE_TYPE"])
+        if kinds & ap.FENCE_TYPE_POLYGON and self.fence.breached(p):
+            return True
+        return bool(kinds & ap.FENCE_TYPE_CIRCLE) and math.hypot(*p) > self.param["FENCE_RADIUS"]
+
+    def _fence_speed_limit(self) -> float:
+        """Simple avoidance (AVOID_ENABLE bit 0): stop FENCE_MARGIN short of the fence ahead."""
+        if not (self._fence_enabled() and int(self.param["AVOID_ENABLE"]) & 1):
+            return math.inf
+        p = (self.body.x, self.body.y)
+        ahead = (math.sin(self.body.heading), math.cos(self.body.heading))
+        distance = math.inf
+        kinds = int(self.param["FENCE_TYPE"])
+        if kinds & ap.FENCE_TYPE_POLYGON:
+            distance = self.fence.distance_ahead(p, ahead)
+        if kinds & ap.FENCE_TYPE_CIRCLE:
+            distance = min(distance, ap.ray_to_circle(p, ahead, (0.0, 0.0), self.param["FENCE_RADIUS"]))
+        room = distance - self.param["FENCE_MARGIN"]
+        return math.sqrt(2.0 * 0.5 * self.params.max_accel * max(0.0, room))
+
+    def _failsafe_action(self, action: int, why: str) -> None:
+        if action == ap.FS_NONE:
+            return
+        if action == ap.FS_TERMINATE:
+            self.armed = False
+            self._heartbeat_now = True
+        elif action in (ap.FS_RTL, ap.FS_SMARTRTL):
+            self._set_mode(RTL)  # no SmartRTL here: its fall-back, RTL
+        else:
+            self._set_mode(HOLD)
+        log.warning("%s: mode %s", why, MODES.get(self.mode, self.mode))
+
+    def _check_failsafes(self) -> None:
+        # fence breach (Rover/fence.cpp): only armed, only on a new breach
+        p = (self.body.x, self.body.y)
+        breached = self._fence_enabled() and self._outside_fence(p)
+        if breached and not self.fence_breached and self.armed:
+            self._failsafe_action(int(self.param["FENCE_ACTION"]), "fence breached")
+        self.fence_breached = breached
+        # GCS failsafe (Rover.cpp gcs_failsafe_check, failsafe.cpp failsafe_trigger)
+        enabled = self.param["FS_GCS_ENABLE"] != 0
+        lost = (enabled and self.gcs_seen is not None
+                and self.sim_time - self.gcs_seen >= self.param["FS_GCS_TIMEOUT"])
+        if not lost:
+            if self.failsafe_triggered:
+                self._text(None, mav.MAV_SEVERITY_INFO, "GCS Failsafe Cleared")
+            self.failsafe_since, self.failsafe_triggered = None, False
+            return
+        if self.failsafe_since is None:
+            self.failsafe_since = self.sim_time
+        in_hold_ok = int(self.param["FS_OPTIONS"]) & ap.FS_OPTION_ACTIVE_IN_HOLD
+        if (not self.failsafe_triggered and self.sim_time - self.failsafe_since > self.param["FS_TIMEOUT"]
+                and self.mode != RTL and (self.mode != HOLD or in_hold_ok)):
+            self.failsafe_triggered = True
+            self._text(None, mav.MAV_SEVERITY_WARNING, "GCS Failsafe")
+            if self.mode == AUTO and self.param["FS_GCS_ENABLE"] == 2:
+                self._text(None, mav.MAV_SEVERITY_WARNING, "Failsafe - Continuing Auto Mode")
+            else:
+                self._failsafe_action(int(self.param["FS_ACTION"]), "GCS failsafe")
 
     # mission protocol (server side) --------------------------------------
     def _request(self, client: _Client, seq: int) -> None:
@@ -630,11 +992,13 @@ class RoverSim:
 
     def _step(self, dt: float) -> None:
         self.sim_time += dt
-        target, radius = None, self.params.stop_radius
-        if self.mode == GUIDED:
+        self._boot()
+        radius = self.param["WP_RADIUS"]
+        target = None
+        if self.mode == GUIDED and not self.guided_reached:
             target = self.target
         elif self.mode == RTL:
-            target = (0.0, 0.0)
+            target, radius = (0.0, 0.0), self.params.stop_radius
         elif self.mode == AUTO and not self.mission_done and 1 <= self.current < len(self.mission):
             item = self.mission[self.current]
             if item.command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
@@ -644,16 +1008,34 @@ class RoverSim:
                 self._advance()  # DO_ items and the like: nothing to drive
                 return
             x, y = self.origin.from_geo((item.lat, item.lon))[0]
-            target, radius = (float(x), float(y)), self.params.wp_radius
+            target = (float(x), float(y))
         if not self.armed:
             target = None
-        arrived = self.body.step(self.params, dt, target, radius)
+        speed = self.param["WP_SPEED"] if self.param["WP_SPEED"] > 0 else self.param["CRUISE_SPEED"]
+        limit = min(speed, self._fence_speed_limit()) if target is not None else math.inf
+        arrived = self.body.step(self.params, dt, target, radius, limit)
         used = 1e-5 + 1e-4 * abs(self.body.speed)  # fraction per second
         self.battery = max(0.0, self.battery - used * dt)
+        if self.mode == GUIDED and target is not None and (arrived or self._past_finish_line(target)):
+            # ModeGuided::update: reached within WP_RADIUS (or past the finish line): tell
+            # once, then stop there and stay in GUIDED
+            self.guided_reached = True
+            self._broadcast(self.enc.mission_item_reached_encode(0))
+            log.info("guided target reached %.1f m from it",
+                     math.hypot(target[0] - self.body.x, target[1] - self.body.y))
         if arrived and self.mode == AUTO:
             self._broadcast(self.enc.mission_item_reached_encode(self.current))
             log.info("mission item %d reached", self.current)
             self._advance()
+        self._check_failsafes()
+
+    def _past_finish_line(self, target: tuple[float, float]) -> bool:
+        """Location::past_interval_finish_line: beyond the line through the target across the leg."""
+        ox, oy = self.guided_origin
+        lx, ly = target[0] - ox, target[1] - oy
+        if lx == ly == 0.0:
+            return True
+        return (self.body.x - target[0]) * lx + (self.body.y - target[1]) * ly >= 0.0
 
     def _advance(self) -> None:
         if self.current + 1 < len(self.mission):
@@ -680,7 +1062,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-turn-rate", type=positive, default=VehicleParams.max_turn_rate,
                    help="deg/s")
     p.add_argument("--wp-radius", type=positive, default=VehicleParams.wp_radius,
-                   help="AUTO waypoint acceptance radius, m")
+                   help="initial WP_RADIUS: GUIDED and AUTO count a target reached within it, m")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (1-250)")
     p.add_argument("--drop-rate", type=float, default=0.0,
                    help="probability of dropping each mission-protocol message")
@@ -690,6 +1072,8 @@ def register(subparsers) -> None:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set an autopilot parameter at start (repeatable)")
     p.add_argument("--battery", type=float, default=100.0, help="initial battery charge, %%")
+    p.add_argument("--boot-time", type=float, default=1.0,
+                   help="simulated seconds in INITIALISING (mode 16) before MANUAL")
     p.set_defaults(handler=run_vehicle)
 
 
@@ -708,9 +1092,21 @@ def run_vehicle(args: argparse.Namespace) -> int:
         raise SightlinkError("--heading and --arm-delay must be finite numbers")
     params = VehicleParams(max_speed=args.max_speed, max_turn_rate=args.max_turn_rate,
                            wp_radius=args.wp_radius)
+    if not math.isfinite(args.boot_time) or args.boot_time < 0:
+        raise SightlinkError(f"--boot-time must be a finite number >= 0, got {args.boot_time}")
+    values = {}
+    for text in args.param:
+        name, sep, value = text.partition("=")
+        try:
+            values[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not math.isfinite(values.get(name.strip(), math.nan)):
+            raise SightlinkError(f"--param must be NAME=NUMBER, got {text!r}")
     sim = RoverSim(home, heading=args.heading, speedup=args.speedup, params=params,
                    sysid=args.sysid, drop_rate=args.drop_rate, seed=args.seed,
-                   arm_delay=args.arm_delay, battery=args.battery)
+                   arm_delay=args.arm_delay, battery=args.battery, boot_time=args.boot_time,
+                   param_values=values)
     try:
         for spec in args.listen:
             print(f"listening {sim.listen(spec)}", flush=True)

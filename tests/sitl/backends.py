@@ -21,8 +21,9 @@ Backends:
   only loopback (`unshare -rn`, then `ip link set lo up`): nothing outside the namespace can
   reach any of its ports. A small relay (this file run as a script) runs in the same
   namespace, inherits the handle's two listening sockets, which stay bound in the host's
-  namespace, and pipes bytes between them and ardurover's SERIAL0 (5760) and SERIAL1
-  (5762). ardurover itself only ever sees connections from 127.0.0.1 inside the namespace.
+  namespace, and pipes bytes between them and ardurover's SERIAL1 (5762) and SERIAL2
+  (5763); it holds SERIAL0 (5760) itself, see `_relay` for why. ardurover itself only
+  ever sees connections from 127.0.0.1 inside the namespace.
   Parameters go in as an extra defaults file after ARDUPILOT_SITL_DEFAULTS; `-w` wipes
   stored parameters at the first start, `restart()` keeps them (eeprom.bin in the work
   directory), as a real autopilot does across a reboot.
@@ -233,6 +234,7 @@ def start_vehicle(backend: str, *, home: tuple[float, float] = DEFAULT_HOME,
                 argv += ["--listen-fd", str(s.fileno())]
             for name, value in (params or {}).items():
                 argv += ["--param", f"{name}={value}"]
+            sim_options.setdefault("arm_delay", 3.0)  # simulated seconds to a position estimate
             argv += _options(sim_options)
             handle = VehicleHandle("sim", tuple(home), _address(socks[0]), _address(socks[1]),
                                    argv, socks)
@@ -253,8 +255,8 @@ def start_vehicle(backend: str, *, home: tuple[float, float] = DEFAULT_HOME,
                     "--home", f"{home[0]},{home[1]},0,0", "--defaults", ",".join(defaults),
                     "-w", *_options(sim_options)]
             base = 5760 + 10 * instance
-            relay = [sys.executable, os.path.abspath(__file__), "relay",
-                     f"{socks[0].fileno()}:{base}", f"{socks[1].fileno()}:{base + 2}", "--", *sitl]
+            relay = [sys.executable, os.path.abspath(__file__), "relay", str(base),
+                     f"{socks[0].fileno()}:{base + 2}", f"{socks[1].fileno()}:{base + 3}", "--", *sitl]
             argv = ["unshare", "-rn", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', *relay]
             handle = VehicleHandle("ardupilot", tuple(home), _address(socks[0]),
                                    _address(socks[1]), argv, socks, _cwd=tmp.name, _tmp=tmp,
@@ -321,20 +323,33 @@ def _wait_ready(conn, timeout: float):
 
 
 # --------------------------------------------------------------------------- relay
-def _relay(pairs: list[tuple[int, int]], sitl: list[str]) -> int:
+def _relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
     """Inside ardurover's namespace: pipe each inherited listening socket to a local port.
 
-    Each outside client gets its own connection to ardurover's port; ardurover's SERIAL0
-    takes one client at a time, so a second outside client on it waits for the first to go,
-    as it would on ardurover itself.
+    ardurover simulates nothing until its SERIAL0 port has a client, and SERIAL0 is
+    MAVLINK_COMM_0, on which ArduPilot takes unsigned messages even with a signing key
+    (GCS_Signing.cpp, meant for a USB cable). So the relay itself holds SERIAL0 (and
+    discards what it says), and the handle's addresses are SERIAL1 and SERIAL2, telemetry
+    ports like the one a companion computer uses. Each outside client gets its own
+    connection to its port; a serial port takes one client at a time, as on ardurover.
     """
     child = subprocess.Popen(sitl, stdout=subprocess.DEVNULL, stderr=sys.stderr)
     sel = selectors.DefaultSelector()
-    outside = {}
-    # ardurover simulates nothing until SERIAL0 has a client: connect one link per port now,
-    # and hand it to the first outside client (later ones get their own connection)
-    spare: dict[int, socket.socket] = {}
     deadline = time.monotonic() + START_TIMEOUT
+    while True:
+        try:
+            console = socket.create_connection(("127.0.0.1", serial0), timeout=1.0)
+            break
+        except OSError:
+            if child.poll() is not None or time.monotonic() > deadline:
+                print(f"ardurover did not open port {serial0}", file=sys.stderr)
+                child.kill()
+                return 1
+            time.sleep(0.1)
+    sel.register(console, selectors.EVENT_READ, ("drain", serial0))
+    outside = {}
+    # connect one link per port now and hand it to the first outside client
+    spare: dict[int, socket.socket] = {}
     for fd, port in pairs:
         listener = socket.socket(fileno=fd)
         listener.setblocking(False)
@@ -367,6 +382,13 @@ def _relay(pairs: list[tuple[int, int]], sitl: list[str]) -> int:
     while child.poll() is None:
         for key, _ in sel.select(timeout=0.2):
             kind, port = key.data
+            if kind == "drain":
+                try:
+                    if not console.recv(65536):
+                        sel.unregister(console)
+                except OSError:
+                    sel.unregister(console)
+                continue
             if kind == "listen":
                 try:
                     conn, _ = key.fileobj.accept()
@@ -402,9 +424,9 @@ def _relay(pairs: list[tuple[int, int]], sitl: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) > 2 and sys.argv[1] == "relay" and "--" in sys.argv:
+    if len(sys.argv) > 3 and sys.argv[1] == "relay" and "--" in sys.argv:
         split = sys.argv.index("--")
-        pairs = [tuple(map(int, spec.split(":"))) for spec in sys.argv[2:split]]
-        sys.exit(_relay(pairs, sys.argv[split + 1:]))
-    print("usage: backends.py relay FD:PORT... -- ardurover ARGS...", file=sys.stderr)
+        pairs = [tuple(map(int, spec.split(":"))) for spec in sys.argv[3:split]]
+        sys.exit(_relay(int(sys.argv[2]), pairs, sys.argv[split + 1:]))
+    print("usage: backends.py relay SERIAL0_PORT FD:PORT... -- ardurover ARGS...", file=sys.stderr)
     sys.exit(2)
