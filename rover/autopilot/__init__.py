@@ -99,6 +99,8 @@ class Autopilot:
         MAV_GCS_SYSID (SYSID_MYGCS before ArduPilot 4.7), 255 by default.
     signing_key : bytes, optional
         32-byte MAVLink 2 signing key: sign what we send, drop unsigned frames.
+    stream_rate_hz : float
+        Telemetry rate asked for on every new link (REQUEST_DATA_STREAM); 0 asks nothing.
     """
 
     def __init__(self, address: str, *, baud: int = 57600, origin=None,
@@ -107,7 +109,7 @@ class Autopilot:
                  heartbeat_interval: float = 1.0,
                  source_system: int = 255, source_component: int = mav.MAV_COMP_ID_MISSIONPLANNER,
                  target_system: int | None = None, target_component: int = 1,
-                 signing_key: bytes | None = None):
+                 signing_key: bytes | None = None, stream_rate_hz: float = 10.0):
         if origin is not None and not isinstance(origin, Origin):
             origin = Origin(float(origin.lat), float(origin.lon), float(getattr(origin, "alt", 0.0)))
         self.address = address
@@ -117,7 +119,7 @@ class Autopilot:
                             heartbeat_interval=heartbeat_interval, source_system=source_system,
                             source_component=source_component, signing_key=signing_key)
         self.telemetry = TelemetryService(self.link, origin=origin, link_timeout=link_timeout,
-                                          target_system=target_system)
+                                          target_system=target_system, stream_rate_hz=stream_rate_hz)
         self.commands = Commands(self.link, self.telemetry, lock, origin=origin,
                                  command_timeout=command_timeout, command_retries=command_retries,
                                  target_component=target_component)

@@ -10,7 +10,9 @@ Honesty: each part of the snapshot carries the monotonic time it was last heard
 (`last_heartbeat` for mode and armed, `position_time` for the position), and everything the
 autopilot reports becomes unknown (None) when the link goes: no HEARTBEAT for
 `link_timeout` seconds, an EOF or an I/O error. There is no position before the first
-GLOBAL_POSITION_INT with a fix (ArduPilot sends lat = lon = 0 until then).
+GLOBAL_POSITION_INT with a fix (ArduPilot sends lat = lon = 0 until then). On every new
+link the service asks for all streams at `stream_rate_hz` (REQUEST_DATA_STREAM): ArduPilot
+sends 1 Hz until a ground station asks for more.
 
 Angles: MAVLink's compass heading (0 = north, clockwise) is converted here, at the edge, to
 the product's ENU yaw (`yaw_deg`, counter-clockwise from east; docs/conventions.md).
@@ -31,7 +33,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from comms.messages import Mode
 from planning.world import Origin
-from rover.autopilot.errors import AutopilotTimeout, Cancelled
+from rover.autopilot.errors import AutopilotError, AutopilotTimeout, Cancelled
 from rover.autopilot.link import MavLink
 
 log = logging.getLogger(__name__)
@@ -119,9 +121,10 @@ class TelemetryService:
     """The snapshot and its streams; call the object for the async stream."""
 
     def __init__(self, link: MavLink, *, origin: Origin | None, link_timeout: float,
-                 target_system: int | None = None) -> None:
+                 target_system: int | None = None, stream_rate_hz: float = 10.0) -> None:
         self._link = link
         self.origin = origin
+        self.stream_rate_hz = stream_rate_hz
         self.link_timeout = float(link_timeout)
         self._state = Telemetry(system_id=target_system)
         self._cond = threading.Condition()
@@ -235,6 +238,17 @@ class TelemetryService:
             log.warning("autopilot %s: link lost (%s)", self._link.address, reason)
             self._update(connected=False, link_losses=self._state.link_losses + 1, **_UNKNOWN)
 
+    def _request_streams(self, system: int, component: int) -> None:
+        # ArduPilot streams at 1 Hz until a ground station asks for more (SRn_ parameters);
+        # ask on every (re)connection, since a rebooted autopilot has forgotten
+        if self.stream_rate_hz <= 0:
+            return
+        try:
+            self._link.send("request_data_stream_send", system, component, mav.MAV_DATA_STREAM_ALL,
+                            max(1, round(self.stream_rate_hz)), 1)
+        except AutopilotError as exc:
+            log.debug("stream request not sent: %s", exc)
+
     def accept(self, msg) -> bool:
         """Is `msg` from our autopilot (and not addressed to another ground station)?"""
         src = msg.get_srcSystem()
@@ -255,6 +269,7 @@ class TelemetryService:
                 log.info("autopilot system id %d", src)
             if not self._state.connected:
                 log.info("autopilot %s: link up", self._link.address)
+                self._request_streams(src, msg.get_srcComponent())
             self._update(connected=True, system_id=src, mode=msg.custom_mode,
                          armed=bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED),
                          last_heartbeat=time.monotonic())
