@@ -33,7 +33,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from comms.messages import Mode
 from planning.world import Origin
-from rover.autopilot.errors import AutopilotError, AutopilotTimeout, Cancelled
+from rover.autopilot.errors import AutopilotTimeout, Cancelled
 from rover.autopilot.link import MavLink
 
 log = logging.getLogger(__name__)
@@ -246,7 +246,7 @@ class TelemetryService:
         try:
             self._link.send("request_data_stream_send", system, component, mav.MAV_DATA_STREAM_ALL,
                             max(1, round(self.stream_rate_hz)), 1)
-        except AutopilotError as exc:
+        except Exception as exc:  # noqa: BLE001 - a stream request is a courtesy, never fatal
             log.debug("stream request not sent: %s", exc)
 
     def accept(self, msg) -> bool:

@@ -117,7 +117,8 @@ def test_heartbeat_telemetry_and_clean_sigterm(sims):
     sim = sims("--heading", "90", "--battery", "80")
     with connect(sim.address) as ap:
         s = ap.wait_connected(5)
-        assert s.system_id == 1 and s.mode == Mode.HOLD and not s.armed
+        assert s.system_id == 1 and s.mode in (Mode.INITIALISING, Mode.MANUAL) and not s.armed
+        s = ap.wait(lambda s: s.mode == Mode.MANUAL, 5, "the end of the boot")  # ArduPilot's INITIAL_MODE
         s = ap.wait(lambda s: s.has_position and s.battery_remaining is not None
                     and s.yaw_deg is not None, 5)
         assert haversine(s.lat, s.lon, HOME[0], HOME[1]) < 0.05
@@ -155,7 +156,7 @@ def test_mode_changes_and_arming(sims):
 def test_rejected_commands_raise_typed_errors(sims):
     sim = sims()
     with connect(sim.address) as ap:
-        ap.wait_connected(5)
+        ap.wait(lambda s: s.mode == Mode.MANUAL, 5, "the end of the boot")
         with pytest.raises(CommandRejected) as info:
             ap.set_mode(Mode.AUTO)  # no mission on board
         assert (info.value.command, info.value.result) == (mav.MAV_CMD_DO_SET_MODE,
@@ -167,19 +168,19 @@ def test_rejected_commands_raise_typed_errors(sims):
             ap.command_long(mav.MAV_CMD_DO_SET_SERVO, 1, 1500)
         assert info.value.result == mav.MAV_RESULT_UNSUPPORTED
         assert info.value.command_name == "MAV_CMD_DO_SET_SERVO"
-        assert ap.state.mode == Mode.HOLD  # nothing changed
+        assert ap.state.mode == Mode.MANUAL  # nothing changed
 
 
 def test_guided_goto_reaches_target(sims):
-    sim = sims()
+    sim = sims("--wp-radius", "0.5")  # GUIDED stops within WP_RADIUS and says so
     target = offset(HOME[0], HOME[1], east=-35.0, north=20.0)
     with connect(sim.address) as ap:
         ap.wait_position(5)
         ap.set_mode(Mode.GUIDED)
         ap.arm()
         ap.goto(*target)
-        s = ap.wait(lambda s: haversine(s.lat, s.lon, *target) < 1.0 and s.groundspeed < 0.05, 30,
-                    "arrival")
+        s = ap.wait(lambda s: s.reached_count > 0 and s.groundspeed < 0.05, 30, "arrival")
+        assert haversine(s.lat, s.lon, *target) < 1.0
         assert s.mode == Mode.GUIDED
         # the local frame (Origin.from_geo) agrees with the spherical reference
         assert math.hypot(s.x + 35.0, s.y - 20.0) < 1.05
@@ -247,7 +248,7 @@ def test_mission_upload_without_retries_fails_on_lossy_link(sims):
 
 
 def test_udp_link(sims):
-    sim = sims(listen=("udp:127.0.0.1:0",))
+    sim = sims("--wp-radius", "0.5", listen=("udp:127.0.0.1:0",))
     port = sim.address.rsplit(":", 1)[1]
     # the simulator only talks to UDP peers it has heard: our 1 Hz heartbeat opens the link
     with connect(f"udpout:127.0.0.1:{port}") as ap:

@@ -49,6 +49,8 @@ FLEET = "sitl"
 OBSERVER_SYSID = 245
 FIELD = load_world(WORLD)
 
+pytestmark = pytest.mark.slow  # every test here starts a vehicle and a daemon (5-15 s each)
+
 
 def free_port() -> int:
     with socket.socket() as s:
