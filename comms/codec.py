@@ -34,6 +34,12 @@ Bodies and their largest encodings (body / whole frame):
     OrderAck      (4) <I H B B B                            9 / 35 bytes
     OrderProgress (5) <I H B H H f                          15 / 41 bytes
     OrderRefusal  (6) <I H B H                              9 / 35 bytes
+    ValidityQuery (7) <H I H H B + visited bitmap           11 + ≤ 29 / ≤ 66 bytes
+        initiator, round, roster digest, budget ms, hops left, bitmap over roster vehicles
+    ValidityReply (8) <H I H B H I + members bitmap         15 + ≤ 25 / ≤ 66 bytes
+        initiator, round, roster digest, kind, subtree messages, subtree bytes, bitmap
+    ValidityReport (9) <H I H B H I I + missing bitmap      19 + ≤ 21 / ≤ 66 bytes
+        initiator, round, roster digest, valid, messages, bytes, duration ms, bitmap
 
 Coordinates travel as float32 (≈ 1 mm resolution at 10 km from the origin); `decode` returns
 the float32 value. A relocation order with more than WAYPOINTS_PER_PART waypoints is split
@@ -54,7 +60,8 @@ from dataclasses import dataclass
 
 from comms.messages import (
     Link, Message, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal,
-    ProgressStatus, RefusalReason, RelocationOrder, UnitBeacon, VehicleState,
+    ProgressStatus, RefusalReason, RelocationOrder, ReplyKind, UnitBeacon, ValidityQuery, ValidityReply,
+    ValidityReport, VehicleState,
 )
 
 log = logging.getLogger(__name__)
@@ -76,9 +83,13 @@ _POINT = struct.Struct("<ff")
 _ACK = struct.Struct("<IHBBB")
 _PROGRESS = struct.Struct("<IHBHHf")
 _REFUSAL = struct.Struct("<IHBH")
+_QUERY = struct.Struct("<HIHHB")
+_REPLY = struct.Struct("<HIHBHI")
+_REPORT = struct.Struct("<HIHBHII")
 
 TYPE_CODES: dict[type, int] = {
     VehicleState: 1, UnitBeacon: 2, OrderPart: 3, OrderAck: 4, OrderProgress: 5, OrderRefusal: 6,
+    ValidityQuery: 7, ValidityReply: 8, ValidityReport: 9,
 }
 _TYPES = {code: cls for cls, code in TYPE_CODES.items()}
 
@@ -193,8 +204,40 @@ def _encode_refusal(m: OrderRefusal) -> bytes:
     return _REFUSAL.pack(m.order_id, m.vehicle_id, int(RefusalReason(m.reason)), m.index)
 
 
+def _bitmap(bits: bytes, room: int, what: str) -> bytes:
+    bits = bytes(bits)
+    if len(bits) > room:
+        raise CodecError(f"{what} of {len(bits)} bytes does not fit a frame (at most {room})")
+    return bits
+
+
+def _encode_query(m: ValidityQuery) -> bytes:
+    head = _QUERY.pack(_check_uint(m.initiator, 16, "initiator"), _check_uint(m.round_id, 32, "round"),
+                       _check_uint(m.roster_digest, 16, "roster digest"),
+                       _check_uint(m.budget_ms, 16, "budget"), _check_uint(m.hops_left, 8, "hops left"))
+    return head + _bitmap(m.visited, MAX_BODY - _QUERY.size, "visited bitmap")
+
+
+def _encode_reply(m: ValidityReply) -> bytes:
+    head = _REPLY.pack(_check_uint(m.initiator, 16, "initiator"), _check_uint(m.round_id, 32, "round"),
+                       _check_uint(m.roster_digest, 16, "roster digest"), int(ReplyKind(m.kind)),
+                       min(_check_uint(m.messages, 64, "messages"), 0xFFFF),
+                       min(_check_uint(m.bytes_sent, 64, "bytes"), 0xFFFFFFFF))
+    return head + _bitmap(m.members, MAX_BODY - _REPLY.size, "members bitmap")
+
+
+def _encode_report(m: ValidityReport) -> bytes:
+    head = _REPORT.pack(_check_uint(m.initiator, 16, "initiator"), _check_uint(m.round_id, 32, "round"),
+                        _check_uint(m.roster_digest, 16, "roster digest"), int(bool(m.valid)),
+                        min(_check_uint(m.messages, 64, "messages"), 0xFFFF),
+                        min(_check_uint(m.bytes_sent, 64, "bytes"), 0xFFFFFFFF),
+                        min(_check_uint(m.duration_ms, 64, "duration"), 0xFFFFFFFF))
+    return head + _bitmap(m.missing, MAX_BODY - _REPORT.size, "missing bitmap")
+
+
 _ENCODERS = {1: _encode_state, 2: _encode_beacon, 3: _encode_part, 4: _encode_ack,
-             5: _encode_progress, 6: _encode_refusal}
+             5: _encode_progress, 6: _encode_refusal, 7: _encode_query, 8: _encode_reply,
+             9: _encode_report}
 
 
 def _check_uint(value: int, bits: int, what: str, hi: int | None = None) -> int:
@@ -353,8 +396,33 @@ def _decode_refusal(body: bytes) -> OrderRefusal | Rejection:
     return OrderRefusal(order, vid, RefusalReason(reason), index)
 
 
+def _decode_query(body: bytes) -> ValidityQuery | Rejection:
+    if (r := _need(body, _QUERY.size, "validity query", exact=False)) is not None:
+        return r
+    return ValidityQuery(*_QUERY.unpack_from(body), visited=body[_QUERY.size:])
+
+
+def _decode_reply(body: bytes) -> ValidityReply | Rejection:
+    if (r := _need(body, _REPLY.size, "validity reply", exact=False)) is not None:
+        return r
+    initiator, round_id, digest, kind, messages, sent = _REPLY.unpack_from(body)
+    if kind not in ReplyKind._value2member_map_:
+        return _bad(f"validity reply: kind {kind}")
+    return ValidityReply(initiator, round_id, digest, ReplyKind(kind), body[_REPLY.size:], messages, sent)
+
+
+def _decode_report(body: bytes) -> ValidityReport | Rejection:
+    if (r := _need(body, _REPORT.size, "validity report", exact=False)) is not None:
+        return r
+    initiator, round_id, digest, valid, messages, sent, duration = _REPORT.unpack_from(body)
+    if valid > 1:
+        return _bad("validity report: valid flag out of range")
+    return ValidityReport(initiator, round_id, digest, bool(valid), body[_REPORT.size:], messages, sent, duration)
+
+
 _DECODERS = {1: _decode_state, 2: _decode_beacon, 3: _decode_part, 4: _decode_ack,
-             5: _decode_progress, 6: _decode_refusal}
+             5: _decode_progress, 6: _decode_refusal, 7: _decode_query, 8: _decode_reply,
+             9: _decode_report}
 
 
 # ---------------------------------------------------------------- order parts

@@ -189,9 +189,70 @@ class OrderRefusal:
     index: int = 0
 
 
-Message = VehicleState | UnitBeacon | OrderPart | OrderAck | OrderProgress | OrderRefusal
+# ------------------------------------------------------------------ validity protocol (Alg. 4)
+# Sets of vehicles and units travel as bitmaps over the fleet roster (`comms.protocol.Roster`):
+# bit k of `members` is roster member k (vehicles first, then units), so a reply about 200
+# members still fits one radio frame. Every rover holds the same roster; `roster_digest`
+# lets a receiver drop a frame built on another one.
+
+
+class ReplyKind(enum.IntEnum):
+    """What a `ValidityReply` says."""
+
+    REPORT = 0  # the merged coverage of the replier's part of the query tree
+    ENGAGED = 1  # the replier already takes part in this round through another vehicle
+
+
+@dataclass(frozen=True)
+class ValidityQuery:
+    """Round `round_id` of `initiator`: share what you and the vehicles you see cover.
+
+    `budget_ms` is the time the receiver has to answer, `hops_left` how much deeper the query
+    may go, and `visited` the roster vehicles (bitmap over the vehicles only) that are already
+    asked in this round, which the receiver need not ask again.
+    """
+
+    initiator: int
+    round_id: int
+    roster_digest: int
+    budget_ms: int
+    hops_left: int
+    visited: bytes
+
+
+@dataclass(frozen=True)
+class ValidityReply:
+    """An answer to a `ValidityQuery`: for REPORT, `members` is the bitmap of every roster
+    member the replier's subtree covers, and `messages` / `bytes_sent` what that subtree sent."""
+
+    initiator: int
+    round_id: int
+    roster_digest: int
+    kind: ReplyKind
+    members: bytes = b""
+    messages: int = 0
+    bytes_sent: int = 0
+
+
+@dataclass(frozen=True)
+class ValidityReport:
+    """The initiator's decision, published: valid iff `missing` (bitmap over the roster) is empty."""
+
+    initiator: int
+    round_id: int
+    roster_digest: int
+    valid: bool
+    missing: bytes
+    messages: int
+    bytes_sent: int
+    duration_ms: int
+
+
+Message = (VehicleState | UnitBeacon | OrderPart | OrderAck | OrderProgress | OrderRefusal
+           | ValidityQuery | ValidityReply | ValidityReport)
 
 __all__ = [
     "MAX_ID", "Mode", "Link", "VehicleState", "UnitBeacon", "RelocationOrder", "OrderPart",
     "OrderAck", "ProgressStatus", "OrderProgress", "RefusalReason", "OrderRefusal", "Message",
+    "ReplyKind", "ValidityQuery", "ValidityReply", "ValidityReport",
 ]
