@@ -15,6 +15,7 @@ from groundstation.cli import build_parser, run
 SUBCOMMANDS = [
     "sim.vehicle",
     "sim.demo",
+    "sim.radio",
 ]
 
 
