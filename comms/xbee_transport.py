@@ -350,6 +350,8 @@ logging.getLogger("digi.xbee.reader").addFilter(_ReaderNoise())
 #: replies a responder remembers per (requester, token, payload), and for how long
 _REMEMBER = 256
 _REMEMBER_S = 30.0
+#: pause before retrying a request whose transmission failed (times the attempt number)
+_RETRY_PAUSE_S = 0.02
 #: a module heard within this many seconds counts as reachable (`connected`)
 HEARD_S = 5.0
 
@@ -681,8 +683,11 @@ class XBeeTransport(Transport):
                     status = await self._transmit(destination or BROADCAST_ADDRESS, data)
                 except _Down:
                     break
-                if status != TX_SUCCESS and destination is not None and member not in self._static:
-                    destination = None  # a learned address that does not answer: ask everyone
+                if status != TX_SUCCESS:
+                    if destination is not None and member not in self._static:
+                        destination = None  # a learned address that does not answer: ask everyone
+                    # the module says it did not arrive: ask again soon, not at the end of the share
+                    try_end = min(try_end, loop.time() + _RETRY_PAUSE_S * (attempt + 1))
                 if await _wait(outstanding.done, try_end - loop.time()) or outstanding.replies:
                     break  # finished, or answered and more may follow: no need to ask again
             await _wait(outstanding.done, deadline - loop.time())

@@ -16,7 +16,8 @@ model grants a link: `los` — line of sight in the world (`planning.visibility`
 `--range`; `logdistance` — the link budget of `planning.linkmodel`. Without `--world` and
 `--range` every module reaches every other. One hop only (like DigiMesh with NH=1): the fleet's
 protocol relays by itself. Each attempt is lost with probability `--loss`; a unicast is tried
-`1 + --mac-retries` times before its status reports failure (0x21). Modules share one channel:
+`1 + --mac-retries` times before its status reports failure (0x21); its acknowledgement may be
+lost too (same rate), so a unicast can arrive although its status says it failed. Modules share one channel:
 frames go on air one after another, each taking `comms.xbee_transport.air_time` at `--bitrate`;
 a backlog beyond `--backlog` seconds is refused with status 0x32. A frame arrives `--latency`
 seconds after its air time ends.
@@ -452,13 +453,18 @@ class RadioNetwork:
             end = start + air_time(size, self.config.bitrate)
             status(end, TX_ROUTE_NOT_FOUND)
         else:
-            receiver, attempts, arrived = receivers[0], 0, False
-            while attempts < 1 + self.config.mac_retries and not arrived:
+            # each attempt: the data may be lost, and so may its acknowledgement (then the data
+            # arrived but the sender does not know, and the layer above sends it again)
+            receiver, attempts, arrived, acked = receivers[0], 0, False, False
+            while attempts < 1 + self.config.mac_retries and not acked:
                 attempts += 1
-                arrived = bool(reach[0]) and receiver.up and self._rng.random() >= self.config.loss
+                if bool(reach[0]) and receiver.up and self._rng.random() >= self.config.loss:
+                    arrived = True  # the receiving MAC drops repeats of one frame
+                    acked = self._rng.random() >= self.config.loss
             end = start + air_time(size, self.config.bitrate, unicast=True, attempts=attempts)
             if arrived:
                 self._deliver(sender, receiver, payload, True, end, broadcast=False)
+            if acked:
                 status(end, TX_SUCCESS, attempts)
             else:
                 self.stats.failed += 1
