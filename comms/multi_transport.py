@@ -44,11 +44,13 @@ class Deduplicator:
     def first(self, identity: bytes, now: float | None = None) -> bool:
         """True the first time `identity` is offered within the window."""
         now = time.monotonic() if now is None else now
-        while self._seen and (len(self._seen) >= self.capacity or next(iter(self._seen.values())) < now - self.ttl_s):
+        while self._seen and next(iter(self._seen.values())) < now - self.ttl_s:
             self._seen.popitem(last=False)
         if identity in self._seen:
             self.duplicates += 1
             return False
+        while len(self._seen) >= self.capacity:
+            self._seen.popitem(last=False)
         self._seen[identity] = now
         return True
 
@@ -131,13 +133,14 @@ class MultiTransport(Transport):
         async def once(name: str, data: bytes) -> Reply | None:
             ident = identity(name, data)
             now = time.monotonic()
-            while self._answers and (len(self._answers) >= self._remember or
-                                     next(iter(self._answers.values()))[0] < now - self._remember_s):
+            while self._answers and next(iter(self._answers.values()))[0] < now - self._remember_s:
                 self._answers.popitem(last=False)
             known = self._answers.get(ident)
             if known is not None:
                 self.duplicates += 1
                 return await asyncio.shield(known[1])
+            while len(self._answers) >= self._remember:
+                self._answers.popitem(last=False)
             future = asyncio.get_running_loop().create_future()
             self._answers[ident] = (now, future)
             try:
