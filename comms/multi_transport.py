@@ -188,3 +188,28 @@ class MultiTransport(Transport):
 
     def connected(self) -> bool:
         return any(t.connected() for t in self._open)
+
+
+def fleet_transport(fleet: str, zenoh=None, xbee=None) -> Transport:
+    """The transport a daemon runs: Zenoh (`ZenohSettings`), XBee (`XBeeConfig`) or both at
+    once (a MultiTransport); at least one must be given."""
+    from comms.xbee_transport import XBeeTransport
+    from comms.zenoh_transport import ZenohTransport
+
+    parts: list[Transport] = []
+    if zenoh is not None:
+        parts.append(ZenohTransport(zenoh))
+    if xbee is not None:
+        parts.append(XBeeTransport(xbee, fleet))
+    if not parts:
+        raise TransportError("no transport configured: give zenoh settings, an xbee table, or both")
+    return parts[0] if len(parts) == 1 else MultiTransport(parts)
+
+
+def part(transport: Transport, kind: type) -> Transport | None:
+    """The transport of class `kind` in `transport` (itself, or one inside a MultiTransport)."""
+    if isinstance(transport, kind):
+        return transport
+    if isinstance(transport, MultiTransport):
+        return next((t for t in transport.transports if isinstance(t, kind)), None)
+    return None
