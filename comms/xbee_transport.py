@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import dataclasses
 import enum
 import hashlib
@@ -386,6 +387,7 @@ class XBeeTransport(Transport):
         self._tasks: set[asyncio.Task] = set()
         self._closing = False
         self._stats = XBeeStats()
+        self._writer: concurrent.futures.ThreadPoolExecutor | None = None
 
     # -------------------------------------------------------------- life cycle
 
@@ -394,6 +396,7 @@ class XBeeTransport(Transport):
         silent is not an error: the transport keeps trying every `reopen_s` (connected() False)."""
         self._loop = asyncio.get_running_loop()
         self._window = asyncio.Semaphore(self.config.window)
+        self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="xbee-write")
         self._closing = False
         try:
             await self._attach()
@@ -415,6 +418,8 @@ class XBeeTransport(Transport):
         await self._detach()
         for outstanding in self._requests.values():
             outstanding.done.set()
+        if self._writer is not None:
+            self._writer.shutdown(wait=False)
 
     @property
     def settings(self) -> ModuleSettings | None:
@@ -607,7 +612,8 @@ class XBeeTransport(Transport):
             packet = TransmitPacket(frame_id, XBee64BitAddress(destination), XBee16BitAddress.UNKNOWN_ADDRESS,
                                     0, 0, rf_data=data)
             try:
-                await asyncio.to_thread(device.send_packet, packet)
+                # one writer thread: digi-xbee does not lock the port, and frames must not interleave
+                await self._loop.run_in_executor(self._writer, device.send_packet, packet)
                 self._stats.sent += 1
                 result = await asyncio.wait_for(future, self.config.tx_timeout_s)
             except asyncio.TimeoutError:
@@ -682,7 +688,7 @@ class XBeeTransport(Transport):
                 try:
                     status = await self._transmit(destination or BROADCAST_ADDRESS, data)
                 except _Down:
-                    break
+                    return list(outstanding.replies)
                 if status != TX_SUCCESS:
                     if destination is not None and member not in self._static:
                         destination = None  # a learned address that does not answer: ask everyone

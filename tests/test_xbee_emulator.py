@@ -193,3 +193,21 @@ def test_a_broken_trace_file_is_one_line_and_exit_2(tmp_path):
     proc = _cli("--trace", str(trace))
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 2 and "expected t,kind,id,x,y" in err and len(err.strip().splitlines()) == 1
+
+
+def test_logdistance_reach_follows_the_link_budget():
+    from planning.world import World
+
+    # budget 124 dB (20 dBm + 4 dB − (−100 dBm)); loss 40 + 25·log10(d) + 1 dB per metre of wall:
+    # open field reaches to 10^(84/25) ≈ 2291 m; a 100 m thick wall costs 100 dB
+    world = World.from_geojson({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"role": "boundary"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [3000, 0], [3000, 3000], [0, 3000], [0, 0]]]}},
+        {"type": "Feature", "properties": {"role": "obstacle"},
+         "geometry": {"type": "Polygon", "coordinates": [[[1000, 0], [1100, 0], [1100, 1000], [1000, 1000], [1000, 0]]]}},
+    ]})
+    at = {0: (500.0, 500.0), 1: (1500.0, 500.0), 2: (500.0, 2000.0), 3: (500.0, 2850.0), 4: (600.0, 500.0)}
+    with RadioThread(RadioConfig(modules=5, world=world, link="logdistance", at=at)) as radio:
+        net = radio.network
+        reach = radio.call(lambda: net._reach(net.modules[0], net.modules[1:]))
+    assert reach == [False, True, False, True]
