@@ -62,6 +62,11 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from digi.xbee.devices import DigiMeshDevice
+from digi.xbee.exception import ATCommandException, TimeoutException
+from digi.xbee.models.address import XBee16BitAddress, XBee64BitAddress
+from digi.xbee.packets.common import ReceivePacket, TransmitPacket, TransmitStatusPacket
+
 from comms.codec import MAX_FRAME
 from comms.transport import Callback, Closeable, FleetKeys, Handler, Reply, Transport, TransportError
 from planning.errors import SightlinkError
@@ -353,6 +358,8 @@ _REMEMBER = 256
 _REMEMBER_S = 30.0
 #: pause before retrying a request whose transmission failed (times the attempt number)
 _RETRY_PAUSE_S = 0.02
+#: transmit statuses missed in a row after which the module is taken for gone and reopened
+_SILENT_LIMIT = 3
 #: a module heard within this many seconds counts as reachable (`connected`)
 HEARD_S = 5.0
 
@@ -388,6 +395,7 @@ class XBeeTransport(Transport):
         self._closing = False
         self._stats = XBeeStats()
         self._writer: concurrent.futures.ThreadPoolExecutor | None = None
+        self._silent = 0  # transmit statuses missed in a row
 
     # -------------------------------------------------------------- life cycle
 
@@ -442,6 +450,7 @@ class XBeeTransport(Transport):
         generation = self._generation + 1
         device, settings, rdev = await asyncio.to_thread(self._open_device, generation)
         self._device, self._settings, self._rdev, self._generation = device, settings, rdev, generation
+        self._silent = 0
         log.info("xbee %s on %s: NP %d, network %s, channel %s", settings.address, self.config.port,
                  settings.np, _hex(settings.network_id), _hex(settings.channel))
 
@@ -513,8 +522,6 @@ class XBeeTransport(Transport):
 
     def _from_reader(self, generation: int, packet) -> None:
         """Runs in digi-xbee's reader thread: copy plain values and hand them to the loop."""
-        from digi.xbee.packets.common import ReceivePacket, TransmitStatusPacket
-
         loop = self._loop
         if loop is None or loop.is_closed():
             return
@@ -600,9 +607,6 @@ class XBeeTransport(Transport):
         if len(data) > settings.np:
             self._stats.dropped_tx += 1
             raise TransportError(f"{len(data)} bytes do not fit the module's NP of {settings.np}")
-        from digi.xbee.models.address import XBee16BitAddress, XBee64BitAddress
-        from digi.xbee.packets.common import TransmitPacket
-
         async with self._window:
             frame_id = device.get_next_frame_id()
             while frame_id in self._pending:  # 255 ids; the window keeps far fewer in flight
@@ -625,6 +629,13 @@ class XBeeTransport(Transport):
                 raise _Down(f"xbee write failed: {exc}") from None
             finally:
                 self._pending.pop(frame_id, None)
+        if result is None:
+            self._silent += 1
+            if self._silent >= _SILENT_LIMIT and self._device is device:
+                log.warning("xbee on %s gave no transmit status %d times running", self.config.port, self._silent)
+                await self._detach()  # the supervisor reopens it
+        else:
+            self._silent = 0
         unicast = destination != BROADCAST_ADDRESS
         status, mac_retries = result if result is not None else (None, 0)
         self._stats.air_time_s += air_time(len(data), self.config.bitrate, unicast, 1 + mac_retries)
@@ -770,15 +781,11 @@ async def _wait(event: asyncio.Event, seconds: float) -> bool:
         return False
 
 
-def _digimesh(port: str, baud: int, timeout: float):
-    from digi.xbee.devices import DigiMeshDevice
-
+def _digimesh(port: str, baud: int, timeout: float) -> DigiMeshDevice:
     return DigiMeshDevice(port, baud, _sync_ops_timeout=timeout)
 
 
 def _read_settings(device) -> ModuleSettings:
-    from digi.xbee.exception import ATCommandException, TimeoutException
-
     def number(command: str) -> int | None:
         try:
             value = device.get_parameter(command, apply=False)

@@ -217,6 +217,7 @@ class Module:
         self.out = bytearray()
         self.member: Member | None = None
         self.reported: tuple[float, float] | None = None
+        self.frozen_until = -math.inf
 
     @property
     def np(self) -> int:
@@ -330,6 +331,10 @@ class RadioNetwork:
     def place(self, index: int, x: float, y: float) -> None:
         self.modules[index].reported = (float(x), float(y))
 
+    def freeze(self, index: int, seconds: float) -> None:
+        """The module ignores its serial port for `seconds` (a hung module: the port stays)."""
+        self.modules[index].frozen_until = self._loop.time() + seconds
+
     # -------------------------------------------------------------- serial side
 
     def _readable(self, module: Module) -> None:
@@ -339,7 +344,7 @@ class RadioNetwork:
             return
         except OSError:
             chunk = b""
-        if not chunk:
+        if not chunk or self._loop.time() < module.frozen_until:
             return
         module.rx += chunk
         while True:
@@ -574,6 +579,9 @@ class RadioThread:
 
     def place(self, index: int, x: float, y: float) -> None:
         self.call(self.network.place, index, x, y)
+
+    def freeze(self, index: int, seconds: float) -> None:
+        self.call(self.network.freeze, index, seconds)
 
     def stats(self) -> RadioStats:
         return self.call(lambda: RadioStats(**{**self.network.stats.__dict__,

@@ -219,6 +219,27 @@ def test_the_port_vanishes_and_the_transport_reopens_it():
     assert stats.reopens == 1 and stats.dropped_tx >= 1
 
 
+@pytest.mark.slow
+def test_a_module_that_stops_answering_is_reopened():
+    async def run(radio):
+        t = transport(radio, 0, tx_timeout_s=0.2, at_timeout_s=0.3, reopen_s=0.2)
+        await t.open()
+        radio.freeze(0, 1.5)
+        for _ in range(3):
+            await t.publish(KEYS.state(1), b"x")  # no transmit status comes back
+        down = not t.module_up()
+        up = await until(t.module_up, 8.0)
+        await t.publish(KEYS.state(1), b"y")
+        stats = t.stats()
+        await t.close()
+        return down, up, stats
+
+    with RadioThread(RadioConfig(modules=2)) as radio:
+        down, up, stats = asyncio.run(run(radio))
+    assert down and up
+    assert stats.reopens == 1 and stats.tx_failures == 3 and stats.statuses == {0: 1}
+
+
 async def _echo(payload: bytes) -> Reply:
     return Reply(payload)
 
