@@ -315,3 +315,49 @@ def test_air_time_is_the_byte_count_at_the_bitrate():
     assert air_time(70) == pytest.approx(109 * 8 / 250_000)
     assert air_time(70, unicast=True, attempts=2) == pytest.approx(2 * 120 * 8 / 250_000)
     assert os.path.exists("/dev/ptmx")
+
+
+def test_a_ground_station_order_crosses_the_radio_in_signed_parts():
+    from comms.codec import Reassembler
+    from comms.fleet import FleetClient
+    from comms.messages import OrderAck, OrderPart, RelocationOrder
+
+    async def run(radio):
+        gs, rover = transport(radio, 0), transport(radio, 1)
+        await gs.open()
+        await rover.open()
+        signer, verifier, parts = Signer(KEY, 3), Verifier(KEY), Reassembler()
+        orders = []
+
+        async def on_order(key: str, payload: bytes) -> Reply:
+            frame = verifier.decode(payload)
+            if isinstance(frame, Rejection):
+                return Reply(frame.reason.value.encode(), ok=False)
+            part = frame.message
+            assert isinstance(part, OrderPart)
+            done = parts.add(frame.sender, part, frame.timestamp_ms)
+            if isinstance(done, RelocationOrder):
+                orders.append(done)
+            return Reply(signer.seal(OrderAck(part.order_id, 3, part.part + 1, part.parts,
+                                              isinstance(done, RelocationOrder))))
+
+        rover.serve(KEYS.order(3), on_order)
+        await rover.publish(KEYS.state(3), signer.seal(state(3, 1.0, 1.0)))
+        await asyncio.sleep(0.1)
+        client = FleetClient(gs, KEYS, KEY)
+        waypoints = [(float(k), 2.0 * k) for k in range(7)]  # three parts of at most three
+        outcome = await client.send_order(3, waypoints, wait=False, reply_timeout=3.0)
+        forged = await client.send_raw(3, client.last_frames[0][:-1] + b"\x00", timeout=2.0)
+        sizes = [len(f) for f in client.last_frames]
+        stats = gs.stats()
+        await gs.close()
+        await rover.close()
+        return outcome, orders, forged, sizes, stats
+
+    with RadioThread(RadioConfig(modules=2)) as radio:
+        outcome, orders, forged, sizes, stats = asyncio.run(run(radio))
+    assert outcome.status == "accepted"
+    assert max(sizes) == 64  # a full order part, under its 4-byte air header
+    assert len(orders) == 1 and orders[0].waypoints == tuple((float(k), 2.0 * k) for k in range(7))
+    assert forged == [Reply(b"bad tag", ok=False)]
+    assert stats.tx_failures == 0 and stats.dropped_tx == 0
