@@ -505,7 +505,8 @@ class XBeeTransport(Transport):
                 self._stats.reopens += 1
                 log.info("xbee port %s reopened", self.config.port)
             except TransportError as exc:
-                log.debug("%s", exc)
+                # a module that answers but is unfit is worth a warning each time; an absent one is not
+                log.log(logging.WARNING if isinstance(exc, ModuleRefused) else logging.DEBUG, "%s", exc)
                 await asyncio.sleep(self.config.reopen_s)
 
     def _healthy(self) -> bool:
