@@ -39,6 +39,8 @@ Air time is accounted as (AIR_OVERHEAD_BYTES + payload) · 8 / bitrate per attem
 acknowledgement of ACK_AIR_BYTES per unicast attempt: 802.15.4 PHY (6 bytes), MAC header with
 64-bit addresses and FCS (23), DigiMesh network header (≈ 10). This is an accounting model, not
 a PHY simulation (no CSMA back-off, no turnaround); the emulator `sim.radio` uses the same.
+The attempts are those the transmit status reports; a frame the module refused (resource error,
+too large) took none.
 
 Callbacks and handlers run in the asyncio loop that opened the transport; digi-xbee's reader
 thread only hands packets over with `call_soon_threadsafe`. Complexity: O(payload) per frame;
@@ -100,6 +102,8 @@ TX_NETWORK_ACK_FAILURE = 0x21
 TX_ROUTE_NOT_FOUND = 0x25
 TX_RESOURCE_ERROR = 0x32
 TX_PAYLOAD_TOO_LARGE = 0x74
+#: statuses of a frame that never went on air (CCA failure, no buffers, resource error, too large)
+_NOT_ON_AIR = frozenset({0x02, 0x18, TX_RESOURCE_ERROR, TX_PAYLOAD_TOO_LARGE})
 
 
 class Role(enum.IntEnum):
@@ -639,7 +643,8 @@ class XBeeTransport(Transport):
             self._silent = 0
         unicast = destination != BROADCAST_ADDRESS
         status, mac_retries = result if result is not None else (None, 0)
-        self._stats.air_time_s += air_time(len(data), self.config.bitrate, unicast, 1 + mac_retries)
+        if status is not None and status not in _NOT_ON_AIR:
+            self._stats.air_time_s += air_time(len(data), self.config.bitrate, unicast, 1 + mac_retries)
         if status != TX_SUCCESS:
             self._stats.tx_failures += 1
         if status is not None:

@@ -211,3 +211,31 @@ def test_logdistance_reach_follows_the_link_budget():
         net = radio.network
         reach = radio.call(lambda: net._reach(net.modules[0], net.modules[1:]))
     assert reach == [False, True, False, True]
+
+
+def test_the_channel_carries_one_frame_at_a_time_at_its_bitrate():
+    # at 1 kbit/s a 70-byte payload takes (39 + 70)·8 ms = 0.872 s on air; with a 1 s backlog
+    # the channel takes two of a burst of ten and refuses the rest with status 0x32
+    from comms.xbee_transport import TX_RESOURCE_ERROR, air_time
+
+    async def run(radio):
+        a = XBeeTransport(XBeeConfig(port=radio.ports[0], tx_timeout_s=5.0, bitrate=1000, window=10), KEYS)
+        b = XBeeTransport(XBeeConfig(port=radio.ports[1]), KEYS)
+        await a.open()
+        await b.open()
+        got = []
+        b.subscribe(KEYS.beacon("*"), lambda k, d: got.append(d))
+        await asyncio.gather(*(a.publish(KEYS.beacon(1), bytes([k]) * 67) for k in range(10)))
+        await asyncio.sleep(0.2)
+        stats = a.stats()
+        await a.close()
+        await b.close()
+        return got, stats
+
+    with RadioThread(RadioConfig(modules=2, bitrate=1000, backlog_s=1.0)) as radio:
+        got, stats = asyncio.run(run(radio))
+        channel = radio.stats()
+    assert stats.statuses == {0: 2, TX_RESOURCE_ERROR: 8}
+    assert len(got) == 2 and channel.congested == 8
+    assert channel.air_time_s == pytest.approx(2 * air_time(70, bitrate=1000))
+    assert stats.air_time_s == pytest.approx(channel.air_time_s)  # refused frames took no air time
