@@ -177,13 +177,16 @@ def test_the_radio_command_follows_a_trace_through_the_world(tmp_path):
     (["--loss", "1.5"], "--loss"),
     (["--trace", "/nonexistent.csv"], "cannot read trace"),
     (["--at", "7=1,2"], "module 7 does not exist"),
+    (["--at", "0=1,nan"], "must be finite"),
     (["--bind", "0=rover:1"], "--bind"),
     (["--link", "logdistance"], "needs a --world"),
+    (["--world", "/nonexistent.geojson"], "no such file"),
 ])
-def test_bad_input_is_one_line_and_exit_2(args, message):
-    proc = _cli(*args)
-    out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 2
+def test_bad_input_is_one_line_and_exit_2(args, message, capsys):
+    from sim.cli import main
+
+    assert main(["radio", *args]) == 2
+    err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
 
 
