@@ -101,3 +101,20 @@ def test_deduplicator_forgets_after_its_time():
     # identity covers the whole frame: a forged copy with the same header does not shadow it
     assert identity("k", b"header" + b"tag1") != identity("k", b"header" + b"tag2")
     assert identity("k1", b"x") != identity("k2", b"x")
+
+
+def test_a_daemon_gets_zenoh_xbee_or_both():
+    import pytest
+
+    from comms.multi_transport import fleet_transport, part
+    from comms.transport import TransportError
+
+    zenoh, xbee = ZenohSettings(listen=("tcp/127.0.0.1:1",)), XBeeConfig(port="/dev/ttyUSB0")
+    assert isinstance(fleet_transport("f", zenoh=zenoh), ZenohTransport)
+    only = fleet_transport("f", xbee=xbee)
+    assert isinstance(only, XBeeTransport) and part(only, XBeeTransport) is only
+    both = fleet_transport("f", zenoh=zenoh, xbee=xbee)
+    assert isinstance(both, MultiTransport) and [type(t) for t in both.transports] == [ZenohTransport, XBeeTransport]
+    assert part(both, XBeeTransport) is both.transports[1] and part(only, ZenohTransport) is None
+    with pytest.raises(TransportError, match="no transport"):
+        fleet_transport("f")
