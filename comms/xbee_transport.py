@@ -168,8 +168,12 @@ def parse_key(keys: FleetKeys, key: str, wildcard: bool = False) -> tuple[int, i
     """(kind, id) of a fleet key; TransportError for a key the radio cannot carry."""
     head = keys.prefix + "/"
     parts = key[len(head):].split("/") if key.startswith(head) else []
-    if len(parts) != 3 or (parts[0], parts[2]) not in KEY_KINDS:
-        raise TransportError(f"the XBee transport carries only the fleet's keys ({head}...), not {key!r}")
+    if len(parts) != 3:
+        raise TransportError(f"the XBee transport carries only the fleet's keys ({head}<entity>/<id>/<leaf>), "
+                             f"not {key!r}")
+    if (parts[0], parts[2]) not in KEY_KINDS:
+        raise TransportError(f"the XBee transport carries only the fleet's keys: {key!r} has no air kind "
+                             f"(add ({parts[0]!r}, {parts[2]!r}) to comms.xbee_transport.KEY_KINDS)")
     entity, ident, leaf = parts
     if ident == "*" and wildcard:
         return KEY_KINDS[(entity, leaf)], WILDCARD_ID
