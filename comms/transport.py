@@ -13,6 +13,10 @@ Keys (`FleetKeys`), for fleet `<fleet>`:
                                                  reply naming why the frame was dropped
     sightlink/@v1/<fleet>/vehicle/<id>/progress  OrderProgress, published by the vehicle
     sightlink/@v1/<fleet>/unit/<id>/beacon       UnitBeacon, published by the unit
+    sightlink/@v1/<fleet>/vehicle/<id>/validity  validity protocol frames *to* vehicle <id>
+                                                 (`comms.validity`), published by its peers
+    sightlink/@v1/<fleet>/vehicle/<id>/validity_report
+                                                 ValidityReport of the rounds <id> initiated
 
 `@v1` is a Zenoh verbatim chunk: wildcards never match it, so a subscriber to
 `sightlink/**` does not receive another format version by accident. Ids are decimal.
@@ -55,6 +59,12 @@ class FleetKeys:
 
     def beacon(self, unit: int | str = "*") -> str:
         return f"{self.prefix}/unit/{unit}/beacon"
+
+    def validity(self, vehicle: int | str) -> str:
+        return f"{self.prefix}/vehicle/{vehicle}/validity"
+
+    def validity_report(self, vehicle: int | str = "*") -> str:
+        return f"{self.prefix}/vehicle/{vehicle}/validity_report"
 
 
 @dataclass(frozen=True)

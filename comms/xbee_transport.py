@@ -29,6 +29,9 @@ network (its ID and channel) carries one fleet, and a frame of another fleet fai
     2     vehicle/<id>/order                   request to the vehicle, unicast replies
     3     vehicle/<id>/progress                broadcast by the vehicle
     4     unit/<id>/beacon                     broadcast by the unit
+    5     vehicle/<id>/validity                addressed: unicast to vehicle <id> (broadcast
+                                         while its address is unknown); <id> is the receiver
+    6     vehicle/<id>/validity_report         broadcast by the vehicle
 
 A new key of `comms.transport.FleetKeys` needs one line in `KEY_KINDS`. The largest radio
 payload is `MAX_AIR_PAYLOAD` = MAX_FRAME + 4 = 70 bytes, so at open the transport reads the
@@ -81,7 +84,11 @@ KEY_KINDS: dict[tuple[str, str], int] = {
     ("vehicle", "order"): 2,
     ("vehicle", "progress"): 3,
     ("unit", "beacon"): 4,
+    ("vehicle", "validity"): 5,
+    ("vehicle", "validity_report"): 6,
 }
+#: kinds whose id names the receiver, not the publisher: sent unicast, never learned from
+ADDRESSED_KINDS = frozenset({5})
 _KIND_KEYS = {code: name for name, code in KEY_KINDS.items()}
 
 WILDCARD_ID = 0xFFFF
@@ -564,7 +571,7 @@ class XBeeTransport(Transport):
         key = key_of(self.keys, frame.kind, frame.id)
         if frame.role == Role.PUBLISH:
             member = (_KIND_KEYS[frame.kind][0], frame.id)
-            if member not in self._static:
+            if member not in self._static and frame.kind not in ADDRESSED_KINDS:
                 self._book[member] = source  # members publish under their own id
             self._deliver(key, frame.payload)
         elif frame.role == Role.REQUEST:
@@ -657,8 +664,11 @@ class XBeeTransport(Transport):
 
     async def publish(self, key: str, payload: bytes) -> None:
         kind, ident = parse_key(self.keys, key)
+        destination = BROADCAST_ADDRESS
+        if kind in ADDRESSED_KINDS:
+            destination = self._book.get((_KIND_KEYS[kind][0], ident), BROADCAST_ADDRESS)
         try:
-            status = await self._transmit(BROADCAST_ADDRESS, encode_air(Role.PUBLISH, kind, ident, payload))
+            status = await self._transmit(destination, encode_air(Role.PUBLISH, kind, ident, payload))
         except _Down as exc:
             raise TransportError(str(exc)) from None
         if status != TX_SUCCESS:

@@ -1,0 +1,140 @@
+"""Runs a `comms.protocol.ValidityNode` over any `comms.transport.Transport`.
+
+The protocol's messages are signed frames (`comms.auth`) published on the receiver's key
+`vehicle/<to>/validity`; each vehicle subscribes to its own. The transport decides how a
+frame travels: over Zenoh a key names its subscriber, over XBee the frame goes unicast to
+the module of vehicle <to> (`comms.xbee_transport`). Decisions are published as
+`ValidityReport`s on `vehicle/<initiator>/validity_report`, for the fleet and the ground
+station.
+
+A vehicle initiates a round every `period_s`, and soon after what it sees changes (at most
+one round per `min_gap_s`, so a flickering detection does not flood the radio). Everything
+runs in the loop that owns the transport; the node itself is pure.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+
+from comms.auth import Signer, Verifier
+from comms.codec import Rejection
+from comms.messages import ValidityQuery, ValidityReply, ValidityReport
+from comms.protocol import Decision, Send, ValidityNode
+from comms.transport import Closeable, FleetKeys, Transport, TransportError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ValidityService"]
+
+
+class ValidityService:
+    """One vehicle's part in the distributed validity check.
+
+    `latest` is the newest decision of this vehicle's own rounds, `reports` the newest
+    report heard from each initiator, `drops` the frames dropped by reason.
+    """
+
+    def __init__(self, node: ValidityNode, transport: Transport, keys: FleetKeys, signer: Signer,
+                 verifier: Verifier, *, period_s: float = 2.0, min_gap_s: float = 0.5,
+                 on_decision: Callable[[Decision], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if period_s <= 0 or min_gap_s < 0:
+            raise ValueError("period_s must be > 0 and min_gap_s >= 0")
+        self.node, self.transport, self.keys = node, transport, keys
+        self.signer, self.verifier = signer, verifier
+        self.period_s, self.min_gap_s = period_s, min_gap_s
+        self.on_decision = on_decision
+        self.clock = clock
+        self.latest: Decision | None = None
+        self.reports: dict[int, ValidityReport] = {}
+        self.drops: Counter[str] = Counter()
+        self.sent = 0
+        self._subs: list[Closeable] = []
+        self._wake = asyncio.Event()
+        self._want_round = True
+        self._last_round = -float("inf")
+
+    # ---------------------------------------------------------------- wiring
+    def start(self) -> None:
+        """Subscribe to this vehicle's protocol key and to every initiator's reports."""
+        self._subs.append(self.transport.subscribe(self.keys.validity(self.node.me), self._on_frame))
+        self._subs.append(self.transport.subscribe(self.keys.validity_report(), self._on_report))
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+        self._subs.clear()
+
+    def observe(self, vehicles: Iterable[int], units: Iterable[int]) -> None:
+        """What this vehicle sees now; a change asks for a round soon."""
+        if self.node.observe(vehicles, units):
+            self._want_round = True
+            self._wake.set()
+
+    async def run(self) -> None:
+        """Initiate rounds and drive the node's timers until cancelled."""
+        self.start()
+        try:
+            while True:
+                now = self.clock()
+                if now - self._last_round >= self.period_s or (self._want_round and now - self._last_round >= self.min_gap_s):
+                    self._want_round = False
+                    self._last_round = now
+                    _, outputs = self.node.initiate(now)
+                    await self._emit(outputs)
+                await self._emit(self.node.tick(self.clock()))
+                wakeups = [self._last_round + (self.min_gap_s if self._want_round else self.period_s)]
+                if (t := self.node.next_wakeup()) is not None:
+                    wakeups.append(t)
+                self._wake.clear()
+                try:
+                    await asyncio.wait_for(self._wake.wait(), max(0.0, min(wakeups) - self.clock()))
+                except asyncio.TimeoutError:
+                    pass
+        finally:
+            self.close()
+
+    # ---------------------------------------------------------------- frames
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        frame = self.verifier.decode(payload)
+        if isinstance(frame, Rejection):
+            self.drops[frame.reason.value] += 1
+            return
+        if not isinstance(frame.message, (ValidityQuery, ValidityReply)):
+            self.drops["not a protocol message"] += 1
+            return
+        outputs = self.node.handle(frame.sender, frame.message, self.clock())
+        if outputs:
+            asyncio.ensure_future(self._emit(outputs))
+        self._wake.set()  # the node's next wake-up may have moved
+
+    def _on_report(self, key: str, payload: bytes) -> None:
+        frame = self.verifier.decode(payload)
+        if isinstance(frame, Rejection) or not isinstance(frame.message, ValidityReport):
+            self.drops["bad report"] += 1
+            return
+        if frame.sender == frame.message.initiator:  # only an initiator speaks for its round
+            self.reports[frame.sender] = frame.message
+
+    async def _emit(self, outputs: list[Send | Decision]) -> None:
+        for out in outputs:
+            try:
+                if isinstance(out, Decision):
+                    self.latest = out
+                    log.info("validity round %08x: %s (missing vehicles %s, units %s; %d messages, %.0f ms)",
+                             out.round_id, "valid" if out.valid else "INVALID", list(out.missing_vehicles),
+                             list(out.missing_units), out.messages, out.duration_s * 1000)
+                    if self.on_decision is not None:
+                        self.on_decision(out)
+                    await self.transport.publish(self.keys.validity_report(self.node.me),
+                                                 self.signer.seal(out.report(self.node.roster)))
+                else:
+                    self.sent += 1
+                    await self.transport.publish(self.keys.validity(out.to), self.signer.seal(out.message))
+            except TransportError as exc:  # a link that is down loses the frame; the protocol retries
+                self.drops["transport down"] += 1
+                log.debug("protocol frame not sent: %s", exc)
