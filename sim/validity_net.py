@@ -2,8 +2,9 @@
 
 Each vehicle runs a real `ValidityNode`; messages take a random latency, are lost with a
 given probability, and with `bitrate` set they share one radio channel: a frame occupies the
-air for its length over the bit rate, one frame at a time (as on a single DigiMesh channel),
-so a round's duration includes its air time. Used by the protocol's tests (against
+air as `comms.xbee_transport.air_time` accounts it (radio overheads, the 3-byte air header, the
+MAC acknowledgement of a unicast), one frame at a time as on a single DigiMesh channel, so a
+round's duration includes its air time. Used by the protocol's tests (against
 Algorithm 3 on random states) and by its benchmark.
 """
 
@@ -15,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from comms.protocol import Decision, ProtocolParams, Roster, Send, ValidityNode, frame_size
+from comms.xbee_transport import PUBLISH_HEADER, air_time
 
 
 @dataclass(frozen=True)
@@ -71,7 +73,7 @@ def run_rounds(views: Mapping[int, tuple[set[int], set[int]]], roster: Roster,
             counts["bytes"] += size
             start = now
             if bitrate is not None:
-                air = size * 8 / bitrate
+                air = air_time(size + PUBLISH_HEADER.size, bitrate, unicast=True)
                 start = max(now, channel_free)
                 channel_free = start + air
                 counts["air"] += air
