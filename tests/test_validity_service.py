@@ -116,3 +116,64 @@ def test_every_vehicle_follows_the_truth_as_a_unit_walks_out_of_sight_and_back(t
                 err = ""
             assert "Traceback" not in (err or ""), err
     print(phases)
+
+
+@pytest.mark.slow
+def test_rounds_over_xbee_radios_that_reach_only_their_neighbours():
+    """Four real digi-xbee transports on the emulator, 50 m apart with a 60 m radio range (so a
+    frame reaches only the next vehicle), 15 % of frames lost: every vehicle's rounds decide
+    right: valid while unit 12 is seen, invalid once it is not."""
+    from comms.auth import Signer
+    from comms.messages import Mode, VehicleState
+    from comms.protocol import ProtocolParams, ValidityNode
+    from comms.validity import ValidityService
+    from comms.xbee_transport import XBeeConfig, XBeeTransport
+    from sim.radio import RadioConfig, RadioThread
+
+    key = generate_key()
+    roster = Roster(VEHICLES, UNITS)
+    keys = FleetKeys("validity")
+    views = chain_views(True)
+
+    async def run(radio: RadioThread):
+        transports = [XBeeTransport(XBeeConfig(port=radio.ports[k]), keys) for k in range(len(VEHICLES))]
+        services = []
+        for vid, t in zip(VEHICLES, transports):
+            await t.open()
+            # each vehicle's state broadcast teaches its neighbours its module's address
+            await t.publish(keys.state(vid), Signer(key, vid).seal(VehicleState(vid, 0.0, 0.0, 0.0, Mode.HOLD)))
+        for vid, t in zip(VEHICLES, transports):
+            node = ValidityNode(vid, roster, ProtocolParams(budget_ms=3000, retry_ms=200))
+            service = ValidityService(node, t, keys, Signer(key, vid), Verifier(key), period_s=1.0, min_gap_s=0.2)
+            service.observe(*views[vid])
+            services.append(service)
+        tasks = [asyncio.create_task(s.run()) for s in services]
+        decided: dict[int, list[bool]] = {v: [] for v in VEHICLES}
+        for s in services:
+            s.on_decision = lambda d, v=s.node.me: decided[v].append(d.valid)
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and min(len(d) for d in decided.values()) < 3:
+            await asyncio.sleep(0.1)
+        for s in services:  # unit 12 walks out of vehicle 4's sight
+            s.observe(*chain_views(False)[s.node.me])
+        marks = {v: len(d) for v, d in decided.items()}
+        while time.monotonic() < deadline + 20 and min(len(decided[v]) - marks[v] for v in VEHICLES) < 3:
+            await asyncio.sleep(0.1)
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        stats = [t.stats() for t in transports]
+        for t in transports:
+            await t.close()
+        return decided, marks, stats
+
+    config = RadioConfig(modules=len(VEHICLES), range=60.0, loss=0.15, seed=3,
+                         at={k: (50.0 * k, 0.0) for k in range(len(VEHICLES))})
+    with RadioThread(config) as radio:
+        decided, marks, stats = asyncio.run(run(radio))
+    for v in VEHICLES:
+        before, after = decided[v][:marks[v]], decided[v][marks[v] + 1:]  # one round may straddle the change
+        assert len(before) >= 3 and len(after) >= 2, decided
+        # with loss a round may come out invalid for a valid state, never the other way round
+        assert sum(before) >= len(before) - 1, (v, before)
+        assert not any(after), (v, after)
