@@ -18,6 +18,10 @@ Keys (`FleetKeys`), for fleet `<fleet>`:
     sightlink/@v1/<fleet>/vehicle/<id>/validity_report
                                                  ValidityReport of the rounds <id> initiated
 
+Signing keys (`comms.auth`): states and beacons under the fleet key; order parts, the
+vehicle's replies and its progress under that vehicle's order key, which only it and the
+ground station hold.
+
 `@v1` is a Zenoh verbatim chunk: wildcards never match it, so a subscriber to
 `sightlink/**` does not receive another format version by accident. Ids are decimal.
 """

@@ -36,7 +36,7 @@ async def until(predicate, seconds: float = 5.0) -> bool:
 
 
 def state(vehicle: int, x: float, y: float) -> VehicleState:
-    return VehicleState(vehicle_id=vehicle, x=x, y=y, heading=0.0, mode=Mode.HOLD, armed=False)
+    return VehicleState(vehicle_id=vehicle, x=x, y=y, yaw_deg=0.0, mode=Mode.HOLD, armed=False)
 
 
 def test_publish_subscribe_and_request_reply():
@@ -326,7 +326,9 @@ def test_a_ground_station_order_crosses_the_radio_in_signed_parts():
         gs, rover = transport(radio, 0), transport(radio, 1)
         await gs.open()
         await rover.open()
-        signer, verifier, parts = Signer(KEY, 3), Verifier(KEY), Reassembler()
+        from comms.auth import order_key
+        # orders to vehicle 3 and its answers go under its own key, derived from the master KEY
+        signer, verifier, parts = Signer(order_key(KEY, 3), 3), Verifier(order_key(KEY, 3)), Reassembler()
         orders = []
 
         async def on_order(key: str, payload: bytes) -> Reply:
