@@ -572,3 +572,39 @@ def test_mission_upload_order(make_rig):
     items = r.observer.download_mission()
     got = [r.observer.to_xy(i.lat, i.lon) for i in items[1:]]
     assert len(got) == 4 and all(math.dist(a, b) < 0.05 for a, b in zip(got, points))
+
+
+def test_mavlink2_signing_between_daemon_and_autopilot(make_rig, backend):
+    # the autopilot is given a key (SETUP_SIGNING over a link, as a ground station would);
+    # from then on only signed traffic counts: a daemon with the key drives, one without cannot
+    r = make_rig()
+    key = os.urandom(32)
+    r.observer.link.send("setup_signing_send", 1, 0, list(key), int((time.time() - 1420070400) * 1e5))
+    r.observer.close()
+    r.observer = Autopilot(r.vehicle.observer_address, origin=FIELD.origin, link_timeout=2.0,
+                           source_system=OBSERVER_SYSID, signing_key=key)
+    r.observer.open()
+    r.observer.wait_position(20)
+    unsigned = Autopilot(r.vehicle.observer_address, origin=FIELD.origin, link_timeout=2.0, source_system=246,
+                         command_timeout=0.3, command_retries=1)
+    with unsigned:
+        unsigned.wait_connected(10)  # it hears the (signed) heartbeats: it checks no signatures
+        try:
+            unsigned.set_mode(Mode.HOLD)
+            pytest.skip(f"the {backend} backend still obeys unsigned commands after SETUP_SIGNING")
+        except AutopilotTimeout:
+            pass  # dropped, as it should be
+    (r.tmp / "mavlink.key").write_text(key.hex())
+    (r.tmp / "mavlink.key").chmod(0o600)
+    r.write_config(autopilot_options={"signing_key_file": "mavlink.key"})
+    r.start_daemon()
+    assert r.goto((15.0, 25.0)).status == "arrived", r.log()[-2000:]
+    r.daemon.send_signal(signal.SIGTERM)
+    assert r.daemon.wait(20) == 0
+    r.write_config()  # the same daemon without the key
+    r.start_daemon(wait=False)
+    r.wait_notice("READY=1", 60)
+    # it hears the autopilot (whose frames it does not check) but cannot command it
+    outcome = r.goto((15.0, 10.0), arrive_timeout=40)
+    assert outcome.status in ("failed", "refused"), outcome
+    assert r.observer.state.mode != Mode.GUIDED
