@@ -237,6 +237,8 @@ async def _run(quick: bool) -> dict:
 
 
 def main(quick: bool = False) -> dict:
+    import logging
+    logging.getLogger("rover").setLevel(logging.ERROR)  # the bench's rovers hold the master key on purpose
     r = asyncio.run(_run(quick))
     print(f"comms: {ROVERS} rovers on Zenoh loopback, {r['orders']} orders")
     print(f"  order-to-ack   p50 {r['ack_p50_ms']:.2f} ms  p95 {r['ack_p95_ms']:.2f} ms  (target p95 <= 50 ms: "

@@ -194,12 +194,15 @@ class Verifier:
 
     `key` is one key for every sender, or a function from the sender id to its key (None:
     nobody with that id may speak here, dropped as BAD_TAG). `counts` tallies rejections by
-    reason; `accepted` counts frames let through. With `store`, the memory survives restarts.
+    reason; `accepted` counts frames let through. With `store`, the memory survives restarts:
+    saved after every accepted frame, or with `autosave` False only when `save()` is called
+    (a daemon saves before it acts on what it accepted, off its event loop).
     """
 
     def __init__(self, key: bytes | Callable[[int], bytes | None], window_ms: int = 30_000,
                  max_remembered: int = 4096, clock: Callable[[], int] = now_ms,
-                 store: ReplayStore | None = None) -> None:
+                 store: ReplayStore | None = None, autosave: bool = True) -> None:
+        self.autosave = autosave
         if callable(key):
             self._key_for = key
         else:
@@ -263,9 +266,17 @@ class Verifier:
         seen[stamp] = None
         self._high = high
         self._prune(frame.sender, seen, high)
-        if self._store is not None:
-            self._store.save(self._high, {k: list(v) for k, v in self._seen.items()}, self._floor)
+        if self._store is not None and self.autosave:
+            self.save()
         return frame
+
+    def snapshot(self) -> tuple[int, dict, dict]:
+        """A copy of the memory, for `ReplayStore.save` (possibly in another thread)."""
+        return self._high, {k: list(v) for k, v in self._seen.items()}, dict(self._floor)
+
+    def save(self, snapshot: tuple[int, dict, dict] | None = None) -> None:
+        if self._store is not None:
+            self._store.save(*(snapshot or self.snapshot()))
 
     def _prune(self, sender: int, seen: collections.OrderedDict, now: int) -> None:
         # pairs older than the window are covered by the staleness check; forget them

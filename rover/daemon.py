@@ -15,8 +15,9 @@ One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the
 - telemetry is consumed as it arrives (`async for s in autopilot.telemetry()`);
 - effects that touch the autopilot run one after the other in a worker; a start runs under
   a `Ticket` that the machine's CancelStart cancels for good; Hold always goes out;
-- accepted and ended orders are journaled (`rover.journal`); a daemon that finds an
-  unfinished order or a moving vehicle at start holds it;
+- accepted and ended orders are journaled (`rover.journal`), with the replay memory saved,
+  before the order reaches the autopilot; a daemon that finds an unfinished order or a
+  moving vehicle at start holds it;
 - the vehicle state (`comms.messages.VehicleState`, signed with the fleet key) is published
   at `state_rate_hz`, honest about ages and about what it does not know;
 - drops are counted per reason and logged as a rate-limited summary (`rover.drops`).
@@ -141,7 +142,10 @@ class RoverDaemon:
         if state_dir is not None:
             os.makedirs(state_dir, mode=0o700, exist_ok=True)
         store = ReplayStore(os.path.join(state_dir, "replay.json")) if state_dir else None
-        self.verifier = Verifier(config.order_key, window_ms=int(config.window_s * 1000), store=store)
+        # saved (with the journal) before an accepted order reaches the autopilot, not before
+        # its ack: the disk's fsyncs stay off the order-to-ack path
+        self.verifier = Verifier(config.order_key, window_ms=int(config.window_s * 1000), store=store,
+                                 autosave=False)
         self.journal = OrderJournal(state_dir)
         self.reassembler = Reassembler()
         self.drops = Drops()
@@ -312,11 +316,6 @@ class RoverDaemon:
                     self._ticket = None
             elif isinstance(e, Publish):
                 await self._publish(self.keys.progress(self.me), self.order_signer.seal(e.message))
-            elif isinstance(e, Journal):
-                try:
-                    self.journal.record(e.event, e.order_id, **e.fields)
-                except SightlinkError as exc:
-                    log.error("%s", exc)
             else:
                 if isinstance(e, Start):
                     self._ticket = (e.order_id, self.autopilot.ticket())
@@ -328,7 +327,14 @@ class RoverDaemon:
         while True:
             e = await self._work.get()
             try:
-                if isinstance(e, Hold):
+                if isinstance(e, Journal):
+                    # the replay memory and the journal are on disk before the autopilot hears of it
+                    snapshot = self.verifier.snapshot()
+                    try:
+                        await asyncio.to_thread(self._persist, e, snapshot)
+                    except (SightlinkError, OSError) as exc:
+                        log.error("%s", exc)
+                elif isinstance(e, Hold):
                     try:
                         await asyncio.wait_for(asyncio.to_thread(ap.hold), 5.0)
                         log.info("vehicle in HOLD (%s)", e.reason)
@@ -354,6 +360,11 @@ class RoverDaemon:
                 log.exception("autopilot effect %s failed", type(e).__name__)
             finally:
                 self._work.task_done()
+
+    def _persist(self, e: Journal, snapshot) -> None:
+        if e.event == "accepted":
+            self.verifier.save(snapshot)
+        self.journal.record(e.event, e.order_id, **e.fields)
 
     def _start(self, e: Start, ticket: Ticket) -> None:
         """Blocking, in a thread: hand the order to the autopilot under `ticket`."""
