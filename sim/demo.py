@@ -245,7 +245,10 @@ class _Fleet:
         lat, lon = self.world.to_geo(start_xy[None, :])[0]
         sim = self._spawn(f"sim{vehicle_id}", [
             "sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},{self.world.origin.alt}",
-            "--listen", "tcp:127.0.0.1:0", "--speedup", f"{self.speedup:g}", "--sysid", str(vehicle_id)])
+            "--listen", "tcp:127.0.0.1:0", "--speedup", f"{self.speedup:g}", "--sysid", str(vehicle_id),
+            # GUIDED stops within WP_RADIUS of each waypoint and the rover checks the next leg
+            # from there: relay paths turn close to corners, so the relays use a tight radius
+            "--wp-radius", "0.5"])
         line = sim.stdout.readline().strip()  # "listening tcp:127.0.0.1:PORT"
         if not line.startswith("listening"):
             raise SightlinkError(f"vehicle simulator {vehicle_id} did not start: {self._log(f'sim{vehicle_id}')}")

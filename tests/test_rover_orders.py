@@ -7,8 +7,6 @@ state taken as current). The same behaviours run end to end in tests/sitl/test_r
 
 from __future__ import annotations
 
-import math
-import time
 
 import pytest
 from hypothesis import assume, given, settings, strategies as st

@@ -33,7 +33,7 @@ from backends import wait_ready_to_arm
 from comms.auth import Signer, fleet_key, order_key
 from comms.codec import Rejection, split_order
 from comms.fleet import FleetClient, fleet_client
-from comms.messages import Mode, OrderPart, ProgressStatus, RelocationOrder, VehicleState
+from comms.messages import Mode, RelocationOrder, VehicleState
 from comms.zenoh_transport import ZenohSettings
 from planning.world import load_world
 from rover.autopilot import Autopilot, AutopilotTimeout
@@ -317,9 +317,9 @@ def test_multi_waypoint_order_in_parts(rig):
 
 
 def test_an_order_that_cannot_progress_stalls_and_holds(make_rig, backend):
-    # a vehicle that cannot move (max speed near zero in the simulator; ArduPilot with a
-    # throttle cap): the order ends STALLED, not never
-    opts = {"max_speed": 0.01} if backend == "sim" else {"params": {"MOT_THR_MAX": 1}}
+    # a vehicle that barely moves (max speed near zero in the simulator; ArduPilot told to
+    # drive at 5 cm/s): the order ends STALLED, not never
+    opts = {"max_speed": 0.01} if backend == "sim" else {"params": {"WP_SPEED": 0.05}}
     r = make_rig(opts, stall_timeout_s=3.0, stall_progress_m=0.5)
     r.start_daemon()
     outcome = r.goto((10.0, 40.0), arrive_timeout=60)
