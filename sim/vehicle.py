@@ -59,7 +59,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import ipaddress
+import json
 import logging
+import os
 import math
 import random
 import selectors
@@ -201,7 +203,7 @@ class RoverSim:
                  speedup: float = 1.0, params: VehicleParams = VehicleParams(),
                  sysid: int = 1, drop_rate: float = 0.0, seed: int = 0,
                  arm_delay: float = 0.0, battery: float = 100.0, boot_time: float = 0.0,
-                 param_values: dict[str, float] | None = None):
+                 param_values: dict[str, float] | None = None, state_path: str | None = None):
         self.home = home
         self.origin = Origin(*home)  # the local frame is centred on home
         self.params = params
@@ -244,6 +246,9 @@ class RoverSim:
         self.dropped = 0   # mission messages lost on purpose (--drop-rate)
         self.rejected = 0  # messages that could not be handled
         self.enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.state_path = state_path
+        if state_path is not None and os.path.exists(state_path):
+            self._load_state(state_path)
         self._boot()
         self.sel = selectors.DefaultSelector()
         self.clients: list[_Client] = []
@@ -674,6 +679,39 @@ class RoverSim:
             return mav.MAV_RESULT_ACCEPTED
         return mav.MAV_RESULT_UNSUPPORTED
 
+    # storage: what ArduPilot keeps across a reboot (parameters, signing key, fence, mission)
+    def _save_state(self) -> None:
+        if self.state_path is None:
+            return
+        state = {"params": self.param, "fence": self.fence_items,
+                 "signing_key": self.signing_key.hex() if self.signing_key else None,
+                 "signing_timestamp": self._signing_timestamp,
+                 "mission": [dataclasses.astuple(it) for it in self.mission]}
+        tmp = self.state_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(state, f)
+        os.replace(tmp, self.state_path)
+
+    def _load_state(self, path: str) -> None:
+        try:
+            with open(path) as f:
+                state = json.load(f)
+            params = {k: float(v) for k, v in state["params"].items() if k in self.param}
+            fence = [tuple(item) for item in state["fence"]]
+            mission = [MissionItem(*item) for item in state["mission"]]
+            key = bytes.fromhex(state["signing_key"]) if state["signing_key"] else None
+            stamp = int(state["signing_timestamp"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SightlinkError(f"--state {path}: not a state file this simulator wrote ({exc})") from None
+        self.param.update(params)
+        self.mission, self.current = mission, 1 if len(mission) > 1 else 0
+        self.signing_key, self._signing_timestamp = key, stamp
+        self._apply_signing(self.enc)
+        path, self.state_path = self.state_path, None  # loading is not a change to save
+        if not self._set_fence(fence):
+            raise SightlinkError(f"--state {path}: the fence in it is broken")
+        self.state_path = path
+
     def _is_gcs(self, sysid: int) -> bool:
         """GCS::sysid_is_gcs: MAV_GCS_SYSID, or the range up to MAV_GCS_SYSID_HI."""
         low, high = int(self.param["MAV_GCS_SYSID"]), int(self.param["MAV_GCS_SYSID_HI"])
@@ -715,6 +753,7 @@ class RoverSim:
             self._param_error(client, msg, name, -1, mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
             return
         self.param[name] = ap.param_value(name, msg.param_value)
+        self._save_state()
         log.info("parameter %s = %g", name, self.param[name])
         self._broadcast(self._param_value(name, 65535))  # to every link, index -1 as uint16
 
@@ -729,6 +768,7 @@ class RoverSim:
         for parser in [self.enc] + [c.parser for c in self.clients]:
             self._apply_signing(parser)
         log.info("signing %s", "on" if self.signing_key else "off")
+        self._save_state()
 
     def _apply_signing(self, parser) -> None:
         sig = parser.signing
@@ -810,6 +850,7 @@ class RoverSim:
                 (fence.circles_in if command == ap.FENCE_CIRCLE_COMMANDS[0] else fence.circles_out).append((local, float(p1)))
             i += 1
         self.fence_items, self.fence = list(items), fence
+        self._save_state()
         log.info("fence of %d items", len(items))
         return True
 
@@ -926,6 +967,7 @@ class RoverSim:
             items = rx["items"]
             items[0] = MissionItem(0, mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_FRAME_GLOBAL, *self.home)
             self.mission, self.current, self.mission_done = items, 1, False
+            self._save_state()
             self._rx = None
             self._last_upload = (client, rx["count"])
             log.info("mission of %d items received", len(items))
@@ -1072,6 +1114,9 @@ def register(subparsers) -> None:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set an autopilot parameter at start (repeatable)")
     p.add_argument("--battery", type=float, default=100.0, help="initial battery charge, %%")
+    p.add_argument("--state", metavar="FILE",
+                   help="keep parameters, signing key, fence and mission in FILE across restarts, "
+                        "as the autopilot's storage does")
     p.add_argument("--boot-time", type=float, default=1.0,
                    help="simulated seconds in INITIALISING (mode 16) before MANUAL")
     p.set_defaults(handler=run_vehicle)
@@ -1106,7 +1151,7 @@ def run_vehicle(args: argparse.Namespace) -> int:
     sim = RoverSim(home, heading=args.heading, speedup=args.speedup, params=params,
                    sysid=args.sysid, drop_rate=args.drop_rate, seed=args.seed,
                    arm_delay=args.arm_delay, battery=args.battery, boot_time=args.boot_time,
-                   param_values=values)
+                   param_values=values, state_path=args.state)
     try:
         for spec in args.listen:
             print(f"listening {sim.listen(spec)}", flush=True)

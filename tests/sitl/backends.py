@@ -14,6 +14,8 @@ close to "connection refused" as a held socket allows.
 
 Backends:
 - "sim": `python -m sim.cli vehicle --listen-fd ...` (sim/vehicle.py), always available.
+  Its `--state` file keeps parameters, signing key, fence and mission across `restart()`,
+  as ArduPilot's storage does.
 - "ardupilot": an `ardurover` binary from ARDUPILOT_SITL_BIN with the defaults file
   ARDUPILOT_SITL_DEFAULTS (ArduPilot's Tools/autotest/default_params/rover.parm). ardurover
   binds its serial ports (TCP 5760+), its RC input (UDP 5501) and more on *all* interfaces,
@@ -228,8 +230,10 @@ def start_vehicle(backend: str, *, home: tuple[float, float] = DEFAULT_HOME,
     socks = [_listening_socket(), _listening_socket()]
     try:
         if backend == "sim":
+            tmp = tempfile.TemporaryDirectory(prefix="simvehicle-")
             argv = [sys.executable, "-m", "sim.cli", "vehicle",
-                    "--home", f"{home[0]},{home[1]}", "--speedup", str(speedup)]
+                    "--home", f"{home[0]},{home[1]}", "--speedup", str(speedup),
+                    "--state", os.path.join(tmp.name, "storage.json")]
             for s in socks:
                 argv += ["--listen-fd", str(s.fileno())]
             for name, value in (params or {}).items():
@@ -237,7 +241,7 @@ def start_vehicle(backend: str, *, home: tuple[float, float] = DEFAULT_HOME,
             sim_options.setdefault("arm_delay", 3.0)  # simulated seconds to a position estimate
             argv += _options(sim_options)
             handle = VehicleHandle("sim", tuple(home), _address(socks[0]), _address(socks[1]),
-                                   argv, socks)
+                                   argv, socks, _tmp=tmp)
         else:
             reason = ardupilot_skip_reason()
             if reason is not None:

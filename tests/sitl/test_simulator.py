@@ -346,3 +346,21 @@ def test_signing_ignores_unsigned_commands_once_a_key_is_set(vehicles, probes):
     other.conn.setup_signing(os.urandom(32), sign_outgoing=True)
     other.set_mode(MANUAL)
     assert eye.mode() == HOLD
+
+
+# --------------------------------------------------------------------------- restart
+def test_kill_and_restart_keeps_the_address_and_the_stored_parameters(vehicles, probes):
+    vehicle = vehicles()
+    gcs = probes(vehicle.address)
+    assert gcs.param_set("WP_RADIUS", 2.5).param_value == pytest.approx(2.5)
+    gcs.close()
+    vehicle.kill()
+    assert not vehicle.alive()
+    down = mavutil.mavlink_connection(vehicle.address, autoreconnect=False)
+    try:
+        assert down.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0) is None
+    finally:
+        down.close()
+    vehicle.restart()
+    gcs = probes(vehicle.address)
+    assert gcs.param_read("WP_RADIUS").param_value == pytest.approx(2.5)  # as after a reboot
