@@ -364,3 +364,34 @@ def test_kill_and_restart_keeps_the_address_and_the_stored_parameters(vehicles, 
     vehicle.restart()
     gcs = probes(vehicle.address)
     assert gcs.param_read("WP_RADIUS").param_value == pytest.approx(2.5)  # as after a reboot
+
+
+# --------------------------------------------------------------------------- fence geometry
+# The simulator's own fence tests, in process, against shapely as the reference.
+from hypothesis import assume, given, settings, strategies as st  # noqa: E402
+
+_coord = st.floats(-50, 50, allow_nan=False)
+_point = st.tuples(_coord, _coord)
+
+
+@settings(max_examples=200, deadline=None)
+@given(poly=st.lists(_point, min_size=3, max_size=8), p=_point,
+       angle=st.floats(0, 2 * math.pi))
+def test_fence_geometry_matches_shapely(poly, p, angle):
+    from shapely.geometry import LineString, Point, Polygon
+
+    from sim.ardupilot import Fence, inside
+
+    shape = Polygon(poly)
+    assume(shape.is_valid and shape.area > 1.0)
+    assume(shape.exterior.distance(Point(p)) > 1e-6)
+    assert inside(p, poly) == shape.contains(Point(p))
+    fence = Fence(inclusions=[poly])
+    assert fence.breached(p) == (not shape.contains(Point(p)))
+    direction = (math.sin(angle), math.cos(angle))
+    far = (p[0] + 500 * direction[0], p[1] + 500 * direction[1])
+    # general position: the ray passes no vertex (a graze is either answer)
+    assume(all(LineString([p, far]).distance(Point(v)) > 1e-3 for v in poly))
+    hit = LineString([p, far]).intersection(shape.exterior)
+    expected = math.inf if hit.is_empty else Point(p).distance(hit)
+    assert fence.distance_ahead(p, direction) == pytest.approx(expected, abs=1e-6)
