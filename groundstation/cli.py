@@ -23,6 +23,7 @@ COMMANDS = [
     "groundstation.cmd_fleet",
     "groundstation.cmd_network",
     "groundstation.cmd_plan_path",
+    "groundstation.cmd_safety",
 ]
 
 
