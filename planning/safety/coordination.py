@@ -21,8 +21,9 @@ and the others yield.
   is not safe either (equipment coming at the worker) the worker's timing is searched in
   the path-time plane with stepping back allowed. O(N · G) for N samples and G steps.
 
-Bodies are tested with their disc covers (:func:`planning.safety.bodies.cover`) grown by a
-small margin, so footprints never overlap at any step.
+Bodies keep ``margin`` apart: exactly when one of the two is a disc (a worker, a hook), by
+their disc covers (:func:`planning.safety.bodies.cover`) when both are rectangles, so
+footprints never overlap at any step.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planning.safety import bodies as B
 from planning.safety.bodies import Shape, cover
 
 __all__ = ["Site", "Track", "coordinate", "velocity_tuning"]
@@ -85,19 +87,6 @@ class Site:
         self.tracks[track.body] = track
         return track
 
-    def discs_at(self, step: int, exclude: frozenset[str] = frozenset()) -> tuple[np.ndarray, np.ndarray]:
-        """Centres (M, 2) and radii (M,) of the discs of every committed body present at ``step``."""
-        cs, rs = [], []
-        for t in self.tracks.values():
-            if t.body in exclude or not t.present(step):
-                continue
-            c, r = cover(t.shape, t.pose(step)[None], self.margin)
-            cs.append(c[0])
-            rs.append(np.full(c.shape[1], r))
-        if not cs:
-            return np.zeros((0, 2)), np.zeros(0)
-        return np.concatenate(cs), np.concatenate(rs)
-
     def commit(self, body: str, t0: int, poses: list) -> None:
         """Poses (or None = absent) for steps t0, t0+1, ... replace the body's plan from t0."""
         tr = self.tracks[body]
@@ -121,23 +110,39 @@ class Site:
         tr.death = step if tr.poses else tr.birth
 
 
+def _overlap(a: Shape, pa: np.ndarray, b: Shape, pb: np.ndarray, margin: float) -> np.ndarray:
+    """(Na, Nb) True where body a at pose pa[i] comes within ``margin`` of body b at pb[j].
+
+    Exact when either body is a disc (point-to-footprint distance), by the disc covers of
+    both rectangles otherwise (conservative).
+    """
+    if b.is_disc:
+        return B.distances(a, pa, pb[:, :2]).T < b.length + margin
+    if a.is_disc:
+        return B.distances(b, pb, pa[:, :2]) < a.length + margin
+    ca, ra = cover(a, pa)
+    cb, rb = cover(b, pb)
+    d = np.linalg.norm(ca[:, None, :, None, :] - cb[None, :, None, :, :], axis=-1)
+    return (d < ra + rb + margin).any(axis=(2, 3))
+
+
 class _Free:
     """Which samples of one body's path are clear of the committed bodies, per step (cached)."""
 
     def __init__(self, site: Site, t0: int, shape: Shape, path: np.ndarray, exclude: frozenset[str]):
         self.site, self.t0, self.exclude = site, t0, exclude
-        self.centres, self.r = cover(shape, path, site.margin)
+        self.shape, self.path = shape, np.asarray(path, float)
+        self.others = [t for t in site.tracks.values() if t.body not in exclude]
         self.cache: dict[int, np.ndarray] = {}
 
     def __call__(self, g: int) -> np.ndarray:
         v = self.cache.get(g)
         if v is None:
-            oc, orad = self.site.discs_at(self.t0 + g, self.exclude)
-            if len(orad) == 0:
-                v = np.ones(len(self.centres), bool)
-            else:
-                d = np.linalg.norm(self.centres[:, :, None, :] - oc[None, None, :, :], axis=-1)
-                v = (d >= self.r + orad[None, None, :]).all(axis=(1, 2))
+            step = self.t0 + g
+            v = np.ones(len(self.path), bool)
+            for t in self.others:
+                if t.present(step):
+                    v &= ~_overlap(self.shape, self.path, t.shape, t.pose(step)[None], self.site.margin)[:, 0]
             self.cache[g] = v
         return v
 
@@ -150,10 +155,7 @@ def _static_after(site: Site, t0: int, exclude: frozenset[str]) -> int:
 
 
 def _pair_conflicts(site: Site, a_shape: Shape, a: np.ndarray, b_shape: Shape, b: np.ndarray) -> np.ndarray:
-    ca, ra = cover(a_shape, a, site.margin)
-    cb, rb = cover(b_shape, b, site.margin)
-    d = np.linalg.norm(ca[:, None, :, None, :] - cb[None, :, None, :, :], axis=-1)
-    return (d < ra + rb).any(axis=(2, 3))
+    return _overlap(a_shape, np.asarray(a, float), b_shape, np.asarray(b, float), site.margin)
 
 
 @dataclass(frozen=True)
@@ -272,8 +274,9 @@ def velocity_tuning(site: Site, t0: int, body: str, path: np.ndarray, max_steps:
     free = _Free(site, t0, shape, path, frozenset([body]))
     n = len(path) - 1
     static = _static_after(site, t0, frozenset([body]))
-    idx = [ABSENT]
-    a, g = ABSENT, 0
+    a = 0 if free(0)[0] else ABSENT  # step in at once when the start is clear
+    idx = [a]
+    g = 0
     while a != n and g < max_steps:
         f = free(min(g + 1, static))
         if a == ABSENT:
