@@ -5,9 +5,10 @@
    plans (a fresh memo per plan) — the ratio is what sharing the paths, roadmaps and queue
    simulations across plans buys.
 2. A 10-activity graph (three chains of 4, 4 and 2 activities: 10!/(4!·4!·2!) = 3150 orders)
-   with a limit of 1000 plans, run in this process, on 2 local processes and on a 2-worker
-   dask.distributed LocalCluster on loopback; the speed-up is the 1-process time over the
-   others, and the tables must be equal.
+   with a limit of 1000 plans cut into the same 8 tasks, run in this process, on 2 local
+   processes and on a 2-worker dask.distributed LocalCluster on loopback (both started
+   before the clock); the speed-up is the 1-process time over the others, and the tables
+   must be equal.
 3. Peak resident memory of this process and of its children (ru_maxrss).
 
     python benchmarks/bench_safety.py [--quick]
@@ -32,6 +33,9 @@ except ImportError:  # run from the repository root
     from common import row
 
 
+TASKS = 8
+
+
 def builtin(name: str):
     with open(str(files("planning.safety") / "data" / f"{name}.toml"), "rb") as fh:
         return parse_scenario(tomllib.load(fh))
@@ -43,7 +47,7 @@ def ten_activities():
     chains = (("a", 4, 10.0), ("b", 4, 30.0), ("c", 2, 50.0))
     for prefix, n, y in chains:
         for k in range(n):
-            acts.append({"name": f"{prefix}{k + 1}", "parents": [f"{prefix}{k}"] if k else [], "amount": 10.0,
+            acts.append({"name": f"{prefix}{k + 1}", "parents": [f"{prefix}{k}"] if k else [], "amount": 20.0,
                          "equipment": [{"type": "truck", "speed": 4.0, "capacity": 10.0, "load_time": 5.0,
                                         "dump_time": 5.0, "load": [20.0 + 4 * k, y], "dump": [80.0 - 4 * k, y]}]})
     return parse_scenario({"name": "ten", "site": {"boundary": [[0, 0], [100, 0], [100, 60], [0, 60]]},
@@ -88,14 +92,16 @@ def main(quick: bool = False) -> None:
     limit = 100 if quick else 1000
     plans = list(make_plans(ten.graph, limit))
     print(f"  10-activity graph: {total} orders, {len(plans)} simulated")
+    # the same cut into tasks everywhere (each task memoises alone), so only the workers differ
     t0 = time.perf_counter()
-    one = run_plans(ten, plans, ("original",))
+    one = run_plans(ten, plans, ("original",), tasks=TASKS)
     t1 = time.perf_counter() - t0
     row("1 process, seconds per plan", t1 / len(plans), "s")
     submit, pool = pool_submit(2)
     try:
+        list(pool.map(abs, [1, 2]))  # workers up before the clock starts, as the dask cluster is
         t0 = time.perf_counter()
-        two = run_plans(ten, plans, ("original",), submit=submit, tasks=4)
+        two = run_plans(ten, plans, ("original",), submit=submit, tasks=TASKS)
         t2 = time.perf_counter() - t0
     finally:
         pool.shutdown()
@@ -110,7 +116,7 @@ def main(quick: bool = False) -> None:
                 yield fut.result()
 
         t0 = time.perf_counter()
-        three = run_plans(ten, plans, ("original",), submit=dsubmit, tasks=4)
+        three = run_plans(ten, plans, ("original",), submit=dsubmit, tasks=TASKS)
         t3 = time.perf_counter() - t0
     row("2-worker dask cluster, seconds per plan", t3 / len(plans), "s", reference=t1 / len(plans))
     print(f"  tables equal: {table(one) == table(two) == table(three)}")

@@ -341,10 +341,10 @@ def check_places(sc: Scenario) -> None:
                 pt = shapely.Point(p[0], p[1])
                 if not sc.boundary.covers(pt):
                     raise SightlinkError(f"{what}: {key} place ({p[0]:g}, {p[1]:g}) is outside the site")
+                if e.type == "crane" and key != "base":
+                    continue  # a hook loads and dumps in the air, above buildings
                 for o in initial:
-                    if o.polygon.intersects(pt) and key != "base":
-                        if e.type == "crane":  # a hook works above buildings
-                            continue
+                    if o.polygon.intersects(pt):
                         raise SightlinkError(f"{what}: {key} place ({p[0]:g}, {p[1]:g}) lies inside obstacle {o.name!r}")
     for w in sc.workers:
         for key, p in (("start", w.start), ("goal", w.goal)):

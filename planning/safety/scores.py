@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning.errors import BadParameter, SightlinkError
+from planning.errors import BadParameter, SightlinkError, TooLarge
 
 __all__ = ["Choice", "Figures", "PlanScore", "cell_risk", "choose_plan", "dominates", "pair_term", "risk_grid",
            "speed_risk"]
@@ -77,7 +77,6 @@ def risk_grid(bounds: tuple[float, float, float, float], size: float, blocked_fn
     x0, y0, x1, y1 = bounds
     nx, ny = max(1, math.ceil((x1 - x0) / size)), max(1, math.ceil((y1 - y0) / size))
     if nx * ny > max_cells:
-        from planning.errors import TooLarge
         raise TooLarge("grid cells", nx * ny, max_cells, parameter="max_cells", hint="use a coarser grid")
     xs = x0 + (np.arange(nx) + 0.5) * size
     ys = y0 + (np.arange(ny) + 0.5) * size
