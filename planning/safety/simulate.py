@@ -16,7 +16,9 @@ The event scheduler (Algorithm 8)
     same step are coordinated together by A* in their coordination space (§4.8) against
     everything already committed, and the unit's process sleeps until its event ends.
     Workers (MotionPlannerWorker) walk the shortest path of the Voronoi roadmap
-    (Algorithm 9) from their start to their goal, timed by velocity tuning (Algorithm 10).
+    (Algorithm 9) from their start to their goal, timed by velocity tuning (Algorithm 10);
+    when it cannot be walked safely from now on (equipment parked on it), the next shortest
+    of the first three is tried, and failing all the worker waits at the start and retries.
     A unit that cannot be scheduled holds its place and tries again a few steps later;
     equipment enters the site at its first place when that place is clear. The queue fails
     when it is not done within t_th (``max_time``).
