@@ -154,17 +154,31 @@ def run(args) -> int:
     return run_all(args, sc)
 
 
+def _count(sc):
+    """The exact number of plans, or None when the graph is too large to count."""
+    from planning.errors import TooLarge
+    from planning.safety import count_orders
+
+    try:
+        return count_orders(sc.graph)
+    except TooLarge:
+        return None
+
+
 def run_list(args, sc) -> int:
-    from planning.safety import count_orders, make_plans
+    from planning.safety import make_plans
 
     plans = list(make_plans(sc.graph, args.limit))
-    total = count_orders(sc.graph)
+    total = _count(sc)
     if args.json:
         print(json.dumps({"scenario": sc.name, "count": total, "listed": len(plans), "limit": args.limit,
                           "plans": [{"plan": p.name, "order": list(p.order), "queues": [list(q) for q in p.queues]}
                                     for p in plans]}, indent=2))
         return 0
-    print(f"{sc.name}: {total} plan{'s' if total != 1 else ''}" + (f", first {len(plans)} listed" if len(plans) < total else ""))
+    if total is None:
+        print(f"{sc.name}: too many activities to count the plans; first {len(plans)} listed")
+    else:
+        print(f"{sc.name}: {total} plan{'s' if total != 1 else ''}" + (f", first {len(plans)} listed" if len(plans) < total else ""))
     for p in plans:
         print(f"  {p.name:>6}  {' -> '.join(p.order):<40}  queues " + " | ".join("+".join(q) for q in p.queues))
     return 0
@@ -202,9 +216,9 @@ def _submitter(args):
 
 
 def run_all(args, sc) -> int:
-    from planning.safety import choose, count_orders, make_plans, run_plans, variants_of
+    from planning.safety import choose, make_plans, run_plans, variants_of
 
-    total = count_orders(sc.graph)
+    total = _count(sc)
     plans = list(make_plans(sc.graph, args.limit))
     kinds = variants_of(sc, args.variants)
     submit, tasks, close = _submitter(args)
@@ -273,7 +287,7 @@ def _print_choice(choice) -> None:
 
 
 def _print_table(sc, total, plans, results, choice) -> None:
-    print(f"{sc.name}: {total} plans, {len(plans)} simulated")
+    print(f"{sc.name}: {total if total is not None else 'uncounted'} plans, {len(plans)} simulated")
     for r in results:
         if not r.feasible:
             print(f"  {r.name:<22} infeasible: {r.reason}")
