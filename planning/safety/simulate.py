@@ -7,7 +7,7 @@ Event scheduling models (§4.3.3, eq. 4.3-4.5)
     return), a crane E^CP = {L, RO, D} (load - rotate - dump, rotating back empty);
     f_z(L) takes min(capacity, work left) from the activity, f_η(L) = H when something
     was loaded, f_η(D) = R while work is left, and a unit with nothing left to do returns
-    the Null event and leaves the site.
+    the Null event and leaves the site. The event lists EL^v are SimPy's event queue.
 
 The event scheduler (Algorithm 8)
     Each equipment unit and each worker is a SimPy process; SimPy's clock counts steps of
