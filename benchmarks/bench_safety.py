@@ -94,14 +94,14 @@ def main(quick: bool = False) -> None:
     print(f"  10-activity graph: {total} orders, {len(plans)} simulated")
     # the same cut into tasks everywhere (each task memoises alone), so only the workers differ
     t0 = time.perf_counter()
-    one = run_plans(ten, plans, ("original",), tasks=TASKS)
+    one = run_plans(ten, plans, ("original",), tasks=TASKS, detail=False)
     t1 = time.perf_counter() - t0
     row("1 process, seconds per plan", t1 / len(plans), "s")
     submit, pool = pool_submit(2)
     try:
         list(pool.map(abs, [1, 2]))  # workers up before the clock starts, as the dask cluster is
         t0 = time.perf_counter()
-        two = run_plans(ten, plans, ("original",), submit=submit, tasks=TASKS)
+        two = run_plans(ten, plans, ("original",), submit=submit, tasks=TASKS, detail=False)
         t2 = time.perf_counter() - t0
     finally:
         pool.shutdown()
@@ -116,7 +116,7 @@ def main(quick: bool = False) -> None:
                 yield fut.result()
 
         t0 = time.perf_counter()
-        three = run_plans(ten, plans, ("original",), submit=dsubmit, tasks=TASKS)
+        three = run_plans(ten, plans, ("original",), submit=dsubmit, tasks=TASKS, detail=False)
         t3 = time.perf_counter() - t0
     row("2-worker dask cluster, seconds per plan", t3 / len(plans), "s", reference=t1 / len(plans))
     print(f"  tables equal: {table(one) == table(two) == table(three)}")

@@ -224,7 +224,7 @@ def run_all(args, sc) -> int:
     submit, tasks, close = _submitter(args)
     bar = _Progress("plans")
     try:
-        results = run_plans(sc, plans, kinds, submit=submit, tasks=tasks, progress=bar)
+        results = run_plans(sc, plans, kinds, submit=submit, tasks=tasks, detail=bool(args.report), progress=bar)
     finally:
         bar.close()
         close()

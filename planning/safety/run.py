@@ -35,6 +35,7 @@ class Task:
     plans: tuple[Plan, ...]
     kinds: tuple[str, ...]
     keep_tracks: bool = False
+    detail: bool = True  # keep per-queue series and heatmaps (pictures); False: the figures alone
 
 
 def variants_of(sc: Scenario, with_variants: bool) -> tuple[str, ...]:
@@ -61,21 +62,24 @@ def evaluate(task: Task) -> list[PlanResult]:
                     r = replace(r, risk=risk)
             done[kind] = r
             out.append(r)
+    if not task.detail:  # less to send back from a worker
+        out = [replace(r, queue_results=(), grid=None) for r in out]
     return out
 
 
 def run_plans(sc: Scenario, plans: Iterable[Plan], kinds: Sequence[str], *,
-              submit: Callable = map, tasks: int = 1, keep_tracks: bool = False,
+              submit: Callable = map, tasks: int = 1, keep_tracks: bool = False, detail: bool = True,
               progress: Callable[[int, int], None] | None = None) -> list[PlanResult]:
     """All plans × variants, cut into about ``tasks`` tasks run by ``submit(evaluate, tasks)``.
 
     ``submit`` returns an iterable of per-task result lists, in any order; ``progress(done,
-    total)`` is called as plans complete. The results come back in plan order, then variant order.
+    total)`` is called as plans complete; ``detail=False`` drops the per-queue series and
+    heatmaps (only pictures need them). The results come back in plan order, then variant order.
     """
     plans = list(plans)
     n = len(plans)
     size = max(1, math.ceil(n / max(1, tasks)))
-    work = [Task(sc, tuple(plans[i:i + size]), tuple(kinds), keep_tracks) for i in range(0, n, size)]
+    work = [Task(sc, tuple(plans[i:i + size]), tuple(kinds), keep_tracks, detail) for i in range(0, n, size)]
     results: list[PlanResult] = []
     done = 0
     for chunk in submit(evaluate, work):
