@@ -217,8 +217,12 @@ def _astar(site: Site, t0: int, reqs: list[Request], max_nodes: int, max_steps: 
                 return None
             continue
         for d in combos:
+            if g >= static and not any(d):
+                continue  # nothing moves any more: waiting changes nothing
             nk = tuple(min(ki + di, ni) for ki, di, ni in zip(k, d, n))
-            if any(ki < ABSENT for ki in nk) or any(k[i] == n[i] and nk[i] != n[i] for i in range(m)):
+            if nk == k and any(d):
+                continue  # the same as waiting
+            if allow_back and (any(ki < ABSENT for ki in nk) or any(k[i] == n[i] != nk[i] for i in range(m))):
                 continue
             key = (nk, min(g + 1, static))
             if key in parent or not ok(nk, g + 1):
