@@ -258,14 +258,25 @@ def _num(v: float):
     return None if v is None or (isinstance(v, float) and math.isnan(v)) else v
 
 
+def _same_as(results) -> dict:
+    """Each result's first earlier result with the same queues (as sets) and variant: they simulate alike."""
+    first: dict = {}
+    out = {}
+    for r in results:
+        key = (r.variant, tuple(frozenset(q) for q in r.queues))
+        out[r.name] = first.setdefault(key, r.name)
+    return {k: (v if v != k else None) for k, v in out.items()}
+
+
 def _as_json(sc, total, plans, kinds, results, choice) -> dict:
+    same = _same_as(results)
     return {
         "scenario": sc.name, "orders": total, "evaluated": len(plans), "variants": list(kinds),
         "plans": [{"plan": r.name, "order_of": r.plan, "variant": r.variant, "order": list(r.order),
                    "queues": [list(q) for q in r.queues], "feasible": r.feasible, "reason": r.reason,
                    "cost": _num(r.cost), "risk": _num(r.risk), "risk_simulated": _num(r.risk_simulated),
                    "mean_risk": _num(r.mean_risk), "std_risk": _num(r.std_risk), "duration": _num(r.duration),
-                   "units": r.units} for r in results],
+                   "units": r.units, "same_as": same[r.name]} for r in results],
         "selection": choice.as_dict() if choice else None,
     }
 
@@ -288,6 +299,9 @@ def _print_choice(choice) -> None:
 
 def _print_table(sc, total, plans, results, choice) -> None:
     print(f"{sc.name}: {total if total is not None else 'uncounted'} plans, {len(plans)} simulated")
+    same = {k: v for k, v in _same_as(results).items() if v}
+    if same:
+        print("  same queues, same figures: " + ", ".join(f"{k} = {v}" for k, v in same.items()))
     for r in results:
         if not r.feasible:
             print(f"  {r.name:<22} infeasible: {r.reason}")

@@ -161,6 +161,8 @@ def test_full_run_json_and_report(tmp_path):
     speed = next(p for p in out["plans"] if p["plan"] == "P1-speed")
     orig = next(p for p in out["plans"] if p["plan"] == "P1")
     assert speed["duration"] < orig["duration"]
+    p2 = next(p for p in out["plans"] if p["plan"] == "P2")  # found+road vs road+found: one queue
+    assert p2["same_as"] == "P1" and orig["same_as"] is None
     assert speed["risk"] == pytest.approx(orig["risk"] + 0.01 * 1.5**4)  # the speed-risk relation
     html = (tmp_path / "rep" / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 2 and "Table 4.1" in html
