@@ -40,6 +40,14 @@ Bodies and their largest encodings (body / whole frame):
         initiator, round, roster digest, kind, subtree messages, subtree bytes, bitmap
     ValidityReport (9) <H I H B H I I + missing bitmap      19 + ≤ 21 / ≤ 66 bytes
         initiator, round, roster digest, valid, messages, bytes, duration ms, bitmap
+    AuctionCall   (10) <H I H H H                           12 / 38 bytes
+        auctioneer, event, unit, roster digest, bid window ms
+    AuctionBid    (11) <H I H B f                           13 / 39 bytes
+        auctioneer, event, unit, can help, cost (float32 metres)
+    AuctionAward  (12) <H I H B H f H                       17 / 43 bytes
+        auctioneer, event, unit, kind, winner, cost, answer window ms
+    AuctionAnswer (13) <H I H B                             9 / 35 bytes
+        auctioneer, event, unit, accept
 
 Coordinates travel as float32 (≈ 1 mm resolution at 10 km from the origin); `decode` returns
 the float32 value. A relocation order with more than WAYPOINTS_PER_PART waypoints is split
@@ -63,6 +71,7 @@ from comms.messages import (
     ProgressStatus, RefusalReason, RelocationOrder, ReplyKind, UnitBeacon, ValidityQuery, ValidityReply,
     ValidityReport, VehicleState,
 )
+from comms.messages import AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind
 
 log = logging.getLogger(__name__)
 
@@ -493,3 +502,77 @@ class Reassembler:
             log.info("order %d from %d: parts never all arrived", key[1], key[0])
             del self._pending[key]
 
+
+# ---------------------------------------------------------------- repair auction (types 10-13)
+
+
+_CALL = struct.Struct("<HIHHH")
+_BID = struct.Struct("<HIHBf")
+_AWARD = struct.Struct("<HIHBHfH")
+_ANSWER = struct.Struct("<HIHB")
+
+
+def _event_head(m) -> tuple[int, int, int]:
+    return (_check_uint(m.auctioneer, 16, "auctioneer"), _check_uint(m.event, 32, "event"),
+            _check_uint(m.unit, 16, "unit"))
+
+
+def _encode_call(m: AuctionCall) -> bytes:
+    return _CALL.pack(*_event_head(m), _check_uint(m.roster_digest, 16, "roster digest"),
+                      _check_uint(m.bid_ms, 16, "bid window"))
+
+
+def _encode_bid(m: AuctionBid) -> bytes:
+    cost = _f32(m.cost, "cost") if m.can_help else 0.0
+    if cost < 0:
+        raise CodecError(f"cost must be >= 0, got {m.cost!r}")
+    return _BID.pack(*_event_head(m), int(bool(m.can_help)), cost)
+
+
+def _encode_award(m: AuctionAward) -> bytes:
+    cost = _f32(m.cost, "cost")
+    return _AWARD.pack(*_event_head(m), int(AwardKind(m.kind)), _check_uint(m.winner, 16, "winner"), cost,
+                       _check_uint(m.answer_ms, 16, "answer window"))
+
+
+def _encode_answer(m: AuctionAnswer) -> bytes:
+    return _ANSWER.pack(*_event_head(m), int(bool(m.accept)))
+
+
+def _decode_call(body: bytes) -> AuctionCall | Rejection:
+    if (r := _need(body, _CALL.size, "auction call")) is not None:
+        return r
+    return AuctionCall(*_CALL.unpack(body))
+
+
+def _decode_bid(body: bytes) -> AuctionBid | Rejection:
+    if (r := _need(body, _BID.size, "auction bid")) is not None:
+        return r
+    auctioneer, event, unit, can_help, cost = _BID.unpack(body)
+    if can_help > 1 or not math.isfinite(cost) or cost < 0:
+        return _bad("auction bid: field out of range")
+    return AuctionBid(auctioneer, event, unit, bool(can_help), cost)
+
+
+def _decode_award(body: bytes) -> AuctionAward | Rejection:
+    if (r := _need(body, _AWARD.size, "auction award")) is not None:
+        return r
+    auctioneer, event, unit, kind, winner, cost, answer_ms = _AWARD.unpack(body)
+    if kind not in AwardKind._value2member_map_ or not math.isfinite(cost):
+        return _bad("auction award: field out of range")
+    return AuctionAward(auctioneer, event, unit, AwardKind(kind), winner, cost, answer_ms)
+
+
+def _decode_answer(body: bytes) -> AuctionAnswer | Rejection:
+    if (r := _need(body, _ANSWER.size, "auction answer")) is not None:
+        return r
+    auctioneer, event, unit, accept = _ANSWER.unpack(body)
+    if accept > 1:
+        return _bad("auction answer: accept flag out of range")
+    return AuctionAnswer(auctioneer, event, unit, bool(accept))
+
+
+TYPE_CODES.update({AuctionCall: 10, AuctionBid: 11, AuctionAward: 12, AuctionAnswer: 13})
+_TYPES.update({code: cls for cls, code in TYPE_CODES.items()})
+_ENCODERS.update({10: _encode_call, 11: _encode_bid, 12: _encode_award, 13: _encode_answer})
+_DECODERS.update({10: _decode_call, 11: _decode_bid, 12: _decode_award, 13: _decode_answer})

@@ -248,6 +248,70 @@ class ValidityReport:
     duration_ms: int
 
 
+
+# ------------------------------------------------------------------ repair auction (comms.auction)
+#: `AuctionCall.unit` of an event that only rejoins the relay network (no unit to serve)
+NO_UNIT = 0xFFFF
+#: `AuctionAward.winner` when there is none
+NO_WINNER = 0xFFFF
+
+
+class AwardKind(enum.IntEnum):
+    """What an `AuctionAward` says."""
+
+    AWARDED = 0  # `winner` drives the path it bid; nobody else moves for this event
+    GROUND_STATION = 1  # no rover can help: the ground station is asked for a placement
+    CANCELLED = 2  # an auctioneer of lower id runs an auction for the same unit
+
+
+@dataclass(frozen=True)
+class AuctionCall:
+    """Auctioneer `auctioneer` opens event `event` for repairing `unit`: bid within `bid_ms`."""
+
+    auctioneer: int
+    event: int
+    unit: int
+    roster_digest: int
+    bid_ms: int
+
+
+@dataclass(frozen=True)
+class AuctionBid:
+    """A rover's bid for an event: `cost` (metres of path) when `can_help`, else no offer."""
+
+    auctioneer: int
+    event: int
+    unit: int
+    can_help: bool
+    cost: float = 0.0
+
+
+@dataclass(frozen=True)
+class AuctionAward:
+    """The auctioneer's decision for an event; `winner` is NO_WINNER unless AWARDED. The winner
+    answers within `answer_ms` with an `AuctionAnswer`."""
+
+    auctioneer: int
+    event: int
+    unit: int
+    kind: AwardKind
+    winner: int = NO_WINNER
+    cost: float = 0.0
+    answer_ms: int = 0
+
+
+@dataclass(frozen=True)
+class AuctionAnswer:
+    """The winner's confirmation (`accept`) or refusal of an award (it holds another one)."""
+
+    auctioneer: int
+    event: int
+    unit: int
+    accept: bool
+
+
+AuctionMessage = AuctionCall | AuctionBid | AuctionAward | AuctionAnswer
+
 Message = (VehicleState | UnitBeacon | OrderPart | OrderAck | OrderProgress | OrderRefusal
            | ValidityQuery | ValidityReply | ValidityReport)
 
@@ -256,3 +320,6 @@ __all__ = [
     "OrderAck", "ProgressStatus", "OrderProgress", "RefusalReason", "OrderRefusal", "Message",
     "ReplyKind", "ValidityQuery", "ValidityReply", "ValidityReport",
 ]
+Message = Message | AuctionMessage
+__all__ += ["NO_UNIT", "NO_WINNER", "AwardKind", "AuctionCall", "AuctionBid", "AuctionAward", "AuctionAnswer",
+            "AuctionMessage"]

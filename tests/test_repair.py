@@ -78,6 +78,7 @@ def grid_points(world, step):
     return pts[world.contains(pts)]
 
 
+@pytest.mark.slow
 def test_the_cut_vertex_does_not_bid_and_the_others_bid_valid_paths():
     world, vehicles, units = cut_world()
     check = check_network(world, vehicles, units)
