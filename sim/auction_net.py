@@ -5,7 +5,9 @@ modelled, not run: every `round_period_s` each live vehicle decides on the units
 unrepaired, over a network of the live vehicles from which every other one is missing with
 probability `loss` (a lost answer shrinks a round's coverage, `comms.protocol`), so
 auctioneers disagree exactly when rounds do. Frames take a random latency and each copy is
-lost with probability `loss` (a broadcast independently per receiver). A bid takes a random
+lost with probability `loss` (a broadcast independently per receiver); with `bitrate` set
+they share one radio channel as in `sim.validity_net` (air time as
+`comms.xbee_transport.air_time` accounts it, one frame at a time). A bid takes a random
 time to compute (the car-like planner); a winner drives for cost / speed and then the unit
 counts as repaired. Vehicles can die at given times: from then on they neither send nor
 receive nor finish a drive. Used by the auction's tests.
@@ -21,6 +23,7 @@ from dataclasses import dataclass
 from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send
 from comms.codec import TAG_SIZE, encode
 from comms.protocol import Roster
+from comms.xbee_transport import PUBLISH_HEADER, air_time
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class AuctionRun:
     messages: int
     bytes_sent: int
     lost: int
+    air_time_s: float = 0.0
 
     def movers(self, event: tuple[int, int]) -> set[int]:
         return {m.vehicle for m in self.moves if m.event == event}
@@ -60,7 +64,8 @@ def run_auctions(roster: Roster, costs: Mapping[tuple[int, int], float | None], 
                  params: AuctionParams | None = None, *, loss: float = 0.0,
                  latency_s: tuple[float, float] = (0.002, 0.020), bid_delay_s: tuple[float, float] = (0.05, 0.4),
                  round_period_s: float = 2.0, deaths: Mapping[int, float] | None = None,
-                 horizon_s: float = 60.0, rng: random.Random | None = None) -> AuctionRun:
+                 horizon_s: float = 60.0, bitrate: float | None = None,
+                 rng: random.Random | None = None) -> AuctionRun:
     """Auctions for the `missing` units until all are repaired or `horizon_s` passes.
 
     `costs[(vehicle, unit)]` is what vehicle would bid for unit (None or absent: cannot help).
@@ -72,7 +77,8 @@ def run_auctions(roster: Roster, costs: Mapping[tuple[int, int], float | None], 
     todo = set(missing)
     events: list[tuple[float, int, str, int, object]] = []
     order = 0
-    counts = {"messages": 0, "bytes": 0, "lost": 0}
+    counts = {"messages": 0, "bytes": 0, "lost": 0, "air": 0.0}
+    channel_free = 0.0
     moves: list[MoveRecord] = []
     outcomes: list[tuple[float, Outcome]] = []
     repaired: dict[int, float] = {}
@@ -87,17 +93,24 @@ def run_auctions(roster: Roster, costs: Mapping[tuple[int, int], float | None], 
         heapq.heappush(events, (t, order, kind, v, payload))
 
     def emit(t: float, v: int, outputs) -> None:
+        nonlocal channel_free
         for out in outputs:
             if isinstance(out, Send):
                 size = len(encode(out.message, v, 0, 0)) + TAG_SIZE
                 counts["messages"] += 1
                 counts["bytes"] += size
+                sent = t
+                if bitrate is not None:
+                    air = air_time(size + PUBLISH_HEADER.size, bitrate, unicast=out.to is not None)
+                    sent = max(t, channel_free) + air
+                    channel_free = sent
+                    counts["air"] += air
                 receivers = [w for w in roster.vehicles if w != v] if out.to is None else [out.to]
                 for w in receivers:
                     if rng.random() < loss:
                         counts["lost"] += 1
                         continue
-                    push(t + rng.uniform(*latency_s), "msg", w, (v, out.message))
+                    push(sent + rng.uniform(*latency_s), "msg", w, (v, out.message))
             elif isinstance(out, NeedBid):
                 push(t + rng.uniform(*bid_delay_s), "bid", v, out)
             elif isinstance(out, Move):
@@ -150,4 +163,5 @@ def run_auctions(roster: Roster, costs: Mapping[tuple[int, int], float | None], 
             del scheduled[v]
             emit(t, v, node.tick(t))
         wake(t, v)
-    return AuctionRun(tuple(moves), tuple(outcomes), repaired, counts["messages"], counts["bytes"], counts["lost"])
+    return AuctionRun(tuple(moves), tuple(outcomes), repaired, counts["messages"], counts["bytes"], counts["lost"],
+                      counts["air"])

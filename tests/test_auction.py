@@ -49,6 +49,15 @@ def test_without_loss_the_lowest_bid_wins_and_ties_go_to_the_lower_id():
         assert run.repaired == {10: pytest.approx(run.moves[0].time + 12.0)}
 
 
+def test_on_a_shared_radio_channel_the_auction_takes_air_time_and_still_picks_the_lowest():
+    fast = run_auctions(ROSTER, COSTS, [10], rng=random.Random(3))
+    radio = run_auctions(ROSTER, COSTS, [10], bitrate=9600, rng=random.Random(3))
+    assert [m.vehicle for m in radio.moves] == [2]
+    assert radio.air_time_s > 0 and fast.air_time_s == 0
+    # at 9600 bit/s every frame of an event queues on one channel: the decision comes later
+    assert radio.outcomes[0][0] > fast.outcomes[0][0]
+
+
 def test_two_simultaneous_events_do_not_give_one_rover_two_awards():
     # vehicle 2 is cheapest for both units: it gets one, the other goes to the next bidder
     for seed in range(50):
