@@ -53,6 +53,16 @@ Like `comms.protocol`, the node reads no clock and does no I/O: `start`, `on_dis
 `NeedBid` (compute a bid and call `bid`), `Move` (this rover won: drive the bid's path) and,
 on the auctioneer, the `Outcome` to publish.
 
+On a rover (what a daemon wires up): subscribe to `vehicle/<me>/auction` (frames addressed
+to this rover: bids and answers to its events, forwarded awards) and `vehicle/*/auction_news`
+(calls and awards, broadcast by their auctioneer); send a `Send` with `to` set on
+`vehicle/<to>/auction`, one with `to` None on `vehicle/<me>/auction_news`. Feed every own
+`Decision` and every invalid `ValidityReport` through `disconnection` into `on_disconnected`;
+answer a `NeedBid` with `planning.repair.repair_bid` (in a worker thread, with `stop` at the
+`NeedBid`'s deadline) and pass its cost to `bid`, keeping the path; on `Move` drive that path
+(checked like any order) and call `finish` when the drive ends; publish every `Outcome`, and
+ask the ground station on "ground_station"; call `tick` at `next_wakeup()`.
+
 Complexity: per event, one call (plus repeats) broadcast, one bid per rover, one award (plus
 one per decline and repeats) and one answer: O(n) messages; O(n log n) work to rank bids.
 """
@@ -66,11 +76,12 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from comms.messages import (
-    NO_UNIT, AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AuctionMessage, AwardKind,
+    NO_UNIT, AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AuctionMessage, AwardKind, ValidityReport,
 )
-from comms.protocol import Roster
+from comms.protocol import Decision, Roster
 
-__all__ = ["AuctionParams", "EventKey", "Send", "NeedBid", "Move", "Outcome", "AuctionNode", "NO_UNIT"]
+__all__ = ["AuctionParams", "EventKey", "Send", "NeedBid", "Move", "Outcome", "AuctionNode", "NO_UNIT",
+           "disconnection"]
 
 #: an event's name: (auctioneer id, event number)
 EventKey = tuple[int, int]
@@ -141,6 +152,23 @@ class Outcome:
 
 
 Output = Send | NeedBid | Move | Outcome
+
+
+def disconnection(result: Decision | ValidityReport, roster: Roster) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(units seen by nobody, vehicles of the round's network) from a validity decision or a
+    published report; both empty for a valid state or a report on another roster."""
+    if result.valid:
+        return (), ()
+    if isinstance(result, Decision):
+        return tuple(result.missing_units), tuple(v for v in roster.vehicles if v in result.covered)
+    if result.roster_digest != roster.digest:
+        return (), ()
+    missing = roster.ids(result.missing)
+    if missing is None:
+        return (), ()
+    units = tuple(u for u in roster.units if u in missing)
+    # the initiator's network: every vehicle it did not report missing
+    return units, tuple(v for v in roster.vehicles if v not in missing)
 
 
 def _f32(x: float) -> float:

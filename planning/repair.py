@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 __all__ = ["RepairBid", "CarPath", "repair_bid", "plan_car_path"]
 
 #: why a vehicle does not bid (`RepairBid.reason`)
-REASONS = ("unit not disconnected", "no goal region", "no room for the clearance in the goal region",
+REASONS = ("nothing to repair", "no goal region", "no room for the clearance in the goal region",
            "start closer to an obstacle than the clearance", "no path found within the budget")
 
 

@@ -11,10 +11,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from comms import codec
-from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send
+from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
 from comms.messages import AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind
 from comms.protocol import Roster
 from sim.auction_net import run_auctions
+from sim.validity_net import run_round
 
 ROSTER = Roster((1, 2, 3, 4), (10, 11))
 #: vehicle 4 cannot help with unit 10; vehicles 2 and 3 tie on it
@@ -245,3 +246,19 @@ def test_bad_auction_fields_are_rejected_not_raised():
     assert isinstance(codec.decode(bytes(frame)), codec.Rejection)
     with pytest.raises(codec.CodecError):
         codec.encode(AuctionBid(1, 2, 3, True, math.inf), 1, 1, 1)
+
+
+def test_a_validity_round_names_the_units_and_the_network_that_elects_the_auctioneer():
+    # vehicles 1-2-3 see each other in a chain, vehicle 4 is out of reach; unit 11 seen by 3 only
+    views = {1: ({2}, set()), 2: ({1, 3}, set()), 3: ({2}, {11}), 4: (set(), set())}
+    decision = run_round(views, ROSTER, 2, rng=random.Random(0)).decision
+    assert not decision.valid
+    units, network = disconnection(decision, ROSTER)
+    assert units == (10,) and network == (1, 2, 3)
+    assert disconnection(decision.report(ROSTER), ROSTER) == (units, network)
+    # only the lowest id of the network opens an event
+    for v in ROSTER.vehicles:
+        out = AuctionNode(v, ROSTER).on_disconnected(units, network, 0.0)
+        assert bool(out) == (v == 1)
+    other = Roster((1, 2))
+    assert disconnection(decision.report(ROSTER), other) == ((), ())
