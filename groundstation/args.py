@@ -44,16 +44,18 @@ def nonnegative(text: str) -> float:
     return value
 
 
-def count(minimum: int = 0):
-    """An argparse type for a whole number >= `minimum`."""
+def count(minimum: int = 0, maximum: int = 10**9):
+    """An argparse type for a whole number in [`minimum`, `maximum`]."""
 
     def parse(text: str) -> int:
+        if len(text) > 20:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text[:20]!r}...")
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        if not minimum <= value <= maximum:
+            raise argparse.ArgumentTypeError(f"must be between {minimum} and {maximum:,}, got {value}")
         return value
 
     return parse
@@ -63,6 +65,8 @@ def _floats(text: str, n: int, form: str) -> list[float]:
     parts = text.split(",")
     if len(parts) != n:
         raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}")
+    if len(text) > 400:
+        raise argparse.ArgumentTypeError(f"expected {form}, got a {len(text)}-character value")
     try:
         values = [float(p) for p in parts]
     except ValueError:
@@ -70,3 +74,71 @@ def _floats(text: str, n: int, form: str) -> list[float]:
     if not all(math.isfinite(v) for v in values):
         raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
     return values
+
+
+# ------------------------------------------------------------------ limits and wording
+#: planning parameter -> the flag of this CLI that sets it
+FLAGS = {
+    "alpha": "--alpha", "gamma": "--gamma", "range": "--range", "pl0_db": "--pl0", "exponent": "--exponent",
+    "tx_power_dbm": "--tx-power", "antenna_gain_db": "--antenna-gain", "sensitivity_dbm": "--sensitivity",
+    "attenuation_db_per_m": "--attenuation", "step": "--grid", "grid_step": "--grid", "max_relays": "--relays",
+    "max_nodes": "--force", "max_vertices": "--max-vertices", "max_cells": "--max-vertices",
+    "max_bytes": "--max-memory", "memory": "--max-memory", "max_units": "--max-units",
+    "iterations": "--iterations", "max_iterations": "--iterations", "seed": "--seed", "vehicles": "--vehicles",
+}
+
+#: flags whose value is a number of bytes shown to the user in GiB
+_GIB_FLAGS = {"--max-memory"}
+
+
+def explain(exc: Exception) -> str:
+    """The one-line message of a planning error, worded in this CLI's flags.
+
+    `BadParameter` and `TooLarge` carry the planning parameter's name; the CLI says which
+    flag sets it (and, for a limit, which flag lifts it). Other errors keep their message.
+    """
+    from planning.errors import BadParameter, TooLarge
+
+    if isinstance(exc, TooLarge):
+        unit = f" {exc.unit}" if exc.unit else ""
+        est, lim = exc.estimate, exc.limit
+        if exc.unit == "bytes":
+            unit, est, lim = " GiB", est / 2**30, lim / 2**30
+        msg = f"{exc.quantity} would be {est:.4g}{unit}, over the limit of {lim:.4g}{unit}"
+        if exc.hint:
+            msg += f"; {exc.hint}"
+        flag = FLAGS.get(exc.parameter or "")
+        if flag == "--force":
+            msg += " (or pass --force to allow it)"
+        elif flag:
+            need = est if exc.unit != "bytes" else math.ceil(est * 100) / 100
+            msg += f" (or pass {flag} {need:.4g} to allow it)"
+        elif exc.parameter:
+            msg += f" (raise {exc.parameter} to allow it)"
+        return msg
+    if isinstance(exc, BadParameter) and exc.name in FLAGS:
+        return f"{FLAGS[exc.name]} must be {exc.requirement}, got {exc.value!r}"
+    return str(exc)
+
+
+def limit_flags(p, *, vertices: bool = True, memory: bool = False) -> None:
+    """Flags that lift the limits a command checks before it starts work."""
+    if vertices:
+        from_loaders = 200_000  # planning.loaders.MAX_VERTICES, not imported here to keep start-up short
+        p.add_argument("--max-vertices", type=count(1), default=from_loaders, metavar="N",
+                       help=f"refuse worlds of more than N vertices (default {from_loaders:,})")
+    if memory:
+        p.add_argument("--max-memory", type=gib, default=4 * 2**30, metavar="GIB",
+                       help="refuse work estimated to need more than GIB GiB of memory (default 4)")
+
+
+def gib(text: str) -> int:
+    """A positive number of GiB, returned in bytes."""
+    return int(positive(text) * 2**30)
+
+
+def world(spec: str, args) -> "World":  # noqa: F821 - planning.world.World, imported lazily
+    """The world `spec` with this command's limits."""
+    from planning.loaders import load_world
+
+    return load_world(spec, max_vertices=getattr(args, "max_vertices", 200_000))

@@ -20,16 +20,26 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation.args import count, number, point, positive
-from planning.errors import SightlinkError
+from groundstation.args import count, limit_flags, number, point, positive
+from groundstation.args import world as load_world
+from planning import inputs
+from planning.errors import BadParameter, SightlinkError, TooLarge
 
-_MODEL_DEFAULTS = {
-    "model": "los", "alpha": 1.0, "gamma": 10.0, "range": None, "pl0": 40.0, "exponent": 2.5,
-    "tx_power": 20.0, "antenna_gain": 4.0, "sensitivity": -100.0, "attenuation": 1.0,
+#: link-model flag (its `args` name) -> the `planning.linkmodel.LinkModel` field it sets
+MODEL_FLAGS = {
+    "model": "kind", "alpha": "alpha", "gamma": "gamma", "range": "range", "pl0": "pl0_db",
+    "exponent": "exponent", "tx_power": "tx_power_dbm", "antenna_gain": "antenna_gain_db",
+    "sensitivity": "sensitivity_dbm", "attenuation": "attenuation_db_per_m",
 }
 
 #: Algorithm 2 refuses to enumerate more relay sets than this
 ENUMERATE_LIMIT = 2_000_000
+
+#: most units of one relay tree (the exact solver's tables double with every unit)
+MAX_TREE_UNITS = 16
+
+#: most relays a command accepts (a chain of more relays than grid nodes cannot exist)
+MAX_RELAYS = 100_000
 
 
 def register(subparsers) -> None:
@@ -38,9 +48,10 @@ def register(subparsers) -> None:
                                           "save it, so that relay-chain answers any unit position quickly.")
     p.add_argument("world", help="world: built-in name or GeoJSON / map_server YAML file")
     p.add_argument("--operator", type=point, required=True, metavar="X,Y", help="operator position")
-    p.add_argument("--relays", type=count(0), required=True, metavar="M", help="most relays a chain may use")
+    p.add_argument("--relays", type=count(0, MAX_RELAYS), required=True, metavar="M", help="most relays a chain may use")
     _grid_flags(p)
     _model_flags(p)
+    limit_flags(p, memory=True)
     p.add_argument("--save", required=True, metavar="MAP.npz", help="where to write the map")
     p.add_argument("--json", action="store_true", help="print a JSON object")
     p.set_defaults(handler=run_map)
@@ -52,10 +63,11 @@ def register(subparsers) -> None:
     p.add_argument("--operator", type=point, metavar="X,Y", help="operator position (not needed with --map)")
     p.add_argument("--map", metavar="MAP.npz", help="a map saved by relay-map")
     p.add_argument("--unit", type=point, required=True, metavar="X,Y", help="unit position, anywhere in free space")
-    p.add_argument("--relays", type=count(0), required=True, metavar="K", help="most relays the chain may use")
+    p.add_argument("--relays", type=count(0, MAX_RELAYS), required=True, metavar="K", help="most relays the chain may use")
     _grid_flags(p)
     _model_flags(p)
     _output_flags(p)
+    limit_flags(p, memory=True)
     p.set_defaults(handler=run_chain)
 
     p = subparsers.add_parser("relay-tree", help="optimal relay tree from the operator to several units",
@@ -65,35 +77,46 @@ def register(subparsers) -> None:
     p.add_argument("--operator", type=point, required=True, metavar="X,Y", help="operator position (the root)")
     p.add_argument("--unit", type=point, action="append", required=True, metavar="X,Y",
                    help="a unit position; repeat for each unit")
-    p.add_argument("--relays", type=count(0), required=True, metavar="M", help="most relays the tree may use")
+    p.add_argument("--relays", type=count(0, MAX_RELAYS), required=True, metavar="M", help="most relays the tree may use")
     p.add_argument("--method", choices=("exact", "enumerate"), default="exact",
                    help="exact: subset DP (default); enumerate: Algorithm 2, small grids only")
     _grid_flags(p)
     _model_flags(p)
     _output_flags(p)
+    limit_flags(p, memory=True)
     p.set_defaults(handler=run_tree)
 
 
 def _grid_flags(p) -> None:
-    # STEP is checked by make_grid so that STEP <= 0 gets the project's one-line error
+    # STEP is checked where the grid is made, so that STEP <= 0 gets the project's one-line error
     p.add_argument("--grid", type=number, metavar="STEP",
                    help="grid cell side in metres (default: longer side of the world / 32)")
     p.add_argument("--force", action="store_true", help="allow grids over 200,000 nodes")
 
 
 def _model_flags(p) -> None:
+    from planning.linkmodel import LinkModel  # the defaults shown are the model's own
+
+    d = LinkModel()
     g = p.add_argument_group("link model")
-    g.add_argument("--model", choices=("los", "radio", "logdistance"), help="link cost model (default los)")
-    g.add_argument("--alpha", type=positive, metavar="A", help="free-space loss coefficient α (default 1)")
-    g.add_argument("--gamma", type=number, metavar="G", help="obstacle weight γ per metre, radio model (default 10)")
-    g.add_argument("--range", type=positive, metavar="METRES", help="no link at or beyond this distance (default none)")
-    g.add_argument("--pl0", type=number, metavar="DB", help="logdistance: loss at 1 m in dB (default 40)")
-    g.add_argument("--exponent", type=positive, metavar="N", help="logdistance: path-loss exponent n (default 2.5)")
-    g.add_argument("--tx-power", type=number, metavar="DBM", help="logdistance: transmit power dBm (default 20)")
-    g.add_argument("--antenna-gain", type=number, metavar="DB", help="logdistance: both antennas' gain dB (default 4)")
-    g.add_argument("--sensitivity", type=number, metavar="DBM", help="logdistance: receiver sensitivity dBm (default -100)")
+    g.add_argument("--model", choices=("los", "radio", "logdistance"), help=f"link cost model (default {d.kind})")
+    g.add_argument("--alpha", type=positive, metavar="A", help=f"free-space loss coefficient α (default {d.alpha:g})")
+    g.add_argument("--gamma", type=number, metavar="G",
+                   help=f"obstacle weight γ per metre, radio model (default {d.gamma:g})")
+    g.add_argument("--range", type=positive, metavar="METRES",
+                   help="no link at or beyond this distance (default none)")
+    g.add_argument("--pl0", type=number, metavar="DB", help=f"logdistance: loss at 1 m in dB (default {d.pl0_db:g})")
+    g.add_argument("--exponent", type=positive, metavar="N",
+                   help=f"logdistance: path-loss exponent n (default {d.exponent:g})")
+    g.add_argument("--tx-power", type=number, metavar="DBM",
+                   help=f"logdistance: transmit power dBm (default {d.tx_power_dbm:g})")
+    g.add_argument("--antenna-gain", type=number, metavar="DB",
+                   help=f"logdistance: both antennas' gain dB (default {d.antenna_gain_db:g})")
+    g.add_argument("--sensitivity", type=number, metavar="DBM",
+                   help=f"logdistance: receiver sensitivity dBm (default {d.sensitivity_dbm:g})")
     g.add_argument("--attenuation", type=number, metavar="DB_PER_M",
-                   help="logdistance: dB/m inside obstacles without attenuation_db_per_m (default 1)")
+                   help=f"logdistance: dB/m inside obstacles without attenuation_db_per_m "
+                        f"(default {d.attenuation_db_per_m:g})")
 
 
 def _output_flags(p) -> None:
@@ -103,16 +126,15 @@ def _output_flags(p) -> None:
 
 
 def _model_given(args) -> list[str]:
-    return [f"--{k.replace('_', '-')}" for k in _MODEL_DEFAULTS if getattr(args, k, None) is not None]
+    return [f"--{k.replace('_', '-')}" for k in MODEL_FLAGS if getattr(args, k, None) is not None]
 
 
-def _link_model(args):
+def link_model(args):
+    """The link model of the flags given; every other parameter keeps LinkModel's default."""
     from planning.linkmodel import LinkModel
 
-    v = {k: (getattr(args, k) if getattr(args, k) is not None else d) for k, d in _MODEL_DEFAULTS.items()}
-    return LinkModel(kind=v["model"], alpha=v["alpha"], gamma=v["gamma"], range=v["range"], pl0_db=v["pl0"],
-                     exponent=v["exponent"], tx_power_dbm=v["tx_power"], antenna_gain_db=v["antenna_gain"],
-                     sensitivity_dbm=v["sensitivity"], attenuation_db_per_m=v["attenuation"])
+    return LinkModel(**{field: getattr(args, flag) for flag, field in MODEL_FLAGS.items()
+                        if getattr(args, flag, None) is not None})
 
 
 class _Progress:
@@ -138,13 +160,51 @@ class _Progress:
             sys.stderr.flush()
 
 
+def _grid(args, world, max_relays: int, dense_pairs: bool = True):
+    """The grid of the flags, after estimating the memory the work on it needs.
+
+    The node count is estimated from the free share of the world's bounding box before the
+    grid is built; the estimate covers the grid itself, the (M+1) layers of distances and
+    parents, and the dense link-cost matrix where one is held.
+    """
+    from planning.relaymap import DENSE_BYTES, default_step, make_grid
+
+    step = default_step(world) if args.grid is None else args.grid
+    if not (math.isfinite(step) and step > 0):
+        raise BadParameter("grid_step", step, "a finite number > 0")
+    minx, miny, maxx, maxy = world.bounds
+    share = world.free_space.area / max((maxx - minx) * (maxy - miny), 1e-300)
+    n = ((maxx - minx) / step + 1) * ((maxy - miny) / step + 1) * share
+    need = _memory(n, max_relays, DENSE_BYTES, dense_pairs)
+    if need > args.max_memory:
+        raise TooLarge("memory", need, args.max_memory, "bytes", parameter="max_bytes",
+                       hint=f"about {n:,.0f} grid nodes and {max_relays} relays; use a larger --grid step "
+                            f"or fewer --relays")
+    grid = make_grid(world, step, force=args.force)
+    need = _memory(grid.n, max_relays, DENSE_BYTES, dense_pairs)
+    if need > args.max_memory:
+        raise TooLarge("memory", need, args.max_memory, "bytes", parameter="max_bytes",
+                       hint=f"{grid.n:,} grid nodes and {max_relays} relays; use a larger --grid step "
+                            f"or fewer --relays")
+    return grid
+
+
+def _memory(n: float, max_relays: int, dense_bytes: int, dense_pairs: bool) -> float:
+    """Bytes a communication map on n nodes with M relays holds at its peak."""
+    grid = 32 * n  # points and cells
+    layers = (max_relays + 1) * n * (8 + 4)  # float64 distances, int32 parents
+    # the dense link-cost matrix is held up to dense_bytes; beyond, rows stream in blocks
+    pairs = 8 * n * n if dense_pairs and max_relays > 0 and 8 * n * n <= dense_bytes else 0
+    return grid + layers + pairs
+
+
 def _build(args, world, max_relays: int, timing: dict):
-    from planning.relaymap import CommunicationMap, make_grid
+    from planning.relaymap import CommunicationMap
 
     t = time.perf_counter()
-    grid = make_grid(world, args.grid, force=args.force)
+    grid = _grid(args, world, max_relays)
     timing["grid"] = time.perf_counter() - t
-    model = _link_model(args)
+    model = link_model(args)
     progress = _Progress("communication map")
     t = time.perf_counter()
     try:
@@ -155,11 +215,35 @@ def _build(args, world, max_relays: int, timing: dict):
     return cmap
 
 
-def run_map(args) -> int:
-    from planning.world import load_world
+def read_map(path: str, world, max_bytes: int):
+    """A communication map saved by `relay-map`, read through `planning.inputs` and checked."""
+    from planning.relaymap import CommunicationMap
 
+    arrays = inputs.read_npz(path, what="communication map", max_bytes=max_bytes, max_inflated=max_bytes)
+    where = f"communication map {path}"
+    for key in ("meta", "world"):
+        a = arrays.get(key)
+        if a is None or a.shape != () or a.dtype.kind != "U":
+            raise SightlinkError(f"{where}: not a sightlink communication map (no {key!r} record)")
+    meta = inputs.loads_json(str(arrays["meta"][()]), what=f"{where}: meta")
+    inputs.loads_json(str(arrays["world"][()]), what=f"{where}: world")
+    try:
+        g = meta["grid"]
+        inputs.finite(g["step"], "grid step", lo=1e-9)
+        [inputs.finite(c, "grid corner") for c in g["corner"]]
+        [inputs.whole(c, "grid shape", 1, 10**9) for c in g["shape"]]
+        [inputs.finite(c, "operator") for c in meta["operator"]]
+        inputs.whole(meta["max_relays"], "max relays", 0, MAX_RELAYS)
+    except SightlinkError as exc:
+        raise SightlinkError(f"{where}: damaged ({exc})") from None
+    except (KeyError, TypeError, IndexError):
+        raise SightlinkError(f"{where}: not a sightlink communication map (its record lacks fields)") from None
+    return CommunicationMap.from_arrays(arrays, world)
+
+
+def run_map(args) -> int:
     timing: dict = {}
-    world = load_world(args.world)
+    world = load_world(args.world, args)
     cmap = _build(args, world, args.relays, timing)
     t = time.perf_counter()
     path = Path(args.save)
@@ -187,22 +271,15 @@ def run_map(args) -> int:
 
 
 def run_chain(args) -> int:
-    from planning.relaymap import CommunicationMap
-    from planning.world import load_world
-
     timing: dict = {}
     if args.map:
         extra = _model_given(args) + (["--grid"] if args.grid is not None else [])
         if extra:
             raise SightlinkError(f"a saved map fixes the link model and grid; drop {' '.join(extra)} "
                                  f"or rebuild the map with relay-map")
-        world = load_world(args.world) if args.world else None
+        world = load_world(args.world, args) if args.world else None
         t = time.perf_counter()
-        try:
-            with open(args.map, "rb") as fp:
-                cmap = CommunicationMap.load(fp, world)
-        except OSError as exc:
-            raise SightlinkError(f"cannot read map {args.map}: {exc.strerror}") from None
+        cmap = read_map(args.map, world, args.max_memory)
         timing["load"] = time.perf_counter() - t
         if args.operator is not None and np.hypot(*(np.subtract(args.operator, cmap.operator))) > 1e-9:
             raise SightlinkError(f"the map was built for the operator at ({_fmt(cmap.operator)}), "
@@ -211,7 +288,7 @@ def run_chain(args) -> int:
     else:
         if not args.world or args.operator is None:
             raise SightlinkError("relay-chain needs WORLD and --operator, or --map MAP.npz")
-        world = load_world(args.world)
+        world = load_world(args.world, args)
         cmap = _build(args, world, args.relays, timing)
     t = time.perf_counter()
     chain = cmap.chain(args.unit, args.relays)
@@ -236,23 +313,31 @@ def run_chain(args) -> int:
 def run_tree(args) -> int:
     from math import comb
 
-    from planning.relaymap import make_grid
     from planning.relaytree import relay_tree, tree_costs
-    from planning.world import load_world, require_free
+    from planning.world import require_free
 
     timing: dict = {}
-    world = load_world(args.world)
+    if len(args.unit) > MAX_TREE_UNITS:
+        raise TooLarge("units of one relay tree", len(args.unit), MAX_TREE_UNITS,
+                       hint="the exact tree grows as 2^units; split the units into groups")
+    world = load_world(args.world, args)
     require_free(world, args.operator, "operator")
     units = require_free(world, args.unit, "unit")
     t = time.perf_counter()
-    grid = make_grid(world, args.grid, force=args.force)
+    grid = _grid(args, world, 0)
     timing["grid"] = time.perf_counter() - t
-    model = _link_model(args)
+    # the exact tree's tables: 2^units subsets × (M+1) × (n+1) entries of about 25 bytes
+    need = _memory(grid.n, 0, 1 << 62, True) + (1 << len(units)) * (args.relays + 1) * (grid.n + 1) * 25
+    if need > args.max_memory:
+        raise TooLarge("memory", need, args.max_memory, "bytes", parameter="max_bytes",
+                       hint=f"{len(units)} units, {args.relays} relays, {grid.n:,} grid nodes; use a larger "
+                            f"--grid step, fewer units or fewer relays")
+    model = link_model(args)
     if args.method == "enumerate":
         sets = sum(comb(grid.n, k) for k in range(min(args.relays, grid.n) + 1))
         if sets > ENUMERATE_LIMIT:
-            raise SightlinkError(f"--method enumerate would try {sets:.3g} relay sets on {grid.n} nodes; "
-                                 f"use --method exact or a coarser --grid")
+            raise TooLarge("relay sets to enumerate", sets, ENUMERATE_LIMIT,
+                           hint="use --method exact or a larger --grid step")
     progress = _Progress("relay tree")
     # with no relays the grid plays no part: skip its n² link costs
     points = grid.points if args.relays > 0 else grid.points[:0]

@@ -50,16 +50,10 @@ from shapely.ops import polylabel
 
 from planning.errors import SightlinkError
 from planning.network import as_points_or_empty, components_of, relay_adjacency, validate_range
-from planning.recovery import (
-    MotionPlanner,
-    VisibilityCache,
-    VisibilityGraphPlanner,
-    goal_pieces,
-    polygon_parts,
-    region_margin,
-)
+from planning.recovery import VisibilityCache, goal_pieces, region_margin
+from planning.shortest_path import MotionPlanner, VisibilityGraphPlanner
 from planning.visibility import visible
-from planning.world import World, require_free
+from planning.world import World, polygons_of, require_free
 
 log = logging.getLogger(__name__)
 
@@ -187,16 +181,16 @@ def decompose(visibility: list[BaseGeometry]) -> list[Face]:
                     new_faces.append(f)
                     new_labels.append(labels[k])
             for k, i, o in zip(np.flatnonzero(meets), inside, outside):
-                for part in polygon_parts(i):
+                for part in polygons_of(i):
                     if part.area > tiny:
                         new_faces.append(part)
                         new_labels.append(labels[k] + (c,))
-                for part in polygon_parts(o):
+                for part in polygons_of(o):
                     if part.area > tiny:
                         new_faces.append(part)
                         new_labels.append(labels[k])
         rest = v if covered is None else v.difference(covered)
-        for part in polygon_parts(rest):
+        for part in polygons_of(rest):
             if part.area > tiny:
                 new_faces.append(part)
                 new_labels.append((c,))
@@ -238,7 +232,7 @@ def set_cover(visibility: list[BaseGeometry], faces: list[Face], units: np.ndarr
                 inter = visibility[label[0]]
                 for c in label[1:]:
                     inter = inter.intersection(visibility[c])
-                meet[label] = polygon_parts(inter)
+                meet[label] = polygons_of(inter)
             parts = meet[label]
             if not parts:
                 continue
@@ -340,7 +334,7 @@ def patrol_tour(nodes: list[BaseGeometry], planner: MotionPlanner
     starts = [np.asarray(first.point_on_surface().coords[0], dtype=float)]
     for other in (nodes[order[1]], nodes[order[-2]]):
         # where the first polygon meets a neighbour on the tour a leg costs nothing
-        meet = polygon_parts(first.intersection(other))
+        meet = polygons_of(first.intersection(other))
         if meet:
             starts.append(np.asarray(max(meet, key=lambda g: g.area).point_on_surface().coords[0]))
     best: tuple[np.ndarray | None, float] = (None, np.inf)

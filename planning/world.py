@@ -5,18 +5,10 @@ Free space E is the closed boundary polygon minus the interiors of the obstacles
 inside an obstacle is not. Coordinates are metres, x east and y north, with an optional
 geographic origin that maps them to WGS84 through a local tangent plane.
 
-Worlds come from
-
-- GeoJSON: a FeatureCollection whose features carry ``"role": "boundary"`` (exactly one
-  Polygon) or ``"role": "obstacle"`` (Polygon or MultiPolygon; other properties, such as
-  ``attenuation_db_per_m``, travel with the obstacle); the collection's ``properties`` may hold
-  ``"origin": {"lat": .., "lon": .., "alt": ..}`` (or ``[lat, lon, alt]``);
-- ROS ``map_server`` maps: a YAML file naming a PGM/PNG occupancy image, its resolution, origin
-  and thresholds; occupied (and unknown) cells become obstacle polygons through OpenCV contours;
-- built-in names: ``field``, ``urban`` and ``cluttered`` (see :func:`builtin_worlds`).
-
-Every loader validates and raises :class:`SightlinkError` with one message naming the bad
-feature. Overlapping obstacles are merged, so the obstacles of a World have disjoint interiors.
+Worlds are built by :meth:`World.from_polygons`, which validates (closed, valid rings,
+obstacles inside the boundary, finite numbers) and raises :class:`SightlinkError` naming the
+bad obstacle; the file formats (GeoJSON, ROS map_server, built-in names) are read by
+:mod:`planning.loaders`. Overlapping obstacles are merged, so the obstacles of a World have disjoint interiors.
 """
 
 from __future__ import annotations
@@ -27,14 +19,11 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
 import shapely
-import shapely.affinity
-from shapely.geometry import MultiPolygon, Polygon, mapping, shape
+from shapely.geometry import MultiPolygon, Polygon, mapping
 from shapely.geometry.polygon import orient
 from shapely.validation import explain_validity
 
@@ -47,6 +36,7 @@ __all__ = [
     "builtin_worlds",
     "inflate",
     "load_world",
+    "polygons_of",
     "require_free",
 ]
 
@@ -152,137 +142,17 @@ class World:
 
     @classmethod
     def from_geojson(cls, obj: dict | str | os.PathLike, name: str | None = None) -> "World":
-        """A World from a GeoJSON FeatureCollection (a dict, or a path to one)."""
-        if not isinstance(obj, dict):
-            path = Path(obj)
-            name = name or path.stem
-            obj = _read_json(path)
-        name = name or "world"
-        if not isinstance(obj, dict) or obj.get("type") != "FeatureCollection":
-            raise SightlinkError(f"{name}: not a GeoJSON FeatureCollection")
-        features = obj.get("features")
-        if not isinstance(features, list):
-            raise SightlinkError(f"{name}: FeatureCollection has no 'features' list")
-        boundary = None
-        obstacles, props, labels = [], [], []
-        for i, feat in enumerate(features):
-            label = _feature_label(feat, i)
-            if not isinstance(feat, dict) or feat.get("type") != "Feature":
-                raise SightlinkError(f"{name}: {label} is not a GeoJSON Feature")
-            fprops = feat.get("properties") or {}
-            role = fprops.get("role") if isinstance(fprops, dict) else None
-            if role not in ("boundary", "obstacle"):
-                if role is None:
-                    raise SightlinkError(f"{name}: {label} has no 'role' (boundary or obstacle)")
-                continue  # annotations (operator, units, ...) travel along unharmed
-            geom = _geometry(feat.get("geometry"), f"{name}: {label}")
-            if role == "boundary":
-                if boundary is not None:
-                    raise SightlinkError(f"{name}: {label} is a second boundary; a world has exactly one")
-                if not isinstance(geom, Polygon):
-                    raise SightlinkError(f"{name}: {label}: the boundary must be one Polygon")
-                boundary = geom
-            else:
-                if not isinstance(geom, (Polygon, MultiPolygon)):
-                    raise SightlinkError(f"{name}: {label}: an obstacle must be a Polygon or MultiPolygon")
-                extra = {k: v for k, v in fprops.items() if k != "role"}
-                obstacles.append(geom)
-                props.append(extra)
-                labels.append(f"{name}: {label}")
-        if boundary is None:
-            raise SightlinkError(f"{name}: no feature with role 'boundary'")
-        _check_polygon(boundary, f"{name}: boundary")
-        origin = _origin((obj.get("properties") or {}).get("origin"), name)
-        return cls.from_polygons(boundary, obstacles, props, origin=origin, name=name, labels=labels)
+        """A World from a GeoJSON FeatureCollection (a dict, or a path); see `planning.loaders`."""
+        from planning.loaders import world_from_geojson
+
+        return world_from_geojson(obj, name)
 
     @classmethod
     def from_map_server(cls, yaml_path: str | os.PathLike, name: str | None = None) -> "World":
-        """A World from a ROS map_server map (YAML + PGM/PNG occupancy grid).
+        """A World from a ROS map_server map (YAML + PGM/PNG); see `planning.loaders`."""
+        from planning.loaders import world_from_map_server
 
-        Cells whose occupancy probability exceeds ``occupied_thresh`` are obstacles, and so are
-        unknown cells (between the thresholds, trinary mode): line of sight through unmapped
-        space is not assumed. The boundary is the image's extent. Obstacle outlines follow the
-        cell edges to within half a cell (OpenCV contours of the cell centres, grown by half a
-        cell with mitred corners).
-        """
-        import cv2
-        import yaml
-
-        path = Path(yaml_path)
-        name = name or path.stem
-        try:
-            meta = yaml.safe_load(path.read_text())
-        except FileNotFoundError:
-            raise SightlinkError(f"{path}: no such file") from None
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-            raise SightlinkError(f"{path}: unreadable map YAML ({_first_line(exc)})") from None
-        if not isinstance(meta, dict):
-            raise SightlinkError(f"{path}: map YAML is not a mapping")
-        for key in ("image", "resolution", "origin"):
-            if key not in meta:
-                raise SightlinkError(f"{path}: map YAML lacks '{key}'")
-        res = _finite_number(meta["resolution"], f"{path}: resolution")
-        if res <= 0:
-            raise SightlinkError(f"{path}: resolution must be > 0")
-        org = meta["origin"]
-        if not (isinstance(org, (list, tuple)) and len(org) == 3):
-            raise SightlinkError(f"{path}: origin must be [x, y, yaw]")
-        ox, oy, yaw = (_finite_number(v, f"{path}: origin") for v in org)
-        negate = int(meta.get("negate", 0))
-        occ_th = _finite_number(meta.get("occupied_thresh", 0.65), f"{path}: occupied_thresh")
-        free_th = _finite_number(meta.get("free_thresh", 0.196), f"{path}: free_thresh")
-        mode = meta.get("mode", "trinary")
-        img_path = (path.parent / str(meta["image"])).resolve()
-        img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise SightlinkError(f"{path}: cannot read map image {img_path}")
-        h, w = img.shape
-        value = img.astype(float) / 255.0
-        occ = value if negate else 1.0 - value
-        blocked = occ > occ_th
-        if mode != "raw" and mode != "scale":
-            blocked |= ~(occ < free_th) & ~blocked  # unknown cells
-        mask = blocked.astype(np.uint8)
-        contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
-        polys = []
-        hier = hierarchy[0] if hierarchy is not None else []
-
-        def to_world(c: np.ndarray) -> np.ndarray:
-            c = c.reshape(-1, 2).astype(float)
-            # cell (col, row) centre; image row 0 is the top (largest y)
-            return np.column_stack([(c[:, 0] + 0.5) * res, (h - c[:, 1] - 0.5) * res])
-
-        grow = dict(distance=res / 2, join_style="mitre", cap_style="square")
-        for i, c in enumerate(contours):
-            if hier[i][3] != -1:
-                continue  # a hole; handled with its parent
-            outer = _cells_outline(to_world(c), grow)
-            child = hier[i][2]
-            while child != -1:
-                # a hole's contour runs over the blocked cells around it and cuts its corners;
-                # trace the free cells it encloses instead, and grow them to their cell edges
-                canvas = np.zeros_like(mask)
-                cv2.drawContours(canvas, contours, child, 1, thickness=cv2.FILLED)
-                canvas &= 1 - mask
-                for free_c in cv2.findContours(canvas, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]:
-                    outer = outer.difference(_cells_outline(to_world(free_c), grow))
-                child = hier[child][0]
-            polys.extend(polygons_of(outer))
-        box = shapely.box(0, 0, w * res, h * res)
-        obstacles = [p for p in (shapely.intersection(box, poly) for poly in polys) if not p.is_empty]
-        obstacles = [g for p in obstacles for g in polygons_of(p) if g.area > 1e-12]
-
-        def place(g):
-            g = shapely.affinity.rotate(g, yaw, origin=(0, 0), use_radians=True)
-            return shapely.affinity.translate(g, ox, oy)
-
-        boundary = place(box)
-        merged = shapely.union_all([place(o) for o in obstacles]) if obstacles else None
-        merged_polys = polygons_of(merged) if merged is not None else []
-        # obstacles covering the whole map leave no free space: that is a broken map
-        if merged is not None and merged.area >= boundary.area * (1 - 1e-9):
-            raise SightlinkError(f"{path}: the map has no free cells")
-        return cls.from_polygons(boundary, merged_polys, name=name)
+        return world_from_map_server(yaml_path, name)
 
     # ---------------------------------------------------------------- derived data
     @functools.cached_property
@@ -401,36 +271,13 @@ class World:
 
 
 # -------------------------------------------------------------------- loading
-_BUILTIN = {"field": "field.geojson", "urban": "urban.geojson", "cluttered": "cluttered.geojson"}
+def __getattr__(name: str):
+    # the loaders live in planning.loaders (they import this module); these names stay here too
+    if name in ("load_world", "builtin_worlds"):
+        from planning import loaders
 
-
-def builtin_worlds() -> list[str]:
-    """Names of the worlds shipped with sightlink."""
-    return sorted(_BUILTIN)
-
-
-@functools.lru_cache(maxsize=32)
-def _load_cached(spec: str, mtime: float) -> World:
-    if spec in _BUILTIN:
-        text = resources.files("planning").joinpath("data", _BUILTIN[spec]).read_text()
-        return World.from_geojson(json.loads(text), name=spec)
-    path = Path(spec)
-    if path.suffix.lower() in (".yaml", ".yml"):
-        return World.from_map_server(path)
-    return World.from_geojson(path)
-
-
-def load_world(spec: str | os.PathLike) -> World:
-    """A built-in world by name, a GeoJSON file, or a ROS map_server YAML file."""
-    spec = os.fspath(spec)
-    if spec in _BUILTIN:
-        return _load_cached(spec, 0.0)
-    path = Path(spec)
-    if not path.exists():
-        raise SightlinkError(f"{spec}: no such file, and not a built-in world ({', '.join(builtin_worlds())})")
-    if path.is_dir():
-        raise SightlinkError(f"{spec}: is a directory, not a world file")
-    return _load_cached(str(path.resolve()), path.stat().st_mtime)
+        return getattr(loaders, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def as_points(value: Any, what: str = "point") -> np.ndarray:
@@ -485,78 +332,6 @@ def inflate(world: World, clearance: float) -> World:
 
 
 # -------------------------------------------------------------------- helpers
-def _read_json(path: Path) -> Any:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise SightlinkError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise SightlinkError(f"{path}: is a directory, not a world file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SightlinkError(f"{path}: unreadable ({_first_line(exc)})") from None
-    try:
-        return json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise SightlinkError(f"{path}: not valid JSON (truncated or corrupt?) at line {exc.lineno} column {exc.colno}") from None
-    except ValueError as exc:
-        raise SightlinkError(f"{path}: {exc}") from None
-
-
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"non-finite number {name} in the file")
-
-
-def _feature_label(feat: Any, i: int) -> str:
-    if isinstance(feat, dict):
-        props = feat.get("properties") or {}
-        for key in ("name", "id"):
-            if isinstance(props, dict) and props.get(key) is not None:
-                return f"feature {i} ({props[key]})"
-        if feat.get("id") is not None:
-            return f"feature {i} ({feat['id']})"
-    return f"feature {i}"
-
-
-def _geometry(geom: Any, label: str):
-    if not isinstance(geom, dict) or "type" not in geom:
-        raise SightlinkError(f"{label} has no geometry")
-    coords = geom.get("coordinates")
-    _check_coordinates(coords, label)
-    if geom["type"] == "Polygon":
-        rings = [coords]
-    elif geom["type"] == "MultiPolygon":
-        rings = coords
-    else:
-        raise SightlinkError(f"{label}: geometry type {geom['type']} is not a Polygon or MultiPolygon")
-    for poly in rings:
-        if not isinstance(poly, list) or not poly:
-            raise SightlinkError(f"{label}: a polygon has no rings")
-        for ring in poly:
-            if not isinstance(ring, list) or len(ring) < 4:
-                raise SightlinkError(f"{label}: a ring has fewer than 4 positions")
-            if list(ring[0][:2]) != list(ring[-1][:2]):
-                raise SightlinkError(f"{label}: a ring is not closed (first and last positions differ)")
-    try:
-        return shape(geom)
-    except Exception as exc:  # shapely reports malformed coordinates in several ways
-        raise SightlinkError(f"{label}: malformed geometry ({_first_line(exc)})") from None
-
-
-def _check_coordinates(coords: Any, label: str) -> None:
-    """Every leaf is a 2- or 3-vector of finite numbers."""
-    stack = [coords]
-    while stack:
-        c = stack.pop()
-        if not isinstance(c, list):
-            raise SightlinkError(f"{label}: coordinates are not nested lists")
-        if c and not isinstance(c[0], list):  # a position
-            numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in c)
-            if not numbers or len(c) < 2 or not all(math.isfinite(v) for v in c):
-                raise SightlinkError(f"{label}: bad position {c} (needs finite x, y)")
-        else:
-            stack.extend(c)
-
-
 def _check_polygon(poly: Any, label: str) -> None:
     if not isinstance(poly, (Polygon, MultiPolygon)):
         raise SightlinkError(f"{label}: not a polygon")
@@ -572,13 +347,12 @@ def _check_polygon(poly: Any, label: str) -> None:
 
 
 def polygons_of(geom) -> list[Polygon]:
-    """The polygons of a geometry: itself, a MultiPolygon's parts, a collection's polygonal parts."""
+    """The polygons of area > 0 of any geometry: itself, a MultiPolygon's parts, a collection's
+    polygonal parts (nested collections too); lines and points are dropped."""
     if geom is None or geom.is_empty:
         return []
     if isinstance(geom, Polygon):
-        return [geom]
-    if isinstance(geom, MultiPolygon):
-        return list(geom.geoms)
+        return [geom] if geom.area > 0 else []
     if hasattr(geom, "geoms"):
         return [p for g in geom.geoms for p in polygons_of(g)]
     return []
@@ -606,45 +380,7 @@ def _merge(parts: list[Polygon], props: list[dict]) -> tuple[list[Polygon], list
     return merged, out_props
 
 
-def _cells_outline(centres: np.ndarray, grow: dict):
-    """The region covered by the cells whose centres a contour runs through, and inside it."""
-    line = shapely.LineString(centres) if len(centres) > 1 else shapely.Point(centres[0])
-    region = line.buffer(**grow)
-    if len(centres) >= 3:
-        region = region.union(shapely.make_valid(Polygon(centres)).buffer(**grow))
-    return region
-
-
 def _dedupe_ring(pts: np.ndarray) -> np.ndarray:
     """Drop repeated consecutive vertices of an open ring (they make zero-length edges)."""
     keep = np.any(pts != np.roll(pts, 1, axis=0), axis=1)
     return pts[keep] if keep.any() else pts[:1]
-
-
-def _origin(value: Any, name: str) -> Origin | None:
-    if value is None:
-        return None
-    try:
-        if isinstance(value, dict):
-            return Origin(float(value["lat"]), float(value["lon"]), float(value.get("alt", 0.0)))
-        if isinstance(value, (list, tuple)) and len(value) in (2, 3):
-            return Origin(*(float(v) for v in value))
-    except SightlinkError as exc:
-        raise SightlinkError(f"{name}: {exc}") from None
-    except (KeyError, TypeError, ValueError):
-        pass
-    raise SightlinkError(f"{name}: origin must be {{'lat': .., 'lon': .., 'alt': ..}} or [lat, lon, alt]")
-
-
-def _finite_number(v: Any, label: str) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise SightlinkError(f"{label}: not a number ({v!r})") from None
-    if not math.isfinite(f):
-        raise SightlinkError(f"{label}: not finite ({v!r})")
-    return f
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).splitlines() or [type(exc).__name__])[0]

@@ -2,24 +2,31 @@
 
 Each subcommand lives in its own module with `register(subparsers)`; the handler receives
 the parsed arguments and returns an exit status. `SightlinkError` becomes one line on
-stderr and exit 2.
+stderr and exit 2; Ctrl-C exit 130 (as in `sightlink-gs`, whose parser machinery this uses).
 """
 
 from __future__ import annotations
 
 import sys
 
-from groundstation.cli import build_parser, run
+from groundstation.cli import build_parser, exit_now, run
 
-#: subcommand modules, in the order `--help` lists them
-SUBCOMMANDS = [
-    "sim.vehicle",
-    "sim.demo",
-]
+DESCRIPTION = "sightlink simulators that stand in for the hardware."
+
+#: subcommand -> (module, one-line help), in the order `--help` lists them
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "vehicle": ("sim.vehicle", "run a MAVLink 2 rover simulator"),
+    "demo": ("sim.demo", "a simulated relay mission, end to end"),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(build_parser("sightlink-sim", "sightlink simulators that stand in for the hardware.", SUBCOMMANDS), argv)
+    """Run `sightlink-sim` with `argv` (default: the process's arguments)."""
+    words = sys.argv[1:] if argv is None else list(argv)
+    code = run(build_parser("sightlink-sim", DESCRIPTION, SUBCOMMANDS, argv=words), words)
+    if argv is None and code == 130:
+        exit_now(code)
+    return code
 
 
 if __name__ == "__main__":

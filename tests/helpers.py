@@ -98,6 +98,30 @@ def run_cli(*args: str, prog: str = "groundstation.cli", timeout: float = 120, *
                           timeout=timeout, env=env, **kw)
 
 
+_MAINS = {"groundstation.cli": "groundstation.cli", "sim.cli": "sim.cli", "rover.daemon": "rover.daemon"}
+
+
+def run_main(*args: str, prog: str = "groundstation.cli") -> subprocess.CompletedProcess:
+    """Run a sightlink CLI in this process through its `main(argv)`, capturing its output.
+
+    Returns what `run_cli` returns (exit status, stdout, stderr), so the same assertions
+    serve both; argparse's exits count as exit statuses. Much faster than a new interpreter.
+    """
+    import contextlib
+    import importlib
+    import io
+
+    module = importlib.import_module(_MAINS.get(prog, prog))
+    entry = getattr(module, "main", None) or getattr(module, "cli")
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = entry(list(args))
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    return subprocess.CompletedProcess([prog, *args], int(code or 0), out.getvalue(), err.getvalue())
+
+
 def assert_user_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
     """Exit status 2, one line on stderr naming the problem, no traceback."""
     assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)

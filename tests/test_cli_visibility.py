@@ -8,13 +8,13 @@ import numpy as np
 import shapely
 from shapely.geometry import mapping, shape
 
-from helpers import assert_user_error, ref_visible, run_cli, write_json
+from helpers import assert_user_error, ref_visible, run_main, write_json
 from planning.world import load_world
 
 
 def test_json_is_a_geojson_feature_of_the_visible_region(tmp_path):
     out = tmp_path / "v.png"
-    proc = run_cli("visibility", "urban", "--at", "60,60", "--json", "--plot", str(out))
+    proc = run_main("visibility", "urban", "--at", "60,60", "--json", "--plot", str(out))
     assert proc.returncode == 0, proc.stderr
     feature = json.loads(proc.stdout)
     assert feature["type"] == "Feature"
@@ -40,7 +40,7 @@ def test_negative_coordinates_and_range(tmp_path):
         {"type": "Feature", "properties": {"role": "boundary"}, "geometry": mapping(box)},
         {"type": "Feature", "properties": {"role": "obstacle"}, "geometry": mapping(shapely.box(-10, -10, 10, 10))}]}
     path = write_json(tmp_path / "w.geojson", world)
-    proc = run_cli("visibility", path, "--at=-30.5,-20", "--range", "15", "--json")
+    proc = run_main("visibility", path, "--at=-30.5,-20", "--range", "15", "--json")
     assert proc.returncode == 0, proc.stderr
     props = json.loads(proc.stdout)["properties"]
     assert props["observer"] == [-30.5, -20.0]
@@ -48,16 +48,16 @@ def test_negative_coordinates_and_range(tmp_path):
 
 
 def test_plain_output_names_the_picture(tmp_path):
-    proc = run_cli("visibility", "field", "--at", "20,20", "--plot", str(tmp_path / "p.png"))
+    proc = run_main("visibility", "field", "--at", "20,20", "--plot", str(tmp_path / "p.png"))
     assert proc.returncode == 0
     assert "p.png" in proc.stdout and "area" in proc.stdout
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
-    assert_user_error(run_cli("visibility", "field", "--at", "52,50"), "inside an obstacle")
-    assert_user_error(run_cli("visibility", "field", "--at", "150,50"), "outside the boundary")
-    assert_user_error(run_cli("visibility", "field", "--at", "nan,50"), "finite")
-    assert_user_error(run_cli("visibility", "field", "--at", "1,2,3"), "X,Y")
-    assert_user_error(run_cli("visibility", str(tmp_path / "missing.geojson"), "--at", "1,1"), "no such file")
-    assert_user_error(run_cli("visibility", "field", "--at", "5,5", "--range", "-1"), "> 0")
-    assert_user_error(run_cli("visibility", "field", "--at", "5,5", "--plot", str(tmp_path / "no" / "dir.png")), "cannot write")
+    assert_user_error(run_main("visibility", "field", "--at", "52,50"), "inside an obstacle")
+    assert_user_error(run_main("visibility", "field", "--at", "150,50"), "outside the boundary")
+    assert_user_error(run_main("visibility", "field", "--at", "nan,50"), "finite")
+    assert_user_error(run_main("visibility", "field", "--at", "1,2,3"), "X,Y")
+    assert_user_error(run_main("visibility", str(tmp_path / "missing.geojson"), "--at", "1,1"), "no such file")
+    assert_user_error(run_main("visibility", "field", "--at", "5,5", "--range", "-1"), "> 0")
+    assert_user_error(run_main("visibility", "field", "--at", "5,5", "--plot", str(tmp_path / "no" / "dir.png")), "cannot write")

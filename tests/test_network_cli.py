@@ -1,4 +1,4 @@
-"""`sightlink-gs check / recover / place` as a user runs them (real subprocesses)."""
+"""`sightlink-gs check / recover / place` as a user runs them (in-process through `main(argv)`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Point, shape
 
-from helpers import assert_user_error, run_cli, write_json
+from helpers import assert_user_error, run_main, write_json
 from planning.world import load_world
 from test_network_brute import bfs_components, brute_valid, los, path_is_free
 
@@ -27,7 +27,7 @@ def _free():
 
 def test_check_json_against_brute_force(tmp_path):
     png = tmp_path / "check.png"
-    proc = run_cli("check", "urban", *_flags("vehicle", VEHICLES), *_flags("unit", UNITS),
+    proc = run_main("check", "urban", *_flags("vehicle", VEHICLES), *_flags("unit", UNITS),
                    "--json", "--plot", str(png))
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
@@ -54,7 +54,7 @@ def test_check_reads_state_file_with_ids_and_appends_flags(tmp_path):
         "vehicles": [{"id": "rover-a", "x": 5, "y": 5, "heading": 0.3}],
         "units": [{"id": "u1", "x": 5, "y": 60}],
     })
-    proc = run_cli("check", "urban", "--state", state, "--vehicle=65,5", "--unit=100,5", "--json")
+    proc = run_main("check", "urban", "--state", state, "--vehicle=65,5", "--unit=100,5", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["vehicle_ids"] == ["rover-a", "1"] and out["unit_ids"] == ["u1", "1"]
@@ -63,7 +63,7 @@ def test_check_reads_state_file_with_ids_and_appends_flags(tmp_path):
 
 
 def test_check_text_output():
-    proc = run_cli("check", "urban", "--vehicle=5,5", "--unit=5,60")
+    proc = run_main("check", "urban", "--vehicle=5,5", "--unit=5,60")
     assert proc.returncode == 0, proc.stderr
     assert "valid: yes" in proc.stdout
 
@@ -81,7 +81,7 @@ def test_check_text_output():
     (["check", "nowhere.geojson", "--vehicle=5,5"], ["nowhere"]),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needles):
-    assert_user_error(run_cli(*args), *needles)
+    assert_user_error(run_main(*args), *needles)
 
 
 @pytest.mark.parametrize("content,needle", [
@@ -95,14 +95,14 @@ def test_bad_input_is_one_line_and_exit_2(args, needles):
 def test_bad_state_file(tmp_path, content, needle):
     path = tmp_path / "bad.json"
     path.write_text(content)
-    assert_user_error(run_cli("check", "urban", "--state", str(path)), needle)
-    assert_user_error(run_cli("check", "urban", "--state", str(tmp_path / "missing.json")),
+    assert_user_error(run_main("check", "urban", "--state", str(path)), needle)
+    assert_user_error(run_main("check", "urban", "--state", str(tmp_path / "missing.json")),
                       "no such file")
 
 
 def test_recover_json_moves_are_sound(tmp_path):
     png = tmp_path / "rec.png"
-    proc = run_cli("recover", "urban", *_flags("vehicle", VEHICLES), *_flags("unit", UNITS),
+    proc = run_main("recover", "urban", *_flags("vehicle", VEHICLES), *_flags("unit", UNITS),
                    "--json", "--plot", str(png))
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
@@ -126,7 +126,7 @@ def test_recover_json_moves_are_sound(tmp_path):
 
 
 def test_recover_already_valid():
-    proc = run_cli("recover", "urban", "--vehicle=5,5", "--unit=5,60", "--json")
+    proc = run_main("recover", "urban", "--vehicle=5,5", "--unit=5,60", "--json")
     out = json.loads(proc.stdout)
     assert out["recoverable"] is True and out["moves"] == [] and out["unit"] is None
 
@@ -134,7 +134,7 @@ def test_recover_already_valid():
 def test_place_json(tmp_path):
     png = tmp_path / "place.png"
     units = ["5,60", "140,120", "230,175", "100,5", "60,118", "200,60"]
-    proc = run_cli("place", "urban", *_flags("unit", units), "--vehicles", "2", "--json",
+    proc = run_main("place", "urban", *_flags("unit", units), "--vehicles", "2", "--json",
                    "--plot", str(png))
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
@@ -155,7 +155,7 @@ def test_place_takes_units_and_vehicle_count_from_state(tmp_path):
     state = write_json(tmp_path / "s.json", {
         "vehicles": [{"x": 5, "y": 5}, {"x": 65, "y": 5}],
         "units": [{"id": "a", "x": 5, "y": 60}, {"id": "b", "x": 230, "y": 175}]})
-    proc = run_cli("place", "urban", "--state", state, "--json")
+    proc = run_main("place", "urban", "--state", state, "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["unit_ids"] == ["a", "b"]

@@ -11,7 +11,7 @@ import pytest
 import shapely
 from shapely.geometry import mapping
 
-from helpers import assert_user_error, run_cli, write_json
+from helpers import assert_user_error, run_main, write_json
 from planning.errors import SightlinkError
 from planning.world import Origin, World, builtin_worlds, load_world, require_free
 
@@ -143,7 +143,7 @@ def test_validation_errors_name_the_problem(tmp_path, collection, needle):
     assert needle.lower() in msg.lower(), msg
     assert "\n" not in msg
     # and the CLI turns it into one line and exit status 2
-    assert_user_error(run_cli("visibility", path, "--at", "5,5"), needle)
+    assert_user_error(run_main("visibility", path, "--at", "5,5"), needle)
 
 
 def test_obstacle_error_names_the_feature(tmp_path):
@@ -157,10 +157,10 @@ def test_truncated_nan_and_binary_files(tmp_path):
     (tmp_path / "trunc.geojson").write_text(good[: len(good) // 2])
     (tmp_path / "nan.geojson").write_text(good.replace("100.0", "NaN", 1))
     (tmp_path / "bin.geojson").write_bytes(bytes(range(256)) * 4)
-    for name, needle in [("trunc", "truncated"), ("nan", "non-finite"), ("bin", "unreadable")]:
+    for name, needle in [("trunc", "truncated"), ("nan", "non-finite"), ("bin", "binary")]:
         with pytest.raises(SightlinkError, match=needle):
             load_world(tmp_path / f"{name}.geojson")
-        assert_user_error(run_cli("visibility", str(tmp_path / f"{name}.geojson"), "--at", "5,5"), needle)
+        assert_user_error(run_main("visibility", str(tmp_path / f"{name}.geojson"), "--at", "5,5"), needle)
 
 
 def _map(tmp_path, img, **meta):
@@ -202,13 +202,13 @@ def test_map_server_negate_thresholds_and_holes(tmp_path):
 
 def test_map_server_errors(tmp_path):
     (tmp_path / "m.yaml").write_text("image: missing.pgm\nresolution: 0.1\norigin: [0, 0, 0]\n")
-    with pytest.raises(SightlinkError, match="cannot read map image"):
+    with pytest.raises(SightlinkError, match="map image .*no such file"):
         load_world(tmp_path / "m.yaml")
     (tmp_path / "n.yaml").write_text("image: x.pgm\norigin: [0, 0, 0]\n")
     with pytest.raises(SightlinkError, match="resolution"):
         load_world(tmp_path / "n.yaml")
     (tmp_path / "o.yaml").write_text("image: [unclosed\n")
-    with pytest.raises(SightlinkError, match="unreadable map YAML"):
+    with pytest.raises(SightlinkError, match="not valid YAML"):
         load_world(tmp_path / "o.yaml")
 
 
