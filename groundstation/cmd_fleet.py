@@ -12,21 +12,30 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ipaddress
 import json
 import os
+import re
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from comms.auth import load_key, parse_key
+from comms.auth import parse_key
+from comms.codec import MAX_PARTS, WAYPOINTS_PER_PART
 from comms.fleet import GROUND_STATION_ID, OrderOutcome, fleet_client, state_json
 from comms.messages import Link, VehicleState
 from comms.transport import FleetKeys
 from comms.zenoh_transport import ZenohSettings, endpoints
-from groundstation.args import point, positive
+from groundstation.args import count, floats, positive
+from planning import inputs
 from planning.errors import SightlinkError
+
+#: most waypoints one order carries (its parts are numbered in one byte)
+MAX_WAYPOINTS = MAX_PARTS * WAYPOINTS_PER_PART
+#: longest wait or expiry a flag accepts, in seconds (a day)
+MAX_SECONDS = 86_400.0
+_HOST = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,62})(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,62}))*$")
 
 
 @dataclass(frozen=True)
@@ -49,64 +58,156 @@ def register(subparsers) -> None:
     common.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable, or comma-separated)")
     common.add_argument("--listen", action="append", metavar="ENDPOINT", help="zenoh endpoint to listen on")
-    common.add_argument("--sender", type=int, help=f"this ground station's id (default {GROUND_STATION_ID})")
+    common.add_argument("--sender", type=count(0, 0xFFFF), help=f"this ground station's id (default {GROUND_STATION_ID})")
     common.add_argument("--json", action="store_true", help="print JSON instead of text")
 
     st = sub.add_parser("status", parents=[common], help="table of the vehicles heard on Zenoh")
     when = st.add_mutually_exclusive_group()
     when.add_argument("--once", action="store_true", help="listen 2 s, print one table, exit")
-    when.add_argument("--duration", type=positive, metavar="S", help="listen S seconds, print one table, exit")
+    when.add_argument("--duration", type=seconds, metavar="S", help="listen S seconds, print one table, exit")
     st.set_defaults(handler=_status)
 
     go = sub.add_parser("goto", parents=[common], help="send VEHICLE a signed order through waypoints X,Y ...",
                         description="Send a signed relocation order and print its outcome. "
                                     "Use `--` before waypoints with a negative x.")
-    go.add_argument("vehicle", type=int, help="vehicle id")
-    go.add_argument("waypoints", type=point, nargs="+", metavar="X,Y", help="waypoint(s), metres, local frame")
-    go.add_argument("--expiry", type=positive, default=30.0, metavar="S", help="order void after S seconds (30)")
-    go.add_argument("--reply-timeout", type=positive, default=15.0, metavar="S",
+    go.add_argument("vehicle", type=count(0, 0xFFFF), help="vehicle id")
+    go.add_argument("waypoints", type=waypoint, nargs="+", metavar="X,Y", help="waypoint(s), metres, local frame")
+    go.add_argument("--expiry", type=seconds, default=30.0, metavar="S", help="order void after S seconds (30)")
+    go.add_argument("--reply-timeout", type=seconds, default=15.0, metavar="S",
                     help="wait S s for the vehicle to take the order (15; arming can take a while)")
-    go.add_argument("--timeout", type=positive, default=300.0, metavar="S", help="wait S s for arrival (300)")
+    go.add_argument("--timeout", type=seconds, default=300.0, metavar="S", help="wait S s for arrival (300)")
     go.add_argument("--no-wait", action="store_true", help="return once the vehicle has accepted the order")
     go.set_defaults(handler=_goto)
 
 
+def seconds(text: str) -> float:
+    """A duration in seconds, > 0 and at most a day."""
+    value = positive(text)
+    if value > MAX_SECONDS:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_SECONDS:g} s, got {text}")
+    return value
+
+
+def waypoint(text: str) -> tuple[float, float]:
+    """`X,Y` in metres of the local frame, within ±1e7 m (orders carry 32-bit floats)."""
+    x, y = floats(2, 2, "X,Y")(text)
+    if max(abs(x), abs(y)) > 1e7:
+        raise argparse.ArgumentTypeError(f"waypoint {text} is more than 10,000 km from the origin")
+    return x, y
+
+
+def check_endpoint(text: str, *, listen: bool, where: str) -> str:
+    """A zenoh endpoint `proto/host:port`, checked before any session is opened."""
+    if not isinstance(text, str) or len(text) > 300:
+        raise SightlinkError(f"{where}: an endpoint must be text like tcp/127.0.0.1:7447")
+    proto, _, address = text.partition("/")
+    if proto not in ("tcp", "udp", "tls", "quic", "ws") or not address:
+        raise SightlinkError(f"{where}: endpoint {text!r} must look like tcp/HOST:PORT")
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not (0 if listen else 1) <= int(port) <= 65535:
+        raise SightlinkError(f"{where}: endpoint {text!r} needs a port in {0 if listen else 1}..65535")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+        try:
+            ipaddress.IPv6Address(host)
+        except ValueError:
+            raise SightlinkError(f"{where}: endpoint {text!r} has a malformed IPv6 address") from None
+    elif re.fullmatch(r"[0-9.]+", host):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            raise SightlinkError(f"{where}: endpoint {text!r} has a malformed IPv4 address") from None
+    elif not _HOST.match(host):
+        raise SightlinkError(f"{where}: endpoint {text!r} has a malformed host name")
+    return text
+
+
+def _endpoint_list(value, *, listen: bool, where: str) -> tuple[str, ...]:
+    if isinstance(value, str):
+        value = [v for v in value.split(",") if v.strip()]
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise SightlinkError(f"{where} must be a list of endpoints such as [\"tcp/127.0.0.1:7447\"]")
+    if len(value) > 64:
+        raise SightlinkError(f"{where}: more than 64 endpoints")
+    out = tuple(check_endpoint(v, listen=listen, where=where) for v in endpoints(value))
+    if listen:
+        for v in out:
+            _can_bind(v, where)
+    return out
+
+
+def _can_bind(endpoint: str, where: str) -> None:
+    """A listen endpoint must name an address of this machine: try it (on any free port)."""
+    import socket
+
+    host = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_DGRAM) as sock:
+            sock.bind((host, 0))
+    except OSError as exc:
+        raise SightlinkError(f"{where}: cannot listen on {endpoint} ({exc.strerror or exc})") from None
+
+
+def read_key(path: str | os.PathLike) -> bytes:
+    """A hex fleet key file, read through planning.inputs (a regular file of at most 4 kB)."""
+    try:
+        text = inputs.read_text(path, what="fleet key file", max_bytes=4096)
+    except SightlinkError as exc:
+        raise SightlinkError(f"cannot read the {exc}") from None
+    key = parse_key(text, str(path))
+    try:
+        if os.stat(path).st_mode & 0o077:
+            import logging
+
+            logging.getLogger(__name__).warning("fleet key file %s is readable by others; chmod 600 it", path)
+    except OSError:
+        pass
+    return key
+
+
 def connection(args: argparse.Namespace) -> Connection:
-    """Settings from --config, overridden by flags."""
+    """Settings from --config, overridden by flags; every value checked before any connection."""
     conf: dict = {}
     base = Path.cwd()
+    where = "--config"
     if args.config:
         path = Path(args.config)
-        try:
-            conf = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise SightlinkError(f"cannot read {path}: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise SightlinkError(f"{path}: not valid TOML: {exc}") from None
+        where = str(path)
+        conf = inputs.read_toml(path, what="ground-station config", max_bytes=1 << 20)
         base = path.parent
         unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh"}
         if unknown:
-            raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}")
+            raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))[:200]}")
     zconf = conf.get("zenoh", {})
     if not isinstance(zconf, dict) or set(zconf) - {"mode", "listen", "connect"}:
-        raise SightlinkError("[zenoh] takes mode, listen and connect")
+        raise SightlinkError(f"{where}: [zenoh] takes mode, listen and connect")
+    if "mode" in zconf and zconf["mode"] not in ("peer", "client"):
+        raise SightlinkError(f"{where}: zenoh mode must be 'peer' or 'client'")
+    for key_name, kind in (("fleet", str), ("key_file", str), ("key_hex", str), ("sender", int)):
+        if key_name in conf and (not isinstance(conf[key_name], kind) or isinstance(conf[key_name], bool)):
+            raise SightlinkError(f"{where}: {key_name} must be {'text' if kind is str else 'a whole number'}")
+    connect = (_endpoint_list(",".join(args.connect), listen=False, where="--connect") if args.connect
+               else _endpoint_list(zconf.get("connect", []), listen=False, where=f"{where}: zenoh.connect"))
+    listen = (_endpoint_list(",".join(args.listen), listen=True, where="--listen") if args.listen
+              else _endpoint_list(zconf.get("listen", []), listen=True, where=f"{where}: zenoh.listen"))
+    if len(getattr(args, "waypoints", None) or ()) > MAX_WAYPOINTS:
+        raise SightlinkError(f"at most {MAX_WAYPOINTS} waypoints fit one order, got {len(args.waypoints)}")
     fleet = args.fleet or conf.get("fleet")
     if not fleet:
         raise SightlinkError("no fleet name: pass --fleet or set fleet in --config")
     FleetKeys(str(fleet))
     if args.key_file:
-        key = load_key(args.key_file)
+        key = read_key(args.key_file)
     elif "key_file" in conf:
         key_path = Path(conf["key_file"])
-        key = load_key(key_path if key_path.is_absolute() else base / key_path)
+        key = read_key(key_path if key_path.is_absolute() else base / key_path)
     elif "key_hex" in conf:
         key = parse_key(str(conf["key_hex"]), "key_hex")
     elif os.environ.get("SIGHTLINK_FLEET_KEY"):
         key = parse_key(os.environ["SIGHTLINK_FLEET_KEY"], "SIGHTLINK_FLEET_KEY")
     else:
         raise SightlinkError("no fleet key: pass --key-file, set key_file in --config, or SIGHTLINK_FLEET_KEY")
-    connect = endpoints(",".join(args.connect)) if args.connect else endpoints(zconf.get("connect", []))
-    listen = endpoints(",".join(args.listen)) if args.listen else endpoints(zconf.get("listen", []))
     settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"))
     sender = args.sender if args.sender is not None else conf.get("sender", GROUND_STATION_ID)
     if not isinstance(sender, int) or not 0 <= sender <= 0xFFFF:
@@ -167,8 +268,6 @@ def _print_states(heard: dict[int, tuple[VehicleState, float]], as_json: bool, c
 # --------------------------------------------------------------------------- goto
 def _goto(args: argparse.Namespace) -> int:
     conn = connection(args)
-    if not 0 <= args.vehicle <= 0xFFFF:
-        raise SightlinkError(f"vehicle id must be in 0..65535, got {args.vehicle}")
     outcome = asyncio.run(_send(conn, args))
     if args.json:
         print(json.dumps(outcome.to_json()))

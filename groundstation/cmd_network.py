@@ -18,18 +18,26 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from shapely.geometry import mapping
 
-from groundstation.args import point, positive
-from planning.errors import SightlinkError
-from planning.network import NetworkCheck, check_network
-from planning.placement import Placement, place
-from planning.recovery import Move, Recovery, recover
-from planning.world import load_world
+from groundstation.args import count, limit_flags, point, positive
+from groundstation.args import world as load_world
+from planning import inputs
+from planning.errors import SightlinkError, TooLarge
+
+if TYPE_CHECKING:  # the planning modules are imported when a command runs
+    from planning.network import NetworkCheck
+    from planning.placement import Placement
+    from planning.recovery import Move, Recovery
+
+#: largest state file read, in bytes
+MAX_STATE_BYTES = 16 << 20
+#: most vehicles or units in one state (the network's graphs are dense)
+MAX_ENTRIES = 10_000
+#: default most units `place` takes: the visibility decomposition has about units² faces
+MAX_PLACE_UNITS = 120
 
 
 STATE_HELP = """state file (--state), JSON; indices follow its order, then the flags':
@@ -64,8 +72,10 @@ def register(subparsers) -> None:
     p.add_argument("--unit", type=point, action="append", default=[], metavar="X,Y",
                    help="a unit position (repeat)")
     p.add_argument("--state", metavar="STATE.json", help="units (and the vehicle count) from a state file (format below)")
-    p.add_argument("--vehicles", type=int, metavar="N",
+    p.add_argument("--vehicles", type=count(1, MAX_ENTRIES), metavar="N",
                    help="number of vehicles available (default: as many as the state file lists)")
+    p.add_argument("--max-units", type=count(1, MAX_ENTRIES), default=MAX_PLACE_UNITS, metavar="N",
+                   help=f"refuse more than N units (default {MAX_PLACE_UNITS}; the work grows as units²)")
     p.set_defaults(handler=run_place)
 
 
@@ -75,6 +85,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="line-of-sight range in metres (default: unlimited)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="draw the result to a PNG file")
+    limit_flags(p)
 
 
 def _state_args(p: argparse.ArgumentParser) -> None:
@@ -94,19 +105,22 @@ def _entries(obj: dict, key: str, path: str) -> tuple[list[str], list[tuple[floa
     items = obj.get(key, [])
     if not isinstance(items, list):
         raise SightlinkError(f"{path}: '{key}' must be a list")
+    if len(items) > MAX_ENTRIES:
+        raise TooLarge(f"{key} in the state file", len(items), MAX_ENTRIES)
     ids, xy = [], []
     for k, item in enumerate(items):
         if not isinstance(item, dict):
             raise SightlinkError(f"{path}: {key}[{k}] must be an object with x and y")
         try:
-            x, y = float(item["x"]), float(item["y"])
+            x, y = (inputs.finite(item[c], c, -1e9, 1e9) for c in ("x", "y"))
         except KeyError as exc:
             raise SightlinkError(f"{path}: {key}[{k}] has no '{exc.args[0]}'") from None
-        except (TypeError, ValueError):
-            raise SightlinkError(f"{path}: {key}[{k}] x and y must be numbers") from None
-        if not (math.isfinite(x) and math.isfinite(y)):
-            raise SightlinkError(f"{path}: {key}[{k}] has a non-finite coordinate")
-        ids.append(str(item.get("id", k)))
+        except SightlinkError as exc:
+            raise SightlinkError(f"{path}: {key}[{k}]: {exc}") from None
+        ident = item.get("id", k)
+        if isinstance(ident, bool) or not isinstance(ident, (str, int)) or len(str(ident)) > 64:
+            raise SightlinkError(f"{path}: {key}[{k}] id must be a short string or number")
+        ids.append(str(ident))
         xy.append((x, y))
     return ids, xy
 
@@ -115,14 +129,7 @@ def read_state(path: str | None) -> dict[str, tuple[list[str], list[tuple[float,
     """Vehicles and units (ids, positions) of a state file; empty lists without one."""
     if path is None:
         return {"vehicles": ([], []), "units": ([], [])}
-    try:
-        obj = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise SightlinkError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SightlinkError(f"{path}: cannot read: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise SightlinkError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    obj = inputs.read_json(path, what="state file", max_bytes=MAX_STATE_BYTES)
     if not isinstance(obj, dict):
         raise SightlinkError(f"{path}: expected a JSON object with 'vehicles' and 'units'")
     return {key: _entries(obj, key, path) for key in ("vehicles", "units")}
@@ -138,10 +145,10 @@ def _positions(state, key: str, flags: list) -> tuple[list[str], np.ndarray]:
 
 
 def _load(args) -> tuple[Any, list[str], np.ndarray, list[str], np.ndarray]:
-    world = load_world(args.world)
-    state = read_state(args.state)
+    state = read_state(args.state)  # the cheap checks first
     vid, q = _positions(state, "vehicles", args.vehicle)
     uid, r = _positions(state, "units", args.unit)
+    world = load_world(args.world, args)
     if len(q) == 0:
         raise SightlinkError("no vehicles: give --vehicle X,Y or --state FILE")
     return world, vid, q, uid, r
@@ -154,7 +161,7 @@ def _xy(a) -> list:
 # --------------------------------------------------------------------------- check
 
 
-def check_json(result: NetworkCheck, vid: list[str], uid: list[str], rng) -> dict:
+def check_json(result: "NetworkCheck", vid: list[str], uid: list[str], rng) -> dict:
     return {
         "valid": result.valid,
         "relay_connected": result.relay_connected,
@@ -175,6 +182,8 @@ def _lam(v: float | None) -> str:
 
 
 def run_check(args) -> int:
+    from planning.network import check_network
+
     world, vid, q, uid, r = _load(args)
     result = check_network(world, q, r, range=args.range)
     if args.plot:
@@ -198,7 +207,9 @@ def run_check(args) -> int:
 # --------------------------------------------------------------------------- recover
 
 
-def _move_json(m: Move) -> dict:
+def _move_json(m: "Move") -> dict:
+    from shapely.geometry import mapping
+
     return {
         "unit": m.unit,
         "vehicle": m.vehicle,
@@ -209,7 +220,7 @@ def _move_json(m: Move) -> dict:
     }
 
 
-def recover_json(res: Recovery, vid: list[str], uid: list[str], rng) -> dict:
+def recover_json(res: "Recovery", vid: list[str], uid: list[str], rng) -> dict:
     first = _move_json(res.moves[0]) if res.moves else {
         "unit": None, "vehicle": None, "goal_region": None, "goal": None, "path": None,
         "motion_cost": None}
@@ -227,6 +238,8 @@ def recover_json(res: Recovery, vid: list[str], uid: list[str], rng) -> dict:
 
 
 def run_recover(args) -> int:
+    from planning.recovery import recover
+
     world, vid, q, uid, r = _load(args)
     res = recover(world, q, r, range=args.range, piece=args.piece)
     if args.plot:
@@ -252,7 +265,9 @@ def run_recover(args) -> int:
 # --------------------------------------------------------------------------- place
 
 
-def place_json(pl: Placement, uid: list[str], rng) -> dict:
+def place_json(pl: "Placement", uid: list[str], rng) -> dict:
+    from shapely.geometry import mapping
+
     patrol = pl.patrol
     return {
         "regions": [mapping(g.polygon) for g in pl.regions],
@@ -273,11 +288,16 @@ def place_json(pl: Placement, uid: list[str], rng) -> dict:
 
 
 def run_place(args) -> int:
-    world = load_world(args.world)
+    from planning.placement import place
+
     state = read_state(args.state)
     uid, r = _positions(state, "units", args.unit)
     if len(r) == 0:
         raise SightlinkError("no units: give --unit X,Y or --state FILE")
+    if len(r) > args.max_units:
+        raise TooLarge("units to place", len(r), args.max_units, parameter="max_units",
+                       hint="the visibility decomposition grows as units²; place groups of units apart")
+    world = load_world(args.world, args)
     n = args.vehicles if args.vehicles is not None else len(state["vehicles"][0])
     if n == 0:
         raise SightlinkError("how many vehicles? give --vehicles N (or a state file with vehicles)")

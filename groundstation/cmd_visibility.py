@@ -6,11 +6,9 @@ import json
 import time
 
 import numpy as np
-from shapely.geometry import mapping
 
-from groundstation.args import point, positive
-from planning.visibility import visibility_polygon
-from planning.world import load_world, require_free
+from groundstation.args import limit_flags, point, positive
+from groundstation.args import world as load_world
 
 
 def register(sub) -> None:
@@ -21,11 +19,17 @@ def register(sub) -> None:
     p.add_argument("--range", type=positive, metavar="R", help="maximum line-of-sight distance (m)")
     p.add_argument("--json", action="store_true", help="print a GeoJSON Feature")
     p.add_argument("--plot", metavar="FILE.png", help="draw world, observer and polygon")
+    limit_flags(p)
     p.set_defaults(handler=run)
 
 
 def run(args) -> int:
-    world = load_world(args.world)
+    from shapely.geometry import mapping
+
+    from planning.visibility import visibility_polygon
+    from planning.world import require_free
+
+    world = load_world(args.world, args)
     at = require_free(world, [args.at], "observer")[0]
     t0 = time.perf_counter()
     poly = visibility_polygon(world, at, range=args.range)

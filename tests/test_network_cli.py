@@ -87,7 +87,7 @@ def test_bad_input_is_one_line_and_exit_2(args, needles):
 @pytest.mark.parametrize("content,needle", [
     ("{not json", "json"),
     ('{"vehicles": [{"x": 1}]}', "'y'"),
-    ('{"vehicles": [{"x": "a", "y": 2}]}', "numbers"),
+    ('{"vehicles": [{"x": "a", "y": 2}]}', "a number"),
     ('{"vehicles": {"x": 1, "y": 2}}', "list"),
     ('[1, 2]', "object"),
     ('{"vehicles": [{"id": "a", "x": 5, "y": 5}, {"id": "a", "x": 65, "y": 5}]}', "duplicate"),
