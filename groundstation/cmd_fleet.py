@@ -219,10 +219,8 @@ def connection(args: argparse.Namespace) -> Connection:
 def _status(args: argparse.Namespace) -> int:
     conn = connection(args)
     duration = 2.0 if args.once else args.duration
-    try:
-        return asyncio.run(_watch(conn, duration, args.json))
-    except KeyboardInterrupt:  # the way out of the live table
-        return 0
+    # Ctrl-C, the way out of the live table, ends it as it ends every command: exit 130
+    return asyncio.run(_watch(conn, duration, args.json))
 
 
 async def _watch(conn: Connection, duration: float | None, as_json: bool) -> int:

@@ -160,30 +160,32 @@ class _Progress:
             sys.stderr.flush()
 
 
-def _grid(args, world, max_relays: int, dense_pairs: bool = True):
-    """The grid of the flags, after estimating the memory the work on it needs.
+def grid_for(world, step: float | None, max_relays: int, *, force: bool = False,
+             max_memory: float = 4 * 2**30, dense_pairs: bool = True):
+    """The grid of cell side `step`, after estimating the memory the work on it needs.
 
     The node count is estimated from the free share of the world's bounding box before the
     grid is built; the estimate covers the grid itself, the (M+1) layers of distances and
-    parents, and the dense link-cost matrix where one is held.
+    parents, and the dense link-cost matrix where one is held. Raises `TooLarge` (parameter
+    ``max_bytes``) above `max_memory` bytes.
     """
     from planning.relaymap import DENSE_BYTES, default_step, make_grid
 
-    step = default_step(world) if args.grid is None else args.grid
+    step = default_step(world) if step is None else step
     if not (math.isfinite(step) and step > 0):
         raise BadParameter("grid_step", step, "a finite number > 0")
     minx, miny, maxx, maxy = world.bounds
     share = world.free_space.area / max((maxx - minx) * (maxy - miny), 1e-300)
     n = ((maxx - minx) / step + 1) * ((maxy - miny) / step + 1) * share
     need = _memory(n, max_relays, DENSE_BYTES, dense_pairs)
-    if need > args.max_memory:
-        raise TooLarge("memory", need, args.max_memory, "bytes", parameter="max_bytes",
+    if need > max_memory:
+        raise TooLarge("memory", need, max_memory, "bytes", parameter="max_bytes",
                        hint=f"about {n:,.0f} grid nodes and {max_relays} relays; use a larger --grid step "
                             f"or fewer --relays")
-    grid = make_grid(world, step, force=args.force)
+    grid = make_grid(world, step, force=force)
     need = _memory(grid.n, max_relays, DENSE_BYTES, dense_pairs)
-    if need > args.max_memory:
-        raise TooLarge("memory", need, args.max_memory, "bytes", parameter="max_bytes",
+    if need > max_memory:
+        raise TooLarge("memory", need, max_memory, "bytes", parameter="max_bytes",
                        hint=f"{grid.n:,} grid nodes and {max_relays} relays; use a larger --grid step "
                             f"or fewer --relays")
     return grid
@@ -198,21 +200,45 @@ def _memory(n: float, max_relays: int, dense_bytes: int, dense_pairs: bool) -> f
     return grid + layers + pairs
 
 
-def _build(args, world, max_relays: int, timing: dict):
+def communication_map(world, operator, max_relays: int, model, step: float | None = None, *,
+                      force: bool = False, max_memory: float = 4 * 2**30, progress=None,
+                      timing: dict | None = None):
+    """Grid (after the memory estimate of `grid_for`) and communication map (Algorithm 1)."""
     from planning.relaymap import CommunicationMap
 
+    timing = {} if timing is None else timing
     t = time.perf_counter()
-    grid = _grid(args, world, max_relays)
+    grid = grid_for(world, step, max_relays, force=force, max_memory=max_memory)
     timing["grid"] = time.perf_counter() - t
-    model = link_model(args)
-    progress = _Progress("communication map")
     t = time.perf_counter()
-    try:
-        cmap = CommunicationMap.build(world, args.operator, model, grid, max_relays, progress=progress)
-    finally:
-        progress.done()
+    cmap = CommunicationMap.build(world, operator, model, grid, max_relays, progress=progress)
     timing["build"] = time.perf_counter() - t
     return cmap
+
+
+def relay_chain(world, operator, unit, max_relays: int, model, step: float | None = None, *,
+                force: bool = False, max_memory: float = 4 * 2**30, progress=None, timing: dict | None = None):
+    """The ground station's relay chain: grid, communication map (Algorithm 1), chain (eq. 2.4).
+
+    Returns ``(communication map, chain)``. The one composition that `relay-chain` and the
+    simulated mission (`sim.demo`) both use.
+    """
+    timing = {} if timing is None else timing
+    cmap = communication_map(world, operator, max_relays, model, step, force=force, max_memory=max_memory,
+                             progress=progress, timing=timing)
+    t = time.perf_counter()
+    chain = cmap.chain(unit, max_relays)
+    timing["chain"] = time.perf_counter() - t
+    return cmap, chain
+
+
+def _build(args, world, max_relays: int, timing: dict):
+    progress = _Progress("communication map")
+    try:
+        return communication_map(world, args.operator, max_relays, link_model(args), args.grid, force=args.force,
+                                 max_memory=args.max_memory, progress=progress, timing=timing)
+    finally:
+        progress.done()
 
 
 def read_map(path: str, world, max_bytes: int):
@@ -289,10 +315,17 @@ def run_chain(args) -> int:
         if not args.world or args.operator is None:
             raise SightlinkError("relay-chain needs WORLD and --operator, or --map MAP.npz")
         world = load_world(args.world, args)
-        cmap = _build(args, world, args.relays, timing)
-    t = time.perf_counter()
-    chain = cmap.chain(args.unit, args.relays)
-    timing["chain"] = time.perf_counter() - t
+        progress = _Progress("communication map")
+        try:
+            cmap, chain = relay_chain(world, args.operator, args.unit, args.relays, link_model(args), args.grid,
+                                      force=args.force, max_memory=args.max_memory, progress=progress,
+                                      timing=timing)
+        finally:
+            progress.done()
+    if args.map:
+        t = time.perf_counter()
+        chain = cmap.chain(args.unit, args.relays)
+        timing["chain"] = time.perf_counter() - t
     out = _result_json(chain, cmap.model, cmap.grid, timing)
     out.update(unit=list(chain.unit), operator=list(chain.operator), max_relays=chain.max_relays)
     if not chain.feasible:
@@ -324,7 +357,7 @@ def run_tree(args) -> int:
     require_free(world, args.operator, "operator")
     units = require_free(world, args.unit, "unit")
     t = time.perf_counter()
-    grid = _grid(args, world, 0)
+    grid = grid_for(world, args.grid, 0, force=args.force, max_memory=args.max_memory)
     timing["grid"] = time.perf_counter() - t
     # the exact tree's tables: 2^units subsets × (M+1) × (n+1) entries of about 25 bytes
     need = _memory(grid.n, 0, 1 << 62, True) + (1 << len(units)) * (args.relays + 1) * (grid.n + 1) * 25

@@ -34,13 +34,14 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from groundstation.args import point, positive
+from groundstation.args import count, point, positive
+from groundstation.cmd_relay import relay_chain
 from planning.errors import SightlinkError
 from planning.linkmodel import LinkModel, link_costs
-from planning.recovery import VisibilityGraphPlanner
-from planning.relaymap import CommunicationMap, make_grid
+from planning.loaders import load_world
+from planning.shortest_path import VisibilityGraphPlanner
 from planning.visibility import visible_pairs
-from planning.world import World, inflate, load_world, require_free
+from planning.world import World, inflate, require_free
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,7 @@ def register(sub) -> None:
     p.add_argument("--world", default=DEFAULT["world"], help="a world with an origin (default: urban)")
     p.add_argument("--operator", type=point, default=DEFAULT["operator"], metavar="X,Y")
     p.add_argument("--unit", type=point, default=DEFAULT["unit"], metavar="X,Y")
-    p.add_argument("--relays", type=int, default=DEFAULT["relays"], help="relays available (default 3)")
+    p.add_argument("--relays", type=count(1, 32), default=DEFAULT["relays"], help="relays available (default 3, at most 32)")
     p.add_argument("--parked", type=point, action="append", metavar="X,Y",
                    help="where each relay starts (repeat; default: beside the operator)")
     p.add_argument("--grid", type=positive, default=DEFAULT["grid"], metavar="STEP", help="grid step, m")
@@ -141,8 +142,7 @@ def run_demo(world_spec: str, operator, unit, n_relays: int, parked, *, grid: fl
     robust_model = LinkModel("los", range=radio_range - 2 * MARGIN)
     say(f"planning: communication map of '{world.name}' with grid {grid:g} m, up to {n_relays} relays, "
         f"links kept {MARGIN:g} m clear of obstacles")
-    cmap = CommunicationMap.build(robust, operator, robust_model, make_grid(robust, grid), n_relays)
-    chain = cmap.chain(unit, n_relays)
+    _, chain = relay_chain(robust, operator, unit, n_relays, robust_model, grid)
     if not chain.feasible:
         raise SightlinkError(f"{n_relays} relays cannot link the operator to the unit at {unit}")
     targets = np.asarray(chain.relays, float)
