@@ -175,6 +175,9 @@ def grid_for(world, step: float | None, max_relays: int, *, force: bool = False,
     if not (math.isfinite(step) and step > 0):
         raise BadParameter("grid_step", step, "a finite number > 0")
     minx, miny, maxx, maxy = world.bounds
+    extent = max(maxx - minx, maxy - miny)
+    if step > extent:
+        raise BadParameter("grid_step", step, f"at most the world's extent, {extent:g} m")
     share = world.free_space.area / max((maxx - minx) * (maxy - miny), 1e-300)
     n = ((maxx - minx) / step + 1) * ((maxy - miny) / step + 1) * share
     need = _memory(n, max_relays, DENSE_BYTES, dense_pairs)

@@ -110,16 +110,21 @@ def run_main(*args: str, prog: str = "groundstation.cli") -> subprocess.Complete
     import contextlib
     import importlib
     import io
+    import warnings
 
     module = importlib.import_module(_MAINS.get(prog, prog))
     entry = getattr(module, "main", None) or getattr(module, "cli")
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
+            warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
         try:
             code = entry(list(args))
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    return subprocess.CompletedProcess([prog, *args], int(code or 0), out.getvalue(), err.getvalue())
+    extra = "".join(f"{w.filename}:{w.lineno}: {w.category.__name__}: {w.message}\n" for w in caught
+                    if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning)))
+    return subprocess.CompletedProcess([prog, *args], int(code or 0), out.getvalue(), err.getvalue() + extra)
 
 
 def assert_user_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
