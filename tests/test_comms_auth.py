@@ -7,7 +7,7 @@ import hmac
 import os
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 
 from comms import codec
 from comms.auth import Signer, Verifier, load_key, parse_key
@@ -145,8 +145,7 @@ def test_decode_never_raises_and_counts_every_drop(data):
 def test_truncated_frames_are_rejected(n):
     clock = Clock()
     data = Signer(KEY, 5, clock=clock).seal(VehicleState(5, 1.0, 2.0, 3.0, seen_units=(1, 2)))
-    if n >= len(data):
-        return
+    assume(n < len(data))
     result = Verifier(KEY, clock=clock).decode(data[:n])
     assert isinstance(result, Rejection)
     assert result.reason in (RejectReason.TRUNCATED, RejectReason.BAD_TAG)

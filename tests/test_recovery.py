@@ -10,7 +10,7 @@ import networkx as nx
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 from shapely.geometry import Point, box
 
 from planning.errors import SightlinkError
@@ -126,8 +126,7 @@ def test_recovery_is_complete_against_grid_search(seed, n, m, ranged):
     rad = 25.0 + seed % 40 if ranged else None
     rng, world, free, q, r = _state(seed, n, m, rad)
     chk = check_network(world, q, r, range=rad)
-    if not chk.disconnected_units:
-        return
+    assume(chk.disconnected_units)  # only states with something to recover
     j = chk.disconnected_units[0]
     ignore = set(chk.disconnected_units) - {j}
     exists = any(_grid_feasible(free, q, r, i, ignore, rad)[1].any() for i in range(n))
