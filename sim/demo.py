@@ -91,6 +91,19 @@ class DemoReport:
         return json.loads(json.dumps(out, default=float, allow_nan=True).replace("Infinity", "null"))
 
 
+def _within(kind, most: float):
+    """An argparse type: `kind`, and at most `most`."""
+    import argparse
+
+    def parse(text: str) -> float:
+        value = kind(text)
+        if value > most:
+            raise argparse.ArgumentTypeError(f"must be at most {most:g}, got {text}")
+        return value
+
+    return parse
+
+
 def register(sub) -> None:
     p = sub.add_parser("demo", help="a simulated relay mission, end to end",
                        description="Plan a relay chain, start one simulated rover and one rover daemon "
@@ -103,14 +116,18 @@ def register(sub) -> None:
                    help="where each relay starts (repeat; default: beside the operator)")
     p.add_argument("--grid", type=positive, default=DEFAULT["grid"], metavar="STEP", help="grid step, m")
     p.add_argument("--range", type=positive, default=DEFAULT["range"], metavar="R", help="radio range, m")
-    p.add_argument("--speedup", type=positive, default=8.0, help="simulated seconds per second (default 8)")
-    p.add_argument("--timeout", type=positive, default=120.0, help="seconds to wait for arrival")
+    p.add_argument("--speedup", type=_within(positive, 100.0), default=8.0,
+                   help="simulated seconds per second (default 8, at most 100)")
+    p.add_argument("--timeout", type=_within(positive, 86_400.0), default=120.0,
+                   help="seconds to wait for arrival (at most a day)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", default="demo.png", help="trajectory picture (default demo.png)")
     p.set_defaults(handler=_run)
 
 
 def _run(args) -> int:
+    if args.range <= 2 * MARGIN:
+        raise SightlinkError(f"--range must be more than {2 * MARGIN:g} m (links are planned {MARGIN:g} m short)")
     parked = args.parked or [p for p in DEFAULT["parked"]][: args.relays]
     if len(parked) < args.relays:
         raise SightlinkError(f"{args.relays} relays need {args.relays} --parked positions, got {len(parked)}")

@@ -281,6 +281,9 @@ IN_PROCESS = [
     (SIM, ["demo", "--relays", "0"], "--relays"),
     (SIM, ["demo", "--relays", "1000"], "--relays"),
     (SIM, ["demo", "--grid", "nan"], "finite"),
+    (SIM, ["demo", "--speedup", "1e308"], "--speedup"),
+    (SIM, ["demo", "--range", "1"], "--range"),
+    (SIM, ["demo", "--world", "{fifo.geojson}"], "regular file"),
     (SIM, ["demo", "--world", "{nan.geojson}"], "non-finite"),
     # the rover's configuration
     *[(ROVER, ["--config", "{%s}" % c], needle)
