@@ -378,6 +378,7 @@ def test_bad_input_in_process(case, corpus, monkeypatch):
     _maybe_pending(prog, argv, run)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", SUBPROCESS, ids=[_id(c) for c in SUBPROCESS])
 def test_bad_input_subprocess(case, corpus):
     prog, argv, needle = case
@@ -405,6 +406,7 @@ def _check_subprocess(prog: str, argv: list[str], needle: str) -> None:
 
 
 # ------------------------------------------------------------------------- Ctrl-C
+@pytest.mark.slow
 @pytest.mark.parametrize("prog, argv", [
     (GS, ["relay-map", "urban", "--operator", OP, "--relays", "40", "--grid", "2.5", "--save", "{dir}/slow.npz"]),
     (GS, ["fleet", "goto", "7", "3,4", "--fleet", "f", "--key-file", "{key_good}", "--listen", "tcp/127.0.0.1:0",

@@ -22,6 +22,7 @@ def _setup(seed, m, ranged):
     return rng, world, free, r, rad
 
 
+@pytest.mark.slow
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), m=st.integers(1, 8), n=st.integers(1, 5),
        ranged=st.booleans())
@@ -66,6 +67,7 @@ def test_face_labels_match_brute_force(seed, m, ranged):
     assert abs(union.area - allv.area) < 1e-6 * max(allv.area, 1.0)
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), m=st.integers(2, 9), n=st.integers(1, 6),
        ranged=st.booleans())

@@ -61,6 +61,7 @@ def _state(seed, n, m, rad=None):
     return rng, world, free, q, r
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 5), m=st.integers(1, 6),
        ranged=st.booleans())
@@ -109,6 +110,7 @@ def _replay_check(world, free, q0, r, res, rad, rng):
     assert set(res.remaining) == set(final.disconnected_units)
 
 
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 6), m=st.integers(1, 8),
        ranged=st.booleans(), piece=st.sampled_from(["largest", "cheapest"]))
@@ -119,6 +121,7 @@ def test_recovery_is_sound(seed, n, m, ranged, piece):
     _replay_check(world, free, q, r, res, rad, rng)
 
 
+@pytest.mark.slow
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 5), m=st.integers(1, 7),
        ranged=st.booleans())
@@ -170,6 +173,7 @@ def test_cut_vertex_can_repair():
     _replay_check(world, free, q, r, res, None, np.random.default_rng(0))
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_planner_is_shortest_against_sampled_visibility_graph(seed):

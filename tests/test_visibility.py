@@ -48,6 +48,7 @@ def test_visible_pairs_matches_reference_and_matrix_form(seed, grid):
     np.testing.assert_array_equal(got, np.diag(visible(world, a, b)))
 
 
+@pytest.mark.slow
 def test_vertices_and_edge_points_as_endpoints():
     """Segments between obstacle vertices and points on edges: grazing is visible."""
     for seed in range(6):
@@ -198,6 +199,7 @@ def test_first_block_from_an_edge_into_the_obstacle_is_immediate():
     assert (t[[0, 2, 4]] <= 10 * world.tol).all()
 
 
+@pytest.mark.slow
 def test_matrix_pairs_and_reverse_agree_on_near_degenerate_grids():
     """Grid points a hair off the outline, segments a hair off vertices: one decision."""
     from planning.relaymap import make_grid

@@ -40,6 +40,7 @@ def small_blocks(monkeypatch):
     return use
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None)
 @given(seed=seeds, grid=st.booleans(), block=st.integers(1, 9), answer=st.integers(1, 200))
 def test_blocks_agree_with_segment_path(seed, grid, block, answer):
