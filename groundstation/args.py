@@ -85,6 +85,7 @@ FLAGS = {
     "max_nodes": "--force", "max_vertices": "--max-vertices", "max_cells": "--max-vertices",
     "max_bytes": "--max-memory", "memory": "--max-memory", "max_units": "--max-units",
     "iterations": "--iterations", "max_iterations": "--iterations", "seed": "--seed", "vehicles": "--vehicles",
+    "relays": "--relays", "kind": "--model", "method": "--method",
 }
 
 #: flags whose value is a number of bytes shown to the user in GiB
@@ -104,7 +105,7 @@ def explain(exc: Exception) -> str:
         est, lim = exc.estimate, exc.limit
         if exc.unit == "bytes":
             unit, est, lim = " GiB", est / 2**30, lim / 2**30
-        msg = f"{exc.quantity} would be {est:.4g}{unit}, over the limit of {lim:.4g}{unit}"
+        msg = f"{exc.quantity} would be {_num(est)}{unit}, over the limit of {_num(lim)}{unit}"
         if exc.hint:
             msg += f"; {exc.hint}"
         flag = FLAGS.get(exc.parameter or "")
@@ -112,13 +113,20 @@ def explain(exc: Exception) -> str:
             msg += " (or pass --force to allow it)"
         elif flag:
             need = est if exc.unit != "bytes" else math.ceil(est * 100) / 100
-            msg += f" (or pass {flag} {need:.4g} to allow it)"
+            msg += f" (or pass {flag} {_num(need).replace(',', '')} to allow it)"
         elif exc.parameter:
             msg += f" (raise {exc.parameter} to allow it)"
         return msg
     if isinstance(exc, BadParameter) and exc.name in FLAGS:
         return f"{FLAGS[exc.name]} must be {exc.requirement}, got {exc.value!r}"
     return str(exc)
+
+
+def _num(x: float) -> str:
+    """A count with thousands separators, other numbers to four significant digits."""
+    if float(x).is_integer() and abs(x) < 1e15:
+        return f"{int(x):,}"
+    return f"{x:.4g}"
 
 
 def limit_flags(p, *, vertices: bool = True, memory: bool = False) -> None:

@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from planning.errors import SightlinkError, TooLarge
+from planning.errors import SightlinkError
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 
 if TYPE_CHECKING:
@@ -112,8 +112,8 @@ def tree_costs(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
         from planning.relaymap import DENSE_BYTES
 
         if n * n * 8 > DENSE_BYTES:
-            raise TooLarge("link costs of a relay tree", n * n * 8, DENSE_BYTES, "bytes",
-                           hint=f"{n:,} grid nodes; use a larger grid step")
+            raise SightlinkError(f"a relay tree on {n:,} grid nodes needs {n * n * 8 / 1e9:.1f} GB of link costs; "
+                                 f"use a larger --grid step")
         grid_grid = cost_matrix(world, model, P,
                                 progress=(lambda f: progress("link costs", f)) if progress else None)
     return TreeCosts(op_grid, op_unit, grid_unit, grid_grid)
@@ -143,11 +143,9 @@ def relay_tree(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
     if costs is None:
         costs = tree_costs(world, operator, U, model, points, progress=progress)
     n = len(np.asarray(points).reshape(-1, 2))
-    need = (1 << len(U)) * (max_relays + 1) * (n + 1) * 25
-    if method == "exact" and need > (2 << 30):
-        raise TooLarge("memory of the exact tree", need, 2 << 30, "bytes",
-                       hint=f"{len(U)} units, {max_relays} relays, {n:,} nodes; use fewer units or relays, "
-                            f"or a larger grid step")
+    if method == "exact" and (1 << len(U)) * (max_relays + 1) * (n + 1) * 25 > (2 << 30):
+        raise SightlinkError(f"the exact tree for {len(U)} units, {max_relays} relays and {n:,} nodes needs "
+                             f"more than 2 GB; use fewer units or relays, or a larger --grid step")
     solve = relay_tree_exact if method == "exact" else relay_tree_enumerate
     edges = solve(costs, int(max_relays))
     return _make_tree(world, model, operator, U, np.asarray(points, float), int(max_relays), method, edges, costs)
