@@ -362,8 +362,10 @@ def run_tree(args) -> int:
     t = time.perf_counter()
     grid = grid_for(world, args.grid, 0, force=args.force, max_memory=args.max_memory)
     timing["grid"] = time.perf_counter() - t
-    # the exact tree's tables: 2^units subsets × (M+1) × (n+1) entries of about 25 bytes
-    need = _memory(grid.n, 0, 1 << 62, True) + (1 << len(units)) * (args.relays + 1) * (grid.n + 1) * 25
+    # the grid, its dense link costs (when relays may be used), and the exact tree's tables:
+    # 2^units subsets × (M+1) × (n+1) entries of about 25 bytes
+    tables = (1 << len(units)) * (args.relays + 1) * (grid.n + 1) * 25
+    need = 32 * grid.n + (8 * grid.n * grid.n if args.relays > 0 else 0) + tables
     if need > args.max_memory:
         raise TooLarge("memory", need, args.max_memory, "bytes", parameter="max_bytes",
                        hint=f"{len(units)} units, {args.relays} relays, {grid.n:,} grid nodes; use a larger "
