@@ -1,10 +1,14 @@
-"""The worked setting of the dissertation's Fig. 2.2–2.3 (relay chains and trees, §2.4–2.5).
+"""The worked examples of the dissertation: Fig. 2.2–2.3 (relay chains and trees, §2.4–2.5)
+and Fig. 3.7 (single-vehicle recovery, Algorithm 5, §3.6).
 
 The figures number the cells of a small grid from the operator's cell 0; their geometry is
 not given in the text, so the fixture is the smallest world with that numbering: a 5 × 2 grid
 of 1 m cells (0–4 the bottom row, 5–9 the top row), no obstacles, the line-of-sight model
 f_C = d² with a 2.3 m range, so that links join cells at most two apart. The answers below
-are worked by hand on that grid and checked against an independent brute force.
+are worked by hand on that grid and checked against an independent brute force. Fig. 3.7's
+positions are not given either; its fixture rebuilds the structure the text states (four
+vehicles in a path whose inner two are cut vertices, six units, E strayed beyond vehicle 4)
+in an open field with a 20 m range, and checks the text's conclusions.
 """
 
 from __future__ import annotations
@@ -126,3 +130,43 @@ def test_fig_2_3_candidate_trees_and_the_optimum(grid_world):
         tree = relay_tree(world, cell(0), units, MODEL, points, 2, method, costs)
         assert tree.feasible and tree.cost == pytest.approx(brute) and tree.cost == pytest.approx(8.0)
         assert tree.relays_used == 2
+
+
+# --------------------------------------------------------------------- Fig. 3.7 (Algorithm 5)
+#: four vehicles in a path 2 – 1 – 3 – 4 (1 and 3 cut vertices), six units A–F, range 20 m;
+#: unit E has strayed just out of the range of vehicle 4
+FIG37_VEHICLES = [(25, 50), (10, 50), (40, 50), (55, 50)]          # vehicles 1, 2, 3, 4
+FIG37_UNITS = [(10, 60), (25, 40), (40, 62), (55, 62), (75.5, 50), (47, 40)]  # A, B, C, D, E, F
+E = 4
+
+
+def test_fig_3_7_candidates_and_goal_regions():
+    """Fig. 3.7: E is disconnected; moving vehicle 1 or 3 would split the others, so the
+    candidates are 2 and 4; vehicle 2's goal region is where E and 4 are both seen ("E, 4"),
+    vehicle 4's where E and 3 are ("E, 3")."""
+    from shapely.geometry import Point
+
+    from planning.network import check_network
+    from planning.recovery import recover
+
+    world = World.from_polygons(shapely.box(0, 0, 100, 100), name="fig-3.7")
+    before = check_network(world, FIG37_VEHICLES, FIG37_UNITS, range=20.0)
+    assert before.disconnected_units == (E,) or list(before.disconnected_units) == [E]
+    res = recover(world, FIG37_VEHICLES, FIG37_UNITS, range=20.0)
+    assert res.recoverable and len(res.moves) == 1
+    move = res.moves[0]
+    assert move.unit == E
+    regions = {c.vehicle: c.region for c in move.candidates}
+    assert regions.get(0) is None or regions[0].area == 0  # vehicle 1: a cut vertex, no region
+    assert regions.get(2) is None or regions[2].area == 0  # vehicle 3: likewise
+    assert {v for v, g in regions.items() if g is not None and g.area > 0} == {1, 3}
+    seen_by = lambda p: Point(p).buffer(20.0, quad_segs=64)  # noqa: E731 - a disc of the range
+    e, v3, v4 = seen_by(FIG37_UNITS[E]), seen_by(FIG37_VEHICLES[2]), seen_by(FIG37_VEHICLES[3])
+    # vehicle 2 ("E, 4"): inside what E sees and what 3 or 4 sees, and it holds the E–4 lens
+    assert regions[1].difference(e.intersection(v3.union(v4))).area < 1e-6 * regions[1].area
+    assert regions[1].covers(Point(65, 50))
+    # vehicle 4 ("E, 3"): the lens of E and 3
+    assert regions[3].difference(e.intersection(v3)).area < 1e-6 * regions[3].area
+    assert regions[3].covers(Point(57.5, 50))
+    # the cheaper of the two moves is made: vehicle 4 only steps into the lens beside it
+    assert move.vehicle == 3 and move.motion_cost < 5.0
