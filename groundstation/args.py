@@ -82,7 +82,7 @@ FLAGS = {
     "alpha": "--alpha", "gamma": "--gamma", "range": "--range", "pl0_db": "--pl0", "exponent": "--exponent",
     "tx_power_dbm": "--tx-power", "antenna_gain_db": "--antenna-gain", "sensitivity_dbm": "--sensitivity",
     "attenuation_db_per_m": "--attenuation", "step": "--grid", "grid_step": "--grid", "max_relays": "--relays",
-    "max_nodes": "--force", "max_vertices": "--max-vertices", "max_cells": "--max-vertices",
+    "max_nodes": "--force", "max_vertices": "--max-vertices", "max_cells": "--max-cells",
     "max_bytes": "--max-memory", "memory": "--max-memory", "max_units": "--max-units",
     "iterations": "--iterations", "max_iterations": "--iterations", "seed": "--seed", "vehicles": "--vehicles",
     "relays": "--relays", "kind": "--model", "method": "--method",
@@ -135,6 +135,9 @@ def limit_flags(p, *, vertices: bool = True, memory: bool = False) -> None:
         from_loaders = 200_000  # planning.loaders.MAX_VERTICES, not imported here to keep start-up short
         p.add_argument("--max-vertices", type=count(1), default=from_loaders, metavar="N",
                        help=f"refuse worlds of more than N vertices (default {from_loaders:,})")
+        cells = 1 << 24  # planning.loaders.MAX_CELLS
+        p.add_argument("--max-cells", type=count(1, 1 << 40), default=cells, metavar="N",
+                       help=f"refuse map_server images of more than N cells (default {cells:,})")
     if memory:
         p.add_argument("--max-memory", type=gib, default=4 * 2**30, metavar="GIB",
                        help="refuse work estimated to need more than GIB GiB of memory (default 4)")
@@ -149,4 +152,7 @@ def world(spec: str, args) -> "World":  # noqa: F821 - planning.world.World, imp
     """The world `spec` with this command's limits."""
     from planning.loaders import load_world
 
-    return load_world(spec, max_vertices=getattr(args, "max_vertices", 200_000))
+    from planning.loaders import MAX_CELLS, MAX_VERTICES
+
+    return load_world(spec, max_vertices=getattr(args, "max_vertices", MAX_VERTICES),
+                      max_cells=getattr(args, "max_cells", MAX_CELLS))

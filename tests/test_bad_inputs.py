@@ -209,7 +209,7 @@ IN_PROCESS = [
                         ("negate_list.yaml", "negate"), ("res_huge.yaml", "resolution"),
                         ("res_neg.yaml", "resolution"), ("res_nan.yaml", "non-finite"), ("mode_bad.yaml", "mode"),
                         ("list.yaml", "mapping"), ("missing_image.yaml", "no such file"),
-                        ("big_image.yaml", "cells")]],
+                        ("big_image.yaml", "--max-cells")]],
     # numbers and counts
     (GS, ["visibility", OK, "--at", "1e400,5"], "finite"),
     (GS, ["visibility", OK, "--at", "5"], "X,Y"),
