@@ -217,3 +217,34 @@ def test_missing_file_and_directory(tmp_path):
         load_world(tmp_path / "nope.geojson")
     with pytest.raises(SightlinkError, match="directory"):
         load_world(tmp_path)
+
+
+def test_loader_limits_are_structured(tmp_path):
+    from planning.errors import TooLarge
+    from planning.loaders import load_world as load
+
+    square = [[0, 0], [10, 0], [10, 10], [0, 10], [0, 0]]
+    path = write_json(tmp_path / "w.geojson", fc({"type": "Polygon", "coordinates": [square]}))
+    with pytest.raises(TooLarge) as err:
+        load(path, max_vertices=3)
+    assert (err.value.parameter, err.value.estimate, err.value.limit) == ("max_vertices", 4, 3)
+    assert load(path, max_vertices=4).boundary.area == 100
+
+
+def test_coordinates_beyond_a_local_frame_are_refused(tmp_path):
+    big = [[0, 0], [1e10, 0], [1e10, 1e10], [0, 1e10], [0, 0]]
+    path = write_json(tmp_path / "w.geojson", fc({"type": "Polygon", "coordinates": [big]}))
+    with pytest.raises(SightlinkError, match="bad position"):
+        load_world(path)
+
+
+def test_map_image_size_is_read_from_its_header(tmp_path):
+    from planning.errors import TooLarge
+    from planning.loaders import load_world as load
+
+    img = np.full((30, 40), 254, np.uint8)
+    w = World.from_map_server(_map(tmp_path, img))
+    assert w.boundary.area == pytest.approx(40 * 30 * 0.25)
+    with pytest.raises(TooLarge) as err:
+        load(tmp_path / "map.yaml", max_cells=1000)
+    assert (err.value.parameter, err.value.estimate) == ("max_cells", 1200)
