@@ -17,6 +17,7 @@ DESCRIPTION = "sightlink simulators that stand in for the hardware."
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "vehicle": ("sim.vehicle", "run a MAVLink 2 rover simulator"),
     "demo": ("sim.demo", "a simulated relay mission, end to end"),
+    "radio": ("sim.radio", "emulate N XBee 3 DigiMesh modules on pseudo-terminals"),
 }
 
 

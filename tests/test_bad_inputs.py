@@ -278,6 +278,12 @@ IN_PROCESS = [
     (SIM, ["vehicle", "--home", "47,8", "--listen", "tcp:127.0.0.1:99999"], "port"),
     (SIM, ["vehicle", "--home", "47,8", "--listen", "tcp:999.1.1.1:5760"], "999.1.1.1"),
     (SIM, ["vehicle", "--home", "47,8", "--listen", "tcp:127.0.0.1:0", "--sysid", "0"], "--sysid"),
+    (SIM, ["radio", "--modules", "0"], "modules"),
+    (SIM, ["radio", "--modules", "2", "--world", "{nan.geojson}"], "non-finite"),
+    (SIM, ["radio", "--modules", "2", "--world", "{fifo.geojson}"], "regular file"),
+    (SIM, ["radio", "--modules", "2", "--range", "nan"], "range"),
+    (SIM, ["radio", "--modules", "2", "--loss", "2"], "loss"),
+    (SIM, ["radio", "--modules", "2", "--trace", "{binary.geojson}"], "trace"),
     (SIM, ["demo", "--relays", "0"], "--relays"),
     (SIM, ["demo", "--relays", "1000"], "--relays"),
     (SIM, ["demo", "--grid", "nan"], "finite"),
@@ -324,6 +330,7 @@ PENDING = {
     ("plan-path", "100000000"): "plan-path's iteration limit",
     ("vehicle", "99999"): "the simulator's listen endpoint check",
     ("vehicle", "999.1.1.1"): "the simulator's listen endpoint check",
+    ("radio",): "the radio emulator's arguments",
     ("--config",): "the rover's configuration reader",
 }
 
