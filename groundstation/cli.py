@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "place": ("groundstation.cmd_network", "regions for N vehicles serving the units, and a patrol (Algorithm 6)"),
     "plan-path": ("groundstation.cmd_plan_path",
                   "RRT* / multi-objective RRT* path for a Dubins, Reeds-Shepp or point vehicle"),
+    "safety": ("groundstation.cmd_safety", "construction plans simulated and scored for struck-by risk (ch. 4)"),
 }
 
 

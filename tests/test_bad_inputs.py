@@ -269,6 +269,13 @@ IN_PROCESS = [
     (GS, ["fleet", "goto", "70000", "3,4", "--fleet", "f", "--key-file", "{key_good}"], "vehicle"),
     (GS, ["fleet", "goto", "1", "3e30,4", "--fleet", "f", "--key-file", "{key_good}"], "origin"),
     (GS, ["fleet", "goto", "1", "3,4", "--sender", "-1", "--fleet", "f", "--key-file", "{key_good}"], "--sender"),
+    # safety
+    *[(GS, ["safety", "{%s}" % f, "--plans"], needle)
+      for f, needle in [("gs_binary.toml", "binary"), ("gs_deep.toml", "nested"), ("gs_nan.toml", "range"),
+                        ("dir", "directory"), ("gs_fifo.toml", "regular file"), ("empty.geojson", "boundary")]],
+    (GS, ["safety", "select", "{binary.geojson}"], "binary"),
+    (GS, ["safety", "select", "{state_fifo.json}"], "regular file"),
+    (GS, ["safety", "select", "{truncated.geojson}"], "header"),
     # plan-path
     (GS, ["plan-path", OK, "--start", "10,10,0", "--goal", "150,100,1e308", "--iterations", "10"], "radius"),
     (GS, ["plan-path", OK, "--start", "10,10,0", "--goal", "150,100", "--iterations", "10", "--seed", "-1"], "seed"),
@@ -316,6 +323,7 @@ SUBPROCESS = [
     (GS, ["place", OK, "--state", "{state_units.json}", "--vehicles", "3"], "units"),
     (GS, ["plan-path", OK, "--start", "10,10,0", "--goal", "150,100", "--iterations", "100000000"], "iterations"),
     (GS, ["fleet", "status", "--once", "--config", "{gs_zero.toml}"], "regular file"),
+    (GS, ["safety", "{gs_zero.toml}", "--plans"], "regular file"),
     (GS, ["fleet", "status", "--once", "--config", "{gs_fifo.toml}"], "regular file"),
     (GS, ["fleet", "status", "--once", "--fleet", "f", "--key-file", "{key_zero}"], "regular file"),
     (GS, ["fleet", "status", "--once", "--fleet", "f", "--key-file", "{key_fifo}"], "regular file"),
