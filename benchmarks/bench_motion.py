@@ -1,10 +1,16 @@
 """RRT* on the urban world: iterations per second and best cost after 1 s and 5 s.
 
 Reference: OMPL's RRTstar (PyPI ``ompl``, a benchmark-only extra) on the same world,
-start, goal region, steering range and time budget, in the same process; a Python state
-validity function (shapely) with a motion-checking resolution of 0.5 m. Both costs are
-compared with the true optimum for a point robot: the visibility-graph shortest path.
-A Dubins run is reported beside OMPL's DubinsStateSpace.
+start, steering range and time budget, in the same process; a Python state validity
+function (shapely) with a motion-checking resolution of 0.5 m. Both planners get the same
+goal region: the goal disc with any heading (for OMPL a ``GoalSampleableRegion`` whose
+distance is the distance to the disc and which samples it uniformly with any heading).
+Both costs are compared with the true optimum for a point robot: the visibility-graph
+shortest path. A Dubins run is reported beside OMPL's DubinsStateSpace.
+
+Figures are medians over the seeds (repeats). Every ratio is reference / ours: the cost
+ratio is OMPL's cost / ours (> 1: our path is shorter), the speed ratio is OMPL's time per
+iteration / ours (> 1: our iterations are faster); optimum ratios are cost / optimum.
 
     python benchmarks/bench_motion.py [--quick]
 """
@@ -12,6 +18,7 @@ A Dubins run is reported beside OMPL's DubinsStateSpace.
 from __future__ import annotations
 
 import math
+import random
 import sys
 import time
 
@@ -44,6 +51,32 @@ def ours(world, kind, budgets, seed, step):
     t1 = time.perf_counter()
     shortcut = p.solution().length
     return out, shortcut, time.perf_counter() - t1
+
+
+def _disc_goal(ob, si, kind, rnd):
+    """OMPL goal: the disc of radius TOL around GOAL, any heading (our GoalRegion.point)."""
+
+    class Disc(ob.GoalSampleableRegion):
+        def __init__(self):
+            super().__init__(si)
+            self.setThreshold(1e-9)
+
+        def distanceGoal(self, s):
+            x, y = (s[0], s[1]) if kind == "point" else (s.getX(), s.getY())
+            return max(0.0, math.hypot(x - GOAL[0], y - GOAL[1]) - TOL)
+
+        def sampleGoal(self, s):
+            r, a = TOL * math.sqrt(rnd.random()), rnd.uniform(0, 2 * math.pi)
+            x, y = GOAL[0] + r * math.cos(a), GOAL[1] + r * math.sin(a)
+            if kind == "point":
+                s[0], s[1] = x, y
+            else:
+                s.setX(x); s.setY(y); s.setYaw(rnd.uniform(-math.pi, math.pi))  # noqa: E702
+
+        def maxSampleCount(self):
+            return 1 << 30
+
+    return Disc()
 
 
 def run_ompl(world, kind, budgets, seed, step):
@@ -79,14 +112,14 @@ def run_ompl(world, kind, budgets, seed, step):
     ss.setStateValidityChecker(valid)
     si = ss.getSpaceInformation()
     si.setStateValidityCheckingResolution(0.5 / space.getMaximumExtent())
-    start, goal = space.allocState(), space.allocState()
+    start = space.allocState()
     if kind == "point":
         start[0], start[1] = START[:2]
-        goal[0], goal[1] = GOAL
     else:
         start.setX(START[0]); start.setY(START[1]); start.setYaw(START[2])  # noqa: E702
-        goal.setX(GOAL[0]); goal.setY(GOAL[1]); goal.setYaw(0.0)  # noqa: E702
-    ss.setStartAndGoalStates(start, goal, TOL)
+    ss.setStartState(start)
+    goal = _disc_goal(ob, si, kind, random.Random(seed))
+    ss.setGoal(goal)
     ss.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
     planner = og.RRTstar(si)
     planner.setRange(step)
@@ -111,7 +144,8 @@ def main(quick: bool = False) -> dict:
     seeds = (0,) if quick else (0, 1, 2)
     # the exact optimum to the goal disc: shortest path through the visibility graph
     opt = VisibilityGraphPlanner(world)(np.array(START[:2]), Point(GOAL).buffer(TOL, quad_segs=256)).cost
-    print(f"urban world, start {START[:2]} -> goal {GOAL} (tolerance {TOL} m), steering range {step:.1f} m")
+    print(f"urban world, start {START[:2]} -> goal disc {GOAL} (radius {TOL} m, any heading, for both), "
+          f"steering range {step:.1f} m; ratios are reference (OMPL) / ours")
     print(f"visibility-graph optimum (point robot): {opt:.2f} m")
     try:
         import ompl  # noqa: F401
@@ -130,30 +164,30 @@ def main(quick: bool = False) -> dict:
             shortcut.append(sc)
             if have_ompl:
                 rows["ompl"].append(run_ompl(world, kind, budgets, seed, step))
-        print(f"\n{kind} robot, {len(seeds)} seed(s)")
+        print(f"\n{kind} robot, {len(seeds)} seed(s), medians")
         print(f"{'':10s}" + "".join(f"{f'it/s @{b:g}s':>14s}{f'cost @{b:g}s':>14s}" for b in budgets))
         for name, rr in rows.items():
             if not rr:
                 continue
             cells = ""
             for k, b in enumerate(budgets):
-                its = np.mean([r[k][0] for r in rr]) / b
+                its = float(np.median([r[k][0] for r in rr])) / b
                 costs = np.array([r[k][1] for r in rr])
                 found = np.isfinite(costs)
-                cost = float(np.mean(costs[found])) if found.all() else math.inf
+                cost = float(np.median(costs)) if found.all() else math.inf
                 text = f"{cost:.2f}" if found.all() else f"{found.sum()}/{len(costs)} found"
                 cells += f"{its:14.0f}{text:>14s}"
                 figures[(kind, name, b)] = (its, cost)
             print(f"{name:10s}{cells}")
-        print(f"ours after shortcutting at {budgets[-1]:g} s: {np.mean(shortcut):.2f}")
-        figures[(kind, "ours-shortcut", budgets[-1])] = (0, float(np.mean(shortcut)))
+        print(f"ours after shortcutting at {budgets[-1]:g} s: {np.median(shortcut):.2f}")
+        figures[(kind, "ours-shortcut", budgets[-1])] = (0, float(np.median(shortcut)))
         for b in budgets:
             c = figures[(kind, "ours", b)][1]
             line = f"  @{b:g}s: ours/optimum {c / opt:.3f}" if kind == "point" else f"  @{b:g}s:"
             if have_ompl:
-                co = figures[(kind, "ompl", b)][1]
-                ratio = c / co if math.isfinite(c) and math.isfinite(co) else math.nan
-                line += f"  ours/OMPL cost {ratio:.3f}  OMPL/ours it/s {figures[(kind, 'ompl', b)][0] / figures[(kind, 'ours', b)][0]:.1f}"
+                co, its_o = figures[(kind, "ompl", b)][1], figures[(kind, "ompl", b)][0]
+                ratio = co / c if math.isfinite(c) and math.isfinite(co) else math.nan
+                line += f"  cost OMPL/ours {ratio:.3f}  time per iteration OMPL/ours {figures[(kind, 'ours', b)][0] / its_o:.2f}"
                 if kind == "point":
                     line += f"  OMPL/optimum {co / opt:.3f}"
             print(line)

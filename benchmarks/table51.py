@@ -5,7 +5,8 @@ vehicle, the mean +- standard deviation over seeds of the path length and the vi
 cost (mean over both units of the fraction of the path from which the unit is not in LoS
 within the sight range; lower is better) after 500, 2,000 and 5,000 iterations. Every seed
 grows one tree per vehicle and method, and reads the (shortcut) solution at each
-checkpoint.
+checkpoint; for the multi-objective method that is the default path of ``plan-path``, the
+utopia-closest member of the tree's Pareto front of paths.
 
     python benchmarks/table51.py [--quick] [--seeds N] [--json FILE]
 """
@@ -20,7 +21,7 @@ import time
 import numpy as np
 
 from planning.motion.casestudies import CASE2
-from planning.motion.multiobjective import make_objective, report_path
+from planning.motion.multiobjective import make_objective, planned_paths, report_path
 from planning.motion.rrtstar import RRTStar
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
@@ -43,14 +44,15 @@ def run(world, method, vehicle, seed, checkpoints):
     out = []
     for k in checkpoints:
         p.solve(iterations=k - p.iterations)
-        rep = report_path(world, space, p.solution(), UNITS, SIGHT)
+        rep = report_path(world, space, planned_paths(p)[0], UNITS, SIGHT)
         out.append((rep.length, rep.visibility_cost) if rep.found else (np.nan, np.nan))
     return out
 
 
-def main(quick: bool = False, seeds: int | None = None, json_path: str | None = None) -> dict:
+def main(quick: bool = False, seeds: int | None = None, json_path: str | None = None,
+         checkpoints: tuple[int, ...] | None = None) -> dict:
     world = load_world("field")
-    checkpoints = (100, 300, 500) if quick else (500, 2000, 5000)
+    checkpoints = checkpoints or ((100, 300, 500) if quick else (500, 2000, 5000))
     n_seeds = seeds or (3 if quick else 20)
     results = {}
     t0 = time.perf_counter()
@@ -91,6 +93,7 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true", help="3 seeds at 100/300/500 iterations")
     ap.add_argument("--seeds", type=int, help="seeds per method (default 20)")
     ap.add_argument("--json", help="also write the table as JSON")
+    ap.add_argument("--checkpoints", help="comma-separated iteration counts (default 500,2000,5000)")
     a = ap.parse_args()
-    main(a.quick, a.seeds, a.json)
+    main(a.quick, a.seeds, a.json, tuple(int(k) for k in a.checkpoints.split(",")) if a.checkpoints else None)
     sys.exit(0)

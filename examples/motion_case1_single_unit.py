@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from groundstation import plot  # noqa: E402
 from groundstation.plot_motion import draw_goal, draw_path, draw_start, draw_tree, draw_units  # noqa: E402
-from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, report_path  # noqa: E402
+from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, report_path, planned_paths  # noqa: E402
 from planning.motion.casestudies import CASE1  # noqa: E402
 from planning.world import load_world  # noqa: E402
 
@@ -38,7 +38,7 @@ def main(out_dir: str = ".", quick: bool = False) -> dict:
         p = RRTStar(space, ValidityChecker(world, space, 0.0), obj, START, GOAL, np.random.default_rng(1))
         for row, k in enumerate(checkpoints):
             p.solve(iterations=k - p.iterations)
-            sol = p.solution()
+            sol = planned_paths(p)[0]
             rep = report_path(world, space, sol, UNIT, SIGHT)
             numbers[(method, k)] = rep
             ax = axes[row, col]

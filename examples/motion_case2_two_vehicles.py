@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 
 from groundstation import plot  # noqa: E402
 from groundstation.plot_motion import draw_goal, draw_path, draw_start, draw_tree, draw_units  # noqa: E402
-from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, report_path  # noqa: E402
+from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, report_path, planned_paths  # noqa: E402
 from planning.motion.casestudies import CASE2  # noqa: E402
 from planning.world import load_world  # noqa: E402
 
@@ -44,7 +44,7 @@ def main(out_dir: str = ".", quick: bool = False) -> dict:
             obj = make_objective(world, method, UNITS, SIGHT, length_scale=scale)
             p = RRTStar(space, ValidityChecker(world, space, 0.0), obj, start, goal, np.random.default_rng(v))
             p.solve(iterations=iterations)
-            sol = p.solution()
+            sol = planned_paths(p)[0]
             rep = report_path(world, space, sol, UNITS, SIGHT)
             out[(method, v)] = rep
             draw_tree(ax, p, colour="#b5dcb5" if v == 0 else "#f3b6b6", max_edges=2500)

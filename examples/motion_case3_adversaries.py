@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 from groundstation.plot_motion import plot_plan
-from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, plan_adversarial, report_path
+from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, plan_adversarial, planned_paths, report_path
 from planning.motion.casestudies import CASE3
 from planning.world import load_world
 
@@ -31,7 +31,7 @@ def main(out_dir: str = ".", quick: bool = False) -> dict:
     rng = np.random.default_rng(3)
     p = RRTStar(space, ValidityChecker(world, space, 0.0), obj, START, GOAL, rng)
     enemies = plan_adversarial(p, ADVERSARIES, rng, iterations=iterations)
-    sol = p.solution()
+    sol = planned_paths(p)[0]
     rep = report_path(world, space, sol, UNITS, SIGHT, ADVERSARIES)
     vis = f"{rep.visibility_cost:.3f}" if rep.found else "-"
     exp = f"{rep.exposure:.1f}" if rep.found else "-"

@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 
 from groundstation import plot  # noqa: E402
 from groundstation.plot_motion import draw_goal, draw_path, draw_start, draw_tree, draw_units  # noqa: E402
-from planning.motion import RRTStar, ValidityChecker, make_objective, make_space  # noqa: E402
+from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, planned_paths  # noqa: E402
 from planning.motion import plan_cooperative, report_path  # noqa: E402
 from planning.motion.casestudies import CASE4  # noqa: E402
 from planning.visibility import visible_pairs  # noqa: E402
@@ -57,7 +57,7 @@ def main(out_dir: str = ".", quick: bool = False) -> dict:
         else:
             for p in planners:
                 p.solve(iterations=iterations)
-        sols = [p.solution() for p in planners]
+        sols = [planned_paths(p)[0] for p in planners]
         plot.draw_world(ax, world)
         text = []
         for v, (p, sol, (start, goal, unit), colour) in enumerate(zip(planners, sols, VEHICLES, ("#2ca02c", "#d62728"))):

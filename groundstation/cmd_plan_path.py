@@ -1,12 +1,14 @@
 """`sightlink-gs plan-path`: a car-like (or point) vehicle's path by RRT* or multi-objective RRT*.
 
-    sightlink-gs plan-path WORLD --start X,Y,HEADING --goal X,Y[,RADIUS]
+    sightlink-gs plan-path WORLD --start X,Y,YAW_DEG --goal X,Y[,RADIUS]
         [--observe X,Y ...] [--sight-range R] [--avoid X,Y,REACH,RANGE ...]
         [--vehicle dubins|reedsshepp|point] [--turning-radius R] [--radius R]
-        [--method multi|rrtstar|weighted|tchebycheff] (--iterations K | --time S)
+        [--method multi|rrtstar|weighted|tchebycheff] [--front]
+        (--iterations K | --time S) [--max-iterations K]
         [--seed N] [--step M] [--json] [--plot FILE.png] [--qgc-plan FILE.plan]
 
-HEADING is in degrees counter-clockwise from east (the x axis); the path's headings are too.
+YAW_DEG is the ENU yaw in degrees: counter-clockwise from east (the x axis); the path's
+poses carry the same (`path_fields` in the JSON names the columns).
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import numpy as np
 import shapely
 
 from groundstation.args import count, floats, nonnegative, positive
-from planning.errors import SightlinkError
-from planning.motion.multiobjective import METHODS, Adversary, plan_path
+from planning.errors import BadParameter, SightlinkError, TooLarge
+from planning.motion.multiobjective import MAX_ITERATIONS, METHODS, Adversary, plan_path
 from planning.motion.rrtstar import GoalRegion
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
@@ -33,8 +35,8 @@ def register(sub) -> None:
         description="Plan a path a car can drive from a start pose to a goal region, optionally keeping "
                     "units in sight (--observe) and out of adversaries' reach (--avoid).")
     p.add_argument("world", help="GeoJSON file, map_server YAML, or built-in name (field, urban, cluttered)")
-    p.add_argument("--start", required=True, type=floats(3, 3, "X,Y,HEADING"), metavar="X,Y,HEADING",
-                   help="start pose: metres, heading in degrees counter-clockwise from east")
+    p.add_argument("--start", required=True, type=floats(3, 3, "X,Y,YAW_DEG"), metavar="X,Y,YAW_DEG",
+                   help="start pose: metres, yaw in degrees counter-clockwise from east (ENU)")
     p.add_argument("--goal", required=True, type=floats(2, 3, "X,Y[,RADIUS]"), metavar="X,Y[,RADIUS]",
                    help="goal region: a disc (default radius 2 m), any heading")
     p.add_argument("--observe", action="append", default=[], type=floats(2, 2, "X,Y"), metavar="X,Y",
@@ -48,9 +50,13 @@ def register(sub) -> None:
     p.add_argument("--radius", type=nonnegative, default=0.0, metavar="R", help="vehicle radius: clearance kept from obstacles (m)")
     p.add_argument("--method", choices=METHODS, default="multi",
                    help="multi (Pareto, the dissertation's), rrtstar (length only), weighted, tchebycheff")
+    p.add_argument("--front", action="store_true",
+                   help="multi only: also return the Pareto front of paths (JSON key front; drawn by --plot)")
     budget = p.add_mutually_exclusive_group(required=True)
     budget.add_argument("--iterations", type=count(1), metavar="K", help="number of RRT* iterations")
     budget.add_argument("--time", type=positive, metavar="S", help="planning time budget in seconds")
+    p.add_argument("--max-iterations", type=count(1), default=MAX_ITERATIONS, metavar="K",
+                   help=f"refuse --iterations above K (default {MAX_ITERATIONS:,})")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--step", type=positive, metavar="M", help="longest extension per iteration (m)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -84,32 +90,40 @@ def run(args) -> int:
             raise SightlinkError(f"adversary {i}: reach must be >= 0 and range > 0, got {reach:g}, {rng_:g}")
         adversaries.append(Adversary(ax_, ay, reach, rng_))
 
+    if args.front and args.method != "multi":
+        raise SightlinkError(f"--front needs --method multi, got --method {args.method}")
     stop = None
     t0 = time.perf_counter()
     if args.time is not None:
         deadline = t0 + args.time
         stop = lambda _i: time.perf_counter() >= deadline  # noqa: E731 - the CLI owns the clock
-    sol, report, planner = plan_path(
-        world, start, goal, vehicle=args.vehicle, turning_radius=args.turning_radius, radius=args.radius,
-        method=args.method, units=units, sight_range=args.sight_range, adversaries=adversaries,
-        iterations=args.iterations, stop=stop, seed=args.seed, step=args.step)
+    try:
+        res = plan_path(
+            world, start, goal, vehicle=args.vehicle, turning_radius=args.turning_radius, radius=args.radius,
+            method=args.method, units=units, sight_range=args.sight_range, adversaries=adversaries,
+            iterations=args.iterations, stop=stop, seed=args.seed, step=args.step, front=args.front,
+            max_iterations=args.max_iterations)
+    except (BadParameter, TooLarge) as exc:
+        raise SightlinkError(_in_flags(exc)) from None
+    sol, report, planner = res.solution, res.report, res.planner
     elapsed = time.perf_counter() - t0
+    chosen = next((i for i, (s, _) in enumerate(res.front) if s is sol), -1)
 
     if args.plot:
         from groundstation.plot_motion import plot_plan
 
         title = f"{world.name}: {args.method} ({args.vehicle}), {planner.iterations} iterations"
         where = plot_plan(args.plot, world, [planner], [sol], [goal], [start], units, args.sight_range, adversaries,
-                          enemy_trees=planner.enemy_trees, title=title)
+                          enemy_trees=planner.enemy_trees, title=title, front=res.front, chosen=chosen)
     if args.qgc_plan:
         if not sol.found:
             raise SightlinkError("no path to write: none was found within the budget")
         _write_qgc(args.qgc_plan, world, sol.poses)
 
-    path = [[float(x), float(y), math.degrees(h)] for x, y, h in sol.poses] if sol.found else []
     out = {
         "found": sol.found,
-        "path": path,
+        "path_fields": ["x_m", "y_m", "yaw_deg"],
+        "path": _poses(sol),
         "length": report.length if sol.found else None,
         "visibility_cost": report.visibility_cost,
         "per_unit_visibility_cost": list(report.per_unit),
@@ -121,6 +135,10 @@ def run(args) -> int:
         "vehicle": args.vehicle,
         "max_curvature": sol.curvature if sol.found else None,
     }
+    if args.front:
+        out["front"] = [{"length": r.length, "visibility_cost": r.visibility_cost, "exposure": r.exposure,
+                         "per_unit_visibility_cost": list(r.per_unit), "path": _poses(s)} for s, r in res.front]
+        out["front_default"] = chosen if chosen >= 0 else None
     if args.json:
         print(json.dumps(out))
     elif sol.found:
@@ -130,12 +148,36 @@ def run(args) -> int:
         if report.exposure is not None:
             extra += f", exposure {report.exposure:.1f} m"
         print(f"path found: length {report.length:.2f} m{extra}; {planner.iterations} iterations in {elapsed:.2f} s, "
-              f"{len(path)} poses")
+              f"{len(out['path'])} poses")
+        for i, (_, r) in enumerate(res.front):
+            mark = "*" if i == chosen else " "
+            vis = f", visibility cost {r.visibility_cost:.3f}" if r.visibility_cost is not None else ""
+            exp = f", exposure {r.exposure:.1f} m" if r.exposure is not None else ""
+            print(f" {mark} front path {i + 1}: length {r.length:.2f} m{vis}{exp}")
     else:
         print(f"no path found in {planner.iterations} iterations ({elapsed:.2f} s)")
     if args.plot and not args.json:
         print(f"picture written to {where}")
     return 0
+
+
+#: planning's parameter names as this command's flags
+_FLAGS = {"iterations": "--iterations", "max_iterations": "--max-iterations", "seed": "--seed",
+          "method": "--method", "front": "--front"}
+
+
+def _in_flags(exc: BadParameter | TooLarge) -> str:
+    """A planning error worded in this command's flags."""
+    if isinstance(exc, TooLarge):
+        flag = _FLAGS.get(exc.quantity, exc.quantity)
+        raise_ = _FLAGS.get(exc.parameter, exc.parameter)
+        return f"{flag} {exc.estimate:.0f} is over the limit of {exc.limit:.0f}; raise {raise_} to allow it, or give --time"
+    return f"{_FLAGS.get(exc.name, exc.name)} must be {exc.requirement}, got {exc.value!r}"
+
+
+def _poses(sol) -> list[list[float]]:
+    """The path's sampled poses as [x, y, yaw_deg] rows (empty when none was found)."""
+    return [[float(x), float(y), math.degrees(h)] for x, y, h in sol.poses] if sol.found else []
 
 
 def _write_qgc(path: str, world, poses: np.ndarray) -> None:

@@ -11,12 +11,14 @@ from planning.motion.rrtstar import RRTStar
 
 
 def draw_tree(ax, planner: RRTStar, colour: str = "#b0b0b0", max_edges: int = 6000) -> None:
-    """The planner's live tree edges, drawn as the steering curves they are."""
+    """The planner's live tree edges (of every label slot), drawn as the steering curves they are."""
     n = planner.n
-    child = np.flatnonzero(planner.alive[:n] & (planner.parent[:n] >= 0))[:max_edges]
-    if child.size == 0:
+    parent = planner.parent[:n]
+    child, slot = np.nonzero(planner.alive[:n, None] & (parent >= 0))
+    edges = np.unique(np.c_[parent[child, slot], child], axis=0)[:max_edges]
+    if edges.size == 0:
         return
-    st = planner.space.steer(planner.states[planner.parent[child]], planner.states[child])
+    st = planner.space.steer(planner.states[edges[:, 0]], planner.states[edges[:, 1]])
     poses, which = st.interpolate(1.0)
     same = which[1:] == which[:-1]
     segs = np.stack([poses[:-1, :2], poses[1:, :2]], axis=1)[same]
@@ -57,10 +59,47 @@ def draw_adversaries(ax, adversaries) -> None:
         ax.add_patch(Circle((a.x, a.y), a.reach + a.range, fill=False, ec="#c0392b", ls=":", lw=0.7, zorder=2))
 
 
+def draw_front(fig, ax, front, chosen) -> None:
+    """A Pareto front of paths: each path thin on the map, and the trade-off in a panel beside it.
+
+    ``front`` is a sequence of (Solution, PathReport); ``chosen`` the index of the default path.
+    The panel shows length against the visibility cost (or the exposure without units).
+    """
+    w, h = fig.get_size_inches()
+    fig.set_size_inches(w + 0.75 * h, h)
+    share = w / (w + 0.75 * h)
+    ax.set_position([0.02, 0.08, share - 0.06, 0.84])
+    side = fig.add_axes([share + 0.04, 0.18, 0.96 - share - 0.04, 0.64])
+    colours = plot.plt.cm.viridis(np.linspace(0, 0.9, max(len(front), 1)))
+    for i, (sol, _) in enumerate(front):
+        if i != chosen:
+            ax.plot(sol.poses[:, 0], sol.poses[:, 1], color=colours[i], lw=0.9, alpha=0.8, zorder=4)
+    reports = [r for _, r in front]
+    use_vis = reports and reports[0].visibility_cost is not None
+    y = [r.visibility_cost if use_vis else (r.exposure or 0.0) for r in reports]
+    x = [r.length for r in reports]
+    side.plot(x, y, color="#888888", lw=0.8, zorder=1)
+    side.scatter(x, y, c=colours[: len(x)], s=30, zorder=2, label="front")
+    if 0 <= chosen < len(x):
+        side.scatter([x[chosen]], [y[chosen]], marker="*", s=160, c="#d62728", edgecolors="black", zorder=3,
+                     label="default path")
+    side.set_xlabel("length (m)")
+    side.set_ylabel("visibility cost" if use_vis else "exposure (m)")
+    side.set_title(f"Pareto front: {len(x)} paths", fontsize=9)
+    side.legend(fontsize=7)
+    side.grid(alpha=0.3)
+
+
 def plot_plan(path, world, planners, solutions, goals, starts, units=(), sight_range=None, adversaries=(),
-              enemy_trees=(), title=None) -> str:
-    """One picture of one or more vehicles' plans; returns the absolute file name."""
+              enemy_trees=(), title=None, front=(), chosen=-1) -> str:
+    """One picture of one or more vehicles' plans; returns the absolute file name.
+
+    ``front`` (sequence of (Solution, PathReport)) adds the first vehicle's Pareto front of
+    paths, with ``chosen`` the index of its default path.
+    """
     fig, ax = plot.figure(world, title)
+    if front:
+        draw_front(fig, ax, front, chosen)
     colours = ["#d62728", "#2ca02c", "#1f77b4", "#ff7f0e"]
     tree_colours = ["#c8c8c8", "#b5dcb5", "#b9cde6", "#f5d0a9"]
     for t in enemy_trees:

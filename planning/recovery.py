@@ -350,7 +350,7 @@ class CarLikePlanner:
         if shapely.union_all(polys).covers(shapely.Point(pose[:2])):
             return PlannedPath(pose[None, :2].copy(), 0.0)
         region = max(polys, key=lambda p: p.area)
-        sol, _, _ = plan_path(self.world, pose, GoalRegion.region(region), **self.options)
+        sol = plan_path(self.world, pose, GoalRegion.region(region), **self.options).solution
         if not sol.found:
             return None
         return PlannedPath(np.asarray(sol.poses, dtype=float)[:, :2], float(sol.length))

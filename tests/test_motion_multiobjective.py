@@ -32,34 +32,46 @@ def _objective(method="pareto"):
     return Objective([Length(), Visibility(world, (50, 85), 50)], method=method, floors=[1e-6, 1e-6])
 
 
-def test_choose_parent_by_eq_5_7_by_hand():
+def test_choose_parent_and_rewire_agree_with_brute_force():
+    """Every slot picks the candidate whose new label it scalarises lowest; that one is non-dominated."""
     obj = _objective()
-    labels = np.array([[10.0, 0.5], [12.0, 0.2], [15.0, 0.6]])  # the third is dominated by the first
-    arcs = np.array([[2.0, 0.4], [1.0, 0.3], [0.5, 0.0]])
-    order = obj.parent_order(labels, arcs)
-    assert set(order.tolist()) == {0, 1}
-    # L* = (10, 0.2), C* = (1, 0.3) over the front; alpha = (1/2, 1/2)
-    s0 = 0.5 * (10 / 10 + 2 / 1) + 0.5 * (0.5 / 0.2 + 0.4 / 0.3)
-    s1 = 0.5 * (12 / 10 + 1 / 1) + 0.5 * (0.2 / 0.2 + 0.3 / 0.3)
-    assert (s1 < s0) and order[0] == 1
+    assert obj.slots == 8 and np.allclose(obj.slot_weights.sum(axis=1), 1) and (obj.slot_weights > 0).all()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        K = 9
+        labels = np.c_[rng.uniform(5, 50, (K, obj.slots)).ravel(), rng.random(K * obj.slots)].reshape(K, obj.slots, 2)
+        arcs = np.c_[rng.uniform(0.5, 6, K), rng.random(K)]
+        order = obj.parent_order(labels, arcs)
+        for w in range(obj.slots):
+            new = obj.combine_costs(labels[:, w], arcs)
+            score = [obj.slot_weights[w] @ (c / obj.scales) for c in new]
+            assert order[0, w] == int(np.argmin(score))
+            assert pareto_front(new)[order[0, w]]
+        new_label = labels[0]
+        mask = obj.rewire_mask(new_label, arcs, labels)
+        for k, w in itertools.product(range(K), range(obj.slots)):
+            via = obj.combine_costs(new_label[w], arcs[k])
+            want = obj.slot_weights[w] @ (via / obj.scales) < obj.slot_weights[w] @ (labels[k, w] / obj.scales) - 1e-9
+            assert mask[k, w] == want
 
 
-def test_rewire_by_eq_5_10_and_5_11_by_hand():
+def test_select_is_the_utopia_closest_member_of_the_front():
     obj = _objective()
-    new = np.array([5.0, 0.3])
-    arcs = np.array([[1.0, 0.1], [1.0, 0.1], [4.0, 0.1]])
-    labels = np.array([[7.0, 0.4], [7.0, 0.4], [7.0, 0.4]])
-    parents = np.array([[4.0, 0.5], [4.0, 0.2], [4.0, 0.5]])
-    # 0: 6 <= 7 and 0.3 <= 0.5 -> rewire; 1: the parent sees better (0.2 < 0.3); 2: 9 > 7
-    np.testing.assert_array_equal(obj.rewire_mask(new, arcs, labels, parents), [True, False, False])
+    labels = np.array([[[100.0, 0.1]], [[80.0, 0.5]], [[90.0, 0.2]], [[95.0, 0.3]]])  # the last is dominated
+    np.testing.assert_array_equal(obj.front(labels), [[0, 0], [1, 0], [2, 0]])
+    # scaled to [0, 1] over the front: (1, 0), (0, 1), (0.5, 0.25)
+    assert obj.select(labels) == (2, 0)
 
 
 def test_scalarisations_by_hand():
     w = _objective("weighted")
     t = _objective("tchebycheff")
     c = np.array([[100.0, 0.2], [50.0, 0.9]])
-    np.testing.assert_allclose(w.scalarise(c), [0.5 * 100 + 0.5 * 0.2, 0.5 * 50 + 0.5 * 0.9])
-    np.testing.assert_allclose(t.scalarise(c), [50.0, 25.0])
+    np.testing.assert_allclose(w.scalarise(c)[:, 0], [0.5 * 100 + 0.5 * 0.2, 0.5 * 50 + 0.5 * 0.9])
+    # augmented Tchebycheff: the largest term plus 0.05 times their sum
+    np.testing.assert_allclose(t.scalarise(c)[:, 0], [50 + 0.05 * 50.1, 25 + 0.05 * 25.45])
+    # the utopia point moves the length term: 100 m where 90 m is the least possible
+    np.testing.assert_allclose(t.scalarise(c[:1], np.array([[90.0, 0.0]]))[:, 0], [5 + 0.05 * 5.1])
 
 
 def test_labels_are_branch_costs():
@@ -70,10 +82,10 @@ def test_labels_are_branch_costs():
     p = RRTStar(space, ValidityChecker(world, space, 0.0), obj, np.array([10.0, 10.0, 0.0]),
                 GoalRegion.point(90, 10, 4), np.random.default_rng(1))
     p.solve(iterations=150)
-    for v in np.random.default_rng(0).choice(np.arange(1, p.n), 10, replace=False):
-        s = p.branch(int(v))
+    for v, w in zip(np.random.default_rng(0).choice(np.arange(1, p.n), 10, replace=False), range(0, 80, 3)):
+        s = p.branch(int(v), w % p.slots)
         c = obj.path_cost(space.steer(s[:-1], s[1:]))
-        np.testing.assert_allclose(p.cost[v], c, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(p.cost[v, w % p.slots], c, rtol=1e-9, atol=1e-9)
 
 
 SINGLE_UNIT = dict(start=np.array([10.0, 10.0, 0.0]), goal=GoalRegion.point(90, 10, 4),
@@ -84,9 +96,10 @@ def test_multi_objective_sees_the_unit_more_than_plain_rrtstar():
     world = load_world("field")
     vis = {"multi": [], "rrtstar": []}
     for method, seed in itertools.product(vis, range(3)):
-        sol, rep, _ = plan_path(world, SINGLE_UNIT["start"], SINGLE_UNIT["goal"], vehicle="dubins",
-                                turning_radius=3.0, method=method, units=SINGLE_UNIT["units"],
-                                sight_range=50.0, iterations=400, seed=seed)
+        res = plan_path(world, SINGLE_UNIT["start"], SINGLE_UNIT["goal"], vehicle="dubins",
+                        turning_radius=3.0, method=method, units=SINGLE_UNIT["units"],
+                        sight_range=50.0, iterations=400, seed=seed)
+        sol, rep = res.solution, res.report
         assert rep.found
         assert world.contains(sol.poses[:, :2]).all()
         vis[method].append(rep.visibility_cost)
@@ -96,9 +109,9 @@ def test_multi_objective_sees_the_unit_more_than_plain_rrtstar():
 @pytest.mark.parametrize("method", ["weighted", "tchebycheff"])
 def test_scalarised_baselines_run_in_the_same_tree_code(method):
     world = load_world("field")
-    sol, rep, planner = plan_path(world, SINGLE_UNIT["start"], SINGLE_UNIT["goal"], vehicle="point",
-                                  method=method, units=SINGLE_UNIT["units"], sight_range=50.0,
-                                  iterations=300, seed=0)
+    res = plan_path(world, SINGLE_UNIT["start"], SINGLE_UNIT["goal"], vehicle="point",
+                    method=method, units=SINGLE_UNIT["units"], sight_range=50.0, iterations=300, seed=0)
+    sol, rep, planner = res.solution, res.report, res.planner
     assert type(planner) is RRTStar and planner.objective.method == method
     assert rep.found and 0.0 <= rep.visibility_cost <= 1.0
     assert SINGLE_UNIT["goal"].contains(sol.poses[-1:])[0]
@@ -108,10 +121,10 @@ def test_adversary_trees_keep_the_vehicle_out_of_sight():
     world = load_world("field")
     adv = [Adversary(50.0, 15.0, 6.0, 14.0)]
     start, goal = np.array([10.0, 10.0, 0.0]), GoalRegion.point(90, 10, 4)
-    sol, rep, planner = plan_path(world, start, goal, vehicle="dubins", method="multi",
-                                  adversaries=adv, iterations=700, seed=1)
-    _, plain, _ = plan_path(world, start, goal, vehicle="dubins", method="rrtstar",
-                            adversaries=adv, iterations=700, seed=1)
+    res = plan_path(world, start, goal, vehicle="dubins", method="multi", adversaries=adv, iterations=700, seed=1)
+    rep, planner = res.report, res.planner
+    plain = plan_path(world, start, goal, vehicle="dubins", method="rrtstar", adversaries=adv,
+                      iterations=700, seed=1).report
     assert rep.found and plain.found
     assert rep.exposure < plain.exposure
     # no live vehicle node is within range of, and seen by, the adversary's start
@@ -136,9 +149,9 @@ def test_cooperative_rewards_propagate_down_the_tree():
     assert 0 < seen < 200
     for p in (a, b):
         assert np.abs(p.adjust[: p.n]).sum() > 0
-        for v in range(1, p.n):
-            want = p.objective.combine(p.cost[p.parent[v]], p.arc[v]) + p.adjust[v]
-            np.testing.assert_allclose(p.cost[v], want, atol=1e-9)
+        for v, w in itertools.product(range(1, p.n), range(p.slots)):
+            want = p.objective.combine_costs(p.cost[p.parent[v, w], w], p.arc[v, w]) + p.adjust[v]
+            np.testing.assert_allclose(p.cost[v, w], want, atol=1e-9)
 
 
 def test_sight_test_agrees_with_the_los_kernel():

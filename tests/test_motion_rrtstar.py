@@ -93,12 +93,12 @@ def test_tree_labels_are_consistent_after_rewiring():
     assert p.rewires > 0
     # recompute every label from the root through the stored parents and exact steering
     for v in range(1, n):
-        par = p.parent[v]
+        par = p.parent[v, 0]
         arc = p.space.steer(p.states[par], p.states[v]).length[0]
-        assert p.arc[v, 0] == pytest.approx(arc, abs=1e-9)
-        assert p.cost[v, 0] == pytest.approx(p.cost[par, 0] + arc, abs=1e-6)
-        assert v in p.children[par]
-    assert sum(len(c) for c in p.children[:n]) == n - 1
+        assert p.arc[v, 0, 0] == pytest.approx(arc, abs=1e-9)
+        assert p.cost[v, 0, 0] == pytest.approx(p.cost[par, 0, 0] + arc, abs=1e-6)
+        assert v in p.children[0][par]
+    assert sum(len(c) for c in p.children[0][:n]) == n - 1
 
 
 def test_same_seed_same_path():

@@ -5,17 +5,20 @@
 - :mod:`~planning.motion.objectives`: scalar and vector cost objectives (eq. 5.1-5.11);
 - :mod:`~planning.motion.rrtstar`: RRT* with goal regions, rewiring and shortcutting (Alg. 11-13);
 - :mod:`~planning.motion.multiobjective`: missions: observed units, adversaries (Alg. 14),
-  cooperating vehicles (Alg. 15), and the scalarised baselines.
+  cooperating vehicles (Alg. 15), the scalarised baselines, and the Pareto front of paths.
 """
 
 from planning.motion.multiobjective import (
+    MAX_ITERATIONS,
     METHODS,
     Adversary,
+    PathPlan,
     PathReport,
     make_objective,
     plan_adversarial,
     plan_cooperative,
     plan_path,
+    planned_paths,
     report_path,
 )
 from planning.motion.objectives import Clearance, Exposure, Length, Objective, PathLength, Time, Visibility
@@ -24,8 +27,8 @@ from planning.motion.statespace import DubinsSpace, PointSpace, ReedsSheppSpace,
 from planning.motion.validity import ValidityChecker
 
 __all__ = [
-    "METHODS", "Adversary", "PathReport", "make_objective", "plan_adversarial", "plan_cooperative",
-    "plan_path", "report_path", "Clearance", "Exposure", "Length", "Objective", "PathLength", "Time",
+    "MAX_ITERATIONS", "METHODS", "Adversary", "PathPlan", "PathReport", "make_objective", "plan_adversarial",
+    "plan_cooperative", "plan_path", "planned_paths", "report_path", "Clearance", "Exposure", "Length", "Objective", "PathLength", "Time",
     "Visibility", "GoalRegion", "RRTStar", "Solution", "shortcut", "DubinsSpace", "PointSpace",
     "ReedsSheppSpace", "StateSpace", "Steering", "make_space", "ValidityChecker",
 ]

@@ -38,6 +38,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from planning.errors import BadParameter, TooLarge
 from planning.motion.objectives import Exposure, Length, Objective, PathLength, Visibility
 from planning.motion.rrtstar import GoalRegion, RRTStar, Solution
 from planning.motion.statespace import PointSpace, StateSpace, make_space
@@ -48,11 +49,14 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "Adversary",
+    "PathPlan",
+    "MAX_ITERATIONS",
     "PathReport",
     "METHODS",
     "make_objective",
     "report_path",
     "plan_path",
+    "planned_paths",
     "plan_adversarial",
     "plan_cooperative",
 ]
@@ -97,7 +101,7 @@ def make_objective(world: World, method: str, units: np.ndarray | None = None,
     fractions in the scalarised methods; exposure is scaled by the same length.
     """
     if method not in METHODS:
-        raise ValueError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
+        raise BadParameter("method", method, f"one of {', '.join(METHODS)}")
     if method == "rrtstar":
         return PathLength()
     comps = [Length(scale=length_scale)]
@@ -224,27 +228,99 @@ def plan_cooperative(first: RRTStar, second: RRTStar, iterations: int, sight_ran
     return seen
 
 
+@dataclass(frozen=True)
+class PathPlan:
+    """What :func:`plan_path` returns.
+
+    ``solution`` and ``report`` are the path (for ``multi``: the member of ``front`` closest
+    to the front's utopia point, see :meth:`Objective.select`); ``front`` holds every
+    non-dominated path with its report when it was asked for (shortest first), otherwise
+    it is empty; ``planner`` is the grown tree (for pictures and statistics).
+    """
+
+    solution: Solution
+    report: PathReport
+    planner: RRTStar
+    front: tuple[tuple[Solution, PathReport], ...] = ()
+
+
+#: the largest iteration budget :func:`plan_path` accepts unless ``max_iterations`` is raised
+MAX_ITERATIONS = 200_000
+
+
 def plan_path(world: World, start: np.ndarray, goal: GoalRegion, *, vehicle: str = "dubins",
               turning_radius: float = 3.0, radius: float = 0.0, method: str = "multi",
               units: np.ndarray | None = None, sight_range: float | None = None,
               adversaries: Sequence[Adversary] = (), iterations: int | None = None,
               stop: Callable[[int], bool] | None = None, seed: int = 0, step: float | None = None,
-              shortcut: bool = True, resolution: float = 0.5) -> tuple[Solution, PathReport, RRTStar]:
+              shortcut: bool = True, resolution: float = 0.5, front: bool = False,
+              max_iterations: int = MAX_ITERATIONS, max_front: int = 12,
+              weights: Sequence[float] | None = None) -> PathPlan:
     """Plan one vehicle's path for a mission; the one call behind ``sightlink-gs plan-path``.
 
     With adversaries and the ``multi`` method this is Algorithm 14; otherwise Algorithm 11
-    with the chosen method's objective. The caller validates start and goal.
+    with the chosen method's objective. The caller validates start and goal. ``front``
+    (``multi`` only) also returns the tree's Pareto front of paths (at most ``max_front``).
+    ``weights``: the objective's weights (see :func:`make_objective`; the priorities alpha
+    for ``multi``).
+    A ``stop`` condition is the caller's clock and is checked every iteration; without it,
+    ``iterations`` above ``max_iterations`` is refused before any work.
+
+    Raises
+    ------
+    BadParameter
+        ``method``, ``iterations``, ``seed``, ``max_front`` out of their domain.
+    TooLarge
+        ``iterations`` over ``max_iterations``.
     """
+    if method not in METHODS:
+        raise BadParameter("method", method, f"one of {', '.join(METHODS)}")
+    if iterations is None and stop is None:
+        raise BadParameter("iterations", None, "given when there is no stop condition")
+    if iterations is not None:
+        if not isinstance(iterations, (int, np.integer)) or iterations < 1:
+            raise BadParameter("iterations", iterations, "a whole number >= 1")
+        if iterations > max_iterations:
+            raise TooLarge("iterations", iterations, max_iterations, parameter="max_iterations",
+                           hint="or give a time budget")
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise BadParameter("seed", seed, "a whole number >= 0")
+    if front and method != "multi":
+        raise BadParameter("front", front, "asked for with the multi method only")
+    if max_front < 1:
+        raise BadParameter("max_front", max_front, ">= 1")
     space = make_space(vehicle, turning_radius)
     validity = ValidityChecker(world, space, radius)
     start = np.asarray(start, float)
     scale = max(float(np.hypot(*(goal.representative() - start[:2]))), 1.0)
-    objective = make_objective(world, method, units, sight_range, adversaries, length_scale=scale)
+    objective = make_objective(world, method, units, sight_range, adversaries, length_scale=scale, weights=weights)
     rng = np.random.default_rng(seed)
     planner = RRTStar(space, validity, objective, start, goal, rng, step=step)
     if adversaries and method == "multi":
         planner.enemy_trees = plan_adversarial(planner, adversaries, rng, iterations=iterations, stop=stop)
     else:
         planner.solve(iterations=iterations, stop=stop)
-    sol = planner.solution(shortcut_path=shortcut, resolution=resolution)
-    return sol, report_path(world, space, sol, units, sight_range, adversaries), planner
+
+    def report(sol: Solution) -> PathReport:
+        return report_path(world, space, sol, units, sight_range, adversaries)
+
+    best, paths = planned_paths(planner, shortcut=shortcut, resolution=resolution, max_front=max_front)
+    members = tuple((p, report(p)) for p in paths) if front else ()
+    return PathPlan(best, report(best), planner, members)
+
+
+def planned_paths(planner: RRTStar, shortcut: bool = True, resolution: float = 0.5,
+                  max_front: int = 12) -> tuple[Solution, tuple[Solution, ...]]:
+    """The planner's path and, for a vector objective, its Pareto front of paths.
+
+    With a vector objective the path is the front's member closest to the front's utopia
+    point (:meth:`Objective.closest_to_utopia`), chosen after shortcutting and exact
+    re-evaluation; otherwise the best goal node's path, and no front.
+    """
+    objective = planner.objective
+    if objective.slots == 1:
+        return planner.solution(shortcut_path=shortcut, resolution=resolution), ()
+    paths = planner.front(shortcut_path=shortcut, resolution=resolution, max_paths=max_front)
+    if not paths:
+        return planner.solution(shortcut_path=False, resolution=resolution), ()
+    return paths[objective.closest_to_utopia(np.array([p.cost for p in paths]))], paths

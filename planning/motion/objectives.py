@@ -18,18 +18,32 @@ Definitions (the numbers every method reports)
       the world's edges (1 when touching, towards 0 far from everything).
 
 Interface (as OMPL's ``OptimizationObjective``: the planner never adds or compares costs)
-    ``motion_cost`` (arc costs of a batch of motions), ``combine`` (eq. 5.8/5.9),
-    ``identity``/``root_cost``, ``infinite``, ``is_better``, ``parent_order`` (ChooseParent:
-    candidate parents best first; eq. 5.2-5.7 for the Pareto method), ``rewire_mask`` (which neighbours take the
-    new node as parent; eq. 5.10-5.11), ``select`` (which goal node is the solution) and
-    ``path_cost`` (a whole path's cost vector, from which the reported numbers come).
+    ``motion_cost`` (arc costs of a batch of motions), ``motion_cost_heuristic`` (cheap
+    lower bounds of them), ``combine_costs`` (eq. 5.8/5.9), ``identity_cost``/``root_cost``,
+    ``infinite_cost``, ``is_cost_better_than``, ``parent_order`` (ChooseParent: candidate
+    parents best first), ``rewire_mask`` (which neighbours take the new node as parent),
+    ``select`` (which goal node is the solution), ``front`` (the goal nodes no other
+    dominates) and ``path_cost`` (a whole path's cost vector, from which the reported numbers
+    come).
 
 Methods
-    ``pareto``: the multi-objective rule of the dissertation: Pareto filtering of the near
-    nodes (eq. 5.2-5.4), utopia-normalised parent choice (eq. 5.5-5.7) with priority weights
-    alpha, rewiring only when every component improves (eq. 5.10-5.11).
+    ``pareto``: the multi-objective method. Every node carries W labels (``slots``, 8 by
+    default), one per weight vector that trades length against the other components
+    (weights 0.05 ... 0.95 on length, the rest shared by alpha); each slot chooses its
+    parent and rewires by its weighted sum, so each slot's label is the cost of one branch
+    of a tree over the shared nodes, and every choice is on the Pareto front of the near
+    nodes (eq. 5.2-5.4). The goal labels of all slots form the Pareto front of paths; its
+    member closest to the utopia point (components scaled to [0, 1] over the front) is the
+    default path, as eq. 5.5-5.7 pick a compromise. Why not the printed rules: eq. 5.7
+    sums the ratios l_i / l*_i and c_i / c*_i separately, and the arc ratios (arcs of
+    0.5-6 m into the same node) outweigh the ratios of the costs-to-come (a few per cent
+    apart), so the parent is nearly always the nearest node; eq. 5.10-5.11 rewire only
+    when every component improves, which almost never happens; and one label per node
+    keeps one trade-off where an operator needs the front.
     ``weighted``: a weighted sum of the components divided by fixed scales.
-    ``tchebycheff``: the largest weighted, scaled distance to the utopia point (0, ..., 0).
+    ``tchebycheff``: the largest weighted, scaled distance to the utopia point, the lower
+    bound of each label at its state (length: the obstacle-free steering length from the
+    root; the others: zero).
     With a single component all three are plain RRT* (Karaman & Frazzoli).
 
 Complexity
@@ -43,6 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from planning.errors import BadParameter
 from planning.motion.statespace import Steering
 from planning.world import World
 
@@ -124,6 +139,10 @@ class Component:
     def local(self, steering: Steering, samples: Samples | None) -> np.ndarray:  # pragma: no cover
         raise NotImplementedError
 
+    def bound(self, steering: Steering) -> np.ndarray:
+        """A lower bound of ``local`` without sampling (every component here is >= 0)."""
+        return np.zeros(len(steering))
+
 
 class Length(Component):
     """Metres driven (additive)."""
@@ -134,6 +153,9 @@ class Length(Component):
         self.scale = float(scale)
 
     def local(self, steering, samples):
+        return steering.length
+
+    def bound(self, steering):
         return steering.length
 
 
@@ -148,6 +170,9 @@ class Time(Component):
     def local(self, steering, samples):
         seg = steering.lengths
         return (np.where(seg < 0, -seg * self.reverse_factor, seg)).sum(axis=1) / self.speed
+
+    def bound(self, steering):
+        return self.local(steering, None)
 
 
 class Exposure(Component):
@@ -238,7 +263,8 @@ class Objective:
     ----------
     components : sequence of Component
     method : str
-        ``pareto`` (eq. 5.2-5.11), ``weighted`` (weighted sum) or ``tchebycheff``.
+        ``pareto`` (eq. 5.2-5.11, see the module notes), ``weighted`` (weighted sum) or
+        ``tchebycheff``.
     weights : array, optional
         Priority weights alpha_i (pareto) or scalarisation weights (the others); default
         equal weights summing to 1.
@@ -257,10 +283,15 @@ class Objective:
         Smallest normaliser of each component in eq. 5.7, so a zero utopia value (the root's
         zero length, a unit always in sight) cannot divide by zero; default each
         component's ``scale`` times 0.05.
+
+    Every decision takes an optional ``reference``: the utopia point of the labels compared,
+    (K, m) or (m,), a lower bound of any label at that state (the planner passes
+    :meth:`motion_cost_heuristic` of the obstacle-free motion from the root). Only the
+    Tchebycheff method uses it; the other rules are invariant to it.
     """
 
     def __init__(self, components, method: str = "pareto", weights=None, resolution: float = 0.5, floors=None,
-                 nonadditive: str = "length"):
+                 nonadditive: str = "length", slots: int = 8):
         if method not in ("pareto", "weighted", "tchebycheff"):
             raise ValueError(f"unknown objective method {method!r}")
         self.components = tuple(components)
@@ -282,16 +313,40 @@ class Objective:
             raise ValueError(f"nonadditive must be 'length' or 'eq59', got {nonadditive!r}")
         lengths = [i for i, c in enumerate(self.components) if isinstance(c, Length)]
         self._len = lengths[0] if lengths and nonadditive == "length" else None
-        #: index of the (first) length component, for the planner's cheap screens
         self.length_index = lengths[0] if lengths else None
-        #: the planner may use steering lengths directly as arc costs
-        self.length_only = self.m == 1 and isinstance(self.components[0], Length)
+        # a vector rule only when there is a vector: with one component every method is RRT*
+        self._pareto = method == "pareto" and self.m > 1
+        self.slot_weights = self._slot_weights(slots) if self._pareto else self.weights[None, :]
+        #: labels per tree node (one tree per slot over the shared nodes)
+        self.slots = len(self.slot_weights)
+        #: whether decisions depend on the utopia point of the labels compared
+        self.uses_reference = method == "tchebycheff"
+
+    def _slot_weights(self, slots: int) -> np.ndarray:
+        """(W, m) scalarisation weights of the slots: length against the rest, spread evenly.
+
+        Slot w weighs length by lambda_w (evenly from 0.05 to 0.95) and shares 1 - lambda_w
+        among the other components in proportion to alpha. Without a length component, one
+        slot with alpha.
+        """
+        if slots < 1:
+            raise BadParameter("slots", slots, ">= 1")
+        li = self.length_index
+        if li is None or slots == 1:
+            return self.weights[None, :]
+        rest = self.weights.copy()
+        rest[li] = 0.0
+        rest = rest / rest.sum() if rest.sum() > 0 else np.where(np.arange(self.m) == li, 0.0, 1.0 / (self.m - 1))
+        lam = np.linspace(0.05, 0.95, slots)
+        out = (1 - lam)[:, None] * rest[None, :]
+        out[:, li] = lam
+        return out
 
     # ----------------------------------------------------------- OMPL-style basics
-    def identity(self) -> np.ndarray:
+    def identity_cost(self) -> np.ndarray:
         return np.zeros(self.m)
 
-    def infinite(self) -> np.ndarray:
+    def infinite_cost(self) -> np.ndarray:
         return np.full(self.m, np.inf)
 
     def motion_cost(self, steering: Steering) -> np.ndarray:
@@ -299,7 +354,11 @@ class Objective:
         samples = _samples(steering, self.resolution) if self._needs_samples else None
         return np.stack([c.local(steering, samples) for c in self.components], axis=1)
 
-    def combine(self, parent: np.ndarray, arc: np.ndarray) -> np.ndarray:
+    def motion_cost_heuristic(self, steering: Steering) -> np.ndarray:
+        """Cheap lower bounds of :meth:`motion_cost`, (K, m): no sampling, no LoS tests."""
+        return np.stack([c.bound(steering) for c in self.components], axis=1)
+
+    def combine_costs(self, parent: np.ndarray, arc: np.ndarray) -> np.ndarray:
         """Label of a child from its parent's label and the arc cost (eq. 5.8, 5.9)."""
         if self._len is None or self.additive.all():
             return np.where(self.additive, parent + arc, 0.5 * (parent + arc))
@@ -315,67 +374,98 @@ class Objective:
         arc = self.motion_cost(steering_at_root)[0]
         return np.where(self.additive, 0.0, arc)
 
-    def scalarise(self, costs: np.ndarray) -> np.ndarray:
-        """A scalar order for the ``weighted`` and ``tchebycheff`` methods (K,)."""
+    def scalarise(self, costs: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+        """Each slot's scalar order of labels ``costs`` (..., W, m) or (..., m): (..., W).
+
+        Weighted: sum_i w_i c_i / s_i (s the components' scales). Tchebycheff (augmented):
+        the largest weighted, scaled distance to the utopia point ``reference`` (..., m)
+        plus 0.05 times their sum; the sum breaks the ties of the largest term, without
+        which a tree whose labels are all led by one component ignores the others. A zero
+        utopia is wrong for length, which is never below the distance to the state: every
+        label's largest term would be its length, and the method would be plain RRT*.
+        """
+        costs = np.asarray(costs, float)
+        if costs.shape[-2:] != (self.slots, self.m):
+            costs = costs[..., None, :]
         z = costs / self.scales
         if self.method == "tchebycheff":
-            return (self.weights * np.abs(z)).max(axis=-1)
-        return (self.weights * z).sum(axis=-1)
+            if reference is not None:
+                z = z - (np.asarray(reference, float) / self.scales)[..., None, :]
+            t = self.slot_weights * np.abs(z)
+            return t.max(axis=-1) + 0.05 * t.sum(axis=-1)
+        return (self.slot_weights * z).sum(axis=-1)
 
-    def is_better(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """a better than b: dominates (pareto) or has a smaller scalarisation."""
-        if self.method == "pareto":
+    def is_cost_better_than(self, a: np.ndarray, b: np.ndarray, reference: np.ndarray | None = None) -> bool:
+        """Path cost a (m,) better than b: dominates it (pareto) or has a smaller scalarisation."""
+        if self._pareto:
             return bool((a <= b + _EPS).all() and (a < b - _EPS).any())
-        return bool(self.scalarise(a) < self.scalarise(b) - _EPS)
+        return bool(self.scalarise(a, reference)[0] < self.scalarise(b, reference)[0] - _EPS)
 
     # ------------------------------------------------------------- tree decisions
-    def _normalised(self, labels: np.ndarray, arcs: np.ndarray | None) -> np.ndarray:
-        """Eq. 5.5-5.7: sum_i alpha_i (l_i / l*_i + c_i / c*_i) over candidates."""
-        lstar = np.maximum(labels.min(axis=0), self.floors)
-        score = (self.weights * labels / lstar).sum(axis=1)
-        if arcs is not None:
-            cstar = np.maximum(arcs.min(axis=0), self.floors)
-            score = score + (self.weights * arcs / cstar).sum(axis=1)
-        return score
+    def parent_order(self, labels: np.ndarray, arcs: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+        """Candidate parents of a new node in each slot's order of preference, (K, W).
 
-    def parent_order(self, labels: np.ndarray, arcs: np.ndarray, front_only: bool = False) -> np.ndarray:
-        """Candidate parents in order of preference (indices into the K candidates).
-
-        ``labels`` (K, m) are the candidates' labels, ``arcs`` (K, m) the arc costs to the
-        new node. For ``pareto`` only the non-dominated candidates are returned (eq. 5.4),
-        best first by eq. 5.7 (``front_only``: the candidates already are the front);
-        otherwise all, by the scalarised new label.
+        ``labels`` (K, W, m) are the candidates' labels, ``arcs`` (K, m) the arc costs to
+        the new node, ``reference`` (1, m) the new node's utopia point. Each slot ranks the
+        label the new node would get through each candidate by its scalarisation; the
+        planner takes the first candidate whose motion is valid. Every slot's weights are
+        positive, so its choice is on the Pareto front of the valid candidates (eq. 5.2-5.4).
         """
-        if self.method == "pareto" and self.m > 1:
-            front = np.arange(len(labels)) if front_only else np.flatnonzero(pareto_front(labels))
-            score = self._normalised(labels[front], arcs[front])
-            return front[np.argsort(score, kind="stable")]
-        return np.argsort(self.scalarise(self.combine(labels, arcs)), kind="stable")
+        new = self.combine_costs(labels, arcs[:, None, :])
+        return np.argsort(self.scalarise(new, reference), axis=0, kind="stable")
 
     def rewire_mask(self, new_label: np.ndarray, arcs: np.ndarray, labels: np.ndarray,
-                    parent_labels: np.ndarray) -> np.ndarray:
-        """(K,) True where a neighbour should take the new node as its parent.
+                    reference: np.ndarray | None = None) -> np.ndarray:
+        """(K, W) True where a neighbour should take the new node as its parent in a slot.
 
-        ``arcs`` (K, m) from the new node to the neighbours, ``labels`` the neighbours'
-        current labels, ``parent_labels`` their current parents' labels. Pareto: eq. 5.10 on
-        every additive component and eq. 5.11 on every non-additive one, with at least one
-        strict improvement of the new label; otherwise: the scalarised label improves.
+        ``new_label`` (W, m) is the new node's, ``arcs`` (K, m) from the new node to the
+        neighbours, ``labels`` (K, W) the neighbours' current labels, ``reference`` (K, m)
+        their utopia points: the slot's scalarised label improves. Lower bounds as ``arcs``
+        give a superset (the planner's screen).
         """
-        cand = self.combine(new_label[None, :], arcs)
-        if self.method == "pareto" and self.m > 1:
-            add = self.additive
-            ok = (cand[:, add] <= labels[:, add] + _EPS).all(axis=1)
-            if (~add).any():
-                ok &= (new_label[~add][None, :] <= parent_labels[:, ~add] + _EPS).all(axis=1)
-            return ok & (cand < labels - _EPS).any(axis=1)
-        return self.scalarise(cand) < self.scalarise(labels) - _EPS
+        cand = self.combine_costs(new_label[None, :, :], arcs[:, None, :])
+        return self.scalarise(cand, reference) < self.scalarise(labels, reference) - _EPS
 
-    def select(self, labels: np.ndarray) -> int:
-        """Index of the goal node whose label is the solution (pareto: eq. 5.5-5.7 on the front)."""
-        if self.method == "pareto" and self.m > 1:
-            front = np.flatnonzero(pareto_front(labels))
-            return int(front[np.argmin(self._normalised(labels[front], None))])
-        return int(np.argmin(self.scalarise(labels)))
+    def front(self, labels: np.ndarray) -> np.ndarray:
+        """(F, 2) (row, slot) of the labels (G, W, m) that no other dominates (pareto), or of the best."""
+        if not self._pareto:
+            return np.array([self.select(labels)])
+        G, W, m = labels.shape
+        f = np.flatnonzero(pareto_front(labels.reshape(G * W, m)))
+        return np.c_[f // W, f % W]
+
+    def select(self, labels: np.ndarray, reference: np.ndarray | None = None) -> tuple[int, int]:
+        """(row, slot) of the label (G, W, m) that is the solution.
+
+        Pareto: the member of the front closest to its utopia point
+        (:meth:`closest_to_utopia`). Otherwise the smallest scalarisation.
+        """
+        labels = np.asarray(labels, float)
+        if labels.ndim == 2:
+            labels = labels[:, None, :]
+        if self._pareto:
+            pairs = self.front(labels)
+            lab = labels[pairs[:, 0], pairs[:, 1]]
+            return tuple(int(v) for v in pairs[self.closest_to_utopia(lab)])
+        score = self.scalarise(labels, reference)
+        j, w = np.unravel_index(int(np.argmin(score)), score.shape)
+        return int(j), int(w)
+
+    def utopia_distance(self, costs: np.ndarray) -> np.ndarray:
+        """(F,) alpha-weighted distance of costs (F, m) to their utopia point, each component scaled to [0, 1]."""
+        lo, hi = costs.min(axis=0), costs.max(axis=0)
+        span = np.where(hi - lo > _EPS, hi - lo, 1.0)
+        return np.sqrt((self.weights * ((costs - lo) / span) ** 2).sum(axis=1))
+
+    def closest_to_utopia(self, costs: np.ndarray) -> int:
+        """Index of the front member (costs (F, m)) the front calls its compromise.
+
+        The smallest :meth:`utopia_distance`; a tie (two extremes of a two-path front are
+        always tied) goes to the smaller eq. 5.7 ratio sum_i alpha_i c_i / c*_i.
+        """
+        d = self.utopia_distance(costs)
+        ratio = (self.weights * costs / np.maximum(costs.min(axis=0), self.floors)).sum(axis=1)
+        return int(np.lexsort((ratio, np.round(d, 9)))[0])
 
     # ------------------------------------------------------------------- paths
     def path_cost(self, steering: Steering) -> np.ndarray:

@@ -12,7 +12,16 @@ Reference
     lists. The dissertation's Algorithm 11 (§5.4) is this loop with ChooseParent (Alg. 12)
     and ReWire (Alg. 13) delegated to the objective (:mod:`planning.motion.objectives`), so
     the same tree code runs plain RRT*, the multi-objective method and the scalarised
-    baselines.
+    baselines. The planner never adds or compares costs itself (OMPL's
+    ``OptimizationObjective`` interface: ``motion_cost``, ``combine_costs``,
+    ``motion_cost_heuristic``, ...), nor asks what kind of space it steers in.
+
+Label slots
+    Each node carries ``objective.slots`` labels (one for a scalar objective), each with its
+    own parent: slot w of every node is one tree over the shared nodes, and the nodes,
+    steering, arc costs and collision checks are computed once for all slots. A node that
+    is removed (Algorithm 14) takes with it every node whose branch in some slot passes
+    through it.
 
 Nearest and near queries
     Steering lengths (Dubins in particular) are not symmetric and are never shorter than
@@ -21,8 +30,8 @@ Nearest and near queries
     bound; the exact steering lengths, in the direction the motion is driven, decide.
 
 Complexity
-    O(k) steering, cost and validity work per iteration plus O(log n) index queries
-    (amortised); O(subtree) for cost propagation after a rewire.
+    O(k) steering, cost and validity work per iteration plus O(k W) label work for W slots
+    and O(log n) index queries (amortised); O(subtree) for cost propagation after a rewire.
 
 The planner is pure: it takes a seeded ``numpy.random.Generator`` and a budget of
 iterations or a caller-supplied stop condition (the caller owns the clock).
@@ -200,16 +209,18 @@ class RRTStar:
         self.reject = reject
         d = space.dimension
         self.k_rrt = math.e * (1 + 1 / d)
-        m = objective.m
+        m, W = objective.m, objective.slots
         start = np.asarray(start, float).reshape(3)
+        # W labels per node, each with its own parent (W = 1 but for the multi-objective
+        # method): slot w of every node forms one tree over the shared nodes
         self.states = np.zeros((capacity, 3))
-        self.parent = np.full(capacity, -1, np.int64)
-        self.cost = np.zeros((capacity, m))
-        self.arc = np.zeros((capacity, m))
+        self.parent = np.full((capacity, W), -1, np.int64)
+        self.cost = np.zeros((capacity, W, m))
+        self.arc = np.zeros((capacity, W, m))
         self.adjust = np.zeros((capacity, m))
         self.alive = np.zeros(capacity, bool)
         self.in_goal = np.zeros(capacity, bool)
-        self.children: list[list[int]] = [[]]
+        self.children: list[list[list[int]]] = [[[]] for _ in range(W)]
         self.states[0] = start
         self.cost[0] = objective.root_cost(space.steer(start, start))
         self.alive[0] = True
@@ -221,64 +232,73 @@ class RRTStar:
         #: adversaries' trees when grown by Algorithm 14 (for pictures)
         self.enemy_trees: list[RRTStar] = []
 
+    @property
+    def slots(self) -> int:
+        return self.parent.shape[1]
+
     # -------------------------------------------------------------- tree storage
     def _grow(self) -> None:
         cap = 2 * self.states.shape[0]
-        for name in ("states", "cost", "arc", "adjust"):
+        for name, fill in (("states", 0.0), ("cost", 0.0), ("arc", 0.0), ("adjust", 0.0), ("parent", -1),
+                           ("alive", False), ("in_goal", False)):
             old = getattr(self, name)
-            new = np.zeros((cap, old.shape[1]))
-            new[: self.n] = old[: self.n]
-            setattr(self, name, new)
-        for name, fill in (("parent", -1), ("alive", False), ("in_goal", False)):
-            old = getattr(self, name)
-            new = np.full(cap, fill, old.dtype)
+            new = np.full((cap,) + old.shape[1:], fill, old.dtype)
             new[: self.n] = old[: self.n]
             setattr(self, name, new)
 
-    def _insert(self, state, parent, arc) -> int:
+    def _insert(self, state, parents: np.ndarray, arcs: np.ndarray) -> int:
+        """A new node with parent ``parents[w]`` and arc cost ``arcs[w]`` in slot w."""
         if self.n == self.states.shape[0]:
             self._grow()
         i = self.n
+        slots = np.arange(self.slots)
         self.states[i] = state
-        self.parent[i] = parent
-        self.arc[i] = arc
-        self.cost[i] = self.objective.combine(self.cost[parent], arc)
+        self.parent[i] = parents
+        self.arc[i] = arcs
+        self.cost[i] = self.objective.combine_costs(self.cost[parents, slots], arcs)
         self.alive[i] = True
         self.in_goal[i] = bool(self.goal.contains(state[None])[0])
-        self.children.append([])
-        self.children[parent].append(i)
+        for w, kids in enumerate(self.children):
+            kids.append([])
+            kids[parents[w]].append(i)
         self.n += 1
         self._index.maybe_rebuild(self.states, self.n)
         return i
 
-    def _propagate(self, node: int) -> None:
-        """Recompute the labels of the subtree below ``node`` after its label changed."""
-        frontier = np.asarray(self.children[node], np.int64)
-        comb = self.objective.combine
+    def _propagate(self, node: int, w: int) -> None:
+        """Recompute the labels of slot w's subtree below ``node`` after its label changed."""
+        kids = self.children[w]
+        frontier = np.asarray(kids[node], np.int64)
+        comb = self.objective.combine_costs
         while frontier.size:
-            self.cost[frontier] = comb(self.cost[self.parent[frontier]], self.arc[frontier]) + self.adjust[frontier]
-            frontier = np.fromiter((c for f in frontier for c in self.children[f]), np.int64)
+            self.cost[frontier, w] = (comb(self.cost[self.parent[frontier, w], w], self.arc[frontier, w])
+                                      + self.adjust[frontier])
+            frontier = np.fromiter((c for f in frontier for c in kids[f]), np.int64)
 
     def adjust_cost(self, node: int, delta: np.ndarray) -> None:
-        """Add ``delta`` to a node's label and propagate it (Algorithm 15, lines 9-16)."""
+        """Add ``delta`` to a node's labels and propagate it (Algorithm 15, lines 9-16)."""
         self.adjust[node] += delta
         self.cost[node] += delta
-        self._propagate(node)
+        for w in range(self.slots):
+            self._propagate(node, w)
 
     def remove_subtree(self, node: int) -> int:
-        """Delete ``node`` and everything below it (Algorithm 14, Remove). Returns how many."""
+        """Delete ``node`` and every node whose branch passes through it (Algorithm 14, Remove)."""
         if node == 0 or not self.alive[node]:
             return 0
-        p = self.parent[node]
-        if p >= 0:
-            self.children[p].remove(node)
         stack, count = [node], 0
         while stack:
             v = stack.pop()
+            if not self.alive[v]:
+                continue
             self.alive[v] = False
             count += 1
-            stack.extend(self.children[v])
-            self.children[v] = []
+            for w, kids in enumerate(self.children):
+                p = self.parent[v, w]
+                if p >= 0 and self.alive[p]:
+                    kids[p].remove(v)
+                stack.extend(kids[v])
+                kids[v] = []
         return count
 
     # ------------------------------------------------------------------ queries
@@ -297,7 +317,7 @@ class RRTStar:
         could still be closer in steering length, up to 256 nearest in all (beyond that the
         answer is the best of those 256, a bounded-cost approximation).
         """
-        if self.space.kind == "point":
+        if self.space.euclidean:
             cand = self._candidates(x, 1)
             st = self.space.steer(self.states[cand], x)
             return int(cand[0]), st
@@ -320,7 +340,7 @@ class RRTStar:
     def near(self, x: np.ndarray) -> np.ndarray:
         """Euclidean candidates for the k nearest (twice k for the non-symmetric spaces)."""
         k = self._k()
-        return self._candidates(x, k if self.space.kind == "point" else 2 * k)
+        return self._candidates(x, k if self.space.euclidean else 2 * k)
 
     # -------------------------------------------------------------------- sample
     def sample(self) -> np.ndarray:
@@ -339,9 +359,8 @@ class RRTStar:
         i_near, st = self.nearest(x_rand)
         if st.length[0] <= 1e-9:
             return None
-        x_new = space.truncate(st, self.step)[0] if st.length[0] > self.step else x_rand.copy()
-        if space.kind == "point":
-            x_new[2] = st.start[0, 2]
+        # the end of the (truncated) motion: its heading is the one the vehicle arrives with
+        x_new = space.truncate(st, self.step)[0]
         if not val.states_valid(x_new[None])[0]:
             return None
         if self.reject is not None and self.reject(x_new):
@@ -357,83 +376,80 @@ class RRTStar:
             if not (cand[keep] == i_near).any():
                 keep = np.r_[keep[:-1], np.flatnonzero(cand == i_near)[0]]
             cand, st_in = cand[keep], st_in.take(keep)
-        labels = self.cost[cand]
-        if obj.method == "pareto" and obj.m > 1:
-            # the near set of Alg. 12 is obstacle-aware: filter by validity, then the Pareto
-            # front of the labels (eq. 5.4); arc costs are needed for the front only
-            ok = val.motions_valid(st_in)
-            if not ok.any():
-                return None
-            good = np.flatnonzero(ok)
-            front = good[pareto_front(labels[good])]
-            arc_front = obj.motion_cost(st_in.take(front))
-            j = int(obj.parent_order(labels[front], arc_front, front_only=True)[0])
-            best, arc_best = int(front[j]), arc_front[j]
-            valid_in = ok
-        else:
-            arcs = st_in.length[:, None] if obj.length_only else obj.motion_cost(st_in)
-            order = obj.parent_order(labels, arcs)
-            best = -1
-            valid_in = np.zeros(len(cand), bool)
-            # lazy collision checks in small chunks, best candidates first
-            for s in range(0, len(order), 4):
-                chunk = order[s : s + 4]
-                ok = val.motions_valid(st_in.take(chunk))
-                valid_in[chunk] = ok
-                if ok.any():
-                    best = int(chunk[np.argmax(ok)])
+        arcs = obj.motion_cost(st_in)
+        order = obj.parent_order(self.cost[cand], arcs, self._reference(x_new[None]))  # (K, W)
+        # lazy collision checks in small chunks, each slot's best candidates first; a
+        # motion is checked once for all slots
+        valid = np.zeros(len(cand), np.int8)  # 0 unknown, 1 valid, -1 not
+        parents = np.empty(self.slots, np.int64)
+        for w in range(self.slots):
+            pick = -1
+            for s in range(0, len(cand), 4):
+                chunk = order[s : s + 4, w]
+                unknown = chunk[valid[chunk] == 0]
+                if unknown.size:
+                    valid[unknown] = np.where(val.motions_valid(st_in.take(unknown)), 1, -1)
+                good = chunk[valid[chunk] == 1]
+                if good.size:
+                    pick = int(good[0])
                     break
-            if best < 0:
-                return None
-            arc_best = arcs[best]
-        new = self._insert(x_new, int(cand[best]), arc_best)
-        self._rewire(new, cand, st_in, valid_in)
+            if pick < 0:
+                return None  # no valid motion from any near node
+            parents[w] = pick
+        new = self._insert(x_new, cand[parents], arcs[parents])
+        self._rewire(new, cand)
         return new
 
-    def _rewire(self, new: int, cand: np.ndarray, st_in: Steering, valid_in: np.ndarray) -> None:
-        """ReWire (Alg. 13): neighbours that improve through ``new`` take it as parent."""
+    def _reference(self, states: np.ndarray) -> np.ndarray | None:
+        """Utopia points of labels at ``states`` (K, m): lower bounds from the obstacle-free motion from the root.
+
+        None when the objective's decisions do not depend on it."""
+        if not self.objective.uses_reference:
+            return None
+        lower = self.objective.motion_cost_heuristic(self.space.steer(self.states[0], states))
+        return self.objective.combine_costs(self.cost[0, 0], lower)
+
+    def _rewire(self, new: int, cand: np.ndarray) -> None:
+        """ReWire (Alg. 13): neighbours whose label in a slot improves through ``new`` take it as parent there."""
         space, obj = self.space, self.objective
-        others = cand[cand != self.parent[new]]
-        others = others[others != 0]
+        others = cand[cand != 0]
         if others.size == 0:
             return
         x_new = self.states[new]
         st_out = space.steer(x_new, self.states[others])
         labels = self.cost[others]
-        if obj.length_only:
-            arcs = st_out.length[:, None]
-        else:
-            if obj.length_index is not None and obj.method == "pareto":
-                # eq. 5.10 on length alone rules most neighbours out before the costly arcs
-                li = obj.length_index
-                keep = np.flatnonzero(self.cost[new, li] + st_out.length <= labels[:, li] + 1e-9)
-                if keep.size == 0:
-                    return
-                others, st_out, labels = others[keep], st_out.take(keep), labels[keep]
-            arcs = obj.motion_cost(st_out)
-        mask = obj.rewire_mask(self.cost[new], arcs, labels, self.cost[self.parent[others]])
-        if not mask.any():
+        ref = self._reference(self.states[others])
+        # lower bounds of the arcs rule most neighbours out before the costly arc costs
+        maybe = np.flatnonzero(obj.rewire_mask(self.cost[new], obj.motion_cost_heuristic(st_out), labels, ref).any(axis=1))
+        if maybe.size == 0:
             return
-        sel = np.flatnonzero(mask)
+        others, st_out, labels = others[maybe], st_out.take(maybe), labels[maybe]
+        ref = None if ref is None else ref[maybe]
+        arcs = obj.motion_cost(st_out)
+        mask = obj.rewire_mask(self.cost[new], arcs, labels, ref)  # (K, W)
+        sel = np.flatnonzero(mask.any(axis=1))
+        if sel.size == 0:
+            return
         ok = self.validity.motions_valid(st_out.take(sel))
         for j in sel[ok]:
             v = int(others[j])
-            if self._is_ancestor(v, new):
-                continue
-            old = self.parent[v]
-            self.children[old].remove(v)
-            self.parent[v] = new
-            self.children[new].append(v)
-            self.arc[v] = arcs[j]
-            self.cost[v] = obj.combine(self.cost[new], arcs[j]) + self.adjust[v]
-            self._propagate(v)
-            self.rewires += 1
+            for w in np.flatnonzero(mask[j]):
+                if self._is_ancestor(v, new, w):
+                    continue
+                kids = self.children[w]
+                kids[self.parent[v, w]].remove(v)
+                self.parent[v, w] = new
+                kids[new].append(v)
+                self.arc[v, w] = arcs[j]
+                self.cost[v, w] = obj.combine_costs(self.cost[new, w], arcs[j]) + self.adjust[v]
+                self._propagate(v, w)
+                self.rewires += 1
 
-    def _is_ancestor(self, v: int, node: int) -> bool:
+    def _is_ancestor(self, v: int, node: int, w: int) -> bool:
         while node >= 0:
             if node == v:
                 return True
-            node = self.parent[node]
+            node = self.parent[node, w]
         return False
 
     # -------------------------------------------------------------------- solve
@@ -453,36 +469,73 @@ class RRTStar:
     def goal_nodes(self) -> np.ndarray:
         return np.flatnonzero(self.in_goal[: self.n] & self.alive[: self.n])
 
-    def best_goal(self) -> int | None:
+    def best_goal(self) -> tuple[int, int] | None:
+        """The goal node and slot whose label is the solution (``Objective.select``)."""
         g = self.goal_nodes()
         if g.size == 0:
             return None
-        return int(g[self.objective.select(self.cost[g])])
+        j, w = self.objective.select(self.cost[g], self._reference(self.states[g]))
+        return int(g[j]), int(w)
 
     def best_cost(self) -> np.ndarray:
         b = self.best_goal()
-        return self.objective.infinite() if b is None else self.cost[b].copy()
+        return self.objective.infinite_cost() if b is None else self.cost[b].copy()
 
-    def branch(self, node: int) -> np.ndarray:
-        """States from the root to ``node`` (n, 3)."""
+    def branch(self, node: int, slot: int = 0) -> np.ndarray:
+        """States from the root to ``node`` in slot ``slot``'s tree (n, 3)."""
         chain = []
         while node >= 0:
             chain.append(node)
-            node = self.parent[node]
+            node = self.parent[node, slot]
         return self.states[chain[::-1]].copy()
 
     def solution(self, shortcut_path: bool = True, resolution: float = 0.5) -> Solution:
         """The best path found so far (optionally shortcut), sampled at ``resolution``."""
         b = self.best_goal()
-        names = self.objective.names
         if b is None:
-            return Solution(False, np.zeros((0, 3)), np.zeros((0, 3)), math.nan,
-                            np.full(self.objective.m, np.nan), names, self.iterations, self.n)
-        states = self.branch(b)
+            return self._no_solution()
+        return self._solution_to(*b, shortcut_path, resolution)
+
+    def front(self, shortcut_path: bool = True, resolution: float = 0.5, max_paths: int = 12,
+              attempts: int = 40) -> tuple[Solution, ...]:
+        """The non-dominated goal-reaching paths of the tree, shortest first.
+
+        The (goal node, slot) labels that no other goal label dominates (at most
+        ``max_paths`` of them, spread evenly along the front by their first component), each
+        branch shortcut (``attempts`` random shortcuts each) and its cost vector recomputed over the whole path; the paths that
+        another one then dominates, or that tie with a shorter one, are dropped. Empty if no
+        path was found. O(F) shortcuts for F paths.
+        """
+        g = self.goal_nodes()
+        if g.size == 0:
+            return ()
+        pairs = self.objective.front(self.cost[g])  # (F, 2): index into g, slot
+        if len(pairs) > max_paths:
+            pairs = pairs[np.argsort(self.cost[g[pairs[:, 0]], pairs[:, 1], 0], kind="stable")]
+            pairs = pairs[np.unique(np.linspace(0, len(pairs) - 1, max_paths).round().astype(int))]
+        sols = [self._solution_to(int(g[j]), int(w), shortcut_path, resolution, attempts) for j, w in pairs]
+        costs = np.array([s.cost for s in sols])
+        keep = np.flatnonzero(pareto_front(costs))
+        keep = keep[np.lexsort(costs[keep].T[::-1])]
+        out: list[Solution] = []
+        for i in keep:
+            if not any(np.allclose(sols[i].cost, o.cost, rtol=1e-9, atol=1e-9) for o in out):
+                out.append(sols[i])
+        return tuple(out)
+
+    def _no_solution(self) -> Solution:
+        return Solution(False, np.zeros((0, 3)), np.zeros((0, 3)), math.nan,
+                        np.full(self.objective.m, np.nan), self.objective.names, self.iterations, self.n)
+
+    def _solution_to(self, node: int, slot: int, shortcut_path: bool, resolution: float,
+                     attempts: int = 150) -> Solution:
+        states = self.branch(node, slot)
+        ref = self._reference(states[-1:])
         if shortcut_path and len(states) > 2:
             # its own generator, so asking for a solution does not change later iterations
             states = shortcut(self.space, self.validity, self.objective, states,
-                              np.random.default_rng(self.iterations))
+                              np.random.default_rng(self.iterations), attempts=attempts,
+                              reference=None if ref is None else ref[0])
         return make_solution(self.space, self.objective, states, resolution, self.iterations, self.n)
 
 
@@ -502,12 +555,12 @@ def make_solution(space: StateSpace, objective: Objective, states: np.ndarray, r
 
 
 def shortcut(space: StateSpace, validity: ValidityChecker, objective: Objective, states: np.ndarray,
-             rng: np.random.Generator, attempts: int = 150) -> np.ndarray:
+             rng: np.random.Generator, attempts: int = 150, reference: np.ndarray | None = None) -> np.ndarray:
     """Shorten a path by re-steering between its waypoints, keeping the motion constraints.
 
     Greedy pass: from each waypoint, the farthest later waypoint reachable by one valid
     steering motion replaces the waypoints between, if the path's cost vector is no worse
-    (``objective.is_better`` or equal). Then ``attempts`` random shortcuts between poses
+    (``objective.is_cost_better_than`` at the utopia point ``reference``, or equal). Then ``attempts`` random shortcuts between poses
     sampled along the path (headings taken from the path, so the new motions are feasible
     for the vehicle). O(n^2) steering for n waypoints, batched per waypoint.
     """
@@ -527,7 +580,7 @@ def shortcut(space: StateSpace, validity: ValidityChecker, objective: Objective,
             for j in later[ok][::-1]:
                 trial = np.vstack([np.array(out), pts[j:]])
                 c = cost_of(trial)
-                if objective.is_better(c, best) or np.allclose(c, best):
+                if objective.is_cost_better_than(c, best, reference) or np.allclose(c, best):
                     best, jump = c, int(j)
                     break
         out.append(pts[jump])
@@ -550,14 +603,12 @@ def shortcut(space: StateSpace, validity: ValidityChecker, objective: Objective,
             continue
         pa = st.poses_at(np.array([s[0] - cum[ia]]), np.array([ia]))[0]
         pb = st.poses_at(np.array([s[1] - cum[ib]]), np.array([ib]))[0]
-        if space.kind == "point":
-            pa[2] = pb[2] = 0.0
         # the pieces kept around the new link are re-steered too: check all three
         link = space.steer(np.array([pts[ia], pa, pb]), np.array([pa, pb, pts[ib + 1]]))
         if not validity.motions_valid(link).all():
             continue
         trial = np.vstack([pts[: ia + 1], pa, pb, pts[ib + 1 :]])
         c = cost_of(trial)
-        if objective.is_better(c, best):
+        if objective.is_cost_better_than(c, best, reference):
             best, pts = c, trial
     return pts

@@ -170,6 +170,8 @@ class StateSpace:
     kind = "abstract"
     dimension = 3
     symmetric = False
+    #: steering length == Euclidean distance of the positions (a Euclidean index is exact)
+    euclidean = False
     reverses = False
     radius = math.inf
 
@@ -182,6 +184,8 @@ class StateSpace:
 
     def truncate(self, steering: Steering, max_length: float) -> np.ndarray:
         """The pose at ``min(length, max_length)`` along each motion (K, 3)."""
+        if (steering.length <= max_length).all():
+            return steering.end()  # the cheap common case: whole motions
         return steering.poses_at(np.minimum(steering.length, max_length))
 
 
@@ -191,6 +195,7 @@ class PointSpace(StateSpace):
     kind = "point"
     dimension = 2
     symmetric = True
+    euclidean = True
 
     def steer(self, a: np.ndarray, b: np.ndarray) -> Steering:
         a, b = _as_batch(a, b)
