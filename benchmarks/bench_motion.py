@@ -49,8 +49,8 @@ def ours(world, kind, budgets, seed, step):
         p.solve(stop=lambda _i, b=b: time.perf_counter() - t0 >= b)
         out.append((p.iterations, float(p.best_cost()[0])))
     t1 = time.perf_counter()
-    shortcut = p.solution().length
-    return out, shortcut, time.perf_counter() - t1
+    sol = p.solution()
+    return out, sol.length if sol.found else math.inf, time.perf_counter() - t1
 
 
 def _disc_goal(ob, si, kind, rnd):
@@ -174,8 +174,10 @@ def main(quick: bool = False) -> dict:
                 its = float(np.median([r[k][0] for r in rr])) / b
                 costs = np.array([r[k][1] for r in rr])
                 found = np.isfinite(costs)
-                cost = float(np.median(costs)) if found.all() else math.inf
-                text = f"{cost:.2f}" if found.all() else f"{found.sum()}/{len(costs)} found"
+                # a run without a path counts as infinitely long: the median is finite
+                # when most runs found one
+                cost = float(np.median(costs))
+                text = f"{cost:.2f}" if found.all() else f"{cost:.2f} ({found.sum()}/{len(costs)})"
                 cells += f"{its:14.0f}{text:>14s}"
                 figures[(kind, name, b)] = (its, cost)
             print(f"{name:10s}{cells}")
