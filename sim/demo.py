@@ -34,13 +34,14 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from groundstation.args import point, positive
+from groundstation.args import count, point, positive
+from groundstation.cmd_relay import relay_chain
 from planning.errors import SightlinkError
 from planning.linkmodel import LinkModel, link_costs
-from planning.recovery import VisibilityGraphPlanner
-from planning.relaymap import CommunicationMap, make_grid
+from planning.loaders import load_world
+from planning.shortest_path import VisibilityGraphPlanner
 from planning.visibility import visible_pairs
-from planning.world import World, inflate, load_world, require_free
+from planning.world import World, inflate, require_free
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,19 @@ class DemoReport:
         return json.loads(json.dumps(out, default=float, allow_nan=True).replace("Infinity", "null"))
 
 
+def _within(kind, most: float):
+    """An argparse type: `kind`, and at most `most`."""
+    import argparse
+
+    def parse(text: str) -> float:
+        value = kind(text)
+        if value > most:
+            raise argparse.ArgumentTypeError(f"must be at most {most:g}, got {text}")
+        return value
+
+    return parse
+
+
 def register(sub) -> None:
     p = sub.add_parser("demo", help="a simulated relay mission, end to end",
                        description="Plan a relay chain, start one simulated rover and one rover daemon "
@@ -97,19 +111,23 @@ def register(sub) -> None:
     p.add_argument("--world", default=DEFAULT["world"], help="a world with an origin (default: urban)")
     p.add_argument("--operator", type=point, default=DEFAULT["operator"], metavar="X,Y")
     p.add_argument("--unit", type=point, default=DEFAULT["unit"], metavar="X,Y")
-    p.add_argument("--relays", type=int, default=DEFAULT["relays"], help="relays available (default 3)")
+    p.add_argument("--relays", type=count(1, 32), default=DEFAULT["relays"], help="relays available (default 3, at most 32)")
     p.add_argument("--parked", type=point, action="append", metavar="X,Y",
                    help="where each relay starts (repeat; default: beside the operator)")
     p.add_argument("--grid", type=positive, default=DEFAULT["grid"], metavar="STEP", help="grid step, m")
     p.add_argument("--range", type=positive, default=DEFAULT["range"], metavar="R", help="radio range, m")
-    p.add_argument("--speedup", type=positive, default=8.0, help="simulated seconds per second (default 8)")
-    p.add_argument("--timeout", type=positive, default=120.0, help="seconds to wait for arrival")
+    p.add_argument("--speedup", type=_within(positive, 100.0), default=8.0,
+                   help="simulated seconds per second (default 8, at most 100)")
+    p.add_argument("--timeout", type=_within(positive, 86_400.0), default=120.0,
+                   help="seconds to wait for arrival (at most a day)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", default="demo.png", help="trajectory picture (default demo.png)")
     p.set_defaults(handler=_run)
 
 
 def _run(args) -> int:
+    if args.range <= 2 * MARGIN:
+        raise SightlinkError(f"--range must be more than {2 * MARGIN:g} m (links are planned {MARGIN:g} m short)")
     parked = args.parked or [p for p in DEFAULT["parked"]][: args.relays]
     if len(parked) < args.relays:
         raise SightlinkError(f"{args.relays} relays need {args.relays} --parked positions, got {len(parked)}")
@@ -141,8 +159,7 @@ def run_demo(world_spec: str, operator, unit, n_relays: int, parked, *, grid: fl
     robust_model = LinkModel("los", range=radio_range - 2 * MARGIN)
     say(f"planning: communication map of '{world.name}' with grid {grid:g} m, up to {n_relays} relays, "
         f"links kept {MARGIN:g} m clear of obstacles")
-    cmap = CommunicationMap.build(robust, operator, robust_model, make_grid(robust, grid), n_relays)
-    chain = cmap.chain(unit, n_relays)
+    _, chain = relay_chain(robust, operator, unit, n_relays, robust_model, grid)
     if not chain.feasible:
         raise SightlinkError(f"{n_relays} relays cannot link the operator to the unit at {unit}")
     targets = np.asarray(chain.relays, float)
