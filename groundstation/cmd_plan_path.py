@@ -76,8 +76,10 @@ def run(args) -> int:
         raise SightlinkError(f"start ({sx:g}, {sy:g}) is closer than the vehicle radius {args.radius:g} m to an obstacle or the boundary")
     gx, gy = args.goal[:2]
     g_radius = args.goal[2] if len(args.goal) == 3 else 2.0
-    if g_radius <= 0:
-        raise SightlinkError(f"goal radius must be > 0, got {g_radius:g}")
+    x0, y0, x1, y1 = world.bounds
+    size = math.hypot(x1 - x0, y1 - y0)
+    if not 0 < g_radius <= size:
+        raise SightlinkError(f"goal radius must be > 0 and at most the world's diagonal ({size:.4g} m), got {g_radius:g}")
     require_free(world, [(gx, gy)], "goal")
     if not validity.states_valid(np.array([[gx, gy, 0.0]]))[0]:
         raise SightlinkError(f"goal ({gx:g}, {gy:g}) is closer than the vehicle radius {args.radius:g} m to an obstacle or the boundary")
