@@ -140,3 +140,17 @@ def test_point_robot_cost_approaches_the_visibility_graph_optimum():
     assert gap_late < gap_early
     assert gap_late < 0.05
     assert np.mean(final) / optimum - 1 < 0.02
+
+
+def test_tree_keeps_growing_after_every_indexed_neighbour_is_removed():
+    """Algorithm 14 may remove every node near a sample; the root still serves as nearest."""
+    world = load_world("field")
+    p = planner(world, "dubins", 0.0, GoalRegion.point(90, 90, 3), seed=2)
+    p.solve(iterations=200)
+    for child in list(p.children[0][0]):
+        p.remove_subtree(child)
+    assert p.alive[: p.n].sum() == 1
+    i, st = p.nearest(np.array([50.0, 20.0, 0.0]))
+    assert i == 0 and st.length[0] > 0
+    p.solve(iterations=50)
+    assert p.alive[: p.n].sum() > 1

@@ -307,7 +307,14 @@ class RRTStar:
 
     def _candidates(self, p: np.ndarray, k: int) -> np.ndarray:
         idx = self._index.knn(self.states, self.n, p[:2], k)
-        return idx[self.alive[idx]]
+        idx = idx[self.alive[idx]]
+        if idx.size == 0:
+            # every indexed neighbour was removed (Algorithm 14): the nearest live nodes
+            # by a scan; the root always lives
+            live = np.flatnonzero(self.alive[: self.n])
+            d = np.hypot(self.states[live, 0] - p[0], self.states[live, 1] - p[1])
+            idx = live[np.argsort(d, kind="stable")[:k]]
+        return idx
 
     def nearest(self, x: np.ndarray) -> tuple[int, Steering]:
         """The node whose steering length *to* x is smallest, and that steering.
