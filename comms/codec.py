@@ -28,7 +28,10 @@ Bodies and their largest encodings (body / whole frame):
         (255 unknown), voltage (0.01 V, 65535 unknown), order id, autopilot link losses,
         rejected frames, counts (high nibble vehicles, low nibble units), then the ids;
         at most MAX_SEEN = 7 seen ids in all.
-    UnitBeacon    (2) <H f f B                              11 / 37 bytes
+    UnitBeacon    (2) <H f f B [H B]                        11 / 37 bytes
+        unit, x, y, fix quality; then, only when either is known, accuracy (cm, 65535
+        unknown, larger errors saturate at 65534) and fix mode: 14 / 40 bytes. A decoder
+        takes both lengths, so frames without the extension stay valid.
     OrderPart     (3) <I H 6s B B + WAYPOINTS_PER_PART·(f f) 14 + 8·3 = 38 / 64 bytes
         order, vehicle, expiry ms (48 bits), part, parts, waypoints (x, y float32)
     OrderAck      (4) <I H B B B                            9 / 35 bytes
@@ -71,6 +74,7 @@ MAX_PARTS = 255
 
 _STATE = struct.Struct("<HffHBBBHIBHB")
 _BEACON = struct.Struct("<HffB")
+_BEACON_EXTRA = struct.Struct("<HB")
 _PART = struct.Struct("<IH6sBB")
 _POINT = struct.Struct("<ff")
 _ACK = struct.Struct("<IHBBB")
@@ -154,7 +158,14 @@ def _encode_state(m: VehicleState) -> bytes:
 def _encode_beacon(m: UnitBeacon) -> bytes:
     _check_uint(m.unit_id, 16, "unit id")
     _check_uint(m.fix, 8, "fix")
-    return _BEACON.pack(m.unit_id, _f32(m.x, "x"), _f32(m.y, "y"), m.fix)
+    body = _BEACON.pack(m.unit_id, _f32(m.x, "x"), _f32(m.y, "y"), m.fix)
+    if m.accuracy_m is None and m.fix_mode == 0:
+        return body
+    _check_uint(m.fix_mode, 8, "fix mode", hi=3)
+    accuracy = 0xFFFF if m.accuracy_m is None else min(round(_finite(m.accuracy_m, "accuracy") * 100), 0xFFFE)
+    if accuracy < 0:
+        raise CodecError(f"accuracy must be >= 0, got {m.accuracy_m!r}")
+    return body + _BEACON_EXTRA.pack(accuracy, m.fix_mode)
 
 
 def _encode_part(m: OrderPart) -> bytes:
@@ -301,12 +312,17 @@ def _decode_state(body: bytes) -> VehicleState | Rejection:
 
 
 def _decode_beacon(body: bytes) -> UnitBeacon | Rejection:
-    if (r := _need(body, _BEACON.size, "unit beacon")) is not None:
+    if len(body) != _BEACON.size + _BEACON_EXTRA.size and (r := _need(body, _BEACON.size, "unit beacon")):
         return r
-    uid, x, y, fix = _BEACON.unpack(body)
+    uid, x, y, fix = _BEACON.unpack_from(body)
     if not _all_finite(x, y):
         return _bad("unit beacon: position not finite")
-    return UnitBeacon(uid, x, y, fix)
+    if len(body) == _BEACON.size:
+        return UnitBeacon(uid, x, y, fix)
+    accuracy, fix_mode = _BEACON_EXTRA.unpack_from(body, _BEACON.size)
+    if fix_mode > 3:
+        return _bad(f"unit beacon: fix mode {fix_mode}")
+    return UnitBeacon(uid, x, y, fix, None if accuracy == 0xFFFF else accuracy / 100.0, fix_mode)
 
 
 def _decode_part(body: bytes) -> OrderPart | Rejection:

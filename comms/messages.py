@@ -99,12 +99,19 @@ class VehicleState:
 
 @dataclass(frozen=True)
 class UnitBeacon:
-    """A mobile unit's position report. `fix` is the GNSS fix quality (0 none, 1 GPS, 2 DGPS, 4 RTK...)."""
+    """A mobile unit's position report. `fix` is the GNSS fix quality (0 none, 1 GPS, 2 DGPS, 4 RTK...).
+
+    With `fix` 0 the unit has no position: `x`, `y` are 0 and mean nothing. `accuracy_m` is
+    the receiver's horizontal error estimate (metres, 95 %; None when unknown); `fix_mode` is
+    the fix's dimension as gpsd and NMEA GSA give it (0 unknown, 1 none, 2 2-D, 3 3-D).
+    """
 
     unit_id: int
     x: float
     y: float
     fix: int = 1
+    accuracy_m: float | None = None
+    fix_mode: int = 0
 
 
 @dataclass(frozen=True)
