@@ -1,0 +1,150 @@
+"""sightlink-unit end to end: real gpsd (gpsfake) → the daemon process → Zenoh → a real subscriber.
+
+The subscriber checks every beacon's signature with the fleet key and every position against
+the trajectory the NMEA file was written from.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from comms.auth import Verifier
+from comms.codec import Frame
+from comms.messages import UnitBeacon
+from comms.transport import FleetKeys
+from comms.zenoh_transport import ZenohSettings, ZenohTransport
+from gpsfeed import free_port, gpsfake, needs_gpsfake
+from planning.world import load_world
+from sim import nmea
+from test_nmea import _dops
+
+REPO = Path(__file__).resolve().parents[1]
+KEY = bytes(range(100, 132))
+UNIT_ID = 42
+
+
+def config(tmp_path, zenoh_port: int, gpsd_port: int, rate: float = 5.0) -> Path:
+    path = tmp_path / "unit.toml"
+    path.write_text(f"""unit_id = {UNIT_ID}
+fleet = "gpstest"
+world = "field"
+beacon_rate_hz = {rate}
+[security]
+key_hex = "{KEY.hex()}"
+[gpsd]
+port = {gpsd_port}
+fix_timeout_s = 2.0
+[zenoh]
+connect = ["tcp/127.0.0.1:{zenoh_port}"]
+""")
+    return path
+
+
+def start_daemon(cfg: Path) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen([sys.executable, "-m", "unit.daemon", "--config", str(cfg)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def stop_daemon(proc: subprocess.Popen) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        code = proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        code = proc.wait()
+    return code, proc.stderr.read()
+
+
+async def collect(port: int, until, timeout: float) -> tuple[list[UnitBeacon], Verifier]:
+    """Signed beacons on the fleet's beacon keys until `until(beacons)` or `timeout` seconds."""
+    verifier = Verifier(KEY)
+    beacons: list[UnitBeacon] = []
+    keys = FleetKeys("gpstest")
+
+    def on_sample(key: str, data: bytes) -> None:
+        frame = verifier.decode(data)
+        if isinstance(frame, Frame) and key == keys.beacon(UNIT_ID) and frame.sender == UNIT_ID:
+            beacons.append(frame.message)
+
+    async with ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",))) as transport:
+        transport.subscribe(keys.beacon("*"), on_sample)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not until(beacons):
+            await asyncio.sleep(0.1)
+    return beacons, verifier
+
+
+@needs_gpsfake
+@pytest.mark.slow
+def test_beacons_follow_the_trajectory_and_report_no_fix(tmp_path):
+    origin = load_world("field").origin
+    samples = nmea.walk([(10, 10), (60, 10), (60, 45)], speed=5.0, rate_hz=1.0, no_fix=[(12.0, 16.0)], wait_s=6)
+    track = nmea.write_track(tmp_path / "walk.nmea", origin, samples)
+    zport = free_port()
+    with gpsfake(track, cycle=0.05) as gport:  # 6 sentences per epoch: 0.3 s per epoch
+        proc = start_daemon(config(tmp_path, zport, gport))
+        try:
+            beacons, verifier = asyncio.run(collect(
+                zport, until=lambda b: len(b) > 10 and math.hypot(b[-1].x - 60, b[-1].y - 45) < 0.01,
+                timeout=60))
+        finally:
+            code, err = stop_daemon(proc)
+    assert code == 0, err[-2000:]
+    assert verifier.rejected == 0 and beacons
+    fixed = [b for b in beacons if b.fix]
+    truth = np.array([[s.x, s.y] for s in samples if s.fix])
+    xy = np.array([[b.x, b.y] for b in fixed])
+    # every reported position is a position of the trajectory (float32 on the wire: < 1 cm here)
+    error = np.min(np.hypot(*(xy[:, None, :] - truth[None, :, :]).transpose(2, 0, 1)), axis=1)
+    assert error.max() < 0.01, error.max()
+    # and the unit is followed along the whole walk, in order
+    nearest = np.argmin(np.hypot(*(xy[:, None, :] - truth[None, :, :]).transpose(2, 0, 1)), axis=1)
+    assert np.all(np.diff(nearest) >= 0) and nearest[-1] == len(truth) - 1
+    walked = [i for i in range(len(samples)) if samples[i].t >= 6 and samples[i].fix]
+    assert len(set(nearest)) >= 0.8 * len(walked)
+    # the no-fix stretch arrives as beacons without a position, between fixes
+    first_fix = next(i for i, b in enumerate(beacons) if b.fix)
+    gap = [b for b in beacons[first_fix:] if not b.fix]
+    assert gap and all((b.x, b.y) == (0.0, 0.0) and b.accuracy_m is None for b in gap)
+    assert all(b.fix_mode == 1 for b in gap[1:-1])
+    # accuracy: gpsd's estimate from the sky the NMEA carried (15 m UERE × the larger DOP)
+    accuracy = [b.accuracy_m for b in fixed if b.accuracy_m is not None]
+    assert accuracy and accuracy[-1] == pytest.approx(15 * max(_dops(nmea.SKY)), rel=0.02)
+    # gpsd says 2-D until a cycle's GGA has brought the altitude
+    assert {b.fix_mode for b in fixed} <= {2, 3} and fixed[-1].fix_mode == 3
+
+
+@needs_gpsfake
+@pytest.mark.slow
+def test_without_gpsd_the_unit_beacons_no_fix_and_picks_gpsd_up_later(tmp_path):
+    origin = load_world("field").origin
+    samples = nmea.walk([(20, 20), (25, 20)], speed=1.0, rate_hz=1.0, wait_s=20)
+    track = nmea.write_track(tmp_path / "still.nmea", origin, samples)
+    zport, gport = free_port(), free_port()
+    proc = start_daemon(config(tmp_path, zport, gport, rate=4.0))
+    try:
+        async def scenario():
+            early, _ = await collect(zport, until=lambda b: len(b) >= 4, timeout=30)
+            with gpsfake(track, port=gport, cycle=0.05):
+                late, _ = await collect(zport, until=lambda b: any(x.fix for x in b), timeout=30)
+            return early, late
+        early, late = asyncio.run(scenario())
+    finally:
+        code, err = stop_daemon(proc)
+    assert code == 0, err[-2000:]
+    assert len(early) >= 4 and all(b.fix == 0 and b.fix_mode == 0 for b in early)
+    fix = next(b for b in late if b.fix)
+    assert math.hypot(fix.x - 20, fix.y - 20) < 0.01
+    assert "gpsd at 127.0.0.1" in err  # the refused connection was logged, not fatal
