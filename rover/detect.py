@@ -107,7 +107,7 @@ class CameraModel:
             raise SightlinkError(f"cannot read camera file {p}: no such file")
         try:
             fs = cv2.FileStorage(p, cv2.FILE_STORAGE_READ)
-        except cv2.error as exc:
+        except (cv2.error, SystemError) as exc:  # a parse error surfaces as either
             raise SightlinkError(f"{p}: not an OpenCV calibration file ({_cv_message(exc)})") from None
         try:
             if not fs.isOpened():
@@ -503,8 +503,9 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _cv_message(exc: cv2.error) -> str:
-    return (str(exc).strip().splitlines() or ["OpenCV error"])[-1]
+def _cv_message(exc: BaseException) -> str:
+    cause = exc.__cause__ or exc.__context__ or exc
+    return (str(cause).strip().splitlines() or ["OpenCV error"])[-1][:160]
 
 
 class _Parser(argparse.ArgumentParser):
