@@ -34,7 +34,7 @@ the size of the frame when it differs from the calibrated size.
 
 `main(argv)` is `sightlink-rover detect IMAGE [--camera CAMERA.yaml] [--marker-size M]
 [--json]`; frames from a V4L2 camera on the rover come through `FrameSource`
-(`cv2.VideoCapture`), and `Sightings` turns detections into the rover's seen units.
+(`cv2.VideoCapture`), and `CameraSightings` turns detections into the rover's seen units.
 """
 
 from __future__ import annotations
@@ -443,7 +443,7 @@ class FrameSource:
 
 
 @dataclass(frozen=True)
-class Sighting:
+class CameraSighting:
     """The last time a unit was seen, where (bearing, degrees left of the optical axis), how."""
 
     unit: int
@@ -453,22 +453,23 @@ class Sighting:
     time: float
 
 
-class Sightings:
+class CameraSightings:
     """Detections over time → the units the rover currently sees. Pure: times are passed in.
 
     A unit counts as seen for `hold_s` seconds after its last detection, so a frame or two
-    without it (blur, a passing occluder) does not flap the rover's `seen_units`.
+    without it (blur, a passing occluder) does not flap the rover's `seen_units`;
+    `seen_units(now)` is what `rover.sensing.seen_from_geometry` takes as `camera_units`.
     """
 
     def __init__(self, hold_s: float = 1.0) -> None:
         self.hold_s = hold_s
-        self._last: dict[int, Sighting] = {}
+        self._last: dict[int, CameraSighting] = {}
 
     def update(self, detections: Sequence[Detection], now: float) -> None:
         for d in detections:
-            self._last[d.unit] = Sighting(d.unit, d.bearing_deg, d.range_m, d.method, now)
+            self._last[d.unit] = CameraSighting(d.unit, d.bearing_deg, d.range_m, d.method, now)
 
-    def current(self, now: float) -> dict[int, Sighting]:
+    def current(self, now: float) -> dict[int, CameraSighting]:
         for unit in [u for u, s in self._last.items() if now - s.time > self.hold_s]:
             del self._last[unit]
         return dict(sorted(self._last.items()))

@@ -30,17 +30,26 @@ def free_port() -> int:
 @contextlib.contextmanager
 def gpsfake(path, port: int | None = None, cycle: float = 0.1):
     """Run gpsfake on `path`; yields the port (clients must retry until it listens).
-    gpsd and gpsfake are stopped afterwards."""
-    port = port or free_port()
-    proc = subprocess.Popen(["gpsfake", "-q", "-P", str(port), "-1", "-c", str(cycle), str(path)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    gpsd and gpsfake are stopped afterwards.
+
+    A port picked free can be taken by another gpsd before ours binds it (tests of other
+    areas run gpsfake too); gpsfake then exits ("daemon died") within about 2 s, and a
+    fresh port is tried, unless the caller fixed the port.
+    """
+    for attempt in range(5):
+        chosen = port or free_port()
+        proc = subprocess.Popen(["gpsfake", "-q", "-P", str(chosen), "-1", "-c", str(cycle), str(path)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        try:
+            proc.wait(timeout=3.0)  # no probing connection: gpsfake feeds its first client
+        except subprocess.TimeoutExpired:
+            break
+        err = proc.stderr.read().decode()[-400:]
+        proc.stderr.close()
+        if port is not None or attempt == 4:
+            raise RuntimeError(f"gpsfake exited: {err}")
     try:
-        # no probing connection here: gpsfake starts feeding at the first client, which
-        # must be the one under test; clients retry until gpsd listens
-        time.sleep(0.2)
-        if proc.poll() is not None:
-            raise RuntimeError(f"gpsfake exited: {proc.stderr.read().decode()[-400:]}")
-        yield port
+        yield chosen
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGTERM)  # gpsfake and the gpsd it started

@@ -18,7 +18,7 @@ from hypothesis import given, settings, strategies as st
 from planning.errors import SightlinkError
 from planning.world import World, load_world
 from rover.detect import (
-    COLOURS, CameraModel, Detection, Detector, DetectorConfig, Sightings, main, world_yaw_deg,
+    COLOURS, CameraModel, Detection, Detector, DetectorConfig, CameraSightings, main, world_yaw_deg,
 )
 from sim.camera import Conditions, Pose, Renderer, UnitLook, UnitShape
 
@@ -220,7 +220,7 @@ def test_bad_detector_settings(config, message):
 
 
 def test_sightings_hold_a_unit_for_a_while():
-    s = Sightings(hold_s=1.0)
+    s = CameraSightings(hold_s=1.0)
     s.update([Detection(4, "aruco", 10.0, 3.0, ()), Detection(2, "colour", -5.0, None, ())], now=10.0)
     assert s.seen_units(10.5) == (2, 4)
     s.update([Detection(4, "aruco", 12.0, 3.1, ())], now=10.8)

@@ -22,6 +22,7 @@ FRAMES = 500
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # about 0.5 s a frame on a busy 2-core machine
 def test_detection_on_rendered_frames_meets_the_figures():
     rng = np.random.default_rng(20261216)
     worlds = [load_world("urban"), load_world("cluttered")]

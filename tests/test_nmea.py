@@ -84,7 +84,8 @@ def test_gpsd_reads_the_trajectory_back(tmp_path):
     origin = load_world("field").origin
     # gpsd spends its first second or so recognising the device, so the walk starts after
     # a wait at the start point, and the no-fix stretch is in the middle
-    samples = nmea.walk([(5, 5), (40, 5), (40, 30)], speed=5.0, rate_hz=1.0, no_fix=[(10.0, 12.0)], wait_s=8)
+    # (at 0.18 s an epoch, 40 epochs cover the seconds gpsd needs to recognise the device)
+    samples = nmea.walk([(5, 5), (40, 5), (40, 30)], speed=5.0, rate_hz=1.0, no_fix=[(42.0, 44.0)], wait_s=40)
     path = nmea.write_track(tmp_path / "walk.nmea", origin, samples)
     with gpsfake(path, cycle=0.03) as port:
         reports = watch(port, seconds=len(samples) * 6 * 0.03 + 3)
@@ -94,7 +95,7 @@ def test_gpsd_reads_the_trajectory_back(tmp_path):
     truth = np.array([[s.x, s.y] for s in samples if s.fix])
     xy = origin.from_geo(np.array([[r["lat"], r["lon"]] for r in fixes]))
     error = np.min(np.hypot(*(xy[:, None, :] - truth[None, :, :]).transpose(2, 0, 1)), axis=1)
-    walked = truth[8:]
+    walked = truth[40:]
     reached = np.min(np.hypot(*(walked[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)), axis=1)
     assert error.max() < 0.01 and reached.max() < 0.01, "every epoch of the walk reaches gpsd"
     # gpsd's horizontal error estimates come from the sky we sent: 15 m of UERE times the DOPs

@@ -85,6 +85,11 @@ def test_reading_from_gpsd_py3_response():
     assert reading_from(r, 5.0) == GpsReading(3, 45.0, -75.0, 10.5, 5.0)
     r.error = {"x": 0, "y": 0}
     assert reading_from(r, 5.0).accuracy_m is None
+    # gpsd-py3 turns a missing position into (0, 0): that is no position, counted and dropped
+    r.lat = r.lon = 0.0
+    state = BeaconState(7, ORIGIN)
+    state.observe(reading_from(r, 5.0))
+    assert state.rejected == 1 and state.beacon(5.0).fix == 0
 
 
 # ------------------------------------------------------------------ the beacon on the wire
@@ -150,7 +155,7 @@ def test_example_configuration_loads_and_documents_every_key(tmp_path, monkeypat
     lines = EXAMPLE.read_text().splitlines()
     keys = [i for i, line in enumerate(lines) if re.match(r"^[a-z_]+ = ", line)]
     # every key the loader knows appears, except the inline test key and the absent radio
-    known = {name for table in _SCHEMA.values() for name in table} - {"key_hex", "baud"}
+    known = {name for table in _SCHEMA.values() for name in table} - {"key_hex"}
     assert {lines[i].split(" = ")[0] for i in keys} == known
     for i in keys:
         assert lines[i - 1].startswith("#"), f"undocumented key: {lines[i]}"
@@ -179,11 +184,20 @@ def test_defaults():
     ({"gpsd.max_accuracy_m": -1}, "gpsd.max_accuracy_m: must be >= 0"),
     ({"zenoh.connect": ["nowhere"]}, "zenoh: not a zenoh endpoint"),
     ({"security.key_hex": "abc"}, "key_hex"),
-    ({"xbee.port": "/dev/ttyUSB0"}, "no XBee transport"),
+    ({"xbee.baud": 115200}, "xbee.port: missing"),
+    ({"xbee.port": "/dev/ttyUSB0", "xbee.speed": 1}, "xbee.speed: unknown key"),
 ])
 def test_bad_configuration_names_the_key(change, message):
     with pytest.raises(SightlinkError, match=re.escape(message)):
         parse_config(minimal(**change), source="u.toml")
+
+
+def test_xbee_alone_or_with_zenoh():
+    doc = minimal(**{"xbee.port": "/dev/ttyUSB0", "xbee.baud": 57600})
+    both = parse_config(doc)
+    assert both.xbee.port == "/dev/ttyUSB0" and both.xbee.baud == 57600 and both.zenoh is not None
+    del doc["zenoh"]
+    assert parse_config(doc).zenoh is None
 
 
 def test_a_transport_is_required():
@@ -239,7 +253,7 @@ def test_systemd_unit_verifies_cleanly(tmp_path):
     assert out.returncode == 0 and out.stderr == "", out.stderr
     text = UNIT.read_text()
     for directive in ["Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
-                      "ProtectSystem=strict", "PrivateDevices=yes", "NoNewPrivileges=yes",
+                      "ProtectSystem=strict", "DevicePolicy=closed", "NoNewPrivileges=yes",
                       "SystemCallFilter=@system-service", "SystemCallErrorNumber=EPERM",
                       "LoadCredential=fleet.key:", "--config /etc/sightlink/unit.toml"]:
         assert directive in text

@@ -67,8 +67,9 @@ def stop_daemon(proc: subprocess.Popen) -> tuple[int, str]:
     return code, proc.stderr.read()
 
 
-async def collect(port: int, until, timeout: float) -> tuple[list[UnitBeacon], Verifier]:
-    """Signed beacons on the fleet's beacon keys until `until(beacons)` or `timeout` seconds."""
+async def collect(port: int, until, timeout: float, start=None) -> tuple[list[UnitBeacon], Verifier]:
+    """Signed beacons on the fleet's beacon keys until `until(beacons)` or `timeout` seconds;
+    `start()` runs once the subscriber listens (so that no early beacon is lost)."""
     verifier = Verifier(KEY)
     beacons: list[UnitBeacon] = []
     keys = FleetKeys("gpstest")
@@ -80,6 +81,8 @@ async def collect(port: int, until, timeout: float) -> tuple[list[UnitBeacon], V
 
     async with ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",))) as transport:
         transport.subscribe(keys.beacon("*"), on_sample)
+        if start is not None:
+            start()
         end = time.monotonic() + timeout
         while time.monotonic() < end and not until(beacons):
             await asyncio.sleep(0.1)
@@ -90,17 +93,19 @@ async def collect(port: int, until, timeout: float) -> tuple[list[UnitBeacon], V
 @pytest.mark.slow
 def test_beacons_follow_the_trajectory_and_report_no_fix(tmp_path):
     origin = load_world("field").origin
-    samples = nmea.walk([(10, 10), (60, 10), (60, 45)], speed=5.0, rate_hz=1.0, no_fix=[(12.0, 16.0)], wait_s=6)
+    # gpsd needs a few seconds to recognise gpsfake's device (its first epochs are lost), so
+    # the unit stands at the start for 12 s; then it walks, and loses its fix for 4 s
+    samples = nmea.walk([(10, 10), (60, 10), (60, 45)], speed=5.0, rate_hz=1.0, no_fix=[(20.0, 24.0)], wait_s=12)
     track = nmea.write_track(tmp_path / "walk.nmea", origin, samples)
     zport = free_port()
-    with gpsfake(track, cycle=0.05) as gport:  # 6 sentences per epoch: 0.3 s per epoch
-        proc = start_daemon(config(tmp_path, zport, gport))
+    procs = []
+    with gpsfake(track, cycle=0.06) as gport:  # 6 sentences per epoch: ≈ 0.4 s per epoch
         try:
             beacons, verifier = asyncio.run(collect(
                 zport, until=lambda b: len(b) > 10 and math.hypot(b[-1].x - 60, b[-1].y - 45) < 0.01,
-                timeout=60))
+                timeout=60, start=lambda: procs.append(start_daemon(config(tmp_path, zport, gport)))))
         finally:
-            code, err = stop_daemon(proc)
+            code, err = stop_daemon(procs[0])
     assert code == 0, err[-2000:]
     assert verifier.rejected == 0 and beacons
     fixed = [b for b in beacons if b.fix]
@@ -112,7 +117,7 @@ def test_beacons_follow_the_trajectory_and_report_no_fix(tmp_path):
     # and the unit is followed along the whole walk, in order
     nearest = np.argmin(np.hypot(*(xy[:, None, :] - truth[None, :, :]).transpose(2, 0, 1)), axis=1)
     assert np.all(np.diff(nearest) >= 0) and nearest[-1] == len(truth) - 1
-    walked = [i for i in range(len(samples)) if samples[i].t >= 6 and samples[i].fix]
+    walked = [i for i in range(len(samples)) if samples[i].t >= 12 and samples[i].fix]
     assert len(set(nearest)) >= 0.8 * len(walked)
     # the no-fix stretch arrives as beacons without a position, between fixes
     first_fix = next(i for i, b in enumerate(beacons) if b.fix)
@@ -148,3 +153,51 @@ def test_without_gpsd_the_unit_beacons_no_fix_and_picks_gpsd_up_later(tmp_path):
     fix = next(b for b in late if b.fix)
     assert math.hypot(fix.x - 20, fix.y - 20) < 0.01
     assert "gpsd at 127.0.0.1" in err  # the refused connection was logged, not fatal
+
+
+@needs_gpsfake
+@pytest.mark.slow
+def test_beacons_over_xbee_and_zenoh_at_once(tmp_path):
+    """The radio path: the daemon's [xbee] module and a rover's module on the XBee emulator."""
+    from comms.xbee_transport import XBeeConfig, XBeeTransport
+    from sim.radio import RadioConfig, RadioThread
+
+    origin = load_world("field").origin
+    # the unit stands while the daemon and the listener's radio start, then walks
+    samples = nmea.walk([(30, 30), (30, 50)], speed=4.0, rate_hz=1.0, wait_s=15)
+    track = nmea.write_track(tmp_path / "walk.nmea", origin, samples)
+    zport = free_port()
+    keys = FleetKeys("gpstest")
+    with RadioThread(RadioConfig(modules=2)) as radio, gpsfake(track, cycle=0.1) as gport:
+        cfg = config(tmp_path, zport, gport, rate=4.0)
+        cfg.write_text(cfg.read_text() + f'[xbee]\nport = "{radio.ports[0]}"\n')
+        proc = start_daemon(cfg)
+        try:
+            async def listen():
+                verifier = Verifier(KEY)
+                heard: list[tuple[str, UnitBeacon]] = []
+                xbee = XBeeTransport(XBeeConfig(port=radio.ports[1]), keys)
+                zenoh = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{zport}",)))
+                async with xbee, zenoh:
+                    for name, t in (("xbee", xbee), ("zenoh", zenoh)):
+                        t.subscribe(keys.beacon("*"), lambda k, d, name=name: heard.append(
+                            (name, Verifier(KEY).decode(d))))
+                    end = time.monotonic() + 60
+                    while time.monotonic() < end:
+                        fixes = [b for n, b in heard if n == "xbee" and isinstance(b, Frame) and b.message.fix]
+                        if fixes and math.hypot(fixes[-1].message.x - 30, fixes[-1].message.y - 50) < 0.01:
+                            break
+                        await asyncio.sleep(0.1)
+                return heard, verifier
+            heard, _ = asyncio.run(listen())
+        finally:
+            code, err = stop_daemon(proc)
+    assert code == 0, err[-2000:]
+    by_path = {name: [f.message for n, f in heard if n == name and isinstance(f, Frame)] for name in ("xbee", "zenoh")}
+    assert by_path["xbee"] and by_path["zenoh"], {k: len(v) for k, v in by_path.items()}
+    assert all(isinstance(f, Frame) for _, f in heard)  # every copy authenticates
+    truth = np.array([[s.x, s.y] for s in samples])
+    for beacons in by_path.values():
+        xy = np.array([[b.x, b.y] for b in beacons if b.fix])
+        assert len(xy), {k: [(b.fix, round(b.x, 2), round(b.y, 2)) for b in v][-5:] for k, v in by_path.items()}
+        assert np.min(np.hypot(*(xy[:, None, :] - truth[None, :, :]).transpose(2, 0, 1)), axis=1).max() < 0.01

@@ -16,6 +16,7 @@ from typing import Any
 
 from comms.auth import load_key, parse_key
 from comms.transport import FleetKeys
+from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import ZenohSettings, endpoints
 from planning.errors import SightlinkError
 from rover.config import _check_table, _positive, _strings
@@ -43,6 +44,7 @@ class UnitConfig:
     world: str
     key: bytes = field(repr=False)
     zenoh: ZenohSettings | None
+    xbee: XBeeConfig | None = None
     gpsd: GpsdConfig = GpsdConfig()
     beacon_rate_hz: float = 1.0
     source: str = "<memory>"
@@ -53,15 +55,19 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "security": {"key_file": str, "key_hex": str},
     "gpsd": {"host": str, "port": int, "fix_timeout_s": (int, float), "max_accuracy_m": (int, float)},
     "zenoh": {"mode": str, "listen": list, "connect": list},
-    "xbee": {"port": str, "baud": int},
 }
+#: tables checked by their own loader (comms.xbee_transport.XBeeConfig.from_table)
+_OWN_TABLES = ("xbee",)
 
 
 def _check_schema(data: dict, fail) -> None:
     for key, value in data.items():
         if isinstance(value, dict):
+            if key in _OWN_TABLES:
+                continue
             if key not in _SCHEMA or key == "":
-                raise fail(f"[{key}]", f"unknown section (known: {', '.join(s for s in _SCHEMA if s)})")
+                known = [s for s in _SCHEMA if s] + list(_OWN_TABLES)
+                raise fail(f"[{key}]", f"unknown section (known: {', '.join(known)})")
             _check_table(value, _SCHEMA[key], f"{key}.", fail)
         else:
             _check_table({key: value}, _SCHEMA[""], "", fail)
@@ -123,11 +129,9 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                                   mode=zn.get("mode", "peer"))
         except SightlinkError as exc:
             raise fail("zenoh", str(exc)) from None
-    if "xbee" in data:
-        # the radio transport plugs in here once comms has one
-        raise fail("[xbee]", "this build has no XBee transport; use [zenoh]")
-    if zenoh is None:
-        raise fail("[zenoh]", "missing: the beacon needs a transport ([zenoh])")
+    xbee = XBeeConfig.from_table(data["xbee"], source) if "xbee" in data else None
+    if zenoh is None and xbee is None:
+        raise fail("[zenoh]", "missing: the beacon needs a transport ([zenoh], [xbee] or both)")
 
     port = gp.get("port", GpsdConfig.port)
     if not 1 <= port <= 65535:
@@ -144,5 +148,5 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     rate = _positive(top.get("beacon_rate_hz", UnitConfig.beacon_rate_hz), "beacon_rate_hz", fail)
     if rate > MAX_RATE_HZ:
         raise fail("beacon_rate_hz", f"at most {MAX_RATE_HZ:g} Hz, got {rate}")
-    return UnitConfig(unit_id=unit_id, fleet=top["fleet"], world=world, key=key, zenoh=zenoh, gpsd=gpsd,
+    return UnitConfig(unit_id=unit_id, fleet=top["fleet"], world=world, key=key, zenoh=zenoh, xbee=xbee, gpsd=gpsd,
                       beacon_rate_hz=float(rate), source=source)

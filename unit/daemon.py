@@ -7,7 +7,8 @@ gpsd-py3 for the fix mode, position and horizontal error estimate, converts the 
 to the world's local frame (`planning.world.Origin.from_geo`, the tangent plane at the
 world's origin), and publishes a signed `comms.messages.UnitBeacon` on the fleet's beacon key
 (`comms.transport.FleetKeys.beacon`) at `beacon_rate_hz`, through every configured
-`comms.transport.Transport` (Zenoh today; a radio transport plugs in the same way).
+`comms.transport.Transport`: Zenoh, the XBee radio, or both at once
+(`comms.multi_transport.fleet_transport`).
 
 Two parts: `BeaconState` is pure (readings in, the beacon to send out, given the time), and
 `UnitDaemon` is the I/O shell around it. No fix is reported as no fix (`fix` 0, no
@@ -18,7 +19,8 @@ give a no-fix beacon, so rovers know the unit is alive but not where it is.
 gpsd-py3 keeps one connection per process and blocks, so a reader thread owns it; it
 hands every reading to the asyncio loop (`call_soon_threadsafe`) and reconnects with
 back-off when gpsd goes away. gpsd-py3's traps: `get_current()` raises UserWarning until a
-device is active and IndexError before the first report; both mean "no reading yet".
+device is active and IndexError before the first report (both mean "no reading yet"), and
+it reports a missing position as (0, 0) (dropped as no position).
 systemd: READY=1 once the transports are open, WATCHDOG=1 at half of WATCHDOG_USEC while
 the beacon loop runs (the rover daemon's `Notifier`). SIGTERM/SIGINT: close, exit 0.
 Bad configuration: one line on stderr, exit 2. Per beacon: O(1).
@@ -44,7 +46,7 @@ import gpsd
 from comms.auth import Signer
 from comms.messages import UnitBeacon
 from comms.transport import FleetKeys, Transport, TransportError
-from comms.zenoh_transport import ZenohTransport
+from comms.multi_transport import fleet_transport
 from planning.errors import SightlinkError
 from planning.world import Origin, load_world
 from rover.daemon import Notifier
@@ -126,12 +128,20 @@ class BeaconState:
 
 
 def reading_from(response, received: float) -> GpsReading:
-    """A GpsReading from a gpsd-py3 GpsResponse; an error estimate of 0 means none."""
+    """A GpsReading from a gpsd-py3 GpsResponse; an error estimate of 0 means none.
+
+    gpsd-py3 fills a missing latitude or longitude with 0.0 (gpsd reports mode 2 before
+    a cycle has brought the position, e.g. after RMC's status alone), so (0, 0) exactly
+    is taken as "no position" (NaN), which `BeaconState` counts and drops.
+    """
     accuracy = None
+    lat, lon = float(response.lat), float(response.lon)
     if response.mode >= 2:
         error = max(float(response.error.get("x", 0) or 0), float(response.error.get("y", 0) or 0))
         accuracy = error if error > 0 and math.isfinite(error) else None
-    return GpsReading(int(response.mode), float(response.lat), float(response.lon), accuracy, received)
+        if lat == 0.0 and lon == 0.0:
+            lat = lon = math.nan
+    return GpsReading(int(response.mode), lat, lon, accuracy, received)
 
 
 # --------------------------------------------------------------------------- gpsd reader
@@ -326,8 +336,8 @@ async def main(config: UnitConfig, stop: asyncio.Event | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     notifier = Notifier()
-    transports: list[Transport] = [ZenohTransport(config.zenoh)] if config.zenoh is not None else []
-    daemon = UnitDaemon(config, origin, transports, notifier)
+    transport = fleet_transport(config.fleet, zenoh=config.zenoh, xbee=config.xbee)
+    daemon = UnitDaemon(config, origin, [transport], notifier)
     try:
         await daemon.run(stop)
     finally:
