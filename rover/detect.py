@@ -319,16 +319,17 @@ class Detector:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         best: dict[int, tuple[int, float, float, tuple]] = {}  # unit → (area, u, v, box)
+        units_of = {name: unit for unit, name in cfg.colours.items()}
         for k in range(1, n):
             x, y, w, h, area = stats[k]
             if area < cfg.min_blob_px:
                 continue
             blob = labels[y:y + h, x:x + w] == k
             roi = hsv[y:y + h, x:x + w]
-            for unit, name in cfg.colours.items():
-                part = blob & _in_hues(roi[..., 0], COLOURS[name])
+            parts = []  # (area, name, u, v, box) of every colour, configured or not
+            for name, ranges in COLOURS.items():
+                part = blob & _in_hues(roi[..., 0], ranges)
                 count = np.count_nonzero(part)
-                # a sliver of another hue on a post's shaded side is not a second post
                 if count < cfg.min_blob_px or count < 0.2 * area:
                     continue
                 part = cv2.morphologyEx(part.astype(np.uint8), cv2.MORPH_CLOSE, self._kernel) & blob
@@ -340,10 +341,20 @@ class Detector:
                     # noise lends dark grey pixels a random saturation; paint is strongly coloured
                     if np.median(roi[..., 1][plabels == j]) < cfg.min_blob_saturation:
                         continue
-                    if unit not in best or parea > best[unit][0]:
-                        u, v = pcentroids[j]
-                        box = (x + px, y + py, pw, ph)
-                        best[unit] = (int(parea), x + u, y + v, box)
+                    u, v = pcentroids[j]
+                    parts.append((int(parea), name, x + u, y + v, (x + px, y + py, pw, ph)))
+            # two posts side by side are two parts; a part that shares its columns with a
+            # larger part of another hue is that post's shaded side under a colour cast
+            kept: list[tuple] = []
+            for part in sorted(parts, key=lambda p: -p[0]):
+                bx, _, bw, _ = part[4]
+                if any(min(bx + bw, kx + kw) - max(bx, kx) > 0.5 * min(bw, kw) for *_, (kx, _, kw, _) in kept):
+                    continue
+                kept.append(part)
+            for parea, name, u, v, box in kept:
+                unit = units_of.get(name)
+                if unit is not None and (unit not in best or parea > best[unit][0]):
+                    best[unit] = (parea, u, v, box)
         out = []
         for unit, (_, u, v, (bx, by, bw, bh)) in best.items():
             bearing = float(camera.bearings([u], [v])[0])

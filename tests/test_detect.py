@@ -294,3 +294,16 @@ def test_cli_errors_are_one_line_and_exit_2(picture, tmp_path, args, needle):
                          cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "Traceback" not in out.stderr, out.stderr
     assert needle in out.stderr
+
+
+def test_a_colour_cast_on_a_posts_shaded_side_is_not_another_unit():
+    """Under a magenta cast a cyan post's shaded side reads as blue; it must not stand in for
+    the blue unit, which is farther away and smaller."""
+    pose = Pose(10.0, 50.0, 0.0)
+    units = [unit_at(38, -15.5, 16.0, "cyan", yaw=0.7, pose=pose), unit_at(26, 17.9, 25.2, "blue", pose=pose)]
+    cond = Conditions(gain=0.48, cast=(1.124, 0.893, 1.078), sun_yaw=3.93, motion_px=5, noise_sigma=5.1, seed=1)
+    frame = Renderer(FIELD, units).render(pose, cond)
+    found = {d.unit: d for d in detector(units).detect(frame.image)}
+    assert set(found) == {26, 38}
+    for t in frame.truth:
+        assert abs(found[t.unit].bearing_deg - t.bearing_deg) < 1.0
