@@ -90,7 +90,8 @@ def test_gpsd_reads_the_trajectory_back(tmp_path):
     with gpsfake(path, cycle=0.03) as port:
         reports = watch(port, seconds=len(samples) * 6 * 0.03 + 3)
     tpv = [r for r in reports if r["class"] == "TPV"]
-    fixes = [r for r in tpv if r.get("mode", 0) >= 2]
+    # gpsd may say mode 2 before a cycle has brought the position: such a report has no lat
+    fixes = [r for r in tpv if r.get("mode", 0) >= 2 and "lat" in r]
     assert any(r.get("mode") == 1 for r in tpv), "the no-fix epochs reach gpsd as no fix"
     truth = np.array([[s.x, s.y] for s in samples if s.fix])
     xy = origin.from_geo(np.array([[r["lat"], r["lon"]] for r in fixes]))

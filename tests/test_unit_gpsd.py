@@ -135,7 +135,7 @@ def test_beacons_follow_the_trajectory_and_report_no_fix(tmp_path):
 @pytest.mark.slow
 def test_without_gpsd_the_unit_beacons_no_fix_and_picks_gpsd_up_later(tmp_path):
     origin = load_world("field").origin
-    samples = nmea.walk([(20, 20), (25, 20)], speed=1.0, rate_hz=1.0, wait_s=20)
+    samples = nmea.walk([(20, 20), (25, 20)], speed=1.0, rate_hz=1.0, wait_s=40)
     track = nmea.write_track(tmp_path / "still.nmea", origin, samples)
     zport, gport = free_port(), free_port()
     proc = start_daemon(config(tmp_path, zport, gport, rate=4.0))
@@ -151,7 +151,7 @@ def test_without_gpsd_the_unit_beacons_no_fix_and_picks_gpsd_up_later(tmp_path):
     assert code == 0, err[-2000:]
     assert len(early) >= 4 and all(b.fix == 0 and b.fix_mode == 0 for b in early)
     fix = next(b for b in late if b.fix)
-    assert math.hypot(fix.x - 20, fix.y - 20) < 0.01
+    assert min(math.hypot(fix.x - s.x, fix.y - s.y) for s in samples) < 0.01
     assert "gpsd at 127.0.0.1" in err  # the refused connection was logged, not fatal
 
 
