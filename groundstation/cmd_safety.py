@@ -13,12 +13,14 @@ variants) and chooses one; `select` runs the choice alone on figures the user ha
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import sys
 from pathlib import Path
 
 from groundstation.args import count
+from planning import inputs
 from planning.errors import SightlinkError
 
 #: scenario files larger than this are refused before parsing
@@ -50,21 +52,9 @@ def register(sub) -> None:
 
 # ------------------------------------------------------------------ inputs
 def read_toml(path: Path) -> dict:
-    """A TOML file as a mapping, refused above MAX_SCENARIO_BYTES; errors name the file."""
-    import tomllib
-
-    try:
-        size = path.stat().st_size
-        if size > MAX_SCENARIO_BYTES:
-            raise SightlinkError(f"{path}: {size} bytes, over the limit of {MAX_SCENARIO_BYTES} for a scenario")
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except OSError as exc:
-        raise SightlinkError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SightlinkError(f"{path}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise SightlinkError(f"{path}: not UTF-8 text") from None
+    """A TOML file as a mapping, read through planning.inputs (a regular file of at most
+    MAX_SCENARIO_BYTES, bounded nesting, finite numbers); errors name the file."""
+    return inputs.read_toml(path, what="scenario", max_bytes=MAX_SCENARIO_BYTES)
 
 
 def load_scenario(spec: str):
@@ -87,13 +77,8 @@ def read_figures(path: str):
     from planning.safety.scores import Figures
 
     required = ["plan", "cost", "risk", "duration"]
-    try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise SightlinkError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise SightlinkError(f"{path}: not UTF-8 text") from None
+    text = inputs.read_text(path, what="plans file", max_bytes=MAX_SCENARIO_BYTES * 64)
+    rows = list(csv.reader(io.StringIO(text, newline="")))
     if not rows:
         raise SightlinkError(f"{path}: empty; expected the header {','.join(required)}")
     header = [h.strip() for h in rows[0]]
