@@ -201,3 +201,30 @@ def test_beacons_over_xbee_and_zenoh_at_once(tmp_path):
         xy = np.array([[b.x, b.y] for b in beacons if b.fix])
         assert len(xy), {k: [(b.fix, round(b.x, 2), round(b.y, 2)) for b in v][-5:] for k, v in by_path.items()}
         assert np.min(np.hypot(*(xy[:, None, :] - truth[None, :, :]).transpose(2, 0, 1)), axis=1).max() < 0.01
+
+
+def test_the_daemon_tells_systemd_it_is_ready_and_alive(tmp_path):
+    """READY=1, STATUS= and WATCHDOG=1 datagrams on a real NOTIFY_SOCKET, then SIGTERM → exit 0."""
+    import socket as socketlib
+
+    path = str(tmp_path / "notify")
+    with socketlib.socket(socketlib.AF_UNIX, socketlib.SOCK_DGRAM) as sock:
+        sock.bind(path)
+        sock.settimeout(1.0)
+        env = dict(os.environ, PYTHONPATH=str(REPO), NOTIFY_SOCKET=path, WATCHDOG_USEC="1000000")
+        cfg = config(tmp_path, free_port(), free_port(), rate=4.0)  # no gpsd there: beacons without a fix
+        proc = subprocess.Popen([sys.executable, "-m", "unit.daemon", "--config", str(cfg)], env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        got: list[str] = []
+        try:
+            end = time.monotonic() + 30
+            while time.monotonic() < end and not ("READY=1" in got and got.count("WATCHDOG=1") >= 3):
+                try:
+                    got += sock.recv(4096).decode().split("\n")
+                except TimeoutError:
+                    pass
+        finally:
+            code, err = stop_daemon(proc)
+    assert "READY=1" in got and got.count("WATCHDOG=1") >= 3, (got, err[-1000:])
+    assert any(line.startswith("STATUS=unit 42") for line in got)
+    assert code == 0, err[-1000:]

@@ -2,8 +2,8 @@
 
 Every key is documented in `systemd/unit.example.toml`. Loading checks types and ranges,
 rejects unknown keys and sections, reads the fleet key file, and reports the first problem
-as one `SightlinkError` naming the file and the key. The table checks are the rover's
-(`rover.config`), so both daemons word their errors alike.
+as one `SightlinkError` naming the file and the key. The table checks are those of every
+daemon (`comms.service`), so the rover's and the unit's errors read alike.
 """
 
 from __future__ import annotations
@@ -15,11 +15,13 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import load_key, parse_key
+from comms.service import check_table as _check_table
+from comms.service import positive as _positive
+from comms.service import strings as _strings
 from comms.transport import FleetKeys
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import ZenohSettings, endpoints
 from planning.errors import SightlinkError
-from rover.config import _check_table, _positive, _strings
 
 DEFAULT_PATH = "/etc/sightlink/unit.toml"
 

@@ -22,8 +22,8 @@ back-off when gpsd goes away. gpsd-py3's traps: `get_current()` raises UserWarni
 device is active and IndexError before the first report (both mean "no reading yet"), and
 it reports a missing position as (0, 0) (dropped as no position).
 systemd: READY=1 once the transports are open, WATCHDOG=1 at half of WATCHDOG_USEC while
-the beacon loop runs (the rover daemon's `Notifier`). SIGTERM/SIGINT: close, exit 0.
-Bad configuration: one line on stderr, exit 2. Per beacon: O(1).
+the beacon loop runs (`comms.service.Notifier`, shared with the rover daemon).
+SIGTERM/SIGINT: close, exit 0. Bad configuration: one line on stderr, exit 2. Per beacon: O(1).
 """
 
 from __future__ import annotations
@@ -47,9 +47,9 @@ from comms.auth import Signer
 from comms.messages import UnitBeacon
 from comms.transport import FleetKeys, Transport, TransportError
 from comms.multi_transport import fleet_transport
+from comms.service import Notifier
 from planning.errors import SightlinkError
 from planning.world import Origin, load_world
-from rover.daemon import Notifier
 from unit.config import DEFAULT_PATH, UnitConfig, load_config
 
 log = logging.getLogger(__name__)
