@@ -148,7 +148,7 @@ def obstacle_attenuation(world: World, model: LinkModel) -> np.ndarray:
 
 def path_loss_db(world: World, model: LinkModel, A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """(N,) log-distance path loss in dB of segments A[k]–B[k], obstacles included."""
-    from planning.visibility import blocked_length_by_obstacle
+    from planning.obstruction import blocked_length_by_obstacle
 
     A = np.asarray(A, dtype=float).reshape(-1, 2)
     B = np.asarray(B, dtype=float).reshape(-1, 2)
@@ -165,7 +165,8 @@ def link_costs(world: World, model: LinkModel, A: np.ndarray, B: np.ndarray) -> 
 
     Both ends are expected in free space (callers check with `require_free`).
     """
-    from planning.visibility import blocked_length, visible_pairs
+    from planning.obstruction import blocked_length
+    from planning.visibility import visible_pairs
 
     A = np.asarray(A, dtype=float).reshape(-1, 2)
     B = np.asarray(B, dtype=float).reshape(-1, 2)

@@ -46,14 +46,14 @@ Tolerance
     Directions are compared with an angular tolerance of 1e-12 rad.
 
 Complexity
-    first_block: O(N·(V + E)) time, O(chunk·V) memory. visibility_polygon: O(V·E).
+    first_block: O(N·(V + E)) time, O(chunk·V) memory. visibility_polygon: O(V·E) per observer, observers in blocks.
     visible: O(min(N, M)·V·E + N·M) time, O(block·(V + bins) + M) memory beyond the result.
-    blocked_length: O(N·E).
 """
 
 from __future__ import annotations
 
 import builtins
+import os
 import weakref
 from dataclasses import dataclass
 
@@ -65,8 +65,6 @@ from planning.errors import SightlinkError
 from planning.world import World, as_points, polygons_of
 
 __all__ = [
-    "blocked_length",
-    "blocked_length_by_obstacle",
     "first_block",
     "visibility_polygon",
     "visible",
@@ -116,6 +114,63 @@ def _kernel(world: World) -> _Kernel:
         k = _Kernel(a, e, eu, length, world.edge_next.copy(), prev.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
         _KERNELS[world] = k
     return k
+
+
+#: the compiled kernel answers a call once its numpy cost (segments × edges) passes the cost
+#: of getting it ready: loading numba and the compiled code from the on-disk cache (about
+#: 0.3 s), or compiling it when no cache exists yet (seconds, once per installation)
+JIT_MIN_SEGMENTS = 2048
+JIT_WARM_WORK = 5e7
+JIT_COLD_WORK = 1e9
+
+_GRIDS: "weakref.WeakKeyDictionary[World, object]" = weakref.WeakKeyDictionary()
+
+
+def _jit_grid(world: World, k: _Kernel, segments: int):
+    """The compiled kernel's cell index for this call, or None for the numpy kernel.
+
+    ``SIGHTLINK_JIT=0`` always takes numpy, ``=1`` the compiled kernel when numba imports.
+    """
+    choice = os.environ.get("SIGHTLINK_JIT", "")
+    if choice == "0" or segments < JIT_MIN_SEGMENTS:
+        if choice != "1" or segments == 0:
+            return None
+    if choice != "1":
+        import sys
+
+        work = segments * len(k.a)
+        lg = sys.modules.get("planning.losgrid")
+        if lg is not None and lg.ready():
+            pass
+        elif work < JIT_WARM_WORK:
+            return None
+        elif work < JIT_COLD_WORK:
+            from planning import losgrid
+
+            if not losgrid.cached():
+                return None
+    g = _GRIDS.get(world)
+    if g is None:
+        from planning import losgrid
+
+        if not losgrid.available():
+            return None
+        g = losgrid.edge_grid(k)
+        _GRIDS[world] = g
+    return g
+
+
+def _free_and_snap(world: World, g, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """world.contains(pts) and the snapped points, from the compiled kernel (the world's own
+    test decides the few points near the outline)."""
+    from planning import losgrid
+
+    state, snapped = losgrid.free_and_snap(g, pts)
+    free = state == 1
+    ask = np.flatnonzero(state < 0)
+    if len(ask):
+        free[ask] = world.contains(pts[ask])
+    return free, snapped
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -398,12 +453,23 @@ def first_block(world: World, origins: np.ndarray, directions: np.ndarray) -> np
 
 
 def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | None = None) -> np.ndarray:
-    """(N,) line of sight for the segments a[k]–b[k]; O(N·E)."""
+    """(N,) line of sight for the segments a[k]–b[k].
+
+    O(N·E) with the numpy kernel; with the compiled one (large batches) O(cells crossed and
+    the edges in them) per segment. Both decide alike.
+    """
     a = as_points(a, "segment start")
     b = as_points(b, "segment end")
     if a.shape != b.shape:
         raise SightlinkError(f"segment starts and ends differ in number: {len(a)} vs {len(b)}")
     k = _kernel(world)
+    g = _jit_grid(world, k, len(a))
+    if g is not None:
+        from planning import losgrid
+
+        fa, a = _free_and_snap(world, g, a)
+        fb, b = _free_and_snap(world, g, b)
+        return losgrid.pairs_visible(g, a, b, fa & fb, np.inf if range is None else range)
     ok = world.contains(a) & world.contains(b)
     a, b = _snap(k, a), _snap(k, b)
     w = b - a
@@ -650,6 +716,20 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     if len(q) < len(p):
         return visible(world, q, p, range).T
     k = _kernel(world)
+    g = _jit_grid(world, k, len(p) * len(q))
+    if g is not None:
+        from planning import losgrid
+
+        fp, p = _free_and_snap(world, g, p)
+        fq, q = _free_and_snap(world, g, q)
+        out = np.zeros((len(p), len(q)), dtype=bool)
+        pi, qi = np.flatnonzero(fp), np.flatnonzero(fq)
+        if len(pi) and len(qi):
+            vis = losgrid.matrix_visible(g, p[pi], q[qi], np.inf if range is None else range)
+            if len(pi) == len(p) and len(qi) == len(q):
+                return vis
+            out[np.ix_(pi, qi)] = vis
+        return out
     out = np.zeros((len(p), len(q)), dtype=bool)
     fp, fq = world.contains(p), world.contains(q)
     if not fq.any():
@@ -676,32 +756,54 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     return out
 
 
-def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) -> Polygon:
-    """The exact visibility polygon V(p) (eq. 3.1) as a shapely Polygon.
+def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
+    """The exact visibility polygon V(p) (eq. 3.1) of each observer, as shapely Polygons.
 
-    With `range`, V(p) is clipped to the disc of that radius (drawn with 256 segments).
+    Parameters
+    ----------
+    p : one observer (2,), or observers (N, 2).
+    range : optional; V(p) is then clipped to the disc of that radius (256 segments).
+
+    Returns
+    -------
+    A Polygon for one observer given as (2,); an (N,) object array of Polygons for (N, 2)
+    (the fans of a block of observers are built together).
 
     Raises
     ------
-    SightlinkError if p is not in free space.
+    SightlinkError if an observer is not in free space.
     """
-    p = as_points(p, "observer")
-    if len(p) != 1:
-        raise SightlinkError("visibility_polygon takes one observer")
-    if not world.contains(p)[0]:
-        x, y = p[0]
+    single = np.ndim(p) == 1
+    pts = as_points(p, "observer")
+    free = world.contains(pts)
+    if not free.all():
+        x, y = pts[int(np.flatnonzero(~free)[0])]
         raise SightlinkError(f"observer at ({x:g}, {y:g}) is not in free space of world '{world.name}'")
     k = _kernel(world)
-    fan = _fans(k, _snap(k, p))
-    K = len(fan.angles)
-    gaps = np.arange(K)
-    r_plus = _gap_distance(k, fan, gaps, fan.dirs)
-    r_minus = _gap_distance(k, fan, (gaps - 1) % K, fan.dirs)
+    out = np.empty(len(pts), dtype=object)
+    for s0 in builtins.range(0, len(pts), _BLOCK):
+        block = pts[s0 : s0 + _BLOCK]
+        fans = _fans(k, _snap(k, block))
+        gaps = np.arange(len(fans.angles))
+        first = fans.start[:-1][fans.owner]
+        prev = first + (gaps - first - 1) % np.diff(fans.start)[fans.owner]
+        r_plus = _gap_distance(k, fans, gaps, fans.dirs)
+        r_minus = _gap_distance(k, fans, prev, fans.dirs)
+        for b in builtins.range(len(block)):
+            sl = slice(fans.start[b], fans.start[b + 1])
+            out[s0 + b] = _polygon_of_fan(k, fans.views.p[b], fans.dirs[sl], r_minus[sl], r_plus[sl],
+                                          block[b], range)
+    return out[0] if single else out
+
+
+def _polygon_of_fan(k: _Kernel, origin: np.ndarray, dirs: np.ndarray, r_minus: np.ndarray,
+                    r_plus: np.ndarray, observer: np.ndarray, range: float | None) -> Polygon:
+    """V(p) from the one-sided limits at the critical directions of one observer's fan."""
     r = np.column_stack([r_minus, r_plus]).reshape(-1)
     # a ray that leaves p into blocked space is stopped within a few tol: that is p itself
     r[r <= 10 * k.tol] = 0.0
-    d = np.repeat(fan.dirs, 2, axis=0)
-    pts = fan.views.p[0] + r[:, None] * d
+    d = np.repeat(dirs, 2, axis=0)
+    pts = origin + r[:, None] * d
     # drop repeats (a vertex reached from both sides, runs of the observer itself)
     keep = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T) > k.tol
     pts = pts[keep] if keep.any() else pts[:1]
@@ -709,7 +811,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) 
     if not poly.is_valid:
         poly = _largest_polygonal(shapely.make_valid(poly))
     if range is not None:
-        poly = _largest_polygonal(poly.intersection(shapely.Point(p[0]).buffer(range, quad_segs=64)))
+        poly = _largest_polygonal(poly.intersection(shapely.Point(observer).buffer(range, quad_segs=64)))
     return poly
 
 
@@ -723,135 +825,3 @@ def _largest_polygonal(geom) -> Polygon:
     if isinstance(merged, Polygon):
         return merged
     return max(merged.geoms, key=lambda g: g.area)
-
-
-def blocked_length_by_obstacle(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, n_obstacles) length of each segment a[k]–b[k] inside each obstacle's interior.
-
-    The segment is cut at every point where it meets an obstacle's outline (crossings,
-    touching vertices, and the ends of runs along edges); each piece lies wholly inside or
-    outside the obstacle, decided at its midpoint. Pieces that run along an edge are outside.
-
-    Most segments only cross edges properly: no vertex of the obstacle within a few tol of
-    the segment, and neither end within a few tol of an edge. Then each crossing enters or
-    leaves the interior according to the side of the edge it comes from (the blocked side is
-    on the left of every edge), whether the start is inside follows from the parity of
-    crossings of the ray beyond it, and the inside length is Σ s(leaving) − Σ s(entering)
-    (+1 if the end is inside) — no sorting and no point-in-polygon test. Only the other
-    segments take the cut-and-classify path. O(N·E).
-    """
-    a = as_points(a, "segment start")
-    b = as_points(b, "segment end")
-    out = np.zeros((len(a), len(world.obstacles)))
-    if not len(world.obstacles) or not len(a):
-        return out
-    k = _kernel(world)
-    tol = k.tol
-    owner = world.obstacle_edge_owner
-    d = b - a
-    dd = (d * d).sum(axis=1)
-    length = np.sqrt(dd)
-    # contiguous bounding-box coordinates, widened by tol, for a cheap per-obstacle prefilter
-    x0, y0 = np.minimum(a, b).T - tol
-    x1, y1 = np.maximum(a, b).T + tol
-    x0, y0, x1, y1 = (np.ascontiguousarray(z) for z in (x0, y0, x1, y1))
-    live = length > tol
-    for i, ob in enumerate(world.obstacles):
-        ei = np.flatnonzero(owner == i)
-        ea, ee = k.a[ei], k.e[ei]
-        # local index of the vertex that ends each edge (rings of one obstacle are contiguous)
-        nxt = np.searchsorted(ei, k.nxt[ei])
-        ex, ey = ee[None, :, 0], ee[None, :, 1]
-        elen = np.hypot(ee[:, 0], ee[:, 1])[None, :]
-        bx0, by0, bx1, by1 = ob.bounds
-        # segments whose bounding box misses the obstacle's cannot enter it
-        near = np.flatnonzero((x0 <= bx1) & (x1 >= bx0) & (y0 <= by1) & (y1 >= by0) & live)
-        step = max(1, _CHUNK_ELEMENTS // max(16, 2 * len(ei)))
-        for s0 in range(0, len(near), step):
-            idx = near[s0 : s0 + step]
-            ax, ay = a[idx, 0:1], a[idx, 1:2]
-            dx, dy = d[idx, 0:1], d[idx, 1:2]
-            rx, ry = ea[None, :, 0] - ax, ea[None, :, 1] - ay  # vertex relative to segment start
-            c = dx * ry - dy * rx  # |d| × signed distance of each vertex from the segment's line
-            m = 4 * tol * length[idx, None]
-            # the obstacle lies more than a few tol to one side of the line: nothing to add
-            hit = np.flatnonzero((c.min(axis=1) <= m[:, 0]) & (c.max(axis=1) >= -m[:, 0]))
-            if not len(hit):
-                continue
-            idx, rx, ry, c, m = idx[hit], rx[hit], ry[hit], c[hit], m[hit]
-            dx, dy = dx[hit], dy[hit]
-            # a vertex within a few tol of the line (touching, grazing, a run along an edge)
-            # takes the exact path; otherwise an edge can come near the segment only by
-            # crossing its line, and its ends lie on strictly different sides of it (sides are
-            # taken per vertex, so the two edges at a vertex agree)
-            bad = (np.abs(c) <= m).any(axis=1)
-            side = c > 0
-            straddle = side != side[:, nxt]
-            denom = dx * ey - dy * ex
-            num = rx * ey - ry * ex  # |e| × signed distance of the segment start from the edge's line
-            # a segment end within a few tol of a crossing edge's line takes the exact path
-            me = 4 * tol * elen
-            bad |= (straddle & ((np.abs(num) <= me) | (np.abs(num - denom) <= me))).any(axis=1)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = num / denom  # along the segment, as in the exact path
-            s = np.where(straddle, s, np.nan)
-            bad |= (straddle & ~np.isfinite(s)).any(axis=1)
-            ahead = s > 0
-            # the parity of crossings of the ray beyond the start says whether it is inside
-            inside_a = (ahead.sum(axis=1) & 1).astype(bool)
-            on_seg = ahead & (s < 1)
-            inside_b = inside_a ^ (on_seg.sum(axis=1) & 1).astype(bool)
-            # entering where the segment comes from the edge's right (free) side
-            signed = np.where(on_seg, np.where(denom < 0, -s, s), 0.0).sum(axis=1)
-            frac = signed + inside_b
-            res = frac * length[idx]
-            if bad.any():
-                j = np.flatnonzero(bad)
-                jj = idx[j]
-                res[j] = _inside_length(k, ob, a[jj], d[jj], dd[jj], ea, ee)
-            out[idx, i] = res
-    return out
-
-
-def _inside_length(k, ob, a, d, dd, ea, ee) -> np.ndarray:
-    tol = k.tol
-    n = len(a)
-    ax, ay = a[:, 0:1], a[:, 1:2]
-    dx, dy = d[:, 0:1], d[:, 1:2]
-    rx, ry = ea[None, :, 0] - ax, ea[None, :, 1] - ay  # edge start relative to segment start
-    ex, ey = ee[None, :, 0], ee[None, :, 1]
-    denom = dx * ey - dy * ex
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = (rx * ey - ry * ex) / denom  # along the segment
-        u = (rx * dy - ry * dx) / denom  # along the edge
-    lin = np.sqrt(dd)[:, None]
-    elen = np.hypot(ex, ey)
-    cross_ok = (np.abs(denom) > 1e-12 * lin * elen) & (s * lin > -tol) & ((1 - s) * lin > -tol) & (u * elen > -tol) & ((1 - u) * elen > -tol)
-    params = [np.where(cross_ok, s, np.nan)]
-    # runs along an edge: both ends of the overlap cut the segment
-    coll = (np.abs(denom) <= 1e-12 * lin * elen) & (np.abs(rx * dy - ry * dx) <= tol * lin)
-    sa = (rx * dx + ry * dy) / dd[:, None]
-    sb = ((rx + ex) * dx + (ry + ey) * dy) / dd[:, None]
-    params.append(np.where(coll, sa, np.nan))
-    params.append(np.where(coll, sb, np.nan))
-    cuts = np.concatenate([np.zeros((n, 1)), np.ones((n, 1)), *params], axis=1)
-    cuts = np.sort(np.clip(cuts, 0.0, 1.0), axis=1)  # NaN sorts last
-    lo, hi = cuts[:, :-1], cuts[:, 1:]
-    valid = np.isfinite(hi) & (hi - lo > 0)
-    rows, cols = np.nonzero(valid)
-    m = (lo[rows, cols] + hi[rows, cols]) / 2
-    mx = a[rows, 0] + m * d[rows, 0]
-    my = a[rows, 1] + m * d[rows, 1]
-    inside = shapely.contains_xy(ob, mx, my)
-    if inside.any():
-        # a midpoint within tol of the outline lies on it (a run along an edge), not inside
-        j = np.flatnonzero(inside)
-        inside[j] = shapely.distance(ob.boundary, shapely.points(mx[j], my[j])) > tol
-    piece = (hi[rows, cols] - lo[rows, cols]) * np.sqrt(dd[rows])
-    return np.bincount(rows, weights=piece * inside, minlength=n)
-
-
-def blocked_length(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N,) length of each segment a[k]–b[k] inside obstacle interiors (the radio model's
-    |ρ₁ρ₂ ∩ O| of eq. 2.2)."""
-    return blocked_length_by_obstacle(world, a, b).sum(axis=1)

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from shapely.geometry import LineString, Polygon
 
 from helpers import free_points, random_world, ref_blocked_length, seeds
-from planning.visibility import blocked_length, blocked_length_by_obstacle
+from planning.obstruction import blocked_length, blocked_length_by_obstacle
 from planning.world import World
 
 

@@ -11,15 +11,33 @@ from shapely.geometry import Polygon
 
 from helpers import free_points, random_world, ref_blocked_length, ref_visible, seeds
 from planning.errors import SightlinkError
+from planning.obstruction import blocked_length, blocked_length_by_obstacle
 from planning.visibility import (
-    blocked_length,
-    blocked_length_by_obstacle,
     first_block,
     visibility_polygon,
     visible,
     visible_pairs,
 )
 from planning.world import World, load_world
+
+
+@pytest.fixture(autouse=True, scope="module", params=["numpy", "compiled"])
+def kernel(request):
+    """Every test here runs with each line-of-sight kernel (the compiled one for any size)."""
+    import os
+
+    from planning import losgrid
+
+    if request.param == "compiled" and not losgrid.available():
+        pytest.skip("numba is not installed")
+    saved = os.environ.get("SIGHTLINK_JIT")
+    os.environ["SIGHTLINK_JIT"] = "0" if request.param == "numpy" else "1"
+    yield request.param
+    if saved is None:
+        del os.environ["SIGHTLINK_JIT"]
+    else:
+        os.environ["SIGHTLINK_JIT"] = saved
+
 
 
 @settings(max_examples=25, deadline=None)
@@ -212,3 +230,15 @@ def test_matrix_pairs_and_reverse_agree_on_near_degenerate_grids():
         i, j = np.triu_indices(len(pts), 1)
         np.testing.assert_array_equal(visible_pairs(world, pts[i], pts[j]), m[i, j])
         np.testing.assert_array_equal(visible_pairs(world, pts[j], pts[i]), m[i, j])
+
+
+def test_polygon_array_form_equals_one_observer_at_a_time():
+    world = load_world("cluttered")
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([free_points(world, 70, rng), world.vertices[:5]])  # more than one block
+    many = visibility_polygon(world, pts, range=30.0)
+    assert many.shape == (len(pts),)
+    for p, poly in zip(pts, many):
+        assert poly.equals_exact(visibility_polygon(world, p, range=30.0), 0.0)
+    with pytest.raises(SightlinkError, match="not in free space"):
+        visibility_polygon(world, np.vstack([pts[:2], [[-5.0, -5.0]]]))

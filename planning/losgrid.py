@@ -1,0 +1,408 @@
+"""Compiled line-of-sight kernel: segment tests that touch only the edges near the segment.
+
+Problem
+    The same decisions as the ray primitive of :mod:`planning.visibility` (first block along
+    a segment, snapping to the outline within tol, the closed free-space test), for many
+    segments, without testing every segment against every edge.
+
+Method
+    A uniform grid over the world's bounding box holds, per cell, the edges whose bounding
+    box — widened by a margin of 1,000 tol — overlaps the cell (compressed rows, edges in
+    increasing order). A segment walks the cells it crosses (Amanatides and Woo's traversal)
+    and tests each edge once, with exactly the arithmetic of the numpy kernel, in the same
+    order of operations, so every comparison sees the same floating-point numbers. An edge
+    that can change a decision passes within a few hundred tol of the segment (the crossing
+    parameter's rounding is bounded by the 2·tol its ends stand off the ray line), so it is
+    in a visited cell; all others are farther than the margin. The decision "blocked" is
+    monotone in the events, so a segment stops at its first blocking event.
+
+    Snapping looks only at the edges of the point's cell. Free space is decided by the parity
+    of crossings of a horizontal ray along the point's row of cells; a point within the
+    margin of an edge is left undecided, and the caller asks the world's exact test for it,
+    so the answer is the world's own.
+
+Compilation
+    numba with ``cache=True``: the first run on a machine compiles (a few seconds, once; the
+    result is cached on disk beside this module), later processes load it in a fraction of a
+    second. :mod:`planning.visibility` calls this module only for large batches, and only
+    when numba imports; the numpy kernel gives the same answers everywhere else
+    (``SIGHTLINK_JIT=0`` forces it, ``=1`` forces this one).
+
+Complexity
+    Per segment O(cells crossed + edges in them); per point O(cells in its row).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+try:  # the compiled kernel is optional: without numba the numpy kernel answers
+    import numba
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+
+__all__ = ["EdgeGrid", "available", "edge_grid", "free_and_snap", "pairs_visible", "matrix_visible"]
+
+#: decisions are made by edges within this many tol of a segment; see the module docstring
+_MARGIN_TOLS = 1000.0
+_ANG_EPS = 1e-12
+
+
+def available() -> bool:
+    return numba is not None
+
+
+_KERNELS = ("_free_and_snap", "_pairs", "_matrix")
+
+
+def ready() -> bool:
+    """Whether the kernels are compiled (or loaded) in this process already."""
+    return numba is not None and all(globals()[f].signatures for f in _KERNELS)
+
+
+def cached() -> bool:
+    """Whether numba's on-disk cache holds the kernels (so no compile is needed)."""
+    if numba is None:
+        return False
+    try:
+        for f in _KERNELS:
+            if not globals()[f]._cache._cache_file._load_index():  # empty when stale or absent
+                return False
+    except AttributeError:  # a numba without this cache layout: assume cold
+        return False
+    return True
+
+
+def warm() -> None:
+    """Compile the kernels into the on-disk cache (run once after installing)."""
+    from types import SimpleNamespace
+
+    sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    k = SimpleNamespace(a=sq, e=np.roll(sq, -1, axis=0) - sq, nxt=np.array([1, 2, 3, 0]), tol=1e-9)
+    k.length = np.hypot(k.e[:, 0], k.e[:, 1])
+    k.eu = k.e / k.length[:, None]
+    k.w_out, k.w_in, k.w_kind = k.eu, -k.eu[[3, 0, 1, 2]], np.ones(4, np.int8)
+    g = edge_grid(k)
+    p = np.array([[0.25, 0.5], [0.75, 0.5]])
+    free_and_snap(g, p)
+    pairs_visible(g, p, p[::-1], np.ones(2, bool), np.inf)
+    matrix_visible(g, p, p, np.inf)
+
+
+@dataclass(frozen=True)
+class EdgeGrid:
+    """Per-world arrays of the compiled kernel: one row of numbers per edge, and the cells.
+
+    Row e of `edges`: start (x, y), end (x, y), edge vector, unit edge vector, length, the
+    outgoing and the reversed incoming unit edge at its start vertex, the wedge kind there.
+    """
+
+    edges: np.ndarray  # (E, 16) float64
+    x0: float
+    y0: float
+    h: float
+    nx: int
+    ny: int
+    cell_start: np.ndarray
+    cell_edges: np.ndarray
+    tol: float
+    margin: float
+
+
+def edge_grid(k) -> EdgeGrid:
+    """The cell index over the edges of a `planning.visibility._Kernel`."""
+    a, e = k.a, k.e
+    E = len(a)
+    end = a[k.nxt]
+    lo = np.minimum(a, end)
+    hi = np.maximum(a, end)
+    x0, y0 = lo.min(axis=0)
+    x1, y1 = hi.max(axis=0)
+    extent = max(x1 - x0, y1 - y0, 1.0)
+    margin = _MARGIN_TOLS * k.tol
+    pad = 2 * margin
+    x0, y0, x1, y1 = x0 - 2 * pad, y0 - 2 * pad, x1 + 2 * pad, y1 + 2 * pad
+    # about four cells per edge: most cells a segment crosses are empty or hold one edge;
+    # the long boundary edges fill one row or column each
+    cells = min(max(4 * E, 16), 1 << 20)
+    h = max((x1 - x0) * (y1 - y0) / cells, (extent * 1e-6) ** 2) ** 0.5
+    nx = max(1, int(math.ceil((x1 - x0) / h)))
+    ny = max(1, int(math.ceil((y1 - y0) / h)))
+    cx0 = np.clip(np.floor((lo[:, 0] - pad - x0) / h).astype(np.int64), 0, nx - 1)
+    cx1 = np.clip(np.floor((hi[:, 0] + pad - x0) / h).astype(np.int64), 0, nx - 1)
+    cy0 = np.clip(np.floor((lo[:, 1] - pad - y0) / h).astype(np.int64), 0, ny - 1)
+    cy1 = np.clip(np.floor((hi[:, 1] + pad - y0) / h).astype(np.int64), 0, ny - 1)
+    wx, wy = cx1 - cx0 + 1, cy1 - cy0 + 1
+    count = wx * wy
+    owner = np.repeat(np.arange(E), count)
+    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    cx = cx0[owner] + local % wx[owner]
+    cy = cy0[owner] + local // wx[owner]
+    cell = cy * nx + cx
+    order = np.lexsort((owner, cell))
+    cell, owner = cell[order], owner[order]
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cell, minlength=nx * ny), out=start[1:])
+    rows = np.zeros((E, 16))
+    rows[:, 0:2], rows[:, 2:4], rows[:, 4:6], rows[:, 6:8] = a, end, e, k.eu
+    rows[:, 8] = k.length
+    rows[:, 9:11], rows[:, 11:13], rows[:, 13] = k.w_out, k.w_in, k.w_kind
+    return EdgeGrid(rows, float(x0), float(y0), float(h), nx, ny, start,
+                    np.ascontiguousarray(owner.astype(np.int64)), float(k.tol), float(margin))
+
+
+def _args(g: EdgeGrid) -> tuple:
+    return (g.edges, g.x0, g.y0, g.h, g.nx, g.ny, g.cell_start, g.cell_edges, g.tol, g.margin)
+
+
+def free_and_snap(g: EdgeGrid, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) int8 free state (1 free, 0 not, -1 undecided: ask the world) and (N, 2) snapped."""
+    pts = np.ascontiguousarray(pts, dtype=float)
+    state = np.empty(len(pts), dtype=np.int8)
+    out = np.empty_like(pts)
+    _free_and_snap(pts, *_args(g), state, out)
+    return state, out
+
+
+def pairs_visible(g: EdgeGrid, a: np.ndarray, b: np.ndarray, ok: np.ndarray, range: float) -> np.ndarray:
+    """(N,) visibility of snapped segments a[k]–b[k] whose ends are free (`ok`)."""
+    out = np.zeros(len(a), dtype=np.bool_)
+    a = np.ascontiguousarray(a, dtype=float)
+    b = np.ascontiguousarray(b, dtype=float)
+    _pairs(a, b, np.ascontiguousarray(ok, dtype=np.bool_), float(range), *_args(g), out)
+    return out
+
+
+def matrix_visible(g: EdgeGrid, p: np.ndarray, q: np.ndarray, range: float) -> np.ndarray:
+    """(N, M) visibility between snapped free points p[i] and q[j] (rays from p)."""
+    out = np.zeros((len(p), len(q)), dtype=np.bool_)
+    _matrix(np.ascontiguousarray(p, dtype=float), np.ascontiguousarray(q, dtype=float), float(range),
+            *_args(g), out)
+    return out
+
+
+if numba is not None:
+    _jit = njit(cache=True, nogil=True, error_model="numpy")
+    _inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")
+
+    @_inline
+    def _cell_of(x, y, x0, y0, h, nx, ny):
+        cx = int(math.floor((x - x0) / h))
+        cy = int(math.floor((y - y0) / h))
+        cx = min(max(cx, 0), nx - 1)
+        cy = min(max(cy, 0), ny - 1)
+        return cx, cy
+
+    @_inline
+    def _wedge_depth(r, dx, dy):
+        c1 = r[9] * dy - r[10] * dx
+        c0 = dx * r[12] - dy * r[11]
+        kv = r[13]
+        if kv > 0:
+            return min(c1, c0)
+        if kv < 0:
+            return max(c1, c0)
+        return c1
+
+    @_inline
+    def _edge_event(r, ox, oy, dx, dy, first_cell, tol):
+        """The earliest event of edge row r and its start vertex on the ray (inf: none)."""
+        t_best = np.inf
+        ax, ay = r[0], r[1]
+        sa = dx * (ay - oy)
+        sa -= dy * (ax - ox)
+        sb = dx * (r[3] - oy)
+        sb -= dy * (r[2] - ox)
+        pa, na = sa > tol, sa < -tol
+        pb, nb = sb > tol, sb < -tol
+        # (a) a proper crossing
+        if (pa and nb) or (na and pb):
+            num = (ax - ox) * r[5] - (ay - oy) * r[4]
+            t = num / (sb - sa)
+            if t > tol and t < t_best:
+                t_best = t
+        # (b) through the start vertex, (c) starting at it
+        if not (pa or na):
+            at = dx * (ax - ox) + dy * (ay - oy)
+            if at >= -tol:
+                if at <= tol:
+                    depth = _wedge_depth(r, dx, dy)
+                    tv = tol / max(depth, 0.0) if depth > 0 else np.inf
+                elif _wedge_depth(r, dx, dy) > _ANG_EPS or _wedge_depth(r, -dx, -dy) > _ANG_EPS:
+                    tv = at
+                else:
+                    tv = np.inf
+                if tv < t_best:
+                    t_best = tv
+        # (c) starting on the edge's interior, pointing into the blocked side
+        if first_cell:
+            perp = r[6] * (oy - ay) - r[7] * (ox - ax)
+            proj = r[6] * (ox - ax) + r[7] * (oy - ay)
+            if abs(perp) <= tol and proj > tol and proj < r[8] - tol:
+                depth = r[6] * dy - r[7] * dx
+                if depth > 0:
+                    ts = tol / max(depth, 0.0)
+                    if ts < t_best:
+                        t_best = ts
+        return t_best
+
+    @_inline
+    def _blocked(stamp, sid, ox, oy, dx, dy, ln, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin):
+        """Whether the segment from (ox, oy) along unit (dx, dy) for ln is blocked:
+        not ln <= first_block + tol, as the numpy kernel decides."""
+        cx, cy = _cell_of(ox, oy, x0, y0, h, nx, ny)
+        stepx = 1 if dx > 0 else -1
+        stepy = 1 if dy > 0 else -1
+        if dx != 0.0:
+            tmx = (x0 + (cx + (1 if dx > 0 else 0)) * h - ox) / dx
+            tdx = h / abs(dx)
+        else:
+            tmx = np.inf
+            tdx = np.inf
+        if dy != 0.0:
+            tmy = (y0 + (cy + (1 if dy > 0 else 0)) * h - oy) / dy
+            tdy = h / abs(dy)
+        else:
+            tmy = np.inf
+            tdy = np.inf
+        reach = ln + margin
+        first = True
+        while True:
+            c = cy * nx + cx
+            for i in range(cell_start[c], cell_start[c + 1]):
+                e = cell_edges[i]
+                if stamp[e] == sid:
+                    continue
+                stamp[e] = sid
+                t = _edge_event(D[e], ox, oy, dx, dy, first, tol)
+                if not (ln <= t + tol):
+                    return True
+            # edges near the start are all in the first cell (the start rule's candidates)
+            first = False
+            if tmx < tmy:
+                if tmx > reach:
+                    break
+                cx += stepx
+                tmx += tdx
+                if cx < 0 or cx >= nx:
+                    break
+            else:
+                if tmy > reach:
+                    break
+                cy += stepy
+                tmy += tdy
+                if cy < 0 or cy >= ny:
+                    break
+        return False
+
+    @_jit
+    def _free_and_snap(pts, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, state, out):
+        stamp = np.full(len(D), -1, dtype=np.int64)
+        for i in range(len(pts)):
+            x, y = pts[i, 0], pts[i, 1]
+            out[i, 0] = x
+            out[i, 1] = y
+            if not (math.isfinite(x) and math.isfinite(y)):
+                state[i] = 0
+                continue
+            cx, cy = _cell_of(x, y, x0, y0, h, nx, ny)
+            c = cy * nx + cx
+            near = False
+            best = np.inf
+            best_e = -1
+            best_proj = 0.0
+            for j in range(cell_start[c], cell_start[c + 1]):
+                e = cell_edges[j]
+                r = D[e]
+                rx = x - r[0]
+                ry = y - r[1]
+                perp = abs(r[6] * ry - r[7] * rx)
+                proj = r[6] * rx + r[7] * ry
+                if perp <= tol and proj >= -tol and proj <= r[8] + tol and perp < best:
+                    best, best_e, best_proj = perp, e, proj
+                # within the margin of an edge the parity below is not trusted
+                tt = min(max(proj, 0.0), r[8])
+                qx = rx - tt * r[6]
+                qy = ry - tt * r[7]
+                if qx * qx + qy * qy <= margin * margin:
+                    near = True
+            if best_e >= 0:
+                r = D[best_e]
+                t = min(max(best_proj, 0.0), r[8])
+                sx = r[0] + t * r[6]
+                sy = r[1] + t * r[7]
+                if t <= tol:
+                    sx, sy = r[0], r[1]
+                if t >= r[8] - tol:
+                    sx, sy = r[2], r[3]
+                out[i, 0] = sx
+                out[i, 1] = sy
+            if near:
+                state[i] = -1
+                continue
+            # parity of crossings of the shorter horizontal ray along the row
+            right = cx >= nx // 2
+            lo, hi = (cx, nx) if right else (0, cx + 1)
+            odd = False
+            for ccx in range(lo, hi):
+                c = cy * nx + ccx
+                for j in range(cell_start[c], cell_start[c + 1]):
+                    e = cell_edges[j]
+                    if stamp[e] == i:
+                        continue
+                    stamp[e] = i
+                    r = D[e]
+                    ya, yb = r[1], r[3]
+                    if (ya > y) != (yb > y):
+                        xi = r[0] + (y - ya) * r[4] / r[5]
+                        if (xi > x) == right:
+                            odd = not odd
+            state[i] = 1 if odd else 0
+
+    @_jit
+    def _pairs(a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        stamp = np.full(len(D), -1, dtype=np.int64)
+        for i in range(len(a)):
+            if not ok[i]:
+                continue
+            ox, oy = a[i, 0], a[i, 1]
+            wx = b[i, 0] - ox
+            wy = b[i, 1] - oy
+            ln = math.hypot(wx, wy)
+            if not (ln <= rng):
+                continue
+            if not (ln > tol):
+                out[i] = True
+                continue
+            out[i] = not _blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
+                                  cell_start, cell_edges, tol, margin)
+
+    @_jit
+    def _matrix(p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        stamp = np.full(len(D), -1, dtype=np.int64)
+        M = len(q)
+        for i in range(len(p)):
+            ox, oy = p[i, 0], p[i, 1]
+            for j in range(M):
+                wx = q[j, 0] - ox
+                wy = q[j, 1] - oy
+                ln = math.hypot(wx, wy)
+                if not (ln <= rng):
+                    continue
+                if ln <= tol:
+                    out[i, j] = True
+                    continue
+                out[i, j] = not _blocked(stamp, i * M + j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                                         nx, ny, cell_start, cell_edges, tol, margin)
+
+
+if __name__ == "__main__":  # python -m planning.losgrid: fill the cache
+    import time
+
+    t0 = time.perf_counter()
+    warm()
+    print(f"line-of-sight kernel ready ({time.perf_counter() - t0:.1f} s)")
