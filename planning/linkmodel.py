@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from planning.errors import SightlinkError
+from planning.errors import BadParameter, SightlinkError
 
 if TYPE_CHECKING:
     from planning.world import World
@@ -80,21 +80,23 @@ class LinkModel:
 
     def __post_init__(self) -> None:
         if self.kind not in MODELS:
-            raise SightlinkError(f"unknown link model {self.kind!r}; choose one of {', '.join(MODELS)}")
+            raise BadParameter("kind", self.kind, f"one of {', '.join(MODELS)}")
         for name in ("alpha", "gamma", "pl0_db", "d0", "exponent", "tx_power_dbm", "antenna_gain_db",
                      "sensitivity_dbm", "attenuation_db_per_m"):
             if not math.isfinite(getattr(self, name)):
-                raise SightlinkError(f"link model parameter {name} must be finite")
+                raise BadParameter(name, getattr(self, name), "a finite number")
         if self.alpha <= 0:
-            raise SightlinkError(f"--alpha must be > 0, got {self.alpha:g}")
+            raise BadParameter("alpha", self.alpha, "> 0")
         if self.gamma < 0:
-            raise SightlinkError(f"--gamma must be >= 0, got {self.gamma:g}")
+            raise BadParameter("gamma", self.gamma, ">= 0")
         if self.range is not None and not (self.range > 0 and math.isfinite(self.range)):
-            raise SightlinkError(f"--range must be a finite number > 0, got {self.range}")
-        if self.d0 <= 0 or self.exponent <= 0 or self.attenuation_db_per_m < 0:
-            raise SightlinkError("logdistance needs d0 > 0, exponent > 0 and attenuation >= 0")
+            raise BadParameter("range", self.range, "a finite number > 0")
+        for name, low in (("d0", "> 0"), ("exponent", "> 0"), ("attenuation_db_per_m", ">= 0")):
+            v = getattr(self, name)
+            if not (v > 0 if low == "> 0" else v >= 0):
+                raise BadParameter(name, v, low)
         if self.kind == "logdistance" and self.pl0_db <= 0:
-            raise SightlinkError(f"--pl0 must be > 0 dB, got {self.pl0_db:g}")
+            raise BadParameter("pl0_db", self.pl0_db, "> 0 dB")
 
     @property
     def budget_db(self) -> float:

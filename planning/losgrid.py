@@ -59,18 +59,28 @@ def available() -> bool:
 _KERNELS = ("_free_and_snap", "_pairs", "_matrix")
 
 
-def ready() -> bool:
+_READY: set = set()
+
+
+def ready(names=_KERNELS, space=None) -> bool:
     """Whether the kernels are compiled (or loaded) in this process already."""
-    return numba is not None and all(globals()[f].signatures for f in _KERNELS)
+    if names in _READY:
+        return True
+    space = globals() if space is None else space
+    ok = numba is not None and all(space[f].signatures for f in names)
+    if ok:
+        _READY.add(names)
+    return ok
 
 
-def cached() -> bool:
+def cached(names=_KERNELS, space=None) -> bool:
     """Whether numba's on-disk cache holds the kernels (so no compile is needed)."""
     if numba is None:
         return False
+    space = globals() if space is None else space
     try:
-        for f in _KERNELS:
-            if not globals()[f]._cache._cache_file._load_index():  # empty when stale or absent
+        for f in names:
+            if not space[f]._cache._cache_file._load_index():  # empty when stale or absent
                 return False
     except AttributeError:  # a numba without this cache layout: assume cold
         return False
@@ -91,6 +101,9 @@ def warm() -> None:
     free_and_snap(g, p)
     pairs_visible(g, p, p[::-1], np.ones(2, bool), np.inf)
     matrix_visible(g, p, p, np.inf)
+    from planning import linkgraph
+
+    linkgraph.warm(g, p)
 
 
 @dataclass(frozen=True)

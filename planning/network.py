@@ -16,7 +16,7 @@ units D (eq. 3.7) and the hard-constrained units H_i of every vehicle (eq. 3.8).
 
 Complexity: O((n + m)·n) line-of-sight tests (one vectorised call, one visibility fan per
 vehicle), O(n + m + |E|) for the components, and O((n + m)³) for λ₂ of a connected graph
-(a disconnected one has λ₂ = 0 without any eigenvalue computation).
+(a disconnected one has λ₂ = 0 without any eigenvalue computation), on one BLAS thread.
 """
 
 from __future__ import annotations
@@ -156,12 +156,35 @@ def laplacian_lambda2(adj: np.ndarray, connected: bool | None = None) -> float |
     if connected is False:
         return 0.0
     lap = np.diag(a.sum(axis=1)) - a
-    # only the second-smallest eigenvalue: LAPACK's selected-eigenvalue driver, ~4x faster
-    lam = float(eigh(lap, eigvals_only=True, subset_by_index=[1, 1], driver="evx")[0])
+    # only the second-smallest eigenvalue: LAPACK's selected-eigenvalue driver, ~4x faster;
+    # on one BLAS thread, since threads only fight over a matrix this small (and a busy
+    # machine makes them 50-200x slower)
+    with _one_blas_thread():
+        lam = float(eigh(lap, eigvals_only=True, subset_by_index=[1, 1], driver="evx")[0])
     # a disconnected graph's λ₂ is 0 up to round-off: report exactly 0
     if abs(lam) < 1e-9 * max(1.0, float(a.sum(axis=1).max())):
         return 0.0
     return float(f"{lam:.12g}")  # 2 rather than 1.9999999999999998: round-off is not news
+
+
+_BLAS = []
+
+
+def _one_blas_thread():
+    """A context that runs the BLAS/LAPACK libraries on one thread (threadpoolctl), or does
+    nothing where threadpoolctl is missing."""
+    if not _BLAS:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            _BLAS.append(ThreadpoolController())
+        except ImportError:  # pragma: no cover
+            _BLAS.append(None)
+    if _BLAS[0] is None:  # pragma: no cover
+        import contextlib
+
+        return contextlib.nullcontext()
+    return _BLAS[0].limit(limits=1, user_api="blas")
 
 
 def components_of(adj: np.ndarray) -> tuple[tuple[int, ...], ...]:

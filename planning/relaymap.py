@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, BinaryIO, Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from planning.errors import SightlinkError
+from planning.errors import BadParameter, SightlinkError, TooLarge
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 
 if TYPE_CHECKING:
@@ -56,6 +56,10 @@ MAX_NODES = 200_000
 #: largest n×n link-cost matrix kept in memory while building (float64 bytes); beyond it the
 #: rows are recomputed for every layer (slower, memory O(n))
 DENSE_BYTES = 2 << 30
+
+#: memory a map build may take (bytes) unless `max_bytes` says otherwise; estimated from the
+#: grid, the relay count and the link graph before anything large is allocated
+MAX_BUILD_BYTES = 2 << 30
 
 #: format tag of saved maps
 MAP_FORMAT = "sightlink-communication-map/1"
@@ -105,17 +109,16 @@ def make_grid(world: World, step: float | None = None, *, force: bool = False, m
     """
     if step is None:
         step = default_step(world)
-    if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
-        raise SightlinkError(f"grid step must be a finite number > 0, got {step}")
+    if isinstance(step, bool) or not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
+        raise BadParameter("step", step, "a finite number > 0")
     minx, miny, maxx, maxy = world.bounds
     nx = max(1, math.ceil((maxx - minx) / step - 1e-9))
     ny = max(1, math.ceil((maxy - miny) / step - 1e-9))
     cells_total = nx * ny
-    too_many = "use a larger --grid step or --force"
     # counting free cells needs a point test per cell: refuse absurd tilings before trying
     if not force and cells_total > 50 * max_nodes:
-        raise SightlinkError(f"grid step {step:g} gives {cells_total:,} cells, far over the limit of "
-                             f"{max_nodes:,} nodes; {too_many}")
+        raise TooLarge("grid cells", cells_total, 50 * max_nodes, parameter="max_nodes",
+                       hint=f"grid step {step:g} tiles {cells_total:,} cells; a larger step gives fewer")
     rows = []
     for j0 in range(0, ny, max(1, 1_000_000 // nx)):
         j1 = min(ny, j0 + max(1, 1_000_000 // nx))
@@ -129,8 +132,8 @@ def make_grid(world: World, step: float | None = None, *, force: bool = False, m
     if len(points) == 0:
         raise SightlinkError(f"grid step {step:g} leaves no node in the free space of world '{world.name}'")
     if not force and len(points) > max_nodes:
-        raise SightlinkError(f"grid step {step:g} gives {len(points):,} nodes, over the limit of "
-                             f"{max_nodes:,}; {too_many}")
+        raise TooLarge("grid nodes", len(points), max_nodes, parameter="max_nodes",
+                       hint=f"grid step {step:g} gives {len(points):,} nodes; a larger step gives fewer")
     return Grid(step=float(step), corner=(float(minx), float(miny)), shape=(nx, ny),
                 points=points, cells=cells.astype(np.int64))
 
@@ -193,6 +196,7 @@ class CommunicationMap:
         max_relays: int,
         progress: ProgressFn | None = None,
         costs: np.ndarray | None = None,
+        max_bytes: float = MAX_BUILD_BYTES,
     ) -> "CommunicationMap":
         """Algorithm 1: the layered hop-limited shortest paths from `operator`.
 
@@ -202,27 +206,45 @@ class CommunicationMap:
         model : link cost model; grid : from :func:`make_grid`; max_relays : M ≥ 0.
         progress : optional callback(stage, fraction) for long builds.
         costs : optional precomputed (n, n) grid cost matrix (symmetric, diagonal inf).
+        max_bytes : memory the build may take; estimated before anything large is allocated.
+
+        The links between grid nodes are kept as the cheapest form that holds them (see
+        :func:`_build_plan`): a bit per pair or sparse rows for the LoS model, sparse rows
+        for any model with a range, else the dense n×n matrix (or, past `DENSE_BYTES`, rows
+        recomputed per layer).
 
         Raises
         ------
         SightlinkError
             operator outside free space, M < 0.
+        TooLarge
+            the build would need more than `max_bytes`.
         """
         from planning.world import require_free
 
         s = require_free(world, operator, "operator")[0]
-        M = _check_relays(max_relays, "max relays")
+        M = _check_relays(max_relays, "max_relays")
         P = grid.points
         n = len(P)
-        c0 = link_costs_from(world, model, s, P)
-        stream = False
         if costs is not None and np.shape(costs) != (n, n):
             raise ValueError(f"costs must be an ({n}, {n}) matrix, got {np.shape(costs)}")
+        plan = _build_plan(world, model, n, M, costs is not None)
+        estimate = plan.bytes(P, model)
+        if estimate > max_bytes:
+            raise TooLarge("memory", estimate / 2**30, max_bytes / 2**30, "GiB", parameter="max_bytes",
+                           hint=f"{n:,} grid nodes and {M} relays ({plan.kind} link graph); a larger grid "
+                                f"step or a range needs less")
+        c0 = link_costs_from(world, model, s, P)
+        graph = None
+        stream = False
+        stage = (lambda name: (lambda f: progress(name, f))) if progress else (lambda name: None)
         if M > 0 and costs is None:
-            if n * n * 8 <= DENSE_BYTES:
-                log.info("communication map: link costs for %d grid nodes (%d pairs)", n, n * (n - 1) // 2)
-                costs = cost_matrix(world, model, P,
-                                    progress=(lambda f: progress("link costs", f)) if progress else None)
+            log.info("communication map: links of %d grid nodes (%s)", n, plan.kind)
+            if plan.kind in ("bits", "rows"):
+                graph = _link_graph(world, model, P, plan.kind, stage("link costs"))
+                log.info("communication map: link graph of %.1f MB", graph.nbytes / 1e6)
+            elif plan.kind == "dense":
+                costs = cost_matrix(world, model, P, progress=stage("link costs"))
             else:
                 # too big to hold: evaluate the rows each layer needs, M times over
                 log.warning("communication map: %d nodes, link costs recomputed per layer (no %.1f GB matrix)",
@@ -235,7 +257,11 @@ class CommunicationMap:
         for k in range(1, M + 1):
             dist[k] = dist[k - 1]
             parent[k] = parent[k - 1]
-            if stream:
+            if graph is not None:
+                from planning.linkgraph import relax
+
+                relax(graph, P, dist[k - 1], frontier, dist[k], parent[k], _TIE)
+            elif stream:
                 def block(v0, v1, F, _P=P):
                     c = cost_matrix(world, model, _P[v0:v1], _P[F])
                     c[F[None, :] == np.arange(v0, v1)[:, None]] = np.inf  # no link to itself
@@ -271,8 +297,8 @@ class CommunicationMap:
             require_free(self.world, r, "unit")
         k = self.max_relays if k is None else _check_relays(k, "relays")
         if k > self.max_relays:
-            raise SightlinkError(f"{k} relays asked but the communication map was built for at most "
-                                 f"{self.max_relays}; rebuild it with --relays {k}")
+            raise BadParameter("relays", k, f"at most {self.max_relays}, the relays the communication map "
+                                            f"was built for (rebuild it for more)")
         s = np.asarray(self.operator)
         P = self.grid.points
         if at >= 0:
@@ -297,7 +323,13 @@ class CommunicationMap:
         relays = P[nodes]
         stops = np.vstack([s[None], relays, r[None]])
         links = np.stack([stops[:-1], stops[1:]], axis=1)
-        costs = link_costs(self.world, self.model, links[:, 0], links[:, 1])
+        if self.model.kind == "los":
+            # every link of the chain is known to be a line of sight (the map, and the last
+            # link's own test): only its α·d² is left, as link_costs computes it
+            d = np.hypot(*(links[:, 1] - links[:, 0]).T)
+            costs = self.model.alpha * d * d
+        else:
+            costs = link_costs(self.world, self.model, links[:, 0], links[:, 1])
         return Chain(self.operator, (float(r[0]), float(r[1])), k, True, float(costs.sum()),
                      relays, nodes, links, costs)
 
@@ -312,8 +344,8 @@ class CommunicationMap:
         P = self.grid.points
         prev = self.dist[k - 1]
         lb = prev + self.model.free_cost(np.hypot(*(P - r).T))
-        order = np.argsort(lb, kind="stable")
-        order = order[: int(np.searchsorted(lb[order], np.inf, side="left"))]
+        finite = np.flatnonzero(lb < np.inf)
+        order = finite[np.argsort(lb[finite], kind="stable")]
         # the direct link and the most promising relays in one vectorised call
         idx = order[:16]
         c = link_costs(self.world, self.model, np.vstack([P[idx], self.operator]), np.broadcast_to(r, (len(idx) + 1, 2)))
@@ -360,7 +392,8 @@ class CommunicationMap:
         """Indices of the grid nodes that k relays cannot serve: Φ^k of eq. (2.8)."""
         k = _check_relays(k, "relays")
         if k > self.max_relays:
-            raise SightlinkError(f"shadow for {k} relays asked but the map was built for at most {self.max_relays}")
+            raise BadParameter("relays", k, f"at most {self.max_relays}, the relays the communication map "
+                                            f"was built for")
         return np.flatnonzero(~np.isfinite(self.dist[k]))
 
     # ------------------------------------------------------------------ persistence
@@ -424,7 +457,7 @@ class CommunicationMap:
             raise SightlinkError("communication map is damaged: its world does not match its hash")
         if world is not None and world_hash(world) != meta["world_hash"]:
             raise SightlinkError(f"communication map was built for world '{stored.name}', "
-                                 f"not for '{world.name}'; rebuild it with relay-map")
+                                 f"not for '{world.name}'; rebuild it for this world")
         return cls(world=world if world is not None else stored, operator=operator, model=model,
                    grid=grid, max_relays=M, dist=dist, parent=parent)
 
@@ -446,9 +479,89 @@ class CommunicationMap:
         return cls.from_arrays(arrays, world)
 
 
+@dataclass(frozen=True)
+class _BuildPlan:
+    """How a build holds the links between grid nodes.
+
+    ``bits``: LoS, no range — a bit per ordered pair; ``rows``: a range — sparse rows of the
+    pairs in range that link; ``dense``: the n×n cost matrix; ``stream``: rows recomputed
+    per layer; ``given``: the caller's matrix.
+    """
+
+    kind: str
+    n: int
+    max_relays: int
+
+    def bytes(self, points: np.ndarray, model: LinkModel) -> float:
+        """Estimated peak memory of the build (the layers, the links and their temporaries)."""
+        n, M = self.n, self.max_relays
+        layers = (M + 1) * n * (8 + 4) + 4 * n * 8
+        if M == 0 or self.kind == "given":
+            return layers
+        if self.kind == "bits":
+            from planning.linkgraph import bits_bytes
+
+            return layers + bits_bytes(n)
+        if self.kind == "rows":
+            from planning.linkgraph import count_pairs_in_range
+
+            pairs = count_pairs_in_range(points, model.range)
+            stored = 0 if model.kind == "los" else 8
+            # candidates (index, flag, cost) and both directions of the links kept
+            return layers + pairs * (4 + 1 + stored) + 2 * pairs * (4 + stored) + (1 << 18) * 64
+        if self.kind == "dense":
+            return layers + n * n * 8 + _BLOCK_TEMP
+        return layers + _BLOCK_TEMP
+
+
+#: temporaries of a block of link costs (cost_matrix's blocks of about a million pairs)
+_BLOCK_TEMP = 64 << 20
+
+
+def _build_plan(world: World, model: LinkModel, n: int, M: int, given: bool) -> _BuildPlan:
+    if given:
+        return _BuildPlan("given", n, M)
+    if M > 0 and _link_graph_ready(world, n):
+        if model.range is not None:
+            return _BuildPlan("rows", n, M)
+        if model.kind == "los":
+            return _BuildPlan("bits", n, M)
+    return _BuildPlan("dense" if n * n * 8 <= DENSE_BYTES else "stream", n, M)
+
+
+def _link_graph_ready(world: World, n: int) -> bool:
+    """Whether the compiled link graph serves a grid of n nodes (as the LoS kernel would for
+    its n(n−1)/2 pairs; small grids keep the plain matrix)."""
+    import os
+
+    from planning import visibility
+
+    pairs = n * (n - 1) // 2
+    if visibility._jit_grid(world, visibility._kernel(world), pairs) is None:
+        return False
+    if os.environ.get("SIGHTLINK_JIT") == "1" or pairs * len(world.edges) >= visibility.JIT_COLD_WORK:
+        return True
+    from planning import linkgraph
+
+    return linkgraph.ready() or linkgraph.cached()
+
+
+def _link_graph(world: World, model: LinkModel, points: np.ndarray, kind: str, progress):
+    from planning import linkgraph, visibility
+
+    g = visibility._jit_grid(world, visibility._kernel(world), 1 << 62)
+    _, snapped = visibility._free_and_snap(world, g, points)
+    if kind == "bits":
+        return linkgraph.los_bits(g, snapped, model.alpha, progress)
+    if model.kind == "los":
+        return linkgraph.los_rows(g, points, model.alpha, model.range, snapped=snapped, progress=progress)
+    return linkgraph.los_rows(None, points, model.alpha, model.range,
+                              link_costs=lambda a, b: link_costs(world, model, a, b), progress=progress)
+
+
 def _check_relays(k, what: str) -> int:
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-        raise SightlinkError(f"{what} must be a whole number >= 0, got {k}")
+        raise BadParameter(what, k, "a whole number >= 0")
     return int(k)
 
 

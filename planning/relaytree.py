@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from planning.errors import SightlinkError
+from planning.errors import BadParameter, SightlinkError, TooLarge
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 
 if TYPE_CHECKING:
@@ -112,8 +112,8 @@ def tree_costs(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
         from planning.relaymap import DENSE_BYTES
 
         if n * n * 8 > DENSE_BYTES:
-            raise SightlinkError(f"a relay tree on {n:,} grid nodes needs {n * n * 8 / 1e9:.1f} GB of link costs; "
-                                 f"use a larger --grid step")
+            raise TooLarge("memory of the link costs", n * n * 8 / 2**30, DENSE_BYTES / 2**30, "GiB",
+                           hint=f"a relay tree on {n:,} grid nodes; a larger grid step gives fewer")
         grid_grid = cost_matrix(world, model, P,
                                 progress=(lambda f: progress("link costs", f)) if progress else None)
     return TreeCosts(op_grid, op_unit, grid_unit, grid_grid)
@@ -132,9 +132,9 @@ def relay_tree(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
         operator or a unit outside free space, no unit, max_relays < 0, unknown method.
     """
     if isinstance(max_relays, bool) or not isinstance(max_relays, (int, np.integer)) or max_relays < 0:
-        raise SightlinkError(f"relays must be a whole number >= 0, got {max_relays}")
+        raise BadParameter("max_relays", max_relays, "a whole number >= 0")
     if method not in ("exact", "enumerate"):
-        raise SightlinkError(f"unknown tree method {method!r}; choose exact or enumerate")
+        raise BadParameter("method", method, "exact or enumerate")
     from planning.world import as_points
 
     U = as_points(units, "unit")
@@ -143,9 +143,11 @@ def relay_tree(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
     if costs is None:
         costs = tree_costs(world, operator, U, model, points, progress=progress)
     n = len(np.asarray(points).reshape(-1, 2))
-    if method == "exact" and (1 << len(U)) * (max_relays + 1) * (n + 1) * 25 > (2 << 30):
-        raise SightlinkError(f"the exact tree for {len(U)} units, {max_relays} relays and {n:,} nodes needs "
-                             f"more than 2 GB; use fewer units or relays, or a larger --grid step")
+    need = (1 << len(U)) * (max_relays + 1) * (n + 1) * 25
+    if method == "exact" and need > (2 << 30):
+        raise TooLarge("memory", need / 2**30, 2.0, "GiB",
+                       hint=f"the exact tree for {len(U)} units, {max_relays} relays and {n:,} grid nodes; "
+                            f"fewer units or relays, or a larger grid step, need less")
     solve = relay_tree_exact if method == "exact" else relay_tree_enumerate
     edges = solve(costs, int(max_relays))
     return _make_tree(world, model, operator, U, np.asarray(points, float), int(max_relays), method, edges, costs)

@@ -132,23 +132,21 @@ def _jit_grid(world: World, k: _Kernel, segments: int):
     ``SIGHTLINK_JIT=0`` always takes numpy, ``=1`` the compiled kernel when numba imports.
     """
     choice = os.environ.get("SIGHTLINK_JIT", "")
-    if choice == "0" or segments < JIT_MIN_SEGMENTS:
-        if choice != "1" or segments == 0:
-            return None
+    if choice == "0" or segments == 0:
+        return None
     if choice != "1":
         import sys
 
-        work = segments * len(k.a)
         lg = sys.modules.get("planning.losgrid")
-        if lg is not None and lg.ready():
-            pass
-        elif work < JIT_WARM_WORK:
-            return None
-        elif work < JIT_COLD_WORK:
-            from planning import losgrid
-
-            if not losgrid.cached():
+        if not (lg is not None and lg.ready()):  # once loaded, it answers every call
+            work = segments * len(k.a)
+            if segments < JIT_MIN_SEGMENTS or work < JIT_WARM_WORK:
                 return None
+            if work < JIT_COLD_WORK:
+                from planning import losgrid
+
+                if not losgrid.cached():
+                    return None
     g = _GRIDS.get(world)
     if g is None:
         from planning import losgrid

@@ -15,7 +15,7 @@ import pytest
 from shapely.geometry import LineString
 
 from helpers import free_points, random_world, ref_visible
-from planning.errors import SightlinkError
+from planning.errors import BadParameter, SightlinkError, TooLarge
 from planning.linkmodel import LinkModel, cost_matrix, link_costs
 from planning.relaymap import CommunicationMap, make_grid
 from planning.world import World
@@ -262,8 +262,12 @@ def test_bad_inputs():
     for step in (0, -1, float("nan"), float("inf")):
         with pytest.raises(SightlinkError, match="step"):
             make_grid(world, step)
-    with pytest.raises(SightlinkError, match="200,000"):
+    with pytest.raises(TooLarge) as err:
         make_grid(world, 0.2)  # 250,000 cells, most of them free
+    assert err.value.parameter == "max_nodes" and err.value.limit == 200_000 and err.value.estimate > 200_000
+    with pytest.raises(BadParameter) as bad:
+        cmap.chain(s, 4)
+    assert bad.value.name == "relays" and bad.value.value == 4
     with pytest.raises(SightlinkError):
         LinkModel("sonar")
 
@@ -305,3 +309,33 @@ def test_chains_in_degenerate_worlds(kind, seed):
         for k in range(3):
             got, want = cmap.chain(r, k).cost, ref_chain_cost(world, model, s, grid.points, r, k)
             assert (math.isinf(got) and math.isinf(want)) or np.isclose(got, want, rtol=1e-9), (r, k)
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+@pytest.mark.parametrize("kind,rng", [("los", None), ("los", 30.0), ("radio", 25.0)])
+def test_link_graph_build_equals_the_matrix_build(seed, kind, rng, monkeypatch):
+    """The compiled link graph (bits, or sparse rows with a range) relaxes to exactly the
+    layers of the dense matrix: same costs, same parents, same ties."""
+    from planning import linkgraph
+
+    if not linkgraph.losgrid.available():
+        pytest.skip("numba is not installed")
+    world = random_world(seed, n_obstacles=6, grid=seed % 2 == 0)
+    model = LinkModel(kind, alpha=0.7, gamma=12.0, range=rng)
+    grid = make_grid(world, 3.0)
+    s = grid.points[len(grid.points) // 3]
+    monkeypatch.setenv("SIGHTLINK_JIT", "0")
+    want = CommunicationMap.build(world, s, model, grid, 4, costs=cost_matrix(world, model, grid.points))
+    monkeypatch.setenv("SIGHTLINK_JIT", "1")
+    got = CommunicationMap.build(world, s, model, grid, 4)
+    np.testing.assert_array_equal(got.dist, want.dist)
+    np.testing.assert_array_equal(got.parent, want.parent)
+
+
+def test_build_refuses_memory_over_the_limit_before_allocating():
+    world = random_world(2, n_obstacles=3)
+    grid = make_grid(world, 2.0)
+    with pytest.raises(TooLarge) as err:
+        CommunicationMap.build(world, grid.points[0], LinkModel("los"), grid, 5, max_bytes=1e5)
+    assert err.value.quantity == "memory" and err.value.parameter == "max_bytes"
+    assert err.value.estimate > err.value.limit
