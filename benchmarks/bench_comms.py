@@ -56,10 +56,45 @@ class InstantAutopilot:
         pass
 
 
+#: lock files of the ports this process holds (kept open until it exits)
+_HELD: list = []
+
+
 def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port nothing can take between picking it and the daemon's bind.
+
+    Ports the kernel hands out by itself (bind to 0, outgoing connections) come from the
+    ephemeral range, so the pick is made below it; and a lock file held for the life of this
+    process keeps any other process that picks this way off the same port.
+    """
+    import fcntl
+    import os
+    import random
+    import tempfile
+
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            low = int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    rng = random.Random()
+    for _ in range(1000):
+        port = rng.randrange(max(1024, low - 12000), low)
+        lock = open(os.path.join(tempfile.gettempdir(), f"sightlink-port-{port}.lock"), "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))  # free now; only an explicit bind elsewhere could take it
+            except OSError:
+                lock.close()
+                continue
+        _HELD.append(lock)
+        return port
+    raise RuntimeError("no free loopback port below the ephemeral range")
 
 
 def _percentile(values: list[float], q: float) -> float:

@@ -19,7 +19,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString
 
-from common import best_of, row
+from common import load, median_of, row, samples, table_row
 from planning.network import check_network
 from planning.placement import place
 from planning.recovery import VisibilityGraphPlanner, recover
@@ -125,18 +125,24 @@ def main(quick: bool = False) -> None:
 
     n, m = (50, 200)
     q, r = _free_points(world, n, rng), _free_points(world, m, rng)
-    t = best_of(lambda: check_network(world, q, r), 3 if quick else 10)
+    print(f"  ratios: reference time / our time, medians; {load()}")
+    check_network(world, q, r)
+    ts = np.array(samples(lambda: check_network(world, q, r), 5 if quick else 30)) * 1e3
+    t = float(np.median(ts)) / 1e3
     qs, rs = (q[:10], r[:40]) if quick else (q, r)
     scale = (n * (n + m)) / (len(qs) * (len(qs) + len(rs)))
-    t_ref = best_of(lambda: _reference_check(free, qs, rs), 1) * scale
-    row(f"check, {n} vehicles + {m} units, urban", t * 1e3, "ms", t_ref * 1e3, "<= 100 ms")
+    t_ref = median_of(lambda: _reference_check(free, qs, rs), 1) * scale
+    row(f"check, {n} vehicles + {m} units, urban", t * 1e3, "ms", t_ref * 1e3, "<= 20 ms")
+    table_row(f"`check`, {n} vehicles + {m} units", "≤ 20 ms whatever the load",
+              f"median {np.median(ts):.1f} ms, p95 {np.percentile(ts, 95):.1f} ms (default BLAS threads)",
+              t_ref / t, "shapely per segment + networkx")
 
     q, r = _strayed(world, 10, 20, rng)
-    t = best_of(lambda: recover(world, q, r), 1 if quick else 3)
-    t_planner = best_of(lambda: VisibilityGraphPlanner(world), 1 if quick else 3)
+    t = median_of(lambda: recover(world, q, r), 1 if quick else 3)
+    t_planner = median_of(lambda: VisibilityGraphPlanner(world), 1 if quick else 3)
     res = recover(world, q, r)
     step = 8.0 if quick else 4.0
-    t_ref = best_of(lambda: _reference_recovery(free, world, q, r, 0, step), 1)
+    t_ref = median_of(lambda: _reference_recovery(free, world, q, r, 0, step), 1)
     row(f"recovery, 10 vehicles, 20 units ({len(res.moves)} move)", t, "s",
         t_ref, "<= 1 s")
     print(f"    (of which the visibility-graph planner set-up: {t_planner * 1e3:.1f} ms; "
@@ -148,18 +154,18 @@ def main(quick: bool = False) -> None:
     shapely.prepare(cfree)
     q, r = _strayed(clut, 10, 20, rng, rad=40.0)
     r[1], r[2] = _free_points(clut, 1, rng)[0], _free_points(clut, 1, rng)[0]
-    t = best_of(lambda: recover(clut, q, r, range=40.0), 1 if quick else 3)
+    t = median_of(lambda: recover(clut, q, r, range=40.0), 1 if quick else 3)
     res = recover(clut, q, r, range=40.0)
     step = 8.0 if quick else 4.0
-    t_ref = best_of(lambda: _reference_recovery(cfree, clut, q, r, 0, step, 40.0), 1)
+    t_ref = median_of(lambda: _reference_recovery(cfree, clut, q, r, 0, step, 40.0), 1)
     row(f"recovery, cluttered, range 40 ({len(res.moves)} moves, {len(res.remaining)} left)",
         t, "s", t_ref, "<= 1 s")
 
     units = _free_points(world, 12, rng)
-    t = best_of(lambda: place(world, units, 3), 1 if quick else 3)
+    t = median_of(lambda: place(world, units, 3), 1 if quick else 3)
     pl = place(world, units, 3)
     step = 8.0 if quick else 2.0
-    t_ref = best_of(lambda: _reference_placement(free, world, units, step), 1)
+    t_ref = median_of(lambda: _reference_placement(free, world, units, step), 1)
     n_ref = len(_reference_placement(free, world, units, step))
     row(f"placement, 12 units, 3 vehicles ({len(pl.faces)} faces, {len(pl.regions)} regions)",
         t, "s", t_ref, "<= 5 s")

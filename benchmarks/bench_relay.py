@@ -16,14 +16,19 @@ Table 2.1 of the dissertation for 1,089 nodes: 85.01 s to build 𝒢 + 14.07 s f
 
 from __future__ import annotations
 
+import io
+import json
 import math
 import os
+import resource
+import subprocess
+import sys
 import time
 from collections import deque
 
 import numpy as np
 
-from common import best_of, row
+from common import load, median_of, row, table_row
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 from planning.relaymap import CommunicationMap, make_grid
 from planning.relaytree import _arborescence, _digraph, relay_tree, tree_costs
@@ -101,6 +106,117 @@ def reference_chain_anywhere(world, model, operator, P, cost, parent, r, k: int)
     return out[::-1], best
 
 
+def _chain_percentiles(cmap, units, ks) -> dict:
+    """Mean and p95 wall time and p95 CPU time (ms) of single chains, with the numpy kernel and,
+    where it exists, with the compiled kernel loaded in the process."""
+    def measure():
+        wall, cpu = [], []
+        for _ in range(3):
+            for u, k in zip(units, ks):
+                t0, c0 = time.perf_counter(), time.process_time()
+                cmap.chain(u, int(k))
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
+        w, c = np.array(wall) * 1e3, np.array(cpu) * 1e3
+        return float(w.mean()), float(np.percentile(w, 95)), float(np.percentile(c, 95))
+    out = {"numpy": measure()}
+    try:
+        from planning import losgrid
+    except ImportError:
+        return out
+    if losgrid.available():
+        losgrid.warm()
+        out["compiled"] = measure()
+    return out
+
+
+def city(blocks: int = 5):
+    """`blocks` × `blocks` copies of the urban world side by side: a city for large grids."""
+    import shapely
+    from shapely import affinity
+
+    from planning.world import World
+
+    base = load_world("urban")
+    x0, y0, x1, y1 = base.bounds
+    w, h = x1 - x0, y1 - y0
+    obstacles = [affinity.translate(o, i * w, j * h) for i in range(blocks) for j in range(blocks)
+                 for o in base.obstacles]
+    return World.from_polygons(shapely.box(x0, y0, x0 + blocks * w, y0 + blocks * h), obstacles,
+                               name=f"city-{blocks}x{blocks}")
+
+
+def _build_child(spec: str) -> None:
+    """Build one map in this (fresh) process and print its figures as JSON."""
+    args = json.loads(spec)
+    try:
+        from planning import losgrid
+
+        if losgrid.available():
+            losgrid.warm()
+    except ImportError:
+        pass
+    world = city(args["blocks"]) if args["blocks"] else load_world("urban")
+    grid = make_grid(world, args["step"], force=True)
+    model = LinkModel("los", range=args["range"])
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    cmap = CommunicationMap.build(world, (10.0, 10.0), model, grid, args["relays"])
+    t = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    buf = io.BytesIO()
+    cmap.save(buf)
+    data = buf.getvalue()
+    t_load = median_of(lambda: CommunicationMap.load(io.BytesIO(data), world), 3)
+    print(json.dumps({"n": grid.n, "seconds": t, "peak_gib": rss / 2**20, "before_gib": rss0 / 2**20,
+                      "load_s": t_load, "file_mb": len(data) / 1e6}))
+
+
+def _build_in_child(blocks: int, step: float, rng, relays: int, timeout: float) -> dict | None:
+    spec = json.dumps({"blocks": blocks, "step": step, "range": rng, "relays": relays})
+    here = os.path.dirname(os.path.abspath(__file__))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.environ.get("PYTHONPATH", ""), here]))
+    try:
+        out = subprocess.run([sys.executable, "-c", f"import bench_relay; bench_relay._build_child({spec!r})"],
+                             env=env, capture_output=True, text=True, timeout=timeout, cwd=here)
+    except subprocess.TimeoutExpired:
+        return None
+    if out.returncode != 0:
+        print("   ", out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"exit {out.returncode}")
+        return None
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _scale_rows(quick: bool) -> None:
+    """Map builds at 10,012 / 40,000 / 100,000 nodes, each in a fresh process (peak memory is
+    its maximum resident set, the interpreter and libraries included)."""
+    cases = [("relay-map build, 10,012 nodes, urban", 0, STEP_10K, None, "≤ 3 s"),
+             ("relay-map build, 40,000 nodes, urban", 0, 0.87, None, "≤ 60 s, ≤ 1 GiB"),
+             ("relay-map build, 100,000 nodes with a 60 m range (5 × 5 urban city)", 5, 2.75, 60.0,
+              "≤ 120 s, ≤ 2 GiB")]
+    if quick:
+        cases = [("relay-map build, 2,500 nodes, urban", 0, 3.45, None, "")]
+    scalable = True
+    try:
+        import planning.linkgraph  # noqa: F401
+    except ImportError:
+        scalable = False
+    for label, blocks, step, rng, target in cases:
+        if not scalable and not label.startswith("relay-map build, 10,012") and not quick:
+            # the dense matrix is refused here and the streaming build takes tens of minutes
+            table_row(label, target, "not run: dense matrix refused, streaming build too long")
+            continue
+        r = _build_in_child(blocks, step, rng, 5, 3600)
+        if r is None:
+            table_row(label, target, "failed or timed out")
+            continue
+        text = (f"{r['seconds']:.1f} s, peak {r['peak_gib']:.2f} GiB (process), "
+                f"map file {r['file_mb']:.1f} MB loads in {r['load_s']:.2f} s")
+        row(f"{label} ({r['n']:,} nodes)", r["seconds"], "s", None, target)
+        print(f"    {text}")
+        table_row(f"{label} ({r['n']:,} nodes)", target, text)
+
+
 def _units(world, n, seed):
     rng = np.random.default_rng(seed)
     x0, y0, x1, y1 = world.bounds
@@ -114,15 +230,15 @@ def main(quick: bool = False) -> None:
     operator = (10.0, 10.0)
     M = 5
     grid = make_grid(world, STEP_1089)
-    print(f"  urban world, {grid.n} grid nodes, LoS model, M = {M}; "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"  urban world, {grid.n} grid nodes, LoS model, M = {M}; ratios: reference time / our time, "
+          f"medians; {load()}")
 
-    t_build = best_of(lambda: CommunicationMap.build(world, operator, model, grid, M), 1 if quick else 3)
+    t_build = median_of(lambda: CommunicationMap.build(world, operator, model, grid, M), 1 if quick else 3)
     t0 = time.perf_counter()
     C = cost_matrix(world, model, grid.points)
     t_costs = time.perf_counter() - t0
     cmap = CommunicationMap.build(world, operator, model, grid, M, costs=C)
-    t_relax = best_of(lambda: CommunicationMap.build(world, operator, model, grid, M, costs=C), 3)
+    t_relax = median_of(lambda: CommunicationMap.build(world, operator, model, grid, M, costs=C), 3)
     c0 = cmap.dist[0]
     t0 = time.perf_counter()
     h, ref_parent, ref_cost = reference_algorithm1(c0, C, M)
@@ -137,23 +253,31 @@ def main(quick: bool = False) -> None:
     rng = np.random.default_rng(5)
     nodes = rng.integers(0, grid.n, 200)
     ks = rng.integers(0, M + 1, 200)
-    t_grid = best_of(lambda: [cmap.chain(grid.points[v], int(k)) for v, k in zip(nodes, ks)], 3) / len(nodes)
+    t_grid = median_of(lambda: [cmap.chain(grid.points[v], int(k)) for v, k in zip(nodes, ks)], 3) / len(nodes)
     P = grid.points
-    t_refc = best_of(lambda: [reference_chain(world, model, operator, P, ref_parent, int(v), int(k))
+    t_refc = median_of(lambda: [reference_chain(world, model, operator, P, ref_parent, int(v), int(k))
                               for v, k in zip(nodes, ks)], 3) / len(nodes)
     units = _units(world, 200, 6)
-    t_any = best_of(lambda: [cmap.chain(u, int(k)) for u, k in zip(units, ks)], 3) / len(units)
-    t_refa = best_of(lambda: [reference_chain_anywhere(world, model, operator, P, ref_cost, ref_parent, u, int(k))
+    t_any = median_of(lambda: [cmap.chain(u, int(k)) for u, k in zip(units, ks)], 3) / len(units)
+    t_refa = median_of(lambda: [reference_chain_anywhere(world, model, operator, P, ref_cost, ref_parent, u, int(k))
                               for u, k in zip(units[:50], ks[:50])], 1) / 50
     same = all(np.isclose(cmap.chain(u, int(k)).cost, reference_chain_anywhere(
         world, model, operator, P, ref_cost, ref_parent, u, int(k))[1]) or not cmap.chain(u, int(k)).feasible
         for u, k in zip(units[:20], ks[:20]))
     row("chain, unit on a grid node", t_grid * 1e3, "ms", t_refc * 1e3, "<= 1 ms")
     row("chain, unit anywhere in free space", t_any * 1e3, "ms", t_refa * 1e3, "<= 1 ms")
+    figures = _chain_percentiles(cmap, units, ks)
+    text = (f"numpy kernel: mean {figures['numpy'][0]:.2f} ms, p95 {figures['numpy'][1]:.2f} ms "
+            f"(CPU p95 {figures['numpy'][2]:.2f} ms)")
+    if "compiled" in figures:
+        c = figures["compiled"]
+        text += f"; compiled kernel loaded: mean {c[0]:.2f} ms, p95 {c[1]:.2f} ms (CPU p95 {c[2]:.2f} ms)"
+    print(f"  chain anywhere, per chain: {text}")
+    table_row("relay chain for a unit off the grid, loaded map", "p95 ≤ 1 ms", text)
     print(f"  reference and map agree on the chains' costs: {'yes' if same else 'NO'}")
 
     for kind in ("radio", "logdistance"):
-        t = best_of(lambda: CommunicationMap.build(world, operator, LinkModel(kind), grid, M), 1)
+        t = median_of(lambda: CommunicationMap.build(world, operator, LinkModel(kind), grid, M), 1)
         row(f"map build, {kind} model", t, "s")
 
     # exact tree: 4 units, M = 4
@@ -173,7 +297,8 @@ def main(quick: bool = False) -> None:
         per_set * sets, "<= 5 s")
     print(f"  (Algorithm 2 estimate: {sets:.3g} relay sets × {per_set * 1e3:.2f} ms each)")
 
-    if not quick:
+    _scale_rows(quick)
+    if not quick and os.environ.get("SIGHTLINK_BENCH_MATRIX"):
         big = make_grid(world, STEP_10K)
         t0 = time.perf_counter()
         Cb = cost_matrix(world, model, big.points)
