@@ -231,7 +231,7 @@ class CommunicationMap:
         plan = _build_plan(world, model, n, M, costs is not None)
         estimate = plan.bytes(P, model)
         if estimate > max_bytes:
-            raise TooLarge("memory", estimate / 2**30, max_bytes / 2**30, "GiB", parameter="max_bytes",
+            raise TooLarge("memory", estimate, max_bytes, "bytes", parameter="max_bytes",
                            hint=f"{n:,} grid nodes and {M} relays ({plan.kind} link graph); a larger grid "
                                 f"step or a range needs less")
         c0 = link_costs_from(world, model, s, P)

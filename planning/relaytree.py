@@ -112,7 +112,7 @@ def tree_costs(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
         from planning.relaymap import DENSE_BYTES
 
         if n * n * 8 > DENSE_BYTES:
-            raise TooLarge("memory of the link costs", n * n * 8 / 2**30, DENSE_BYTES / 2**30, "GiB",
+            raise TooLarge("memory of the link costs", n * n * 8, DENSE_BYTES, "bytes",
                            hint=f"a relay tree on {n:,} grid nodes; a larger grid step gives fewer")
         grid_grid = cost_matrix(world, model, P,
                                 progress=(lambda f: progress("link costs", f)) if progress else None)
@@ -145,7 +145,7 @@ def relay_tree(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
     n = len(np.asarray(points).reshape(-1, 2))
     need = (1 << len(U)) * (max_relays + 1) * (n + 1) * 25
     if method == "exact" and need > (2 << 30):
-        raise TooLarge("memory", need / 2**30, 2.0, "GiB",
+        raise TooLarge("memory", need, 2 << 30, "bytes",
                        hint=f"the exact tree for {len(U)} units, {max_relays} relays and {n:,} grid nodes; "
                             f"fewer units or relays, or a larger grid step, need less")
     solve = relay_tree_exact if method == "exact" else relay_tree_enumerate
