@@ -62,7 +62,7 @@ class LinkGraph:
         return sum(a.nbytes for a in (self.bits, self.indptr, self.indices, self.costs) if a is not None)
 
 
-_KERNELS = ("_los_bits_rows", "_count_pairs", "_count_per_node", "_fill_candidates", "_los_candidates",
+_KERNELS = ("_los_bits_rows", "_mirror_bits", "_count_pairs", "_count_per_node", "_fill_candidates", "_los_candidates",
             "_degrees", "_symmetric_rows", "_relax_rows", "_relax_bits")
 
 
@@ -100,10 +100,12 @@ def los_bits(g: losgrid.EdgeGrid, points: np.ndarray, alpha: float, progress=Non
     step = max(1, int(4e6 // max(n, 1)))
     for i0 in range(0, n, step):
         i1 = min(n, i0 + step)
-        _los_bits_rows(pts, i0, i1, *losgrid._args(g), bits)
+        with losgrid.PARALLEL:
+            _los_bits_rows(pts, i0, i1, *losgrid._args(g), bits)
         done += (i1 - i0) * (n - i0) - (i1 - i0) * (i1 - i0 + 1) / 2
         if progress is not None:
             progress(min(1.0, done / total) if total else 1.0)
+    _mirror_bits(bits)
     return LinkGraph(n=n, alpha=float(alpha), bits=bits)
 
 
@@ -151,7 +153,8 @@ def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range
         sp = np.ascontiguousarray(pts if snapped is None else snapped, dtype=float)
         step = max(1, n // 50)
         for i0 in builtins.range(0, n, step):
-            _los_candidates(sp, i0, min(n, i0 + step), up_ptr, up, *losgrid._args(g), keep)
+            with losgrid.PARALLEL:
+                _los_candidates(sp, i0, min(n, i0 + step), up_ptr, up, *losgrid._args(g), keep)
             if progress is not None:
                 progress(min(n, i0 + step) / n)
     else:
@@ -200,12 +203,17 @@ if losgrid.numba is not None:
 
     _jit = njit(cache=True, nogil=True, error_model="numpy")
 
-    @_jit
+    from numba import prange
+
+    _par = njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+
+    @_par
     def _los_bits_rows(pts, i0, i1, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, bits):
+        """Rows i0..i1 of the upper triangle (j > i), each row written by one thread."""
         n = len(pts)
-        stamp = np.full(len(D), -1, dtype=np.int64)
         one = np.uint64(1)
-        for i in range(i0, i1):
+        for i in prange(i0, i1):
+            stamp = np.full(len(D), -1, dtype=np.int64)
             ox, oy = pts[i, 0], pts[i, 1]
             for j in range(i + 1, n):
                 wx = pts[j, 0] - ox
@@ -214,11 +222,29 @@ if losgrid.numba is not None:
                 if ln <= tol:
                     vis = True
                 else:
-                    vis = not losgrid._blocked(stamp, i * n + j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                    vis = not losgrid._blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                                nx, ny, cell_start, cell_edges, tol, margin)
                 if vis:
                     bits[i, j >> 6] |= one << np.uint64(j & 63)
-                    bits[j, i >> 6] |= one << np.uint64(i & 63)
+
+    @_jit
+    def _mirror_bits(bits):
+        """The lower triangle from the upper one: bit (j, i) = bit (i, j)."""
+        n, words = bits.shape
+        one = np.uint64(1)
+        zero = np.uint64(0)
+        for i in range(n):
+            wi = i >> 6
+            bi = one << np.uint64(i & 63)
+            for w in range(wi, words):
+                x = bits[i, w]
+                if x == zero:
+                    continue
+                for b in range(64):
+                    if (x >> np.uint64(b)) & one:
+                        j = w * 64 + b
+                        if j > i:
+                            bits[j, wi] |= bi
 
     @_jit
     def _count_pairs(pts, r2, cx, cy, nx, ny, start, order):
@@ -272,11 +298,11 @@ if losgrid.numba is not None:
                             k += 1
             up[up_ptr[i]:k].sort()
 
-    @_jit
+    @_par
     def _los_candidates(pts, i0, i1, up_ptr, up, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol,
                         margin, keep):
-        stamp = np.full(len(D), -1, dtype=np.int64)
-        for i in range(i0, i1):
+        for i in prange(i0, i1):
+            stamp = np.full(len(D), -1, dtype=np.int64)
             ox, oy = pts[i, 0], pts[i, 1]
             for s in range(up_ptr[i], up_ptr[i + 1]):
                 j = up[s]
@@ -286,7 +312,7 @@ if losgrid.numba is not None:
                 if ln <= tol:
                     keep[s] = True
                 else:
-                    keep[s] = not losgrid._blocked(stamp, s, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                    keep[s] = not losgrid._blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                                    nx, ny, cell_start, cell_edges, tol, margin)
 
     @_jit

@@ -35,6 +35,7 @@ Complexity
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +50,8 @@ __all__ = ["EdgeGrid", "available", "edge_grid", "free_and_snap", "pairs_visible
 
 #: decisions are made by edges within this many tol of a segment; see the module docstring
 _MARGIN_TOLS = 1000.0
+#: independent segments per task of the parallel loop
+_PAIR_CHUNK = 4096
 _ANG_EPS = 1e-12
 
 
@@ -168,6 +171,11 @@ def edge_grid(k) -> EdgeGrid:
                     np.ascontiguousarray(owner.astype(np.int64)), float(k.tol), float(margin))
 
 
+#: numba's default threading layer runs one parallel kernel at a time: callers from several
+#: threads (a daemon's workers) take turns
+PARALLEL = threading.Lock()
+
+
 def _args(g: EdgeGrid) -> tuple:
     return (g.edges, g.x0, g.y0, g.h, g.nx, g.ny, g.cell_start, g.cell_edges, g.tol, g.margin)
 
@@ -186,20 +194,26 @@ def pairs_visible(g: EdgeGrid, a: np.ndarray, b: np.ndarray, ok: np.ndarray, ran
     out = np.zeros(len(a), dtype=np.bool_)
     a = np.ascontiguousarray(a, dtype=float)
     b = np.ascontiguousarray(b, dtype=float)
-    _pairs(a, b, np.ascontiguousarray(ok, dtype=np.bool_), float(range), *_args(g), out)
+    with PARALLEL:
+        _pairs(a, b, np.ascontiguousarray(ok, dtype=np.bool_), float(range), *_args(g), out)
     return out
 
 
 def matrix_visible(g: EdgeGrid, p: np.ndarray, q: np.ndarray, range: float) -> np.ndarray:
     """(N, M) visibility between snapped free points p[i] and q[j] (rays from p)."""
     out = np.zeros((len(p), len(q)), dtype=np.bool_)
-    _matrix(np.ascontiguousarray(p, dtype=float), np.ascontiguousarray(q, dtype=float), float(range),
-            *_args(g), out)
+    with PARALLEL:
+        _matrix(np.ascontiguousarray(p, dtype=float), np.ascontiguousarray(q, dtype=float), float(range),
+                *_args(g), out)
     return out
 
 
 if numba is not None:
+    from numba import prange
+
     _jit = njit(cache=True, nogil=True, error_model="numpy")
+    #: the batch kernels share their rows among the cores (numba's threads, one per core)
+    _par = njit(cache=True, nogil=True, error_model="numpy", parallel=True)
     _inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
     @_inline
@@ -376,29 +390,32 @@ if numba is not None:
                             odd = not odd
             state[i] = 1 if odd else 0
 
-    @_jit
+    @_par
     def _pairs(a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
-        stamp = np.full(len(D), -1, dtype=np.int64)
-        for i in range(len(a)):
-            if not ok[i]:
-                continue
-            ox, oy = a[i, 0], a[i, 1]
-            wx = b[i, 0] - ox
-            wy = b[i, 1] - oy
-            ln = math.hypot(wx, wy)
-            if not (ln <= rng):
-                continue
-            if not (ln > tol):
-                out[i] = True
-                continue
-            out[i] = not _blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
-                                  cell_start, cell_edges, tol, margin)
+        n = len(a)
+        chunks = (n + _PAIR_CHUNK - 1) // _PAIR_CHUNK
+        for c in prange(chunks):
+            stamp = np.full(len(D), -1, dtype=np.int64)
+            for i in range(c * _PAIR_CHUNK, min(n, (c + 1) * _PAIR_CHUNK)):
+                if not ok[i]:
+                    continue
+                ox, oy = a[i, 0], a[i, 1]
+                wx = b[i, 0] - ox
+                wy = b[i, 1] - oy
+                ln = math.hypot(wx, wy)
+                if not (ln <= rng):
+                    continue
+                if not (ln > tol):
+                    out[i] = True
+                    continue
+                out[i] = not _blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
+                                      cell_start, cell_edges, tol, margin)
 
-    @_jit
+    @_par
     def _matrix(p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
-        stamp = np.full(len(D), -1, dtype=np.int64)
         M = len(q)
-        for i in range(len(p)):
+        for i in prange(len(p)):
+            stamp = np.full(len(D), -1, dtype=np.int64)
             ox, oy = p[i, 0], p[i, 1]
             for j in range(M):
                 wx = q[j, 0] - ox
@@ -409,7 +426,7 @@ if numba is not None:
                 if ln <= tol:
                     out[i, j] = True
                     continue
-                out[i, j] = not _blocked(stamp, i * M + j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                out[i, j] = not _blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                          nx, ny, cell_start, cell_edges, tol, margin)
 
 
