@@ -72,7 +72,7 @@ def main(quick: bool = False) -> None:
         from planning import losgrid
     except ImportError:
         losgrid = None
-    if losgrid is not None and losgrid.available():
+    if losgrid is not None and losgrid.available() and os.environ.get("SIGHTLINK_BENCH_COLD") != "0":
         with tempfile.TemporaryDirectory() as d:
             cold = _jit_start(d)
             warm = _jit_start(d)
@@ -81,6 +81,7 @@ def main(quick: bool = False) -> None:
         table_row("compiled LoS kernel, first use in a process", "no compile of seconds in a CLI",
                   f"cold {cold:.1f} s (once per install), warm {warm:.2f} s; numpy below "
                   f"the work where it pays")
+    if losgrid is not None and losgrid.available():
         losgrid.warm()
 
     for name in ("cluttered", "urban"):

@@ -297,7 +297,8 @@ def main(quick: bool = False) -> None:
         per_set * sets, "<= 5 s")
     print(f"  (Algorithm 2 estimate: {sets:.3g} relay sets × {per_set * 1e3:.2f} ms each)")
 
-    _scale_rows(quick)
+    if os.environ.get("SIGHTLINK_BENCH_SCALE") != "0":  # =0 leaves out the minutes-long builds
+        _scale_rows(quick)
     if not quick and os.environ.get("SIGHTLINK_BENCH_MATRIX"):
         big = make_grid(world, STEP_10K)
         t0 = time.perf_counter()

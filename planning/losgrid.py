@@ -52,6 +52,9 @@ __all__ = ["EdgeGrid", "available", "edge_grid", "free_and_snap", "pairs_visible
 _MARGIN_TOLS = 1000.0
 #: independent segments per task of the parallel loop
 _PAIR_CHUNK = 4096
+#: segments below which a batch stays on the calling thread: waking the other threads costs
+#: more than it saves, and on a busy machine it can cost milliseconds
+_PARALLEL_MIN = 50_000
 _ANG_EPS = 1e-12
 
 
@@ -59,7 +62,7 @@ def available() -> bool:
     return numba is not None
 
 
-_KERNELS = ("_free_and_snap", "_pairs", "_matrix")
+_KERNELS = ("_free_and_snap", "_pairs", "_matrix", "_pairs_serial", "_matrix_serial")
 
 
 _READY: set = set()
@@ -102,8 +105,10 @@ def warm() -> None:
     g = edge_grid(k)
     p = np.array([[0.25, 0.5], [0.75, 0.5]])
     free_and_snap(g, p)
-    pairs_visible(g, p, p[::-1], np.ones(2, bool), np.inf)
-    matrix_visible(g, p, p, np.inf)
+    for n in (1, _PARALLEL_MIN):  # the serial and the parallel kernels
+        a = np.repeat(p, n // 2 + 1, axis=0)
+        pairs_visible(g, a, a[::-1], np.ones(len(a), bool), np.inf)
+        matrix_visible(g, a[: max(1, n // 256)], a[:256], np.inf)
     from planning import linkgraph
 
     linkgraph.warm(g, p)
@@ -194,17 +199,25 @@ def pairs_visible(g: EdgeGrid, a: np.ndarray, b: np.ndarray, ok: np.ndarray, ran
     out = np.zeros(len(a), dtype=np.bool_)
     a = np.ascontiguousarray(a, dtype=float)
     b = np.ascontiguousarray(b, dtype=float)
+    ok = np.ascontiguousarray(ok, dtype=np.bool_)
+    if len(a) < _PARALLEL_MIN:
+        _pairs_serial(a, b, ok, float(range), *_args(g), out)
+        return out
     with PARALLEL:
-        _pairs(a, b, np.ascontiguousarray(ok, dtype=np.bool_), float(range), *_args(g), out)
+        _pairs(a, b, ok, float(range), *_args(g), out)
     return out
 
 
 def matrix_visible(g: EdgeGrid, p: np.ndarray, q: np.ndarray, range: float) -> np.ndarray:
     """(N, M) visibility between snapped free points p[i] and q[j] (rays from p)."""
     out = np.zeros((len(p), len(q)), dtype=np.bool_)
+    p = np.ascontiguousarray(p, dtype=float)
+    q = np.ascontiguousarray(q, dtype=float)
+    if len(p) * len(q) < _PARALLEL_MIN:
+        _matrix_serial(p, q, float(range), *_args(g), out)
+        return out
     with PARALLEL:
-        _matrix(np.ascontiguousarray(p, dtype=float), np.ascontiguousarray(q, dtype=float), float(range),
-                *_args(g), out)
+        _matrix(p, q, float(range), *_args(g), out)
     return out
 
 
@@ -415,6 +428,46 @@ if numba is not None:
     def _matrix(p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
         M = len(q)
         for i in prange(len(p)):
+            stamp = np.full(len(D), -1, dtype=np.int64)
+            ox, oy = p[i, 0], p[i, 1]
+            for j in range(M):
+                wx = q[j, 0] - ox
+                wy = q[j, 1] - oy
+                ln = math.hypot(wx, wy)
+                if not (ln <= rng):
+                    continue
+                if ln <= tol:
+                    out[i, j] = True
+                    continue
+                out[i, j] = not _blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                                         nx, ny, cell_start, cell_edges, tol, margin)
+
+
+    @_jit
+    def _pairs_serial(a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        n = len(a)
+        chunks = (n + _PAIR_CHUNK - 1) // _PAIR_CHUNK
+        for c in range(chunks):
+            stamp = np.full(len(D), -1, dtype=np.int64)
+            for i in range(c * _PAIR_CHUNK, min(n, (c + 1) * _PAIR_CHUNK)):
+                if not ok[i]:
+                    continue
+                ox, oy = a[i, 0], a[i, 1]
+                wx = b[i, 0] - ox
+                wy = b[i, 1] - oy
+                ln = math.hypot(wx, wy)
+                if not (ln <= rng):
+                    continue
+                if not (ln > tol):
+                    out[i] = True
+                    continue
+                out[i] = not _blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
+                                      cell_start, cell_edges, tol, margin)
+
+    @_jit
+    def _matrix_serial(p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        M = len(q)
+        for i in range(len(p)):
             stamp = np.full(len(D), -1, dtype=np.int64)
             ox, oy = p[i, 0], p[i, 1]
             for j in range(M):
