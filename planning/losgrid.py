@@ -62,7 +62,7 @@ def available() -> bool:
     return numba is not None
 
 
-_KERNELS = ("_free_and_snap", "_pairs", "_matrix", "_pairs_serial", "_matrix_serial")
+_KERNELS = ("_free_and_snap", "_free_and_snap_par", "_pairs", "_matrix", "_pairs_serial", "_matrix_serial")
 
 
 _READY: set = set()
@@ -104,11 +104,12 @@ def warm() -> None:
     k.w_out, k.w_in, k.w_kind = k.eu, -k.eu[[3, 0, 1, 2]], np.ones(4, np.int8)
     g = edge_grid(k)
     p = np.array([[0.25, 0.5], [0.75, 0.5]])
-    free_and_snap(g, p)
-    for n in (1, _PARALLEL_MIN):  # the serial and the parallel kernels
+    for n in (1, _PARALLEL_MIN):
+        free_and_snap(g, np.repeat(p, n // 2 + 1, axis=0))  # the serial and the parallel kernels
         a = np.repeat(p, n // 2 + 1, axis=0)
         pairs_visible(g, a, a[::-1], np.ones(len(a), bool), np.inf)
-        matrix_visible(g, a[: max(1, n // 256)], a[:256], np.inf)
+        m = min(len(a), 256 if n > 1 else 1)
+        matrix_visible(g, a[:m], a[:256], np.inf)
     from planning import linkgraph
 
     linkgraph.warm(g, p)
@@ -190,7 +191,11 @@ def free_and_snap(g: EdgeGrid, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     pts = np.ascontiguousarray(pts, dtype=float)
     state = np.empty(len(pts), dtype=np.int8)
     out = np.empty_like(pts)
-    _free_and_snap(pts, *_args(g), state, out)
+    if len(pts) < _PARALLEL_MIN:
+        _free_and_snap(pts, *_args(g), state, out)
+    else:
+        with PARALLEL:
+            _free_and_snap_par(pts, *_args(g), state, out)
     return state, out
 
 
@@ -339,10 +344,11 @@ if numba is not None:
                     break
         return False
 
-    @_jit
-    def _free_and_snap(pts, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, state, out):
+    @_inline
+    def _free_and_snap_range(i0, i1, pts, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin,
+                             state, out):
         stamp = np.full(len(D), -1, dtype=np.int64)
-        for i in range(len(pts)):
+        for i in range(i0, i1):
             x, y = pts[i, 0], pts[i, 1]
             out[i, 0] = x
             out[i, 1] = y
@@ -402,6 +408,18 @@ if numba is not None:
                         if (xi > x) == right:
                             odd = not odd
             state[i] = 1 if odd else 0
+
+    @_jit
+    def _free_and_snap(pts, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, state, out):
+        _free_and_snap_range(0, len(pts), pts, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin,
+                             state, out)
+
+    @_par
+    def _free_and_snap_par(pts, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, state, out):
+        n = len(pts)
+        for c in prange((n + _PAIR_CHUNK - 1) // _PAIR_CHUNK):
+            _free_and_snap_range(c * _PAIR_CHUNK, min(n, (c + 1) * _PAIR_CHUNK), pts, D, x0, y0, h, nx, ny,
+                                 cell_start, cell_edges, tol, margin, state, out)
 
     @_par
     def _pairs(a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
