@@ -10,7 +10,7 @@ import networkx as nx
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 from shapely.geometry import Point, box
 
 from planning.errors import SightlinkError
@@ -61,6 +61,7 @@ def _state(seed, n, m, rad=None):
     return rng, world, free, q, r
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 5), m=st.integers(1, 6),
        ranged=st.booleans())
@@ -109,6 +110,7 @@ def _replay_check(world, free, q0, r, res, rad, rng):
     assert set(res.remaining) == set(final.disconnected_units)
 
 
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 6), m=st.integers(1, 8),
        ranged=st.booleans(), piece=st.sampled_from(["largest", "cheapest"]))
@@ -119,6 +121,7 @@ def test_recovery_is_sound(seed, n, m, ranged, piece):
     _replay_check(world, free, q, r, res, rad, rng)
 
 
+@pytest.mark.slow
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 5), m=st.integers(1, 7),
        ranged=st.booleans())
@@ -126,8 +129,7 @@ def test_recovery_is_complete_against_grid_search(seed, n, m, ranged):
     rad = 25.0 + seed % 40 if ranged else None
     rng, world, free, q, r = _state(seed, n, m, rad)
     chk = check_network(world, q, r, range=rad)
-    if not chk.disconnected_units:
-        return
+    assume(chk.disconnected_units)  # only states with something to recover
     j = chk.disconnected_units[0]
     ignore = set(chk.disconnected_units) - {j}
     exists = any(_grid_feasible(free, q, r, i, ignore, rad)[1].any() for i in range(n))
@@ -171,6 +173,7 @@ def test_cut_vertex_can_repair():
     _replay_check(world, free, q, r, res, None, np.random.default_rng(0))
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_planner_is_shortest_against_sampled_visibility_graph(seed):
