@@ -17,6 +17,14 @@ Keys (`FleetKeys`), for fleet `<fleet>`:
                                                  (`comms.validity`), published by its peers
     sightlink/@v1/<fleet>/vehicle/<id>/validity_report
                                                  ValidityReport of the rounds <id> initiated
+    sightlink/@v1/<fleet>/vehicle/<id>/auction_news
+                                                 auction calls and awards of auctioneer <id>
+                                                 (`comms.auction`), broadcast
+    sightlink/@v1/<fleet>/gs/<id>/status         queried (a nonce) at ground-station service
+                                                 <id>; the reply is its fleet picture as
+                                                 authenticated JSON (`comms.station`)
+    sightlink/@v1/<fleet>/gs/<id>/decisions      every decision of service <id>, authenticated
+                                                 JSON (`comms.station`)
 
 `@v1` is a Zenoh verbatim chunk: wildcards never match it, so a subscriber to
 `sightlink/**` does not receive another format version by accident. Ids are decimal.
@@ -65,6 +73,15 @@ class FleetKeys:
 
     def validity_report(self, vehicle: int | str = "*") -> str:
         return f"{self.prefix}/vehicle/{vehicle}/validity_report"
+
+    def auction_news(self, vehicle: int | str = "*") -> str:
+        return f"{self.prefix}/vehicle/{vehicle}/auction_news"
+
+    def gs_status(self, station: int | str) -> str:
+        return f"{self.prefix}/gs/{station}/status"
+
+    def gs_decisions(self, station: int | str = "*") -> str:
+        return f"{self.prefix}/gs/{station}/decisions"
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,9 @@ network (its ID and channel) carries one fleet, and a frame of another fleet fai
     5     vehicle/<id>/validity                addressed: unicast to vehicle <id> (broadcast
                                          while its address is unknown); <id> is the receiver
     6     vehicle/<id>/validity_report         broadcast by the vehicle
+    7     vehicle/<id>/auction_news            broadcast by the auctioneer
+    8     gs/<id>/status                       request to ground-station service <id> (its
+                                         JSON reply fits a radio frame only for a tiny fleet)
 
 A new key of `comms.transport.FleetKeys` needs one line in `KEY_KINDS`. The largest radio
 payload is `MAX_AIR_PAYLOAD` = MAX_FRAME + 4 = 70 bytes, so at open the transport reads the
@@ -86,6 +89,8 @@ KEY_KINDS: dict[tuple[str, str], int] = {
     ("unit", "beacon"): 4,
     ("vehicle", "validity"): 5,
     ("vehicle", "validity_report"): 6,
+    ("vehicle", "auction_news"): 7,
+    ("gs", "status"): 8,
 }
 #: kinds whose id names the receiver, not the publisher: sent unicast, never learned from
 ADDRESSED_KINDS = frozenset({5})

@@ -21,6 +21,7 @@ COMMANDS = [
     "groundstation.cmd_visibility",
     "groundstation.cmd_relay",
     "groundstation.cmd_fleet",
+    "groundstation.serve",
     "groundstation.cmd_network",
     "groundstation.cmd_plan_path",
     "groundstation.cmd_safety",

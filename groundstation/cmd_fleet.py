@@ -56,6 +56,9 @@ def register(subparsers) -> None:
     when = st.add_mutually_exclusive_group()
     when.add_argument("--once", action="store_true", help="listen 2 s, print one table, exit")
     when.add_argument("--duration", type=positive, metavar="S", help="listen S seconds, print one table, exit")
+    st.add_argument("--via-service", action="store_true",
+                    help="ask the ground-station service (sightlink-gs serve) for its picture instead of listening")
+    st.add_argument("--station", type=int, default=GROUND_STATION_ID, help="the service's station id (65280)")
     st.set_defaults(handler=_status)
 
     go = sub.add_parser("goto", parents=[common], help="send VEHICLE a signed order through waypoints X,Y ...",
@@ -117,6 +120,9 @@ def connection(args: argparse.Namespace) -> Connection:
 # --------------------------------------------------------------------------- status
 def _status(args: argparse.Namespace) -> int:
     conn = connection(args)
+    if args.via_service:
+        from groundstation.serve import print_status
+        return print_status(conn, args.station, args.json)
     duration = 2.0 if args.once else args.duration
     try:
         return asyncio.run(_watch(conn, duration, args.json))

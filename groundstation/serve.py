@@ -1,0 +1,628 @@
+"""`sightlink-gs serve`: the ground-station service — the fleet's picture, and placements on demand.
+
+    sightlink-gs serve --config /etc/sightlink/gs.toml
+
+One asyncio loop, run by systemd (`systemd/sightlink-gs.service`, Type=notify, watchdog):
+
+- keeps the latest authenticated state of every vehicle (`FleetKeys.state`), beacon of every
+  unit (`FleetKeys.beacon`), validity report (`FleetKeys.validity_report`) and auction award
+  (`FleetKeys.auction_news`) of the roster, and answers status requests on its own key
+  `FleetKeys.gs_status(station_id)` with that picture (`comms.station`; `sightlink-gs fleet
+  status --via-service` prints it);
+- steps in when the fleet cannot repair itself: on an `AuctionAward` of kind GROUND_STATION
+  (the auction found no rover that can help, `comms.auction`), or when units stay missing
+  from the validity reports for `hold_off_s` with no rover awarded their repair. It then
+  computes a placement with Algorithm 6 for the units in service and matches the vehicles to
+  its points (`planning.dispatch`), and sends each moving vehicle a signed order through
+  `comms.fleet.FleetClient`, the path `sightlink-gs fleet goto` takes;
+- publishes every decision (event, inputs, placement, orders, outcome) as authenticated
+  JSON on `FleetKeys.gs_decisions(station_id)`.
+
+Transports come and go (Zenoh reconnects its endpoints, the XBee port is reopened): a
+failed publish or order is recorded in the decision, never fatal. SIGTERM/SIGINT end the
+loop, close the transports and exit 0. Bad configuration: one line on stderr, exit 2
+(`--check` validates and exits). Every key of the configuration is described in
+`systemd/gs.example.toml`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+import os
+import signal
+import stat
+import time
+import tomllib
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from planning.errors import SightlinkError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PATH = "/etc/sightlink/gs.toml"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="ground-station service: fleet status, placements when the fleet asks",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=DEFAULT_PATH, help=f"service TOML file (default {DEFAULT_PATH})")
+    p.add_argument("--check", action="store_true", help="validate the configuration and the world, then exit")
+    p.set_defaults(handler=_serve)
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class Limits:
+    hold_off_s: float = 10.0         # units missing this long with no repair awarded: step in
+    min_interval_s: float = 30.0     # at least this long between two placements
+    state_max_age_s: float = 10.0    # older vehicle states (and beacons) are not used
+    clearance_m: float = 0.5         # kept from obstacles by every path sent
+    arrived_m: float = 0.5           # a vehicle this close to its point gets no order
+    range_m: float | None = None     # line-of-sight range cap of the placement
+    order_expiry_s: float = 60.0     # an order is void after this
+    reply_timeout_s: float = 5.0     # wait for a vehicle to take an order
+    max_waypoints: int = 64          # longest order sent (the rover's orders.max_waypoints)
+    drive_speed_mps: float = 1.0     # to turn an awarded repair's cost into its drive time
+    keep_decisions: int = 16         # decisions kept for status
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    fleet: str
+    station_id: int
+    world: str
+    key: bytes = field(repr=False)
+    vehicles: tuple[int, ...]
+    units: tuple[int, ...]
+    zenoh: Any = None                # comms.zenoh_transport.ZenohSettings
+    xbee: Any = None                 # comms.xbee_transport.XBeeConfig
+    limits: Limits = Limits()
+    window_s: float = 30.0
+    source: str = "<memory>"
+
+
+_SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
+    "": {"fleet": (str,), "station_id": (int,), "world": (str,)},
+    "security": {"key_file": (str,), "window_s": (int, float)},
+    "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
+    "xbee": {},  # checked by XBeeConfig
+    "roster": {"vehicles": (list,), "units": (list,)},
+    "limits": {name: ((int, float) if name != "max_waypoints" and name != "keep_decisions" else (int,))
+               for name in Limits.__dataclass_fields__},
+}
+
+
+def read_config_text(path: Path) -> str:
+    """The text of a configuration file (one place to switch to `planning.inputs` later)."""
+    try:
+        if path.stat().st_size > 1 << 20:
+            raise SightlinkError(f"{path}: larger than 1 MiB, not a configuration file")
+        return path.read_text()
+    except OSError as exc:
+        raise SightlinkError(f"cannot read {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise SightlinkError(f"{path}: not UTF-8 text") from None
+
+
+def read_key_file(path: Path, what: str = "security.key_file") -> bytes:
+    """A hex key file that only its owner may read: group or others' access is refused."""
+    from comms.auth import parse_key
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise SightlinkError(f"{what}: cannot read {path}: {exc.strerror}") from None
+    if mode & 0o077:
+        raise SightlinkError(f"{what}: {path} has mode {stat.S_IMODE(mode):04o}, readable or writable by group "
+                             f"or others; chmod 600 {path}")
+    return parse_key(read_config_text(path), f"{what} {path}")
+
+
+def load_config(path: str | os.PathLike) -> ServeConfig:
+    p = Path(path)
+    try:
+        data = tomllib.loads(read_config_text(p))
+    except tomllib.TOMLDecodeError as exc:
+        raise SightlinkError(f"{p}: not valid TOML: {exc}") from None
+    return parse_config(data, str(p), p.parent)
+
+
+def parse_config(data: dict, source: str = "<memory>", base: Path | None = None) -> ServeConfig:
+    """Validate a parsed gs.toml; the first problem is one SightlinkError naming the key."""
+    from comms.transport import FleetKeys
+    from comms.xbee_transport import XBeeConfig
+    from comms.zenoh_transport import ZenohSettings, endpoints
+
+    def fail(key: str, message: str) -> SightlinkError:
+        return SightlinkError(f"{source}: {key}: {message}")
+
+    for name, value in data.items():
+        if isinstance(value, dict):
+            if name not in _SCHEMA or name == "":
+                raise fail(name, f"unknown table (known: {', '.join(sorted(k for k in _SCHEMA if k))})")
+            if name == "xbee":
+                continue
+            for key, item in value.items():
+                if key not in _SCHEMA[name]:
+                    raise fail(f"{name}.{key}", "unknown key")
+                if not isinstance(item, _SCHEMA[name][key]) or isinstance(item, bool):
+                    raise fail(f"{name}.{key}", f"expected {' or '.join(t.__name__ for t in _SCHEMA[name][key])}")
+        elif name not in _SCHEMA[""]:
+            raise fail(name, "unknown key")
+        elif not isinstance(value, _SCHEMA[""][name]) or isinstance(value, bool):
+            raise fail(name, f"expected {_SCHEMA[''][name][0].__name__}")
+    for name in ("fleet", "world"):
+        if name not in data:
+            raise fail(name, "missing (required)")
+    try:
+        FleetKeys(data["fleet"])
+    except SightlinkError as exc:
+        raise fail("fleet", str(exc)) from None
+    station = data.get("station_id", 0xFF00)
+    if not 0xFF00 <= station <= 0xFFFE:
+        raise fail("station_id", f"must be in {0xFF00}..{0xFFFE} (the ground stations' ids), got {station}")
+    world = data["world"]
+    if ("/" in world or world.endswith((".geojson", ".json", ".yaml"))) and base is not None and not os.path.isabs(world):
+        world = str((base / world).resolve())
+
+    sec = data.get("security", {})
+    if "key_file" not in sec:
+        raise fail("security.key_file", "missing (required): the fleet master key file")
+    expanded = os.path.expandvars(sec["key_file"])
+    if "$" in expanded:
+        raise fail("security.key_file", f"{sec['key_file']!r} names an unset environment variable")
+    key_path = Path(expanded)
+    key = read_key_file(key_path if key_path.is_absolute() or base is None else base / key_path)
+    window_s = float(sec.get("window_s", 30.0))
+    if not 1 <= window_s <= 600:
+        raise fail("security.window_s", f"must be in 1..600 s, got {window_s:g}")
+
+    roster = data.get("roster", {})
+    ids = {}
+    for kind in ("vehicles", "units"):
+        items = roster.get(kind, [])
+        if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < 0xFF00 for i in items):
+            raise fail(f"roster.{kind}", "expected a list of ids in 0..65279")
+        if len(set(items)) != len(items):
+            raise fail(f"roster.{kind}", "ids must be unique")
+        ids[kind] = tuple(sorted(items))
+    if not ids["vehicles"]:
+        raise fail("roster.vehicles", "at least one vehicle is needed")
+    try:
+        from comms.protocol import Roster
+        Roster(ids["vehicles"], ids["units"])
+    except ValueError as exc:
+        raise fail("roster", str(exc)) from None
+
+    zenoh = xbee = None
+    if "zenoh" in data:
+        zn = data["zenoh"]
+        try:
+            zenoh = ZenohSettings(listen=endpoints(zn.get("listen", [])), connect=endpoints(zn.get("connect", [])),
+                                  mode=zn.get("mode", "peer"))
+        except (SightlinkError, TypeError) as exc:
+            raise fail("zenoh", str(exc)) from None
+    if "xbee" in data:
+        try:
+            xbee = XBeeConfig(**data["xbee"])
+        except TypeError as exc:
+            raise fail("xbee", str(exc).split("__init__() ")[-1]) from None
+        except SightlinkError as exc:
+            raise fail("xbee", str(exc)) from None
+    if zenoh is None and xbee is None:
+        raise fail("zenoh", "no transport: give a [zenoh] table, an [xbee] table, or both")
+
+    lim = dict(data.get("limits", {}))
+    for name, value in lim.items():
+        if not math.isfinite(value) or value < 0:
+            raise fail(f"limits.{name}", f"must be a finite number >= 0, got {value}")
+    for name in ("order_expiry_s", "reply_timeout_s", "max_waypoints", "drive_speed_mps", "keep_decisions",
+                 "state_max_age_s", "range_m"):
+        if name in lim and lim[name] <= 0:
+            raise fail(f"limits.{name}", f"must be > 0, got {lim[name]}")
+    if lim.get("max_waypoints", 1) > 765:
+        raise fail("limits.max_waypoints", "at most 765 waypoints fit one order (255 parts of 3)")
+    limits = Limits(**{k: (float(v) if isinstance(Limits.__dataclass_fields__[k].default, float)
+                           or k == "range_m" else v) for k, v in lim.items()})
+    return ServeConfig(str(data["fleet"]), station, world, key, ids["vehicles"], ids["units"], zenoh, xbee,
+                       limits, window_s, source)
+
+
+# --------------------------------------------------------------------------- the service
+def member_key(master: bytes) -> bytes:
+    """The key every fleet member signs states, beacons and reports with, from the master key
+    the ground station holds (the same key where the fleet has just one)."""
+    from comms import auth
+    derive = getattr(auth, "fleet_key", None)
+    return derive(master) if derive is not None else master
+
+
+class GroundStation:
+    """The service's state and decisions over an open transport (see the module docstring)."""
+
+    def __init__(self, config: ServeConfig, world, transport, clock=time.monotonic) -> None:
+        from comms.auth import Verifier
+        from comms.fleet import FleetClient
+        from comms.protocol import Roster
+        from comms.transport import FleetKeys
+
+        self.config, self.world, self.transport = config, world, transport
+        self.keys = FleetKeys(config.fleet)
+        self.roster = Roster(config.vehicles, config.units)
+        self.clock = clock
+        self.key = member_key(config.key)
+        self.client = FleetClient(transport, self.keys, config.key, config.station_id,
+                                  window_ms=int(config.window_s * 1000))
+        window = int(config.window_s * 1000)
+        # one verifier per stream: a frame that reaches two subscriptions is no replay
+        self._verifiers = {name: Verifier(self.key, window_ms=window)
+                           for name in ("state", "beacon", "report", "auction")}
+        self.states: dict[int, tuple[Any, float]] = {}
+        self.beacons: dict[int, tuple[Any, float]] = {}
+        self.reports: dict[int, tuple[Any, float]] = {}
+        self.awards: dict[tuple[int, int], tuple[Any, float]] = {}
+        self.missing_since: dict[int, float] = {}
+        self.repairing_until: dict[int, float] = {}
+        self.decisions: list[dict] = []
+        self.decision_count = 0
+        self.drops: Counter[str] = Counter()
+        self.started = clock()
+        self._last_placement = -math.inf
+        self._asked: set[tuple[int, int]] = set()
+        self._wake = asyncio.Event()
+        self._pending: list[dict] = []
+        self._subs: list = []
+
+    # ---------------------------------------------------------------- wiring
+    def start(self) -> None:
+        k = self.keys
+        self._subs = [self.transport.subscribe(k.state(), self._on_state),
+                      self.transport.subscribe(k.beacon(), self._on_beacon),
+                      self.transport.subscribe(k.validity_report(), self._on_report),
+                      self.transport.subscribe(k.auction_news(), self._on_auction),
+                      self.transport.serve(k.gs_status(self.config.station_id), self._on_status)]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+        self._subs = []
+
+    def _frame(self, stream: str, payload: bytes, kind: type):
+        from comms.codec import Rejection
+        frame = self._verifiers[stream].decode(payload)
+        if isinstance(frame, Rejection):
+            self.drops[f"{stream}: {frame.reason.value}"] += 1
+            return None
+        if not isinstance(frame.message, kind):
+            self.drops[f"{stream}: unexpected message"] += 1
+            return None
+        return frame
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        from comms.messages import VehicleState
+        frame = self._frame("state", payload, VehicleState)
+        if frame is None:
+            return
+        if frame.message.vehicle_id != frame.sender or frame.sender not in self.roster.vehicles:
+            self.drops["state: not a roster vehicle speaking for itself"] += 1
+            return
+        self.states[frame.sender] = (frame.message, self.clock())
+
+    def _on_beacon(self, key: str, payload: bytes) -> None:
+        from comms.messages import UnitBeacon
+        frame = self._frame("beacon", payload, UnitBeacon)
+        if frame is None:
+            return
+        if frame.message.unit_id != frame.sender or frame.sender not in self.roster.units:
+            self.drops["beacon: not a roster unit speaking for itself"] += 1
+            return
+        if not (math.isfinite(frame.message.x) and math.isfinite(frame.message.y)):
+            self.drops["beacon: not a finite position"] += 1
+            return
+        self.beacons[frame.sender] = (frame.message, self.clock())
+
+    def _on_report(self, key: str, payload: bytes) -> None:
+        from comms.auction import disconnection
+        from comms.messages import ValidityReport
+        frame = self._frame("report", payload, ValidityReport)
+        if frame is None:
+            return
+        report = frame.message
+        if report.initiator != frame.sender or report.roster_digest != self.roster.digest:
+            self.drops["report: another initiator or roster"] += 1
+            return
+        now = self.clock()
+        self.reports[frame.sender] = (report, now)
+        units, _ = disconnection(report, self.roster)
+        # the newest report is the fleet's current view: units it does not miss are repaired
+        for unit in list(self.missing_since):
+            if unit not in units:
+                del self.missing_since[unit]
+        for unit in units:  # reports while a repair is under way do not count
+            if now >= self.repairing_until.get(unit, -math.inf):
+                self.missing_since.setdefault(unit, now)
+        self._wake.set()
+
+    def _on_auction(self, key: str, payload: bytes) -> None:
+        from comms.messages import AuctionAward, AwardKind
+        frame = self._frame("auction", payload, (AuctionAward,))
+        if frame is None:
+            return
+        award = frame.message
+        if frame.sender not in self.roster.vehicles or award.auctioneer != frame.sender:
+            self.drops["auction: not its auctioneer"] += 1
+            return
+        now = self.clock()
+        event = (award.auctioneer, award.event)
+        self.awards[event] = (award, now)
+        if award.kind == AwardKind.AWARDED:
+            drive = award.cost / self.config.limits.drive_speed_mps if math.isfinite(award.cost) else 0.0
+            until = now + drive + self.config.limits.hold_off_s
+            self.repairing_until[award.unit] = max(self.repairing_until.get(award.unit, -math.inf), until)
+            self.missing_since.pop(award.unit, None)
+        elif award.kind == AwardKind.GROUND_STATION and event not in self._asked:
+            self._asked.add(event)
+            self._pending.append({"kind": "auction", "auctioneer": award.auctioneer, "event": award.event,
+                                  "unit": award.unit})
+            self._wake.set()
+
+    async def _on_status(self, key: str, payload: bytes):
+        from comms.station import NONCE_SIZE, seal_json
+        from comms.transport import Reply
+        if len(payload) != NONCE_SIZE:
+            self.drops["status: bad request"] += 1
+            return Reply(b"status request must be a 16-byte nonce", ok=False)
+        return Reply(seal_json(self.key, self.status(), payload))
+
+    # ---------------------------------------------------------------- the picture
+    def status(self) -> dict:
+        from comms.auction import disconnection
+        from comms.fleet import state_json
+        now = self.clock()
+        vehicles = [{**state_json(s), "age_s": round(now - t, 3)} for _, (s, t) in sorted(self.states.items())]
+        units = [{"unit_id": b.unit_id, "x": b.x, "y": b.y, "fix": b.fix, "age_s": round(now - t, 3)}
+                 for _, (b, t) in sorted(self.beacons.items())]
+        validity = None
+        if self.reports:
+            initiator, (report, t) = max(self.reports.items(), key=lambda kv: kv[1][1])
+            missing = self.roster.ids(report.missing) or frozenset()
+            validity = {"initiator": initiator, "round_id": report.round_id, "valid": report.valid,
+                        "missing_vehicles": sorted(v for v in missing if v in self.roster.vehicles),
+                        "missing_units": list(disconnection(report, self.roster)[0]),
+                        "age_s": round(now - t, 3)}
+        return {"fleet": self.config.fleet, "station_id": self.config.station_id,
+                "uptime_s": round(now - self.started, 3),
+                "roster": {"vehicles": list(self.roster.vehicles), "units": list(self.roster.units)},
+                "vehicles": vehicles, "units": units, "validity": validity,
+                "missing_since_s": {str(u): round(now - t, 3) for u, t in sorted(self.missing_since.items())},
+                "decisions": self.decision_count, "recent_decisions": self.decisions[-3:],
+                "drops": dict(self.drops), "connected": self.transport.connected()}
+
+    # ---------------------------------------------------------------- decisions
+    def due(self) -> tuple[dict | None, float | None]:
+        """The event to act on now, if any, and else when to look again (None: on news)."""
+        now = self.clock()
+        lim = self.config.limits
+        if self._pending:
+            if now - self._last_placement >= lim.min_interval_s:
+                return self._pending.pop(0), None
+            return None, self._last_placement + lim.min_interval_s
+        stale = [u for u, t in self.missing_since.items() if self.repairing_until.get(u, -math.inf) <= now]
+        if not stale:
+            later = [max(t + lim.hold_off_s, self.repairing_until.get(u, -math.inf))
+                     for u, t in self.missing_since.items()]
+            return None, min(later) if later else None
+        when = max(min(self.missing_since[u] for u in stale) + lim.hold_off_s, self._last_placement + lim.min_interval_s)
+        if when > now:
+            return None, when
+        return {"kind": "hold_off", "units": sorted(stale),
+                "missing_s": {str(u): round(now - self.missing_since[u], 3) for u in sorted(stale)}}, None
+
+    async def decide(self, event: dict) -> dict:
+        """Placement and orders for `event`; the published decision."""
+        from planning.dispatch import dispatch
+        from planning.world import require_free
+        from comms.auth import now_ms
+
+        self._last_placement = self.clock()
+        self.decision_count += 1
+        now = self.clock()
+        lim = self.config.limits
+        decision: dict[str, Any] = {"decision": self.decision_count, "station_id": self.config.station_id,
+                                    "time_ms": now_ms(), "event": event}
+        vehicles, units, left_out = {}, {}, {}
+        for v in self.roster.vehicles:
+            entry = self.states.get(v)
+            if entry is None:
+                left_out[str(v)] = "no state heard"
+            elif now - entry[1] > lim.state_max_age_s:
+                left_out[str(v)] = f"state {now - entry[1]:.1f} s old"
+            elif entry[0].x is None or entry[0].y is None:
+                left_out[str(v)] = "no position"
+            else:
+                vehicles[v] = (float(entry[0].x), float(entry[0].y))
+        for u in self.roster.units:
+            entry = self.beacons.get(u)
+            if entry is None:
+                left_out[str(u)] = "no beacon heard"
+            elif now - entry[1] > lim.state_max_age_s:
+                left_out[str(u)] = f"beacon {now - entry[1]:.1f} s old"
+            else:
+                units[u] = (float(entry[0].x), float(entry[0].y))
+        for table in (vehicles, units):
+            for ident, xy in list(table.items()):
+                try:
+                    require_free(self.world, [xy])
+                except SightlinkError:
+                    left_out[str(ident)] = "position not in free space"
+                    del table[ident]
+        decision["inputs"] = {"vehicles": {str(k): list(v) for k, v in vehicles.items()},
+                              "units": {str(k): list(v) for k, v in units.items()}, "left_out": left_out}
+        if not vehicles or not units:
+            decision.update(placement=None, orders=[], outcome="no_vehicles" if not vehicles else "no_units")
+            return await self._publish(decision)
+        try:
+            plan = await asyncio.to_thread(dispatch, self.world, vehicles, units, range=lim.range_m,
+                                           clearance=lim.clearance_m, arrived_m=lim.arrived_m,
+                                           max_waypoints=lim.max_waypoints)
+        except SightlinkError as exc:
+            decision.update(placement=None, orders=[], outcome="no_placement", reason=str(exc))
+            return await self._publish(decision)
+        decision["placement"] = {
+            "case": plan.case, "regions": plan.regions, "covers": [list(c) for c in plan.covers],
+            "components": [list(c) for c in plan.components], "idle": list(plan.idle),
+            "unreachable": list(plan.unreachable), "unsafe": list(plan.unsafe),
+            "total_cost_m": round(plan.total_cost, 3)}
+        # the fleet now drives to the placement: leave the units alone until it can be there
+        drive = max((o.cost for o in plan.orders), default=0.0) / lim.drive_speed_mps
+        until = self.clock() + drive + lim.hold_off_s
+        for unit in set(self.missing_since) | set(event.get("units", [])) | {event.get("unit")} - {None}:
+            self.repairing_until[unit] = max(self.repairing_until.get(unit, -math.inf), until)
+            self.missing_since.pop(unit, None)  # a report after the drive starts the hold-off again
+        outcomes = await asyncio.gather(*(self._order(o) for o in plan.orders))
+        decision["orders"] = outcomes
+        accepted = [o for o in outcomes if o["status"] == "accepted"]
+        decision["outcome"] = ("ordered" if len(accepted) == len(outcomes) and outcomes else
+                               "partly_ordered" if accepted else "in_place" if not outcomes else "not_ordered")
+        return await self._publish(decision)
+
+    async def _order(self, order) -> dict:
+        out = {"vehicle": order.vehicle, "goal": list(order.goal), "patrol": order.patrol,
+               "cost_m": round(order.cost, 3), "waypoints": [list(w) for w in order.waypoints]}
+        lim = self.config.limits
+        try:
+            result = await self.client.send_order(order.vehicle, order.waypoints, expiry_s=lim.order_expiry_s,
+                                                  reply_timeout=lim.reply_timeout_s, wait=False)
+        except Exception as exc:  # noqa: BLE001 - a transport failing mid-order is an outcome, not a crash
+            log.warning("order to vehicle %d failed: %s", order.vehicle, exc)
+            return {**out, "order_id": None, "status": "error", "reason": str(exc)}
+        return {**out, "order_id": result.order_id, "status": result.status, "reason": result.reason}
+
+    async def _publish(self, decision: dict) -> dict:
+        from comms.station import seal_json
+        from comms.transport import TransportError
+        self.decisions = (self.decisions + [decision])[-self.config.limits.keep_decisions:]
+        log.info("decision %d on %s: %s, %d order(s)", decision["decision"], decision["event"]["kind"],
+                 decision["outcome"], len(decision.get("orders", [])))
+        try:
+            await self.transport.publish(self.keys.gs_decisions(self.config.station_id), seal_json(self.key, decision))
+        except TransportError as exc:
+            self.drops["decision not published"] += 1
+            log.warning("decision %d not published: %s", decision["decision"], exc)
+        return decision
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Act on events until `stop` is set."""
+        self.start()
+        try:
+            while not stop.is_set():
+                event, when = self.due()
+                if event is not None:
+                    try:
+                        await self.decide(event)
+                    except Exception:  # noqa: BLE001 - one failed decision must not end the service
+                        log.exception("decision on %s failed", event)
+                        self.drops["decision failed"] += 1
+                    continue
+                self._wake.clear()
+                timeout = 1.0 if when is None else max(0.0, min(1.0, when - self.clock()))
+                waits = [asyncio.ensure_future(self._wake.wait()), asyncio.ensure_future(stop.wait())]
+                await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+                for w in waits:
+                    w.cancel()
+        finally:
+            self.close()
+
+
+# --------------------------------------------------------------------------- fleet status --via-service
+def print_status(conn, station: int, as_json: bool, timeout: float = 3.0) -> int:
+    """`sightlink-gs fleet status --via-service`: the service's picture, printed."""
+    import json
+
+    from comms.station import ask_status
+    from comms.transport import FleetKeys
+    from comms.zenoh_transport import ZenohTransport
+
+    async def ask() -> dict:
+        async with ZenohTransport(conn.zenoh) as transport:
+            deadline = time.monotonic() + timeout
+            while not transport.connected() and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            return await ask_status(transport, FleetKeys(conn.fleet), station, member_key(conn.key), timeout)
+
+    picture = asyncio.run(ask())
+    if as_json:
+        print(json.dumps(picture))
+        return 0
+    print(f"fleet {picture['fleet']} (service {picture['station_id']}, up {picture['uptime_s']:.0f} s): "
+          f"{len(picture['vehicles'])} vehicle(s), {len(picture['units'])} unit(s), "
+          f"{picture['decisions']} decision(s)")
+    print(f"{'id':>5} {'mode':<8} {'x':>9} {'y':>9} {'order':>10} {'age':>6}")
+    for v in picture["vehicles"]:
+        xy = [f"{c:>9.2f}" if c is not None else f"{'-':>9}" for c in (v["x"], v["y"])]
+        print(f"{v['vehicle_id']:>5} {v['mode']:<8} {xy[0]} {xy[1]} {v['order_id'] or '-':>10} {v['age_s']:>6.1f}")
+    for u in picture["units"]:
+        print(f"{'unit':>5} {u['unit_id']:<8} {u['x']:>9.2f} {u['y']:>9.2f} {'':>10} {u['age_s']:>6.1f}")
+    validity = picture["validity"]
+    if validity is not None:
+        state = "valid" if validity["valid"] else f"INVALID, units missing {validity['missing_units']}"
+        print(f"validity (vehicle {validity['initiator']}, {validity['age_s']:.1f} s ago): {state}")
+    return 0
+
+
+# --------------------------------------------------------------------------- entry
+def _serve(args: argparse.Namespace) -> int:
+    from planning.world import load_world
+    config = load_config(args.config)
+    world = load_world(config.world)
+    if args.check:
+        print(f"{config.source}: fleet {config.fleet}, station {config.station_id}, world {world.name}, "
+              f"{len(config.vehicles)} vehicle(s), {len(config.units)} unit(s)")
+        return 0
+    return asyncio.run(main(config, world))
+
+
+async def main(config: ServeConfig, world) -> int:
+    from comms.multi_transport import fleet_transport
+    from comms.transport import TransportError
+    from rover.daemon import Notifier
+
+    notifier = Notifier()
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    transport = fleet_transport(config.fleet, zenoh=config.zenoh, xbee=config.xbee)
+    try:
+        await transport.open()
+    except TransportError as exc:
+        raise SightlinkError(f"cannot open the transport: {exc}") from None
+    station = GroundStation(config, world, transport)
+    watchdog = None
+    if notifier.watchdog_interval:
+        async def ping() -> None:
+            while True:
+                notifier.notify("WATCHDOG=1")
+                await asyncio.sleep(notifier.watchdog_interval)
+        watchdog = asyncio.ensure_future(ping())
+    task = asyncio.ensure_future(station.run(stop))
+    notifier.notify("READY=1", f"STATUS=serving fleet {config.fleet} as station {config.station_id}")
+    log.info("serving fleet %s as station %d on %s", config.fleet, config.station_id,
+             config.zenoh.listen + config.zenoh.connect if config.zenoh else "xbee")
+    try:
+        await stop.wait()
+        notifier.notify("STOPPING=1")
+        await asyncio.wait_for(task, 10.0)
+    finally:
+        if watchdog is not None:
+            watchdog.cancel()
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await transport.close()
+        notifier.close()
+    return 0
