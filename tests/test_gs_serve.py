@@ -166,8 +166,12 @@ def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
                               "--connect", f"tcp/127.0.0.1:{ports[0]},tcp/127.0.0.1:{ports[1]}",
                               "--orders", str(orders_file)],
                              cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp_path / "notify"))
+    notify.settimeout(20)
     service = subprocess.Popen([sys.executable, "-m", "groundstation.cli", "-v", "serve", "--config", str(cfg)],
-                               cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               cwd=ROOT, env=dict(env, NOTIFY_SOCKET=str(tmp_path / "notify"), WATCHDOG_USEC="1000000"),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     status_cmd = ["fleet", "status", "--via-service", "--json", "--fleet", FLEET, "--key-file", str(key_file),
                   "--connect", f"tcp/127.0.0.1:{ports[1]}"]
 
@@ -243,6 +247,10 @@ def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
             await driver.close()
 
     try:
+        # systemd's side: READY=1 once serving, then WATCHDOG=1 every WATCHDOG_USEC / 2
+        said = []
+        while not ("READY=1" in said and said.count("WATCHDOG=1") >= 2):
+            said += notify.recv(4096).decode().splitlines()
         asyncio.run(scenario())
         service.send_signal(signal.SIGTERM)
         out, err = service.communicate(timeout=20)
@@ -250,6 +258,7 @@ def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
         assert "Traceback" not in err
         assert "decision 1 on auction: ordered" in err
     finally:
+        notify.close()
         for p in (service, fleet):
             if p.poll() is None:
                 p.terminate()
@@ -257,6 +266,15 @@ def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
                     p.communicate(timeout=10)
                 except subprocess.TimeoutExpired:
                     p.kill()
+
+
+def test_the_radio_carries_the_new_keys():
+    from comms.xbee_transport import KEY_KINDS, key_of, parse_key
+    keys = FleetKeys(FLEET)
+    for key in (keys.gs_status(STATION), keys.auction_news(3)):
+        kind, ident = parse_key(keys, key)
+        assert key_of(keys, kind, ident) == key
+    assert len(set(KEY_KINDS.values())) == len(KEY_KINDS)
 
 
 def test_status_answer_must_authenticate(tmp_path):
@@ -374,3 +392,57 @@ def test_systemd_unit_exposure_is_low(tmp_path):
                          capture_output=True, text=True, timeout=60)
     level = float(re.search(r"Overall exposure level for \S+: ([\d.]+)", out.stdout).group(1))
     assert level <= 2.0
+
+
+# ------------------------------------------------------------------ when the service steps in
+
+
+def test_hold_off_waits_for_an_awarded_repair_and_the_auction_asks_at_once(tmp_path):
+    from comms.messages import VehicleState
+    from groundstation.serve import GroundStation
+
+    cfg, _, key = write_setup(tmp_path, [1, 2], hold_off_s=10.0, min_interval_s=30.0)
+    from groundstation.serve import load_config
+    config = load_config(cfg)
+    now = [0.0]
+    station = GroundStation(config, World.from_geojson(world_json()),
+                            ZenohTransport(config.zenoh), clock=lambda: now[0])
+    member = member_key(key)
+    keys = FleetKeys(FLEET)
+    signer = {m: Signer(member, m) for m in ROSTER.members + (9,)}
+
+    def report(sender: int, missing: list[int]) -> None:
+        msg = ValidityReport(sender, int(now[0]), ROSTER.digest, not missing, ROSTER.bitmap(missing), 1, 1, 1)
+        station._on_report(keys.validity_report(sender), signer[sender].seal(msg))
+
+    def award(kind: AwardKind, unit: int, event: int, cost: float = 0.0, sender: int = 1) -> None:
+        msg = AuctionAward(sender, event, unit, kind, 2 if kind == AwardKind.AWARDED else 0xFFFF, cost, 100)
+        station._on_auction(keys.auction_news(sender), signer[sender].seal(msg))
+
+    report(2, [101])
+    assert station.due() == (None, 10.0)
+    now[0] = 1.0
+    award(AwardKind.AWARDED, 101, 5, cost=20.0)          # a rover drives 20 m: until 1 + 20 + 10
+    now[0] = 5.0
+    report(2, [101])                                       # under repair: does not count
+    assert station.due()[0] is None
+    now[0] = 32.0
+    report(3, [101])
+    assert station.due() == (None, 42.0)
+    now[0] = 42.5
+    event, _ = station.due()
+    assert event["kind"] == "hold_off" and event["units"] == [101]
+    # a valid report clears the unit
+    report(3, [])
+    assert station.due() == (None, None)
+    # the auction's "ground_station" is acted on at once, once per event
+    award(AwardKind.GROUND_STATION, 102, 6)
+    award(AwardKind.GROUND_STATION, 102, 6)
+    assert station.due()[0] == {"kind": "auction", "auctioneer": 1, "event": 6, "unit": 102}
+    assert station.due()[0] is None
+    # frames of strangers, forgeries and a vehicle speaking for another are counted and dropped
+    station._on_auction(keys.auction_news(9), signer[9].seal(AuctionAward(9, 1, 101, AwardKind.GROUND_STATION)))
+    station._on_state(keys.state(1), Signer(generate_key(), 1).seal(VehicleState(1, 1.0, 1.0, 0.0)))
+    station._on_state(keys.state(2), signer[2].seal(VehicleState(1, 1.0, 1.0, 0.0)))
+    assert station.due()[0] is None and not station.states
+    assert sum(station.drops.values()) == 3, station.drops
