@@ -35,7 +35,6 @@ import os
 import signal
 import stat
 import time
-import tomllib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,18 +97,6 @@ _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
 }
 
 
-def read_config_text(path: Path) -> str:
-    """The text of a configuration file (one place to switch to `planning.inputs` later)."""
-    try:
-        if path.stat().st_size > 1 << 20:
-            raise SightlinkError(f"{path}: larger than 1 MiB, not a configuration file")
-        return path.read_text()
-    except OSError as exc:
-        raise SightlinkError(f"cannot read {path}: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise SightlinkError(f"{path}: not UTF-8 text") from None
-
-
 def read_key_file(path: Path, what: str = "security.key_file") -> bytes:
     """A hex key file that only its owner may read: group or others' access is refused."""
     from comms.auth import parse_key
@@ -120,15 +107,14 @@ def read_key_file(path: Path, what: str = "security.key_file") -> bytes:
     if mode & 0o077:
         raise SightlinkError(f"{what}: {path} has mode {stat.S_IMODE(mode):04o}, readable or writable by group "
                              f"or others; chmod 600 {path}")
-    return parse_key(read_config_text(path), f"{what} {path}")
+    from planning.inputs import read_text
+    return parse_key(read_text(path, what=what, max_bytes=4096), f"{what} {path}")
 
 
 def load_config(path: str | os.PathLike) -> ServeConfig:
+    from planning.inputs import read_toml
     p = Path(path)
-    try:
-        data = tomllib.loads(read_config_text(p))
-    except tomllib.TOMLDecodeError as exc:
-        raise SightlinkError(f"{p}: not valid TOML: {exc}") from None
+    data = read_toml(p, what="ground-station configuration", max_bytes=1 << 20, max_depth=8)
     return parse_config(data, str(p), p.parent)
 
 

@@ -348,7 +348,7 @@ def test_key_file_readable_by_others_is_refused(tmp_path):
     out = gs("serve", "--config", str(cfg), "--check")
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "chmod 600" in out.stderr
     out = gs("serve", "--config", str(tmp_path / "missing.toml"))
-    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "cannot read" in out.stderr
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "no such file" in out.stderr
 
 
 def test_parse_config_needs_a_transport_and_a_key(tmp_path):
