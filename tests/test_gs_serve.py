@@ -446,3 +446,35 @@ def test_hold_off_waits_for_an_awarded_repair_and_the_auction_asks_at_once(tmp_p
     station._on_state(keys.state(2), signer[2].seal(VehicleState(1, 1.0, 1.0, 0.0)))
     assert station.due()[0] is None and not station.states
     assert sum(station.drops.values()) == 3, station.drops
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_service_runs_under_its_units_system_call_filter(tmp_path):
+    pytest.importorskip("pyseccomp")
+    from unitfiles import popen_under_filter
+
+    ports = free_ports(2)
+    cfg, key_file, _ = write_setup(tmp_path, ports)
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp_path / "notify"))
+    notify.settimeout(30)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), NOTIFY_SOCKET=str(tmp_path / "notify"), OPENBLAS_NUM_THREADS="1")
+    proc = popen_under_filter(UNIT, [sys.executable, "-m", "groundstation.cli", "serve", "--config", str(cfg)],
+                              cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        said = []
+        while "READY=1" not in said:
+            said += notify.recv(4096).decode().splitlines()
+        out = gs("fleet", "status", "--via-service", "--json", "--fleet", FLEET, "--key-file", str(key_file),
+                 "--connect", f"tcp/127.0.0.1:{ports[1]}")
+        assert out.returncode == 0, out.stderr
+        assert json.loads(out.stdout)["station_id"] == STATION
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+    finally:
+        notify.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
