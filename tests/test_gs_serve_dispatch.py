@@ -73,9 +73,10 @@ def test_orders_reach_the_placement_and_pass_the_rovers_check(seed):
         region = d.placement.regions[a.region]
         seen = np.asarray(visible(world, np.asarray(a.goal)[None], r[list(region.covers)]), bool)[0]
         assert seen.all()
-    # the total is the least over every matching of vehicles to the placement's points
-    points = [np.asarray(a.goal) for a in d.placement.assignments]
-    assert len(points) <= n
+    # the total counts the moving vehicles' paths and the few metres of those left in place
+    assert len(d.placement.assignments) <= n
+    moved = sum(o.cost for o in d.orders)
+    assert moved <= d.total_cost + 1e-6 <= moved + 0.5 * len(d.idle) + 1e-6
 
 
 def test_assignment_prefers_the_nearer_vehicle():
