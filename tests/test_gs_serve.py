@@ -478,3 +478,27 @@ def test_service_runs_under_its_units_system_call_filter(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+
+
+def test_a_decision_without_fresh_vehicles_or_transport_is_recorded_not_fatal(tmp_path):
+    from comms.messages import VehicleState
+    from groundstation.serve import GroundStation, load_config
+
+    cfg, _, key = write_setup(tmp_path, [1, 2], state_max_age_s=2.0)
+    config = load_config(cfg)
+    now = [0.0]
+    station = GroundStation(config, World.from_geojson(world_json()), ZenohTransport(config.zenoh),
+                            clock=lambda: now[0])
+    keys, member = FleetKeys(FLEET), member_key(key)
+    for v, (x, y) in VEHICLES.items():
+        station._on_state(keys.state(v), Signer(member, v).seal(VehicleState(v, x, y, 0.0)))
+    station._on_beacon(keys.beacon(101), Signer(member, 101).seal(UnitBeacon(101, 50.0, 50.0)))  # in the wall
+    now[0] = 5.0  # every state is now too old
+    decision = asyncio.run(station.decide({"kind": "hold_off", "units": [101]}))
+    assert decision["outcome"] == "no_vehicles"
+    assert decision["inputs"]["left_out"] == {"1": "state 5.0 s old", "2": "state 5.0 s old",
+                                              "3": "state 5.0 s old", "101": "beacon 5.0 s old",
+                                              "102": "no beacon heard"}
+    # the transport is not open: the decision is kept and counted as not published
+    assert station.drops["decision not published"] == 1 and station.decisions == [decision]
+    assert station.status()["decisions"] == 1
