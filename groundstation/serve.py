@@ -576,7 +576,7 @@ def _serve(args: argparse.Namespace) -> int:
 async def main(config: ServeConfig, world) -> int:
     from comms.multi_transport import fleet_transport
     from comms.transport import TransportError
-    from rover.daemon import Notifier
+    from comms.service import Notifier
 
     notifier = Notifier()
     stop = asyncio.Event()
