@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "relay-chain": ("groundstation.cmd_relay", "optimal relay chain from the operator to a unit"),
     "relay-tree": ("groundstation.cmd_relay", "optimal relay tree from the operator to several units"),
     "fleet": ("groundstation.cmd_fleet", "fleet status and signed go-to orders (Zenoh)"),
+    "serve": ("groundstation.serve", "ground-station service: fleet status, placements when the fleet asks"),
     "check": ("groundstation.cmd_network", "is the line-of-sight network valid? (Algorithm 3)"),
     "recover": ("groundstation.cmd_network", "single-vehicle moves that reconnect strayed units (Algorithm 5)"),
     "place": ("groundstation.cmd_network", "regions for N vehicles serving the units, and a patrol (Algorithm 6)"),
