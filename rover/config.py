@@ -25,6 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import fleet_key, load_key, order_key, parse_key
+from comms.service import check_table as _check_table
+from comms.service import strings as _strings
 from comms.transport import FleetKeys
 from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
 from planning.errors import SightlinkError
@@ -264,25 +266,6 @@ def _check_schema(data: dict, fail) -> None:
             _check_table(value, _SCHEMA[key], f"{key}.", fail)
         else:
             _check_table({key: value}, _SCHEMA[""], "", fail)
-
-
-def _check_table(table: dict, schema: dict, prefix: str, fail) -> None:
-    for key, value in table.items():
-        if key not in schema:
-            raise fail(prefix + key, f"unknown key (known: {', '.join(schema)})")
-        expected = schema[key]
-        ok = isinstance(value, expected) and not (isinstance(value, bool) and bool not in
-                                                  (expected if isinstance(expected, tuple) else (expected,)))
-        if not ok:
-            names = " or ".join(t.__name__ for t in (expected if isinstance(expected, tuple) else (expected,)))
-            raise fail(prefix + key, f"expected {names.replace('str', 'a string').replace('list', 'a list')}, "
-                                     f"got {value!r}")
-
-
-def _strings(value: list, key: str, fail) -> list[str]:
-    if not all(isinstance(v, str) for v in value):
-        raise fail(key, "expected a list of strings")
-    return value
 
 
 def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_file: str | None = None,

@@ -43,7 +43,6 @@ import logging
 import math
 import os
 import signal
-import socket
 import sys
 import time
 from collections.abc import Awaitable, Callable
@@ -52,6 +51,7 @@ from dataclasses import dataclass
 from comms.auth import ReplayStore, Signer, Verifier, now_ms
 from comms.codec import PartsMismatch, Pending, Reassembler, Rejection
 from comms.messages import Link, Mode, OrderAck, OrderPart, OrderRefusal, RefusalReason, VehicleState
+from comms.service import Notifier
 from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
@@ -71,49 +71,6 @@ __all__ = ["RoverDaemon", "Notifier", "main", "cli", "check_path", "path_length"
 
 #: groundspeed above which a vehicle found at start counts as moving
 MOVING_M_S = 0.2
-
-
-# --------------------------------------------------------------------------- systemd
-class Notifier:
-    """sd_notify(3) without libsystemd: datagrams of `KEY=VALUE` lines to $NOTIFY_SOCKET.
-
-    A path starting with '@' is in the abstract namespace. Without NOTIFY_SOCKET (not run by
-    systemd) every call does nothing. The watchdog interval is half of $WATCHDOG_USEC, when
-    $WATCHDOG_PID is unset or names this process.
-    """
-
-    def __init__(self, environ: dict[str, str] | None = None) -> None:
-        env = os.environ if environ is None else environ
-        path = env.get("NOTIFY_SOCKET", "")
-        self._address = ("\0" + path[1:]) if path.startswith("@") else path
-        self._sock: socket.socket | None = None
-        usec = env.get("WATCHDOG_USEC", "")
-        pid = env.get("WATCHDOG_PID", "")
-        self.watchdog_interval: float | None = None
-        if usec.isdigit() and int(usec) > 0 and (not pid or pid == str(os.getpid())):
-            self.watchdog_interval = int(usec) / 2e6
-
-    def notify(self, *lines: str) -> bool:
-        if not self._address:
-            return False
-        try:
-            if self._sock is None:
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-                self._sock.setblocking(False)
-            # never block the loop: a receiver that does not read must not stall the daemon
-            self._sock.sendto("\n".join(lines).encode(), self._address)
-            return True
-        except BlockingIOError:
-            log.warning("sd_notify: %r is not reading; dropped %s", self._address, lines)
-            return False
-        except OSError as exc:
-            log.warning("sd_notify to %r failed: %s", self._address, exc)
-            return False
-
-    def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
 
 
 @dataclass
