@@ -26,3 +26,10 @@ def test_api_example_runs():
     feasible, used, cost = first.split()
     assert feasible == "True" and 0 <= int(used) <= 3 and float(cost) > 0
     assert second in ("True", "False")
+
+
+def test_ci_runs_the_readme_test_command_verbatim():
+    commands = [line for line in README.read_text().splitlines() if line.startswith("apt-get update")]
+    assert len(commands) == 2, commands
+    ci = (README.parent / ".ci" / "run").read_text().splitlines()
+    assert commands[1] in ci
