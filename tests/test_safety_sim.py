@@ -8,7 +8,7 @@ from importlib.resources import files
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 from shapely import affinity
 
@@ -102,21 +102,66 @@ def crossing_site(delay: int, truck_x: float, speed: float):
     return site, wpath
 
 
-def collides(site, body, pose, step, gap=0.0):
-    """The body at ``pose`` overlaps (or comes within ``gap`` of) another body at ``step``."""
+def collides(site, body, pose, step):
+    """The body at ``pose`` overlaps another body at ``step``."""
     me = footprint(site.tracks[body].shape, pose)
+    return any(me.intersects(footprint(t.shape, t.pose(step)))
+               for t in site.tracks.values() if t.body != body and t.present(step))
+
+
+def clearances(site, body, path, t0, steps) -> np.ndarray:
+    """(steps, N+1) distance from the disc ``body`` at each sample of ``path`` to the nearest
+    other body at step t0 + g (inf where none is present), by shapely."""
+    r = site.tracks[body].shape.length
+    pts = shapely.points(np.asarray(path)[:, :2])
+    d = np.full((steps, len(path)), np.inf)
     for t in site.tracks.values():
-        if t.body != body and t.present(step):
-            other = footprint(t.shape, t.pose(step))
-            if me.intersects(other) or (gap > 0 and me.distance(other) < gap):
-                return True
-    return False
+        for g in range(steps):
+            if t.body != body and t.present(t0 + g):
+                d[g] = np.minimum(d[g], shapely.distance(pts, footprint(t.shape, t.pose(t0 + g))) - r)
+    return d
+
+
+def earliest_arrival(clear: np.ndarray) -> int | None:
+    """Brute force over the path-time plane: the first g at which the last sample can be
+    reached, a step being MOVE, STOP, BACK or stepping out (-1, clear of everything)."""
+    n = clear.shape[1] - 1
+    now = {-1, 0} if clear[0, 0] else {-1}
+    for g in range(1, clear.shape[0]):
+        if n in now:
+            return g - 1
+        now = {j for k in now for j in (min(k + 1, n), k, k - 1) if j == -1 or (j >= 0 and clear[g, j])}
+    return None
+
+
+def algorithm10_walk(clear: np.ndarray) -> list[int] | None:
+    """The rule of Algorithm 10: MOVE when the next sample is clear at the next step, else STOP;
+    None when the worker is caught (neither sample clear)."""
+    n = clear.shape[1] - 1
+    a = 0 if clear[0, 0] else -1
+    idx = [a]
+    for g in range(1, clear.shape[0]):
+        if a == n:
+            return idx
+        if a == -1:
+            a = 0 if clear[g, 0] else -1
+        elif clear[g, a + 1]:
+            a += 1
+        elif not clear[g, a]:
+            return None
+        idx.append(a)
+    return None
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 40), st.floats(3, 27), st.sampled_from([1.0, 2.0, 4.0]))
+@example(delay=16, truck_x=19.5, speed=4.0)  # caught at step 21: the STOP at step 20 is forced by step 21
 def test_velocity_tuning_never_walks_into_equipment_nor_waits_needlessly(delay, truck_x, speed):
     site, wpath = crossing_site(delay, truck_x, speed)
+    steps = delay + int(40 / speed) + 2 * len(wpath) + 2  # the truck has gone well before the end
+    d = clearances(site, "w", wpath, 0, steps)
+    assume(np.abs(d - site.margin).min() > 1e-9)  # no sample sits on the margin (a float tie)
+    clear = d >= site.margin
     walk = velocity_tuning(site, 0, "w", wpath)
     assert walk.arrival is not None
     w = site.tracks["w"]
@@ -125,11 +170,13 @@ def test_velocity_tuning_never_walks_into_equipment_nor_waits_needlessly(delay, 
         pose = w.pose(step)
         assert not collides(site, "w", pose, step), step
         idx.append(int(round(pose[0])))
-    # every STOP is forced: moving on at that step would have come within the margin of the truck
-    for k in range(1, len(idx)):
-        if idx[k] == idx[k - 1]:
-            step = w.birth + k
-            assert collides(site, "w", wpath[idx[k - 1] + 1], step, gap=site.margin + 1e-6), ("needless stop", step)
+    # no needless waiting: the worker arrives as early as any timing of its path can
+    assert walk.arrival == earliest_arrival(clear)
+    # while Algorithm 10's rule is never caught it is the walk, so every STOP is forced by the
+    # very next step; once caught, a STOP or BACK may be forced by a later step instead
+    rule = algorithm10_walk(clear)
+    if rule is not None:
+        assert [-1] * w.birth + idx == rule, ("not Algorithm 10's walk", rule)
     # and the clear way is walked at full speed
     if all(a == "MOVE" for _, a in walk.policy):
         assert walk.arrival - w.birth == len(wpath) - 1
