@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import least_squares
 
@@ -125,6 +125,9 @@ def test_point_space_is_euclidean():
 # ---------------------------------------------------------------- properties (hypothesis)
 @settings(max_examples=60, deadline=None)
 @given(pose, pose)
+# a lateral offset of 2e-10 m: Dubins once passed the overlapping circles' LSR as a zero-length path
+@example((0.0, 0.0, 0.0), (0.0, 2.0549925368442554e-10, 0.0))
+@example((0.0, 0.0, 0.0), (0.0, -2e-10, 0.0))
 def test_steering_ends_at_the_goal_within_curvature(a, b):
     a, b = np.array(a), np.array(b)
     for sp in (DubinsSpace(R), ReedsSheppSpace(R)):

@@ -229,43 +229,49 @@ class DubinsSpace(StateSpace):
         al = _mod2pi(a[:, 2] - th)
         be = _mod2pi(b[:, 2] - th)
         sa, sb, ca, cb = np.sin(al), np.sin(be), np.cos(al), np.cos(be)
-        cab = np.cos(al - be)
+        # 1 - cos(al - be) without cancellation: near-equal poses put p^2 near 0, where
+        # 2 - 2 cos(.) would leave an absolute error of ~1e-16 and an absolute tolerance a
+        # nonexistent word (a lateral offset of 2e-10 m passed as a zero-length LSR)
+        half = 4 * np.sin(0.5 * (al - be)) ** 2  # = 2 - 2 cos(al - be)
+        cab = 1 - 0.5 * half
         out = np.empty((a.shape[0], 6, 3))
+        eps = np.finfo(float).eps
         with np.errstate(invalid="ignore"):
             d2 = d * d
-            # round-off near p = 0 or |cos| = 1 must not drop a word: small tolerances
-            # LSL, RSR
+            # LSL, RSR: p^2 is the squared distance of the two turning circles, so both always
+            # exist; a negative p^2 is round-off
             for w, sgn in ((0, 1.0), (1, -1.0)):
-                p2 = 2 + d2 - 2 * cab + 2 * sgn * d * (sa - sb)
+                p2 = d2 + half + 2 * sgn * d * (sa - sb)
                 tmp = np.arctan2(sgn * (cb - ca), d + sgn * (sa - sb))
                 out[:, w, 0] = _mod2pi(sgn * (-al + tmp))
                 out[:, w, 1] = np.sqrt(np.maximum(p2, 0))
                 out[:, w, 2] = _mod2pi(sgn * (be - tmp))
-                out[p2 < -1e-9, w] = np.nan
-            # LSR
-            p2 = -2 + d2 + 2 * cab + 2 * d * (sa + sb)
-            p = np.sqrt(np.maximum(p2, 0))
-            tmp = np.arctan2(-ca - cb, d + sa + sb) - np.arctan2(-2.0, p)
-            out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = _mod2pi(-al + tmp), p, _mod2pi(-be + tmp)
-            out[p2 < -1e-9, 2] = np.nan
-            # RSL
-            p2 = -2 + d2 + 2 * cab - 2 * d * (sa + sb)
-            p = np.sqrt(np.maximum(p2, 0))
-            tmp = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2.0, p)
-            out[:, 3, 0], out[:, 3, 1], out[:, 3, 2] = _mod2pi(al - tmp), p, _mod2pi(be - tmp)
-            out[p2 < -1e-9, 3] = np.nan
+            # LSR, RSL: p^2 = squared circle distance - 4, negative when the circles overlap; the
+            # tolerance is the round-off of its terms, so only a tangency lost to round-off passes
+            for w, sgn in ((2, 1.0), (3, -1.0)):
+                cross = 2 * sgn * d * (sa + sb)
+                p2 = d2 - half + cross
+                p = np.sqrt(np.maximum(p2, 0))
+                if sgn > 0:
+                    tmp = np.arctan2(-ca - cb, d + sa + sb) - np.arctan2(-2.0, p)
+                    out[:, w, 0], out[:, w, 1], out[:, w, 2] = _mod2pi(-al + tmp), p, _mod2pi(-be + tmp)
+                else:
+                    tmp = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2.0, p)
+                    out[:, w, 0], out[:, w, 1], out[:, w, 2] = _mod2pi(al - tmp), p, _mod2pi(be - tmp)
+                out[p2 < -8 * eps * (d2 + half + np.abs(cross)), w] = np.nan
+            # CCC: |cos p| <= 1, with the same round-off allowance at |cos p| = 1
             # RLR
             c = (6 - d2 + 2 * cab + 2 * d * (sa - sb)) / 8
             p = _mod2pi(TWO_PI - np.arccos(np.clip(c, -1, 1)))
             t = _mod2pi(al - np.arctan2(ca - cb, d - sa + sb) + p / 2)
             out[:, 4, 0], out[:, 4, 1], out[:, 4, 2] = t, p, _mod2pi(al - be - t + p)
-            out[np.abs(c) > 1 + 1e-9, 4] = np.nan
+            out[np.abs(c) > 1 + 8 * eps * (1 + d2), 4] = np.nan
             # LRL
             c = (6 - d2 + 2 * cab + 2 * d * (sb - sa)) / 8
             p = _mod2pi(TWO_PI - np.arccos(np.clip(c, -1, 1)))
             t = _mod2pi(-al - np.arctan2(ca - cb, d + sa - sb) + p / 2)
             out[:, 5, 0], out[:, 5, 1], out[:, 5, 2] = t, p, _mod2pi(be - al - t + p)
-            out[np.abs(c) > 1 + 1e-9, 5] = np.nan
+            out[np.abs(c) > 1 + 8 * eps * (1 + d2), 5] = np.nan
         return out
 
     _KINDS = np.array([[{"L": 1, "S": 0, "R": -1}[c] for c in w] for w in WORDS], np.int8)
