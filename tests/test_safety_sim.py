@@ -182,6 +182,20 @@ def test_velocity_tuning_never_walks_into_equipment_nor_waits_needlessly(delay, 
         assert walk.arrival - w.birth == len(wpath) - 1
 
 
+def test_caught_walk_keeps_the_start_at_t0():
+    """The path-time search starts the worker on path[0] at t0, as the walk did: a slab over
+    samples 0..9 at step 10 needs the worker at sample 10 by then, so at full speed from t0."""
+    site, wpath = crossing_site(16, 19.5, 4.0)  # the truck catches the walk at step 21
+    site.add(Track("slab", Shape(2.0, 10.0), "equipment", "A"))
+    site.commit("slab", 10, [np.array([4.0, 0.0, math.pi / 2])])
+    site.leave("slab", 11)
+    clear = clearances(site, "w", wpath, 0, 16 + 10 + 2 * len(wpath) + 2) >= site.margin
+    assert algorithm10_walk(clear) is None
+    walk = velocity_tuning(site, 0, "w", wpath)
+    assert walk.arrival == earliest_arrival(clear) == 34
+    assert site.tracks["w"].birth == 0
+
+
 def test_clear_way_no_wait():
     site = Site()
     site.add(Track("w", WORKER, "worker", "A"))

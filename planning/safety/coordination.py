@@ -299,7 +299,9 @@ def velocity_tuning(site: Site, t0: int, body: str, path: np.ndarray, max_steps:
         idx.append(a)
         g += 1
     if idx is None:
-        plan = _astar(site, t0, [Request(body, path, entering=True)], 200_000, max_steps, allow_back=True)
+        # the search starts where the walk started: on path[0] at t0 when that was clear
+        entering = not free(0)[0]
+        plan = _astar(site, t0, [Request(body, path, entering=entering)], 200_000, max_steps, allow_back=True)
         if plan is None:
             return Walk(None, 0, ())
         idx = plan[0]
