@@ -1,11 +1,15 @@
-"""`sightlink-gs fleet status|goto`: watch the fleet and send signed relocation orders over Zenoh.
+"""`sightlink-gs fleet status|goto|keys`: watch the fleet, send signed orders, make rover keys.
 
-    sightlink-gs fleet status --connect tcp/10.0.0.5:7447 --key-file fleet.key --fleet demo --once
+    sightlink-gs fleet status --connect tcp/10.0.0.5:7447 --key-file master.key --fleet demo --once
     sightlink-gs fleet goto 3 40,12.5 --config gs.toml --json
+    sightlink-gs fleet keys 3 --key-file master.key --out /media/rover3/
 
-Connection settings come from `--config` (a TOML file: `fleet`, `key_file` or `key_hex`,
-`sender`, and a `[zenoh]` table with `mode`, `listen`, `connect`, as in the rover's file),
-overridden by flags. The order flow itself is `comms.fleet.FleetClient`.
+The ground station holds the fleet master key (`--key-file`); `keys` derives what rover N
+holds, the fleet key and its own order key (`comms.auth`), into `fleet.key` and `order.key`
+(mode 0600; existing files are never overwritten). Connection settings come from `--config`
+(a TOML file: `fleet`, `key_file` or `key_hex`, `sender`, and a `[zenoh]` table with `mode`,
+`listen`, `connect` and optionally `tls_ca_file`, `tls_cert_file`, `tls_key_file`, as in the
+rover's file), overridden by flags. The order flow itself is `comms.fleet.FleetClient`.
 """
 
 from __future__ import annotations
@@ -21,12 +25,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from comms.auth import parse_key
+from comms.auth import fleet_key, load_key, order_key, parse_key, write_key
 from comms.codec import MAX_PARTS, WAYPOINTS_PER_PART
 from comms.fleet import GROUND_STATION_ID, OrderOutcome, fleet_client, state_json
 from comms.messages import Link, VehicleState
 from comms.transport import FleetKeys
-from comms.zenoh_transport import ZenohSettings, endpoints
+from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
 from groundstation.args import count, floats, positive
 from planning import inputs
 from planning.errors import SightlinkError
@@ -54,7 +58,7 @@ def register(subparsers) -> None:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", help="ground-station TOML file (fleet, key_file, sender, [zenoh])")
     common.add_argument("--fleet", help="fleet name (key expressions sightlink/@v1/<fleet>/...)")
-    common.add_argument("--key-file", help="fleet key file (hex)")
+    common.add_argument("--key-file", help="fleet master key file (hex, mode 0600)")
     common.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable, or comma-separated)")
     common.add_argument("--listen", action="append", metavar="ENDPOINT", help="zenoh endpoint to listen on")
@@ -65,6 +69,10 @@ def register(subparsers) -> None:
     when = st.add_mutually_exclusive_group()
     when.add_argument("--once", action="store_true", help="listen 2 s, print one table, exit")
     when.add_argument("--duration", type=seconds, metavar="S", help="listen S seconds, print one table, exit")
+    st.add_argument("--via-service", action="store_true",
+                    help="ask the ground-station service (sightlink-gs serve) for its picture instead of listening")
+    st.add_argument("--station", type=count(0xFF00, 0xFFFE), default=GROUND_STATION_ID,
+                    help="the service's station id (65280)")
     st.set_defaults(handler=_status)
 
     go = sub.add_parser("goto", parents=[common], help="send VEHICLE a signed order through waypoints X,Y ...",
@@ -78,6 +86,14 @@ def register(subparsers) -> None:
     go.add_argument("--timeout", type=seconds, default=300.0, metavar="S", help="wait S s for arrival (300)")
     go.add_argument("--no-wait", action="store_true", help="return once the vehicle has accepted the order")
     go.set_defaults(handler=_goto)
+
+    ks = sub.add_parser("keys", help="write the fleet key and vehicle N's order key, derived from the master key",
+                        description="Derive what rover VEHICLE holds from the fleet master key: fleet.key "
+                                    "and order.key in --out (mode 0600, never overwritten).")
+    ks.add_argument("vehicle", type=int, help="vehicle id")
+    ks.add_argument("--key-file", required=True, help="fleet master key file (hex, mode 0600)")
+    ks.add_argument("--out", required=True, help="directory to write fleet.key and order.key into")
+    ks.set_defaults(handler=_keys)
 
 
 def seconds(text: str) -> float:
@@ -150,20 +166,9 @@ def _can_bind(endpoint: str, where: str) -> None:
 
 
 def read_key(path: str | os.PathLike) -> bytes:
-    """A hex fleet key file, read through planning.inputs (a regular file of at most 4 kB)."""
-    try:
-        text = inputs.read_text(path, what="fleet key file", max_bytes=4096)
-    except SightlinkError as exc:
-        raise SightlinkError(f"cannot read the {exc}") from None
-    key = parse_key(text, str(path))
-    try:
-        if os.stat(path).st_mode & 0o077:
-            import logging
-
-            logging.getLogger(__name__).warning("fleet key file %s is readable by others; chmod 600 it", path)
-    except OSError:
-        pass
-    return key
+    """The fleet master key file: hex, read through planning.inputs; refused when group or
+    others may read it (`comms.auth.load_key`)."""
+    return load_key(path, "fleet master key file")
 
 
 def connection(args: argparse.Namespace) -> Connection:
@@ -180,8 +185,10 @@ def connection(args: argparse.Namespace) -> Connection:
         if unknown:
             raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))[:200]}")
     zconf = conf.get("zenoh", {})
-    if not isinstance(zconf, dict) or set(zconf) - {"mode", "listen", "connect"}:
-        raise SightlinkError(f"{where}: [zenoh] takes mode, listen and connect")
+    tls_keys = ("tls_ca_file", "tls_cert_file", "tls_key_file")
+    if not isinstance(zconf, dict) or set(zconf) - {"mode", "listen", "connect", *tls_keys}:
+        raise SightlinkError(f"{where}: [zenoh] takes mode, listen, connect, tls_ca_file, tls_cert_file "
+                             f"and tls_key_file")
     if "mode" in zconf and zconf["mode"] not in ("peer", "client"):
         raise SightlinkError(f"{where}: zenoh mode must be 'peer' or 'client'")
     for key_name, kind in (("fleet", str), ("key_file", str), ("key_hex", str), ("sender", int)):
@@ -208,7 +215,15 @@ def connection(args: argparse.Namespace) -> Connection:
         key = parse_key(os.environ["SIGHTLINK_FLEET_KEY"], "SIGHTLINK_FLEET_KEY")
     else:
         raise SightlinkError("no fleet key: pass --key-file, set key_file in --config, or SIGHTLINK_FLEET_KEY")
-    settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"))
+    tls = None
+    if any(k in zconf for k in tls_keys):
+        if not all(k in zconf for k in tls_keys):
+            raise SightlinkError(f"{where}: [zenoh] tls_ca_file, tls_cert_file and tls_key_file go together")
+        if not all(isinstance(zconf[k], str) for k in tls_keys):
+            raise SightlinkError(f"{where}: zenoh TLS files must be paths (text)")
+        tls = TlsSettings(*(str(Path(zconf[k]) if Path(zconf[k]).is_absolute() else base / zconf[k])
+                            for k in tls_keys))
+    settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"), tls=tls)
     sender = args.sender if args.sender is not None else conf.get("sender", GROUND_STATION_ID)
     if not isinstance(sender, int) or not 0 <= sender <= 0xFFFF:
         raise SightlinkError(f"sender id must be in 0..65535, got {sender!r}")
@@ -218,6 +233,9 @@ def connection(args: argparse.Namespace) -> Connection:
 # --------------------------------------------------------------------------- status
 def _status(args: argparse.Namespace) -> int:
     conn = connection(args)
+    if args.via_service:
+        from groundstation.serve import print_status
+        return print_status(conn, args.station, args.json)
     duration = 2.0 if args.once else args.duration
     # Ctrl-C, the way out of the live table, ends it as it ends every command: exit 130
     return asyncio.run(_watch(conn, duration, args.json))
@@ -251,16 +269,21 @@ def _print_states(heard: dict[int, tuple[VehicleState, float]], as_json: bool, c
         print(json.dumps({"fleet": conn.fleet, "vehicles": vehicles}))
         return
     print(f"fleet {conn.fleet}: {len(rows)} vehicle(s)")
-    header = f"{'id':>5} {'mode':<7} {'armed':<5} {'x':>9} {'y':>9} {'hdg':>6} {'batt':>5} " \
+    header = f"{'id':>5} {'mode':<7} {'armed':<5} {'x':>9} {'y':>9} {'yaw':>6} {'pos_age':>7} {'batt':>5} " \
              f"{'links':<18} {'order':>10} {'lost':>4} {'rej':>5} {'age':>5}"
     print(header)
+
+    def num(v: float | None, width: int, digits: int) -> str:
+        return f"{'-':>{width}}" if v is None else f"{v:>{width}.{digits}f}"
+
     for s, age in rows:
         links = ",".join(link.name.lower() for link in Link if link and link in s.links) or "-"
         batt = "-" if s.battery_pct is None else f"{s.battery_pct}%"
         order = str(s.order_id) if s.order_id else "-"
-        print(f"{s.vehicle_id:>5} {s.mode.name:<7} {'yes' if s.armed else 'no':<5} {s.x:>9.2f} {s.y:>9.2f} "
-              f"{s.heading:>6.1f} {batt:>5} {links:<18} {order:>10} {s.autopilot_link_losses:>4} "
-              f"{s.rejected:>5} {age:>5.1f}")
+        armed = "?" if s.armed is None else ("yes" if s.armed else "no")
+        print(f"{s.vehicle_id:>5} {s.mode.name:<7} {armed:<5} {num(s.x, 9, 2)} {num(s.y, 9, 2)} "
+              f"{num(s.yaw_deg, 6, 1)} {num(s.position_age_s, 7, 1)} {batt:>5} {links:<18} {order:>10} "
+              f"{s.autopilot_link_losses:>4} {s.rejected:>5} {age:>5.1f}")
 
 
 # --------------------------------------------------------------------------- goto
@@ -286,6 +309,28 @@ async def _send(conn: Connection, args: argparse.Namespace) -> OrderOutcome:
                                        arrive_timeout=args.timeout, on_progress=on_progress)
 
 
+# --------------------------------------------------------------------------- keys
+def _keys(args: argparse.Namespace) -> int:
+    if not 1 <= args.vehicle <= 0xFEFF:
+        raise SightlinkError(f"vehicle id must be in 1..65279, got {args.vehicle}")
+    master = load_key(args.key_file, "fleet master key file")
+    out = Path(args.out)
+    if not out.is_dir():
+        raise SightlinkError(f"--out {out}: not a directory")
+    targets = [(out / "fleet.key", fleet_key(master)), (out / "order.key", order_key(master, args.vehicle))]
+    for path, _ in targets:
+        if path.exists():
+            raise SightlinkError(f"{path} exists; remove it first (keys are never overwritten)")
+    for path, key in targets:
+        try:
+            write_key(path, key)
+        except OSError as exc:
+            raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
+    print(f"vehicle {args.vehicle}: wrote {targets[0][0]} and {targets[1][0]} (mode 0600); in its rover.toml "
+          f"set fleet_key_file and order_key_file")
+    return 0
+
+
 def describe(o: OrderOutcome) -> str:
     """One line for an outcome."""
     head = f"vehicle {o.vehicle_id} order {o.order_id}: {o.status}"
@@ -295,5 +340,5 @@ def describe(o: OrderOutcome) -> str:
         return f"{head} by the vehicle ({o.reason}; check the fleet key and clocks)"
     if o.status == "no_reply":
         return f"{head} (nobody answered on the vehicle's order key within the timeout)"
-    where = f" at ({o.state.x:.2f}, {o.state.y:.2f})" if o.state is not None else ""
+    where = f" at ({o.state.x:.2f}, {o.state.y:.2f})" if o.state is not None and o.state.x is not None else ""
     return f"{head}{where}, {o.reached}/{o.total} waypoints, {o.elapsed_s:.1f} s"

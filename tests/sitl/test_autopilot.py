@@ -117,12 +117,14 @@ def test_heartbeat_telemetry_and_clean_sigterm(sims):
     sim = sims("--heading", "90", "--battery", "80")
     with connect(sim.address) as ap:
         s = ap.wait_connected(5)
-        assert s.system_id == 1 and s.mode == Mode.HOLD and not s.armed
+        assert s.system_id == 1 and s.mode in (Mode.INITIALISING, Mode.MANUAL) and not s.armed
+        s = ap.wait(lambda s: s.mode == Mode.MANUAL, 5, "the end of the boot")  # ArduPilot's INITIAL_MODE
         s = ap.wait(lambda s: s.has_position and s.battery_remaining is not None
-                    and s.heading is not None, 5)
+                    and s.yaw_deg is not None, 5)
         assert haversine(s.lat, s.lon, HOME[0], HOME[1]) < 0.05
         assert abs(s.x) < 0.05 and abs(s.y) < 0.05
-        assert s.heading == pytest.approx(90.0, abs=0.5)
+        # compass 90 (east) is ENU yaw 0: converted at the MAVLink edge
+        assert min(s.yaw_deg, 360 - s.yaw_deg) == pytest.approx(0.0, abs=0.5)
         assert 79 <= s.battery_remaining <= 80
         assert 10.5 < s.battery_voltage < 12.6
         first = s.last_heartbeat
@@ -154,7 +156,7 @@ def test_mode_changes_and_arming(sims):
 def test_rejected_commands_raise_typed_errors(sims):
     sim = sims()
     with connect(sim.address) as ap:
-        ap.wait_connected(5)
+        ap.wait(lambda s: s.mode == Mode.MANUAL, 5, "the end of the boot")
         with pytest.raises(CommandRejected) as info:
             ap.set_mode(Mode.AUTO)  # no mission on board
         assert (info.value.command, info.value.result) == (mav.MAV_CMD_DO_SET_MODE,
@@ -166,19 +168,19 @@ def test_rejected_commands_raise_typed_errors(sims):
             ap.command_long(mav.MAV_CMD_DO_SET_SERVO, 1, 1500)
         assert info.value.result == mav.MAV_RESULT_UNSUPPORTED
         assert info.value.command_name == "MAV_CMD_DO_SET_SERVO"
-        assert ap.state.mode == Mode.HOLD  # nothing changed
+        assert ap.state.mode == Mode.MANUAL  # nothing changed
 
 
 def test_guided_goto_reaches_target(sims):
-    sim = sims()
+    sim = sims("--wp-radius", "0.5")  # GUIDED stops within WP_RADIUS and says so
     target = offset(HOME[0], HOME[1], east=-35.0, north=20.0)
     with connect(sim.address) as ap:
         ap.wait_position(5)
         ap.set_mode(Mode.GUIDED)
         ap.arm()
         ap.goto(*target)
-        s = ap.wait(lambda s: haversine(s.lat, s.lon, *target) < 1.0 and s.groundspeed < 0.05, 30,
-                    "arrival")
+        s = ap.wait(lambda s: s.reached_count > 0 and s.groundspeed < 0.05, 30, "arrival")
+        assert haversine(s.lat, s.lon, *target) < 1.0
         assert s.mode == Mode.GUIDED
         # the local frame (Origin.from_geo) agrees with the spherical reference
         assert math.hypot(s.x + 35.0, s.y - 20.0) < 1.05
@@ -246,7 +248,7 @@ def test_mission_upload_without_retries_fails_on_lossy_link(sims):
 
 
 def test_udp_link(sims):
-    sim = sims(listen=("udp:127.0.0.1:0",))
+    sim = sims("--wp-radius", "0.5", listen=("udp:127.0.0.1:0",))
     port = sim.address.rsplit(":", 1)[1]
     # the simulator only talks to UDP peers it has heard: our 1 Hz heartbeat opens the link
     with connect(f"udpout:127.0.0.1:{port}") as ap:
@@ -432,16 +434,16 @@ _from_vehicle = st.one_of(
 @given(msgs=st.lists(_from_vehicle, min_size=1, max_size=10), junk=st.binary(max_size=40))
 def test_autopilot_folds_arbitrary_vehicle_messages(msgs, junk):
     ap = Autopilot("tcp:127.0.0.1:9", origin=ORIGIN)  # never opened: fed by hand
-    ap._mav = mav.MAVLink(None)
-    ap._mav.robust_parsing = True
+    ap.link._mav = mav.MAVLink(None)
+    ap.link._mav.robust_parsing = True
     enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
     first = mav.MAVLink_heartbeat_message(10, 3, 0, 4, 3, 3)
-    ap._feed(first.pack(enc))
+    ap.link.feed(first.pack(enc))
     for msg in msgs:
-        ap._feed(junk + msg.pack(enc))
+        ap.link.feed(junk + msg.pack(enc))
     s = ap.state
     assert s.system_id == 1
-    for name in ("lat", "lon", "alt", "x", "y", "heading", "groundspeed", "battery_voltage"):
+    for name in ("lat", "lon", "alt", "x", "y", "yaw_deg", "groundspeed", "battery_voltage"):
         value = getattr(s, name)
         assert value is None or math.isfinite(value), name
     if s.lat is not None:
@@ -659,3 +661,169 @@ class TestArduPilotSITL:
         result = json.loads(out.stdout.strip().splitlines()[-1])
         assert haversine(result["lat"], result["lon"], *target) < 4.0
         assert result["mode"] == Mode.GUIDED
+
+
+# --------------------------------------------------------------------------- cancellable sends
+
+
+def test_a_cancelled_ticket_sends_nothing_more(sims):
+    # (#2) a start cut off by its timeout must not arm or send a target afterwards: arming is
+    # refused for a while, the ticket is cancelled during the retries, and no further
+    # COMMAND_LONG leaves the link (counted by the simulator's observer... and by our sends)
+    from rover.autopilot import Cancelled
+    sim = sims("--arm-delay", "1000")
+    with connect(sim.address) as ap:
+        ap.wait_position(5)
+        sent: list[str] = []
+        real_send = ap.link.send
+
+        def counting_send(method, *args, ticket=None):
+            real_send(method, *args, ticket=ticket)
+            if ticket is not None:
+                sent.append(method)
+
+        ap.link.send = counting_send
+        ticket = ap.ticket()
+        done = threading.Event()
+        errors: list[BaseException] = []
+
+        def start() -> None:
+            try:
+                ap.arm(retry_for=60, ticket=ticket)
+            except BaseException as exc:  # noqa: BLE001 - recorded for the assertion
+                errors.append(exc)
+            done.set()
+
+        threading.Thread(target=start, daemon=True).start()
+        ap.wait(lambda s: "Need Position" in s.status_text, 5)
+        ticket.cancel()
+        n = len(sent)
+        assert done.wait(3), "the arming retries did not stop"
+        assert isinstance(errors[0], Cancelled)
+        assert len(sent) == n
+        with pytest.raises(Cancelled):
+            ap.goto_xy(5.0, 5.0, ticket=ticket)
+        assert len(sent) == n and not ap.state.armed
+
+
+# --------------------------------------------------------------------------- parameters, fences, signing
+
+
+class ServingAutopilot(FakeAutopilot):
+    """A raw peer that answers parameter reads and takes fence uploads (ArduPilot's way)."""
+
+    def __init__(self, params: dict[str, float], signing_key: bytes | None = None):
+        self.params = dict(params)
+        self.fence: dict[int, object] = {}
+        self.fence_count = 0
+        self.key = signing_key
+        super().__init__(on_message=ServingAutopilot._answer)
+        if signing_key is not None:
+            self.enc.signing.secret_key = signing_key
+            self.enc.signing.sign_outgoing = True
+            self.enc.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+
+    def _serve(self):
+        if self.key is None:
+            return super()._serve()
+        # the same as FakeAutopilot, with a parser that accepts signed frames only
+        self.conn, _ = self.server.accept()
+        parser = mav.MAVLink(None)
+        parser.signing.secret_key = self.key
+        parser.robust_parsing = True
+        self.send(self.enc.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, 4, 3))
+        while True:
+            try:
+                data = self.conn.recv(4096)
+            except OSError:
+                return
+            if not data:
+                return
+            for msg in parser.parse_buffer(data) or []:
+                if msg.get_type() != "BAD_DATA":
+                    self.received.append(msg)
+                    self.on_message(self, msg)
+
+    def _answer(self, msg):
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_READ":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            if name in self.params:  # ArduPilot says nothing about a parameter it lacks
+                self.send(self.enc.param_value_encode(name.encode(), self.params[name], mav.MAV_PARAM_TYPE_REAL32,
+                                                      len(self.params), 0))
+        elif kind == "PARAM_SET":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            self.params[name] = msg.param_value
+            self.send(self.enc.param_value_encode(name.encode(), msg.param_value, mav.MAV_PARAM_TYPE_REAL32,
+                                                  len(self.params), 0))
+        elif kind == "MISSION_COUNT" and msg.mission_type == mav.MAV_MISSION_TYPE_FENCE:
+            self.fence_count, self.fence = msg.count, {}
+            self.send(self.enc.mission_request_int_encode(255, 190, 0, mav.MAV_MISSION_TYPE_FENCE))
+        elif kind == "MISSION_ITEM_INT" and msg.mission_type == mav.MAV_MISSION_TYPE_FENCE:
+            self.fence[msg.seq] = msg
+            if len(self.fence) < self.fence_count:
+                self.send(self.enc.mission_request_int_encode(255, 190, msg.seq + 1, mav.MAV_MISSION_TYPE_FENCE))
+            else:
+                self.send(self.enc.mission_ack_encode(255, 190, mav.MAV_MISSION_ACCEPTED, mav.MAV_MISSION_TYPE_FENCE))
+
+
+def test_parameter_protocol_reads_sets_and_reports_missing_ones():
+    fake = ServingAutopilot({"WP_RADIUS": 2.5, "WP_SPEED": 2.0, "FS_GCS_ENABLE": 0.0})
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, command_retries=1) as ap:
+            ap.wait_connected(5)
+            got = ap.params.get_many(["WP_RADIUS", "FS_GCS_ENABLE", "NO_SUCH_PARAM"])
+            assert got == {"WP_RADIUS": 2.5, "FS_GCS_ENABLE": 0.0, "NO_SUCH_PARAM": None}
+            ap.params.set("FS_GCS_ENABLE", 1)
+            assert fake.params["FS_GCS_ENABLE"] == 1.0 and ap.params.get("FS_GCS_ENABLE") == 1.0
+    finally:
+        fake.close()
+
+
+def test_world_uploads_as_a_polygon_fence():
+    from planning.world import load_world
+    world = load_world("field")
+    fake = ServingAutopilot({})
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", origin=world.origin, command_timeout=0.2) as ap:
+            ap.wait_connected(5)
+            n = ap.upload_fence_world(world, item_timeout=0.3)
+    finally:
+        fake.close()
+    items = [fake.fence[k] for k in sorted(fake.fence)]
+    assert n == len(items) == fake.fence_count
+    inclusion = [i for i in items if i.command == mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION]
+    exclusion = [i for i in items if i.command == mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION]
+    ring = list(world.boundary.exterior.coords)[:-1]
+    assert len(inclusion) == len(ring) and all(i.param1 == len(ring) for i in inclusion)
+    assert len(exclusion) == sum(len(o.exterior.coords) - 1 for o in world.obstacles)
+    back = [tuple(world.from_geo([(i.x / 1e7, i.y / 1e7)])[0]) for i in inclusion]
+    assert all(math.dist(a, b) < 0.05 for a, b in zip(back, ring))
+
+
+def test_mavlink2_signing_both_ways():
+    key = os.urandom(32)
+    fake = ServingAutopilot({"WP_RADIUS": 2.0}, signing_key=key)
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, signing_key=key) as ap:
+            ap.wait_connected(5)
+            assert ap.params.get("WP_RADIUS") == 2.0  # our signed request was accepted
+            # an unsigned frame claiming to be the autopilot is dropped
+            plain = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+            fake.conn.sendall(plain.heartbeat_encode(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                     1, 15, 3).pack(plain))
+            ap.wait(lambda s: ap.link.signature_rejects > 0, 3)
+            assert ap.state.mode == Mode.HOLD
+    finally:
+        fake.close()
+    assert fake.received and all(m.get_signed() for m in fake.received)
+    # without the key the peer hears nothing it accepts, and we accept nothing it sends
+    fake = ServingAutopilot({}, signing_key=key)
+    try:
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, signing_key=os.urandom(32)) as ap:
+            with pytest.raises(AutopilotTimeout):
+                ap.wait_connected(1.5)
+            assert ap.link.signature_rejects > 0
+    finally:
+        fake.close()
+    assert fake.received == []
