@@ -365,8 +365,11 @@ def _decode_state(body: bytes) -> VehicleState | Rejection:
     if n_vehicles + n_units > MAX_SEEN or not _all_finite(x, y) or 36000 <= yaw < 0xFFFF \
             or mode not in Mode._value2member_map_ or battery > 100 and battery != 255:
         return _bad("vehicle state: field out of range")
-    ids = struct.unpack_from(f"<{n_vehicles + n_units}H", body, _STATE.size)
     known = bool(flags & 0x40)
+    # one encoding per state: an unknown position is all zero bytes, armed needs its known bit
+    if not known and body[2:10] != bytes(8) or flags & 1 and not flags & 0x80:
+        return _bad("vehicle state: a field set that its flags call unknown")
+    ids = struct.unpack_from(f"<{n_vehicles + n_units}H", body, _STATE.size)
     return VehicleState(
         vehicle_id=vid, x=x if known else None, y=y if known else None,
         yaw_deg=None if yaw == 0xFFFF else yaw / 100.0, mode=Mode(mode),

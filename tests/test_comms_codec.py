@@ -216,3 +216,18 @@ def test_split_rejects_empty_and_huge_orders():
         split_order(RelocationOrder(1, 1, ((0.0, 0.0),) * (255 * WAYPOINTS_PER_PART + 1), 0))
     assert len(split_order(RelocationOrder(1, 1, ((0.0, 0.0),) * (255 * WAYPOINTS_PER_PART), 0))) == 255
 
+
+
+def test_a_state_that_sets_what_its_flags_call_unknown_is_rejected():
+    """Found by the mutation test: an armed bit without its known bit, or position bytes under
+    an unknown position, would decode to a state that encodes to other bytes."""
+    frame = bytearray(codec.encode(VehicleState(vehicle_id=0, x=None, y=None, yaw_deg=None, mode=Mode.MANUAL,
+                                                armed=None), 1, 0, 0))
+    flags_at = codec.HEADER_SIZE + 13
+    armed_bit = bytearray(frame)
+    armed_bit[flags_at] |= 1
+    assert isinstance(codec.decode(bytes(armed_bit)), Rejection)
+    stray_x = bytearray(frame)
+    stray_x[codec.HEADER_SIZE + 5] = 0x80  # x = -0.0 under an unknown position
+    assert isinstance(codec.decode(bytes(stray_x)), Rejection)
+    assert isinstance(codec.decode(bytes(frame)), Frame)
