@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega
 
 from backends import wait_ready_to_arm
 from comms.auth import Signer, fleet_key, order_key
@@ -579,12 +580,15 @@ def test_mavlink2_signing_between_daemon_and_autopilot(make_rig, backend):
     # from then on only signed traffic counts: a daemon with the key drives, one without cannot
     r = make_rig()
     key = os.urandom(32)
-    r.observer.link.send("setup_signing_send", 1, 0, list(key), int((time.time() - 1420070400) * 1e5))
-    r.observer.close()
-    r.observer = Autopilot(r.vehicle.observer_address, origin=FIELD.origin, link_timeout=2.0,
-                           source_system=OBSERVER_SYSID, signing_key=key)
-    r.observer.open()
-    r.observer.wait_position(20)
+    with r.observer.link.subscribe({"HEARTBEAT"}) as heartbeats:
+        r.observer.link.send("setup_signing_send", 1, 0, list(key), int((time.time() - 1420070400) * 1e5))
+        # the key is set once the autopilot signs what it sends; closing before it has read
+        # SETUP_SIGNING could reset the connection and lose the message unread
+        deadline = time.monotonic() + 10
+        while not heartbeats.get(timeout=max(0.01, deadline - time.monotonic())).get_header().incompat_flags \
+                & ardupilotmega.MAVLINK_IFLAG_SIGNED:
+            pass  # (this link has no key: it sees the signature block, it cannot check it)
+    r.observer.close()  # one TCP client per SITL port: the observer's port is free for the next one
     unsigned = Autopilot(r.vehicle.observer_address, origin=FIELD.origin, link_timeout=2.0, source_system=246,
                          command_timeout=0.3, command_retries=1)
     with unsigned:
@@ -594,6 +598,10 @@ def test_mavlink2_signing_between_daemon_and_autopilot(make_rig, backend):
             pytest.skip(f"the {backend} backend still obeys unsigned commands after SETUP_SIGNING")
         except AutopilotTimeout:
             pass  # dropped, as it should be
+    r.observer = Autopilot(r.vehicle.observer_address, origin=FIELD.origin, link_timeout=2.0,
+                           source_system=OBSERVER_SYSID, signing_key=key)
+    r.observer.open()
+    r.observer.wait_position(20)
     (r.tmp / "mavlink.key").write_text(key.hex())
     (r.tmp / "mavlink.key").chmod(0o600)
     r.write_config(autopilot_options={"signing_key_file": "mavlink.key"})
