@@ -19,6 +19,7 @@ import contextlib
 import json
 import math
 import os
+import queue
 import signal
 import socket
 import subprocess
@@ -166,6 +167,21 @@ class Rig:
     def position(self) -> tuple[float, float]:
         s = self.observer.wait_position(10)
         return s.x, s.y
+
+    def wait_ready_to_arm(self, timeout: float = 180.0) -> None:
+        """Wait until the vehicle would arm, as `backends.wait_ready_to_arm` judges it, on the
+        observer's own link: a SITL serial port takes one TCP client at a time."""
+        need, const = ardupilotmega.EKF_POS_HORIZ_ABS, ardupilotmega.EKF_CONST_POS_MODE
+        deadline = time.monotonic() + timeout
+        with self.observer.link.subscribe({"EKF_STATUS_REPORT"}) as reports:
+            while True:
+                try:
+                    flags = reports.get(timeout=max(0.01, deadline - time.monotonic())).flags
+                except queue.Empty:
+                    raise AssertionError(f"no position estimate within {timeout:.0f} s") from None
+                if flags & need and not flags & const:
+                    break
+        self.observer.wait_position(max(1.0, deadline - time.monotonic()))
 
     def at_rest(self, timeout: float = 30.0, mode: Mode | None = None):
         """Wait (on telemetry) until the vehicle has stopped (and is in `mode`)."""
@@ -376,7 +392,7 @@ def test_late_arming_cannot_drive_a_failed_order(make_rig, backend):
     assert outcome.status == "failed", (outcome, r.log()[-2000:])
     s = r.observer.wait(lambda s: s.mode == Mode.HOLD, 5)
     assert not s.armed
-    wait_ready_to_arm(r.vehicle.observer_address, timeout=180)  # arming would now succeed
+    r.wait_ready_to_arm()  # arming would now succeed
     with contextlib.suppress(AutopilotTimeout):
         r.observer.wait(lambda s: s.armed or s.mode != Mode.HOLD, 3.0)
     s = r.observer.state
@@ -465,7 +481,7 @@ def test_state_becomes_unknown_when_the_autopilot_goes_and_comes_back(rig):
     # an order now has no position to be checked from
     assert (rig.goto((15.0, 20.0)).reason) in ("autopilot_down", "no_position")
     rig.vehicle.restart()
-    wait_ready_to_arm(rig.vehicle.observer_address, timeout=180)
+    rig.wait_ready_to_arm()
     up = rig.wait_state(lambda s: s.x is not None and s.mode != Mode.UNKNOWN, 60, "the link back")
     assert up.autopilot_link_losses >= 1
     assert rig.goto((15.0, 20.0)).status == "arrived"
