@@ -341,11 +341,13 @@ def test_signing_ignores_unsigned_commands_once_a_key_is_set(vehicles, probes):
     assert gcs.wait_mode(HOLD, 10) is not None
     signed = gcs.recv("HEARTBEAT", 5, lambda m: m.type == mav.MAV_TYPE_GROUND_ROVER)
     assert signed._signed  # and it signs what it sends
-    # a wrong key is as good as none
+    # a wrong key is as good as none (on the observer's port, which the unsigned client
+    # leaves first: a SITL serial port takes one TCP client at a time)
+    eye.close()
     other = probes(vehicle.observer_address, system=254, beating=False)
     other.conn.setup_signing(os.urandom(32), sign_outgoing=True)
     other.set_mode(MANUAL)
-    assert eye.mode() == HOLD
+    assert gcs.mode() == HOLD
 
 
 # --------------------------------------------------------------------------- restart
