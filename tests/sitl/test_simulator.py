@@ -318,8 +318,13 @@ def test_gcs_failsafe_holds_when_heartbeats_stop(vehicles, probes):
     time.sleep(1.0)
     assert eye.mode() == GUIDED  # heartbeats keep it going
     gcs.beating = False
-    eye.recv("STATUSTEXT", 30, lambda m: "GCS Failsafe" in m.text)
-    assert "GCS Failsafe" in eye.texts, eye.texts
+    # "<check> Failsafe": ArduPilot Rover names the check that happened to run once
+    # FS_TIMEOUT had passed since the first failsafe bit was set (Rover/failsafe.cpp), and the
+    # RC check runs far more often than the 10 Hz GCS check: real SITL says "Radio Failsafe"
+    # here, the simulator "GCS Failsafe". Before the heartbeats stopped there was none.
+    assert not any(t.endswith(" Failsafe") for t in eye.texts), eye.texts
+    eye.recv("STATUSTEXT", 30, lambda m: m.text.endswith(" Failsafe"))
+    assert any(t.endswith(" Failsafe") for t in eye.texts), eye.texts
     assert eye.wait_mode(HOLD, 10) is not None
     wait_stopped(eye, 30)
 
