@@ -263,9 +263,27 @@ def param_or_skip(rig: Rig, name: str, backend: str) -> float:
     return value
 
 
+def settled(rig: Rig, timeout: float = 30.0, window_s: float = 2.0, steady_m: float = 0.02):
+    """At rest, and its position steady for `window_s`. After a stop real ArduPilot's
+    position keeps creeping by about a decimetre for a few seconds while the groundspeed
+    already reads under 5 cm/s; a baseline taken then would blame that on the code tested."""
+    deadline = time.monotonic() + timeout
+    ref = rig.at_rest(timeout)
+    while True:
+        with contextlib.suppress(AutopilotTimeout):
+            rig.observer.wait(lambda t: t.x is None or math.dist((ref.x, ref.y), (t.x, t.y)) >= steady_m,
+                              window_s)
+        now = rig.observer.state
+        if now.x is not None and math.dist((ref.x, ref.y), (now.x, now.y)) < steady_m:
+            return now
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the vehicle did not settle within {timeout:.0f} s")
+        ref = rig.at_rest(max(1.0, deadline - time.monotonic()))
+
+
 def refused_without_moving(rig: Rig, run):
     """Run `run()`; the vehicle must not move nor leave its mode, and nothing be armed."""
-    s0 = rig.at_rest()
+    s0 = settled(rig)
     before = (s0.x, s0.y)
     result = run()
     # nothing reached the autopilot: give a would-be start its chance, on telemetry
