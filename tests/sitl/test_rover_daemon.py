@@ -353,9 +353,11 @@ def test_multi_waypoint_order_in_parts(rig):
 
 def test_an_order_that_cannot_progress_stalls_and_holds(make_rig, backend):
     # a vehicle that barely moves (max speed near zero in the simulator; ArduPilot told to
-    # drive at 5 cm/s): the order ends STALLED, not never
+    # drive at 5 cm/s, its slowest WP_SPEED, AR_WPNAV_SPEED_MIN): the order ends STALLED, not
+    # never. The daemon's stall clock is wall time and the vehicle runs at SPEEDUP (5 for
+    # ArduPilot: 0.25 m/s of wall time), so progress must be 1 m in 2 s (0.5 m/s) to count.
     opts = {"max_speed": 0.01} if backend == "sim" else {"params": {"WP_SPEED": 0.05}}
-    r = make_rig(opts, stall_timeout_s=3.0, stall_progress_m=0.5)
+    r = make_rig(opts, stall_timeout_s=2.0, stall_progress_m=1.0)
     r.start_daemon()
     outcome = r.goto((10.0, 40.0), arrive_timeout=60)
     assert outcome.status == "stalled", outcome
