@@ -45,6 +45,7 @@ import asyncio
 import bisect
 import contextlib
 import csv
+import io
 import json
 import logging
 import math
@@ -70,6 +71,7 @@ from comms.xbee_transport import (
     TX_ROUTE_NOT_FOUND, TX_SUCCESS, Role, air_time, decode_air,
 )
 from planning.errors import SightlinkError
+from planning.inputs import read_text
 from planning.linkmodel import LinkModel, link_costs
 from planning.world import World, load_world
 
@@ -99,6 +101,10 @@ def api_frame(data: bytes) -> bytes:
 # ------------------------------------------------------------------ configuration
 
 
+#: a trace of a long mission at 0.5 s per row and member stays far below this
+MAX_TRACE_BYTES = 256 * 1024 * 1024
+
+
 @dataclass(frozen=True)
 class Trace:
     """Positions of fleet members over time, from rows (t, kind, id, x, y)."""
@@ -107,29 +113,28 @@ class Trace:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Trace":
+        """Read a trace file (regular file, UTF-8, at most MAX_TRACE_BYTES)."""
         rows: dict[Member, list[tuple[float, float, float]]] = {}
+        text = read_text(path, what="trace", max_bytes=MAX_TRACE_BYTES)
         try:
-            with open(path, newline="") as f:
-                for n, row in enumerate(csv.reader(f), 1):
-                    if not row or row[0].strip().startswith("#") or (n == 1 and row[0].strip() == "t"):
-                        continue
-                    if len(row) != 5:
-                        raise SightlinkError(f"{path}:{n}: expected t,kind,id,x,y, got {len(row)} fields")
-                    t, kind, ident, x, y = (c.strip() for c in row)
-                    if kind not in ("vehicle", "unit"):
-                        raise SightlinkError(f"{path}:{n}: kind must be vehicle or unit, got {kind!r}")
-                    try:
-                        values = float(t), float(x), float(y)
-                        member = (kind, int(ident))
-                    except ValueError:
-                        raise SightlinkError(f"{path}:{n}: t, x, y must be numbers and id a whole number") from None
-                    if not all(math.isfinite(v) for v in values):
-                        raise SightlinkError(f"{path}:{n}: t, x, y must be finite")
-                    rows.setdefault(member, []).append(values)
-        except OSError as exc:
-            raise SightlinkError(f"cannot read trace {path}: {exc.strerror}") from None
-        except UnicodeDecodeError:
-            raise SightlinkError(f"{path}: not a text file") from None
+            for n, row in enumerate(csv.reader(io.StringIO(text, newline="")), 1):
+                if not row or row[0].strip().startswith("#") or (n == 1 and row[0].strip() == "t"):
+                    continue
+                if len(row) != 5:
+                    raise SightlinkError(f"{path}:{n}: expected t,kind,id,x,y, got {len(row)} fields")
+                t, kind, ident, x, y = (c.strip() for c in row)
+                if kind not in ("vehicle", "unit"):
+                    raise SightlinkError(f"{path}:{n}: kind must be vehicle or unit, got {kind!r}")
+                try:
+                    values = float(t), float(x), float(y)
+                    member = (kind, int(ident))
+                except ValueError:
+                    raise SightlinkError(f"{path}:{n}: t, x, y must be numbers and id a whole number") from None
+                if not all(math.isfinite(v) for v in values):
+                    raise SightlinkError(f"{path}:{n}: t, x, y must be finite")
+                rows.setdefault(member, []).append(values)
+        except csv.Error as exc:
+            raise SightlinkError(f"{path}: not a CSV trace ({exc})") from None
         if not rows:
             raise SightlinkError(f"{path}: no trace rows")
         tracks = {}

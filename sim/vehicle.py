@@ -261,7 +261,7 @@ class RoverSim:
         """Open `tcp:127.0.0.1:PORT` or `udp:127.0.0.1:PORT` (port 0 = any); returns the bound address."""
         kind, _, rest = spec.partition(":")
         host, _, port_text = rest.rpartition(":")
-        if kind not in ("tcp", "udp") or not port_text.isdigit():
+        if kind not in ("tcp", "udp") or not port_text.isdigit() or int(port_text) > 65535:
             raise SightlinkError(f"--listen must be tcp:127.0.0.1:PORT or udp:127.0.0.1:PORT, got {spec!r}")
         try:
             loopback = ipaddress.ip_address(host).is_loopback

@@ -333,13 +333,6 @@ SUBPROCESS = [
 
 #: cases whose fix belongs to code this suite does not own yet; they run, and may fail
 PENDING = {
-    ("plan-path", "--seed"): "plan-path's --seed range",
-    ("plan-path", "1e308"): "plan-path's goal radius range",
-    ("plan-path", "100000000"): "plan-path's iteration limit",
-    ("vehicle", "99999"): "the simulator's listen endpoint check",
-    ("vehicle", "999.1.1.1"): "the simulator's listen endpoint check",
-    ("radio",): "the radio emulator's arguments",
-    ("--config",): "the rover's configuration reader",
 }
 
 

@@ -175,7 +175,7 @@ def test_the_radio_command_follows_a_trace_through_the_world(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--loss", "1.5"], "--loss"),
-    (["--trace", "/nonexistent.csv"], "cannot read trace"),
+    (["--trace", "/nonexistent.csv"], "no such file"),
     (["--at", "7=1,2"], "module 7 does not exist"),
     (["--at", "0=1,nan"], "must be finite"),
     (["--bind", "0=rover:1"], "--bind"),
