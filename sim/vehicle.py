@@ -9,9 +9,10 @@ Each simulation step is O(fence vertices); the daemon's tests all run on it.
 It copies ArduPilot Rover (4.8-dev, with SITL's rover.parm) where the product depends on it;
 the values and rules are ArduPilot's own (sim/ardupilot.py says where each comes from):
 - Boot: mode INITIALISING (16) for `--boot-time` simulated seconds, messages received
-  meanwhile handled after it, then INITIAL_MODE (MANUAL). Arming is refused with
-  "Arm: Need Position Estimate" until `--arm-delay` simulated seconds (the EKF's wait for
-  GPS), unless forced; EKF_STATUS_REPORT shows when the estimate is there.
+  meanwhile handled after it, then INITIAL_MODE (MANUAL). Arming in a mode that needs a
+  position (GUIDED, AUTO, RTL; not MANUAL or HOLD) is refused with "Arm: Need Position
+  Estimate" until `--arm-delay` simulated seconds (the EKF's wait for GPS), unless forced;
+  EKF_STATUS_REPORT shows when the estimate is there.
 - HEARTBEAT at 1 Hz (and at once after a mode or arming change). Streams per link at
   1 Hz until REQUEST_DATA_STREAM or MAV_CMD_SET_MESSAGE_INTERVAL asks otherwise:
   SYS_STATUS, MISSION_CURRENT, GPS_RAW_INT, FENCE_STATUS, GLOBAL_POSITION_INT, ATTITUDE,
@@ -85,6 +86,9 @@ mav = mavlink
 #: the modes this simulator flies; ArduPilot refuses the others as unsupported
 MODES = {m.value: m.name for m in (Mode.MANUAL, Mode.HOLD, Mode.AUTO, Mode.RTL, Mode.GUIDED)}
 MANUAL, HOLD, AUTO, RTL, GUIDED = Mode.MANUAL, Mode.HOLD, Mode.AUTO, Mode.RTL, Mode.GUIDED
+#: modes ArduPilot Rover arms in without a position estimate (Rover/mode.h, requires_position()
+#: false; AP_Arming_Rover::gps_checks skips the estimate for them)
+ARMS_WITHOUT_POSITION = frozenset({MANUAL, HOLD})
 INITIALISING = 16  # ArduPilot Rover's mode number while it boots; never settable
 #: unsigned messages ArduPilot still takes once signing is on (GCS_Signing.cpp accept_list)
 UNSIGNED_OK = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS, mavlink.MAVLINK_MSG_ID_RADIO})
@@ -643,7 +647,7 @@ class RoverSim:
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             force = _whole(msg.param2) == FORCE_ARM_MAGIC
             if msg.param1 == 1.0:
-                if not force and not self._estimate():
+                if not force and self.mode not in ARMS_WITHOUT_POSITION and not self._estimate():
                     self._text(client, mav.MAV_SEVERITY_CRITICAL, "Arm: Need Position Estimate")
                     return mav.MAV_RESULT_FAILED
                 self.armed = True

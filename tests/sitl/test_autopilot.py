@@ -138,7 +138,8 @@ def test_mode_changes_and_arming(sims):
     sim = sims("--arm-delay", "4")  # 4 simulated seconds = 0.5 s at speed-up 8
     with connect(sim.address) as ap:
         ap.wait_connected(5)
-        for mode in (Mode.GUIDED, Mode.MANUAL, Mode.RTL, Mode.HOLD):
+        # end in GUIDED: a mode that needs a position, so arming waits for the estimate
+        for mode in (Mode.MANUAL, Mode.RTL, Mode.HOLD, Mode.GUIDED):
             ap.set_mode(mode)
             assert ap.state.mode == mode
         with pytest.raises(CommandRejected) as info:
@@ -674,6 +675,7 @@ def test_a_cancelled_ticket_sends_nothing_more(sims):
     sim = sims("--arm-delay", "1000")
     with connect(sim.address) as ap:
         ap.wait_position(5)
+        ap.set_mode(Mode.GUIDED)  # a mode that needs a position: arming waits for the estimate
         sent: list[str] = []
         real_send = ap.link.send
 
@@ -805,7 +807,9 @@ def test_mavlink2_signing_both_ways():
     key = os.urandom(32)
     fake = ServingAutopilot({"WP_RADIUS": 2.0}, signing_key=key)
     try:
-        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, signing_key=key) as ap:
+        # the fake sends one heartbeat only: a long link timeout keeps a slow run from
+        # taking the link for lost (and the mode for unknown) before the checks below
+        with Autopilot(f"tcp:127.0.0.1:{fake.port}", command_timeout=0.2, signing_key=key, link_timeout=60) as ap:
             ap.wait_connected(5)
             assert ap.params.get("WP_RADIUS") == 2.0  # our signed request was accepted
             # an unsigned frame claiming to be the autopilot is dropped

@@ -195,13 +195,31 @@ def test_initialising_then_manual_and_arming_waits_for_the_estimate(backend, veh
         modes.append(gcs.mode())
     assert modes[0] == INITIALISING
     assert set(modes) == {INITIALISING, MANUAL}
-    ack = gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    assert ack.result != mav.MAV_RESULT_ACCEPTED
-    gcs.recv("STATUSTEXT", 3, lambda m: "Need Position Estimate" in m.text)
-    assert any("Need Position Estimate" in t for t in gcs.texts), gcs.texts
-    wait_ready_to_arm(vehicle.observer_address, timeout=180)
-    ack = gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    # Arming in GUIDED is tried until accepted, and every refusal names its reason in an
+    # "Arm: ..." text. Real ArduPilot (4.8-dev SITL, rover.parm, speed-up 5) refuses first
+    # for the sensors still settling (accels, gyros, battery) and was seen to accept arming
+    # in GUIDED with EKF flags 0xA7: constant-position mode, no absolute horizontal position.
+    # So the estimate is asserted on the simulator only, whose --arm-delay holds it back well
+    # past boot and refuses with "Need Position Estimate" meanwhile. (The daemon does not
+    # rely on either: it refuses orders while it has no position.)
+    assert gcs.set_mode(GUIDED).result == mav.MAV_RESULT_ACCEPTED
+    deadline = time.monotonic() + 180
+    refusals = 0
+    while True:
+        assert time.monotonic() < deadline, gcs.texts
+        ack = gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert ack is not None, gcs.texts
+        if ack.result == mav.MAV_RESULT_ACCEPTED:
+            break
+        refusals += 1
+        gcs.recv("STATUSTEXT", 1, lambda m: m.text.startswith("Arm"))
+    if refusals:
+        assert any(t.startswith("Arm") for t in gcs.texts), gcs.texts
+    if backend == "sim":
+        assert refusals and any("Need Position Estimate" in t for t in gcs.texts), gcs.texts
+        report = gcs.recv("EKF_STATUS_REPORT", 5)
+        assert report is not None and report.flags & mav.EKF_POS_HORIZ_ABS
+        assert not report.flags & mav.EKF_CONST_POS_MODE
 
 
 # --------------------------------------------------------------------------- streams
