@@ -230,13 +230,18 @@ class RoverDaemon:
         async for s in ap.telemetry():
             if s.connected:
                 break
-        try:  # the first position (and speed) comes shortly after the first heartbeat
+        try:  # armed and mode come with a HEARTBEAT, which other messages may precede
+            s = await ap.wait_async(lambda s: s.armed is not None and s.mode is not None or not s.connected,
+                                    self.config.autopilot.link_timeout_s)
+            # the first position (and speed) comes shortly after
             s = await ap.wait_async(lambda s: s.has_position or not s.connected, 2.0)
         except AutopilotError:
             s = ap.state
         moving = bool(s.armed) and (s.mode in (Mode.GUIDED, Mode.AUTO) or (s.groundspeed or 0.0) > MOVING_M_S)
-        if unfinished is not None or moving:
+        unknown = s.armed is None or s.mode is None  # holding a vehicle that stands still is harmless
+        if unfinished is not None or moving or unknown:
             why = (f"order {unfinished['order_id']} was under way when the daemon stopped" if unfinished
+                   else "the vehicle's arming and mode are not known yet" if unknown
                    else f"the vehicle is armed in {s.mode_name} without an order")
             log.warning("at start: %s; holding the vehicle", why)
             await self._apply([Hold(why)])
