@@ -81,6 +81,14 @@ class FleetKeys:
     def auction_news(self, vehicle: int | str = "*") -> str:
         return f"{self.prefix}/vehicle/{vehicle}/auction_news"
 
+    def auction(self, vehicle: int | str) -> str:
+        """Auction frames addressed to `vehicle` (bids, answers, forwarded awards)."""
+        return f"{self.prefix}/vehicle/{vehicle}/auction"
+
+    def repair(self, vehicle: int | str = "*") -> str:
+        """`vehicle`'s repair decisions as authenticated JSON (`comms.station`; too large for a radio frame)."""
+        return f"{self.prefix}/vehicle/{vehicle}/repair"
+
     def gs_status(self, station: int | str) -> str:
         return f"{self.prefix}/gs/{station}/status"
 

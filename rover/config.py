@@ -27,7 +27,9 @@ from typing import Any
 from comms.auth import fleet_key, load_key, order_key, parse_key
 from comms.service import check_table as _check_table
 from comms.service import strings as _strings
+from comms.protocol import Roster
 from comms.transport import FleetKeys
+from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
 from planning.errors import SightlinkError
 from planning.inputs import read_toml
@@ -70,13 +72,58 @@ class OrderConfig:
 
 
 @dataclass(frozen=True)
+class SensingConfig:
+    """How the rover knows what it sees (`rover.sensing`, `rover.detect`)."""
+
+    range_m: float | None = None      # line-of-sight range; None: unlimited
+    max_age_s: float = 3.0            # a peer's position older than this is not seen
+    period_s: float = 0.5             # how often the seen sets are worked out
+    camera: str | None = None         # cv2.VideoCapture source (a V4L2 device or a stream URL)
+    camera_file: str | None = None    # intrinsics in OpenCV's calibration YAML
+    marker_size_m: float = 0.30       # side of the units' ArUco markers
+    camera_fps: float = 5.0           # frames analysed per second
+    camera_range_m: float = 30.0      # marker detections beyond this are not trusted
+
+
+@dataclass(frozen=True)
+class ValidityConfig:
+    """The distributed validity protocol (`comms.validity`)."""
+
+    period_s: float = 2.0
+    min_gap_s: float = 0.5
+    budget_ms: int = 3000
+    retry_ms: int = 250
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Local recovery (`rover.recovery`): bids with a car-like path, the auction."""
+
+    enabled: bool = True
+    vehicle: str = "dubins"           # or "reeds_shepp" for a rover that may reverse
+    turning_radius_m: float = 2.0
+    plan_time_s: float = 1.0          # planning budget of one bid
+    iterations: int = 1500            # RRT* iterations of one bid at most
+    waypoint_spacing_m: float = 2.0   # the path is driven as waypoints this far apart
+    bid_ms: int = 1500
+    answer_ms: int = 1200
+    hold_off_s: float = 5.0
+
+
+@dataclass(frozen=True)
 class RoverConfig:
     vehicle_id: int
     fleet: str
     world: str
     fleet_key: bytes = field(repr=False)
     order_key: bytes = field(repr=False)
-    zenoh: ZenohSettings
+    zenoh: ZenohSettings | None
+    xbee: XBeeConfig | None = None
+    #: the vehicles and units in service ([roster]); None: no validity protocol, no recovery
+    roster: Roster | None = None
+    sensing: SensingConfig = SensingConfig()
+    validity: ValidityConfig = ValidityConfig()
+    recovery: RecoveryConfig = RecoveryConfig()
     autopilot: AutopilotConfig = AutopilotConfig()
     orders: OrderConfig = OrderConfig()
     state_rate_hz: float = 2.0
@@ -100,7 +147,16 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
                "hold_on_arrival": bool, "start_timeout_s": _NUM, "clearance_m": _NUM, "speed_m_s": _NUM,
                "deadline_factor": _NUM, "deadline_margin_s": _NUM, "stall_timeout_s": _NUM,
                "stall_progress_m": _NUM, "position_max_age_s": _NUM, "max_expiry_s": _NUM},
+    "roster": {"vehicles": list, "units": list},
+    "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": str, "camera_file": str,
+                "marker_size_m": _NUM, "camera_fps": _NUM, "camera_range_m": _NUM},
+    "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int},
+    "recovery": {"enabled": bool, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
+                 "iterations": int, "waypoint_spacing_m": _NUM, "bid_ms": int, "answer_ms": int,
+                 "hold_off_s": _NUM},
 }
+#: tables checked by their own loader (comms.xbee_transport.XBeeConfig.from_table)
+_OWN_TABLES = ("xbee",)
 
 
 def load_config(path: str | os.PathLike = DEFAULT_PATH) -> RoverConfig:
@@ -178,6 +234,11 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                               mode=zn.get("mode", "peer"), tls=tls)
     except SightlinkError as exc:
         raise fail("zenoh", str(exc)) from None
+    xbee = None
+    if "xbee" in data:
+        xbee = XBeeConfig.from_table(data["xbee"], source)
+        if "zenoh" not in data:
+            zenoh = None  # a radio-only rover
 
     def num(table: dict, section: str, name: str, default, *, zero: bool = False, hi: float | None = None):
         value = table.get(name, default)
@@ -252,17 +313,82 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         state_dir = str(path_of(state_dir, "state_directory"))
     else:
         state_dir = os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None  # systemd's StateDirectory=
+    roster = _roster(data.get("roster"), vehicle_id, fail)
+    sensing, validity, recovery = _live_tables(data, num, path_of, fail)
     return RoverConfig(vehicle_id=vehicle_id, fleet=top["fleet"], world=world, fleet_key=fleet, order_key=order,
-                       zenoh=zenoh, autopilot=autopilot, orders=orders, state_rate_hz=float(rate),
+                       zenoh=zenoh, xbee=xbee, roster=roster, sensing=sensing, validity=validity, recovery=recovery,
+                       autopilot=autopilot, orders=orders, state_rate_hz=float(rate),
                        window_s=float(window), state_directory=state_dir,
                        master_key_on_board=bool(master_given), source=source)
+
+
+def _roster(table: dict | None, me: int, fail) -> Roster | None:
+    if table is None:
+        return None
+    ids = {}
+    for name in ("vehicles", "units"):
+        values = table.get(name, [])
+        if not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 0xFEFF for v in values):
+            raise fail(f"roster.{name}", f"expected a list of ids in 1..{0xFEFF}, got {values!r}")
+        if len(set(values)) != len(values):
+            raise fail(f"roster.{name}", "ids must be unique")
+        ids[name] = values
+    if me not in ids["vehicles"]:
+        raise fail("roster.vehicles", f"must hold this rover's own vehicle_id {me}")
+    if set(ids["vehicles"]) & set(ids["units"]):
+        raise fail("roster.units", "an id cannot be a vehicle and a unit")
+    if len(ids["vehicles"]) + len(ids["units"]) > 8 * 20:
+        raise fail("roster", "at most 160 members fit the protocol's bitmaps")  # 20 bytes on the radio
+    return Roster(tuple(ids["vehicles"]), tuple(ids["units"]))
+
+
+def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, ValidityConfig, RecoveryConfig]:
+    sn, va, rc = (data.get(s, {}) for s in ("sensing", "validity", "recovery"))
+    S, V, R = SensingConfig, ValidityConfig, RecoveryConfig
+    range_m = num(sn, "sensing", "range_m", 1.0, hi=1e5) if "range_m" in sn else None
+    sensing = SensingConfig(
+        range_m=None if range_m is None else float(range_m),
+        max_age_s=float(num(sn, "sensing", "max_age_s", S.max_age_s, hi=600)),
+        period_s=float(num(sn, "sensing", "period_s", S.period_s, hi=60)),
+        camera=sn.get("camera"),
+        camera_file=str(path_of(sn["camera_file"], "sensing.camera_file")) if "camera_file" in sn else None,
+        marker_size_m=float(num(sn, "sensing", "marker_size_m", S.marker_size_m, hi=10)),
+        camera_fps=float(num(sn, "sensing", "camera_fps", S.camera_fps, hi=60)),
+        camera_range_m=float(num(sn, "sensing", "camera_range_m", S.camera_range_m, hi=1000)),
+    )
+    validity = ValidityConfig(
+        period_s=float(num(va, "validity", "period_s", V.period_s, hi=600)),
+        min_gap_s=float(num(va, "validity", "min_gap_s", V.min_gap_s, zero=True, hi=60)),
+        budget_ms=num(va, "validity", "budget_ms", V.budget_ms, hi=0xFFFF),
+        retry_ms=num(va, "validity", "retry_ms", V.retry_ms, hi=0xFFFF),
+    )
+    vehicle = rc.get("vehicle", R.vehicle)
+    if vehicle not in ("dubins", "reeds_shepp"):
+        raise fail("recovery.vehicle", f"must be 'dubins' or 'reeds_shepp', got {vehicle!r}")
+    recovery = RecoveryConfig(
+        enabled=rc.get("enabled", R.enabled), vehicle=vehicle,
+        turning_radius_m=float(num(rc, "recovery", "turning_radius_m", R.turning_radius_m, hi=100)),
+        plan_time_s=float(num(rc, "recovery", "plan_time_s", R.plan_time_s, hi=60)),
+        iterations=num(rc, "recovery", "iterations", R.iterations, hi=100_000),
+        waypoint_spacing_m=float(num(rc, "recovery", "waypoint_spacing_m", R.waypoint_spacing_m, hi=100)),
+        bid_ms=num(rc, "recovery", "bid_ms", R.bid_ms, hi=0xFFFF),
+        answer_ms=num(rc, "recovery", "answer_ms", R.answer_ms, hi=0xFFFF),
+        hold_off_s=float(num(rc, "recovery", "hold_off_s", R.hold_off_s, zero=True, hi=3600)),
+    )
+    if recovery.plan_time_s * 1000 >= recovery.bid_ms:
+        raise fail("recovery.plan_time_s", f"a bid must be planned within the bidding window "
+                                           f"(recovery.bid_ms = {recovery.bid_ms}), got {recovery.plan_time_s:g} s")
+    return sensing, validity, recovery
 
 
 def _check_schema(data: dict, fail) -> None:
     for key, value in data.items():
         if isinstance(value, dict):
+            if key in _OWN_TABLES:
+                continue
             if key not in _SCHEMA or key == "":
-                raise fail(f"[{key}]", f"unknown section (known: {', '.join(s for s in _SCHEMA if s)})")
+                known = [s for s in _SCHEMA if s] + list(_OWN_TABLES)
+                raise fail(f"[{key}]", f"unknown section (known: {', '.join(known)})")
             _check_table(value, _SCHEMA[key], f"{key}.", fail)
         else:
             _check_table({key: value}, _SCHEMA[""], "", fail)
@@ -273,11 +399,13 @@ def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_
                 state_rate_hz: float = 2.0, link_timeout_s: float | None = None,
                 state_directory: str | None = None, security: dict | None = None,
                 autopilot_options: dict | None = None, zenoh_options: dict | None = None,
-                **orders: Any) -> str:
+                tables: dict[str, dict] | None = None, zenoh: bool = True, **orders: Any) -> str:
     """A rover.toml for scripts that start daemons (the demo, tests); `orders` go to [orders].
 
     `key_file`/`key_hex` give the master key (bench mode); `security` adds or replaces keys
-    of [security]. The text is validated by parsing it back when it names no files.
+    of [security]; `tables` adds whole tables ({"roster": {...}, "xbee": {...}, ...});
+    `zenoh=False` leaves [zenoh] out (a radio-only rover, with an [xbee] table). The text is
+    validated by parsing it back when it names no files.
     """
     def value(v: Any) -> str:
         if isinstance(v, bool):
@@ -297,11 +425,15 @@ def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_
              f"state_rate_hz = {value(float(state_rate_hz))}",
              *([f"state_directory = {value(state_directory)}"] if state_directory else []),
              "", "[security]", *(f"{k} = {value(v)}" for k, v in sec.items() if v is not None),
-             "", "[autopilot]", *(f"{k} = {value(v)}" for k, v in ap.items()),
-             "", "[zenoh]", *(f"{k} = {value(v)}" for k, v in zn.items())]
+             "", "[autopilot]", *(f"{k} = {value(v)}" for k, v in ap.items())]
+    if zenoh:
+        lines += ["", "[zenoh]", *(f"{k} = {value(v)}" for k, v in zn.items())]
     if orders:
         lines += ["", "[orders]", *(f"{k} = {value(v)}" for k, v in orders.items())]
+    for name, table in (tables or {}).items():
+        lines += ["", f"[{name}]", *(f"{k} = {value(v)}" for k, v in table.items() if v is not None)]
     text = "\n".join(lines) + "\n"
-    if key_hex is not None and not security and not any(k.endswith("_file") for k in {**ap, **zn}):
+    if key_hex is not None and not security and not any(k.endswith("_file") for k in {**ap, **zn}) \
+            and not any(k.endswith("_file") for t in (tables or {}).values() for k in t):
         parse_config(tomllib.loads(text), source="config_text")
     return text
