@@ -52,12 +52,15 @@ the values and rules are ArduPilot's own (sim/ardupilot.py says where each comes
 It listens on 127.0.0.1 only: TCP (several clients at once; each reply goes to the client
 that asked, telemetry to all), optionally UDP (clients are learned from what they send), or
 TCP sockets inherited already listening (`--listen-fd`, so a test harness keeps the port
-across a restart). SIGTERM or SIGINT stops it cleanly with status 0.
+across a restart). With `--one-client` each TCP port serves one client at a time, as
+ArduPilot SITL's serial ports do: a second client is connected (the kernel completes its
+handshake) but neither heard nor answered until the first has left. SIGTERM or SIGINT stops it cleanly with status 0.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import ipaddress
 import json
@@ -180,6 +183,7 @@ class _Client:
         self.name = name
         self.sock = sock
         self.addr = addr  # UDP peer address; None for TCP
+        self.listener: socket.socket | None = None  # the TCP port it holds (--one-client)
         self.parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
         self.parser.robust_parsing = True
         self.last_seen = time.monotonic()
@@ -207,8 +211,10 @@ class RoverSim:
                  speedup: float = 1.0, params: VehicleParams = VehicleParams(),
                  sysid: int = 1, drop_rate: float = 0.0, seed: int = 0,
                  arm_delay: float = 0.0, battery: float = 100.0, boot_time: float = 0.0,
-                 param_values: dict[str, float] | None = None, state_path: str | None = None):
+                 param_values: dict[str, float] | None = None, state_path: str | None = None,
+                 one_client: bool = False):
         self.home = home
+        self.one_client = one_client
         self.origin = Origin(*home)  # the local frame is centred on home
         self.params = params
         self.speedup = speedup
@@ -314,7 +320,8 @@ class RoverSim:
             if client.addr is None:
                 self._drop_client(client)
         for _, sock in self.listeners:
-            self.sel.unregister(sock)
+            with contextlib.suppress(KeyError, ValueError):
+                self.sel.unregister(sock)  # (not watched while its one client is served)
             sock.close()
         self.listeners.clear()
         self.sel.close()
@@ -350,6 +357,11 @@ class RoverSim:
             conn.setblocking(False)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             client = _Client(f"tcp {addr[0]}:{addr[1]}", conn)
+            if self.one_client:
+                # ardurover accepts no one else on a serial port while it has a client
+                # (UARTDriver::_check_connection); the next waits in the listen backlog
+                self.sel.unregister(sock)
+                client.listener = sock
             self._apply_signing(client.parser)
             self.clients.append(client)
             self.sel.register(conn, selectors.EVENT_READ, ("tcpc", client))
@@ -392,6 +404,9 @@ class RoverSim:
             except (KeyError, ValueError):
                 pass
             client.sock.close()
+            if client.listener is not None and any(s is client.listener for _, s in self.listeners):
+                self.sel.register(client.listener, selectors.EVENT_READ, ("tcp", None))
+                client.listener = None
         if self._rx is not None and self._rx["client"] is client:
             self._rx = None
 
@@ -1102,6 +1117,9 @@ def register(subparsers) -> None:
                    help="endpoint to serve (repeatable; udp:127.0.0.1:PORT too; port 0 = any)")
     p.add_argument("--listen-fd", action="append", type=int, default=[], metavar="FD",
                    help="serve an inherited TCP socket already listening on loopback (repeatable)")
+    p.add_argument("--one-client", action="store_true",
+                   help="serve one client at a time on each TCP port, as ArduPilot SITL's serial "
+                        "ports (the next one waits, connected but unserved)")
     p.add_argument("--speedup", type=positive, default=1.0, help="simulated seconds per second")
     p.add_argument("--heading", type=float, default=0.0, help="initial heading, degrees from north")
     p.add_argument("--max-speed", type=positive, default=VehicleParams.max_speed, help="m/s")
@@ -1155,7 +1173,7 @@ def run_vehicle(args: argparse.Namespace) -> int:
     sim = RoverSim(home, heading=args.heading, speedup=args.speedup, params=params,
                    sysid=args.sysid, drop_rate=args.drop_rate, seed=args.seed,
                    arm_delay=args.arm_delay, battery=args.battery, boot_time=args.boot_time,
-                   param_values=values, state_path=args.state)
+                   param_values=values, state_path=args.state, one_client=args.one_client)
     try:
         for spec in args.listen:
             print(f"listening {sim.listen(spec)}", flush=True)

@@ -13,7 +13,8 @@ address. While the vehicle is down, connections to it are accepted and closed at
 close to "connection refused" as a held socket allows.
 
 Backends:
-- "sim": `python -m sim.cli vehicle --listen-fd ...` (sim/vehicle.py), always available.
+- "sim": `python -m sim.cli vehicle --listen-fd ... --one-client` (sim/vehicle.py), always
+  available; like ardurover's serial ports, each address serves one client at a time.
   Its `--state` file keeps parameters, signing key, fence and mission across `restart()`,
   as ArduPilot's storage does.
 - "ardupilot": an `ardurover` binary from ARDUPILOT_SITL_BIN with the defaults file
@@ -239,6 +240,7 @@ def start_vehicle(backend: str, *, home: tuple[float, float] = DEFAULT_HOME,
             for name, value in (params or {}).items():
                 argv += ["--param", f"{name}={value}"]
             sim_options.setdefault("arm_delay", 3.0)  # simulated seconds to a position estimate
+            sim_options.setdefault("one_client", True)  # as ardurover's serial ports
             argv += _options(sim_options)
             handle = VehicleHandle("sim", tuple(home), _address(socks[0]), _address(socks[1]),
                                    argv, socks, _tmp=tmp)
@@ -335,7 +337,9 @@ def _relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
     (GCS_Signing.cpp, meant for a USB cable). So the relay itself holds SERIAL0 (and
     discards what it says), and the handle's addresses are SERIAL1 and SERIAL2, telemetry
     ports like the one a companion computer uses. Each outside client gets its own
-    connection to its port; a serial port takes one client at a time, as on ardurover.
+    connection to its port, opened when it comes, so it hears the vehicle from then on. A
+    serial port serves one client at a time (UARTDriver::_check_connection): a second one
+    is connected but neither heard nor answered until the first leaves.
     """
     child = subprocess.Popen(sitl, stdout=subprocess.DEVNULL, stderr=sys.stderr)
     sel = selectors.DefaultSelector()
@@ -351,16 +355,15 @@ def _relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
                 return 1
             time.sleep(0.1)
     sel.register(console, selectors.EVENT_READ, ("drain", serial0))
-    outside = {}
-    # connect one link per port now and hand it to the first outside client
-    spare: dict[int, socket.socket] = {}
     for fd, port in pairs:
         listener = socket.socket(fileno=fd)
         listener.setblocking(False)
-        outside[listener] = port
+        # wait until ardurover listens on the port, then leave it: a link opened now and
+        # handed on later would give its client everything queued since boot (old
+        # heartbeats, positions and texts) before the present
         while True:
             try:
-                spare[port] = socket.create_connection(("127.0.0.1", port), timeout=1.0)
+                socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
                 break
             except OSError:
                 if child.poll() is not None or time.monotonic() > deadline:
@@ -398,13 +401,11 @@ def _relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
                     conn, _ = key.fileobj.accept()
                 except OSError:
                     continue
-                inner = spare.pop(port, None)
-                if inner is None:
-                    try:
-                        inner = socket.create_connection(("127.0.0.1", port), timeout=1.0)
-                    except OSError:
-                        conn.close()
-                        continue
+                try:
+                    inner = socket.create_connection(("127.0.0.1", port), timeout=1.0)
+                except OSError:
+                    conn.close()
+                    continue
                 for s in (conn, inner):
                     s.settimeout(5.0)  # a reader that stalls this long is gone
                     s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

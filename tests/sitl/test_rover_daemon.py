@@ -183,6 +183,15 @@ class Rig:
                     break
         self.observer.wait_position(max(1.0, deadline - time.monotonic()))
 
+    def seen(self, predicate, timeout: float, what: str):
+        """`observer.wait`, failing with what the observer, the daemon and the vehicle said."""
+        try:
+            return self.observer.wait(predicate, timeout, what)
+        except AutopilotTimeout:
+            raise AssertionError(f"no {what} within {timeout} s; observer {self.observer.state}\n"
+                                 f"daemon:\n{self.log()[-3000:]}\n"
+                                 f"vehicle:\n{self.vehicle.stderr()[-1500:]}") from None
+
     def at_rest(self, timeout: float = 30.0, mode: Mode | None = None):
         """Wait (on telemetry) until the vehicle has stopped (and is in `mode`)."""
         return self.observer.wait(lambda s: s.groundspeed is not None and s.groundspeed < 0.05
@@ -461,7 +470,7 @@ def test_kill_9_mid_drive_the_autopilot_holds_and_the_restarted_daemon_knows(mak
     r.start_daemon()
     outcome = r.goto((20.0, 90.0), wait=False)
     assert outcome.status == "accepted"
-    r.observer.wait(lambda s: s.mode == Mode.GUIDED and (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
+    r.seen(lambda s: s.mode == Mode.GUIDED and (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
     r.daemon.kill()
     r.daemon.wait()
     # the autopilot's GCS failsafe: the daemon's heartbeats stopped, so the vehicle holds
@@ -479,9 +488,9 @@ def test_a_vehicle_found_driving_without_an_order_is_held(make_rig):
     ob.set_mode(Mode.GUIDED)
     ob.arm(retry_for=30)
     ob.goto_xy(10.0, 90.0)
-    ob.wait(lambda s: (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
+    r.seen(lambda s: (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
     r.start_daemon()
-    s = ob.wait(lambda s: s.mode == Mode.HOLD, 15, "HOLD")
+    s = r.seen(lambda s: s.mode == Mode.HOLD, 15, "HOLD")
     assert s.y < 85.0
     assert "without an order" in r.log()
 
@@ -592,7 +601,7 @@ def test_fleet_status_table(rig):
 
 def test_sigterm_holds_the_vehicle(rig):
     assert rig.goto((20.0, 85.0), wait=False).status == "accepted"
-    rig.observer.wait(lambda s: s.mode == Mode.GUIDED and (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
+    rig.seen(lambda s: s.mode == Mode.GUIDED and (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
     rig.daemon.send_signal(signal.SIGTERM)
     assert rig.daemon.wait(15) == 0
     assert rig.observer.wait(lambda s: s.mode == Mode.HOLD, 5).mode == Mode.HOLD

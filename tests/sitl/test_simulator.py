@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import threading
 import time
 
@@ -371,6 +372,36 @@ def test_signing_ignores_unsigned_commands_once_a_key_is_set(vehicles, probes):
     other.conn.setup_signing(os.urandom(32), sign_outgoing=True)
     other.set_mode(MANUAL)
     assert gcs.mode() == HOLD
+
+
+# --------------------------------------------------------------------------- links
+def test_a_client_that_comes_late_hears_the_present(vehicles, probes):
+    # a client's first heartbeat is the vehicle as it is now, not one queued since boot
+    # (a rover daemon judges from it whether it found the vehicle driving)
+    vehicle = vehicles()
+    eye = observer(probes, vehicle)
+    assert eye.wait_mode(MANUAL, 60) is not None
+    assert eye.set_mode(HOLD).result == mav.MAV_RESULT_ACCEPTED
+    assert eye.wait_mode(HOLD, 10) is not None
+    late = probes(vehicle.address)
+    assert late.hb.custom_mode == HOLD
+    assert not any("calibration" in t or "Ready" in t for t in late.texts), late.texts
+
+
+def test_a_port_serves_one_client_at_a_time(vehicles, probes):
+    # as ardurover's serial ports: a second client is connected, but hears nothing until
+    # the first leaves
+    vehicle = vehicles()
+    first = probes(vehicle.address)
+    host, port = vehicle.address.split(":")[1:]
+    with socket.create_connection((host, int(port)), timeout=10) as second:
+        second.settimeout(2.0)
+        with pytest.raises(TimeoutError):
+            second.recv(1)
+        assert first.recv("HEARTBEAT", 5) is not None
+        first.close()
+        second.settimeout(10.0)
+        assert second.recv(1)
 
 
 # --------------------------------------------------------------------------- restart
