@@ -50,6 +50,8 @@ from dataclasses import dataclass, field
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEFAULT_HOME = (47.3977, 8.5456)
 BACKENDS = ("sim", "ardupilot")
+#: speed-up per backend for tests that do not ask: ArduPilot's EKF takes ~40 simulated seconds
+SPEEDUP = {"sim": 4.0, "ardupilot": 5.0}
 
 #: how long a vehicle may take to print its addresses / accept its first client
 START_TIMEOUT = 30.0

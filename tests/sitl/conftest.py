@@ -15,11 +15,8 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from backends import (BACKENDS, VehicleHandle, ardupilot_skip_reason,  # noqa: E402
+from backends import (BACKENDS, SPEEDUP, VehicleHandle, ardupilot_skip_reason,  # noqa: E402
                       start_vehicle, wait_ready_to_arm)
-
-#: speed-up per backend for tests that do not ask: ArduPilot's EKF takes ~40 simulated seconds
-SPEEDUP = {"sim": 4.0, "ardupilot": 5.0}
 
 
 @pytest.fixture(params=BACKENDS)

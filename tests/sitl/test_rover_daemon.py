@@ -31,7 +31,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega
 
-from backends import wait_ready_to_arm
+from backends import SPEEDUP, wait_ready_to_arm
 from comms.auth import Signer, fleet_key, order_key
 from comms.codec import Rejection, split_order
 from comms.fleet import FleetClient, fleet_client
@@ -465,12 +465,17 @@ def test_replayed_order_is_dropped_even_after_a_restart(rig):
 
 
 def test_kill_9_mid_drive_the_autopilot_holds_and_the_restarted_daemon_knows(make_rig, backend):
-    r = make_rig({"params": {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 2, "FS_ACTION": 2}})
+    # FS_GCS_TIMEOUT counts the autopilot's simulated seconds, the daemon beats once a wall
+    # second: at speed-up 5 a timeout of 2 fell between two heartbeats, and the failsafe held
+    # the vehicle mid-order ("Radio Failsafe", order aborted) before it was killed
+    fs_timeout = 2.0 * SPEEDUP[backend]  # two wall seconds: one heartbeat may be late
+    r = make_rig({"params": {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": fs_timeout, "FS_ACTION": 2}})
     param_or_skip(r, "FS_GCS_ENABLE", backend)
     r.start_daemon()
     outcome = r.goto((20.0, 90.0), wait=False)
     assert outcome.status == "accepted"
     r.seen(lambda s: s.mode == Mode.GUIDED and (s.groundspeed or 0) > 0.5, 20, "the vehicle to drive")
+    assert " Failsafe" not in r.log(), "the failsafe went off while the daemon was beating"
     r.daemon.kill()
     r.daemon.wait()
     # the autopilot's GCS failsafe: the daemon's heartbeats stopped, so the vehicle holds
