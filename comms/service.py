@@ -14,10 +14,12 @@ O(1) per notification; O(keys) per table.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import os
 import socket
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -62,6 +64,18 @@ class Notifier:
         except OSError as exc:
             log.warning("sd_notify to %r failed: %s", self._address, exc)
             return False
+
+    async def watchdog(self, alive: Callable[[], float], slack_s: float) -> None:
+        """Send WATCHDOG=1 every `watchdog_interval` while `alive()` (the monotonic time the
+        daemon's main loop last went round) is within two intervals plus `slack_s`: a stuck
+        daemon stops pinging and systemd restarts it. Returns at once without a watchdog."""
+        interval = self.watchdog_interval
+        if interval is None:
+            return
+        while True:
+            if time.monotonic() - alive() < 2 * interval + slack_s:
+                self.notify("WATCHDOG=1")
+            await asyncio.sleep(interval)
 
     def close(self) -> None:
         if self._sock is not None:

@@ -5,7 +5,8 @@ The protocol's messages are signed frames (`comms.auth`) published on the receiv
 frame travels: over Zenoh a key names its subscriber, over XBee the frame goes unicast to
 the module of vehicle <to> (`comms.xbee_transport`). Decisions are published as
 `ValidityReport`s on `vehicle/<initiator>/validity_report`, for the fleet and the ground
-station.
+station; `on_decision` hears this vehicle's own decisions, `on_report` the reports of the
+other initiators (local recovery acts on both).
 
 A vehicle initiates a round every `period_s`, and soon after what it sees changes (at most
 one round per `min_gap_s`, so a flickering detection does not flood the radio). Everything
@@ -41,6 +42,7 @@ class ValidityService:
     def __init__(self, node: ValidityNode, transport: Transport, keys: FleetKeys, signer: Signer,
                  verifier: Verifier, *, period_s: float = 2.0, min_gap_s: float = 0.5,
                  on_decision: Callable[[Decision], None] | None = None,
+                 on_report: Callable[[ValidityReport], None] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if period_s <= 0 or min_gap_s < 0:
             raise ValueError("period_s must be > 0 and min_gap_s >= 0")
@@ -48,6 +50,7 @@ class ValidityService:
         self.signer, self.verifier = signer, verifier
         self.period_s, self.min_gap_s = period_s, min_gap_s
         self.on_decision = on_decision
+        self.on_report = on_report
         self.clock = clock
         self.latest: Decision | None = None
         self.reports: dict[int, ValidityReport] = {}
@@ -119,6 +122,8 @@ class ValidityService:
             return
         if frame.sender == frame.message.initiator:  # only an initiator speaks for its round
             self.reports[frame.sender] = frame.message
+            if self.on_report is not None and frame.sender != self.node.me:
+                self.on_report(frame.message)
 
     async def _emit(self, outputs: list[Send | Decision]) -> None:
         for out in outputs:

@@ -22,7 +22,15 @@ One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the
   at `state_rate_hz`, honest about ages and about what it does not know;
 - drops are counted per reason and logged as a rate-limited summary (`rover.drops`).
 
-Later protocols plug in through `add_handler(key, handler)` (more request keys) and
+With a `[roster]` the rover takes part in the live network (`rover.network`): it hears the
+fleet's states and the units' beacons, works out what it sees (camera or geometry) every
+`sensing.period_s`, publishes it in its state, and runs the distributed validity protocol;
+with `recovery.enabled` also local recovery (`rover.recovery`): bids, the auction, and
+self-issued repair orders that go through the same order machine and checks as the ground
+station's. The transport is Zenoh, an XBee radio, or both at once
+(`comms.multi_transport.fleet_transport`).
+
+More protocols plug in through `add_handler(key, handler)` (more request keys) and
 `add_periodic(name, period, fn)` (more periodic tasks).
 
 The daemon is the autopilot's ground station: its heartbeats (system id
@@ -49,10 +57,14 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 from comms.auth import ReplayStore, Signer, Verifier, now_ms
-from comms.codec import PartsMismatch, Pending, Reassembler, Rejection
-from comms.messages import Link, Mode, OrderAck, OrderPart, OrderRefusal, RefusalReason, VehicleState
+from comms.codec import MAX_SEEN, PartsMismatch, Pending, Reassembler, Rejection
+from comms.messages import (
+    Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, RefusalReason, RelocationOrder, VehicleState,
+)
+from comms.multi_transport import fleet_transport, part
 from comms.service import Notifier
 from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
+from comms.xbee_transport import XBeeTransport
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
 from planning.world import World, load_world
@@ -118,6 +130,26 @@ class RoverDaemon:
         self._ticket: tuple[int, Ticket] | None = None
         self._transport_up = False
         self._alive = time.monotonic()
+        self._services: list[Callable[[], list[asyncio.Task]]] = []
+        self.live = self.recovery = None
+        if config.roster is not None:
+            self._add_live_network()
+
+    def _add_live_network(self) -> None:
+        """Sensing and the validity protocol, and local recovery on top ([roster] configured)."""
+        from rover.network import LiveNetwork
+
+        self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops)
+        self.add_periodic("sensing", self.config.sensing.period_s, self.live.sense)
+        self._services.append(self.live.start)
+        if self.config.recovery.enabled:
+            from rover.recovery import LocalRecovery
+
+            self.recovery = LocalRecovery(self.config, self.world, self.transport, self.live.picture, self._pose,
+                                          self._drive, lambda: self.machine.order_id != 0, self.drops)
+            self.live.service.on_decision = self.recovery.on_decision
+            self.live.service.on_report = self.recovery.on_decision
+            self._services.append(self.recovery.start)
 
     # -------------------------------------------------------------- extension points
     def add_handler(self, key: str, handler: Handler) -> None:
@@ -146,7 +178,11 @@ class RoverDaemon:
         for key, handler in self._handlers:
             self.transport.serve(key, handler)
         tasks = [asyncio.create_task(self._every(p, stop), name=p.name) for p in self._periodic]
-        tasks.append(asyncio.create_task(self._watchdog_loop(stop), name="watchdog"))
+        for start in self._services:
+            tasks += start()
+        # pings only while the state task keeps running: a stuck daemon gets restarted
+        tasks.append(asyncio.create_task(self.notifier.watchdog(lambda: self._alive, 2.0 / self.config.state_rate_hz),
+                                         name="watchdog"))
         self.notifier.notify("READY=1", f"STATUS=vehicle {self.me} in fleet {self.config.fleet}")
         log.info("vehicle %d ready (fleet %s, world %s)", self.me, self.config.fleet, self.world.name)
         try:
@@ -184,10 +220,13 @@ class RoverDaemon:
             effects.append(Hold("the daemon is stopping"))  # whatever the vehicle was doing
         await self._apply(effects)
         await self._drain(6.0)
+        for service in (self.recovery, self.live):
+            if service is not None:
+                service.close()
         try:
             await self.transport.close()
         except Exception:  # noqa: BLE001 - closing must not stop the autopilot from closing
-            log.exception("closing zenoh failed")
+            log.exception("closing the transport failed")
         await asyncio.to_thread(self.autopilot.close)
 
     async def _drain(self, timeout: float) -> None:
@@ -207,16 +246,6 @@ class RoverDaemon:
             except Exception:  # noqa: BLE001 - a periodic task's bug must not end the daemon
                 log.exception("periodic task %s failed", p.name)
             await asyncio.sleep(max(0.0, p.period - (time.monotonic() - now)))
-
-    async def _watchdog_loop(self, stop: asyncio.Event) -> None:
-        interval = self.notifier.watchdog_interval
-        if interval is None:
-            return
-        while not stop.is_set():
-            # ping only while the state task keeps running: a stuck daemon gets restarted
-            if time.monotonic() - self._alive < 2 * interval + 2.0 / self.config.state_rate_hz:
-                self.notifier.notify("WATCHDOG=1")
-            await asyncio.sleep(interval)
 
     # -------------------------------------------------------------- the autopilot side
     async def _telemetry_loop(self, stop: asyncio.Event) -> None:
@@ -278,6 +307,8 @@ class RoverDaemon:
                     self._ticket = None
             elif isinstance(e, Publish):
                 await self._publish(self.keys.progress(self.me), self.order_signer.seal(e.message))
+                if self.recovery is not None and isinstance(e.message, OrderProgress):
+                    self.recovery.progress(e.message)
             else:
                 if isinstance(e, Start):
                     self._ticket = (e.order_id, self.autopilot.ticket())
@@ -354,8 +385,13 @@ class RoverDaemon:
             links |= Link.AUTOPILOT
         if s.connected and s.has_position:
             links |= Link.GPS
-        if self._transport_up and self.transport.connected():
-            links |= Link.ZENOH
+        if self._transport_up:
+            for kind, bit in ((ZenohTransport, Link.ZENOH), (XBeeTransport, Link.XBEE)):
+                t = part(self.transport, kind)
+                if t is not None and t.connected():
+                    links |= bit
+        if self.live is not None and self.live.camera_up:
+            links |= Link.CAMERA
         battery = s.battery_remaining if s.battery_remaining is not None and 0 <= s.battery_remaining <= 100 else None
         voltage = s.battery_voltage if s.battery_voltage is not None and 0 <= s.battery_voltage < 655 else None
         known = s.connected and s.x is not None and s.y is not None
@@ -366,8 +402,38 @@ class RoverDaemon:
             armed=s.armed if s.connected else None, position_age_s=s.position_age(now) if known else None,
             heartbeat_age_s=s.heartbeat_age(now), battery_pct=battery, voltage=voltage,
             links=links, order_id=self.machine.order_id, autopilot_link_losses=s.link_losses,
-            rejected=min(self.drops.total, 0xFFFF),
+            rejected=min(self.drops.total, 0xFFFF), **self._seen_fields(),
         )
+
+    def _seen_fields(self) -> dict:
+        """What the rover sees, as far as a state frame carries it (MAX_SEEN ids, vehicles first)."""
+        if self.live is None:
+            return {}
+        seen = self.live.seen
+        vehicles = seen.vehicles[:MAX_SEEN]
+        return {"seen_vehicles": vehicles, "seen_units": seen.units[:MAX_SEEN - len(vehicles)]}
+
+    def _position(self) -> tuple[float, float] | None:
+        """The rover's own position when fresh (what sensing and bids start from)."""
+        p = self._pose()
+        return None if p is None else (p[0], p[1])
+
+    def _pose(self) -> tuple[float, float, float] | None:
+        """(x, y, yaw in radians, ENU) when the position is fresh, else None."""
+        s = self.autopilot.state
+        now = time.monotonic()
+        age = s.position_age(now)
+        if not s.connected or s.x is None or s.y is None or age is None \
+                or age > self.config.orders.position_max_age_s:
+            return None
+        yaw = s.yaw_deg if s.yaw_deg is not None and math.isfinite(s.yaw_deg) else 0.0
+        return (s.x, s.y, math.radians(yaw))
+
+    async def _drive(self, order: RelocationOrder) -> OrderAck | OrderRefusal:
+        """A self-issued order (local recovery): through the same machine and checks as any other."""
+        reply, effects = self.machine.order(order, self.me, time.monotonic(), now_ms())
+        await self._apply(effects)
+        return reply
 
     async def _publish_state(self, now: float) -> None:
         self._alive = now
@@ -431,7 +497,8 @@ async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
     autopilot = open_autopilot(config, world)
     notifier = Notifier()
     autopilot.open()
-    daemon = RoverDaemon(config, world, autopilot, ZenohTransport(config.zenoh), notifier)
+    transport = fleet_transport(config.fleet, zenoh=config.zenoh, xbee=config.xbee)
+    daemon = RoverDaemon(config, world, autopilot, transport, notifier)
     try:
         await daemon.run(stop)
     finally:

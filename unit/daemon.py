@@ -253,7 +253,9 @@ class UnitDaemon:
         reader = GpsdReader(self.config.gpsd.host, self.config.gpsd.port, min(period / 2, 0.5),
                             asyncio.get_running_loop(), self.state.observe, self.state.gps_lost)
         reader.start()
-        watchdog = asyncio.create_task(self._watchdog_loop(stop), name="watchdog")
+        # pings only while the beacon loop runs
+        watchdog = asyncio.create_task(self.notifier.watchdog(lambda: self._alive, 2.0 / self.config.beacon_rate_hz),
+                                       name="watchdog")
         self.notifier.notify("READY=1", f"STATUS=unit {self.config.unit_id} in fleet {self.config.fleet}")
         log.info("unit %d ready (fleet %s), %g beacons/s", self.config.unit_id, self.config.fleet,
                  self.config.beacon_rate_hz)
@@ -308,16 +310,6 @@ class UnitDaemon:
                     pass
                 delay = min(delay * 2, 10.0)
         return False
-
-    async def _watchdog_loop(self, stop: asyncio.Event) -> None:
-        interval = self.notifier.watchdog_interval
-        if interval is None:
-            return
-        while not stop.is_set():
-            # ping only while the beacon loop runs: a stuck daemon gets restarted
-            if time.monotonic() - self._alive < 2 * interval + 2.0 / self.config.beacon_rate_hz:
-                self.notifier.notify("WATCHDOG=1")
-            await asyncio.sleep(interval)
 
 
 # --------------------------------------------------------------------------- entry points

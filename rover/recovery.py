@@ -1,0 +1,316 @@
+"""Local recovery on the rover: when a unit strays out of sight, one rover drives to bring it back.
+
+Problem (dissertation §3.6, §3.8.2, Algorithm 5): a validity round reports units that no
+vehicle sees. Every rover that can help bids the cost of a car-like path into its exact goal
+region; one is picked by a short auction over the transport, and it drives that path, checked
+like any order. When no rover can help, the ground station is asked.
+
+`LocalRecovery` wires the pure pieces to the daemon:
+
+- validity decisions (this rover's own rounds and the reports heard from other initiators)
+  go through `comms.auction.disconnection` into the `comms.auction.AuctionNode`;
+- a `NeedBid` is answered by `planning.repair.repair_bid` in a worker thread, from the fleet's
+  picture (`rover.network.FleetPicture`: the vehicles heard within `sensing.max_age_s` — a
+  dead rover is no relay — and the last known position of every unit), bounded by
+  `recovery.plan_time_s` and the bidding deadline; a rover that is executing an order does
+  not bid;
+- a `Move` (this rover won) becomes a `RelocationOrder` of the path's poses thinned to
+  waypoints, handed to the daemon's order machine as if it had come signed from the ground
+  station (`drive`): refused if any leg is not clear in the world grown by
+  `orders.clearance_m`, with its deadline, stall and hold rules. The path is planned with
+  the clearance grown by the chord's sag (spacing² / 8 R), so thinning it to straight legs
+  cannot bring it closer to an obstacle than the order check allows;
+- auction frames are signed with the fleet key; those addressed to this rover arrive on
+  `vehicle/<me>/auction`, calls and awards on `vehicle/*/auction_news`;
+- every decision is published as authenticated JSON on `vehicle/<me>/repair`
+  (`comms.station.seal_json`; over Zenoh: too large for a radio frame) and logged: the
+  auctioneer's result (`kind` awarded, unconfirmed, ground_station or cancelled, with the
+  bids and the winner), and the winner's move (`kind` "move", with the path and, when the
+  drive ends, its `outcome`: arrived, failed, stalled, timed_out, blocked, aborted or
+  "refused: <reason>").
+
+Complexity: one `repair_bid` (a feasible region and a time-bounded RRT*) per event this rover
+hears; O(1) per auction frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import secrets
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
+from comms.auth import Signer, Verifier, now_ms
+from comms.codec import Rejection
+from comms.messages import (
+    AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, OrderProgress, OrderRefusal, ProgressStatus,
+    RelocationOrder, ValidityReport,
+)
+from comms.protocol import Decision
+from comms.station import seal_json
+from comms.transport import Closeable, FleetKeys, Transport, TransportError
+from planning.errors import SightlinkError
+from planning.repair import RepairBid, repair_bid
+from planning.world import World
+from rover.config import RoverConfig
+from rover.drops import Drops
+from rover.network import FleetPicture
+
+log = logging.getLogger(__name__)
+
+__all__ = ["LocalRecovery", "thin_path"]
+
+_AUCTION = (AuctionCall, AuctionBid, AuctionAward, AuctionAnswer)
+
+
+def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float, float]]:
+    """Waypoints along a sampled path: one every `spacing` metres of arc (more apart if `most`
+    waypoints would not cover it), always ending at the path's end; the start is left out."""
+    xy = np.asarray(poses, float)[:, :2]
+    if len(xy) < 2:
+        return []
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    length = arc[-1]
+    if length <= 0:
+        return []
+    step = max(spacing, length / max(1, most - 1))
+    marks = np.arange(step, length, step)
+    idx = np.searchsorted(arc, marks)
+    points = [tuple(map(float, xy[i])) for i in np.unique(idx)] + [tuple(map(float, xy[-1]))]
+    if len(points) >= 2 and math.dist(points[-2], points[-1]) < 0.25 * step:
+        points.pop(-2)  # no stub of a leg just before the end
+    return points[:most]
+
+
+@dataclass
+class _Move:
+    event: tuple[int, int]
+    unit: int
+    order_id: int
+    started: float
+    decision: dict
+
+
+class LocalRecovery:
+    """One rover's local recovery (see the module docstring).
+
+    `drive(order)` hands a self-issued order to the daemon and returns the machine's reply;
+    `busy()` is True while the rover executes an order; `pose()` gives (x, y, yaw radians) or None.
+    """
+
+    def __init__(self, config: RoverConfig, world: World, transport: Transport, picture: FleetPicture,
+                 pose: Callable[[], tuple[float, float, float] | None],
+                 drive: Callable[[RelocationOrder], "asyncio.Future | object"],
+                 busy: Callable[[], bool], drops: Drops) -> None:
+        if config.roster is None:
+            raise ValueError("local recovery needs a roster")
+        self.config, self.world, self.transport, self.picture = config, world, transport, picture
+        self.me = config.vehicle_id
+        self.roster = config.roster
+        self.keys = FleetKeys(config.fleet)
+        self.pose, self.drive, self.busy, self.drops = pose, drive, busy, drops
+        r = config.recovery
+        self.node = AuctionNode(self.me, self.roster,
+                                AuctionParams(bid_ms=r.bid_ms, answer_ms=r.answer_ms,
+                                              speed_mps=config.orders.speed_m_s, hold_off_s=r.hold_off_s))
+        self.signer = Signer(config.fleet_key, self.me)
+        window = int(config.window_s * 1000)
+        self._addressed = Verifier(config.fleet_key, window_ms=window)
+        self._news = Verifier(config.fleet_key, window_ms=window)
+        self._paths: dict[tuple[int, int], RepairBid] = {}
+        self.move: _Move | None = None
+        self.decisions: list[dict] = []
+        self.counts = {"events": 0, "bids": 0, "moves": 0, "arrived": 0, "failed": 0, "ground_station": 0}
+        self._subs: list[Closeable] = []
+        self._wake = asyncio.Event()
+        self._bidding: set[asyncio.Task] = set()
+
+    # ------------------------------------------------------------------ wiring
+    def start(self) -> list[asyncio.Task]:
+        self._subs = [self.transport.subscribe(self.keys.auction(self.me), self._on_addressed),
+                      self.transport.subscribe(self.keys.auction_news(), self._on_news)]
+        return [asyncio.create_task(self._timers(), name="auction")]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+        self._subs = []
+        for task in self._bidding:
+            task.cancel()
+
+    def on_decision(self, result: Decision | ValidityReport) -> None:
+        """A validity decision of this rover or a report heard from another initiator."""
+        units, network = disconnection(result, self.roster)
+        if units:
+            self._emit(self.node.on_disconnected(units, network, time.monotonic()))
+
+    def progress(self, message: OrderProgress) -> None:
+        """The order machine's progress: the end of a move is its outcome."""
+        m = self.move
+        if m is None or message.order_id != m.order_id or message.status == ProgressStatus.EN_ROUTE:
+            return
+        self._end_move(message.status.name.lower())
+
+    # ------------------------------------------------------------------ frames
+    def _on_addressed(self, key: str, payload: bytes) -> None:
+        self._on_frame(self._addressed, payload)
+
+    def _on_news(self, key: str, payload: bytes) -> None:
+        self._on_frame(self._news, payload)
+
+    def _on_frame(self, verifier: Verifier, payload: bytes) -> None:
+        frame = verifier.decode(payload)
+        if isinstance(frame, Rejection):
+            self.drops.count(f"auction: {frame.reason.value}", frame.detail)
+            return
+        if frame.sender == self.me:
+            return  # our own broadcast coming back
+        if not isinstance(frame.message, _AUCTION):
+            self.drops.count("auction: not an auction message", type(frame.message).__name__)
+            return
+        self._emit(self.node.handle(frame.sender, frame.message, time.monotonic()))
+
+    # ------------------------------------------------------------------ outputs
+    def _emit(self, outputs: list) -> None:
+        for out in outputs:
+            if isinstance(out, Send):
+                key = self.keys.auction(out.to) if out.to is not None else self.keys.auction_news(self.me)
+                self._spawn(self._publish(key, self.signer.seal(out.message)))
+            elif isinstance(out, NeedBid):
+                self.counts["events"] += out.event[0] == self.me
+                self._spawn(self._bid(out))
+            elif isinstance(out, Move):
+                self._spawn(self._start_move(out))
+            elif isinstance(out, Outcome):
+                self._outcome(out)
+        self._wake.set()
+
+    def _spawn(self, coro) -> None:
+        task = asyncio.ensure_future(coro)
+        self._bidding.add(task)
+        task.add_done_callback(self._bidding.discard)
+
+    async def _publish(self, key: str, payload: bytes) -> None:
+        try:
+            await self.transport.publish(key, payload)
+        except TransportError as exc:  # a lost frame: the auction repeats what matters
+            log.debug("auction frame not sent on %s: %s", key, exc)
+
+    async def _timers(self) -> None:
+        try:
+            while True:
+                self._emit(self.node.tick(time.monotonic()))
+                self._wake.clear()
+                wakeup = self.node.next_wakeup()
+                timeout = 1.0 if wakeup is None else min(1.0, max(0.0, wakeup - time.monotonic()))
+                try:
+                    await asyncio.wait_for(self._wake.wait(), timeout)
+                except asyncio.TimeoutError:
+                    pass
+        finally:
+            self.close()
+
+    # ------------------------------------------------------------------ bids
+    async def _bid(self, need: NeedBid) -> None:
+        bid = None
+        if not self.busy() and self.node.holding is None:
+            t0 = time.monotonic()
+            until = min(need.deadline - 0.15, t0 + self.config.recovery.plan_time_s)
+            try:
+                bid = await asyncio.to_thread(self._compute_bid, need.unit, until)
+            except Exception:  # noqa: BLE001 - a planner failure is no bid, never a dead daemon
+                log.exception("bid for unit %d failed", need.unit)
+        cost = bid.cost if bid is not None and bid.can_help else None
+        if bid is not None and bid.can_help:
+            self._paths[need.event] = bid
+            while len(self._paths) > 16:
+                self._paths.pop(next(iter(self._paths)))
+        self.counts["bids"] += cost is not None
+        log.info("event %d/%08x, unit %d: %s", need.event[0], need.event[1], need.unit,
+                 f"bid {cost:.1f} m" if cost is not None else
+                 f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
+        self._emit(self.node.bid(need.event, cost, time.monotonic()))
+
+    def _compute_bid(self, unit: int, until: float) -> RepairBid | None:
+        """Blocking, in a thread: this rover's bid from the fleet's picture."""
+        pose = self.pose()
+        if pose is None:
+            return None
+        now = time.monotonic()
+        max_age = self.config.sensing.max_age_s
+        others = sorted(v for v, s in self.picture.vehicles.items() if now - s.heard_s <= max_age and v != self.me)
+        vids = [self.me] + others
+        poses = [pose] + [(self.picture.vehicles[v].x, self.picture.vehicles[v].y,
+                           math.radians(self.picture.yaw_deg.get(v, 0.0))) for v in others]
+        uids = sorted(self.picture.units)
+        if unit not in uids:
+            return None  # never heard where it is
+        units = [(self.picture.units[u].x, self.picture.units[u].y) for u in uids]
+        r, o = self.config.recovery, self.config.orders
+        sag = r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
+        try:
+            return repair_bid(self.world, vids, np.array(poses, float), uids, np.array(units, float), self.me, unit,
+                              turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
+                              range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
+                              stop=lambda _i: time.monotonic() >= until, seed=secrets.randbits(31))
+        except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge
+            log.warning("no bid for unit %d: %s", unit, exc)
+            return None
+
+    # ------------------------------------------------------------------ moves
+    async def _start_move(self, move: Move) -> None:
+        bid = self._paths.get(move.event)
+        decision = {"event": list(move.event), "unit": move.unit, "kind": "move", "winner": self.me,
+                    "cost": move.cost, "t": time.time()}
+        if bid is None or bid.path is None:
+            decision.update(outcome="failed", why="no path kept for this event")
+            self.node.finish(move.event)
+            self._decide(decision)
+            return
+        cfg = self.config
+        waypoints = thin_path(bid.path, cfg.recovery.waypoint_spacing_m, cfg.orders.max_waypoints)
+        decision["path"] = [[round(x, 2), round(y, 2)] for x, y in waypoints]
+        if not waypoints:  # already in the goal region
+            decision["outcome"] = "arrived"
+            self.node.finish(move.event)
+            self._decide(decision)
+            return
+        order = RelocationOrder(secrets.randbits(32) | 1, self.me, tuple(waypoints), now_ms() + 60_000)
+        self.counts["moves"] += 1
+        self.move = _Move(move.event, move.unit, order.order_id, time.monotonic(), decision)
+        reply = self.drive(order)
+        if asyncio.iscoroutine(reply) or isinstance(reply, asyncio.Future):
+            reply = await reply
+        if isinstance(reply, OrderRefusal):
+            self._end_move(f"refused: {reply.reason.name.lower()}")
+        else:
+            log.info("event %d/%08x: driving to repair unit %d (%d waypoints, %.1f m)", move.event[0],
+                     move.event[1], move.unit, len(waypoints), move.cost)
+
+    def _end_move(self, outcome: str) -> None:
+        m, self.move = self.move, None
+        if m is None:
+            return
+        self.node.finish(m.event)
+        self.counts["arrived" if outcome == "arrived" else "failed"] += 1
+        m.decision.update(outcome=outcome, drive_s=round(time.monotonic() - m.started, 2))
+        self._decide(m.decision)
+
+    def _outcome(self, out: Outcome) -> None:
+        if out.kind == "ground_station":
+            self.counts["ground_station"] += 1
+        self._decide({"event": list(out.event), "unit": out.unit, "kind": out.kind, "winner": out.winner,
+                      "cost": out.cost, "bids": {str(k): v for k, v in out.bids.items()},
+                      "declined": list(out.declined), "duration_s": round(out.duration_s, 3), "t": time.time()})
+
+    def _decide(self, decision: dict) -> None:
+        decision = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in decision.items()}
+        self.decisions = (self.decisions + [decision])[-64:]
+        log.info("repair decision: %s", decision)
+        self._spawn(self._publish(self.keys.repair(self.me), seal_json(self.config.fleet_key, decision)))
