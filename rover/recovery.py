@@ -79,9 +79,9 @@ def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float,
     length = arc[-1]
     if length <= 0:
         return []
-    step = max(spacing, length / max(1, most - 1))
+    step = max(spacing, length / most)
     marks = np.arange(step, length, step)
-    idx = np.searchsorted(arc, marks)
+    idx = np.searchsorted(arc, marks - 1e-9 * length)  # the first sample at or past each mark
     points = [tuple(map(float, xy[i])) for i in np.unique(idx)] + [tuple(map(float, xy[-1]))]
     if len(points) >= 2 and math.dist(points[-2], points[-1]) < 0.25 * step:
         points.pop(-2)  # no stub of a leg just before the end

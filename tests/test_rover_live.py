@@ -1,0 +1,249 @@
+"""The rover daemon's live network: sensing, the validity protocol and local recovery.
+
+Pure pieces first (the path thinning that turns a car-like path into an order, the fleet's
+picture), then real processes: three vehicle simulators and three `sightlink-rover` daemons
+joined over Zenoh on loopback, with units announced by signed beacons from this process. A
+unit walks behind the obstacle: every rover's published validity turns invalid, exactly one
+rover drives (a self-issued order, checked like any other), and validity comes back.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from comms.auth import Signer, Verifier, fleet_key
+from comms.codec import Rejection
+from comms.messages import UnitBeacon, ValidityReport, VehicleState
+from comms.protocol import Roster
+from comms.station import open_json
+from comms.transport import FleetKeys
+from comms.zenoh_transport import ZenohSettings, ZenohTransport
+from planning.visibility import visible
+from planning.world import load_world
+from rover.config import config_text
+from rover.network import FleetPicture
+from rover.recovery import thin_path
+
+REPO = Path(__file__).resolve().parents[1]
+WORLD = "field"  # 100 m square, one concave obstacle within (36..70, 30..68)
+FIELD = load_world(WORLD)
+FLEET = "live"
+
+
+# --------------------------------------------------------------------------- pure pieces
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50)), min_size=2, max_size=60, unique=True),
+       st.floats(0.5, 10), st.integers(2, 64))
+def test_thinned_waypoints_lie_on_the_path_and_end_at_its_end(points, spacing, most):
+    poses = np.array([(x, y, 0.0) for x, y in points])
+    length = float(np.hypot(*np.diff(poses[:, :2], axis=0).T).sum())
+    out = thin_path(poses, spacing, most)
+    if length == 0:
+        assert out == []
+        return
+    assert 1 <= len(out) <= most
+    assert out[-1] == tuple(poses[-1, :2])
+    samples = {tuple(p) for p in poses[:, :2].tolist()}
+    assert all(p in samples for p in out)  # waypoints are samples of the path: no new corners
+    # along the path, in order
+    index = [next(i for i, p in enumerate(poses[:, :2].tolist()) if tuple(p) == w) for w in out[:-1]]
+    assert index == sorted(index)
+
+
+def test_a_dense_path_is_thinned_to_the_spacing():
+    t = np.linspace(0, 1, 401)
+    poses = np.stack([100 * t, np.zeros_like(t), np.zeros_like(t)], axis=1)  # 100 m, a sample every 0.25 m
+    out = thin_path(poses, 2.0, 64)
+    gaps = np.diff([0.0] + [p[0] for p in out])
+    assert len(out) == 50 and np.allclose(gaps, 2.0)
+    assert len(thin_path(poses, 1.0, 20)) == 20  # too many: spread further apart
+
+
+def test_the_picture_keeps_positions_and_forgets_what_a_vehicle_no_longer_knows():
+    pic = FleetPicture.empty()
+    pic.heard_state(VehicleState(2, 5.0, 6.0, 90.0, position_age_s=0.5), now=10.0)
+    assert pic.vehicles[2].heard_s == pytest.approx(9.5) and pic.yaw_deg[2] == 90.0
+    pic.heard_state(VehicleState(2, None, None), now=11.0)
+    assert 2 not in pic.vehicles
+    pic.heard_beacon(UnitBeacon(10, 1.0, 2.0, fix=1), now=3.0)
+    pic.heard_beacon(UnitBeacon(10, 0.0, 0.0, fix=0), now=4.0)  # no fix: the last position stays
+    assert (pic.units[10].x, pic.units[10].heard_s) == (1.0, 3.0)
+
+
+# --------------------------------------------------------------------------- real processes
+ROVERS = {1: (10.0, 10.0), 2: (10.0, 50.0), 3: (50.0, 10.0)}
+UNITS = {10: (20.0, 20.0), 11: (80.0, 20.0)}
+HIDDEN = (74.0, 70.0)  # behind the obstacle from every rover's start
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_the_scenario_is_what_the_test_says():
+    starts = np.array(list(ROVERS.values()))
+    seen = visible(FIELD, starts, np.array(list(UNITS.values()) + [HIDDEN]))
+    assert seen[:, 0].all() and seen[2, 1] and not seen[:, 2].any()
+
+
+class Fleet:
+    def __init__(self, tmp: Path, repair: bool = True) -> None:
+        self.tmp = tmp
+        self.master = os.urandom(32)
+        self.key_file = tmp / "master.key"
+        self.key_file.write_text(self.master.hex())
+        self.key_file.chmod(0o600)
+        self.port = free_port()
+        self.procs: dict[str, subprocess.Popen] = {}
+        ports = {v: free_port() for v in ROVERS}
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        for v, xy in ROVERS.items():
+            lat, lon = FIELD.to_geo([xy])[0]
+            sim = self._spawn(f"sim{v}", ["sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},{FIELD.origin.alt}",
+                                          "--listen", "tcp:127.0.0.1:0", "--speedup", "4", "--sysid", str(v),
+                                          "--wp-radius", "0.5"], env, stdout=True)
+            line = sim.stdout.readline().split()
+            assert line and line[0] == "listening", self.log(f"sim{v}")
+            connect = [f"tcp/127.0.0.1:{self.port}"] + [f"tcp/127.0.0.1:{ports[w]}" for w in ROVERS if w < v]
+            cfg = tmp / f"rover{v}.toml"
+            cfg.write_text(config_text(
+                v, FLEET, WORLD, line[-1], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{ports[v]}"],
+                connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0,
+                tables={"roster": {"vehicles": list(ROVERS), "units": list(UNITS)},
+                        "sensing": {"period_s": 0.25},
+                        "validity": {"period_s": 1.0, "min_gap_s": 0.2},
+                        "recovery": {"enabled": repair, "turning_radius_m": 2.0, "plan_time_s": 0.8}}))
+            self._spawn(f"rover{v}", ["rover.daemon", "-v", "--config", str(cfg)], env)
+
+    def _spawn(self, name, argv, env, stdout=False) -> subprocess.Popen:
+        with open(self.tmp / f"{name}.log", "w") as log:
+            proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=REPO, env=env, stderr=log, text=True,
+                                    stdout=subprocess.PIPE if stdout else subprocess.DEVNULL)
+        self.procs[name] = proc
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text()[-3000:]
+
+    def stop(self) -> dict[str, str]:
+        for group in ("rover", "sim"):
+            for name, p in self.procs.items():
+                if name.startswith(group) and p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for name, p in self.procs.items():
+                if name.startswith(group):
+                    try:
+                        p.wait(timeout=15)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        p.wait()
+        return {name: self.log(name) for name in self.procs}
+
+
+class Watch:
+    """What the fleet publishes, as the ground station hears it."""
+
+    def __init__(self, master: bytes) -> None:
+        self.key = fleet_key(master)
+        self.keys = FleetKeys(FLEET)
+        self.roster = Roster(tuple(ROVERS), tuple(UNITS))
+        self.states: dict[int, VehicleState] = {}
+        self.track: dict[int, list[tuple[float, float]]] = {v: [] for v in ROVERS}
+        self.reports: dict[int, tuple[float, ValidityReport]] = {}
+        self.decisions: list[dict] = []
+        self._verifiers = {name: Verifier(self.key) for name in ("state", "report")}
+
+    def on_state(self, _key: str, payload: bytes) -> None:
+        frame = self._verifiers["state"].decode(payload)
+        if not isinstance(frame, Rejection) and isinstance(frame.message, VehicleState):
+            s = frame.message
+            self.states[s.vehicle_id] = s
+            if s.x is not None:
+                self.track[s.vehicle_id].append((s.x, s.y))
+
+    def on_report(self, _key: str, payload: bytes) -> None:
+        frame = self._verifiers["report"].decode(payload)
+        if not isinstance(frame, Rejection) and isinstance(frame.message, ValidityReport):
+            self.reports[frame.sender] = (time.monotonic(), frame.message)
+
+    def on_repair(self, _key: str, payload: bytes) -> None:
+        self.decisions.append(open_json(self.key, payload))
+
+    def all_say(self, valid: bool, missing: set[int], since: float) -> bool:
+        fresh = [r for t, r in self.reports.values() if t > since]
+        return len(fresh) == len(ROVERS) and all(
+            r.valid == valid and self.roster.ids(r.missing) == missing for r in fresh)
+
+
+@pytest.mark.slow
+def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path):
+    fleet = Fleet(tmp_path)
+    watch = Watch(fleet.master)
+    units = dict(UNITS)
+
+    async def run() -> None:
+        transport = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{fleet.port}",)))
+        async with transport:
+            transport.subscribe(watch.keys.state(), watch.on_state)
+            transport.subscribe(watch.keys.validity_report(), watch.on_report)
+            transport.subscribe(watch.keys.repair(), watch.on_repair)
+            signers = {u: Signer(watch.key, u) for u in UNITS}
+
+            async def beacons() -> None:
+                while True:
+                    for u, (x, y) in units.items():
+                        await transport.publish(watch.keys.beacon(u), signers[u].seal(UnitBeacon(u, x, y, fix=1)))
+                    await asyncio.sleep(0.25)
+
+            async def until(what, timeout: float, why: str) -> None:
+                deadline = time.monotonic() + timeout
+                while not what():
+                    for name, p in fleet.procs.items():
+                        assert p.poll() is None, f"{name} exited: {fleet.log(name)}"
+                    if time.monotonic() > deadline:
+                        raise AssertionError(f"{why}: reports {[(v, r.valid, watch.roster.ids(r.missing)) for v, (_, r) in watch.reports.items()]}, decisions {watch.decisions}\n{fleet.log('rover1')}")
+                    await asyncio.sleep(0.05)
+
+            task = asyncio.create_task(beacons())
+            t0 = time.monotonic()
+            await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
+            # the states carry what each rover sees, by geometry from the beacons
+            await until(lambda: set(watch.states[3].seen_units) == {10, 11} and set(watch.states[1].seen_vehicles) == {2, 3},
+                        5, f"the states do not carry what the rovers see: {watch.states}")
+            starts = {v: watch.track[v][-1] for v in ROVERS}
+            t1 = time.monotonic()
+            units[11] = HIDDEN
+            await until(lambda: watch.all_say(False, {11}, t1), 10, "the fleet never said unit 11 is missing")
+            await until(lambda: any(d.get("kind") == "move" for d in watch.decisions), 20, "nobody moved")
+            t2 = time.monotonic()
+            await until(lambda: watch.all_say(True, set(), t2), 90, "validity never came back")
+            task.cancel()
+            moved = {v for v in ROVERS if math.dist(starts[v], watch.track[v][-1]) > 1.0}
+            movers = {d["winner"] for d in watch.decisions if d.get("kind") == "move"}
+            assert len(moved) == 1 and moved == movers, (moved, watch.decisions)
+            move = next(d for d in watch.decisions if d.get("kind") == "move")
+            end = watch.track[move["winner"]][-1]
+            assert visible(FIELD, np.array([end]), np.array([HIDDEN]))[0, 0]  # it now sees the unit
+            awarded = [d for d in watch.decisions if d.get("kind") == "awarded"]
+            assert awarded and all(d["winner"] == move["winner"] for d in awarded)
+
+    try:
+        asyncio.run(run())
+    finally:
+        logs = fleet.stop()
+    for name, text in logs.items():
+        assert "Traceback" not in text, f"{name}:\n{text}"
