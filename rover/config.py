@@ -223,22 +223,20 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     tls_keys = [k for k in ("tls_ca_file", "tls_cert_file", "tls_key_file") if k in zn]
     if tls_keys and len(tls_keys) != 3:
         raise fail("zenoh", "tls_ca_file, tls_cert_file and tls_key_file go together")
-    try:
-        tls = None
-        if tls_keys:
-            tls = TlsSettings(str(path_of(zn["tls_ca_file"], "zenoh.tls_ca_file")),
-                              str(path_of(zn["tls_cert_file"], "zenoh.tls_cert_file")),
-                              str(path_of(zn["tls_key_file"], "zenoh.tls_key_file")))
-        zenoh = ZenohSettings(listen=endpoints(_strings(zn.get("listen", []), "zenoh.listen", fail)),
-                              connect=endpoints(_strings(zn.get("connect", []), "zenoh.connect", fail)),
-                              mode=zn.get("mode", "peer"), tls=tls)
-    except SightlinkError as exc:
-        raise fail("zenoh", str(exc)) from None
-    xbee = None
-    if "xbee" in data:
-        xbee = XBeeConfig.from_table(data["xbee"], source)
-        if "zenoh" not in data:
-            zenoh = None  # a radio-only rover
+    zenoh = None
+    if "zenoh" in data or "xbee" not in data:  # without [zenoh] and [xbee]: Zenoh's defaults
+        try:
+            tls = None
+            if tls_keys:
+                tls = TlsSettings(str(path_of(zn["tls_ca_file"], "zenoh.tls_ca_file")),
+                                  str(path_of(zn["tls_cert_file"], "zenoh.tls_cert_file")),
+                                  str(path_of(zn["tls_key_file"], "zenoh.tls_key_file")))
+            zenoh = ZenohSettings(listen=endpoints(_strings(zn.get("listen", []), "zenoh.listen", fail)),
+                                  connect=endpoints(_strings(zn.get("connect", []), "zenoh.connect", fail)),
+                                  mode=zn.get("mode", "peer"), tls=tls)
+        except SightlinkError as exc:
+            raise fail("zenoh", str(exc)) from None
+    xbee = XBeeConfig.from_table(data["xbee"], source) if "xbee" in data else None  # None: Zenoh only
 
     def num(table: dict, section: str, name: str, default, *, zero: bool = False, hi: float | None = None):
         value = table.get(name, default)

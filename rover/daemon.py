@@ -531,6 +531,7 @@ def cli(argv: list[str] | None = None) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1` dumps every thread's stack
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("digi").setLevel(logging.INFO)  # its DEBUG is a hex dump of every frame
     try:
         if not (math.isfinite(args.check_timeout) and 0 < args.check_timeout <= 600):
             raise SightlinkError(f"--check-timeout must be in (0, 600], got {args.check_timeout}")

@@ -8,7 +8,9 @@ like any order. When no rover can help, the ground station is asked.
 `LocalRecovery` wires the pure pieces to the daemon:
 
 - validity decisions (this rover's own rounds and the reports heard from other initiators)
-  go through `comms.auction.disconnection` into the `comms.auction.AuctionNode`;
+  go through `comms.auction.disconnection` into the `comms.auction.AuctionNode`, once the
+  rover has had time to hear the fleet (`settle_s` after start) and only for units whose
+  position has been heard at least once;
 - a `NeedBid` is answered by `planning.repair.repair_bid` in a worker thread, from the fleet's
   picture (`rover.network.FleetPicture`: the vehicles heard within `sensing.max_age_s` — a
   dead rover is no relay — and the last known position of every unit), bounded by
@@ -130,9 +132,14 @@ class LocalRecovery:
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._bidding: set[asyncio.Task] = set()
+        # a rover that has just started sees nobody yet: its first rounds are invalid for
+        # want of hearing, not because anything strayed
+        self.settle_s = config.sensing.max_age_s + 2 * config.validity.period_s
+        self._settled_at = math.inf
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
+        self._settled_at = time.monotonic() + self.settle_s
         self._subs = [self.transport.subscribe(self.keys.auction(self.me), self._on_addressed),
                       self.transport.subscribe(self.keys.auction_news(), self._on_news)]
         return [asyncio.create_task(self._timers(), name="auction")]
@@ -146,9 +153,13 @@ class LocalRecovery:
 
     def on_decision(self, result: Decision | ValidityReport) -> None:
         """A validity decision of this rover or a report heard from another initiator."""
+        now = time.monotonic()
+        if now < self._settled_at:
+            return
         units, network = disconnection(result, self.roster)
+        units = tuple(u for u in units if u in self.picture.units)  # nobody can drive to a unit never heard of
         if units:
-            self._emit(self.node.on_disconnected(units, network, time.monotonic()))
+            self._emit(self.node.on_disconnected(units, network, now))
 
     def progress(self, message: OrderProgress) -> None:
         """The order machine's progress: the end of a move is its outcome."""

@@ -10,6 +10,7 @@ rover drives (a self-issued order, checked like any other), and validity comes b
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import signal
@@ -25,16 +26,18 @@ from hypothesis import given, settings, strategies as st
 
 from comms.auth import Signer, Verifier, fleet_key
 from comms.codec import Rejection
-from comms.messages import UnitBeacon, ValidityReport, VehicleState
+from comms.messages import AuctionAward, AwardKind, UnitBeacon, ValidityReport, VehicleState
 from comms.protocol import Roster
 from comms.station import open_json
 from comms.transport import FleetKeys
+from comms.xbee_transport import XBeeConfig, XBeeTransport
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
 from planning.visibility import visible
 from planning.world import load_world
 from rover.config import config_text
 from rover.network import FleetPicture
 from rover.recovery import thin_path
+from sim.radio import RadioConfig, RadioThread
 
 REPO = Path(__file__).resolve().parents[1]
 WORLD = "field"  # 100 m square, one concave obstacle within (36..70, 30..68)
@@ -101,7 +104,9 @@ def test_the_scenario_is_what_the_test_says():
 
 
 class Fleet:
-    def __init__(self, tmp: Path, repair: bool = True) -> None:
+    """Three simulators and three rover daemons over Zenoh, or over XBee radios (`ports`) only."""
+
+    def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None) -> None:
         self.tmp = tmp
         self.master = os.urandom(32)
         self.key_file = tmp / "master.key"
@@ -109,7 +114,7 @@ class Fleet:
         self.key_file.chmod(0o600)
         self.port = free_port()
         self.procs: dict[str, subprocess.Popen] = {}
-        ports = {v: free_port() for v in ROVERS}
+        zports = {v: free_port() for v in ROVERS}
         env = {**os.environ, "PYTHONPATH": str(REPO)}
         for v, xy in ROVERS.items():
             lat, lon = FIELD.to_geo([xy])[0]
@@ -118,12 +123,13 @@ class Fleet:
                                           "--wp-radius", "0.5"], env, stdout=True)
             line = sim.stdout.readline().split()
             assert line and line[0] == "listening", self.log(f"sim{v}")
-            connect = [f"tcp/127.0.0.1:{self.port}"] + [f"tcp/127.0.0.1:{ports[w]}" for w in ROVERS if w < v]
+            connect = [f"tcp/127.0.0.1:{self.port}"] + [f"tcp/127.0.0.1:{zports[w]}" for w in ROVERS if w < v]
             cfg = tmp / f"rover{v}.toml"
+            radio = {"xbee": {"port": ports[v - 1]}} if ports else {}
             cfg.write_text(config_text(
-                v, FLEET, WORLD, line[-1], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{ports[v]}"],
-                connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0,
-                tables={"roster": {"vehicles": list(ROVERS), "units": list(UNITS)},
+                v, FLEET, WORLD, line[-1], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{zports[v]}"],
+                connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0, zenoh=not ports,
+                tables={**radio, "roster": {"vehicles": list(ROVERS), "units": list(UNITS)},
                         "sensing": {"period_s": 0.25},
                         "validity": {"period_s": 1.0, "min_gap_s": 0.2},
                         "recovery": {"enabled": repair, "turning_radius_m": 2.0, "plan_time_s": 0.8}}))
@@ -165,7 +171,8 @@ class Watch:
         self.track: dict[int, list[tuple[float, float]]] = {v: [] for v in ROVERS}
         self.reports: dict[int, tuple[float, ValidityReport]] = {}
         self.decisions: list[dict] = []
-        self._verifiers = {name: Verifier(self.key) for name in ("state", "report")}
+        self.awards: list[AuctionAward] = []
+        self._verifiers = {name: Verifier(self.key) for name in ("state", "report", "news")}
 
     def on_state(self, _key: str, payload: bytes) -> None:
         frame = self._verifiers["state"].decode(payload)
@@ -180,6 +187,11 @@ class Watch:
         if not isinstance(frame, Rejection) and isinstance(frame.message, ValidityReport):
             self.reports[frame.sender] = (time.monotonic(), frame.message)
 
+    def on_news(self, _key: str, payload: bytes) -> None:
+        frame = self._verifiers["news"].decode(payload)
+        if not isinstance(frame, Rejection) and isinstance(frame.message, AuctionAward):
+            self.awards.append(frame.message)
+
     def on_repair(self, _key: str, payload: bytes) -> None:
         self.decisions.append(open_json(self.key, payload))
 
@@ -190,17 +202,32 @@ class Watch:
 
 
 @pytest.mark.slow
-def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path):
-    fleet = Fleet(tmp_path)
+@pytest.mark.parametrize("network", ["zenoh", "xbee"])
+def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path, network):
+    """Over XBee every frame goes through the emulator (all modules in reach; 5 % of
+    transmissions lost); the repair decisions (JSON, Zenoh only) are not heard there, the
+    awards and the movements are."""
+    with contextlib.ExitStack() as stack:
+        radio = None
+        if network == "xbee":
+            radio = stack.enter_context(RadioThread(RadioConfig(modules=len(ROVERS) + 1, loss=0.05, seed=1)))
+        fleet = Fleet(tmp_path, ports=radio.ports if radio else None)
+        _repair_scenario(fleet, radio)
+
+
+def _repair_scenario(fleet: Fleet, radio) -> None:
     watch = Watch(fleet.master)
     units = dict(UNITS)
 
     async def run() -> None:
-        transport = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{fleet.port}",)))
+        transport = (XBeeTransport(XBeeConfig(port=radio.ports[-1]), watch.keys) if radio else
+                     ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{fleet.port}",))))
         async with transport:
             transport.subscribe(watch.keys.state(), watch.on_state)
             transport.subscribe(watch.keys.validity_report(), watch.on_report)
-            transport.subscribe(watch.keys.repair(), watch.on_repair)
+            transport.subscribe(watch.keys.auction_news(), watch.on_news)
+            if radio is None:
+                transport.subscribe(watch.keys.repair(), watch.on_repair)
             signers = {u: Signer(watch.key, u) for u in UNITS}
 
             async def beacons() -> None:
@@ -228,18 +255,21 @@ def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_pat
             t1 = time.monotonic()
             units[11] = HIDDEN
             await until(lambda: watch.all_say(False, {11}, t1), 10, "the fleet never said unit 11 is missing")
-            await until(lambda: any(d.get("kind") == "move" for d in watch.decisions), 20, "nobody moved")
+            await until(lambda: any(math.dist(starts[v], watch.track[v][-1]) > 1.0 for v in ROVERS), 20,
+                        "nobody moved")
             t2 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t2), 90, "validity never came back")
             task.cancel()
             moved = {v for v in ROVERS if math.dist(starts[v], watch.track[v][-1]) > 1.0}
-            movers = {d["winner"] for d in watch.decisions if d.get("kind") == "move"}
-            assert len(moved) == 1 and moved == movers, (moved, watch.decisions)
-            move = next(d for d in watch.decisions if d.get("kind") == "move")
-            end = watch.track[move["winner"]][-1]
-            assert visible(FIELD, np.array([end]), np.array([HIDDEN]))[0, 0]  # it now sees the unit
-            awarded = [d for d in watch.decisions if d.get("kind") == "awarded"]
-            assert awarded and all(d["winner"] == move["winner"] for d in awarded)
+            winners = {a.winner for a in watch.awards if a.kind == AwardKind.AWARDED}
+            assert len(moved) == 1 and moved == winners, (moved, watch.awards)
+            (winner,) = winners
+            assert not [a for a in watch.awards if a.kind != AwardKind.AWARDED], watch.awards  # nothing at start
+            assert visible(FIELD, np.array([watch.track[winner][-1]]), np.array([HIDDEN]))[0, 0]  # it sees the unit
+            if radio is None:  # the decisions, with the path and the outcome, come over Zenoh
+                moves = [d for d in watch.decisions if d.get("kind") == "move"]
+                assert [d["winner"] for d in moves] == [winner] and moves[0]["outcome"] == "arrived", watch.decisions
+                assert len(moves[0]["path"]) >= 1
 
     try:
         asyncio.run(run())
