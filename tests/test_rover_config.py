@@ -50,6 +50,7 @@ def test_example_configuration_loads(tmp_path, monkeypatch):
     assert config.order_key == bytes.fromhex((tmp_path / "order.key").read_text())
     assert not config.master_key_on_board
     assert config.zenoh.listen and config.autopilot.address == "/dev/serial0"
+    assert config.roster.vehicles == (1, 2, 3, 4) and config.recovery.enabled and config.xbee is None
     # every key of the example is documented by a comment just above it
     lines = EXAMPLE.read_text().splitlines()
     for i, line in enumerate(lines):
@@ -78,6 +79,22 @@ def test_example_configuration_loads(tmp_path, monkeypatch):
     ({"autopilot.source_system": 256}, "autopilot.source_system: at most 255"),
     # a start that may outlast its timeout: the refusal would race the start (#2)
     ({"autopilot.arm_retry_s": 30.0, "orders.start_timeout_s": 10.0}, "orders.start_timeout_s: must exceed"),
+    # the live network's tables
+    ({"roster.vehicles": [1, 2]}, "roster.vehicles: must hold this rover's own vehicle_id 3"),
+    ({"roster.vehicles": [3, 3]}, "roster.vehicles: ids must be unique"),
+    ({"roster.vehicles": [3], "roster.units": [3]}, "roster.units: an id cannot be a vehicle and a unit"),
+    ({"roster.vehicles": [3], "roster.units": [0]}, "roster.units: expected a list of ids"),
+    ({"roster.vehicles": [3], "roster.units": ["a"]}, "roster.units: expected a list of ids"),
+    ({"roster.members": [3]}, "roster.members: unknown key"),
+    ({"sensing.range_m": 0}, "sensing.range_m: must be > 0"),
+    ({"sensing.camera_fps": float("inf")}, "sensing.camera_fps: must be > 0"),
+    ({"validity.budget_ms": 70000}, "validity.budget_ms: at most 65535"),
+    ({"recovery.vehicle": "tank"}, "recovery.vehicle: must be 'dubins' or 'reeds_shepp'"),
+    ({"recovery.plan_time_s": 2.0, "recovery.bid_ms": 1500}, "recovery.plan_time_s: a bid must be planned within"),
+    ({"recovery.enabled": "yes"}, "recovery.enabled: expected bool"),
+    ({"xbee.baud": 115200}, "xbee.port: missing (required)"),
+    ({"xbee.port": "/dev/ttyUSB0", "xbee.speed": 1}, "xbee.speed: unknown key"),
+    ({"radio.port": "x"}, "[radio]: unknown section"),
 ])
 def test_bad_configuration_names_the_key(change, message):
     with pytest.raises(SightlinkError, match=re.escape(message)):
@@ -95,6 +112,18 @@ def test_key_files_readable_by_others_are_refused(tmp_path, mode):
     (tmp_path / "order.key").chmod(0o600)
     config = parse_config(doc, source="rover.toml", base=tmp_path)
     assert config.fleet_key == bytes.fromhex((tmp_path / "fleet.key").read_text())
+
+
+def test_a_radio_rover_may_leave_zenoh_out_and_a_roster_turns_the_live_network_on():
+    doc = minimal()
+    del doc["zenoh"]
+    doc["xbee"] = {"port": "/dev/ttyUSB0", "baud": 57600}
+    config = parse_config(doc)
+    assert config.zenoh is None and config.xbee.port == "/dev/ttyUSB0" and config.roster is None
+    both = parse_config(minimal({"xbee.port": "/dev/ttyUSB0", "roster.vehicles": [3, 4], "roster.units": [9]}))
+    assert both.zenoh is not None and both.xbee is not None
+    assert both.roster.vehicles == (3, 4) and both.roster.units == (9,)
+    assert both.sensing.range_m is None and both.validity.period_s == 2.0
 
 
 def test_bench_master_key_derives_this_vehicles_keys():
