@@ -277,3 +277,68 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
         logs = fleet.stop()
     for name, text in logs.items():
         assert "Traceback" not in text, f"{name}:\n{text}"
+
+
+@pytest.mark.slow
+def test_with_a_camera_the_units_seen_are_the_units_it_detects(tmp_path):
+    """A rover whose camera (a video file rendered by `sim.camera`: unit 11's marker 8 m ahead)
+    sees unit 11, of which no beacon is heard, and not unit 10, whose beacon says it is in
+    line of sight: with a camera, units are what the camera detects."""
+    import cv2
+
+    from sim.camera import Pose, Renderer, UnitLook
+
+    renderer = Renderer(FIELD, [UnitLook(11, 18.0, 10.0)])
+    video = tmp_path / "camera.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (640, 480))
+    for k in range(20):
+        writer.write(renderer.render(Pose(10.0, 10.0, 0.02 * (k % 5))).image)
+    writer.release()
+    assert video.stat().st_size > 0
+    master = os.urandom(32)
+    key_file = tmp_path / "master.key"
+    key_file.write_text(master.hex())
+    key_file.chmod(0o600)
+    port = free_port()
+    lat, lon = FIELD.to_geo([(10.0, 10.0)])[0]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    procs = []
+    with open(tmp_path / "sim.log", "w") as log:
+        sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},0",
+                                "--listen", "tcp:127.0.0.1:0", "--sysid", "1"], cwd=REPO, env=env,
+                               stdout=subprocess.PIPE, stderr=log, text=True)
+    procs.append(sim)
+    address = sim.stdout.readline().split()[-1]
+    cfg = tmp_path / "rover.toml"
+    cfg.write_text(config_text(1, FLEET, WORLD, address, key_file=str(key_file), connect=[f"tcp/127.0.0.1:{port}"],
+                               tables={"roster": {"vehicles": [1], "units": [10, 11]},
+                                       "sensing": {"camera": str(video), "camera_fps": 10.0, "period_s": 0.25},
+                                       "recovery": {"enabled": False}}))
+    with open(tmp_path / "rover.log", "w") as log:
+        procs.append(subprocess.Popen([sys.executable, "-m", "rover.daemon", "--config", str(cfg)], cwd=REPO,
+                                      env=env, stdout=subprocess.DEVNULL, stderr=log))
+    watch = Watch(master)
+
+    async def run() -> VehicleState:
+        transport = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
+        async with transport:
+            transport.subscribe(watch.keys.state(), watch.on_state)
+            signer = Signer(watch.key, 10)
+            deadline = time.monotonic() + 40
+            while time.monotonic() < deadline:
+                await transport.publish(watch.keys.beacon(10), signer.seal(UnitBeacon(10, 10.0, 30.0, fix=1)))
+                s = watch.states.get(1)
+                if s is not None and s.seen_units:
+                    return s
+                await asyncio.sleep(0.2)
+            raise AssertionError(f"no unit seen: {watch.states} {(tmp_path / 'rover.log').read_text()[-2000:]}")
+
+    try:
+        state = asyncio.run(run())
+    finally:
+        for p in reversed(procs):
+            p.send_signal(signal.SIGTERM)
+            p.wait(timeout=15)
+    from comms.messages import Link
+    assert state.seen_units == (11,) and Link.CAMERA in state.links
+    assert "Traceback" not in (tmp_path / "rover.log").read_text()
