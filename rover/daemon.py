@@ -402,8 +402,17 @@ class RoverDaemon:
             armed=s.armed if s.connected else None, position_age_s=s.position_age(now) if known else None,
             heartbeat_age_s=s.heartbeat_age(now), battery_pct=battery, voltage=voltage,
             links=links, order_id=self.machine.order_id, autopilot_link_losses=s.link_losses,
-            rejected=min(self.drops.total, 0xFFFF), **self._seen_fields(),
+            rejected=min(self._rejected(), 0xFFFF), **self._seen_fields(),
         )
+
+    def _rejected(self) -> int:
+        """Frames dropped: orders, states, beacons, auction frames, and the protocol's own."""
+        total = self.drops.total
+        if self.live is not None:
+            total += sum(self.live.service.drops.values())
+        if self.recovery is not None:
+            total += sum(self.recovery.node.drops.values())
+        return total
 
     def _seen_fields(self) -> dict:
         """What the rover sees, as far as a state frame carries it (MAX_SEEN ids, vehicles first)."""

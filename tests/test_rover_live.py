@@ -26,7 +26,7 @@ from hypothesis import given, settings, strategies as st
 
 from comms.auth import Signer, Verifier, fleet_key
 from comms.codec import Rejection
-from comms.messages import AuctionAward, AwardKind, UnitBeacon, ValidityReport, VehicleState
+from comms.messages import AuctionAward, AuctionCall, AwardKind, UnitBeacon, ValidityReport, VehicleState
 from comms.protocol import Roster
 from comms.station import open_json
 from comms.transport import FleetKeys
@@ -106,8 +106,9 @@ def test_the_scenario_is_what_the_test_says():
 class Fleet:
     """Three simulators and three rover daemons over Zenoh, or over XBee radios (`ports`) only."""
 
-    def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None) -> None:
+    def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None, units=UNITS) -> None:
         self.tmp = tmp
+        self.units = dict(units)
         self.master = os.urandom(32)
         self.key_file = tmp / "master.key"
         self.key_file.write_text(self.master.hex())
@@ -129,7 +130,7 @@ class Fleet:
             cfg.write_text(config_text(
                 v, FLEET, WORLD, line[-1], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{zports[v]}"],
                 connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0, zenoh=not ports,
-                tables={**radio, "roster": {"vehicles": list(ROVERS), "units": list(UNITS)},
+                tables={**radio, "roster": {"vehicles": list(ROVERS), "units": list(self.units)},
                         "sensing": {"period_s": 0.25},
                         "validity": {"period_s": 1.0, "min_gap_s": 0.2},
                         "recovery": {"enabled": repair, "turning_radius_m": 2.0, "plan_time_s": 0.8}}))
@@ -163,15 +164,16 @@ class Fleet:
 class Watch:
     """What the fleet publishes, as the ground station hears it."""
 
-    def __init__(self, master: bytes) -> None:
+    def __init__(self, master: bytes, units=UNITS) -> None:
         self.key = fleet_key(master)
         self.keys = FleetKeys(FLEET)
-        self.roster = Roster(tuple(ROVERS), tuple(UNITS))
+        self.roster = Roster(tuple(ROVERS), tuple(units))
         self.states: dict[int, VehicleState] = {}
         self.track: dict[int, list[tuple[float, float]]] = {v: [] for v in ROVERS}
         self.reports: dict[int, tuple[float, ValidityReport]] = {}
         self.decisions: list[dict] = []
         self.awards: list[AuctionAward] = []
+        self.calls: list[AuctionCall] = []
         self._verifiers = {name: Verifier(self.key) for name in ("state", "report", "news")}
 
     def on_state(self, _key: str, payload: bytes) -> None:
@@ -191,13 +193,15 @@ class Watch:
         frame = self._verifiers["news"].decode(payload)
         if not isinstance(frame, Rejection) and isinstance(frame.message, AuctionAward):
             self.awards.append(frame.message)
+        elif not isinstance(frame, Rejection) and isinstance(frame.message, AuctionCall):
+            self.calls.append(frame.message)
 
     def on_repair(self, _key: str, payload: bytes) -> None:
         self.decisions.append(open_json(self.key, payload))
 
-    def all_say(self, valid: bool, missing: set[int], since: float) -> bool:
-        fresh = [r for t, r in self.reports.values() if t > since]
-        return len(fresh) == len(ROVERS) and all(
+    def all_say(self, valid: bool, missing: set[int], since: float, rovers=tuple(ROVERS)) -> bool:
+        fresh = [r for v, (t, r) in self.reports.items() if t > since and v in rovers]
+        return len(fresh) == len(rovers) and all(
             r.valid == valid and self.roster.ids(r.missing) == missing for r in fresh)
 
 
@@ -215,41 +219,61 @@ def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_pat
         _repair_scenario(fleet, radio)
 
 
-def _repair_scenario(fleet: Fleet, radio) -> None:
-    watch = Watch(fleet.master)
-    units = dict(UNITS)
+class Ground:
+    """This process as the ground station and the units: listens to the fleet, beacons the units."""
 
-    async def run() -> None:
-        transport = (XBeeTransport(XBeeConfig(port=radio.ports[-1]), watch.keys) if radio else
-                     ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{fleet.port}",))))
+    def __init__(self, fleet: Fleet, radio=None) -> None:
+        self.fleet, self.radio = fleet, radio
+        self.watch = Watch(fleet.master, fleet.units)
+        self.units = dict(fleet.units)
+        self.killed: set[str] = set()
+
+    @contextlib.asynccontextmanager
+    async def running(self):
+        w = self.watch
+        transport = (XBeeTransport(XBeeConfig(port=self.radio.ports[-1]), w.keys) if self.radio else
+                     ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{self.fleet.port}",))))
         async with transport:
-            transport.subscribe(watch.keys.state(), watch.on_state)
-            transport.subscribe(watch.keys.validity_report(), watch.on_report)
-            transport.subscribe(watch.keys.auction_news(), watch.on_news)
-            if radio is None:
-                transport.subscribe(watch.keys.repair(), watch.on_repair)
-            signers = {u: Signer(watch.key, u) for u in UNITS}
+            transport.subscribe(w.keys.state(), w.on_state)
+            transport.subscribe(w.keys.validity_report(), w.on_report)
+            transport.subscribe(w.keys.auction_news(), w.on_news)
+            if self.radio is None:
+                transport.subscribe(w.keys.repair(), w.on_repair)
+            signers = {u: Signer(w.key, u) for u in self.units}
 
             async def beacons() -> None:
                 while True:
-                    for u, (x, y) in units.items():
-                        await transport.publish(watch.keys.beacon(u), signers[u].seal(UnitBeacon(u, x, y, fix=1)))
+                    for u, (x, y) in self.units.items():
+                        await transport.publish(w.keys.beacon(u), signers[u].seal(UnitBeacon(u, x, y, fix=1)))
                     await asyncio.sleep(0.25)
 
-            async def until(what, timeout: float, why: str) -> None:
-                deadline = time.monotonic() + timeout
-                while not what():
-                    for name, p in fleet.procs.items():
-                        assert p.poll() is None, f"{name} exited: {fleet.log(name)}"
-                    if time.monotonic() > deadline:
-                        raise AssertionError(f"{why}: reports {[(v, r.valid, watch.roster.ids(r.missing)) for v, (_, r) in watch.reports.items()]}, decisions {watch.decisions}\n{fleet.log('rover1')}")
-                    await asyncio.sleep(0.05)
-
             task = asyncio.create_task(beacons())
+            try:
+                yield
+            finally:
+                task.cancel()
+
+    async def until(self, what, timeout: float, why: str) -> None:
+        w, deadline = self.watch, time.monotonic() + timeout
+        while not what():
+            for name, p in self.fleet.procs.items():
+                assert name in self.killed or p.poll() is None, f"{name} exited: {self.fleet.log(name)}"
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{why}: reports {[(v, r.valid, w.roster.ids(r.missing)) for v, (_, r) in w.reports.items()]}, awards {w.awards}, decisions {w.decisions}")
+            await asyncio.sleep(0.05)
+
+
+def _repair_scenario(fleet: Fleet, radio) -> None:
+    ground = Ground(fleet, radio)
+    watch, units, until = ground.watch, ground.units, ground.until
+
+    async def run() -> None:
+        async with ground.running():
             t0 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
             # the states carry what each rover sees, by geometry from the beacons
-            await until(lambda: set(watch.states[3].seen_units) == {10, 11} and set(watch.states[1].seen_vehicles) == {2, 3},
+            await until(lambda: 3 in watch.states and 1 in watch.states and set(watch.states[3].seen_units) == {10, 11}
+                        and set(watch.states[1].seen_vehicles) == {2, 3},
                         5, f"the states do not carry what the rovers see: {watch.states}")
             starts = {v: watch.track[v][-1] for v in ROVERS}
             t1 = time.monotonic()
@@ -259,7 +283,6 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
                         "nobody moved")
             t2 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t2), 90, "validity never came back")
-            task.cancel()
             moved = {v for v in ROVERS if math.dist(starts[v], watch.track[v][-1]) > 1.0}
             winners = {a.winner for a in watch.awards if a.kind == AwardKind.AWARDED}
             assert len(moved) == 1 and moved == winners, (moved, watch.awards)
@@ -275,6 +298,76 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
         asyncio.run(run())
     finally:
         logs = fleet.stop()
+    for name, text in logs.items():
+        assert "Traceback" not in text, f"{name}:\n{text}"
+
+
+@pytest.mark.slow
+def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet(tmp_path):
+    """Rover 3 (the cheapest bidder for unit 11) is killed as soon as the auction for unit 11
+    is called: whether it died before bidding or holding an unconfirmed award, another rover
+    repairs unit 11 (at once, or after the award's hold-off), and the others report the
+    network valid but for vehicle 3."""
+    fleet = Fleet(tmp_path)
+    ground = Ground(fleet)
+    watch, until = ground.watch, ground.until
+
+    async def run() -> None:
+        async with ground.running():
+            t0 = time.monotonic()
+            await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
+            starts = {v: watch.track[v][-1] for v in ROVERS}
+            ground.units[11] = HIDDEN
+            await until(lambda: any(c.unit == 11 for c in watch.calls), 20, "no auction for unit 11")
+            ground.killed.add("rover3")
+            fleet.procs["rover3"].kill()
+            t1 = time.monotonic()
+            await until(lambda: watch.all_say(False, {3}, t1, rovers=(1, 2)), 90,
+                        "unit 11 was not repaired without rover 3")
+            moved = {v for v in ROVERS if math.dist(starts[v], watch.track[v][-1]) > 1.0}
+            assert len(moved) == 1 and moved <= {1, 2}, (moved, watch.awards)
+            winner = next(iter(moved))
+            assert visible(FIELD, np.array([watch.track[winner][-1]]), np.array([HIDDEN]))[0, 0]
+
+    try:
+        asyncio.run(run())
+    finally:
+        logs = fleet.stop()
+    for name, text in logs.items():
+        assert "Traceback" not in text, f"{name}:\n{text}"
+
+
+@pytest.mark.slow
+def test_two_units_that_stray_at_once_do_not_send_one_rover_two_ways(tmp_path):
+    """Units 11 and 12 walk behind the obstacle at the same moment (two events in one round):
+    every rover drives at most one repair at a time (no repair order replaces another), and
+    both are repaired."""
+    fleet = Fleet(tmp_path, units={**UNITS, 12: (30.0, 85.0)})
+    ground = Ground(fleet)
+    watch, until = ground.watch, ground.until
+
+    async def run() -> None:
+        async with ground.running():
+            t0 = time.monotonic()
+            await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
+            ground.units[11], ground.units[12] = HIDDEN, (50.0, 66.0)
+            t1 = time.monotonic()
+            await until(lambda: watch.all_say(False, {11, 12}, t1), 10, "the two units were not missed together")
+            t2 = time.monotonic()
+            await until(lambda: watch.all_say(True, set(), t2), 120, "validity never came back")
+            await until(lambda: all("outcome" in d for d in watch.decisions if d.get("kind") == "move"), 30,
+                        "a move never ended")
+
+    try:
+        asyncio.run(run())
+    finally:
+        logs = fleet.stop()
+    moves = [d for d in watch.decisions if d.get("kind") == "move"]
+    assert moves and not any(d["outcome"] == "aborted" for d in moves), moves
+    for v in ROVERS:  # one rover's moves one after the other
+        spans = sorted((d["t"], d["t"] + d.get("drive_s", 0.0)) for d in moves if d["winner"] == v)
+        assert all(a[1] <= b[0] + 0.5 for a, b in zip(spans, spans[1:])), (v, moves)
+    assert {d["unit"] for d in moves} <= {11, 12}
     for name, text in logs.items():
         assert "Traceback" not in text, f"{name}:\n{text}"
 
