@@ -406,12 +406,11 @@ class RoverDaemon:
         )
 
     def _rejected(self) -> int:
-        """Frames dropped: orders, states, beacons, auction frames, and the protocol's own."""
+        """Frames dropped: orders, states, beacons and auction frames (`drops`), and the
+        validity protocol's frames that did not authenticate or fit (its own counter)."""
         total = self.drops.total
         if self.live is not None:
-            total += sum(self.live.service.drops.values())
-        if self.recovery is not None:
-            total += sum(self.recovery.node.drops.values())
+            total += sum(n for why, n in self.live.service.drops.items() if why != "transport down")
         return total
 
     def _seen_fields(self) -> dict:
