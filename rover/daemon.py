@@ -422,17 +422,18 @@ class RoverDaemon:
         return {"seen_vehicles": vehicles, "seen_units": seen.units[:MAX_SEEN - len(vehicles)]}
 
     def _position(self) -> tuple[float, float] | None:
-        """The rover's own position when fresh (what sensing and bids start from)."""
-        p = self._pose()
+        """The rover's own position for sensing: as old as a peer's may be (`sensing.max_age_s`)."""
+        p = self._pose(self.config.sensing.max_age_s)
         return None if p is None else (p[0], p[1])
 
-    def _pose(self) -> tuple[float, float, float] | None:
-        """(x, y, yaw in radians, ENU) when the position is fresh, else None."""
+    def _pose(self, max_age_s: float | None = None) -> tuple[float, float, float] | None:
+        """(x, y, yaw in radians, ENU) when the position is at most `max_age_s` old (default:
+        as fresh as an order's check needs, `orders.position_max_age_s`), else None."""
         s = self.autopilot.state
         now = time.monotonic()
         age = s.position_age(now)
-        if not s.connected or s.x is None or s.y is None or age is None \
-                or age > self.config.orders.position_max_age_s:
+        limit = self.config.orders.position_max_age_s if max_age_s is None else max_age_s
+        if not s.connected or s.x is None or s.y is None or age is None or age > limit:
             return None
         yaw = s.yaw_deg if s.yaw_deg is not None and math.isfinite(s.yaw_deg) else 0.0
         return (s.x, s.y, math.radians(yaw))

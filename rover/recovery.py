@@ -58,7 +58,7 @@ from comms.protocol import Decision
 from comms.station import seal_json
 from comms.transport import Closeable, FleetKeys, Transport, TransportError
 from planning.errors import SightlinkError
-from planning.repair import RepairBid, repair_bid
+from planning.repair import REASONS, RepairBid, repair_bid
 from planning.world import World
 from rover.config import RoverConfig
 from rover.drops import Drops
@@ -69,6 +69,8 @@ log = logging.getLogger(__name__)
 __all__ = ["LocalRecovery", "thin_path"]
 
 _AUCTION = (AuctionCall, AuctionBid, AuctionAward, AuctionAnswer)
+#: pause before a bidder whose picture shows nothing to repair looks again
+RECHECK_S = 0.3
 
 
 def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float, float]]:
@@ -230,13 +232,17 @@ class LocalRecovery:
     # ------------------------------------------------------------------ bids
     async def _bid(self, need: NeedBid) -> None:
         bid = None
-        if not self.busy() and self.node.holding is None:
-            t0 = time.monotonic()
-            until = min(need.deadline - 0.15, t0 + self.config.recovery.plan_time_s)
+        while not self.busy() and self.node.holding is None:
+            until = min(need.deadline - 0.15, time.monotonic() + self.config.recovery.plan_time_s)
             try:
                 bid = await asyncio.to_thread(self._compute_bid, need.unit, until)
             except Exception:  # noqa: BLE001 - a planner failure is no bid, never a dead daemon
                 log.exception("bid for unit %d failed", need.unit)
+            # the round saw the unit go before this rover's picture did (beacons arrive a
+            # little apart): look again while the bidding window allows
+            if bid is None or bid.reason != REASONS[0] or time.monotonic() + RECHECK_S + 0.3 > need.deadline:
+                break
+            await asyncio.sleep(RECHECK_S)
         cost = bid.cost if bid is not None and bid.can_help else None
         if bid is not None and bid.can_help:
             self._paths[need.event] = bid

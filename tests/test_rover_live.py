@@ -40,6 +40,7 @@ from rover.recovery import thin_path
 from sim.radio import RadioConfig, RadioThread
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "sitl"))  # backends: the simulator or real ArduPilot SITL
 WORLD = "field"  # 100 m square, one concave obstacle within (36..70, 30..68)
 FIELD = load_world(WORLD)
 FLEET = "live"
@@ -106,34 +107,54 @@ def test_the_scenario_is_what_the_test_says():
 class Fleet:
     """Three simulators and three rover daemons over Zenoh, or over XBee radios (`ports`) only."""
 
-    def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None, units=UNITS) -> None:
+    def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None, units=UNITS,
+                 backend: str = "sim") -> None:
         self.tmp = tmp
         self.units = dict(units)
+        self.vehicles = []
         self.master = os.urandom(32)
         self.key_file = tmp / "master.key"
         self.key_file.write_text(self.master.hex())
         self.key_file.chmod(0o600)
-        self.port = free_port()
         self.procs: dict[str, subprocess.Popen] = {}
-        zports = {v: free_port() for v in ROVERS}
         env = {**os.environ, "PYTHONPATH": str(REPO)}
+        addresses = {}
         for v, xy in ROVERS.items():
             lat, lon = FIELD.to_geo([xy])[0]
-            sim = self._spawn(f"sim{v}", ["sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},{FIELD.origin.alt}",
-                                          "--listen", "tcp:127.0.0.1:0", "--speedup", "4", "--sysid", str(v),
-                                          "--wp-radius", "0.5"], env, stdout=True)
-            line = sim.stdout.readline().split()
-            assert line and line[0] == "listening", self.log(f"sim{v}")
+            if backend == "ardupilot":  # real ArduPilot Rover SITL (tests/sitl/backends.py)
+                from backends import start_vehicle, wait_ready_to_arm
+
+                handle = start_vehicle("ardupilot", home=(float(lat), float(lon)), speedup=4.0, instance=v,
+                                       params={"SYSID_THISMAV": v})
+                self.vehicles.append(handle)
+                wait_ready_to_arm(handle.observer_address, timeout=180)
+                addresses[v] = handle.address
+            else:
+                sim = self._spawn(f"sim{v}", ["sim.cli", "vehicle", "--home",
+                                              f"{lat:.9f},{lon:.9f},{FIELD.origin.alt}", "--listen",
+                                              "tcp:127.0.0.1:0", "--speedup", "4", "--sysid", str(v),
+                                              "--wp-radius", "0.5"], env, stdout=True)
+                line = sim.stdout.readline().split()
+                assert line and line[0] == "listening", self.log(f"sim{v}")
+                addresses[v] = line[-1]
+        # Zenoh's ports are picked once the vehicles hold theirs
+        self.port = free_port()
+        zports = {v: free_port() for v in ROVERS}
+        for v in ROVERS:
             connect = [f"tcp/127.0.0.1:{self.port}"] + [f"tcp/127.0.0.1:{zports[w]}" for w in ROVERS if w < v]
             cfg = tmp / f"rover{v}.toml"
             radio = {"xbee": {"port": ports[v - 1]}} if ports else {}
             cfg.write_text(config_text(
-                v, FLEET, WORLD, line[-1], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{zports[v]}"],
+                v, FLEET, WORLD, addresses[v], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{zports[v]}"],
                 connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0, zenoh=not ports,
                 tables={**radio, "roster": {"vehicles": list(ROVERS), "units": list(self.units)},
                         "sensing": {"period_s": 0.25},
                         "validity": {"period_s": 1.0, "min_gap_s": 0.2},
-                        "recovery": {"enabled": repair, "turning_radius_m": 2.0, "plan_time_s": 0.8}}))
+                        # ArduPilot's rover orbits a waypoint closer than it can turn: wider
+                        # turns, waypoints further apart
+                        "recovery": {"enabled": repair, "plan_time_s": 0.8,
+                                     **({"turning_radius_m": 3.0, "waypoint_spacing_m": 4.0}
+                                        if backend == "ardupilot" else {"turning_radius_m": 2.0})}}))
             self._spawn(f"rover{v}", ["rover.daemon", "-v", "--config", str(cfg)], env)
 
     def _spawn(self, name, argv, env, stdout=False) -> subprocess.Popen:
@@ -158,6 +179,8 @@ class Fleet:
                     except subprocess.TimeoutExpired:
                         p.kill()
                         p.wait()
+        for handle in self.vehicles:
+            handle.stop()
         return {name: self.log(name) for name in self.procs}
 
 
@@ -206,16 +229,21 @@ class Watch:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("network", ["zenoh", "xbee"])
-def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path, network):
+@pytest.mark.parametrize("network, backend", [("zenoh", "sim"), ("xbee", "sim"), ("zenoh", "ardupilot")])
+def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path, network, backend):
     """Over XBee every frame goes through the emulator (all modules in reach; 5 % of
     transmissions lost); the repair decisions (JSON, Zenoh only) are not heard there, the
-    awards and the movements are."""
+    awards and the movements are. The ArduPilot case drives real Rover SITL vehicles."""
+    if backend == "ardupilot":
+        from backends import ardupilot_skip_reason
+
+        if (reason := ardupilot_skip_reason()) is not None:
+            pytest.skip(reason)
     with contextlib.ExitStack() as stack:
         radio = None
         if network == "xbee":
             radio = stack.enter_context(RadioThread(RadioConfig(modules=len(ROVERS) + 1, loss=0.05, seed=1)))
-        fleet = Fleet(tmp_path, ports=radio.ports if radio else None)
+        fleet = Fleet(tmp_path, ports=radio.ports if radio else None, backend=backend)
         _repair_scenario(fleet, radio)
 
 
@@ -290,6 +318,8 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
             assert not [a for a in watch.awards if a.kind != AwardKind.AWARDED], watch.awards  # nothing at start
             assert visible(FIELD, np.array([watch.track[winner][-1]]), np.array([HIDDEN]))[0, 0]  # it sees the unit
             if radio is None:  # the decisions, with the path and the outcome, come over Zenoh
+                await until(lambda: any("outcome" in d for d in watch.decisions if d.get("kind") == "move"), 60,
+                            "the move never ended")
                 moves = [d for d in watch.decisions if d.get("kind") == "move"]
                 assert [d["winner"] for d in moves] == [winner] and moves[0]["outcome"] == "arrived", watch.decisions
                 assert len(moves[0]["path"]) >= 1
