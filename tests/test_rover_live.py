@@ -197,6 +197,7 @@ class Watch:
         self.decisions: list[dict] = []
         self.awards: list[AuctionAward] = []
         self.calls: list[AuctionCall] = []
+        self.history: list[tuple[float, int, ValidityReport]] = []
         self._verifiers = {name: Verifier(self.key) for name in ("state", "report", "news")}
 
     def on_state(self, _key: str, payload: bytes) -> None:
@@ -211,6 +212,7 @@ class Watch:
         frame = self._verifiers["report"].decode(payload)
         if not isinstance(frame, Rejection) and isinstance(frame.message, ValidityReport):
             self.reports[frame.sender] = (time.monotonic(), frame.message)
+            self.history.append((time.monotonic(), frame.sender, frame.message))
 
     def on_news(self, _key: str, payload: bytes) -> None:
         frame = self._verifiers["news"].decode(payload)
@@ -383,7 +385,7 @@ def test_two_units_that_stray_at_once_do_not_send_one_rover_two_ways(tmp_path):
             ground.units[11], ground.units[12] = HIDDEN, (50.0, 66.0)
             t1 = time.monotonic()
             # a short repair may end before every rover has reported both: one report will do
-            await until(lambda: any(t > t1 and watch.roster.ids(r.missing) == {11, 12} for t, r in watch.reports.values()),
+            await until(lambda: any(t > t1 and watch.roster.ids(r.missing) == {11, 12} for t, _, r in watch.history),
                         10, "the two units were not missed together")
             t2 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t2), 120, "validity never came back")
