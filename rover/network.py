@@ -179,28 +179,28 @@ class LiveNetwork:
 
     # ------------------------------------------------------------------ what is heard
     def _on_state(self, key: str, payload: bytes) -> None:
-        frame = self._states.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops.count(f"state: {frame.reason.value}", frame.detail)
-            return
-        msg = frame.message
-        if not isinstance(msg, VehicleState) or msg.vehicle_id != frame.sender:
-            self.drops.count("state: not a vehicle's own state", type(msg).__name__)
-            return
-        if msg.vehicle_id != self.me and msg.vehicle_id in self.roster.vehicles:
+        msg = self._authentic(self._states, payload, VehicleState, "state")
+        if msg is not None and msg.vehicle_id != self.me and msg.vehicle_id in self.roster.vehicles:
             self.picture.heard_state(msg, time.monotonic())
 
     def _on_beacon(self, key: str, payload: bytes) -> None:
-        frame = self._beacons.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops.count(f"beacon: {frame.reason.value}", frame.detail)
-            return
-        msg = frame.message
-        if not isinstance(msg, UnitBeacon) or msg.unit_id != frame.sender:
-            self.drops.count("beacon: not a unit's own beacon", type(msg).__name__)
-            return
-        if msg.unit_id in self.roster.units and math.isfinite(msg.x) and math.isfinite(msg.y):
+        msg = self._authentic(self._beacons, payload, UnitBeacon, "beacon")
+        if msg is not None and msg.unit_id in self.roster.units and math.isfinite(msg.x) and math.isfinite(msg.y):
             self.picture.heard_beacon(msg, time.monotonic())
+
+    def _authentic(self, verifier: Verifier, payload: bytes, kind: type, stream: str):
+        """The message of `kind` in `payload` if it authenticates and speaks for its sender, else
+        None (the drop counted by reason)."""
+        frame = verifier.decode(payload)
+        if isinstance(frame, Rejection):
+            self.drops.count(f"{stream}: {frame.reason.value}", frame.detail)
+            return None
+        msg = frame.message
+        speaker = getattr(msg, "vehicle_id" if kind is VehicleState else "unit_id", None)
+        if not isinstance(msg, kind) or speaker != frame.sender:  # a member speaks only for itself
+            self.drops.count(f"{stream}: not the sender's own", type(msg).__name__)
+            return None
+        return msg
 
     # ------------------------------------------------------------------ what is seen
     def sense(self, now: float) -> SeenSets:

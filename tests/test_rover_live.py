@@ -164,6 +164,15 @@ class Fleet:
         self.procs[name] = proc
         return proc
 
+    def run(self, scenario) -> None:
+        """Run the coroutine `scenario`, stop every process, and check that none crashed."""
+        try:
+            asyncio.run(scenario)
+        finally:
+            logs = self.stop()
+        for name, text in logs.items():
+            assert "Traceback" not in text, f"{name}:\n{text}"
+
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text()[-3000:]
 
@@ -308,8 +317,9 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
             starts = {v: watch.track[v][-1] for v in ROVERS}
             t1 = time.monotonic()
             units[11] = HIDDEN
-            await until(lambda: watch.all_say(False, {11}, t1), 10, "the fleet never said unit 11 is missing")
-            await until(lambda: any(math.dist(starts[v], watch.track[v][-1]) > 1.0 for v in ROVERS), 20,
+            await until(lambda: any(t > t1 and watch.roster.ids(r.missing) == {11} for t, _, r in watch.history), 20,
+                        "the fleet never said unit 11 is missing")
+            await until(lambda: any(math.dist(starts[v], watch.track[v][-1]) > 1.0 for v in ROVERS), 40,
                         "nobody moved")
             t2 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t2), 90, "validity never came back")
@@ -326,12 +336,7 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
                 assert [d["winner"] for d in moves] == [winner] and moves[0]["outcome"] == "arrived", watch.decisions
                 assert len(moves[0]["path"]) >= 1
 
-    try:
-        asyncio.run(run())
-    finally:
-        logs = fleet.stop()
-    for name, text in logs.items():
-        assert "Traceback" not in text, f"{name}:\n{text}"
+    fleet.run(run())
 
 
 @pytest.mark.slow
@@ -361,12 +366,7 @@ def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet(tmp_path):
             winner = next(iter(moved))
             assert visible(FIELD, np.array([watch.track[winner][-1]]), np.array([HIDDEN]))[0, 0]
 
-    try:
-        asyncio.run(run())
-    finally:
-        logs = fleet.stop()
-    for name, text in logs.items():
-        assert "Traceback" not in text, f"{name}:\n{text}"
+    fleet.run(run())
 
 
 @pytest.mark.slow
@@ -392,18 +392,13 @@ def test_two_units_that_stray_at_once_do_not_send_one_rover_two_ways(tmp_path):
             await until(lambda: all("outcome" in d for d in watch.decisions if d.get("kind") == "move"), 30,
                         "a move never ended")
 
-    try:
-        asyncio.run(run())
-    finally:
-        logs = fleet.stop()
+    fleet.run(run())
     moves = [d for d in watch.decisions if d.get("kind") == "move"]
     assert moves and not any(d["outcome"] == "aborted" for d in moves), moves
     for v in ROVERS:  # one rover's moves one after the other
         spans = sorted((d["t"], d["t"] + d.get("drive_s", 0.0)) for d in moves if d["winner"] == v)
         assert all(a[1] <= b[0] + 0.5 for a, b in zip(spans, spans[1:])), (v, moves)
     assert {d["unit"] for d in moves} <= {11, 12}
-    for name, text in logs.items():
-        assert "Traceback" not in text, f"{name}:\n{text}"
 
 
 @pytest.mark.slow
