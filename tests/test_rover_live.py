@@ -108,7 +108,7 @@ class Fleet:
     """Three simulators and three rover daemons over Zenoh, or over XBee radios (`ports`) only."""
 
     def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None, units=UNITS,
-                 backend: str = "sim") -> None:
+                 backend: str = "sim", zenoh: bool | None = None) -> None:
         self.tmp = tmp
         self.units = dict(units)
         self.vehicles = []
@@ -146,7 +146,8 @@ class Fleet:
             radio = {"xbee": {"port": ports[v - 1]}} if ports else {}
             cfg.write_text(config_text(
                 v, FLEET, WORLD, addresses[v], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{zports[v]}"],
-                connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0, zenoh=not ports,
+                connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0,
+                zenoh=not ports if zenoh is None else zenoh,
                 tables={**radio, "roster": {"vehicles": list(ROVERS), "units": list(self.units)},
                         "sensing": {"period_s": 0.25},
                         "validity": {"period_s": 1.0, "min_gap_s": 0.2},
@@ -240,11 +241,14 @@ class Watch:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("network, backend", [("zenoh", "sim"), ("xbee", "sim"), ("zenoh", "ardupilot")])
+@pytest.mark.parametrize("network, backend", [("zenoh", "sim"), ("xbee", "sim"), ("both", "sim"),
+                                              ("zenoh", "ardupilot")])
 def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path, network, backend):
     """Over XBee every frame goes through the emulator (all modules in reach; 5 % of
     transmissions lost); the repair decisions (JSON, Zenoh only) are not heard there, the
-    awards and the movements are. The ArduPilot case drives real Rover SITL vehicles."""
+    awards and the movements are. With both, the rovers speak over Zenoh and the radios at once
+    (each frame handled once) and this process listens over Zenoh. The ArduPilot case drives
+    real Rover SITL vehicles."""
     if backend == "ardupilot":
         from backends import ardupilot_skip_reason
 
@@ -252,10 +256,14 @@ def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_pat
             pytest.skip(reason)
     with contextlib.ExitStack() as stack:
         radio = None
-        if network == "xbee":
+        if network in ("xbee", "both"):
             radio = stack.enter_context(RadioThread(RadioConfig(modules=len(ROVERS) + 1, loss=0.05, seed=1)))
-        fleet = Fleet(tmp_path, ports=radio.ports if radio else None, backend=backend)
-        _repair_scenario(fleet, radio)
+        fleet = Fleet(tmp_path, ports=radio.ports if radio else None, backend=backend, zenoh=network != "xbee")
+        watch = _repair_scenario(fleet, radio if network == "xbee" else None)
+    from comms.messages import Link
+    links = {Link.ZENOH} if network == "zenoh" else {Link.XBEE} if network == "xbee" else {Link.ZENOH, Link.XBEE}
+    for v in ROVERS:  # each rover says which networks it is on
+        assert {bit for bit in (Link.ZENOH, Link.XBEE) if bit in watch.states[v].links} == links
 
 
 class Ground:
@@ -302,7 +310,7 @@ class Ground:
             await asyncio.sleep(0.05)
 
 
-def _repair_scenario(fleet: Fleet, radio) -> None:
+def _repair_scenario(fleet: Fleet, radio) -> Watch:
     ground = Ground(fleet, radio)
     watch, units, until = ground.watch, ground.units, ground.until
 
@@ -337,6 +345,7 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
                 assert len(moves[0]["path"]) >= 1
 
     fleet.run(run())
+    return watch
 
 
 @pytest.mark.slow
