@@ -428,7 +428,9 @@ def test_late_arming_cannot_drive_a_failed_order(make_rig, backend):
     # (#2) arming is refused for a while ("Need Position Estimate"); the order is acked, its
     # start fails once arm_retry_s is used up, the vehicle is held — and when arming would
     # succeed later, nothing of that start reaches the autopilot
-    r = make_rig({"ready": False, **({"arm_delay": 40.0} if backend == "sim" else {})})
+    # ArduPilot's estimate comes ~42 simulated seconds after start: at speed-up 1, not 5,
+    # so that a daemon slow to start on a loaded machine still orders before it
+    r = make_rig({"ready": False, **({"arm_delay": 40.0} if backend == "sim" else {"speedup": 1.0})})
     r.write_config(autopilot_options={"arm_retry_s": 2.0})
     r.start_daemon(wait=False)
     r.wait_notice("READY=1", 60)
@@ -483,9 +485,12 @@ def test_replayed_order_is_dropped_even_after_a_restart(rig):
 def test_kill_9_mid_drive_the_autopilot_holds_and_the_restarted_daemon_knows(make_rig, backend):
     # FS_GCS_TIMEOUT counts the autopilot's simulated seconds, the daemon beats once a wall
     # second: at speed-up 5 a timeout of 2 fell between two heartbeats, and the failsafe held
-    # the vehicle mid-order ("Radio Failsafe", order aborted) before it was killed
-    fs_timeout = 2.0 * SPEEDUP[backend]  # two wall seconds: one heartbeat may be late
-    r = make_rig({"params": {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": fs_timeout, "FS_ACTION": 2}})
+    # the vehicle mid-order ("Radio Failsafe", order aborted) before it was killed. Three
+    # wall seconds (a daemon may stall a little on a loaded machine), and WP_SPEED 2 m/s so
+    # that the 16.5 simulated seconds to the failsafe's HOLD after the kill are ~33 m
+    fs_timeout = 3.0 * SPEEDUP[backend]
+    r = make_rig({"params": {"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": fs_timeout, "FS_ACTION": 2,
+                             "WP_SPEED": 2.0}})
     param_or_skip(r, "FS_GCS_ENABLE", backend)
     r.start_daemon()
     outcome = r.goto((20.0, 90.0), wait=False)
@@ -504,7 +509,10 @@ def test_kill_9_mid_drive_the_autopilot_holds_and_the_restarted_daemon_knows(mak
 
 
 def test_a_vehicle_found_driving_without_an_order_is_held(make_rig):
-    r = make_rig()
+    # at 1 m/s the 80 m take 80 simulated seconds (16-20 s of wall time at the speed-ups
+    # used): the daemon is started and judges while the vehicle is still driving, even on a
+    # loaded machine (at WP_SPEED 5 it had arrived before a slow daemon start)
+    r = make_rig({"params": {"WP_SPEED": 1.0}})
     ob = r.observer
     ob.set_mode(Mode.GUIDED)
     ob.arm(retry_for=30)
