@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -29,6 +30,7 @@ from sim import nmea
 from test_nmea import _dops
 
 REPO = Path(__file__).resolve().parents[1]
+UNIT = REPO / "systemd" / "sightlink-unit.service"
 KEY = bytes(range(100, 132))
 UNIT_ID = 42
 
@@ -228,3 +230,48 @@ def test_the_daemon_tells_systemd_it_is_ready_and_alive(tmp_path):
     assert "READY=1" in got and got.count("WATCHDOG=1") >= 3, (got, err[-1000:])
     assert any(line.startswith("STATUS=unit 42") for line in got)
     assert code == 0, err[-1000:]
+
+
+@needs_gpsfake
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_the_daemon_runs_under_its_units_system_call_filter(tmp_path):
+    """systemd/sightlink-unit.service's own SystemCallFilter= (libseccomp, no systemd): the
+    daemon reads gpsd, tells systemd it is ready, publishes a fixed, signed beacon over Zenoh,
+    and exits 0 on SIGTERM."""
+    pytest.importorskip("pyseccomp")
+    import socket as socketlib
+
+    from unitfiles import popen_under_filter
+
+    origin = load_world("field").origin
+    samples = nmea.walk([(20, 30), (25, 30)], speed=1.0, rate_hz=1.0, wait_s=30)
+    track = nmea.write_track(tmp_path / "still.nmea", origin, samples)
+    zport, path = free_port(), str(tmp_path / "notify")
+    procs: list[subprocess.Popen] = []
+    said: list[str] = []
+
+    def start() -> None:
+        env = dict(os.environ, PYTHONPATH=str(REPO), NOTIFY_SOCKET=path, WATCHDOG_USEC="2000000")
+        procs.append(popen_under_filter(UNIT, [sys.executable, "-m", "unit.daemon", "--config", str(cfg)],
+                                        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+
+    with socketlib.socket(socketlib.AF_UNIX, socketlib.SOCK_DGRAM) as sock, gpsfake(track, cycle=0.05) as gport:
+        sock.bind(path)
+        sock.setblocking(False)
+        cfg = config(tmp_path, zport, gport, rate=4.0)
+        try:
+            beacons, verifier = asyncio.run(collect(zport, until=lambda b: any(x.fix for x in b),
+                                                    timeout=60, start=start))
+            while True:
+                try:
+                    said += sock.recv(4096).decode().split("\n")
+                except BlockingIOError:
+                    break
+        finally:
+            code, err = stop_daemon(procs[0])
+    assert code == 0, err[-2000:]  # not 159 (SIGSYS) nor a traceback from a refused call
+    assert "READY=1" in said and "WATCHDOG=1" in said, said
+    assert verifier.rejected == 0
+    fix = next(b for b in beacons if b.fix)
+    assert min(math.hypot(fix.x - s.x, fix.y - s.y) for s in samples) < 0.01
