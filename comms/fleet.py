@@ -23,6 +23,7 @@ import logging
 import math
 import secrets
 import time
+from collections import Counter
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import asdict, dataclass
 
@@ -30,7 +31,7 @@ from comms import codec
 from comms.auth import Signer, Verifier, check_key, fleet_key, now_ms, order_key
 from comms.codec import Rejection
 from comms.messages import (
-    OrderAck, OrderProgress, OrderRefusal, ProgressStatus, RelocationOrder, VehicleState,
+    OrderAck, OrderProgress, OrderRefusal, ProgressStatus, RelocationOrder, ValidityReport, VehicleState,
 )
 from comms.transport import FleetKeys, Reply, Transport, TransportError
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
@@ -249,26 +250,59 @@ class FleetClient:
         return await self.transport.request(self.keys.order(vehicle_id), frame, timeout)
 
     async def collect_states(self, duration: float,
-                             on_state: Callable[[VehicleState], None] | None = None) -> dict[int, VehicleState]:
-        """The latest authenticated state of every vehicle heard within `duration` seconds."""
-        states: dict[int, VehicleState] = {}
-        verifier = self.new_verifier()
+                             on_state: Callable[[VehicleState], None] | None = None, *,
+                             on_report: Callable[[ValidityReport], None] | None = None,
+                             drops: Counter | None = None) -> dict[int, VehicleState]:
+        """The latest authenticated state of every vehicle heard within `duration` seconds.
 
-        def on_sample(key: str, data: bytes) -> None:
-            frame = verifier.decode(data)
-            if isinstance(frame, Rejection) or not isinstance(frame.message, VehicleState):
+        With `on_report`, also every authenticated `ValidityReport` a vehicle published on
+        its own report key (`FleetKeys.validity_report`) for a round it initiated. Frames that
+        fail to authenticate, or in which a vehicle speaks for another, are dropped and
+        counted in `drops` by stream and reason.
+        """
+        states: dict[int, VehicleState] = {}
+        drops = Counter() if drops is None else drops
+        # one verifier per stream: both streams' frames come from the same senders
+        verifiers = {"state": self.new_verifier(), "report": self.new_verifier()}
+
+        def frame_of(stream: str, data: bytes, kind: type):
+            frame = verifiers[stream].decode(data)
+            if isinstance(frame, Rejection):
+                drops[f"{stream}: {frame.reason.value}"] += 1
+                return None
+            if not isinstance(frame.message, kind):
+                drops[f"{stream}: unexpected message"] += 1
+                return None
+            return frame
+
+        def on_state_sample(key: str, data: bytes) -> None:
+            frame = frame_of("state", data, VehicleState)
+            if frame is None:
                 return
             if frame.message.vehicle_id != frame.sender:
-                return  # a vehicle speaks only for itself
+                drops["state: a vehicle speaking for another"] += 1
+                return
             states[frame.sender] = frame.message
             if on_state is not None:
                 on_state(frame.message)
 
-        sub = self.transport.subscribe(self.keys.state("*"), on_sample)
+        def on_report_sample(key: str, data: bytes) -> None:
+            frame = frame_of("report", data, ValidityReport)
+            if frame is None:
+                return
+            if frame.message.initiator != frame.sender or key != self.keys.validity_report(frame.sender):
+                drops["report: not its initiator's own"] += 1  # only an initiator speaks for its round
+                return
+            on_report(frame.message)
+
+        subs = [self.transport.subscribe(self.keys.state("*"), on_state_sample)]
+        if on_report is not None:
+            subs.append(self.transport.subscribe(self.keys.validity_report(), on_report_sample))
         try:
             await asyncio.sleep(duration)
         finally:
-            sub.close()
+            for sub in subs:
+                sub.close()
         return states
 
 

@@ -7,28 +7,38 @@
 The ground station holds the fleet master key (`--key-file`); `keys` derives what rover N
 holds, the fleet key and its own order key (`comms.auth`), into `fleet.key` and `order.key`
 (mode 0600; existing files are never overwritten). Connection settings come from `--config`
-(a TOML file: `fleet`, `key_file` or `key_hex`, `sender`, and a `[zenoh]` table with `mode`,
+(a TOML file: `fleet`, `key_file` or `key_hex`, `sender`, a `[zenoh]` table with `mode`,
 `listen`, `connect` and optionally `tls_ca_file`, `tls_cert_file`, `tls_key_file`, as in the
-rover's file), overridden by flags. The order flow itself is `comms.fleet.FleetClient`.
+rover's file, and a `[roster]` table with `vehicles` and `units`, as in gs.toml), overridden
+by flags. The order flow itself is `comms.fleet.FleetClient`.
+
+`status` also shows every vehicle's latest authenticated validity report (Algorithm 4's
+published decision, `comms.messages.ValidityReport`). A report names the missing members as a
+bitmap over the fleet roster; with a roster (`--roster-vehicles`/`--roster-units` or
+`[roster]`) their ids are shown and reports on another roster are dropped, without one only
+how many are missing.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import ipaddress
 import json
 import os
 import re
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 from comms.auth import fleet_key, load_key, order_key, parse_key, write_key
 from comms.codec import MAX_PARTS, WAYPOINTS_PER_PART
 from comms.fleet import GROUND_STATION_ID, OrderOutcome, fleet_client, state_json
-from comms.messages import Link, VehicleState
+from comms.messages import Link, ValidityReport, VehicleState
+from comms.protocol import Roster
 from comms.transport import FleetKeys
 from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
 from groundstation.args import count, floats, positive
@@ -48,6 +58,7 @@ class Connection:
     key: bytes
     zenoh: ZenohSettings
     sender: int
+    roster: Roster | None = None
 
 
 def register(subparsers) -> None:
@@ -73,6 +84,10 @@ def register(subparsers) -> None:
                     help="ask the ground-station service (sightlink-gs serve) for its picture instead of listening")
     st.add_argument("--station", type=count(0xFF00, 0xFFFE), default=GROUND_STATION_ID,
                     help="the service's station id (65280)")
+    st.add_argument("--roster-vehicles", type=id_list, metavar="IDS",
+                    help="the fleet roster's vehicles, e.g. 1,2,3: validity reports then name the missing ids "
+                         "(default: [roster] of --config)")
+    st.add_argument("--roster-units", type=id_list, metavar="IDS", help="the fleet roster's units, e.g. 101,102")
     st.set_defaults(handler=_status)
 
     go = sub.add_parser("goto", parents=[common], help="send VEHICLE a signed order through waypoints X,Y ...",
@@ -102,6 +117,12 @@ def seconds(text: str) -> float:
     if value > MAX_SECONDS:
         raise argparse.ArgumentTypeError(f"must be at most {MAX_SECONDS:g} s, got {text}")
     return value
+
+
+def id_list(text: str) -> tuple[int, ...]:
+    """Comma-separated member ids in 0..65279 (an empty text is no ids)."""
+    parse = count(0, 0xFEFF)
+    return tuple(parse(part.strip()) for part in text.split(",") if part.strip())
 
 
 def waypoint(text: str) -> tuple[float, float]:
@@ -181,7 +202,7 @@ def connection(args: argparse.Namespace) -> Connection:
         where = str(path)
         conf = inputs.read_toml(path, what="ground-station config", max_bytes=1 << 20)
         base = path.parent
-        unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh"}
+        unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh", "roster"}
         if unknown:
             raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))[:200]}")
     zconf = conf.get("zenoh", {})
@@ -227,7 +248,31 @@ def connection(args: argparse.Namespace) -> Connection:
     sender = args.sender if args.sender is not None else conf.get("sender", GROUND_STATION_ID)
     if not isinstance(sender, int) or not 0 <= sender <= 0xFFFF:
         raise SightlinkError(f"sender id must be in 0..65535, got {sender!r}")
-    return Connection(str(fleet), key, settings, sender)
+    return Connection(str(fleet), key, settings, sender, _roster(args, conf.get("roster"), where))
+
+
+def _roster(args: argparse.Namespace, table, where: str) -> Roster | None:
+    """The fleet roster from --roster-vehicles/--roster-units, else from [roster]; None without."""
+    vehicles, units = getattr(args, "roster_vehicles", None), getattr(args, "roster_units", None)
+    if vehicles is None and units is None:
+        if table is None:
+            return None
+        if not isinstance(table, dict) or set(table) - {"vehicles", "units"}:
+            raise SightlinkError(f"{where}: [roster] takes vehicles and units (lists of ids)")
+        for kind in ("vehicles", "units"):
+            items = table.get(kind, [])
+            if not isinstance(items, list) or not all(isinstance(i, int) and not isinstance(i, bool)
+                                                      and 0 <= i <= 0xFEFF for i in items):
+                raise SightlinkError(f"{where}: roster.{kind} must be a list of ids in 0..65279")
+        vehicles, units, where = tuple(table.get("vehicles", [])), tuple(table.get("units", [])), f"{where}: roster"
+    else:
+        where = "--roster-vehicles/--roster-units"
+    if not vehicles:
+        raise SightlinkError(f"{where}: a roster needs at least one vehicle")
+    try:
+        return Roster(tuple(vehicles), tuple(units or ()))
+    except ValueError as exc:
+        raise SightlinkError(f"{where}: {exc}") from None
 
 
 # --------------------------------------------------------------------------- status
@@ -243,30 +288,56 @@ def _status(args: argparse.Namespace) -> int:
 
 async def _watch(conn: Connection, duration: float | None, as_json: bool) -> int:
     heard: dict[int, tuple[VehicleState, float]] = {}
+    reports: dict[int, tuple[ValidityReport, float]] = {}
+    drops: Counter = Counter()
 
     def on_state(state: VehicleState) -> None:
         heard[state.vehicle_id] = (state, time.monotonic())
 
+    def on_report(report: ValidityReport) -> None:
+        if conn.roster is not None and (report.roster_digest != conn.roster.digest
+                                        or conn.roster.ids(report.missing) is None):
+            drops["report: another roster"] += 1
+            return
+        reports[report.initiator] = (report, time.monotonic())
+
     async with fleet_client(conn.fleet, conn.key, conn.zenoh, conn.sender) as client:
+        listen = functools.partial(client.collect_states, on_state=on_state, on_report=on_report, drops=drops)
         if duration is not None:
-            await client.collect_states(duration, on_state)
-            _print_states(heard, as_json, conn)
+            await listen(duration)
+            _print_status(heard, reports, drops, as_json, conn)
             return 0
         live = sys.stdout.isatty() and not as_json
         while True:  # until Ctrl-C
-            await client.collect_states(1.0, on_state)
+            await listen(1.0)
             if live:
                 sys.stdout.write("\x1b[H\x1b[2J")
-            _print_states(heard, as_json, conn)
+            _print_status(heard, reports, drops, as_json, conn)
             sys.stdout.flush()
 
 
-def _print_states(heard: dict[int, tuple[VehicleState, float]], as_json: bool, conn: Connection) -> None:
+def report_json(report: ValidityReport, roster: Roster | None, age_s: float) -> dict:
+    """One vehicle's validity report for `status --json`: with a roster the missing ids,
+    without one (None) only how many the bitmap names."""
+    missing = roster.ids(report.missing) if roster is not None else None
+    return {"vehicle_id": report.initiator, "round_id": report.round_id, "valid": report.valid,
+            "roster_digest": report.roster_digest,
+            "missing": sum(bin(b).count("1") for b in report.missing),
+            "missing_vehicles": None if missing is None else sorted(m for m in missing if m in roster.vehicles),
+            "missing_units": None if missing is None else sorted(m for m in missing if m in roster.units),
+            "messages": report.messages, "bytes": report.bytes_sent, "duration_ms": report.duration_ms,
+            "age_s": round(age_s, 3)}
+
+
+def _print_status(heard: dict[int, tuple[VehicleState, float]], reports: dict[int, tuple[ValidityReport, float]],
+                  drops: Counter, as_json: bool, conn: Connection) -> None:
     now = time.monotonic()
     rows = [(s, now - t) for _, (s, t) in sorted(heard.items())]
+    validity = [report_json(r, conn.roster, now - t) for _, (r, t) in sorted(reports.items())]
     if as_json:
         vehicles = [{**state_json(s), "age_s": round(age, 3)} for s, age in rows]
-        print(json.dumps({"fleet": conn.fleet, "vehicles": vehicles}))
+        print(json.dumps({"fleet": conn.fleet, "vehicles": vehicles, "validity_reports": validity,
+                          "drops": dict(sorted(drops.items()))}))
         return
     print(f"fleet {conn.fleet}: {len(rows)} vehicle(s)")
     header = f"{'id':>5} {'mode':<7} {'armed':<5} {'x':>9} {'y':>9} {'yaw':>6} {'pos_age':>7} {'batt':>5} " \
@@ -284,6 +355,29 @@ def _print_states(heard: dict[int, tuple[VehicleState, float]], as_json: bool, c
         print(f"{s.vehicle_id:>5} {s.mode.name:<7} {armed:<5} {num(s.x, 9, 2)} {num(s.y, 9, 2)} "
               f"{num(s.yaw_deg, 6, 1)} {num(s.position_age_s, 7, 1)} {batt:>5} {links:<18} {order:>10} "
               f"{s.autopilot_link_losses:>4} {s.rejected:>5} {age:>5.1f}")
+    _print_validity(validity, conn.roster)
+    if drops:
+        print("dropped: " + ", ".join(f"{reason} {n}" for reason, n in sorted(drops.items())))
+
+
+def _print_validity(validity: list[dict], roster: Roster | None) -> None:
+    if roster is None:
+        where = "no roster: missing members counted (give --roster-vehicles/--roster-units)"
+    else:
+        where = f"roster of {len(roster.vehicles)} vehicle(s), {len(roster.units)} unit(s)"
+    print(f"validity: {len(validity)} vehicle(s) reporting ({where})")
+    if not validity:
+        return
+    print(f"{'id':>5} {'valid':<7} {'round':>8} {'missing':<28} {'msgs':>5} {'bytes':>6} {'dur_ms':>6} {'age':>5}")
+    for v in validity:
+        if v["missing_vehicles"] is None:
+            missing = f"{v['missing']} member(s)" if v["missing"] else "-"
+        else:
+            parts = [f"vehicles {','.join(map(str, v['missing_vehicles']))}" if v["missing_vehicles"] else "",
+                     f"units {','.join(map(str, v['missing_units']))}" if v["missing_units"] else ""]
+            missing = " ".join(p for p in parts if p) or "-"
+        print(f"{v['vehicle_id']:>5} {'valid' if v['valid'] else 'INVALID':<7} {v['round_id']:08x} {missing:<28} "
+              f"{v['messages']:>5} {v['bytes']:>6} {v['duration_ms']:>6} {v['age_s']:>5.1f}")
 
 
 # --------------------------------------------------------------------------- goto
