@@ -21,23 +21,8 @@ from planning.visibility import (
 from planning.world import World, load_world
 
 
-@pytest.fixture(autouse=True, scope="module", params=["numpy", "compiled"])
-def kernel(request):
-    """Every test here runs with each line-of-sight kernel (the compiled one for any size)."""
-    import os
-
-    from planning import losgrid
-
-    if request.param == "compiled" and not losgrid.available():
-        pytest.skip("numba is not installed")
-    saved = os.environ.get("SIGHTLINK_JIT")
-    os.environ["SIGHTLINK_JIT"] = "0" if request.param == "numpy" else "1"
-    yield request.param
-    if saved is None:
-        del os.environ["SIGHTLINK_JIT"]
-    else:
-        os.environ["SIGHTLINK_JIT"] = saved
-
+# every test here runs with each line-of-sight kernel (conftest.kernel)
+pytestmark = pytest.mark.usefixtures("kernel")
 
 
 @settings(max_examples=25, deadline=None)
