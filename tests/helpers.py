@@ -1,15 +1,18 @@
-"""Random worlds and independent references for the tests.
+"""Random worlds, independent references and process helpers for the tests.
 
 The references here use shapely's exact predicates one segment at a time: slow, simple and
-independent of sightlink's vectorised kernel.
+independent of sightlink's vectorised kernel. The process helpers start and stop the real
+processes (Zenoh peers, daemons) that end-to-end tests run on loopback.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import shapely
@@ -89,6 +92,66 @@ def ref_blocked_length(world: World, a, b) -> float:
 
 
 seeds = st.integers(min_value=0, max_value=2**31 - 1)
+
+#: the repository root, the working directory and PYTHONPATH of the processes tests start
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# ------------------------------------------------------------------ processes on loopback
+
+def free_ports(n: int) -> list[int]:
+    """`n` distinct TCP ports free on 127.0.0.1 now (all bound at once, so no two coincide)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def free_port() -> int:
+    return free_ports(1)[0]
+
+
+async def connected(*transports, timeout: float = 5.0) -> bool:
+    """Wait until every transport has a peer (Zenoh sessions find each other in ~0.1 s)."""
+    import asyncio
+    import time
+
+    end = time.monotonic() + timeout
+    while not all(t.connected() for t in transports):
+        if time.monotonic() > end:
+            return False
+        await asyncio.sleep(0.05)
+    return True
+
+
+def start_module(module: str, *args: str, env: dict | None = None, **kw) -> subprocess.Popen:
+    """`python -m module args...` from the repository root with this checkout on PYTHONPATH;
+    stdout discarded and stderr kept (text) unless `kw` says otherwise."""
+    kw = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True, **kw}
+    return subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT), **(env or {})), **kw)
+
+
+def stop_processes(procs, timeout: float = 10.0) -> list[str]:
+    """SIGTERM every process still running, then wait for each (SIGKILL after `timeout` s);
+    the stderr each left, "" where it was not piped or had to be killed."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    errs = []
+    for p in procs:
+        try:
+            _, err = p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+            err = ""
+        errs.append(err or "")
+    return errs
 
 
 def run_cli(*args: str, prog: str = "groundstation.cli", timeout: float = 120, **kw) -> subprocess.CompletedProcess:

@@ -3,20 +3,14 @@
 from __future__ import annotations
 
 import asyncio
-import socket
 import threading
 
 import pytest
 
 from comms.transport import FleetKeys, Reply
 from comms.zenoh_transport import ZenohSettings, ZenohTransport, endpoints
+from helpers import connected, free_port
 from planning.errors import SightlinkError
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def pair():
@@ -25,10 +19,7 @@ async def pair():
     client = ZenohTransport(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
     await server.open()
     await client.open()
-    for _ in range(100):
-        if server.connected() and client.connected():
-            break
-        await asyncio.sleep(0.05)
+    await connected(server, client)
     return server, client
 
 

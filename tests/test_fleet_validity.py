@@ -9,11 +9,8 @@ as a user would run it.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -21,10 +18,9 @@ from comms.auth import fleet_key, generate_key
 from comms.messages import ValidityReport
 from comms.protocol import Roster
 from groundstation.cmd_fleet import report_json
-from helpers import assert_user_error, run_cli
-from test_validity_service import free_ports, write_views
+from helpers import assert_user_error, free_ports, run_cli, start_module, stop_processes
+from test_validity_service import write_views
 
-ROOT = Path(__file__).resolve().parent.parent
 FLEET = "fv"
 ROSTER = Roster((1, 2), (10,))
 
@@ -112,15 +108,13 @@ def test_fleet_status_shows_the_vehicles_validity_and_drops_bad_reports(tmp_path
     views = tmp_path / "views.json"
     write_views(views, {1: ([2], [10]), 2: ([1], [])})  # together they see everyone: valid
     (tmp_path / "spec.json").write_text(json.dumps(spec(good)))
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    peer = [sys.executable, "-m", "tests.validity_peer", "--vehicles", "1,2", "--units", "10", "--key", good.hex(),
+    peer = ["tests.validity_peer", "--vehicles", "1,2", "--units", "10", "--key", good.hex(),
             "--fleet", FLEET, "--views", str(views), "--period", "0.5"]
-    procs = [subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-             for argv in (peer + ["--id", "1", "--listen", f"tcp/127.0.0.1:{ports[0]}"],
-                          peer + ["--id", "2", "--listen", f"tcp/127.0.0.1:{ports[1]}",
-                                  "--connect", f"tcp/127.0.0.1:{ports[0]}"],
-                          [sys.executable, "-m", "tests.report_publisher", "--fleet", FLEET,
-                           "--listen", f"tcp/127.0.0.1:{ports[2]}", "--spec", str(tmp_path / "spec.json")])]
+    procs = [start_module(*argv) for argv in (
+        peer + ["--id", "1", "--listen", f"tcp/127.0.0.1:{ports[0]}"],
+        peer + ["--id", "2", "--listen", f"tcp/127.0.0.1:{ports[1]}", "--connect", f"tcp/127.0.0.1:{ports[0]}"],
+        ["tests.report_publisher", "--fleet", FLEET, "--listen", f"tcp/127.0.0.1:{ports[2]}",
+         "--spec", str(tmp_path / "spec.json")])]
     roster = ["--roster-vehicles", "1,2", "--roster-units", "10"]
     try:
         def shown(out) -> dict[int, dict]:
@@ -168,11 +162,5 @@ def test_fleet_status_shows_the_vehicles_validity_and_drops_bad_reports(tmp_path
         assert set(rows) == {1, 2} and all(r[3:5] == ["units", "10"] for r in rows.values()), out.stdout
         assert any(line.startswith("dropped: ") and "report: bad tag" in line for line in lines), out.stdout
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        for err in stop_processes(procs):
+            assert "Traceback" not in err, err

@@ -12,8 +12,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import re
-import shutil
 import signal
 import socket
 import subprocess
@@ -35,7 +33,9 @@ from planning.errors import SightlinkError
 from planning.visibility import visible
 from planning.world import World
 
-ROOT = Path(__file__).resolve().parent.parent
+import unitfiles
+from helpers import ROOT, free_port, free_ports, start_module, stop_processes
+
 EXAMPLE = ROOT / "systemd" / "gs.example.toml"
 UNIT = ROOT / "systemd" / "sightlink-gs.service"
 FLEET = "gstest"
@@ -43,17 +43,6 @@ STATION = 0xFF00
 VEHICLES = {1: (10.0, 10.0), 2: (15.0, 12.0), 3: (90.0, 90.0)}
 UNITS = {101: (20.0, 85.0), 102: (85.0, 20.0)}
 ROSTER = Roster(tuple(VEHICLES), tuple(UNITS))
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def world_json() -> dict:
@@ -159,19 +148,16 @@ def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
     world = World.from_geojson(world_json())
     orders_file = tmp_path / "orders.jsonl"
     orders_file.write_text("")
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
     spec = ",".join(f"{v}:{x},{y}" for v, (x, y) in VEHICLES.items())
-    fleet = subprocess.Popen([sys.executable, "-m", "tests.gs_fleet_peer", "--key", key.hex(), "--fleet", FLEET,
-                              "--vehicles", spec, "--listen", f"tcp/127.0.0.1:{ports[2]}",
-                              "--connect", f"tcp/127.0.0.1:{ports[0]},tcp/127.0.0.1:{ports[1]}",
-                              "--orders", str(orders_file)],
-                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    fleet = start_module("tests.gs_fleet_peer", "--key", key.hex(), "--fleet", FLEET,
+                         "--vehicles", spec, "--listen", f"tcp/127.0.0.1:{ports[2]}",
+                         "--connect", f"tcp/127.0.0.1:{ports[0]},tcp/127.0.0.1:{ports[1]}",
+                         "--orders", str(orders_file))
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp_path / "notify"))
     notify.settimeout(20)
-    service = subprocess.Popen([sys.executable, "-m", "groundstation.cli", "-v", "serve", "--config", str(cfg)],
-                               cwd=ROOT, env=dict(env, NOTIFY_SOCKET=str(tmp_path / "notify"), WATCHDOG_USEC="1000000"),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    service = start_module("groundstation.cli", "-v", "serve", "--config", str(cfg), stdout=subprocess.PIPE,
+                           env={"NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": "1000000"})
     status_cmd = ["fleet", "status", "--via-service", "--json", "--fleet", FLEET, "--key-file", str(key_file),
                   "--connect", f"tcp/127.0.0.1:{ports[1]}"]
 
@@ -259,13 +245,7 @@ def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
         assert "decision 1 on auction: ordered" in err
     finally:
         notify.close()
-        for p in (service, fleet):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.communicate(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        stop_processes([service, fleet])
 
 
 def test_the_radio_carries_the_new_keys():
@@ -278,7 +258,7 @@ def test_the_radio_carries_the_new_keys():
 
 
 def test_status_answer_must_authenticate(tmp_path):
-    port = free_ports(1)[0]
+    port = free_port()
     key, other = generate_key(), generate_key()
 
     async def run() -> None:
@@ -367,18 +347,9 @@ def test_parse_config_needs_a_transport_and_a_key(tmp_path):
 # ------------------------------------------------------------------ systemd unit
 
 
-def _unit_for_this_machine(tmp_path) -> Path:
-    exe = shutil.which("sightlink-gs") or str(Path(sys.executable).parent / "sightlink-gs")
-    unit = tmp_path / "sightlink-gs.service"
-    unit.write_text(UNIT.read_text().replace("/usr/local/bin/sightlink-gs", exe))
-    return unit
-
-
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
 def test_systemd_unit_verifies_cleanly(tmp_path):
-    out = subprocess.run(["systemd-analyze", "verify", str(_unit_for_this_machine(tmp_path))],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stderr == "", out.stderr
+    assert unitfiles.verify_errors(unitfiles.for_this_machine(UNIT, tmp_path, "sightlink-gs")) == ""
     text = UNIT.read_text()
     for directive in ["Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
                       "ProtectSystem=strict", "NoNewPrivileges=yes", "SystemCallErrorNumber=EPERM",
@@ -386,12 +357,9 @@ def test_systemd_unit_verifies_cleanly(tmp_path):
         assert directive in text
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
 def test_systemd_unit_exposure_is_low(tmp_path):
-    out = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(_unit_for_this_machine(tmp_path))],
-                         capture_output=True, text=True, timeout=60)
-    level = float(re.search(r"Overall exposure level for \S+: ([\d.]+)", out.stdout).group(1))
-    assert level <= 2.0
+    assert unitfiles.exposure(unitfiles.for_this_machine(UNIT, tmp_path, "sightlink-gs")) <= 2.0
 
 
 # ------------------------------------------------------------------ when the service steps in
@@ -449,19 +417,17 @@ def test_hold_off_waits_for_an_awarded_repair_and_the_auction_asks_at_once(tmp_p
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
 def test_service_runs_under_its_units_system_call_filter(tmp_path):
     pytest.importorskip("pyseccomp")
-    from unitfiles import popen_under_filter
-
     ports = free_ports(2)
     cfg, key_file, _ = write_setup(tmp_path, ports)
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp_path / "notify"))
     notify.settimeout(30)
     env = dict(os.environ, PYTHONPATH=str(ROOT), NOTIFY_SOCKET=str(tmp_path / "notify"), OPENBLAS_NUM_THREADS="1")
-    proc = popen_under_filter(UNIT, [sys.executable, "-m", "groundstation.cli", "serve", "--config", str(cfg)],
-                              cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = unitfiles.popen_under_filter(UNIT, [sys.executable, "-m", "groundstation.cli", "serve", "--config", str(cfg)],
+                                        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         said = []
         while "READY=1" not in said:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import shutil
 import subprocess
 import sys
 import tomllib
@@ -23,6 +22,8 @@ from planning.errors import SightlinkError
 from planning.world import Origin, load_world
 from unit.config import _SCHEMA, load_config, parse_config
 from unit.daemon import BeaconState, GpsReading, reading_from
+
+import unitfiles
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "systemd" / "unit.example.toml"
@@ -239,18 +240,9 @@ def test_cli_check_reports_the_origin(tmp_path):
 
 # ------------------------------------------------------------------ systemd unit
 
-def _unit_for_this_machine(tmp_path) -> Path:
-    exe = shutil.which("sightlink-unit") or sys.executable  # verify needs an existing executable
-    unit = tmp_path / "sightlink-unit.service"
-    unit.write_text(UNIT.read_text().replace("/usr/local/bin/sightlink-unit", exe))
-    return unit
-
-
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
 def test_systemd_unit_verifies_cleanly(tmp_path):
-    out = subprocess.run(["systemd-analyze", "verify", str(_unit_for_this_machine(tmp_path))],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stderr == "", out.stderr
+    assert unitfiles.verify_errors(unitfiles.for_this_machine(UNIT, tmp_path, "sightlink-unit")) == ""
     text = UNIT.read_text()
     for directive in ["Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
                       "ProtectSystem=strict", "DevicePolicy=closed", "NoNewPrivileges=yes",
@@ -259,9 +251,6 @@ def test_systemd_unit_verifies_cleanly(tmp_path):
         assert directive in text
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.skipif(not unitfiles.HAVE_ANALYZE, reason="systemd-analyze not installed")
 def test_systemd_unit_exposure_is_at_most_2(tmp_path):
-    out = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(_unit_for_this_machine(tmp_path))],
-                         capture_output=True, text=True, timeout=60)
-    level = float(re.search(r"Overall exposure level for \S+: ([\d.]+)", out.stdout).group(1))
-    assert level <= 2.0, out.stdout[-2000:]
+    assert unitfiles.exposure(unitfiles.for_this_machine(UNIT, tmp_path, "sightlink-unit")) <= 2.0

@@ -24,7 +24,8 @@ from comms.codec import Frame
 from comms.messages import UnitBeacon
 from comms.transport import FleetKeys
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
-from gpsfeed import free_port, gpsfake, needs_gpsfake
+from gpsfeed import gpsfake, needs_gpsfake
+from helpers import free_port
 from planning.world import load_world
 from sim import nmea
 from test_nmea import _dops

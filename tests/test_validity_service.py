@@ -10,9 +10,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,21 +21,10 @@ from comms.messages import ValidityReport
 from comms.protocol import Roster
 from comms.transport import FleetKeys
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
+from helpers import free_ports, start_module, stop_processes
 
-ROOT = Path(__file__).resolve().parent.parent
 VEHICLES = (1, 2, 3, 4)
 UNITS = (10, 11, 12)
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def write_views(path: Path, views: dict[int, tuple[list[int], list[int]]]) -> None:
@@ -58,15 +44,13 @@ def test_every_vehicle_follows_the_truth_as_a_unit_walks_out_of_sight_and_back(t
     ports = free_ports(len(VEHICLES) + 1)
     views = tmp_path / "views.json"
     write_views(views, chain_views(True))
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
     procs = []
     for k, vid in enumerate(VEHICLES):
         others = ",".join(f"tcp/127.0.0.1:{p}" for p in ports[:k])  # a full mesh: each connects to those before it
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "tests.validity_peer", "--id", str(vid), "--vehicles", ",".join(map(str, VEHICLES)),
-             "--units", ",".join(map(str, UNITS)), "--key", key.hex(), "--listen", f"tcp/127.0.0.1:{ports[k]}",
-             "--connect", others, "--views", str(views), "--period", "0.5"],
-            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        procs.append(start_module(
+            "tests.validity_peer", "--id", str(vid), "--vehicles", ",".join(map(str, VEHICLES)),
+            "--units", ",".join(map(str, UNITS)), "--key", key.hex(), "--listen", f"tcp/127.0.0.1:{ports[k]}",
+            "--connect", others, "--views", str(views), "--period", "0.5"))
 
     async def watch() -> list[tuple[str, float]]:
         verifier = Verifier(key)
@@ -106,15 +90,8 @@ def test_every_vehicle_follows_the_truth_as_a_unit_walks_out_of_sight_and_back(t
     try:
         phases = asyncio.run(watch())
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                _, err = p.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                err = ""
-            assert "Traceback" not in (err or ""), err
+        for err in stop_processes(procs):
+            assert "Traceback" not in err, err
     print(phases)
 
 

@@ -13,8 +13,8 @@ from comms.multi_transport import Deduplicator, MultiTransport, identity
 from comms.transport import FleetKeys, Reply
 from comms.xbee_transport import XBeeConfig, XBeeTransport
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
+from helpers import connected, free_port
 from sim.radio import RadioConfig, RadioThread
-from tests.test_comms_zenoh import free_port
 
 KEYS = FleetKeys("m")
 KEY = bytes(range(32))
@@ -30,10 +30,7 @@ def test_a_message_over_zenoh_and_xbee_is_handled_once():
         unit, rover = MultiTransport([za, xa]), MultiTransport([zb, xb])
         await unit.open()
         await rover.open()
-        for _ in range(100):
-            if za.connected() and zb.connected():
-                break
-            await asyncio.sleep(0.05)
+        await connected(za, zb)
         verifier = Verifier(KEY)  # one verifier: a second copy would count as a replay
         beacons, raw = [], []
         rover.subscribe(KEYS.beacon("*"), lambda k, d: beacons.append(verifier.decode(d)))
