@@ -62,7 +62,7 @@ class LinkGraph:
         return sum(a.nbytes for a in (self.bits, self.indptr, self.indices, self.costs) if a is not None)
 
 
-_KERNELS = ("_los_bits_rows", "_mirror_bits", "_count_pairs", "_count_per_node", "_fill_candidates", "_los_candidates",
+_KERNELS = ("_los_bits_rows", "_mirror_bits", "_count_per_node", "_fill_candidates", "_los_candidates",
             "_degrees", "_symmetric_rows", "_relax_rows", "_relax_bits")
 
 
@@ -124,7 +124,9 @@ def count_pairs_in_range(points: np.ndarray, range: float) -> int:
     """Unordered pairs of `points` closer than `range` (no line of sight needed)."""
     pts = np.ascontiguousarray(points, dtype=float)
     cx, cy, nx, ny, start, order = _node_cells(pts, range)
-    return int(_count_pairs(pts, range * range, cx, cy, nx, ny, start, order))
+    count = np.zeros(len(pts), dtype=np.int64)
+    _count_per_node(pts, range * range, cx, cy, nx, ny, start, order, count)
+    return int(count.sum())
 
 
 def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range: float,
@@ -206,6 +208,7 @@ if losgrid.numba is not None:
     from numba import prange
 
     _par = njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+    _inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
     @_par
     def _los_bits_rows(pts, i0, i1, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, bits):
@@ -246,56 +249,36 @@ if losgrid.numba is not None:
                         if j > i:
                             bits[j, wi] |= bi
 
-    @_jit
-    def _count_pairs(pts, r2, cx, cy, nx, ny, start, order):
-        total = 0
-        for i in range(len(pts)):
-            for gy in range(max(cy[i] - 1, 0), min(cy[i] + 2, ny)):
-                for gx in range(max(cx[i] - 1, 0), min(cx[i] + 2, nx)):
-                    c = gy * nx + gx
-                    for s in range(start[c], start[c + 1]):
-                        j = order[s]
-                        if j <= i:
-                            continue
-                        dx = pts[i, 0] - pts[j, 0]
-                        dy = pts[i, 1] - pts[j, 1]
-                        if dx * dx + dy * dy < r2:
-                            total += 1
-        return total
+    @_inline
+    def _upper_in_range(i, pts, r2, cx, cy, nx, ny, start, order, up, k):
+        """The nodes j > i closer to node i than sqrt(r2), from the 3×3 cells around it, in
+        cell order; written to up[k:] unless `up` is empty. Returns k plus their number."""
+        write = len(up) > 0
+        for gy in range(max(cy[i] - 1, 0), min(cy[i] + 2, ny)):
+            for gx in range(max(cx[i] - 1, 0), min(cx[i] + 2, nx)):
+                c = gy * nx + gx
+                for s in range(start[c], start[c + 1]):
+                    j = order[s]
+                    if j <= i:
+                        continue
+                    dx = pts[i, 0] - pts[j, 0]
+                    dy = pts[i, 1] - pts[j, 1]
+                    if dx * dx + dy * dy < r2:
+                        if write:
+                            up[k] = j
+                        k += 1
+        return k
 
     @_jit
     def _count_per_node(pts, r2, cx, cy, nx, ny, start, order, count):
+        none = np.empty(0, dtype=np.int32)
         for i in range(len(pts)):
-            k = 0
-            for gy in range(max(cy[i] - 1, 0), min(cy[i] + 2, ny)):
-                for gx in range(max(cx[i] - 1, 0), min(cx[i] + 2, nx)):
-                    c = gy * nx + gx
-                    for s in range(start[c], start[c + 1]):
-                        j = order[s]
-                        if j <= i:
-                            continue
-                        dx = pts[i, 0] - pts[j, 0]
-                        dy = pts[i, 1] - pts[j, 1]
-                        if dx * dx + dy * dy < r2:
-                            k += 1
-            count[i] = k
+            count[i] = _upper_in_range(i, pts, r2, cx, cy, nx, ny, start, order, none, 0)
 
     @_jit
     def _fill_candidates(pts, r2, cx, cy, nx, ny, start, order, up_ptr, up):
         for i in range(len(pts)):
-            k = up_ptr[i]
-            for gy in range(max(cy[i] - 1, 0), min(cy[i] + 2, ny)):
-                for gx in range(max(cx[i] - 1, 0), min(cx[i] + 2, nx)):
-                    c = gy * nx + gx
-                    for s in range(start[c], start[c + 1]):
-                        j = order[s]
-                        if j <= i:
-                            continue
-                        dx = pts[i, 0] - pts[j, 0]
-                        dy = pts[i, 1] - pts[j, 1]
-                        if dx * dx + dy * dy < r2:
-                            up[k] = j
-                            k += 1
+            k = _upper_in_range(i, pts, r2, cx, cy, nx, ny, start, order, up, up_ptr[i])
             up[up_ptr[i]:k].sort()
 
     @_par
@@ -345,30 +328,38 @@ if losgrid.numba is not None:
                         costs[fill[u]] = costs_up[s]
                     fill[u] += 1
 
+    @_inline
+    def _d2_cost(pts, alpha, u, v):
+        """α·d² of link u–v, from the lower-numbered node as the cost matrix computes it."""
+        lo, hi = (u, v) if u < v else (v, u)
+        dx = pts[lo, 0] - pts[hi, 0]
+        dy = pts[lo, 1] - pts[hi, 1]
+        return alpha * (dx * dx + dy * dy)
+
+    @_inline
+    def _settle(v, best, arg, out, parent, keep_factor):
+        """Node v's layer value: the best offer `best` (from `arg`) if it improves by the margin."""
+        if arg >= 0 and best < out[v] * keep_factor:
+            out[v] = best
+            parent[v] = arg
+
+    # one layer, over sparse rows or link bits: for each v, the least offer prev[u] + cost of the
+    # frontier nodes u linked to it, ties to the lowest u (both visit u ascending)
+
     @_jit
     def _relax_rows(indptr, indices, costs, stored, in_frontier, pts, alpha, prev, out, parent, keep_factor):
         for v in range(len(indptr) - 1):
             best = np.inf
             arg = -1
-            vx, vy = pts[v, 0], pts[v, 1]
             for s in range(indptr[v], indptr[v + 1]):
                 u = indices[s]
                 if not in_frontier[u]:
                     continue
-                if stored:
-                    c = costs[s]
-                else:
-                    lo, hi = (u, v) if u < v else (v, u)
-                    dx = pts[lo, 0] - pts[hi, 0]
-                    dy = pts[lo, 1] - pts[hi, 1]
-                    c = alpha * (dx * dx + dy * dy)
-                b = c + prev[u]
+                b = (costs[s] if stored else _d2_cost(pts, alpha, u, v)) + prev[u]
                 if b < best:
                     best = b
                     arg = u
-            if arg >= 0 and best < out[v] * keep_factor:
-                out[v] = best
-                parent[v] = arg
+            _settle(v, best, arg, out, parent, keep_factor)
 
     @_jit
     def _relax_bits(bits, fw, pts, alpha, prev, out, parent, keep_factor):
@@ -378,7 +369,6 @@ if losgrid.numba is not None:
         for v in range(n):
             best = np.inf
             arg = -1
-            vx, vy = pts[v, 0], pts[v, 1]
             for w in range(words):
                 x = bits[v, w] & fw[w]
                 if x == zero:
@@ -387,13 +377,8 @@ if losgrid.numba is not None:
                 for b in range(64):
                     if (x >> np.uint64(b)) & one:
                         u = base + b
-                        lo, hi = (u, v) if u < v else (v, u)
-                        dx = pts[lo, 0] - pts[hi, 0]
-                        dy = pts[lo, 1] - pts[hi, 1]
-                        s = alpha * (dx * dx + dy * dy) + prev[u]
+                        s = _d2_cost(pts, alpha, u, v) + prev[u]
                         if s < best:
                             best = s
                             arg = u
-            if arg >= 0 and best < out[v] * keep_factor:
-                out[v] = best
-                parent[v] = arg
+            _settle(v, best, arg, out, parent, keep_factor)

@@ -421,11 +421,12 @@ if numba is not None:
             _free_and_snap_range(c * _PAIR_CHUNK, min(n, (c + 1) * _PAIR_CHUNK), pts, D, x0, y0, h, nx, ny,
                                  cell_start, cell_edges, tol, margin, state, out)
 
-    @_par
-    def _pairs(a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+    @_jit
+    def _pairs_chunks(c0, c1, a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        """Segments a[i]–b[i] of chunks c0..c1 of _PAIR_CHUNK (a stamp per chunk: chunks may
+        run on any thread)."""
         n = len(a)
-        chunks = (n + _PAIR_CHUNK - 1) // _PAIR_CHUNK
-        for c in prange(chunks):
+        for c in range(c0, c1):
             stamp = np.full(len(D), -1, dtype=np.int64)
             for i in range(c * _PAIR_CHUNK, min(n, (c + 1) * _PAIR_CHUNK)):
                 if not ok[i]:
@@ -442,10 +443,11 @@ if numba is not None:
                 out[i] = not _blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
                                       cell_start, cell_edges, tol, margin)
 
-    @_par
-    def _matrix(p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+    @_jit
+    def _matrix_rows(i0, i1, p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        """Rows i0..i1: rays from p[i] to every q[j]."""
         M = len(q)
-        for i in prange(len(p)):
+        for i in range(i0, i1):
             stamp = np.full(len(D), -1, dtype=np.int64)
             ox, oy = p[i, 0], p[i, 1]
             for j in range(M):
@@ -460,45 +462,27 @@ if numba is not None:
                 out[i, j] = not _blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                          nx, ny, cell_start, cell_edges, tol, margin)
 
+    # the batch kernels: one piece of work, on the calling thread (_serial) or shared among the
+    # cores by chunks of segments or rows
+
+    @_par
+    def _pairs(a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        for c in prange((len(a) + _PAIR_CHUNK - 1) // _PAIR_CHUNK):
+            _pairs_chunks(c, c + 1, a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out)
 
     @_jit
     def _pairs_serial(a, b, ok, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
-        n = len(a)
-        chunks = (n + _PAIR_CHUNK - 1) // _PAIR_CHUNK
-        for c in range(chunks):
-            stamp = np.full(len(D), -1, dtype=np.int64)
-            for i in range(c * _PAIR_CHUNK, min(n, (c + 1) * _PAIR_CHUNK)):
-                if not ok[i]:
-                    continue
-                ox, oy = a[i, 0], a[i, 1]
-                wx = b[i, 0] - ox
-                wy = b[i, 1] - oy
-                ln = math.hypot(wx, wy)
-                if not (ln <= rng):
-                    continue
-                if not (ln > tol):
-                    out[i] = True
-                    continue
-                out[i] = not _blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
-                                      cell_start, cell_edges, tol, margin)
+        _pairs_chunks(0, (len(a) + _PAIR_CHUNK - 1) // _PAIR_CHUNK, a, b, ok, rng, D, x0, y0, h, nx, ny,
+                      cell_start, cell_edges, tol, margin, out)
+
+    @_par
+    def _matrix(p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
+        for i in prange(len(p)):
+            _matrix_rows(i, i + 1, p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out)
 
     @_jit
     def _matrix_serial(p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out):
-        M = len(q)
-        for i in range(len(p)):
-            stamp = np.full(len(D), -1, dtype=np.int64)
-            ox, oy = p[i, 0], p[i, 1]
-            for j in range(M):
-                wx = q[j, 0] - ox
-                wy = q[j, 1] - oy
-                ln = math.hypot(wx, wy)
-                if not (ln <= rng):
-                    continue
-                if ln <= tol:
-                    out[i, j] = True
-                    continue
-                out[i, j] = not _blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
-                                         nx, ny, cell_start, cell_edges, tol, margin)
+        _matrix_rows(0, len(p), p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out)
 
 
 if __name__ == "__main__":  # python -m planning.losgrid: fill the cache
