@@ -235,7 +235,7 @@ class LocalRecovery:
         while not self.busy() and self.node.holding is None:
             until = min(need.deadline - 0.15, time.monotonic() + self.config.recovery.plan_time_s)
             try:
-                bid = await asyncio.to_thread(self._compute_bid, need.unit, until)
+                bid = await self._compute_bid(need.unit, until)
             except Exception:  # noqa: BLE001 - a planner failure is no bid, never a dead daemon
                 log.exception("bid for unit %d failed", need.unit)
             # the round saw the unit go before this rover's picture did (beacons arrive a
@@ -254,25 +254,34 @@ class LocalRecovery:
                  f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
         self._emit(self.node.bid(need.event, cost, time.monotonic()))
 
-    def _compute_bid(self, unit: int, until: float) -> RepairBid | None:
-        """Blocking, in a thread: this rover's bid from the fleet's picture."""
-        pose = self.pose()
-        if pose is None:
+    async def _compute_bid(self, unit: int, until: float) -> RepairBid | None:
+        """This rover's bid from the fleet's picture, planned in a worker thread."""
+        inputs = self._bid_inputs(unit)
+        if inputs is None:
             return None
+        return await asyncio.to_thread(self._plan_bid, unit, until, *inputs)
+
+    def _bid_inputs(self, unit: int):
+        """(vehicle ids, poses, unit ids, unit positions) from the picture, copied in the loop
+        (the picture changes under a thread that would read it), or None."""
+        pose = self.pose()
+        if pose is None or unit not in self.picture.units:
+            return None  # no position of its own, or never heard where the unit is
         now = time.monotonic()
         max_age = self.config.sensing.max_age_s
         others = sorted(v for v, s in self.picture.vehicles.items() if now - s.heard_s <= max_age and v != self.me)
-        vids = [self.me] + others
         poses = [pose] + [(self.picture.vehicles[v].x, self.picture.vehicles[v].y,
                            math.radians(self.picture.yaw_deg.get(v, 0.0))) for v in others]
         uids = sorted(self.picture.units)
-        if unit not in uids:
-            return None  # never heard where it is
         units = [(self.picture.units[u].x, self.picture.units[u].y) for u in uids]
+        return [self.me] + others, np.array(poses, float), uids, np.array(units, float)
+
+    def _plan_bid(self, unit: int, until: float, vids, poses, uids, units) -> RepairBid | None:
+        """Blocking: `planning.repair.repair_bid` with this rover's vehicle and time budget."""
         r, o = self.config.recovery, self.config.orders
         sag = r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
         try:
-            return repair_bid(self.world, vids, np.array(poses, float), uids, np.array(units, float), self.me, unit,
+            return repair_bid(self.world, vids, poses, uids, units, self.me, unit,
                               turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
                               range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
                               stop=lambda _i: time.monotonic() >= until, seed=secrets.randbits(31))
