@@ -14,7 +14,6 @@ import contextlib
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -41,6 +40,7 @@ from sim.radio import RadioConfig, RadioThread
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "sitl"))  # backends: the simulator or real ArduPilot SITL
+from helpers import free_port  # noqa: E402
 WORLD = "field"  # 100 m square, one concave obstacle within (36..70, 30..68)
 FIELD = load_world(WORLD)
 FLEET = "live"
@@ -90,12 +90,6 @@ def test_the_picture_keeps_positions_and_forgets_what_a_vehicle_no_longer_knows(
 ROVERS = {1: (10.0, 10.0), 2: (10.0, 50.0), 3: (50.0, 10.0)}
 UNITS = {10: (20.0, 20.0), 11: (80.0, 20.0)}
 HIDDEN = (74.0, 70.0)  # behind the obstacle from every rover's start
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_the_scenario_is_what_the_test_says():
