@@ -22,9 +22,6 @@ import asyncio
 import json
 import logging
 import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -42,6 +39,7 @@ from planning.loaders import load_world
 from planning.shortest_path import VisibilityGraphPlanner
 from planning.visibility import visible_pairs
 from planning.world import World, inflate, require_free
+from sim.processes import Processes, free_port
 
 log = logging.getLogger(__name__)
 
@@ -245,22 +243,14 @@ class _Fleet:
         self.key = os.urandom(32)
         (tmp / "fleet.key").write_text(self.key.hex())
         (tmp / "fleet.key").chmod(0o600)
-        self.gs_port = _free_port()
-        self.procs: list[tuple[str, subprocess.Popen]] = []
-
-    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
-        logf = open(self.tmp / f"{name}.log", "w")
-        proc = subprocess.Popen([sys.executable, "-m", *argv], stdout=subprocess.PIPE, stderr=logf, text=True,
-                                start_new_session=True)
-        logf.close()
-        self.procs.append((name, proc))
-        return proc
+        self.gs_port = free_port()
+        self.processes = Processes(tmp)
 
     def start(self, vehicle_id: int, start_xy: np.ndarray) -> None:
         from rover.config import config_text
 
         lat, lon = self.world.to_geo(start_xy[None, :])[0]
-        sim = self._spawn(f"sim{vehicle_id}", [
+        sim = self.processes.spawn(f"sim{vehicle_id}", [
             "sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},{self.world.origin.alt}",
             "--listen", "tcp:127.0.0.1:0", "--speedup", f"{self.speedup:g}", "--sysid", str(vehicle_id),
             # GUIDED stops within WP_RADIUS of each waypoint and the rover checks the next leg
@@ -268,20 +258,13 @@ class _Fleet:
             "--wp-radius", "0.5"])
         line = sim.stdout.readline().strip()  # "listening tcp:127.0.0.1:PORT"
         if not line.startswith("listening"):
-            raise SightlinkError(f"vehicle simulator {vehicle_id} did not start: {self._log(f'sim{vehicle_id}')}")
+            raise SightlinkError(f"vehicle simulator {vehicle_id} did not start: {self.processes.log_tail(f'sim{vehicle_id}')}")
         address = line.split()[-1]
         cfg = self.tmp / f"rover{vehicle_id}.toml"
         cfg.write_text(config_text(vehicle_id, FLEET, self.world_ref, address, key_file=str(self.tmp / "fleet.key"),
                                    connect=[f"tcp/127.0.0.1:{self.gs_port}"], state_rate_hz=5.0,
                                    arrival_tolerance_m=1.0))
-        self._spawn(f"rover{vehicle_id}", ["rover.daemon", "--config", str(cfg)])
-
-    def _log(self, name: str) -> str:
-        try:
-            lines = (self.tmp / f"{name}.log").read_text().strip().splitlines()
-        except OSError:
-            return "no log"
-        return lines[-1] if lines else "no output"
+        self.processes.spawn(f"rover{vehicle_id}", ["rover.daemon", "--config", str(cfg)])
 
     async def drive(self, paths: list[np.ndarray], timeout: float, say):
         from comms.fleet import fleet_client
@@ -299,9 +282,8 @@ class _Fleet:
             watch = asyncio.create_task(client.collect_states(timeout + 60.0, on_state))
             deadline = time.monotonic() + 30.0
             while not all(traj[i] for i in ids):
-                for name, proc in self.procs:
-                    if proc.poll() is not None:
-                        raise SightlinkError(f"{name} exited early: {self._log(name)}")
+                for name in self.processes.died():
+                    raise SightlinkError(f"{name} exited early: {self.processes.log_tail(name)}")
                 if time.monotonic() > deadline:
                     missing = [i for i in ids if not traj[i]]
                     raise SightlinkError(f"no state from vehicles {missing} within 30 s")
@@ -320,26 +302,7 @@ class _Fleet:
         return list(outcomes), traj
 
     def stop(self) -> None:
-        # daemons first (they hold their vehicles), then the simulators
-        for group in ("rover", "sim"):
-            procs = [p for name, p in self.procs if name.startswith(group) and p.poll() is None]
-            for p in procs:
-                p.send_signal(signal.SIGTERM)
-            for p in procs:
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-        for _, p in self.procs:
-            if p.stdout:
-                p.stdout.close()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        self.processes.stop(("rover", "sim"))  # daemons first (they hold their vehicles)
 
 
 def _draw(world, operator, unit, targets, paths, traj, nodes, hold, path) -> str:

@@ -29,6 +29,9 @@ member reported itself in the state or beacon frames that went through the modul
 `comms.codec`). A module belongs to the member whose frames it sent, or to the one `--bind
 I=vehicle:3` names.
 
+Observation: `--tap FILE` appends one line per transmitted frame (seconds since the start, the
+sending module, the payload in hex), for a simulation that watches the radio traffic itself.
+
 Ports: `--dir DIR` makes DIR/xbee0 … DIR/xbee<N-1> symbolic links to the pseudo-terminals; the
 first line on stdout is JSON {"modules": [{"module", "port", "address", "np"}, ...]}; on SIGINT or
 SIGTERM a last line reports the counters. In a test, `RadioThread` runs the same network in a
@@ -172,6 +175,7 @@ class RadioConfig:
     trace: Trace | None = None
     directory: str | None = None
     seed: int | None = None
+    tap: str | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.modules <= 256:
@@ -296,6 +300,7 @@ class RadioNetwork:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._t0 = 0.0
         self._channel_free = 0.0
+        self._tap = None
 
     # -------------------------------------------------------------- life cycle
 
@@ -303,12 +308,17 @@ class RadioNetwork:
         """Create the pseudo-terminals; call from the loop that will run the network."""
         self._loop = asyncio.get_running_loop()
         self._t0 = self._loop.time()
+        if self.config.tap is not None:
+            self._tap = open(self.config.tap, "a", buffering=1)  # line-buffered: read while it runs
         for module in self.modules:
             self._plug(module)
 
     def stop(self) -> None:
         for module in self.modules:
             self._unplug(module)
+        if self._tap is not None:
+            self._tap.close()
+            self._tap = None
         if self._tmp is not None:
             self._tmp.cleanup()
 
@@ -448,6 +458,8 @@ class RadioNetwork:
             status(now, TX_RESOURCE_ERROR)
             return
         self.stats.transmitted += 1
+        if self._tap is not None:
+            self._tap.write(f"{now - self._t0:.4f} {sender.index} {payload.hex()}\n")
         self._sniff(sender, payload)
         broadcast = destination == BROADCAST_ADDRESS
         target = int.from_bytes(destination, "big")
@@ -655,7 +667,7 @@ def _config(args: argparse.Namespace) -> RadioConfig:
     return RadioConfig(modules=args.modules, world=world, link=args.link, range=args.range, loss=args.loss,
                        latency_s=args.latency, bitrate=args.bitrate, mac_retries=args.mac_retries,
                        backlog_s=args.backlog, np=args.np, np_of=np_of, at=at, bind=bind, trace=trace,
-                       directory=args.dir, seed=args.seed)
+                       directory=args.dir, seed=args.seed, tap=args.tap)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -684,4 +696,7 @@ def register(sub) -> None:
     p.add_argument("--bind", action="append", metavar="I=KIND:ID", help="module I belongs to vehicle:ID or unit:ID")
     p.add_argument("--trace", help="CSV of t,kind,id,x,y rows: where fleet members are over time")
     p.add_argument("--seed", type=int, help="seed of the loss draws")
+    p.add_argument("--tap", metavar="FILE",
+                   help="append every frame transmitted to FILE, one line each: seconds since the start, "
+                        "sending module, payload in hex (an observer's copy, as a sniffer would take it)")
     p.set_defaults(handler=_run)

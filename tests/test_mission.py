@@ -1,0 +1,404 @@
+"""`sightlink-sim mission`: the report's arithmetic against brute force, and the fleet end to end.
+
+The pure pieces (`sim.mission_report`, the start placement, the daemons' configuration files)
+are checked on random cases against independent brute-force references: Algorithm 3 one
+state at a time (`planning.network.check_network`) for the truth, plain loops for the
+verdicts, episodes and delays.
+
+End to end (slow), every member is a real process: rover daemons on vehicle simulators, unit
+daemons on gpsd fed by gpsfake, the XBee emulator, Zenoh, the ground-station service. The
+units follow scripted walks (out of every rover's sight and back), so the runs are
+deterministic up to process timing. The tests that need the rover daemon's validity protocol
+and local recovery stop early (and are expected to fail) while the daemon does not publish
+validity reports; they turn green by themselves once it does.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tomllib
+
+import numpy as np
+import pytest
+
+from planning.loaders import load_world
+from planning.network import check_network
+from planning.visibility import visible_pairs
+from planning.world import World
+from sim import mission_report as mr
+from sim.mission import (
+    FIRST_UNIT, MissionRun, MissionSpec, Plan, initial_placement, plan_mission, run_mission,
+)
+from sim.mobility import Movement, nomadic
+
+URBAN = load_world("urban")
+needs_gpsfake = pytest.mark.skipif(shutil.which("gpsfake") is None, reason="gpsfake not installed (gpsd-clients)")
+
+
+def free_points(world: World, rng: np.random.Generator, k: int) -> np.ndarray:
+    lo, hi = np.array(world.bounds[:2]), np.array(world.bounds[2:])
+    out = np.zeros((0, 2))
+    while len(out) < k:
+        p = rng.uniform(lo, hi, (4 * k + 8, 2))
+        out = np.vstack([out, p[world.contains(p)]])
+    return out[:k]
+
+
+# --------------------------------------------------------------------------- truth against Algorithm 3
+@pytest.mark.parametrize("case", range(12))
+def test_truth_timeline_equals_algorithm_3_at_every_instant(case):
+    rng = np.random.default_rng(case)
+    n, m, T = int(rng.integers(1, 5)), int(rng.integers(0, 5)), int(rng.integers(1, 8))
+    rng_cap = None if case % 3 == 0 else float(rng.uniform(20, 120))
+    q = np.stack([free_points(URBAN, rng, n) for _ in range(T)])
+    r = np.stack([free_points(URBAN, rng, m) for _ in range(T)]) if m else np.zeros((T, 0, 2))
+    ids = list(range(FIRST_UNIT, FIRST_UNIT + m))
+    truth = mr.truth_timeline(URBAN, np.arange(T) * 0.5, q, r, ids, rng_cap)
+    for k in range(T):
+        ref = check_network(URBAN, q[k], r[k], range=rng_cap)
+        assert truth.valid[k] == ref.valid
+        assert truth.relay_connected[k] == ref.relay_connected
+        assert truth.uncovered[k] == tuple(ids[j] for j in ref.disconnected_units)
+
+
+def test_truth_unknown_positions_see_nothing():
+    q = np.array([[[100.0, 65.0], [np.nan, np.nan]]])
+    r = np.array([[[110.0, 65.0]]])
+    truth = mr.truth_timeline(URBAN, [0.0], q, r, [FIRST_UNIT], 60.0)
+    assert not truth.valid[0] and not truth.relay_connected[0] and truth.uncovered[0] == ()
+
+
+# --------------------------------------------------------------------------- verdicts, episodes, delays
+def brute_verdict(times, reports, rovers=None):
+    out = []
+    for t in times:
+        latest = None
+        for rt, who, v in reports:
+            if (rovers is None or who in rovers) and rt <= t and (latest is None or rt >= latest[0]):
+                latest = (rt, v)
+        out.append(np.nan if latest is None else float(latest[1]))
+    return np.array(out)
+
+
+def random_reports(rng, horizon, k=30, rovers=(1, 2, 3)):
+    return [(float(rng.uniform(0, horizon)), int(rng.choice(rovers)), bool(rng.random() < 0.5)) for _ in range(k)]
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_verdict_agreement_and_follows_against_loops(seed):
+    rng = np.random.default_rng(seed)
+    times = np.arange(0, 20, 0.5)
+    truth = rng.random(len(times)) < 0.6
+    reports = random_reports(rng, 20.0)
+    fleet = mr.verdict(times, reports)
+    np.testing.assert_array_equal(fleet, brute_verdict(times, reports))
+    np.testing.assert_array_equal(mr.verdict(times, reports, [2]), brute_verdict(times, reports, {2}))
+    known = ~np.isnan(fleet)
+    expect = np.mean((fleet[known] == 1.0) == truth[known]) if known.any() else None
+    assert mr.agreement(truth, fleet) == expect
+    tol = float(rng.choice([0.0, 1.0, 2.0]))
+    got = mr.follows(times, truth, reports, [1, 2, 3], tol)
+    for rover in (1, 2, 3):
+        mine = brute_verdict(times, reports, {rover})
+        judged = [k for k in range(len(times)) if not np.isnan(mine[k])]
+        good = sum(any(truth[j] == bool(mine[k]) for j in range(len(times))
+                       if times[k] - tol - 1e-9 <= times[j] <= times[k]) for k in judged)
+        assert got[rover] == (good / len(judged) if judged else 0.0)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_episodes_delays_and_repair_times_against_loops(seed):
+    rng = np.random.default_rng(100 + seed)
+    times = np.arange(0, 30, 0.5)
+    valid = rng.random(len(times)) < 0.7
+    events = mr.episodes(times, valid)
+    # brute force: every valid -> invalid step (or an invalid start) opens one; the next valid closes it
+    ref = []
+    for k in range(len(times)):
+        if not valid[k] and (k == 0 or valid[k - 1]):
+            end = next((times[j] for j in range(k, len(times)) if valid[j]), None)
+            ref.append((times[k], end))
+    assert events == ref
+    reports = random_reports(rng, 32.0, k=25)
+    delays = mr.detection_delays(events, reports)
+    for k, (start, _) in enumerate(events):
+        limit = events[k + 1][0] if k + 1 < len(events) else math.inf
+        hits = [t - start for t, _, v in reports if not v and start <= t < limit]
+        assert delays[k] == (min(hits) if hits else None)
+    assert mr.repair_times(events) == [e - s for s, e in ref if e is not None]
+
+
+def test_quantiles_and_repair_counts():
+    assert mr.quantiles([]) == {"median": None, "p95": None}
+    x = [3.0, None, 1.0, 2.0, 10.0]
+    q = mr.quantiles(x)
+    assert q["median"] == 2.5 and q["p95"] == pytest.approx(np.percentile([3, 1, 2, 10], 95))
+    decisions = [
+        {"event": 1, "unit": 101, "kind": "awarded", "winner": 2, "outcome": None},
+        {"event": 1, "unit": 101, "kind": "awarded", "winner": 2, "outcome": "arrived"},  # its outcome
+        {"event": 2, "unit": 102, "kind": "awarded", "winner": 3, "outcome": "failed"},
+        {"event": 3, "unit": 104, "kind": "ground_station", "winner": None},
+        {"event": 4, "unit": 105, "kind": "cancelled"},
+    ]
+    assert mr.repair_counts(decisions) == {"tried": 2, "succeeded": 1, "to_ground_station": 1}
+
+
+# --------------------------------------------------------------------------- planning the start
+@pytest.mark.parametrize("seed", range(6))
+def test_initial_placement_is_valid(seed):
+    rng = np.random.default_rng(seed)
+    moves = nomadic(URBAN, [3, 2], 60.0, seed=seed, ids=[101, 102, 103, 104, 105])
+    units = np.array([mv.position(0.0) for mv in moves])
+    q = initial_placement(URBAN, units, 4, 60.0, rng)
+    if q is not None:  # None is allowed (the mission then draws other motion), a wrong answer is not
+        assert q.shape == (4, 2)
+        assert check_network(URBAN, q, units, range=60.0).valid
+
+
+def test_plan_mission_starts_valid_and_refuses_bad_input(tmp_path):
+    plan = plan_mission(MissionSpec(vehicles=4, units=5, duration_s=60.0, seed=3))
+    units = np.array([mv.position(0.0) for mv in plan.movements])
+    assert check_network(plan.world, plan.starts, units, range=60.0).valid
+    from planning.errors import SightlinkError
+
+    with pytest.raises(SightlinkError):
+        MissionSpec(transport="carrier-pigeon")
+    with pytest.raises(SightlinkError):
+        MissionSpec(loss=0.2)  # loss without a radio
+    with pytest.raises(SightlinkError):
+        MissionSpec(speedup=float("nan"))
+
+
+def test_daemon_configurations_are_what_the_daemons_accept(tmp_path):
+    """The files the mission writes parse with the daemons' own loaders (the configuration contract)."""
+    from groundstation.serve import load_config as load_gs
+    from rover.config import load_config as load_rover
+    from unit.config import load_config as load_unit
+
+    spec = MissionSpec(vehicles=2, units=2, duration_s=30.0, transport="both", loss=0.1)
+    plan = plan_mission(spec)
+    run = MissionRun(spec, plan, tmp_path, lambda m: None)
+    run.modules = [{"port": f"/dev/null{i}"} for i in range(5)]
+    (tmp_path / "r.toml").write_text(run.rover_config(0, 1, "tcp:127.0.0.1:5760"))
+    rover = load_rover(tmp_path / "r.toml")
+    assert rover.roster.vehicles == (1, 2) and rover.roster.units == (101, 102)
+    assert rover.xbee.port == "/dev/null0" and rover.zenoh is not None
+    assert rover.sensing.range_m == 60.0 and rover.recovery.enabled
+    (tmp_path / "u.toml").write_text(run.unit_config(1, 102, 2947))
+    unit = load_unit(tmp_path / "u.toml")
+    assert unit.unit_id == 102 and unit.xbee.port == "/dev/null3" and unit.gpsd.port == 2947
+    (tmp_path / "gs.toml").write_text(run.station_config())
+    gs = load_gs(tmp_path / "gs.toml")
+    assert gs.fleet == "mission"
+
+
+@pytest.mark.xfail(strict=False, reason="rover.config.parse_config builds Zenoh settings from an absent [zenoh] "
+                                        "table before it sees [xbee], so a radio-only rover.toml is refused")
+def test_radio_only_rover_configuration_is_accepted(tmp_path):
+    from rover.config import load_config as load_rover
+
+    plan = plan_mission(MissionSpec(vehicles=2, units=2, duration_s=30.0))
+    radio_only = MissionRun(MissionSpec(vehicles=2, units=2, transport="xbee", repair=False), plan,
+                            tmp_path, lambda m: None)
+    radio_only.modules = [{"port": f"/dev/null{i}"} for i in range(5)]
+    (tmp_path / "r2.toml").write_text(radio_only.rover_config(1, 2, "tcp:127.0.0.1:5760"))
+    rover2 = load_rover(tmp_path / "r2.toml")
+    assert rover2.zenoh is None and not rover2.recovery.enabled
+    assert "zenoh" not in tomllib.loads((tmp_path / "r2.toml").read_text())
+
+
+def test_cli_bad_input_is_one_line_and_exit_2(capsys):
+    from sim.cli import main
+
+    for argv in (["mission", "--transport", "zenoh", "--loss", "0.3"], ["mission", "--world", "/nonexistent.geojson"],
+                 ["mission", "--vehicles", "0"], ["mission", "--mobility", "teleport"],
+                 ["mission", "--plot", "/nonexistent/dir/x.png"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "error" in err[0]
+
+
+# --------------------------------------------------------------------------- end to end
+#: four rovers along the street between the first two rows of blocks, 40 m apart (range 60)
+ROVERS = np.array([(25.0, 65.0), (65.0, 65.0), (105.0, 65.0), (145.0, 65.0)])
+#: units standing in the street, all in sight
+STANDING = [(35.0, 64.0), (85.0, 66.0), (125.0, 64.0), (155.0, 66.0), (70.0, 62.0), (100.0, 62.0)]
+
+
+def hiding_place(start, rovers=ROVERS, rmax: float = 45.0, seed: int = 0) -> np.ndarray:
+    """The nearest point a straight walk from `start` reaches that no rover sees (within 60 m)."""
+    rng = np.random.default_rng(seed)
+    s = np.asarray(start, float)
+    c = s + rng.uniform(-rmax, rmax, (6000, 2))
+    c = c[URBAN.contains(c)]
+    c = c[visible_pairs(URBAN, np.repeat(s[None], len(c), 0), c)]
+    seen = np.zeros(len(c), bool)
+    for r in rovers:
+        seen |= visible_pairs(URBAN, np.repeat(r[None], len(c), 0), c, range=60.0)
+    c = c[~seen]
+    return c[np.argmin(np.hypot(*(c - s).T))]
+
+
+def walk(unit: int, points, times) -> Movement:
+    return Movement(unit, np.array([(t, x, y) for t, (x, y) in zip(times, points)], float))
+
+
+def still(unit: int, at, duration: float) -> Movement:
+    return walk(unit, [at, at], [0.0, duration])
+
+
+def out_and_back(unit: int, start, t_leave: float, speed: float, stay: float, duration: float) -> Movement:
+    away = hiding_place(start)
+    leg = float(np.hypot(*(away - np.asarray(start)))) / speed
+    times = [0.0, t_leave, t_leave + leg, t_leave + leg + stay, t_leave + 2 * leg + stay, duration]
+    return walk(unit, [start, start, away, away, start, start], times)
+
+
+def out_for_good(unit: int, start, t_leave: float, speed: float, duration: float) -> Movement:
+    away = hiding_place(start)
+    leg = float(np.hypot(*(away - np.asarray(start)))) / speed
+    return walk(unit, [start, start, away, away], [0.0, t_leave, t_leave + leg, duration])
+
+
+class ProtocolRequired:
+    """A hook that stops a mission early when no rover publishes validity reports: the daemon
+    does not run the protocol yet, and the test cannot pass."""
+
+    def __init__(self, within_s: float) -> None:
+        self.within_s = within_s
+
+    def __call__(self, run: MissionRun) -> None:
+        if run.sim_time() > self.within_s and not run.monitor.records.reports:
+            raise AssertionError(f"no validity report within {self.within_s:g} s: the rover daemons do not "
+                                 "run the validity protocol")
+
+
+def moved(report, vehicle_index: int, threshold: float = 3.0) -> float:
+    xy = report.trace[:, vehicle_index]
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    return float(np.max(np.hypot(*(xy - xy[0]).T))) if len(xy) else 0.0
+
+
+PENDING = pytest.mark.xfail(strict=False, reason="needs the rover daemon's validity protocol and local recovery "
+                                                 "(rover/daemon.py; the configuration tables are accepted already)")
+
+
+@pytest.mark.slow
+@needs_gpsfake
+@pytest.mark.xfail(strict=False, reason="needs the rover daemon's validity protocol over Zenoh and XBee")
+def test_every_rover_follows_the_truth_within_2_s(tmp_path):
+    """#12: 4 rover daemons, 6 unit daemons, XBee emulator and Zenoh; units walk out of sight and back."""
+    duration = 60.0
+    units = [out_and_back(FIRST_UNIT + k, s, 8.0 + 6 * k, 2.0, 6.0, duration) if k < 2
+             else still(FIRST_UNIT + k, s, duration) for k, s in enumerate(STANDING)]
+    spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="both")
+    report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(10.0)])
+    assert report.success, report.problems
+    assert report.disconnections >= 2  # the walks did take the units out of sight
+    reports = report.reports()
+    share = mr.follows(report.truth.times, report.truth.valid, reports, report.vehicle_ids, 2.0, after=2.0)
+    assert all(v == 1.0 for v in share.values()), share
+    assert report.messages["xbee"]["count"] > 0 and report.messages["zenoh"]["count"] > 0
+
+
+def repair_mission(transport: str, units, *, hooks=(), duration: float = 100.0, speedup: float = 4.0):
+    spec = MissionSpec(duration_s=duration, speedup=speedup, vehicles=4, units=len(units), transport=transport)
+    return run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0), *hooks])
+
+
+def assert_repaired(report, leave_at: float):
+    assert report.success, report.problems
+    assert report.disconnections >= 1
+    t, valid = report.truth.times, report.truth.valid
+    broke = t[(t > leave_at) & ~valid]
+    assert len(broke), "the unit never left the fleet's sight"
+    assert valid[t > broke[0]].any(), "validity never came back"
+    assert report.repairs["tried"] >= 1 and report.repairs["succeeded"] >= 1
+    movers = [k for k in range(4) if moved(report, k) > 3.0]
+    assert len(movers) == 1, f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}"
+
+
+@pytest.mark.slow
+@needs_gpsfake
+@PENDING
+@pytest.mark.parametrize("transport", ["zenoh", "xbee"])
+def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
+    """#13: a unit walks out of sight and stays; one rover moves; validity returns."""
+    duration = 100.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
+             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    report = repair_mission(transport, units, duration=duration)
+    assert_repaired(report, 10.0)
+
+
+@pytest.mark.slow
+@needs_gpsfake
+@PENDING
+def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
+    duration = 100.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
+             out_for_good(FIRST_UNIT + 1, STANDING[1], 10.0, 1.5, duration),
+             still(FIRST_UNIT + 2, STANDING[0], duration)]
+    report = repair_mission("zenoh", units, duration=duration)
+    assert report.success, report.problems
+    awarded: dict[int, list] = {}
+    for t, _, d in report.records.repairs:
+        if d.get("kind") == "awarded" and d.get("winner") is not None:
+            awarded.setdefault(int(d["winner"]), []).append((t, d.get("event"), d.get("unit"), d.get("outcome")))
+    for winner, rows in awarded.items():
+        events = {(e, u) for _, e, u, _ in rows}
+        # a rover may repair twice, one after the other: never two events at once
+        open_ = [r for r in rows if r[3] is None]
+        assert len({(e, u) for _, e, u, _ in open_}) <= 1 or len(events) == 1, (winner, rows)
+    assert report.repairs["tried"] >= 2 or report.repairs["to_ground_station"] >= 1
+
+
+@pytest.mark.slow
+@needs_gpsfake
+@PENDING
+def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet():
+    from comms.messages import AuctionCall
+
+    duration = 100.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
+             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    killed = {}
+
+    def kill_auctioneer(run: MissionRun) -> None:
+        calls = [(t, who) for t, who, m in run.monitor.records.auction if isinstance(m, AuctionCall)]
+        if calls and not killed:
+            t, who = calls[0]
+            killed.update(t=t, who=who)
+            run.processes.kill(f"rover{who}")
+
+    report = repair_mission("zenoh", units, hooks=[kill_auctioneer], duration=duration)
+    assert killed, "no auction was ever called"
+    assert report.success, report.problems  # a rover killed on purpose is not a crash
+    after = [(t, who) for t, who, _ in report.records.reports if t > killed["t"] + 5.0 and who != killed["who"]]
+    assert after, "the other rovers stopped publishing validity reports"
+    later = [(t, who, m) for t, who, m in report.records.auction if t > killed["t"] and who != killed["who"]]
+    decided = [d for t, who, d in report.records.repairs if t > killed["t"] and who != killed["who"]]
+    assert later or decided, "no auction went on after the auctioneer died"
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_ardupilot_sitl_variant():
+    from sim.sitl import ardupilot_skip_reason
+
+    reason = ardupilot_skip_reason()
+    if reason:
+        pytest.skip(reason)
+    duration = 60.0
+    units = [still(FIRST_UNIT, STANDING[1], duration), still(FIRST_UNIT + 1, STANDING[2], duration)]
+    spec = MissionSpec(duration_s=duration, speedup=2.0, vehicles=2, units=2, transport="zenoh",
+                       ardupilot=os.environ["ARDUPILOT_SITL_BIN"],
+                       ardupilot_defaults=os.environ.get("ARDUPILOT_SITL_DEFAULTS"))
+    report = run_mission(spec, movements=units, starts=ROVERS[1:3])
+    assert report.success, report.problems
+    states = {s.vehicle_id for _, s in report.records.states if s.x is not None}
+    assert states == {1, 2}
+    assert np.isfinite(report.trace[:, :2]).all()
+    assert report.valid_fraction == 1.0  # nobody moved: the start was valid and stays so
