@@ -65,8 +65,10 @@ from sim.processes import Processes, free_port
 log = logging.getLogger(__name__)
 
 FLEET = "mission"
-#: unit ids are FIRST_UNIT, FIRST_UNIT + 1, ... (vehicles are 1..n)
-FIRST_UNIT = 101
+#: unit ids are FIRST_UNIT, FIRST_UNIT + 1, ... (vehicles are 1..n, n <= 32); with camera sensing
+#: a unit's id is its ArUco marker's, and DICT_4X4_50 has ids 0..49
+FIRST_UNIT = 33
+MAX_MARKER_ID = 49
 STATION_ID = 0xFF00
 TRANSPORTS = ("zenoh", "xbee", "both")
 SENSINGS = ("geometry", "camera")
@@ -112,6 +114,8 @@ class MissionSpec:
         need(math.isfinite(self.loss) and 0 <= self.loss < 1, "--loss must be in [0, 1)")
         need(self.loss == 0 or self.transport != "zenoh", "--loss applies to the radio: use --transport xbee or both")
         need(self.range_m is None or (math.isfinite(self.range_m) and self.range_m > 0), "--range must be > 0")
+        need(self.sensing != "camera" or FIRST_UNIT + self.units - 1 <= MAX_MARKER_ID,
+             f"--sensing camera: marker ids go up to {MAX_MARKER_ID}, so at most {MAX_MARKER_ID - FIRST_UNIT + 1} units")
         need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith(".movements"),
              "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements")
 
@@ -501,7 +505,7 @@ class MissionRun:
         if spec.range_m is not None:
             sensing["range_m"] = float(spec.range_m)
         if spec.sensing == "camera":
-            sensing["camera"] = self.cameras[vid]
+            sensing.update(camera=self.cameras[vid], camera_file=self.camera_file, camera_fps=2.0)
         tables = {
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
@@ -720,6 +724,8 @@ class MissionRun:
 
         feeds = CameraFeeds(self.plan.world, self.monitor.records, self.truth_units_now)
         tasks.append(asyncio.create_task(feeds.serve(stop)))
+        self.camera_file = feeds.write_camera_file(str(self.tmp / "camera.yaml"))
+        self.feeds = feeds
         return await feeds.urls(self.vehicle_ids)
 
     def truth_units_now(self) -> dict[int, tuple[float, float]]:

@@ -183,12 +183,12 @@ def test_daemon_configurations_are_what_the_daemons_accept(tmp_path):
     run.modules = [{"port": f"/dev/null{i}"} for i in range(5)]
     (tmp_path / "r.toml").write_text(run.rover_config(0, 1, "tcp:127.0.0.1:5760"))
     rover = load_rover(tmp_path / "r.toml")
-    assert rover.roster.vehicles == (1, 2) and rover.roster.units == (101, 102)
+    assert rover.roster.vehicles == (1, 2) and rover.roster.units == (FIRST_UNIT, FIRST_UNIT + 1)
     assert rover.xbee.port == "/dev/null0" and rover.zenoh is not None
     assert rover.sensing.range_m == 60.0 and rover.recovery.enabled
-    (tmp_path / "u.toml").write_text(run.unit_config(1, 102, 2947))
+    (tmp_path / "u.toml").write_text(run.unit_config(1, FIRST_UNIT + 1, 2947))
     unit = load_unit(tmp_path / "u.toml")
-    assert unit.unit_id == 102 and unit.xbee.port == "/dev/null3" and unit.gpsd.port == 2947
+    assert unit.unit_id == FIRST_UNIT + 1 and unit.xbee.port == "/dev/null3" and unit.gpsd.port == 2947
     (tmp_path / "gs.toml").write_text(run.station_config())
     gs = load_gs(tmp_path / "gs.toml")
     assert gs.fleet == "mission"
@@ -291,7 +291,8 @@ PENDING = pytest.mark.xfail(strict=False, reason="needs the rover daemon's valid
 def test_every_rover_follows_the_truth_within_2_s(tmp_path):
     """#12: 4 rover daemons, 6 unit daemons, XBee emulator and Zenoh; units walk out of sight and back."""
     duration = 60.0
-    units = [out_and_back(FIRST_UNIT + k, s, 8.0 + 6 * k, 2.0, 6.0, duration) if k < 2
+    # units 103 and 104 walk into side streets (about 40 m, out of every rover's sight) and back
+    units = [out_and_back(FIRST_UNIT + k, s, 8.0 + 6 * (k - 2), 2.0, 6.0, duration) if k in (2, 3)
              else still(FIRST_UNIT + k, s, duration) for k, s in enumerate(STANDING)]
     spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="both")
     report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(10.0)])
@@ -402,3 +403,43 @@ def test_ardupilot_sitl_variant():
     assert states == {1, 2}
     assert np.isfinite(report.trace[:, :2]).all()
     assert report.valid_fraction == 1.0  # nobody moved: the start was valid and stays so
+
+
+def test_camera_feed_streams_frames_the_detector_reads():
+    """A rover's camera as cv2.VideoCapture opens it: MJPEG over HTTP, rendered at its pose."""
+    import asyncio
+    from types import SimpleNamespace
+
+    import cv2
+
+    from comms.messages import VehicleState
+    from rover.detect import Detector
+    from sim.camera_feed import CameraFeeds
+
+    records = SimpleNamespace(states=[(0.0, VehicleState(1, 100.0, 65.0, yaw_deg=0.0))])
+    unit = FIRST_UNIT
+
+    async def scenario():
+        stop = asyncio.Event()
+        feeds = CameraFeeds(URBAN, records, lambda: {unit: (108.0, 65.5)})
+        server = asyncio.create_task(feeds.serve(stop))
+        url = (await feeds.urls([1]))[1]
+
+        def grab():
+            cap = cv2.VideoCapture(url)
+            try:
+                return cap.read()
+            finally:
+                cap.release()
+
+        ok, frame = await asyncio.to_thread(grab)
+        stop.set()
+        await server
+        return ok, frame
+
+    ok, frame = asyncio.run(scenario())
+    assert ok and frame.shape == (240, 320, 3)
+    found = [d for d in Detector(CameraFeeds(URBAN, records, dict).camera).detect(frame) if d.unit == unit]
+    assert found and found[0].method == "aruco"
+    assert found[0].bearing_deg == pytest.approx(math.degrees(math.atan2(0.5, 8.0)), abs=2.0)
+    assert found[0].range_m == pytest.approx(math.hypot(8.0, 0.5), abs=1.0)
