@@ -673,8 +673,10 @@ class MissionRun:
         keys = FleetKeys(FLEET)
 
         def on_zenoh(key: str, data: bytes) -> None:
-            self.monitor.count("zenoh", len(data))
-            if not (spec.transport == "xbee" and "/gs/" not in key):
+            if spec.zenoh:
+                self.monitor.count("zenoh", len(data))
+                self.monitor.on_sample(key, data)
+            elif "/gs/" in key:  # an XBee-only fleet: only the service's decisions come this way
                 self.monitor.on_sample(key, data)
 
         transport.subscribe(f"{keys.prefix}/**", on_zenoh)
@@ -892,15 +894,16 @@ def draw(path: str, world: World, report: MissionReport) -> str:
     plot.points(ax, report.trace[0, :n], "relay", label="rovers at start")
     if report.unit_ids:
         plot.points(ax, report.trace[0, n:], "unit", label="units at start")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=4, fontsize=8)
-    timeline = fig.add_axes([0.12, 0.02, 0.78, 0.06])
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=8)
+    fig.set_size_inches(fig.get_size_inches()[0], fig.get_size_inches()[1] * 1.25)
+    fig.subplots_adjust(bottom=0.3)
+    timeline = fig.add_axes([0.12, 0.05, 0.78, 0.08])
     t = report.truth.times
     timeline.step(t, report.truth.valid.astype(float), where="post", c="#2ca02c", label="truth")
     timeline.step(t, report.fleet + 0.03, where="post", c="#1f77b4", ls="--", label="fleet")
     timeline.set_yticks([0, 1], ["invalid", "valid"], fontsize=7)
     timeline.set_xlabel("simulated time, s", fontsize=7)
     timeline.legend(fontsize=6, loc="lower right")
-    fig.subplots_adjust(bottom=0.25)
     out = plot.save(fig, path)
     plt.close(fig)
     return out

@@ -275,7 +275,7 @@ class ProtocolRequired:
                                  "run the validity protocol")
 
 
-def moved(report, vehicle_index: int, threshold: float = 3.0) -> float:
+def moved(report, vehicle_index: int) -> float:
     xy = report.trace[:, vehicle_index]
     xy = xy[np.isfinite(xy).all(axis=1)]
     return float(np.max(np.hypot(*(xy - xy[0]).T))) if len(xy) else 0.0
@@ -317,7 +317,7 @@ def assert_repaired(report, leave_at: float):
     assert len(broke), "the unit never left the fleet's sight"
     assert valid[t > broke[0]].any(), "validity never came back"
     assert report.repairs["tried"] >= 1 and report.repairs["succeeded"] >= 1
-    movers = [k for k in range(4) if moved(report, k) > 3.0]
+    movers = [k for k in range(4) if moved(report, k) > 1.0]  # the fix is a short move (Algorithm 5: ~2 m)
     assert len(movers) == 1, f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}"
 
 
