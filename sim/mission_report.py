@@ -181,18 +181,25 @@ def quantiles(values: Iterable[float | None]) -> dict[str, float | None]:
     return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95))}
 
 
-def repair_counts(decisions: Iterable[Mapping]) -> dict[str, int]:
-    """{tried, succeeded, to_ground_station} over published repair decisions.
+def _event_key(decision: Mapping) -> tuple:
+    event = decision.get("event")
+    return (tuple(event) if isinstance(event, list) else event, decision.get("unit"))
 
-    A decision is keyed by (event, unit); later publications of one event (its outcome) update
-    it. Tried: decisions of kind "awarded"; succeeded: those whose outcome is "arrived";
-    to the ground station: events of kind "ground_station".
+
+def repair_counts(decisions: Iterable[Mapping]) -> dict[str, int]:
+    """{tried, succeeded, to_ground_station} over the repair decisions the rovers published.
+
+    Decisions are grouped by (event, unit): the auctioneer publishes the auction's result
+    (kind awarded, unconfirmed, ground_station or cancelled) and the winner its move (kind
+    move, with the outcome when the drive ends). Tried: events awarded or driven; succeeded:
+    events whose move arrived; to the ground station: events the auction handed to it.
     """
-    merged: dict[tuple, dict] = {}
+    events: dict[tuple, tuple[set, set]] = {}
     for d in decisions:
-        key = (d.get("event"), d.get("unit"))
-        merged.setdefault(key, {}).update({k: v for k, v in d.items() if v is not None})
-    tried = sum(1 for d in merged.values() if d.get("kind") == "awarded")
-    done = sum(1 for d in merged.values() if d.get("kind") == "awarded" and d.get("outcome") == "arrived")
-    gs = sum(1 for d in merged.values() if d.get("kind") == "ground_station")
-    return {"tried": tried, "succeeded": done, "to_ground_station": gs}
+        kinds, outcomes = events.setdefault(_event_key(d), (set(), set()))
+        kinds.add(d.get("kind"))
+        if d.get("outcome"):
+            outcomes.add(d["outcome"])
+    return {"tried": sum(1 for k, _ in events.values() if k & {"awarded", "move"}),
+            "succeeded": sum(1 for _, o in events.values() if "arrived" in o),
+            "to_ground_station": sum(1 for k, _ in events.values() if "ground_station" in k)}

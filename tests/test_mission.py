@@ -135,14 +135,16 @@ def test_quantiles_and_repair_counts():
     x = [3.0, None, 1.0, 2.0, 10.0]
     q = mr.quantiles(x)
     assert q["median"] == 2.5 and q["p95"] == pytest.approx(np.percentile([3, 1, 2, 10], 95))
-    decisions = [
-        {"event": 1, "unit": 101, "kind": "awarded", "winner": 2, "outcome": None},
-        {"event": 1, "unit": 101, "kind": "awarded", "winner": 2, "outcome": "arrived"},  # its outcome
-        {"event": 2, "unit": 102, "kind": "awarded", "winner": 3, "outcome": "failed"},
-        {"event": 3, "unit": 104, "kind": "ground_station", "winner": None},
-        {"event": 4, "unit": 105, "kind": "cancelled"},
+    decisions = [  # as rover.recovery publishes them: the auctioneer's result, the winner's move
+        {"event": [1, 7], "unit": 33, "kind": "awarded", "winner": 2, "bids": {"2": 3.5}},
+        {"event": [1, 7], "unit": 33, "kind": "move", "winner": 2, "outcome": "arrived"},
+        {"event": [1, 8], "unit": 34, "kind": "awarded", "winner": 3},
+        {"event": [1, 8], "unit": 34, "kind": "move", "winner": 3, "outcome": "stalled"},
+        {"event": [2, 9], "unit": 35, "kind": "ground_station", "winner": None},
+        {"event": [1, 10], "unit": 36, "kind": "cancelled"},
+        {"event": [3, 11], "unit": 37, "kind": "move", "winner": 3, "outcome": "arrived"},  # award not heard
     ]
-    assert mr.repair_counts(decisions) == {"tried": 2, "succeeded": 1, "to_ground_station": 1}
+    assert mr.repair_counts(decisions) == {"tried": 3, "succeeded": 2, "to_ground_station": 1}
 
 
 # --------------------------------------------------------------------------- planning the start
@@ -194,8 +196,6 @@ def test_daemon_configurations_are_what_the_daemons_accept(tmp_path):
     assert gs.fleet == "mission"
 
 
-@pytest.mark.xfail(strict=False, reason="rover.config.parse_config builds Zenoh settings from an absent [zenoh] "
-                                        "table before it sees [xbee], so a radio-only rover.toml is refused")
 def test_radio_only_rover_configuration_is_accepted(tmp_path):
     from rover.config import load_config as load_rover
 
@@ -344,15 +344,14 @@ def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
              still(FIRST_UNIT + 2, STANDING[0], duration)]
     report = repair_mission("zenoh", units, duration=duration)
     assert report.success, report.problems
-    awarded: dict[int, list] = {}
+    drives: dict[int, list[tuple[float, float]]] = {}
     for t, _, d in report.records.repairs:
-        if d.get("kind") == "awarded" and d.get("winner") is not None:
-            awarded.setdefault(int(d["winner"]), []).append((t, d.get("event"), d.get("unit"), d.get("outcome")))
-    for winner, rows in awarded.items():
-        events = {(e, u) for _, e, u, _ in rows}
-        # a rover may repair twice, one after the other: never two events at once
-        open_ = [r for r in rows if r[3] is None]
-        assert len({(e, u) for _, e, u, _ in open_}) <= 1 or len(events) == 1, (winner, rows)
+        if d.get("kind") == "move" and d.get("drive_s") is not None:
+            drives.setdefault(int(d["winner"]), []).append((t - d["drive_s"] * 4.0, t))  # sim s (speed-up 4)
+    for winner, spans in drives.items():
+        spans.sort()
+        for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+            assert b0 >= a1 - 1.0, f"rover {winner} drove two repairs at once: {spans}"
     assert report.repairs["tried"] >= 2 or report.repairs["to_ground_station"] >= 1
 
 
