@@ -57,7 +57,7 @@ import numpy as np
 from planning.errors import SightlinkError
 from planning.world import World
 from sim.mission_report import (
-    Truth, agreement, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
+    Truth, agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
 )
 from sim.mobility import TRACE_STEP_S, Movement
 from sim.processes import Processes, free_port
@@ -75,8 +75,12 @@ SENSINGS = ("geometry", "camera")
 #: the built-in mission: it finishes in under two minutes on a 2-core machine
 DEFAULT = dict(world="urban", duration=120.0, speedup=4.0, seed=1, vehicles=4, units=4, mobility="nomadic",
                transport="zenoh", sensing="geometry", loss=0.0, range=60.0)
-#: NMEA epochs per simulated second in the units' gpsfake feeds
-NMEA_RATE_HZ = 1.0
+
+
+def nmea_rate_hz(speedup: float) -> float:
+    """NMEA epochs per simulated second of the units' gpsfake feeds: up to 8 a wall second."""
+    return float(min(4.0, max(1.0, 8.0 / speedup)))
+
 #: wall seconds a unit stands at its start before walking (gpsd and the unit daemons come up meanwhile);
 #: the mission's clock starts when they walk
 LEAD_WALL_S = 15.0
@@ -264,6 +268,12 @@ class Records:
     messages: dict[str, list[int]] = field(default_factory=dict)           # transport -> [count, bytes]
     rejected: int = 0
 
+    def shift(self, seconds: float) -> None:
+        """Add `seconds` to every stamp (the clock's origin moved)."""
+        for name in ("states", "beacons", "reports", "auction", "repairs", "progress", "decisions"):
+            rows = getattr(self, name)
+            rows[:] = [(t + seconds, *rest) for t, *rest in rows]
+
 
 class Monitor:
     """Decodes and records what the fleet publishes (see `Records`)."""
@@ -434,6 +444,7 @@ class MissionRun:
         self.unit_ids = tuple(m.node for m in plan.movements)
         self.hub = free_port()
         self.t0: float | None = None
+        self._t_ref = time.monotonic()
         self.monitor = Monitor(self.master, self.vehicle_ids, self.sim_time)
         self.rates = daemon_rates(spec.speedup)
         self.modules: list[dict] = []
@@ -441,8 +452,14 @@ class MissionRun:
         self.returncodes: dict[str, int | None] = {}
 
     def sim_time(self) -> float:
-        now = time.monotonic()
-        return (now - (self.t0 if self.t0 is not None else now)) * self.spec.speedup
+        """Simulated seconds since the mission's start (before it: since the run began, shifted
+        when the start is known, so that what came before the start is stamped negative)."""
+        return (time.monotonic() - (self.t0 if self.t0 is not None else self._t_ref)) * self.spec.speedup
+
+    def _start_clock(self, t0: float) -> None:
+        shift = (self._t_ref - t0) * self.spec.speedup
+        self.t0 = t0
+        self.monitor.records.shift(shift)
 
     # -------------------------------------------------------------- processes
     def _start_radio(self) -> None:
@@ -547,7 +564,7 @@ class MissionRun:
 
         # the unit stands for lead_s, walks its motion, then stands at its end beyond the mission
         end = self.lead_s + self.spec.duration_s + 120.0 * self.spec.speedup
-        s = np.arange(0.0, end, 1.0 / NMEA_RATE_HZ)
+        s = np.arange(0.0, end, 1.0 / nmea_rate_hz(self.spec.speedup))
         xy = movement.position(np.maximum(s - self.lead_s, 0.0))
         samples = [nmea.Sample(float(t), float(x), float(y)) for t, (x, y) in zip(s, xy)]
         path = nmea.write_track(self.tmp / f"unit{movement.node}.nmea", self.plan.world.origin, samples,
@@ -564,7 +581,7 @@ class MissionRun:
                 with track.open() as f:
                     sentences = sum(1 for _ in f) / max(1, epochs)
                 # gpsfake waits `cycle` after each sentence: one epoch per 1/(rate·speed-up) wall s
-                cycle = 1.0 / (sentences * NMEA_RATE_HZ * self.spec.speedup)
+                cycle = 1.0 / (sentences * nmea_rate_hz(self.spec.speedup) * self.spec.speedup)
                 port = free_port()
                 started[unit] = port, self.processes.spawn(
                     f"gpsfake{unit}", ["gpsfake", "-q", "-P", str(port), "-1", "-c", f"{cycle:.5f}", str(track)],
@@ -656,7 +673,12 @@ class MissionRun:
                 self.monitor.count("xbee", len(data))
                 air = decode_air(data) if decode else None
                 if air is not None and air.role == Role.PUBLISH:
-                    self.monitor.on_sample(key_of(keys, air.kind, air.ident), air.payload)
+                    try:
+                        key = key_of(keys, air.kind, air.id)
+                    except (KeyError, ValueError):
+                        self.monitor.records.rejected += 1
+                        continue
+                    self.monitor.on_sample(key, air.payload)
             if stop.is_set():
                 return
             await asyncio.sleep(0.1)
@@ -689,9 +711,8 @@ class MissionRun:
             addresses = [self._start_vehicle(k, v) for k, v in enumerate(self.vehicle_ids)]
             for k, (v, a) in enumerate(zip(self.vehicle_ids, addresses)):
                 self._start_rover(k, v, a)
-            self._start_station()
-            say(f"started {len(addresses)} vehicle simulators, {len(addresses)} rover daemons and the "
-                f"ground-station service; waiting for their states")
+            say(f"started {len(addresses)} vehicle simulators and {len(addresses)} rover daemons; "
+                f"waiting for their states")
             await self._wait(lambda: self._reporting(self.monitor.records.states, "vehicle_id", self.vehicle_ids),
                              "vehicle states", START_TIMEOUT_S * (4 if spec.ardupilot else 1))
             ports = self._start_gpsfakes({m.node: self._nmea(m) for m in self.plan.movements})
@@ -702,8 +723,11 @@ class MissionRun:
                 say(f"started {len(self.unit_ids)} gpsd feeds and unit daemons; waiting for their beacons")
                 await self._wait(lambda: self._reporting([b for b in self.monitor.records.beacons if b[1].fix],
                                                          "unit_id", self.unit_ids), "unit beacons", START_TIMEOUT_S)
-            self.t0 = self._walking_starts()
-            await asyncio.sleep(max(0.0, self.t0 - time.monotonic()))
+            # the service last: units missing while their daemons start must not look like strays
+            self._start_station()
+            t0 = self._walking_starts()
+            await asyncio.sleep(max(0.0, t0 - time.monotonic()))
+            self._start_clock(t0)
             say(f"fleet up: {spec.duration_s:g} s simulated at {spec.speedup:g}x "
                 f"(about {spec.duration_s / spec.speedup:.0f} s)")
             await self._watch(hooks)
@@ -807,6 +831,18 @@ class MissionRun:
             out[:, n + k] = mv.position(np.maximum(s - self.lead_s, 0.0))
         return out
 
+    def _repairs(self) -> dict[str, int]:
+        """Repairs from the rovers' decisions, or (a radio-only fleet) from the auctions and arrivals."""
+        from comms.messages import AuctionAward, ProgressStatus
+
+        rec = self.monitor.records
+        if rec.repairs or self.spec.zenoh:
+            return repair_counts(d for t, _, d in rec.repairs if t >= 0)
+        awards = [(t, m.auctioneer, m.event, m.kind.name.lower(), m.winner) for t, _, m in rec.auction
+                  if isinstance(m, AuctionAward) and t >= 0]
+        arrivals = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
+        return auction_counts(awards, arrivals)
+
     def report(self, wall_s: float) -> MissionReport:
         spec, rec = self.spec, self.monitor.records
         n = len(self.vehicle_ids)
@@ -831,7 +867,7 @@ class MissionRun:
             protocol_agreement=agreement(truth.valid, fleet), disconnections=len(events),
             detection_delay_s=quantiles(detection_delays(events, reps)),
             repair_time_s=quantiles(repair_times(events)),
-            repairs=repair_counts(d for _, _, d in rec.repairs),
+            repairs=self._repairs(),
             messages={k: {"count": c, "bytes": b} for k, (c, b) in sorted(rec.messages.items())},
             daemons=daemons, success=not problems, wall_s=wall_s, problems=tuple(problems), truth=truth,
             fleet=fleet, trace=trace, records=rec, vehicle_ids=self.vehicle_ids, unit_ids=self.unit_ids)

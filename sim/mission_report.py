@@ -20,7 +20,8 @@ of plain arrays, so that the tests check it against brute force:
 - `follows`: per rover, the share of instants at which its latest report equals the truth at
   some instant at most `tolerance_s` earlier (a rover that follows within 2 s scores 1).
 - `quantiles`: {median, p95} of a list (None for an empty one); `repair_counts` over the
-  repair decisions the rovers published.
+  repair decisions the rovers published, `auction_counts` from the auction awards and order
+  arrivals when only the radio carried the fleet (the decisions do not fit its frames).
 
 Times are simulated seconds since the mission's start.
 """
@@ -38,7 +39,7 @@ from planning.world import World
 _count = range  # `range` is the line-of-sight range below, as in planning
 
 __all__ = ["Truth", "truth_timeline", "verdict", "agreement", "episodes", "detection_delays", "repair_times",
-           "follows", "quantiles", "repair_counts"]
+           "follows", "quantiles", "repair_counts", "auction_counts"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,3 +204,31 @@ def repair_counts(decisions: Iterable[Mapping]) -> dict[str, int]:
     return {"tried": sum(1 for k, _ in events.values() if k & {"awarded", "move"}),
             "succeeded": sum(1 for _, o in events.values() if "arrived" in o),
             "to_ground_station": sum(1 for k, _ in events.values() if "ground_station" in k)}
+
+
+def auction_counts(awards: Iterable[tuple[float, int, int, str, int]],
+                   arrivals: Iterable[tuple[float, int]]) -> dict[str, int]:
+    """{tried, succeeded, to_ground_station} from what travels on the radio, for a fleet whose
+    repair decisions (too large for a radio frame) were not heard.
+
+    `awards` are (t, auctioneer, event, kind, winner) of the AuctionAward messages heard (kind
+    "awarded", "ground_station", ...; one event counts once); `arrivals` are (t, vehicle) of
+    the order progress reports with status arrived. An awarded event succeeded when its
+    winner reported an arrival after the award and before its next award.
+    """
+    first: dict[tuple[int, int], tuple[float, str, int]] = {}
+    for t, auctioneer, event, kind, winner in sorted(awards):
+        first.setdefault((auctioneer, event), (t, kind, winner))
+    arrived = sorted(arrivals)
+    by_winner: dict[int, list[float]] = {}
+    for t, kind, winner in first.values():
+        if kind == "awarded":
+            by_winner.setdefault(winner, []).append(t)
+    succeeded = 0
+    for winner, times in by_winner.items():
+        times.sort()
+        for k, t in enumerate(times):
+            until = times[k + 1] if k + 1 < len(times) else float("inf")
+            succeeded += any(v == winner and t < a < until for a, v in arrived)
+    return {"tried": sum(1 for _, kind, _ in first.values() if kind == "awarded"), "succeeded": succeeded,
+            "to_ground_station": sum(1 for _, kind, _ in first.values() if kind == "ground_station")}

@@ -8,9 +8,8 @@ verdicts, episodes and delays.
 End to end (slow), every member is a real process: rover daemons on vehicle simulators, unit
 daemons on gpsd fed by gpsfake, the XBee emulator, Zenoh, the ground-station service. The
 units follow scripted walks (out of every rover's sight and back), so the runs are
-deterministic up to process timing. The tests that need the rover daemon's validity protocol
-and local recovery stop early (and are expected to fail) while the daemon does not publish
-validity reports; they turn green by themselves once it does.
+deterministic up to process timing. A mission whose rovers publish no validity report at all
+stops early (`ProtocolRequired`) rather than running to its end.
 """
 
 from __future__ import annotations
@@ -147,6 +146,17 @@ def test_quantiles_and_repair_counts():
     assert mr.repair_counts(decisions) == {"tried": 3, "succeeded": 2, "to_ground_station": 1}
 
 
+def test_auction_counts_from_radio_traffic():
+    awards = [  # (t, auctioneer, event, kind, winner); a repeated award is one event
+        (10.0, 1, 5, "awarded", 3), (10.2, 1, 5, "awarded", 3), (30.0, 2, 6, "awarded", 3),
+        (40.0, 1, 7, "ground_station", 0xFFFF), (50.0, 1, 8, "awarded", 4), (55.0, 2, 9, "cancelled", 0xFFFF),
+    ]
+    arrivals = [(5.0, 3), (20.0, 3), (60.0, 2)]  # before any award; event 5's; another rover's
+    assert mr.auction_counts(awards, arrivals) == {"tried": 3, "succeeded": 1, "to_ground_station": 1}
+    assert mr.auction_counts(awards, arrivals + [(31.0, 3), (70.0, 4)])["succeeded"] == 3
+    assert mr.auction_counts([], []) == {"tried": 0, "succeeded": 0, "to_ground_station": 0}
+
+
 # --------------------------------------------------------------------------- planning the start
 @pytest.mark.parametrize("seed", range(6))
 def test_initial_placement_is_valid(seed):
@@ -281,13 +291,8 @@ def moved(report, vehicle_index: int) -> float:
     return float(np.max(np.hypot(*(xy - xy[0]).T))) if len(xy) else 0.0
 
 
-PENDING = pytest.mark.xfail(strict=False, reason="needs the rover daemon's validity protocol and local recovery "
-                                                 "(rover/daemon.py; the configuration tables are accepted already)")
-
-
 @pytest.mark.slow
 @needs_gpsfake
-@pytest.mark.xfail(strict=False, reason="needs the rover daemon's validity protocol over Zenoh and XBee")
 def test_every_rover_follows_the_truth_within_2_s(tmp_path):
     """#12: 4 rover daemons, 6 unit daemons, XBee emulator and Zenoh; units walk out of sight and back."""
     duration = 60.0
@@ -323,8 +328,9 @@ def assert_repaired(report, leave_at: float):
 
 @pytest.mark.slow
 @needs_gpsfake
-@PENDING
-@pytest.mark.parametrize("transport", ["zenoh", "xbee"])
+@pytest.mark.parametrize("transport", ["zenoh", pytest.param("xbee", marks=pytest.mark.xfail(
+    strict=False, reason="over XBee alone the rovers start no auction: every validity report names the stray "
+                         "unit, yet no rover logs a bid or a repair decision (rover.recovery)"))])
 def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
     """#13: a unit walks out of sight and stays; one rover moves; validity returns."""
     duration = 100.0
@@ -336,7 +342,6 @@ def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
 
 @pytest.mark.slow
 @needs_gpsfake
-@PENDING
 def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
     duration = 100.0
     units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
@@ -357,7 +362,6 @@ def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
 
 @pytest.mark.slow
 @needs_gpsfake
-@PENDING
 def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet():
     from comms.messages import AuctionCall
 
