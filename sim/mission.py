@@ -10,12 +10,14 @@ sped up, from a seed:
 2. the processes start, each with its own configuration file and log: the XBee emulator
    (`sightlink-sim radio`, when the transport includes xbee; module positions from the state
    and beacon frames that pass through it), one vehicle simulator per rover (`sightlink-sim
-   vehicle`, or real ArduPilot Rover SITL with `--ardupilot BIN`), one rover daemon per
-   vehicle (`sightlink-rover`, roster, sensing, validity and recovery tables), the
-   ground-station service (`sightlink-gs serve`), and per unit a gpsd fed by gpsfake with the
-   NMEA (`sim.nmea`) of its motion, timed for the speed-up, and a unit daemon
-   (`sightlink-unit`) reading it. Zenoh peers listen on 127.0.0.1 and meet through this
-   process's session (gossip);
+   vehicle`, or real ArduPilot Rover SITL with `--ardupilot BIN`, `sim.sitl`), one rover daemon
+   per vehicle (`sightlink-rover`, roster, sensing, validity and recovery tables), per unit a
+   gpsd fed by gpsfake with the NMEA (`sim.nmea`) of its motion, timed for the speed-up, and a
+   unit daemon (`sightlink-unit`) reading it, and — once every unit reports, so that units
+   still starting never look like strays — the ground-station service (`sightlink-gs serve`).
+   With camera sensing each rover's `[sensing] camera` is an MJPEG stream of its rendered view
+   (`sim.camera_feed`). Zenoh peers listen on 127.0.0.1 and meet through this process's
+   session (gossip); the mission's clock starts when the units start to walk;
 3. this process watches: every state, beacon, validity report, auction message, repair
    decision, order progress and ground-station decision (over Zenoh, or from the radio's tap
    for an XBee-only fleet), gpsd's own reports of each unit (which NMEA instant gpsd is
