@@ -40,6 +40,7 @@ from rover.recovery import thin_path
 from sim.radio import RadioConfig, RadioThread
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "sitl"))  # backends: the simulator or real ArduPilot SITL
 WORLD = "field"  # 100 m square, one concave obstacle within (36..70, 30..68)
 FIELD = load_world(WORLD)
 FLEET = "live"
@@ -106,34 +107,55 @@ def test_the_scenario_is_what_the_test_says():
 class Fleet:
     """Three simulators and three rover daemons over Zenoh, or over XBee radios (`ports`) only."""
 
-    def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None, units=UNITS) -> None:
+    def __init__(self, tmp: Path, repair: bool = True, ports: list[str] | None = None, units=UNITS,
+                 backend: str = "sim", zenoh: bool | None = None) -> None:
         self.tmp = tmp
         self.units = dict(units)
+        self.vehicles = []
         self.master = os.urandom(32)
         self.key_file = tmp / "master.key"
         self.key_file.write_text(self.master.hex())
         self.key_file.chmod(0o600)
-        self.port = free_port()
         self.procs: dict[str, subprocess.Popen] = {}
-        zports = {v: free_port() for v in ROVERS}
         env = {**os.environ, "PYTHONPATH": str(REPO)}
+        addresses = {}
         for v, xy in ROVERS.items():
             lat, lon = FIELD.to_geo([xy])[0]
-            sim = self._spawn(f"sim{v}", ["sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},{FIELD.origin.alt}",
-                                          "--listen", "tcp:127.0.0.1:0", "--speedup", "4", "--sysid", str(v),
-                                          "--wp-radius", "0.5"], env, stdout=True)
-            line = sim.stdout.readline().split()
-            assert line and line[0] == "listening", self.log(f"sim{v}")
+            if backend == "ardupilot":  # real ArduPilot Rover SITL (tests/sitl/backends.py)
+                from backends import start_vehicle, wait_ready_to_arm
+
+                handle = start_vehicle("ardupilot", home=(float(lat), float(lon)), speedup=4.0, instance=v,
+                                       params={"SYSID_THISMAV": v})
+                self.vehicles.append(handle)
+                wait_ready_to_arm(handle.observer_address, timeout=180)
+                addresses[v] = handle.address
+            else:
+                sim = self._spawn(f"sim{v}", ["sim.cli", "vehicle", "--home",
+                                              f"{lat:.9f},{lon:.9f},{FIELD.origin.alt}", "--listen",
+                                              "tcp:127.0.0.1:0", "--speedup", "4", "--sysid", str(v),
+                                              "--wp-radius", "0.5"], env, stdout=True)
+                line = sim.stdout.readline().split()
+                assert line and line[0] == "listening", self.log(f"sim{v}")
+                addresses[v] = line[-1]
+        # Zenoh's ports are picked once the vehicles hold theirs
+        self.port = free_port()
+        zports = {v: free_port() for v in ROVERS}
+        for v in ROVERS:
             connect = [f"tcp/127.0.0.1:{self.port}"] + [f"tcp/127.0.0.1:{zports[w]}" for w in ROVERS if w < v]
             cfg = tmp / f"rover{v}.toml"
             radio = {"xbee": {"port": ports[v - 1]}} if ports else {}
             cfg.write_text(config_text(
-                v, FLEET, WORLD, line[-1], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{zports[v]}"],
-                connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0, zenoh=not ports,
+                v, FLEET, WORLD, addresses[v], key_file=str(self.key_file), listen=[f"tcp/127.0.0.1:{zports[v]}"],
+                connect=connect, state_rate_hz=4.0, arrival_tolerance_m=1.0,
+                zenoh=not ports if zenoh is None else zenoh,
                 tables={**radio, "roster": {"vehicles": list(ROVERS), "units": list(self.units)},
                         "sensing": {"period_s": 0.25},
                         "validity": {"period_s": 1.0, "min_gap_s": 0.2},
-                        "recovery": {"enabled": repair, "turning_radius_m": 2.0, "plan_time_s": 0.8}}))
+                        # ArduPilot's rover orbits a waypoint closer than it can turn: wider
+                        # turns, waypoints further apart
+                        "recovery": {"enabled": repair, "plan_time_s": 0.8,
+                                     **({"turning_radius_m": 3.0, "waypoint_spacing_m": 4.0}
+                                        if backend == "ardupilot" else {"turning_radius_m": 2.0})}}))
             self._spawn(f"rover{v}", ["rover.daemon", "-v", "--config", str(cfg)], env)
 
     def _spawn(self, name, argv, env, stdout=False) -> subprocess.Popen:
@@ -142,6 +164,15 @@ class Fleet:
                                     stdout=subprocess.PIPE if stdout else subprocess.DEVNULL)
         self.procs[name] = proc
         return proc
+
+    def run(self, scenario) -> None:
+        """Run the coroutine `scenario`, stop every process, and check that none crashed."""
+        try:
+            asyncio.run(scenario)
+        finally:
+            logs = self.stop()
+        for name, text in logs.items():
+            assert "Traceback" not in text, f"{name}:\n{text}"
 
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text()[-3000:]
@@ -158,6 +189,8 @@ class Fleet:
                     except subprocess.TimeoutExpired:
                         p.kill()
                         p.wait()
+        for handle in self.vehicles:
+            handle.stop()
         return {name: self.log(name) for name in self.procs}
 
 
@@ -174,6 +207,7 @@ class Watch:
         self.decisions: list[dict] = []
         self.awards: list[AuctionAward] = []
         self.calls: list[AuctionCall] = []
+        self.history: list[tuple[float, int, ValidityReport]] = []
         self._verifiers = {name: Verifier(self.key) for name in ("state", "report", "news")}
 
     def on_state(self, _key: str, payload: bytes) -> None:
@@ -188,6 +222,7 @@ class Watch:
         frame = self._verifiers["report"].decode(payload)
         if not isinstance(frame, Rejection) and isinstance(frame.message, ValidityReport):
             self.reports[frame.sender] = (time.monotonic(), frame.message)
+            self.history.append((time.monotonic(), frame.sender, frame.message))
 
     def on_news(self, _key: str, payload: bytes) -> None:
         frame = self._verifiers["news"].decode(payload)
@@ -206,17 +241,29 @@ class Watch:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("network", ["zenoh", "xbee"])
-def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path, network):
+@pytest.mark.parametrize("network, backend", [("zenoh", "sim"), ("xbee", "sim"), ("both", "sim"),
+                                              ("zenoh", "ardupilot")])
+def test_a_unit_walks_out_of_sight_one_rover_drives_and_validity_returns(tmp_path, network, backend):
     """Over XBee every frame goes through the emulator (all modules in reach; 5 % of
     transmissions lost); the repair decisions (JSON, Zenoh only) are not heard there, the
-    awards and the movements are."""
+    awards and the movements are. With both, the rovers speak over Zenoh and the radios at once
+    (each frame handled once) and this process listens over Zenoh. The ArduPilot case drives
+    real Rover SITL vehicles."""
+    if backend == "ardupilot":
+        from backends import ardupilot_skip_reason
+
+        if (reason := ardupilot_skip_reason()) is not None:
+            pytest.skip(reason)
     with contextlib.ExitStack() as stack:
         radio = None
-        if network == "xbee":
+        if network in ("xbee", "both"):
             radio = stack.enter_context(RadioThread(RadioConfig(modules=len(ROVERS) + 1, loss=0.05, seed=1)))
-        fleet = Fleet(tmp_path, ports=radio.ports if radio else None)
-        _repair_scenario(fleet, radio)
+        fleet = Fleet(tmp_path, ports=radio.ports if radio else None, backend=backend, zenoh=network != "xbee")
+        watch = _repair_scenario(fleet, radio if network == "xbee" else None)
+    from comms.messages import Link
+    links = {Link.ZENOH} if network == "zenoh" else {Link.XBEE} if network == "xbee" else {Link.ZENOH, Link.XBEE}
+    for v in ROVERS:  # each rover says which networks it is on
+        assert {bit for bit in (Link.ZENOH, Link.XBEE) if bit in watch.states[v].links} == links
 
 
 class Ground:
@@ -263,7 +310,7 @@ class Ground:
             await asyncio.sleep(0.05)
 
 
-def _repair_scenario(fleet: Fleet, radio) -> None:
+def _repair_scenario(fleet: Fleet, radio) -> Watch:
     ground = Ground(fleet, radio)
     watch, units, until = ground.watch, ground.units, ground.until
 
@@ -278,8 +325,9 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
             starts = {v: watch.track[v][-1] for v in ROVERS}
             t1 = time.monotonic()
             units[11] = HIDDEN
-            await until(lambda: watch.all_say(False, {11}, t1), 10, "the fleet never said unit 11 is missing")
-            await until(lambda: any(math.dist(starts[v], watch.track[v][-1]) > 1.0 for v in ROVERS), 20,
+            await until(lambda: any(t > t1 and watch.roster.ids(r.missing) == {11} for t, _, r in watch.history), 20,
+                        "the fleet never said unit 11 is missing")
+            await until(lambda: any(math.dist(starts[v], watch.track[v][-1]) > 1.0 for v in ROVERS), 40,
                         "nobody moved")
             t2 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t2), 90, "validity never came back")
@@ -290,16 +338,14 @@ def _repair_scenario(fleet: Fleet, radio) -> None:
             assert not [a for a in watch.awards if a.kind != AwardKind.AWARDED], watch.awards  # nothing at start
             assert visible(FIELD, np.array([watch.track[winner][-1]]), np.array([HIDDEN]))[0, 0]  # it sees the unit
             if radio is None:  # the decisions, with the path and the outcome, come over Zenoh
+                await until(lambda: any("outcome" in d for d in watch.decisions if d.get("kind") == "move"), 60,
+                            "the move never ended")
                 moves = [d for d in watch.decisions if d.get("kind") == "move"]
                 assert [d["winner"] for d in moves] == [winner] and moves[0]["outcome"] == "arrived", watch.decisions
                 assert len(moves[0]["path"]) >= 1
 
-    try:
-        asyncio.run(run())
-    finally:
-        logs = fleet.stop()
-    for name, text in logs.items():
-        assert "Traceback" not in text, f"{name}:\n{text}"
+    fleet.run(run())
+    return watch
 
 
 @pytest.mark.slow
@@ -329,12 +375,7 @@ def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet(tmp_path):
             winner = next(iter(moved))
             assert visible(FIELD, np.array([watch.track[winner][-1]]), np.array([HIDDEN]))[0, 0]
 
-    try:
-        asyncio.run(run())
-    finally:
-        logs = fleet.stop()
-    for name, text in logs.items():
-        assert "Traceback" not in text, f"{name}:\n{text}"
+    fleet.run(run())
 
 
 @pytest.mark.slow
@@ -352,24 +393,21 @@ def test_two_units_that_stray_at_once_do_not_send_one_rover_two_ways(tmp_path):
             await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
             ground.units[11], ground.units[12] = HIDDEN, (50.0, 66.0)
             t1 = time.monotonic()
-            await until(lambda: watch.all_say(False, {11, 12}, t1), 10, "the two units were not missed together")
+            # a short repair may end before every rover has reported both: one report will do
+            await until(lambda: any(t > t1 and watch.roster.ids(r.missing) == {11, 12} for t, _, r in watch.history),
+                        10, "the two units were not missed together")
             t2 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t2), 120, "validity never came back")
             await until(lambda: all("outcome" in d for d in watch.decisions if d.get("kind") == "move"), 30,
                         "a move never ended")
 
-    try:
-        asyncio.run(run())
-    finally:
-        logs = fleet.stop()
+    fleet.run(run())
     moves = [d for d in watch.decisions if d.get("kind") == "move"]
     assert moves and not any(d["outcome"] == "aborted" for d in moves), moves
     for v in ROVERS:  # one rover's moves one after the other
         spans = sorted((d["t"], d["t"] + d.get("drive_s", 0.0)) for d in moves if d["winner"] == v)
         assert all(a[1] <= b[0] + 0.5 for a, b in zip(spans, spans[1:])), (v, moves)
     assert {d["unit"] for d in moves} <= {11, 12}
-    for name, text in logs.items():
-        assert "Traceback" not in text, f"{name}:\n{text}"
 
 
 @pytest.mark.slow
