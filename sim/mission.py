@@ -45,7 +45,7 @@ import logging
 import math
 import os
 import shutil
-import socket
+import signal
 import subprocess
 import sys
 import tempfile
@@ -447,6 +447,7 @@ class MissionRun:
         self.hub = free_port()
         self.t0: float | None = None
         self._t_ref = time.monotonic()
+        self._interrupted = asyncio.Event()
         self.monitor = Monitor(self.master, self.vehicle_ids, self.sim_time)
         self.rates = daemon_rates(spec.speedup)
         self.modules: list[dict] = []
@@ -691,6 +692,9 @@ class MissionRun:
 
         spec, say = self.spec, self.say
         stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):  # end cleanly: every process stopped, then exit 130
+            loop.add_signal_handler(sig, self._interrupted.set)
         tasks: list[asyncio.Task] = []
         transport = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{self.hub}",)))
         await transport.open()
@@ -735,6 +739,8 @@ class MissionRun:
             await self._watch(hooks)
         finally:
             stop.set()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
             self.processes.stop(("unit", "gpsfake", "rover", "gs", "sim", "radio"))
             self.returncodes = {name: p.returncode for name, p in self.processes.procs}
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -765,6 +771,10 @@ class MissionRun:
             out[m.node] = tuple(m.position(max(s - self.lead_s, 0.0)))
         return out
 
+    def _check_interrupt(self) -> None:
+        if self._interrupted.is_set():
+            raise KeyboardInterrupt
+
     @staticmethod
     def _reporting(rows, attr: str, ids) -> bool:
         have = {getattr(m, attr) for _, m in rows if getattr(m, "x", None) is not None}
@@ -773,6 +783,7 @@ class MissionRun:
     async def _wait(self, ready: Callable[[], bool], what: str, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while not ready():
+            self._check_interrupt()
             died = self.processes.died()
             if died:
                 raise SightlinkError(f"{died[0]} exited early: {self.processes.log_tail(died[0])}")
@@ -785,6 +796,7 @@ class MissionRun:
         spec, say = self.spec, self.say
         last_say = -math.inf
         while self.sim_time() < spec.duration_s:
+            self._check_interrupt()
             self.processes.sample()
             for hook in hooks:
                 result = hook(self)
