@@ -92,9 +92,14 @@ def start_ardupilot(processes, name: str, binary: str, defaults: str | None, hom
 def relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
     """Inside ardurover's namespace: pipe each inherited listening socket to a local port.
 
-    Each outside client gets its own connection to its port; a serial port takes one client
-    at a time, as on ardurover. Prints "relaying 127.0.0.1:P -> ardurover Q" per port once
-    ready; ends with ardurover (SIGTERM is passed on).
+    ardurover simulates nothing until its SERIAL0 port has a client, and SERIAL0 is
+    MAVLINK_COMM_0, on which ArduPilot takes unsigned messages even with a signing key
+    (GCS_Signing.cpp, meant for a USB cable). So the relay itself holds SERIAL0 (and
+    discards what it says), and the handle's addresses are SERIAL1 and SERIAL2, telemetry
+    ports like the one a companion computer uses. Each outside client gets its own
+    connection to its port, opened when it comes, so it hears the vehicle from then on. A
+    serial port serves one client at a time (UARTDriver::_check_connection): a second one
+    is connected but neither heard nor answered until the first leaves.
     """
     child = subprocess.Popen(sitl, stdout=subprocess.DEVNULL, stderr=sys.stderr)
     sel = selectors.DefaultSelector()
@@ -110,16 +115,15 @@ def relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
                 return 1
             time.sleep(0.1)
     sel.register(console, selectors.EVENT_READ, ("drain", serial0))
-    outside = {}
-    # connect one link per port now and hand it to the first outside client
-    spare: dict[int, socket.socket] = {}
     for fd, port in pairs:
         listener = socket.socket(fileno=fd)
         listener.setblocking(False)
-        outside[listener] = port
+        # wait until ardurover listens on the port, then leave it: a link opened now and
+        # handed on later would give its client everything queued since boot (old
+        # heartbeats, positions and texts) before the present
         while True:
             try:
-                spare[port] = socket.create_connection(("127.0.0.1", port), timeout=1.0)
+                socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
                 break
             except OSError:
                 if child.poll() is not None or time.monotonic() > deadline:
@@ -157,13 +161,11 @@ def relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
                     conn, _ = key.fileobj.accept()
                 except OSError:
                     continue
-                inner = spare.pop(port, None)
-                if inner is None:
-                    try:
-                        inner = socket.create_connection(("127.0.0.1", port), timeout=1.0)
-                    except OSError:
-                        conn.close()
-                        continue
+                try:
+                    inner = socket.create_connection(("127.0.0.1", port), timeout=1.0)
+                except OSError:
+                    conn.close()
+                    continue
                 for s in (conn, inner):
                     s.settimeout(5.0)  # a reader that stalls this long is gone
                     s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

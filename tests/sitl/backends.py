@@ -13,7 +13,8 @@ address. While the vehicle is down, connections to it are accepted and closed at
 close to "connection refused" as a held socket allows.
 
 Backends:
-- "sim": `python -m sim.cli vehicle --listen-fd ...` (sim/vehicle.py), always available.
+- "sim": `python -m sim.cli vehicle --listen-fd ... --one-client` (sim/vehicle.py), always
+  available; like ardurover's serial ports, each address serves one client at a time.
   Its `--state` file keeps parameters, signing key, fence and mission across `restart()`,
   as ArduPilot's storage does.
 - "ardupilot": an `ardurover` binary from ARDUPILOT_SITL_BIN with the defaults file
@@ -49,6 +50,8 @@ from dataclasses import dataclass, field
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEFAULT_HOME = (47.3977, 8.5456)
 BACKENDS = ("sim", "ardupilot")
+#: speed-up per backend for tests that do not ask: ArduPilot's EKF takes ~40 simulated seconds
+SPEEDUP = {"sim": 4.0, "ardupilot": 5.0}
 
 #: how long a vehicle may take to print its addresses / accept its first client
 START_TIMEOUT = 30.0
@@ -239,6 +242,7 @@ def start_vehicle(backend: str, *, home: tuple[float, float] = DEFAULT_HOME,
             for name, value in (params or {}).items():
                 argv += ["--param", f"{name}={value}"]
             sim_options.setdefault("arm_delay", 3.0)  # simulated seconds to a position estimate
+            sim_options.setdefault("one_client", True)  # as ardurover's serial ports
             argv += _options(sim_options)
             handle = VehicleHandle("sim", tuple(home), _address(socks[0]), _address(socks[1]),
                                    argv, socks, _tmp=tmp)
