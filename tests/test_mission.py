@@ -296,13 +296,16 @@ def moved(report, vehicle_index: int) -> float:
 def test_every_rover_follows_the_truth_within_2_s(tmp_path):
     """#12: 4 rover daemons, 6 unit daemons, XBee emulator and Zenoh; units walk out of sight and back."""
     duration = 60.0
-    # units 103 and 104 walk into side streets (about 40 m, out of every rover's sight) and back
+    # units 35 and 36 walk into side streets (about 40 m, out of every rover's sight) and back
     units = [out_and_back(FIRST_UNIT + k, s, 8.0 + 6 * (k - 2), 2.0, 6.0, duration) if k in (2, 3)
              else still(FIRST_UNIT + k, s, duration) for k, s in enumerate(STANDING)]
     spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="both")
     report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(10.0)])
     assert report.success, report.problems
-    assert report.disconnections >= 2  # the walks did take the units out of sight
+    # the walks did take both units out of every rover's sight, and back
+    for unit in (FIRST_UNIT + 2, FIRST_UNIT + 3):
+        assert any(unit in lost for lost in report.truth.uncovered), unit
+    assert report.disconnections >= 1 and report.truth.valid[-1]
     reports = report.reports()
     share = mr.follows(report.truth.times, report.truth.valid, reports, report.vehicle_ids, 2.0, after=2.0)
     assert all(v == 1.0 for v in share.values()), share
