@@ -271,6 +271,16 @@ class AuctionNode:
         entry.bid = AuctionBid(event[0], event[1], entry.unit, cost is not None, 0.0 if cost is None else cost)
         return [Send(event[0], entry.bid)]
 
+    def withdraw(self, event: EventKey, now: float) -> list[Output]:
+        """End this auctioneer's own `event` while bidding, without an award: its own picture
+        shows the unit in sight after all (the round saw it go before the picture did). The
+        event is CANCELLED, so nobody moves and the ground station is not asked."""
+        auction = self._auctions.get(event)
+        if auction is None or auction.phase != "bidding":
+            return []
+        cancel = AuctionAward(self.me, event[1], auction.unit, AwardKind.CANCELLED)
+        return [Send(None, cancel)] + self._done(auction, now, "cancelled")
+
     def finish(self, event: EventKey) -> None:
         """The move for `event` has ended (arrived, failed or aborted): free for another award."""
         if self.holding == event:

@@ -52,15 +52,18 @@ __all__ = ["FleetPicture", "LiveNetwork"]
 
 @dataclass
 class FleetPicture:
-    """The latest position of every roster member as heard (monotonic times), and the vehicles' yaws."""
+    """The latest position of every roster member as heard (monotonic times), the vehicles'
+    yaws, and when each unit was first heard."""
 
     vehicles: dict[int, Sighting]
     units: dict[int, Sighting]
     yaw_deg: dict[int, float]
+    #: when each unit's position was first heard
+    first_heard: dict[int, float]
 
     @classmethod
     def empty(cls) -> "FleetPicture":
-        return cls({}, {}, {})
+        return cls({}, {}, {}, {})
 
     def heard_state(self, state: VehicleState, now: float) -> None:
         if state.x is None or state.y is None:
@@ -75,6 +78,7 @@ class FleetPicture:
         if beacon.fix == 0:
             return  # no fix: the last known position ages out by itself
         self.units[beacon.unit_id] = Sighting(beacon.x, beacon.y, now)
+        self.first_heard.setdefault(beacon.unit_id, now)
 
 
 class _Camera:

@@ -10,7 +10,9 @@ like any order. When no rover can help, the ground station is asked.
 - validity decisions (this rover's own rounds and the reports heard from other initiators)
   go through `comms.auction.disconnection` into the `comms.auction.AuctionNode`, once the
   rover has had time to hear the fleet (`settle_s` after start) and only for units whose
-  position has been heard at least once;
+  position was first heard at least `settle_s` ago; an auctioneer whose own picture, looked
+  at again within the bidding window, shows the unit in sight withdraws the event (CANCELLED:
+  nobody moves, the ground station is not asked);
 - a `NeedBid` is answered by `planning.repair.repair_bid` in a worker thread, from the fleet's
   picture (`rover.network.FleetPicture`: the vehicles heard within `sensing.max_age_s` — a
   dead rover is no relay — and the last known position of every unit), bounded by
@@ -134,9 +136,9 @@ class LocalRecovery:
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._bidding: set[asyncio.Task] = set()
-        # a rover that has just started sees nobody yet: its first rounds are invalid for
-        # want of hearing, not because anything strayed
-        self.settle_s = config.sensing.max_age_s + 2 * config.validity.period_s
+        # a rover that has just started, or a unit just heard of, is not yet in every rover's
+        # picture: the first rounds are invalid for want of hearing, not because anything strayed
+        self.settle_s = 2 * (config.sensing.max_age_s + config.validity.period_s) + 1.0
         self._settled_at = math.inf
 
     # ------------------------------------------------------------------ wiring
@@ -159,7 +161,9 @@ class LocalRecovery:
         if now < self._settled_at:
             return
         units, network = disconnection(result, self.roster)
-        units = tuple(u for u in units if u in self.picture.units)  # nobody can drive to a unit never heard of
+        first = self.picture.first_heard
+        # nobody can drive to a unit never heard of; one heard only just now may not be in every picture
+        units = tuple(u for u in units if u in first and now - first[u] >= self.settle_s)
         if units:
             self._emit(self.node.on_disconnected(units, network, now))
 
@@ -243,6 +247,12 @@ class LocalRecovery:
             if bid is None or bid.reason != REASONS[0] or time.monotonic() + RECHECK_S + 0.3 > need.deadline:
                 break
             await asyncio.sleep(RECHECK_S)
+        if bid is not None and bid.reason == REASONS[0] and need.event[0] == self.me:
+            # the auctioneer itself sees nothing to repair: end the event rather than ask the
+            # ground station to move rovers for a unit that is in sight
+            log.info("event %d/%08x, unit %d: in sight after all; withdrawn", *need.event, need.unit)
+            self._emit(self.node.withdraw(need.event, time.monotonic()))
+            return
         cost = bid.cost if bid is not None and bid.can_help else None
         if bid is not None and bid.can_help:
             self._paths[need.event] = bid

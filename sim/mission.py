@@ -514,7 +514,7 @@ class MissionRun:
     def _start_rover(self, k: int, vid: int, address: str) -> None:
         cfg = self.tmp / f"rover{vid}.toml"
         cfg.write_text(self.rover_config(k, vid, address))
-        self.processes.spawn(f"rover{vid}", ["rover.daemon", "--config", str(cfg)], stdout=subprocess.DEVNULL)
+        self.processes.spawn(f"rover{vid}", ["rover.daemon", "-v", "--config", str(cfg)], stdout=subprocess.DEVNULL)
 
     def rover_config(self, k: int, vid: int, address: str) -> str:
         """rover.toml of vehicle `vid` (the k-th) whose autopilot is at `address`."""

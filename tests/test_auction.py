@@ -262,3 +262,24 @@ def test_a_validity_round_names_the_units_and_the_network_that_elects_the_auctio
         assert bool(out) == (v == 1)
     other = Roster((1, 2))
     assert disconnection(decision.report(ROSTER), other) == ((), ())
+
+
+def test_an_auctioneer_that_withdraws_its_event_moves_nobody_and_asks_no_ground_station():
+    auctioneer, bidder = AuctionNode(1, ROSTER), AuctionNode(2, ROSTER)
+    key, out = auctioneer.start(10, 0.0)
+    call = sends(out, AuctionCall)[0].message
+    bid_out = bidder.handle(1, call, 0.05)
+    need = next(o for o in bid_out if isinstance(o, NeedBid))
+    bid = sends(bidder.bid(need.event, 4.0, 0.1))[0].message
+    auctioneer.handle(2, bid, 0.15)
+    out = auctioneer.withdraw(key, 0.2)
+    outcome = [o for o in out if isinstance(o, Outcome)]
+    assert outcome and outcome[0].kind == "cancelled" and outcome[0].winner is None
+    (cancel,) = sends(out, AuctionAward)
+    assert cancel.to is None and cancel.message.kind == AwardKind.CANCELLED
+    # the bidder moves on nothing; no award follows, the window's end decides nothing more
+    assert not any(isinstance(o, Move) for o in bidder.handle(1, cancel.message, 0.25))
+    assert not [o for o in auctioneer.tick(5.0) if isinstance(o, (Send, Outcome))]
+    assert auctioneer.withdraw(key, 5.0) == []  # once only
+    # the unit is not left quiet: the next round may open a new event at once
+    assert auctioneer.start(10, 5.1)[0] is not None
