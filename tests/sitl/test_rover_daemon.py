@@ -20,7 +20,6 @@ import json
 import math
 import os
 import queue
-import random
 import signal
 import socket
 import subprocess
@@ -45,6 +44,7 @@ from rover.config import config_text
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))
 import unitfiles  # noqa: E402
+from helpers import free_port  # noqa: E402  (below the ephemeral range: restarts listen again)
 
 WORLD = "field"  # 100 m square, one obstacle spanning (36..70, 30..68)
 START = (10.0, 10.0)
@@ -53,27 +53,6 @@ OBSERVER_SYSID = 245
 FIELD = load_world(WORLD)
 
 pytestmark = pytest.mark.slow  # every test here starts a vehicle and a daemon (5-15 s each)
-
-
-def free_port() -> int:
-    """A free loopback port below the kernel's ephemeral range. The daemon listens on it again
-    after a restart; a port from that range (bind to 0) was seen taken in between as the
-    local end of some outgoing connection, and the restarted daemon could not listen."""
-    try:
-        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
-            low = int(f.read().split()[0])
-    except (OSError, ValueError, IndexError):
-        low = 32768
-    rng = random.Random()
-    for _ in range(1000):
-        port = rng.randrange(max(1024, low - 12000), low)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free loopback port below the ephemeral range")
 
 
 def home_of(xy=START) -> tuple[float, float]:
