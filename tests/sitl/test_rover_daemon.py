@@ -521,7 +521,8 @@ def test_state_becomes_unknown_when_the_autopilot_goes_and_comes_back(rig):
     rig.wait_ready_to_arm()
     up = rig.wait_state(lambda s: s.x is not None and s.mode != Mode.UNKNOWN, 60, "the link back")
     assert up.autopilot_link_losses >= 1
-    assert rig.goto((15.0, 20.0)).status == "arrived"
+    outcome = rig.goto((15.0, 20.0))
+    assert outcome.status == "arrived", (outcome, rig.log()[-3000:])
 
 
 def test_no_position_before_a_fix(make_rig, backend):
