@@ -85,6 +85,11 @@ class FleetKeys:
         """Auction frames addressed to `vehicle` (bids, answers, forwarded awards)."""
         return f"{self.prefix}/vehicle/{vehicle}/auction"
 
+    def relay(self, vehicle: int | str = "*") -> str:
+        """Unit beacons that `vehicle` heard and passes on, unchanged (a line-of-sight radio
+        reaches only the rovers that see a unit; `rover.network`)."""
+        return f"{self.prefix}/vehicle/{vehicle}/relay"
+
     def repair(self, vehicle: int | str = "*") -> str:
         """`vehicle`'s repair decisions as authenticated JSON (`comms.station`; too large for a radio frame)."""
         return f"{self.prefix}/vehicle/{vehicle}/repair"

@@ -36,6 +36,7 @@ network (its ID and channel) carries one fleet, and a frame of another fleet fai
     8     gs/<id>/status                       request to ground-station service <id> (its
                                          JSON reply fits a radio frame only for a tiny fleet)
     9     vehicle/<id>/auction                 addressed, like 5: bids and answers to vehicle <id>
+    10    vehicle/<id>/relay                   broadcast by vehicle <id>: a unit's beacon it heard
 
 A new key of `comms.transport.FleetKeys` needs one line in `KEY_KINDS`. The largest radio
 payload is `MAX_AIR_PAYLOAD` = MAX_FRAME + 4 = 70 bytes, so at open the transport reads the
@@ -93,6 +94,7 @@ KEY_KINDS: dict[tuple[str, str], int] = {
     ("vehicle", "auction_news"): 7,
     ("gs", "status"): 8,
     ("vehicle", "auction"): 9,
+    ("vehicle", "relay"): 10,
 }
 #: kinds whose id names the receiver, not the publisher: sent unicast, never learned from
 ADDRESSED_KINDS = frozenset({5, 9})

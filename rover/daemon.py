@@ -141,6 +141,7 @@ class RoverDaemon:
 
         self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops)
         self.add_periodic("sensing", self.config.sensing.period_s, self.live.sense)
+        self.add_periodic("relay", self.live.relay_period_s / 2, self.live.relay)
         self._services.append(self.live.start)
         if self.config.recovery.enabled:
             from rover.recovery import LocalRecovery

@@ -17,7 +17,9 @@ fleet's network is communication-valid.
   (`rover.sensing.seen_from_geometry`: line of sight in the world within `sensing.range_m`
   from the announced positions); vehicles from geometry;
 - it feeds the seen sets to a `comms.validity.ValidityService` (which initiates rounds
-  periodically and when the sets change) and exposes them for the rover's published state.
+  periodically and when the sets change) and exposes them for the rover's published state;
+- on a radio it passes on the units' beacons (`relay`), so the rovers that do not see a unit
+  still know where it was.
 
 The same picture gives local recovery (`rover.recovery`) the fleet's positions.
 Complexity: O(1) per frame heard; one vectorised line-of-sight call, O((n + m) · E), per
@@ -32,13 +34,18 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from comms.auth import Signer, Verifier
+import numpy as np
+import shapely
+
+from comms.auth import Signer, Verifier, now_ms
 from comms.codec import Rejection
 from comms.messages import UnitBeacon, VehicleState
 from comms.protocol import ProtocolParams, Roster, ValidityNode
-from comms.transport import Closeable, FleetKeys, Transport
+from comms.multi_transport import Deduplicator, identity, part
+from comms.transport import Closeable, FleetKeys, Transport, TransportError
+from comms.xbee_transport import XBeeTransport
 from comms.validity import ValidityService
 from planning.world import World
 from rover.config import RoverConfig
@@ -48,6 +55,9 @@ from rover.sensing import SeenSets, Sighting, seen_from_geometry
 log = logging.getLogger(__name__)
 
 __all__ = ["FleetPicture", "LiveNetwork"]
+
+#: beacons this far apart (seconds) give a unit's velocity
+VELOCITY_BASE_S = 1.0
 
 
 @dataclass
@@ -60,6 +70,9 @@ class FleetPicture:
     yaw_deg: dict[int, float]
     #: when each unit's position was first heard
     first_heard: dict[int, float]
+    #: each unit's velocity (m/s) from its last two beacons at least `VELOCITY_BASE_S` apart
+    velocity: dict[int, tuple[float, float]] = field(default_factory=dict)
+    _base: dict[int, Sighting] = field(default_factory=dict)
 
     @classmethod
     def empty(cls) -> "FleetPicture":
@@ -77,8 +90,36 @@ class FleetPicture:
     def heard_beacon(self, beacon: UnitBeacon, now: float) -> None:
         if beacon.fix == 0:
             return  # no fix: the last known position ages out by itself
-        self.units[beacon.unit_id] = Sighting(beacon.x, beacon.y, now)
-        self.first_heard.setdefault(beacon.unit_id, now)
+        u = beacon.unit_id
+        self.units[u] = Sighting(beacon.x, beacon.y, now)
+        self.first_heard.setdefault(u, now)
+        base = self._base.get(u)
+        if base is None or now - base.heard_s > 4 * VELOCITY_BASE_S:
+            self._base[u] = self.units[u]  # too long without a beacon: start again
+        elif now - base.heard_s >= VELOCITY_BASE_S:
+            dt = now - base.heard_s
+            self.velocity[u] = ((beacon.x - base.x) / dt, (beacon.y - base.y) / dt)
+            self._base[u] = self.units[u]
+
+    def unit_estimate(self, unit: int, now: float, max_age_s: float, world: World,
+                      horizon_s: float = 30.0) -> tuple[float, float]:
+        """Where `unit` probably is: its last position while it is heard; once it has not been
+        heard for `max_age_s`, dead-reckoned along its last velocity for the time since (at
+        most `horizon_s`), stopped where the walk would leave free space. A unit that strays
+        out of a line-of-sight radio's reach is last heard just where it was still in sight;
+        the estimate keeps the repair from aiming at that spot."""
+        s = self.units[unit]
+        age = now - s.heard_s
+        v = self.velocity.get(unit)
+        if age <= max_age_s or v is None or not (math.isfinite(v[0]) and math.isfinite(v[1])):
+            return (s.x, s.y)
+        t = np.linspace(0.0, min(age, horizon_s), 25)
+        walk = np.column_stack([s.x + v[0] * t, s.y + v[1] * t])
+        free = shapely.contains_xy(world.free_space, walk[:, 0], walk[:, 1])
+        if not free[0]:
+            return (s.x, s.y)
+        last = len(free) if free.all() else int(np.argmin(free))
+        return tuple(map(float, walk[last - 1]))
 
 
 class _Camera:
@@ -164,12 +205,20 @@ class LiveNetwork:
                                        period_s=v.period_s, min_gap_s=v.min_gap_s)
         self.camera = _Camera(config, self.roster) if config.sensing.camera else None
         self._subs: list[Closeable] = []
+        # beacons heard first hand, passed on over the radio (see `relay`)
+        self._radio = part(transport, XBeeTransport)
+        self._heard: dict[int, tuple[float, bytes]] = {}
+        self._relayed: dict[int, tuple[float, bytes]] = {}
+        self._copies = Deduplicator(capacity=1024, ttl_s=max(10.0, 2 * config.sensing.max_age_s))
+        self.relay_period_s = max(1.0, config.sensing.max_age_s / 2)
+        self.relays_sent = 0
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
         """Subscribe and start the protocol (in the loop that owns the transport)."""
         self._subs = [self.transport.subscribe(self.keys.state(), self._on_state),
-                      self.transport.subscribe(self.keys.beacon(), self._on_beacon)]
+                      self.transport.subscribe(self.keys.beacon(), self._on_beacon),
+                      self.transport.subscribe(self.keys.relay(), self._on_relayed)]
         if self.camera is not None:
             self.camera.start()
         return [asyncio.create_task(self.service.run(), name="validity")]
@@ -188,23 +237,61 @@ class LiveNetwork:
             self.picture.heard_state(msg, time.monotonic())
 
     def _on_beacon(self, key: str, payload: bytes) -> None:
-        msg = self._authentic(self._beacons, payload, UnitBeacon, "beacon")
-        if msg is not None and msg.unit_id in self.roster.units and math.isfinite(msg.x) and math.isfinite(msg.y):
-            self.picture.heard_beacon(msg, time.monotonic())
+        if not self._copies.first(identity("beacon", payload)):
+            return  # a copy of a beacon already heard (first hand or passed on)
+        found = self._authentic(self._beacons, payload, UnitBeacon, "beacon", frame=True)
+        if found is None:
+            return
+        msg, stamp_ms = found
+        if msg.unit_id in self.roster.units and math.isfinite(msg.x) and math.isfinite(msg.y):
+            now = time.monotonic()
+            # a passed-on beacon is as old as its own timestamp says, not as its arrival
+            heard = now - min(max(0.0, (now_ms() - stamp_ms) / 1000), self.config.window_s)
+            self.picture.heard_beacon(msg, heard)
+            newest = self._heard.get(msg.unit_id)
+            if msg.fix and (newest is None or heard > newest[0]):
+                self._heard[msg.unit_id] = (heard, payload)
 
-    def _authentic(self, verifier: Verifier, payload: bytes, kind: type, stream: str):
-        """The message of `kind` in `payload` if it authenticates and speaks for its sender, else
-        None (the drop counted by reason)."""
-        frame = verifier.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops.count(f"{stream}: {frame.reason.value}", frame.detail)
+    _on_relayed = _on_beacon
+
+    async def relay(self, now: float) -> None:
+        """Pass on, over the radio, the newest beacon of every unit (a periodic task).
+
+        A line-of-sight radio carries a unit's beacon only to the rovers that see it, yet every
+        rover needs its position (the auctioneer's picture, the bids). Each rover passes on the
+        newest beacon it has of each unit, heard first hand or passed on to it, at most once
+        per `relay_period_s` and never the same frame twice, while it is younger than
+        `sensing.max_age_s` by its own timestamp: the beacons spread over the whole relay
+        network, and no frame circulates for ever. The frame stays the unit's own, signed by
+        it; receivers drop the copies they already have. Over Zenoh every beacon reaches
+        everyone already: nothing is relayed."""
+        if self._radio is None:
+            return
+        for unit, (heard, payload) in list(self._heard.items()):
+            last = self._relayed.get(unit)
+            if now - heard > self.config.sensing.max_age_s or last is not None and (
+                    last[1] == payload or now - last[0] < self.relay_period_s):
+                continue
+            self._relayed[unit] = (now, payload)
+            try:
+                await self._radio.publish(self.keys.relay(self.me), payload)
+                self.relays_sent += 1
+            except TransportError as exc:
+                log.debug("beacon of unit %d not relayed: %s", unit, exc)
+
+    def _authentic(self, verifier: Verifier, payload: bytes, kind: type, stream: str, frame: bool = False):
+        """The message of `kind` in `payload` (with `frame`: and its timestamp, ms) if it
+        authenticates and speaks for its sender, else None (the drop counted by reason)."""
+        got = verifier.decode(payload)
+        if isinstance(got, Rejection):
+            self.drops.count(f"{stream}: {got.reason.value}", got.detail)
             return None
-        msg = frame.message
+        msg = got.message
         speaker = getattr(msg, "vehicle_id" if kind is VehicleState else "unit_id", None)
-        if not isinstance(msg, kind) or speaker != frame.sender:  # a member speaks only for itself
+        if not isinstance(msg, kind) or speaker != got.sender:  # a member speaks only for itself
             self.drops.count(f"{stream}: not the sender's own", type(msg).__name__)
             return None
-        return msg
+        return (msg, got.timestamp_ms) if frame else msg
 
     # ------------------------------------------------------------------ what is seen
     def sense(self, now: float) -> SeenSets:

@@ -15,7 +15,8 @@ like any order. When no rover can help, the ground station is asked.
   nobody moves, the ground station is not asked);
 - a `NeedBid` is answered by `planning.repair.repair_bid` in a worker thread, from the fleet's
   picture (`rover.network.FleetPicture`: the vehicles heard within `sensing.max_age_s` — a
-  dead rover is no relay — and the last known position of every unit), bounded by
+  dead rover is no relay — and where every unit probably is: its last position, dead-reckoned
+  along its last velocity once it has not been heard for `max_age_s`), bounded by
   `recovery.plan_time_s` and the bidding deadline; a rover that is executing an order does
   not bid;
 - a `Move` (this rover won) becomes a `RelocationOrder` of the path's poses thinned to
@@ -163,7 +164,11 @@ class LocalRecovery:
         units, network = disconnection(result, self.roster)
         first = self.picture.first_heard
         # nobody can drive to a unit never heard of; one heard only just now may not be in every picture
-        units = tuple(u for u in units if u in first and now - first[u] >= self.settle_s)
+        strayed = tuple(u for u in units if u in first and now - first[u] >= self.settle_s)
+        if strayed != units:
+            log.debug("units %s missing but not yet heard of long enough: %s", units,
+                      {u: round(now - first[u], 1) if u in first else None for u in units})
+        units = strayed
         if units:
             self._emit(self.node.on_disconnected(units, network, now))
 
@@ -283,7 +288,7 @@ class LocalRecovery:
         poses = [pose] + [(self.picture.vehicles[v].x, self.picture.vehicles[v].y,
                            math.radians(self.picture.yaw_deg.get(v, 0.0))) for v in others]
         uids = sorted(self.picture.units)
-        units = [(self.picture.units[u].x, self.picture.units[u].y) for u in uids]
+        units = [self.picture.unit_estimate(u, now, max_age, self.world) for u in uids]
         return [self.me] + others, np.array(poses, float), uids, np.array(units, float)
 
     def _plan_bid(self, unit: int, until: float, vids, poses, uids, units) -> RepairBid | None:

@@ -31,8 +31,8 @@ sped up, from a seed:
 Truth: a vehicle is where its simulator says (the rover's published state, which comes from
 the simulator's telemetry, interpolated); a unit is where its motion puts it at the NMEA
 instant its gpsd was playing then. Simulated time is `speedup` × wall time since the fleet was
-up; the daemons keep wall-clock periods, so their rates are set from the speed-up
-(`daemon_rates`). Exit status 0 when every daemon stayed up, 1 otherwise, 2 for bad input.
+up; the daemons keep wall-clock periods, so their rates are set from the speed-up, and on a
+radio capped at what its channel carries (`daemon_rates`). Exit status 0 when every daemon stayed up, 1 otherwise, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -243,15 +243,27 @@ def _reseeded(spec: MissionSpec, attempt: int) -> MissionSpec:
     return replace(spec, seed=spec.seed * 1000 + attempt)
 
 
-def daemon_rates(speedup: float) -> dict[str, float]:
-    """Wall-clock rates and periods of the daemons that keep up with simulated time."""
-    return {
+def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
+    """Wall-clock rates and periods of the daemons that keep up with simulated time.
+
+    On a radio (`radio`) every member shares one channel: the rates are capped at what it
+    carries for a small fleet (states and beacons at 2 Hz, a round a second, positions
+    trusted for 3 s), so a sped-up radio mission reacts more slowly in simulated time rather
+    than saturating the channel and seeing units flicker out of sight.
+    """
+    rates = {
         "state_rate_hz": float(min(10.0, 2.0 * speedup)),
         "beacon_rate_hz": float(min(10.0, 2.0 * speedup)),
         "sensing_period_s": float(max(0.1, 0.5 / speedup)),
         "validity_period_s": float(max(0.25, 1.0 / speedup)),
         "max_age_s": float(max(1.0, 3.0 / speedup)),
     }
+    if radio:
+        rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0),
+                     beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0),
+                     validity_period_s=max(rates["validity_period_s"], 1.0),
+                     max_age_s=max(rates["max_age_s"], 3.0))
+    return rates
 
 
 # --------------------------------------------------------------------------- what is watched
@@ -449,7 +461,7 @@ class MissionRun:
         self._t_ref = time.monotonic()
         self._interrupted = asyncio.Event()
         self.monitor = Monitor(self.master, self.vehicle_ids, self.sim_time)
-        self.rates = daemon_rates(spec.speedup)
+        self.rates = daemon_rates(spec.speedup, radio=spec.transport != "zenoh")
         self.modules: list[dict] = []
         self.lead_s = LEAD_WALL_S * spec.speedup  # simulated seconds a unit stands before walking
         self.returncodes: dict[str, int | None] = {}

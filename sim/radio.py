@@ -70,7 +70,7 @@ from comms import codec
 from comms.codec import TAG_SIZE, Frame
 from comms.messages import UnitBeacon, VehicleState
 from comms.xbee_transport import (
-    BROADCAST_ADDRESS, DEFAULT_BITRATE, TX_NETWORK_ACK_FAILURE, TX_PAYLOAD_TOO_LARGE, TX_RESOURCE_ERROR,
+    BROADCAST_ADDRESS, KEY_KINDS, DEFAULT_BITRATE, TX_NETWORK_ACK_FAILURE, TX_PAYLOAD_TOO_LARGE, TX_RESOURCE_ERROR,
     TX_ROUTE_NOT_FOUND, TX_SUCCESS, Role, air_time, decode_air,
 )
 from planning.errors import SightlinkError
@@ -79,6 +79,9 @@ from planning.linkmodel import LinkModel, link_costs
 from planning.world import World, load_world
 
 log = logging.getLogger(__name__)
+
+#: air kinds whose frames speak for the module's own member (states, beacons)
+_OWN_KINDS = frozenset({KEY_KINDS[("vehicle", "state")], KEY_KINDS[("unit", "beacon")]})
 
 #: high word of every emulated module's 64-bit address (Digi's OUI block)
 ADDRESS_HIGH = 0x0013A200
@@ -518,8 +521,8 @@ class RadioNetwork:
     def _sniff(self, module: Module, payload: bytes) -> None:
         """Learn where a member is, and which module is its, from its own state or beacon."""
         air = decode_air(payload)
-        if air is None or air.role != Role.PUBLISH or len(air.payload) <= TAG_SIZE:
-            return
+        if air is None or air.role != Role.PUBLISH or len(air.payload) <= TAG_SIZE or air.kind not in _OWN_KINDS:
+            return  # a relayed beacon speaks for a unit, not for the module that sends it
         frame = codec.decode(air.payload[:-TAG_SIZE])
         if not isinstance(frame, Frame):
             return

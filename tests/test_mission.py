@@ -314,7 +314,8 @@ def test_every_rover_follows_the_truth_within_2_s(tmp_path):
 
 def repair_mission(transport: str, units, *, hooks=(), duration: float = 100.0, speedup: float = 4.0):
     spec = MissionSpec(duration_s=duration, speedup=speedup, vehicles=4, units=len(units), transport=transport)
-    return run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0), *hooks])
+    return run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0), *hooks],
+                       keep=os.environ.get("SIGHTLINK_KEEP"))
 
 
 def assert_repaired(report, leave_at: float):
@@ -323,7 +324,7 @@ def assert_repaired(report, leave_at: float):
     t, valid = report.truth.times, report.truth.valid
     broke = t[(t > leave_at) & ~valid]
     assert len(broke), "the unit never left the fleet's sight"
-    assert valid[t > broke[0]].any(), "validity never came back"
+    assert valid[t > broke[0]].any(), f"validity never came back (repairs {report.repairs})"
     assert report.repairs["tried"] >= 1 and report.repairs["succeeded"] >= 1
     movers = [k for k in range(4) if moved(report, k) > 1.0]  # the fix is a short move (Algorithm 5: ~2 m)
     assert len(movers) == 1, f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}"
@@ -332,8 +333,9 @@ def assert_repaired(report, leave_at: float):
 @pytest.mark.slow
 @needs_gpsfake
 @pytest.mark.parametrize("transport", ["zenoh", pytest.param("xbee", marks=pytest.mark.xfail(
-    strict=False, reason="over XBee alone the rovers start no auction: every validity report names the stray "
-                         "unit, yet no rover logs a bid or a repair decision (rover.recovery)"))])
+    strict=False, reason="on a line-of-sight radio the auction reaches only the auctioneer's radio neighbours "
+                         "(one hop): rovers further away neither hear the call nor reach the auctioneer with a "
+                         "bid, so the winner may be far from the unit; the beacons are relayed, the auction not yet"))])
 def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
     """#13: a unit walks out of sight and stays; one rover moves; validity returns."""
     duration = 100.0
