@@ -104,16 +104,22 @@ def relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
     child = subprocess.Popen(sitl, stdout=subprocess.DEVNULL, stderr=sys.stderr)
     sel = selectors.DefaultSelector()
     deadline = time.monotonic() + START_TIMEOUT
-    while True:
-        try:
-            console = socket.create_connection(("127.0.0.1", serial0), timeout=1.0)
-            break
-        except OSError:
-            if child.poll() is not None or time.monotonic() > deadline:
-                print(f"ardurover did not open port {serial0}", file=sys.stderr)
-                child.kill()
-                return 1
-            time.sleep(0.1)
+
+    def connect(port: int) -> socket.socket | None:
+        """A connection to ardurover's `port` once it listens (None: it died or never did)."""
+        while True:
+            try:
+                return socket.create_connection(("127.0.0.1", port), timeout=1.0)
+            except OSError:
+                if child.poll() is not None or time.monotonic() > deadline:
+                    print(f"ardurover did not open port {port}", file=sys.stderr)
+                    child.kill()
+                    return None
+                time.sleep(0.1)
+
+    console = connect(serial0)
+    if console is None:
+        return 1
     sel.register(console, selectors.EVENT_READ, ("drain", serial0))
     for fd, port in pairs:
         listener = socket.socket(fileno=fd)
@@ -121,16 +127,10 @@ def relay(serial0: int, pairs: list[tuple[int, int]], sitl: list[str]) -> int:
         # wait until ardurover listens on the port, then leave it: a link opened now and
         # handed on later would give its client everything queued since boot (old
         # heartbeats, positions and texts) before the present
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
-                break
-            except OSError:
-                if child.poll() is not None or time.monotonic() > deadline:
-                    print(f"ardurover did not open port {port}", file=sys.stderr)
-                    child.kill()
-                    return 1
-                time.sleep(0.1)
+        probe = connect(port)
+        if probe is None:
+            return 1
+        probe.close()
         sel.register(listener, selectors.EVENT_READ, ("listen", port))
         print(f"relaying 127.0.0.1:{listener.getsockname()[1]} -> ardurover {port}", flush=True)
     peers: dict[socket.socket, socket.socket] = {}

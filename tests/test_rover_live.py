@@ -294,6 +294,11 @@ class Ground:
             finally:
                 task.cancel()
 
+    async def until_valid(self, timeout: float = 60.0) -> None:
+        """Until every rover has said, since now, that the network is valid."""
+        t0 = time.monotonic()
+        await self.until(lambda: self.watch.all_say(True, set(), t0), timeout, "the fleet never said valid")
+
     async def until(self, what, timeout: float, why: str) -> None:
         w, deadline = self.watch, time.monotonic() + timeout
         while not what():
@@ -310,8 +315,7 @@ def _repair_scenario(fleet: Fleet, radio) -> Watch:
 
     async def run() -> None:
         async with ground.running():
-            t0 = time.monotonic()
-            await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
+            await ground.until_valid()
             # the states carry what each rover sees, by geometry from the beacons
             await until(lambda: 3 in watch.states and 1 in watch.states and set(watch.states[3].seen_units) == {10, 11}
                         and set(watch.states[1].seen_vehicles) == {2, 3},
@@ -354,8 +358,7 @@ def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet(tmp_path):
 
     async def run() -> None:
         async with ground.running():
-            t0 = time.monotonic()
-            await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
+            await ground.until_valid()
             starts = {v: watch.track[v][-1] for v in ROVERS}
             ground.units[11] = HIDDEN
             await until(lambda: any(c.unit == 11 for c in watch.calls), 20, "no auction for unit 11")
@@ -383,8 +386,7 @@ def test_two_units_that_stray_at_once_do_not_send_one_rover_two_ways(tmp_path):
 
     async def run() -> None:
         async with ground.running():
-            t0 = time.monotonic()
-            await until(lambda: watch.all_say(True, set(), t0), 60, "the fleet never said valid")
+            await ground.until_valid()
             ground.units[11], ground.units[12] = HIDDEN, (50.0, 66.0)
             t1 = time.monotonic()
             # a short repair may end before every rover has reported both: one report will do

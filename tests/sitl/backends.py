@@ -25,7 +25,7 @@ Backends:
   reach any of its ports. A small relay (this file run as a script) runs in the same
   namespace, inherits the handle's two listening sockets, which stay bound in the host's
   namespace, and pipes bytes between them and ardurover's SERIAL1 (5762) and SERIAL2
-  (5763); it holds SERIAL0 (5760) itself, see `_relay` for why. ardurover itself only
+  (5763); it holds SERIAL0 (5760) itself, see `sim.sitl.relay` for why. ardurover itself only
   ever sees connections from 127.0.0.1 inside the namespace.
   Parameters go in as an extra defaults file after ARDUPILOT_SITL_DEFAULTS; `-w` wipes
   stored parameters at the first start, `restart()` keeps them (eeprom.bin in the work
@@ -263,7 +263,7 @@ def start_vehicle(backend: str, *, home: tuple[float, float] = DEFAULT_HOME,
                     "--home", f"{home[0]},{home[1]},0,0", "--defaults", ",".join(defaults),
                     "-w", *_options(sim_options)]
             base = 5760 + 10 * instance
-            relay = [sys.executable, os.path.abspath(__file__), "relay", str(base),
+            relay = [sys.executable, "-m", "sim.sitl", "relay", str(base),
                      f"{socks[0].fileno()}:{base + 2}", f"{socks[1].fileno()}:{base + 3}", "--", *sitl]
             argv = ["unshare", "-rn", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', *relay]
             handle = VehicleHandle("ardupilot", tuple(home), _address(socks[0]),
@@ -328,17 +328,3 @@ def _wait_ready(conn, timeout: float):
         if estimate and position is not None:
             return position
     raise TimeoutError(f"no position estimate within {timeout:.0f} s")
-
-
-# --------------------------------------------------------------------------- relay
-# The relay lives with the mission runner, which starts ArduPilot vehicles the same way.
-from sim.sitl import relay as _relay  # noqa: E402
-
-
-if __name__ == "__main__":
-    if len(sys.argv) > 3 and sys.argv[1] == "relay" and "--" in sys.argv:
-        split = sys.argv.index("--")
-        pairs = [tuple(map(int, spec.split(":"))) for spec in sys.argv[3:split]]
-        sys.exit(_relay(int(sys.argv[2]), pairs, sys.argv[split + 1:]))
-    print("usage: backends.py relay SERIAL0_PORT FD:PORT... -- ardurover ARGS...", file=sys.stderr)
-    sys.exit(2)
