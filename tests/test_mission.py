@@ -299,7 +299,9 @@ def test_every_rover_follows_the_truth_within_2_s(tmp_path):
     # units 35 and 36 walk into side streets (about 40 m, out of every rover's sight) and back
     units = [out_and_back(FIRST_UNIT + k, s, 8.0 + 6 * (k - 2), 2.0, 6.0, duration) if k in (2, 3)
              else still(FIRST_UNIT + k, s, duration) for k, s in enumerate(STANDING)]
-    spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="both")
+    # recovery off: this is about validity following the truth, and a rover that moves to
+    # repair unit 35 may keep unit 36 in sight
+    spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="both", repair=False)
     report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(10.0)])
     assert report.success, report.problems
     # the walks did take both units out of every rover's sight, and back
