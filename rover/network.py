@@ -136,7 +136,6 @@ class _Camera:
         self.period = 1.0 / s.camera_fps
         self.range_m = s.camera_range_m
         self.units = set(roster.units)
-        self.analysed = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="detector", daemon=True)
@@ -172,7 +171,6 @@ class _Camera:
                 log.exception("detection failed on a frame")
                 continue
             ok = [d for d in found if d.unit in self.units and (d.range_m is None or d.range_m <= self.range_m)]
-            self.analysed += 1
             with self._lock:
                 self.sightings.update(ok, time.monotonic())
 
@@ -211,14 +209,13 @@ class LiveNetwork:
         self._relayed: dict[int, tuple[float, bytes]] = {}
         self._copies = Deduplicator(capacity=1024, ttl_s=max(10.0, 2 * config.sensing.max_age_s))
         self.relay_period_s = max(1.0, config.sensing.max_age_s / 2)
-        self.relays_sent = 0
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
         """Subscribe and start the protocol (in the loop that owns the transport)."""
         self._subs = [self.transport.subscribe(self.keys.state(), self._on_state),
                       self.transport.subscribe(self.keys.beacon(), self._on_beacon),
-                      self.transport.subscribe(self.keys.relay(), self._on_relayed)]
+                      self.transport.subscribe(self.keys.relay(), self._on_beacon)]
         if self.camera is not None:
             self.camera.start()
         return [asyncio.create_task(self.service.run(), name="validity")]
@@ -252,8 +249,6 @@ class LiveNetwork:
             if msg.fix and (newest is None or heard > newest[0]):
                 self._heard[msg.unit_id] = (heard, payload)
 
-    _on_relayed = _on_beacon
-
     async def relay(self, now: float) -> None:
         """Pass on, over the radio, the newest beacon of every unit (a periodic task).
 
@@ -275,7 +270,6 @@ class LiveNetwork:
             self._relayed[unit] = (now, payload)
             try:
                 await self._radio.publish(self.keys.relay(self.me), payload)
-                self.relays_sent += 1
             except TransportError as exc:
                 log.debug("beacon of unit %d not relayed: %s", unit, exc)
 

@@ -132,8 +132,6 @@ class LocalRecovery:
         self._news = Verifier(config.fleet_key, window_ms=window)
         self._paths: dict[tuple[int, int], RepairBid] = {}
         self.move: _Move | None = None
-        self.decisions: list[dict] = []
-        self.counts = {"events": 0, "bids": 0, "moves": 0, "arrived": 0, "failed": 0, "ground_station": 0}
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._bidding: set[asyncio.Task] = set()
@@ -205,7 +203,6 @@ class LocalRecovery:
                 key = self.keys.auction(out.to) if out.to is not None else self.keys.auction_news(self.me)
                 self._spawn(self._publish(key, self.signer.seal(out.message)))
             elif isinstance(out, NeedBid):
-                self.counts["events"] += out.event[0] == self.me
                 self._spawn(self._bid(out))
             elif isinstance(out, Move):
                 self._spawn(self._start_move(out))
@@ -263,7 +260,6 @@ class LocalRecovery:
             self._paths[need.event] = bid
             while len(self._paths) > 16:
                 self._paths.pop(next(iter(self._paths)))
-        self.counts["bids"] += cost is not None
         log.info("event %d/%08x, unit %d: %s", need.event[0], need.event[1], need.unit,
                  f"bid {cost:.1f} m" if cost is not None else
                  f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
@@ -323,7 +319,6 @@ class LocalRecovery:
             self._decide(decision)
             return
         order = RelocationOrder(secrets.randbits(32) | 1, self.me, tuple(waypoints), now_ms() + 60_000)
-        self.counts["moves"] += 1
         self.move = _Move(move.event, move.unit, order.order_id, time.monotonic(), decision)
         reply = self.drive(order)
         if asyncio.iscoroutine(reply) or isinstance(reply, asyncio.Future):
@@ -339,19 +334,15 @@ class LocalRecovery:
         if m is None:
             return
         self.node.finish(m.event)
-        self.counts["arrived" if outcome == "arrived" else "failed"] += 1
         m.decision.update(outcome=outcome, drive_s=round(time.monotonic() - m.started, 2))
         self._decide(m.decision)
 
     def _outcome(self, out: Outcome) -> None:
-        if out.kind == "ground_station":
-            self.counts["ground_station"] += 1
         self._decide({"event": list(out.event), "unit": out.unit, "kind": out.kind, "winner": out.winner,
                       "cost": out.cost, "bids": {str(k): v for k, v in out.bids.items()},
                       "declined": list(out.declined), "duration_s": round(out.duration_s, 3), "t": time.time()})
 
     def _decide(self, decision: dict) -> None:
         decision = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in decision.items()}
-        self.decisions = (self.decisions + [decision])[-64:]
         log.info("repair decision: %s", decision)
         self._spawn(self._publish(self.keys.repair(self.me), seal_json(self.config.fleet_key, decision)))
