@@ -254,14 +254,18 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
     rates = {
         "state_rate_hz": float(min(10.0, 2.0 * speedup)),
         "beacon_rate_hz": float(min(10.0, 2.0 * speedup)),
-        "sensing_period_s": float(max(0.1, 0.5 / speedup)),
+        # what a rover sees is worked out often (geometry is cheap) and a change starts a round
+        # soon: together they keep a rover's published validity within 2 s of the truth
+        "sensing_period_s": float(max(0.1, 0.25 / speedup)),
         "validity_period_s": float(max(0.25, 1.0 / speedup)),
+        "validity_min_gap_s": float(max(0.1, 0.25 / speedup)),
         "max_age_s": float(max(1.0, 3.0 / speedup)),
     }
     if radio:
         rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0),
                      beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0),
                      validity_period_s=max(rates["validity_period_s"], 1.0),
+                     validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5),
                      max_age_s=max(rates["max_age_s"], 3.0))
     return rates
 
@@ -541,7 +545,7 @@ class MissionRun:
         tables = {
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
-            "validity": {"period_s": rates["validity_period_s"]},
+            "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
             "recovery": {"enabled": bool(spec.repair)},
         }
         if spec.radio:

@@ -394,8 +394,10 @@ def test_two_units_that_stray_at_once_do_not_send_one_rover_two_ways(tmp_path):
                         10, "the two units were not missed together")
             t2 = time.monotonic()
             await until(lambda: watch.all_say(True, set(), t2), 120, "validity never came back")
-            await until(lambda: all("outcome" in d for d in watch.decisions if d.get("kind") == "move"), 30,
-                        "a move never ended")
+            # validity returns as the winner enters the goal region, a little before its order
+            # ends and its move (with the outcome) is published
+            await until(lambda: any(d.get("kind") == "move" for d in watch.decisions)
+                        and all(s.order_id == 0 for s in watch.states.values()), 60, "a move never ended")
 
     fleet.run(run())
     moves = [d for d in watch.decisions if d.get("kind") == "move"]
