@@ -12,12 +12,21 @@ process) once per seed:
 - "xbee 20 %":  XBee only, 20 % of the radio transmissions lost, recovery on.
 
 Per configuration: the valid-time fraction (ground truth), median detection and repair times,
-repair success over the disconnections a single move can fix (Algorithm 5 on the true state
-at the disconnection, `planning.recovery.recover`, says whether one vehicle's move makes it
-valid; a fixable disconnection succeeds when the true state is valid again before the
-mission ends), repairs tried / handed to the ground station, and messages per repair. The
+repair success, repairs tried / handed to the ground station, and messages per repair. The
 headline is the ratio of the valid-time fractions with and without repair. Medians over
 seeds; these are figures of a simulation on a shared machine, so the load is printed.
+
+Repair success is counted two ways, over the disconnections a single move can fix:
+
+- per unit (the auction's events): a unit goes out of every vehicle's sight; it is fixable
+  when, in the true state at that instant, some vehicle has a non-empty goal region for it
+  (`planning.recovery.feasible_region`: the unit seen, every unit seen now still seen, the
+  relay network connected); it succeeds when the unit is in sight again before the mission
+  ends (the median time that took is printed too);
+- per network episode: the true state turns invalid; fixable when Algorithm 5 on the true
+  state (`planning.recovery.recover`) makes it valid with one vehicle's move; it succeeds when
+  the state is valid again before the mission ends. With eight roaming units another unit
+  often strays while one is repaired, so an episode can outlast many successful repairs.
 """
 
 from __future__ import annotations
@@ -59,9 +68,33 @@ def fixable(world, report, start: float, range_m: float | None) -> bool | None:
     return bool(rec.recoverable and len(rec.moves) == 1)
 
 
+def unit_fixable(world, report, start: float, j: int, range_m: float | None) -> bool | None:
+    """Does some vehicle have a goal region for unit index `j` in the true state at `start`?"""
+    from planning.recovery import feasible_region, goal_pieces, region_margin
+
+    k = int(np.searchsorted(report.truth.times, start))
+    n = len(report.vehicle_ids)
+    q, r = report.trace[k, :n], report.trace[k, n:]
+    if not (np.isfinite(q).all() and np.isfinite(r).all()):
+        return None
+    try:
+        return any(goal_pieces(feasible_region(world, q, r, i, (j,), range=range_m), region_margin(world))
+                   for i in range(n))
+    except SightlinkError:
+        return None
+
+
+def unit_outages(report) -> list[tuple[int, float, float | None]]:
+    """(unit index, first instant out of every vehicle's sight, first instant back or None)."""
+    t = report.truth.times
+    return [(j, s, e) for j, u in enumerate(report.unit_ids)
+            for s, e in episodes(t, [u not in lost for lost in report.truth.uncovered]) if s > t[0]]
+
+
 def figures(world, report) -> dict:
     events = episodes(report.truth.times, report.truth.valid)
     fix = [(s, e) for s, e in events if fixable(world, report, s, report.range)]
+    outages = [(s, e) for j, s, e in unit_outages(report) if unit_fixable(world, report, s, j, report.range)]
     total = sum(m["count"] for m in report.messages.values())
     tried = report.repairs["tried"]
     return {
@@ -70,6 +103,9 @@ def figures(world, report) -> dict:
         "disconnections": report.disconnections,
         "fixable": len(fix),
         "fixed": sum(1 for _, e in fix if e is not None),
+        "unit_fixable": len(outages),
+        "unit_fixed": sum(1 for _, e in outages if e is not None),
+        "unit_back_s": [e - s for s, e in outages if e is not None],
         "detection_s": report.detection_delay_s["median"],
         "repair_s": report.repair_time_s["median"],
         "tried": tried,
@@ -109,9 +145,11 @@ def main(quick: bool = False, emit_json: bool = False) -> dict:
             f = figures(world, report)
             runs.append(f)
             print(f"  {name}, seed {seed}: valid {100 * f['valid_fraction']:.1f} %, {f['disconnections']} "
-                  f"disconnections ({f['fixable']} fixable by one move, {f['fixed']} fixed), repairs tried "
+                  f"disconnections ({f['fixable']} fixable by one move, {f['fixed']} fixed), unit outages "
+                  f"fixable {f['unit_fixable']}, back in sight {f['unit_fixed']}; repairs tried "
                   f"{f['tried']}, {time.monotonic() - t0:.0f} s wall", flush=True)
         fixable_total = sum(r["fixable"] for r in runs)
+        unit_total = sum(r["unit_fixable"] for r in runs)
         out[name] = {
             "runs": len(runs),
             "valid_fraction": _median(r["valid_fraction"] for r in runs),
@@ -119,6 +157,8 @@ def main(quick: bool = False, emit_json: bool = False) -> dict:
             "detection_s": _median(r["detection_s"] for r in runs),
             "repair_s": _median(r["repair_s"] for r in runs),
             "repair_success": (sum(r["fixed"] for r in runs) / fixable_total) if fixable_total else None,
+            "unit_success": (sum(r["unit_fixed"] for r in runs) / unit_total) if unit_total else None,
+            "unit_back_s": _median([x for r in runs for x in r["unit_back_s"]]),
             "tried": sum(r["tried"] for r in runs),
             "to_gs": sum(r["to_gs"] for r in runs),
             "messages_per_repair": _median(r["messages_per_repair"] for r in runs),
@@ -131,12 +171,14 @@ def main(quick: bool = False, emit_json: bool = False) -> dict:
         return "-" if v is None else fmt.format(v)
 
     print(f"\n  {'configuration':<12} {'valid':>7} {'agree':>7} {'detect s':>9} {'repair s':>9} {'success':>8} "
-          f"{'tried':>6} {'to GS':>6} {'msg/repair':>11}")
+          f"{'per unit':>9} {'back s':>7} {'tried':>6} {'to GS':>6} {'msg/repair':>11}")
     for name, r in out.items():
         print(f"  {name:<12} {cell(r['valid_fraction'], '{:.1%}'):>7} {cell(r['agreement'], '{:.1%}'):>7} "
               f"{cell(r['detection_s']):>9} {cell(r['repair_s']):>9} {cell(r['repair_success'], '{:.0%}'):>8} "
+              f"{cell(r['unit_success'], '{:.0%}'):>9} {cell(r['unit_back_s']):>7} "
               f"{r['tried']:>6} {r['to_gs']:>6} {cell(r['messages_per_repair'], '{:.0f}'):>11}")
-    print(f"\n  valid-time ratio, repair / no repair: {cell(ratio, '{:.2f}')}   (target: repair success >= 90 %)")
+    print(f"\n  valid-time ratio, repair / no repair: {cell(ratio, '{:.2f}')}   (target: repair success >= 90 %; "
+          "success: per network episode, per unit: per unit outage, back s: median time a unit was out)")
     result = {"duration_s": duration, "seeds": seeds, "speedup": speedup, "load": os.getloadavg()[0],
               "configurations": out, "valid_ratio": ratio}
     if emit_json:

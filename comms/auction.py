@@ -42,7 +42,11 @@ Choice: a single auctioneer per event decides, and the winner confirms.
 - Nobody moves twice for one event: a repeated award is answered again but starts no second
   move. After an award every rover that heard it leaves the unit alone for the winner's
   expected drive (cost / `speed_mps`) plus `hold_off_s`, so the rounds that still see the
-  unit missing while the winner drives start no new event.
+  unit missing while the winner drives start no new event. The guess is only a bound: when
+  the winner's drive is seen to end (`drive_ended`: its own `finish`, or its state showing
+  no order any more), the unit is left alone for `hold_off_s` only, the time the rounds need
+  to see the winner's new position. A unit that walked on while the winner drove is then
+  auctioned again at once, not after the rest of a guess that may be many times too long.
 - Deadlines everywhere: a dead bidder is simply not heard; a dead winner leaves an
   UNCONFIRMED outcome at its answer deadline; a dead auctioneer leaves its bidders waiting
   for nothing (they forget the event after its windows), and the next round elects another.
@@ -281,10 +285,22 @@ class AuctionNode:
         cancel = AuctionAward(self.me, event[1], auction.unit, AwardKind.CANCELLED)
         return [Send(None, cancel)] + self._done(auction, now, "cancelled")
 
-    def finish(self, event: EventKey) -> None:
-        """The move for `event` has ended (arrived, failed or aborted): free for another award."""
+    def finish(self, event: EventKey, now: float | None = None) -> None:
+        """The move for `event` has ended (arrived, failed or aborted): free for another award.
+        With `now`, the unit is left alone for `hold_off_s` from now only (`drive_ended`)."""
         if self.holding == event:
             self.holding = None
+        if now is not None:
+            self.drive_ended(self.me, now)
+
+    def drive_ended(self, vehicle: int, now: float) -> None:
+        """`vehicle`'s drive has ended (it executes no order any more): the units it was awarded
+        are left alone for `hold_off_s` from `now`, no longer for the rest of the expected drive."""
+        for unit, (until, award) in list(self._driving.items()):
+            if award.winner == vehicle and until > now:
+                self._driving[unit] = (now, award)
+                quiet = min(self._quiet.get(unit, now), now + self.params.hold_off_s)
+                self._quiet[unit] = max(quiet, now)
 
     def handle(self, sender: int, message: AuctionMessage, now: float) -> list[Output]:
         """An auction message from vehicle `sender` (already authenticated by the transport)."""

@@ -86,8 +86,9 @@ class FleetKeys:
         return f"{self.prefix}/vehicle/{vehicle}/auction"
 
     def relay(self, vehicle: int | str = "*") -> str:
-        """Unit beacons that `vehicle` heard and passes on, unchanged (a line-of-sight radio
-        reaches only the rovers that see a unit; `rover.network`)."""
+        """Frames that `vehicle` heard and passes on, unchanged, over a line-of-sight radio that
+        reaches only its neighbours: units' beacons (`rover.network`) and auction frames
+        (`rover.recovery`)."""
         return f"{self.prefix}/vehicle/{vehicle}/relay"
 
     def repair(self, vehicle: int | str = "*") -> str:

@@ -36,7 +36,8 @@ network (its ID and channel) carries one fleet, and a frame of another fleet fai
     8     gs/<id>/status                       request to ground-station service <id> (its
                                          JSON reply fits a radio frame only for a tiny fleet)
     9     vehicle/<id>/auction                 addressed, like 5: bids and answers to vehicle <id>
-    10    vehicle/<id>/relay                   broadcast by vehicle <id>: a unit's beacon it heard
+    10    vehicle/<id>/relay                   broadcast by vehicle <id>: a frame it heard and passes
+                                         on (a unit's beacon, an auction frame)
 
 A new key of `comms.transport.FleetKeys` needs one line in `KEY_KINDS`. The largest radio
 payload is `MAX_AIR_PAYLOAD` = MAX_FRAME + 4 = 70 bytes, so at open the transport reads the

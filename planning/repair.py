@@ -11,7 +11,9 @@ Method. The goal region is the exact feasible region of `planning.recovery.feasi
 network is connected), shrunk by `planning.recovery.region_margin` and by the vehicle's
 clearance (a disc of that radius must fit there). A vehicle whose every move would leave
 some other vehicle or a unit it alone sees without a link has an empty region, and does not
-bid. The path is planned by the car-like RRT* of `planning.motion` (Dubins, or Reeds-Shepp
+bid. A vehicle stops anywhere within its arrival radius of the path's end, so the region is
+shrunk by that radius too (`tolerance`) where it has room: a path to the nearest edge of
+the region would otherwise end a stop short of repairing anything. The path is planned by the car-like RRT* of `planning.motion` (Dubins, or Reeds-Shepp
 for a vehicle that may reverse) from the vehicle's pose into the whole region: the planner
 picks the cheapest piece, where eq. 3.9 keeps the largest, because the bid is the motion
 cost. Planning is bounded by an iteration budget and, for a time budget, by the caller's
@@ -114,7 +116,7 @@ def plan_car_path(world: World, start: np.ndarray, goal: BaseGeometry, *, vehicl
 
 def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequence[int], units,
                me: int, unit: int | None, *, turning_radius: float, clearance: float = 0.0,
-               range: float | None = None, vehicle: str = "dubins", iterations: int = 2000,
+               tolerance: float = 0.0, range: float | None = None, vehicle: str = "dubins", iterations: int = 2000,
                stop: Callable[[int], bool] | None = None, seed: int = 0) -> RepairBid:
     """Vehicle `me`'s bid for bringing unit `unit` back into sight (None: rejoin the relay network).
 
@@ -125,6 +127,9 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     unit_ids, units : the units, ids and (m, 2) positions
     me, unit : ids of the bidding vehicle and of the disconnected unit
     turning_radius : metres; clearance : the vehicle's radius, metres
+    tolerance : how far from the path's end the vehicle may stop (its arrival radius), metres:
+        the path ends at least this deep inside the goal region where the region has room for
+        it, so the vehicle repairs wherever within that radius it stops
     range : line-of-sight range cap, None for unlimited
     vehicle : "dubins" (forward only) or "reeds_shepp"
     iterations : RRT* budget; stop : the caller's time budget, `stop(iterations) -> bool`
@@ -155,6 +160,8 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
         raise BadParameter("turning_radius", turning_radius, "a finite number > 0")
     if not (math.isfinite(clearance) and clearance >= 0):
         raise BadParameter("clearance", clearance, "a finite number >= 0")
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise BadParameter("tolerance", tolerance, "a finite number >= 0")
     q, r = prepare_state(world, p[:, :2], units)
     if len(r) != len(uids):
         raise BadParameter("units", len(r), f"{len(uids)} positions, one per unit id")
@@ -178,6 +185,12 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     goal_parts = [g for g in shapely.get_parts(goal) if isinstance(g, Polygon) and g.area > 0]
     if not goal_parts:
         return no(REASONS[2], region)
+    if tolerance > 0:
+        # a region too thin for the whole radius keeps its exact shape: a stop there may fall
+        # short, but it is still the only way this vehicle can help
+        deep = [d for g in goal_parts for d in shapely.get_parts(g.buffer(-tolerance))
+                if isinstance(d, Polygon) and d.area > 0]
+        goal_parts = deep or goal_parts
     goal = shapely.union_all(goal_parts)
     start = p[i]
     if clearance > 0 and shapely.Point(start[:2]).distance(world.free_space.boundary) < clearance:

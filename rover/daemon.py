@@ -150,6 +150,7 @@ class RoverDaemon:
                                           self._drive, lambda: self.machine.order_id != 0, self.drops)
             self.live.service.on_decision = self.recovery.on_decision
             self.live.service.on_report = self.recovery.on_decision
+            self.live.on_state = self.recovery.heard_state
             self._services.append(self.recovery.start)
 
     # -------------------------------------------------------------- extension points
@@ -289,6 +290,8 @@ class RoverDaemon:
         limits = Limits(radius if radius is not None and radius > 0 else cfg.arrival_tolerance_m,
                         speed if speed is not None and speed > 0 else cfg.speed_m_s)
         self.machine.set_limits(limits)
+        if self.recovery is not None:
+            self.recovery.arrival_m = limits.wp_radius_m
         log.info("arrival radius %.2f m (%s), speed %.2f m/s (%s)", limits.wp_radius_m,
                  "WP_RADIUS" if radius else "orders.arrival_tolerance_m", limits.speed_m_s,
                  "WP_SPEED" if speed else "orders.speed_m_s")

@@ -19,7 +19,8 @@ fleet's network is communication-valid.
 - it feeds the seen sets to a `comms.validity.ValidityService` (which initiates rounds
   periodically and when the sets change) and exposes them for the rover's published state;
 - on a radio it passes on the units' beacons (`relay`), so the rovers that do not see a unit
-  still know where it was.
+  still know where it was (the same key carries the auction frames that local recovery
+  passes on).
 
 The same picture gives local recovery (`rover.recovery`) the fleet's positions.
 Complexity: O(1) per frame heard; one vectorised line-of-sight call, O((n + m) · E), per
@@ -40,7 +41,7 @@ import numpy as np
 import shapely
 
 from comms.auth import Signer, Verifier, now_ms
-from comms.codec import Rejection
+from comms.codec import TYPE_CODES, Rejection, peek_header
 from comms.messages import UnitBeacon, VehicleState
 from comms.protocol import ProtocolParams, Roster, ValidityNode
 from comms.multi_transport import Deduplicator, identity, part
@@ -192,6 +193,8 @@ class LiveNetwork:
         self.position = position
         self.drops = drops
         self.picture = FleetPicture.empty()
+        #: hears every other vehicle's authentic state after the picture (local recovery)
+        self.on_state: Callable[[VehicleState, float], None] | None = None
         self.seen = SeenSets((), ())
         window = int(config.window_s * 1000)
         self._states = Verifier(config.fleet_key, window_ms=window)
@@ -215,7 +218,7 @@ class LiveNetwork:
         """Subscribe and start the protocol (in the loop that owns the transport)."""
         self._subs = [self.transport.subscribe(self.keys.state(), self._on_state),
                       self.transport.subscribe(self.keys.beacon(), self._on_beacon),
-                      self.transport.subscribe(self.keys.relay(), self._on_beacon)]
+                      self.transport.subscribe(self.keys.relay(), self._on_relayed)]
         if self.camera is not None:
             self.camera.start()
         return [asyncio.create_task(self.service.run(), name="validity")]
@@ -231,7 +234,17 @@ class LiveNetwork:
     def _on_state(self, key: str, payload: bytes) -> None:
         msg = self._authentic(self._states, payload, VehicleState, "state")
         if msg is not None and msg.vehicle_id != self.me and msg.vehicle_id in self.roster.vehicles:
-            self.picture.heard_state(msg, time.monotonic())
+            now = time.monotonic()
+            self.picture.heard_state(msg, now)
+            if self.on_state is not None:
+                self.on_state(msg, now)
+
+    def _on_relayed(self, key: str, payload: bytes) -> None:
+        """A frame another rover passes on: the beacons are this picture's (the auction frames
+        local recovery's, `rover.recovery`)."""
+        head = peek_header(payload)
+        if not isinstance(head, Rejection) and head[1] == TYPE_CODES[UnitBeacon]:
+            self._on_beacon(key, payload)
 
     def _on_beacon(self, key: str, payload: bytes) -> None:
         if not self._copies.first(identity("beacon", payload)):

@@ -24,9 +24,20 @@ like any order. When no rover can help, the ground station is asked.
   station (`drive`): refused if any leg is not clear in the world grown by
   `orders.clearance_m`, with its deadline, stall and hold rules. The path is planned with
   the clearance grown by the chord's sag (spacing² / 8 R), so thinning it to straight legs
-  cannot bring it closer to an obstacle than the order check allows;
+  cannot bring it closer to an obstacle than the order check allows, and it ends the
+  arrival radius (`arrival_m`, the autopilot's WP_RADIUS) deep inside the goal region;
+- the end of a winner's drive (its own, or another's state showing no order any more) ends
+  the unit's quiet time after `recovery.hold_off_s` (`AuctionNode.drive_ended`);
 - auction frames are signed with the fleet key; those addressed to this rover arrive on
   `vehicle/<me>/auction`, calls and awards on `vehicle/*/auction_news`;
+- on a radio whose links follow line of sight, an auctioneer reaches only its neighbours.
+  So every rover passes on, over the radio (`vehicle/<me>/relay`), each auction frame it
+  hears for the first time: calls, awards, and bids and answers for another auctioneer. It
+  does so once per frame, and only while the frame is younger than an auction lasts
+  (`bid_ms` + 2 `answer_ms`). A bid or an answer also goes out on the sender's own relay
+  key, because a unicast to an auctioneer out of reach is heard by nobody. The frames
+  stay their senders' own, signed by them; every copy after the first is dropped unread.
+  The auction thus spans the whole relay network, as the validity rounds do;
 - every decision is published as authenticated JSON on `vehicle/<me>/repair`
   (`comms.station.seal_json`; over Zenoh: too large for a radio frame) and logged: the
   auctioneer's result (`kind` awarded, unconfirmed, ground_station or cancelled, with the
@@ -35,7 +46,7 @@ like any order. When no rover can help, the ground station is asked.
   "refused: <reason>").
 
 Complexity: one `repair_bid` (a feasible region and a time-bounded RRT*) per event this rover
-hears; O(1) per auction frame.
+hears; O(1) per auction frame; on a radio, each frame is sent at most once by every rover.
 """
 
 from __future__ import annotations
@@ -52,14 +63,16 @@ import numpy as np
 
 from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
 from comms.auth import Signer, Verifier, now_ms
-from comms.codec import Rejection
+from comms.codec import TYPE_CODES, Rejection, peek_header
 from comms.messages import (
     AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, OrderProgress, OrderRefusal, ProgressStatus,
-    RelocationOrder, ValidityReport,
+    RelocationOrder, ValidityReport, VehicleState,
 )
+from comms.multi_transport import Deduplicator, identity, part
 from comms.protocol import Decision
 from comms.station import seal_json
 from comms.transport import Closeable, FleetKeys, Transport, TransportError
+from comms.xbee_transport import XBeeTransport
 from planning.errors import SightlinkError
 from planning.repair import REASONS, RepairBid, repair_bid
 from planning.world import World
@@ -72,6 +85,7 @@ log = logging.getLogger(__name__)
 __all__ = ["LocalRecovery", "thin_path"]
 
 _AUCTION = (AuctionCall, AuctionBid, AuctionAward, AuctionAnswer)
+_AUCTION_CODES = frozenset(TYPE_CODES[t] for t in _AUCTION)
 #: pause before a bidder whose picture shows nothing to repair looks again
 RECHECK_S = 0.3
 
@@ -128,9 +142,17 @@ class LocalRecovery:
                                               speed_mps=config.orders.speed_m_s, hold_off_s=r.hold_off_s))
         self.signer = Signer(config.fleet_key, self.me)
         window = int(config.window_s * 1000)
-        self._addressed = Verifier(config.fleet_key, window_ms=window)
-        self._news = Verifier(config.fleet_key, window_ms=window)
+        self._verifier = Verifier(config.fleet_key, window_ms=window)
+        # a frame may come first hand, over the other network, or passed on by any rover
+        self._copies = Deduplicator(capacity=1024, ttl_s=max(10.0, config.window_s))
+        self._radio = part(transport, XBeeTransport)
+        #: how long an auction frame is worth passing on (ms): the longest an auction lasts
+        self.relay_ms = r.bid_ms + 2 * r.answer_ms
         self._paths: dict[tuple[int, int], RepairBid] = {}
+        self._orders: dict[int, int] = {}  # the order id each vehicle last said it executes
+        #: how far from a waypoint the vehicle counts as arrived (the daemon sets the
+        #: autopilot's WP_RADIUS once read): the bid's path ends that deep in the goal region
+        self.arrival_m = config.orders.arrival_tolerance_m
         self.move: _Move | None = None
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
@@ -143,8 +165,10 @@ class LocalRecovery:
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
         self._settled_at = time.monotonic() + self.settle_s
-        self._subs = [self.transport.subscribe(self.keys.auction(self.me), self._on_addressed),
-                      self.transport.subscribe(self.keys.auction_news(), self._on_news)]
+        self._subs = [self.transport.subscribe(self.keys.auction(self.me), self._on_frame),
+                      self.transport.subscribe(self.keys.auction_news(), self._on_frame)]
+        if self._radio is not None:
+            self._subs.append(self.transport.subscribe(self.keys.relay(), self._on_relayed))
         return [asyncio.create_task(self._timers(), name="auction")]
 
     def close(self) -> None:
@@ -170,6 +194,14 @@ class LocalRecovery:
         if units:
             self._emit(self.node.on_disconnected(units, network, now))
 
+    def heard_state(self, state: VehicleState, now: float) -> None:
+        """Another vehicle's state: an order id, then none, is the end of its drive, which ends
+        the quiet time of the units it was awarded (`AuctionNode.drive_ended`)."""
+        before = self._orders.get(state.vehicle_id, 0)
+        self._orders[state.vehicle_id] = state.order_id
+        if before and not state.order_id:
+            self.node.drive_ended(state.vehicle_id, now)
+
     def progress(self, message: OrderProgress) -> None:
         """The order machine's progress: the end of a move is its outcome."""
         m = self.move
@@ -178,30 +210,45 @@ class LocalRecovery:
         self._end_move(message.status.name.lower())
 
     # ------------------------------------------------------------------ frames
-    def _on_addressed(self, key: str, payload: bytes) -> None:
-        self._on_frame(self._addressed, payload)
+    def _on_relayed(self, key: str, payload: bytes) -> None:
+        head = peek_header(payload)
+        if not isinstance(head, Rejection) and head[1] in _AUCTION_CODES:
+            self._on_frame(key, payload)  # the beacons on this key are the picture's
 
-    def _on_news(self, key: str, payload: bytes) -> None:
-        self._on_frame(self._news, payload)
-
-    def _on_frame(self, verifier: Verifier, payload: bytes) -> None:
-        frame = verifier.decode(payload)
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        if not self._copies.first(identity("auction", payload)):
+            return  # heard already: first hand, over the other network or passed on
+        frame = self._verifier.decode(payload)
         if isinstance(frame, Rejection):
             self.drops.count(f"auction: {frame.reason.value}", frame.detail)
             return
         if frame.sender == self.me:
-            return  # our own broadcast coming back
-        if not isinstance(frame.message, _AUCTION):
-            self.drops.count("auction: not an auction message", type(frame.message).__name__)
+            return  # our own frame coming back
+        message = frame.message
+        if not isinstance(message, _AUCTION):
+            self.drops.count("auction: not an auction message", type(message).__name__)
             return
-        self._emit(self.node.handle(frame.sender, frame.message, time.monotonic()))
+        ours = isinstance(message, (AuctionBid, AuctionAnswer))
+        if not (ours and message.auctioneer == self.me) and now_ms() - frame.timestamp_ms < self.relay_ms:
+            self._pass_on(payload)
+        if ours and message.auctioneer != self.me:
+            return  # for another auctioneer: passed on, nothing to do here
+        self._emit(self.node.handle(frame.sender, message, time.monotonic()))
+
+    def _pass_on(self, payload: bytes) -> None:
+        """Send `payload` on over the radio, on this rover's relay key (see the module docstring)."""
+        if self._radio is not None:
+            self._spawn(self._publish(self.keys.relay(self.me), payload, self._radio))
 
     # ------------------------------------------------------------------ outputs
     def _emit(self, outputs: list) -> None:
         for out in outputs:
             if isinstance(out, Send):
                 key = self.keys.auction(out.to) if out.to is not None else self.keys.auction_news(self.me)
-                self._spawn(self._publish(key, self.signer.seal(out.message)))
+                payload = self.signer.seal(out.message)
+                self._spawn(self._publish(key, payload))
+                if out.to is not None:
+                    self._pass_on(payload)  # the addressee may be out of this radio's reach
             elif isinstance(out, NeedBid):
                 self._spawn(self._bid(out))
             elif isinstance(out, Move):
@@ -215,9 +262,9 @@ class LocalRecovery:
         self._bidding.add(task)
         task.add_done_callback(self._bidding.discard)
 
-    async def _publish(self, key: str, payload: bytes) -> None:
+    async def _publish(self, key: str, payload: bytes, transport: Transport | None = None) -> None:
         try:
-            await self.transport.publish(key, payload)
+            await (transport or self.transport).publish(key, payload)
         except TransportError as exc:  # a lost frame: the auction repeats what matters
             log.debug("auction frame not sent on %s: %s", key, exc)
 
@@ -294,6 +341,7 @@ class LocalRecovery:
         try:
             return repair_bid(self.world, vids, poses, uids, units, self.me, unit,
                               turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
+                              tolerance=self.arrival_m,
                               range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
                               stop=lambda _i: time.monotonic() >= until, seed=secrets.randbits(31))
         except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge
@@ -307,7 +355,7 @@ class LocalRecovery:
                     "cost": move.cost, "t": time.time()}
         if bid is None or bid.path is None:
             decision.update(outcome="failed", why="no path kept for this event")
-            self.node.finish(move.event)
+            self.node.finish(move.event, time.monotonic())
             self._decide(decision)
             return
         cfg = self.config
@@ -315,7 +363,7 @@ class LocalRecovery:
         decision["path"] = [[round(x, 2), round(y, 2)] for x, y in waypoints]
         if not waypoints:  # already in the goal region
             decision["outcome"] = "arrived"
-            self.node.finish(move.event)
+            self.node.finish(move.event, time.monotonic())
             self._decide(decision)
             return
         order = RelocationOrder(secrets.randbits(32) | 1, self.me, tuple(waypoints), now_ms() + 60_000)
@@ -333,7 +381,7 @@ class LocalRecovery:
         m, self.move = self.move, None
         if m is None:
             return
-        self.node.finish(m.event)
+        self.node.finish(m.event, time.monotonic())
         m.decision.update(outcome=outcome, drive_s=round(time.monotonic() - m.started, 2))
         self._decide(m.decision)
 

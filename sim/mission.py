@@ -267,6 +267,9 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
                      validity_period_s=max(rates["validity_period_s"], 1.0),
                      validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5),
                      max_age_s=max(rates["max_age_s"], 3.0))
+    # a unit is left alone after a repair drive (`recovery.hold_off_s`) for 5 simulated seconds,
+    # and at least the few rounds that see the winner's new position
+    rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
     return rates
 
 
@@ -546,7 +549,7 @@ class MissionRun:
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
             "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
-            "recovery": {"enabled": bool(spec.repair)},
+            "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"]},
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)

@@ -283,3 +283,41 @@ def test_an_auctioneer_that_withdraws_its_event_moves_nobody_and_asks_no_ground_
     assert auctioneer.withdraw(key, 5.0) == []  # once only
     # the unit is not left quiet: the next round may open a new event at once
     assert auctioneer.start(10, 5.1)[0] is not None
+
+
+def test_when_the_winners_drive_ends_the_unit_is_auctioned_again_after_the_hold_off_only():
+    """A long expected drive keeps the unit quiet until the winner is seen to stop: the
+    auctioneer (and any rover that heard the award) may start a new event `hold_off_s` later."""
+    params = AuctionParams(speed_mps=1.0, hold_off_s=2.0)
+    auctioneer, winner, bystander = (AuctionNode(v, ROSTER, params) for v in (1, 2, 3))
+    key, out = auctioneer.start(10, 0.0)
+    call = sends(out, AuctionCall)[0].message
+    for node in (winner, bystander):
+        need = next(o for o in node.handle(1, call, 0.05) if isinstance(o, NeedBid))
+        for s in sends(node.bid(need.event, 100.0 if node is winner else None, 0.1)):
+            auctioneer.handle(node.me, s.message, 0.15)
+    auctioneer.bid(key, None, 0.2)
+    award = sends(auctioneer.tick(1.6), AuctionAward)[0].message
+    assert award.winner == 2 and award.cost == 100.0
+    won = winner.handle(1, award, 1.7)
+    assert any(isinstance(o, Move) for o in won)
+    auctioneer.handle(2, sends(won, AuctionAnswer)[0].message, 1.75)
+    bystander.handle(1, award, 1.7)
+    # the expected drive is 100 s: without news of its end, nobody opens an event for the unit
+    for node in (auctioneer, bystander):
+        assert node.start(10, 50.0)[0] is None
+    # the winner stops at 60 s: others see it in its state, it knows it itself
+    for node in (auctioneer, bystander):
+        node.drive_ended(2, 60.0)
+    winner.finish(key, 60.0)
+    assert winner.holding is None
+    for node in (auctioneer, bystander, winner):
+        assert node.start(10, 61.0)[0] is None      # within the hold-off: the rounds catch up
+        assert node.start(10, 62.5)[0] is not None  # then at once, not at 100 s + hold-off
+    # a drive that ends for another vehicle shortens nothing
+    other = AuctionNode(1, ROSTER, params)
+    key, _ = other.start(11, 0.0)
+    other.bid(key, 80.0, 0.1)
+    other.tick(2.0)  # the auctioneer wins its own event: 80 s of expected drive
+    other.drive_ended(3, 10.0)
+    assert other.start(11, 20.0)[0] is None

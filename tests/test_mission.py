@@ -334,10 +334,7 @@ def assert_repaired(report, leave_at: float):
 
 @pytest.mark.slow
 @needs_gpsfake
-@pytest.mark.parametrize("transport", ["zenoh", pytest.param("xbee", marks=pytest.mark.xfail(
-    strict=False, reason="on a line-of-sight radio the auction reaches only the auctioneer's radio neighbours "
-                         "(one hop): rovers further away neither hear the call nor reach the auctioneer with a "
-                         "bid, so the winner may be far from the unit; the beacons are relayed, the auction not yet"))])
+@pytest.mark.parametrize("transport", ["zenoh", "xbee"])
 def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
     """#13: a unit walks out of sight and stays; one rover moves; validity returns."""
     duration = 100.0

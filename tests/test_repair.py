@@ -177,3 +177,27 @@ def test_bad_input_is_refused_with_the_parameter_named():
     inside[0, :2] = (50, 50)  # in the wall
     with pytest.raises(SightlinkError, match="not in free space"):
         repair_bid(world, [1, 2, 3, 4], inside, [10, 11, 12], units, 1, 10, turning_radius=TURNING)
+
+
+@pytest.mark.slow
+def test_with_an_arrival_radius_the_path_ends_that_deep_inside_the_region():
+    """Wherever within `tolerance` of the path's end the vehicle stops, the unit is back in
+    sight (checked on a ring of stops with the network check, not with the region)."""
+    world, vehicles, units = cut_world()
+    poses = np.c_[vehicles, np.zeros(4)]
+    for me, tolerance in ((1, 1.5), (4, 1.0), (4, 3.0)):
+        bid = repair_bid(world, [1, 2, 3, 4], poses, [10, 11, 12], units, me, 10, turning_radius=TURNING,
+                         clearance=0.5, tolerance=tolerance, iterations=400, seed=5)
+        assert bid.can_help, bid.reason
+        assert_good_bid(world, vehicles, units, me - 1, 0, bid, 0.5)
+        angles = np.linspace(0, 2 * math.pi, 24, endpoint=False)
+        stops = bid.goal + 0.98 * tolerance * np.c_[np.cos(angles), np.sin(angles)]
+        stops = stops[world.contains(stops)]
+        assert len(stops) and repairs_from(world, vehicles, units, me - 1, 0, stops).all(), (me, tolerance)
+        assert bid.region.boundary.distance(Point(bid.goal)) >= tolerance - 1e-6
+    # without it the path ends where it first enters the region, at its edge
+    edge = repair_bid(world, [1, 2, 3, 4], poses, [10, 11, 12], units, 4, 10, turning_radius=TURNING,
+                      clearance=0.5, iterations=400, seed=5)
+    assert edge.region.boundary.distance(Point(edge.goal)) < 1.0
+    with pytest.raises(BadParameter):
+        repair_bid(world, [1, 2, 3, 4], poses, [10, 11, 12], units, 4, 10, turning_radius=TURNING, tolerance=-1.0)

@@ -346,6 +346,77 @@ def _repair_scenario(fleet: Fleet, radio) -> Watch:
     return watch
 
 
+# three rovers in a column 40 m apart and a radio of 45 m: 1 reaches 2, 2 reaches 3, 1 not 3
+COLUMN = {1: (10.0, 10.0), 2: (10.0, 50.0), 3: (10.0, 90.0)}
+FAR_UNIT = (60.0, 95.0)  # 50 m from rover 3, beyond the 45 m range: a short drive east brings it back
+
+
+@pytest.mark.slow
+def test_on_a_line_of_sight_radio_the_auction_reaches_past_the_auctioneers_neighbours(tmp_path):
+    """Rover 1 runs the auction, but only rover 3 can repair the unit, two hops away: rover 2
+    passes the call and the award on to 3, and 3's bid and answer back to 1."""
+    from comms.protocol import Decision
+    from rover.config import load_config
+    from rover.drops import Drops
+    from rover.recovery import LocalRecovery
+
+    ranged = dict(range=45.0)
+    xy = np.array(list(COLUMN.values()))
+    assert visible(FIELD, xy, xy, **ranged)[0, 1] and not visible(FIELD, xy, xy, **ranged)[0, 2]
+    assert not visible(FIELD, xy, np.array([FAR_UNIT]), **ranged).any()
+    key_file = tmp_path / "master.key"
+    key_file.write_text(os.urandom(32).hex())
+    key_file.chmod(0o600)
+    roster = {"vehicles": list(COLUMN), "units": [10]}
+    radio_cfg = RadioConfig(modules=3, world=FIELD, range=45.0, at={k: p for k, p in enumerate(COLUMN.values())},
+                            seed=3)
+    driven: dict[int, list] = {v: [] for v in COLUMN}
+    outcomes: list[dict] = []
+
+    async def run(ports) -> None:
+        async with contextlib.AsyncExitStack() as stack:
+            rovers = {}
+            for k, v in enumerate(COLUMN):
+                path = tmp_path / f"rover{v}.toml"
+                path.write_text(config_text(
+                    v, FLEET, WORLD, "tcp:127.0.0.1:9", key_file=str(key_file), zenoh=False,
+                    tables={"xbee": {"port": ports[k]}, "roster": roster,
+                            "sensing": {"range_m": 45.0, "max_age_s": 2.0, "period_s": 0.25},
+                            "validity": {"period_s": 0.5},
+                            "recovery": {"plan_time_s": 0.8, "turning_radius_m": 2.0}}))
+                config = load_config(path)
+                transport = await stack.enter_async_context(XBeeTransport(config.xbee, FleetKeys(FLEET)))
+                picture = FleetPicture.empty()
+                x, y = COLUMN[v]
+                rec = LocalRecovery(config, FIELD, transport, picture, lambda x=x, y=y: (x, y, 0.0),
+                                    lambda order, v=v: driven[v].append(order), lambda: False, Drops())
+                publish = rec._decide  # what it publishes goes over Zenoh, absent here: keep a copy
+                rec._decide = lambda d, publish=publish: (outcomes.append(d), publish(d))
+                stack.callback(rec.close)
+                rovers[v] = (rec, rec.start())
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 30 and not any(driven.values()):
+                now = time.monotonic()
+                for v, (rec, _) in rovers.items():  # every rover's picture: the column and the unit
+                    for w, (x, y) in COLUMN.items():
+                        if w != v:
+                            rec.picture.heard_state(VehicleState(w, x, y, 0.0, position_age_s=0.0), now)
+                    rec.picture.heard_beacon(UnitBeacon(10, *FAR_UNIT, fix=1), now)
+                    rec.picture.first_heard[10] = now - 100.0
+                if now - t0 > rovers[1][0].settle_s:  # rover 1's round: unit 10 seen by nobody
+                    rovers[1][0].on_decision(Decision(1, 1, False, frozenset(COLUMN), (), (10,), 0, 0, 0.0))
+                await asyncio.sleep(0.5)
+            for rec, tasks in rovers.values():
+                for task in tasks:
+                    task.cancel()
+
+    with RadioThread(radio_cfg) as radio:
+        asyncio.run(run(radio.ports))
+    awarded = [d for d in outcomes if d.get("kind") == "awarded"]
+    assert driven[3] and not driven[1] and not driven[2], (driven, outcomes)
+    assert awarded and awarded[0]["winner"] == 3 and set(awarded[0]["bids"]) == {"1", "2", "3"}, outcomes
+
+
 @pytest.mark.slow
 def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet(tmp_path):
     """Rover 3 (the cheapest bidder for unit 11) is killed as soon as the auction for unit 11
