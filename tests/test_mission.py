@@ -296,8 +296,10 @@ def moved(report, vehicle_index: int) -> float:
 def test_every_rover_follows_the_truth_within_2_s(tmp_path):
     """#12: 4 rover daemons, 6 unit daemons, XBee emulator and Zenoh; units walk out of sight and back."""
     duration = 60.0
-    # units 35 and 36 walk into side streets (about 40 m, out of every rover's sight) and back
-    units = [out_and_back(FIRST_UNIT + k, s, 8.0 + 6 * (k - 2), 2.0, 6.0, duration) if k in (2, 3)
+    # units 35 and 36 walk into side streets (about 40 m, out of every rover's sight) and back,
+    # one after the other: 36 leaves sight some seconds after 35 is back (were one to leave
+    # as the other comes back, the rovers' positions, a beacon apart, could see both for an instant)
+    units = [out_and_back(FIRST_UNIT + k, s, 8.0 + 12 * (k - 2), 2.0, 6.0, duration) if k in (2, 3)
              else still(FIRST_UNIT + k, s, duration) for k, s in enumerate(STANDING)]
     # recovery off: this is about validity following the truth, and a rover that moves to
     # repair unit 35 may keep unit 36 in sight
@@ -307,7 +309,7 @@ def test_every_rover_follows_the_truth_within_2_s(tmp_path):
     # the walks did take both units out of every rover's sight, and back
     for unit in (FIRST_UNIT + 2, FIRST_UNIT + 3):
         assert any(unit in lost for lost in report.truth.uncovered), unit
-    assert report.disconnections >= 1 and report.truth.valid[-1]
+    assert report.disconnections >= 2 and report.truth.valid[-1]
     reports = report.reports()
     share = mr.follows(report.truth.times, report.truth.valid, reports, report.vehicle_ids, 2.0, after=2.0)
     assert all(v == 1.0 for v in share.values()), share
