@@ -47,6 +47,11 @@ Choice: a single auctioneer per event decides, and the winner confirms.
   no order any more), the unit is left alone for `hold_off_s` only, the time the rounds need
   to see the winner's new position. A unit that walked on while the winner drove is then
   auctioned again at once, not after the rest of a guess that may be many times too long.
+- One repair at a time: while an award it heard is being driven (and for `hold_off_s` after
+  the drive ends) an auctioneer opens no event, for any unit. A goal region is exact for the
+  fleet as it stands; a second rover driving at the same time could take away the relay or
+  the sight that the first one's region counts on (Algorithm 5 too moves one vehicle at a
+  time, the state updated after each move). Events already open when an award is made go on.
 - Deadlines everywhere: a dead bidder is simply not heard; a dead winner leaves an
   UNCONFIRMED outcome at its answer deadline; a dead auctioneer leaves its bidders waiting
   for nothing (they forget the event after its windows), and the next round elects another.
@@ -246,10 +251,9 @@ class AuctionNode:
         return out
 
     def start(self, unit: int, now: float) -> tuple[EventKey | None, list[Output]]:
-        """Open an event for `unit` as its auctioneer (None if one runs or the unit is quiet)."""
-        driving = self._driving.get(unit)
-        if now < self._quiet.get(unit, -float("inf")) or self._busy_unit(unit) or \
-                (driving is not None and now < driving[0]):
+        """Open an event for `unit` as its auctioneer (None if one runs, the unit is quiet, or
+        a rover drives a repair: one at a time, see the module docstring)."""
+        if now < self._quiet.get(unit, -float("inf")) or self._busy_unit(unit) or self.driving(now):
             return None, []
         key = (self.me, self._next_event)
         self._next_event = (self._next_event + 1) & 0xFFFFFFFF
@@ -285,6 +289,10 @@ class AuctionNode:
         cancel = AuctionAward(self.me, event[1], auction.unit, AwardKind.CANCELLED)
         return [Send(None, cancel)] + self._done(auction, now, "cancelled")
 
+    def driving(self, now: float) -> bool:
+        """A repair awarded (as this rover heard) is still being driven, or its hold-off runs."""
+        return any(now < until for until, _ in self._driving.values())
+
     def finish(self, event: EventKey, now: float | None = None) -> None:
         """The move for `event` has ended (arrived, failed or aborted): free for another award.
         With `now`, the unit is left alone for `hold_off_s` from now only (`drive_ended`)."""
@@ -296,11 +304,11 @@ class AuctionNode:
     def drive_ended(self, vehicle: int, now: float) -> None:
         """`vehicle`'s drive has ended (it executes no order any more): the units it was awarded
         are left alone for `hold_off_s` from `now`, no longer for the rest of the expected drive."""
+        settle = now + self.params.hold_off_s
         for unit, (until, award) in list(self._driving.items()):
-            if award.winner == vehicle and until > now:
-                self._driving[unit] = (now, award)
-                quiet = min(self._quiet.get(unit, now), now + self.params.hold_off_s)
-                self._quiet[unit] = max(quiet, now)
+            if award.winner == vehicle and until > settle:
+                self._driving[unit] = (settle, award)
+                self._quiet[unit] = max(min(self._quiet.get(unit, settle), settle), now)
 
     def handle(self, sender: int, message: AuctionMessage, now: float) -> list[Output]:
         """An auction message from vehicle `sender` (already authenticated by the transport)."""
@@ -484,7 +492,10 @@ class AuctionNode:
                        for e in self._entries.values() if not e.closed or e.moved)
         other = self._driving.get(award.unit)
         conflict |= other is not None and now < other[0] and (other[1].auctioneer, other[1].event) != key
-        if self.holding is not None or entry is None or entry.bid is None or not entry.bid.can_help or conflict:
+        # past the event's windows an award is a copy that its auctioneer forwarded to a later
+        # caller (`_on_call`), never a reason to drive
+        if self.holding is not None or entry is None or now >= entry.forget_at or entry.bid is None or \
+                not entry.bid.can_help or conflict:
             return [Send(award.auctioneer, AuctionAnswer(award.auctioneer, award.event, award.unit, False))]
         self.holding = key
         entry.moved = entry.closed = True

@@ -321,3 +321,15 @@ def test_when_the_winners_drive_ends_the_unit_is_auctioned_again_after_the_hold_
     other.tick(2.0)  # the auctioneer wins its own event: 80 s of expected drive
     other.drive_ended(3, 10.0)
     assert other.start(11, 20.0)[0] is None
+
+
+def test_an_award_forwarded_after_its_windows_moves_nobody():
+    """An auctioneer that still remembers its award answers a later caller with it; the winner
+    it named, free again by then, must not take the copy for an award and drive a second time."""
+    node = AuctionNode(3, ROSTER)
+    need = next(o for o in node.handle(1, AuctionCall(1, 7, 10, ROSTER.digest, 1000), 0.0) if isinstance(o, NeedBid))
+    node.bid(need.event, 4.5, 0.1)
+    award = AuctionAward(1, 7, 10, AwardKind.AWARDED, 3, 4.5, 1000)
+    late = node.handle(1, award, 30.0)  # the windows closed long ago (the answer was lost)
+    assert not any(isinstance(o, Move) for o in late) and node.holding is None
+    assert sends(late, AuctionAnswer)[0].message.accept is False
