@@ -51,7 +51,8 @@ Choice: a single auctioneer per event decides, and the winner confirms.
   the drive ends) an auctioneer opens no event, for any unit. A goal region is exact for the
   fleet as it stands; a second rover driving at the same time could take away the relay or
   the sight that the first one's region counts on (Algorithm 5 too moves one vehicle at a
-  time, the state updated after each move). Events already open when an award is made go on.
+  time, the state updated after each move). An event still bidding when an award for
+  another unit is made is CANCELLED when its window closes, and asked again later.
 - Deadlines everywhere: a dead bidder is simply not heard; a dead winner leaves an
   UNCONFIRMED outcome at its answer deadline; a dead auctioneer leaves its bidders waiting
   for nothing (they forget the event after its windows), and the next round elects another.
@@ -369,6 +370,11 @@ class AuctionNode:
                 if now >= auction.last_call + p.retry_ms / 1000:
                     return self._call(auction, now)
                 return []
+            if any(now < until and award.unit != auction.unit for until, award in self._driving.values()):
+                # a repair for another unit was awarded while this one was bidding: the bids
+                # were made on a fleet that is now changing; ask again once it has settled
+                cancel = AuctionAward(self.me, auction.key[1], auction.unit, AwardKind.CANCELLED)
+                return [Send(None, cancel)] + self._done(auction, now, "cancelled")
             # the one decision: lowest (cost, id) among the bids heard, minus rovers that
             # this auctioneer already awarded in another live event
             busy = {a.winner for a in self._auctions.values() if a is not auction and a.phase == "awarding"}
