@@ -47,12 +47,12 @@ Choice: a single auctioneer per event decides, and the winner confirms.
   no order any more), the unit is left alone for `hold_off_s` only, the time the rounds need
   to see the winner's new position. A unit that walked on while the winner drove is then
   auctioned again at once, not after the rest of a guess that may be many times too long.
-- One repair at a time: while an award it heard is being driven (and for `hold_off_s` after
-  the drive ends) an auctioneer opens no event, for any unit. A goal region is exact for the
-  fleet as it stands; a second rover driving at the same time could take away the relay or
-  the sight that the first one's region counts on (Algorithm 5 too moves one vehicle at a
-  time, the state updated after each move). An event still bidding when an award for
-  another unit is made is CANCELLED when its window closes, and asked again later.
+- Repairs of different units may be driven at once, by different rovers. A goal region is
+  exact for the fleet as it stands, and a second rover driving at the same time can take
+  away a relay or a sight that the first one's region counts on; the rounds then see what is
+  still missing, and a later event repairs it. One repair at a time (as Algorithm 5 moves
+  one vehicle at a time) was measured too: the same valid time within the noise of five
+  seeds, fewer units back in sight (`benchmarks/bench_mission.py`).
 - Deadlines everywhere: a dead bidder is simply not heard; a dead winner leaves an
   UNCONFIRMED outcome at its answer deadline; a dead auctioneer leaves its bidders waiting
   for nothing (they forget the event after its windows), and the next round elects another.
@@ -252,9 +252,10 @@ class AuctionNode:
         return out
 
     def start(self, unit: int, now: float) -> tuple[EventKey | None, list[Output]]:
-        """Open an event for `unit` as its auctioneer (None if one runs, the unit is quiet, or
-        a rover drives a repair: one at a time, see the module docstring)."""
-        if now < self._quiet.get(unit, -float("inf")) or self._busy_unit(unit) or self.driving(now):
+        """Open an event for `unit` as its auctioneer (None if one runs or the unit is quiet)."""
+        driving = self._driving.get(unit)
+        if now < self._quiet.get(unit, -float("inf")) or self._busy_unit(unit) or \
+                (driving is not None and now < driving[0]):
             return None, []
         key = (self.me, self._next_event)
         self._next_event = (self._next_event + 1) & 0xFFFFFFFF
@@ -289,10 +290,6 @@ class AuctionNode:
             return []
         cancel = AuctionAward(self.me, event[1], auction.unit, AwardKind.CANCELLED)
         return [Send(None, cancel)] + self._done(auction, now, "cancelled")
-
-    def driving(self, now: float) -> bool:
-        """A repair awarded (as this rover heard) is still being driven, or its hold-off runs."""
-        return any(now < until for until, _ in self._driving.values())
 
     def finish(self, event: EventKey, now: float | None = None) -> None:
         """The move for `event` has ended (arrived, failed or aborted): free for another award.
@@ -370,11 +367,6 @@ class AuctionNode:
                 if now >= auction.last_call + p.retry_ms / 1000:
                     return self._call(auction, now)
                 return []
-            if any(now < until and award.unit != auction.unit for until, award in self._driving.values()):
-                # a repair for another unit was awarded while this one was bidding: the bids
-                # were made on a fleet that is now changing; ask again once it has settled
-                cancel = AuctionAward(self.me, auction.key[1], auction.unit, AwardKind.CANCELLED)
-                return [Send(None, cancel)] + self._done(auction, now, "cancelled")
             # the one decision: lowest (cost, id) among the bids heard, minus rovers that
             # this auctioneer already awarded in another live event
             busy = {a.winner for a in self._auctions.values() if a is not auction and a.phase == "awarding"}

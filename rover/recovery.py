@@ -228,10 +228,11 @@ class LocalRecovery:
         if not isinstance(message, _AUCTION):
             self.drops.count("auction: not an auction message", type(message).__name__)
             return
-        ours = isinstance(message, (AuctionBid, AuctionAnswer))
-        if not (ours and message.auctioneer == self.me) and now_ms() - frame.timestamp_ms < self.relay_ms:
+        to_auctioneer = isinstance(message, (AuctionBid, AuctionAnswer))
+        if not (to_auctioneer and message.auctioneer == self.me) and \
+                now_ms() - frame.timestamp_ms < self.relay_ms:
             self._pass_on(payload)
-        if ours and message.auctioneer != self.me:
+        if to_auctioneer and message.auctioneer != self.me:
             return  # for another auctioneer: passed on, nothing to do here
         self._emit(self.node.handle(frame.sender, message, time.monotonic()))
 

@@ -59,19 +59,16 @@ def test_on_a_shared_radio_channel_the_auction_takes_air_time_and_still_picks_th
     assert radio.outcomes[0][0] > fast.outcomes[0][0]
 
 
-def test_two_simultaneous_events_are_repaired_one_after_the_other():
-    """Both units go missing at once; vehicle 2 is cheapest for both. One repair is driven at a
-    time: the event still bidding when the first award is made is cancelled and asked again
-    once that drive has ended and settled, so nobody drives two ways and no two drives overlap."""
+def test_two_simultaneous_events_do_not_give_one_rover_two_awards():
+    # vehicle 2 is cheapest for both units: it gets one, the other goes to the next bidder
     for seed in range(50):
         run = run_auctions(ROSTER, COSTS, [10, 11], rng=random.Random(seed))
         assert_safe(run)
+        assert sorted(m.vehicle for m in run.moves).count(2) == 1, run.moves
         assert set(run.repaired) == {10, 11}
-        drives = sorted((m.time, m.ends) for m in run.moves)
-        assert all(a[1] <= b[0] for a, b in zip(drives, drives[1:])), run.moves
-        first = min(run.moves, key=lambda m: m.time)
-        assert first.vehicle == min((COSTS[(v, first.unit)], v) for v in ROSTER.vehicles
-                                    if COSTS[(v, first.unit)] is not None)[1]
+        winners = {o.unit: o.winner for _, o in run.outcomes if o.kind == "awarded"}
+        assert winners[10] in (2, 3) and winners[11] in (2, 1)
+        assert winners[10] != winners[11]
 
 
 @pytest.mark.parametrize("loss", [0.1, 0.3, 0.4])
