@@ -52,17 +52,23 @@ CONFIGS = {
 }
 
 
+def true_state(report, start: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The true (vehicles, units) positions at the trace instant of `start`; None if unknown."""
+    k = int(np.searchsorted(report.truth.times, start))
+    n = len(report.vehicle_ids)
+    q, r = report.trace[k, :n], report.trace[k, n:]
+    return (q, r) if np.isfinite(q).all() and np.isfinite(r).all() else None
+
+
 def fixable(world, report, start: float, range_m: float | None) -> bool | None:
     """Does one vehicle's move (Algorithm 5) make the true state at `start` valid? None: unknown."""
     from planning.recovery import recover
 
-    k = int(np.searchsorted(report.truth.times, start))
-    n = len(report.vehicle_ids)
-    q, r = report.trace[k, :n], report.trace[k, n:]
-    if not np.isfinite(q).all():
+    state = true_state(report, start)
+    if state is None:
         return None
     try:
-        rec = recover(world, q, r, range=range_m)
+        rec = recover(world, *state, range=range_m)
     except SightlinkError:
         return None
     return bool(rec.recoverable and len(rec.moves) == 1)
@@ -70,16 +76,20 @@ def fixable(world, report, start: float, range_m: float | None) -> bool | None:
 
 def unit_fixable(world, report, start: float, j: int, range_m: float | None) -> bool | None:
     """Does some vehicle have a goal region for unit index `j` in the true state at `start`?"""
-    from planning.recovery import feasible_region, goal_pieces, region_margin
+    from planning.network import evaluate_graphs, graph_edges
+    from planning.recovery import VisibilityCache, feasible_region, goal_pieces, region_margin
 
-    k = int(np.searchsorted(report.truth.times, start))
-    n = len(report.vehicle_ids)
-    q, r = report.trace[k, :n], report.trace[k, n:]
-    if not (np.isfinite(q).all() and np.isfinite(r).all()):
+    state = true_state(report, start)
+    if state is None:
         return None
+    q, r = state
     try:
-        return any(goal_pieces(feasible_region(world, q, r, i, (j,), range=range_m), region_margin(world))
-                   for i in range(n))
+        # one network check and one visibility cache serve every vehicle's region
+        check = evaluate_graphs(*graph_edges(world, q, r, range_m))
+        polygons = VisibilityCache(world, range_m)
+        return any(goal_pieces(feasible_region(world, q, r, i, (j,), range=range_m, check=check,
+                                               polygons=polygons), region_margin(world))
+                   for i in range(len(q)))
     except SightlinkError:
         return None
 
