@@ -306,7 +306,7 @@ class AuctionNode:
         for unit, (until, award) in list(self._driving.items()):
             if award.winner == vehicle and until > settle:
                 self._driving[unit] = (settle, award)
-                self._quiet[unit] = max(min(self._quiet.get(unit, settle), settle), now)
+                self._quiet[unit] = min(self._quiet.get(unit, settle), settle)
 
     def handle(self, sender: int, message: AuctionMessage, now: float) -> list[Output]:
         """An auction message from vehicle `sender` (already authenticated by the transport)."""
