@@ -883,7 +883,7 @@ class MissionRun:
         trace = self.trace(times)
         truth = truth_timeline(self.plan.world, times, trace[:, :n], trace[:, n:], self.unit_ids, spec.range_m)
         reps = [(t, who, bool(r.valid)) for t, who, r in rec.reports if t >= 0]
-        fleet = verdict(times, [(t, w, v) for t, w, r in rec.reports for v in [bool(r.valid)]])
+        fleet = verdict(times, [(t, w, bool(r.valid)) for t, w, r in rec.reports])  # with those before 0
         events = episodes(times, truth.valid)
         problems = []
         killed = self.processes.killed
