@@ -17,7 +17,6 @@ import asyncio
 import os
 import pathlib
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -29,16 +28,11 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from common import load, row, table_row  # noqa: E402
+from sim.processes import free_port  # noqa: E402
 
 ROVERS = {1: (10.0, 10.0), 2: (10.0, 50.0), 3: (50.0, 10.0), 4: (30.0, 30.0)}
 UNITS = {10: (20.0, 20.0), 11: (80.0, 20.0), 12: (20.0, 80.0)}
 TICK = os.sysconf("SC_CLK_TCK")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cpu_s(pid: int) -> float:
@@ -61,8 +55,8 @@ def measure(live: bool, window_s: float, settle_s: float) -> list[float]:
     master = os.urandom(32)
     (tmp / "master.key").write_text(master.hex())
     (tmp / "master.key").chmod(0o600)
-    hub = _free_port()
-    ports = {v: _free_port() for v in ROVERS}
+    hub = free_port()
+    ports = {v: free_port() for v in ROVERS}
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     procs: list[subprocess.Popen] = []
     daemons: list[subprocess.Popen] = []

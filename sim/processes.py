@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -25,11 +26,40 @@ from pathlib import Path
 _TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
+def free_ports(n: int) -> list[int]:
+    """`n` distinct TCP ports free on 127.0.0.1 now, below the kernel's ephemeral range.
+
+    A port from that range (bind to 0) can be taken, between picking and listening, as the
+    local end of some outgoing connection (every Zenoh and MAVLink client makes them), and a
+    daemon started or restarted on it then cannot listen; ports below the range are handed
+    out only on request. All `n` are held at once, so no two coincide.
+    """
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            low = int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    rng = random.Random()
+    socks: list[socket.socket] = []
+    try:
+        for _ in range(50 * n + 1000):
+            if len(socks) == n:
+                return [s.getsockname()[1] for s in socks]
+            s = socket.socket()
+            try:
+                s.bind(("127.0.0.1", rng.randrange(max(1024, low - 12000), low)))
+            except OSError:
+                s.close()
+                continue
+            socks.append(s)
+        raise RuntimeError("no free loopback ports below the ephemeral range")
+    finally:
+        for s in socks:
+            s.close()
+
+
 def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now (another process may take it before it is bound)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
 
 
 @dataclass(frozen=True)

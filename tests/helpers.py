@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +19,7 @@ from hypothesis import strategies as st
 from shapely.geometry import LineString, Polygon
 
 from planning.world import World
+from sim.processes import free_port, free_ports  # noqa: F401  (the tests' processes take ports the same way)
 
 
 def random_world(seed: int, n_obstacles: int = 6, size: float = 100.0, grid: bool = False) -> World:
@@ -99,42 +98,6 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 # ------------------------------------------------------------------ processes on loopback
-
-def free_ports(n: int) -> list[int]:
-    """`n` distinct TCP ports free on 127.0.0.1 now, below the kernel's ephemeral range.
-
-    A port from that range (bind to 0) can be taken, between picking and listening, as the
-    local end of some outgoing connection (every Zenoh and MAVLink client makes them), and a
-    daemon started or restarted on it then cannot listen; ports below the range are handed
-    out only on request. All `n` are held at once, so no two coincide.
-    """
-    try:
-        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
-            low = int(f.read().split()[0])
-    except (OSError, ValueError, IndexError):
-        low = 32768
-    rng = random.Random()
-    socks: list[socket.socket] = []
-    try:
-        for _ in range(50 * n + 1000):
-            if len(socks) == n:
-                return [s.getsockname()[1] for s in socks]
-            s = socket.socket()
-            try:
-                s.bind(("127.0.0.1", rng.randrange(max(1024, low - 12000), low)))
-            except OSError:
-                s.close()
-                continue
-            socks.append(s)
-        raise RuntimeError("no free loopback ports below the ephemeral range")
-    finally:
-        for s in socks:
-            s.close()
-
-
-def free_port() -> int:
-    return free_ports(1)[0]
-
 
 async def connected(*transports, timeout: float = 5.0) -> bool:
     """Wait until every transport has a peer (Zenoh sessions find each other in ~0.1 s)."""
