@@ -95,6 +95,13 @@ _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "limits": {name: ((int, float) if name != "max_waypoints" and name != "keep_decisions" else (int,))
                for name in Limits.__dataclass_fields__},
 }
+#: [limits]: (zero allowed, upper bound) of each value; times in seconds, lengths in metres
+_LIMITS: dict[str, tuple[bool, float]] = {
+    "hold_off_s": (True, 3600.0), "min_interval_s": (True, 86400.0), "state_max_age_s": (False, 3600.0),
+    "clearance_m": (True, 50.0), "arrived_m": (True, 100.0), "range_m": (False, 1e5),
+    "order_expiry_s": (False, 86400.0), "reply_timeout_s": (False, 600.0),
+    "max_waypoints": (False, 765), "drive_speed_mps": (False, 100.0), "keep_decisions": (False, 10_000),
+}
 
 
 def read_key_file(path: Path, what: str = "security.key_file") -> bytes:
@@ -122,7 +129,8 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
     """Validate a parsed gs.toml; the first problem is one SightlinkError naming the key."""
     from comms.transport import FleetKeys
     from comms.xbee_transport import XBeeConfig
-    from comms.zenoh_transport import ZenohSettings, endpoints
+    from comms.daemonconfig import endpoints, interval, number
+    from comms.zenoh_transport import ZenohSettings
 
     def fail(key: str, message: str) -> SightlinkError:
         return SightlinkError(f"{source}: {key}: {message}")
@@ -188,9 +196,10 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
     zenoh = xbee = None
     if "zenoh" in data:
         zn = data["zenoh"]
+        listen = endpoints(zn.get("listen", []), "zenoh.listen", fail)
+        connect = endpoints(zn.get("connect", []), "zenoh.connect", fail)
         try:
-            zenoh = ZenohSettings(listen=endpoints(zn.get("listen", [])), connect=endpoints(zn.get("connect", [])),
-                                  mode=zn.get("mode", "peer"))
+            zenoh = ZenohSettings(listen=listen, connect=connect, mode=zn.get("mode", "peer"))
         except (SightlinkError, TypeError) as exc:
             raise fail("zenoh", str(exc)) from None
     if "xbee" in data:
@@ -204,15 +213,12 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
         raise fail("zenoh", "no transport: give a [zenoh] table, an [xbee] table, or both")
 
     lim = dict(data.get("limits", {}))
-    for name, value in lim.items():
-        if not math.isfinite(value) or value < 0:
-            raise fail(f"limits.{name}", f"must be a finite number >= 0, got {value}")
-    for name in ("order_expiry_s", "reply_timeout_s", "max_waypoints", "drive_speed_mps", "keep_decisions",
-                 "state_max_age_s", "range_m"):
-        if name in lim and lim[name] <= 0:
-            raise fail(f"limits.{name}", f"must be > 0, got {lim[name]}")
     if lim.get("max_waypoints", 1) > 765:
         raise fail("limits.max_waypoints", "at most 765 waypoints fit one order (255 parts of 3)")
+    for name, value in lim.items():
+        zero, hi = _LIMITS[name]
+        check = interval if name.endswith("_s") else number
+        check(value, f"limits.{name}", fail, zero=zero, hi=hi)
     limits = Limits(**{k: (float(v) if isinstance(Limits.__dataclass_fields__[k].default, float)
                            or k == "range_m" else v) for k, v in lim.items()})
     return ServeConfig(str(data["fleet"]), station, world, key, ids["vehicles"], ids["units"], zenoh, xbee,

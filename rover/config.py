@@ -16,7 +16,6 @@ simulation only, since a rover holding the master key could move every vehicle.
 from __future__ import annotations
 
 import json
-import math
 import os
 import tomllib
 from collections.abc import Sequence
@@ -25,12 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import fleet_key, load_key, order_key, parse_key
+from comms.daemonconfig import directory, endpoints, number, rate
 from comms.service import check_table as _check_table
-from comms.service import strings as _strings
 from comms.protocol import Roster
 from comms.transport import FleetKeys
 from comms.xbee_transport import XBeeConfig
-from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
+from comms.zenoh_transport import TlsSettings, ZenohSettings
 from planning.errors import SightlinkError
 from planning.inputs import read_toml
 
@@ -225,27 +224,24 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         raise fail("zenoh", "tls_ca_file, tls_cert_file and tls_key_file go together")
     zenoh = None
     if "zenoh" in data or "xbee" not in data:  # without [zenoh] and [xbee]: Zenoh's defaults
+        listen = endpoints(zn.get("listen", []), "zenoh.listen", fail)
+        connect = endpoints(zn.get("connect", []), "zenoh.connect", fail)
         try:
             tls = None
             if tls_keys:
                 tls = TlsSettings(str(path_of(zn["tls_ca_file"], "zenoh.tls_ca_file")),
                                   str(path_of(zn["tls_cert_file"], "zenoh.tls_cert_file")),
                                   str(path_of(zn["tls_key_file"], "zenoh.tls_key_file")))
-            zenoh = ZenohSettings(listen=endpoints(_strings(zn.get("listen", []), "zenoh.listen", fail)),
-                                  connect=endpoints(_strings(zn.get("connect", []), "zenoh.connect", fail)),
-                                  mode=zn.get("mode", "peer"), tls=tls)
+            zenoh = ZenohSettings(listen=listen, connect=connect, mode=zn.get("mode", "peer"), tls=tls)
         except SightlinkError as exc:
             raise fail("zenoh", str(exc)) from None
     xbee = XBeeConfig.from_table(data["xbee"], source) if "xbee" in data else None  # None: Zenoh only
 
     def num(table: dict, section: str, name: str, default, *, zero: bool = False, hi: float | None = None):
-        value = table.get(name, default)
-        key = f"{section}.{name}" if section else name
-        if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
-            raise fail(key, f"must be {'>= 0' if zero else '> 0'}, got {value!r}")
-        if hi is not None and value > hi:
-            raise fail(key, f"at most {hi:g}, got {value!r}")
-        return value
+        return number(table.get(name, default), f"{section}.{name}" if section else name, fail, zero=zero, hi=hi)
+
+    def hz(table: dict, section: str, name: str, default, *, hi: float) -> float:
+        return rate(table.get(name, default), f"{section}.{name}" if section else name, fail, hi=hi)
 
     A, O = AutopilotConfig, OrderConfig
     signing = None
@@ -255,7 +251,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
             raise fail("autopilot.signing_key_file", f"a MAVLink 2 signing key is 32 bytes, got {len(signing)}")
     autopilot = AutopilotConfig(
         address=ap.get("address", A.address),
-        baud=num(ap, "autopilot", "baud", A.baud),
+        baud=num(ap, "autopilot", "baud", A.baud, hi=4_000_000),
         link_timeout_s=num(ap, "autopilot", "link_timeout_s", A.link_timeout_s, hi=60),
         command_timeout_s=num(ap, "autopilot", "command_timeout_s", A.command_timeout_s, hi=30),
         command_retries=num(ap, "autopilot", "command_retries", A.command_retries, zero=True, hi=20),
@@ -279,7 +275,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     orders = OrderConfig(
         arrival_tolerance_m=num(od, "orders", "arrival_tolerance_m", O.arrival_tolerance_m, hi=100),
         max_waypoints=max_waypoints, method=method,
-        progress_rate_hz=num(od, "orders", "progress_rate_hz", O.progress_rate_hz, hi=50),
+        progress_rate_hz=hz(od, "orders", "progress_rate_hz", O.progress_rate_hz, hi=50),
         hold_on_arrival=od.get("hold_on_arrival", O.hold_on_arrival),
         start_timeout_s=num(od, "orders", "start_timeout_s", O.start_timeout_s, hi=3600),
         clearance_m=num(od, "orders", "clearance_m", O.clearance_m, zero=True, hi=50),
@@ -304,18 +300,20 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                    f"must exceed what a start may take: autopilot.arm_retry_s + 3 commands "
                    f"({one_command:g} s each with retries) + autopilot.link_timeout_s = {start_needs:g} s, "
                    f"got {orders.start_timeout_s:g}")
-    rate = num(top, "", "state_rate_hz", 2.0, hi=50)
+    state_rate = hz(top, "", "state_rate_hz", 2.0, hi=50)
     window = num(sec, "security", "window_s", 30.0, hi=3600)
     state_dir = top.get("state_directory")
     if state_dir is not None:
         state_dir = str(path_of(state_dir, "state_directory"))
     else:
         state_dir = os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None  # systemd's StateDirectory=
+    if state_dir is not None:
+        state_dir = directory(state_dir, "state_directory", fail)
     roster = _roster(data.get("roster"), vehicle_id, fail)
-    sensing, validity, recovery = _live_tables(data, num, path_of, fail)
+    sensing, validity, recovery = _live_tables(data, num, hz, path_of, fail)
     return RoverConfig(vehicle_id=vehicle_id, fleet=top["fleet"], world=world, fleet_key=fleet, order_key=order,
                        zenoh=zenoh, xbee=xbee, roster=roster, sensing=sensing, validity=validity, recovery=recovery,
-                       autopilot=autopilot, orders=orders, state_rate_hz=float(rate),
+                       autopilot=autopilot, orders=orders, state_rate_hz=state_rate,
                        window_s=float(window), state_directory=state_dir,
                        master_key_on_board=bool(master_given), source=source)
 
@@ -340,7 +338,7 @@ def _roster(table: dict | None, me: int, fail) -> Roster | None:
     return Roster(tuple(ids["vehicles"]), tuple(ids["units"]))
 
 
-def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, ValidityConfig, RecoveryConfig]:
+def _live_tables(data: dict, num, hz, path_of, fail) -> tuple[SensingConfig, ValidityConfig, RecoveryConfig]:
     sn, va, rc = (data.get(s, {}) for s in ("sensing", "validity", "recovery"))
     S, V, R = SensingConfig, ValidityConfig, RecoveryConfig
     range_m = num(sn, "sensing", "range_m", 1.0, hi=1e5) if "range_m" in sn else None
@@ -351,7 +349,7 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
         camera=sn.get("camera"),
         camera_file=str(path_of(sn["camera_file"], "sensing.camera_file")) if "camera_file" in sn else None,
         marker_size_m=float(num(sn, "sensing", "marker_size_m", S.marker_size_m, hi=10)),
-        camera_fps=float(num(sn, "sensing", "camera_fps", S.camera_fps, hi=60)),
+        camera_fps=hz(sn, "sensing", "camera_fps", S.camera_fps, hi=60),
         camera_range_m=float(num(sn, "sensing", "camera_range_m", S.camera_range_m, hi=1000)),
     )
     validity = ValidityConfig(

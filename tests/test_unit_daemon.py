@@ -178,7 +178,7 @@ def test_defaults():
     ({"beacon_rate_hz": 0}, "beacon_rate_hz: must be > 0"),
     ({"beacon_rate_hz": float("nan")}, "beacon_rate_hz: must be > 0"),
     ({"beacon_rate_hz": 11}, "beacon_rate_hz: at most 10"),
-    ({"gpsd.port": 0}, "gpsd.port: must be in"),
+    ({"gpsd.port": 0}, "gpsd.port: must be a port in 1..65535"),
     ({"gpsd.port": True}, "gpsd.port: expected int"),
     ({"gpsd.host": "a b"}, "gpsd.host"),
     ({"gpsd.fix_timeout_s": -1}, "gpsd.fix_timeout_s: must be > 0"),
@@ -218,7 +218,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
 
 def test_cli_bad_config_is_one_line_and_exit_2(tmp_path):
     out = run("--config", str(tmp_path / "missing.toml"))
-    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "cannot read" in out.stderr
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "no such file" in out.stderr
     bad = tmp_path / "unit.toml"
     bad.write_text('unit_id = 1\nfleet = "f"\nworld = "field"\nbeacon_rate = 2\n')
     out = run("--config", str(bad))

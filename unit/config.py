@@ -1,32 +1,38 @@
 """The unit beacon daemon's configuration: one TOML file (`/etc/sightlink/unit.toml`), validated.
 
-Every key is documented in `systemd/unit.example.toml`. Loading checks types and ranges,
-rejects unknown keys and sections, reads the fleet key file, and reports the first problem
-as one `SightlinkError` naming the file and the key. The table checks are those of every
-daemon (`comms.service`), so the rover's and the unit's errors read alike.
+Every key is documented in `systemd/unit.example.toml`. Loading reads the file through
+`planning.inputs` (a regular file, bounded size and nesting, UTF-8, finite numbers), checks
+types and ranges, rejects unknown keys and sections, reads the fleet key file, and reports
+the first problem as one `SightlinkError` naming the file and the key. The checks are those
+of every daemon (`comms.daemonconfig`), so the daemons' errors read alike.
 """
 
 from __future__ import annotations
 
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from comms.auth import load_key, parse_key
+from comms.daemonconfig import endpoints, interval, number, port, rate
 from comms.service import check_table as _check_table
-from comms.service import positive as _positive
-from comms.service import strings as _strings
 from comms.transport import FleetKeys
 from comms.xbee_transport import XBeeConfig
-from comms.zenoh_transport import ZenohSettings, endpoints
+from comms.zenoh_transport import ZenohSettings
 from planning.errors import SightlinkError
+from planning.inputs import read_toml
 
 DEFAULT_PATH = "/etc/sightlink/unit.toml"
+#: largest configuration file read
+MAX_CONFIG_BYTES = 1 << 20
 
 #: highest beacon rate accepted; gpsd receivers rarely give more than 10 fixes a second
 MAX_RATE_HZ = 10.0
+#: longest gpsd silence before the fix counts as lost
+MAX_FIX_TIMEOUT_S = 600.0
+#: largest error estimate that may be set as the limit of a usable fix (10 km: any GNSS fix)
+MAX_ACCURACY_M = 10_000.0
 
 
 @dataclass(frozen=True)
@@ -78,13 +84,7 @@ def _check_schema(data: dict, fail) -> None:
 def load_config(path: str | os.PathLike = DEFAULT_PATH) -> UnitConfig:
     """Read and validate a unit configuration file."""
     p = Path(path)
-    try:
-        with p.open("rb") as f:
-            data = tomllib.load(f)
-    except OSError as exc:
-        raise SightlinkError(f"cannot read unit configuration {p}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SightlinkError(f"{p}: not valid TOML: {exc}") from None
+    data = read_toml(p, what="unit configuration", max_bytes=MAX_CONFIG_BYTES)
     return parse_config(data, source=str(p), base=p.parent)
 
 
@@ -125,30 +125,27 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     zenoh = None
     if "zenoh" in data:
         zn = data["zenoh"]
+        listen = endpoints(zn.get("listen", []), "zenoh.listen", fail)
+        connect = endpoints(zn.get("connect", []), "zenoh.connect", fail)
         try:
-            zenoh = ZenohSettings(listen=endpoints(_strings(zn.get("listen", []), "zenoh.listen", fail)),
-                                  connect=endpoints(_strings(zn.get("connect", []), "zenoh.connect", fail)),
-                                  mode=zn.get("mode", "peer"))
+            zenoh = ZenohSettings(listen=listen, connect=connect, mode=zn.get("mode", "peer"))
         except SightlinkError as exc:
             raise fail("zenoh", str(exc)) from None
     xbee = XBeeConfig.from_table(data["xbee"], source) if "xbee" in data else None
     if zenoh is None and xbee is None:
         raise fail("[zenoh]", "missing: the beacon needs a transport ([zenoh], [xbee] or both)")
 
-    port = gp.get("port", GpsdConfig.port)
-    if not 1 <= port <= 65535:
-        raise fail("gpsd.port", f"must be in 1..65535, got {port}")
+    gpsd_port = port(gp.get("port", GpsdConfig.port), "gpsd.port", fail)
     host = gp.get("host", GpsdConfig.host)
     if not host or any(c.isspace() for c in host):
         raise fail("gpsd.host", f"expected a host name or address, got {host!r}")
     gpsd = GpsdConfig(
-        host=host, port=port,
-        fix_timeout_s=float(_positive(gp.get("fix_timeout_s", GpsdConfig.fix_timeout_s), "gpsd.fix_timeout_s", fail)),
-        max_accuracy_m=float(_positive(gp.get("max_accuracy_m", GpsdConfig.max_accuracy_m),
-                                       "gpsd.max_accuracy_m", fail, zero=True)),
+        host=host, port=gpsd_port,
+        fix_timeout_s=interval(gp.get("fix_timeout_s", GpsdConfig.fix_timeout_s), "gpsd.fix_timeout_s", fail,
+                               hi=MAX_FIX_TIMEOUT_S),
+        max_accuracy_m=float(number(gp.get("max_accuracy_m", GpsdConfig.max_accuracy_m), "gpsd.max_accuracy_m",
+                                    fail, zero=True, hi=MAX_ACCURACY_M)),
     )
-    rate = _positive(top.get("beacon_rate_hz", UnitConfig.beacon_rate_hz), "beacon_rate_hz", fail)
-    if rate > MAX_RATE_HZ:
-        raise fail("beacon_rate_hz", f"at most {MAX_RATE_HZ:g} Hz, got {rate}")
+    beacon_rate = rate(top.get("beacon_rate_hz", UnitConfig.beacon_rate_hz), "beacon_rate_hz", fail, hi=MAX_RATE_HZ)
     return UnitConfig(unit_id=unit_id, fleet=top["fleet"], world=world, key=key, zenoh=zenoh, xbee=xbee, gpsd=gpsd,
-                      beacon_rate_hz=float(rate), source=source)
+                      beacon_rate_hz=beacon_rate, source=source)
