@@ -1,9 +1,15 @@
-"""What every fleet daemon's configuration file is checked with, kept once.
+"""What every fleet daemon's configuration and command line are made of, kept once.
 
 The rover, the unit and the ground-station service each read one TOML file and report the
 first problem as one line naming the file and the key ("<file>: <section>.<key>: ..."),
-which the command line prints before exiting with status 2. The checks of a value are the
-same in every daemon, so they live here and a daemon adds only its own table of keys:
+which the command line prints before exiting with status 2. The checks are the same in
+every daemon, so they live here and a daemon adds only its own table of keys
+(`Schema`: section -> key -> type) and the checks that belong to its meaning:
+
+- `check_schema`: unknown sections and keys are refused (a typo must not fall back to a
+  default silently), every value has its type (a bool is no number);
+- `member_id`, `fleet_name`, `world_name`, `zenoh_settings`, `xbee_config`: the values and
+  transport tables every member has;
 
 - numbers are finite, positive (or non-negative where zero means something) and within
   bounds that make sense for what they count; rates are at least `MIN_RATE_HZ` (one message
@@ -13,20 +19,33 @@ same in every daemon, so they live here and a daemon adds only its own table of 
 - a directory the daemon will write to is a directory, or does not exist yet below one
   (never a regular file, a FIFO or a device).
 
+- `daemon_parser` and `run_cli`: the command line's `--config`, `-v`, `--check`, logging to
+  stderr, and a `SightlinkError` turned into one line and exit status 2.
+
 Every check takes the caller's `fail(key, message)`, which builds the exception, so the
-words and the file name come out alike whoever asks. O(1) per value.
+words and the file name come out alike whoever asks. O(1) per value, O(keys) per table.
 """
 
 from __future__ import annotations
 
+import argparse
+import logging
 import math
 import os
 import stat
-from collections.abc import Callable, Sequence
+import sys
+from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
+
+from planning.errors import SightlinkError
 
 #: builds the exception for a bad key: fail(key, message)
 Fail = Callable[[str, str], Exception]
+#: a daemon's keys: section ("" for the top level) -> key -> accepted type(s)
+Schema = Mapping[str, Mapping[str, type | tuple[type, ...]]]
+#: highest member id; ids from 0xFF00 are ground stations
+MAX_MEMBER_ID = 0xFEFF
 
 #: lowest rate accepted for anything a daemon sends or samples periodically
 MIN_RATE_HZ = 0.01
@@ -126,3 +145,104 @@ def endpoints(values: Any, key: str, fail: Fail) -> tuple[str, ...]:
             raise fail(key, f"port {text} of {endpoint!r} is not in 1..65535")
     return out
 
+
+
+# --------------------------------------------------------------------------- tables and types
+def check_table(table: dict, schema: Mapping[str, type | tuple[type, ...]], prefix: str, fail: Fail) -> None:
+    """Every key of `table` is in `schema` and of its type (a bool is no int or float)."""
+    for key, value in table.items():
+        if key not in schema:
+            raise fail(prefix + key, f"unknown key (known: {', '.join(schema)})")
+        expected = schema[key] if isinstance(schema[key], tuple) else (schema[key],)
+        ok = isinstance(value, expected) and not (isinstance(value, bool) and bool not in expected)
+        if not ok:
+            names = " or ".join(t.__name__ for t in expected)
+            raise fail(prefix + key, f"expected {names.replace('str', 'a string').replace('list', 'a list')}, "
+                                     f"got {value!r}")
+
+
+def check_schema(data: dict, schema: Schema, fail: Fail, own: tuple[str, ...] = ()) -> None:
+    """Every section and key of a parsed document is in `schema`, of its type; the sections
+    in `own` are checked by their own loader (`xbee_config`)."""
+    for key, value in data.items():
+        if isinstance(value, dict):
+            if key in own:
+                continue
+            if key not in schema or key == "":
+                known = [s for s in schema if s] + list(own)
+                raise fail(f"[{key}]", f"unknown section (known: {', '.join(known)})")
+            check_table(value, schema[key], f"{key}.", fail)
+        else:
+            check_table({key: value}, schema[""], "", fail)
+
+
+def member_id(value: int, key: str, fail: Fail) -> int:
+    """A vehicle's or unit's id, 1..MAX_MEMBER_ID."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_MEMBER_ID:
+        raise fail(key, f"must be in 1..{MAX_MEMBER_ID} (ids from 0xFF00 are ground stations), got {value!r}")
+    return value
+
+
+def fleet_name(value: str, fail: Fail, key: str = "fleet") -> str:
+    """A fleet name that can be a chunk of every key expression (`comms.transport.FleetKeys`)."""
+    from comms.transport import FleetKeys
+
+    try:
+        FleetKeys(value)
+    except SightlinkError as exc:
+        raise fail(key, str(exc)) from None
+    return value
+
+
+def world_name(value: str, base: Path | None) -> str:
+    """A world as the daemon loads it: a name of a bundled world stays as it is, a path is
+    made absolute against the configuration file's folder `base`."""
+    if ("/" in value or value.endswith((".geojson", ".json", ".yaml"))) and base is not None \
+            and not os.path.isabs(value):
+        return str((base / value).resolve())
+    return value
+
+
+def zenoh_settings(table: dict, fail: Fail, tls: Any = None):
+    """`comms.zenoh_transport.ZenohSettings` from a [zenoh] table (mode, listen, connect)."""
+    from comms.zenoh_transport import ZenohSettings
+
+    listen = endpoints(table.get("listen", []), "zenoh.listen", fail)
+    connect = endpoints(table.get("connect", []), "zenoh.connect", fail)
+    try:
+        return ZenohSettings(listen=listen, connect=connect, mode=table.get("mode", "peer"), tls=tls)
+    except SightlinkError as exc:
+        raise fail("zenoh", str(exc)) from None
+
+
+def xbee_config(table: dict, source: str):
+    """`comms.xbee_transport.XBeeConfig` from an [xbee] table; it checks its own keys."""
+    from comms.xbee_transport import XBeeConfig
+
+    return XBeeConfig.from_table(table, source)
+
+
+# --------------------------------------------------------------------------- the command line
+def daemon_parser(prog: str, description: str, default_path: str, what: str,
+                  check_help: str = "validate the configuration and the world, then exit") -> argparse.ArgumentParser:
+    """The arguments every daemon takes: --config, -v/--verbose, --check."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--config", default=default_path, help=f"{what} TOML configuration (default {default_path})")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log details")
+    parser.add_argument("--check", action="store_true", help=check_help)
+    return parser
+
+
+def log_to_stderr(verbose: bool) -> None:
+    """The daemons' logging: one line per record on stderr (journald adds the time)."""
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def run_cli(prog: str, body: Callable[[], int]) -> int:
+    """`body()`'s exit status; a `SightlinkError` is one line on stderr and exit status 2."""
+    try:
+        return body()
+    except SightlinkError as exc:
+        print(f"{prog}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2

@@ -1,32 +1,25 @@
-"""What every fleet daemon shares with its service manager and its configuration file.
+"""What every fleet daemon shares with its service manager.
 
 The rover and unit daemons sit side by side above `comms` (DESIGN.md's layers: neither
-imports the other), so what both need lives here:
+imports the other), so what both need lives here (their configuration's checks are in
+`comms.daemonconfig`):
 
 - `Notifier`: sd_notify(3) without libsystemd (READY, WATCHDOG, STATUS, STOPPING datagrams
-  to $NOTIFY_SOCKET), for units of Type=notify with a watchdog;
-- `check_table`, `strings`, `positive`: the checks of a parsed TOML table, worded alike in
-  every daemon ("<file>: <section>.<key>: ..."), through the caller's `fail(key, message)`
-  that builds the exception.
+  to $NOTIFY_SOCKET), for units of Type=notify with a watchdog.
 
-O(1) per notification; O(keys) per table.
+O(1) per notification.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import os
 import socket
 import time
 from collections.abc import Callable
-from typing import Any
 
 log = logging.getLogger(__name__)
-
-#: builds the exception for a bad key: fail(key, message)
-Fail = Callable[[str, str], Exception]
 
 
 class Notifier:
@@ -82,28 +75,3 @@ class Notifier:
             self._sock.close()
             self._sock = None
 
-
-def check_table(table: dict, schema: dict[str, type | tuple[type, ...]], prefix: str, fail: Fail) -> None:
-    """Every key of `table` is in `schema` and of its type (a bool is no int or float)."""
-    for key, value in table.items():
-        if key not in schema:
-            raise fail(prefix + key, f"unknown key (known: {', '.join(schema)})")
-        expected = schema[key] if isinstance(schema[key], tuple) else (schema[key],)
-        ok = isinstance(value, expected) and not (isinstance(value, bool) and bool not in expected)
-        if not ok:
-            names = " or ".join(t.__name__ for t in expected)
-            raise fail(prefix + key, f"expected {names.replace('str', 'a string').replace('list', 'a list')}, "
-                                     f"got {value!r}")
-
-
-def strings(value: list, key: str, fail: Fail) -> list[str]:
-    if not all(isinstance(v, str) for v in value):
-        raise fail(key, "expected a list of strings")
-    return value
-
-
-def positive(value: Any, key: str, fail: Fail, zero: bool = False):
-    """`value` if it is finite and > 0 (>= 0 with `zero`)."""
-    if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
-        raise fail(key, f"must be {'>= 0' if zero else '> 0'}, got {value!r}")
-    return value

@@ -90,7 +90,6 @@ _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "": {"fleet": (str,), "station_id": (int,), "world": (str,)},
     "security": {"key_file": (str,), "window_s": (int, float)},
     "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
-    "xbee": {},  # checked by XBeeConfig
     "roster": {"vehicles": (list,), "units": (list,)},
     "limits": {name: ((int, float) if name != "max_waypoints" and name != "keep_decisions" else (int,))
                for name in Limits.__dataclass_fields__},
@@ -127,42 +126,21 @@ def load_config(path: str | os.PathLike) -> ServeConfig:
 
 def parse_config(data: dict, source: str = "<memory>", base: Path | None = None) -> ServeConfig:
     """Validate a parsed gs.toml; the first problem is one SightlinkError naming the key."""
-    from comms.transport import FleetKeys
-    from comms.xbee_transport import XBeeConfig
-    from comms.daemonconfig import endpoints, interval, number
-    from comms.zenoh_transport import ZenohSettings
+    from comms.daemonconfig import (check_schema, fleet_name, interval, number, world_name, xbee_config,
+                                     zenoh_settings)
 
     def fail(key: str, message: str) -> SightlinkError:
         return SightlinkError(f"{source}: {key}: {message}")
 
-    for name, value in data.items():
-        if isinstance(value, dict):
-            if name not in _SCHEMA or name == "":
-                raise fail(name, f"unknown table (known: {', '.join(sorted(k for k in _SCHEMA if k))})")
-            if name == "xbee":
-                continue
-            for key, item in value.items():
-                if key not in _SCHEMA[name]:
-                    raise fail(f"{name}.{key}", "unknown key")
-                if not isinstance(item, _SCHEMA[name][key]) or isinstance(item, bool):
-                    raise fail(f"{name}.{key}", f"expected {' or '.join(t.__name__ for t in _SCHEMA[name][key])}")
-        elif name not in _SCHEMA[""]:
-            raise fail(name, "unknown key")
-        elif not isinstance(value, _SCHEMA[""][name]) or isinstance(value, bool):
-            raise fail(name, f"expected {_SCHEMA[''][name][0].__name__}")
+    check_schema(data, _SCHEMA, fail, own=("xbee",))
     for name in ("fleet", "world"):
         if name not in data:
             raise fail(name, "missing (required)")
-    try:
-        FleetKeys(data["fleet"])
-    except SightlinkError as exc:
-        raise fail("fleet", str(exc)) from None
+    fleet_name(data["fleet"], fail)
     station = data.get("station_id", 0xFF00)
     if not 0xFF00 <= station <= 0xFFFE:
         raise fail("station_id", f"must be in {0xFF00}..{0xFFFE} (the ground stations' ids), got {station}")
-    world = data["world"]
-    if ("/" in world or world.endswith((".geojson", ".json", ".yaml"))) and base is not None and not os.path.isabs(world):
-        world = str((base / world).resolve())
+    world = world_name(data["world"], base)
 
     sec = data.get("security", {})
     if "key_file" not in sec:
@@ -193,22 +171,8 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
     except ValueError as exc:
         raise fail("roster", str(exc)) from None
 
-    zenoh = xbee = None
-    if "zenoh" in data:
-        zn = data["zenoh"]
-        listen = endpoints(zn.get("listen", []), "zenoh.listen", fail)
-        connect = endpoints(zn.get("connect", []), "zenoh.connect", fail)
-        try:
-            zenoh = ZenohSettings(listen=listen, connect=connect, mode=zn.get("mode", "peer"))
-        except (SightlinkError, TypeError) as exc:
-            raise fail("zenoh", str(exc)) from None
-    if "xbee" in data:
-        try:
-            xbee = XBeeConfig(**data["xbee"])
-        except TypeError as exc:
-            raise fail("xbee", str(exc).split("__init__() ")[-1]) from None
-        except SightlinkError as exc:
-            raise fail("xbee", str(exc)) from None
+    zenoh = zenoh_settings(data["zenoh"], fail) if "zenoh" in data else None
+    xbee = xbee_config(data["xbee"], source) if "xbee" in data else None
     if zenoh is None and xbee is None:
         raise fail("zenoh", "no transport: give a [zenoh] table, an [xbee] table, or both")
 

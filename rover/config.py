@@ -24,10 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import fleet_key, load_key, order_key, parse_key
-from comms.daemonconfig import directory, endpoints, number, rate
-from comms.service import check_table as _check_table
+from comms.daemonconfig import (check_schema, directory, fleet_name, member_id, number, rate, world_name,
+                                 xbee_config, zenoh_settings)
 from comms.protocol import Roster
-from comms.transport import FleetKeys
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import TlsSettings, ZenohSettings
 from planning.errors import SightlinkError
@@ -184,23 +183,16 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         except SightlinkError as exc:
             raise fail(key, str(exc)) from None
 
-    _check_schema(data, fail)
+    check_schema(data, _SCHEMA, fail, own=_OWN_TABLES)
     top = {k: v for k, v in data.items() if not isinstance(v, dict)}
     sec, ap, zn, od = (data.get(s, {}) for s in ("security", "autopilot", "zenoh", "orders"))
 
     for name in ("vehicle_id", "fleet", "world"):
         if name not in top:
             raise fail(name, "missing (required)")
-    vehicle_id = top["vehicle_id"]
-    if not 1 <= vehicle_id <= 0xFEFF:
-        raise fail("vehicle_id", f"must be in 1..{0xFEFF} (ids from 0xFF00 are ground stations), got {vehicle_id}")
-    try:
-        FleetKeys(top["fleet"])
-    except SightlinkError as exc:
-        raise fail("fleet", str(exc)) from None
-    world = top["world"]
-    if ("/" in world or world.endswith((".geojson", ".json", ".yaml"))) and base is not None:
-        world = str((base / world).resolve()) if not os.path.isabs(world) else world
+    vehicle_id = member_id(top["vehicle_id"], "vehicle_id", fail)
+    fleet_name(top["fleet"], fail)
+    world = world_name(top["world"], base)
 
     master_given = [k for k in ("key_file", "key_hex") if k in sec]
     split_given = [k for k in ("fleet_key_file", "order_key_file") if k in sec]
@@ -224,18 +216,16 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         raise fail("zenoh", "tls_ca_file, tls_cert_file and tls_key_file go together")
     zenoh = None
     if "zenoh" in data or "xbee" not in data:  # without [zenoh] and [xbee]: Zenoh's defaults
-        listen = endpoints(zn.get("listen", []), "zenoh.listen", fail)
-        connect = endpoints(zn.get("connect", []), "zenoh.connect", fail)
-        try:
-            tls = None
-            if tls_keys:
+        tls = None
+        if tls_keys:
+            try:
                 tls = TlsSettings(str(path_of(zn["tls_ca_file"], "zenoh.tls_ca_file")),
                                   str(path_of(zn["tls_cert_file"], "zenoh.tls_cert_file")),
                                   str(path_of(zn["tls_key_file"], "zenoh.tls_key_file")))
-            zenoh = ZenohSettings(listen=listen, connect=connect, mode=zn.get("mode", "peer"), tls=tls)
-        except SightlinkError as exc:
-            raise fail("zenoh", str(exc)) from None
-    xbee = XBeeConfig.from_table(data["xbee"], source) if "xbee" in data else None  # None: Zenoh only
+            except SightlinkError as exc:
+                raise fail("zenoh", str(exc)) from None
+        zenoh = zenoh_settings(zn, fail, tls=tls)
+    xbee = xbee_config(data["xbee"], source) if "xbee" in data else None  # None: Zenoh only
 
     def num(table: dict, section: str, name: str, default, *, zero: bool = False, hi: float | None = None):
         return number(table.get(name, default), f"{section}.{name}" if section else name, fail, zero=zero, hi=hi)
@@ -375,19 +365,6 @@ def _live_tables(data: dict, num, hz, path_of, fail) -> tuple[SensingConfig, Val
         raise fail("recovery.plan_time_s", f"a bid must be planned within the bidding window "
                                            f"(recovery.bid_ms = {recovery.bid_ms}), got {recovery.plan_time_s:g} s")
     return sensing, validity, recovery
-
-
-def _check_schema(data: dict, fail) -> None:
-    for key, value in data.items():
-        if isinstance(value, dict):
-            if key in _OWN_TABLES:
-                continue
-            if key not in _SCHEMA or key == "":
-                known = [s for s in _SCHEMA if s] + list(_OWN_TABLES)
-                raise fail(f"[{key}]", f"unknown section (known: {', '.join(known)})")
-            _check_table(value, _SCHEMA[key], f"{key}.", fail)
-        else:
-            _check_table({key: value}, _SCHEMA[""], "", fail)
 
 
 def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_file: str | None = None,

@@ -44,7 +44,6 @@ Bad configuration: one line on stderr, exit 2.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import faulthandler
 import logging
@@ -62,6 +61,7 @@ from comms.messages import (
     Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, RefusalReason, RelocationOrder, VehicleState,
 )
 from comms.multi_transport import fleet_transport, part
+from comms.daemonconfig import daemon_parser, log_to_stderr, run_cli
 from comms.service import Notifier
 from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
@@ -531,21 +531,18 @@ def cli(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
         return detect_main(argv[1:])
-    parser = argparse.ArgumentParser(prog="sightlink-rover", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=DEFAULT_PATH, help=f"rover TOML configuration (default {DEFAULT_PATH})")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log details")
-    parser.add_argument("--check", action="store_true",
-                        help="validate the configuration and the world, read the autopilot's parameters "
-                             "and say what is missing, then exit (0 all set, 1 something missing)")
+    parser = daemon_parser("sightlink-rover", __doc__.splitlines()[0], DEFAULT_PATH, "rover",
+                           check_help="validate the configuration and the world, read the autopilot's parameters "
+                                      "and say what is missing, then exit (0 all set, 1 something missing)")
     parser.add_argument("--offline", action="store_true", help="with --check: do not contact the autopilot")
     parser.add_argument("--check-timeout", type=float, default=10.0, metavar="S",
                         help="with --check: wait S s for the autopilot (10)")
     args = parser.parse_args(argv)
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1` dumps every thread's stack
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
+    log_to_stderr(args.verbose)
     logging.getLogger("digi").setLevel(logging.INFO)  # its DEBUG is a hex dump of every frame
-    try:
+
+    def run() -> int:
         if not (math.isfinite(args.check_timeout) and 0 < args.check_timeout <= 600):
             raise SightlinkError(f"--check-timeout must be in (0, 600], got {args.check_timeout}")
         config = load_config(args.config)
@@ -557,9 +554,8 @@ def cli(argv: list[str] | None = None) -> int:
             from rover.check import check_autopilot
             return check_autopilot(config, world, timeout=args.check_timeout)
         return asyncio.run(main(config))
-    except SightlinkError as exc:
-        print(f"sightlink-rover: error: {exc}", file=sys.stderr)
-        return 2
+
+    return run_cli("sightlink-rover", run)
 
 
 if __name__ == "__main__":

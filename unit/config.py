@@ -15,9 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import load_key, parse_key
-from comms.daemonconfig import endpoints, interval, number, port, rate
-from comms.service import check_table as _check_table
-from comms.transport import FleetKeys
+from comms.daemonconfig import (check_schema, fleet_name, interval, member_id, number, port, rate, world_name,
+                                 xbee_config, zenoh_settings)
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import ZenohSettings
 from planning.errors import SightlinkError
@@ -68,19 +67,6 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
 _OWN_TABLES = ("xbee",)
 
 
-def _check_schema(data: dict, fail) -> None:
-    for key, value in data.items():
-        if isinstance(value, dict):
-            if key in _OWN_TABLES:
-                continue
-            if key not in _SCHEMA or key == "":
-                known = [s for s in _SCHEMA if s] + list(_OWN_TABLES)
-                raise fail(f"[{key}]", f"unknown section (known: {', '.join(known)})")
-            _check_table(value, _SCHEMA[key], f"{key}.", fail)
-        else:
-            _check_table({key: value}, _SCHEMA[""], "", fail)
-
-
 def load_config(path: str | os.PathLike = DEFAULT_PATH) -> UnitConfig:
     """Read and validate a unit configuration file."""
     p = Path(path)
@@ -93,23 +79,15 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     def fail(key: str, message: str) -> SightlinkError:
         return SightlinkError(f"{source}: {key}: {message}")
 
-    _check_schema(data, fail)
+    check_schema(data, _SCHEMA, fail, own=_OWN_TABLES)
     top = {k: v for k, v in data.items() if not isinstance(v, dict)}
     sec, gp = data.get("security", {}), data.get("gpsd", {})
     for name in ("unit_id", "fleet", "world"):
         if name not in top:
             raise fail(name, "missing (required)")
-    unit_id = top["unit_id"]
-    if not 1 <= unit_id <= 0xFEFF:
-        raise fail("unit_id", f"must be in 1..{0xFEFF} (ids from 0xFF00 are ground stations), got {unit_id}")
-    try:
-        FleetKeys(top["fleet"])
-    except SightlinkError as exc:
-        raise fail("fleet", str(exc)) from None
-    world = top["world"]
-    if ("/" in world or world.endswith((".geojson", ".json", ".yaml"))) and base is not None \
-            and not os.path.isabs(world):
-        world = str((base / world).resolve())
+    unit_id = member_id(top["unit_id"], "unit_id", fail)
+    fleet_name(top["fleet"], fail)
+    world = world_name(top["world"], base)
 
     if ("key_file" in sec) == ("key_hex" in sec):
         raise fail("security", "set exactly one of key_file and key_hex")
@@ -122,16 +100,8 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     else:
         key = parse_key(sec["key_hex"], f"{source}: security.key_hex")
 
-    zenoh = None
-    if "zenoh" in data:
-        zn = data["zenoh"]
-        listen = endpoints(zn.get("listen", []), "zenoh.listen", fail)
-        connect = endpoints(zn.get("connect", []), "zenoh.connect", fail)
-        try:
-            zenoh = ZenohSettings(listen=listen, connect=connect, mode=zn.get("mode", "peer"))
-        except SightlinkError as exc:
-            raise fail("zenoh", str(exc)) from None
-    xbee = XBeeConfig.from_table(data["xbee"], source) if "xbee" in data else None
+    zenoh = zenoh_settings(data["zenoh"], fail) if "zenoh" in data else None
+    xbee = xbee_config(data["xbee"], source) if "xbee" in data else None
     if zenoh is None and xbee is None:
         raise fail("[zenoh]", "missing: the beacon needs a transport ([zenoh], [xbee] or both)")
 

@@ -28,7 +28,6 @@ SIGTERM/SIGINT: close, exit 0. Bad configuration: one line on stderr, exit 2. Pe
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import logging
@@ -44,6 +43,7 @@ from dataclasses import dataclass
 import gpsd
 
 from comms.auth import Signer
+from comms.daemonconfig import daemon_parser, log_to_stderr, run_cli
 from comms.messages import UnitBeacon
 from comms.transport import FleetKeys, Transport, TransportError
 from comms.multi_transport import fleet_transport
@@ -339,14 +339,10 @@ async def main(config: UnitConfig, stop: asyncio.Event | None = None) -> int:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="sightlink-unit", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=DEFAULT_PATH, help=f"unit TOML configuration (default {DEFAULT_PATH})")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log details")
-    parser.add_argument("--check", action="store_true", help="validate the configuration and the world, then exit")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
-    try:
+    args = daemon_parser("sightlink-unit", __doc__.splitlines()[0], DEFAULT_PATH, "unit").parse_args(argv)
+    log_to_stderr(args.verbose)
+
+    def run() -> int:
         config = load_config(args.config)
         if args.check:
             origin = _origin(config)
@@ -354,9 +350,8 @@ def cli(argv: list[str] | None = None) -> int:
                               "origin": [origin.lat, origin.lon, origin.alt]}))
             return 0
         return asyncio.run(main(config))
-    except SightlinkError as exc:
-        print(f"sightlink-unit: error: {exc}", file=sys.stderr)
-        return 2
+
+    return run_cli("sightlink-unit", run)
 
 
 if __name__ == "__main__":
