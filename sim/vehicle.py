@@ -205,7 +205,11 @@ class _Client:
 
 
 class RoverSim:
-    """The simulated autopilot: vehicle model, modes, mission, and the MAVLink endpoints."""
+    """The simulated autopilot: vehicle model, modes, mission, and the MAVLink endpoints.
+
+    `heading` is the initial compass heading in degrees (clockwise from north), the MAVLink
+    edge's convention; the command line takes ENU yaw (`--yaw`) and converts.
+    """
 
     def __init__(self, home: tuple[float, float, float], *, heading: float = 0.0,
                  speedup: float = 1.0, params: VehicleParams = VehicleParams(),
@@ -271,7 +275,8 @@ class RoverSim:
         """Open `tcp:127.0.0.1:PORT` or `udp:127.0.0.1:PORT` (port 0 = any); returns the bound address."""
         kind, _, rest = spec.partition(":")
         host, _, port_text = rest.rpartition(":")
-        if kind not in ("tcp", "udp") or not port_text.isdigit() or int(port_text) > 65535:
+        # ASCII digits only: str.isdigit() also takes "²", which int() refuses
+        if kind not in ("tcp", "udp") or not (port_text.isascii() and port_text.isdigit()) or int(port_text) > 65535:
             raise SightlinkError(f"--listen must be tcp:127.0.0.1:PORT or udp:127.0.0.1:PORT, got {spec!r}")
         try:
             loopback = ipaddress.ip_address(host).is_loopback
@@ -1121,7 +1126,12 @@ def register(subparsers) -> None:
                    help="serve one client at a time on each TCP port, as ArduPilot SITL's serial "
                         "ports (the next one waits, connected but unserved)")
     p.add_argument("--speedup", type=positive, default=1.0, help="simulated seconds per second")
-    p.add_argument("--heading", type=float, default=0.0, help="initial heading, degrees from north")
+    facing = p.add_mutually_exclusive_group()
+    facing.add_argument("--yaw", type=float, default=None, metavar="DEG",
+                        help="initial ENU yaw, degrees counter-clockwise from east, as every other command "
+                             "(default 90: facing north)")
+    facing.add_argument("--heading", type=float, default=None, metavar="DEG",
+                        help="deprecated: initial compass heading, degrees clockwise from north (use --yaw)")
     p.add_argument("--max-speed", type=positive, default=VehicleParams.max_speed, help="m/s")
     p.add_argument("--max-turn-rate", type=positive, default=VehicleParams.max_turn_rate,
                    help="deg/s")
@@ -1155,8 +1165,15 @@ def run_vehicle(args: argparse.Namespace) -> int:
         raise SightlinkError(f"--sysid must be 1..250, got {args.sysid}")
     if not 0.0 <= args.battery <= 100.0:
         raise SightlinkError(f"--battery must be 0..100, got {args.battery}")
-    if not math.isfinite(args.heading) or not math.isfinite(args.arm_delay):
-        raise SightlinkError("--heading and --arm-delay must be finite numbers")
+    for flag, value in (("--yaw", args.yaw), ("--heading", args.heading), ("--arm-delay", args.arm_delay)):
+        if value is not None and not math.isfinite(value):
+            raise SightlinkError(f"{flag} must be a finite number, got {value}")
+    if args.heading is not None:
+        log.warning("--heading is a compass heading (clockwise from north) and deprecated; "
+                    "--yaw %g is the same in ENU yaw", (90.0 - args.heading) % 360.0)
+        heading = args.heading
+    else:
+        heading = 90.0 - (90.0 if args.yaw is None else args.yaw)  # the simulator's body keeps a compass heading
     params = VehicleParams(max_speed=args.max_speed, max_turn_rate=args.max_turn_rate,
                            wp_radius=args.wp_radius)
     if not math.isfinite(args.boot_time) or args.boot_time < 0:
@@ -1170,7 +1187,7 @@ def run_vehicle(args: argparse.Namespace) -> int:
             sep = ""
         if not sep or not math.isfinite(values.get(name.strip(), math.nan)):
             raise SightlinkError(f"--param must be NAME=NUMBER, got {text!r}")
-    sim = RoverSim(home, heading=args.heading, speedup=args.speedup, params=params,
+    sim = RoverSim(home, heading=heading, speedup=args.speedup, params=params,
                    sysid=args.sysid, drop_rate=args.drop_rate, seed=args.seed,
                    arm_delay=args.arm_delay, battery=args.battery, boot_time=args.boot_time,
                    param_values=values, state_path=args.state, one_client=args.one_client)

@@ -113,8 +113,18 @@ def connect(address: str, **kwargs) -> Autopilot:
 
 
 # --------------------------------------------------------------------------- simulator
+@pytest.mark.parametrize("flags, yaw", [((), 90.0), (("--heading", "90"), 0.0), (("--yaw", "-45"), 315.0)])
+def test_the_initial_yaw_is_enu_and_heading_is_the_deprecated_compass_alias(sims, flags, yaw):
+    sim = sims(*flags)
+    with connect(sim.address) as ap:
+        s = ap.wait(lambda s: s.yaw_deg is not None, 5)
+        assert min(abs(s.yaw_deg - yaw), 360 - abs(s.yaw_deg - yaw)) < 0.5, s.yaw_deg
+    status, err = sim.stop()
+    assert status == 0 and ("deprecated" in err) == ("--heading" in flags), err
+
+
 def test_heartbeat_telemetry_and_clean_sigterm(sims):
-    sim = sims("--heading", "90", "--battery", "80")
+    sim = sims("--yaw", "30", "--battery", "80")
     with connect(sim.address) as ap:
         s = ap.wait_connected(5)
         assert s.system_id == 1 and s.mode in (Mode.INITIALISING, Mode.MANUAL) and not s.armed
@@ -123,8 +133,8 @@ def test_heartbeat_telemetry_and_clean_sigterm(sims):
                     and s.yaw_deg is not None, 5)
         assert haversine(s.lat, s.lon, HOME[0], HOME[1]) < 0.05
         assert abs(s.x) < 0.05 and abs(s.y) < 0.05
-        # compass 90 (east) is ENU yaw 0: converted at the MAVLink edge
-        assert min(s.yaw_deg, 360 - s.yaw_deg) == pytest.approx(0.0, abs=0.5)
+        # --yaw is ENU, as the daemon reads it back (compass 60 on the wire, converted at the MAVLink edge)
+        assert s.yaw_deg == pytest.approx(30.0, abs=0.5)
         assert 79 <= s.battery_remaining <= 80
         assert 10.5 < s.battery_voltage < 12.6
         first = s.last_heartbeat
