@@ -227,5 +227,6 @@ def test_a_rover_state_directory_that_is_a_socket_is_refused(tmp_path):
     path = tmp_path / "s"
     with socket.socket(socket.AF_UNIX) as sock:
         sock.bind(str(path))
-        cfg = write(tmp_path, ROVER.replace("state_rate_hz = 2.0", f"state_rate_hz = 2.0\nstate_directory = \"{path}\""))
+        text = ROVER.replace("state_rate_hz = 2.0", f"state_rate_hz = 2.0\nstate_directory = \"{path}\"")
+        cfg = write(tmp_path, text)
         assert_user_error(run("rover.daemon", "--config", str(cfg), "--check", "--offline"), "a socket")

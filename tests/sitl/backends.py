@@ -13,7 +13,7 @@ address. While the vehicle is down, connections to it are accepted and closed at
 close to "connection refused" as a held socket allows.
 
 Backends:
-- "sim": `python -m sim.cli vehicle --listen-fd ... --one-client` (sim/vehicle.py), always
+- "sim": `python -m sim.cli vehicle --listen-fd ... --one-client` (sim/vehicle/), always
   available; like ardurover's serial ports, each address serves one client at a time.
   Its `--state` file keeps parameters, signing key, fence and mission across `restart()`,
   as ArduPilot's storage does.
