@@ -24,6 +24,26 @@ every daemon, so they live here and a daemon adds only its own table of keys
 
 Every check takes the caller's `fail(key, message)`, which builds the exception, so the
 words and the file name come out alike whoever asks. O(1) per value, O(keys) per table.
+
+A new daemon, in full::
+
+    SCHEMA = {"": {"fleet": str, "world": str, "rate_hz": (int, float)},
+              "zenoh": {"mode": str, "listen": list, "connect": list}}
+
+    def parse(data: dict, source: str, base: Path | None) -> Settings:
+        def fail(key, message):
+            return SightlinkError(f"{source}: {key}: {message}")
+        check_schema(data, SCHEMA, fail, own=("xbee",))
+        return Settings(fleet_name(data["fleet"], fail), world_name(data["world"], base),
+                        rate(data.get("rate_hz", 1.0), "rate_hz", fail, hi=10),
+                        zenoh_settings(data.get("zenoh", {}), fail))
+
+    def cli(argv=None) -> int:
+        args = daemon_parser("sightlink-x", "what it does", "/etc/sightlink/x.toml", "x").parse_args(argv)
+        log_to_stderr(args.verbose)
+        return run_cli("sightlink-x", lambda: main(load(args.config)))
+
+(with `load` reading the file through `planning.inputs.read_toml`).
 """
 
 from __future__ import annotations

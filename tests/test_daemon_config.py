@@ -230,3 +230,43 @@ def test_a_rover_state_directory_that_is_a_socket_is_refused(tmp_path):
         text = ROVER.replace("state_rate_hz = 2.0", f"state_rate_hz = 2.0\nstate_directory = \"{path}\"")
         cfg = write(tmp_path, text)
         assert_user_error(run("rover.daemon", "--config", str(cfg), "--check", "--offline"), "a socket")
+
+
+def test_a_new_daemon_needs_only_its_table(tmp_path, capsys):
+    """The module docstring's example: a schema, the kit's checks and its command-line tail."""
+    from planning.inputs import read_toml
+
+    schema = {"": {"fleet": str, "world": str, "rate_hz": (int, float)},
+              "zenoh": {"mode": str, "listen": list, "connect": list}}
+
+    def load(path: str) -> tuple:
+        data = read_toml(path, what="x configuration", max_bytes=4096)
+
+        def fail(key, message):
+            return SightlinkError(f"{path}: {key}: {message}")
+
+        kit.check_schema(data, schema, fail, own=("xbee",))
+        return (kit.fleet_name(data["fleet"], fail), kit.world_name(data["world"], Path(path).parent),
+                kit.rate(data.get("rate_hz", 1.0), "rate_hz", fail, hi=10),
+                kit.zenoh_settings(data.get("zenoh", {}), fail))
+
+    def cli(argv: list[str]) -> int:
+        args = kit.daemon_parser("sightlink-x", "x", "/etc/sightlink/x.toml", "x").parse_args(argv)
+        return kit.run_cli("sightlink-x", lambda: len(load(args.config)) - 4)
+
+    cfg = tmp_path / "x.toml"
+    cfg.write_text('fleet = "f"\nworld = "maps/w.geojson"\n[zenoh]\nconnect = ["127.0.0.1:7447"]\n')
+    fleet, world, hz, zenoh = load(str(cfg))
+    assert (fleet, world, hz, zenoh.connect) == ("f", str(tmp_path / "maps" / "w.geojson"), 1.0, ("tcp/127.0.0.1:7447",))
+    assert cli(["--config", str(cfg)]) == 0
+    for text, needle in [('fleet = "f"\nworld = "w"\nrate = 1\n', "rate: unknown key"),
+                         ('fleet = "f"\nworld = "w"\n[zenoh]\nlisten = 1\n', "zenoh.listen: expected a list"),
+                         ('fleet = "f"\nworld = "w"\n[zenoh]\nlisten = ["nowhere"]\n', "zenoh: not a zenoh endpoint"),
+                         ('fleet = "f"\nworld = "w"\nrate_hz = 1e-3\n[zenoh]\nlisten = ["127.0.0.1:1"]\n',
+                          "rate_hz: at least 0.01 Hz"),
+                         ('fleet = "f"\nworld = "w"\n[zenhoe]\n', "[zenhoe]: unknown section (known: zenoh, xbee)")]:
+        cfg.write_text(text)
+        capsys.readouterr()
+        assert cli(["--config", str(cfg)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"sightlink-x: error: {cfg}: ") and needle in err, err
