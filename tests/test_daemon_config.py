@@ -203,10 +203,10 @@ CASES = {
 @pytest.mark.parametrize("daemon, change, needle", [(d, c, n) for d, cases in CASES.items() for c, n in cases],
                          ids=[f"{d}-{n.split(':')[0]}" for d, cases in CASES.items() for _, n in cases])
 def test_values_out_of_sense_are_one_line_naming_the_key(tmp_path, daemon, change, needle):
-    (module, *pre), text, _ = DAEMONS[daemon]
+    (module, *pre), text, check = DAEMONS[daemon]
     assert change[0] in text
     cfg = write(tmp_path, text.replace(*change))
-    assert_user_error(run(module, *pre, str(cfg)), str(cfg), needle)
+    assert_user_error(run(module, *pre, str(cfg), *check), str(cfg), needle)
 
 
 @pytest.mark.parametrize("kind", ["file", "fifo", "below a file"])
@@ -257,7 +257,8 @@ def test_a_new_daemon_needs_only_its_table(tmp_path, capsys):
     cfg = tmp_path / "x.toml"
     cfg.write_text('fleet = "f"\nworld = "maps/w.geojson"\n[zenoh]\nconnect = ["127.0.0.1:7447"]\n')
     fleet, world, hz, zenoh = load(str(cfg))
-    assert (fleet, world, hz, zenoh.connect) == ("f", str(tmp_path / "maps" / "w.geojson"), 1.0, ("tcp/127.0.0.1:7447",))
+    assert (fleet, world, hz) == ("f", str(tmp_path / "maps" / "w.geojson"), 1.0)
+    assert zenoh.connect == ("tcp/127.0.0.1:7447",)
     assert cli(["--config", str(cfg)]) == 0
     for text, needle in [('fleet = "f"\nworld = "w"\nrate = 1\n', "rate: unknown key"),
                          ('fleet = "f"\nworld = "w"\n[zenoh]\nlisten = 1\n', "zenoh.listen: expected a list"),
