@@ -79,6 +79,7 @@ from digi.xbee.models.address import XBee16BitAddress, XBee64BitAddress
 from digi.xbee.packets.common import ReceivePacket, TransmitPacket, TransmitStatusPacket
 
 from comms.codec import MAX_FRAME
+from comms.daemonconfig import interval
 from comms.transport import Callback, Closeable, FleetKeys, Handler, Reply, Transport, TransportError
 from planning.errors import SightlinkError
 
@@ -261,10 +262,9 @@ class XBeeConfig:
         _whole(self.bitrate, "bitrate", 1000, 10_000_000)
         if self.network_id is not None:
             _whole(self.network_id, "network_id", 0, 0xFFFF)
-        for name in ("tx_timeout_s", "at_timeout_s", "reopen_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-                raise SightlinkError(f"xbee.{name}: must be a number > 0, got {value!r}")
+        for name, longest in (("tx_timeout_s", 60.0), ("at_timeout_s", 60.0), ("reopen_s", 3600.0)):
+            interval(getattr(self, name), f"xbee.{name}", lambda key, message: SightlinkError(f"{key}: {message}"),
+                     hi=longest)
         if not isinstance(self.check_np, bool):
             raise SightlinkError(f"xbee.check_np: must be true or false, got {self.check_np!r}")
         book = {}

@@ -191,6 +191,7 @@ CASES = {
         (("connect = [\"tcp/127.0.0.1:7447\"]", "connect = [\"127.0.0.1:99999\"]"), "zenoh.connect: port 99999"),
         (("beacon_rate_hz = 1.0", "beacon_rate_hz = 1e-300"), "beacon_rate_hz: at least"),
         (("fix_timeout_s = 3.0", "fix_timeout_s = 1e308"), "gpsd.fix_timeout_s: at most"),
+        (("[zenoh]", "[xbee]\nport = \"/dev/ttyUSB0\"\ntx_timeout_s = 1e308\n[zenoh]"), "xbee.tx_timeout_s: at most"),
     ],
     "gs": [
         (("listen = [\"tcp/127.0.0.1:7447\"]", "listen = [\"tcp/127.0.0.1:99999\"]"), "zenoh.listen: port 99999"),
