@@ -8,19 +8,18 @@ every daemon, so they live here and a daemon adds only its own table of keys
 
 - `check_schema`: unknown sections and keys are refused (a typo must not fall back to a
   default silently), every value has its type (a bool is no number);
+- `number`, `rate`, `interval`: finite, positive (or non-negative where zero means
+  something) and within bounds that make sense for what they count; rates are at least
+  `MIN_RATE_HZ` (one message in 100 s: below that a rate is a typo, and 1e-300 Hz would
+  make a daemon wait 1e300 s for its next message without a word), intervals at most
+  `MAX_INTERVAL_S` unless the caller says otherwise;
+- `port`, `endpoints`: ports in 1..65535, in Zenoh's `host:port` endpoints too;
+- `directory`: a directory the daemon will write to is one, or does not exist yet below one
+  (never a regular file, a FIFO or a device);
 - `member_id`, `fleet_name`, `world_name`, `zenoh_settings`, `xbee_config`: the values and
   transport tables every member has;
-
-- numbers are finite, positive (or non-negative where zero means something) and within
-  bounds that make sense for what they count; rates are at least `MIN_RATE_HZ` (one message
-  in 100 s: below that a rate is a typo, and its period overflows the clock's arithmetic);
-  intervals at most `MAX_INTERVAL_S` unless the caller says otherwise;
-- ports are in 1..65535, in `host:port` endpoints too;
-- a directory the daemon will write to is a directory, or does not exist yet below one
-  (never a regular file, a FIFO or a device).
-
-- `daemon_parser` and `run_cli`: the command line's `--config`, `-v`, `--check`, logging to
-  stderr, and a `SightlinkError` turned into one line and exit status 2.
+- `daemon_parser`, `log_to_stderr`, `run_cli`: the command line's `--config`, `-v`,
+  `--check`, logging to stderr, and a `SightlinkError` turned into one line and exit 2.
 
 Every check takes the caller's `fail(key, message)`, which builds the exception, so the
 words and the file name come out alike whoever asks. O(1) per value, O(keys) per table.
