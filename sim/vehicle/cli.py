@@ -13,6 +13,9 @@ from sim.vehicle.body import VehicleParams
 from sim.vehicle.common import log
 from sim.vehicle.core import RoverSim
 
+#: fastest simulated time accepted, simulated seconds per second
+MAX_SPEEDUP = 1000.0
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("vehicle", help="run a MAVLink 2 rover simulator",
@@ -75,6 +78,15 @@ def run_vehicle(args: argparse.Namespace) -> int:
         heading = args.heading
     else:
         heading = 90.0 - (90.0 if args.yaw is None else args.yaw)  # the simulator's body keeps a compass heading
+    # bounds a real rover and a real run stay within; beyond them a step would never end
+    # (with --speedup 1e308 one tick is some 1e307 steps of 20 ms) or the model means nothing
+    for flag, value, lo, hi in (("--speedup", args.speedup, 0.0, MAX_SPEEDUP),
+                                ("--max-speed", args.max_speed, 0.0, 100.0),
+                                ("--max-turn-rate", args.max_turn_rate, 0.0, 3600.0),
+                                ("--wp-radius", args.wp_radius, 0.0, 1000.0),
+                                ("--arm-delay", args.arm_delay, 0.0, 86400.0)):
+        if not lo <= value <= hi:
+            raise SightlinkError(f"{flag} must be in [{lo:g}, {hi:g}], got {value:g}")
     params = VehicleParams(max_speed=args.max_speed, max_turn_rate=args.max_turn_rate,
                            wp_radius=args.wp_radius)
     if not math.isfinite(args.boot_time) or args.boot_time < 0:
