@@ -43,7 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from planning.errors import SightlinkError  # noqa: E402
 from sim.mission import MissionSpec, run_mission  # noqa: E402
-from sim.mission_report import episodes  # noqa: E402
+from sim.mission.truth import episodes  # noqa: E402
 
 CONFIGS = {
     "repair": dict(transport="zenoh", repair=True),

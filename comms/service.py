@@ -7,7 +7,9 @@ imports the other), so what both need lives here:
   to $NOTIFY_SOCKET), for units of Type=notify with a watchdog;
 - `check_table`, `strings`, `positive`: the checks of a parsed TOML table, worded alike in
   every daemon ("<file>: <section>.<key>: ..."), through the caller's `fail(key, message)`
-  that builds the exception.
+  that builds the exception;
+- `toml_value`, `toml_text`: a configuration file written back as TOML (each daemon's
+  `config_text`, for the simulator and the tests that start daemons).
 
 O(1) per notification; O(keys) per table.
 """
@@ -107,3 +109,25 @@ def positive(value: Any, key: str, fail: Fail, zero: bool = False):
     if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
         raise fail(key, f"must be {'>= 0' if zero else '> 0'}, got {value!r}")
     return value
+
+
+def toml_value(v: Any) -> str:
+    """One TOML value: booleans, strings (a JSON string is a valid TOML basic string), lists, numbers."""
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def toml_text(top: dict[str, Any], tables: dict[str, dict[str, Any] | None]) -> str:
+    """A TOML document: the `top` keys, then one [table] per non-empty entry (None values left out)."""
+    lines = [f"{k} = {toml_value(v)}" for k, v in top.items() if v is not None]
+    for name, table in tables.items():
+        if table is not None:
+            lines += ["", f"[{name}]", *(f"{k} = {toml_value(v)}" for k, v in table.items() if v is not None)]
+    return "\n".join(lines) + "\n"

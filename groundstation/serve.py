@@ -219,6 +219,18 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
                        limits, window_s, source)
 
 
+
+def config_text(fleet: str, world: str, *, key_file: str, vehicles: list[int], units: list[int],
+                station_id: int = 0xFF00, zenoh: dict | None = None, xbee: dict | None = None,
+                limits: dict | None = None) -> str:
+    """A gs.toml for scripts that start the service (the mission, tests); `zenoh`, `xbee` and
+    `limits` are whole tables."""
+    from comms.service import toml_text
+
+    return toml_text({"fleet": fleet, "station_id": station_id, "world": world},
+                     {"security": {"key_file": key_file}, "roster": {"vehicles": list(vehicles), "units": list(units)},
+                      "zenoh": zenoh, "xbee": xbee, "limits": limits})
+
 # --------------------------------------------------------------------------- the service
 def member_key(master: bytes) -> bytes:
     """The key every fleet member signs states, beacons and reports with, from the master key

@@ -15,7 +15,6 @@ simulation only, since a rover holding the master key could move every vehicle.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import tomllib
@@ -405,14 +404,7 @@ def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_
     `zenoh=False` leaves [zenoh] out (a radio-only rover, with an [xbee] table). The text is
     validated by parsing it back when it names no files.
     """
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)  # a JSON string is a valid TOML basic string
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
+    from comms.service import toml_value as value
 
     sec = {"key_file": key_file} if key_file is not None else ({"key_hex": key_hex} if key_hex else {})
     sec.update(security or {})

@@ -1,6 +1,6 @@
 """`sightlink-sim mission`: the report's arithmetic against brute force, and the fleet end to end.
 
-The pure pieces (`sim.mission_report`, the start placement, the daemons' configuration files)
+The pure pieces (`sim.mission.truth`, the start placement, the daemons' configuration files)
 are checked on random cases against independent brute-force references: Algorithm 3 one
 state at a time (`planning.network.check_network`) for the truth, plain loops for the
 verdicts, episodes and delays.
@@ -26,7 +26,7 @@ from planning.loaders import load_world
 from planning.network import check_network
 from planning.visibility import visible_pairs
 from planning.world import World
-from sim import mission_report as mr
+from sim.mission import truth as mr
 from sim.mission import (
     FIRST_UNIT, MissionRun, MissionSpec, Plan, initial_placement, plan_mission, run_mission,
 )

@@ -152,3 +152,15 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         raise fail("beacon_rate_hz", f"at most {MAX_RATE_HZ:g} Hz, got {rate}")
     return UnitConfig(unit_id=unit_id, fleet=top["fleet"], world=world, key=key, zenoh=zenoh, xbee=xbee, gpsd=gpsd,
                       beacon_rate_hz=float(rate), source=source)
+
+
+def config_text(unit_id: int, fleet: str, world: str, *, key_file: str, gpsd_port: int,
+                beacon_rate_hz: float = UnitConfig.beacon_rate_hz, fix_timeout_s: float = GpsdConfig.fix_timeout_s,
+                zenoh: dict | None = None, xbee: dict | None = None) -> str:
+    """A unit.toml for scripts that start unit daemons (the mission, tests): `zenoh` is the
+    [zenoh] table ({listen, connect}), `xbee` the [xbee] one; at least one of them."""
+    from comms.service import toml_text
+
+    return toml_text({"unit_id": unit_id, "fleet": fleet, "world": world, "beacon_rate_hz": float(beacon_rate_hz)},
+                     {"security": {"key_file": key_file}, "gpsd": {"port": gpsd_port, "fix_timeout_s": float(fix_timeout_s)},
+                      "zenoh": zenoh, "xbee": xbee})

@@ -22,7 +22,7 @@ sped up, from a seed:
    decision, order progress and ground-station decision (over Zenoh, or from the radio's tap
    for an XBee-only fleet), gpsd's own reports of each unit (which NMEA instant gpsd is
    playing: the units' clocks), and every process's CPU time and memory (/proc);
-4. after the duration it stops everything and reports (`sim.mission_report`): the share of
+4. after the duration it stops everything and reports (`sim.mission.truth`, `sim.mission.report`): the share of
    trace instants at which the true state is valid, the share at which the fleet's published
    validity equals it, the disconnections, the times to their detection and repair, the
    repairs tried / succeeded / handed to the ground station, messages and bytes per
@@ -51,395 +51,26 @@ import sys
 import tempfile
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from planning.errors import SightlinkError
-from planning.world import World
-from sim.mission_report import (
-    Truth, agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
+from sim.mission.draw import draw, write_trace
+from sim.mission.plan import Plan, plan_mission
+from sim.mission.report import MissionReport, table
+from sim.mission.spec import (
+    DEFAULT, FLEET, LEAD_WALL_S, SENSINGS, START_TIMEOUT_S, STATION_ID, TRANSPORTS, MissionSpec, daemon_rates,
+    nmea_rate_hz,
 )
+from sim.mission.truth import (
+    agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
+)
+from sim.mission.watch import Monitor
 from sim.mobility import TRACE_STEP_S, Movement
 from sim.processes import Processes, free_port
 
 log = logging.getLogger(__name__)
-
-FLEET = "mission"
-#: unit ids are FIRST_UNIT, FIRST_UNIT + 1, ... (vehicles are 1..n, n <= 32); with camera sensing
-#: a unit's id is its ArUco marker's, and DICT_4X4_50 has ids 0..49
-FIRST_UNIT = 33
-MAX_MARKER_ID = 49
-STATION_ID = 0xFF00
-TRANSPORTS = ("zenoh", "xbee", "both")
-SENSINGS = ("geometry", "camera")
-#: the built-in mission: it finishes in under two minutes on a 2-core machine
-DEFAULT = dict(world="urban", duration=120.0, speedup=4.0, seed=1, vehicles=4, units=4, mobility="nomadic",
-               transport="zenoh", sensing="geometry", loss=0.0, range=60.0)
-
-
-def nmea_rate_hz(speedup: float) -> float:
-    """NMEA epochs per simulated second of the units' gpsfake feeds: up to 8 a wall second."""
-    return float(min(4.0, max(1.0, 8.0 / speedup)))
-
-#: wall seconds a unit stands at its start before walking (gpsd and the unit daemons come up meanwhile);
-#: the mission's clock starts when they walk
-LEAD_WALL_S = 15.0
-#: wall seconds to wait for the fleet to come up
-START_TIMEOUT_S = 90.0
-
-
-@dataclass(frozen=True)
-class MissionSpec:
-    world: str = DEFAULT["world"]
-    duration_s: float = DEFAULT["duration"]
-    speedup: float = DEFAULT["speedup"]
-    seed: int = DEFAULT["seed"]
-    vehicles: int = DEFAULT["vehicles"]
-    units: int = DEFAULT["units"]
-    mobility: str = DEFAULT["mobility"]
-    transport: str = DEFAULT["transport"]
-    sensing: str = DEFAULT["sensing"]
-    loss: float = DEFAULT["loss"]
-    range_m: float | None = DEFAULT["range"]
-    repair: bool = True
-    ardupilot: str | None = None
-    ardupilot_defaults: str | None = None
-
-    def __post_init__(self) -> None:
-        def need(ok: bool, message: str) -> None:
-            if not ok:
-                raise SightlinkError(message)
-        need(math.isfinite(self.duration_s) and 0 < self.duration_s <= 86_400, "--duration must be in (0, 86400] s")
-        need(math.isfinite(self.speedup) and 0 < self.speedup <= 50, "--speedup must be in (0, 50]")
-        need(1 <= self.vehicles <= 32, "--vehicles must be in 1..32")
-        need(0 <= self.units <= 64, "--units must be in 0..64")
-        need(self.transport in TRANSPORTS, f"--transport must be one of {', '.join(TRANSPORTS)}")
-        need(self.sensing in SENSINGS, f"--sensing must be one of {', '.join(SENSINGS)}")
-        need(math.isfinite(self.loss) and 0 <= self.loss < 1, "--loss must be in [0, 1)")
-        need(self.loss == 0 or self.transport != "zenoh", "--loss applies to the radio: use --transport xbee or both")
-        need(self.range_m is None or (math.isfinite(self.range_m) and self.range_m > 0), "--range must be > 0")
-        need(self.sensing != "camera" or FIRST_UNIT + self.units - 1 <= MAX_MARKER_ID,
-             f"--sensing camera: marker ids go up to {MAX_MARKER_ID}, so at most {MAX_MARKER_ID - FIRST_UNIT + 1} units")
-        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith(".movements"),
-             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements")
-
-    @property
-    def radio(self) -> bool:
-        return self.transport in ("xbee", "both")
-
-    @property
-    def zenoh(self) -> bool:
-        return self.transport in ("zenoh", "both")
-
-
-# --------------------------------------------------------------------------- planning the mission
-def unit_motion(world: World, spec: MissionSpec) -> tuple[Movement, ...]:
-    """The units' motion for the mission (ids FIRST_UNIT...)."""
-    from sim import mobility
-
-    ids = list(range(FIRST_UNIT, FIRST_UNIT + spec.units))
-    if spec.units == 0:
-        return ()
-    if spec.mobility == "random_waypoint":
-        return mobility.random_waypoint(world, spec.units, spec.duration_s, seed=spec.seed, ids=ids)
-    if spec.mobility == "nomadic":
-        groups = [3] * (spec.units // 3) + ([spec.units % 3] if spec.units % 3 else [])
-        return mobility.nomadic(world, groups, spec.duration_s, seed=spec.seed, ids=ids)
-    read = mobility.read_movements(spec.mobility)
-    if len(read) < spec.units:
-        raise SightlinkError(f"{spec.mobility} holds {len(read)} units, --units asks for {spec.units}")
-    out = tuple(Movement(FIRST_UNIT + k, m.waypoints) for k, m in enumerate(read[: spec.units]))
-    bad = [m.node for m in out if not world.contains(m.waypoints[:, 1:]).all()]
-    if bad:
-        raise SightlinkError(f"{spec.mobility}: units {bad} leave the free space of '{world.name}'")
-    return out
-
-
-def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | None,
-                      rng: np.random.Generator) -> np.ndarray | None:
-    """n vehicle positions at which the state with `units` is communication-valid, or None.
-
-    Algorithm 6 (`planning.placement.place`) covers the units; its static placement may use
-    fewer vehicles than there are: each spare one stands where it sees a placed vehicle, within
-    10 m of it. Without units the vehicles stand in a small cluster that sees itself.
-    """
-    from planning.network import check_network
-    from planning.placement import place
-    from planning.visibility import visible_pairs
-
-    if len(units):
-        p = place(world, units, n, range=range_m)
-        if p.case not in ("single", "static"):
-            return None
-        points = [np.asarray(a.goal, float) for a in p.assignments if not a.patrol][:n]
-    else:
-        lo, hi = np.array(world.bounds[:2]), np.array(world.bounds[2:])
-        cand = rng.uniform(lo, hi, (256, 2))
-        cand = cand[world.contains(cand)]
-        if not len(cand):
-            return None
-        points = [cand[0]]
-    while len(points) < n:
-        base = points[int(rng.integers(len(points)))]
-        r = 10.0 * np.sqrt(rng.random(64))
-        a = rng.uniform(0, 2 * np.pi, 64)
-        cand = base + np.c_[r * np.cos(a), r * np.sin(a)]
-        cand = cand[world.contains(cand) & (np.hypot(*(cand - base).T) > 2.0)]
-        if not len(cand):
-            continue
-        ok = visible_pairs(world, np.repeat(base[None], len(cand), 0), cand, range=range_m)
-        if ok.any():
-            points.append(cand[int(np.flatnonzero(ok)[0])])
-    q = np.array(points, float)
-    return q if check_network(world, q, units.reshape(-1, 2), range=range_m).valid else None
-
-
-@dataclass(frozen=True, eq=False)
-class Plan:
-    world: World
-    world_ref: str
-    movements: tuple[Movement, ...]
-    starts: np.ndarray  # (n, 2) vehicle start positions
-
-
-def plan_mission(spec: MissionSpec, movements: Sequence[Movement] | None = None,
-                 starts: np.ndarray | None = None) -> Plan:
-    """The world, the units' motion and the rovers' start positions (given ones are checked)."""
-    from planning.loaders import load_world
-    from planning.network import check_network
-
-    world = load_world(spec.world)
-    if world.origin is None:
-        raise SightlinkError(f"world '{world.name}' has no origin; the simulated autopilots and gpsd need one")
-    ref = os.path.abspath(spec.world) if os.path.exists(spec.world) else spec.world
-    rng = np.random.default_rng(spec.seed)
-    if movements is not None:
-        movements = tuple(movements)
-    for attempt in range(20):
-        moves = movements if movements is not None else unit_motion(
-            world, spec if attempt == 0 else _reseeded(spec, attempt))
-        u = np.array([m.position(0.0) for m in moves], float).reshape(-1, 2)
-        if starts is not None:
-            q = np.asarray(starts, float).reshape(-1, 2)
-            if len(q) != spec.vehicles:
-                raise SightlinkError(f"{spec.vehicles} vehicles need {spec.vehicles} start positions, got {len(q)}")
-            if not check_network(world, q, u, range=spec.range_m).valid:
-                raise SightlinkError("the given start positions do not make a valid state")
-            return Plan(world, ref, moves, q)
-        q = initial_placement(world, u, spec.vehicles, spec.range_m, rng)
-        if q is not None:
-            return Plan(world, ref, moves, q)
-        if movements is not None:
-            break
-    raise SightlinkError(f"no valid start for {spec.vehicles} vehicles and these units on '{world.name}' "
-                         f"with range {spec.range_m} (try more --vehicles, a longer --range or another --seed)")
-
-
-def _reseeded(spec: MissionSpec, attempt: int) -> MissionSpec:
-    from dataclasses import replace
-
-    return replace(spec, seed=spec.seed * 1000 + attempt)
-
-
-def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
-    """Wall-clock rates and periods of the daemons that keep up with simulated time.
-
-    On a radio (`radio`) every member shares one channel: the rates are capped at what it
-    carries for a small fleet (states and beacons at 2 Hz, a round a second, positions
-    trusted for 3 s), so a sped-up radio mission reacts more slowly in simulated time rather
-    than saturating the channel and seeing units flicker out of sight.
-    """
-    rates = {
-        "state_rate_hz": float(min(10.0, 2.0 * speedup)),
-        "beacon_rate_hz": float(min(10.0, 2.0 * speedup)),
-        # what a rover sees is worked out often (geometry is cheap) and a change starts a round
-        # soon: together they keep a rover's published validity within 2 s of the truth
-        "sensing_period_s": float(max(0.1, 0.25 / speedup)),
-        "validity_period_s": float(max(0.25, 1.0 / speedup)),
-        "validity_min_gap_s": float(max(0.1, 0.25 / speedup)),
-        "max_age_s": float(max(1.0, 3.0 / speedup)),
-    }
-    if radio:
-        rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0),
-                     beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0),
-                     validity_period_s=max(rates["validity_period_s"], 1.0),
-                     validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5),
-                     max_age_s=max(rates["max_age_s"], 3.0))
-    # a unit is left alone after a repair drive (`recovery.hold_off_s`) for 5 simulated seconds,
-    # and at least the few rounds that see the winner's new position
-    rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
-    return rates
-
-
-# --------------------------------------------------------------------------- what is watched
-@dataclass
-class Records:
-    """Everything the mission saw, stamped with simulated seconds (negative: before the start)."""
-
-    states: list[tuple[float, object]] = field(default_factory=list)       # (t, VehicleState)
-    beacons: list[tuple[float, object]] = field(default_factory=list)      # (t, UnitBeacon)
-    reports: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, ValidityReport)
-    auction: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, AuctionCall/Award)
-    repairs: list[tuple[float, int, dict]] = field(default_factory=list)   # (t, rover, decision)
-    progress: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, OrderProgress)
-    decisions: list[tuple[float, dict]] = field(default_factory=list)      # (t, ground-station decision)
-    clocks: dict[int, list[tuple[float, float]]] = field(default_factory=dict)  # unit -> (monotonic, NMEA s)
-    messages: dict[str, list[int]] = field(default_factory=dict)           # transport -> [count, bytes]
-    rejected: int = 0
-
-    def shift(self, seconds: float) -> None:
-        """Add `seconds` to every stamp (the clock's origin moved)."""
-        for name in ("states", "beacons", "reports", "auction", "repairs", "progress", "decisions"):
-            rows = getattr(self, name)
-            rows[:] = [(t + seconds, *rest) for t, *rest in rows]
-
-
-class Monitor:
-    """Decodes and records what the fleet publishes (see `Records`)."""
-
-    def __init__(self, master: bytes, roster_vehicles: Sequence[int], clock: Callable[[], float]) -> None:
-        from comms.auth import Verifier, fleet_key, order_key
-        from comms.transport import FleetKeys
-
-        self.keys = FleetKeys(FLEET)
-        self.fleet_key = fleet_key(master)
-        self.gs_key = self.fleet_key  # the service signs with the fleet key (groundstation.serve.member_key)
-        self.verifier = Verifier(self.fleet_key)
-        orders = {v: order_key(master, v) for v in roster_vehicles}
-        self.order_verifier = Verifier(lambda sender: orders.get(sender))
-        self.clock = clock
-        self.records = Records()
-
-    def count(self, transport: str, size: int) -> None:
-        c = self.records.messages.setdefault(transport, [0, 0])
-        c[0] += 1
-        c[1] += size
-
-    def on_sample(self, key: str, data: bytes) -> None:
-        """One publication on the fleet's keys (never raises)."""
-        try:
-            self._on_sample(key, bytes(data))
-        except Exception:  # noqa: BLE001 - a bad frame must not end the mission's watch
-            log.debug("sample on %s not understood", key, exc_info=True)
-            self.records.rejected += 1
-
-    def _on_sample(self, key: str, data: bytes) -> None:
-        from comms.codec import Rejection
-        from comms.messages import AuctionAward, AuctionCall, OrderProgress, UnitBeacon, ValidityReport, VehicleState
-        from comms.station import StationError, open_json
-
-        t = self.clock()
-        parts = key.split("/")
-        leaf = parts[-1] if parts else ""
-        rec = self.records
-        if leaf in ("repair", "decisions"):
-            try:
-                value = open_json(self.fleet_key if leaf == "repair" else self.gs_key, data)
-            except StationError:
-                rec.rejected += 1
-                return
-            if leaf == "repair" and isinstance(value, dict):
-                rec.repairs.append((t, _int(parts[-2]), value))
-            elif isinstance(value, dict):
-                rec.decisions.append((t, value))
-            return
-        frame = (self.order_verifier if leaf == "progress" else self.verifier).decode(data)
-        if isinstance(frame, Rejection):
-            rec.rejected += 1
-            return
-        m = frame.message
-        if isinstance(m, VehicleState):
-            rec.states.append((t, m))
-        elif isinstance(m, UnitBeacon):
-            rec.beacons.append((t, m))
-        elif isinstance(m, ValidityReport):
-            rec.reports.append((t, frame.sender, m))
-        elif isinstance(m, (AuctionCall, AuctionAward)):
-            rec.auction.append((t, frame.sender, m))
-        elif isinstance(m, OrderProgress):
-            rec.progress.append((t, frame.sender, m))
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        return -1
-
-
-# --------------------------------------------------------------------------- the report
-@dataclass(frozen=True)
-class MissionReport:
-    world: str
-    seed: int
-    duration_s: float
-    vehicles: int
-    units: int
-    transport: str
-    sensing: str
-    repair: bool
-    range: float | None
-    valid_fraction: float
-    protocol_agreement: float | None
-    disconnections: int
-    detection_delay_s: dict
-    repair_time_s: dict
-    repairs: dict
-    messages: dict
-    daemons: list
-    success: bool
-    # not in --json: for the tests, the plot, the recording
-    wall_s: float = 0.0
-    problems: tuple[str, ...] = ()
-    truth: Truth | None = field(default=None, repr=False)
-    fleet: np.ndarray | None = field(default=None, repr=False)
-    trace: np.ndarray | None = field(default=None, repr=False)  # (T, n + m, 2)
-    records: Records | None = field(default=None, repr=False)
-    vehicle_ids: tuple[int, ...] = ()
-    unit_ids: tuple[int, ...] = ()
-
-    JSON_KEYS = ("world", "seed", "duration_s", "vehicles", "units", "transport", "sensing", "repair", "range",
-                 "valid_fraction", "protocol_agreement", "disconnections", "detection_delay_s", "repair_time_s",
-                 "repairs", "messages", "daemons", "success")
-
-    def to_json(self) -> dict:
-        return {k: getattr(self, k) for k in self.JSON_KEYS}
-
-    def reports(self) -> list[tuple[float, int, bool]]:
-        """(t, rover, valid) of every validity report received."""
-        return [(t, who, bool(r.valid)) for t, who, r in (self.records.reports if self.records else [])]
-
-
-def _fmt(q: dict) -> str:
-    if q["median"] is None:
-        return "none"
-    return f"median {q['median']:.1f} s, p95 {q['p95']:.1f} s"
-
-
-def table(r: MissionReport) -> str:
-    lines = [f"mission on '{r.world}' (seed {r.seed}): {r.vehicles} rovers, {r.units} units, {r.duration_s:g} s "
-             f"simulated, transport {r.transport}, sensing {r.sensing}, repair {'on' if r.repair else 'off'}, "
-             f"range {'unlimited' if r.range is None else f'{r.range:g} m'}",
-             f"  network valid (truth)      {100 * r.valid_fraction:.1f} % of the time",
-             "  fleet agrees with truth    " + ("no report received" if r.protocol_agreement is None
-                                               else f"{100 * r.protocol_agreement:.1f} % of the time"),
-             f"  disconnections             {r.disconnections}",
-             f"  detection delay            {_fmt(r.detection_delay_s)}",
-             f"  repair time                {_fmt(r.repair_time_s)}",
-             f"  repairs                    {r.repairs['tried']} tried, {r.repairs['succeeded']} succeeded, "
-             f"{r.repairs['to_ground_station']} to the ground station"]
-    for name, m in r.messages.items():
-        lines.append(f"  messages over {name:<12} {m['count']} ({m['bytes'] / 1024:.1f} KiB)")
-    lines.append("  daemons (CPU s, peak MiB): " + ", ".join(
-        f"{d['name']} {d['cpu_s']:.1f}/{d['max_rss_mb']:.0f}" for d in r.daemons))
-    for p in r.problems:
-        lines.append(f"  problem: {p}")
-    lines.append(f"  wall time {r.wall_s:.1f} s")
-    lines.append("MISSION OK" if r.success else "MISSION FAILED")
-    return "\n".join(lines)
-
 
 # --------------------------------------------------------------------------- running it
 Hook = Callable[["MissionRun"], Awaitable[None] | None]
@@ -567,18 +198,14 @@ class MissionRun:
 
     def station_config(self) -> str:
         """gs.toml of the ground-station service."""
+        from groundstation.serve import config_text
+
         spec = self.spec
-        lines = [f'fleet = "{FLEET}"', f"station_id = {STATION_ID}", f"world = {json.dumps(self.plan.world_ref)}",
-                 "", "[security]", f"key_file = {json.dumps(str(self.tmp / 'fleet.key'))}",
-                 "", "[roster]", f"vehicles = {list(self.vehicle_ids)}", f"units = {list(self.unit_ids)}",
-                 "", "[zenoh]", 'mode = "peer"', f'listen = ["tcp/127.0.0.1:{free_port()}"]',
-                 f'connect = ["tcp/127.0.0.1:{self.hub}"]']
-        if spec.radio:
-            lines += ["", "[xbee]", *(f"{k} = {json.dumps(v)}" for k, v in
-                                      self._xbee(len(self.vehicle_ids) + len(self.unit_ids)).items())]
-        if spec.range_m is not None:
-            lines += ["", "[limits]", f"range_m = {float(spec.range_m)!r}"]
-        return "\n".join(lines) + "\n"
+        return config_text(
+            FLEET, self.plan.world_ref, key_file=str(self.tmp / "fleet.key"), vehicles=list(self.vehicle_ids),
+            units=list(self.unit_ids), station_id=STATION_ID, zenoh={"mode": "peer", **self._zenoh_table()},
+            xbee=self._xbee(len(self.vehicle_ids) + len(self.unit_ids)) if spec.radio else None,
+            limits=None if spec.range_m is None else {"range_m": float(spec.range_m)})
 
     def _nmea(self, movement: Movement) -> tuple[Path, int]:
         """The unit's NMEA file and its number of epochs."""
@@ -627,18 +254,14 @@ class MissionRun:
 
     def unit_config(self, k: int, unit: int, gpsd_port: int) -> str:
         """unit.toml of unit `unit` (the k-th) reading the gpsd on `gpsd_port`."""
+        from unit.config import config_text
+
         spec = self.spec
-        lines = [f"unit_id = {unit}", f'fleet = "{FLEET}"', f"world = {json.dumps(self.plan.world_ref)}",
-                 f"beacon_rate_hz = {self.rates['beacon_rate_hz']!r}", "",
-                 "[security]", f"key_file = {json.dumps(str(self.tmp / 'unit.key'))}", "",
-                 "[gpsd]", f"port = {gpsd_port}", f"fix_timeout_s = {max(1.0, 3.0 / spec.speedup)!r}"]
-        if spec.zenoh:
-            zn = self._zenoh_table()
-            lines += ["", "[zenoh]", f"listen = {json.dumps(zn['listen'])}", f"connect = {json.dumps(zn['connect'])}"]
-        if spec.radio:
-            lines += ["", "[xbee]", *(f"{key} = {json.dumps(v)}" for key, v in
-                                      self._xbee(len(self.vehicle_ids) + k).items())]
-        return "\n".join(lines) + "\n"
+        return config_text(
+            unit, FLEET, self.plan.world_ref, key_file=str(self.tmp / "unit.key"), gpsd_port=gpsd_port,
+            beacon_rate_hz=self.rates["beacon_rate_hz"], fix_timeout_s=max(1.0, 3.0 / spec.speedup),
+            zenoh=self._zenoh_table() if spec.zenoh else None,
+            xbee=self._xbee(len(self.vehicle_ids) + k) if spec.radio else None)
 
     # -------------------------------------------------------------- watching
     async def _gpsd_clock(self, unit: int, port: int, stop: asyncio.Event) -> None:
@@ -930,52 +553,6 @@ def run_mission(spec: MissionSpec, *, movements: Sequence[Movement] | None = Non
         report = run.report(time.monotonic() - t_start)
     return report
 
-
-# --------------------------------------------------------------------------- outputs
-def write_trace(path: str, report: MissionReport) -> None:
-    """CSV t,kind,id,x,y of the true positions at every trace instant."""
-    from sim.mobility import write_trace as write_rows
-
-    ids = [("vehicle", v) for v in report.vehicle_ids] + [("unit", u) for u in report.unit_ids]
-    rows = [(float(t), kind, ident, float(report.trace[k, j, 0]), float(report.trace[k, j, 1]))
-            for k, t in enumerate(report.truth.times) for j, (kind, ident) in enumerate(ids)
-            if np.isfinite(report.trace[k, j]).all()]
-    write_rows(path, rows)
-
-
-def draw(path: str, world: World, report: MissionReport) -> str:
-    """Trajectories, and the validity timeline: truth against the fleet's published verdict."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from groundstation import plot
-
-    fig, ax = plot.figure(world, f"{world.name}: mission (seed {report.seed})")
-    n = len(report.vehicle_ids)
-    for j, v in enumerate(report.vehicle_ids):
-        xy = report.trace[:, j]
-        ax.plot(xy[:, 0], xy[:, 1], lw=2, zorder=5, label=f"rover {v}")
-    for j, u in enumerate(report.unit_ids):
-        xy = report.trace[:, n + j]
-        ax.plot(xy[:, 0], xy[:, 1], lw=0.8, ls=":", c="#555555", zorder=4)
-    plot.points(ax, report.trace[0, :n], "relay", label="rovers at start")
-    if report.unit_ids:
-        plot.points(ax, report.trace[0, n:], "unit", label="units at start")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=8)
-    fig.set_size_inches(fig.get_size_inches()[0], fig.get_size_inches()[1] * 1.25)
-    fig.subplots_adjust(bottom=0.3)
-    timeline = fig.add_axes([0.12, 0.05, 0.78, 0.08])
-    t = report.truth.times
-    timeline.step(t, report.truth.valid.astype(float), where="post", c="#2ca02c", label="truth")
-    timeline.step(t, report.fleet + 0.03, where="post", c="#1f77b4", ls="--", label="fleet")
-    timeline.set_yticks([0, 1], ["invalid", "valid"], fontsize=7)
-    timeline.set_xlabel("simulated time, s", fontsize=7)
-    timeline.legend(fontsize=6, loc="lower right")
-    out = plot.save(fig, path)
-    plt.close(fig)
-    return out
 
 
 def register(sub) -> None:

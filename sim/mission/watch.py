@@ -1,0 +1,111 @@
+"""What a mission watches: every publication of the fleet, decoded, verified and stamped.
+
+`Monitor.on_sample` takes one publication (Zenoh sample or radio frame) and files it in
+`Records` with the mission's simulated time; it never raises (a bad frame is counted in
+`rejected`). O(1) per publication.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from sim.mission.spec import FLEET
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Records:
+    """Everything the mission saw, stamped with simulated seconds (negative: before the start)."""
+
+    states: list[tuple[float, object]] = field(default_factory=list)       # (t, VehicleState)
+    beacons: list[tuple[float, object]] = field(default_factory=list)      # (t, UnitBeacon)
+    reports: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, ValidityReport)
+    auction: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, AuctionCall/Award)
+    repairs: list[tuple[float, int, dict]] = field(default_factory=list)   # (t, rover, decision)
+    progress: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, OrderProgress)
+    decisions: list[tuple[float, dict]] = field(default_factory=list)      # (t, ground-station decision)
+    clocks: dict[int, list[tuple[float, float]]] = field(default_factory=dict)  # unit -> (monotonic, NMEA s)
+    messages: dict[str, list[int]] = field(default_factory=dict)           # transport -> [count, bytes]
+    rejected: int = 0
+
+    def shift(self, seconds: float) -> None:
+        """Add `seconds` to every stamp (the clock's origin moved)."""
+        for name in ("states", "beacons", "reports", "auction", "repairs", "progress", "decisions"):
+            rows = getattr(self, name)
+            rows[:] = [(t + seconds, *rest) for t, *rest in rows]
+
+
+class Monitor:
+    """Decodes and records what the fleet publishes (see `Records`)."""
+
+    def __init__(self, master: bytes, roster_vehicles: Sequence[int], clock: Callable[[], float]) -> None:
+        from comms.auth import Verifier, fleet_key, order_key
+        from comms.transport import FleetKeys
+
+        self.keys = FleetKeys(FLEET)
+        self.fleet_key = fleet_key(master)
+        self.gs_key = self.fleet_key  # the service signs with the fleet key (groundstation.serve.member_key)
+        self.verifier = Verifier(self.fleet_key)
+        orders = {v: order_key(master, v) for v in roster_vehicles}
+        self.order_verifier = Verifier(lambda sender: orders.get(sender))
+        self.clock = clock
+        self.records = Records()
+
+    def count(self, transport: str, size: int) -> None:
+        c = self.records.messages.setdefault(transport, [0, 0])
+        c[0] += 1
+        c[1] += size
+
+    def on_sample(self, key: str, data: bytes) -> None:
+        """One publication on the fleet's keys (never raises)."""
+        try:
+            self._on_sample(key, bytes(data))
+        except Exception:  # noqa: BLE001 - a bad frame must not end the mission's watch
+            log.debug("sample on %s not understood", key, exc_info=True)
+            self.records.rejected += 1
+
+    def _on_sample(self, key: str, data: bytes) -> None:
+        from comms.codec import Rejection
+        from comms.messages import AuctionAward, AuctionCall, OrderProgress, UnitBeacon, ValidityReport, VehicleState
+        from comms.station import StationError, open_json
+
+        t = self.clock()
+        parts = key.split("/")
+        leaf = parts[-1] if parts else ""
+        rec = self.records
+        if leaf in ("repair", "decisions"):
+            try:
+                value = open_json(self.fleet_key if leaf == "repair" else self.gs_key, data)
+            except StationError:
+                rec.rejected += 1
+                return
+            if leaf == "repair" and isinstance(value, dict):
+                rec.repairs.append((t, _int(parts[-2]), value))
+            elif isinstance(value, dict):
+                rec.decisions.append((t, value))
+            return
+        frame = (self.order_verifier if leaf == "progress" else self.verifier).decode(data)
+        if isinstance(frame, Rejection):
+            rec.rejected += 1
+            return
+        m = frame.message
+        if isinstance(m, VehicleState):
+            rec.states.append((t, m))
+        elif isinstance(m, UnitBeacon):
+            rec.beacons.append((t, m))
+        elif isinstance(m, ValidityReport):
+            rec.reports.append((t, frame.sender, m))
+        elif isinstance(m, (AuctionCall, AuctionAward)):
+            rec.auction.append((t, frame.sender, m))
+        elif isinstance(m, OrderProgress):
+            rec.progress.append((t, frame.sender, m))
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        return -1
