@@ -69,6 +69,10 @@ class Limits:
     max_waypoints: int = 64          # longest order sent (the rover's orders.max_waypoints)
     drive_speed_mps: float = 1.0     # to turn an awarded repair's cost into its drive time
     keep_decisions: int = 16         # decisions kept for status
+    # when to place the fleet: "fallback" (the auction hands a unit over, or units stay missing
+    # hold_off_s with no repair awarded), "central" (whenever the newest validity report says
+    # invalid: the whole fleet re-placed from what the service hears), "off" (watch only)
+    policy: str = "fallback"
 
 
 @dataclass(frozen=True)
@@ -86,14 +90,16 @@ class ServeConfig:
     source: str = "<memory>"
 
 
+POLICIES = ("fallback", "central", "off")
+
 _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "": {"fleet": (str,), "station_id": (int,), "world": (str,)},
     "security": {"key_file": (str,), "window_s": (int, float)},
     "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
     "xbee": {},  # checked by XBeeConfig
     "roster": {"vehicles": (list,), "units": (list,)},
-    "limits": {name: ((int, float) if name != "max_waypoints" and name != "keep_decisions" else (int,))
-               for name in Limits.__dataclass_fields__},
+    "limits": {name: ((str,) if name == "policy" else (int,) if name in ("max_waypoints", "keep_decisions")
+                      else (int, float)) for name in Limits.__dataclass_fields__},
 }
 
 
@@ -204,7 +210,11 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
         raise fail("zenoh", "no transport: give a [zenoh] table, an [xbee] table, or both")
 
     lim = dict(data.get("limits", {}))
+    if lim.get("policy", "fallback") not in POLICIES:
+        raise fail("limits.policy", f"must be one of {', '.join(POLICIES)}, got {lim['policy']!r}")
     for name, value in lim.items():
+        if name == "policy":
+            continue
         if not math.isfinite(value) or value < 0:
             raise fail(f"limits.{name}", f"must be a finite number >= 0, got {value}")
     for name in ("order_expiry_s", "reply_timeout_s", "max_waypoints", "drive_speed_mps", "keep_decisions",
@@ -271,6 +281,7 @@ class GroundStation:
         self.drops: Counter[str] = Counter()
         self.started = clock()
         self._last_placement = -math.inf
+        self._busy_until = -math.inf
         self._asked: set[tuple[int, int]] = set()
         self._wake = asyncio.Event()
         self._pending: list[dict] = []
@@ -406,6 +417,11 @@ class GroundStation:
         """The event to act on now, if any, and else when to look again (None: on news)."""
         now = self.clock()
         lim = self.config.limits
+        if lim.policy == "off":
+            self._pending.clear()
+            return None, None
+        if lim.policy == "central":
+            return self._due_central(now)
         if self._pending:
             if now - self._last_placement >= lim.min_interval_s:
                 return self._pending.pop(0), None
@@ -420,6 +436,22 @@ class GroundStation:
             return None, when
         return {"kind": "hold_off", "units": sorted(stale),
                 "missing_s": {str(u): round(now - self.missing_since[u], 3) for u in sorted(stale)}}, None
+
+    def _due_central(self, now: float) -> tuple[dict | None, float | None]:
+        """Central policy: the fleet is re-placed whenever the newest report says invalid, once
+        the last placement's drives had time to end and min_interval_s has passed."""
+        from comms.auction import disconnection
+
+        if not self.reports:
+            return None, None
+        initiator, (report, _) = max(self.reports.items(), key=lambda kv: kv[1][1])
+        if report.valid:
+            return None, None
+        when = max(self._last_placement + self.config.limits.min_interval_s, self._busy_until)
+        if when > now:
+            return None, when
+        units, _ = disconnection(report, self.roster)
+        return {"kind": "invalid", "initiator": initiator, "round_id": report.round_id, "units": sorted(units)}, None
 
     async def decide(self, event: dict) -> dict:
         """Placement and orders for `event`; the published decision."""
@@ -479,6 +511,7 @@ class GroundStation:
         # the fleet now drives to the placement: leave the units alone until it can be there
         drive = max((o.cost for o in plan.orders), default=0.0) / lim.drive_speed_mps
         until = self.clock() + drive + lim.hold_off_s
+        self._busy_until = until
         for unit in set(self.missing_since) | set(event.get("units", [])) | {event.get("unit")} - {None}:
             self.repairing_until[unit] = max(self.repairing_until.get(unit, -math.inf), until)
             self.missing_since.pop(unit, None)  # a report after the drive starts the hold-off again

@@ -210,7 +210,7 @@ def test_radio_only_rover_configuration_is_accepted(tmp_path):
     from rover.config import load_config as load_rover
 
     plan = plan_mission(MissionSpec(vehicles=2, units=2, duration_s=30.0))
-    radio_only = MissionRun(MissionSpec(vehicles=2, units=2, transport="xbee", repair=False), plan,
+    radio_only = MissionRun(MissionSpec(vehicles=2, units=2, transport="xbee", policy="none"), plan,
                             tmp_path, lambda m: None)
     radio_only.modules = [{"port": f"/dev/null{i}"} for i in range(5)]
     (tmp_path / "r2.toml").write_text(radio_only.rover_config(1, 2, "tcp:127.0.0.1:5760"))
@@ -303,9 +303,9 @@ def test_every_rover_follows_the_truth_within_2_s(tmp_path):
              else still(FIRST_UNIT + k, s, duration) for k, s in enumerate(STANDING)]
     # recovery off: this is about validity following the truth, and a rover that moves to
     # repair unit 35 may keep unit 36 in sight
-    spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="both", repair=False)
+    spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="both", policy="none")
     report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(10.0)])
-    assert report.success, report.problems
+    assert report.daemons_ok, report.problems
     # the walks did take both units out of every rover's sight, and back
     for unit in (FIRST_UNIT + 2, FIRST_UNIT + 3):
         assert any(unit in lost for lost in report.truth.uncovered), unit
@@ -323,7 +323,7 @@ def repair_mission(transport: str, units, *, hooks=(), duration: float = 100.0, 
 
 
 def assert_repaired(report, leave_at: float):
-    assert report.success, report.problems
+    assert report.daemons_ok, report.problems
     assert report.disconnections >= 1
     t, valid = report.truth.times, report.truth.valid
     broke = t[(t > leave_at) & ~valid]
@@ -354,7 +354,7 @@ def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
              out_for_good(FIRST_UNIT + 1, STANDING[1], 10.0, 1.5, duration),
              still(FIRST_UNIT + 2, STANDING[0], duration)]
     report = repair_mission("zenoh", units, duration=duration)
-    assert report.success, report.problems
+    assert report.daemons_ok, report.problems
     drives: dict[int, list[tuple[float, float]]] = {}
     for t, _, d in report.records.repairs:
         if d.get("kind") == "move" and d.get("drive_s") is not None:
@@ -385,7 +385,7 @@ def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet():
 
     report = repair_mission("zenoh", units, hooks=[kill_auctioneer], duration=duration)
     assert killed, "no auction was ever called"
-    assert report.success, report.problems  # a rover killed on purpose is not a crash
+    assert report.daemons_ok, report.problems  # a rover killed on purpose is not a crash
     after = [(t, who) for t, who, _ in report.records.reports if t > killed["t"] + 5.0 and who != killed["who"]]
     assert after, "the other rovers stopped publishing validity reports"
     later = [(t, who, m) for t, who, m in report.records.auction if t > killed["t"] and who != killed["who"]]
@@ -407,7 +407,7 @@ def test_ardupilot_sitl_variant():
                        ardupilot=os.environ["ARDUPILOT_SITL_BIN"],
                        ardupilot_defaults=os.environ.get("ARDUPILOT_SITL_DEFAULTS"))
     report = run_mission(spec, movements=units, starts=ROVERS[1:3])
-    assert report.success, report.problems
+    assert report.daemons_ok, report.problems
     states = {s.vehicle_id for _, s in report.records.states if s.x is not None}
     assert states == {1, 2}
     assert np.isfinite(report.trace[:, :2]).all()

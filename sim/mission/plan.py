@@ -66,7 +66,9 @@ def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | 
         if not len(cand):
             return None
         points = [cand[0]]
-    while len(points) < n:
+    for _ in range(64 * n):  # a bounded search: a vehicle that sees nothing near it leaves None
+        if len(points) >= n:
+            break
         base = points[int(rng.integers(len(points)))]
         r = 10.0 * np.sqrt(rng.random(64))
         a = rng.uniform(0, 2 * np.pi, 64)
@@ -77,6 +79,8 @@ def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | 
         ok = visible_pairs(world, np.repeat(base[None], len(cand), 0), cand, range=range_m)
         if ok.any():
             points.append(cand[int(np.flatnonzero(ok)[0])])
+    if len(points) < n:
+        return None
     q = np.array(points, float)
     return q if check_network(world, q, units.reshape(-1, 2), range=range_m).valid else None
 

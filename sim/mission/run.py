@@ -32,7 +32,9 @@ Truth: a vehicle is where its simulator says (the rover's published state, which
 the simulator's telemetry, interpolated); a unit is where its motion puts it at the NMEA
 instant its gpsd was playing then. Simulated time is `speedup` × wall time since the fleet was
 up; the daemons keep wall-clock periods, so their rates are set from the speed-up, and on a
-radio capped at what its channel carries (`daemon_rates`). Exit status 0 when every daemon stayed up, 1 otherwise, 2 for bad input.
+radio capped at what its channel carries (`daemon_rates`). Exit status 0 when every daemon
+stayed up (and, with `--require-valid F`, the network was valid at least F of the time), 1
+otherwise, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -58,10 +60,10 @@ import numpy as np
 from planning.errors import SightlinkError
 from sim.mission.draw import draw, write_trace
 from sim.mission.plan import Plan, plan_mission
-from sim.mission.report import MissionReport, table
+from sim.mission.report import MissionReport, network_verdict, table
 from sim.mission.spec import (
-    DEFAULT, FLEET, LEAD_WALL_S, SENSINGS, START_TIMEOUT_S, STATION_ID, TRANSPORTS, MissionSpec, daemon_rates,
-    nmea_rate_hz,
+    DEFAULT, FLEET, LEAD_WALL_S, POLICIES, SENSINGS, START_TIMEOUT_S, STATION_ID, TRANSPORTS, MissionSpec, daemon_rates,
+    nmea_rate_hz, station_limits,
 )
 from sim.mission.truth import (
     agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
@@ -180,7 +182,7 @@ class MissionRun:
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
             "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
-            "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"]},
+            "recovery": {"enabled": spec.policy == "local", "hold_off_s": rates["hold_off_s"]},
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)
@@ -205,7 +207,7 @@ class MissionRun:
             FLEET, self.plan.world_ref, key_file=str(self.tmp / "fleet.key"), vehicles=list(self.vehicle_ids),
             units=list(self.unit_ids), station_id=STATION_ID, zenoh={"mode": "peer", **self._zenoh_table()},
             xbee=self._xbee(len(self.vehicle_ids) + len(self.unit_ids)) if spec.radio else None,
-            limits=None if spec.range_m is None else {"range_m": float(spec.range_m)})
+            limits=station_limits(spec))
 
     def _nmea(self, movement: Movement) -> tuple[Path, int]:
         """The unit's NMEA file and its number of epochs."""
@@ -487,27 +489,61 @@ class MissionRun:
             out[:, n + k] = mv.position(np.maximum(s - self.lead_s, 0.0))
         return out
 
-    def _repairs(self) -> dict[str, int]:
-        """Repairs from the rovers' decisions, or (a radio-only fleet) from the auctions and arrivals."""
-        from comms.messages import AuctionAward, ProgressStatus
+    def _events(self) -> dict[str, int]:
+        """Repair events tried and handed to the ground station, from the rovers' decisions, or (a
+        radio-only fleet, whose decisions do not fit a radio frame) from the auction awards."""
+        from comms.messages import AuctionAward
 
         rec = self.monitor.records
         if rec.repairs or self.spec.zenoh:
-            return repair_counts(d for t, _, d in rec.repairs if t >= 0)
-        awards = [(t, m.auctioneer, m.event, m.kind.name.lower(), m.winner) for t, _, m in rec.auction
-                  if isinstance(m, AuctionAward) and t >= 0]
-        arrivals = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
-        return auction_counts(awards, arrivals)
+            counts = repair_counts(d for t, _, d in rec.repairs if t >= 0)
+        else:
+            awards = [(t, m.auctioneer, m.event, m.kind.name.lower(), m.winner) for t, _, m in rec.auction
+                      if isinstance(m, AuctionAward) and t >= 0]
+            counts = auction_counts(awards, [])
+        return {"tried": counts["tried"], "to_ground_station": counts["to_ground_station"]}
 
-    def report(self, wall_s: float) -> MissionReport:
+    def _drive_rows(self, runs: dict) -> list[tuple[int, int | None, float, float, str]]:
+        """(vehicle, unit, start, end, outcome) of every repair drive (`outcomes.drives_from`); on a
+        radio-only fleet an award's winner's next order run is its drive."""
+        from comms.messages import AuctionAward, AwardKind, ProgressStatus
+        from sim.mission import outcomes
+
+        rec = self.monitor.records
+        if rec.repairs or self.spec.zenoh:
+            return outcomes.drives_from([(t, w, d) for t, w, d in rec.repairs if t >= 0], runs)
+        first: dict[tuple[int, int], tuple[float, int, int]] = {}
+        for t, _, m in sorted(rec.auction, key=lambda r: r[0]):
+            if isinstance(m, AuctionAward) and m.kind == AwardKind.AWARDED and t >= 0:
+                first.setdefault((m.auctioneer, m.event), (t, m.winner, m.unit))
+        arrived = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
+        rows = []
+        for t, winner, unit in sorted(first.values()):
+            run = next(((a, e) for a, e in runs.get(winner, ()) if a >= t - 1.0 and e is not None), None)
+            if run is not None:
+                ok = any(v == winner and abs(x - run[1]) <= 2.0 for x, v in arrived)
+                rows.append((winner, unit, run[0], run[1], "arrived" if ok else "ended"))
+        return rows
+
+    def report(self, wall_s: float, required_valid: float | None = None) -> MissionReport:
+        from sim.mission import outcomes
+
         spec, rec = self.spec, self.monitor.records
-        n = len(self.vehicle_ids)
+        world, n = self.plan.world, len(self.vehicle_ids)
         times = np.arange(0.0, spec.duration_s + 1e-9, TRACE_STEP_S)
         trace = self.trace(times)
-        truth = truth_timeline(self.plan.world, times, trace[:, :n], trace[:, n:], self.unit_ids, spec.range_m)
+        truth = truth_timeline(world, times, trace[:, :n], trace[:, n:], self.unit_ids, spec.range_m)
         reps = [(t, who, bool(r.valid)) for t, who, r in rec.reports if t >= 0]
         fleet = verdict(times, [(t, w, bool(r.valid)) for t, w, r in rec.reports])  # with those before 0
         events = episodes(times, truth.valid)
+        runs = outcomes.order_runs((t, s.vehicle_id, s.order_id) for t, s in rec.states)
+        drives = outcomes.judge_drives(world, truth, trace[:, :n], trace[:, n:], self.vehicle_ids, self.unit_ids,
+                                       self._drive_rows(runs), spec.range_m)
+        placements = [(t, d) for t, d in rec.decisions if t >= 0]
+        eps = outcomes.disconnection_episodes(world, truth, trace[:, :n], self.vehicle_ids, reps,
+                                              [(t, w, d) for t, w, d in rec.repairs if t >= 0], placements, drives,
+                                              spec.range_m)
+        outages = outcomes.unit_outages(truth, self.unit_ids)
         problems = []
         killed = self.processes.killed
         for name, code in self.returncodes.items():
@@ -516,17 +552,26 @@ class MissionRun:
             if code not in (0, None):
                 problems.append(f"{name} exited with status {code}: {self.processes.log_tail(name)}")
         daemons = [u.to_json() for u in self.processes.usage(("radio", "sim", "rover", "unit", "gs"))]
+        self.say("judging the bound: Algorithm 6 at the units' true positions, once a simulated second")
+        repairs = {**self._events(), "drives": len(drives), "succeeded": sum(d.succeeded for d in drives),
+                   "drive_outcomes": outcomes.drive_outcomes(drives),
+                   "placements": sum(1 for _, d in placements if any(o.get("status") == "accepted"
+                                                                      for o in d.get("orders", [])))}
         return MissionReport(
-            world=self.plan.world.name, seed=spec.seed, duration_s=spec.duration_s, vehicles=n,
-            units=len(self.unit_ids), transport=spec.transport, sensing=spec.sensing, repair=spec.repair,
+            world=world.name, seed=spec.seed, duration_s=spec.duration_s, vehicles=n,
+            units=len(self.unit_ids), transport=spec.transport, sensing=spec.sensing, policy=spec.policy,
             range=spec.range_m, valid_fraction=float(np.mean(truth.valid)),
+            bound=outcomes.bound(world, times, trace[:, n:], n, spec.range_m, seed=spec.seed),
+            network=network_verdict(truth.valid),
             protocol_agreement=agreement(truth.valid, fleet), disconnections=len(events),
+            episodes=[e.to_json() for e in eps],
             detection_delay_s=quantiles(detection_delays(events, reps)),
-            repair_time_s=quantiles(repair_times(events)),
-            repairs=self._repairs(),
+            repair_time_s=quantiles(repair_times(events)), repairs=repairs,
+            unit_outages={"count": len(outages), "ended": sum(1 for *_, e in outages if e is not None)},
             messages={k: {"count": c, "bytes": b} for k, (c, b) in sorted(rec.messages.items())},
-            daemons=daemons, success=not problems, wall_s=wall_s, problems=tuple(problems), truth=truth,
-            fleet=fleet, trace=trace, records=rec, vehicle_ids=self.vehicle_ids, unit_ids=self.unit_ids)
+            daemons=daemons, daemons_ok=not problems, required_valid=required_valid, wall_s=wall_s,
+            problems=tuple(problems), truth=truth, fleet=fleet, trace=trace, records=rec,
+            vehicle_ids=self.vehicle_ids, unit_ids=self.unit_ids, drives=tuple(drives))
 
 
 #: the NMEA feeds' first instant (any fixed date: only differences matter)
@@ -534,8 +579,8 @@ NMEA_START = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 
 
 def run_mission(spec: MissionSpec, *, movements: Sequence[Movement] | None = None, starts: np.ndarray | None = None,
-                hooks: Sequence[Hook] = (), say: Callable[[str], None] = lambda m: None, keep: str | None = None
-                ) -> MissionReport:
+                hooks: Sequence[Hook] = (), say: Callable[[str], None] = lambda m: None, keep: str | None = None,
+                required_valid: float | None = None) -> MissionReport:
     """Run the mission of `spec` (scripted unit `movements` and vehicle `starts` if given)."""
     t_start = time.monotonic()
     if shutil.which("gpsfake") is None and (spec.units or movements):
@@ -550,7 +595,7 @@ def run_mission(spec: MissionSpec, *, movements: Sequence[Movement] | None = Non
         finally:
             if keep:
                 shutil.copytree(tmp, keep, dirs_exist_ok=True)
-        report = run.report(time.monotonic() - t_start)
+        report = run.report(time.monotonic() - t_start, required_valid)
     return report
 
 
@@ -578,7 +623,12 @@ def register(sub) -> None:
     p.add_argument("--loss", type=float, default=DEFAULT["loss"], help="radio loss rate (xbee, both)")
     p.add_argument("--range", type=float, default=DEFAULT["range"], metavar="M",
                    help="line-of-sight range in metres (default 60; 0 = unlimited)")
-    p.add_argument("--no-repair", action="store_true", help="switch the rovers' recovery off")
+    p.add_argument("--policy", choices=POLICIES, default=None,
+                   help="who repairs: none, local (the rovers' auction, the ground station when none can help; "
+                        "default) or central (the ground station re-places the fleet whenever it is invalid)")
+    p.add_argument("--no-repair", action="store_true", help="the same as --policy none")
+    p.add_argument("--require-valid", type=float, default=None, metavar="F",
+                   help="exit status 1 when the network was valid less than this share of the time (0..1)")
     p.add_argument("--ardupilot", metavar="BIN", help="real ArduPilot Rover SITL binary instead of the simulator")
     p.add_argument("--ardupilot-defaults", metavar="PARM",
                    help="its defaults file (default: Tools/autotest/default_params/rover.parm beside BIN)")
@@ -602,17 +652,23 @@ def _run(args: argparse.Namespace) -> int:
             from sim.sitl import default_parameters
 
             defaults = default_parameters(args.ardupilot)
+    if args.no_repair and args.policy not in (None, "none"):
+        raise SightlinkError(f"--no-repair contradicts --policy {args.policy}")
+    policy = "none" if args.no_repair else args.policy or "local"
+    required = args.require_valid
+    if required is not None and not (math.isfinite(required) and 0 <= required <= 1):
+        raise SightlinkError("--require-valid must be a share in [0, 1]")
     spec = MissionSpec(world=args.world, duration_s=args.duration, speedup=args.speedup, seed=args.seed,
                        vehicles=args.vehicles, units=args.units, mobility=args.mobility, transport=args.transport,
                        sensing=args.sensing, loss=args.loss, range_m=None if args.range == 0 else args.range,
-                       repair=not args.no_repair, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
+                       policy=policy, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
     if args.range < 0 or not math.isfinite(args.range):
         raise SightlinkError("--range must be >= 0 (0 = unlimited)")
 
     def say(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
-    report = run_mission(spec, say=say, keep=args.keep)
+    report = run_mission(spec, say=say, keep=args.keep, required_valid=required)
     if args.trace:
         write_trace(args.trace, report)
     if args.plot:
@@ -627,4 +683,4 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(report.to_json()))
     else:
         print(table(report))
-    return 0 if report.success else 1
+    return 0 if report.daemons_ok and report.meets_required else 1

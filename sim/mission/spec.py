@@ -17,6 +17,10 @@ MAX_MARKER_ID = 49
 STATION_ID = 0xFF00
 TRANSPORTS = ("zenoh", "xbee", "both")
 SENSINGS = ("geometry", "camera")
+#: who repairs the network: nobody, the rovers themselves (the auction of Algorithm 5, the
+#: ground station when no rover can help), or the ground station re-placing the whole fleet
+#: (Algorithm 6) whenever the network is invalid
+POLICIES = ("none", "local", "central")
 #: the built-in mission: it finishes in under two minutes on a 2-core machine
 DEFAULT = dict(world="urban", duration=120.0, speedup=4.0, seed=1, vehicles=4, units=4, mobility="nomadic",
                transport="zenoh", sensing="geometry", loss=0.0, range=60.0)
@@ -46,7 +50,7 @@ class MissionSpec:
     sensing: str = DEFAULT["sensing"]
     loss: float = DEFAULT["loss"]
     range_m: float | None = DEFAULT["range"]
-    repair: bool = True
+    policy: str = "local"
     ardupilot: str | None = None
     ardupilot_defaults: str | None = None
 
@@ -59,6 +63,7 @@ class MissionSpec:
         need(1 <= self.vehicles <= 32, "--vehicles must be in 1..32")
         need(0 <= self.units <= 64, "--units must be in 0..64")
         need(self.transport in TRANSPORTS, f"--transport must be one of {', '.join(TRANSPORTS)}")
+        need(self.policy in POLICIES, f"--policy must be one of {', '.join(POLICIES)}")
         need(self.sensing in SENSINGS, f"--sensing must be one of {', '.join(SENSINGS)}")
         need(math.isfinite(self.loss) and 0 <= self.loss < 1, "--loss must be in [0, 1)")
         need(self.loss == 0 or self.transport != "zenoh", "--loss applies to the radio: use --transport xbee or both")
@@ -67,6 +72,11 @@ class MissionSpec:
              f"--sensing camera: marker ids go up to {MAX_MARKER_ID}, so at most {MAX_MARKER_ID - FIRST_UNIT + 1} units")
         need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith(".movements"),
              "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements")
+
+    @property
+    def repair(self) -> bool:
+        """Does anybody repair the network?"""
+        return self.policy != "none"
 
     @property
     def radio(self) -> bool:
@@ -107,3 +117,16 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
     rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
     return rates
 
+
+def station_limits(spec: MissionSpec) -> dict[str, float | str]:
+    """The ground-station service's [limits] for the mission's policy: what the rovers cannot
+    fix falls to it under `local`, it places the whole fleet under `central`, it only watches
+    under `none`. Its periods are wall-clock seconds, so `central`'s are scaled with the
+    speed-up (a placement at most every 10 simulated seconds; drives taken at 2 m/s)."""
+    limits: dict[str, float | str] = {"policy": {"none": "off", "local": "fallback", "central": "central"}[spec.policy]}
+    if spec.range_m is not None:
+        limits["range_m"] = float(spec.range_m)
+    if spec.policy == "central":
+        limits.update(min_interval_s=float(max(1.0, 10.0 / spec.speedup)),
+                      hold_off_s=float(max(0.5, 2.0 / spec.speedup)), drive_speed_mps=float(2.0 * spec.speedup))
+    return limits
