@@ -16,6 +16,7 @@ DESCRIPTION = "sightlink simulators that stand in for the hardware."
 #: subcommand -> (module, one-line help), in the order `--help` lists them
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "mission": ("sim.mission", "the whole fleet as processes: validity and repairs, measured"),
+    "campaign": ("sim.mission.campaign", "many missions in parallel: the policies side by side with the bound"),
     "vehicle": ("sim.vehicle", "run a MAVLink 2 rover simulator"),
     "demo": ("sim.demo", "a simulated relay mission, end to end"),
     "radio": ("sim.radio", "emulate N XBee 3 DigiMesh modules on pseudo-terminals"),

@@ -51,6 +51,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from pathlib import Path
@@ -337,7 +338,10 @@ class MissionRun:
         spec, say = self.spec, self.say
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):  # end cleanly: every process stopped, then exit 130
+        # end cleanly on a signal: every process stopped, then exit 130 (only the main thread can
+        # take signals: a campaign's worker thread leaves them to its process)
+        signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
+        for sig in signals:
             loop.add_signal_handler(sig, self._interrupted.set)
         tasks: list[asyncio.Task] = []
         transport = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{self.hub}",)))
@@ -383,7 +387,7 @@ class MissionRun:
             await self._watch(hooks)
         finally:
             stop.set()
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in signals:
                 loop.remove_signal_handler(sig)
             self.processes.stop(("unit", "gpsfake", "rover", "gs", "sim", "radio"))
             self.returncodes = {name: p.returncode for name, p in self.processes.procs}
