@@ -9,6 +9,9 @@ Each geometric fact the tests rely on is checked first with Algorithm 3 (`check_
 
 from __future__ import annotations
 
+import shutil
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from shapely.geometry import Polygon, box
@@ -27,6 +30,7 @@ NEAR_START = (25.0, 5.0)        # a unit only rover 2 at its start sees
 NEAR_ROVER1 = (25.0, 75.0)      # a unit rover 1 sees
 UNITS = (33, 34)
 T = np.arange(0.0, 20.0 + 1e-9, 0.5)
+needs_gpsfake = pytest.mark.skipif(shutil.which("gpsfake") is None, reason="gpsfake not installed (gpsd-clients)")
 
 
 def seen(q, r) -> list[bool]:
@@ -153,3 +157,92 @@ def test_require_valid_fails_a_mission_below_the_share():
     r = report([1, 0, 1], required=0.9)
     assert not r.meets_required and not r.success and "BELOW" in table(r).splitlines()[-1]
     assert report([1, 0, 1], required=0.5).meets_required
+
+
+# --------------------------------------------------------------------------- the campaign
+def test_campaign_arguments():
+    from planning.errors import SightlinkError
+    from sim.mission.campaign import parse_policies, parse_seeds
+
+    assert parse_seeds("1-4") == [1, 2, 3, 4] and parse_seeds("7") == [7] and parse_seeds("5,2-3,5") == [2, 3, 5]
+    assert parse_policies("none, local,none") == ["none", "local"]
+    for bad in ("3-1", "a-b", "", "1-20000"):
+        with pytest.raises(SightlinkError):
+            parse_seeds(bad)
+    with pytest.raises(SightlinkError):
+        parse_policies("none,teleport")
+
+
+def test_campaign_figures_against_plain_loops():
+    from sim.mission.campaign import MissionSummary, aggregate
+
+    rng = np.random.default_rng(5)
+    rows = []
+    for seed in range(6):
+        for policy in ("none", "local"):
+            k = int(rng.integers(0, 4))
+            rows.append(MissionSummary(seed, policy, float(rng.random()), float(rng.random()),
+                                       tuple(float(x) for x in rng.uniform(1, 60, k)), int(rng.integers(0, 5)), 0,
+                                       int(rng.integers(0, 3)), 0, int(rng.integers(100, 1000)), True))
+    rows = [replace(r, unit_outages_ended=min(r.unit_outages, 2), repairs_succeeded=min(r.drives, 1)) for r in rows]
+    rows.append(MissionSummary(9, "local", error="no valid start"))
+    got = aggregate(rows, ["none", "local"])
+    for policy in ("none", "local"):
+        mine = [r for r in rows if r.policy == policy and r.error is None]
+        f = got[policy]
+        assert f["missions"] == 6 and f["failed_to_run"] == (1 if policy == "local" else 0)
+        assert f["valid_mean"] == pytest.approx(sum(r.valid_fraction for r in mine) / 6)
+        assert f["valid_worst"] == min(r.valid_fraction for r in mine)
+        restore = sorted(x for r in mine for x in r.restore_s)
+        assert f["restore_s"]["median"] == pytest.approx(np.median(restore))
+        outages = sum(r.unit_outages for r in mine)
+        assert f["unit_outage_success"] == (sum(r.unit_outages_ended for r in mine) / outages if outages else None)
+        drives = sum(r.drives for r in mine)
+        assert f["messages_per_repair"] == (sum(r.messages for r in mine) / drives if drives else None)
+
+
+TINY = ["--duration", "6", "--vehicles", "2", "--units", "1", "--speedup", "2"]
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_campaign_runs_two_tiny_missions_in_a_local_pool(capsys):
+    import json
+
+    from sim.cli import main
+
+    code = main(["campaign", "--seeds", "1-2", "--policy", "none", "--workers", "2", "--json", *TINY])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0, out
+    assert sorted(m["seed"] for m in out["missions"]) == [1, 2]
+    assert all(m["error"] is None and m["daemons_ok"] and 0 <= m["valid_fraction"] <= 1 for m in out["missions"])
+    assert out["policies"]["none"]["missions"] == 2
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_campaign_on_a_dask_local_cluster():
+    distributed = pytest.importorskip("distributed")
+    from sim.mission.campaign import run_campaign
+    from sim.mission.spec import MissionSpec
+
+    spec = MissionSpec(duration_s=6.0, vehicles=2, units=1, speedup=2.0, seed=3, policy="none")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1") as cluster:
+        seen = []
+        (m,) = run_campaign([spec], scheduler=cluster.scheduler_address, progress=lambda *a: seen.append(a[:2]))
+    assert seen == [(1, 1)]
+    assert m.error is None and m.daemons_ok and m.seed == 3 and 0 <= m.valid_fraction <= 1
+
+
+def test_the_picture_draws_labels_end_markers_and_drives(tmp_path):
+    from dataclasses import replace as with_
+
+    from sim.mission.draw import draw
+
+    truth, q, r = scenario(ARRIVE, NEAR_ROVER1)
+    drives = outcomes.judge_drives(WALLED, truth, q, r, (1, 2), UNITS, [(2, 33, 4.0, 8.0, "arrived")], RANGE)
+    full = with_(report(truth.valid), truth=truth, trace=np.concatenate([q, r], axis=1),
+                 fleet=truth.valid.astype(float), vehicle_ids=(1, 2), unit_ids=UNITS, drives=tuple(drives))
+    out = draw(str(tmp_path / "m.png"), WALLED, full)
+    assert (tmp_path / "m.png").stat().st_size > 10_000 and out.endswith("m.png")
