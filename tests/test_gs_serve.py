@@ -468,3 +468,45 @@ def test_a_decision_without_fresh_vehicles_or_transport_is_recorded_not_fatal(tm
     # the transport is not open: the decision is kept and counted as not published
     assert station.drops["decision not published"] == 1 and station.decisions == [decision]
     assert station.status()["decisions"] == 1
+
+
+def test_central_policy_places_whenever_the_network_is_invalid_and_off_never(tmp_path):
+    from groundstation.serve import GroundStation, load_config
+
+    keys = FleetKeys(FLEET)
+    for policy in ("central", "off"):
+        (tmp_path / policy).mkdir()
+        cfg, _, key = write_setup(tmp_path / policy, [1, 2], hold_off_s=10.0, min_interval_s=5.0, policy=f'"{policy}"')
+        config = load_config(cfg)
+        assert config.limits.policy == policy
+        now = [0.0]
+        station = GroundStation(config, World.from_geojson(world_json()), ZenohTransport(config.zenoh),
+                                clock=lambda: now[0])
+        signer = {m: Signer(member_key(key), m) for m in ROSTER.members}
+
+        def report(sender: int, missing: list[int]) -> None:
+            msg = ValidityReport(sender, int(now[0]), ROSTER.digest, not missing, ROSTER.bitmap(missing), 1, 1, 1)
+            station._on_report(keys.validity_report(sender), signer[sender].seal(msg))
+
+        report(1, [])
+        assert station.due() == (None, None)
+        now[0] = 0.5
+        report(2, [101])
+        event, _ = station.due()
+        if policy == "off":  # watch only: neither the report nor the auction's hand-over moves anybody
+            station._on_auction(keys.auction_news(1), signer[1].seal(AuctionAward(1, 6, 102, AwardKind.GROUND_STATION)))
+            assert event is None and station.due() == (None, None)
+            continue
+        # at once, with no hold-off: the whole fleet is re-placed
+        assert event == {"kind": "invalid", "initiator": 2, "round_id": 0, "units": [101]}
+        station._last_placement, station._busy_until = 0.0, 8.0  # as decide() leaves them for a 8 s drive
+        assert station.due() == (None, 8.0)
+        now[0] = 8.5
+        assert station.due()[0]["kind"] == "invalid"
+        report(3, [])  # the newest report says valid: nothing to do
+        assert station.due() == (None, None)
+
+    (tmp_path / "bad").mkdir()
+    cfg, _, _ = write_setup(tmp_path / "bad", [1, 2], policy='"anarchy"')
+    with pytest.raises(SightlinkError, match="limits.policy"):
+        load_config(cfg)
