@@ -618,10 +618,31 @@ def _serve(args: argparse.Namespace) -> int:
     return asyncio.run(main(config, world))
 
 
+def _warm(world) -> None:
+    """One tiny placement on `world` (two free points): its modules imported, its kernels compiled."""
+    import numpy as np
+
+    from planning.dispatch import dispatch
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(np.array(world.bounds[:2]), np.array(world.bounds[2:]), (256, 2))
+    points = points[world.contains(points)]
+    if len(points) >= 2:
+        try:
+            dispatch(world, {1: tuple(points[0])}, {2: tuple(points[1])})
+        except SightlinkError:  # a placement that cannot be made still compiled what it used
+            pass
+
+
 async def main(config: ServeConfig, world) -> int:
     from comms.multi_transport import fleet_transport
     from comms.transport import TransportError
     from comms.service import Notifier
+
+    # the placement takes seconds to import and compile: done in the first decision, the import
+    # would block the loop while states queue (every state then looks stale) and the first
+    # placement would come late; one tiny placement now, before the service is ready
+    _warm(world)
 
     notifier = Notifier()
     stop = asyncio.Event()

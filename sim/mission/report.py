@@ -132,7 +132,7 @@ def table(r: MissionReport) -> str:
               f"  restore time               {_fmt(r.repair_time_s)}",
               f"  repairs                    {rep['succeeded']} of {rep['drives']} drives restored their unit's "
               f"sight at no other cost ({rep['tried']} events tried, {rep['to_ground_station']} to the ground "
-              f"station, {rep['placements']} placements by it)",
+              f"station, {rep['placements']} placements by it, their drives among the drives)",
               "  drive outcomes             " + (", ".join(f"{k} {v}" for k, v in rep["drive_outcomes"].items())
                                                or "no drive"),
               f"  unit outages               {r.unit_outages['ended']} of {r.unit_outages['count']} ended "

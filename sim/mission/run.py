@@ -379,6 +379,7 @@ class MissionRun:
                                                          "unit_id", self.unit_ids), "unit beacons", START_TIMEOUT_S)
             # the service last: units missing while their daemons start must not look like strays
             self._start_station()
+            await self._wait_station(transport, keys)
             t0 = self._walking_starts()
             await asyncio.sleep(max(0.0, t0 - time.monotonic()))
             self._start_clock(t0)
@@ -393,6 +394,26 @@ class MissionRun:
             self.returncodes = {name: p.returncode for name, p in self.processes.procs}
             await asyncio.gather(*tasks, return_exceptions=True)
             await transport.close()
+
+    async def _wait_station(self, transport, keys) -> None:
+        """Until the ground-station service answers a status request: the mission's clock starts
+        with every member up, the service included."""
+        from comms.station import StationError, ask_status
+
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            self._check_interrupt()
+            try:
+                await ask_status(transport, keys, STATION_ID, self.monitor.gs_key, timeout=1.0)
+                return
+            except StationError:
+                pass
+            if "gs" in self.processes.died():
+                raise SightlinkError(f"gs exited early: {self.processes.log_tail('gs')}")
+            if time.monotonic() > deadline:
+                raise SightlinkError(f"the ground-station service did not answer within {START_TIMEOUT_S:.0f} s")
+            self.processes.sample()
+            await asyncio.sleep(0.2)
 
     def _walking_starts(self) -> float:
         """When the units start to walk (monotonic): their gpsd clocks reach lead_s; now at the earliest."""
@@ -508,26 +529,40 @@ class MissionRun:
         return {"tried": counts["tried"], "to_ground_station": counts["to_ground_station"]}
 
     def _drive_rows(self, runs: dict) -> list[tuple[int, int | None, float, float, str]]:
-        """(vehicle, unit, start, end, outcome) of every repair drive (`outcomes.drives_from`); on a
-        radio-only fleet an award's winner's next order run is its drive."""
+        """(vehicle, unit, start, end, outcome) of every repair drive: the rovers' moves
+        (`outcomes.drives_from`; on a radio-only fleet an award's winner's next order run) and the
+        drives of the ground station's placements."""
         from comms.messages import AuctionAward, AwardKind, ProgressStatus
         from sim.mission import outcomes
 
         rec = self.monitor.records
+        arrived = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
+
+        def drive_after(vehicle: int, t: float, unit: int | None, rows: list) -> None:
+            """The vehicle's first order run that starts at or after t (its drive for an order sent at t)."""
+            run = next(((a, e) for a, e in runs.get(vehicle, ()) if a >= t - 1.0 and e is not None), None)
+            if run is not None:
+                ok = any(v == vehicle and abs(x - run[1]) <= 2.0 for x, v in arrived)
+                rows.append((vehicle, unit, run[0], run[1], "arrived" if ok else "ended"))
+
+        # the ground station's placements: each ordered vehicle's drive, judged by the event's first unit
+        placed: list = []
+        for t, d in rec.decisions:
+            event_units = (d.get("event") or {}).get("units") or [(d.get("event") or {}).get("unit")]
+            for o in d.get("orders", []):
+                if t >= 0 and o.get("status") == "accepted":
+                    drive_after(int(o["vehicle"]), t - 2.0, event_units[0], placed)
         if rec.repairs or self.spec.zenoh:
-            return outcomes.drives_from([(t, w, d) for t, w, d in rec.repairs if t >= 0], runs)
+            return sorted(outcomes.drives_from([(t, w, d) for t, w, d in rec.repairs if t >= 0], runs) + placed,
+                          key=lambda r: r[3])
         first: dict[tuple[int, int], tuple[float, int, int]] = {}
         for t, _, m in sorted(rec.auction, key=lambda r: r[0]):
             if isinstance(m, AuctionAward) and m.kind == AwardKind.AWARDED and t >= 0:
                 first.setdefault((m.auctioneer, m.event), (t, m.winner, m.unit))
-        arrived = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
-        rows = []
+        rows = placed
         for t, winner, unit in sorted(first.values()):
-            run = next(((a, e) for a, e in runs.get(winner, ()) if a >= t - 1.0 and e is not None), None)
-            if run is not None:
-                ok = any(v == winner and abs(x - run[1]) <= 2.0 for x, v in arrived)
-                rows.append((winner, unit, run[0], run[1], "arrived" if ok else "ended"))
-        return rows
+            drive_after(winner, t, unit, rows)
+        return sorted(rows, key=lambda r: r[3])
 
     def report(self, wall_s: float, required_valid: float | None = None) -> MissionReport:
         from sim.mission import outcomes
