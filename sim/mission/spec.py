@@ -30,9 +30,11 @@ def nmea_rate_hz(speedup: float) -> float:
     """NMEA epochs per simulated second of the units' gpsfake feeds: up to 8 a wall second."""
     return float(min(4.0, max(1.0, 8.0 / speedup)))
 
-#: wall seconds a unit stands at its start before walking (gpsd and the unit daemons come up meanwhile);
-#: the mission's clock starts when they walk
-LEAD_WALL_S = 15.0
+#: wall seconds a unit stands at its start before walking (gpsd, the unit daemons and then the
+#: ground-station service, which compiles its placement first, come up meanwhile); the mission's
+#: clock starts when they walk, or when the service answers if that is later — which shifts the
+#: units' motion against the mission's start, so the lead leaves room for a loaded machine
+LEAD_WALL_S = 25.0
 #: wall seconds to wait for the fleet to come up
 START_TIMEOUT_S = 90.0
 
