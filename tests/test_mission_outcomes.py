@@ -246,3 +246,20 @@ def test_the_picture_draws_labels_end_markers_and_drives(tmp_path):
                  fleet=truth.valid.astype(float), vehicle_ids=(1, 2), unit_ids=UNITS, drives=tuple(drives))
     out = draw(str(tmp_path / "m.png"), WALLED, full)
     assert (tmp_path / "m.png").stat().st_size > 10_000 and out.endswith("m.png")
+
+
+def test_new_flags_bad_input_is_one_line_and_exit_2(capsys):
+    from sim.cli import main
+
+    for argv in (["mission", "--require-valid", "1.5"], ["mission", "--require-valid", "nan"],
+                 ["mission", "--no-repair", "--policy", "central"], ["mission", "--policy", "anarchy"],
+                 ["campaign", "--seeds", "x-y"], ["campaign", "--workers", "0"], ["campaign", "--policy", "none,x"],
+                 ["campaign", "--world", "/nonexistent.geojson"]):
+        try:
+            code = main(argv)
+        except SystemExit as exc:  # argparse's own refusals (a choice not offered) exit 2 as well
+            code = exc.code
+        assert code == 2, argv
+        err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("usage:")
+               and not line.startswith(" ")]
+        assert len(err) == 1 and "error" in err[0], (argv, err)
