@@ -390,7 +390,8 @@ class MissionRun:
             stop.set()
             for sig in signals:
                 loop.remove_signal_handler(sig)
-            self.processes.stop(("unit", "gpsfake", "rover", "gs", "sim", "radio"))
+            # the service first: members going away one by one must not set off its decisions
+            self.processes.stop(("gs", "unit", "gpsfake", "rover", "sim", "radio"))
             self.returncodes = {name: p.returncode for name, p in self.processes.procs}
             await asyncio.gather(*tasks, return_exceptions=True)
             await transport.close()
