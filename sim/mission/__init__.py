@@ -3,8 +3,10 @@
 The rooms: `spec` (what a mission is, the daemons' rates), `plan` (the units' motion and the
 rovers' valid start), `run` (the processes, what is watched, the CLI), `watch` (decoding and
 recording every publication), `truth` (the pure arithmetic of ground truth, verdicts and
-episodes), `report` (the figures and the table), `draw` (the picture and the trace file).
-The names most callers need are re-exported here.
+episodes), `outcomes` (the mission judged: disconnection episodes, repairs that restored sight,
+the bound), `report` (the figures, the two verdicts and the table), `draw` (the picture and the
+trace file), `campaign` (many missions in parallel, the policies side by side). The names most
+callers need are re-exported here.
 """
 
 from sim.mission.draw import draw, write_trace
