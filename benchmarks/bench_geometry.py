@@ -7,8 +7,12 @@ process on the same segments; times are medians over repeats.
   the cluttered and urban worlds (target ≤ 0.15 s and ≤ 0.5 s per million segments), against
   the strongest simple alternative: one vectorised shapely call, ``covers(free_space, lines)``
   on the prepared free-space polygon (GEOS's indexed form), on a sample of the same segments.
-- The compiled kernel cold (no on-disk cache: compiling) and warm (a new process loading the
-  cache), each in a fresh process.
+- A fresh install (``--fresh``, and first by default): a new process with numba's cache in an
+  empty directory and no warm step calls `visible` (1,000 × 1,000) and `visible_pairs`
+  (200,000 segments) on `cluttered` six times each — the first call answers in numpy while
+  the kernel compiles behind it, the second call on should be the compiled kernel's
+  (targets: `visible` ≥ 25×, `visible_pairs` ≥ 8× vectorised shapely in the same process);
+  then a second process on the same cache, which must load the kernels, not compile them.
 - Exact visibility polygons on the cluttered world (target ≤ 5 ms each), against ray casting
   with 720 rays intersected with the outlines in shapely (an approximation, and slower).
 """
@@ -57,13 +61,70 @@ def shapely_covers_per_million(world, a, b, repeat=3) -> float:
     return median_of(lambda: shapely.covers(free, lines), repeat) / len(a) * 1e6
 
 
-def _jit_start(cache_dir: str) -> float:
-    """Seconds for a fresh process to import the kernel and run it once (compile or load)."""
-    code = ("import time; t = time.perf_counter(); from planning import losgrid; losgrid.warm(); "
-            "print(time.perf_counter() - t)")
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
-    return float(out.stdout.strip().splitlines()[-1])
+def _fresh_child(quick: bool) -> None:
+    """In a fresh process: the six calls of each kind, the shapely reference, as JSON."""
+    import json
+    import time
+
+    from planning import visibility
+
+    w = load_world("cluttered")
+    n, m = (300, 50_000) if quick else (1000, 200_000)
+    p, q = _free_points(w, n, 2), _free_points(w, n, 3)
+    a, b = _free_points(w, m, 5), _free_points(w, m, 6)
+    m = min(len(a), len(b))
+    a, b = a[:m], b[:m]
+    out = {}
+    for kind, call, segments in (("visible", lambda: visible(w, p, q), n * n),
+                                 ("visible_pairs", lambda: visible_pairs(w, a, b), m)):
+        times = []
+        for _ in range(6):
+            t0 = time.perf_counter()
+            call()
+            times.append((time.perf_counter() - t0) / segments * 1e6)
+        out[kind] = times
+    k = min(m, 20_000 if quick else 100_000)
+    out["shapely"] = shapely_covers_per_million(w, a[:k], b[:k], 3)
+    lg = visibility._LOSGRID
+    out["hits"] = out["misses"] = 0
+    if lg is not None:
+        for f in ("_pairs_serial", "_matrix_serial", "_free_and_snap"):
+            st = getattr(lg, f).stats
+            out["hits"] += sum(st.cache_hits.values())
+            out["misses"] += sum(st.cache_misses.values())
+    print(json.dumps(out))
+
+
+def _fresh_run(cache_dir: str, quick: bool) -> dict:
+    import json
+
+    code = f"import sys; sys.path.insert(0, {os.path.dirname(__file__)!r}); import bench_geometry; " \
+           f"bench_geometry._fresh_child({quick})"
+    env = {k: v for k, v in os.environ.items() if k != "SIGHTLINK_JIT"}
+    env["NUMBA_CACHE_DIR"] = cache_dir
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=1800)
+    if out.returncode:
+        raise RuntimeError(out.stderr[-2000:])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def fresh_install(quick: bool = False) -> None:
+    """The figures of a fresh install: no warm step, numba's cache empty (see the docstring)."""
+    import statistics
+
+    with tempfile.TemporaryDirectory() as d:
+        first = _fresh_run(d, quick)
+        second = _fresh_run(d, quick)
+    for label, r in (("fresh cache", first), ("second process", second)):
+        ref = r["shapely"]
+        for kind, target in (("visible", 25), ("visible_pairs", 8)):
+            t = r[kind]
+            rest = statistics.median(t[1:])
+            row(f"{kind}, {label}, call 1, s per million", t[0], "s", ref)
+            row(f"{kind}, {label}, calls 2-6 (median), s per million", rest, "s", ref, f">= {target}x shapely")
+            table_row(f"`{kind}` on `cluttered`, {label}, calls 2–6", f"≥ {target}× vectorised shapely",
+                      f"{rest:.3g} s per million (call 1: {t[0]:.3g})", ref / rest, "vectorised shapely covers")
+        print(f"  {label}: kernels loaded from the cache {r['hits']}, compiled {r['misses']}", flush=True)
 
 
 def main(quick: bool = False) -> None:
@@ -73,14 +134,7 @@ def main(quick: bool = False) -> None:
     except ImportError:
         losgrid = None
     if losgrid is not None and losgrid.available() and os.environ.get("SIGHTLINK_BENCH_COLD") != "0":
-        with tempfile.TemporaryDirectory() as d:
-            cold = _jit_start(d)
-            warm = _jit_start(d)
-        row("compiled kernel start, cold (compile, once)", cold, "s")
-        row("compiled kernel start, warm (load from cache)", warm, "s")
-        table_row("compiled LoS kernel, first use in a process", "no compile of seconds in a CLI",
-                  f"cold {cold:.1f} s (once per install), warm {warm:.2f} s; numpy below "
-                  f"the work where it pays")
+        fresh_install(quick)
     if losgrid is not None and losgrid.available():
         losgrid.warm()
 
@@ -127,4 +181,8 @@ def main(quick: bool = False) -> None:
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv)
+    if "--fresh" in sys.argv:
+        print(f"  ratios: reference time / our time, medians; {load()}")
+        fresh_install(quick="--quick" in sys.argv)
+    else:
+        main(quick="--quick" in sys.argv)

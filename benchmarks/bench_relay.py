@@ -121,11 +121,11 @@ def _chain_percentiles(cmap, units, ks) -> dict:
         return float(w.mean()), float(np.percentile(w, 95)), float(np.percentile(c, 95))
     out = {"numpy": measure()}
     try:
-        from planning import losgrid
+        from planning import linkgraph, losgrid
     except ImportError:
         return out
     if losgrid.available():
-        losgrid.warm()
+        linkgraph.warm()
         out["compiled"] = measure()
     return out
 
@@ -150,10 +150,10 @@ def _build_child(spec: str) -> None:
     """Build one map in this (fresh) process and print its figures as JSON."""
     args = json.loads(spec)
     try:
-        from planning import losgrid
+        from planning import linkgraph, losgrid
 
         if losgrid.available():
-            losgrid.warm()
+            linkgraph.warm()
     except ImportError:
         pass
     world = city(args["blocks"]) if args["blocks"] else load_world("urban")

@@ -75,8 +75,11 @@ def ready() -> bool:
     return losgrid.ready() and losgrid.ready(_KERNELS, globals())
 
 
-def warm(g: losgrid.EdgeGrid, p: np.ndarray) -> None:
-    """Compile (or load) every kernel here on a tiny case."""
+def warm() -> None:
+    """Compile (or load) the line-of-sight kernels and every kernel here, on a tiny case."""
+    losgrid.warm()
+    g = losgrid.edge_grid(losgrid.unit_square())
+    p = np.array([[0.25, 0.5], [0.75, 0.5]])
     for graph in (los_bits(g, p, 1.0), los_rows(g, p, 1.0, 10.0),
                   los_rows(None, p, 1.0, 10.0, link_costs=lambda a, b: np.hypot(*(a - b).T))):
         out, parent = np.full(len(p), np.inf), np.full(len(p), -1, dtype=np.int32)
@@ -101,7 +104,7 @@ def los_bits(g: losgrid.EdgeGrid, points: np.ndarray, alpha: float, progress=Non
     for i0 in range(0, n, step):
         i1 = min(n, i0 + step)
         with losgrid.PARALLEL:
-            _los_bits_rows(pts, i0, i1, *losgrid._args(g), bits)
+            _los_bits_rows(pts, i0, i1, *losgrid.grid_args(g), bits)
         done += (i1 - i0) * (n - i0) - (i1 - i0) * (i1 - i0 + 1) / 2
         if progress is not None:
             progress(min(1.0, done / total) if total else 1.0)
@@ -156,7 +159,7 @@ def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range
         step = max(1, n // 50)
         for i0 in builtins.range(0, n, step):
             with losgrid.PARALLEL:
-                _los_candidates(sp, i0, min(n, i0 + step), up_ptr, up, *losgrid._args(g), keep)
+                _los_candidates(sp, i0, min(n, i0 + step), up_ptr, up, *losgrid.grid_args(g), keep)
             if progress is not None:
                 progress(min(n, i0 + step) / n)
     else:
@@ -382,3 +385,11 @@ if losgrid.numba is not None:
                             best = s
                             arg = u
             _settle(v, best, arg, out, parent, keep_factor)
+
+
+if __name__ == "__main__":  # python -m planning.linkgraph: fill the cache of every compiled kernel
+    import time
+
+    t0 = time.perf_counter()
+    warm()
+    print(f"compiled kernels ready ({time.perf_counter() - t0:.1f} s)")

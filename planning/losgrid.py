@@ -22,11 +22,18 @@ Method
     so the answer is the world's own.
 
 Compilation
-    numba with ``cache=True``: the first run on a machine compiles (a few seconds, once; the
-    result is cached on disk beside this module), later processes load it in a fraction of a
-    second. :mod:`planning.visibility` calls this module only for large batches, and only
-    when numba imports; the numpy kernel gives the same answers everywhere else
-    (``SIGHTLINK_JIT=0`` forces it, ``=1`` forces this one).
+    numba with ``cache=True``: compiled code is cached on disk (beside this module, or in
+    ``NUMBA_CACHE_DIR``), so a second process on the same install loads it in a fraction of a
+    second instead of compiling (one to a few seconds per kernel). :mod:`planning.visibility`
+    asks :func:`prepare` before a batch, with its estimate of the numpy kernel's time for it:
+    kernels in the cache are loaded on the spot; otherwise one background thread compiles
+    them (the call's own kernels first) while the numpy kernel answers, and a call whose numpy
+    time would exceed what is left of the compile waits for it instead. That thread is the one
+    thread in `planning`: it only compiles (pure code, no I/O but numba's cache files), and it
+    is a daemon thread, so a short command exits without waiting for it (what it finished is
+    cached; the next process goes on from there). ``SIGHTLINK_JIT=0`` forces the numpy kernel,
+    ``=1`` this one (compiling on the calling thread); ``python -m planning.linkgraph`` fills
+    the cache of every kernel at install time.
 
 Complexity
     Per segment O(cells crossed + edges in them); per point O(cells in its row).
@@ -34,8 +41,10 @@ Complexity
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +54,8 @@ try:  # the compiled kernel is optional: without numba the numpy kernel answers
     from numba import njit
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
+
+log = logging.getLogger(__name__)
 
 __all__ = ["EdgeGrid", "available", "edge_grid", "free_and_snap", "pairs_visible", "matrix_visible"]
 
@@ -63,20 +74,24 @@ def available() -> bool:
 
 
 _KERNELS = ("_free_and_snap", "_free_and_snap_par", "_pairs", "_matrix", "_pairs_serial", "_matrix_serial")
+#: the kernel of each call type on the calling thread (points are snapped by `_free_and_snap`
+#: once it is ready, by numpy before); the parallel ones come after
+CALLS = {"pairs": ("_pairs_serial",), "matrix": ("_matrix_serial",), "snap": ("_free_and_snap",)}
+_PARALLEL_OF = {"_free_and_snap": "_free_and_snap_par", "_pairs_serial": "_pairs", "_matrix_serial": "_matrix"}
 
-
-_READY: set = set()
+#: seconds to compile one kernel, and to load the kernels of a call from the on-disk cache
+#: (measured with numba 0.68 on 2 busy cores: 2–2.5 s per serial kernel, 4–7 s per parallel
+#: one; loading 0.1–0.3 s)
+COMPILE_S = 2.5
+LOAD_S = 0.3  # after numba is imported
 
 
 def ready(names=_KERNELS, space=None) -> bool:
     """Whether the kernels are compiled (or loaded) in this process already."""
-    if names in _READY:
-        return True
+    if numba is None:
+        return False
     space = globals() if space is None else space
-    ok = numba is not None and all(space[f].signatures for f in names)
-    if ok:
-        _READY.add(names)
-    return ok
+    return all(space[f].signatures for f in names)
 
 
 def cached(names=_KERNELS, space=None) -> bool:
@@ -93,8 +108,9 @@ def cached(names=_KERNELS, space=None) -> bool:
     return True
 
 
-def warm() -> None:
-    """Compile the kernels into the on-disk cache (run once after installing)."""
+def unit_square():
+    """The per-world arrays (as `planning.visibility` makes them) of a unit square: enough to
+    compile on."""
     from types import SimpleNamespace
 
     sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
@@ -102,17 +118,134 @@ def warm() -> None:
     k.length = np.hypot(k.e[:, 0], k.e[:, 1])
     k.eu = k.e / k.length[:, None]
     k.w_out, k.w_in, k.w_kind = k.eu, -k.eu[[3, 0, 1, 2]], np.ones(4, np.int8)
-    g = edge_grid(k)
-    p = np.array([[0.25, 0.5], [0.75, 0.5]])
-    for n in (1, _PARALLEL_MIN):
-        free_and_snap(g, np.repeat(p, n // 2 + 1, axis=0))  # the serial and the parallel kernels
-        a = np.repeat(p, n // 2 + 1, axis=0)
-        pairs_visible(g, a, a[::-1], np.ones(len(a), bool), np.inf)
-        m = min(len(a), 256 if n > 1 else 1)
-        matrix_visible(g, a[:m], a[:256], np.inf)
-    from planning import linkgraph
+    return k
 
-    linkgraph.warm(g, p)
+
+def _samples() -> dict:
+    """Arguments of the types every real call passes, per kernel (to compile by signature)."""
+    g = grid_args(edge_grid(unit_square()))
+    p = np.array([[0.25, 0.5], [0.75, 0.5]])
+    snap = (p, *g, np.empty(2, np.int8), np.empty_like(p))
+    pairs = (p, p[::-1].copy(), np.ones(2, np.bool_), np.inf, *g, np.zeros(2, np.bool_))
+    matrix = (p, p, np.inf, *g, np.zeros((2, 2), np.bool_))
+    return {"_free_and_snap": snap, "_free_and_snap_par": snap, "_pairs_serial": pairs, "_pairs": pairs,
+            "_matrix_serial": matrix, "_matrix": matrix}
+
+
+def compile_kernels(names, samples: dict, space=None) -> None:
+    """Compile (or load from the on-disk cache) the named kernels for the argument types of
+    `samples`, without running them."""
+    space = globals() if space is None else space
+    for f in names:
+        fn = space[f]
+        if not fn.signatures:
+            fn.compile(tuple(numba.typeof(x) for x in samples[f]))
+
+
+class _Background:
+    """The one compile thread of the process and what it has done (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.done = threading.Condition(self.lock)
+        self.thread: threading.Thread | None = None
+        self.failed: BaseException | None = None
+        self.todo: tuple[str, ...] = ()
+        self.current_since = 0.0  # when the kernel being compiled now was begun
+
+    def running(self) -> bool:
+        return self.thread is not None and self.thread.is_alive()
+
+    def start(self, first) -> None:
+        with self.lock:
+            if self.thread is not None:
+                return
+            order = list(first) + ["_free_and_snap", "_pairs_serial", "_matrix_serial"]
+            order += [_PARALLEL_OF[f] for f in order if f in _PARALLEL_OF]
+            self.todo = tuple(dict.fromkeys(order))
+            self.current_since = time.monotonic()
+            self.thread = threading.Thread(target=self._run, name="sightlink-los-compile", daemon=True)
+            self.thread.start()
+
+    def _run(self) -> None:
+        try:
+            samples = _samples()
+            for f in self.todo:
+                self.current_since = time.monotonic()
+                compile_kernels((f,), samples)
+                with self.lock:
+                    self.done.notify_all()
+        except BaseException as exc:  # noqa: BLE001 - the numpy kernel answers from now on
+            log.warning("compiling the line-of-sight kernel failed (%s); numpy answers", exc)
+            self.failed = exc
+        finally:
+            with self.lock:
+                self.done.notify_all()
+
+    def remaining(self, names) -> float:
+        """Seconds of compiling left before `names` are ready, at COMPILE_S per kernel."""
+        todo = [f for f in self.todo if not globals()[f].signatures]
+        needed = [f for f in names if f in todo]
+        if not needed:
+            return 0.0
+        count = max(todo.index(f) for f in needed) + 1
+        return max(0.0, count * COMPILE_S - (time.monotonic() - self.current_since))
+
+    def wait(self, names) -> bool:
+        with self.lock:
+            while not ready(names) and self.failed is None and self.running():
+                self.done.wait(0.5)
+        return ready(names)
+
+
+_BACKGROUND = _Background()
+
+
+def prepare(call: str, numpy_seconds: float) -> bool:
+    """Whether the compiled kernel answers this call (type `call` of CALLS), whose numpy kernel
+    would take about `numpy_seconds`.
+
+    Ready kernels answer at once. Kernels in the on-disk cache are loaded when that costs less
+    than the numpy answer. Otherwise the background thread compiles them; the call waits for
+    it when what is left of the compile is shorter than the numpy answer, and takes numpy
+    otherwise.
+    """
+    names = CALLS[call]
+    if numba is None or _BACKGROUND.failed is not None:
+        return False
+    if ready(names):
+        return True
+    if cached(names) and numpy_seconds >= LOAD_S and not _BACKGROUND.running():
+        compile_kernels(names, _samples())
+        _BACKGROUND.start(names)  # and the rest, from the cache or compiled, behind the call
+        return True
+    _BACKGROUND.start(names)
+    if _BACKGROUND.remaining(names) < numpy_seconds:
+        return _BACKGROUND.wait(names)
+    return False
+
+
+def warm() -> None:
+    """Compile the kernels into the on-disk cache (run once after installing)."""
+    compile_kernels(_KERNELS, _samples())
+
+
+def compile_behind(call: str) -> None:
+    """Begin compiling (or loading) the kernels in the background, those of `call` first."""
+    if numba is not None:
+        _BACKGROUND.start(CALLS[call])
+
+
+def compiling() -> bool:
+    """Whether the background thread is compiling (a numpy answer may switch to the compiled
+    kernel between its blocks once `ready`)."""
+    return _BACKGROUND.running()
+
+
+def _parallel(name: str, n: int) -> bool:
+    """Whether a batch of n takes the parallel kernel: large, and that kernel ready (or nothing
+    compiling behind the call, so it may compile here)."""
+    return n >= _PARALLEL_MIN and (bool(globals()[name].signatures) or not _BACKGROUND.running())
 
 
 @dataclass(frozen=True)
@@ -182,7 +315,8 @@ def edge_grid(k) -> EdgeGrid:
 PARALLEL = threading.Lock()
 
 
-def _args(g: EdgeGrid) -> tuple:
+def grid_args(g: EdgeGrid) -> tuple:
+    """The grid's arrays and numbers in the order every kernel takes them."""
     return (g.edges, g.x0, g.y0, g.h, g.nx, g.ny, g.cell_start, g.cell_edges, g.tol, g.margin)
 
 
@@ -191,11 +325,11 @@ def free_and_snap(g: EdgeGrid, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     pts = np.ascontiguousarray(pts, dtype=float)
     state = np.empty(len(pts), dtype=np.int8)
     out = np.empty_like(pts)
-    if len(pts) < _PARALLEL_MIN:
-        _free_and_snap(pts, *_args(g), state, out)
+    if not _parallel("_free_and_snap_par", len(pts)):
+        _free_and_snap(pts, *grid_args(g), state, out)
     else:
         with PARALLEL:
-            _free_and_snap_par(pts, *_args(g), state, out)
+            _free_and_snap_par(pts, *grid_args(g), state, out)
     return state, out
 
 
@@ -205,11 +339,11 @@ def pairs_visible(g: EdgeGrid, a: np.ndarray, b: np.ndarray, ok: np.ndarray, ran
     a = np.ascontiguousarray(a, dtype=float)
     b = np.ascontiguousarray(b, dtype=float)
     ok = np.ascontiguousarray(ok, dtype=np.bool_)
-    if len(a) < _PARALLEL_MIN:
-        _pairs_serial(a, b, ok, float(range), *_args(g), out)
+    if not _parallel("_pairs", len(a)):
+        _pairs_serial(a, b, ok, float(range), *grid_args(g), out)
         return out
     with PARALLEL:
-        _pairs(a, b, ok, float(range), *_args(g), out)
+        _pairs(a, b, ok, float(range), *grid_args(g), out)
     return out
 
 
@@ -218,11 +352,11 @@ def matrix_visible(g: EdgeGrid, p: np.ndarray, q: np.ndarray, range: float) -> n
     out = np.zeros((len(p), len(q)), dtype=np.bool_)
     p = np.ascontiguousarray(p, dtype=float)
     q = np.ascontiguousarray(q, dtype=float)
-    if len(p) * len(q) < _PARALLEL_MIN:
-        _matrix_serial(p, q, float(range), *_args(g), out)
+    if not _parallel("_matrix", len(p) * len(q)):
+        _matrix_serial(p, q, float(range), *grid_args(g), out)
         return out
     with PARALLEL:
-        _matrix(p, q, float(range), *_args(g), out)
+        _matrix(p, q, float(range), *grid_args(g), out)
     return out
 
 
@@ -485,7 +619,7 @@ if numba is not None:
         _matrix_rows(0, len(p), p, q, rng, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin, out)
 
 
-if __name__ == "__main__":  # python -m planning.losgrid: fill the cache
+if __name__ == "__main__":  # python -m planning.losgrid: fill the cache of this module's kernels
     import time
 
     t0 = time.perf_counter()

@@ -529,6 +529,11 @@ def _build_plan(world: World, model: LinkModel, n: int, M: int, given: bool) -> 
     return _BuildPlan("dense" if n * n * 8 <= DENSE_BYTES else "stream", n, M)
 
 
+#: numpy seconds of a grid's line of sight past which compiling the link graph's kernels
+#: (about 20 s, once per install) pays even in one build
+_LINK_GRAPH_COMPILE_S = 30.0
+
+
 def _link_graph_ready(world: World, n: int) -> bool:
     """Whether the compiled link graph serves a grid of n nodes (as the LoS kernel would for
     its n(n−1)/2 pairs; small grids keep the plain matrix)."""
@@ -536,10 +541,10 @@ def _link_graph_ready(world: World, n: int) -> bool:
 
     from planning import visibility
 
-    pairs = n * (n - 1) // 2
-    if visibility._jit_grid(world, visibility._kernel(world), pairs) is None:
+    seconds = visibility.numpy_seconds("matrix", n, n, len(world.edges))
+    if visibility._jit_grid(world, visibility._kernel(world), "matrix", seconds) is None:
         return False
-    if os.environ.get("SIGHTLINK_JIT") == "1" or pairs * len(world.edges) >= visibility.JIT_COLD_WORK:
+    if os.environ.get("SIGHTLINK_JIT") == "1" or seconds >= _LINK_GRAPH_COMPILE_S:
         return True
     from planning import linkgraph
 
@@ -549,8 +554,8 @@ def _link_graph_ready(world: World, n: int) -> bool:
 def _link_graph(world: World, model: LinkModel, points: np.ndarray, kind: str, progress):
     from planning import linkgraph, visibility
 
-    g = visibility._jit_grid(world, visibility._kernel(world), 1 << 62)
-    _, snapped = visibility._free_and_snap(world, g, points)
+    g = visibility._jit_grid(world, visibility._kernel(world), "matrix", np.inf)
+    _, snapped = visibility._free_and_snap(world, visibility._kernel(world), g, points)
     if kind == "bits":
         return linkgraph.los_bits(g, snapped, model.alpha, progress)
     if model.kind == "los":

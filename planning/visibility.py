@@ -53,7 +53,9 @@ Complexity
 from __future__ import annotations
 
 import builtins
+import logging
 import os
+import threading
 import weakref
 from dataclasses import dataclass
 
@@ -70,6 +72,8 @@ __all__ = [
     "visible",
     "visible_pairs",
 ]
+
+log = logging.getLogger(__name__)
 
 _ANG_EPS = 1e-12
 #: float64 elements per temporary array in one chunk of rays
@@ -116,59 +120,123 @@ def _kernel(world: World) -> _Kernel:
     return k
 
 
-#: the compiled kernel answers a call once its numpy cost (segments × edges) passes the cost
-#: of getting it ready: loading numba and the compiled code from the on-disk cache (about
-#: 0.3 s), or compiling it when no cache exists yet (seconds, once per installation)
-JIT_MIN_SEGMENTS = 2048
-JIT_WARM_WORK = 5e7
-JIT_COLD_WORK = 1e9
+#: the numpy kernel's time per call type, fitted on `cluttered` (270 edges) and `urban` (57)
+#: on 2 cores: `visible_pairs` ≈ 7.4e-8 s per segment·edge (20 s per million segments on
+#: `cluttered`); `visible` ≈ 2.4e-7 s·min(N, M)·E^1.5 for the fans plus 5e-8 s·N·M for the
+#: answers (1.1 s for 1,000 × 1,000 on `cluttered`, 0.15 s on `urban`)
+NUMPY_PAIR_S = 7.4e-8
+NUMPY_FAN_S = 2.4e-7
+NUMPY_ANSWER_S = 5e-8
+#: numpy time below which a call never loads numba: a command that needs a few tests starts
+#: as fast as before, and no compile is begun for it
+JIT_MIN_SECONDS = 0.05
+#: seconds to import numba and load a first kernel from its on-disk cache (0.5 s idle on 2
+#: cores, 1–2 s busy): a call cheaper than that in numpy loads the compiled kernel behind it
+IMPORT_S = 0.5
+
+
+def numpy_seconds(call: str, n: int, m: int, edges: int) -> float:
+    """Estimated seconds of the numpy kernel for `visible_pairs` of n segments (``"pairs"``)
+    or `visible` of n × m points (``"matrix"``) in a world of `edges` edges."""
+    if call == "pairs":
+        return NUMPY_PAIR_S * n * edges
+    return NUMPY_FAN_S * min(n, m) * edges ** 1.5 + NUMPY_ANSWER_S * n * m
+
 
 _GRIDS: "weakref.WeakKeyDictionary[World, object]" = weakref.WeakKeyDictionary()
+#: planning.losgrid once imported completely (by a call, or by the thread that loads it
+#: behind a numpy answer), and that thread
+_LOSGRID = None
+_LOADER: threading.Thread | None = None
+_LOADER_LOCK = threading.Lock()
 
 
-def _jit_grid(world: World, k: _Kernel, segments: int):
-    """The compiled kernel's cell index for this call, or None for the numpy kernel.
+def _import_losgrid():
+    global _LOSGRID
+    from planning import losgrid
 
-    ``SIGHTLINK_JIT=0`` always takes numpy, ``=1`` the compiled kernel when numba imports.
+    _LOSGRID = losgrid
+    return losgrid
+
+
+def _load_behind(call: str) -> None:
+    """Import numba and the compiled kernel on a daemon thread, and begin its compile (or its
+    load from the on-disk cache), while this call answers in numpy. The one thread of this
+    module; it runs no line-of-sight test itself."""
+    global _LOADER
+    with _LOADER_LOCK:
+        if _LOADER is not None:
+            return
+
+        def load() -> None:
+            try:
+                lg = _import_losgrid()
+                if lg.available():
+                    lg.compile_behind(call)
+            except Exception:  # noqa: BLE001 - numpy keeps answering
+                log.warning("loading the compiled line-of-sight kernel failed", exc_info=True)
+
+        _LOADER = threading.Thread(target=load, name="sightlink-los-load", daemon=True)
+        _LOADER.start()
+
+
+def _jit_grid(world: World, k: _Kernel, call: str, seconds: float):
+    """The compiled kernel's cell index for a call of type `call` whose numpy answer would take
+    about `seconds`, or None for the numpy kernel.
+
+    Below JIT_MIN_SECONDS numba is not even loaded; below IMPORT_S it is loaded behind the
+    call; above, :func:`planning.losgrid.prepare` decides (load from the cache, compile in
+    the background, or wait for that compile). ``SIGHTLINK_JIT=0`` always takes numpy,
+    ``=1`` the compiled kernel when numba imports.
     """
     choice = os.environ.get("SIGHTLINK_JIT", "")
-    if choice == "0" or segments == 0:
+    if choice == "0" or seconds <= 0:
         return None
-    if choice != "1":
-        import sys
-
-        lg = sys.modules.get("planning.losgrid")
-        if not (lg is not None and lg.ready()):  # once loaded, it answers every call
-            work = segments * len(k.a)
-            if segments < JIT_MIN_SEGMENTS or work < JIT_WARM_WORK:
-                return None
-            if work < JIT_COLD_WORK:
-                from planning import losgrid
-
-                if not losgrid.cached():
-                    return None
+    lg = _LOSGRID
+    if choice == "1":
+        lg = lg or _import_losgrid()
+        if not lg.available():
+            return None
+    elif lg is None or not lg.ready(lg.CALLS[call]):
+        if seconds < JIT_MIN_SECONDS:
+            return None
+        if lg is None and seconds < IMPORT_S:
+            _load_behind(call)
+            return None
+        lg = lg or _import_losgrid()
+        if not lg.prepare(call, seconds):
+            return None
     g = _GRIDS.get(world)
     if g is None:
-        from planning import losgrid
-
-        if not losgrid.available():
-            return None
-        g = losgrid.edge_grid(k)
+        g = lg.edge_grid(k)
         _GRIDS[world] = g
     return g
 
 
-def _free_and_snap(world: World, g, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """world.contains(pts) and the snapped points, from the compiled kernel (the world's own
-    test decides the few points near the outline)."""
-    from planning import losgrid
+def _free_and_snap(world: World, k: _Kernel, g, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """world.contains(pts) and the snapped points: from the compiled kernel when `g` is given
+    and its kernel is ready (the world's own test decides the few points near the outline),
+    else from numpy. Both give the same numbers."""
+    if g is not None:
+        from planning import losgrid
 
-    state, snapped = losgrid.free_and_snap(g, pts)
-    free = state == 1
-    ask = np.flatnonzero(state < 0)
-    if len(ask):
-        free[ask] = world.contains(pts[ask])
-    return free, snapped
+        if losgrid.ready(losgrid.CALLS["snap"]) or not losgrid.compiling():
+            state, snapped = losgrid.free_and_snap(g, pts)
+            free = state == 1
+            ask = np.flatnonzero(state < 0)
+            if len(ask):
+                free[ask] = world.contains(pts[ask])
+            return free, snapped
+    return world.contains(pts), _snap(k, pts)
+
+
+def _switch(world: World, k: _Kernel, call: str):
+    """Between the blocks of a numpy answer: the compiled kernel's grid once a background
+    compile has made it ready, else None."""
+    lg = _LOSGRID
+    if lg is None or os.environ.get("SIGHTLINK_JIT") == "0" or not lg.ready(lg.CALLS[call]):
+        return None
+    return _jit_grid(world, k, call, np.inf)
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -461,24 +529,34 @@ def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | Non
     if a.shape != b.shape:
         raise SightlinkError(f"segment starts and ends differ in number: {len(a)} vs {len(b)}")
     k = _kernel(world)
-    g = _jit_grid(world, k, len(a))
+    g = _jit_grid(world, k, "pairs", numpy_seconds("pairs", len(a), 1, len(k.a)))
+    fa, a = _free_and_snap(world, k, g, a)
+    fb, b = _free_and_snap(world, k, g, b)
+    ok = fa & fb
     if g is not None:
         from planning import losgrid
 
-        fa, a = _free_and_snap(world, g, a)
-        fb, b = _free_and_snap(world, g, b)
-        return losgrid.pairs_visible(g, a, b, fa & fb, np.inf if range is None else range)
-    ok = world.contains(a) & world.contains(b)
-    a, b = _snap(k, a), _snap(k, b)
+        return losgrid.pairs_visible(g, a, b, ok, np.inf if range is None else range)
     w = b - a
     length = np.hypot(w[:, 0], w[:, 1])
     if range is not None:
         ok &= length <= range
     test = ok & (length > k.tol)
-    if test.any():
-        idx = np.flatnonzero(test)
-        t, _ = _ray_events(k, a[idx], w[idx] / length[idx, None])
-        ok[idx] = length[idx] <= t + k.tol
+    idx = np.flatnonzero(test)
+    # in chunks: a compile finished in the background takes over the rest
+    step = max(1, _CHUNK_ELEMENTS // max(len(k.a), 1))
+    for s in builtins.range(0, len(idx), step):
+        g = _switch(world, k, "pairs")
+        if g is not None:
+            from planning import losgrid
+
+            rest = idx[s:]
+            ok[rest] = losgrid.pairs_visible(g, a[rest], b[rest], np.ones(len(rest), bool),
+                                             np.inf if range is None else range)
+            break
+        i = idx[s : s + step]
+        t, _ = _ray_events(k, a[i], w[i] / length[i, None])
+        ok[i] = length[i] <= t + k.tol
     return ok
 
 
@@ -714,32 +792,34 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     if len(q) < len(p):
         return visible(world, q, p, range).T
     k = _kernel(world)
-    g = _jit_grid(world, k, len(p) * len(q))
+    g = _jit_grid(world, k, "matrix", numpy_seconds("matrix", len(p), len(q), len(k.a)))
+    fp, p = _free_and_snap(world, k, g, p)
+    fq, q = _free_and_snap(world, k, g, q)
+    out = np.zeros((len(p), len(q)), dtype=bool)
+    pi, qi = np.flatnonzero(fp), np.flatnonzero(fq)
+    if not (len(pi) and len(qi)):
+        return out
+    every = len(pi) == len(p) and len(qi) == len(q)
+    rng = np.inf if range is None else range
     if g is not None:
         from planning import losgrid
 
-        fp, p = _free_and_snap(world, g, p)
-        fq, q = _free_and_snap(world, g, q)
-        out = np.zeros((len(p), len(q)), dtype=bool)
-        pi, qi = np.flatnonzero(fp), np.flatnonzero(fq)
-        if len(pi) and len(qi):
-            vis = losgrid.matrix_visible(g, p[pi], q[qi], np.inf if range is None else range)
-            if len(pi) == len(p) and len(qi) == len(q):
-                return vis
-            out[np.ix_(pi, qi)] = vis
+        vis = losgrid.matrix_visible(g, p[pi], q[qi], rng)
+        if every:
+            return vis
+        out[np.ix_(pi, qi)] = vis
         return out
-    out = np.zeros((len(p), len(q)), dtype=bool)
-    fp, fq = world.contains(p), world.contains(q)
-    if not fq.any():
-        return out
-    p, q = _snap(k, p), _snap(k, q)
-    qi = np.flatnonzero(fq)
     qs = q[qi]
     every_q = len(qi) == len(q)
-    pi = np.flatnonzero(fp)
     rows_per_step = max(1, _ANSWER_ELEMENTS // len(qi))
     cols_per_step = min(len(qi), _ANSWER_ELEMENTS)
     for s in builtins.range(0, len(pi), _BLOCK):
+        g = _switch(world, k, "matrix")
+        if g is not None:  # a compile finished in the background: it answers the rest
+            from planning import losgrid
+
+            out[np.ix_(pi[s:], qi)] = losgrid.matrix_visible(g, p[pi[s:]], qs, rng)
+            break
         block = pi[s : s + _BLOCK]
         fans = _fans(k, p[block])
         look = _lookup(k, fans)

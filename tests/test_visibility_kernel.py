@@ -127,3 +127,81 @@ def test_large_batches_take_the_compiled_kernel_and_agree(monkeypatch):
     a = visible(world, p, q)
     monkeypatch.setenv("SIGHTLINK_JIT", "0")
     np.testing.assert_array_equal(a, visible(world, p, q))
+
+
+@needs_numba
+@pytest.mark.parametrize("call", ["pairs", "matrix"])
+def test_a_numpy_answer_that_switches_to_the_compiled_kernel_midway_is_the_same(call, monkeypatch):
+    """A background compile that finishes while numpy answers takes over the rest of the call
+    (between the numpy blocks); the answer is the reference's, whichever block it switches at."""
+    from planning import visibility
+
+    world = load_world("cluttered")
+    p, q = _points(world, 7, 300, beyond_tol=call == "pairs"), _points(world, 8, 300, beyond_tol=call == "pairs")
+    rng = np.random.default_rng(3)
+    ia, ib = rng.integers(0, len(p), 60_000), rng.integers(0, len(q), 60_000)
+    want = ref.visible_pairs(world, p[ia], q[ib]) if call == "pairs" else ref.visible(world, p, q)
+    grid = losgrid.edge_grid(visibility._kernel(world))
+    monkeypatch.setenv("SIGHTLINK_JIT", "")
+    for switch_at in (1, 2, 3):
+        calls = []
+
+        def switch(w, k, c, at=switch_at):
+            calls.append(c)
+            return grid if len(calls) > at else None
+
+        monkeypatch.setattr(visibility, "_switch", switch)
+        monkeypatch.setattr(visibility, "_jit_grid", lambda *a: None)  # numpy from the start
+        got = visible_pairs(world, p[ia], q[ib]) if call == "pairs" else visible(world, p, q)
+        assert len(calls) == switch_at + 1  # it did switch, after that many numpy blocks
+        np.testing.assert_array_equal(got, want)
+
+
+@needs_numba
+@pytest.mark.slow
+def test_a_fresh_install_compiles_behind_the_numpy_answer_and_a_second_process_loads_it(tmp_path):
+    """No warm step, numba's cache empty: a large `visible_pairs` answers (in numpy, or the
+    compiled kernel once a compile behind it is done) with the numpy kernel's answer, the
+    kernel becomes ready in the background, and the next process loads it from the cache."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import json, numpy as np
+from planning import visibility, losgrid
+from planning.visibility import visible_pairs
+from planning.world import load_world
+w = load_world("cluttered")
+rng = np.random.default_rng(1)
+x0, y0, x1, y1 = w.bounds
+pts = rng.uniform([x0, y0], [x1, y1], size=(60_000, 2))
+a, b = pts[:30_000], pts[30_000:]
+cached = losgrid.cached(losgrid.CALLS["pairs"])
+got = visible_pairs(w, a, b)
+lg = visibility._LOSGRID
+ok = lg is not None and lg._BACKGROUND.wait(lg.CALLS["pairs"])
+again = visible_pairs(w, a, b)
+st = lg._pairs_serial.stats
+print(json.dumps({"cached_before": cached, "ready": ok, "answer": got.tolist(), "again": again.tolist(),
+                  "hits": sum(st.cache_hits.values()), "misses": sum(st.cache_misses.values())}))
+"""
+    env = {k: v for k, v in os.environ.items() if k != "SIGHTLINK_JIT"}
+    env["NUMBA_CACHE_DIR"] = str(tmp_path)
+    runs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-2000:]
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    world = load_world("cluttered")
+    rng = np.random.default_rng(1)
+    x0, y0, x1, y1 = world.bounds
+    pts = rng.uniform([x0, y0], [x1, y1], size=(60_000, 2))
+    want = ref.visible_pairs(world, pts[:30_000], pts[30_000:]).tolist()
+    first, second = runs
+    assert not first["cached_before"] and first["ready"] and first["misses"] == 1
+    assert first["answer"] == want and first["again"] == want
+    assert second["cached_before"] and second["ready"]
+    assert (second["hits"], second["misses"]) == (1, 0)  # loaded, not compiled
+    assert second["answer"] == want and second["again"] == want
