@@ -134,3 +134,63 @@ def test_cli_words_planning_errors_in_its_flags(capsys):
     assert main(base + ["--iterations", "10", "--method", "weighted", "--front"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--front" in err and "multi" in err
+
+
+def _free_point(world, rng):
+    x0, y0, x1, y1 = world.bounds
+    while True:
+        p = rng.uniform([x0 + 2, y0 + 2], [x1 - 2, y1 - 2])
+        if world.contains(p[None])[0] and world.free_space.exterior.distance(shapely.Point(p)) > 2 \
+                and all(o.distance(shapely.Point(p)) > 2 for o in world.obstacles):
+            return p
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@pytest.mark.slow
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), n_units=st.integers(1, 2), adversary=st.booleans(),
+       vehicle=st.sampled_from(["point", "dubins"]))
+def test_the_front_is_non_dominated_in_its_reported_numbers_on_random_worlds(seed, n_units, adversary, vehicle):
+    """Whatever the world, the returned front has no member that another dominates in the
+    numbers the reports state (length, each unit's visibility cost, exposure), compared
+    exactly, and the default path is one of its members."""
+    from helpers import random_world
+    from planning.motion.multiobjective import Adversary
+
+    world = random_world(seed, n_obstacles=5)
+    rng = np.random.default_rng(seed)
+    start, goal = _free_point(world, rng), _free_point(world, rng)
+    units = np.array([_free_point(world, rng) for _ in range(n_units)])
+    advs = [Adversary(*_free_point(world, rng), 3.0, 20.0)] if adversary else []
+    res = plan_path(world, np.r_[start, 0.0], GoalRegion.point(*goal, 3.0), vehicle=vehicle, turning_radius=2.0,
+                    method="multi", units=units, sight_range=30.0, adversaries=advs, iterations=250,
+                    seed=seed, front=True)
+    if not res.solution.found:
+        assert res.front == ()
+        return
+    vec = [np.array([r.length, *r.per_unit, *(() if r.exposure is None else (r.exposure,))]) for _, r in res.front]
+    assert all(len(v) == 1 + n_units + adversary for v in vec)
+    for i, j in np.ndindex(len(vec), len(vec)):
+        if i != j:
+            assert not ((vec[j] <= vec[i]).all() and (vec[j] < vec[i]).any()), (vec[j], vec[i])
+    assert any(s is res.solution and r == res.report for s, r in res.front)
+
+
+def test_reported_front_drops_a_member_dominated_in_its_reported_numbers():
+    """The case seen: a tree-front member (50.73 m, 0.3416) that another (49.07 m, 0.3376)
+    dominates once both are re-evaluated as reported; equal reports keep the first."""
+    from planning.motion.multiobjective import PathReport, reported_front
+
+    a = ("a", PathReport(True, 49.07, 0.3376, None, (0.3376,)))
+    b = ("b", PathReport(True, 50.73, 0.3416, None, (0.3416,)))
+    c = ("c", PathReport(True, 60.0, 0.1, None, (0.1,)))
+    c2 = ("c2", PathReport(True, 60.0, 0.1, None, (0.1,)))
+    assert [s for s, _ in reported_front([a, b, c, c2])] == ["a", "c"]
+    # two units: better on one, worse on the other is a trade-off, not a domination
+    d = ("d", PathReport(True, 50.0, 0.5, 2.0, (0.2, 0.8)))
+    e = ("e", PathReport(True, 50.0, 0.5, 2.0, (0.8, 0.2)))
+    f = ("f", PathReport(True, 50.0, 0.5, 2.5, (0.8, 0.2)))
+    assert [s for s, _ in reported_front([d, e, f])] == ["d", "e"]

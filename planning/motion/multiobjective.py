@@ -39,7 +39,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from planning.errors import BadParameter, TooLarge
-from planning.motion.objectives import Exposure, Length, Objective, PathLength, Visibility
+from planning.motion.objectives import Exposure, Length, Objective, PathLength, Visibility, pareto_front
 from planning.motion.rrtstar import GoalRegion, RRTStar, Solution
 from planning.motion.statespace import PointSpace, StateSpace, make_space
 from planning.motion.validity import ValidityChecker
@@ -55,6 +55,7 @@ __all__ = [
     "METHODS",
     "make_objective",
     "report_path",
+    "reported_front",
     "plan_path",
     "planned_paths",
     "plan_adversarial",
@@ -234,8 +235,9 @@ class PathPlan:
 
     ``solution`` and ``report`` are the path (for ``multi``: the member of ``front`` closest
     to the front's utopia point, see :meth:`Objective.select`); ``front`` holds every
-    non-dominated path with its report when it was asked for (shortest first), otherwise
-    it is empty; ``planner`` is the grown tree (for pictures and statistics).
+    path that no other dominates in its reported numbers (length, each unit's visibility
+    cost, exposure: :func:`reported_front`) with its report when it was asked for
+    (shortest first), otherwise it is empty; ``planner`` is the grown tree (for pictures and statistics).
     """
 
     solution: Solution
@@ -305,8 +307,32 @@ def plan_path(world: World, start: np.ndarray, goal: GoalRegion, *, vehicle: str
         return report_path(world, space, sol, units, sight_range, adversaries)
 
     best, paths = planned_paths(planner, shortcut=shortcut, resolution=resolution, max_front=max_front)
-    members = tuple((p, report(p)) for p in paths) if front else ()
-    return PathPlan(best, report(best), planner, members)
+    if not paths:
+        return PathPlan(best, report(best), planner, ())
+    members = reported_front([(p, report(p)) for p in paths])
+    chosen = objective.closest_to_utopia(np.array([p.cost for p, _ in members]))
+    return PathPlan(members[chosen][0], members[chosen][1], planner, members if front else ())
+
+
+def reported(r: PathReport) -> np.ndarray:
+    """The objective vector a report states: length, each unit's visibility cost, exposure."""
+    return np.array([r.length, *r.per_unit, *(() if r.exposure is None else (r.exposure,))])
+
+
+def reported_front(members: Sequence[tuple[Solution, PathReport]]) -> tuple[tuple[Solution, PathReport], ...]:
+    """The members that no other dominates in the numbers their reports state, exactly.
+
+    The tree's front is non-dominated in the planner's cost vectors, sampled at the planning
+    resolution; the reports sample finer, so a member can come out dominated there. Of
+    members whose reported numbers are equal the first (shortest) is kept. Order is kept.
+    """
+    vec = np.array([reported(r) for _, r in members])
+    keep = [i for i in np.flatnonzero(pareto_front(vec, eps=0.0))]
+    out: list[int] = []
+    for i in keep:
+        if not any(np.array_equal(vec[i], vec[j]) for j in out):
+            out.append(i)
+    return tuple(members[i] for i in out)
 
 
 def planned_paths(planner: RRTStar, shortcut: bool = True, resolution: float = 0.5,

@@ -244,14 +244,15 @@ class Clearance(Component):
         return self.scale / (self.scale + dmin)
 
 
-def pareto_front(costs: np.ndarray) -> np.ndarray:
+def pareto_front(costs: np.ndarray, eps: float = _EPS) -> np.ndarray:
     """(K,) True for the rows of ``costs`` (K, n) that no other row dominates (eq. 5.2-5.4).
 
-    Row j dominates row i when it is <= in every component and < in at least one; equal
-    rows do not remove each other.
+    Row j dominates row i when it is <= in every component and < in at least one (by more
+    than ``eps``; 0 compares the numbers exactly); equal rows do not remove each other.
     """
-    le = (costs[:, None, :] <= costs[None, :, :] + _EPS).all(axis=2)  # le[j, i]: j <= i everywhere
-    lt = (costs[:, None, :] < costs[None, :, :] - _EPS).any(axis=2)
+    costs = np.asarray(costs, float)
+    le = (costs[:, None, :] <= costs[None, :, :] + eps).all(axis=2)  # le[j, i]: j <= i everywhere
+    lt = (costs[:, None, :] < costs[None, :, :] - eps).any(axis=2)
     dominated = (le & lt).any(axis=0)
     return ~dominated
 
