@@ -22,8 +22,8 @@ import numpy as np
 
 from groundstation.args import count, limit_flags, number, point, positive
 from groundstation.args import world as load_world
-from planning import inputs
-from planning.errors import BadParameter, SightlinkError, TooLarge
+from planning.errors import SightlinkError, TooLarge
+from planning.relaymap import MAX_RELAYS
 
 #: link-model flag (its `args` name) -> the `planning.linkmodel.LinkModel` field it sets
 MODEL_FLAGS = {
@@ -38,8 +38,6 @@ ENUMERATE_LIMIT = 2_000_000
 #: most units of one relay tree (the exact solver's tables double with every unit)
 MAX_TREE_UNITS = 16
 
-#: most relays a command accepts (a chain of more relays than grid nodes cannot exist)
-MAX_RELAYS = 100_000
 
 
 def register(subparsers) -> None:
@@ -160,120 +158,21 @@ class _Progress:
             sys.stderr.flush()
 
 
-def grid_for(world, step: float | None, max_relays: int, *, force: bool = False,
-             max_memory: float = 4 * 2**30, dense_pairs: bool = True):
-    """The grid of cell side `step`, after estimating the memory the work on it needs.
+def _build(args, world, max_relays: int):
+    from planning.relaymap import communication_map
 
-    The node count is estimated from the free share of the world's bounding box before the
-    grid is built; the estimate covers the grid itself, the (M+1) layers of distances and
-    parents, and the dense link-cost matrix where one is held. Raises `TooLarge` (parameter
-    ``max_bytes``) above `max_memory` bytes.
-    """
-    from planning.relaymap import DENSE_BYTES, default_step, make_grid
-
-    step = default_step(world) if step is None else step
-    if not (math.isfinite(step) and step > 0):
-        raise BadParameter("grid_step", step, "a finite number > 0")
-    minx, miny, maxx, maxy = world.bounds
-    extent = max(maxx - minx, maxy - miny)
-    if step > extent:
-        raise BadParameter("grid_step", step, f"at most the world's extent, {extent:g} m")
-    share = world.free_space.area / max((maxx - minx) * (maxy - miny), 1e-300)
-    n = ((maxx - minx) / step + 1) * ((maxy - miny) / step + 1) * share
-    need = _memory(n, max_relays, DENSE_BYTES, dense_pairs)
-    if need > max_memory:
-        raise TooLarge("memory", need, max_memory, "bytes", parameter="max_bytes",
-                       hint=f"about {n:,.0f} grid nodes and {max_relays} relays; use a larger --grid step "
-                            f"or fewer --relays")
-    grid = make_grid(world, step, force=force)
-    need = _memory(grid.n, max_relays, DENSE_BYTES, dense_pairs)
-    if need > max_memory:
-        raise TooLarge("memory", need, max_memory, "bytes", parameter="max_bytes",
-                       hint=f"{grid.n:,} grid nodes and {max_relays} relays; use a larger --grid step "
-                            f"or fewer --relays")
-    return grid
-
-
-def _memory(n: float, max_relays: int, dense_bytes: int, dense_pairs: bool) -> float:
-    """Bytes a communication map on n nodes with M relays holds at its peak."""
-    grid = 32 * n  # points and cells
-    layers = (max_relays + 1) * n * (8 + 4)  # float64 distances, int32 parents
-    # the dense link-cost matrix is held up to dense_bytes; beyond, rows stream in blocks
-    pairs = 8 * n * n if dense_pairs and max_relays > 0 and 8 * n * n <= dense_bytes else 0
-    return grid + layers + pairs
-
-
-def communication_map(world, operator, max_relays: int, model, step: float | None = None, *,
-                      force: bool = False, max_memory: float = 4 * 2**30, progress=None,
-                      timing: dict | None = None):
-    """Grid (after the memory estimate of `grid_for`) and communication map (Algorithm 1)."""
-    from planning.relaymap import CommunicationMap
-
-    timing = {} if timing is None else timing
-    t = time.perf_counter()
-    grid = grid_for(world, step, max_relays, force=force, max_memory=max_memory)
-    timing["grid"] = time.perf_counter() - t
-    t = time.perf_counter()
-    cmap = CommunicationMap.build(world, operator, model, grid, max_relays, progress=progress)
-    timing["build"] = time.perf_counter() - t
-    return cmap
-
-
-def relay_chain(world, operator, unit, max_relays: int, model, step: float | None = None, *,
-                force: bool = False, max_memory: float = 4 * 2**30, progress=None, timing: dict | None = None):
-    """The ground station's relay chain: grid, communication map (Algorithm 1), chain (eq. 2.4).
-
-    Returns ``(communication map, chain)``. The one composition that `relay-chain` and the
-    simulated mission (`sim.demo`) both use.
-    """
-    timing = {} if timing is None else timing
-    cmap = communication_map(world, operator, max_relays, model, step, force=force, max_memory=max_memory,
-                             progress=progress, timing=timing)
-    t = time.perf_counter()
-    chain = cmap.chain(unit, max_relays)
-    timing["chain"] = time.perf_counter() - t
-    return cmap, chain
-
-
-def _build(args, world, max_relays: int, timing: dict):
     progress = _Progress("communication map")
     try:
         return communication_map(world, args.operator, max_relays, link_model(args), args.grid, force=args.force,
-                                 max_memory=args.max_memory, progress=progress, timing=timing)
+                                 max_bytes=args.max_memory, progress=progress, clock=time.perf_counter)
     finally:
         progress.done()
 
 
-def read_map(path: str, world, max_bytes: int):
-    """A communication map saved by `relay-map`, read through `planning.inputs` and checked."""
-    from planning.relaymap import CommunicationMap
-
-    arrays = inputs.read_npz(path, what="communication map", max_bytes=max_bytes, max_inflated=max_bytes)
-    where = f"communication map {path}"
-    for key in ("meta", "world"):
-        a = arrays.get(key)
-        if a is None or a.shape != () or a.dtype.kind != "U":
-            raise SightlinkError(f"{where}: not a sightlink communication map (no {key!r} record)")
-    meta = inputs.loads_json(str(arrays["meta"][()]), what=f"{where}: meta")
-    inputs.loads_json(str(arrays["world"][()]), what=f"{where}: world")
-    try:
-        g = meta["grid"]
-        inputs.finite(g["step"], "grid step", lo=1e-9)
-        [inputs.finite(c, "grid corner") for c in g["corner"]]
-        [inputs.whole(c, "grid shape", 1, 10**9) for c in g["shape"]]
-        [inputs.finite(c, "operator") for c in meta["operator"]]
-        inputs.whole(meta["max_relays"], "max relays", 0, MAX_RELAYS)
-    except SightlinkError as exc:
-        raise SightlinkError(f"{where}: damaged ({exc})") from None
-    except (KeyError, TypeError, IndexError):
-        raise SightlinkError(f"{where}: not a sightlink communication map (its record lacks fields)") from None
-    return CommunicationMap.from_arrays(arrays, world)
-
-
 def run_map(args) -> int:
-    timing: dict = {}
     world = load_world(args.world, args)
-    cmap = _build(args, world, args.relays, timing)
+    built = _build(args, world, args.relays)
+    cmap, timing = built.map, dict(built.timing)
     t = time.perf_counter()
     path = Path(args.save)
     try:
@@ -300,6 +199,8 @@ def run_map(args) -> int:
 
 
 def run_chain(args) -> int:
+    from planning.relaymap import CommunicationMap, relay_chain
+
     timing: dict = {}
     if args.map:
         extra = _model_given(args) + (["--grid"] if args.grid is not None else [])
@@ -308,7 +209,7 @@ def run_chain(args) -> int:
                                  f"or rebuild the map with relay-map")
         world = load_world(args.world, args) if args.world else None
         t = time.perf_counter()
-        cmap = read_map(args.map, world, args.max_memory)
+        cmap = CommunicationMap.read(args.map, world, args.max_memory)
         timing["load"] = time.perf_counter() - t
         if args.operator is not None and np.hypot(*(np.subtract(args.operator, cmap.operator))) > 1e-9:
             raise SightlinkError(f"the map was built for the operator at ({_fmt(cmap.operator)}), "
@@ -320,11 +221,12 @@ def run_chain(args) -> int:
         world = load_world(args.world, args)
         progress = _Progress("communication map")
         try:
-            cmap, chain = relay_chain(world, args.operator, args.unit, args.relays, link_model(args), args.grid,
-                                      force=args.force, max_memory=args.max_memory, progress=progress,
-                                      timing=timing)
+            res = relay_chain(world, args.operator, args.unit, args.relays, link_model(args), args.grid,
+                              force=args.force, max_bytes=args.max_memory, progress=progress,
+                              clock=time.perf_counter)
         finally:
             progress.done()
+        cmap, chain, timing = res.map, res.chain, dict(res.timing)
     if args.map:
         t = time.perf_counter()
         chain = cmap.chain(args.unit, args.relays)
@@ -349,6 +251,7 @@ def run_chain(args) -> int:
 def run_tree(args) -> int:
     from math import comb
 
+    from planning.relaymap import grid_for
     from planning.relaytree import relay_tree, tree_costs
     from planning.world import require_free
 
@@ -360,7 +263,7 @@ def run_tree(args) -> int:
     require_free(world, args.operator, "operator")
     units = require_free(world, args.unit, "unit")
     t = time.perf_counter()
-    grid = grid_for(world, args.grid, 0, force=args.force, max_memory=args.max_memory)
+    grid = grid_for(world, args.grid, 0, force=args.force, max_bytes=args.max_memory)
     timing["grid"] = time.perf_counter() - t
     # the grid, its dense link costs (when relays may be used), and the exact tree's tables:
     # 2^units subsets × (M+1) × (n+1) entries of about 25 bytes

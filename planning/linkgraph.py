@@ -39,7 +39,7 @@ import numpy as np
 
 from planning import losgrid
 
-__all__ = ["LinkGraph", "bits_bytes", "count_pairs_in_range", "los_bits", "los_rows", "relax"]
+__all__ = ["LinkGraph", "count_pairs_in_range", "los_bits", "los_rows", "relax"]
 
 
 @dataclass(frozen=True)
@@ -85,11 +85,6 @@ def warm() -> None:
         out, parent = np.full(len(p), np.inf), np.full(len(p), -1, dtype=np.int32)
         relax(graph, p, np.zeros(len(p)), np.arange(len(p)), out, parent, 1e-12)
     count_pairs_in_range(p, 10.0)
-
-
-def bits_bytes(n: int) -> int:
-    """Bytes of the link bits of n nodes."""
-    return n * ((n + 63) // 64) * 8
 
 
 def los_bits(g: losgrid.EdgeGrid, points: np.ndarray, alpha: float, progress=None) -> LinkGraph:

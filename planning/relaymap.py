@@ -61,6 +61,10 @@ DENSE_BYTES = 2 << 30
 #: grid, the relay count and the link graph before anything large is allocated
 MAX_BUILD_BYTES = 2 << 30
 
+#: most relays a map or chain may be built for (a chain of more relays than grid nodes
+#: cannot exist; the check keeps a damaged file's number from sizing arrays)
+MAX_RELAYS = 100_000
+
 #: format tag of saved maps
 MAP_FORMAT = "sightlink-communication-map/1"
 
@@ -136,6 +140,71 @@ def make_grid(world: World, step: float | None = None, *, force: bool = False, m
                        hint=f"grid step {step:g} gives {len(points):,} nodes; a larger step gives fewer")
     return Grid(step=float(step), corner=(float(minx), float(miny)), shape=(nx, ny),
                 points=points, cells=cells.astype(np.int64))
+
+
+def map_bytes(n: float, max_relays: int, kind: str = "stream", pairs: float = 0, stored: int = 0) -> float:
+    """Estimated peak bytes of a communication map build on n grid nodes with M relays.
+
+    The grid (32 bytes a node), the M+1 layers of distances and parents with their
+    temporaries, and the links between nodes as the build holds them (:class:`_BuildPlan`):
+    ``bits`` a bit per ordered pair, ``rows`` `pairs` sparse links of `stored` cost bytes
+    each, ``dense`` the n×n matrix, ``stream`` one block of rows, ``given`` nothing more
+    (the caller's matrix). ``stream`` is the least any build on n nodes needs.
+    """
+    M = max_relays
+    need = 32 * n + (M + 1) * n * (8 + 4) + 4 * n * 8
+    if M == 0 or kind == "given":
+        return need
+    if kind == "bits":
+        return need + n * math.ceil(n / 64) * 8
+    if kind == "rows":
+        # candidates (index, flag, cost) and both directions of the links kept
+        return need + pairs * (4 + 1 + stored) + 2 * pairs * (4 + stored) + (1 << 18) * 64
+    if kind == "dense":
+        return need + n * n * 8 + _BLOCK_TEMP
+    return need + _BLOCK_TEMP
+
+
+def grid_for(world: World, step: float | None = None, max_relays: int = 0, *,
+             need: Callable[[float], float] | None = None, force: bool = False,
+             max_bytes: float = MAX_BUILD_BYTES) -> Grid:
+    """The grid of cell side `step` (:func:`make_grid`), refused before it is built when the
+    work on it would need more than `max_bytes`.
+
+    `need(n)` is that work's peak bytes on n nodes; by default the least a map build with
+    `max_relays` relays needs (:func:`map_bytes`). It is asked first for the node count the
+    free share of the bounding box gives — so a tiny step is refused in microseconds, not
+    after minutes of tiling — and again for the grid's own count.
+
+    Raises
+    ------
+    BadParameter
+        `step` not a finite number > 0, or more than the world's extent.
+    TooLarge
+        the estimate is over `max_bytes` (parameter ``max_bytes``), or (without `force`) the
+        grid has too many nodes.
+    """
+    step = default_step(world) if step is None else step
+    if isinstance(step, bool) or not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
+        raise BadParameter("grid_step", step, "a finite number > 0")
+    minx, miny, maxx, maxy = world.bounds
+    extent = max(maxx - minx, maxy - miny)
+    if step > extent:
+        raise BadParameter("grid_step", step, f"at most the world's extent, {extent:g} m")
+    need = (lambda n: map_bytes(n, max_relays)) if need is None else need
+    share = world.free_space.area / max((maxx - minx) * (maxy - miny), 1e-300)
+    # in floats: a step of 1e-300 makes a count no int holds
+    n = (float(maxx - minx) / step + 1) * (float(maxy - miny) / step + 1) * share
+    _refuse(need(n), max_bytes, f"about {n:,.4g} grid nodes and {max_relays} relays")
+    grid = make_grid(world, step, force=force)
+    _refuse(need(grid.n), max_bytes, f"{grid.n:,} grid nodes and {max_relays} relays")
+    return grid
+
+
+def _refuse(need: float, max_bytes: float, what: str) -> None:
+    if not need <= max_bytes:
+        raise TooLarge("memory", need, max_bytes, "bytes", parameter="max_bytes",
+                       hint=f"{what}; a larger grid step or fewer relays need less")
 
 
 def world_hash(world: World) -> str:
@@ -466,6 +535,41 @@ class CommunicationMap:
         np.savez_compressed(fp, **self.to_arrays())
 
     @classmethod
+    def read(cls, path, world=None, max_bytes: int = MAX_BUILD_BYTES) -> "CommunicationMap":
+        """A map saved by :meth:`save` at `path`, read through :mod:`planning.inputs` (at most
+        `max_bytes` on disk and inflated, every member checked before it is inflated) and its
+        record checked before any array is used; see :meth:`from_arrays`.
+
+        Raises
+        ------
+        SightlinkError
+            unreadable, too large, not a communication map, damaged, or built for another
+            world than `world`.
+        """
+        from planning import inputs
+
+        arrays = inputs.read_npz(path, what="communication map", max_bytes=max_bytes, max_inflated=max_bytes)
+        where = f"communication map {path}"
+        for key in ("meta", "world"):
+            a = arrays.get(key)
+            if a is None or a.shape != () or a.dtype.kind != "U":
+                raise SightlinkError(f"{where}: not a sightlink communication map (no {key!r} record)")
+        meta = inputs.loads_json(str(arrays["meta"][()]), what=f"{where}: meta")
+        inputs.loads_json(str(arrays["world"][()]), what=f"{where}: world")
+        try:
+            g = meta["grid"]
+            inputs.finite(g["step"], "grid step", lo=1e-9)
+            [inputs.finite(c, "grid corner") for c in g["corner"]]
+            [inputs.whole(c, "grid shape", 1, 10**9) for c in g["shape"]]
+            [inputs.finite(c, "operator") for c in meta["operator"]]
+            inputs.whole(meta["max_relays"], "max relays", 0, MAX_RELAYS)
+        except SightlinkError as exc:
+            raise SightlinkError(f"{where}: damaged ({exc})") from None
+        except (KeyError, TypeError, IndexError):
+            raise SightlinkError(f"{where}: not a sightlink communication map (its record lacks fields)") from None
+        return cls.from_arrays(arrays, world)
+
+    @classmethod
     def load(cls, fp: BinaryIO, world=None) -> "CommunicationMap":
         """Read a map written by :meth:`save` from an open binary file; see :meth:`from_arrays`."""
         try:
@@ -477,6 +581,64 @@ class CommunicationMap:
         except Exception as exc:  # zipfile, pickle refusal, truncated data: all "not a map"
             raise SightlinkError(f"not a readable communication map ({type(exc).__name__})") from None
         return cls.from_arrays(arrays, world)
+
+
+@dataclass(frozen=True)
+class MapResult:
+    """A communication map on its grid, and the seconds each stage took (`grid`, `build`)
+    by the caller's clock (empty without one)."""
+
+    map: CommunicationMap
+    timing: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ChainResult:
+    """The relay chain of :func:`relay_chain`, the map it was read from, and the seconds of
+    each stage (`grid`, `build`, `chain`) by the caller's clock (empty without one)."""
+
+    map: CommunicationMap
+    chain: Chain
+    timing: dict = field(default_factory=dict)
+
+
+def communication_map(world: World, operator: ArrayLike, max_relays: int, model: LinkModel,
+                      step: float | None = None, *, force: bool = False, max_bytes: float = MAX_BUILD_BYTES,
+                      progress: ProgressFn | None = None, clock: Callable[[], float] | None = None) -> MapResult:
+    """The grid of `step` (:func:`grid_for`: the memory estimated before it is built) and the
+    communication map on it (Algorithm 1, :meth:`CommunicationMap.build`).
+
+    `clock` is the caller's (e.g. ``time.perf_counter``); planning reads no clock itself.
+    Raises as :func:`grid_for` and :meth:`CommunicationMap.build`.
+    """
+    timing: dict = {}
+    t = clock() if clock else 0.0
+    grid = grid_for(world, step, max_relays, force=force, max_bytes=max_bytes)
+    if clock:
+        timing["grid"], t = clock() - t, clock()
+    cmap = CommunicationMap.build(world, operator, model, grid, max_relays, progress=progress, max_bytes=max_bytes)
+    if clock:
+        timing["build"] = clock() - t
+    return MapResult(cmap, timing)
+
+
+def relay_chain(world: World, operator: ArrayLike, unit: ArrayLike, max_relays: int, model: LinkModel,
+                step: float | None = None, *, force: bool = False, max_bytes: float = MAX_BUILD_BYTES,
+                progress: ProgressFn | None = None, clock: Callable[[], float] | None = None) -> ChainResult:
+    """The least-cost chain of at most `max_relays` relays from `operator` to `unit` (eq. 2.4):
+    grid, communication map (Algorithm 1), chain. The one composition behind `relay-chain`
+    and the simulated mission.
+
+    Raises as :func:`communication_map` and :meth:`CommunicationMap.chain`.
+    """
+    built = communication_map(world, operator, max_relays, model, step, force=force, max_bytes=max_bytes,
+                              progress=progress, clock=clock)
+    t = clock() if clock else 0.0
+    chain = built.map.chain(unit, max_relays)
+    timing = dict(built.timing)
+    if clock:
+        timing["chain"] = clock() - t
+    return ChainResult(built.map, chain, timing)
 
 
 @dataclass(frozen=True)
@@ -493,25 +655,13 @@ class _BuildPlan:
     max_relays: int
 
     def bytes(self, points: np.ndarray, model: LinkModel) -> float:
-        """Estimated peak memory of the build (the layers, the links and their temporaries)."""
-        n, M = self.n, self.max_relays
-        layers = (M + 1) * n * (8 + 4) + 4 * n * 8
-        if M == 0 or self.kind == "given":
-            return layers
-        if self.kind == "bits":
-            from planning.linkgraph import bits_bytes
-
-            return layers + bits_bytes(n)
-        if self.kind == "rows":
+        """Estimated peak memory of the build (:func:`map_bytes` for this plan)."""
+        if self.kind == "rows" and self.max_relays > 0:
             from planning.linkgraph import count_pairs_in_range
 
-            pairs = count_pairs_in_range(points, model.range)
-            stored = 0 if model.kind == "los" else 8
-            # candidates (index, flag, cost) and both directions of the links kept
-            return layers + pairs * (4 + 1 + stored) + 2 * pairs * (4 + stored) + (1 << 18) * 64
-        if self.kind == "dense":
-            return layers + n * n * 8 + _BLOCK_TEMP
-        return layers + _BLOCK_TEMP
+            return map_bytes(self.n, self.max_relays, "rows", count_pairs_in_range(points, model.range),
+                             0 if model.kind == "los" else 8)
+        return map_bytes(self.n, self.max_relays, self.kind)
 
 
 #: temporaries of a block of link costs (cost_matrix's blocks of about a million pairs)

@@ -32,10 +32,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from groundstation.args import count, point, positive
-from groundstation.cmd_relay import relay_chain
 from planning.errors import SightlinkError
 from planning.linkmodel import LinkModel, link_costs
 from planning.loaders import load_world
+from planning.relaymap import relay_chain
 from planning.shortest_path import VisibilityGraphPlanner
 from planning.visibility import visible_pairs
 from planning.world import World, inflate, require_free
@@ -157,7 +157,7 @@ def run_demo(world_spec: str, operator, unit, n_relays: int, parked, *, grid: fl
     robust_model = LinkModel("los", range=radio_range - 2 * MARGIN)
     say(f"planning: communication map of '{world.name}' with grid {grid:g} m, up to {n_relays} relays, "
         f"links kept {MARGIN:g} m clear of obstacles")
-    _, chain = relay_chain(robust, operator, unit, n_relays, robust_model, grid)
+    chain = relay_chain(robust, operator, unit, n_relays, robust_model, grid).chain
     if not chain.feasible:
         raise SightlinkError(f"{n_relays} relays cannot link the operator to the unit at {unit}")
     targets = np.asarray(chain.relays, float)

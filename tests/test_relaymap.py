@@ -339,3 +339,75 @@ def test_build_refuses_memory_over_the_limit_before_allocating():
         CommunicationMap.build(world, grid.points[0], LinkModel("los"), grid, 5, max_bytes=1e5)
     assert err.value.quantity == "memory" and err.value.parameter == "max_bytes"
     assert err.value.estimate > err.value.limit
+
+
+def test_relay_chain_is_the_grid_the_map_and_the_chain_and_matches_brute_force():
+    """planning.relaymap.relay_chain composes grid_for, the build and the chain; its chain
+    costs what plain Bellman–Ford over the same grid gives, and the caller's clock times it."""
+    from planning.relaymap import grid_for, relay_chain
+
+    world = random_world(4, n_obstacles=3)
+    model = LinkModel("los", alpha=1.0, range=45.0)
+    s, r = free_points(world, 2, np.random.default_rng(4))
+    ticks = iter(range(100))
+    res = relay_chain(world, s, r, 2, model, 12.0, clock=lambda: float(next(ticks)))
+    grid = grid_for(world, 12.0, 2)
+    np.testing.assert_array_equal(res.map.grid.points, grid.points)
+    want = ref_chain_cost(world, model, s, grid.points, r, 2)
+    got = res.chain.cost
+    assert (math.isinf(got) and math.isinf(want)) or np.isclose(got, want, rtol=1e-9)
+    assert set(res.timing) == {"grid", "build", "chain"} and all(v >= 1 for v in res.timing.values())
+    assert relay_chain(world, s, r, 2, model, 12.0).timing == {}  # no clock, no timing
+
+
+def test_one_memory_estimate_refuses_a_tiny_step_before_tiling_and_agrees_with_the_build():
+    """grid_for and the build's plan share map_bytes: refused from the estimated node count
+    (a 1e-300 step would overflow an int; it must not tile anything), and on a real grid
+    the estimate is the plan's own."""
+    from planning.relaymap import _build_plan, grid_for, map_bytes
+
+    world = random_world(2, n_obstacles=3)
+    for step in (1e-300, 1e-3):
+        with pytest.raises(TooLarge) as err:
+            grid_for(world, step, 3, max_bytes=2**30)
+        assert err.value.parameter == "max_bytes" and err.value.estimate > 2**30
+    grid = grid_for(world, 5.0, 3)
+    plan = _build_plan(world, LinkModel("los"), grid.n, 3, False)
+    assert plan.bytes(grid.points, LinkModel("los")) == map_bytes(grid.n, 3, plan.kind)
+    with pytest.raises(TooLarge):
+        grid_for(world, 5.0, 3, max_bytes=map_bytes(grid.n, 3) - 1)
+    with pytest.raises(BadParameter):
+        grid_for(world, float("nan"), 3)
+
+
+def test_read_is_save_inverse_and_refuses_another_world_and_damage(tmp_path):
+    world = random_world(5, n_obstacles=3)
+    grid = make_grid(world, 10.0)
+    cmap = CommunicationMap.build(world, grid.points[0], LinkModel("los", range=40.0), grid, 2)
+    path = tmp_path / "m.npz"
+    with open(path, "wb") as fp:
+        cmap.save(fp)
+    back = CommunicationMap.read(path, world, 1 << 24)
+    np.testing.assert_array_equal(back.dist, cmap.dist)
+    np.testing.assert_array_equal(back.parent, cmap.parent)
+    with pytest.raises(SightlinkError, match="built for world"):
+        CommunicationMap.read(path, random_world(6, n_obstacles=3), 1 << 24)
+    with pytest.raises(SightlinkError):
+        CommunicationMap.read(path, world, 100)  # larger than allowed
+    arrays = dict(cmap.to_arrays())
+    arrays["meta"] = np.array('{"grid": {"step": -1, "corner": [0, 0], "shape": [1, 1]}, "operator": [0, 0], '
+                              '"max_relays": 1}')
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(SightlinkError, match="damaged"):
+        CommunicationMap.read(bad, world, 1 << 24)
+
+
+def test_the_simulated_mission_plans_relays_without_the_ground_station_cli():
+    import subprocess
+    import sys
+
+    code = "import sys, sim.demo; print('groundstation.cmd_relay' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
