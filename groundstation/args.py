@@ -111,6 +111,8 @@ def explain(exc: Exception) -> str:
         flag = FLAGS.get(exc.parameter or "")
         if flag == "--force":
             msg += " (or pass --force to allow it)"
+        elif flag and not math.isfinite(est):  # no limit would allow it
+            msg += f" ({flag} cannot allow it)"
         elif flag:
             need = est if exc.unit != "bytes" else math.ceil(est * 100) / 100
             msg += f" (or pass {flag} {_num(need).replace(',', '')} to allow it)"

@@ -252,7 +252,7 @@ def run_tree(args) -> int:
     from math import comb
 
     from planning.relaymap import grid_for
-    from planning.relaytree import relay_tree, tree_costs
+    from planning.relaytree import relay_tree, tree_bytes, tree_costs
     from planning.world import require_free
 
     timing: dict = {}
@@ -263,16 +263,11 @@ def run_tree(args) -> int:
     require_free(world, args.operator, "operator")
     units = require_free(world, args.unit, "unit")
     t = time.perf_counter()
-    grid = grid_for(world, args.grid, 0, force=args.force, max_bytes=args.max_memory)
+    # the grid, its dense link costs and the exact tree's tables, estimated before the grid
+    # is tiled (a tiny --grid is refused at once, --force or not)
+    grid = grid_for(world, args.grid, args.relays, force=args.force, max_bytes=args.max_memory,
+                    need=lambda n: tree_bytes(n, len(units), args.relays, args.method))
     timing["grid"] = time.perf_counter() - t
-    # the grid, its dense link costs (when relays may be used), and the exact tree's tables:
-    # 2^units subsets × (M+1) × (n+1) entries of about 25 bytes
-    tables = (1 << len(units)) * (args.relays + 1) * (grid.n + 1) * 25
-    need = 32 * grid.n + (8 * grid.n * grid.n if args.relays > 0 else 0) + tables
-    if need > args.max_memory:
-        raise TooLarge("memory", need, args.max_memory, "bytes", parameter="max_bytes",
-                       hint=f"{len(units)} units, {args.relays} relays, {grid.n:,} grid nodes; use a larger "
-                            f"--grid step, fewer units or fewer relays")
     model = link_model(args)
     if args.method == "enumerate":
         sets = sum(comb(grid.n, k) for k in range(min(args.relays, grid.n) + 1))

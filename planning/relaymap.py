@@ -195,7 +195,8 @@ def grid_for(world: World, step: float | None = None, max_relays: int = 0, *,
     share = world.free_space.area / max((maxx - minx) * (maxy - miny), 1e-300)
     # in floats: a step of 1e-300 makes a count no int holds
     n = (float(maxx - minx) / step + 1) * (float(maxy - miny) / step + 1) * share
-    _refuse(need(n), max_bytes, f"about {n:,.4g} grid nodes and {max_relays} relays")
+    count = f"about {n:,.4g}" if n < 1e300 else "more than 1e300"
+    _refuse(need(n), max_bytes, f"{count} grid nodes and {max_relays} relays")
     grid = make_grid(world, step, force=force)
     _refuse(need(grid.n), max_bytes, f"{grid.n:,} grid nodes and {max_relays} relays")
     return grid
@@ -443,7 +444,11 @@ class CommunicationMap:
     def _node_at(self, r: np.ndarray) -> int:
         """Index of the grid node at position r (within the world's tolerance), else -1."""
         g = self.grid
-        c = np.floor((r - np.asarray(g.corner)) / g.step).astype(np.int64)
+        c = np.floor((r - np.asarray(g.corner)) / g.step)
+        nx, ny = g.shape
+        if not (0 <= c[0] < nx and 0 <= c[1] < ny):  # off the grid (and no cast of 1e308 cells)
+            return -1
+        c = c.astype(np.int64)
         lookup = self._cell_lookup()
         i = lookup.get((int(c[0]), int(c[1])), -1)
         if i >= 0 and np.hypot(*(g.points[i] - r)) <= self.world.tol:

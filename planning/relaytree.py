@@ -119,6 +119,18 @@ def tree_costs(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
     return TreeCosts(op_grid, op_unit, grid_unit, grid_grid)
 
 
+def _table_bytes(n: float, units: int, max_relays: int) -> float:
+    """The exact solver's tables: 2^units subsets × (M+1) × (n+1) entries of about 25 bytes."""
+    return float(2 ** units) * (max_relays + 1) * (n + 1) * 25
+
+
+def tree_bytes(n: float, units: int, max_relays: int, method: str = "exact") -> float:
+    """Estimated peak bytes of a relay tree on n grid nodes: the grid, its dense link costs
+    (when relays may be used) and, for the exact method, its tables."""
+    need = 32 * n + (8 * n * n if max_relays > 0 else 0)
+    return need + (_table_bytes(n, units, max_relays) if method == "exact" else 0)
+
+
 def relay_tree(world: World, operator: ArrayLike, units: ArrayLike, model: LinkModel, points: np.ndarray,
                max_relays: int, method: str = "exact", costs: TreeCosts | None = None,
                progress: Callable[[str, float], None] | None = None) -> Tree:
@@ -143,7 +155,7 @@ def relay_tree(world: World, operator: ArrayLike, units: ArrayLike, model: LinkM
     if costs is None:
         costs = tree_costs(world, operator, U, model, points, progress=progress)
     n = len(np.asarray(points).reshape(-1, 2))
-    need = (1 << len(U)) * (max_relays + 1) * (n + 1) * 25
+    need = _table_bytes(n, len(U), max_relays)
     if method == "exact" and need > (2 << 30):
         raise TooLarge("memory", need, 2 << 30, "bytes",
                        hint=f"the exact tree for {len(U)} units, {max_relays} relays and {n:,} grid nodes; "

@@ -231,7 +231,11 @@ class World:
         finite = np.isfinite(pts).all(axis=1)
         x, y = np.where(finite, pts[:, 0], 0.0), np.where(finite, pts[:, 1], 0.0)
         inside = shapely.intersects_xy(self.free_space, x, y)
-        near = ~inside & finite
+        # only a point within tol of the bounding box can be within tol of free space; the
+        # distance of one far off (1e308) would overflow
+        x0, y0, x1, y1 = self.bounds
+        t = self.tol
+        near = ~inside & finite & (x >= x0 - t) & (x <= x1 + t) & (y >= y0 - t) & (y <= y1 + t)
         if near.any():
             d = shapely.distance(self.free_space, shapely.points(pts[near]))
             inside[np.flatnonzero(near)] = d <= self.tol

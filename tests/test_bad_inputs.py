@@ -221,6 +221,22 @@ IN_PROCESS = [
           "{dir}/m.npz"], "--max-memory"),
     (GS, ["relay-map", OK, "--operator", OP, "--relays", "2", "--grid", "1e300", "--save", "{dir}/m.npz"], "grid"),
     (GS, ["relay-map", OK, "--operator", OP, "--relays", "2", "--grid", "nan", "--save", "{dir}/m.npz"], "finite"),
+    # a step that overflows any count, refused from the estimate (no tiling, no traceback)
+    (GS, ["relay-map", OK, "--operator", OP, "--relays", "2", "--grid", "1e-300", "--save", "{dir}/m.npz"],
+     "--max-memory"),
+    # the tree's memory (tables and link costs) estimated before a tiny grid is tiled
+    (GS, ["relay-tree", OK, "--operator", OP, "--unit", UNIT, "--relays", "2", "--grid", "0.01", "--force"],
+     "--max-memory"),
+    (GS, ["relay-tree", OK, "--operator", OP, "--unit", UNIT, "--relays", "0", "--grid", "0.01", "--force"],
+     "--max-memory"),
+    # coordinates far outside the world: one line, no numeric warnings before it
+    (GS, ["relay-chain", OK, "--operator", "1e308,10", "--unit", UNIT, "--relays", "2"], "outside the boundary"),
+    (GS, ["relay-chain", OK, "--operator", OP, "--unit", "1e308,1e308", "--relays", "2"], "outside the boundary"),
+    (GS, ["relay-tree", OK, "--operator", OP, "--unit", "1e308,50", "--relays", "1"], "outside the boundary"),
+    (GS, ["plan-path", OK, "--start", "1e308,10,0", "--goal", "150,100", "--iterations", "10"], "outside"),
+    (GS, ["plan-path", OK, "--start", "10,10,0", "--goal=-1e308,1e308", "--iterations", "10"], "outside"),
+    (GS, ["visibility", OK, "--at", "1e308,-1e308"], "outside"),
+    (GS, ["check", OK, "--vehicle", "1e308,5"], "outside"),
     (GS, ["relay-map", OK, "--operator", OP, "--relays", "2", "--alpha", "0", "--save", "{dir}/m.npz"], "--alpha"),
     (GS, ["relay-map", OK, "--operator", OP, "--relays", "2", "--save", "{dir}/no/such/dir/m.npz"], "cannot write"),
     (GS, ["relay-chain", OK, "--operator", OP, "--unit", UNIT, "--relays", "2", "--range", "1e400"], "finite"),

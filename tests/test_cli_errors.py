@@ -28,3 +28,10 @@ def test_too_large_names_the_flag_that_lifts_it():
 
 def test_other_errors_keep_their_message():
     assert explain(SightlinkError("unit at (1, 2) is inside an obstacle")) == "unit at (1, 2) is inside an obstacle"
+
+
+def test_an_unbounded_estimate_says_no_limit_allows_it():
+    """A grid step of 1e-300 estimates infinite memory: no flag value to suggest, no overflow."""
+    msg = explain(TooLarge("memory", float("inf"), 4 * 2**30, "bytes", parameter="max_bytes"))
+    assert msg.startswith("memory would be inf GiB, over the limit of 4 GiB")
+    assert msg.endswith("(--max-memory cannot allow it)")
