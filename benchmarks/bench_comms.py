@@ -25,7 +25,7 @@ from comms.fleet import FleetClient
 from comms.messages import Link
 from comms.transport import FleetKeys, Reply
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
-from planning.world import load_world
+from planning.loaders import load_world
 from comms.messages import Mode as ApMode
 from rover.autopilot import Telemetry
 from rover.config import parse_config

@@ -47,7 +47,7 @@ def measure(live: bool, window_s: float, settle_s: float) -> list[float]:
     from comms.messages import UnitBeacon
     from comms.transport import FleetKeys
     from comms.zenoh_transport import ZenohSettings, ZenohTransport
-    from planning.world import load_world
+    from planning.loaders import load_world
     from rover.config import config_text
 
     world = load_world("field")

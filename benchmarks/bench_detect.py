@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from common import row
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.detect import Detector, DetectorConfig
 from sim.camera import Conditions, Renderer, UnitShape, random_view
 

@@ -30,7 +30,8 @@ import numpy as np
 from planning.motion.casestudies import CASE1, CASE2
 from planning.motion.multiobjective import plan_path
 from planning.motion.rrtstar import GoalRegion
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 
 SWEEP = np.linspace(0.05, 0.95, 8)
 

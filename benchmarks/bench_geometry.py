@@ -30,7 +30,7 @@ from shapely.geometry import LineString, Polygon
 
 from common import load, median_of, row, table_row
 from planning.visibility import visibility_polygon, visible, visible_pairs
-from planning.world import load_world
+from planning.loaders import load_world
 
 
 def _free_points(world, n, seed):

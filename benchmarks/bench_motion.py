@@ -31,7 +31,7 @@ from planning.motion.rrtstar import GoalRegion, RRTStar
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
 from planning.recovery import VisibilityGraphPlanner
-from planning.world import load_world
+from planning.loaders import load_world
 
 START = (10.0, 10.0, 0.0)
 GOAL = (230.0, 170.0)

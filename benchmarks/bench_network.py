@@ -24,7 +24,7 @@ from planning.network import check_network
 from planning.placement import place
 from planning.recovery import VisibilityGraphPlanner, recover
 from planning.visibility import visible
-from planning.world import load_world
+from planning.loaders import load_world
 
 
 def _free_points(world, n, rng):

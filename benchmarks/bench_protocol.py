@@ -20,7 +20,7 @@ from common import row
 from comms.protocol import Roster
 from planning.network import check_network
 from planning.visibility import visible
-from planning.world import load_world
+from planning.loaders import load_world
 from sim.validity_net import run_round
 
 

@@ -32,7 +32,7 @@ from common import load, median_of, row, table_row
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 from planning.relaymap import CommunicationMap, make_grid
 from planning.relaytree import _arborescence, _digraph, relay_tree, tree_costs
-from planning.world import load_world
+from planning.loaders import load_world
 
 # grid steps giving ≈ 1,089 and ≈ 10,000 nodes on the urban world (1,103 and 10,012); chosen
 # so that no cell centre lies within the world's tolerance of an obstacle edge

@@ -25,7 +25,7 @@ from planning.motion.multiobjective import make_objective, planned_paths, report
 from planning.motion.rrtstar import RRTStar
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
-from planning.world import load_world
+from planning.loaders import load_world
 
 METHODS = ("multi", "weighted", "tchebycheff", "rrtstar")
 UNITS = CASE2.vehicles[0].units

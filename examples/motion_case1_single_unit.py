@@ -21,7 +21,7 @@ from groundstation import plot  # noqa: E402
 from groundstation.plot_motion import draw_goal, draw_path, draw_start, draw_tree, draw_units  # noqa: E402
 from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, report_path, planned_paths  # noqa: E402
 from planning.motion.casestudies import CASE1  # noqa: E402
-from planning.world import load_world  # noqa: E402
+from planning.loaders import load_world  # noqa: E402
 
 START, GOAL, UNIT = CASE1.vehicles[0].start, CASE1.vehicles[0].goal, CASE1.vehicles[0].units
 SIGHT = CASE1.sight_range

@@ -23,7 +23,7 @@ from groundstation import plot  # noqa: E402
 from groundstation.plot_motion import draw_goal, draw_path, draw_start, draw_tree, draw_units  # noqa: E402
 from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, report_path, planned_paths  # noqa: E402
 from planning.motion.casestudies import CASE2  # noqa: E402
-from planning.world import load_world  # noqa: E402
+from planning.loaders import load_world  # noqa: E402
 
 UNITS, SIGHT, TURNING = CASE2.vehicles[0].units, CASE2.sight_range, CASE2.turning_radius
 VEHICLES = tuple((v.start, v.goal) for v in CASE2.vehicles)

@@ -17,7 +17,7 @@ import numpy as np
 from groundstation.plot_motion import plot_plan
 from planning.motion import RRTStar, ValidityChecker, make_objective, make_space, plan_adversarial, planned_paths, report_path
 from planning.motion.casestudies import CASE3
-from planning.world import load_world
+from planning.loaders import load_world
 
 START, GOAL, UNITS = CASE3.vehicles[0].start, CASE3.vehicles[0].goal, CASE3.vehicles[0].units
 ADVERSARIES, SIGHT = list(CASE3.adversaries), CASE3.sight_range

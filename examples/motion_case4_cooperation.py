@@ -26,7 +26,7 @@ from planning.motion import RRTStar, ValidityChecker, make_objective, make_space
 from planning.motion import plan_cooperative, report_path  # noqa: E402
 from planning.motion.casestudies import CASE4  # noqa: E402
 from planning.visibility import visible_pairs  # noqa: E402
-from planning.world import load_world  # noqa: E402
+from planning.loaders import load_world  # noqa: E402
 
 VEHICLES = tuple((v.start, v.goal, v.units) for v in CASE4.vehicles)
 SIGHT = CASE4.sight_range

@@ -26,7 +26,8 @@ from planning.motion.multiobjective import MAX_ITERATIONS, METHODS, Adversary, p
 from planning.motion.rrtstar import GoalRegion
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
-from planning.world import load_world, require_free
+from planning.loaders import load_world
+from planning.world import require_free
 
 
 def register(sub) -> None:

@@ -563,7 +563,7 @@ def print_status(conn, station: int, as_json: bool, timeout: float = 3.0) -> int
 
 # --------------------------------------------------------------------------- entry
 def _serve(args: argparse.Namespace) -> int:
-    from planning.world import load_world
+    from planning.loaders import load_world
     config = load_config(args.config)
     world = load_world(config.world)
     if args.check:

@@ -500,13 +500,13 @@ class CommunicationMap:
         SightlinkError
             not a communication map, inconsistent arrays, or built for another world.
         """
-        from planning.world import World
+        from planning.loaders import world_from_geojson
 
         try:
             meta = json.loads(str(arrays["meta"][()]))
             if meta.get("format") != MAP_FORMAT:
                 raise SightlinkError(f"not a sightlink communication map (format {meta.get('format')!r})")
-            stored = World.from_geojson(json.loads(str(arrays["world"][()])), name=meta.get("world_name"))
+            stored = world_from_geojson(json.loads(str(arrays["world"][()])), name=meta.get("world_name"))
             points = np.asarray(arrays["points"], dtype=float)
             cells = np.asarray(arrays["cells"], dtype=np.int64)
             dist = np.asarray(arrays["dist"], dtype=float)

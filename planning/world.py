@@ -17,7 +17,6 @@ import functools
 import hashlib
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
@@ -89,8 +88,8 @@ class Origin:
 class World:
     """Boundary and obstacles; the obstacles are merged, valid and inside the boundary.
 
-    Use the loaders (:func:`load_world`, :meth:`from_geojson`, :meth:`from_map_server`) or
-    :meth:`from_polygons`; they validate. Derived arrays are computed once, on first use.
+    Use the loaders of :mod:`planning.loaders` (``load_world``, ``world_from_geojson``,
+    ``world_from_map_server``) or :meth:`from_polygons`; they validate. Derived arrays are computed once, on first use.
     """
 
     boundary: Polygon
@@ -139,20 +138,6 @@ class World:
             origin=origin,
             name=name,
         )
-
-    @classmethod
-    def from_geojson(cls, obj: dict | str | os.PathLike, name: str | None = None) -> "World":
-        """A World from a GeoJSON FeatureCollection (a dict, or a path); see `planning.loaders`."""
-        from planning.loaders import world_from_geojson
-
-        return world_from_geojson(obj, name)
-
-    @classmethod
-    def from_map_server(cls, yaml_path: str | os.PathLike, name: str | None = None) -> "World":
-        """A World from a ROS map_server map (YAML + PGM/PNG); see `planning.loaders`."""
-        from planning.loaders import world_from_map_server
-
-        return world_from_map_server(yaml_path, name)
 
     # ---------------------------------------------------------------- derived data
     @functools.cached_property
@@ -275,13 +260,6 @@ class World:
 
 
 # -------------------------------------------------------------------- loading
-def __getattr__(name: str):
-    # the loaders live in planning.loaders (they import this module); these names stay here too
-    if name in ("load_world", "builtin_worlds"):
-        from planning import loaders
-
-        return getattr(loaders, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def as_points(value: Any, what: str = "point") -> np.ndarray:

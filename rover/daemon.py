@@ -67,7 +67,8 @@ from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 from rover.autopilot import Autopilot, AutopilotError, Ticket
 from rover.autopilot.telemetry import Telemetry
 from rover.config import DEFAULT_PATH, RoverConfig, load_config

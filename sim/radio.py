@@ -76,7 +76,8 @@ from comms.xbee_transport import (
 from planning.errors import SightlinkError
 from planning.inputs import read_text
 from planning.linkmodel import LinkModel, link_costs
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ import shapely
 from shapely.geometry import mapping, shape
 
 from helpers import assert_user_error, ref_visible, run_main, write_json
-from planning.world import load_world
+from planning.loaders import load_world
 
 
 def test_json_is_a_geojson_feature_of_the_visible_region(tmp_path):

@@ -16,7 +16,8 @@ import shapely
 from hypothesis import given, settings, strategies as st
 
 from planning.errors import SightlinkError
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 from rover.detect import (
     COLOURS, CameraModel, Detection, Detector, DetectorConfig, CameraSightings, main, world_yaw_deg,
 )

@@ -14,7 +14,7 @@ import collections
 import numpy as np
 import pytest
 
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.detect import Detector, DetectorConfig
 from sim.camera import Conditions, Renderer, UnitShape, random_view, score
 

@@ -31,6 +31,7 @@ from comms.zenoh_transport import ZenohSettings, ZenohTransport
 from groundstation.serve import member_key, parse_config
 from planning.errors import SightlinkError
 from planning.visibility import visible
+from planning.loaders import world_from_geojson
 from planning.world import World
 
 import unitfiles
@@ -145,7 +146,7 @@ def check_orders(decision: dict, world: World, orders_file: Path) -> None:
 def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
     ports = free_ports(3)
     cfg, key_file, key = write_setup(tmp_path, ports)
-    world = World.from_geojson(world_json())
+    world = world_from_geojson(world_json())
     orders_file = tmp_path / "orders.jsonl"
     orders_file.write_text("")
     spec = ",".join(f"{v}:{x},{y}" for v, (x, y) in VEHICLES.items())
@@ -373,7 +374,7 @@ def test_hold_off_waits_for_an_awarded_repair_and_the_auction_asks_at_once(tmp_p
     from groundstation.serve import load_config
     config = load_config(cfg)
     now = [0.0]
-    station = GroundStation(config, World.from_geojson(world_json()),
+    station = GroundStation(config, world_from_geojson(world_json()),
                             ZenohTransport(config.zenoh), clock=lambda: now[0])
     member = member_key(key)
     keys = FleetKeys(FLEET)
@@ -453,7 +454,7 @@ def test_a_decision_without_fresh_vehicles_or_transport_is_recorded_not_fatal(tm
     cfg, _, key = write_setup(tmp_path, [1, 2], state_max_age_s=2.0)
     config = load_config(cfg)
     now = [0.0]
-    station = GroundStation(config, World.from_geojson(world_json()), ZenohTransport(config.zenoh),
+    station = GroundStation(config, world_from_geojson(world_json()), ZenohTransport(config.zenoh),
                             clock=lambda: now[0])
     keys, member = FleetKeys(FLEET), member_key(key)
     for v, (x, y) in VEHICLES.items():

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from shapely.geometry import LineString, Point
 
 from planning.errors import SightlinkError
-from planning.world import load_world
+from planning.loaders import load_world
 from sim.mobility import (
     Movement, format_movements, nomadic, parse_movements, positions_at, random_waypoint, read_movements,
     trace_rows, write_movements, write_trace,

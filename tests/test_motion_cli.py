@@ -9,7 +9,7 @@ import numpy as np
 import shapely
 from helpers import assert_user_error, run_cli
 
-from planning.world import load_world
+from planning.loaders import load_world
 
 BASE = ("plan-path", "field", "--start", "10,10,0", "--goal", "90,10,4")
 

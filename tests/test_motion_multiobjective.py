@@ -13,7 +13,7 @@ from planning.motion.rrtstar import GoalRegion, RRTStar
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
 from planning.visibility import visible
-from planning.world import load_world
+from planning.loaders import load_world
 
 
 def test_pareto_front_matches_brute_force():

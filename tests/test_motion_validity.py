@@ -11,7 +11,7 @@ from shapely.geometry import LineString
 
 from planning.motion.statespace import DubinsSpace, PointSpace, ReedsSheppSpace
 from planning.motion.validity import ValidityChecker, segment_distances
-from planning.world import load_world
+from planning.loaders import load_world
 
 
 def reference_clearance(world, poses: np.ndarray) -> float:

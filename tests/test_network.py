@@ -10,7 +10,8 @@ from shapely.geometry import box
 
 from planning.errors import SightlinkError
 from planning.network import check_network, laplacian_lambda2
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 from test_network_brute import bfs_components, free_points, los, random_world
 
 

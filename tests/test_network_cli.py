@@ -9,7 +9,7 @@ import pytest
 from shapely.geometry import Point, shape
 
 from helpers import assert_user_error, run_main, write_json
-from planning.world import load_world
+from planning.loaders import load_world
 from test_network_brute import bfs_components, brute_valid, los, path_is_free
 
 # urban world: vehicles 0 and 1 see each other along the bottom street; 2 stands apart

@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, strategies as st
 
 from gpsfeed import gpsfake, needs_gpsfake, watch
-from planning.world import Origin, load_world
+from planning.loaders import load_world
+from planning.world import Origin
 from sim import nmea
 
 

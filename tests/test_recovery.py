@@ -263,7 +263,7 @@ def test_car_like_rrtstar_plugs_in_as_the_planner():
 @pytest.mark.parametrize("name,rad,seed", [("cluttered", 40.0, 11), ("urban", None, 12),
                                            ("urban", 60.0, 13)])
 def test_recovery_on_builtin_worlds_is_sound(name, rad, seed):
-    from planning.world import load_world
+    from planning.loaders import load_world
 
     world = load_world(name)
     free = world.free_space

@@ -11,7 +11,7 @@ from helpers import assert_user_error, random_world, run_main, write_json
 from planning.linkmodel import LinkModel
 from planning.relaymap import CommunicationMap, make_grid
 from planning.relaytree import relay_tree
-from planning.world import load_world
+from planning.loaders import load_world
 
 # urban: 240 m × 180 m with buildings; (30, 160) is inside one
 OP, UNIT, INSIDE = "10,10", "230,170", "30,160"

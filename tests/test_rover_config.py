@@ -17,7 +17,7 @@ from hypothesis import given, settings, strategies as st
 
 from comms.messages import RefusalReason
 from planning.errors import SightlinkError
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.config import load_config, parse_config
 from rover.daemon import Notifier, check_path
 import unitfiles

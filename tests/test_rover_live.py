@@ -32,7 +32,7 @@ from comms.transport import FleetKeys
 from comms.xbee_transport import XBeeConfig, XBeeTransport
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
 from planning.visibility import visible
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.config import config_text
 from rover.network import FleetPicture
 from rover.recovery import thin_path

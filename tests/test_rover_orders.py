@@ -12,7 +12,7 @@ import pytest
 from hypothesis import assume, given, settings, strategies as st
 
 from comms.messages import Mode, OrderAck, OrderRefusal, ProgressStatus, RefusalReason, RelocationOrder
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.autopilot import Telemetry
 from rover.config import OrderConfig
 from rover.orders import CancelStart, Goto, Hold, Journal, Limits, OrderMachine, Publish, Start

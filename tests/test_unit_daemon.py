@@ -19,7 +19,8 @@ from comms.auth import Signer, Verifier
 from comms.codec import TAG_SIZE, Frame
 from comms.messages import UnitBeacon
 from planning.errors import SightlinkError
-from planning.world import Origin, load_world
+from planning.loaders import load_world
+from planning.world import Origin
 from unit.config import _SCHEMA, load_config, parse_config
 from unit.daemon import BeaconState, GpsReading, reading_from
 

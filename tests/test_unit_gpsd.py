@@ -26,7 +26,7 @@ from comms.transport import FleetKeys
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
 from gpsfeed import gpsfake, needs_gpsfake
 from helpers import free_port
-from planning.world import load_world
+from planning.loaders import load_world
 from sim import nmea
 from test_nmea import _dops
 

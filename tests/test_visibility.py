@@ -18,7 +18,8 @@ from planning.visibility import (
     visible,
     visible_pairs,
 )
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 
 
 # every test here runs with each line-of-sight kernel (conftest.kernel)

@@ -17,7 +17,7 @@ import planning.visibility as vis_mod
 from helpers import free_points, random_world, seeds
 from planning.relaymap import make_grid
 from planning.visibility import visible, visible_pairs
-from planning.world import load_world
+from planning.loaders import load_world
 
 
 # every test here runs with each line-of-sight kernel (conftest.kernel)

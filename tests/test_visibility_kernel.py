@@ -19,7 +19,8 @@ import los_reference as ref
 from helpers import free_points, random_world
 from planning import losgrid
 from planning.visibility import visible, visible_pairs
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 
 needs_numba = pytest.mark.skipif(not losgrid.available(), reason="numba is not installed")
 
@@ -172,7 +173,7 @@ def test_a_fresh_install_compiles_behind_the_numpy_answer_and_a_second_process_l
 import json, numpy as np
 from planning import visibility, losgrid
 from planning.visibility import visible_pairs
-from planning.world import load_world
+from planning.loaders import load_world
 w = load_world("cluttered")
 rng = np.random.default_rng(1)
 x0, y0, x1, y1 = w.bounds

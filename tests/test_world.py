@@ -13,7 +13,9 @@ from shapely.geometry import mapping
 
 from helpers import assert_user_error, run_main, write_json
 from planning.errors import SightlinkError
-from planning.world import Origin, World, builtin_worlds, load_world, require_free
+from planning.loaders import builtin_worlds, load_world
+from planning.world import Origin, World, require_free
+from planning.loaders import world_from_map_server
 
 
 def fc(boundary, obstacles=(), origin=None, extra=()):
@@ -179,7 +181,7 @@ def test_map_server_occupancy_grid(tmp_path):
     img[30:35, 40:50] = 0  # a 5 x 10 block near the bottom
     img[20, 30] = 205  # one unknown cell (trinary: treated as blocked)
     img[25, 5] = 120  # occupancy 0.53: between the thresholds, unknown
-    w = World.from_map_server(_map(tmp_path, img))
+    w = world_from_map_server(_map(tmp_path, img))
     assert w.boundary.bounds == pytest.approx((-10.0, -5.0, 20.0, 15.0))
     areas = sorted(o.area for o in w.obstacles)
     assert areas == pytest.approx([0.25, 0.25, 12.5, 25.0])
@@ -192,7 +194,7 @@ def test_map_server_negate_thresholds_and_holes(tmp_path):
     img = np.zeros((30, 30), dtype=np.uint8)  # with negate, 0 is free
     img[5:25, 5:25] = 255  # occupied square ...
     img[10:20, 10:20] = 0  # ... with a free courtyard
-    w = World.from_map_server(_map(tmp_path, img, negate=1, origin=[0.0, 0.0, 0.0], resolution=1.0))
+    w = world_from_map_server(_map(tmp_path, img, negate=1, origin=[0.0, 0.0, 0.0], resolution=1.0))
     assert len(w.obstacles) == 1
     ob = w.obstacles[0]
     assert ob.area == pytest.approx(400 - 100)
@@ -243,7 +245,7 @@ def test_map_image_size_is_read_from_its_header(tmp_path):
     from planning.loaders import load_world as load
 
     img = np.full((30, 40), 254, np.uint8)
-    w = World.from_map_server(_map(tmp_path, img))
+    w = world_from_map_server(_map(tmp_path, img))
     assert w.boundary.area == pytest.approx(40 * 30 * 0.25)
     with pytest.raises(TooLarge) as err:
         load(tmp_path / "map.yaml", max_cells=1000)

@@ -199,11 +199,11 @@ def test_a_broken_trace_file_is_one_line_and_exit_2(tmp_path):
 
 
 def test_logdistance_reach_follows_the_link_budget():
-    from planning.world import World
+    from planning.loaders import world_from_geojson
 
     # budget 124 dB (20 dBm + 4 dB − (−100 dBm)); loss 40 + 25·log10(d) + 1 dB per metre of wall:
     # open field reaches to 10^(84/25) ≈ 2291 m; a 100 m thick wall costs 100 dB
-    world = World.from_geojson({"type": "FeatureCollection", "features": [
+    world = world_from_geojson({"type": "FeatureCollection", "features": [
         {"type": "Feature", "properties": {"role": "boundary"},
          "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [3000, 0], [3000, 3000], [0, 3000], [0, 0]]]}},
         {"type": "Feature", "properties": {"role": "obstacle"},

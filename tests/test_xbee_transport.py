@@ -16,6 +16,7 @@ from comms.xbee_transport import (
     MAX_AIR_PAYLOAD, ModuleRefused, XBeeConfig, XBeeTransport, air_time,
 )
 from planning.errors import SightlinkError
+from planning.loaders import world_from_geojson
 from planning.world import World
 from sim.radio import RadioConfig, RadioThread
 
@@ -95,7 +96,7 @@ def test_publish_subscribe_and_request_reply():
 
 def walled_world() -> World:
     # a 100 m square with a wall across the middle of its east half
-    return World.from_geojson({"type": "FeatureCollection", "features": [
+    return world_from_geojson({"type": "FeatureCollection", "features": [
         {"type": "Feature", "properties": {"role": "boundary"},
          "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}},
         {"type": "Feature", "properties": {"role": "obstacle"},

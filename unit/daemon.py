@@ -49,7 +49,8 @@ from comms.transport import FleetKeys, Transport, TransportError
 from comms.multi_transport import fleet_transport
 from comms.service import Notifier
 from planning.errors import SightlinkError
-from planning.world import Origin, load_world
+from planning.loaders import load_world
+from planning.world import Origin
 from unit.config import DEFAULT_PATH, UnitConfig, load_config
 
 log = logging.getLogger(__name__)

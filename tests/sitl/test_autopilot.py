@@ -783,7 +783,7 @@ def test_parameter_protocol_reads_sets_and_reports_missing_ones():
 
 
 def test_world_uploads_as_a_polygon_fence():
-    from planning.world import load_world
+    from planning.loaders import load_world
     world = load_world("field")
     fake = ServingAutopilot({})
     try:

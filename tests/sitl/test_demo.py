@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from helpers import assert_user_error, ref_visible, run_cli
-from planning.world import load_world
+from planning.loaders import load_world
 
 
 def test_demo_mission_builds_a_chain_that_holds(tmp_path):

@@ -37,7 +37,7 @@ from comms.codec import Rejection, split_order
 from comms.fleet import FleetClient, fleet_client
 from comms.messages import Mode, RelocationOrder, VehicleState
 from comms.zenoh_transport import ZenohSettings
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.autopilot import Autopilot, AutopilotTimeout
 from rover.config import config_text
 
