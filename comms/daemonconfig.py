@@ -20,6 +20,8 @@ every daemon, so they live here and a daemon adds only its own table of keys
   transport tables every member has;
 - `daemon_parser`, `log_to_stderr`, `run_cli`: the command line's `--config`, `-v`,
   `--check`, logging to stderr, and a `SightlinkError` turned into one line and exit 2.
+- `toml_value`, `toml_text`: a configuration written back as TOML (each daemon's
+  `config_text`, for the simulator and the tests that start daemons).
 
 Every check takes the caller's `fail(key, message)`, which builds the exception, so the
 words and the file name come out alike whoever asks. O(1) per value, O(keys) per table.
@@ -239,6 +241,29 @@ def xbee_config(table: dict, source: str):
     from comms.xbee_transport import XBeeConfig
 
     return XBeeConfig.from_table(table, source)
+
+
+# --------------------------------------------------------------------------- writing one
+def toml_value(v: Any) -> str:
+    """One TOML value: booleans, strings (a JSON string is a valid TOML basic string), lists, numbers."""
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def toml_text(top: dict[str, Any], tables: dict[str, dict[str, Any] | None]) -> str:
+    """A TOML document: the `top` keys, then one [table] per non-empty entry (None values left out)."""
+    lines = [f"{k} = {toml_value(v)}" for k, v in top.items() if v is not None]
+    for name, table in tables.items():
+        if table is not None:
+            lines += ["", f"[{name}]", *(f"{k} = {toml_value(v)}" for k, v in table.items() if v is not None)]
+    return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------- the command line

@@ -69,6 +69,10 @@ class Limits:
     max_waypoints: int = 64          # longest order sent (the rover's orders.max_waypoints)
     drive_speed_mps: float = 1.0     # to turn an awarded repair's cost into its drive time
     keep_decisions: int = 16         # decisions kept for status
+    # when to place the fleet: "fallback" (the auction hands a unit over, or units stay missing
+    # hold_off_s with no repair awarded), "central" (whenever the newest validity report says
+    # invalid: the whole fleet re-placed from what the service hears), "off" (watch only)
+    policy: str = "fallback"
 
 
 @dataclass(frozen=True)
@@ -86,13 +90,15 @@ class ServeConfig:
     source: str = "<memory>"
 
 
+POLICIES = ("fallback", "central", "off")
+
 _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "": {"fleet": (str,), "station_id": (int,), "world": (str,)},
     "security": {"key_file": (str,), "window_s": (int, float)},
     "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
     "roster": {"vehicles": (list,), "units": (list,)},
-    "limits": {name: ((int, float) if name != "max_waypoints" and name != "keep_decisions" else (int,))
-               for name in Limits.__dataclass_fields__},
+    "limits": {name: ((str,) if name == "policy" else (int,) if name in ("max_waypoints", "keep_decisions")
+                      else (int, float)) for name in Limits.__dataclass_fields__},
 }
 #: [limits]: (zero allowed, upper bound) of each value; times in seconds, lengths in metres
 _LIMITS: dict[str, tuple[bool, float]] = {
@@ -177,9 +183,13 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
         raise fail("zenoh", "no transport: give a [zenoh] table, an [xbee] table, or both")
 
     lim = dict(data.get("limits", {}))
+    if lim.get("policy", "fallback") not in POLICIES:
+        raise fail("limits.policy", f"must be one of {', '.join(POLICIES)}, got {lim['policy']!r}")
     if lim.get("max_waypoints", 1) > 765:
         raise fail("limits.max_waypoints", "at most 765 waypoints fit one order (255 parts of 3)")
     for name, value in lim.items():
+        if name == "policy":
+            continue
         zero, hi = _LIMITS[name]
         check = interval if name.endswith("_s") else number
         check(value, f"limits.{name}", fail, zero=zero, hi=hi)
@@ -188,6 +198,18 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
     return ServeConfig(str(data["fleet"]), station, world, key, ids["vehicles"], ids["units"], zenoh, xbee,
                        limits, window_s, source)
 
+
+
+def config_text(fleet: str, world: str, *, key_file: str, vehicles: list[int], units: list[int],
+                station_id: int = 0xFF00, zenoh: dict | None = None, xbee: dict | None = None,
+                limits: dict | None = None) -> str:
+    """A gs.toml for scripts that start the service (the mission, tests); `zenoh`, `xbee` and
+    `limits` are whole tables."""
+    from comms.daemonconfig import toml_text
+
+    return toml_text({"fleet": fleet, "station_id": station_id, "world": world},
+                     {"security": {"key_file": key_file}, "roster": {"vehicles": list(vehicles), "units": list(units)},
+                      "zenoh": zenoh, "xbee": xbee, "limits": limits})
 
 # --------------------------------------------------------------------------- the service
 def member_key(master: bytes) -> bytes:
@@ -229,6 +251,7 @@ class GroundStation:
         self.drops: Counter[str] = Counter()
         self.started = clock()
         self._last_placement = -math.inf
+        self._busy_until = -math.inf
         self._asked: set[tuple[int, int]] = set()
         self._wake = asyncio.Event()
         self._pending: list[dict] = []
@@ -364,6 +387,11 @@ class GroundStation:
         """The event to act on now, if any, and else when to look again (None: on news)."""
         now = self.clock()
         lim = self.config.limits
+        if lim.policy == "off":
+            self._pending.clear()
+            return None, None
+        if lim.policy == "central":
+            return self._due_central(now)
         if self._pending:
             if now - self._last_placement >= lim.min_interval_s:
                 return self._pending.pop(0), None
@@ -378,6 +406,22 @@ class GroundStation:
             return None, when
         return {"kind": "hold_off", "units": sorted(stale),
                 "missing_s": {str(u): round(now - self.missing_since[u], 3) for u in sorted(stale)}}, None
+
+    def _due_central(self, now: float) -> tuple[dict | None, float | None]:
+        """Central policy: the fleet is re-placed whenever the newest report says invalid, once
+        the last placement's drives had time to end and min_interval_s has passed."""
+        from comms.auction import disconnection
+
+        if not self.reports:
+            return None, None
+        initiator, (report, _) = max(self.reports.items(), key=lambda kv: kv[1][1])
+        if report.valid:
+            return None, None
+        when = max(self._last_placement + self.config.limits.min_interval_s, self._busy_until)
+        if when > now:
+            return None, when
+        units, _ = disconnection(report, self.roster)
+        return {"kind": "invalid", "initiator": initiator, "round_id": report.round_id, "units": sorted(units)}, None
 
     async def decide(self, event: dict) -> dict:
         """Placement and orders for `event`; the published decision."""
@@ -437,6 +481,7 @@ class GroundStation:
         # the fleet now drives to the placement: leave the units alone until it can be there
         drive = max((o.cost for o in plan.orders), default=0.0) / lim.drive_speed_mps
         until = self.clock() + drive + lim.hold_off_s
+        self._busy_until = until
         for unit in set(self.missing_since) | set(event.get("units", [])) | {event.get("unit")} - {None}:
             self.repairing_until[unit] = max(self.repairing_until.get(unit, -math.inf), until)
             self.missing_since.pop(unit, None)  # a report after the drive starts the hold-off again
@@ -533,7 +578,7 @@ def print_status(conn, station: int, as_json: bool, timeout: float = 3.0) -> int
 
 # --------------------------------------------------------------------------- entry
 def _serve(args: argparse.Namespace) -> int:
-    from planning.world import load_world
+    from planning.loaders import load_world
     config = load_config(args.config)
     world = load_world(config.world)
     if args.check:
@@ -543,10 +588,31 @@ def _serve(args: argparse.Namespace) -> int:
     return asyncio.run(main(config, world))
 
 
+def _warm(world) -> None:
+    """One tiny placement on `world` (two free points): its modules imported, its kernels compiled."""
+    import numpy as np
+
+    from planning.dispatch import dispatch
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(np.array(world.bounds[:2]), np.array(world.bounds[2:]), (256, 2))
+    points = points[world.contains(points)]
+    if len(points) >= 2:
+        try:
+            dispatch(world, {1: tuple(points[0])}, {2: tuple(points[1])})
+        except SightlinkError:  # a placement that cannot be made still compiled what it used
+            pass
+
+
 async def main(config: ServeConfig, world) -> int:
     from comms.multi_transport import fleet_transport
     from comms.transport import TransportError
     from comms.service import Notifier
+
+    # the placement takes seconds to import and compile: done in the first decision, the import
+    # would block the loop while states queue (every state then looks stale) and the first
+    # placement would come late; one tiny placement now, before the service is ready
+    _warm(world)
 
     notifier = Notifier()
     stop = asyncio.Event()

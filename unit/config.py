@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import load_key, parse_key
-from comms.daemonconfig import (check_schema, fleet_name, interval, member_id, number, port, rate, world_name,
-                                 xbee_config, zenoh_settings)
+from comms.daemonconfig import (check_schema, fleet_name, interval, member_id, number, port, rate, toml_text,
+                                 world_name, xbee_config, zenoh_settings)
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import ZenohSettings
 from planning.errors import SightlinkError
@@ -119,3 +119,13 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     beacon_rate = rate(top.get("beacon_rate_hz", UnitConfig.beacon_rate_hz), "beacon_rate_hz", fail, hi=MAX_RATE_HZ)
     return UnitConfig(unit_id=unit_id, fleet=top["fleet"], world=world, key=key, zenoh=zenoh, xbee=xbee, gpsd=gpsd,
                       beacon_rate_hz=beacon_rate, source=source)
+
+
+def config_text(unit_id: int, fleet: str, world: str, *, key_file: str, gpsd_port: int,
+                beacon_rate_hz: float = UnitConfig.beacon_rate_hz, fix_timeout_s: float = GpsdConfig.fix_timeout_s,
+                zenoh: dict | None = None, xbee: dict | None = None) -> str:
+    """A unit.toml for scripts that start unit daemons (the mission, tests): `zenoh` is the
+    [zenoh] table ({listen, connect}), `xbee` the [xbee] one; at least one of them."""
+    return toml_text({"unit_id": unit_id, "fleet": fleet, "world": world, "beacon_rate_hz": float(beacon_rate_hz)},
+                     {"security": {"key_file": key_file}, "gpsd": {"port": gpsd_port, "fix_timeout_s": float(fix_timeout_s)},
+                      "zenoh": zenoh, "xbee": xbee})
