@@ -29,24 +29,27 @@ RRT* run of at most `iterations` iterations, O(k log n) steering and validity wo
 
 from __future__ import annotations
 
+import builtins
 import logging
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
+from planning.anticipate import walk
 from planning.errors import BadParameter
 from planning.network import evaluate_graphs, graph_edges, prepare_state, validate_range
 from planning.recovery import feasible_region, goal_pieces, region_margin
+from planning.visibility import visible_pairs
 from planning.world import World
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RepairBid", "CarPath", "repair_bid", "plan_car_path"]
+__all__ = ["RepairBid", "CarPath", "Lookahead", "repair_bid", "plan_car_path"]
 
 #: why a vehicle does not bid (`RepairBid.reason`)
 REASONS = ("nothing to repair", "no goal region", "no room for the clearance in the goal region",
@@ -83,6 +86,9 @@ class RepairBid:
     goal: np.ndarray | None = None
     path: np.ndarray | None = None
     iterations: int = 0
+    #: seconds the vehicle's hard-constrained units are predicted out of every vehicle's sight
+    #: while it drives (counted in `cost`, see `repair_bid`'s `velocities`)
+    hard_lost_s: float = 0.0
 
 
 def plan_car_path(world: World, start: np.ndarray, goal: BaseGeometry, *, vehicle: str = "dubins",
@@ -114,10 +120,44 @@ def plan_car_path(world: World, start: np.ndarray, goal: BaseGeometry, *, vehicl
     return CarPath(True, np.asarray(solution.poses, float), float(solution.length), int(solution.iterations))
 
 
+def _seen_by(world: World, q: np.ndarray, points: np.ndarray, rng: float | None) -> np.ndarray:
+    """(k,) True where some vehicle of `q` (n, 2) sees the point."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    if not len(q) or not len(pts):
+        return np.zeros(len(pts), bool)
+    a = np.repeat(q, len(pts), axis=0)
+    b = np.tile(pts, (len(q), 1))
+    return visible_pairs(world, a, b, range=rng).reshape(len(q), len(pts)).any(axis=0)
+
+
+@dataclass(frozen=True)
+class Lookahead:
+    """How far ahead a bid looks (seconds of the caller's clock, the one `velocities` and
+    `speed` are measured in).
+
+    `latency`: before the drive starts (the auction); `dwell`: how long after arrival the unit
+    must still be in sight; `speed`: the vehicle's drive speed (m/s), which turns a path's
+    length into its drive time.
+    """
+
+    speed: float
+    latency: float = 0.0
+    dwell: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise BadParameter("speed", self.speed, "a finite number > 0")
+        for name in ("latency", "dwell"):
+            x = getattr(self, name)
+            if not (math.isfinite(x) and x >= 0):
+                raise BadParameter(name, x, "a finite number >= 0")
+
+
 def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequence[int], units,
                me: int, unit: int | None, *, turning_radius: float, clearance: float = 0.0,
                tolerance: float = 0.0, range: float | None = None, vehicle: str = "dubins", iterations: int = 2000,
-               stop: Callable[[int], bool] | None = None, seed: int = 0) -> RepairBid:
+               stop: Callable[[int], bool] | None = None, seed: int = 0,
+               velocities=None, lookahead: Lookahead | None = None) -> RepairBid:
     """Vehicle `me`'s bid for bringing unit `unit` back into sight (None: rejoin the relay network).
 
     Parameters
@@ -134,6 +174,15 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     vehicle : "dubins" (forward only) or "reeds_shepp"
     iterations : RRT* budget; stop : the caller's time budget, `stop(iterations) -> bool`
     seed : of the planner's random generator
+    velocities : (m, 2) the units' velocities, with `lookahead`: the goal region is built for
+        where the units will be (`planning.anticipate.walk`), not where they are: the unit
+        in sight from the arrival for `lookahead.dwell`, the units only this vehicle sees
+        (H_i, eq. 3.8) in sight on arrival and `dwell` after. There is "nothing to repair"
+        when the current fleet will see the unit over the whole lookahead window (it walks
+        back by itself), and a unit still in sight may be bid for when it will leave it
+        (a move before it is lost). Time this vehicle's hard-constrained units spend out of
+        every vehicle's sight while it drives is added to the cost as the distance it would
+        drive meanwhile (`RepairBid.hard_lost_s`).
 
     Returns
     -------
@@ -169,45 +218,154 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     i = vids.index(me)
     j = None if unit is None else uids.index(unit)
     check = evaluate_graphs(*graph_edges(world, q, r, rng))
+    vel = None
+    if velocities is not None and lookahead is not None and j is not None:
+        vel = np.asarray(velocities, float).reshape(-1, 2)
+        if vel.shape != r.shape:
+            raise BadParameter("velocities", vel.shape, f"({len(r)}, 2), one per unit")
+        vel = np.where(np.isfinite(vel), vel, 0.0)
 
     def no(reason: str, region: BaseGeometry | None = None, used: int = 0) -> RepairBid:
         log.debug("vehicle %d for unit %s: no bid (%s)", me, unit, reason)
         return RepairBid(me, unit, False, math.inf, reason, region, iterations=used)
 
-    if (j is not None and j not in check.disconnected_units) or (j is None and check.relay_connected):
+    def ahead(k: int, times) -> np.ndarray:
+        return walk(world, r[k], vel[k], times)
+
+    if vel is not None:
+        look = lookahead
+        window = np.linspace(look.latency, look.latency + look.dwell, max(2, int(math.ceil(look.dwell)) + 1))
+        if check.relay_connected and _seen_by(world, q, ahead(j, window), rng).all():
+            return no(REASONS[0])
+    elif (j is not None and j not in check.disconnected_units) or (j is None and check.relay_connected):
         return no(REASONS[0])
-    region = feasible_region(world, q, r, i, () if j is None else (j,), range=rng, check=check)
-    pieces = goal_pieces(region, region_margin(world))
-    if not pieces:
-        return no(REASONS[1], region)
+
     room = world.free_space.buffer(-clearance) if clearance > 0 else world.free_space
-    goal = shapely.union_all([piece.intersection(room) for piece in pieces])
-    goal_parts = [g for g in shapely.get_parts(goal) if isinstance(g, Polygon) and g.area > 0]
-    if not goal_parts:
-        return no(REASONS[2], region)
-    if tolerance > 0:
-        # a region too thin for the whole radius keeps its exact shape: a stop there may fall
-        # short, but it is still the only way this vehicle can help
-        deep = [d for g in goal_parts for d in shapely.get_parts(g.buffer(-tolerance))
-                if isinstance(d, Polygon) and d.area > 0]
-        goal_parts = deep or goal_parts
-    goal = shapely.union_all(goal_parts)
     start = p[i]
     if clearance > 0 and shapely.Point(start[:2]).distance(world.free_space.boundary) < clearance:
-        return no(REASONS[3], region)
-    if goal.covers(shapely.Point(start[:2])):
-        here = next(g for g in goal_parts if g.covers(shapely.Point(start[:2])))
-        return RepairBid(me, unit, True, 0.0, "", region, here, start[:2].copy(), start[None, :].copy())
+        return no(REASONS[3])
+
+    def goal_for(region: BaseGeometry) -> list[Polygon]:
+        """The parts of the shrunk region a path may end in (empty: no room)."""
+        pieces = goal_pieces(region, region_margin(world))
+        if not pieces:
+            return []
+        goal = shapely.union_all([piece.intersection(room) for piece in pieces])
+        parts = [g for g in shapely.get_parts(goal) if isinstance(g, Polygon) and g.area > 0]
+        if parts and tolerance > 0:
+            # a region too thin for the whole radius keeps its exact shape: a stop there may fall
+            # short, but it is still the only way this vehicle can help
+            deep = [d for g in parts for d in shapely.get_parts(g.buffer(-tolerance))
+                    if isinstance(d, Polygon) and d.area > 0]
+            parts = deep or parts
+        return parts
+
+    def region_at(arrival: float | None, dwell: float) -> BaseGeometry:
+        """Feasible region for the units where they will be at `arrival` (None: now)."""
+        targets = () if j is None else (j,)
+        if arrival is None:
+            return feasible_region(world, q, r, i, targets, range=rng, check=check)
+        at = np.array([ahead(k, [arrival])[0] for k in builtins.range(len(r))]).reshape(-1, 2)
+        extra = [ahead(j, [arrival + dwell / 2, arrival + dwell])] if dwell > 0 else []
+        if dwell > 0:
+            extra += [ahead(h, [arrival + dwell]) for h in check.hard_constrained[i]]
+        points = np.vstack([at, *extra]) if extra else at
+        targets = (j,) + tuple(builtins.range(len(r), len(points)))  # `range` is the LoS cap here
+        return feasible_region(world, q, points, i, targets, range=rng, check=check)
+
+    # the levels tried in turn: where the unit will be over the dwell, where it will be on
+    # arrival, where it is now (a unit already lost whose prediction leads nowhere)
+    levels: list[tuple[bool, float]] = []
+    if vel is not None:
+        levels += [(True, lookahead.dwell)] + ([(True, 0.0)] if lookahead.dwell > 0 else [])
+    if vel is None or j in check.disconnected_units:
+        levels.append((False, 0.0))
+    used = 0
+    last_region: BaseGeometry | None = None
+    best: RepairBid | None = None
+    for predicted, dwell in levels:
+        arrival = None
+        if predicted:
+            # the drive's time from a first guess (straight to the region now), then once more
+            # from the path planned for it
+            guess = region_at(lookahead.latency, dwell)
+            if guess.is_empty:
+                last_region = guess
+                continue
+            arrival = lookahead.latency + 1.2 * guess.distance(shapely.Point(start[:2])) / lookahead.speed
+        for attempt in builtins.range(2 if predicted else 1):
+            region = region_at(arrival, dwell)
+            last_region = region
+            parts = goal_for(region)
+            if not parts:
+                break
+            bid = _plan_into_parts(world, start, parts, region, me, unit, vehicle, turning_radius, clearance,
+                                   iterations, stop, seed)
+            used += bid.iterations
+            if not bid.can_help:
+                break
+            best = bid
+            if not predicted:
+                break
+            drive = lookahead.latency + bid.cost / lookahead.speed
+            if abs(drive - arrival) <= max(1.0, 0.25 * lookahead.dwell) or attempt == 1:
+                break
+            arrival = drive
+        if best is not None:
+            if predicted:
+                best = _with_hard_cost(world, q, r, i, check, best, vel, lookahead, rng)
+            return best
+    if last_region is not None and not last_region.is_empty and not goal_for(last_region):
+        return no(REASONS[2], last_region, used)
+    if used:
+        return no(REASONS[4], last_region, used)
+    return no(REASONS[1], last_region, used)
+
+
+def _plan_into_parts(world: World, start: np.ndarray, parts: list[Polygon], region: BaseGeometry, me: int,
+                     unit: int | None, vehicle: str, turning_radius: float, clearance: float, iterations: int,
+                     stop: Callable[[int], bool] | None, seed: int) -> RepairBid:
+    """A bid: the car-like path from `start` into the union of `parts` (the shrunk region)."""
+    goal = shapely.union_all(parts)
+    here = shapely.Point(start[:2])
+    if goal.covers(here):
+        piece = next(g for g in parts if g.covers(here))
+        return RepairBid(me, unit, True, 0.0, "", region, piece, start[:2].copy(), start[None, :].copy())
     car = plan_car_path(world, start, goal, vehicle=vehicle, turning_radius=turning_radius,
                         clearance=clearance, iterations=iterations, stop=stop, seed=seed)
     if not car.found:
-        return no(REASONS[4], region, car.iterations)
+        return RepairBid(me, unit, False, math.inf, REASONS[4], region, iterations=car.iterations)
     end = shapely.Point(car.poses[-1, :2])
-    ending = [g for g in goal_parts if g.covers(end)]
+    ending = [g for g in parts if g.covers(end)]
     if not ending:
         # the planner's goal test and shapely disagree only at the region's edge: no bid
         log.warning("vehicle %d: planned path ends outside its goal region; not bidding", me)
-        return no(REASONS[4], region, car.iterations)
+        return RepairBid(me, unit, False, math.inf, REASONS[4], region, iterations=car.iterations)
     return RepairBid(me, unit, True, car.length, "", region, ending[0], car.poses[-1, :2].copy(),
                      car.poses, car.iterations)
 
+
+def _with_hard_cost(world: World, q: np.ndarray, r: np.ndarray, i: int, check, bid: RepairBid,
+                    vel: np.ndarray, look: Lookahead, rng: float | None) -> RepairBid:
+    """`bid` with the time its hard-constrained units spend out of every vehicle's sight during
+    the drive (the others stay put, the units walk on) added to its cost as distance."""
+    hard = check.hard_constrained[i]
+    if not hard or bid.path is None or len(bid.path) < 2:
+        return bid
+    xy = bid.path[:, :2]
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    # one sample a metre or so along the drive is enough to tell seconds of loss
+    idx = np.unique(np.searchsorted(arc, np.linspace(0.0, arc[-1], max(2, int(arc[-1]) + 1))))
+    idx = idx[idx < len(xy)]
+    times = look.latency + arc[idx] / look.speed
+    others = np.delete(q, i, axis=0)
+    lost = np.zeros(len(idx), bool)
+    for h in hard:
+        pts = np.array([walk(world, r[h], vel[h], [t])[0] for t in times])
+        mine = visible_pairs(world, xy[idx], pts, range=rng)
+        lost |= ~mine & ~_seen_by(world, others, pts, rng)
+    dt = np.diff(times, append=times[-1])
+    lost_s = float(np.sum(dt[lost]))
+    if lost_s <= 0:
+        return bid
+    return replace(bid, cost=bid.cost + look.speed * lost_s, hard_lost_s=lost_s)

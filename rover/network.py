@@ -37,8 +37,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
-import shapely
 
 from comms.auth import Signer, Verifier, now_ms
 from comms.codec import TYPE_CODES, Rejection, peek_header
@@ -48,6 +46,7 @@ from comms.multi_transport import Deduplicator, identity, part
 from comms.transport import Closeable, FleetKeys, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
 from comms.validity import ValidityService
+from planning.anticipate import walk
 from planning.world import World
 from rover.config import RoverConfig
 from rover.drops import Drops
@@ -112,15 +111,9 @@ class FleetPicture:
         s = self.units[unit]
         age = now - s.heard_s
         v = self.velocity.get(unit)
-        if age <= max_age_s or v is None or not (math.isfinite(v[0]) and math.isfinite(v[1])):
+        if age <= max_age_s or v is None:
             return (s.x, s.y)
-        t = np.linspace(0.0, min(age, horizon_s), 25)
-        walk = np.column_stack([s.x + v[0] * t, s.y + v[1] * t])
-        free = shapely.contains_xy(world.free_space, walk[:, 0], walk[:, 1])
-        if not free[0]:
-            return (s.x, s.y)
-        last = len(free) if free.all() else int(np.argmin(free))
-        return tuple(map(float, walk[last - 1]))
+        return tuple(map(float, walk(world, (s.x, s.y), v, [min(age, horizon_s)])[0]))
 
 
 class _Camera:
