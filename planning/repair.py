@@ -43,7 +43,7 @@ from shapely.geometry.base import BaseGeometry
 from planning.anticipate import walk
 from planning.errors import BadParameter
 from planning.network import evaluate_graphs, graph_edges, prepare_state, validate_range
-from planning.recovery import feasible_region, goal_pieces, region_margin
+from planning.recovery import VisibilityCache, feasible_region, goal_pieces, region_margin
 from planning.visibility import visible_pairs
 from planning.world import World
 
@@ -224,6 +224,10 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
         if vel.shape != r.shape:
             raise BadParameter("velocities", vel.shape, f"({len(r)}, 2), one per unit")
         vel = np.where(np.isfinite(vel), vel, 0.0)
+        horizon = lookahead.latency + lookahead.dwell + 60.0 / lookahead.speed
+        moving = [j] + list(check.hard_constrained[i])
+        if float(np.hypot(*vel[moving].T).max()) * horizon < 0.5:
+            vel = None  # nothing that matters walks far enough to change the answer: as without a lookahead
 
     def no(reason: str, region: BaseGeometry | None = None, used: int = 0) -> RepairBid:
         log.debug("vehicle %d for unit %s: no bid (%s)", me, unit, reason)
@@ -260,21 +264,24 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             parts = deep or parts
         return parts
 
+    polygons = VisibilityCache(world, rng)  # the vehicles' polygons serve every region below
+
     def region_at(arrival: float | None, dwell: float) -> BaseGeometry:
         """Feasible region for the units where they will be at `arrival` (None: now)."""
         targets = () if j is None else (j,)
         if arrival is None:
-            return feasible_region(world, q, r, i, targets, range=rng, check=check)
+            return feasible_region(world, q, r, i, targets, range=rng, check=check, polygons=polygons)
         at = np.array([ahead(k, [arrival])[0] for k in builtins.range(len(r))]).reshape(-1, 2)
-        extra = [ahead(j, [arrival + dwell / 2, arrival + dwell])] if dwell > 0 else []
+        # the unit where it is now too: a unit that stops (at a waypoint, a pause) is still seen
+        extra = [r[j][None]] + ([ahead(j, [arrival + dwell / 2, arrival + dwell])] if dwell > 0 else [])
         if dwell > 0:
             extra += [ahead(h, [arrival + dwell]) for h in check.hard_constrained[i]]
         points = np.vstack([at, *extra]) if extra else at
         targets = (j,) + tuple(builtins.range(len(r), len(points)))  # `range` is the LoS cap here
-        return feasible_region(world, q, points, i, targets, range=rng, check=check)
+        return feasible_region(world, q, points, i, targets, range=rng, check=check, polygons=polygons)
 
-    # the levels tried in turn: where the unit will be over the dwell, where it will be on
-    # arrival, where it is now (a unit already lost whose prediction leads nowhere)
+    # the levels tried in turn: the unit in sight from now to the dwell's end, from now to the
+    # arrival, now only (a unit already lost whose walk leads nowhere that can be seen)
     levels: list[tuple[bool, float]] = []
     if vel is not None:
         levels += [(True, lookahead.dwell)] + ([(True, 0.0)] if lookahead.dwell > 0 else [])
@@ -284,12 +291,15 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     last_region: BaseGeometry | None = None
     best: RepairBid | None = None
     for predicted, dwell in levels:
+        if stop is not None and stop(used):
+            break  # the caller's time is up: no later level can plan either
         arrival = None
         if predicted:
             # the drive's time from a first guess (straight to the region now), then once more
             # from the path planned for it
             guess = region_at(lookahead.latency, dwell)
             if guess.is_empty:
+                log.debug("vehicle %d for unit %s: no region ahead (dwell %.1f)", me, unit, dwell)
                 last_region = guess
                 continue
             arrival = lookahead.latency + 1.2 * guess.distance(shapely.Point(start[:2])) / lookahead.speed
@@ -297,10 +307,15 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             region = region_at(arrival, dwell)
             last_region = region
             parts = goal_for(region)
+            log.debug("vehicle %d for unit %s: region %s, dwell %.1f, arrival %s: area %.1f, %d parts", me, unit,
+                      "ahead" if predicted else "now", dwell, None if arrival is None else round(arrival, 2),
+                      region.area, len(parts))
             if not parts:
                 break
+            # a first plan only sets the arrival time: half the budget
+            budget = iterations // 2 if predicted and attempt == 0 else max(iterations // 2, iterations - used)
             bid = _plan_into_parts(world, start, parts, region, me, unit, vehicle, turning_radius, clearance,
-                                   iterations, stop, seed)
+                                   max(budget, 1), stop, seed)
             used += bid.iterations
             if not bid.can_help:
                 break

@@ -108,6 +108,18 @@ class RecoveryConfig:
     bid_ms: int = 1500
     answer_ms: int = 1200
     hold_off_s: float = 5.0
+    #: bids aim at where the units will be (their beacons' velocity × the drive's time), and
+    #: the unit must stay in sight `dwell_s` after arrival (`planning.repair.Lookahead`)
+    lookahead: bool = True
+    dwell_s: float = 10.0
+    #: move before a unit leaves sight when its predicted exit is within `proactive_lead_s`
+    proactive: bool = False
+    proactive_lead_s: float = 8.0
+    #: a unit is repaired at most once per this interval (a unit that lies about its position
+    #: cannot keep the fleet driving)
+    min_interval_s: float = 4.0
+    #: a beacon farther than this from where a camera sees its unit is flagged and not acted on
+    beacon_tolerance_m: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -153,6 +165,8 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int},
     "recovery": {"enabled": bool, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
                  "iterations": int, "waypoint_spacing_m": _NUM, "bid_ms": int, "answer_ms": int,
+                 "lookahead": bool, "dwell_s": _NUM, "proactive": bool, "proactive_lead_s": _NUM,
+                 "min_interval_s": _NUM, "beacon_tolerance_m": _NUM,
                  "hold_off_s": _NUM},
 }
 #: tables checked by their own loader (comms.xbee_transport.XBeeConfig.from_table)
@@ -372,6 +386,12 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
         bid_ms=num(rc, "recovery", "bid_ms", R.bid_ms, hi=0xFFFF),
         answer_ms=num(rc, "recovery", "answer_ms", R.answer_ms, hi=0xFFFF),
         hold_off_s=float(num(rc, "recovery", "hold_off_s", R.hold_off_s, zero=True, hi=3600)),
+        lookahead=rc.get("lookahead", R.lookahead),
+        dwell_s=float(num(rc, "recovery", "dwell_s", R.dwell_s, zero=True, hi=600)),
+        proactive=rc.get("proactive", R.proactive),
+        proactive_lead_s=float(num(rc, "recovery", "proactive_lead_s", R.proactive_lead_s, hi=600)),
+        min_interval_s=float(num(rc, "recovery", "min_interval_s", R.min_interval_s, zero=True, hi=3600)),
+        beacon_tolerance_m=float(num(rc, "recovery", "beacon_tolerance_m", R.beacon_tolerance_m, hi=1000)),
     )
     if recovery.plan_time_s * 1000 >= recovery.bid_ms:
         raise fail("recovery.plan_time_s", f"a bid must be planned within the bidding window "

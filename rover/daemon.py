@@ -292,6 +292,8 @@ class RoverDaemon:
         self.machine.set_limits(limits)
         if self.recovery is not None:
             self.recovery.arrival_m = limits.wp_radius_m
+            if not self.recovery.speed_samples:  # until drives are measured
+                self.recovery.drive_speed = limits.speed_m_s
         log.info("arrival radius %.2f m (%s), speed %.2f m/s (%s)", limits.wp_radius_m,
                  "WP_RADIUS" if radius else "orders.arrival_tolerance_m", limits.speed_m_s,
                  "WP_SPEED" if speed else "orders.speed_m_s")

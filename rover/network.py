@@ -72,6 +72,8 @@ class FleetPicture:
     first_heard: dict[int, float]
     #: each unit's velocity (m/s) from its last two beacons at least `VELOCITY_BASE_S` apart
     velocity: dict[int, tuple[float, float]] = field(default_factory=dict)
+    #: units whose beacon disagrees with where a camera sees them, until when (monotonic)
+    disputed_until: dict[int, float] = field(default_factory=dict)
     _base: dict[int, Sighting] = field(default_factory=dict)
 
     @classmethod

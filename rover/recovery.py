@@ -57,7 +57,7 @@ import math
 import secrets
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -65,7 +65,7 @@ from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Se
 from comms.auth import Signer, Verifier, now_ms
 from comms.codec import TYPE_CODES, Rejection, peek_header
 from comms.messages import (
-    AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, OrderProgress, OrderRefusal, ProgressStatus,
+    AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind, OrderProgress, OrderRefusal, ProgressStatus,
     RelocationOrder, ValidityReport, VehicleState,
 )
 from comms.multi_transport import Deduplicator, identity, part
@@ -73,8 +73,9 @@ from comms.protocol import Decision
 from comms.station import seal_json
 from comms.transport import Closeable, FleetKeys, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
+from planning.anticipate import exit_time
 from planning.errors import SightlinkError
-from planning.repair import REASONS, RepairBid, repair_bid
+from planning.repair import REASONS, Lookahead, RepairBid, repair_bid
 from planning.world import World
 from rover.config import RoverConfig
 from rover.drops import Drops
@@ -88,6 +89,8 @@ _AUCTION = (AuctionCall, AuctionBid, AuctionAward, AuctionAnswer)
 _AUCTION_CODES = frozenset(TYPE_CODES[t] for t in _AUCTION)
 #: pause before a bidder whose picture shows nothing to repair looks again
 RECHECK_S = 0.3
+#: weight of a new drive-speed sample in the running estimate
+SPEED_GAIN = 0.3
 
 
 def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float, float]]:
@@ -161,6 +164,16 @@ class LocalRecovery:
         # picture: the first rounds are invalid for want of hearing, not because anything strayed
         self.settle_s = 2 * (config.sensing.max_age_s + config.validity.period_s) + 1.0
         self._settled_at = math.inf
+        #: how fast a repair drive goes, in this rover's clock (m/s): measured on the drives of
+        #: every vehicle (the daemon starts it at the autopilot's WP_SPEED); it turns a bid's
+        #: path into the time the units walk meanwhile
+        self.drive_speed = config.orders.speed_m_s
+        self.speed_samples = 0
+        self._drive_seen: dict[int, tuple[float, float, float]] = {}  # vehicle -> (t, x, y) while driving
+        #: when each unit was last awarded to a rover (this rover's own moves and awards heard)
+        self.repaired_at: dict[int, float] = {}
+        #: units whose events were opened before they left sight (proactive), by event
+        self.proactive_events: set[tuple[int, int]] = set()
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
@@ -190,9 +203,55 @@ class LocalRecovery:
         if strayed != units:
             log.debug("units %s missing but not yet heard of long enough: %s", units,
                       {u: round(now - first[u], 1) if u in first else None for u in units})
-        units = strayed
+        units = tuple(u for u in strayed if self._may_repair(u, now))
         if units:
             self._emit(self.node.on_disconnected(units, network, now))
+        if self.config.recovery.proactive and result.valid:
+            self._anticipate(result, now)
+
+    def _may_repair(self, unit: int, now: float) -> bool:
+        """Not within `recovery.min_interval_s` of the unit's last award, and not disputed by a camera."""
+        last = self.repaired_at.get(unit)
+        if last is not None and now - last < self.config.recovery.min_interval_s:
+            log.debug("unit %d was awarded %.1f s ago: not repaired again yet", unit, now - last)
+            return False
+        if self.picture.disputed_until.get(unit, -math.inf) > now:
+            log.debug("unit %d: its beacon disagrees with a camera; not acted on", unit)
+            return False
+        return True
+
+    def _anticipate(self, result: Decision | ValidityReport, now: float) -> None:
+        """Proactive repair: with the network valid, open an event for a unit whose predicted walk
+        leaves every vehicle's sight within `recovery.proactive_lead_s` (`planning.anticipate`)."""
+        network = tuple(self.roster.vehicles) if isinstance(result, ValidityReport) else \
+            tuple(v for v in self.roster.vehicles if v in result.covered)
+        if not network or min(network) != self.me:
+            return  # only the auctioneer opens events
+        inputs = self._bid_inputs(None)
+        if inputs is None:
+            return
+        vids, poses, uids, units = inputs
+        lead = self.config.recovery.proactive_lead_s
+        leaving = []
+        for k, u in enumerate(uids):
+            v = self.picture.velocity.get(u)
+            if v is None or math.hypot(*v) < 0.05 or u not in self.picture.first_heard or \
+                    now - self.picture.first_heard[u] < self.settle_s or not self._may_repair(u, now):
+                continue
+            try:
+                t = exit_time(self.world, poses[:, :2], units[k], v, horizon=lead, step=lead / 16,
+                              range=self.config.sensing.range_m)
+            except SightlinkError:
+                continue
+            if 0 < t <= lead:
+                leaving.append(u)
+        if leaving:
+            log.info("units %s predicted to leave sight within %.1f s: repairing ahead", leaving, lead)
+            out = self.node.on_disconnected(leaving, network, now)
+            self.proactive_events |= {o.event for o in out if isinstance(o, NeedBid)}
+            while len(self.proactive_events) > 64:
+                self.proactive_events.pop()
+            self._emit(out)
 
     def heard_state(self, state: VehicleState, now: float) -> None:
         """Another vehicle's state: an order id, then none, is the end of its drive, which ends
@@ -201,12 +260,40 @@ class LocalRecovery:
         self._orders[state.vehicle_id] = state.order_id
         if before and not state.order_id:
             self.node.drive_ended(state.vehicle_id, now)
+        if state.order_id and state.x is not None and state.y is not None:
+            self._speed_sample(state.vehicle_id, now, state.x, state.y)
+        else:
+            self._drive_seen.pop(state.vehicle_id, None)
+
+    def _speed_sample(self, vehicle: int, now: float, x: float, y: float) -> None:
+        """A position of a vehicle that drives an order: its average speed over a second or more
+        joins the drive-speed estimate (in this rover's clock, whatever the simulation's speed)."""
+        seen = self._drive_seen.get(vehicle)
+        if seen is None or now - seen[0] > 5.0:
+            self._drive_seen[vehicle] = (now, x, y)
+            return
+        dt = now - seen[0]
+        if dt < 1.0:
+            return
+        speed = math.hypot(x - seen[1], y - seen[2]) / dt
+        self._drive_seen[vehicle] = (now, x, y)
+        if speed < 0.2:
+            return  # turning on the spot or stopping: not the drive's pace
+        gain = 1.0 if self.speed_samples == 0 else SPEED_GAIN
+        self.drive_speed += gain * (speed - self.drive_speed)
+        self.speed_samples += 1
 
     def progress(self, message: OrderProgress) -> None:
         """The order machine's progress: the end of a move is its outcome."""
         m = self.move
-        if m is None or message.order_id != m.order_id or message.status == ProgressStatus.EN_ROUTE:
+        if m is None or message.order_id != m.order_id:
             return
+        if message.status == ProgressStatus.EN_ROUTE:
+            pose = self.pose()
+            if pose is not None:
+                self._speed_sample(self.me, time.monotonic(), pose[0], pose[1])
+            return
+        self._drive_seen.pop(self.me, None)
         self._end_move(message.status.name.lower())
 
     # ------------------------------------------------------------------ frames
@@ -234,6 +321,8 @@ class LocalRecovery:
             self._pass_on(payload)
         if to_auctioneer and message.auctioneer != self.me:
             return  # for another auctioneer: passed on, nothing to do here
+        if isinstance(message, AuctionAward) and message.kind == AwardKind.AWARDED:
+            self.repaired_at[message.unit] = time.monotonic()
         self._emit(self.node.handle(frame.sender, message, time.monotonic()))
 
     def _pass_on(self, payload: bytes) -> None:
@@ -244,6 +333,7 @@ class LocalRecovery:
     # ------------------------------------------------------------------ outputs
     def _emit(self, outputs: list) -> None:
         for out in outputs:
+            out = self._unless_proactive(out)
             if isinstance(out, Send):
                 key = self.keys.auction(out.to) if out.to is not None else self.keys.auction_news(self.me)
                 payload = self.signer.seal(out.message)
@@ -253,10 +343,22 @@ class LocalRecovery:
             elif isinstance(out, NeedBid):
                 self._spawn(self._bid(out))
             elif isinstance(out, Move):
+                self.repaired_at[out.unit] = time.monotonic()
                 self._spawn(self._start_move(out))
             elif isinstance(out, Outcome):
                 self._outcome(out)
         self._wake.set()
+
+    def _unless_proactive(self, out):
+        """A proactive event that no rover can serve ends CANCELLED, not with the ground station
+        asked: the unit is still in sight."""
+        if isinstance(out, Send) and isinstance(out.message, AuctionAward) and \
+                out.message.kind == AwardKind.GROUND_STATION and \
+                (out.message.auctioneer, out.message.event) in self.proactive_events:
+            return Send(out.to, replace(out.message, kind=AwardKind.CANCELLED))
+        if isinstance(out, Outcome) and out.event in self.proactive_events and out.kind == "ground_station":
+            return replace(out, kind="cancelled")
+        return out
 
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
@@ -286,10 +388,13 @@ class LocalRecovery:
     # ------------------------------------------------------------------ bids
     async def _bid(self, need: NeedBid) -> None:
         bid = None
+        if not self._may_repair(need.unit, time.monotonic()):
+            self._emit(self.node.bid(need.event, None, time.monotonic()))
+            return
         while not self.busy() and self.node.holding is None:
             until = min(need.deadline - 0.15, time.monotonic() + self.config.recovery.plan_time_s)
             try:
-                bid = await self._compute_bid(need.unit, until)
+                bid = await self._compute_bid(need.unit, until, need.deadline)
             except Exception:  # noqa: BLE001 - a planner failure is no bid, never a dead daemon
                 log.exception("bid for unit %d failed", need.unit)
             # the round saw the unit go before this rover's picture did (beacons arrive a
@@ -313,18 +418,26 @@ class LocalRecovery:
                  f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
         self._emit(self.node.bid(need.event, cost, time.monotonic()))
 
-    async def _compute_bid(self, unit: int, until: float) -> RepairBid | None:
+    async def _compute_bid(self, unit: int, until: float, deadline: float) -> RepairBid | None:
         """This rover's bid from the fleet's picture, planned in a worker thread."""
         inputs = self._bid_inputs(unit)
         if inputs is None:
             return None
-        return await asyncio.to_thread(self._plan_bid, unit, until, *inputs)
+        look = None
+        r = self.config.recovery
+        if r.lookahead:
+            uids = inputs[2]
+            velocities = np.array([self.picture.velocity.get(u, (0.0, 0.0)) for u in uids], float)
+            # the drive starts once the auction is decided: the bidding window's rest and an answer
+            latency = max(0.0, deadline - time.monotonic()) + r.answer_ms / 2000
+            look = (velocities, Lookahead(self.drive_speed, latency, r.dwell_s))
+        return await asyncio.to_thread(self._plan_bid, unit, until, *inputs, look)
 
-    def _bid_inputs(self, unit: int):
+    def _bid_inputs(self, unit: int | None):
         """(vehicle ids, poses, unit ids, unit positions) from the picture, copied in the loop
         (the picture changes under a thread that would read it), or None."""
         pose = self.pose()
-        if pose is None or unit not in self.picture.units:
+        if pose is None or (unit is not None and unit not in self.picture.units):
             return None  # no position of its own, or never heard where the unit is
         now = time.monotonic()
         max_age = self.config.sensing.max_age_s
@@ -335,16 +448,19 @@ class LocalRecovery:
         units = [self.picture.unit_estimate(u, now, max_age, self.world) for u in uids]
         return [self.me] + others, np.array(poses, float), uids, np.array(units, float)
 
-    def _plan_bid(self, unit: int, until: float, vids, poses, uids, units) -> RepairBid | None:
-        """Blocking: `planning.repair.repair_bid` with this rover's vehicle and time budget."""
+    def _plan_bid(self, unit: int, until: float, vids, poses, uids, units, look=None) -> RepairBid | None:
+        """Blocking: `planning.repair.repair_bid` with this rover's vehicle and time budget;
+        `look` (velocities, Lookahead) aims at where the units will be."""
         r, o = self.config.recovery, self.config.orders
         sag = r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
+        velocities, lookahead = look if look is not None else (None, None)
         try:
             return repair_bid(self.world, vids, poses, uids, units, self.me, unit,
                               turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
                               tolerance=self.arrival_m,
                               range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
-                              stop=lambda _i: time.monotonic() >= until, seed=secrets.randbits(31))
+                              stop=lambda _i: time.monotonic() >= until, seed=secrets.randbits(31),
+                              velocities=velocities, lookahead=lookahead)
         except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge
             log.warning("no bid for unit %d: %s", unit, exc)
             return None
@@ -360,8 +476,16 @@ class LocalRecovery:
             self._decide(decision)
             return
         cfg = self.config
+        if move.event in self.proactive_events:
+            decision["proactive"] = True
         waypoints = thin_path(bid.path, cfg.recovery.waypoint_spacing_m, cfg.orders.max_waypoints)
         decision["path"] = [[round(x, 2), round(y, 2)] for x, y in waypoints]
+        if waypoints and not self.world.contains(np.array(waypoints, float)).all():
+            # a path is planned in the world; a waypoint outside it means a bad picture: never drive it
+            decision.update(outcome="refused: outside the world")
+            self.node.finish(move.event, time.monotonic())
+            self._decide(decision)
+            return
         if not waypoints:  # already in the goal region
             decision["outcome"] = "arrived"
             self.node.finish(move.event, time.monotonic())

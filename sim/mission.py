@@ -104,6 +104,7 @@ class MissionSpec:
     loss: float = DEFAULT["loss"]
     range_m: float | None = DEFAULT["range"]
     repair: bool = True
+    proactive: bool = False
     ardupilot: str | None = None
     ardupilot_defaults: str | None = None
 
@@ -270,6 +271,8 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
     # a unit is left alone after a repair drive (`recovery.hold_off_s`) for 5 simulated seconds,
     # and at least the few rounds that see the winner's new position
     rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
+    # the lookahead's simulated seconds, in the daemons' wall clock
+    rates["recovery"] = {"dwell_s": 10.0 / speedup, "proactive_lead_s": 8.0 / speedup, "min_interval_s": 4.0 / speedup}
     return rates
 
 
@@ -549,7 +552,8 @@ class MissionRun:
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
             "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
-            "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"]},
+            "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"],
+                         "proactive": bool(spec.proactive), **rates["recovery"]},
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)
@@ -1002,6 +1006,8 @@ def register(sub) -> None:
     p.add_argument("--range", type=float, default=DEFAULT["range"], metavar="M",
                    help="line-of-sight range in metres (default 60; 0 = unlimited)")
     p.add_argument("--no-repair", action="store_true", help="switch the rovers' recovery off")
+    p.add_argument("--proactive", action="store_true",
+                   help="rovers also move before a unit leaves sight (its predicted exit is near)")
     p.add_argument("--ardupilot", metavar="BIN", help="real ArduPilot Rover SITL binary instead of the simulator")
     p.add_argument("--ardupilot-defaults", metavar="PARM",
                    help="its defaults file (default: Tools/autotest/default_params/rover.parm beside BIN)")
@@ -1028,7 +1034,7 @@ def _run(args: argparse.Namespace) -> int:
     spec = MissionSpec(world=args.world, duration_s=args.duration, speedup=args.speedup, seed=args.seed,
                        vehicles=args.vehicles, units=args.units, mobility=args.mobility, transport=args.transport,
                        sensing=args.sensing, loss=args.loss, range_m=None if args.range == 0 else args.range,
-                       repair=not args.no_repair, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
+                       repair=not args.no_repair, proactive=args.proactive, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
     if args.range < 0 or not math.isfinite(args.range):
         raise SightlinkError("--range must be >= 0 (0 = unlimited)")
 
