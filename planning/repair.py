@@ -273,7 +273,7 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             return feasible_region(world, q, r, i, targets, range=rng, check=check, polygons=polygons)
         at = np.array([ahead(k, [arrival])[0] for k in builtins.range(len(r))]).reshape(-1, 2)
         # the unit where it is now too: a unit that stops (at a waypoint, a pause) is still seen
-        extra = [r[j][None]] + ([ahead(j, [arrival + dwell / 2, arrival + dwell])] if dwell > 0 else [])
+        extra = [r[j][None]] + ([ahead(j, [arrival + dwell])] if dwell > 0 else [])
         if dwell > 0:
             extra += [ahead(h, [arrival + dwell]) for h in check.hard_constrained[i]]
         points = np.vstack([at, *extra]) if extra else at
@@ -295,14 +295,10 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             break  # the caller's time is up: no later level can plan either
         arrival = None
         if predicted:
-            # the drive's time from a first guess (straight to the region now), then once more
-            # from the path planned for it
-            guess = region_at(lookahead.latency, dwell)
-            if guess.is_empty:
-                log.debug("vehicle %d for unit %s: no region ahead (dwell %.1f)", me, unit, dwell)
-                last_region = guess
-                continue
-            arrival = lookahead.latency + 1.2 * guess.distance(shapely.Point(start[:2])) / lookahead.speed
+            # the drive's time from a first guess (half the way straight to the unit: a vehicle
+            # needs only to see it), then once more from the path planned for it
+            toward = float(np.hypot(*(ahead(j, [lookahead.latency])[0] - start[:2])))
+            arrival = lookahead.latency + 0.5 * toward / lookahead.speed
         for attempt in builtins.range(2 if predicted else 1):
             region = region_at(arrival, dwell)
             last_region = region

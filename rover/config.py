@@ -72,8 +72,24 @@ class OrderConfig:
 
 
 @dataclass(frozen=True)
+class CameraMount:
+    """One camera of a rover's rig: its `source` (cv2.VideoCapture: a V4L2 device or a stream
+    URL), its intrinsics (`file`, OpenCV's calibration YAML; None: the default camera) and its
+    mount yaw from the vehicle's heading (degrees, ENU: counter-clockwise, 0 looks ahead)."""
+
+    source: str
+    file: str | None = None
+    yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True)
 class SensingConfig:
-    """How the rover knows what it sees (`rover.sensing`, `rover.detect`)."""
+    """How the rover knows what it sees (`rover.sensing`, `rover.detect`).
+
+    `camera` (one source or a list), `camera_file` (one for all, or one per camera) and
+    `camera_yaw_deg` (one per camera; default: spread evenly from 0) make the camera rig,
+    `cameras`; `camera` and `camera_file` keep the first camera's.
+    """
 
     range_m: float | None = None      # line-of-sight range; None: unlimited
     max_age_s: float = 3.0            # a peer's position older than this is not seen
@@ -83,6 +99,7 @@ class SensingConfig:
     marker_size_m: float = 0.30       # side of the units' ArUco markers
     camera_fps: float = 5.0           # frames analysed per second
     camera_range_m: float = 30.0      # marker detections beyond this are not trusted
+    cameras: tuple[CameraMount, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -112,6 +129,9 @@ class RecoveryConfig:
     #: the unit must stay in sight `dwell_s` after arrival (`planning.repair.Lookahead`)
     lookahead: bool = True
     dwell_s: float = 10.0
+    #: the drive speed assumed until drives are measured (m per second of the fleet's clock;
+    #: None: the autopilot's WP_SPEED)
+    drive_speed_m_s: float | None = None
     #: move before a unit leaves sight when its predicted exit is within `proactive_lead_s`
     proactive: bool = False
     proactive_lead_s: float = 8.0
@@ -160,12 +180,13 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
                "deadline_factor": _NUM, "deadline_margin_s": _NUM, "stall_timeout_s": _NUM,
                "stall_progress_m": _NUM, "position_max_age_s": _NUM, "max_expiry_s": _NUM},
     "roster": {"vehicles": list, "units": list},
-    "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": str, "camera_file": str,
+    "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": (str, list),
+                "camera_file": (str, list), "camera_yaw_deg": (int, float, list),
                 "marker_size_m": _NUM, "camera_fps": _NUM, "camera_range_m": _NUM},
     "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int},
     "recovery": {"enabled": bool, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
                  "iterations": int, "waypoint_spacing_m": _NUM, "bid_ms": int, "answer_ms": int,
-                 "lookahead": bool, "dwell_s": _NUM, "proactive": bool, "proactive_lead_s": _NUM,
+                 "lookahead": bool, "dwell_s": _NUM, "drive_speed_m_s": _NUM, "proactive": bool, "proactive_lead_s": _NUM,
                  "min_interval_s": _NUM, "beacon_tolerance_m": _NUM,
                  "hold_off_s": _NUM},
 }
@@ -358,12 +379,14 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
     sn, va, rc = (data.get(s, {}) for s in ("sensing", "validity", "recovery"))
     S, V, R = SensingConfig, ValidityConfig, RecoveryConfig
     range_m = num(sn, "sensing", "range_m", 1.0, hi=1e5) if "range_m" in sn else None
+    rig = _camera_rig(sn, path_of, fail)
     sensing = SensingConfig(
         range_m=None if range_m is None else float(range_m),
         max_age_s=float(num(sn, "sensing", "max_age_s", S.max_age_s, hi=600)),
         period_s=float(num(sn, "sensing", "period_s", S.period_s, hi=60)),
-        camera=sn.get("camera"),
-        camera_file=str(path_of(sn["camera_file"], "sensing.camera_file")) if "camera_file" in sn else None,
+        camera=rig[0].source if rig else None,
+        camera_file=rig[0].file if rig else None,
+        cameras=rig,
         marker_size_m=float(num(sn, "sensing", "marker_size_m", S.marker_size_m, hi=10)),
         camera_fps=float(num(sn, "sensing", "camera_fps", S.camera_fps, hi=60)),
         camera_range_m=float(num(sn, "sensing", "camera_range_m", S.camera_range_m, hi=1000)),
@@ -388,6 +411,7 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
         hold_off_s=float(num(rc, "recovery", "hold_off_s", R.hold_off_s, zero=True, hi=3600)),
         lookahead=rc.get("lookahead", R.lookahead),
         dwell_s=float(num(rc, "recovery", "dwell_s", R.dwell_s, zero=True, hi=600)),
+        drive_speed_m_s=float(num(rc, "recovery", "drive_speed_m_s", 1.0, hi=1000)) if "drive_speed_m_s" in rc else None,
         proactive=rc.get("proactive", R.proactive),
         proactive_lead_s=float(num(rc, "recovery", "proactive_lead_s", R.proactive_lead_s, hi=600)),
         min_interval_s=float(num(rc, "recovery", "min_interval_s", R.min_interval_s, zero=True, hi=3600)),
@@ -397,6 +421,39 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
         raise fail("recovery.plan_time_s", f"a bid must be planned within the bidding window "
                                            f"(recovery.bid_ms = {recovery.bid_ms}), got {recovery.plan_time_s:g} s")
     return sensing, validity, recovery
+
+
+def _camera_rig(sn: dict, path_of, fail) -> tuple[CameraMount, ...]:
+    """The cameras of [sensing] `camera`, `camera_file`, `camera_yaw_deg` (see `SensingConfig`)."""
+    def listed(key: str, kind) -> list | None:
+        if key not in sn:
+            return None
+        value = sn[key]
+        items = value if isinstance(value, list) else [value]
+        if not items or not all(isinstance(v, kind) and not isinstance(v, bool) for v in items):
+            raise fail(f"sensing.{key}", f"must be one value or a non-empty list of them, got {value!r}")
+        return items
+
+    sources = listed("camera", str)
+    if sources is None:
+        for key in ("camera_file", "camera_yaw_deg"):
+            if key in sn:
+                raise fail(f"sensing.{key}", "names no camera: set sensing.camera too")
+        return ()
+    if len(sources) > 8:
+        raise fail("sensing.camera", f"at most 8 cameras, got {len(sources)}")
+    n = len(sources)
+    files = listed("camera_file", str) or [None]
+    yaws = listed("camera_yaw_deg", (int, float)) or [360.0 * k / n for k in range(n)]
+    if len(files) not in (1, n):
+        raise fail("sensing.camera_file", f"one file for all cameras or one per camera ({n}), got {len(files)}")
+    if len(yaws) != n:
+        raise fail("sensing.camera_yaw_deg", f"one yaw per camera ({n}), got {len(yaws)}")
+    if not all(math.isfinite(y) and -360 <= y <= 360 for y in yaws):
+        raise fail("sensing.camera_yaw_deg", f"yaws must be finite degrees in [-360, 360], got {yaws}")
+    files = files * n if len(files) == 1 else files
+    return tuple(CameraMount(src, None if f is None else str(path_of(f, "sensing.camera_file")), float(y))
+                 for src, f, y in zip(sources, files, yaws))
 
 
 def _check_schema(data: dict, fail) -> None:

@@ -139,7 +139,8 @@ class RoverDaemon:
         """Sensing and the validity protocol, and local recovery on top ([roster] configured)."""
         from rover.network import LiveNetwork
 
-        self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops)
+        self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops,
+                                    pose=lambda: self._pose(self.config.sensing.max_age_s))
         self.add_periodic("sensing", self.config.sensing.period_s, self.live.sense)
         self.add_periodic("relay", self.live.relay_period_s / 2, self.live.relay)
         self._services.append(self.live.start)
@@ -292,8 +293,8 @@ class RoverDaemon:
         self.machine.set_limits(limits)
         if self.recovery is not None:
             self.recovery.arrival_m = limits.wp_radius_m
-            if not self.recovery.speed_samples:  # until drives are measured
-                self.recovery.drive_speed = limits.speed_m_s
+            if not self.recovery.speed_samples and self.config.recovery.drive_speed_m_s is None:
+                self.recovery.drive_speed = limits.speed_m_s  # until drives are measured
         log.info("arrival radius %.2f m (%s), speed %.2f m/s (%s)", limits.wp_radius_m,
                  "WP_RADIUS" if radius else "orders.arrival_tolerance_m", limits.speed_m_s,
                  "WP_SPEED" if speed else "orders.speed_m_s")

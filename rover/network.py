@@ -11,11 +11,15 @@ fleet's network is communication-valid.
   and `UnitBeacon` of every unit of the roster, with the time each was heard (frames signed
   with the fleet key; forged, replayed or stale ones are counted as drops and ignored; a
   beacon without a fix is no position);
-- every `sensing.period_s` it works out what this rover sees: units by its camera when one
-  is configured (`rover.detect`: ArUco markers by solvePnP, HSV colour as the fallback; a
-  thread reads and analyses frames at `sensing.camera_fps`), otherwise from geometry
-  (`rover.sensing.seen_from_geometry`: line of sight in the world within `sensing.range_m`
-  from the announced positions); vehicles from geometry;
+- every `sensing.period_s` it works out what this rover sees: units by its camera rig where
+  the rig looks (`rover.detect`: ArUco markers by solvePnP, HSV colour as the fallback; a
+  thread per camera reads and analyses frames at `sensing.camera_fps`), from geometry
+  everywhere else (`rover.sensing.seen_from_geometry`: line of sight in the world within
+  `sensing.range_m` from the announced positions); vehicles from geometry;
+- where a camera measures a unit's range and bearing, a beacon farther than
+  `recovery.beacon_tolerance_m` from it is flagged (counted in the drops, logged) and the
+  unit marked disputed in the picture for a while: recovery does not act on it (a unit
+  that lies about its position cannot send rovers after it where a camera sees it);
 - it feeds the seen sets to a `comms.validity.ValidityService` (which initiates rounds
   periodically and when the sets change) and exposes them for the rover's published state;
 - on a radio it passes on the units' beacons (`relay`), so the rovers that do not see a unit
@@ -50,7 +54,7 @@ from planning.anticipate import walk
 from planning.world import World
 from rover.config import RoverConfig
 from rover.drops import Drops
-from rover.sensing import SeenSets, Sighting, seen_from_geometry
+from rover.sensing import Rig, SeenSets, Sighting, seen_from_geometry
 
 log = logging.getLogger(__name__)
 
@@ -119,15 +123,18 @@ class FleetPicture:
 
 
 class _Camera:
-    """Frames → units seen, in a thread of its own (detection must not hold up the loop)."""
+    """One camera of the rig: frames → units seen, in a thread of its own (detection must not
+    hold up the loop)."""
 
-    def __init__(self, config: RoverConfig, roster: Roster) -> None:
+    def __init__(self, config: RoverConfig, roster: Roster, mount) -> None:
         from rover.detect import CameraModel, CameraSightings, Detector, DetectorConfig, FrameSource
 
         s = config.sensing
-        camera = CameraModel.from_yaml(s.camera_file) if s.camera_file else CameraModel.default()
+        camera = CameraModel.from_yaml(mount.file) if mount.file else CameraModel.default()
+        self.mount = mount
+        self.hfov_deg = camera.hfov_deg
         self.detector = Detector(camera, DetectorConfig(marker_size_m=s.marker_size_m))
-        self.source = FrameSource(s.camera, camera.width, camera.height)
+        self.source = FrameSource(mount.source, camera.width, camera.height)
         self.sightings = CameraSightings(hold_s=max(1.0, 2.5 / s.camera_fps))
         self.period = 1.0 / s.camera_fps
         self.range_m = s.camera_range_m
@@ -154,6 +161,10 @@ class _Camera:
         with self._lock:
             return self.sightings.seen_units(now)
 
+    def current(self, now: float) -> dict:
+        with self._lock:
+            return self.sightings.current(now)
+
     def _run(self) -> None:
         last = -1.0
         while not self._stop.wait(self.period):
@@ -178,7 +189,8 @@ class LiveNetwork:
     """
 
     def __init__(self, config: RoverConfig, world: World, transport: Transport,
-                 position: Callable[[], tuple[float, float] | None], drops: Drops) -> None:
+                 position: Callable[[], tuple[float, float] | None], drops: Drops,
+                 pose: Callable[[], tuple[float, float, float] | None] | None = None) -> None:
         if config.roster is None:
             raise ValueError("the live network needs a roster")
         self.config, self.world, self.transport = config, world, transport
@@ -186,6 +198,8 @@ class LiveNetwork:
         self.roster = config.roster
         self.keys = FleetKeys(config.fleet)
         self.position = position
+        #: (x, y, yaw radians) for where the cameras look; None: geometry answers everywhere
+        self.pose = pose
         self.drops = drops
         self.picture = FleetPicture.empty()
         #: hears every other vehicle's authentic state after the picture (local recovery)
@@ -199,7 +213,11 @@ class LiveNetwork:
         self.service = ValidityService(node, transport, self.keys, Signer(config.fleet_key, self.me),
                                        Verifier(config.fleet_key, window_ms=window),
                                        period_s=v.period_s, min_gap_s=v.min_gap_s)
-        self.camera = _Camera(config, self.roster) if config.sensing.camera else None
+        self.cameras = [_Camera(config, self.roster, mount) for mount in config.sensing.cameras]
+        self.rig = Rig(tuple(c.mount.yaw_deg for c in self.cameras), tuple(c.hfov_deg for c in self.cameras),
+                       config.sensing.camera_range_m) if self.cameras else None
+        #: beacons a camera contradicted (`recovery.beacon_tolerance_m`), counted per unit
+        self.disputes: dict[int, int] = {}
         self._subs: list[Closeable] = []
         # beacons heard first hand, passed on over the radio (see `relay`)
         self._radio = part(transport, XBeeTransport)
@@ -214,16 +232,16 @@ class LiveNetwork:
         self._subs = [self.transport.subscribe(self.keys.state(), self._on_state),
                       self.transport.subscribe(self.keys.beacon(), self._on_beacon),
                       self.transport.subscribe(self.keys.relay(), self._on_relayed)]
-        if self.camera is not None:
-            self.camera.start()
+        for camera in self.cameras:
+            camera.start()
         return [asyncio.create_task(self.service.run(), name="validity")]
 
     def close(self) -> None:
         for sub in self._subs:
             sub.close()
         self._subs = []
-        if self.camera is not None:
-            self.camera.close()
+        for camera in self.cameras:
+            camera.close()
 
     # ------------------------------------------------------------------ what is heard
     def _on_state(self, key: str, payload: bytes) -> None:
@@ -299,13 +317,38 @@ class LiveNetwork:
     def sense(self, now: float) -> SeenSets:
         """Work out what this rover sees now and tell the protocol (a periodic task)."""
         s = self.config.sensing
-        camera = self.camera.seen_units(now) if self.camera is not None else ()
-        units = {} if self.camera is not None else self.picture.units
-        self.seen = seen_from_geometry(self.world, self.position(), self.picture.vehicles, units, now,
-                                       max_age_s=s.max_age_s, range_m=s.range_m, camera_units=camera)
+        camera = sorted({u for c in self.cameras for u in c.seen_units(now)})
+        pose = self.pose() if self.pose is not None and self.cameras else None
+        self.seen = seen_from_geometry(self.world, self.position(), self.picture.vehicles, self.picture.units, now,
+                                       max_age_s=s.max_age_s, range_m=s.range_m, camera_units=camera,
+                                       rig=self.rig, yaw=None if pose is None else pose[2])
+        if pose is not None:
+            self._check_beacons(pose, now)
         self.service.observe(self.seen.vehicles, self.seen.units)
         return self.seen
 
+    def _check_beacons(self, pose: tuple[float, float, float], now: float) -> None:
+        """Flag a unit whose fresh beacon lies farther than the tolerance from where a camera
+        measured it (range and bearing): its recovery waits while the dispute lasts."""
+        tol = self.config.recovery.beacon_tolerance_m
+        hold = 3 * self.config.sensing.max_age_s
+        for camera in self.cameras:
+            for unit, sighting in camera.current(now).items():
+                beacon = self.picture.units.get(unit)
+                if sighting.range_m is None or beacon is None or now - beacon.heard_s > self.config.sensing.max_age_s:
+                    continue
+                yaw = pose[2] + math.radians(camera.mount.yaw_deg + sighting.bearing_deg)
+                seen_at = (pose[0] + sighting.range_m * math.cos(yaw), pose[1] + sighting.range_m * math.sin(yaw))
+                off = math.dist(seen_at, (beacon.x, beacon.y))
+                if off <= tol:
+                    continue
+                if self.picture.disputed_until.get(unit, -math.inf) <= now:
+                    self.disputes[unit] = self.disputes.get(unit, 0) + 1
+                    self.drops.count("beacon disputed by a camera", f"unit {unit}: {off:.1f} m from its detection")
+                    log.warning("unit %d: beacon (%.1f, %.1f) is %.1f m from where camera %s sees it (%.1f, %.1f); "
+                                "not acted on", unit, beacon.x, beacon.y, off, camera.mount.source, *seen_at)
+                self.picture.disputed_until[unit] = now + hold
+
     @property
     def camera_up(self) -> bool:
-        return self.camera is not None and self.camera.delivering
+        return bool(self.cameras) and all(c.delivering for c in self.cameras)

@@ -167,7 +167,7 @@ class LocalRecovery:
         #: how fast a repair drive goes, in this rover's clock (m/s): measured on the drives of
         #: every vehicle (the daemon starts it at the autopilot's WP_SPEED); it turns a bid's
         #: path into the time the units walk meanwhile
-        self.drive_speed = config.orders.speed_m_s
+        self.drive_speed = config.recovery.drive_speed_m_s or config.orders.speed_m_s
         self.speed_samples = 0
         self._drive_seen: dict[int, tuple[float, float, float]] = {}  # vehicle -> (t, x, y) while driving
         #: when each unit was last awarded to a rover (this rover's own moves and awards heard)

@@ -1,8 +1,10 @@
 """Rendered camera streams for simulated rovers: MJPEG over HTTP on 127.0.0.1, one per rover.
 
 A rover daemon with `[sensing] camera = "http://127.0.0.1:PORT/rover/3.mjpg"` opens it with
-`cv2.VideoCapture` (FFmpeg) as it would open a network camera. Each frame is drawn by
-`sim.camera.Renderer` from the rover's latest published pose (its state's x, y, yaw) with the
+`cv2.VideoCapture` (FFmpeg) as it would open a network camera; `.../rover/3.mjpg?yaw=90` is
+a camera of its rig mounted 90° left of the heading. Each frame is drawn by
+`sim.camera.Renderer` from the rover's latest published pose (its state's x, y, yaw plus the
+mount's yaw) with the
 units where they truly are now (`units_now()`), at `fps` frames a second and `width`×`height`
 pixels, and sent as one part of a `multipart/x-mixed-replace` response. Rendering runs in a
 worker thread, so the event loop keeps receiving. Per frame: O(pixels + columns·edges).
@@ -46,28 +48,30 @@ class CameraFeeds:
         async with server:
             await stop.wait()
 
-    async def urls(self, vehicles: Sequence[int]) -> dict[int, str]:
+    async def urls(self, vehicles: Sequence[int], yaws_deg: Sequence[float] = (0.0,)) -> dict[int, list[str]]:
+        """Per vehicle, one stream URL per camera of its rig (mount yaws in degrees)."""
         await self._ready.wait()
-        return {v: f"http://127.0.0.1:{self.port}/rover/{v}.mjpg" for v in vehicles}
+        return {v: [f"http://127.0.0.1:{self.port}/rover/{v}.mjpg" + (f"?yaw={y:g}" if y else "") for y in yaws_deg]
+                for v in vehicles}
 
     def write_camera_file(self, path: str) -> str:
         """The intrinsics of the rendered frames, in OpenCV's calibration YAML (for camera_file)."""
         self.camera.to_yaml(path)
         return path
 
-    def _pose(self, vehicle: int):
+    def _pose(self, vehicle: int, mount_deg: float = 0.0):
         from sim.camera import Pose
 
         state = next((s for _, s in reversed(self.records.states) if s.vehicle_id == vehicle and s.x is not None),
                      None)
         if state is None:
             return None
-        return Pose(float(state.x), float(state.y), math.radians(state.yaw_deg or 0.0))
+        return Pose(float(state.x), float(state.y), math.radians((state.yaw_deg or 0.0) + mount_deg))
 
-    def _frame(self, vehicle: int) -> bytes | None:
+    def _frame(self, vehicle: int, mount_deg: float = 0.0) -> bytes | None:
         from sim.camera import Conditions, Renderer, UnitLook
 
-        pose = self._pose(vehicle)
+        pose = self._pose(vehicle, mount_deg)
         if pose is None:
             return None
         units = [UnitLook(u, float(x), float(y)) for u, (x, y) in self.units_now().items()]
@@ -78,9 +82,12 @@ class CameraFeeds:
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
             request = await reader.readuntil(b"\r\n\r\n")
-            path = request.split(b" ", 2)[1].decode("ascii", "replace")
+            path, _, query = request.split(b" ", 2)[1].decode("ascii", "replace").partition("?")
             try:
                 vehicle = int(path.rsplit("/", 1)[-1].removesuffix(".mjpg"))
+                mount = float(query.removeprefix("yaw=")) if query.startswith("yaw=") else 0.0
+                if not math.isfinite(mount):
+                    raise ValueError(query)
             except ValueError:
                 writer.write(b"HTTP/1.0 404 Not Found\r\n\r\n")
                 return
@@ -89,7 +96,7 @@ class CameraFeeds:
             loop = asyncio.get_running_loop()
             while True:
                 started = loop.time()
-                jpeg = await asyncio.to_thread(self._frame, vehicle)
+                jpeg = await asyncio.to_thread(self._frame, vehicle, mount)
                 if jpeg is not None:
                     writer.write(b"--" + BOUNDARY + b"\r\nContent-Type: image/jpeg\r\nContent-Length: "
                                  + str(len(jpeg)).encode() + b"\r\n\r\n" + jpeg + b"\r\n")
@@ -98,6 +105,8 @@ class CameraFeeds:
                 await asyncio.sleep(max(0.0, self.period - (loop.time() - started)))
         except (ConnectionError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, IndexError):
             pass
+        except asyncio.CancelledError:
+            pass  # the mission is over: this stream ends with it, quietly
         except Exception:  # noqa: BLE001 - a frame that cannot be drawn ends this stream, not the mission
             log.exception("camera stream ended")
         finally:

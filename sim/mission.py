@@ -79,6 +79,11 @@ DEFAULT = dict(world="urban", duration=120.0, speedup=4.0, seed=1, vehicles=4, u
                transport="zenoh", sensing="geometry", loss=0.0, range=60.0)
 
 
+def rig_yaws(cameras: int) -> tuple[float, ...]:
+    """Mount yaws (degrees from the heading) of a rover's camera rig of `cameras` spread evenly."""
+    return tuple(360.0 * k / cameras for k in range(cameras))
+
+
 def nmea_rate_hz(speedup: float) -> float:
     """NMEA epochs per simulated second of the units' gpsfake feeds: up to 8 a wall second."""
     return float(min(4.0, max(1.0, 8.0 / speedup)))
@@ -105,6 +110,7 @@ class MissionSpec:
     range_m: float | None = DEFAULT["range"]
     repair: bool = True
     proactive: bool = False
+    cameras: int = 1
     ardupilot: str | None = None
     ardupilot_defaults: str | None = None
 
@@ -118,6 +124,7 @@ class MissionSpec:
         need(0 <= self.units <= 64, "--units must be in 0..64")
         need(self.transport in TRANSPORTS, f"--transport must be one of {', '.join(TRANSPORTS)}")
         need(self.sensing in SENSINGS, f"--sensing must be one of {', '.join(SENSINGS)}")
+        need(1 <= self.cameras <= 8, "--cameras must be in 1..8")
         need(math.isfinite(self.loss) and 0 <= self.loss < 1, "--loss must be in [0, 1)")
         need(self.loss == 0 or self.transport != "zenoh", "--loss applies to the radio: use --transport xbee or both")
         need(self.range_m is None or (math.isfinite(self.range_m) and self.range_m > 0), "--range must be > 0")
@@ -272,7 +279,9 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
     # and at least the few rounds that see the winner's new position
     rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
     # the lookahead's simulated seconds, in the daemons' wall clock
-    rates["recovery"] = {"dwell_s": 10.0 / speedup, "proactive_lead_s": 8.0 / speedup, "min_interval_s": 4.0 / speedup}
+    # (and the simulator's top speed, 3 m/s, as the drive speed until drives are measured)
+    rates["recovery"] = {"dwell_s": 10.0 / speedup, "proactive_lead_s": 8.0 / speedup, "min_interval_s": 4.0 / speedup,
+                         "drive_speed_m_s": 3.0 * speedup}
     return rates
 
 
@@ -547,7 +556,8 @@ class MissionRun:
         if spec.range_m is not None:
             sensing["range_m"] = float(spec.range_m)
         if spec.sensing == "camera":
-            sensing.update(camera=self.cameras[vid], camera_file=self.camera_file, camera_fps=2.0)
+            sensing.update(camera=self.cameras[vid], camera_file=self.camera_file, camera_fps=2.0,
+                           camera_yaw_deg=list(rig_yaws(spec.cameras)))
         tables = {
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
@@ -776,14 +786,14 @@ class MissionRun:
                 (c[-1] for c in self.monitor.records.clocks.values() if c)]
         return max(now, float(np.median(when))) if when else now
 
-    async def _start_cameras(self, stop: asyncio.Event, tasks: list) -> dict[int, str]:
+    async def _start_cameras(self, stop: asyncio.Event, tasks: list) -> dict[int, list[str]]:
         from sim.camera_feed import CameraFeeds
 
         feeds = CameraFeeds(self.plan.world, self.monitor.records, self.truth_units_now)
         tasks.append(asyncio.create_task(feeds.serve(stop)))
         self.camera_file = feeds.write_camera_file(str(self.tmp / "camera.yaml"))
         self.feeds = feeds
-        return await feeds.urls(self.vehicle_ids)
+        return await feeds.urls(self.vehicle_ids, rig_yaws(self.spec.cameras))
 
     def truth_units_now(self) -> dict[int, tuple[float, float]]:
         """Where each unit is now (its motion at the NMEA instant its gpsd last played)."""
@@ -1006,6 +1016,8 @@ def register(sub) -> None:
     p.add_argument("--range", type=float, default=DEFAULT["range"], metavar="M",
                    help="line-of-sight range in metres (default 60; 0 = unlimited)")
     p.add_argument("--no-repair", action="store_true", help="switch the rovers' recovery off")
+    p.add_argument("--cameras", type=int, default=1,
+                   help="cameras per rover with --sensing camera, spread evenly from the heading (default 1)")
     p.add_argument("--proactive", action="store_true",
                    help="rovers also move before a unit leaves sight (its predicted exit is near)")
     p.add_argument("--ardupilot", metavar="BIN", help="real ArduPilot Rover SITL binary instead of the simulator")
@@ -1034,7 +1046,7 @@ def _run(args: argparse.Namespace) -> int:
     spec = MissionSpec(world=args.world, duration_s=args.duration, speedup=args.speedup, seed=args.seed,
                        vehicles=args.vehicles, units=args.units, mobility=args.mobility, transport=args.transport,
                        sensing=args.sensing, loss=args.loss, range_m=None if args.range == 0 else args.range,
-                       repair=not args.no_repair, proactive=args.proactive, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
+                       repair=not args.no_repair, proactive=args.proactive, cameras=args.cameras, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
     if args.range < 0 or not math.isfinite(args.range):
         raise SightlinkError("--range must be >= 0 (0 = unlimited)")
 

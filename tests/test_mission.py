@@ -414,8 +414,10 @@ def test_ardupilot_sitl_variant():
     assert report.valid_fraction == 1.0  # nobody moved: the start was valid and stays so
 
 
-def test_camera_feed_streams_frames_the_detector_reads():
-    """A rover's camera as cv2.VideoCapture opens it: MJPEG over HTTP, rendered at its pose."""
+@pytest.mark.parametrize("mount, at", [(0.0, (108.0, 65.5)), (90.0, (100.5, 72.0))])
+def test_camera_feed_streams_frames_the_detector_reads(mount, at):
+    """A rover's camera as cv2.VideoCapture opens it: MJPEG over HTTP, rendered at its pose and
+    its mount's yaw (a camera mounted 90° left sees the unit north of an east-facing rover ahead)."""
     import asyncio
     from types import SimpleNamespace
 
@@ -430,9 +432,9 @@ def test_camera_feed_streams_frames_the_detector_reads():
 
     async def scenario():
         stop = asyncio.Event()
-        feeds = CameraFeeds(URBAN, records, lambda: {unit: (108.0, 65.5)})
+        feeds = CameraFeeds(URBAN, records, lambda: {unit: at})
         server = asyncio.create_task(feeds.serve(stop))
-        url = (await feeds.urls([1]))[1]
+        url = (await feeds.urls([1], (mount,)))[1][0]
 
         def grab():
             cap = cv2.VideoCapture(url)
@@ -450,5 +452,6 @@ def test_camera_feed_streams_frames_the_detector_reads():
     assert ok and frame.shape == (240, 320, 3)
     found = [d for d in Detector(CameraFeeds(URBAN, records, dict).camera).detect(frame) if d.unit == unit]
     assert found and found[0].method == "aruco"
-    assert found[0].bearing_deg == pytest.approx(math.degrees(math.atan2(0.5, 8.0)), abs=2.0)
-    assert found[0].range_m == pytest.approx(math.hypot(8.0, 0.5), abs=1.0)
+    rel = np.subtract(at, (100.0, 65.0))
+    assert found[0].bearing_deg == pytest.approx(math.degrees(math.atan2(rel[1], rel[0])) - mount, abs=2.0)
+    assert found[0].range_m == pytest.approx(math.hypot(*rel), abs=1.0)
