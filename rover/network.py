@@ -54,7 +54,7 @@ from planning.anticipate import walk
 from planning.world import World
 from rover.config import RoverConfig
 from rover.drops import Drops
-from rover.sensing import Rig, SeenSets, Sighting, seen_from_geometry
+from rover.sensing import Rig, SeenSets, Sighting, seen_from_geometry, sighted_at
 
 log = logging.getLogger(__name__)
 
@@ -337,8 +337,7 @@ class LiveNetwork:
                 beacon = self.picture.units.get(unit)
                 if sighting.range_m is None or beacon is None or now - beacon.heard_s > self.config.sensing.max_age_s:
                     continue
-                yaw = pose[2] + math.radians(camera.mount.yaw_deg + sighting.bearing_deg)
-                seen_at = (pose[0] + sighting.range_m * math.cos(yaw), pose[1] + sighting.range_m * math.sin(yaw))
+                seen_at = sighted_at(pose, camera.mount.yaw_deg, sighting.bearing_deg, sighting.range_m)
                 off = math.dist(seen_at, (beacon.x, beacon.y))
                 if off <= tol:
                     continue

@@ -22,6 +22,7 @@ One vectorised LoS call per update: O((n + m) · E) for n vehicles, m units and 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
@@ -30,7 +31,7 @@ import numpy as np
 from planning.visibility import visible
 from planning.world import World
 
-__all__ = ["Rig", "Sighting", "SeenSets", "seen_from_geometry"]
+__all__ = ["Rig", "Sighting", "SeenSets", "seen_from_geometry", "sighted_at"]
 
 
 @dataclass(frozen=True)
@@ -107,3 +108,11 @@ def seen_from_geometry(world: World, me: tuple[float, float] | None, vehicles: M
     seen_v = sorted(i for (kind, i, _), ok in zip(fresh, sees) if ok and kind == "v")
     seen_u = sorted({i for (kind, i, _), ok in zip(fresh, sees) if ok and kind == "u"} | camera)
     return SeenSets(tuple(seen_v), tuple(seen_u), cam)
+
+
+def sighted_at(pose: tuple[float, float, float], mount_yaw_deg: float, bearing_deg: float,
+               range_m: float) -> tuple[float, float]:
+    """Where a camera detection puts a unit in the world: the rover's pose (x, y, yaw radians),
+    the camera's mount yaw and the detection's bearing (degrees, positive to the left) and range."""
+    yaw = pose[2] + math.radians(mount_yaw_deg + bearing_deg)
+    return (pose[0] + range_m * math.cos(yaw), pose[1] + range_m * math.sin(yaw))
