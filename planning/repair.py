@@ -280,11 +280,11 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
         targets = (j,) + tuple(builtins.range(len(r), len(points)))  # `range` is the LoS cap here
         return feasible_region(world, q, points, i, targets, range=rng, check=check, polygons=polygons)
 
-    # the levels tried in turn: the unit in sight from now to the dwell's end, from now to the
-    # arrival, now only (a unit already lost whose walk leads nowhere that can be seen)
+    # the levels tried in turn: the unit in sight from now to the dwell's end, then now only
+    # (a unit already lost whose walk leads nowhere that can be seen)
     levels: list[tuple[bool, float]] = []
     if vel is not None:
-        levels += [(True, lookahead.dwell)] + ([(True, 0.0)] if lookahead.dwell > 0 else [])
+        levels.append((True, lookahead.dwell))
     if vel is None or j in check.disconnected_units:
         levels.append((False, 0.0))
     used = 0
@@ -319,7 +319,8 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             if not predicted:
                 break
             drive = lookahead.latency + bid.cost / lookahead.speed
-            if abs(drive - arrival) <= max(1.0, 0.25 * lookahead.dwell) or attempt == 1:
+            if abs(drive - arrival) <= max(1.0, 0.25 * lookahead.dwell) or attempt == 1 or \
+                    (stop is not None and stop(used)):
                 break
             arrival = drive
         if best is not None:
