@@ -346,6 +346,56 @@ def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
     assert_repaired(report, 10.0)
 
 
+#: the restore target of a repair (simulated seconds from the unit's loss to a valid network)
+RESTORE_S = 15.0
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_a_strayed_unit_is_back_in_true_sight_within_the_restore_target():
+    """#19.4: a unit walks out of sight on a scripted path and stays; one rover moves; the
+    network is valid again (the unit in true sight) within RESTORE_S, and no other unit lost sight."""
+    duration = 80.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
+             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    report = repair_mission("zenoh", units, duration=duration)
+    assert report.success, report.problems
+    t, valid = report.truth.times, report.truth.valid
+    lost = t[(t > 10.0) & ~valid]
+    assert len(lost), "the unit never left the fleet's sight"
+    back = t[(t > lost[0]) & valid]
+    assert len(back) and back[0] - lost[0] <= RESTORE_S, \
+        f"lost at {lost[0]:.1f} s, valid again at {back[0] if len(back) else None} (repairs {report.repairs})"
+    assert FIRST_UNIT not in report.truth.uncovered[int(np.searchsorted(t, back[0]))]
+    others = {u for lost_now in report.truth.uncovered for u in lost_now} - {FIRST_UNIT}
+    assert not others, f"units {others} lost sight"
+    movers = [k for k in range(4) if moved(report, k) > 1.0]
+    assert len(movers) == 1, f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}"
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_proactive_a_rover_moves_before_a_walking_unit_leaves_sight():
+    """#19.4, the proactive policy: a unit walks slowly toward the edge of its server's region;
+    a repair drive starts before the unit leaves every rover's true sight."""
+    from dataclasses import replace
+
+    duration = 90.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 0.6, duration),
+             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    spec = replace(MissionSpec(duration_s=duration, speedup=4.0, vehicles=4, units=len(units), transport="zenoh"),
+                   proactive=True)
+    report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0)],
+                         keep=os.environ.get("SIGHTLINK_KEEP"))
+    assert report.success, report.problems
+    t = report.truth.times
+    gone = [ti for ti, lost_now in zip(t, report.truth.uncovered) if FIRST_UNIT in lost_now]
+    drives = [(tm - d["drive_s"] * spec.speedup) for tm, _, d in report.records.repairs
+              if d.get("kind") == "move" and d.get("unit") == FIRST_UNIT and d.get("drive_s") is not None]
+    assert drives, f"no rover drove for the unit (repairs {report.repairs})"
+    assert not gone or min(drives) < gone[0], f"first drive at {min(drives):.1f} s, unit out of sight at {gone[0]:.1f} s"
+
+
 @pytest.mark.slow
 @needs_gpsfake
 def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
