@@ -134,7 +134,7 @@ class RecoveryConfig:
     drive_speed_m_s: float | None = None
     #: move before a unit leaves sight when its predicted exit is within `proactive_lead_s`
     proactive: bool = False
-    proactive_lead_s: float = 8.0
+    proactive_lead_s: float = 20.0
     #: a unit is repaired at most once per this interval (a unit that lies about its position
     #: cannot keep the fleet driving)
     min_interval_s: float = 4.0

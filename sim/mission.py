@@ -280,7 +280,7 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
     rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
     # the lookahead's simulated seconds, in the daemons' wall clock
     # (and the simulator's top speed, 3 m/s, as the drive speed until drives are measured)
-    rates["recovery"] = {"dwell_s": 10.0 / speedup, "proactive_lead_s": 8.0 / speedup, "min_interval_s": 4.0 / speedup,
+    rates["recovery"] = {"dwell_s": 10.0 / speedup, "proactive_lead_s": 20.0 / speedup, "min_interval_s": 4.0 / speedup,
                          "drive_speed_m_s": 3.0 * speedup}
     return rates
 
