@@ -18,7 +18,7 @@ import pytest
 from comms.messages import UnitBeacon, VehicleState
 from comms.protocol import Decision
 from planning.visibility import visible
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.config import config_text, parse_config
 from rover.drops import Drops
 from rover.network import FleetPicture
