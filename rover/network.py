@@ -218,6 +218,8 @@ class LiveNetwork:
                        config.sensing.camera_range_m) if self.cameras else None
         #: beacons a camera contradicted (`recovery.beacon_tolerance_m`), counted per unit
         self.disputes: dict[int, int] = {}
+        #: unit sightings by the sensor that gave them, over the daemon's life (which sensor saw what)
+        self.sightings = {"camera": 0, "geometry": 0}
         self._subs: list[Closeable] = []
         # beacons heard first hand, passed on over the radio (see `relay`)
         self._radio = part(transport, XBeeTransport)
@@ -242,6 +244,9 @@ class LiveNetwork:
         self._subs = []
         for camera in self.cameras:
             camera.close()
+        if self.cameras:
+            log.info("unit sightings: %d by the cameras, %d by geometry on beacons; beacons disputed: %s",
+                     self.sightings["camera"], self.sightings["geometry"], self.disputes or "none")
 
     # ------------------------------------------------------------------ what is heard
     def _on_state(self, key: str, payload: bytes) -> None:
@@ -324,6 +329,8 @@ class LiveNetwork:
                                        rig=self.rig, yaw=None if pose is None else pose[2])
         if pose is not None:
             self._check_beacons(pose, now)
+        self.sightings["camera"] += len(self.seen.by_camera)
+        self.sightings["geometry"] += len(self.seen.units) - len(self.seen.by_camera)
         self.service.observe(self.seen.vehicles, self.seen.units)
         return self.seen
 
