@@ -423,8 +423,12 @@ class FrameSource:
         return self
 
     def __exit__(self, *exc) -> None:
-        self._stop.set()
+        self.stop()
         self._thread.join(timeout=5)
+
+    def stop(self) -> None:
+        """Ask the reading thread to stop (it ends after its current read)."""
+        self._stop.set()
 
     def latest(self) -> tuple[np.ndarray, float] | None:
         with self._lock:

@@ -147,8 +147,13 @@ class _Camera:
         self.source.__enter__()
         self._thread.start()
 
-    def close(self) -> None:
+    def stop(self) -> None:
+        """Ask the detector and the frame reader to stop (`close` waits for them)."""
         self._stop.set()
+        self.source.stop()
+
+    def close(self) -> None:
+        self.stop()
         self._thread.join(timeout=5)
         self.source.__exit__(None, None, None)
 
@@ -242,6 +247,8 @@ class LiveNetwork:
         for sub in self._subs:
             sub.close()
         self._subs = []
+        for camera in self.cameras:  # all asked at once: a rig's closes then overlap
+            camera.stop()
         for camera in self.cameras:
             camera.close()
         if self.cameras:
