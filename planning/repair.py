@@ -19,6 +19,15 @@ picks the cheapest piece, where eq. 3.9 keeps the largest, because the bid is th
 cost. Planning is bounded by an iteration budget and, for a time budget, by the caller's
 `stop` condition (the caller owns the clock: this module reads none).
 
+Lookahead (`velocities` with a `Lookahead`): a repair arrives after an auction and a drive, and
+units walk meanwhile. The target unit's positions now, on the predicted arrival and `dwell`
+after it (`planning.anticipate.walk`), and the hard-constrained units' positions on arrival
+and after, all join the targets of the feasible region, so the vehicle arrives where it sees
+the unit then, not where it saw it. The arrival is guessed, planned for, and planned once more
+from the first path's drive time. Beyond the dissertation, this also answers "nothing to
+repair" for a unit whose walk brings it back into the fleet's sight within the window, and
+bids for a unit still in sight whose walk leaves it (a proactive move).
+
 Why in `planning` and not in the rover: it is a pure function of plain values (world, poses,
 unit positions) that returns a dataclass, and the ground station and the simulator ask the
 same question (what would each rover bid) without a daemon.
@@ -329,8 +338,8 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             return best
     if last_region is not None and not last_region.is_empty and not goal_for(last_region):
         return no(REASONS[2], last_region, used)
-    if used:
-        return no(REASONS[4], last_region, used)
+    if used or (stop is not None and stop(used) and last_region is not None and not last_region.is_empty):
+        return no(REASONS[4], last_region, used)  # the planner ran, or the caller's time ran out first
     return no(REASONS[1], last_region, used)
 
 
