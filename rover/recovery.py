@@ -425,7 +425,7 @@ class LocalRecovery:
             return None
         look = None
         r = self.config.recovery
-        if r.lookahead:
+        if r.lookahead or r.proactive:  # a unit still in sight can only be bid for by looking ahead
             uids = inputs[2]
             velocities = np.array([self.picture.velocity.get(u, (0.0, 0.0)) for u in uids], float)
             # the drive starts once the auction is decided: the bidding window's rest and an answer

@@ -185,7 +185,8 @@ class MissionRun:
             "sensing": sensing,
             "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
             "recovery": {"enabled": spec.policy in ("local", "proactive"), "hold_off_s": rates["hold_off_s"],
-                         "proactive": spec.policy == "proactive", **rates["recovery"]},
+                         "proactive": spec.policy == "proactive", "lookahead": spec.policy == "proactive",
+                         **rates["recovery"]},
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)
