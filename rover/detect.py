@@ -424,7 +424,12 @@ class FrameSource:
 
     def __exit__(self, *exc) -> None:
         self.stop()
-        self._thread.join(timeout=5)
+        self.join(5.0)
+
+    def join(self, timeout: float) -> None:
+        """Wait up to `timeout` s for the reading thread (a read blocked on a stalled stream may
+        outlast it: the thread is a daemon and dies with the process)."""
+        self._thread.join(timeout=max(0.0, timeout))
 
     def stop(self) -> None:
         """Ask the reading thread to stop (it ends after its current read)."""

@@ -152,10 +152,12 @@ class _Camera:
         self._stop.set()
         self.source.stop()
 
-    def close(self) -> None:
+    def close(self, until: float | None = None) -> None:
+        """Stop and wait for the threads, at most until the monotonic time `until` (default 5 s)."""
         self.stop()
-        self._thread.join(timeout=5)
-        self.source.__exit__(None, None, None)
+        until = time.monotonic() + 5.0 if until is None else until
+        self._thread.join(timeout=max(0.0, until - time.monotonic()))
+        self.source.join(until - time.monotonic())
 
     @property
     def delivering(self) -> bool:
@@ -247,10 +249,11 @@ class LiveNetwork:
         for sub in self._subs:
             sub.close()
         self._subs = []
-        for camera in self.cameras:  # all asked at once: a rig's closes then overlap
+        for camera in self.cameras:  # all asked at once, and waited for 3 s in all
             camera.stop()
+        until = time.monotonic() + 3.0
         for camera in self.cameras:
-            camera.close()
+            camera.close(until)
         if self.cameras:
             log.info("unit sightings: %d by the cameras, %d by geometry on beacons; beacons disputed: %s",
                      self.sightings["camera"], self.sightings["geometry"], self.disputes or "none")
