@@ -223,7 +223,7 @@ if losgrid.numba is not None:
                 if ln <= tol:
                     vis = True
                 else:
-                    vis = not losgrid._blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                    vis = not losgrid.blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                                nx, ny, cell_start, cell_edges, tol, margin)
                 if vis:
                     bits[i, j >> 6] |= one << np.uint64(j & 63)
@@ -293,7 +293,7 @@ if losgrid.numba is not None:
                 if ln <= tol:
                     keep[s] = True
                 else:
-                    keep[s] = not losgrid._blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                    keep[s] = not losgrid.blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                                    nx, ny, cell_start, cell_edges, tol, margin)
 
     @_jit

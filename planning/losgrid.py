@@ -57,7 +57,10 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EdgeGrid", "available", "edge_grid", "free_and_snap", "pairs_visible", "matrix_visible"]
+__all__ = ["EdgeGrid", "available", "edge_grid", "free_and_snap", "pairs_visible", "matrix_visible",
+           # readiness of the compiled code, and what other compiled kernels build on
+           # (planning.linkgraph): the grid's arguments in kernel order and the segment test
+           "CALLS", "prepare", "ready", "cached", "compile_kernels", "warm", "grid_args", "blocked"]
 
 #: decisions are made by edges within this many tol of a segment; see the module docstring
 _MARGIN_TOLS = 1000.0
@@ -269,7 +272,7 @@ class EdgeGrid:
 
 
 def edge_grid(k) -> EdgeGrid:
-    """The cell index over the edges of a `planning.visibility._Kernel`."""
+    """The cell index over the edges of a `planning.visibility.Kernel`."""
     a, e = k.a, k.e
     E = len(a)
     end = a[k.nxt]
@@ -430,7 +433,7 @@ if numba is not None:
         return t_best
 
     @_inline
-    def _blocked(stamp, sid, ox, oy, dx, dy, ln, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin):
+    def blocked(stamp, sid, ox, oy, dx, dy, ln, D, x0, y0, h, nx, ny, cell_start, cell_edges, tol, margin):
         """Whether the segment from (ox, oy) along unit (dx, dy) for ln is blocked:
         not ln <= first_block + tol, as the numpy kernel decides."""
         cx, cy = _cell_of(ox, oy, x0, y0, h, nx, ny)
@@ -574,7 +577,7 @@ if numba is not None:
                 if not (ln > tol):
                     out[i] = True
                     continue
-                out[i] = not _blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
+                out[i] = not blocked(stamp, i, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h, nx, ny,
                                       cell_start, cell_edges, tol, margin)
 
     @_jit
@@ -593,7 +596,7 @@ if numba is not None:
                 if ln <= tol:
                     out[i, j] = True
                     continue
-                out[i, j] = not _blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                out[i, j] = not blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                          nx, ny, cell_start, cell_edges, tol, margin)
 
     # the batch kernels: one piece of work, on the calling thread (_serial) or shared among the

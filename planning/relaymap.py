@@ -697,7 +697,7 @@ def _link_graph_ready(world: World, n: int) -> bool:
     from planning import visibility
 
     seconds = visibility.numpy_seconds("matrix", n, n, len(world.edges))
-    if visibility._jit_grid(world, visibility._kernel(world), "matrix", seconds) is None:
+    if visibility.compiled_grid(world, visibility.kernel(world), "matrix", seconds) is None:
         return False
     if os.environ.get("SIGHTLINK_JIT") == "1" or seconds >= _LINK_GRAPH_COMPILE_S:
         return True
@@ -709,8 +709,8 @@ def _link_graph_ready(world: World, n: int) -> bool:
 def _link_graph(world: World, model: LinkModel, points: np.ndarray, kind: str, progress):
     from planning import linkgraph, visibility
 
-    g = visibility._jit_grid(world, visibility._kernel(world), "matrix", np.inf)
-    _, snapped = visibility._free_and_snap(world, visibility._kernel(world), g, points)
+    g = visibility.compiled_grid(world, visibility.kernel(world), "matrix", np.inf)
+    _, snapped = visibility.free_and_snapped(world, visibility.kernel(world), g, points)
     if kind == "bits":
         return linkgraph.los_bits(g, snapped, model.alpha, progress)
     if model.kind == "los":

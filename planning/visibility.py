@@ -71,6 +71,13 @@ __all__ = [
     "visibility_polygon",
     "visible",
     "visible_pairs",
+    # for the modules that build on the kernels (relaymap's link graph): the per-world edge
+    # arrays, the compiled kernel's grid when it answers, the free-and-snap of points
+    "Kernel",
+    "kernel",
+    "compiled_grid",
+    "free_and_snapped",
+    "numpy_seconds",
 ]
 
 log = logging.getLogger(__name__)
@@ -83,8 +90,8 @@ _FAN_CHUNK = 1 << 15
 
 
 @dataclass(frozen=True)
-class _Kernel:
-    """Per-world arrays for the ray primitive."""
+class Kernel:
+    """Per-world arrays for the ray primitive (one per world, :func:`kernel`)."""
 
     a: np.ndarray  # (E, 2) edge starts = vertices
     e: np.ndarray  # (E, 2) edge vectors
@@ -99,10 +106,11 @@ class _Kernel:
     tol: float
 
 
-_KERNELS: "weakref.WeakKeyDictionary[World, _Kernel]" = weakref.WeakKeyDictionary()
+_KERNELS: "weakref.WeakKeyDictionary[World, Kernel]" = weakref.WeakKeyDictionary()
 
 
-def _kernel(world: World) -> _Kernel:
+def kernel(world: World) -> Kernel:
+    """The world's edge arrays for the ray primitive, built once per world."""
     k = _KERNELS.get(world)
     if k is None:
         edges = world.edges
@@ -115,7 +123,7 @@ def _kernel(world: World) -> _Kernel:
         w_in = -eu[prev]
         c = _cross(w_out, w_in)
         kind = np.where(c > _ANG_EPS, 1, np.where(c < -_ANG_EPS, -1, 0)).astype(np.int8)
-        k = _Kernel(a, e, eu, length, world.edge_next.copy(), prev.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
+        k = Kernel(a, e, eu, length, world.edge_next.copy(), prev.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
         _KERNELS[world] = k
     return k
 
@@ -180,7 +188,7 @@ def _load_behind(call: str) -> None:
         _LOADER.start()
 
 
-def _jit_grid(world: World, k: _Kernel, call: str, seconds: float):
+def compiled_grid(world: World, k: Kernel, call: str, seconds: float):
     """The compiled kernel's cell index for a call of type `call` whose numpy answer would take
     about `seconds`, or None for the numpy kernel.
 
@@ -213,7 +221,7 @@ def _jit_grid(world: World, k: _Kernel, call: str, seconds: float):
     return g
 
 
-def _free_and_snap(world: World, k: _Kernel, g, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def free_and_snapped(world: World, k: Kernel, g, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """world.contains(pts) and the snapped points: from the compiled kernel when `g` is given
     and its kernel is ready (the world's own test decides the few points near the outline),
     else from numpy. Both give the same numbers."""
@@ -230,20 +238,20 @@ def _free_and_snap(world: World, k: _Kernel, g, pts: np.ndarray) -> tuple[np.nda
     return world.contains(pts), _snap(k, pts)
 
 
-def _switch(world: World, k: _Kernel, call: str):
+def _switch(world: World, k: Kernel, call: str):
     """Between the blocks of a numpy answer: the compiled kernel's grid once a background
     compile has made it ready, else None."""
     lg = _LOSGRID
     if lg is None or os.environ.get("SIGHTLINK_JIT") == "0" or not lg.ready(lg.CALLS[call]):
         return None
-    return _jit_grid(world, k, call, np.inf)
+    return compiled_grid(world, k, call, np.inf)
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
-def _wedge_depth(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
+def _wedge_depth(k: Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
     """How far direction d[i] points into the blocked wedge at vertex vtx[i]: the sine of its
     angle to the nearer side of the wedge, > 0 inside, ≤ 0 outside."""
     w1, w0, kind = k.w_out[vtx], k.w_in[vtx], k.w_kind[vtx]
@@ -252,7 +260,7 @@ def _wedge_depth(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.where(kind > 0, np.minimum(c1, c0), np.where(kind < 0, np.maximum(c1, c0), c1))
 
 
-def _in_wedge(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
+def _in_wedge(k: Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Whether direction d[i] lies strictly inside the blocked wedge at vertex vtx[i]."""
     return _wedge_depth(k, vtx, d) > _ANG_EPS
 
@@ -264,7 +272,7 @@ def _start_depth_distance(depth: np.ndarray, tol: float) -> np.ndarray:
         return np.where(depth > 0, tol / np.maximum(depth, 0.0), np.inf)
 
 
-def _snap(k: _Kernel, pts: np.ndarray) -> np.ndarray:
+def _snap(k: Kernel, pts: np.ndarray) -> np.ndarray:
     """Points within tol of an edge moved onto it (onto the vertex when near one).
 
     Within tol a point is on the outline; moving it there exactly keeps the directions from it
@@ -310,7 +318,7 @@ class _Views:
     on_edge: np.ndarray  # (B, E) edges whose interior holds the origin
 
 
-def _views(k: _Kernel, p: np.ndarray) -> _Views:
+def _views(k: Kernel, p: np.ndarray) -> _Views:
     rx = p[:, None, 0] - k.a[None, :, 0]
     ry = p[:, None, 1] - k.a[None, :, 1]
     facing = k.eu[None, :, 0] * ry - k.eu[None, :, 1] * rx  # signed distance from each edge's line, > 0 blocked side
@@ -322,7 +330,7 @@ def _views(k: _Kernel, p: np.ndarray) -> _Views:
     return _Views(p, cols, front, on_edge)
 
 
-def _crossing_block(k: _Kernel, side: np.ndarray, ri: np.ndarray, ej: np.ndarray, fe: np.ndarray,
+def _crossing_block(k: Kernel, side: np.ndarray, ri: np.ndarray, ej: np.ndarray, fe: np.ndarray,
                     fa: np.ndarray, fb: np.ndarray, oo: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     """(a) The nearest proper crossing ahead of each of m rays, and its edge (-1: none).
 
@@ -343,7 +351,7 @@ def _crossing_block(k: _Kernel, side: np.ndarray, ri: np.ndarray, ej: np.ndarray
     return t_min, e_idx
 
 
-def _vertex_block(k: _Kernel, dd: np.ndarray, oo: np.ndarray, ri: np.ndarray, vi: np.ndarray, m: int) -> np.ndarray:
+def _vertex_block(k: Kernel, dd: np.ndarray, oo: np.ndarray, ri: np.ndarray, vi: np.ndarray, m: int) -> np.ndarray:
     """(b) and (c): where each of m rays first enters a blocked wedge at a vertex on its line.
 
     (ri, vi) are the (ray, vertex) pairs with the vertex within tol of the ray line. A vertex
@@ -383,7 +391,7 @@ def _sides(dd: np.ndarray, oo: np.ndarray, vx: np.ndarray, vy: np.ndarray, fa: n
     return side, ~(pos | neg), proper
 
 
-def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _ray_events(k: Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First-block distance for rays origin[i] + t·d[i] (d unit), and the edge crossed there.
 
     The edge is -1 when the ray is blocked at its start or through a vertex rather than by a
@@ -428,7 +436,7 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarr
     return t_best, e_best
 
 
-def _fan_rays(k: _Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _fan_rays(k: Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`_ray_events` for rays views.p[ro[i]] + t·d[i] (d unit, ro sorted) testing, for each
     ray, only what its origin can hit first.
 
@@ -514,7 +522,7 @@ def first_block(world: World, origins: np.ndarray, directions: np.ndarray) -> np
     norm = np.hypot(d[:, 0], d[:, 1])
     if (norm == 0).any():
         raise SightlinkError("ray direction of zero length")
-    k = _kernel(world)
+    k = kernel(world)
     return _ray_events(k, _snap(k, o), d / norm[:, None])[0]
 
 
@@ -528,10 +536,10 @@ def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | Non
     b = as_points(b, "segment end")
     if a.shape != b.shape:
         raise SightlinkError(f"segment starts and ends differ in number: {len(a)} vs {len(b)}")
-    k = _kernel(world)
-    g = _jit_grid(world, k, "pairs", numpy_seconds("pairs", len(a), 1, len(k.a)))
-    fa, a = _free_and_snap(world, k, g, a)
-    fb, b = _free_and_snap(world, k, g, b)
+    k = kernel(world)
+    g = compiled_grid(world, k, "pairs", numpy_seconds("pairs", len(a), 1, len(k.a)))
+    fa, a = free_and_snapped(world, k, g, a)
+    fb, b = free_and_snapped(world, k, g, b)
     ok = fa & fb
     if g is not None:
         from planning import losgrid
@@ -585,7 +593,7 @@ class _Fans:
     gap_t: np.ndarray  # (K,) the gap's distance where gap_edge is -1
 
 
-def _fans(k: _Kernel, p: np.ndarray) -> _Fans:
+def _fans(k: Kernel, p: np.ndarray) -> _Fans:
     """The fans of the free, snapped origins p (B, 2), built together."""
     tol = k.tol
     B = len(p)
@@ -638,7 +646,7 @@ def _fans(k: _Kernel, p: np.ndarray) -> _Fans:
     return _Fans(views, start, o, ang, dirs, dist, nxt, eg, tg)
 
 
-def _gap_distance(k: _Kernel, fans: _Fans, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
+def _gap_distance(k: Kernel, fans: _Fans, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Distance from the gap's origin to the visible boundary in direction d[i], inside gap[i]."""
     edge = fans.gap_edge[gap]
     has = edge >= 0
@@ -682,7 +690,7 @@ def _bin(theta: np.ndarray) -> np.ndarray:
     return x.astype(np.intp)
 
 
-def _lookup(k: _Kernel, fans: _Fans) -> _Lookup:
+def _lookup(k: Kernel, fans: _Fans) -> _Lookup:
     B = len(fans.start) - 1
     K = np.diff(fans.start)
     e_start = fans.start[:-1] + np.arange(B)
@@ -711,7 +719,7 @@ def _lookup(k: _Kernel, fans: _Fans) -> _Lookup:
     return _Lookup(base, count, first, gap, closing, lo, hi, v_near, num, ex, ey, fans.gap_t[gap])
 
 
-def _fans_visible(k: _Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np.ndarray,
+def _fans_visible(k: Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np.ndarray,
                   range: float | None) -> np.ndarray:
     """(len(rows), M) whether origins `rows` of the block see each free, snapped q."""
     tol = k.tol
@@ -791,10 +799,10 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     q = as_points(q, "point")
     if len(q) < len(p):
         return visible(world, q, p, range).T
-    k = _kernel(world)
-    g = _jit_grid(world, k, "matrix", numpy_seconds("matrix", len(p), len(q), len(k.a)))
-    fp, p = _free_and_snap(world, k, g, p)
-    fq, q = _free_and_snap(world, k, g, q)
+    k = kernel(world)
+    g = compiled_grid(world, k, "matrix", numpy_seconds("matrix", len(p), len(q), len(k.a)))
+    fp, p = free_and_snapped(world, k, g, p)
+    fq, q = free_and_snapped(world, k, g, q)
     out = np.zeros((len(p), len(q)), dtype=bool)
     pi, qi = np.flatnonzero(fp), np.flatnonzero(fq)
     if not (len(pi) and len(qi)):
@@ -857,7 +865,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
     if not free.all():
         x, y = pts[int(np.flatnonzero(~free)[0])]
         raise SightlinkError(f"observer at ({x:g}, {y:g}) is not in free space of world '{world.name}'")
-    k = _kernel(world)
+    k = kernel(world)
     out = np.empty(len(pts), dtype=object)
     for s0 in builtins.range(0, len(pts), _BLOCK):
         block = pts[s0 : s0 + _BLOCK]
@@ -874,7 +882,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
     return out[0] if single else out
 
 
-def _polygon_of_fan(k: _Kernel, origin: np.ndarray, dirs: np.ndarray, r_minus: np.ndarray,
+def _polygon_of_fan(k: Kernel, origin: np.ndarray, dirs: np.ndarray, r_minus: np.ndarray,
                     r_plus: np.ndarray, observer: np.ndarray, range: float | None) -> Polygon:
     """V(p) from the one-sided limits at the critical directions of one observer's fan."""
     r = np.column_stack([r_minus, r_plus]).reshape(-1)

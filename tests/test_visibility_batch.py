@@ -111,7 +111,7 @@ def test_block_rays_agree_with_general_ray_test(monkeypatch, grid):
     monkeypatch.setattr(vis_mod, "_CHUNK_ELEMENTS", 600)
     for seed in range(4):
         world = random_world(seed, n_obstacles=7, grid=grid)
-        k = vis_mod._kernel(world)
+        k = vis_mod.kernel(world)
         rng = np.random.default_rng(seed)
         p = np.concatenate([free_points(world, 8, rng, grid=grid), _outline_points(world)[::4]])
         p = vis_mod._snap(k, p)

@@ -142,7 +142,7 @@ def test_a_numpy_answer_that_switches_to_the_compiled_kernel_midway_is_the_same(
     rng = np.random.default_rng(3)
     ia, ib = rng.integers(0, len(p), 60_000), rng.integers(0, len(q), 60_000)
     want = ref.visible_pairs(world, p[ia], q[ib]) if call == "pairs" else ref.visible(world, p, q)
-    grid = losgrid.edge_grid(visibility._kernel(world))
+    grid = losgrid.edge_grid(visibility.kernel(world))
     monkeypatch.setenv("SIGHTLINK_JIT", "")
     for switch_at in (1, 2, 3):
         calls = []
@@ -152,7 +152,7 @@ def test_a_numpy_answer_that_switches_to_the_compiled_kernel_midway_is_the_same(
             return grid if len(calls) > at else None
 
         monkeypatch.setattr(visibility, "_switch", switch)
-        monkeypatch.setattr(visibility, "_jit_grid", lambda *a: None)  # numpy from the start
+        monkeypatch.setattr(visibility, "compiled_grid", lambda *a: None)  # numpy from the start
         got = visible_pairs(world, p[ia], q[ib]) if call == "pairs" else visible(world, p, q)
         assert len(calls) == switch_at + 1  # it did switch, after that many numpy blocks
         np.testing.assert_array_equal(got, want)
