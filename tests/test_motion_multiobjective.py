@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from planning.motion.multiobjective import Adversary, make_objective, plan_cooperative, plan_path
-from planning.motion.objectives import Length, Objective, Visibility, pareto_front
+from planning.motion.objectives import (Length, ParetoObjective, TchebycheffObjective, Visibility, WeightedObjective,
+                                        pareto_front)
 from planning.motion.rrtstar import GoalRegion, RRTStar
 from planning.motion.statespace import make_space
 from planning.motion.validity import ValidityChecker
@@ -29,7 +30,8 @@ def test_pareto_front_matches_brute_force():
 
 def _objective(method="pareto"):
     world = load_world("field")
-    return Objective([Length(), Visibility(world, (50, 85), 50)], method=method, floors=[1e-6, 1e-6])
+    rule = {"pareto": ParetoObjective, "weighted": WeightedObjective, "tchebycheff": TchebycheffObjective}[method]
+    return rule([Length(), Visibility(world, (50, 85), 50)], floors=[1e-6, 1e-6])
 
 
 def test_choose_parent_and_rewire_agree_with_brute_force():
@@ -176,7 +178,26 @@ def test_time_and_clearance_components_by_hand():
     back = rs.steer(np.array([10.0, 10.0, 0.0]), np.array([4.0, 10.0, 0.0]))  # 6 m straight back
     assert Time(speed=2.0, reverse_factor=2.0).local(back, None)[0] == pytest.approx(6.0)
     val = ValidityChecker(world, rs, 0.0)
-    obj = Objective([Length(), Clearance(val, scale=5.0)], method="weighted")
+    obj = WeightedObjective([Length(), Clearance(val, scale=5.0)])
     c = obj.motion_cost(back)[0]
     # the closest point of the motion to the boundary is at 4 m from x = 0
     assert c[0] == pytest.approx(6.0) and c[1] == pytest.approx(5.0 / (5.0 + 4.0), abs=1e-6)
+
+
+def test_each_rule_is_its_own_class_and_the_planner_only_asks_it():
+    """OMPL's shape: a scalarisation is a class, not a branch on a method string; pareto with
+    one component is plain RRT* (one slot, weighted order)."""
+    from planning.motion.objectives import Objective
+
+    world = load_world("field")
+    comps = [Length(), Visibility(world, (50, 85), 50)]
+    for cls, name, slots in ((ParetoObjective, "pareto", 8), (WeightedObjective, "weighted", 1),
+                             (TchebycheffObjective, "tchebycheff", 1)):
+        obj = cls(comps)
+        assert isinstance(obj, Objective) and obj.method == name and obj.slots == slots
+    a, b = np.array([10.0, 0.5]), np.array([11.0, 0.4])  # a trade-off: neither dominates
+    assert not ParetoObjective(comps).is_cost_better_than(a, b)
+    assert WeightedObjective(comps, weights=[0.9, 0.1]).is_cost_better_than(a, b)
+    single = ParetoObjective([Length()])
+    assert single.slots == 1 and single.is_cost_better_than(np.array([1.0]), np.array([2.0]))
+    assert "method" not in Objective.__init__.__code__.co_varnames

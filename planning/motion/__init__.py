@@ -21,14 +21,15 @@ from planning.motion.multiobjective import (
     planned_paths,
     report_path,
 )
-from planning.motion.objectives import Clearance, Exposure, Length, Objective, PathLength, Time, Visibility
+from planning.motion.objectives import (Clearance, Exposure, Length, Objective, ParetoObjective, PathLength,
+                                        TchebycheffObjective, Time, Visibility, WeightedObjective)
 from planning.motion.rrtstar import GoalRegion, RRTStar, Solution, shortcut
 from planning.motion.statespace import DubinsSpace, PointSpace, ReedsSheppSpace, StateSpace, Steering, make_space
 from planning.motion.validity import ValidityChecker
 
 __all__ = [
     "MAX_ITERATIONS", "METHODS", "Adversary", "PathPlan", "PathReport", "make_objective", "plan_adversarial",
-    "plan_cooperative", "plan_path", "planned_paths", "report_path", "Clearance", "Exposure", "Length", "Objective", "PathLength", "Time",
+    "plan_cooperative", "plan_path", "planned_paths", "report_path", "Clearance", "Exposure", "Length", "Objective", "ParetoObjective", "WeightedObjective", "TchebycheffObjective", "PathLength", "Time",
     "Visibility", "GoalRegion", "RRTStar", "Solution", "shortcut", "DubinsSpace", "PointSpace",
     "ReedsSheppSpace", "StateSpace", "Steering", "make_space", "ValidityChecker",
 ]

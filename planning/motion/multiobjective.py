@@ -39,7 +39,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from planning.errors import BadParameter, TooLarge
-from planning.motion.objectives import Exposure, Length, Objective, PathLength, Visibility, pareto_front
+from planning.motion.objectives import (Exposure, Length, Objective, ParetoObjective, PathLength,
+                                        TchebycheffObjective, Visibility, WeightedObjective, pareto_front)
 from planning.motion.rrtstar import GoalRegion, RRTStar, Solution
 from planning.motion.statespace import PointSpace, StateSpace, make_space
 from planning.motion.validity import ValidityChecker
@@ -111,8 +112,8 @@ def make_objective(world: World, method: str, units: np.ndarray | None = None,
     if adversaries:
         comps.append(Exposure(world, np.array([[a.x, a.y] for a in adversaries]),
                               np.array([a.range for a in adversaries]), scale=length_scale))
-    rule = {"multi": "pareto", "weighted": "weighted", "tchebycheff": "tchebycheff"}[method]
-    return Objective(comps, method=rule, weights=weights, resolution=resolution)
+    rule = {"multi": ParetoObjective, "weighted": WeightedObjective, "tchebycheff": TchebycheffObjective}[method]
+    return rule(comps, weights=weights, resolution=resolution)
 
 
 def report_path(world: World, space: StateSpace, solution: Solution, units: np.ndarray | None = None,
@@ -125,7 +126,7 @@ def report_path(world: World, space: StateSpace, solution: Solution, units: np.n
     if adversaries:
         comps.append(Exposure(world, np.array([[a.x, a.y] for a in adversaries]),
                               np.array([a.range for a in adversaries])))
-    obj = Objective(comps, method="weighted", resolution=0.25)
+    obj = WeightedObjective(comps, resolution=0.25)
     s = solution.states
     st = space.steer(s[:-1], s[1:]) if len(s) > 1 else space.steer(s[0], s[0])
     c = obj.path_cost(st)

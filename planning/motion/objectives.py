@@ -26,7 +26,8 @@ Interface (as OMPL's ``OptimizationObjective``: the planner never adds or compar
     dominates) and ``path_cost`` (a whole path's cost vector, from which the reported numbers
     come).
 
-Methods
+Methods (one class each: :class:`ParetoObjective`, :class:`WeightedObjective`,
+:class:`TchebycheffObjective`)
     ``pareto``: the multi-objective method. Every node carries W labels (``slots``, 8 by
     default), one per weight vector that trades length against the other components
     (weights 0.05 ... 0.95 on length, the rest shared by alpha); each slot chooses its
@@ -70,6 +71,9 @@ __all__ = [
     "Visibility",
     "Clearance",
     "Objective",
+    "ParetoObjective",
+    "WeightedObjective",
+    "TchebycheffObjective",
     "PathLength",
     "pareto_front",
 ]
@@ -258,14 +262,13 @@ def pareto_front(costs: np.ndarray, eps: float = _EPS) -> np.ndarray:
 
 
 class Objective:
-    """A vector of components with a rule to compare them (``pareto``, ``weighted``, ``tchebycheff``).
+    """A vector of components; each subclass is one rule to compare them (OMPL has one class
+    per objective): :class:`ParetoObjective`, :class:`WeightedObjective`,
+    :class:`TchebycheffObjective`. The planner talks only to this interface.
 
     Parameters
     ----------
     components : sequence of Component
-    method : str
-        ``pareto`` (eq. 5.2-5.11, see the module notes), ``weighted`` (weighted sum) or
-        ``tchebycheff``.
     weights : array, optional
         Priority weights alpha_i (pareto) or scalarisation weights (the others); default
         equal weights summing to 1.
@@ -291,14 +294,16 @@ class Objective:
     Tchebycheff method uses it; the other rules are invariant to it.
     """
 
-    def __init__(self, components, method: str = "pareto", weights=None, resolution: float = 0.5, floors=None,
-                 nonadditive: str = "length", slots: int = 8):
-        if method not in ("pareto", "weighted", "tchebycheff"):
-            raise ValueError(f"unknown objective method {method!r}")
+    #: the rule's name, as reports and the CLI say it
+    method = ""
+    #: whether decisions depend on the utopia point of the labels compared
+    uses_reference = False
+
+    def __init__(self, components, weights=None, resolution: float = 0.5, floors=None,
+                 nonadditive: str = "length"):
         self.components = tuple(components)
         if not self.components:
             raise ValueError("an objective needs at least one component")
-        self.method = method
         self.m = len(self.components)
         self.names = tuple(c.name for c in self.components)
         self.additive = np.array([c.additive for c in self.components])
@@ -315,33 +320,13 @@ class Objective:
         lengths = [i for i, c in enumerate(self.components) if isinstance(c, Length)]
         self._len = lengths[0] if lengths and nonadditive == "length" else None
         self.length_index = lengths[0] if lengths else None
-        # a vector rule only when there is a vector: with one component every method is RRT*
-        self._pareto = method == "pareto" and self.m > 1
-        self.slot_weights = self._slot_weights(slots) if self._pareto else self.weights[None, :]
-        #: labels per tree node (one tree per slot over the shared nodes)
-        self.slots = len(self.slot_weights)
-        #: whether decisions depend on the utopia point of the labels compared
-        self.uses_reference = method == "tchebycheff"
+        #: (W, m) scalarisation weights, one row per label a tree node carries
+        self.slot_weights = self.weights[None, :]
 
-    def _slot_weights(self, slots: int) -> np.ndarray:
-        """(W, m) scalarisation weights of the slots: length against the rest, spread evenly.
-
-        Slot w weighs length by lambda_w (evenly from 0.05 to 0.95) and shares 1 - lambda_w
-        among the other components in proportion to alpha. Without a length component, one
-        slot with alpha.
-        """
-        if slots < 1:
-            raise BadParameter("slots", slots, ">= 1")
-        li = self.length_index
-        if li is None or slots == 1:
-            return self.weights[None, :]
-        rest = self.weights.copy()
-        rest[li] = 0.0
-        rest = rest / rest.sum() if rest.sum() > 0 else np.where(np.arange(self.m) == li, 0.0, 1.0 / (self.m - 1))
-        lam = np.linspace(0.05, 0.95, slots)
-        out = (1 - lam)[:, None] * rest[None, :]
-        out[:, li] = lam
-        return out
+    @property
+    def slots(self) -> int:
+        """Labels per tree node (one tree per slot over the shared nodes)."""
+        return len(self.slot_weights)
 
     # ----------------------------------------------------------- OMPL-style basics
     def identity_cost(self) -> np.ndarray:
@@ -375,31 +360,19 @@ class Objective:
         arc = self.motion_cost(steering_at_root)[0]
         return np.where(self.additive, 0.0, arc)
 
-    def scalarise(self, costs: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
-        """Each slot's scalar order of labels ``costs`` (..., W, m) or (..., m): (..., W).
-
-        Weighted: sum_i w_i c_i / s_i (s the components' scales). Tchebycheff (augmented):
-        the largest weighted, scaled distance to the utopia point ``reference`` (..., m)
-        plus 0.05 times their sum; the sum breaks the ties of the largest term, without
-        which a tree whose labels are all led by one component ignores the others. A zero
-        utopia is wrong for length, which is never below the distance to the state: every
-        label's largest term would be its length, and the method would be plain RRT*.
-        """
+    def _slot_costs(self, costs: np.ndarray) -> np.ndarray:
+        """Labels (..., W, m) or (..., m) as (..., W, m) scaled by the components' scales."""
         costs = np.asarray(costs, float)
         if costs.shape[-2:] != (self.slots, self.m):
             costs = costs[..., None, :]
-        z = costs / self.scales
-        if self.method == "tchebycheff":
-            if reference is not None:
-                z = z - (np.asarray(reference, float) / self.scales)[..., None, :]
-            t = self.slot_weights * np.abs(z)
-            return t.max(axis=-1) + 0.05 * t.sum(axis=-1)
-        return (self.slot_weights * z).sum(axis=-1)
+        return costs / self.scales
+
+    def scalarise(self, costs: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+        """Each slot's scalar order of labels ``costs`` (..., W, m) or (..., m): (..., W)."""
+        raise NotImplementedError
 
     def is_cost_better_than(self, a: np.ndarray, b: np.ndarray, reference: np.ndarray | None = None) -> bool:
-        """Path cost a (m,) better than b: dominates it (pareto) or has a smaller scalarisation."""
-        if self._pareto:
-            return bool((a <= b + _EPS).all() and (a < b - _EPS).any())
+        """Path cost a (m,) better than b: a smaller scalarisation."""
         return bool(self.scalarise(a, reference)[0] < self.scalarise(b, reference)[0] - _EPS)
 
     # ------------------------------------------------------------- tree decisions
@@ -428,26 +401,15 @@ class Objective:
         return self.scalarise(cand, reference) < self.scalarise(labels, reference) - _EPS
 
     def front(self, labels: np.ndarray) -> np.ndarray:
-        """(F, 2) (row, slot) of the labels (G, W, m) that no other dominates (pareto), or of the best."""
-        if not self._pareto:
-            return np.array([self.select(labels)])
-        G, W, m = labels.shape
-        f = np.flatnonzero(pareto_front(labels.reshape(G * W, m)))
-        return np.c_[f // W, f % W]
+        """(F, 2) (row, slot) of the goal labels (G, W, m) the solution is chosen among: for a
+        scalar rule, the best one."""
+        return np.array([self.select(labels)])
 
     def select(self, labels: np.ndarray, reference: np.ndarray | None = None) -> tuple[int, int]:
-        """(row, slot) of the label (G, W, m) that is the solution.
-
-        Pareto: the member of the front closest to its utopia point
-        (:meth:`closest_to_utopia`). Otherwise the smallest scalarisation.
-        """
+        """(row, slot) of the label (G, W, m) that is the solution: the smallest scalarisation."""
         labels = np.asarray(labels, float)
         if labels.ndim == 2:
             labels = labels[:, None, :]
-        if self._pareto:
-            pairs = self.front(labels)
-            lab = labels[pairs[:, 0], pairs[:, 1]]
-            return tuple(int(v) for v in pairs[self.closest_to_utopia(lab)])
         score = self.scalarise(labels, reference)
         j, w = np.unravel_index(int(np.argmin(score)), score.shape)
         return int(j), int(w)
@@ -483,8 +445,102 @@ class Objective:
         return np.where(self.additive, arcs.sum(axis=0), mean)
 
 
-class PathLength(Objective):
+class WeightedObjective(Objective):
+    """A weighted sum of the components divided by their scales, sum_i w_i c_i / s_i."""
+
+    method = "weighted"
+
+    def scalarise(self, costs, reference=None):
+        return (self.slot_weights * self._slot_costs(costs)).sum(axis=-1)
+
+
+class TchebycheffObjective(Objective):
+    """The augmented Tchebycheff scalarisation: the largest weighted, scaled distance to the
+    utopia point ``reference`` (..., m) plus 0.05 times their sum.
+
+    The sum breaks the ties of the largest term, without which a tree whose labels are all
+    led by one component ignores the others. A zero utopia is wrong for length, which is
+    never below the distance to the state: every label's largest term would be its length,
+    and the method would be plain RRT*.
+    """
+
+    method = "tchebycheff"
+    uses_reference = True
+
+    def scalarise(self, costs, reference=None):
+        z = self._slot_costs(costs)
+        if reference is not None:
+            z = z - (np.asarray(reference, float) / self.scales)[..., None, :]
+        t = self.slot_weights * np.abs(z)
+        return t.max(axis=-1) + 0.05 * t.sum(axis=-1)
+
+
+class ParetoObjective(WeightedObjective):
+    """The multi-objective method (eq. 5.2-5.11, see the module notes): W slots of weighted
+    sums that trade length against the rest; costs compare by dominance, and the solution is
+    the member of the goal labels' Pareto front closest to its utopia point.
+
+    With one component it is plain RRT* (one slot, the weighted rule).
+    """
+
+    method = "pareto"
+
+    def __init__(self, components, weights=None, resolution: float = 0.5, floors=None,
+                 nonadditive: str = "length", slots: int = 8):
+        super().__init__(components, weights, resolution, floors, nonadditive)
+        if slots < 1:
+            raise BadParameter("slots", slots, ">= 1")
+        # a vector rule only when there is a vector
+        self._vector = self.m > 1
+        if self._vector:
+            self.slot_weights = self._slot_weights(slots)
+
+    def _slot_weights(self, slots: int) -> np.ndarray:
+        """(W, m) scalarisation weights of the slots: length against the rest, spread evenly.
+
+        Slot w weighs length by lambda_w (evenly from 0.05 to 0.95) and shares 1 - lambda_w
+        among the other components in proportion to alpha. Without a length component, one
+        slot with alpha.
+        """
+        li = self.length_index
+        if li is None or slots == 1:
+            return self.weights[None, :]
+        rest = self.weights.copy()
+        rest[li] = 0.0
+        rest = rest / rest.sum() if rest.sum() > 0 else np.where(np.arange(self.m) == li, 0.0, 1.0 / (self.m - 1))
+        lam = np.linspace(0.05, 0.95, slots)
+        out = (1 - lam)[:, None] * rest[None, :]
+        out[:, li] = lam
+        return out
+
+    def is_cost_better_than(self, a, b, reference=None):
+        """Path cost a (m,) better than b: it dominates b."""
+        if not self._vector:
+            return super().is_cost_better_than(a, b, reference)
+        return bool((a <= b + _EPS).all() and (a < b - _EPS).any())
+
+    def front(self, labels):
+        """(F, 2) (row, slot) of the labels (G, W, m) that no other dominates."""
+        if not self._vector:
+            return super().front(labels)
+        G, W, m = labels.shape
+        f = np.flatnonzero(pareto_front(labels.reshape(G * W, m)))
+        return np.c_[f // W, f % W]
+
+    def select(self, labels, reference=None):
+        """The member of the front closest to its utopia point (:meth:`closest_to_utopia`)."""
+        if not self._vector:
+            return super().select(labels, reference)
+        labels = np.asarray(labels, float)
+        if labels.ndim == 2:
+            labels = labels[:, None, :]
+        pairs = self.front(labels)
+        lab = labels[pairs[:, 0], pairs[:, 1]]
+        return tuple(int(v) for v in pairs[self.closest_to_utopia(lab)])
+
+
+class PathLength(WeightedObjective):
     """Plain RRT*: path length only (the single-objective baseline)."""
 
     def __init__(self):
-        super().__init__([Length()], method="weighted")
+        super().__init__([Length()])
