@@ -22,7 +22,7 @@ sped up, from a seed:
    decision, order progress and ground-station decision (over Zenoh, or from the radio's tap
    for an XBee-only fleet), gpsd's own reports of each unit (which NMEA instant gpsd is
    playing: the units' clocks), and every process's CPU time and memory (/proc);
-4. after the duration it stops everything and reports (`sim.mission_report`): the share of
+4. after the duration it stops everything and reports (`sim.mission.truth`, `sim.mission.report`): the share of
    trace instants at which the true state is valid, the share at which the fleet's published
    validity equals it, the disconnections, the times to their detection and repair, the
    repairs tried / succeeded / handed to the ground station, messages and bytes per
@@ -32,7 +32,9 @@ Truth: a vehicle is where its simulator says (the rover's published state, which
 the simulator's telemetry, interpolated); a unit is where its motion puts it at the NMEA
 instant its gpsd was playing then. Simulated time is `speedup` × wall time since the fleet was
 up; the daemons keep wall-clock periods, so their rates are set from the speed-up, and on a
-radio capped at what its channel carries (`daemon_rates`). Exit status 0 when every daemon stayed up, 1 otherwise, 2 for bad input.
+radio capped at what its channel carries (`daemon_rates`). Exit status 0 when every daemon
+stayed up (and, with `--require-valid F`, the network was valid at least F of the time), 1
+otherwise, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -49,397 +51,29 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from planning.errors import SightlinkError
-from planning.world import World
-from sim.mission_report import (
-    Truth, agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
+from sim.mission.draw import draw, write_trace
+from sim.mission.plan import Plan, plan_mission
+from sim.mission.report import MissionReport, network_verdict, table
+from sim.mission.spec import (
+    DEFAULT, FLEET, LEAD_WALL_S, POLICIES, SENSINGS, START_TIMEOUT_S, STATION_ID, TRANSPORTS, MissionSpec, daemon_rates,
+    nmea_rate_hz, station_limits,
 )
+from sim.mission.truth import (
+    agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
+)
+from sim.mission.watch import Monitor
 from sim.mobility import TRACE_STEP_S, Movement
 from sim.processes import Processes, free_port
 
 log = logging.getLogger(__name__)
-
-FLEET = "mission"
-#: unit ids are FIRST_UNIT, FIRST_UNIT + 1, ... (vehicles are 1..n, n <= 32); with camera sensing
-#: a unit's id is its ArUco marker's, and DICT_4X4_50 has ids 0..49
-FIRST_UNIT = 33
-MAX_MARKER_ID = 49
-STATION_ID = 0xFF00
-TRANSPORTS = ("zenoh", "xbee", "both")
-SENSINGS = ("geometry", "camera")
-#: the built-in mission: it finishes in under two minutes on a 2-core machine
-DEFAULT = dict(world="urban", duration=120.0, speedup=4.0, seed=1, vehicles=4, units=4, mobility="nomadic",
-               transport="zenoh", sensing="geometry", loss=0.0, range=60.0)
-
-
-def nmea_rate_hz(speedup: float) -> float:
-    """NMEA epochs per simulated second of the units' gpsfake feeds: up to 8 a wall second."""
-    return float(min(4.0, max(1.0, 8.0 / speedup)))
-
-#: wall seconds a unit stands at its start before walking (gpsd and the unit daemons come up meanwhile);
-#: the mission's clock starts when they walk
-LEAD_WALL_S = 15.0
-#: wall seconds to wait for the fleet to come up
-START_TIMEOUT_S = 90.0
-
-
-@dataclass(frozen=True)
-class MissionSpec:
-    world: str = DEFAULT["world"]
-    duration_s: float = DEFAULT["duration"]
-    speedup: float = DEFAULT["speedup"]
-    seed: int = DEFAULT["seed"]
-    vehicles: int = DEFAULT["vehicles"]
-    units: int = DEFAULT["units"]
-    mobility: str = DEFAULT["mobility"]
-    transport: str = DEFAULT["transport"]
-    sensing: str = DEFAULT["sensing"]
-    loss: float = DEFAULT["loss"]
-    range_m: float | None = DEFAULT["range"]
-    repair: bool = True
-    ardupilot: str | None = None
-    ardupilot_defaults: str | None = None
-
-    def __post_init__(self) -> None:
-        def need(ok: bool, message: str) -> None:
-            if not ok:
-                raise SightlinkError(message)
-        need(math.isfinite(self.duration_s) and 0 < self.duration_s <= 86_400, "--duration must be in (0, 86400] s")
-        need(math.isfinite(self.speedup) and 0 < self.speedup <= 50, "--speedup must be in (0, 50]")
-        need(1 <= self.vehicles <= 32, "--vehicles must be in 1..32")
-        need(0 <= self.units <= 64, "--units must be in 0..64")
-        need(self.transport in TRANSPORTS, f"--transport must be one of {', '.join(TRANSPORTS)}")
-        need(self.sensing in SENSINGS, f"--sensing must be one of {', '.join(SENSINGS)}")
-        need(math.isfinite(self.loss) and 0 <= self.loss < 1, "--loss must be in [0, 1)")
-        need(self.loss == 0 or self.transport != "zenoh", "--loss applies to the radio: use --transport xbee or both")
-        need(self.range_m is None or (math.isfinite(self.range_m) and self.range_m > 0), "--range must be > 0")
-        need(self.sensing != "camera" or FIRST_UNIT + self.units - 1 <= MAX_MARKER_ID,
-             f"--sensing camera: marker ids go up to {MAX_MARKER_ID}, so at most {MAX_MARKER_ID - FIRST_UNIT + 1} units")
-        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith(".movements"),
-             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements")
-
-    @property
-    def radio(self) -> bool:
-        return self.transport in ("xbee", "both")
-
-    @property
-    def zenoh(self) -> bool:
-        return self.transport in ("zenoh", "both")
-
-
-# --------------------------------------------------------------------------- planning the mission
-def unit_motion(world: World, spec: MissionSpec) -> tuple[Movement, ...]:
-    """The units' motion for the mission (ids FIRST_UNIT...)."""
-    from sim import mobility
-
-    ids = list(range(FIRST_UNIT, FIRST_UNIT + spec.units))
-    if spec.units == 0:
-        return ()
-    if spec.mobility == "random_waypoint":
-        return mobility.random_waypoint(world, spec.units, spec.duration_s, seed=spec.seed, ids=ids)
-    if spec.mobility == "nomadic":
-        groups = [3] * (spec.units // 3) + ([spec.units % 3] if spec.units % 3 else [])
-        return mobility.nomadic(world, groups, spec.duration_s, seed=spec.seed, ids=ids)
-    read = mobility.read_movements(spec.mobility)
-    if len(read) < spec.units:
-        raise SightlinkError(f"{spec.mobility} holds {len(read)} units, --units asks for {spec.units}")
-    out = tuple(Movement(FIRST_UNIT + k, m.waypoints) for k, m in enumerate(read[: spec.units]))
-    bad = [m.node for m in out if not world.contains(m.waypoints[:, 1:]).all()]
-    if bad:
-        raise SightlinkError(f"{spec.mobility}: units {bad} leave the free space of '{world.name}'")
-    return out
-
-
-def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | None,
-                      rng: np.random.Generator) -> np.ndarray | None:
-    """n vehicle positions at which the state with `units` is communication-valid, or None.
-
-    Algorithm 6 (`planning.placement.place`) covers the units; its static placement may use
-    fewer vehicles than there are: each spare one stands where it sees a placed vehicle, within
-    10 m of it. Without units the vehicles stand in a small cluster that sees itself.
-    """
-    from planning.network import check_network
-    from planning.placement import place
-    from planning.visibility import visible_pairs
-
-    if len(units):
-        p = place(world, units, n, range=range_m)
-        if p.case not in ("single", "static"):
-            return None
-        points = [np.asarray(a.goal, float) for a in p.assignments if not a.patrol][:n]
-    else:
-        lo, hi = np.array(world.bounds[:2]), np.array(world.bounds[2:])
-        cand = rng.uniform(lo, hi, (256, 2))
-        cand = cand[world.contains(cand)]
-        if not len(cand):
-            return None
-        points = [cand[0]]
-    while len(points) < n:
-        base = points[int(rng.integers(len(points)))]
-        r = 10.0 * np.sqrt(rng.random(64))
-        a = rng.uniform(0, 2 * np.pi, 64)
-        cand = base + np.c_[r * np.cos(a), r * np.sin(a)]
-        cand = cand[world.contains(cand) & (np.hypot(*(cand - base).T) > 2.0)]
-        if not len(cand):
-            continue
-        ok = visible_pairs(world, np.repeat(base[None], len(cand), 0), cand, range=range_m)
-        if ok.any():
-            points.append(cand[int(np.flatnonzero(ok)[0])])
-    q = np.array(points, float)
-    return q if check_network(world, q, units.reshape(-1, 2), range=range_m).valid else None
-
-
-@dataclass(frozen=True, eq=False)
-class Plan:
-    world: World
-    world_ref: str
-    movements: tuple[Movement, ...]
-    starts: np.ndarray  # (n, 2) vehicle start positions
-
-
-def plan_mission(spec: MissionSpec, movements: Sequence[Movement] | None = None,
-                 starts: np.ndarray | None = None) -> Plan:
-    """The world, the units' motion and the rovers' start positions (given ones are checked)."""
-    from planning.loaders import load_world
-    from planning.network import check_network
-
-    world = load_world(spec.world)
-    if world.origin is None:
-        raise SightlinkError(f"world '{world.name}' has no origin; the simulated autopilots and gpsd need one")
-    ref = os.path.abspath(spec.world) if os.path.exists(spec.world) else spec.world
-    rng = np.random.default_rng(spec.seed)
-    if movements is not None:
-        movements = tuple(movements)
-    for attempt in range(20):
-        moves = movements if movements is not None else unit_motion(
-            world, spec if attempt == 0 else _reseeded(spec, attempt))
-        u = np.array([m.position(0.0) for m in moves], float).reshape(-1, 2)
-        if starts is not None:
-            q = np.asarray(starts, float).reshape(-1, 2)
-            if len(q) != spec.vehicles:
-                raise SightlinkError(f"{spec.vehicles} vehicles need {spec.vehicles} start positions, got {len(q)}")
-            if not check_network(world, q, u, range=spec.range_m).valid:
-                raise SightlinkError("the given start positions do not make a valid state")
-            return Plan(world, ref, moves, q)
-        q = initial_placement(world, u, spec.vehicles, spec.range_m, rng)
-        if q is not None:
-            return Plan(world, ref, moves, q)
-        if movements is not None:
-            break
-    raise SightlinkError(f"no valid start for {spec.vehicles} vehicles and these units on '{world.name}' "
-                         f"with range {spec.range_m} (try more --vehicles, a longer --range or another --seed)")
-
-
-def _reseeded(spec: MissionSpec, attempt: int) -> MissionSpec:
-    from dataclasses import replace
-
-    return replace(spec, seed=spec.seed * 1000 + attempt)
-
-
-def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
-    """Wall-clock rates and periods of the daemons that keep up with simulated time.
-
-    On a radio (`radio`) every member shares one channel: the rates are capped at what it
-    carries for a small fleet (states and beacons at 2 Hz, a round a second, positions
-    trusted for 3 s), so a sped-up radio mission reacts more slowly in simulated time rather
-    than saturating the channel and seeing units flicker out of sight.
-    """
-    rates = {
-        "state_rate_hz": float(min(10.0, 2.0 * speedup)),
-        "beacon_rate_hz": float(min(10.0, 2.0 * speedup)),
-        # what a rover sees is worked out often (geometry is cheap) and a change starts a round
-        # soon: together they keep a rover's published validity within 2 s of the truth
-        "sensing_period_s": float(max(0.1, 0.25 / speedup)),
-        "validity_period_s": float(max(0.25, 1.0 / speedup)),
-        "validity_min_gap_s": float(max(0.1, 0.25 / speedup)),
-        "max_age_s": float(max(1.0, 3.0 / speedup)),
-    }
-    if radio:
-        rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0),
-                     beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0),
-                     validity_period_s=max(rates["validity_period_s"], 1.0),
-                     validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5),
-                     max_age_s=max(rates["max_age_s"], 3.0))
-    # a unit is left alone after a repair drive (`recovery.hold_off_s`) for 5 simulated seconds,
-    # and at least the few rounds that see the winner's new position
-    rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
-    return rates
-
-
-# --------------------------------------------------------------------------- what is watched
-@dataclass
-class Records:
-    """Everything the mission saw, stamped with simulated seconds (negative: before the start)."""
-
-    states: list[tuple[float, object]] = field(default_factory=list)       # (t, VehicleState)
-    beacons: list[tuple[float, object]] = field(default_factory=list)      # (t, UnitBeacon)
-    reports: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, ValidityReport)
-    auction: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, AuctionCall/Award)
-    repairs: list[tuple[float, int, dict]] = field(default_factory=list)   # (t, rover, decision)
-    progress: list[tuple[float, int, object]] = field(default_factory=list)  # (t, rover, OrderProgress)
-    decisions: list[tuple[float, dict]] = field(default_factory=list)      # (t, ground-station decision)
-    clocks: dict[int, list[tuple[float, float]]] = field(default_factory=dict)  # unit -> (monotonic, NMEA s)
-    messages: dict[str, list[int]] = field(default_factory=dict)           # transport -> [count, bytes]
-    rejected: int = 0
-
-    def shift(self, seconds: float) -> None:
-        """Add `seconds` to every stamp (the clock's origin moved)."""
-        for name in ("states", "beacons", "reports", "auction", "repairs", "progress", "decisions"):
-            rows = getattr(self, name)
-            rows[:] = [(t + seconds, *rest) for t, *rest in rows]
-
-
-class Monitor:
-    """Decodes and records what the fleet publishes (see `Records`)."""
-
-    def __init__(self, master: bytes, roster_vehicles: Sequence[int], clock: Callable[[], float]) -> None:
-        from comms.auth import Verifier, fleet_key, order_key
-        from comms.transport import FleetKeys
-
-        self.keys = FleetKeys(FLEET)
-        self.fleet_key = fleet_key(master)
-        self.gs_key = self.fleet_key  # the service signs with the fleet key (groundstation.serve.member_key)
-        self.verifier = Verifier(self.fleet_key)
-        orders = {v: order_key(master, v) for v in roster_vehicles}
-        self.order_verifier = Verifier(lambda sender: orders.get(sender))
-        self.clock = clock
-        self.records = Records()
-
-    def count(self, transport: str, size: int) -> None:
-        c = self.records.messages.setdefault(transport, [0, 0])
-        c[0] += 1
-        c[1] += size
-
-    def on_sample(self, key: str, data: bytes) -> None:
-        """One publication on the fleet's keys (never raises)."""
-        try:
-            self._on_sample(key, bytes(data))
-        except Exception:  # noqa: BLE001 - a bad frame must not end the mission's watch
-            log.debug("sample on %s not understood", key, exc_info=True)
-            self.records.rejected += 1
-
-    def _on_sample(self, key: str, data: bytes) -> None:
-        from comms.codec import Rejection
-        from comms.messages import AuctionAward, AuctionCall, OrderProgress, UnitBeacon, ValidityReport, VehicleState
-        from comms.station import StationError, open_json
-
-        t = self.clock()
-        parts = key.split("/")
-        leaf = parts[-1] if parts else ""
-        rec = self.records
-        if leaf in ("repair", "decisions"):
-            try:
-                value = open_json(self.fleet_key if leaf == "repair" else self.gs_key, data)
-            except StationError:
-                rec.rejected += 1
-                return
-            if leaf == "repair" and isinstance(value, dict):
-                rec.repairs.append((t, _int(parts[-2]), value))
-            elif isinstance(value, dict):
-                rec.decisions.append((t, value))
-            return
-        frame = (self.order_verifier if leaf == "progress" else self.verifier).decode(data)
-        if isinstance(frame, Rejection):
-            rec.rejected += 1
-            return
-        m = frame.message
-        if isinstance(m, VehicleState):
-            rec.states.append((t, m))
-        elif isinstance(m, UnitBeacon):
-            rec.beacons.append((t, m))
-        elif isinstance(m, ValidityReport):
-            rec.reports.append((t, frame.sender, m))
-        elif isinstance(m, (AuctionCall, AuctionAward)):
-            rec.auction.append((t, frame.sender, m))
-        elif isinstance(m, OrderProgress):
-            rec.progress.append((t, frame.sender, m))
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        return -1
-
-
-# --------------------------------------------------------------------------- the report
-@dataclass(frozen=True)
-class MissionReport:
-    world: str
-    seed: int
-    duration_s: float
-    vehicles: int
-    units: int
-    transport: str
-    sensing: str
-    repair: bool
-    range: float | None
-    valid_fraction: float
-    protocol_agreement: float | None
-    disconnections: int
-    detection_delay_s: dict
-    repair_time_s: dict
-    repairs: dict
-    messages: dict
-    daemons: list
-    success: bool
-    # not in --json: for the tests, the plot, the recording
-    wall_s: float = 0.0
-    problems: tuple[str, ...] = ()
-    truth: Truth | None = field(default=None, repr=False)
-    fleet: np.ndarray | None = field(default=None, repr=False)
-    trace: np.ndarray | None = field(default=None, repr=False)  # (T, n + m, 2)
-    records: Records | None = field(default=None, repr=False)
-    vehicle_ids: tuple[int, ...] = ()
-    unit_ids: tuple[int, ...] = ()
-
-    JSON_KEYS = ("world", "seed", "duration_s", "vehicles", "units", "transport", "sensing", "repair", "range",
-                 "valid_fraction", "protocol_agreement", "disconnections", "detection_delay_s", "repair_time_s",
-                 "repairs", "messages", "daemons", "success")
-
-    def to_json(self) -> dict:
-        return {k: getattr(self, k) for k in self.JSON_KEYS}
-
-    def reports(self) -> list[tuple[float, int, bool]]:
-        """(t, rover, valid) of every validity report received."""
-        return [(t, who, bool(r.valid)) for t, who, r in (self.records.reports if self.records else [])]
-
-
-def _fmt(q: dict) -> str:
-    if q["median"] is None:
-        return "none"
-    return f"median {q['median']:.1f} s, p95 {q['p95']:.1f} s"
-
-
-def table(r: MissionReport) -> str:
-    lines = [f"mission on '{r.world}' (seed {r.seed}): {r.vehicles} rovers, {r.units} units, {r.duration_s:g} s "
-             f"simulated, transport {r.transport}, sensing {r.sensing}, repair {'on' if r.repair else 'off'}, "
-             f"range {'unlimited' if r.range is None else f'{r.range:g} m'}",
-             f"  network valid (truth)      {100 * r.valid_fraction:.1f} % of the time",
-             "  fleet agrees with truth    " + ("no report received" if r.protocol_agreement is None
-                                               else f"{100 * r.protocol_agreement:.1f} % of the time"),
-             f"  disconnections             {r.disconnections}",
-             f"  detection delay            {_fmt(r.detection_delay_s)}",
-             f"  repair time                {_fmt(r.repair_time_s)}",
-             f"  repairs                    {r.repairs['tried']} tried, {r.repairs['succeeded']} succeeded, "
-             f"{r.repairs['to_ground_station']} to the ground station"]
-    for name, m in r.messages.items():
-        lines.append(f"  messages over {name:<12} {m['count']} ({m['bytes'] / 1024:.1f} KiB)")
-    lines.append("  daemons (CPU s, peak MiB): " + ", ".join(
-        f"{d['name']} {d['cpu_s']:.1f}/{d['max_rss_mb']:.0f}" for d in r.daemons))
-    for p in r.problems:
-        lines.append(f"  problem: {p}")
-    lines.append(f"  wall time {r.wall_s:.1f} s")
-    lines.append("MISSION OK" if r.success else "MISSION FAILED")
-    return "\n".join(lines)
-
 
 # --------------------------------------------------------------------------- running it
 Hook = Callable[["MissionRun"], Awaitable[None] | None]
@@ -549,7 +183,7 @@ class MissionRun:
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
             "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
-            "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"]},
+            "recovery": {"enabled": spec.policy == "local", "hold_off_s": rates["hold_off_s"]},
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)
@@ -567,18 +201,14 @@ class MissionRun:
 
     def station_config(self) -> str:
         """gs.toml of the ground-station service."""
+        from groundstation.serve import config_text
+
         spec = self.spec
-        lines = [f'fleet = "{FLEET}"', f"station_id = {STATION_ID}", f"world = {json.dumps(self.plan.world_ref)}",
-                 "", "[security]", f"key_file = {json.dumps(str(self.tmp / 'fleet.key'))}",
-                 "", "[roster]", f"vehicles = {list(self.vehicle_ids)}", f"units = {list(self.unit_ids)}",
-                 "", "[zenoh]", 'mode = "peer"', f'listen = ["tcp/127.0.0.1:{free_port()}"]',
-                 f'connect = ["tcp/127.0.0.1:{self.hub}"]']
-        if spec.radio:
-            lines += ["", "[xbee]", *(f"{k} = {json.dumps(v)}" for k, v in
-                                      self._xbee(len(self.vehicle_ids) + len(self.unit_ids)).items())]
-        if spec.range_m is not None:
-            lines += ["", "[limits]", f"range_m = {float(spec.range_m)!r}"]
-        return "\n".join(lines) + "\n"
+        return config_text(
+            FLEET, self.plan.world_ref, key_file=str(self.tmp / "fleet.key"), vehicles=list(self.vehicle_ids),
+            units=list(self.unit_ids), station_id=STATION_ID, zenoh={"mode": "peer", **self._zenoh_table()},
+            xbee=self._xbee(len(self.vehicle_ids) + len(self.unit_ids)) if spec.radio else None,
+            limits=station_limits(spec))
 
     def _nmea(self, movement: Movement) -> tuple[Path, int]:
         """The unit's NMEA file and its number of epochs."""
@@ -627,18 +257,14 @@ class MissionRun:
 
     def unit_config(self, k: int, unit: int, gpsd_port: int) -> str:
         """unit.toml of unit `unit` (the k-th) reading the gpsd on `gpsd_port`."""
+        from unit.config import config_text
+
         spec = self.spec
-        lines = [f"unit_id = {unit}", f'fleet = "{FLEET}"', f"world = {json.dumps(self.plan.world_ref)}",
-                 f"beacon_rate_hz = {self.rates['beacon_rate_hz']!r}", "",
-                 "[security]", f"key_file = {json.dumps(str(self.tmp / 'unit.key'))}", "",
-                 "[gpsd]", f"port = {gpsd_port}", f"fix_timeout_s = {max(1.0, 3.0 / spec.speedup)!r}"]
-        if spec.zenoh:
-            zn = self._zenoh_table()
-            lines += ["", "[zenoh]", f"listen = {json.dumps(zn['listen'])}", f"connect = {json.dumps(zn['connect'])}"]
-        if spec.radio:
-            lines += ["", "[xbee]", *(f"{key} = {json.dumps(v)}" for key, v in
-                                      self._xbee(len(self.vehicle_ids) + k).items())]
-        return "\n".join(lines) + "\n"
+        return config_text(
+            unit, FLEET, self.plan.world_ref, key_file=str(self.tmp / "unit.key"), gpsd_port=gpsd_port,
+            beacon_rate_hz=self.rates["beacon_rate_hz"], fix_timeout_s=max(1.0, 3.0 / spec.speedup),
+            zenoh=self._zenoh_table() if spec.zenoh else None,
+            xbee=self._xbee(len(self.vehicle_ids) + k) if spec.radio else None)
 
     # -------------------------------------------------------------- watching
     async def _gpsd_clock(self, unit: int, port: int, stop: asyncio.Event) -> None:
@@ -712,7 +338,10 @@ class MissionRun:
         spec, say = self.spec, self.say
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):  # end cleanly: every process stopped, then exit 130
+        # end cleanly on a signal: every process stopped, then exit 130 (only the main thread can
+        # take signals: a campaign's worker thread leaves them to its process)
+        signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
+        for sig in signals:
             loop.add_signal_handler(sig, self._interrupted.set)
         tasks: list[asyncio.Task] = []
         transport = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{self.hub}",)))
@@ -750,6 +379,7 @@ class MissionRun:
                                                          "unit_id", self.unit_ids), "unit beacons", START_TIMEOUT_S)
             # the service last: units missing while their daemons start must not look like strays
             self._start_station()
+            await self._wait_station(transport, keys)
             t0 = self._walking_starts()
             await asyncio.sleep(max(0.0, t0 - time.monotonic()))
             self._start_clock(t0)
@@ -758,12 +388,33 @@ class MissionRun:
             await self._watch(hooks)
         finally:
             stop.set()
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in signals:
                 loop.remove_signal_handler(sig)
-            self.processes.stop(("unit", "gpsfake", "rover", "gs", "sim", "radio"))
+            # the service first: members going away one by one must not set off its decisions
+            self.processes.stop(("gs", "unit", "gpsfake", "rover", "sim", "radio"))
             self.returncodes = {name: p.returncode for name, p in self.processes.procs}
             await asyncio.gather(*tasks, return_exceptions=True)
             await transport.close()
+
+    async def _wait_station(self, transport, keys) -> None:
+        """Until the ground-station service answers a status request: the mission's clock starts
+        with every member up, the service included."""
+        from comms.station import StationError, ask_status
+
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            self._check_interrupt()
+            try:
+                await ask_status(transport, keys, STATION_ID, self.monitor.gs_key, timeout=1.0)
+                return
+            except StationError:
+                pass
+            if "gs" in self.processes.died():
+                raise SightlinkError(f"gs exited early: {self.processes.log_tail('gs')}")
+            if time.monotonic() > deadline:
+                raise SightlinkError(f"the ground-station service did not answer within {START_TIMEOUT_S:.0f} s")
+            self.processes.sample()
+            await asyncio.sleep(0.2)
 
     def _walking_starts(self) -> float:
         """When the units start to walk (monotonic): their gpsd clocks reach lead_s; now at the earliest."""
@@ -864,27 +515,75 @@ class MissionRun:
             out[:, n + k] = mv.position(np.maximum(s - self.lead_s, 0.0))
         return out
 
-    def _repairs(self) -> dict[str, int]:
-        """Repairs from the rovers' decisions, or (a radio-only fleet) from the auctions and arrivals."""
-        from comms.messages import AuctionAward, ProgressStatus
+    def _events(self) -> dict[str, int]:
+        """Repair events tried and handed to the ground station, from the rovers' decisions, or (a
+        radio-only fleet, whose decisions do not fit a radio frame) from the auction awards."""
+        from comms.messages import AuctionAward
 
         rec = self.monitor.records
         if rec.repairs or self.spec.zenoh:
-            return repair_counts(d for t, _, d in rec.repairs if t >= 0)
-        awards = [(t, m.auctioneer, m.event, m.kind.name.lower(), m.winner) for t, _, m in rec.auction
-                  if isinstance(m, AuctionAward) and t >= 0]
-        arrivals = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
-        return auction_counts(awards, arrivals)
+            counts = repair_counts(d for t, _, d in rec.repairs if t >= 0)
+        else:
+            awards = [(t, m.auctioneer, m.event, m.kind.name.lower(), m.winner) for t, _, m in rec.auction
+                      if isinstance(m, AuctionAward) and t >= 0]
+            counts = auction_counts(awards, [])
+        return {"tried": counts["tried"], "to_ground_station": counts["to_ground_station"]}
 
-    def report(self, wall_s: float) -> MissionReport:
+    def _drive_rows(self, runs: dict) -> list[tuple[int, int | None, float, float, str]]:
+        """(vehicle, unit, start, end, outcome) of every repair drive: the rovers' moves
+        (`outcomes.drives_from`; on a radio-only fleet an award's winner's next order run) and the
+        drives of the ground station's placements."""
+        from comms.messages import AuctionAward, AwardKind, ProgressStatus
+        from sim.mission import outcomes
+
+        rec = self.monitor.records
+        arrived = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
+
+        def drive_after(vehicle: int, t: float, unit: int | None, rows: list) -> None:
+            """The vehicle's first order run that starts at or after t (its drive for an order sent at t)."""
+            run = next(((a, e) for a, e in runs.get(vehicle, ()) if a >= t - 1.0 and e is not None), None)
+            if run is not None:
+                ok = any(v == vehicle and abs(x - run[1]) <= 2.0 for x, v in arrived)
+                rows.append((vehicle, unit, run[0], run[1], "arrived" if ok else "ended"))
+
+        # the ground station's placements: each ordered vehicle's drive, judged by the event's first unit
+        placed: list = []
+        for t, d in rec.decisions:
+            event_units = (d.get("event") or {}).get("units") or [(d.get("event") or {}).get("unit")]
+            for o in d.get("orders", []):
+                if t >= 0 and o.get("status") == "accepted":
+                    drive_after(int(o["vehicle"]), t - 2.0, event_units[0], placed)
+        if rec.repairs or self.spec.zenoh:
+            return sorted(outcomes.drives_from([(t, w, d) for t, w, d in rec.repairs if t >= 0], runs) + placed,
+                          key=lambda r: r[3])
+        first: dict[tuple[int, int], tuple[float, int, int]] = {}
+        for t, _, m in sorted(rec.auction, key=lambda r: r[0]):
+            if isinstance(m, AuctionAward) and m.kind == AwardKind.AWARDED and t >= 0:
+                first.setdefault((m.auctioneer, m.event), (t, m.winner, m.unit))
+        rows = placed
+        for t, winner, unit in sorted(first.values()):
+            drive_after(winner, t, unit, rows)
+        return sorted(rows, key=lambda r: r[3])
+
+    def report(self, wall_s: float, required_valid: float | None = None) -> MissionReport:
+        from sim.mission import outcomes
+
         spec, rec = self.spec, self.monitor.records
-        n = len(self.vehicle_ids)
+        world, n = self.plan.world, len(self.vehicle_ids)
         times = np.arange(0.0, spec.duration_s + 1e-9, TRACE_STEP_S)
         trace = self.trace(times)
-        truth = truth_timeline(self.plan.world, times, trace[:, :n], trace[:, n:], self.unit_ids, spec.range_m)
+        truth = truth_timeline(world, times, trace[:, :n], trace[:, n:], self.unit_ids, spec.range_m)
         reps = [(t, who, bool(r.valid)) for t, who, r in rec.reports if t >= 0]
         fleet = verdict(times, [(t, w, bool(r.valid)) for t, w, r in rec.reports])  # with those before 0
         events = episodes(times, truth.valid)
+        runs = outcomes.order_runs((t, s.vehicle_id, s.order_id) for t, s in rec.states)
+        drives = outcomes.judge_drives(world, truth, trace[:, :n], trace[:, n:], self.vehicle_ids, self.unit_ids,
+                                       self._drive_rows(runs), spec.range_m)
+        placements = [(t, d) for t, d in rec.decisions if t >= 0]
+        eps = outcomes.disconnection_episodes(world, truth, trace[:, :n], self.vehicle_ids, reps,
+                                              [(t, w, d) for t, w, d in rec.repairs if t >= 0], placements, drives,
+                                              spec.range_m)
+        outages = outcomes.unit_outages(truth, self.unit_ids)
         problems = []
         killed = self.processes.killed
         for name, code in self.returncodes.items():
@@ -893,17 +592,26 @@ class MissionRun:
             if code not in (0, None):
                 problems.append(f"{name} exited with status {code}: {self.processes.log_tail(name)}")
         daemons = [u.to_json() for u in self.processes.usage(("radio", "sim", "rover", "unit", "gs"))]
+        self.say("judging the bound: Algorithm 6 at the units' true positions, once a simulated second")
+        repairs = {**self._events(), "drives": len(drives), "succeeded": sum(d.succeeded for d in drives),
+                   "drive_outcomes": outcomes.drive_outcomes(drives),
+                   "placements": sum(1 for _, d in placements if any(o.get("status") == "accepted"
+                                                                      for o in d.get("orders", [])))}
         return MissionReport(
-            world=self.plan.world.name, seed=spec.seed, duration_s=spec.duration_s, vehicles=n,
-            units=len(self.unit_ids), transport=spec.transport, sensing=spec.sensing, repair=spec.repair,
+            world=world.name, seed=spec.seed, duration_s=spec.duration_s, vehicles=n,
+            units=len(self.unit_ids), transport=spec.transport, sensing=spec.sensing, policy=spec.policy,
             range=spec.range_m, valid_fraction=float(np.mean(truth.valid)),
+            bound=outcomes.bound(world, times, trace[:, n:], n, spec.range_m, seed=spec.seed),
+            network=network_verdict(truth.valid),
             protocol_agreement=agreement(truth.valid, fleet), disconnections=len(events),
+            episodes=[e.to_json() for e in eps],
             detection_delay_s=quantiles(detection_delays(events, reps)),
-            repair_time_s=quantiles(repair_times(events)),
-            repairs=self._repairs(),
+            repair_time_s=quantiles(repair_times(events)), repairs=repairs,
+            unit_outages={"count": len(outages), "ended": sum(1 for *_, e in outages if e is not None)},
             messages={k: {"count": c, "bytes": b} for k, (c, b) in sorted(rec.messages.items())},
-            daemons=daemons, success=not problems, wall_s=wall_s, problems=tuple(problems), truth=truth,
-            fleet=fleet, trace=trace, records=rec, vehicle_ids=self.vehicle_ids, unit_ids=self.unit_ids)
+            daemons=daemons, daemons_ok=not problems, required_valid=required_valid, wall_s=wall_s,
+            problems=tuple(problems), truth=truth, fleet=fleet, trace=trace, records=rec,
+            vehicle_ids=self.vehicle_ids, unit_ids=self.unit_ids, drives=tuple(drives))
 
 
 #: the NMEA feeds' first instant (any fixed date: only differences matter)
@@ -911,8 +619,8 @@ NMEA_START = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 
 
 def run_mission(spec: MissionSpec, *, movements: Sequence[Movement] | None = None, starts: np.ndarray | None = None,
-                hooks: Sequence[Hook] = (), say: Callable[[str], None] = lambda m: None, keep: str | None = None
-                ) -> MissionReport:
+                hooks: Sequence[Hook] = (), say: Callable[[str], None] = lambda m: None, keep: str | None = None,
+                required_valid: float | None = None) -> MissionReport:
     """Run the mission of `spec` (scripted unit `movements` and vehicle `starts` if given)."""
     t_start = time.monotonic()
     if shutil.which("gpsfake") is None and (spec.units or movements):
@@ -927,55 +635,9 @@ def run_mission(spec: MissionSpec, *, movements: Sequence[Movement] | None = Non
         finally:
             if keep:
                 shutil.copytree(tmp, keep, dirs_exist_ok=True)
-        report = run.report(time.monotonic() - t_start)
+        report = run.report(time.monotonic() - t_start, required_valid)
     return report
 
-
-# --------------------------------------------------------------------------- outputs
-def write_trace(path: str, report: MissionReport) -> None:
-    """CSV t,kind,id,x,y of the true positions at every trace instant."""
-    from sim.mobility import write_trace as write_rows
-
-    ids = [("vehicle", v) for v in report.vehicle_ids] + [("unit", u) for u in report.unit_ids]
-    rows = [(float(t), kind, ident, float(report.trace[k, j, 0]), float(report.trace[k, j, 1]))
-            for k, t in enumerate(report.truth.times) for j, (kind, ident) in enumerate(ids)
-            if np.isfinite(report.trace[k, j]).all()]
-    write_rows(path, rows)
-
-
-def draw(path: str, world: World, report: MissionReport) -> str:
-    """Trajectories, and the validity timeline: truth against the fleet's published verdict."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from groundstation import plot
-
-    fig, ax = plot.figure(world, f"{world.name}: mission (seed {report.seed})")
-    n = len(report.vehicle_ids)
-    for j, v in enumerate(report.vehicle_ids):
-        xy = report.trace[:, j]
-        ax.plot(xy[:, 0], xy[:, 1], lw=2, zorder=5, label=f"rover {v}")
-    for j, u in enumerate(report.unit_ids):
-        xy = report.trace[:, n + j]
-        ax.plot(xy[:, 0], xy[:, 1], lw=0.8, ls=":", c="#555555", zorder=4)
-    plot.points(ax, report.trace[0, :n], "relay", label="rovers at start")
-    if report.unit_ids:
-        plot.points(ax, report.trace[0, n:], "unit", label="units at start")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=8)
-    fig.set_size_inches(fig.get_size_inches()[0], fig.get_size_inches()[1] * 1.25)
-    fig.subplots_adjust(bottom=0.3)
-    timeline = fig.add_axes([0.12, 0.05, 0.78, 0.08])
-    t = report.truth.times
-    timeline.step(t, report.truth.valid.astype(float), where="post", c="#2ca02c", label="truth")
-    timeline.step(t, report.fleet + 0.03, where="post", c="#1f77b4", ls="--", label="fleet")
-    timeline.set_yticks([0, 1], ["invalid", "valid"], fontsize=7)
-    timeline.set_xlabel("simulated time, s", fontsize=7)
-    timeline.legend(fontsize=6, loc="lower right")
-    out = plot.save(fig, path)
-    plt.close(fig)
-    return out
 
 
 def register(sub) -> None:
@@ -1001,7 +663,12 @@ def register(sub) -> None:
     p.add_argument("--loss", type=float, default=DEFAULT["loss"], help="radio loss rate (xbee, both)")
     p.add_argument("--range", type=float, default=DEFAULT["range"], metavar="M",
                    help="line-of-sight range in metres (default 60; 0 = unlimited)")
-    p.add_argument("--no-repair", action="store_true", help="switch the rovers' recovery off")
+    p.add_argument("--policy", choices=POLICIES, default=None,
+                   help="who repairs: none, local (the rovers' auction, the ground station when none can help; "
+                        "default) or central (the ground station re-places the fleet whenever it is invalid)")
+    p.add_argument("--no-repair", action="store_true", help="the same as --policy none")
+    p.add_argument("--require-valid", type=float, default=None, metavar="F",
+                   help="exit status 1 when the network was valid less than this share of the time (0..1)")
     p.add_argument("--ardupilot", metavar="BIN", help="real ArduPilot Rover SITL binary instead of the simulator")
     p.add_argument("--ardupilot-defaults", metavar="PARM",
                    help="its defaults file (default: Tools/autotest/default_params/rover.parm beside BIN)")
@@ -1025,17 +692,23 @@ def _run(args: argparse.Namespace) -> int:
             from sim.sitl import default_parameters
 
             defaults = default_parameters(args.ardupilot)
+    if args.no_repair and args.policy not in (None, "none"):
+        raise SightlinkError(f"--no-repair contradicts --policy {args.policy}")
+    policy = "none" if args.no_repair else args.policy or "local"
+    required = args.require_valid
+    if required is not None and not (math.isfinite(required) and 0 <= required <= 1):
+        raise SightlinkError("--require-valid must be a share in [0, 1]")
     spec = MissionSpec(world=args.world, duration_s=args.duration, speedup=args.speedup, seed=args.seed,
                        vehicles=args.vehicles, units=args.units, mobility=args.mobility, transport=args.transport,
                        sensing=args.sensing, loss=args.loss, range_m=None if args.range == 0 else args.range,
-                       repair=not args.no_repair, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
+                       policy=policy, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
     if args.range < 0 or not math.isfinite(args.range):
         raise SightlinkError("--range must be >= 0 (0 = unlimited)")
 
     def say(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
-    report = run_mission(spec, say=say, keep=args.keep)
+    report = run_mission(spec, say=say, keep=args.keep, required_valid=required)
     if args.trace:
         write_trace(args.trace, report)
     if args.plot:
@@ -1050,4 +723,4 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(report.to_json()))
     else:
         print(table(report))
-    return 0 if report.success else 1
+    return 0 if report.daemons_ok and report.meets_required else 1
