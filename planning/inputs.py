@@ -34,6 +34,7 @@ from planning.errors import BadParameter, SightlinkError, TooLarge
 __all__ = [
     "finite",
     "read_bytes",
+    "read_gzip_text",
     "read_json",
     "read_npz",
     "read_text",
@@ -113,14 +114,51 @@ def read_bytes(path: str | os.PathLike, *, what: str, max_bytes: int) -> bytes:
 
 def read_text(path: str | os.PathLike, *, what: str, max_bytes: int) -> str:
     """The UTF-8 text of a regular file (see :func:`read_bytes`); a binary file is refused."""
-    data = read_bytes(path, what=what, max_bytes=max_bytes)
+    return _utf8(read_bytes(path, what=what, max_bytes=max_bytes), f"{what} {os.fspath(path)}")
+
+
+def _utf8(data: bytes, where: str) -> str:
     if b"\x00" in data:
-        raise SightlinkError(f"{what} {os.fspath(path)}: binary data, not a text file")
+        raise SightlinkError(f"{where}: binary data, not a text file")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise SightlinkError(f"{what} {os.fspath(path)}: not UTF-8 text (byte {exc.start})") from None
+        raise SightlinkError(f"{where}: not UTF-8 text (byte {exc.start})") from None
     return text[1:] if text.startswith("\ufeff") else text
+
+
+def read_gzip_text(path: str | os.PathLike, *, what: str, max_bytes: int, max_inflated: int) -> str:
+    """The UTF-8 text inside a gzip file: at most `max_bytes` compressed, `max_inflated` unpacked.
+
+    The stream is inflated in bounded steps and refused as soon as it passes `max_inflated`, so a
+    gzip bomb never allocates more than that. Concatenated gzip members (``cat a.gz b.gz``) are
+    one stream, as gzip(1) reads them; a truncated or corrupt stream is refused.
+    """
+    import zlib
+
+    data = read_bytes(path, what=what, max_bytes=max_bytes)
+    where = f"{what} {os.fspath(path)}"
+    if data[:2] != b"\x1f\x8b":
+        raise SightlinkError(f"{where}: not a gzip file")
+    out, size = [], 0
+    try:
+        while data:
+            d = zlib.decompressobj(wbits=16 + zlib.MAX_WBITS)
+            chunk = d.decompress(data, 1 << 20)
+            while True:
+                size += len(chunk)
+                if size > max_inflated:
+                    raise SightlinkError(f"{where}: unpacks to more than {max_inflated} bytes, over the limit")
+                out.append(chunk)
+                if d.eof or not d.unconsumed_tail:
+                    break
+                chunk = d.decompress(d.unconsumed_tail, 1 << 20)
+            if not d.eof:
+                raise SightlinkError(f"{where}: gzip stream ends early (truncated?)")
+            data = d.unused_data.lstrip(b"\x00")  # members may be padded with zeros
+    except zlib.error as exc:
+        raise SightlinkError(f"{where}: corrupt gzip data ({_short(exc)})") from None
+    return _utf8(b"".join(out), where)
 
 
 def _check_tree(obj: Any, where: str, max_depth: int) -> None:

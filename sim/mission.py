@@ -122,8 +122,8 @@ class MissionSpec:
         need(self.range_m is None or (math.isfinite(self.range_m) and self.range_m > 0), "--range must be > 0")
         need(self.sensing != "camera" or FIRST_UNIT + self.units - 1 <= MAX_MARKER_ID,
              f"--sensing camera: marker ids go up to {MAX_MARKER_ID}, so at most {MAX_MARKER_ID - FIRST_UNIT + 1} units")
-        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith(".movements"),
-             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements")
+        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith((".movements", ".movements.gz")),
+             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements.gz (or .movements)")
 
     @property
     def radio(self) -> bool:
@@ -147,14 +147,11 @@ def unit_motion(world: World, spec: MissionSpec) -> tuple[Movement, ...]:
     if spec.mobility == "nomadic":
         groups = [3] * (spec.units // 3) + ([spec.units % 3] if spec.units % 3 else [])
         return mobility.nomadic(world, groups, spec.duration_s, seed=spec.seed, ids=ids)
-    read = mobility.read_movements(spec.mobility)
+    # every waypoint and walk of the file is checked against the world (units named as in the file)
+    read = mobility.read_movements(spec.mobility, world=world)
     if len(read) < spec.units:
         raise SightlinkError(f"{spec.mobility} holds {len(read)} units, --units asks for {spec.units}")
-    out = tuple(Movement(FIRST_UNIT + k, m.waypoints) for k, m in enumerate(read[: spec.units]))
-    bad = [m.node for m in out if not world.contains(m.waypoints[:, 1:]).all()]
-    if bad:
-        raise SightlinkError(f"{spec.mobility}: units {bad} leave the free space of '{world.name}'")
-    return out
+    return tuple(Movement(FIRST_UNIT + k, m.waypoints) for k, m in enumerate(read[: spec.units]))
 
 
 def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | None,
@@ -994,7 +991,7 @@ def register(sub) -> None:
     p.add_argument("--vehicles", type=int, default=DEFAULT["vehicles"], help="rovers (default 4)")
     p.add_argument("--units", type=int, default=DEFAULT["units"], help="units (default 4)")
     p.add_argument("--mobility", default=DEFAULT["mobility"],
-                   help="random_waypoint, nomadic (default) or a BonnMotion FILE.movements")
+                   help="random_waypoint, nomadic (default) or a BonnMotion FILE.movements.gz (or .movements)")
     p.add_argument("--transport", choices=TRANSPORTS, default=DEFAULT["transport"], help="default zenoh")
     p.add_argument("--sensing", choices=SENSINGS, default=DEFAULT["sensing"],
                    help="geometry (line of sight from positions, default) or camera (rendered frames)")

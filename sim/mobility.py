@@ -23,9 +23,13 @@ Every walk is a straight segment between waypoints whose line of sight is checke
 `planning.visibility.visible_pairs`, so positions interpolated along it stay in E.
 Motion is stored as BonnMotion stores it: per unit, waypoints (t, x, y) reached at t, with a
 pause written as a repeated position. `write_movements` / `read_movements` handle BonnMotion's
-`.movements` text (one line per unit, "t x y t x y ..."); numbers are written exactly
-(shortest round-trip form), so read(write(m)) == m. `trace_rows` samples positions every
-0.5 s as (t, kind, id, x, y) rows for `write_trace` (CSV `t,kind,id,x,y`).
+`.movements` text (one line per unit, "t x y t x y ...") and `.movements.gz`, the gzipped form
+BonnMotion writes; a 3-D file (t x y z, marked by a first line ``#3D`` or by ``J=3D`` in the
+scenario's `.params`, as BonnMotion marks it) is read as such, its z dropped. Numbers are
+written exactly (shortest round-trip form), so read(write(m)) == m. `check_movements` refuses
+motion that leaves free space — a waypoint in an obstacle, or a walk between two free
+waypoints that crosses one — naming the unit, the time and the obstacle. `trace_rows`
+samples positions every 0.5 s as (t, kind, id, x, y) rows for `write_trace` (CSV `t,kind,id,x,y`).
 
 Complexity: O(W) waypoints per unit, each drawn with a batch of 64 candidates and one
 vectorised LoS test (expected O(area(E) / area(V(p))) batches); sampling a trace is
@@ -35,6 +39,7 @@ O(units · samples · log W).
 from __future__ import annotations
 
 import csv
+import gzip
 import io
 import math
 import os
@@ -42,13 +47,16 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from planning.errors import BadParameter, SightlinkError
+from planning.inputs import read_gzip_text, read_text
 from planning.visibility import visible_pairs
 from planning.world import World
 
 __all__ = ["Movement", "random_waypoint", "nomadic", "positions_at", "write_movements", "read_movements",
-           "format_movements", "parse_movements", "trace_rows", "write_trace", "TRACE_STEP_S"]
+           "format_movements", "parse_movements", "check_movements", "movements_base", "trace_rows",
+           "write_trace", "TRACE_STEP_S", "MAX_MOVEMENTS_BYTES"]
 
 #: spacing of trace samples, simulated seconds
 TRACE_STEP_S = 0.5
@@ -279,47 +287,186 @@ def positions_at(movements: Sequence[Movement], t: float) -> np.ndarray:
 
 
 def format_movements(movements: Iterable[Movement]) -> str:
-    """BonnMotion `.movements` text: one line per unit, in order, "t x y t x y ..."."""
+    """BonnMotion `.movements` text (2-D): one line per unit, in order, "t x y t x y ..."."""
     return "".join(" ".join(repr(float(v)) for v in m.waypoints.ravel()) + "\n" for m in movements)
 
 
-def parse_movements(text: str, source: str = "movements") -> tuple[Movement, ...]:
-    """Units of a `.movements` text, numbered by line (0-based); SightlinkError names a bad line."""
-    out = []
-    for i, line in enumerate(text.splitlines()):
+def parse_movements(text: str, source: str = "movements", dims: int | None = None) -> tuple[Movement, ...]:
+    """Units of a `.movements` text, numbered 0, 1, ... by line; SightlinkError names a bad line.
+
+    The number of coordinates per waypoint is read, as BonnMotion reads it: a first line
+    ``#3D`` (which BonnMotion writes for 3-D output) means (t, x, y, z), otherwise `dims`
+    (from the scenario's ``.params``, see :func:`read_movements`), otherwise (t, x, y).
+    Other lines starting with ``#`` are comments. A z coordinate is read and dropped: units
+    walk on the world's plane.
+    """
+    return _parse(text, source, dims)[0]
+
+
+def _parse(text: str, source: str, dims: int | None) -> tuple[tuple[Movement, ...], list[int]]:
+    lines = text.splitlines()
+    first = next((ln.strip() for ln in lines if ln.strip()), "")
+    marked = first.upper() == "#3D"
+    if marked and dims == 2:
+        raise SightlinkError(f"{source}: the file says #3D but its .params says J=2D")
+    dims = 3 if marked else (dims or 2)
+    width = dims + 1
+    names = "(t, x, y, z)" if dims == 3 else "(t, x, y)"
+    out, where_of = [], []
+    for i, line in enumerate(lines):
         fields = line.split()
-        if not fields:
+        if not fields or fields[0].startswith("#"):
             continue
         where = f"{source} line {i + 1}"
         try:
             values = np.array([float(f) for f in fields])
         except ValueError:
             raise SightlinkError(f"{where}: not a list of numbers") from None
-        if len(values) % 3:
-            raise SightlinkError(f"{where}: {len(values)} numbers, expected (t, x, y) triples")
+        if len(values) % width:
+            hint = " (a 3-D file starts with a line #3D, or has J=3D in its .params)" \
+                if dims == 2 and len(values) % 4 == 0 else ""
+            raise SightlinkError(f"{where}: {len(values)} numbers, expected {names} waypoints{hint}")
         if not np.isfinite(values).all():
             raise SightlinkError(f"{where}: a number is not finite")
-        w = values.reshape(-1, 3)
+        w = values.reshape(-1, width)[:, :3]
         if (np.diff(w[:, 0]) < 0).any():
             raise SightlinkError(f"{where}: times go backwards")
-        out.append(Movement(len(out), w))
-    return tuple(out)
+        out.append(Movement(len(out), np.ascontiguousarray(w)))
+        where_of.append(i + 1)
+    return tuple(out), where_of
+
+
+def _obstacle_name(world: World, k: int) -> str:
+    props = world.obstacle_properties[k] if k < len(world.obstacle_properties) else {}
+    return str(props.get("name", f"obstacle {k}"))
+
+
+def _segment_block(world: World, a: np.ndarray, b: np.ndarray) -> tuple[str, float] | None:
+    """The first obstacle (its name) whose interior the segment a→b enters, and how far along
+    (0..1); ("the boundary", f) where it leaves the world; None if it stays in free space."""
+    line = shapely.LineString([a, b])
+    length = line.length
+    best: tuple[str, float] | None = None
+    for k, ob in enumerate(world.obstacles):
+        if not line.intersects(ob) or not line.relate_pattern(ob, "T********"):
+            continue  # touching a vertex or running along an edge is allowed
+        cut = line.intersection(ob)
+        f = min(line.project(shapely.Point(c)) for g in getattr(cut, "geoms", [cut])
+                for c in g.coords) / length
+        if best is None or f < best[1]:
+            best = (f"obstacle '{_obstacle_name(world, k)}'", f)
+    if best is None and not world.boundary.covers(line):
+        out = line.difference(world.boundary)
+        f = min(line.project(shapely.Point(c)) for g in getattr(out, "geoms", [out]) for c in g.coords) / length
+        best = ("the boundary", f)
+    return best
+
+
+def check_movements(world: World, movements: Sequence[Movement], source: str = "movements",
+                    lines: Sequence[int] | None = None) -> None:
+    """Refuse motion that leaves free space: every waypoint in E and every walk a segment in E.
+
+    Raises SightlinkError naming the unit (and its line in `source`), the time, and the
+    obstacle entered (or the boundary left). Walks are checked together with one vectorised
+    line-of-sight test (`visible_pairs`), so a unit that walks through a building between two
+    free waypoints is caught; only a refused walk is looked at again to name the obstacle.
+    """
+    def who(k: int) -> str:
+        m = movements[k]
+        return f"{source}: unit {m.node}" + (f" (line {lines[k]})" if lines is not None else "")
+
+    for k, m in enumerate(movements):
+        w = m.waypoints
+        ok = world.contains(w[:, 1:])
+        if not ok.all():
+            j = int(np.flatnonzero(~ok)[0])
+            ob = int(world.obstacle_index(w[j:j + 1, 1:])[0])
+            what = f"inside obstacle '{_obstacle_name(world, ob)}'" if ob >= 0 else "outside the boundary"
+            raise SightlinkError(f"{who(k)} is {what} at t = {w[j, 0]:g} s "
+                                 f"(x = {w[j, 1]:g}, y = {w[j, 2]:g}) in world '{world.name}'")
+    legs = [(k, j) for k, m in enumerate(movements) for j in range(len(m.waypoints) - 1)
+            if (m.waypoints[j, 1:] != m.waypoints[j + 1, 1:]).any()]
+    if not legs:
+        return
+    a = np.array([movements[k].waypoints[j, 1:] for k, j in legs])
+    b = np.array([movements[k].waypoints[j + 1, 1:] for k, j in legs])
+    seen = visible_pairs(world, a, b)
+    for i in np.flatnonzero(~seen):
+        k, j = legs[int(i)]
+        w = movements[k].waypoints
+        block = _segment_block(world, w[j, 1:], w[j + 1, 1:])
+        if block is None:  # within the visibility test's tolerance of an edge: not a crossing
+            continue
+        what, f = block
+        t = w[j, 0] + f * (w[j + 1, 0] - w[j, 0])
+        verb = "leaves" if what == "the boundary" else "walks into"
+        raise SightlinkError(f"{who(k)} {verb} {what} at t = {t:.6g} s on its walk from "
+                             f"({w[j, 1]:g}, {w[j, 2]:g}) at t = {w[j, 0]:g} s to ({w[j + 1, 1]:g}, "
+                             f"{w[j + 1, 2]:g}) at t = {w[j + 1, 0]:g} s, in world '{world.name}'")
+
+
+#: largest `.movements` file read, and its largest unpacked size when gzipped
+MAX_MOVEMENTS_BYTES = 64 << 20
+
+
+def _params_dims(path: str, source: str) -> int | None:
+    """Coordinates per waypoint from a BonnMotion `.params` beside the movements: J=3D / J=2D,
+    or (older files without J) 3 when a depth z is given; None without a `.params` file."""
+    if not os.path.exists(path):
+        return None
+    keys = {}
+    for line in read_text(path, what="BonnMotion parameters", max_bytes=1 << 20).splitlines():
+        key, sep, value = line.partition("=")
+        if sep:
+            keys[key.strip()] = value.strip()
+    j = keys.get("J", "").upper()
+    if j in ("2D", "3D"):
+        return int(j[0])
+    if j:
+        raise SightlinkError(f"{path}: J={keys['J']}, expected 2D or 3D")
+    return 3 if "z" in keys else 2
+
+
+def movements_base(path: str | os.PathLike) -> str | None:
+    """The scenario's base name of a BonnMotion `NAME.movements` or `NAME.movements.gz`, else None."""
+    name = os.fspath(path)
+    for suffix in (".movements.gz", ".movements"):
+        if name.endswith(suffix) and len(name) > len(suffix):
+            return name[: -len(suffix)]
+    return None
 
 
 def write_movements(path: str | os.PathLike, movements: Iterable[Movement]) -> None:
-    with open(path, "w") as f:
-        f.write(format_movements(movements))
+    """Write `.movements` text, gzipped (as BonnMotion writes it) when `path` ends in `.gz`."""
+    text = format_movements(movements)
+    if os.fspath(path).endswith(".gz"):
+        with gzip.open(path, "wt", encoding="utf-8") as f:
+            f.write(text)
+    else:
+        with open(path, "w") as f:
+            f.write(text)
 
 
-def read_movements(path: str | os.PathLike) -> tuple[Movement, ...]:
-    try:
-        with open(path) as f:
-            text = f.read()
-    except OSError as exc:
-        raise SightlinkError(f"cannot read {path}: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise SightlinkError(f"{path}: not a text file") from None
-    return parse_movements(text, str(path))
+def read_movements(path: str | os.PathLike, world: World | None = None) -> tuple[Movement, ...]:
+    """Units of a BonnMotion scenario: `NAME.movements.gz` (as BonnMotion writes it) or plain
+    `NAME.movements`, with 2-D or 3-D waypoints read from the file's ``#3D`` line or from
+    `NAME.params` (J=); if `world` is given, every waypoint and walk is checked against it
+    (:func:`check_movements`). Files are read through `planning.inputs`: regular files only,
+    at most `MAX_MOVEMENTS_BYTES` on disk and unpacked.
+    """
+    name = os.fspath(path)
+    base = movements_base(name)
+    if base is None:
+        raise SightlinkError(f"{name}: a BonnMotion file is named NAME.movements.gz or NAME.movements")
+    if name.endswith(".gz"):
+        text = read_gzip_text(name, what="movements", max_bytes=MAX_MOVEMENTS_BYTES,
+                              max_inflated=MAX_MOVEMENTS_BYTES)
+    else:
+        text = read_text(name, what="movements", max_bytes=MAX_MOVEMENTS_BYTES)
+    movements, lines = _parse(text, name, _params_dims(base + ".params", name))
+    if world is not None:
+        check_movements(world, movements, name, lines)
+    return movements
 
 
 # ------------------------------------------------------------------ traces

@@ -127,7 +127,7 @@ def test_a_broken_movements_file_names_its_line(tmp_path):
     path.write_bytes(b"\xff\xfe\x00")
     with pytest.raises(SightlinkError, match="not a text file"):
         read_movements(path)
-    with pytest.raises(SightlinkError, match="cannot read"):
+    with pytest.raises(SightlinkError, match="missing.movements: no such file"):
         read_movements(tmp_path / "missing.movements")
 
 
