@@ -156,3 +156,17 @@ def world(spec: str, args) -> "World":  # noqa: F821 - planning.world.World, imp
 
     return load_world(spec, max_vertices=getattr(args, "max_vertices", MAX_VERTICES),
                       max_cells=getattr(args, "max_cells", MAX_CELLS))
+
+
+def plan_flags(p, *, what: str, clearance: bool = True) -> None:
+    """`--qgc-plan` and what shapes the plans: the vehicles' WP_RADIUS and the paths' clearance."""
+    p.add_argument("--qgc-plan", metavar="DIR|FILE.plan",
+                   help=f"write {what} as QGroundControl plans, one NAME.plan per vehicle in DIR "
+                        f"(a FILE.plan when there is one vehicle); the world is each plan's fence")
+    wp = 3.0  # groundstation.qgc.DEFAULT_WP_RADIUS, not imported here to keep start-up short
+    p.add_argument("--wp-radius", type=positive, default=wp, metavar="M",
+                   help=f"the vehicles' WP_RADIUS: plan legs are thinned to at least M metres (default {wp:g})")
+    if clearance:
+        c = 0.5  # groundstation.qgc.DEFAULT_CLEARANCE
+        p.add_argument("--clearance", type=nonnegative, default=c, metavar="M",
+                       help=f"distance the plans' paths keep from obstacles where there is room (default {c:g})")

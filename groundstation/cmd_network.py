@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from groundstation.args import count, limit_flags, point, positive
+from groundstation.args import count, limit_flags, plan_flags, point, positive
 from groundstation.args import world as load_world
 from planning import inputs
 from planning.errors import SightlinkError, TooLarge
@@ -76,6 +76,9 @@ def register(subparsers) -> None:
                    help="number of vehicles available (default: as many as the state file lists)")
     p.add_argument("--max-units", type=count(1, MAX_ENTRIES), default=MAX_PLACE_UNITS, metavar="N",
                    help=f"refuse more than N units (default {MAX_PLACE_UNITS}; the work grows as units²)")
+    plan_flags(p, what="each vehicle's drive to its place (and the patrol, repeated)")
+    p.add_argument("--home", type=point, metavar="X,Y",
+                   help="with --qgc-plan: where the vehicles start when the state file gives no vehicle positions")
     p.set_defaults(handler=run_place)
 
 
@@ -301,12 +304,19 @@ def run_place(args) -> int:
     n = args.vehicles if args.vehicles is not None else len(state["vehicles"][0])
     if n == 0:
         raise SightlinkError("how many vehicles? give --vehicles N (or a state file with vehicles)")
-    pl = place(world, r, n, range=args.range)
+    plans = None
+    if args.qgc_plan:
+        pl, plans = _place_plans(args, world, state, uid, r, n)
+    else:
+        pl = place(world, r, n, range=args.range)
     if args.plot:
         from groundstation.plot_network import plot_placement
         plot_placement(world, r, pl, args.plot)
     if args.json:
-        print(json.dumps(place_json(pl, uid, args.range)))
+        out = place_json(pl, uid, args.range)
+        if plans is not None:
+            out["qgc_plans"] = plans[0]
+        print(json.dumps(out))
         return 0
     print(f"{len(pl.faces)} faces, {len(pl.regions)} regions chosen (case: {pl.case})")
     for k, g in enumerate(pl.regions):
@@ -324,4 +334,62 @@ def run_place(args) -> int:
                   "there as a static relay")
         else:
             print(f"patrol: {len(pl.patrol.order) - 1} polygons, tour of {cost:.1f} m")
+    if plans is not None:
+        print(plans[1])
     return 0
+
+
+def _closed_tour(world, pl, clearance: float) -> np.ndarray | None:
+    """The placement's patrol tour, closed back onto its first point (collision-free), or None."""
+    from groundstation.qgc import free_path
+
+    if pl.patrol is None or pl.patrol.path is None or len(pl.patrol.path) < 2:
+        return None
+    tour = np.asarray(pl.patrol.path, float)
+    back = free_path(world, tour[-1], tour[0], clearance)
+    return None if back is None else np.vstack([tour, back[1:]])
+
+
+def _place_plans(args, world, state, uid: list[str], r: np.ndarray, n: int):
+    """Algorithm 6 as the fleet would be dispatched (`planning.dispatch`: real vehicles matched to
+    the placement's points, collision-free paths), then one plan per moving vehicle.
+
+    Returns the placement and ``(qgc_plans JSON, text lines)``.
+    """
+    from groundstation.qgc import plans_json, plans_text, vehicle_plan, write_plans
+    from planning.dispatch import dispatch
+
+    if world.origin is None:
+        raise SightlinkError(f"--qgc-plan needs the world's geographic origin; world '{world.name}' has none")
+    vid, q = _positions(state, "vehicles", [])
+    if len(q):
+        if args.vehicles is not None and args.vehicles != len(q):
+            raise SightlinkError(f"--vehicles {args.vehicles}, but the state file places {len(q)} vehicles: "
+                                 f"the plans start where they stand")
+        if args.home is not None:
+            raise SightlinkError("--home: the state file already says where the vehicles stand")
+    elif args.home is not None:
+        vid, q = [f"vehicle-{k + 1}" for k in range(n)], np.repeat(np.asarray(args.home, float)[None], n, 0)
+    else:
+        raise SightlinkError("--qgc-plan needs where the vehicles start: a --state file with vehicles, or --home X,Y")
+    from planning.world import require_free
+
+    require_free(world, q, "vehicle")
+    d = dispatch(world, {k: tuple(p) for k, p in enumerate(q)}, {k: tuple(p) for k, p in enumerate(r)},
+                 range=args.range, clearance=args.clearance)
+    if d.unsafe or d.unreachable:
+        bad = sorted(set(d.unsafe) | set(d.unreachable))
+        raise SightlinkError(f"no collision-free drive for vehicle(s) {', '.join(vid[k] for k in bad)}")
+    plans = []
+    tour = _closed_tour(world, d.placement, args.clearance)
+    for o in d.orders:
+        path = np.vstack([q[o.vehicle][None], np.asarray(o.waypoints, float)])
+        loop = None
+        if o.patrol and tour is not None:
+            # the order drives to the tour's start, then along it: fly the approach once and
+            # the closed tour for ever
+            at = np.flatnonzero(np.hypot(*(path - np.asarray(o.goal)).T) <= 1e-6)
+            path, loop = (path[: int(at[0]) + 1], tour) if len(at) else (path, None)
+        plans.append(vehicle_plan(world, vid[o.vehicle], path, args.wp_radius, args.clearance, tour=loop))
+    files = write_plans(args.qgc_plan, world, plans)
+    return d.placement, (plans_json(plans, files), plans_text(plans, files, args.wp_radius))

@@ -5,7 +5,7 @@
         [--vehicle dubins|reedsshepp|point] [--turning-radius R] [--radius R]
         [--method multi|rrtstar|weighted|tchebycheff] [--front]
         (--iterations K | --time S) [--max-iterations K]
-        [--seed N] [--step M] [--json] [--plot FILE.png] [--qgc-plan FILE.plan]
+        [--seed N] [--step M] [--json] [--plot FILE.png] [--qgc-plan FILE.plan|DIR] [--wp-radius M]
 
 YAW_DEG is the ENU yaw in degrees: counter-clockwise from east (the x axis); the path's
 poses carry the same (`path_fields` in the JSON names the columns).
@@ -18,9 +18,8 @@ import math
 import time
 
 import numpy as np
-import shapely
 
-from groundstation.args import count, floats, nonnegative, positive
+from groundstation.args import count, floats, nonnegative, plan_flags, positive
 from planning.errors import BadParameter, SightlinkError, TooLarge
 from planning.motion.multiobjective import MAX_ITERATIONS, METHODS, Adversary, plan_path
 from planning.motion.rrtstar import GoalRegion
@@ -61,7 +60,7 @@ def register(sub) -> None:
     p.add_argument("--step", type=positive, metavar="M", help="longest extension per iteration (m)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="draw the tree and the path")
-    p.add_argument("--qgc-plan", metavar="FILE.plan", help="write the path as a QGroundControl mission")
+    plan_flags(p, what="the path", clearance=False)
     p.set_defaults(handler=run)
 
 
@@ -117,10 +116,11 @@ def run(args) -> int:
         title = f"{world.name}: {args.method} ({args.vehicle}), {planner.iterations} iterations"
         where = plot_plan(args.plot, world, [planner], [sol], [goal], [start], units, args.sight_range, adversaries,
                           enemy_trees=planner.enemy_trees, title=title, front=res.front, chosen=chosen)
+    plans = files = None
     if args.qgc_plan:
         if not sol.found:
             raise SightlinkError("no path to write: none was found within the budget")
-        _write_qgc(args.qgc_plan, world, sol.poses)
+        plans, files = _write_qgc(args.qgc_plan, world, sol.poses, args)
 
     out = {
         "found": sol.found,
@@ -137,6 +137,10 @@ def run(args) -> int:
         "vehicle": args.vehicle,
         "max_curvature": sol.curvature if sol.found else None,
     }
+    if plans is not None:
+        from groundstation.qgc import plans_json
+
+        out["qgc_plans"] = plans_json(plans, files)
     if args.front:
         out["front"] = [{"length": r.length, "visibility_cost": r.visibility_cost, "exposure": r.exposure,
                          "per_unit_visibility_cost": list(r.per_unit), "path": _poses(s)} for s, r in res.front]
@@ -160,6 +164,10 @@ def run(args) -> int:
         print(f"no path found in {planner.iterations} iterations ({elapsed:.2f} s)")
     if args.plot and not args.json:
         print(f"picture written to {where}")
+    if plans is not None and not args.json:
+        from groundstation.qgc import plans_text
+
+        print(plans_text(plans, files, args.wp_radius))
     return 0
 
 
@@ -182,17 +190,12 @@ def _poses(sol) -> list[list[float]]:
     return [[float(x), float(y), math.degrees(h)] for x, y, h in sol.poses] if sol.found else []
 
 
-def _write_qgc(path: str, world, poses: np.ndarray) -> None:
-    from groundstation.qgc import write_plan
+def _write_qgc(target: str, world, poses: np.ndarray, args):
+    """The path as one vehicle's plan: home at the start pose, legs thinned to --wp-radius while
+    keeping the --radius clearance the path was planned with."""
+    from groundstation.qgc import vehicle_plan, write_plans
 
     if world.origin is None:
         raise SightlinkError(f"--qgc-plan needs the world's geographic origin; world '{world.name}' has none")
-    # a rover drives straight between waypoints: keep the sampled path's shape within 5 cm
-    line = shapely.LineString(poses[:, :2]) if len(poses) > 1 else None
-    xy = np.asarray(line.simplify(0.05).coords) if line is not None else poses[:, :2]
-    latlons = world.to_geo(xy)
-    home = world.to_geo(poses[:1, :2])[0]
-    try:
-        write_plan(path, [tuple(map(float, ll)) for ll in latlons], (float(home[0]), float(home[1]), float(world.origin.alt)))
-    except OSError as exc:
-        raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
+    plan = vehicle_plan(world, "vehicle", poses[:, :2], args.wp_radius, clearance=args.radius)
+    return [plan], write_plans(target, world, [plan])

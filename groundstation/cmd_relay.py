@@ -2,12 +2,14 @@
 
     sightlink-gs relay-map WORLD --operator X,Y --relays M [--grid STEP] [model flags] --save MAP.npz [--json]
     sightlink-gs relay-chain (WORLD --operator X,Y [--grid STEP] [model flags] | --map MAP.npz)
-                 --unit X,Y --relays K [--json] [--plot FILE.png] [--qgc-plan FILE.plan]
+                 --unit X,Y --relays K [--json] [--plot FILE.png] [plan flags]
     sightlink-gs relay-tree WORLD --operator X,Y --unit X,Y [--unit X,Y ...] --relays M [--grid STEP]
-                 [model flags] [--method exact|enumerate] [--json] [--plot FILE.png] [--qgc-plan FILE.plan]
+                 [model flags] [--method exact|enumerate] [--json] [--plot FILE.png] [plan flags]
 
 Model flags: --model los|radio|logdistance, --alpha, --gamma, --range, and for logdistance
 --pl0, --exponent, --tx-power, --antenna-gain, --sensitivity, --attenuation.
+Plan flags: --qgc-plan DIR (one plan per relay, relay-1.plan ..., each from the operator's
+position to its relay position), --wp-radius M, --clearance M.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation.args import count, limit_flags, number, point, positive
+from groundstation.args import count, limit_flags, number, plan_flags, point, positive
 from groundstation.args import world as load_world
 from planning import inputs
 from planning.errors import BadParameter, SightlinkError, TooLarge
@@ -122,7 +124,7 @@ def _model_flags(p) -> None:
 def _output_flags(p) -> None:
     p.add_argument("--json", action="store_true", help="print a JSON object")
     p.add_argument("--plot", metavar="FILE.png", help="draw world, grid, shadow region and links")
-    p.add_argument("--qgc-plan", metavar="FILE.plan", help="write the relay positions as a QGroundControl plan")
+    plan_flags(p, what="each relay's drive from the operator to its position")
 
 
 def _model_given(args) -> list[str]:
@@ -334,7 +336,7 @@ def run_chain(args) -> int:
     if not chain.feasible:
         out["message"] = (f"no chain of at most {args.relays} relays reaches the unit at ({_fmt(chain.unit)}): "
                           f"it is in the shadow region")
-    _outputs(args, world, cmap.model, cmap.grid.points, cmap.shadow(args.relays), chain, [chain.unit])
+    note = _outputs(args, world, cmap.model, cmap.grid.points, cmap.shadow(args.relays), chain, [chain.unit], out)
     if args.json:
         print(json.dumps(out))
     elif not chain.feasible:
@@ -343,6 +345,8 @@ def run_chain(args) -> int:
         print(f"chain to unit ({_fmt(chain.unit)}) with {chain.relays_used} of at most {args.relays} relays, "
               f"cost {chain.cost:.6g} (model {cmap.model.kind}, {cmap.grid.n} grid nodes)")
         _print_links(chain)
+    if note and not args.json:
+        print(note)
     return 0
 
 
@@ -399,7 +403,7 @@ def run_tree(args) -> int:
         cmap = CommunicationMap.build(world, args.operator, model, grid, args.relays,
                                       costs=costs.grid_grid if args.relays > 0 else None)
         shadow = cmap.shadow(args.relays)
-    _outputs(args, world, model, grid.points, shadow, tree, [tuple(u) for u in units])
+    note = _outputs(args, world, model, grid.points, shadow, tree, [tuple(u) for u in units], out)
     if args.json:
         print(json.dumps(out))
     elif not tree.feasible:
@@ -408,6 +412,8 @@ def run_tree(args) -> int:
         print(f"tree to {len(units)} units with {tree.relays_used} of at most {args.relays} relays, "
               f"cost {tree.cost:.6g} (model {model.kind}, {grid.n} grid nodes, method {tree.method})")
         _print_links(tree)
+    if note and not args.json:
+        print(note)
     return 0
 
 
@@ -450,7 +456,8 @@ def _print_links(res) -> None:
         print(f"  ({_fmt(a)}) -> ({_fmt(b)})  cost {c:.6g}")
 
 
-def _outputs(args, world, model, points, shadow, res, units) -> None:
+def _outputs(args, world, model, points, shadow, res, units, out: dict) -> str | None:
+    """The picture and the plans asked for; the plans' lines for the text output (or None)."""
     if args.plot:
         from groundstation.plot_relay import plot_relays
 
@@ -458,20 +465,15 @@ def _outputs(args, world, model, points, shadow, res, units) -> None:
     if args.qgc_plan:
         if not res.feasible:
             raise SightlinkError("no relay positions to write: the units cannot be served")
-        _write_qgc(args.qgc_plan, world, res)
+        from groundstation.qgc import plans_json, plans_text, relay_plans, write_plans
 
-
-def _write_qgc(path: str, world, res) -> None:
-    from groundstation.qgc import write_plan
-
-    if world.origin is None:
-        raise SightlinkError(f"--qgc-plan needs the world's geographic origin; world '{world.name}' has none")
-    latlons = world.to_geo(res.relays.reshape(-1, 2)) if res.relays_used else np.zeros((0, 2))
-    home = world.to_geo(np.asarray(res.operator, float).reshape(1, 2))[0]
-    try:
-        write_plan(path, [tuple(map(float, ll)) for ll in latlons],
-                   (float(home[0]), float(home[1]), float(world.origin.alt)))
-    except OSError as exc:
-        raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
-    except ValueError as exc:
-        raise SightlinkError(f"cannot write {path}: {exc}") from None
+        if world.origin is None:
+            raise SightlinkError(f"--qgc-plan needs the world's geographic origin; world '{world.name}' has none")
+        relays = res.relays.reshape(-1, 2) if res.relays_used else np.zeros((0, 2))
+        if not len(relays):
+            raise SightlinkError("no relay positions to write: the operator reaches the units without relays")
+        plans = relay_plans(world, np.asarray(res.operator, float), relays, args.wp_radius, args.clearance)
+        files = write_plans(args.qgc_plan, world, plans)
+        out["qgc_plans"] = plans_json(plans, files)
+        return plans_text(plans, files, args.wp_radius)
+    return None

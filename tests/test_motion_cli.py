@@ -39,13 +39,15 @@ def test_json_contract_and_qgc_plan(tmp_path):
     items = doc["mission"]["items"]
     assert all(it["type"] == "SimpleItem" and it["command"] == 16 and it["frame"] == 3 for it in items)
     back = world.from_geo(np.array([[it["params"][4], it["params"][5]] for it in items]))
-    # the waypoints lie on the planned path (simplified within 5 cm)
+    # the waypoints lie on the planned path, the last at its end; home (the start) is not repeated
     line = shapely.LineString(path[:, :2])
     assert max(line.distance(shapely.Point(p)) for p in back) < 0.06
-    np.testing.assert_allclose(back[0], [10, 10], atol=1e-3)
+    np.testing.assert_allclose(back[-1], path[-1, :2], atol=1e-3)
+    assert np.hypot(*(back[0] - [10, 10])) > 1.0
+    assert out["qgc_plans"][0]["waypoints"] == len(items)
     home = doc["mission"]["plannedHomePosition"]
     np.testing.assert_allclose(world.from_geo(np.array([home[:2]]))[0], [10, 10], atol=1e-3)
-    assert "geoFence" in doc and "rallyPoints" in doc
+    assert "rallyPoints" in doc and len(doc["geoFence"]["polygons"]) == 1 + len(world.obstacles)
 
 
 def test_time_budget_and_text_output():

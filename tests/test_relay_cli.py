@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,19 +88,20 @@ def test_tree_cli_exact_and_enumerate_agree(tmp_path):
 
 def test_plot_and_qgc_plan(tmp_path, saved_map):
     path, _ = saved_map
-    png, plan = tmp_path / "chain.png", tmp_path / "chain.plan"
+    png, plans = tmp_path / "chain.png", tmp_path / "plans"
     proc = run_main("relay-chain", "--map", str(path), "--unit", UNIT, "--relays", "3", "--json",
-                   "--plot", str(png), "--qgc-plan", str(plan))
+                   "--plot", str(png), "--qgc-plan", str(plans))
     assert proc.returncode == 0, proc.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     out = json.loads(proc.stdout)
-    doc = json.loads(plan.read_text())
-    assert doc["fileType"] == "Plan"
-    items = doc["mission"]["items"]
-    assert len(items) == out["relays_used"]
+    # one plan per relay, each ending at its own relay position (tests/test_qgc_plans.py flies them)
+    assert len(out["qgc_plans"]) == out["relays_used"]
     world = load_world("urban")
-    back = world.from_geo(np.array([[it["params"][4], it["params"][5]] for it in items]))
-    np.testing.assert_allclose(back, out["relays"], atol=1e-3)
+    for entry, relay in zip(out["qgc_plans"], out["relays"]):
+        doc = json.loads(Path(entry["file"]).read_text())
+        assert doc["fileType"] == "Plan"
+        last = doc["mission"]["items"][-1]["params"]
+        np.testing.assert_allclose(world.from_geo(np.array([last[4:6]]))[0], relay, atol=1e-3)
     tree_png = tmp_path / "tree.png"
     proc = run_main("relay-tree", "urban", "--operator", OP, "--unit", UNIT, "--unit", "200,20",
                    "--relays", "2", "--grid", "30", "--plot", str(tree_png))
