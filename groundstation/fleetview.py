@@ -127,11 +127,22 @@ class McapSink:
 
 
 class LiveSink:
-    """Logs the view's messages to typed channels of a `foxglove.Context` (served live)."""
+    """Logs the view's messages to typed channels of a `foxglove.Context` (served live).
 
-    def __init__(self, context) -> None:
+    The channels exist from the start, so a viewer can subscribe before the first message;
+    the last `backlog` log lines are kept to replay to a viewer that subscribes later.
+    """
+
+    def __init__(self, context, backlog: int = 200) -> None:
+        import collections
+
+        import foxglove.channels as fc
+
         self.context = context
-        self.channels: dict[str, object] = {}
+        kinds = {"scene": "SceneUpdate", "tf": "FrameTransform", "location": "LocationFix", "log": "Log"}
+        self.channels: dict[str, object] = {TOPICS[k]: getattr(fc, f"{v}Channel")(TOPICS[k], context=context)
+                                            for k, v in kinds.items()}
+        self.logs: collections.deque = collections.deque(maxlen=backlog)
 
     def log(self, topic: str, msg, t_ns: int) -> None:
         import foxglove.channels as fc
@@ -140,7 +151,15 @@ class LiveSink:
         if ch is None:
             ch = getattr(fc, f"{type(msg).__name__}Channel")(topic, context=self.context)
             self.channels[topic] = ch
+        if topic == TOPICS["log"]:
+            self.logs.append((msg, t_ns))
         ch.log(msg, log_time=t_ns)
+
+    def replay_logs(self) -> None:
+        """Send the kept log lines again (a viewer has just subscribed to them)."""
+        ch = self.channels[TOPICS["log"]]
+        for msg, t_ns in list(self.logs):
+            ch.log(msg, log_time=t_ns)
 
 
 class FleetView:
@@ -305,11 +324,25 @@ def start_live(world, port: int, host: str = "127.0.0.1", name: str = "sightlink
     from planning.errors import SightlinkError
 
     context = foxglove.Context()
+    sink = LiveSink(context)
+    view = FleetView(world, sink, world_every_s=10.0)
+
+    class OnSubscribe(foxglove.ServerListener):
+        # nothing is latched on the wire: a new viewer gets the world and the recent log lines
+        def on_subscribe(self, client, channel) -> None:
+            try:
+                if channel.topic == TOPICS["scene"]:
+                    view.world_scene(now_ns())
+                elif channel.topic == TOPICS["log"]:
+                    sink.replay_logs()
+            except Exception:  # noqa: BLE001 - a viewer must not break the service
+                pass
+
     try:
-        server = foxglove.start_server(name=name, host=host, port=port, context=context)
+        server = foxglove.start_server(name=name, host=host, port=port, context=context,
+                                       server_listener=OnSubscribe())
     except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types
         raise SightlinkError(f"--foxglove {port}: cannot serve on {host}:{port} ({exc})") from None
-    view = FleetView(world, LiveSink(context), world_every_s=2.0)
     view.world_scene(now_ns())
     return server, view
 
@@ -317,3 +350,65 @@ def start_live(world, port: int, host: str = "127.0.0.1", name: str = "sightlink
 def now_ns() -> int:
     """The wall clock in nanoseconds: the live view's time base."""
     return time.time_ns()
+
+
+class LiveFleet:
+    """The live view of a running fleet: the newest state of each vehicle and beacon of each
+    unit, drawn at most every `period_s` (wall clock), orders' paths, and log records.
+
+    `state` / `beacon` / `orders` are called by the service for what it has accepted (already
+    authenticated); `handler()` is a `logging.Handler` that sends log records to /foxglove/log.
+    """
+
+    def __init__(self, view: FleetView, range_m: float | None = None, period_s: float = 0.5) -> None:
+        self.view = view
+        self.range_m = range_m
+        self.period_ns = int(period_s * 1e9)
+        self.states: dict[int, object] = {}
+        self.beacons: dict[int, object] = {}
+        self._drawn = 0
+
+    def state(self, message) -> None:
+        self.states[int(message.vehicle_id)] = message
+        self._maybe_draw()
+
+    def beacon(self, message) -> None:
+        self.beacons[int(message.unit_id)] = message
+        self._maybe_draw()
+
+    def _maybe_draw(self) -> None:
+        t = now_ns()
+        if t - self._drawn < self.period_ns:
+            return
+        self._drawn = t
+        members = members_of(self.states, self.beacons)
+        self.view.members(t, members, links_of(self.view.world, members, self.range_m))
+
+    def orders(self, orders: Sequence[Mapping]) -> None:
+        """The paths and goals of a decision's orders (`{"vehicle", "goal", "waypoints"}`)."""
+        import shapely
+
+        t = now_ns()
+        for o in orders:
+            v = int(o["vehicle"])
+            start = self.states.get(v)
+            path = [list(w) for w in o.get("waypoints", [])]
+            if start is not None and start.x is not None and start.y is not None:
+                path = [[float(start.x), float(start.y)], *path]
+            self.view.goal(t, v, shapely.Point(o["goal"]).buffer(1.0, quad_segs=4), path if len(path) > 1 else None)
+
+    def handler(self):
+        import logging
+
+        view = self.view
+
+        class ToFoxglove(logging.Handler):
+            def emit(self, record: logging.LogRecord) -> None:
+                if record.name.startswith("foxglove"):  # the SDK's own lines: no loop through it
+                    return
+                try:
+                    view.log(int(record.created * 1e9), record.levelname, record.name, record.getMessage())
+                except Exception:  # noqa: BLE001 - a log line must never take the service down
+                    self.handleError(record)
+
+        return ToFoxglove()

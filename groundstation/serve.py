@@ -52,6 +52,10 @@ def register(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--config", default=DEFAULT_PATH, help=f"service TOML file (default {DEFAULT_PATH})")
     p.add_argument("--check", action="store_true", help="validate the configuration and the world, then exit")
+    p.add_argument("--foxglove", type=int, metavar="PORT",
+                   help="serve a live Foxglove view of the fleet on ws://HOST:PORT (see README: Foxglove)")
+    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the live view (default 127.0.0.1, loopback only)")
     p.set_defaults(handler=_serve)
 
 
@@ -263,6 +267,7 @@ class GroundStation:
         self._wake = asyncio.Event()
         self._pending: list[dict] = []
         self._subs: list = []
+        self.view = None  # a groundstation.fleetview.LiveFleet, when the live view is on
 
     # ---------------------------------------------------------------- wiring
     def start(self) -> None:
@@ -298,6 +303,8 @@ class GroundStation:
             self.drops["state: not a roster vehicle speaking for itself"] += 1
             return
         self.states[frame.sender] = (frame.message, self.clock())
+        if self.view is not None:
+            self.view.state(frame.message)
 
     def _on_beacon(self, key: str, payload: bytes) -> None:
         from comms.messages import UnitBeacon
@@ -311,6 +318,8 @@ class GroundStation:
             self.drops["beacon: not a finite position"] += 1
             return
         self.beacons[frame.sender] = (frame.message, self.clock())
+        if self.view is not None:
+            self.view.beacon(frame.message)
 
     def _on_report(self, key: str, payload: bytes) -> None:
         from comms.auction import disconnection
@@ -493,6 +502,8 @@ class GroundStation:
         from comms.station import seal_json
         from comms.transport import TransportError
         self.decisions = (self.decisions + [decision])[-self.config.limits.keep_decisions:]
+        if self.view is not None:
+            self.view.orders(decision.get("orders", []))
         log.info("decision %d on %s: %s, %d order(s)", decision["decision"], decision["event"]["kind"],
                  decision["outcome"], len(decision.get("orders", [])))
         try:
@@ -570,10 +581,12 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"{config.source}: fleet {config.fleet}, station {config.station_id}, world {world.name}, "
               f"{len(config.vehicles)} vehicle(s), {len(config.units)} unit(s)")
         return 0
-    return asyncio.run(main(config, world))
+    if args.foxglove is not None and not 0 < args.foxglove < 65536:
+        raise SightlinkError(f"--foxglove must be a TCP port in 1..65535, got {args.foxglove}")
+    return asyncio.run(main(config, world, foxglove=args.foxglove, foxglove_host=args.foxglove_host))
 
 
-async def main(config: ServeConfig, world) -> int:
+async def main(config: ServeConfig, world, foxglove: int | None = None, foxglove_host: str = "127.0.0.1") -> int:
     from comms.multi_transport import fleet_transport
     from comms.transport import TransportError
     from comms.service import Notifier
@@ -589,6 +602,18 @@ async def main(config: ServeConfig, world) -> int:
     except TransportError as exc:
         raise SightlinkError(f"cannot open the transport: {exc}") from None
     station = GroundStation(config, world, transport)
+    live = None
+    if foxglove is not None:
+        from groundstation.fleetview import LiveFleet, start_live
+
+        try:
+            live, view = start_live(world, foxglove, foxglove_host, name=f"sightlink fleet {config.fleet}")
+        except SightlinkError:
+            await transport.close()
+            raise
+        station.view = LiveFleet(view, config.limits.range_m)
+        logging.getLogger().addHandler(station.view.handler())
+        log.info("live Foxglove view on ws://%s:%d", foxglove_host, foxglove)
     watchdog = None
     if notifier.watchdog_interval:
         async def ping() -> None:
@@ -611,4 +636,6 @@ async def main(config: ServeConfig, world) -> int:
         await asyncio.gather(task, return_exceptions=True)
         await transport.close()
         notifier.close()
+        if live is not None:
+            live.stop()
     return 0

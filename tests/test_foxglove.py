@@ -197,3 +197,53 @@ def test_live_view_refuses_a_port_in_use():
             start_live(load_world("field"), s.getsockname()[1])
     finally:
         s.close()
+
+
+@pytest.mark.slow
+def test_ground_station_service_serves_the_live_view(tmp_path):
+    """`sightlink-gs serve --foxglove PORT` with real Zenoh peers: a viewer sees every vehicle and
+    unit the service has accepted, the links among them, and the service's log lines."""
+    import subprocess
+
+    from tests.helpers import free_ports, start_module, stop_processes
+    from tests.test_gs_serve import FLEET, UNITS, VEHICLES, Driver, write_setup
+
+    ports = free_ports(4)
+    cfg, _, key = write_setup(tmp_path, ports[:3])
+    spec = ",".join(f"{v}:{x},{y}" for v, (x, y) in VEHICLES.items())
+    (tmp_path / "orders.jsonl").write_text("")
+    fleet = start_module("tests.gs_fleet_peer", "--key", key.hex(), "--fleet", FLEET, "--vehicles", spec,
+                         "--listen", f"tcp/127.0.0.1:{ports[2]}",
+                         "--connect", f"tcp/127.0.0.1:{ports[0]},tcp/127.0.0.1:{ports[1]}",
+                         "--orders", str(tmp_path / "orders.jsonl"))
+    service = start_module("groundstation.cli", "-v", "serve", "--config", str(cfg), "--foxglove", str(ports[3]),
+                           stdout=subprocess.PIPE)
+    want = {f"vehicle/{v}" for v in VEHICLES} | {f"unit/{u}" for u in UNITS}
+
+    def done(got):
+        ids = {e["id"] for v in got.get("/foxglove/scene", []) for e in v["entities"]}
+        return want <= ids and "world" in ids and got.get("/foxglove/log") and got.get("/foxglove/tf")
+
+    async def scenario():
+        driver = Driver(key, ports[0])
+        await driver.open()
+        try:
+            for _ in range(100):  # the service's server comes up after its transport
+                try:
+                    return await _watch(ports[3], set(FOXGLOVE), lambda: asyncio.sleep(3600), done, timeout=40)
+                except OSError:
+                    await asyncio.sleep(0.2)
+            raise AssertionError("the live view never came up")
+        finally:
+            await driver.close()
+
+    try:
+        got = asyncio.run(scenario())
+    finally:
+        errs = stop_processes([service, fleet])
+    assert done(got), (sorted(got), errs[0][-2000:])
+    assert any("serving fleet" in v["message"] or "decision" in v["message"] or v["message"]
+               for v in got["/foxglove/log"])
+    # vehicle 1 at (10, 10) sees vehicle 2 at (15, 12): the links entity draws that pair
+    links = [e for v in got["/foxglove/scene"] for e in v["entities"] if e["id"] == "links" and e["lines"]]
+    assert links
