@@ -1004,7 +1004,12 @@ def register(sub) -> None:
                    help="its defaults file (default: Tools/autotest/default_params/rover.parm beside BIN)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="picture: trajectories and the validity timeline")
-    p.add_argument("--record", metavar="FILE.mcap", help="recording for Foxglove (JSON schemas)")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="recording for Foxglove: its 3D, Map and Log panels, and the raw channels")
+    p.add_argument("--foxglove", type=int, metavar="PORT",
+                   help="serve a live Foxglove view of the mission on ws://HOST:PORT while it runs")
+    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the live view (default 127.0.0.1, loopback only)")
     p.add_argument("--trace", metavar="FILE.csv", help="true positions, t,kind,id,x,y every 0.5 s simulated")
     p.add_argument("--keep", metavar="DIR", help="copy configurations and logs of every process to DIR")
     p.set_defaults(handler=_run)
@@ -1032,7 +1037,27 @@ def _run(args: argparse.Namespace) -> int:
     def say(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
-    report = run_mission(spec, say=say, keep=args.keep)
+    if args.foxglove is not None and not 0 < args.foxglove < 65536:
+        raise SightlinkError(f"--foxglove must be a TCP port in 1..65535, got {args.foxglove}")
+    # the daemons' logs for the recording and the live view; the live view itself
+    hooks, logs, live = [], None, None
+    if args.record or args.foxglove is not None:
+        from sim.mission_live import DaemonLogs
+
+        logs = DaemonLogs()
+        hooks.append(logs)
+    if args.foxglove is not None:
+        from planning.loaders import load_world
+        from sim.mission_live import LiveView
+
+        live = LiveView(load_world(spec.world), args.foxglove, args.foxglove_host, spec.range_m, logs)
+        hooks.append(live)
+        say(f"live Foxglove view on ws://{args.foxglove_host}:{args.foxglove}")
+    try:
+        report = run_mission(spec, say=say, keep=args.keep, hooks=hooks)
+    finally:
+        if live is not None:
+            live.close()
     if args.trace:
         write_trace(args.trace, report)
     if args.plot:
@@ -1042,7 +1067,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.record:
         from sim.mission_record import write_mcap
 
-        write_mcap(args.record, report)
+        write_mcap(args.record, report, logs=logs.records() if logs is not None else ())
     if args.json:
         print(json.dumps(report.to_json()))
     else:

@@ -9,7 +9,8 @@ Foxglove's well-known schemas (protobuf, written with Foxglove's SDK through
                           path, not the exact goal region)
     /foxglove/tf          foxglove.FrameTransform: world → vehicle/N, world → unit/N
     /foxglove/location    foxglove.LocationFix: latitude and longitude from the world's origin
-    /foxglove/log         foxglove.Log: the mission's findings (problems) at the mission's end
+    /foxglove/log         foxglove.Log: every daemon's log lines (stamped when the mission
+                          read them, within a quarter second), then the mission's findings
 
 These draw the true positions (the trace, every 0.5 s simulated) with each vehicle's last
 reported yaw; links are the true lines of sight (within the mission's range).
@@ -91,8 +92,12 @@ def _plain(value):
     return value
 
 
-def write_mcap(path: str, report) -> str:
-    """Write the recording of a `sim.mission.MissionReport` to `path`; returns the path."""
+def write_mcap(path: str, report, logs=()) -> str:
+    """Write the recording of a `sim.mission.MissionReport` to `path`; returns the path.
+
+    `logs`: the daemons' log lines as (simulated s, level, name, message), for /foxglove/log
+    (`sim.mission_live.DaemonLogs.records`).
+    """
     from mcap.writer import Writer
 
     rec = report.records
@@ -145,7 +150,7 @@ def write_mcap(path: str, report) -> str:
             stamp = stamp_ns(t)
             writer.add_message(channel_id=channels[topic], log_time=stamp, publish_time=stamp, sequence=seq,
                                data=json.dumps(body, default=str).encode())
-        _write_foxglove(writer, report)
+        _write_foxglove(writer, report, logs)
         writer.finish()
     return path
 
@@ -155,7 +160,7 @@ def stamp_ns(t: float) -> int:
     return EPOCH_NS + int(round(max(t, 0.0) * 1e9)) if t == t else EPOCH_NS
 
 
-def _write_foxglove(writer, report) -> None:
+def _write_foxglove(writer, report, logs=()) -> None:
     """The Foxglove channels (see the module docstring), in time order within each channel."""
     import bisect
 
@@ -197,6 +202,8 @@ def _write_foxglove(writer, report) -> None:
             who, path = what
             end = path[-1]
             view.goal(stamp_ns(t), who, shapely.Point(end).buffer(1.0, quad_segs=4), path if len(path) > 1 else None)
+    for t, level, name, message in sorted(logs, key=lambda r: r[0]):
+        view.log(stamp_ns(t), level, name, message)
     end = stamp_ns(float(report.truth.times[-1])) if len(report.truth.times) else EPOCH_NS
     for problem in report.problems:
         view.log(end, "WARNING", "mission", str(problem))

@@ -125,7 +125,7 @@ async def _watch(port: int, topics: set[str], feed, done, timeout: float = 20.0)
             while loop.time() < end and not done(got):
                 try:
                     frame = await asyncio.wait_for(ws.recv(), timeout=max(0.1, end - loop.time()))
-                except asyncio.TimeoutError:
+                except (asyncio.TimeoutError, websockets.ConnectionClosed):  # the server has stopped
                     break
                 if isinstance(frame, str):
                     msg = json.loads(frame)
@@ -247,3 +247,55 @@ def test_ground_station_service_serves_the_live_view(tmp_path):
     # vehicle 1 at (10, 10) sees vehicle 2 at (15, 12): the links entity draws that pair
     links = [e for v in got["/foxglove/scene"] for e in v["entities"] if e["id"] == "links" and e["lines"]]
     assert links
+
+
+@pytest.mark.slow
+def test_mission_records_and_serves_foxglove(tmp_path):
+    """`sightlink-sim mission --record --foxglove PORT`: a viewer watches the fleet while it runs;
+    the recording's Foxglove messages (daemon logs included) validate and share one time base."""
+    import shutil
+    import subprocess
+
+    from tests.helpers import free_port, start_module, stop_processes
+
+    if shutil.which("gpsfake") is None:
+        pytest.skip("gpsfake is not installed (apt-get install gpsd gpsd-clients)")
+    port, mcap = free_port(), tmp_path / "m.mcap"
+    duration = 20.0
+    mission = start_module("sim.cli", "mission", "--duration", str(duration), "--speedup", "5", "--vehicles", "2",
+                           "--units", "2", "--record", str(mcap), "--foxglove", str(port), stdout=subprocess.PIPE)
+    want = {"vehicle/1", "vehicle/2", "unit/33", "unit/34"}
+
+    def done(got):
+        ids = {e["id"] for v in got.get("/foxglove/scene", []) for e in v["entities"]}
+        return want <= ids and any("rover" in v["name"] for v in got.get("/foxglove/log", []))
+
+    async def watch():
+        for _ in range(200):  # the view comes up once the mission is planned
+            try:
+                return await _watch(port, set(FOXGLOVE), lambda: asyncio.sleep(3600), done, timeout=120)
+            except OSError:
+                await asyncio.sleep(0.25)
+        raise AssertionError("the live view never came up")
+
+    try:
+        got = asyncio.run(watch())
+        out, _ = mission.communicate(timeout=240)
+    finally:
+        errs = stop_processes([mission])
+    assert done(got), (sorted(got), errs)
+    assert mission.returncode == 0, out[-2000:]
+    counts: dict[str, int] = {}
+    daemons = set()
+    for schema, channel, m in read(mcap):
+        # simulated time from the epoch; the daemons' last lines come while the mission shuts down
+        assert m.log_time == m.publish_time and EPOCH_NS <= m.log_time <= EPOCH_NS + int(6 * duration * 1e9)
+        if channel.topic in FOXGLOVE:
+            value = validate(schema.name, schema.data, m.data)
+            stamps = [value["timestamp"]] if "timestamp" in value else [e["timestamp"] for e in value["entities"]]
+            assert all(s["sec"] * 10**9 + s["nsec"] == m.log_time for s in stamps)
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/foxglove/log":
+                daemons.add(value["name"].split()[0])
+    assert set(counts) == set(FOXGLOVE)
+    assert {"rover1", "rover2", "unit33", "unit34"} <= daemons, daemons
