@@ -64,6 +64,16 @@ class Member:
         return f"{self.kind}/{self.id}"
 
 
+def require_sdk() -> None:
+    """SightlinkError (one line for a CLI) when Foxglove's SDK is not installed."""
+    try:
+        import foxglove  # noqa: F401
+    except ImportError:
+        from planning.errors import SightlinkError
+
+        raise SightlinkError("Foxglove output needs Foxglove's SDK: pip install foxglove-sdk") from None
+
+
 def _stamp(t_ns: int):
     from foxglove.messages import Timestamp
 
@@ -319,6 +329,7 @@ def start_live(world, port: int, host: str = "127.0.0.1", name: str = "sightlink
     Returns ``(server, view)``; call ``server.stop()`` when done. Raises SightlinkError when
     the port cannot be served.
     """
+    require_sdk()
     import foxglove
 
     from planning.errors import SightlinkError

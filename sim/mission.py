@@ -1042,7 +1042,10 @@ def _run(args: argparse.Namespace) -> int:
     # the daemons' logs for the recording and the live view; the live view itself
     hooks, logs, live = [], None, None
     if args.record or args.foxglove is not None:
+        from groundstation.fleetview import require_sdk
         from sim.mission_live import DaemonLogs
+
+        require_sdk()  # now, not after the mission
 
         logs = DaemonLogs()
         hooks.append(logs)

@@ -100,6 +100,9 @@ def write_mcap(path: str, report, logs=()) -> str:
     """
     from mcap.writer import Writer
 
+    from groundstation.fleetview import require_sdk
+
+    require_sdk()  # before the file is created
     rec = report.records
     roster = Roster(tuple(report.vehicle_ids), tuple(report.unit_ids))
     with open(path, "wb") as f:
