@@ -167,6 +167,7 @@ def plan_flags(p, *, what: str, clearance: bool = True) -> None:
     p.add_argument("--wp-radius", type=positive, default=wp, metavar="M",
                    help=f"the vehicles' WP_RADIUS: plan legs are thinned to at least M metres (default {wp:g})")
     if clearance:
-        c = 0.5  # groundstation.qgc.DEFAULT_CLEARANCE
+        c = 2.5  # groundstation.qgc.DEFAULT_CLEARANCE: above ArduPilot's FENCE_MARGIN of 2 m
         p.add_argument("--clearance", type=nonnegative, default=c, metavar="M",
-                       help=f"distance the plans' paths keep from obstacles where there is room (default {c:g})")
+                       help=f"distance the plans' paths keep from obstacles where there is room (default {c:g}; "
+                            f"keep it above the vehicles' FENCE_MARGIN)")

@@ -59,8 +59,10 @@ MAV_TYPE_GROUND_ROVER = 10
 
 #: ArduPilot Rover's WP_RADIUS as `rover.parm` sets it for SITL, and a common field value (m)
 DEFAULT_WP_RADIUS = 3.0
-#: clearance kept by the paths planned for relays and placements (as `planning.dispatch`)
-DEFAULT_CLEARANCE = 0.5
+#: clearance kept by the paths planned for relays and placements, where there is room: more
+#: than ArduPilot's FENCE_MARGIN (2 m), whose simple avoidance stops a rover that far short of
+#: an exclusion polygon ahead (with 0.5 m a simulated rover was stuck at its first corner)
+DEFAULT_CLEARANCE = 2.5
 
 
 @dataclass(frozen=True)

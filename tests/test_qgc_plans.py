@@ -23,7 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Point
 
-from groundstation.qgc import thin_path
+from groundstation.qgc import legs_clear, thin_path
 from planning.world import load_world
 from tests.helpers import ROOT, random_world, run_main, stop_processes
 
@@ -222,7 +222,9 @@ def _collision_free_path(world, rng):
         if path is None or len(path) < 3:
             continue
         line = LineString(path)
-        return np.array([line.interpolate(d).coords[0] for d in np.arange(0, line.length, 0.4)] + [path[-1]])
+        dense = np.array([line.interpolate(d).coords[0] for d in np.arange(0, line.length, 0.4)] + [path[-1]])
+        if legs_clear(world, dense[:-1], dense[1:]).all():  # a path that grazes a corner may not survive rounding
+            return dense
     return None
 
 
@@ -249,3 +251,75 @@ def test_thinned_paths_stay_free_and_near_the_checked_path(seed, wp):
     # only a leg that no allowed chord could lengthen is short: the sampled path had many
     assert t.short_legs <= max(1, len(pts) // 2)
     assert len(pts) < len(path)
+
+
+@pytest.mark.slow
+def test_a_relay_plan_is_flown_in_auto_inside_its_fence(tmp_path):
+    """Import a relay's plan with MAVSDK, upload mission and fence to the simulated vehicle standing
+    at the plan's home, fly it in AUTO with the fence and simple avoidance on (FENCE_MARGIN
+    2 m): every waypoint is reached (within WP_RADIUS 3 m), the vehicle ends at its relay
+    position, and it never enters an obstacle (watched by a second, independent MAVLink client)."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.param import Param
+    from pymavlink import mavutil
+
+    world = load_world("urban")
+    proc = run_main("relay-chain", "urban", "--operator", "10,10", "--unit", "230,170", "--relays", "3",
+                    "--grid", "15", "--json", "--qgc-plan", str(tmp_path / "chain"))
+    assert proc.returncode == 0, proc.stderr
+    entry = max(json.loads(proc.stdout)["qgc_plans"], key=lambda p: p["waypoints"])
+    lat, lon = world.to_geo(np.array([[10.0, 10.0]]))[0]
+    control, watch = _port(), _port()
+    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "vehicle", "--home", f"{lat},{lon},65",
+                            "--listen", f"tcp:127.0.0.1:{control}", "--listen", f"tcp:127.0.0.1:{watch}",
+                            "--speedup", "10", "--arm-delay", "0", "--wp-radius", "3", "--heading", "90"],
+                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    sdk = None
+    try:
+        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        system, end = None, time.monotonic() + 20
+        while system is None and time.monotonic() < end:
+            sdk.add_any_connection(f"tcpout://127.0.0.1:{control}")
+            system = sdk.first_autopilot(3.0)
+        assert system is not None
+        observer = mavutil.mavlink_connection(f"tcp:127.0.0.1:{watch}")
+        assert observer.wait_heartbeat(timeout=10)
+        mission = MissionRaw(system)
+        data = mission.import_qgroundcontrol_mission(entry["file"])
+        mission.upload_geofence(data.geofence_items)
+        mission.upload_mission(data.mission_items)
+        Param(system).set_param_int("FENCE_ENABLE", 1)
+        Action(system).arm()
+        mission.start_mission()
+        reached, inside, positions = set(), [], []
+        last = len(data.mission_items) - 1
+        end = time.monotonic() + 120
+        while last not in reached and time.monotonic() < end:
+            msg = observer.recv_match(type=["MISSION_ITEM_REACHED", "GLOBAL_POSITION_INT", "FENCE_STATUS"],
+                                      blocking=True, timeout=1)
+            if msg is None:
+                continue
+            if msg.get_type() == "MISSION_ITEM_REACHED":
+                reached.add(msg.seq)
+            elif msg.get_type() == "GLOBAL_POSITION_INT":
+                xy = world.from_geo(np.array([[msg.lat * 1e-7, msg.lon * 1e-7]]))[0]
+                positions.append(xy)
+                inside.append(bool(world.obstacle_index(xy[None])[0] >= 0))
+            elif msg.get_type() == "FENCE_STATUS":
+                assert not msg.breach_status, "the vehicle breached its fence"
+        assert reached >= set(range(1, last + 1)), (reached, last)
+        settle = time.monotonic() + 2.0  # positions come at a few Hz: read where it stopped
+        while time.monotonic() < settle:
+            msg = observer.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.5)
+            if msg is not None:
+                positions.append(world.from_geo(np.array([[msg.lat * 1e-7, msg.lon * 1e-7]]))[0])
+        assert positions and not any(inside)
+        goal = local(world, data.mission_items[-1])
+        assert np.hypot(*(positions[-1] - goal)) <= 3.0 + 0.5
+    finally:
+        if sdk is not None:
+            sdk.destroy()
+        stop_processes([sim])
