@@ -22,7 +22,7 @@ from shapely.geometry import LineString, Point
 import sim.mobility as mobility
 from planning.errors import SightlinkError
 from planning.inputs import read_gzip_text
-from planning.world import load_world
+from planning.loaders import load_world
 from sim.mobility import Movement, check_movements, read_movements, write_movements
 from tests.helpers import random_world
 

@@ -24,7 +24,7 @@ websockets = pytest.importorskip("websockets")
 from mcap.reader import make_reader  # noqa: E402
 
 from comms.messages import UnitBeacon, VehicleState  # noqa: E402
-from planning.world import load_world  # noqa: E402
+from planning.loaders import load_world  # noqa: E402
 from sim.mission_record import EPOCH_NS, write_mcap  # noqa: E402
 from tests.foxglove_json import validate  # noqa: E402
 from tests.helpers import free_port  # noqa: E402

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from shapely.geometry import LineString, Point
 
 from groundstation.qgc import legs_clear, thin_path
-from planning.world import load_world
+from planning.loaders import load_world
 from tests.helpers import ROOT, random_world, run_main, stop_processes
 
 mavsdk = pytest.importorskip("mavsdk")
