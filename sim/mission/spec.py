@@ -80,8 +80,8 @@ class MissionSpec:
         need(self.range_m is None or (math.isfinite(self.range_m) and self.range_m > 0), "--range must be > 0")
         need(self.sensing != "camera" or FIRST_UNIT + self.units - 1 <= MAX_MARKER_ID,
              f"--sensing camera: marker ids go up to {MAX_MARKER_ID}, so at most {MAX_MARKER_ID - FIRST_UNIT + 1} units")
-        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith(".movements"),
-             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements")
+        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith((".movements", ".movements.gz")),
+             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements.gz (or .movements)")
 
     @property
     def repair(self) -> bool:
