@@ -64,7 +64,7 @@ from sim.mission.plan import Plan, plan_mission
 from sim.mission.report import MissionReport, network_verdict, table
 from sim.mission.spec import (
     DEFAULT, FLEET, LEAD_WALL_S, POLICIES, SENSINGS, START_TIMEOUT_S, STATION_ID, TRANSPORTS, MissionSpec, daemon_rates,
-    nmea_rate_hz, station_limits,
+    nmea_rate_hz, rig_yaws, station_limits,
 )
 from sim.mission.truth import (
     agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
@@ -178,12 +178,15 @@ class MissionRun:
         if spec.range_m is not None:
             sensing["range_m"] = float(spec.range_m)
         if spec.sensing == "camera":
-            sensing.update(camera=self.cameras[vid], camera_file=self.camera_file, camera_fps=2.0)
+            sensing.update(camera=self.cameras[vid], camera_file=self.camera_file, camera_fps=2.0,
+                           camera_yaw_deg=list(rig_yaws(spec.cameras)))
         tables = {
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
             "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
-            "recovery": {"enabled": spec.policy == "local", "hold_off_s": rates["hold_off_s"]},
+            "recovery": {"enabled": spec.policy in ("local", "proactive"), "hold_off_s": rates["hold_off_s"],
+                         "proactive": spec.policy == "proactive", "lookahead": spec.policy == "proactive",
+                         **rates["recovery"]},
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)
@@ -423,14 +426,14 @@ class MissionRun:
                 (c[-1] for c in self.monitor.records.clocks.values() if c)]
         return max(now, float(np.median(when))) if when else now
 
-    async def _start_cameras(self, stop: asyncio.Event, tasks: list) -> dict[int, str]:
+    async def _start_cameras(self, stop: asyncio.Event, tasks: list) -> dict[int, list[str]]:
         from sim.camera_feed import CameraFeeds
 
         feeds = CameraFeeds(self.plan.world, self.monitor.records, self.truth_units_now)
         tasks.append(asyncio.create_task(feeds.serve(stop)))
         self.camera_file = feeds.write_camera_file(str(self.tmp / "camera.yaml"))
         self.feeds = feeds
-        return await feeds.urls(self.vehicle_ids)
+        return await feeds.urls(self.vehicle_ids, rig_yaws(self.spec.cameras))
 
     def truth_units_now(self) -> dict[int, tuple[float, float]]:
         """Where each unit is now (its motion at the NMEA instant its gpsd last played)."""
@@ -656,7 +659,7 @@ def register(sub) -> None:
     p.add_argument("--vehicles", type=int, default=DEFAULT["vehicles"], help="rovers (default 4)")
     p.add_argument("--units", type=int, default=DEFAULT["units"], help="units (default 4)")
     p.add_argument("--mobility", default=DEFAULT["mobility"],
-                   help="random_waypoint, nomadic (default) or a BonnMotion FILE.movements")
+                   help="random_waypoint, nomadic (default) or a BonnMotion FILE.movements.gz (or .movements)")
     p.add_argument("--transport", choices=TRANSPORTS, default=DEFAULT["transport"], help="default zenoh")
     p.add_argument("--sensing", choices=SENSINGS, default=DEFAULT["sensing"],
                    help="geometry (line of sight from positions, default) or camera (rendered frames)")
@@ -665,7 +668,10 @@ def register(sub) -> None:
                    help="line-of-sight range in metres (default 60; 0 = unlimited)")
     p.add_argument("--policy", choices=POLICIES, default=None,
                    help="who repairs: none, local (the rovers' auction, the ground station when none can help; "
-                        "default) or central (the ground station re-places the fleet whenever it is invalid)")
+                        "default), central (the ground station re-places the fleet whenever it is invalid) or "
+                        "proactive (local, and rovers also move before a unit leaves sight)")
+    p.add_argument("--cameras", type=int, default=1,
+                   help="cameras per rover with --sensing camera, spread evenly from the heading (default 1)")
     p.add_argument("--no-repair", action="store_true", help="the same as --policy none")
     p.add_argument("--require-valid", type=float, default=None, metavar="F",
                    help="exit status 1 when the network was valid less than this share of the time (0..1)")
@@ -674,7 +680,12 @@ def register(sub) -> None:
                    help="its defaults file (default: Tools/autotest/default_params/rover.parm beside BIN)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="picture: trajectories and the validity timeline")
-    p.add_argument("--record", metavar="FILE.mcap", help="recording for Foxglove (JSON schemas)")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="recording for Foxglove: its 3D, Map and Log panels, and the raw channels")
+    p.add_argument("--foxglove", type=int, metavar="PORT",
+                   help="serve a live Foxglove view of the mission on ws://HOST:PORT while it runs")
+    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the live view (default 127.0.0.1, loopback only)")
     p.add_argument("--trace", metavar="FILE.csv", help="true positions, t,kind,id,x,y every 0.5 s simulated")
     p.add_argument("--keep", metavar="DIR", help="copy configurations and logs of every process to DIR")
     p.set_defaults(handler=_run)
@@ -701,14 +712,37 @@ def _run(args: argparse.Namespace) -> int:
     spec = MissionSpec(world=args.world, duration_s=args.duration, speedup=args.speedup, seed=args.seed,
                        vehicles=args.vehicles, units=args.units, mobility=args.mobility, transport=args.transport,
                        sensing=args.sensing, loss=args.loss, range_m=None if args.range == 0 else args.range,
-                       policy=policy, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
+                       policy=policy, cameras=args.cameras, ardupilot=args.ardupilot, ardupilot_defaults=defaults)
     if args.range < 0 or not math.isfinite(args.range):
         raise SightlinkError("--range must be >= 0 (0 = unlimited)")
 
     def say(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
-    report = run_mission(spec, say=say, keep=args.keep, required_valid=required)
+    if args.foxglove is not None and not 0 < args.foxglove < 65536:
+        raise SightlinkError(f"--foxglove must be a TCP port in 1..65535, got {args.foxglove}")
+    # the daemons' logs for the recording and the live view; the live view itself
+    hooks, logs, live = [], None, None
+    if args.record or args.foxglove is not None:
+        from groundstation.fleetview import require_sdk
+        from sim.mission_live import DaemonLogs
+
+        require_sdk()  # now, not after the mission
+
+        logs = DaemonLogs()
+        hooks.append(logs)
+    if args.foxglove is not None:
+        from planning.loaders import load_world
+        from sim.mission_live import LiveView
+
+        live = LiveView(load_world(spec.world), args.foxglove, args.foxglove_host, spec.range_m, logs)
+        hooks.append(live)
+        say(f"live Foxglove view on ws://{args.foxglove_host}:{args.foxglove}")
+    try:
+        report = run_mission(spec, say=say, keep=args.keep, required_valid=required, hooks=hooks)
+    finally:
+        if live is not None:
+            live.close()
     if args.trace:
         write_trace(args.trace, report)
     if args.plot:
@@ -718,7 +752,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.record:
         from sim.mission_record import write_mcap
 
-        write_mcap(args.record, report)
+        write_mcap(args.record, report, logs=logs.records() if logs is not None else ())
     if args.json:
         print(json.dumps(report.to_json()))
     else:
