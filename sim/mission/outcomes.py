@@ -57,11 +57,12 @@ class Drive:
     back_in_sight: float | None = None  # first instant in [end, end + settle] the unit was truly seen
     cost: tuple[str, ...] = ()          # what the move cost at that instant: "unit 34", "relay link"
     succeeded: bool = False
+    placement: bool = False             # a drive of the ground station's placement, not of an auction
 
     def to_json(self) -> dict:
         return {"vehicle": self.vehicle, "unit": self.unit, "start": self.start, "end": self.end,
                 "outcome": self.outcome, "back_in_sight": self.back_in_sight, "cost": list(self.cost),
-                "succeeded": self.succeeded}
+                "succeeded": self.succeeded, "placement": self.placement}
 
 
 @dataclass(frozen=True)
@@ -127,7 +128,7 @@ def _index(times: np.ndarray, t: float) -> int:
 
 
 def judge_drives(world: World, truth: Truth, vehicles: np.ndarray, units: np.ndarray, vehicle_ids: Sequence[int],
-                 unit_ids: Sequence[int], drives: Iterable[tuple[int, int | None, float, float, str]],
+                 unit_ids: Sequence[int], drives: Iterable[tuple],
                  range: float | None = None, settle_s: float = SETTLE_S) -> list[Drive]:
     """Each drive judged: its unit back in true sight within `settle_s` of its end, at no cost.
 
@@ -139,7 +140,8 @@ def judge_drives(world: World, truth: Truth, vehicles: np.ndarray, units: np.nda
     t = truth.times
     vpos = {v: k for k, v in enumerate(vehicle_ids)}
     out = []
-    for v, unit, start, end, outcome in drives:
+    for v, unit, start, end, outcome, *placed in drives:  # a sixth item, True: a placement's drive
+        placement = bool(placed and placed[0])
         back = None
         lo, hi = _index(t, end), _index(t, end + settle_s)
         for k in np.arange(lo, hi + 1):
@@ -149,7 +151,7 @@ def judge_drives(world: World, truth: Truth, vehicles: np.ndarray, units: np.nda
                 back = k
                 break
         if back is None or v not in vpos:
-            out.append(Drive(v, unit, start, end, outcome))
+            out.append(Drive(v, unit, start, end, outcome, placement=placement))
             continue
         q = np.array(vehicles[back], float)
         q_put_back = q.copy()
@@ -159,7 +161,7 @@ def judge_drives(world: World, truth: Truth, vehicles: np.ndarray, units: np.nda
         cost = [f"unit {u}" for u in both.uncovered[0] if u != unit and u not in both.uncovered[1]]
         if both.relay_connected[1] and not both.relay_connected[0]:
             cost.append("relay link")
-        out.append(Drive(v, unit, start, end, outcome, float(t[back]), tuple(cost), not cost))
+        out.append(Drive(v, unit, start, end, outcome, float(t[back]), tuple(cost), not cost, placement))
     return out
 
 

@@ -529,7 +529,7 @@ class MissionRun:
             counts = auction_counts(awards, [])
         return {"tried": counts["tried"], "to_ground_station": counts["to_ground_station"]}
 
-    def _drive_rows(self, runs: dict) -> list[tuple[int, int | None, float, float, str]]:
+    def _drive_rows(self, runs: dict) -> list[tuple]:
         """(vehicle, unit, start, end, outcome) of every repair drive: the rovers' moves
         (`outcomes.drives_from`; on a radio-only fleet an award's winner's next order run) and the
         drives of the ground station's placements."""
@@ -539,12 +539,12 @@ class MissionRun:
         rec = self.monitor.records
         arrived = [(t, m.vehicle_id) for t, _, m in rec.progress if m.status == ProgressStatus.ARRIVED]
 
-        def drive_after(vehicle: int, t: float, unit: int | None, rows: list) -> None:
+        def drive_after(vehicle: int, t: float, unit: int | None, rows: list, placement: bool = False) -> None:
             """The vehicle's first order run that starts at or after t (its drive for an order sent at t)."""
             run = next(((a, e) for a, e in runs.get(vehicle, ()) if a >= t - 1.0 and e is not None), None)
             if run is not None:
                 ok = any(v == vehicle and abs(x - run[1]) <= 2.0 for x, v in arrived)
-                rows.append((vehicle, unit, run[0], run[1], "arrived" if ok else "ended"))
+                rows.append((vehicle, unit, run[0], run[1], "arrived" if ok else "ended", placement))
 
         # the ground station's placements: each ordered vehicle's drive, judged by the event's first unit
         placed: list = []
@@ -552,7 +552,7 @@ class MissionRun:
             event_units = (d.get("event") or {}).get("units") or [(d.get("event") or {}).get("unit")]
             for o in d.get("orders", []):
                 if t >= 0 and o.get("status") == "accepted":
-                    drive_after(int(o["vehicle"]), t - 2.0, event_units[0], placed)
+                    drive_after(int(o["vehicle"]), t - 2.0, event_units[0], placed, placement=True)
         if rec.repairs or self.spec.zenoh:
             return sorted(outcomes.drives_from([(t, w, d) for t, w, d in rec.repairs if t >= 0], runs) + placed,
                           key=lambda r: r[3])
