@@ -32,7 +32,7 @@ from common import load, median_of, row, table_row
 from planning.linkmodel import LinkModel, cost_matrix, link_costs, link_costs_from
 from planning.relaymap import CommunicationMap, make_grid
 from planning.relaytree import _arborescence, _digraph, relay_tree, tree_costs
-from planning.world import load_world
+from planning.loaders import load_world
 
 # grid steps giving ≈ 1,089 and ≈ 10,000 nodes on the urban world (1,103 and 10,012); chosen
 # so that no cell centre lies within the world's tolerance of an obstacle edge
@@ -121,11 +121,11 @@ def _chain_percentiles(cmap, units, ks) -> dict:
         return float(w.mean()), float(np.percentile(w, 95)), float(np.percentile(c, 95))
     out = {"numpy": measure()}
     try:
-        from planning import losgrid
+        from planning import linkgraph, losgrid
     except ImportError:
         return out
     if losgrid.available():
-        losgrid.warm()
+        linkgraph.warm()
         out["compiled"] = measure()
     return out
 
@@ -150,10 +150,10 @@ def _build_child(spec: str) -> None:
     """Build one map in this (fresh) process and print its figures as JSON."""
     args = json.loads(spec)
     try:
-        from planning import losgrid
+        from planning import linkgraph, losgrid
 
         if losgrid.available():
-            losgrid.warm()
+            linkgraph.warm()
     except ImportError:
         pass
     world = city(args["blocks"]) if args["blocks"] else load_world("urban")
