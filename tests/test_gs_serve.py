@@ -481,7 +481,7 @@ def test_central_policy_places_whenever_the_network_is_invalid_and_off_never(tmp
         config = load_config(cfg)
         assert config.limits.policy == policy
         now = [0.0]
-        station = GroundStation(config, World.from_geojson(world_json()), ZenohTransport(config.zenoh),
+        station = GroundStation(config, world_from_geojson(world_json()), ZenohTransport(config.zenoh),
                                 clock=lambda: now[0])
         signer = {m: Signer(member_key(key), m) for m in ROSTER.members}
 
