@@ -285,8 +285,8 @@ class ProtocolRequired:
                                  "run the validity protocol")
 
 
-def moved(report, vehicle_index: int, until: float = math.inf) -> float:
-    xy = report.trace[report.truth.times < until, vehicle_index]
+def moved(report, vehicle_index: int) -> float:
+    xy = report.trace[:, vehicle_index]
     xy = xy[np.isfinite(xy).all(axis=1)]
     return float(np.max(np.hypot(*(xy - xy[0]).T))) if len(xy) else 0.0
 
@@ -331,13 +331,13 @@ def assert_repaired(report, leave_at: float):
     assert valid[t > broke[0]].any(), f"validity never came back (repairs {report.repairs})"
     by_rovers = [d for d in report.drives if not d.placement]
     assert report.repairs["tried"] >= 1 and any(d.succeeded for d in by_rovers), (report.repairs, report.drives)
-    # the fix is a short move of one rover (Algorithm 5: ~2 m); the ground station may step in
-    # later (its hold-off), so the movers are counted until its first placement
-    placed = [t for t, d in report.records.decisions if any(o.get("status") == "accepted" for o in d.get("orders", []))]
-    until = min(placed, default=math.inf)
-    movers = [k for k in range(4) if moved(report, k, until) > 1.0]
-    assert len(movers) == 1, (f"rovers that moved before {until:.1f} s: {[report.vehicle_ids[k] for k in movers]}",
-                              report.episodes)
+    # the fix is a short move of one rover (Algorithm 5: ~2 m): one rover drove the auction's
+    # repairs; the ground station may also place the fleet (its hold-off, sooner than a slow
+    # radio auction), and only without a placement must every other rover have stood still
+    assert len({d.vehicle for d in by_rovers}) == 1, report.drives
+    if not any(any(o.get("status") == "accepted" for o in d.get("orders", [])) for _, d in report.records.decisions):
+        movers = [k for k in range(4) if moved(report, k) > 1.0]
+        assert len(movers) == 1, (f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}", report.episodes)
 
 
 @pytest.mark.slow
