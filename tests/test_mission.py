@@ -329,9 +329,15 @@ def assert_repaired(report, leave_at: float):
     broke = t[(t > leave_at) & ~valid]
     assert len(broke), "the unit never left the fleet's sight"
     assert valid[t > broke[0]].any(), f"validity never came back (repairs {report.repairs})"
-    assert report.repairs["tried"] >= 1 and report.repairs["succeeded"] >= 1
-    movers = [k for k in range(4) if moved(report, k) > 1.0]  # the fix is a short move (Algorithm 5: ~2 m)
-    assert len(movers) == 1, f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}"
+    by_rovers = [d for d in report.drives if not d.placement]
+    assert report.repairs["tried"] >= 1 and any(d.succeeded for d in by_rovers), (report.repairs, report.drives)
+    # the fix is a short move of one rover (Algorithm 5: ~2 m): one rover drove the auction's
+    # repairs; the ground station may also place the fleet (its hold-off, sooner than a slow
+    # radio auction), and only without a placement must every other rover have stood still
+    assert len({d.vehicle for d in by_rovers}) == 1, report.drives
+    if not any(any(o.get("status") == "accepted" for o in d.get("orders", [])) for _, d in report.records.decisions):
+        movers = [k for k in range(4) if moved(report, k) > 1.0]
+        assert len(movers) == 1, (f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}", report.episodes)
 
 
 @pytest.mark.slow
