@@ -39,6 +39,11 @@ Choice: a single auctioneer per event decides, and the winner confirms.
   simulator (`sim.auction_net`, four rovers) no overlap happened up to 30 % loss, and 0.2 %
   of runs had one at 40 %. Excluding it outright needs a quorum per unit (a consensus
   round), which costs more messages than the repair itself.
+- Only what was called counts: a rover remembers the calls it heard (auctioneer, event,
+  unit). An award for an event whose call it never heard from that auctioneer, or for
+  another unit, moves nobody, starts no quiet time and is never forwarded (a captured rover
+  cannot mute a unit's repair with a made-up award); an award's cost is bounded by the
+  codec (`MAX_COST_M`) and, where the world is known, by its size (`comms.auth.Extent`).
 - Nobody moves twice for one event: a repeated award is answered again but starts no second
   move. After an award every rover that heard it leaves the unit alone for the winner's
   expected drive (cost / `speed_mps`) plus `hold_off_s`, so the rounds that still see the
@@ -234,6 +239,7 @@ class AuctionNode:
         self._entries: OrderedDict[EventKey, _Entry] = OrderedDict()
         self._quiet: dict[int, float] = {}    # unit -> time before which no new event starts
         self._driving: dict[int, tuple[float, AuctionAward]] = {}  # unit -> (until, award heard)
+        self._called: OrderedDict[EventKey, int] = OrderedDict()  # event -> unit, of every call heard
         self._next_event = (rng or random.Random()).getrandbits(32)
 
     # ------------------------------------------------------------------ inputs
@@ -435,6 +441,10 @@ class AuctionNode:
     # ------------------------------------------------------------------ bidder
     def _on_call(self, call: AuctionCall, now: float) -> list[Output]:
         key = (call.auctioneer, call.event)
+        self._called[key] = call.unit
+        self._called.move_to_end(key)
+        while len(self._called) > 4 * self.params.keep:
+            self._called.popitem(last=False)
         driving = self._driving.get(call.unit)
         if driving is not None and now < driving[0] and (driving[1].auctioneer, driving[1].event) != key:
             return [Send(call.auctioneer, driving[1])]  # the unit is being repaired: tell the caller
@@ -463,15 +473,20 @@ class AuctionNode:
 
     def _on_award(self, sender: int, award: AuctionAward, now: float) -> list[Output]:
         key = (award.auctioneer, award.event)
+        if self._called.get(key) != award.unit:
+            # an event this rover never heard called (or for another unit): nobody moves for
+            # it, it mutes nothing and it is never forwarded; its auctioneer is told no
+            self.drops["award for an event never called"] += 1
+            if award.kind == AwardKind.AWARDED and award.auctioneer != sender:
+                return self._yield(award.unit, key, now)  # a forwarded copy may still cancel ours
+            if award.kind == AwardKind.AWARDED and award.winner == self.me:
+                return [Send(award.auctioneer, AuctionAnswer(award.auctioneer, award.event, award.unit, False))]
+            return []
         out: list[Output] = []
         if award.kind == AwardKind.AWARDED and award.winner != self.me:
             # someone drives for this unit: an auction of ours for it still bidding yields
             self._note_drive(award, now)
-            for mine in self._auctions.values():
-                if mine.unit == award.unit and mine.phase == "bidding" and mine.key != key:
-                    mine.phase = "done"
-                    out.append(Send(None, AuctionAward(self.me, mine.key[1], mine.unit, AwardKind.CANCELLED)))
-                    out += self._done(mine, now, "cancelled")
+            out += self._yield(award.unit, key, now)
         if award.auctioneer != sender:
             return out  # a forwarded award only ever cancels, never moves anyone
         entry = self._entries.get(key)
@@ -502,6 +517,16 @@ class AuctionNode:
         return [Send(award.auctioneer, accept), Move(key, award.unit, award.cost)]
 
     # ------------------------------------------------------------------ helpers
+    def _yield(self, unit: int, other: EventKey, now: float) -> list[Output]:
+        """Cancel this rover's auctions for `unit` still bidding: someone drives for it (`other`)."""
+        out: list[Output] = []
+        for mine in self._auctions.values():
+            if mine.unit == unit and mine.phase == "bidding" and mine.key != other:
+                mine.phase = "done"
+                out.append(Send(None, AuctionAward(self.me, mine.key[1], mine.unit, AwardKind.CANCELLED)))
+                out += self._done(mine, now, "cancelled")
+        return out
+
     def _busy_unit(self, unit: int) -> bool:
         """An event for `unit` is open here, as auctioneer or as bidder."""
         return any(a.unit == unit and a.phase != "done" for a in self._auctions.values()) or \

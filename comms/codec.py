@@ -1,10 +1,9 @@
 """Compact, versioned binary encoding of `comms.messages`, one radio frame per message.
 
-Problem: every message must cross an XBee link as a single RF packet, so fragmentation by
-the radio (slow, and absent for broadcasts) never happens, and must still carry what a
-rover, a unit or the ground station needs.
+Problem: every message must cross an XBee link and must still carry what a rover, a unit
+or the ground station needs, in few bytes (every byte costs air time).
 
-Frame layout (little-endian; `comms.auth` appends the tag and checks it):
+Frame layout (little-endian; `comms.auth` appends the signature and checks it):
 
     offset size field
     0      1    version (FORMAT_VERSION)
@@ -13,51 +12,55 @@ Frame layout (little-endian; `comms.auth` appends the tag and checks it):
     4      4    sequence number
     8      6    timestamp, ms since the Unix epoch (48 bits)
     14     n    body (per message type, below)
-    14+n   12   HMAC-SHA256 tag, truncated (comms.auth)
+    14+n   64   Ed25519 signature of bytes 0..14+n by the sender (comms.auth)
 
-`MAX_FRAME` = 66 bytes. Justification: it is the smallest single-packet payload among the
-XBee 3 configurations we use without APS security or source routing (Zigbee/DigiMesh
-unicast with encryption EE=1: 66; broadcast encrypted 74; unencrypted 84/92; 802.15.4
-95/100), so a frame never fragments whatever the EE setting; a transport should still read
-NP from its module and refuse to start when NP < MAX_FRAME. That leaves `MAX_BODY` = 40.
+`MAX_BODY` = 40 bytes (so that a frame's body fitted the smallest single XBee packet of the
+earlier 12-byte tag), and `MAX_FRAME` = 14 + 40 + 64 = 118 bytes. No XBee 3 configuration
+carries that in one packet (NP: DigiMesh 73 unencrypted, 66 with EE=1; 802.15.4 up to 100),
+so `comms.xbee_transport` splits a larger radio payload into numbered fragments and puts
+them back together (bounded buffers, a timeout); Zenoh carries a frame whole.
 
-Bodies and their largest encodings (body / whole frame):
+Bodies and their largest encodings (body bytes; a whole frame adds the 14-byte header and
+the 64-byte signature):
 
-    VehicleState  (1) <H f f H B B B H I B H B B B + u16 ids  27 + 2·6 = 39 / 65 bytes
+    VehicleState  (1) <H f f H B B B H I B H B B B + u16 ids  27 + 2·6 = 39 bytes
         vehicle, x, y, yaw (ENU, 0.01°, 65535 unknown), mode, flags (bit 0 armed, bits 1-5
         Link, bit 6 position known, bit 7 armed known), battery % (255 unknown), voltage
         (0.01 V, 65535 unknown), order id, autopilot link losses, rejected frames, counts
         (high nibble vehicles, low nibble units), position age and heartbeat age (0.1 s,
         255 unknown, saturating at 254), then the ids; at most MAX_SEEN = 6 seen ids in all.
         An unknown position travels as (0, 0) with bit 6 clear and decodes as None.
-    UnitBeacon    (2) <H f f B [H B]                        11 / 37 bytes
+    UnitBeacon    (2) <H f f B [H B]                        11 bytes
         unit, x, y, fix quality; then, only when either is known, accuracy (cm, 65535
-        unknown, larger errors saturate at 65534) and fix mode: 14 / 40 bytes. A decoder
+        unknown, larger errors saturate at 65534) and fix mode: 14 bytes. A decoder
         takes both lengths, so frames without the extension stay valid.
-    OrderPart     (3) <I H 6s B B + WAYPOINTS_PER_PART·(f f) 14 + 8·3 = 38 / 64 bytes
+    OrderPart     (3) <I H 6s B B + WAYPOINTS_PER_PART·(f f) 14 + 8·3 = 38 bytes
         order, vehicle, expiry ms (48 bits), part, parts, waypoints (x, y float32)
-    OrderAck      (4) <I H B B B                            9 / 35 bytes
-    OrderProgress (5) <I H B H H f                          15 / 41 bytes
-    OrderRefusal  (6) <I H B H                              9 / 35 bytes
-    ValidityQuery (7) <H I H H B + visited bitmap           11 + ≤ 29 / ≤ 66 bytes
+    OrderAck      (4) <I H B B B                            9 bytes
+    OrderProgress (5) <I H B H H f                          15 bytes
+    OrderRefusal  (6) <I H B H                              9 bytes
+    ValidityQuery (7) <H I H H B + visited bitmap           11 + ≤ 29 bytes
         initiator, round, roster digest, budget ms, hops left, bitmap over roster vehicles
-    ValidityReply (8) <H I H B H I + members bitmap         15 + ≤ 25 / ≤ 66 bytes
+    ValidityReply (8) <H I H B H I + members bitmap         15 + ≤ 25 bytes
         initiator, round, roster digest, kind, subtree messages, subtree bytes, bitmap
-    ValidityReport (9) <H I H B H I I + missing bitmap      19 + ≤ 21 / ≤ 66 bytes
+    ValidityReport (9) <H I H B H I I + missing bitmap      19 + ≤ 21 bytes
         initiator, round, roster digest, valid, messages, bytes, duration ms, bitmap
-    AuctionCall   (10) <H I H H H                           12 / 38 bytes
+    AuctionCall   (10) <H I H H H                           12 bytes
         auctioneer, event, unit, roster digest, bid window ms
-    AuctionBid    (11) <H I H B f                           13 / 39 bytes
+    AuctionBid    (11) <H I H B f                           13 bytes
         auctioneer, event, unit, can help, cost (float32 metres)
-    AuctionAward  (12) <H I H B H f H                       17 / 43 bytes
+    AuctionAward  (12) <H I H B H f H                       17 bytes
         auctioneer, event, unit, kind, winner, cost, answer window ms
-    AuctionAnswer (13) <H I H B                             9 / 35 bytes
+    AuctionAnswer (13) <H I H B                             9 bytes
         auctioneer, event, unit, accept
 
 Coordinates travel as float32 (≈ 1 mm resolution at 10 km from the origin); `decode` returns
 the float32 value. A relocation order with more than WAYPOINTS_PER_PART waypoints is split
 into up to 255 numbered parts (`split_order`), each its own signed frame, and put back
-together by a `Reassembler`. `decode` never raises: it returns a `Rejection`.
+together by a `Reassembler`. Values are checked on decoding: coordinates finite and within
+MAX_COORD_M of the origin, costs in 0..MAX_COST_M, bidding, answer and query windows > 0, an
+award's winner present exactly when it is AWARDED. `decode` never raises: it returns a
+`Rejection`.
 
 Complexity: O(frame length) per encode/decode.
 """
@@ -76,18 +79,23 @@ from comms.messages import (
     ProgressStatus, RefusalReason, RelocationOrder, ReplyKind, UnitBeacon, ValidityQuery, ValidityReply,
     ValidityReport, VehicleState,
 )
-from comms.messages import AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind
+from comms.messages import NO_WINNER, AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind
 
 log = logging.getLogger(__name__)
 
 #: 2: ENU yaw instead of a compass heading, position/armed known flags and ages in
-#: VehicleState, STALLED / TIMED_OUT / BLOCKED progress
-FORMAT_VERSION = 2
-MAX_FRAME = 66
-TAG_SIZE = 12
+#: VehicleState, STALLED / TIMED_OUT / BLOCKED progress; 3: Ed25519 signatures
+FORMAT_VERSION = 3
+SIG_SIZE = 64
 HEADER = struct.Struct("<BBHI6s")
 HEADER_SIZE = HEADER.size  # 14
-MAX_BODY = MAX_FRAME - HEADER_SIZE - TAG_SIZE  # 40
+MAX_BODY = 40
+MAX_FRAME = HEADER_SIZE + MAX_BODY + SIG_SIZE  # 118
+#: largest coordinate magnitude a frame may carry, metres (a receiver that knows the world
+#: checks its extent too: `comms.auth.Extent`)
+MAX_COORD_M = 1e6
+#: longest path cost a bid or award may carry, metres
+MAX_COST_M = 1e5
 MAX_SEEN = 6
 WAYPOINTS_PER_PART = 3
 MAX_PARTS = 255
@@ -121,7 +129,11 @@ class RejectReason(enum.Enum):
     WRONG_VERSION = "wrong version"
     UNKNOWN_TYPE = "unknown type"
     BAD_BYTES = "bad bytes"
-    BAD_TAG = "bad tag"
+    BAD_SIGNATURE = "bad signature"
+    NOT_PERMITTED = "not permitted"  # the signer may not say this (role, or speaking for another)
+    OUT_OF_RANGE = "out of range"  # a value outside the world the receiver knows
+    UNEXPECTED = "unexpected message"  # authentic, but not what this stream carries
+    FUTURE = "future"  # stamped further ahead than the clocks may disagree
     REPLAY = "replay"
     STALE = "stale"
 
@@ -172,7 +184,7 @@ def _encode_state(m: VehicleState) -> bytes:
     yaw = 0xFFFF if m.yaw_deg is None else round(_finite(m.yaw_deg, "yaw") % 360.0 * 100) % 36000
     _check_uint(m.order_id, 32, "order id")
     known = m.x is not None and m.y is not None
-    x, y = (_f32(m.x, "x"), _f32(m.y, "y")) if known else (0.0, 0.0)
+    x, y = (_coord(m.x, "x"), _coord(m.y, "y")) if known else (0.0, 0.0)
     flags = int(bool(m.armed)) | (int(m.links) << 1) | (int(known) << 6) | (int(m.armed is not None) << 7)
     return _STATE.pack(
         m.vehicle_id, x, y, yaw, int(Mode(m.mode)), flags, battery,
@@ -190,7 +202,7 @@ def _age(seconds: float | None) -> int:
 def _encode_beacon(m: UnitBeacon) -> bytes:
     _check_uint(m.unit_id, 16, "unit id")
     _check_uint(m.fix, 8, "fix")
-    body = _BEACON.pack(m.unit_id, _f32(m.x, "x"), _f32(m.y, "y"), m.fix)
+    body = _BEACON.pack(m.unit_id, _coord(m.x, "x"), _coord(m.y, "y"), m.fix)
     if m.accuracy_m is None and m.fix_mode == 0:
         return body
     _check_uint(m.fix_mode, 8, "fix mode", hi=3)
@@ -300,6 +312,13 @@ def _f32(value: float, what: str) -> float:
     return value
 
 
+def _coord(value: float, what: str) -> float:
+    value = _f32(value, what)
+    if abs(value) > MAX_COORD_M:
+        raise CodecError(f"{what} = {value!r} is beyond {MAX_COORD_M:g} m from the origin")
+    return value
+
+
 # ---------------------------------------------------------------- decoding
 
 
@@ -354,6 +373,20 @@ def _all_finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _coords(*values: float) -> bool:
+    """Finite, and within MAX_COORD_M of the origin (a world of a few kilometres is typical)."""
+    return all(math.isfinite(v) and abs(v) <= MAX_COORD_M for v in values)
+
+
+def _cost(value: float) -> bool:
+    return math.isfinite(value) and 0 <= value <= MAX_COST_M
+
+
+def type_of(code: int) -> type | None:
+    """The message class of type code `code`, or None."""
+    return _TYPES.get(code)
+
+
 def _decode_state(body: bytes) -> VehicleState | Rejection:
     if (r := _need(body, _STATE.size, "vehicle state", exact=False)) is not None:
         return r
@@ -362,7 +395,7 @@ def _decode_state(body: bytes) -> VehicleState | Rejection:
     n_vehicles, n_units = counts >> 4, counts & 0xF
     if (r := _need(body, _STATE.size + 2 * (n_vehicles + n_units), "vehicle state")) is not None:
         return r
-    if n_vehicles + n_units > MAX_SEEN or not _all_finite(x, y) or 36000 <= yaw < 0xFFFF \
+    if n_vehicles + n_units > MAX_SEEN or not _coords(x, y) or 36000 <= yaw < 0xFFFF \
             or mode not in Mode._value2member_map_ or battery > 100 and battery != 255:
         return _bad("vehicle state: field out of range")
     known = bool(flags & 0x40)
@@ -387,8 +420,8 @@ def _decode_beacon(body: bytes) -> UnitBeacon | Rejection:
     if len(body) != _BEACON.size + _BEACON_EXTRA.size and (r := _need(body, _BEACON.size, "unit beacon")):
         return r
     uid, x, y, fix = _BEACON.unpack_from(body)
-    if not _all_finite(x, y):
-        return _bad("unit beacon: position not finite")
+    if not _coords(x, y):
+        return _bad(f"unit beacon: position ({x:g}, {y:g}) not finite or beyond {MAX_COORD_M:g} m")
     if len(body) == _BEACON.size:
         return UnitBeacon(uid, x, y, fix)
     accuracy, fix_mode = _BEACON_EXTRA.unpack_from(body, _BEACON.size)
@@ -444,7 +477,10 @@ def _decode_refusal(body: bytes) -> OrderRefusal | Rejection:
 def _decode_query(body: bytes) -> ValidityQuery | Rejection:
     if (r := _need(body, _QUERY.size, "validity query", exact=False)) is not None:
         return r
-    return ValidityQuery(*_QUERY.unpack_from(body), visited=body[_QUERY.size:])
+    query = ValidityQuery(*_QUERY.unpack_from(body), visited=body[_QUERY.size:])
+    if query.budget_ms == 0:
+        return _bad("validity query: no time to answer")
+    return query
 
 
 def _decode_reply(body: bytes) -> ValidityReply | Rejection:
@@ -554,19 +590,26 @@ def _event_head(m) -> tuple[int, int, int]:
 
 
 def _encode_call(m: AuctionCall) -> bytes:
+    if m.bid_ms < 1:
+        raise CodecError(f"bid window must be >= 1 ms, got {m.bid_ms!r}")
     return _CALL.pack(*_event_head(m), _check_uint(m.roster_digest, 16, "roster digest"),
                       _check_uint(m.bid_ms, 16, "bid window"))
 
 
+def _check_cost(value: float) -> float:
+    cost = _f32(value, "cost")
+    if not _cost(cost):
+        raise CodecError(f"cost must be in 0..{MAX_COST_M:g} m, got {value!r}")
+    return cost
+
+
 def _encode_bid(m: AuctionBid) -> bytes:
-    cost = _f32(m.cost, "cost") if m.can_help else 0.0
-    if cost < 0:
-        raise CodecError(f"cost must be >= 0, got {m.cost!r}")
+    cost = _check_cost(m.cost) if m.can_help else 0.0
     return _BID.pack(*_event_head(m), int(bool(m.can_help)), cost)
 
 
 def _encode_award(m: AuctionAward) -> bytes:
-    cost = _f32(m.cost, "cost")
+    cost = _check_cost(m.cost)
     return _AWARD.pack(*_event_head(m), int(AwardKind(m.kind)), _check_uint(m.winner, 16, "winner"), cost,
                        _check_uint(m.answer_ms, 16, "answer window"))
 
@@ -578,15 +621,18 @@ def _encode_answer(m: AuctionAnswer) -> bytes:
 def _decode_call(body: bytes) -> AuctionCall | Rejection:
     if (r := _need(body, _CALL.size, "auction call")) is not None:
         return r
-    return AuctionCall(*_CALL.unpack(body))
+    call = AuctionCall(*_CALL.unpack(body))
+    if call.bid_ms == 0:
+        return _bad("auction call: no bidding window")
+    return call
 
 
 def _decode_bid(body: bytes) -> AuctionBid | Rejection:
     if (r := _need(body, _BID.size, "auction bid")) is not None:
         return r
     auctioneer, event, unit, can_help, cost = _BID.unpack(body)
-    if can_help > 1 or not math.isfinite(cost) or cost < 0:
-        return _bad("auction bid: field out of range")
+    if can_help > 1 or not _cost(cost):
+        return _bad(f"auction bid: flag {can_help} or cost {cost:g} out of range")
     return AuctionBid(auctioneer, event, unit, bool(can_help), cost)
 
 
@@ -594,8 +640,11 @@ def _decode_award(body: bytes) -> AuctionAward | Rejection:
     if (r := _need(body, _AWARD.size, "auction award")) is not None:
         return r
     auctioneer, event, unit, kind, winner, cost, answer_ms = _AWARD.unpack(body)
-    if kind not in AwardKind._value2member_map_ or not math.isfinite(cost):
-        return _bad("auction award: field out of range")
+    if kind not in AwardKind._value2member_map_ or not _cost(cost):
+        return _bad(f"auction award: kind {kind} or cost {cost:g} out of range")
+    if (kind == AwardKind.AWARDED) != (winner != NO_WINNER) or \
+            kind == AwardKind.AWARDED and winner != auctioneer and answer_ms == 0:
+        return _bad("auction award: winner or answer window out of range")
     return AuctionAward(auctioneer, event, unit, AwardKind(kind), winner, cost, answer_ms)
 
 

@@ -1,13 +1,14 @@
 """The ground station's side of the order flow, as a small API for the CLI and for scripts.
 
-    async with fleet_client("demo", master_key, ZenohSettings(connect=("tcp/127.0.0.1:7447",))) as fleet:
+    async with fleet_client("demo", credentials, ZenohSettings(connect=("tcp/127.0.0.1:7447",))) as fleet:
         outcome = await fleet.send_order(3, [(40.0, 12.5)])
         states = await fleet.collect_states(2.0)
 
-or, without asyncio, `goto(...)` and `status(...)`. The ground station holds the fleet master
-key and derives the rest (`comms.auth`): an order to vehicle v is signed with v's order key,
-which only v and the ground station hold, and v's answers and progress must be signed with
-it too; vehicle states are checked with the fleet key. An order is split into parts
+or, without asyncio, `goto(...)` and `status(...)`. The ground station signs as itself
+(`comms.auth.Credentials`: its own Ed25519 key, and the roster it checks others against): an
+order is signed by the ground station, which only a ground station of the roster can sign,
+and vehicle v's answers, progress and states must be signed by v itself (bench mode: a
+shared secret, `Credentials.from_secret`). An order is split into parts
 (`comms.codec.split_order`), each part signed and sent as a request to the vehicle's order
 key expression; the vehicle answers every part with a signed OrderAck, or refuses with a signed
 OrderRefusal, or (for a frame it could not authenticate) with an error reply naming why.
@@ -28,8 +29,9 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import asdict, dataclass
 
 from comms import codec
-from comms.auth import Signer, Verifier, check_key, fleet_key, now_ms, order_key
-from comms.codec import Rejection
+from comms.auth import Credentials, Verifier, now_ms
+from comms.codec import Frame, RejectReason, Rejection
+from comms.drops import Drops
 from comms.messages import (
     OrderAck, OrderProgress, OrderRefusal, ProgressStatus, RelocationOrder, ValidityReport, VehicleState,
 )
@@ -55,7 +57,7 @@ class OrderOutcome:
     lower case and `index` the waypoint or leg), `aborted` / `failed` / `stalled` / `timed_out` /
     `blocked` (reported by the vehicle after accepting; see `comms.messages.ProgressStatus`),
     `dropped` (the vehicle could not authenticate the frame; `reason` is
-    its rejection, e.g. "bad tag"), `no_reply` (nobody answered on the vehicle's order key),
+    its rejection, e.g. "bad signature"), `no_reply` (nobody answered on the vehicle's order key),
     `timeout` (accepted but no arrival within the wait).
     """
 
@@ -89,42 +91,39 @@ def state_json(state: VehicleState) -> dict:
 class FleetClient:
     """Sends signed orders and watches the fleet through an open `Transport`.
 
-    `master_key` is the fleet master key (`comms.auth`); the client derives the fleet key
-    and each vehicle's order key from it.
+    `credentials` are the ground station's (`comms.auth.Credentials`); bytes stand for the
+    fleet master key of bench mode, with `sender` the id to sign as. `drops` counts every
+    frame dropped, by reason.
     """
 
-    def __init__(self, transport: Transport, keys: FleetKeys, master_key: bytes,
-                 sender: int = GROUND_STATION_ID, window_ms: int = 30_000) -> None:
+    def __init__(self, transport: Transport, keys: FleetKeys, credentials: Credentials | bytes,
+                 sender: int = GROUND_STATION_ID, window_ms: int = 30_000, drops: Drops | None = None) -> None:
         self.transport = transport
         self.keys = keys
-        self.sender = sender
-        self._master = check_key(master_key)
-        self._fleet_key = fleet_key(self._master)
+        if not isinstance(credentials, Credentials):
+            credentials = Credentials.from_secret(credentials, sender)
+        self.credentials = credentials
+        self.sender = credentials.member_id
         self._window_ms = window_ms
-        self._signers: dict[int, Signer] = {}
+        self._signer = credentials.signer()
         self._replies: dict[int, Verifier] = {}
+        self.drops = drops if drops is not None else Drops()
         #: the frames sent for the last order (tests replay them)
         self.last_frames: list[bytes] = []
 
-    def signer(self, vehicle_id: int) -> Signer:
-        """Seals orders for `vehicle_id` under its order key."""
-        if vehicle_id not in self._signers:
-            self._signers[vehicle_id] = Signer(order_key(self._master, vehicle_id), self.sender)
-        return self._signers[vehicle_id]
+    def signer(self, vehicle_id: int | None = None):
+        """Seals orders (the ground station's own signature, whichever vehicle they are for)."""
+        return self._signer
 
     def reply_verifier(self, vehicle_id: int) -> Verifier:
         if vehicle_id not in self._replies:
-            self._replies[vehicle_id] = self.new_verifier(vehicle_id)
+            self._replies[vehicle_id] = self.new_verifier("reply")
         return self._replies[vehicle_id]
 
-    def new_verifier(self, vehicle_id: int | None = None) -> Verifier:
+    def new_verifier(self, stream: str = "") -> Verifier:
         """A verifier for one stream (concurrent subscriptions that receive the same frame must
-        not take each other's copy for a replay): of `vehicle_id`'s order answers and
-        progress, or with None of vehicle states (fleet key)."""
-        if vehicle_id is None:
-            return Verifier(self._fleet_key, window_ms=self._window_ms)
-        key = order_key(self._master, vehicle_id)
-        return Verifier(lambda sender: key if sender == vehicle_id else None, window_ms=self._window_ms)
+        not take each other's copy for a replay), counting into `drops`."""
+        return self.credentials.verifier(window_ms=self._window_ms, drops=self.drops, stream=stream)
 
     async def send_order(self, vehicle_id: int, waypoints: Sequence[tuple[float, float]], *,
                          expiry_s: float = 30.0, reply_timeout: float = 15.0, wait: bool = True,
@@ -142,27 +141,21 @@ class FleetClient:
         progress: asyncio.Queue[OrderProgress] = asyncio.Queue()
         last_state: list[VehicleState] = []
         fresh = asyncio.Event()  # a state arrived since it was last cleared
-        progress_check = self.new_verifier(vehicle_id)
-        state_check = self.new_verifier()
+        progress_check = self.new_verifier("progress")
+        state_check = self.new_verifier("state")
 
-        def on_progress_sample(key: str, data: bytes) -> None:
-            frame = progress_check.decode(data)
-            if isinstance(frame, Rejection) or frame.sender != vehicle_id:
-                return
-            msg = frame.message
-            if isinstance(msg, OrderProgress) and msg.order_id == order.order_id:
-                progress.put_nowait(msg)
+        def on_progress(frame: Frame, key: str) -> None:
+            # the verifier has checked that the sender speaks for itself (vehicle_id == sender)
+            if frame.sender == vehicle_id and frame.message.order_id == order.order_id:
+                progress.put_nowait(frame.message)
 
-        def on_state_sample(key: str, data: bytes) -> None:
-            frame = state_check.decode(data)
-            if isinstance(frame, Rejection) or frame.sender != vehicle_id:
-                return
-            if isinstance(frame.message, VehicleState) and frame.message.vehicle_id == vehicle_id:
+        def on_state(frame: Frame, key: str) -> None:
+            if frame.sender == vehicle_id:
                 last_state[:] = [frame.message]
                 fresh.set()
 
-        subs = [self.transport.subscribe(self.keys.progress(vehicle_id), on_progress_sample),
-                self.transport.subscribe(self.keys.state(vehicle_id), on_state_sample)]
+        subs = [progress_check.subscribe(self.transport, self.keys.progress(vehicle_id), on_progress, OrderProgress),
+                state_check.subscribe(self.transport, self.keys.state(vehicle_id), on_state, VehicleState)]
         try:
             outcome = await self._deliver(order, reply_timeout)
             if outcome is None and not wait:
@@ -188,7 +181,7 @@ class FleetClient:
             return OrderOutcome(order.vehicle_id, order.order_id, status, total=len(order.waypoints), **fields)
 
         for part in codec.split_order(order):
-            reply = await self._ask(order.vehicle_id, lambda: self.signer(order.vehicle_id).seal(part),
+            reply = await self._ask(order.vehicle_id, lambda: self._signer.seal(part),
                                     reply_timeout)
             if reply is None:
                 return done("no_reply")
@@ -197,6 +190,8 @@ class FleetClient:
             if not reply.ok:
                 return done("dropped", reason=reply.payload.decode("utf-8", "replace"))
             frame = self.reply_verifier(order.vehicle_id).decode(reply.payload)
+            if not isinstance(frame, Rejection) and frame.sender != order.vehicle_id:
+                frame = Rejection(RejectReason.NOT_PERMITTED, f"answered by {frame.sender}")
             msg = None if isinstance(frame, Rejection) else frame.message
             if isinstance(msg, OrderRefusal) and msg.order_id == order.order_id:
                 return done("refused", reason=msg.reason.name.lower(), index=msg.index)
@@ -263,46 +258,33 @@ class FleetClient:
         states: dict[int, VehicleState] = {}
         drops = Counter() if drops is None else drops
         # one verifier per stream: both streams' frames come from the same senders
-        verifiers = {"state": self.new_verifier(), "report": self.new_verifier()}
+        counted = Drops()
+        state_check = self.credentials.verifier(window_ms=self._window_ms, drops=counted, stream="state")
+        report_check = self.credentials.verifier(window_ms=self._window_ms, drops=counted, stream="report")
 
-        def frame_of(stream: str, data: bytes, kind: type):
-            frame = verifiers[stream].decode(data)
-            if isinstance(frame, Rejection):
-                drops[f"{stream}: {frame.reason.value}"] += 1
-                return None
-            if not isinstance(frame.message, kind):
-                drops[f"{stream}: unexpected message"] += 1
-                return None
-            return frame
-
-        def on_state_sample(key: str, data: bytes) -> None:
-            frame = frame_of("state", data, VehicleState)
-            if frame is None:
-                return
-            if frame.message.vehicle_id != frame.sender:
-                drops["state: a vehicle speaking for another"] += 1
-                return
+        def on_state_frame(frame: Frame, key: str) -> None:
+            # the verifier has checked that a vehicle speaks only for itself
             states[frame.sender] = frame.message
             if on_state is not None:
                 on_state(frame.message)
 
-        def on_report_sample(key: str, data: bytes) -> None:
-            frame = frame_of("report", data, ValidityReport)
-            if frame is None:
-                return
-            if frame.message.initiator != frame.sender or key != self.keys.validity_report(frame.sender):
-                drops["report: not its initiator's own"] += 1  # only an initiator speaks for its round
+        def on_report_frame(frame: Frame, key: str) -> None:
+            if key != self.keys.validity_report(frame.sender):
+                counted.count("report: not its initiator's own")  # only an initiator speaks for its round
                 return
             on_report(frame.message)
 
-        subs = [self.transport.subscribe(self.keys.state("*"), on_state_sample)]
+        subs = [state_check.subscribe(self.transport, self.keys.state("*"), on_state_frame, VehicleState)]
         if on_report is not None:
-            subs.append(self.transport.subscribe(self.keys.validity_report(), on_report_sample))
+            subs.append(report_check.subscribe(self.transport, self.keys.validity_report(), on_report_frame,
+                                               ValidityReport))
         try:
             await asyncio.sleep(duration)
         finally:
             for sub in subs:
                 sub.close()
+            drops.update(counted.totals)
+            self.drops.totals.update(counted.totals)
         return states
 
 
@@ -318,7 +300,7 @@ def _with(outcome: OrderOutcome, **changes) -> OrderOutcome:
 
 
 @contextlib.asynccontextmanager
-async def fleet_client(fleet: str, master_key: bytes, settings: ZenohSettings,
+async def fleet_client(fleet: str, credentials: Credentials | bytes, settings: ZenohSettings,
                        sender: int = GROUND_STATION_ID, connect_timeout: float = 5.0) -> AsyncIterator[FleetClient]:
     """An open FleetClient over Zenoh; waits up to `connect_timeout` s for a first peer."""
     transport = ZenohTransport(settings)
@@ -326,10 +308,10 @@ async def fleet_client(fleet: str, master_key: bytes, settings: ZenohSettings,
         deadline = time.monotonic() + connect_timeout
         while not transport.connected() and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
-        yield FleetClient(transport, FleetKeys(fleet), master_key, sender)
+        yield FleetClient(transport, FleetKeys(fleet), credentials, sender)
 
 
-def goto(vehicle_id: int, waypoints: Sequence[tuple[float, float]], *, fleet: str, key: bytes,
+def goto(vehicle_id: int, waypoints: Sequence[tuple[float, float]], *, fleet: str, key: Credentials | bytes,
          settings: ZenohSettings, sender: int = GROUND_STATION_ID, **kwargs) -> OrderOutcome:
     """Blocking `FleetClient.send_order` over a fresh Zenoh session."""
     async def run() -> OrderOutcome:
@@ -338,7 +320,7 @@ def goto(vehicle_id: int, waypoints: Sequence[tuple[float, float]], *, fleet: st
     return asyncio.run(run())
 
 
-def status(*, fleet: str, key: bytes, settings: ZenohSettings, duration: float = 2.0,
+def status(*, fleet: str, key: Credentials | bytes, settings: ZenohSettings, duration: float = 2.0,
            sender: int = GROUND_STATION_ID) -> dict[int, VehicleState]:
     """Blocking `FleetClient.collect_states` over a fresh Zenoh session."""
     async def run() -> dict[int, VehicleState]:

@@ -49,7 +49,7 @@ from collections import Counter, OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from comms.codec import MAX_BODY, TAG_SIZE, encode
+from comms.codec import MAX_BODY, SIG_SIZE, encode
 from comms.messages import ReplyKind, ValidityQuery, ValidityReply, ValidityReport
 
 __all__ = ["Roster", "ProtocolParams", "Send", "Decision", "ValidityNode", "frame_size"]
@@ -59,7 +59,7 @@ ProtocolMessage = ValidityQuery | ValidityReply | ValidityReport
 
 def frame_size(message: ProtocolMessage) -> int:
     """Bytes on the air for `message`: header, body and authentication tag."""
-    return len(encode(message, 0, 0, 0)) + TAG_SIZE
+    return len(encode(message, 0, 0, 0)) + SIG_SIZE
 
 
 @dataclass(frozen=True)

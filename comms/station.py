@@ -1,26 +1,31 @@
-"""What the ground-station service (`sightlink-gs serve`) says, and how to ask it.
+"""What the ground-station service (`sightlink-gs serve`) and the rovers say as JSON, and how to ask.
 
-The service's answers are too large for one radio frame, so they travel as *authenticated
-JSON*: `TAG_SIZE` bytes of HMAC-SHA256(fleet key, context ‖ body), then the UTF-8 JSON body.
+Answers and decisions too large for one radio frame travel as *signed JSON*: the signer's id
+(2 bytes, little-endian), `SIG_SIZE` = 64 bytes of Ed25519 signature by that member over
+domain ‖ id ‖ context ‖ body, then the UTF-8 JSON body (`comms.auth`: each member signs as
+itself, and the reader checks the signer's role in the roster).
 
 - Status (`FleetKeys.gs_status(station)`): the request is a fresh 16-byte nonce; the reply's
-  tag covers nonce ‖ body, so a reply recorded earlier does not answer a new request.
-- Decisions (`FleetKeys.gs_decisions(station)`): published; the tag covers the body, and the
-  body carries the decision's number and wall time (a subscriber drops repeats by number).
+  signature covers nonce ‖ body, so a reply recorded earlier does not answer a new request,
+  and only the ground station `station` itself can sign it: no rover or unit can answer for
+  the service.
+- Decisions (`FleetKeys.gs_decisions(station)`), signed by the ground station, and a rover's
+  repair decisions (`FleetKeys.repair(vehicle)`), signed by that rover: published; the
+  signature covers the body, which carries the decision's number and wall time (a
+  subscriber drops repeats by number).
 
-The fleet key is the one every member holds (states, beacons): a rover could speak for the
-service, an outsider cannot. Nothing here moves a vehicle; orders stay signed frames.
-Complexity: O(body) per message.
+Nothing here moves a vehicle; orders stay signed frames. Complexity: O(body) per message.
 """
 
 from __future__ import annotations
 
-import hmac
 import json
 import os
 
-from comms.auth import tag
-from comms.codec import TAG_SIZE
+from cryptography.exceptions import InvalidSignature
+
+from comms.auth import AnyRoster, Credentials, Role, Signer, roster_of
+from comms.codec import SIG_SIZE
 from comms.transport import FleetKeys, Transport, TransportError
 from planning.errors import SightlinkError
 
@@ -33,27 +38,44 @@ class StationError(SightlinkError):
     """The service did not answer, or its answer did not authenticate."""
 
 
-def seal_json(key: bytes, value, context: bytes = b"") -> bytes:
+_DOMAIN = b"sightlink json v1\0"
+_HEAD = 2 + SIG_SIZE
+
+
+def seal_json(signer: Signer, value, context: bytes = b"") -> bytes:
+    """`value` as JSON, signed by `signer`'s member."""
     body = json.dumps(value, separators=(",", ":"), allow_nan=False).encode()
-    return tag(key, context + body) + body
+    ident = signer.sender.to_bytes(2, "little")
+    return ident + signer.sign(_DOMAIN + ident + context + body) + body
 
 
-def open_json(key: bytes, payload: bytes, context: bytes = b""):
-    """The JSON value in an authenticated payload; StationError if it does not authenticate."""
-    if len(payload) < TAG_SIZE or len(payload) > MAX_BODY + TAG_SIZE:
-        raise StationError(f"answer of {len(payload)} bytes is not authenticated JSON")
-    mac, body = payload[:TAG_SIZE], payload[TAG_SIZE:]
-    if not hmac.compare_digest(mac, tag(key, context + body)):
-        raise StationError("answer does not authenticate under the fleet key")
+def open_json(roster: AnyRoster | Credentials | bytes, payload: bytes, context: bytes = b"",
+              signer: int | None = None, role: Role = Role.GROUND_STATION):
+    """The JSON value in a signed payload, with its signer's id: (value, id).
+
+    Only a member of `role` (and, if given, member `signer`) may have signed it; StationError
+    otherwise, or if the signature does not verify."""
+    if len(payload) < _HEAD or len(payload) > MAX_BODY + _HEAD:
+        raise StationError(f"answer of {len(payload)} bytes is not signed JSON")
+    ident, signature, body = int.from_bytes(payload[:2], "little"), payload[2:_HEAD], payload[_HEAD:]
+    if signer is not None and ident != signer:
+        raise StationError(f"signed by member {ident}, not by {signer}")
+    key = roster_of(roster).public_key(ident, role)
+    if key is None:
+        raise StationError(f"member {ident} is no {role.value} of the roster")
     try:
-        return json.loads(body)
+        key.verify(signature, _DOMAIN + payload[:2] + context + body)
+    except InvalidSignature:
+        raise StationError(f"answer does not verify under member {ident}'s key") from None
+    try:
+        return json.loads(body), ident
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise StationError(f"answer is not JSON: {exc}") from None
 
 
-async def ask_status(transport: Transport, keys: FleetKeys, station: int, key: bytes,
+async def ask_status(transport: Transport, keys: FleetKeys, station: int, roster: AnyRoster | Credentials | bytes,
                      timeout: float = 3.0) -> dict:
-    """The fleet picture of service `station`, checked under the fleet key `key`."""
+    """The fleet picture of service `station`, signed by that ground station itself."""
     nonce = os.urandom(NONCE_SIZE)
     try:
         replies = await transport.request(keys.gs_status(station), nonce, timeout)
@@ -67,7 +89,7 @@ async def ask_status(transport: Transport, keys: FleetKeys, station: int, key: b
             errors.append(reply.payload.decode("utf-8", "replace"))
             continue
         try:
-            value = open_json(key, reply.payload, nonce)
+            value, _ = open_json(roster, reply.payload, nonce, signer=station)
         except StationError as exc:
             errors.append(str(exc))
             continue

@@ -18,11 +18,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections import Counter
 from collections.abc import Callable, Iterable
 
 from comms.auth import Signer, Verifier
-from comms.codec import Rejection
+from comms.codec import Frame
 from comms.messages import ValidityQuery, ValidityReply, ValidityReport
 from comms.protocol import Decision, Send, ValidityNode
 from comms.transport import Closeable, FleetKeys, Transport, TransportError
@@ -36,7 +35,8 @@ class ValidityService:
     """One vehicle's part in the distributed validity check.
 
     `latest` is the newest decision of this vehicle's own rounds, `reports` the newest
-    report heard from each initiator, `drops` the frames dropped by reason.
+    report heard from each initiator, `drops` the frames dropped by reason (the verifier's
+    counter), `unsent` the frames a link that was down lost.
     """
 
     def __init__(self, node: ValidityNode, transport: Transport, keys: FleetKeys, signer: Signer,
@@ -54,7 +54,8 @@ class ValidityService:
         self.clock = clock
         self.latest: Decision | None = None
         self.reports: dict[int, ValidityReport] = {}
-        self.drops: Counter[str] = Counter()
+        self.drops = verifier.drops
+        self.unsent = 0
         self.sent = 0
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
@@ -64,8 +65,10 @@ class ValidityService:
     # ---------------------------------------------------------------- wiring
     def start(self) -> None:
         """Subscribe to this vehicle's protocol key and to every initiator's reports."""
-        self._subs.append(self.transport.subscribe(self.keys.validity(self.node.me), self._on_frame))
-        self._subs.append(self.transport.subscribe(self.keys.validity_report(), self._on_report))
+        v = self.verifier
+        self._subs.append(v.subscribe(self.transport, self.keys.validity(self.node.me), self._on_frame,
+                                      (ValidityQuery, ValidityReply)))
+        self._subs.append(v.subscribe(self.transport, self.keys.validity_report(), self._on_report, ValidityReport))
 
     def close(self) -> None:
         for sub in self._subs:
@@ -102,28 +105,17 @@ class ValidityService:
             self.close()
 
     # ---------------------------------------------------------------- frames
-    def _on_frame(self, key: str, payload: bytes) -> None:
-        frame = self.verifier.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops[frame.reason.value] += 1
-            return
-        if not isinstance(frame.message, (ValidityQuery, ValidityReply)):
-            self.drops["not a protocol message"] += 1
-            return
+    def _on_frame(self, frame: Frame, key: str) -> None:
         outputs = self.node.handle(frame.sender, frame.message, self.clock())
         if outputs:
             asyncio.ensure_future(self._emit(outputs))
         self._wake.set()  # the node's next wake-up may have moved
 
-    def _on_report(self, key: str, payload: bytes) -> None:
-        frame = self.verifier.decode(payload)
-        if isinstance(frame, Rejection) or not isinstance(frame.message, ValidityReport):
-            self.drops["bad report"] += 1
-            return
-        if frame.sender == frame.message.initiator:  # only an initiator speaks for its round
-            self.reports[frame.sender] = frame.message
-            if self.on_report is not None and frame.sender != self.node.me:
-                self.on_report(frame.message)
+    def _on_report(self, frame: Frame, key: str) -> None:
+        # the verifier has checked that only an initiator speaks for its round
+        self.reports[frame.sender] = frame.message
+        if self.on_report is not None and frame.sender != self.node.me:
+            self.on_report(frame.message)
 
     async def _emit(self, outputs: list[Send | Decision]) -> None:
         for out in outputs:
@@ -141,5 +133,5 @@ class ValidityService:
                     self.sent += 1
                     await self.transport.publish(self.keys.validity(out.to), self.signer.seal(out.message))
             except TransportError as exc:  # a link that is down loses the frame; the protocol retries
-                self.drops["transport down"] += 1
+                self.unsent += 1
                 log.debug("protocol frame not sent: %s", exc)

@@ -1,7 +1,7 @@
 """`comms.transport.Transport` over XBee 3 radios (DigiMesh firmware, API mode, 64-bit addresses).
 
-Problem: carry the fleet's signed frames (`comms.codec`, at most `MAX_FRAME` = 66 bytes with
-the tag) over a radio whose packets hold a few dozen bytes, where every byte costs air time,
+Problem: carry the fleet's signed frames (`comms.codec`, at most `MAX_FRAME` = 118 bytes with
+the Ed25519 signature) over a radio whose packets hold a few dozen bytes, where every byte costs air time,
 and where the serial port may go away (a USB module unplugged) and come back.
 
 Publish goes out as a DigiMesh broadcast; a request is unicast to the module of the vehicle
@@ -40,9 +40,24 @@ network (its ID and channel) carries one fleet, and a frame of another fleet fai
                                          on (a unit's beacon, an auction frame)
 
 A new key of `comms.transport.FleetKeys` needs one line in `KEY_KINDS`. The largest radio
-payload is `MAX_AIR_PAYLOAD` = MAX_FRAME + 4 = 70 bytes, so at open the transport reads the
-module's NP (maximum RF payload) and refuses a module whose NP is smaller. (XBee 3 DigiMesh
-with EE=1 may report less: the frames are authenticated by `comms.auth` already, so run EE=0.)
+payload is `MAX_AIR_PAYLOAD` = MAX_FRAME + 4 = 122 bytes, more than any XBee 3 carries in one
+packet (NP: DigiMesh 73, 66 with EE=1; 802.15.4 up to 100). At open the transport reads the
+module's NP and, on every send, splits a radio payload larger than NP into fragments:
+
+    offset size field
+    0      1    7 << 5 | message number (5 bits, per sender, wrapping)
+    1      1    index << 4 | count        (count 2..15 fragments)
+    2      n    the next NP - 2 bytes of the radio payload
+
+Fragments go out one after the other to the same destination; a unicast is acknowledged
+per fragment by the module, and a failed fragment fails the whole payload (the layer above
+retries as before). The receiver puts a payload back together (`Fragments`) only when every
+fragment of one (sender, message number) has arrived within `FRAGMENT_TIMEOUT_S`; it keeps
+at most `FRAGMENT_PENDING` incomplete payloads per sender and `FRAGMENT_PENDING_ALL` in all
+(the oldest dropped first, counted), so a sender's flood of first fragments costs bounded
+memory and only that sender's incomplete payloads. Fragmentation costs air time: the 39
+bytes of overhead per packet are paid per fragment (`benchmarks/bench_xbee.py` measures it).
+A module whose NP is below `MIN_NP` (the 15 fragments of a largest payload) is refused.
 
 Air time is accounted as (AIR_OVERHEAD_BYTES + payload) · 8 / bitrate per attempt, plus an
 acknowledgement of ACK_AIR_BYTES per unicast attempt: 802.15.4 PHY (6 bytes), MAC header with
@@ -104,7 +119,18 @@ _KIND_KEYS = {code: name for name, code in KEY_KINDS.items()}
 WILDCARD_ID = 0xFFFF
 PUBLISH_HEADER = struct.Struct("<BH")
 REQUEST_HEADER = struct.Struct("<BHB")
-MAX_AIR_PAYLOAD = MAX_FRAME + REQUEST_HEADER.size  # 70
+MAX_AIR_PAYLOAD = MAX_FRAME + REQUEST_HEADER.size  # 122
+#: first-byte role of a fragment (Role uses 0..6)
+FRAGMENT_ROLE = 7
+FRAGMENT_HEADER = 2
+MAX_FRAGMENTS = 15
+#: smallest NP that carries a largest payload in MAX_FRAGMENTS fragments
+MIN_NP = FRAGMENT_HEADER + -(-MAX_AIR_PAYLOAD // MAX_FRAGMENTS)
+#: an incomplete payload is forgotten this long after its first fragment, s
+FRAGMENT_TIMEOUT_S = 2.0
+#: incomplete payloads kept per sender, and in all
+FRAGMENT_PENDING = 4
+FRAGMENT_PENDING_ALL = 64
 BROADCAST_ADDRESS = bytes.fromhex("000000000000FFFF")
 
 #: bytes on air around every RF payload: PHY 6 + MAC (64-bit addresses, FCS) 23 + DigiMesh ≈ 10
@@ -176,6 +202,70 @@ def decode_air(data: bytes) -> AirFrame | None:
     return AirFrame(role, kind, ident, data[3], bytes(data[REQUEST_HEADER.size:]))
 
 
+def fragment(data: bytes, np_: int, number: int) -> list[bytes]:
+    """`data` as the radio payloads that carry it under a maximum payload of `np_` bytes:
+    itself when it fits, else numbered fragments (see the module docstring)."""
+    if len(data) <= np_:
+        return [data]
+    room = np_ - FRAGMENT_HEADER
+    count = -(-len(data) // room) if room > 0 else MAX_FRAGMENTS + 1
+    if count > MAX_FRAGMENTS:
+        raise TransportError(f"{len(data)} bytes need {count} fragments at NP {np_}, at most {MAX_FRAGMENTS}")
+    first = (FRAGMENT_ROLE << 5) | (number & 0x1F)
+    return [bytes([first, (i << 4) | count]) + data[i * room:(i + 1) * room] for i in range(count)]
+
+
+class Fragments:
+    """Puts fragmented radio payloads back together, in bounded memory (module docstring)."""
+
+    def __init__(self, timeout_s: float = FRAGMENT_TIMEOUT_S, per_sender: int = FRAGMENT_PENDING,
+                 in_all: int = FRAGMENT_PENDING_ALL) -> None:
+        self.timeout_s, self.per_sender, self.in_all = timeout_s, per_sender, in_all
+        self._pending: collections.OrderedDict[tuple[bytes, int], tuple[float, int, dict[int, bytes]]] = \
+            collections.OrderedDict()
+        self.dropped = 0  # incomplete payloads given up (timeout, memory bound, inconsistent fragment)
+
+    @staticmethod
+    def is_fragment(data: bytes) -> bool:
+        return len(data) >= 1 and data[0] >> 5 == FRAGMENT_ROLE
+
+    def add(self, source: bytes, data: bytes, now: float) -> bytes | None:
+        """The whole payload once `data` completes it, else None."""
+        self._expire(now)
+        if len(data) <= FRAGMENT_HEADER:
+            self.dropped += 1
+            return None
+        number, index, count = data[0] & 0x1F, data[1] >> 4, data[1] & 0x0F
+        if not 2 <= count <= MAX_FRAGMENTS or index >= count:
+            self.dropped += 1
+            return None
+        key = (source, number)
+        entry = self._pending.get(key)
+        if entry is not None and entry[1] != count:
+            del self._pending[key]  # a new payload under a reused number: start again
+            self.dropped += 1
+            entry = None
+        if entry is None:
+            mine = [k for k in self._pending if k[0] == source]
+            while len(mine) >= self.per_sender:
+                del self._pending[mine.pop(0)]
+                self.dropped += 1
+            while len(self._pending) >= self.in_all:
+                self._pending.popitem(last=False)
+                self.dropped += 1
+            entry = self._pending[key] = (now, count, {})
+        entry[2][index] = bytes(data[FRAGMENT_HEADER:])
+        if len(entry[2]) < count:
+            return None
+        del self._pending[key]
+        return b"".join(entry[2][i] for i in range(count))
+
+    def _expire(self, now: float) -> None:
+        while self._pending and next(iter(self._pending.values()))[0] < now - self.timeout_s:
+            self._pending.popitem(last=False)
+            self.dropped += 1
+
+
 def key_of(keys: FleetKeys, kind: int, ident: int) -> str:
     entity, leaf = _KIND_KEYS[kind]
     return f"{keys.prefix}/{entity}/{'*' if ident == WILDCARD_ID else ident}/{leaf}"
@@ -226,7 +316,7 @@ class XBeeConfig:
     port         serial device of the module; prefer a name that survives re-plugging,
                  e.g. /dev/serial/by-id/usb-FTDI_...  (required)
     baud         serial speed; the module's BD must match (BD=7 for 115200)
-    check_np     refuse, at open, a module whose NP is below MAX_AIR_PAYLOAD (70 bytes); false
+    check_np     refuse, at open, a module whose NP is below MIN_NP (11 bytes); false
                  opens it anyway and drops (and counts) every frame that does not fit
     network_id   if set, refuse a module whose DigiMesh network ID (ID) differs
     retries      retransmissions of a request (after a failed transmit status or no reply
@@ -337,6 +427,9 @@ class XBeeStats:
     retries: int = 0  # retransmissions of requests and replies
     dropped_rx: int = 0  # received bytes that were no air frame, or of no interest
     dropped_tx: int = 0  # frames not sent: too large, module down
+    fragments_sent: int = 0  # radio packets that carried a fragment (every attempt)
+    reassembled: int = 0  # payloads put back together from fragments
+    fragments_dropped: int = 0  # incomplete payloads given up (timeout, memory bound)
     duplicates: int = 0  # repeated requests answered from memory, repeated replies
     reopens: int = 0
     air_time_s: float = 0.0
@@ -421,6 +514,8 @@ class XBeeTransport(Transport):
         self._stats = XBeeStats()
         self._writer: concurrent.futures.ThreadPoolExecutor | None = None
         self._silent = 0  # transmit statuses missed in a row
+        self._fragments = Fragments()
+        self._message_number = 0
 
     # -------------------------------------------------------------- life cycle
 
@@ -489,10 +584,9 @@ class XBeeTransport(Transport):
         try:
             device.open()
             settings = _read_settings(device)
-            if cfg.check_np and settings.np < MAX_AIR_PAYLOAD:
+            if cfg.check_np and settings.np < MIN_NP:
                 raise ModuleRefused(f"xbee {settings.address} on {cfg.port}: NP is {settings.np} bytes but "
-                                    f"frames need {MAX_AIR_PAYLOAD} (turn off encryption, EE=0, or set "
-                                    f"xbee.check_np = false)")
+                                    f"fragments need at least {MIN_NP} (or set xbee.check_np = false)")
             if cfg.network_id is not None and settings.network_id != cfg.network_id:
                 raise ModuleRefused(f"xbee {settings.address} on {cfg.port}: network ID {_hex(settings.network_id)}, "
                                     f"configured {_hex(cfg.network_id)}")
@@ -573,6 +667,14 @@ class XBeeTransport(Transport):
         if generation != self._generation:
             return
         self._heard = time.monotonic()
+        if Fragments.is_fragment(data):
+            before = self._fragments.dropped
+            whole = self._fragments.add(source, data, self._heard)
+            self._stats.fragments_dropped += self._fragments.dropped - before
+            if whole is None:
+                return
+            self._stats.reassembled += 1
+            data = whole
         frame = decode_air(data)
         if frame is None:
             self._stats.dropped_rx += 1
@@ -624,7 +726,29 @@ class XBeeTransport(Transport):
     # -------------------------------------------------------------- sending
 
     async def _transmit(self, destination: bytes, data: bytes) -> int | None:
-        """Hand one RF payload to the module; its transmit status, or None if none came in time."""
+        """Hand one radio payload to the module, in fragments when it exceeds NP; the transmit
+        status (the first that is not a success, for fragments), or None if none came in time."""
+        settings = self._settings
+        if self._device is None or settings is None:
+            self._stats.dropped_tx += 1
+            raise _Down(f"xbee module on {self.config.port} is down")
+        if len(data) <= settings.np:
+            return await self._transmit_packet(destination, data)
+        self._message_number = (self._message_number + 1) & 0x1F
+        try:
+            pieces = fragment(data, settings.np, self._message_number)
+        except TransportError:
+            self._stats.dropped_tx += 1
+            raise
+        for piece in pieces:
+            self._stats.fragments_sent += 1
+            status = await self._transmit_packet(destination, piece)
+            if status != TX_SUCCESS:
+                return status  # the rest would be of no use: the receiver cannot complete it
+        return TX_SUCCESS
+
+    async def _transmit_packet(self, destination: bytes, data: bytes) -> int | None:
+        """Hand one RF packet to the module; its transmit status, or None if none came in time."""
         device = self._device
         settings = self._settings
         if device is None or settings is None:

@@ -1,13 +1,23 @@
-"""`sightlink-gs fleet status|goto|keys`: watch the fleet, send signed orders, make rover keys.
+"""`sightlink-gs fleet status|goto|keys`: watch the fleet, send signed orders, issue identities.
 
-    sightlink-gs fleet status --connect tcp/10.0.0.5:7447 --key-file master.key --fleet demo --once
+    sightlink-gs fleet keys --fleet demo --rovers 1,2,3 --units 101 --out keys/
+    sightlink-gs fleet status --connect tcp/10.0.0.5:7447 --identity-file keys/gs-65280.key \
+        --roster-file keys/roster.json --authority-file keys/authority.pub --fleet demo --once
     sightlink-gs fleet goto 3 40,12.5 --config gs.toml --json
-    sightlink-gs fleet keys 3 --key-file master.key --out /media/rover3/
 
-The ground station holds the fleet master key (`--key-file`); `keys` derives what rover N
-holds, the fleet key and its own order key (`comms.auth`), into `fleet.key` and `order.key`
-(mode 0600; existing files are never overwritten). Connection settings come from `--config`
-(a TOML file: `fleet`, `key_file` or `key_hex`, `sender`, a `[zenoh]` table with `mode`,
+`keys` issues the fleet's identities (`comms.auth`): the authority's key (`authority.key`,
+kept by the operator, never on a vehicle; `--authority-file` reuses one), its public key
+(`authority.pub`), one Ed25519 key per member (`rover-N.key`, `unit-N.key`, `gs-N.key`, mode
+0600) and the roster signed by the authority (`roster.json`). Each member gets its own key
+file, `roster.json` and `authority.pub`. Revoking a member: `--from keys/roster.json` with
+the members that stay (they keep their keys) and the same `--authority-file`: the new roster
+has a higher version, and a daemon that has seen it refuses the old one. Existing files are
+never overwritten; `--out` is created if missing.
+
+The ground station signs as itself: `--identity-file`, `--roster-file`, `--authority-file`
+(or, bench only, the fleet master key `--key-file`, from which every member's key is
+derived). Connection settings come from `--config` (a TOML file: `fleet`, `identity_file`,
+`roster_file` and `authority_file`, or `key_file` / `key_hex`, `sender`, a `[zenoh]` table with `mode`,
 `listen`, `connect` and optionally `tls_ca_file`, `tls_cert_file`, `tls_key_file`, as in the
 rover's file, and a `[roster]` table with `vehicles` and `units`, as in gs.toml), overridden
 by flags. The order flow itself is `comms.fleet.FleetClient`.
@@ -34,7 +44,9 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from comms.auth import fleet_key, load_key, order_key, parse_key, write_key
+from comms.auth import (
+    Credentials, Member, Role, issue, load_key, load_roster, parse_key, private_key,
+)
 from comms.codec import MAX_PARTS, WAYPOINTS_PER_PART
 from comms.fleet import GROUND_STATION_ID, OrderOutcome, fleet_client, state_json
 from comms.messages import Link, ValidityReport, VehicleState
@@ -55,7 +67,7 @@ _HOST = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,62})(?:\.[A-Za-z
 @dataclass(frozen=True)
 class Connection:
     fleet: str
-    key: bytes
+    key: Credentials
     zenoh: ZenohSettings
     sender: int
     roster: Roster | None = None
@@ -69,7 +81,10 @@ def register(subparsers) -> None:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", help="ground-station TOML file (fleet, key_file, sender, [zenoh])")
     common.add_argument("--fleet", help="fleet name (key expressions sightlink/@v1/<fleet>/...)")
-    common.add_argument("--key-file", help="fleet master key file (hex, mode 0600)")
+    common.add_argument("--identity-file", help="this ground station's own key file (sightlink-gs fleet keys)")
+    common.add_argument("--roster-file", help="the fleet's signed roster (roster.json)")
+    common.add_argument("--authority-file", help="the fleet authority's public key (authority.pub)")
+    common.add_argument("--key-file", help="bench only: the fleet master key file (hex, mode 0600)")
     common.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable, or comma-separated)")
     common.add_argument("--listen", action="append", metavar="ENDPOINT", help="zenoh endpoint to listen on")
@@ -102,12 +117,22 @@ def register(subparsers) -> None:
     go.add_argument("--no-wait", action="store_true", help="return once the vehicle has accepted the order")
     go.set_defaults(handler=_goto)
 
-    ks = sub.add_parser("keys", help="write the fleet key and vehicle N's order key, derived from the master key",
-                        description="Derive what rover VEHICLE holds from the fleet master key: fleet.key "
-                                    "and order.key in --out (mode 0600, never overwritten).")
-    ks.add_argument("vehicle", type=int, help="vehicle id")
-    ks.add_argument("--key-file", required=True, help="fleet master key file (hex, mode 0600)")
-    ks.add_argument("--out", required=True, help="directory to write fleet.key and order.key into")
+    ks = sub.add_parser("keys", help="issue the fleet's identities and its signed roster",
+                        description="Issue the authority key, one Ed25519 identity per member and the roster "
+                                    "signed by the authority, into --out (created if missing; existing files "
+                                    "are never overwritten).")
+    ks.add_argument("--fleet", required=True, help="fleet name")
+    ks.add_argument("--rovers", type=id_list, required=True, metavar="IDS", help="rover ids, e.g. 1,2,3")
+    ks.add_argument("--units", type=id_list, default=(), metavar="IDS", help="unit ids, e.g. 101,102")
+    ks.add_argument("--stations", type=station_list, default=(GROUND_STATION_ID,), metavar="IDS",
+                    help=f"ground-station ids, from {GROUND_STATION_ID} (default {GROUND_STATION_ID})")
+    ks.add_argument("--authority-file", help="the authority's secret key to sign with (default: a new one, "
+                                             "written to OUT/authority.key)")
+    ks.add_argument("--from", dest="previous", metavar="ROSTER",
+                    help="the roster this one replaces: its members keep their keys, the version goes up "
+                         "(revoke a member by leaving it out)")
+    ks.add_argument("--version", type=count(0, 2**31), help="roster version (default 1, or --from's + 1)")
+    ks.add_argument("--out", required=True, help="directory to write the files into")
     ks.set_defaults(handler=_keys)
 
 
@@ -122,6 +147,12 @@ def seconds(text: str) -> float:
 def id_list(text: str) -> tuple[int, ...]:
     """Comma-separated member ids in 0..65279 (an empty text is no ids)."""
     parse = count(0, 0xFEFF)
+    return tuple(parse(part.strip()) for part in text.split(",") if part.strip())
+
+
+def station_list(text: str) -> tuple[int, ...]:
+    """Comma-separated ground-station ids in 65280..65534."""
+    parse = count(0xFF00, 0xFFFE)
     return tuple(parse(part.strip()) for part in text.split(",") if part.strip())
 
 
@@ -202,7 +233,7 @@ def connection(args: argparse.Namespace) -> Connection:
         where = str(path)
         conf = inputs.read_toml(path, what="ground-station config", max_bytes=1 << 20)
         base = path.parent
-        unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh", "roster"}
+        unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh", "roster", *_IDENTITY_FILES}
         if unknown:
             raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))[:200]}")
     zconf = conf.get("zenoh", {})
@@ -212,7 +243,8 @@ def connection(args: argparse.Namespace) -> Connection:
                              f"and tls_key_file")
     if "mode" in zconf and zconf["mode"] not in ("peer", "client"):
         raise SightlinkError(f"{where}: zenoh mode must be 'peer' or 'client'")
-    for key_name, kind in (("fleet", str), ("key_file", str), ("key_hex", str), ("sender", int)):
+    for key_name, kind in (("fleet", str), ("key_file", str), ("key_hex", str), ("sender", int),
+                           *((k, str) for k in _IDENTITY_FILES)):
         if key_name in conf and (not isinstance(conf[key_name], kind) or isinstance(conf[key_name], bool)):
             raise SightlinkError(f"{where}: {key_name} must be {'text' if kind is str else 'a whole number'}")
     connect = (_endpoint_list(",".join(args.connect), listen=False, where="--connect") if args.connect
@@ -225,17 +257,10 @@ def connection(args: argparse.Namespace) -> Connection:
     if not fleet:
         raise SightlinkError("no fleet name: pass --fleet or set fleet in --config")
     FleetKeys(str(fleet))
-    if args.key_file:
-        key = read_key(args.key_file)
-    elif "key_file" in conf:
-        key_path = Path(conf["key_file"])
-        key = read_key(key_path if key_path.is_absolute() else base / key_path)
-    elif "key_hex" in conf:
-        key = parse_key(str(conf["key_hex"]), "key_hex")
-    elif os.environ.get("SIGHTLINK_FLEET_KEY"):
-        key = parse_key(os.environ["SIGHTLINK_FLEET_KEY"], "SIGHTLINK_FLEET_KEY")
-    else:
-        raise SightlinkError("no fleet key: pass --key-file, set key_file in --config, or SIGHTLINK_FLEET_KEY")
+    sender = args.sender if args.sender is not None else conf.get("sender", GROUND_STATION_ID)
+    if not isinstance(sender, int) or isinstance(sender, bool) or not 0 <= sender <= 0xFFFF:
+        raise SightlinkError(f"sender id must be in 0..65535, got {sender!r}")
+    key = _credentials(args, conf, base, where, int(sender), str(fleet))
     tls = None
     if any(k in zconf for k in tls_keys):
         if not all(k in zconf for k in tls_keys):
@@ -245,10 +270,38 @@ def connection(args: argparse.Namespace) -> Connection:
         tls = TlsSettings(*(str(Path(zconf[k]) if Path(zconf[k]).is_absolute() else base / zconf[k])
                             for k in tls_keys))
     settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"), tls=tls)
-    sender = args.sender if args.sender is not None else conf.get("sender", GROUND_STATION_ID)
-    if not isinstance(sender, int) or not 0 <= sender <= 0xFFFF:
-        raise SightlinkError(f"sender id must be in 0..65535, got {sender!r}")
     return Connection(str(fleet), key, settings, sender, _roster(args, conf.get("roster"), where))
+
+
+_IDENTITY_FILES = ("identity_file", "roster_file", "authority_file")
+
+
+def _credentials(args: argparse.Namespace, conf: dict, base: Path, where: str, sender: int,
+                 fleet: str) -> Credentials:
+    """The ground station's identity from flags, else --config, else (bench) a master key."""
+    flags = [getattr(args, k) for k in _IDENTITY_FILES]
+    if any(flags):
+        if not all(flags):
+            raise SightlinkError("--identity-file, --roster-file and --authority-file go together")
+        return Credentials.from_files(sender, *flags, fleet=fleet, role=Role.GROUND_STATION)
+    if not args.key_file and any(k in conf for k in _IDENTITY_FILES):
+        if not all(k in conf for k in _IDENTITY_FILES):
+            raise SightlinkError(f"{where}: identity_file, roster_file and authority_file go together")
+        paths = [Path(conf[k]) if Path(conf[k]).is_absolute() else base / conf[k] for k in _IDENTITY_FILES]
+        return Credentials.from_files(sender, *paths, fleet=fleet, role=Role.GROUND_STATION)
+    if args.key_file:
+        master = read_key(args.key_file)
+    elif "key_file" in conf:
+        key_path = Path(conf["key_file"])
+        master = read_key(key_path if key_path.is_absolute() else base / key_path)
+    elif "key_hex" in conf:
+        master = parse_key(str(conf["key_hex"]), "key_hex")
+    elif os.environ.get("SIGHTLINK_FLEET_KEY"):
+        master = parse_key(os.environ["SIGHTLINK_FLEET_KEY"], "SIGHTLINK_FLEET_KEY")
+    else:
+        raise SightlinkError("no identity: pass --identity-file, --roster-file and --authority-file (from "
+                             "sightlink-gs fleet keys), set them in --config, or (bench) --key-file")
+    return Credentials.from_secret(master, sender)
 
 
 def _roster(args: argparse.Namespace, table, where: str) -> Roster | None:
@@ -405,23 +458,39 @@ async def _send(conn: Connection, args: argparse.Namespace) -> OrderOutcome:
 
 # --------------------------------------------------------------------------- keys
 def _keys(args: argparse.Namespace) -> int:
-    if not 1 <= args.vehicle <= 0xFEFF:
-        raise SightlinkError(f"vehicle id must be in 1..65279, got {args.vehicle}")
-    master = load_key(args.key_file, "fleet master key file")
+    FleetKeys(args.fleet)
+    members: dict[int, Role] = {}
+    for ids, role, lo, hi in ((args.rovers, Role.ROVER, 1, 0xFEFF), (args.units, Role.UNIT, 1, 0xFEFF),
+                              (args.stations, Role.GROUND_STATION, 0xFF00, 0xFFFE)):
+        for i in ids:
+            if not lo <= i <= hi:
+                raise SightlinkError(f"{role.value} id {i} must be in {lo}..{hi}")
+            if i in members:
+                raise SightlinkError(f"id {i} given twice (a member has one role)")
+            members[i] = role
     out = Path(args.out)
-    if not out.is_dir():
-        raise SightlinkError(f"--out {out}: not a directory")
-    targets = [(out / "fleet.key", fleet_key(master)), (out / "order.key", order_key(master, args.vehicle))]
-    for path, _ in targets:
-        if path.exists():
-            raise SightlinkError(f"{path} exists; remove it first (keys are never overwritten)")
-    for path, key in targets:
-        try:
-            write_key(path, key)
-        except OSError as exc:
-            raise SightlinkError(f"cannot write {path}: {exc.strerror}") from None
-    print(f"vehicle {args.vehicle}: wrote {targets[0][0]} and {targets[1][0]} (mode 0600); in its rover.toml "
-          f"set fleet_key_file and order_key_file")
+    authority = None
+    if args.authority_file:
+        authority = private_key(load_key(args.authority_file, "authority key file"),
+                                f"authority key file {args.authority_file}")
+    kept: dict[int, Member] = {}
+    version = 1
+    if args.previous:
+        if authority is None:
+            raise SightlinkError("--from needs --authority-file: the new roster is signed by the same authority")
+        old = load_roster(args.previous, authority.public_key(), args.fleet)
+        kept = {i: m for i, m in old.members.items() if i in members and m.role == members[i]}
+        version = old.version + 1
+    if args.version is not None:
+        version = args.version
+    issue(args.fleet, members, out, authority, kept.values(), version)
+    fresh = set(members) - set(kept)
+    new_authority = authority is None
+    revoked = sorted(set(old.members) - set(members)) if args.previous else []
+    print(f"fleet {args.fleet}: roster version {version} with {len(members)} member(s) in {out / 'roster.json'}; "
+          f"{len(fresh)} new identit{'y' if len(fresh) == 1 else 'ies'} (mode 0600)"
+          + (f"; revoked {revoked}" if revoked else "")
+          + (f"; keep {out / 'authority.key'} off every vehicle" if new_authority else ""))
     return 0
 
 
@@ -431,7 +500,7 @@ def describe(o: OrderOutcome) -> str:
     if o.status == "refused":
         return f"{head} ({o.reason}, index {o.index})"
     if o.status == "dropped":
-        return f"{head} by the vehicle ({o.reason}; check the fleet key and clocks)"
+        return f"{head} by the vehicle ({o.reason}; check the identities, the roster and the clocks)"
     if o.status == "no_reply":
         return f"{head} (nobody answered on the vehicle's order key within the timeout)"
     where = f" at ({o.state.x:.2f}, {o.state.y:.2f})" if o.state is not None and o.state.x is not None else ""

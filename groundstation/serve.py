@@ -33,9 +33,7 @@ import logging
 import math
 import os
 import signal
-import stat
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,7 +74,7 @@ class ServeConfig:
     fleet: str
     station_id: int
     world: str
-    key: bytes = field(repr=False)
+    key: Any = field(repr=False)      # comms.auth.Credentials: the station's own identity and the roster
     vehicles: tuple[int, ...]
     units: tuple[int, ...]
     zenoh: Any = None                # comms.zenoh_transport.ZenohSettings
@@ -84,31 +82,19 @@ class ServeConfig:
     limits: Limits = Limits()
     window_s: float = 30.0
     source: str = "<memory>"
+    skew_s: float = 2.0
 
 
 _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "": {"fleet": (str,), "station_id": (int,), "world": (str,)},
-    "security": {"key_file": (str,), "window_s": (int, float)},
+    "security": {"identity_file": (str,), "roster_file": (str,), "authority_file": (str,), "key_file": (str,),
+                 "window_s": (int, float), "skew_s": (int, float)},
     "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
     "xbee": {},  # checked by XBeeConfig
     "roster": {"vehicles": (list,), "units": (list,)},
     "limits": {name: ((int, float) if name != "max_waypoints" and name != "keep_decisions" else (int,))
                for name in Limits.__dataclass_fields__},
 }
-
-
-def read_key_file(path: Path, what: str = "security.key_file") -> bytes:
-    """A hex key file that only its owner may read: group or others' access is refused."""
-    from comms.auth import parse_key
-    try:
-        mode = os.stat(path).st_mode
-    except OSError as exc:
-        raise SightlinkError(f"{what}: cannot read {path}: {exc.strerror}") from None
-    if mode & 0o077:
-        raise SightlinkError(f"{what}: {path} has mode {stat.S_IMODE(mode):04o}, readable or writable by group "
-                             f"or others; chmod 600 {path}")
-    from planning.inputs import read_text
-    return parse_key(read_text(path, what=what, max_bytes=4096), f"{what} {path}")
 
 
 def load_config(path: str | os.PathLike) -> ServeConfig:
@@ -157,16 +143,22 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
         world = str((base / world).resolve())
 
     sec = data.get("security", {})
-    if "key_file" not in sec:
-        raise fail("security.key_file", "missing (required): the fleet master key file")
-    expanded = os.path.expandvars(sec["key_file"])
-    if "$" in expanded:
-        raise fail("security.key_file", f"{sec['key_file']!r} names an unset environment variable")
-    key_path = Path(expanded)
-    key = read_key_file(key_path if key_path.is_absolute() or base is None else base / key_path)
+
+    def path_of(value: str, key: str) -> Path:
+        expanded = os.path.expandvars(value)  # "$CREDENTIALS_DIRECTORY/gs.key"
+        if "$" in expanded:
+            raise fail(key, f"{value!r} names an unset environment variable")
+        p = Path(expanded)
+        return p if p.is_absolute() or base is None else base / p
+
+    from comms.auth import Role, credentials_from_table
+    key = credentials_from_table(sec, station, Role.GROUND_STATION, path_of, fail, str(data["fleet"]))
     window_s = float(sec.get("window_s", 30.0))
     if not 1 <= window_s <= 600:
         raise fail("security.window_s", f"must be in 1..600 s, got {window_s:g}")
+    skew_s = float(sec.get("skew_s", 2.0))
+    if not 0 < skew_s <= window_s:
+        raise fail("security.skew_s", f"must be in 0..window_s ({window_s:g}) s and > 0, got {skew_s:g}")
 
     roster = data.get("roster", {})
     ids = {}
@@ -216,23 +208,16 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
     limits = Limits(**{k: (float(v) if isinstance(Limits.__dataclass_fields__[k].default, float)
                            or k == "range_m" else v) for k, v in lim.items()})
     return ServeConfig(str(data["fleet"]), station, world, key, ids["vehicles"], ids["units"], zenoh, xbee,
-                       limits, window_s, source)
+                       limits, window_s, source, skew_s)
 
 
 # --------------------------------------------------------------------------- the service
-def member_key(master: bytes) -> bytes:
-    """The key every fleet member signs states, beacons and reports with, from the master key
-    the ground station holds (the same key where the fleet has just one)."""
-    from comms import auth
-    derive = getattr(auth, "fleet_key", None)
-    return derive(master) if derive is not None else master
-
-
 class GroundStation:
     """The service's state and decisions over an open transport (see the module docstring)."""
 
     def __init__(self, config: ServeConfig, world, transport, clock=time.monotonic) -> None:
-        from comms.auth import Verifier
+        from comms.auth import Extent
+        from comms.drops import Drops
         from comms.fleet import FleetClient
         from comms.protocol import Roster
         from comms.transport import FleetKeys
@@ -241,12 +226,14 @@ class GroundStation:
         self.keys = FleetKeys(config.fleet)
         self.roster = Roster(config.vehicles, config.units)
         self.clock = clock
-        self.key = member_key(config.key)
+        self.drops = Drops()
         self.client = FleetClient(transport, self.keys, config.key, config.station_id,
-                                  window_ms=int(config.window_s * 1000))
-        window = int(config.window_s * 1000)
-        # one verifier per stream: a frame that reaches two subscriptions is no replay
-        self._verifiers = {name: Verifier(self.key, window_ms=window)
+                                  window_ms=int(config.window_s * 1000), drops=self.drops)
+        self.signer = self.client.signer()
+        # one verifier per stream (a frame that reaches two subscriptions is no replay), one counter
+        self._verifiers = {name: config.key.verifier(window_ms=int(config.window_s * 1000),
+                                                     skew_ms=int(config.skew_s * 1000), extent=Extent.of(world),
+                                                     drops=self.drops, stream=name)
                            for name in ("state", "beacon", "report", "auction")}
         self.states: dict[int, tuple[Any, float]] = {}
         self.beacons: dict[int, tuple[Any, float]] = {}
@@ -256,7 +243,8 @@ class GroundStation:
         self.repairing_until: dict[int, float] = {}
         self.decisions: list[dict] = []
         self.decision_count = 0
-        self.drops: Counter[str] = Counter()
+        #: (auctioneer, event) -> unit of every call heard: an award for another is not acted on
+        self.calls: dict[tuple[int, int], int] = {}
         self.started = clock()
         self._last_placement = -math.inf
         self._asked: set[tuple[int, int]] = set()
@@ -266,11 +254,12 @@ class GroundStation:
 
     # ---------------------------------------------------------------- wiring
     def start(self) -> None:
-        k = self.keys
-        self._subs = [self.transport.subscribe(k.state(), self._on_state),
-                      self.transport.subscribe(k.beacon(), self._on_beacon),
-                      self.transport.subscribe(k.validity_report(), self._on_report),
-                      self.transport.subscribe(k.auction_news(), self._on_auction),
+        from comms.messages import AuctionAward, AuctionCall, UnitBeacon, ValidityReport, VehicleState
+        k, v, t = self.keys, self._verifiers, self.transport
+        self._subs = [v["state"].subscribe(t, k.state(), self._on_state, VehicleState),
+                      v["beacon"].subscribe(t, k.beacon(), self._on_beacon, UnitBeacon),
+                      v["report"].subscribe(t, k.validity_report(), self._on_report, ValidityReport),
+                      v["auction"].subscribe(t, k.auction_news(), self._on_auction, (AuctionCall, AuctionAward)),
                       self.transport.serve(k.gs_status(self.config.station_id), self._on_status)]
 
     def close(self) -> None:
@@ -278,49 +267,26 @@ class GroundStation:
             sub.close()
         self._subs = []
 
-    def _frame(self, stream: str, payload: bytes, kind: type):
-        from comms.codec import Rejection
-        frame = self._verifiers[stream].decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops[f"{stream}: {frame.reason.value}"] += 1
-            return None
-        if not isinstance(frame.message, kind):
-            self.drops[f"{stream}: unexpected message"] += 1
-            return None
-        return frame
-
-    def _on_state(self, key: str, payload: bytes) -> None:
-        from comms.messages import VehicleState
-        frame = self._frame("state", payload, VehicleState)
-        if frame is None:
-            return
-        if frame.message.vehicle_id != frame.sender or frame.sender not in self.roster.vehicles:
-            self.drops["state: not a roster vehicle speaking for itself"] += 1
+    # every handler gets a frame its verifier checked: signature, the sender's role and right
+    # to say it (a vehicle's own state, a unit's own beacon, an initiator's own report, an
+    # auctioneer's own call or award), values in range and inside the world, freshness
+    def _on_state(self, frame, key: str) -> None:
+        if frame.sender not in self.roster.vehicles:
+            self.drops.count("state: not a roster vehicle")
             return
         self.states[frame.sender] = (frame.message, self.clock())
 
-    def _on_beacon(self, key: str, payload: bytes) -> None:
-        from comms.messages import UnitBeacon
-        frame = self._frame("beacon", payload, UnitBeacon)
-        if frame is None:
-            return
-        if frame.message.unit_id != frame.sender or frame.sender not in self.roster.units:
-            self.drops["beacon: not a roster unit speaking for itself"] += 1
-            return
-        if not (math.isfinite(frame.message.x) and math.isfinite(frame.message.y)):
-            self.drops["beacon: not a finite position"] += 1
+    def _on_beacon(self, frame, key: str) -> None:
+        if frame.sender not in self.roster.units:
+            self.drops.count("beacon: not a roster unit")
             return
         self.beacons[frame.sender] = (frame.message, self.clock())
 
-    def _on_report(self, key: str, payload: bytes) -> None:
+    def _on_report(self, frame, key: str) -> None:
         from comms.auction import disconnection
-        from comms.messages import ValidityReport
-        frame = self._frame("report", payload, ValidityReport)
-        if frame is None:
-            return
         report = frame.message
-        if report.initiator != frame.sender or report.roster_digest != self.roster.digest:
-            self.drops["report: another initiator or roster"] += 1
+        if report.roster_digest != self.roster.digest:
+            self.drops.count("report: another roster")
             return
         now = self.clock()
         self.reports[frame.sender] = (report, now)
@@ -334,20 +300,26 @@ class GroundStation:
                 self.missing_since.setdefault(unit, now)
         self._wake.set()
 
-    def _on_auction(self, key: str, payload: bytes) -> None:
-        from comms.messages import AuctionAward, AwardKind
-        frame = self._frame("auction", payload, (AuctionAward,))
-        if frame is None:
+    def _on_auction(self, frame, key: str) -> None:
+        from comms.messages import AuctionCall, AwardKind
+        message = frame.message
+        event = (message.auctioneer, message.event)
+        if frame.sender not in self.roster.vehicles or message.auctioneer != frame.sender:
+            self.drops.count("auction: not its auctioneer")  # a forwarded copy is for rovers only
             return
-        award = frame.message
-        if frame.sender not in self.roster.vehicles or award.auctioneer != frame.sender:
-            self.drops["auction: not its auctioneer"] += 1
+        if isinstance(message, AuctionCall):
+            self.calls[event] = message.unit
+            while len(self.calls) > 1024:
+                self.calls.pop(next(iter(self.calls)))
+            return
+        award = message
+        if self.calls.get(event) != award.unit:
+            self.drops.count("auction: award for an event never called")  # nobody moves for it
             return
         now = self.clock()
-        event = (award.auctioneer, award.event)
         self.awards[event] = (award, now)
         if award.kind == AwardKind.AWARDED:
-            drive = award.cost / self.config.limits.drive_speed_mps if math.isfinite(award.cost) else 0.0
+            drive = award.cost / self.config.limits.drive_speed_mps
             until = now + drive + self.config.limits.hold_off_s
             self.repairing_until[award.unit] = max(self.repairing_until.get(award.unit, -math.inf), until)
             self.missing_since.pop(award.unit, None)
@@ -361,9 +333,9 @@ class GroundStation:
         from comms.station import NONCE_SIZE, seal_json
         from comms.transport import Reply
         if len(payload) != NONCE_SIZE:
-            self.drops["status: bad request"] += 1
+            self.drops.count("status: bad request")
             return Reply(b"status request must be a 16-byte nonce", ok=False)
-        return Reply(seal_json(self.key, self.status(), payload))
+        return Reply(seal_json(self.signer, self.status(), payload))
 
     # ---------------------------------------------------------------- the picture
     def status(self) -> dict:
@@ -387,7 +359,7 @@ class GroundStation:
                 "vehicles": vehicles, "units": units, "validity": validity,
                 "missing_since_s": {str(u): round(now - t, 3) for u, t in sorted(self.missing_since.items())},
                 "decisions": self.decision_count, "recent_decisions": self.decisions[-3:],
-                "drops": dict(self.drops), "connected": self.transport.connected()}
+                "drops": dict(self.drops.totals), "connected": self.transport.connected()}
 
     # ---------------------------------------------------------------- decisions
     def due(self) -> tuple[dict | None, float | None]:
@@ -496,9 +468,9 @@ class GroundStation:
         log.info("decision %d on %s: %s, %d order(s)", decision["decision"], decision["event"]["kind"],
                  decision["outcome"], len(decision.get("orders", [])))
         try:
-            await self.transport.publish(self.keys.gs_decisions(self.config.station_id), seal_json(self.key, decision))
+            await self.transport.publish(self.keys.gs_decisions(self.config.station_id), seal_json(self.signer, decision))
         except TransportError as exc:
-            self.drops["decision not published"] += 1
+            self.drops.count("decision not published")
             log.warning("decision %d not published: %s", decision["decision"], exc)
         return decision
 
@@ -513,7 +485,7 @@ class GroundStation:
                         await self.decide(event)
                     except Exception:  # noqa: BLE001 - one failed decision must not end the service
                         log.exception("decision on %s failed", event)
-                        self.drops["decision failed"] += 1
+                        self.drops.count("decision failed")
                     continue
                 self._wake.clear()
                 timeout = 1.0 if when is None else max(0.0, min(1.0, when - self.clock()))
@@ -539,7 +511,7 @@ def print_status(conn, station: int, as_json: bool, timeout: float = 3.0) -> int
             deadline = time.monotonic() + timeout
             while not transport.connected() and time.monotonic() < deadline:
                 await asyncio.sleep(0.05)
-            return await ask_status(transport, FleetKeys(conn.fleet), station, member_key(conn.key), timeout)
+            return await ask_status(transport, FleetKeys(conn.fleet), station, conn.key, timeout)
 
     picture = asyncio.run(ask())
     if as_json:

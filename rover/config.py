@@ -7,10 +7,11 @@ the key files (refused when group or others may read them), rejects combinations
 would let a refusal race a start, and reports the first problem as one `SightlinkError`
 naming the file and the key. The world itself is loaded by the daemon.
 
-Keys (`comms.auth`): in production a rover holds the fleet key and its own order key
-(`fleet_key_file`, `order_key_file`, written by `sightlink-gs fleet keys`); `key_file` /
-`key_hex` give the fleet master key instead, from which both are derived — for a bench or a
-simulation only, since a rover holding the master key could move every vehicle.
+Keys (`comms.auth`): in production a rover holds its own identity (`identity_file`), the
+fleet's signed roster (`roster_file`) and the authority's public key (`authority_file`), all
+issued by `sightlink-gs fleet keys`; it signs as itself and can speak for no other member.
+`key_file` / `key_hex` give the fleet master key instead, from which every member's key is
+derived — for a bench or a simulation only, since a rover holding it could speak for anyone.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from comms.auth import fleet_key, load_key, order_key, parse_key
+from comms.auth import SECURITY_KEYS, Credentials, Role, credentials_from_table, load_key
 from comms.service import check_table as _check_table
 from comms.service import strings as _strings
 from comms.protocol import Roster
@@ -115,8 +116,7 @@ class RoverConfig:
     vehicle_id: int
     fleet: str
     world: str
-    fleet_key: bytes = field(repr=False)
-    order_key: bytes = field(repr=False)
+    credentials: Credentials = field(repr=False)
     zenoh: ZenohSettings | None
     xbee: XBeeConfig | None = None
     #: the vehicles and units in service ([roster]); None: no validity protocol, no recovery
@@ -128,6 +128,7 @@ class RoverConfig:
     orders: OrderConfig = OrderConfig()
     state_rate_hz: float = 2.0
     window_s: float = 30.0
+    skew_s: float = 2.0
     state_directory: str | None = None
     master_key_on_board: bool = False
     source: str = "<memory>"
@@ -136,8 +137,7 @@ class RoverConfig:
 _NUM = (int, float)
 _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "": {"vehicle_id": int, "fleet": str, "world": str, "state_rate_hz": _NUM, "state_directory": str},
-    "security": {"key_file": str, "key_hex": str, "fleet_key_file": str, "order_key_file": str,
-                 "window_s": _NUM},
+    "security": {**SECURITY_KEYS, "window_s": _NUM, "skew_s": _NUM},
     "autopilot": {"address": str, "baud": int, "link_timeout_s": _NUM, "command_timeout_s": _NUM,
                   "command_retries": int, "arm": bool, "arm_retry_s": _NUM, "source_system": int,
                   "signing_key_file": str, "fence": bool},
@@ -203,22 +203,8 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     if ("/" in world or world.endswith((".geojson", ".json", ".yaml"))) and base is not None:
         world = str((base / world).resolve()) if not os.path.isabs(world) else world
 
-    master_given = [k for k in ("key_file", "key_hex") if k in sec]
-    split_given = [k for k in ("fleet_key_file", "order_key_file") if k in sec]
-    if len(master_given) > 1 or (master_given and split_given):
-        raise fail("security", "set fleet_key_file and order_key_file, or (bench only) one of key_file "
-                               "and key_hex")
-    if split_given and len(split_given) != 2:
-        raise fail("security", "fleet_key_file and order_key_file go together")
-    if not master_given and not split_given:
-        raise fail("security", "set fleet_key_file and order_key_file, or exactly one of key_file and key_hex")
-    if master_given:
-        master = (key_from("security.key_file", sec["key_file"]) if "key_file" in sec
-                  else parse_key(sec["key_hex"], f"{source}: security.key_hex"))
-        fleet, order = fleet_key(master), order_key(master, vehicle_id)
-    else:
-        fleet = key_from("security.fleet_key_file", sec["fleet_key_file"])
-        order = key_from("security.order_key_file", sec["order_key_file"])
+    credentials = credentials_from_table(sec, vehicle_id, Role.ROVER, path_of, fail, top["fleet"])
+    master_given = credentials.bench
 
     tls_keys = [k for k in ("tls_ca_file", "tls_cert_file", "tls_key_file") if k in zn]
     if tls_keys and len(tls_keys) != 3:
@@ -306,6 +292,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                    f"got {orders.start_timeout_s:g}")
     rate = num(top, "", "state_rate_hz", 2.0, hi=50)
     window = num(sec, "security", "window_s", 30.0, hi=3600)
+    skew = num(sec, "security", "skew_s", 2.0, hi=window)
     state_dir = top.get("state_directory")
     if state_dir is not None:
         state_dir = str(path_of(state_dir, "state_directory"))
@@ -313,10 +300,10 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         state_dir = os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None  # systemd's StateDirectory=
     roster = _roster(data.get("roster"), vehicle_id, fail)
     sensing, validity, recovery = _live_tables(data, num, path_of, fail)
-    return RoverConfig(vehicle_id=vehicle_id, fleet=top["fleet"], world=world, fleet_key=fleet, order_key=order,
+    return RoverConfig(vehicle_id=vehicle_id, fleet=top["fleet"], world=world, credentials=credentials,
                        zenoh=zenoh, xbee=xbee, roster=roster, sensing=sensing, validity=validity, recovery=recovery,
                        autopilot=autopilot, orders=orders, state_rate_hz=float(rate),
-                       window_s=float(window), state_directory=state_dir,
+                       window_s=float(window), skew_s=float(skew), state_directory=state_dir,
                        master_key_on_board=bool(master_given), source=source)
 
 

@@ -8,9 +8,10 @@ One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the
 `rover.orders.OrderMachine`; this module only feeds it events and carries out its effects:
 
 - order parts arrive as requests on the vehicle's order key (`comms.transport.FleetKeys`);
-  only frames signed with this vehicle's order key, fresh and never seen before are let
+  only frames signed by a ground station of the roster, fresh and never seen before are let
   through (`comms.auth.Verifier`, its memory kept in the state directory so a restart or a
-  clock step does not reopen it); they are reassembled and handed to the machine, whose
+  clock step does not reopen it; without a state directory, nothing signed before the
+  daemon started); they are reassembled and handed to the machine, whose
   reply (ack or refusal) is signed and returned at once — before arming;
 - telemetry is consumed as it arrives (`async for s in autopilot.telemetry()`);
 - effects that touch the autopilot run one after the other in a worker; a start runs under
@@ -18,9 +19,10 @@ One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the
 - accepted and ended orders are journaled (`rover.journal`), with the replay memory saved,
   before the order reaches the autopilot; a daemon that finds an unfinished order or a
   moving vehicle at start holds it;
-- the vehicle state (`comms.messages.VehicleState`, signed with the fleet key) is published
+- the vehicle state (`comms.messages.VehicleState`, signed by this rover) is published
   at `state_rate_hz`, honest about ages and about what it does not know;
-- drops are counted per reason and logged as a rate-limited summary (`rover.drops`).
+- drops are counted per reason, in one counter for every part of the daemon, and logged as a
+  rate-limited summary (`comms.drops`).
 
 With a `[roster]` the rover takes part in the live network (`rover.network`): it hears the
 fleet's states and the units' beacons, works out what it sees (camera or geometry) every
@@ -56,7 +58,7 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
-from comms.auth import ReplayStore, Signer, Verifier, now_ms
+from comms.auth import Extent, ReplayStore, keep_roster_floor, now_ms
 from comms.codec import MAX_SEEN, PartsMismatch, Pending, Reassembler, Rejection
 from comms.messages import (
     Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, RefusalReason, RelocationOrder, VehicleState,
@@ -105,19 +107,23 @@ class RoverDaemon:
         self.notifier = notifier or Notifier({})
         self.keys = FleetKeys(config.fleet)
         self.me = config.vehicle_id
-        self.state_signer = Signer(config.fleet_key, self.me)
-        self.order_signer = Signer(config.order_key, self.me)
+        # one signer for every part of the daemon: its sequence numbers never repeat
+        self.signer = config.credentials.signer()
         state_dir = config.state_directory
         if state_dir is not None:
             os.makedirs(state_dir, mode=0o700, exist_ok=True)
+            keep_roster_floor(config.credentials, os.path.join(state_dir, "roster_version"))
         store = ReplayStore(os.path.join(state_dir, "replay.json")) if state_dir else None
+        self.drops = Drops()
         # saved (with the journal) before an accepted order reaches the autopilot, not before
-        # its ack: the disk's fsyncs stay off the order-to-ack path
-        self.verifier = Verifier(config.order_key, window_ms=int(config.window_s * 1000), store=store,
-                                 autosave=False)
+        # its ack: the disk's fsyncs stay off the order-to-ack path. Without a store, what was
+        # signed before this process started is refused (a replay after a restart)
+        self.verifier = config.credentials.verifier(
+            window_ms=int(config.window_s * 1000), store=store, autosave=False,
+            skew_ms=int(config.skew_s * 1000), not_before_ms=None if store is not None else now_ms(),
+            extent=Extent.of(world), drops=self.drops)
         self.journal = OrderJournal(state_dir)
         self.reassembler = Reassembler()
-        self.drops = Drops()
         self.machine = OrderMachine(self.me, world, config.orders, arm=config.autopilot.arm)
         self.published = 0
         self._handlers: list[tuple[str, Handler]] = [(self.keys.order(self.me), self._on_order)]
@@ -139,7 +145,7 @@ class RoverDaemon:
         """Sensing and the validity protocol, and local recovery on top ([roster] configured)."""
         from rover.network import LiveNetwork
 
-        self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops)
+        self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops, self.signer)
         self.add_periodic("sensing", self.config.sensing.period_s, self.live.sense)
         self.add_periodic("relay", self.live.relay_period_s / 2, self.live.relay)
         self._services.append(self.live.start)
@@ -147,7 +153,8 @@ class RoverDaemon:
             from rover.recovery import LocalRecovery
 
             self.recovery = LocalRecovery(self.config, self.world, self.transport, self.live.picture, self._pose,
-                                          self._drive, lambda: self.machine.order_id != 0, self.drops)
+                                          self._drive, lambda: self.machine.order_id != 0, self.drops,
+                                          self.signer)
             self.live.service.on_decision = self.recovery.on_decision
             self.live.service.on_report = self.recovery.on_decision
             self.live.on_state = self.recovery.heard_state
@@ -168,7 +175,8 @@ class RoverDaemon:
             log.warning("no state directory: replay memory and the order journal do not survive a restart")
         if self.config.master_key_on_board:
             log.warning("this rover holds the fleet master key: fine on a bench, but a captured rover "
-                        "could then move every vehicle (use fleet_key_file and order_key_file)")
+                        "could then speak for every member (use identity_file, roster_file and "
+                        "authority_file from sightlink-gs fleet keys)")
         self._work = asyncio.Queue()
         workers = [asyncio.create_task(self._worker(), name="autopilot worker"),
                    asyncio.create_task(self._telemetry_loop(stop), name="telemetry"),
@@ -310,7 +318,7 @@ class RoverDaemon:
                     await asyncio.to_thread(self._ticket[1].cancel)  # waits for a send under way
                     self._ticket = None
             elif isinstance(e, Publish):
-                await self._publish(self.keys.progress(self.me), self.order_signer.seal(e.message))
+                await self._publish(self.keys.progress(self.me), self.signer.seal(e.message))
                 if self.recovery is not None and isinstance(e.message, OrderProgress):
                     self.recovery.progress(e.message)
             else:
@@ -410,12 +418,9 @@ class RoverDaemon:
         )
 
     def _rejected(self) -> int:
-        """Frames dropped: orders, states, beacons and auction frames (`drops`), and the
-        validity protocol's frames that did not authenticate or fit (its own counter)."""
-        total = self.drops.total
-        if self.live is not None:
-            total += sum(n for why, n in self.live.service.drops.items() if why != "transport down")
-        return total
+        """Frames dropped: orders, states, beacons, the validity protocol's and auction frames
+        (one counter, `drops`)."""
+        return self.drops.total
 
     def _seen_fields(self) -> dict:
         """What the rover sees, as far as a state frame carries it (MAX_SEEN ids, vehicles first)."""
@@ -450,7 +455,7 @@ class RoverDaemon:
 
     async def _publish_state(self, now: float) -> None:
         self._alive = now
-        await self._publish(self.keys.state(self.me), self.state_signer.seal(self.state(now)))
+        await self._publish(self.keys.state(self.me), self.signer.seal(self.state(now)))
 
     async def _publish(self, key: str, frame: bytes) -> None:
         try:
@@ -461,14 +466,10 @@ class RoverDaemon:
 
     # -------------------------------------------------------------- orders
     async def _on_order(self, key: str, payload: bytes) -> Reply | None:
-        frame = self.verifier.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops.count(frame.reason.value, frame.detail)
+        frame = self.verifier.check(payload, OrderPart)
+        if isinstance(frame, Rejection):  # counted by the verifier; the reason goes back to the sender
             return Reply(frame.reason.value.encode(), ok=False)
         part = frame.message
-        if not isinstance(part, OrderPart):
-            self.drops.count("not an order part", type(part).__name__)
-            return Reply(b"not an order part", ok=False)
         if part.vehicle_id != self.me:
             return self._sealed(OrderRefusal(part.order_id, self.me, RefusalReason.WRONG_VEHICLE))
         got = self.reassembler.add(frame.sender, part, now_ms())
@@ -482,7 +483,7 @@ class RoverDaemon:
         return self._sealed(reply)
 
     def _sealed(self, message) -> Reply:
-        return Reply(self.order_signer.seal(message))
+        return Reply(self.signer.seal(message))
 
 
 # --------------------------------------------------------------------------- entry points

@@ -8,9 +8,10 @@ fleet's network is communication-valid.
 `LiveNetwork` wires the pure pieces to the daemon's transport:
 
 - it keeps the fleet's picture: the latest authenticated `VehicleState` of every vehicle
-  and `UnitBeacon` of every unit of the roster, with the time each was heard (frames signed
-  with the fleet key; forged, replayed or stale ones are counted as drops and ignored; a
-  beacon without a fix is no position);
+  and `UnitBeacon` of every unit of the roster, with the time each was heard (each frame
+  signed by its own member, a vehicle's state by that vehicle and a unit's beacon by that
+  unit, with positions inside the world; forged, replayed, stale or out-of-range ones are
+  counted as drops and ignored; a beacon without a fix is no position);
 - every `sensing.period_s` it works out what this rover sees: units by its camera when one
   is configured (`rover.detect`: ArUco markers by solvePnP, HSV colour as the fallback; a
   thread reads and analyses frames at `sensing.camera_fps`), otherwise from geometry
@@ -40,8 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
-from comms.auth import Signer, Verifier, now_ms
-from comms.codec import TYPE_CODES, Rejection, peek_header
+from comms.auth import Extent, Signer, now_ms
+from comms.codec import TYPE_CODES, Frame, Rejection, peek_header
 from comms.messages import UnitBeacon, VehicleState
 from comms.protocol import ProtocolParams, Roster, ValidityNode
 from comms.multi_transport import Deduplicator, identity, part
@@ -183,7 +184,8 @@ class LiveNetwork:
     """
 
     def __init__(self, config: RoverConfig, world: World, transport: Transport,
-                 position: Callable[[], tuple[float, float] | None], drops: Drops) -> None:
+                 position: Callable[[], tuple[float, float] | None], drops: Drops,
+                 signer: Signer | None = None) -> None:
         if config.roster is None:
             raise ValueError("the live network needs a roster")
         self.config, self.world, self.transport = config, world, transport
@@ -196,13 +198,15 @@ class LiveNetwork:
         #: hears every other vehicle's authentic state after the picture (local recovery)
         self.on_state: Callable[[VehicleState, float], None] | None = None
         self.seen = SeenSets((), ())
-        window = int(config.window_s * 1000)
-        self._states = Verifier(config.fleet_key, window_ms=window)
-        self._beacons = Verifier(config.fleet_key, window_ms=window)
+        # one verifier per stream (a frame heard on two keys is no replay), one drop counter
+        check = dict(window_ms=int(config.window_s * 1000), skew_ms=int(config.skew_s * 1000),
+                     extent=Extent.of(world), drops=drops)
+        self._states = config.credentials.verifier(stream="state", **check)
+        self._beacons = config.credentials.verifier(stream="beacon", **check)
         v = config.validity
         node = ValidityNode(self.me, self.roster, ProtocolParams(budget_ms=v.budget_ms, retry_ms=v.retry_ms))
-        self.service = ValidityService(node, transport, self.keys, Signer(config.fleet_key, self.me),
-                                       Verifier(config.fleet_key, window_ms=window),
+        self.service = ValidityService(node, transport, self.keys, signer or config.credentials.signer(),
+                                       config.credentials.verifier(stream="validity", **check),
                                        period_s=v.period_s, min_gap_s=v.min_gap_s)
         self.camera = _Camera(config, self.roster) if config.sensing.camera else None
         self._subs: list[Closeable] = []
@@ -216,7 +220,7 @@ class LiveNetwork:
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
         """Subscribe and start the protocol (in the loop that owns the transport)."""
-        self._subs = [self.transport.subscribe(self.keys.state(), self._on_state),
+        self._subs = [self._states.subscribe(self.transport, self.keys.state(), self._on_state, VehicleState),
                       self.transport.subscribe(self.keys.beacon(), self._on_beacon),
                       self.transport.subscribe(self.keys.relay(), self._on_relayed)]
         if self.camera is not None:
@@ -231,9 +235,9 @@ class LiveNetwork:
             self.camera.close()
 
     # ------------------------------------------------------------------ what is heard
-    def _on_state(self, key: str, payload: bytes) -> None:
-        msg = self._authentic(self._states, payload, VehicleState, "state")
-        if msg is not None and msg.vehicle_id != self.me and msg.vehicle_id in self.roster.vehicles:
+    def _on_state(self, frame: Frame, key: str) -> None:
+        msg = frame.message  # checked: a rover's own state
+        if msg.vehicle_id != self.me and msg.vehicle_id in self.roster.vehicles:
             now = time.monotonic()
             self.picture.heard_state(msg, now)
             if self.on_state is not None:
@@ -249,11 +253,12 @@ class LiveNetwork:
     def _on_beacon(self, key: str, payload: bytes) -> None:
         if not self._copies.first(identity("beacon", payload)):
             return  # a copy of a beacon already heard (first hand or passed on)
-        found = self._authentic(self._beacons, payload, UnitBeacon, "beacon", frame=True)
-        if found is None:
-            return
-        msg, stamp_ms = found
-        if msg.unit_id in self.roster.units and math.isfinite(msg.x) and math.isfinite(msg.y):
+        # the payload is kept to pass on (`relay`) once it checks out
+        self._beacons.deliver(key, payload, lambda frame, _: self._heard_beacon(frame, payload), UnitBeacon)
+
+    def _heard_beacon(self, frame: Frame, payload: bytes) -> None:
+        msg, stamp_ms = frame.message, frame.timestamp_ms  # checked: a unit's own beacon, in the world
+        if msg.unit_id in self.roster.units:
             now = time.monotonic()
             # a passed-on beacon is as old as its own timestamp says, not as its arrival
             heard = now - min(max(0.0, (now_ms() - stamp_ms) / 1000), self.config.window_s)
@@ -285,20 +290,6 @@ class LiveNetwork:
                 await self._radio.publish(self.keys.relay(self.me), payload)
             except TransportError as exc:
                 log.debug("beacon of unit %d not relayed: %s", unit, exc)
-
-    def _authentic(self, verifier: Verifier, payload: bytes, kind: type, stream: str, frame: bool = False):
-        """The message of `kind` in `payload` (with `frame`: and its timestamp, ms) if it
-        authenticates and speaks for its sender, else None (the drop counted by reason)."""
-        got = verifier.decode(payload)
-        if isinstance(got, Rejection):
-            self.drops.count(f"{stream}: {got.reason.value}", got.detail)
-            return None
-        msg = got.message
-        speaker = getattr(msg, "vehicle_id" if kind is VehicleState else "unit_id", None)
-        if not isinstance(msg, kind) or speaker != got.sender:  # a member speaks only for itself
-            self.drops.count(f"{stream}: not the sender's own", type(msg).__name__)
-            return None
-        return (msg, got.timestamp_ms) if frame else msg
 
     # ------------------------------------------------------------------ what is seen
     def sense(self, now: float) -> SeenSets:

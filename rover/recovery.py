@@ -28,7 +28,8 @@ like any order. When no rover can help, the ground station is asked.
   arrival radius (`arrival_m`, the autopilot's WP_RADIUS) deep inside the goal region;
 - the end of a winner's drive (its own, or another's state showing no order any more) ends
   the unit's quiet time after `recovery.hold_off_s` (`AuctionNode.drive_ended`);
-- auction frames are signed with the fleet key; those addressed to this rover arrive on
+- auction frames are signed by this rover (`comms.auth`: a rover may call and award only
+  its own auctions, and the verifier drops the rest before the node hears it); those addressed to this rover arrive on
   `vehicle/<me>/auction`, calls and awards on `vehicle/*/auction_news`;
 - on a radio whose links follow line of sight, an auctioneer reaches only its neighbours.
   So every rover passes on, over the radio (`vehicle/<me>/relay`), each auction frame it
@@ -38,7 +39,7 @@ like any order. When no rover can help, the ground station is asked.
   key, because a unicast to an auctioneer out of reach is heard by nobody. The frames
   stay their senders' own, signed by them; every copy after the first is dropped unread.
   The auction thus spans the whole relay network, as the validity rounds do;
-- every decision is published as authenticated JSON on `vehicle/<me>/repair`
+- every decision is published as JSON signed by this rover on `vehicle/<me>/repair`
   (`comms.station.seal_json`; over Zenoh: too large for a radio frame) and logged: the
   auctioneer's result (`kind` awarded, unconfirmed, ground_station or cancelled, with the
   bids and the winner), and the winner's move (`kind` "move", with the path and, when the
@@ -62,8 +63,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
-from comms.auth import Signer, Verifier, now_ms
-from comms.codec import TYPE_CODES, Rejection, peek_header
+from comms.auth import Extent, Signer, now_ms
+from comms.codec import TYPE_CODES, Frame, Rejection, peek_header
 from comms.messages import (
     AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, OrderProgress, OrderRefusal, ProgressStatus,
     RelocationOrder, ValidityReport, VehicleState,
@@ -128,7 +129,7 @@ class LocalRecovery:
     def __init__(self, config: RoverConfig, world: World, transport: Transport, picture: FleetPicture,
                  pose: Callable[[], tuple[float, float, float] | None],
                  drive: Callable[[RelocationOrder], "asyncio.Future | object"],
-                 busy: Callable[[], bool], drops: Drops) -> None:
+                 busy: Callable[[], bool], drops: Drops, signer: Signer | None = None) -> None:
         if config.roster is None:
             raise ValueError("local recovery needs a roster")
         self.config, self.world, self.transport, self.picture = config, world, transport, picture
@@ -140,9 +141,10 @@ class LocalRecovery:
         self.node = AuctionNode(self.me, self.roster,
                                 AuctionParams(bid_ms=r.bid_ms, answer_ms=r.answer_ms,
                                               speed_mps=config.orders.speed_m_s, hold_off_s=r.hold_off_s))
-        self.signer = Signer(config.fleet_key, self.me)
-        window = int(config.window_s * 1000)
-        self._verifier = Verifier(config.fleet_key, window_ms=window)
+        self.signer = signer or config.credentials.signer()
+        self._verifier = config.credentials.verifier(
+            window_ms=int(config.window_s * 1000), skew_ms=int(config.skew_s * 1000), extent=Extent.of(world),
+            drops=drops, stream="auction")
         # a frame may come first hand, over the other network, or passed on by any rover
         self._copies = Deduplicator(capacity=1024, ttl_s=max(10.0, config.window_s))
         self._radio = part(transport, XBeeTransport)
@@ -218,16 +220,13 @@ class LocalRecovery:
     def _on_frame(self, key: str, payload: bytes) -> None:
         if not self._copies.first(identity("auction", payload)):
             return  # heard already: first hand, over the other network or passed on
-        frame = self._verifier.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops.count(f"auction: {frame.reason.value}", frame.detail)
-            return
+        self._verifier.deliver(key, payload, lambda frame, _: self._on_auction(frame, payload), _AUCTION)
+
+    def _on_auction(self, frame: Frame, payload: bytes) -> None:
+        """An authentic auction frame that its sender may send (`comms.auth.PERMITTED`)."""
         if frame.sender == self.me:
             return  # our own frame coming back
         message = frame.message
-        if not isinstance(message, _AUCTION):
-            self.drops.count("auction: not an auction message", type(message).__name__)
-            return
         to_auctioneer = isinstance(message, (AuctionBid, AuctionAnswer))
         if not (to_auctioneer and message.auctioneer == self.me) and \
                 now_ms() - frame.timestamp_ms < self.relay_ms:
@@ -394,4 +393,4 @@ class LocalRecovery:
     def _decide(self, decision: dict) -> None:
         decision = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in decision.items()}
         log.info("repair decision: %s", decision)
-        self._spawn(self._publish(self.keys.repair(self.me), seal_json(self.config.fleet_key, decision)))
+        self._spawn(self._publish(self.keys.repair(self.me), seal_json(self.signer, decision)))

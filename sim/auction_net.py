@@ -21,7 +21,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send
-from comms.codec import TAG_SIZE, encode
+from comms.codec import SIG_SIZE, encode
 from comms.protocol import Roster
 from comms.xbee_transport import PUBLISH_HEADER, air_time
 
@@ -96,7 +96,7 @@ def run_auctions(roster: Roster, costs: Mapping[tuple[int, int], float | None], 
         nonlocal channel_free
         for out in outputs:
             if isinstance(out, Send):
-                size = len(encode(out.message, v, 0, 0)) + TAG_SIZE
+                size = len(encode(out.message, v, 0, 0)) + SIG_SIZE
                 counts["messages"] += 1
                 counts["bytes"] += size
                 sent = t

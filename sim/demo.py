@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 DEFAULT = dict(world="urban", operator=(8.0, 8.0), unit=(140.0, 120.0), relays=3, grid=6.0, range=60.0,
                parked=((4.0, 12.0), (9.0, 12.0), (12.0, 4.0)))
 FLEET = "demo"
+#: most relays a demo runs (`--relays`)
+MAX_RELAYS = 32
 CLEARANCE = 1.0  # metres kept between a driving rover and the obstacles
 MARGIN = 1.5  # metres a relay may stop from its chain position without breaking a link
 
@@ -109,7 +111,8 @@ def register(sub) -> None:
     p.add_argument("--world", default=DEFAULT["world"], help="a world with an origin (default: urban)")
     p.add_argument("--operator", type=point, default=DEFAULT["operator"], metavar="X,Y")
     p.add_argument("--unit", type=point, default=DEFAULT["unit"], metavar="X,Y")
-    p.add_argument("--relays", type=count(1, 32), default=DEFAULT["relays"], help="relays available (default 3, at most 32)")
+    p.add_argument("--relays", type=count(1, MAX_RELAYS), default=DEFAULT["relays"],
+                   help=f"relays available (default 3, at most {MAX_RELAYS})")
     p.add_argument("--parked", type=point, action="append", metavar="X,Y",
                    help="where each relay starts (repeat; default: beside the operator)")
     p.add_argument("--grid", type=positive, default=DEFAULT["grid"], metavar="STEP", help="grid step, m")
@@ -240,9 +243,16 @@ class _Fleet:
 
     def __init__(self, tmp: Path, world_ref: str, world: World, speedup: float) -> None:
         self.tmp, self.world_ref, self.world, self.speedup = tmp, world_ref, world, speedup
-        self.key = os.urandom(32)
-        (tmp / "fleet.key").write_text(self.key.hex())
-        (tmp / "fleet.key").chmod(0o600)
+        from comms.auth import Credentials, Role, issue, security_table
+        from comms.fleet import GROUND_STATION_ID
+
+        # every relay and the ground station sign as themselves (comms.auth)
+        keys = tmp / "keys"
+        issue(FLEET, {**{v: Role.ROVER for v in range(1, MAX_RELAYS + 1)}, GROUND_STATION_ID: Role.GROUND_STATION},
+              keys)
+        self.security = lambda v: security_table(keys, v, Role.ROVER)
+        self.key = Credentials.from_files(GROUND_STATION_ID, **security_table(keys, GROUND_STATION_ID,
+                                                                              Role.GROUND_STATION))
         self.gs_port = free_port()
         self.processes = Processes(tmp)
 
@@ -261,7 +271,7 @@ class _Fleet:
             raise SightlinkError(f"vehicle simulator {vehicle_id} did not start: {self.processes.log_tail(f'sim{vehicle_id}')}")
         address = line.split()[-1]
         cfg = self.tmp / f"rover{vehicle_id}.toml"
-        cfg.write_text(config_text(vehicle_id, FLEET, self.world_ref, address, key_file=str(self.tmp / "fleet.key"),
+        cfg.write_text(config_text(vehicle_id, FLEET, self.world_ref, address, security=self.security(vehicle_id),
                                    connect=[f"tcp/127.0.0.1:{self.gs_port}"], state_rate_hz=5.0,
                                    arrival_tolerance_m=1.0))
         self.processes.spawn(f"rover{vehicle_id}", ["rover.daemon", "--config", str(cfg)])

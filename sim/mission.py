@@ -299,16 +299,14 @@ class Records:
 class Monitor:
     """Decodes and records what the fleet publishes (see `Records`)."""
 
-    def __init__(self, master: bytes, roster_vehicles: Sequence[int], clock: Callable[[], float]) -> None:
-        from comms.auth import Verifier, fleet_key, order_key
+    def __init__(self, roster, roster_vehicles: Sequence[int], clock: Callable[[], float]) -> None:
+        from comms.auth import Verifier
         from comms.transport import FleetKeys
 
         self.keys = FleetKeys(FLEET)
-        self.fleet_key = fleet_key(master)
-        self.gs_key = self.fleet_key  # the service signs with the fleet key (groundstation.serve.member_key)
-        self.verifier = Verifier(self.fleet_key)
-        orders = {v: order_key(master, v) for v in roster_vehicles}
-        self.order_verifier = Verifier(lambda sender: orders.get(sender))
+        self.roster = roster  # every member signs as itself (comms.auth)
+        self.verifier = Verifier(roster)
+        self.order_verifier = Verifier(roster)
         self.clock = clock
         self.records = Records()
 
@@ -328,6 +326,7 @@ class Monitor:
     def _on_sample(self, key: str, data: bytes) -> None:
         from comms.codec import Rejection
         from comms.messages import AuctionAward, AuctionCall, OrderProgress, UnitBeacon, ValidityReport, VehicleState
+        from comms.auth import Role
         from comms.station import StationError, open_json
 
         t = self.clock()
@@ -336,7 +335,7 @@ class Monitor:
         rec = self.records
         if leaf in ("repair", "decisions"):
             try:
-                value = open_json(self.fleet_key if leaf == "repair" else self.gs_key, data)
+                value, _ = open_json(self.roster, data, role=Role.ROVER if leaf == "repair" else Role.GROUND_STATION)
             except StationError:
                 rec.rejected += 1
                 return
@@ -450,24 +449,21 @@ class MissionRun:
 
     def __init__(self, spec: MissionSpec, plan: Plan, tmp: Path, say: Callable[[str], None]) -> None:
         self.spec, self.plan, self.tmp, self.say = spec, plan, tmp, say
-        self.master = os.urandom(32)
-        key_file = tmp / "fleet.key"
-        key_file.write_text(self.master.hex())
-        key_file.chmod(0o600)
-        from comms.auth import fleet_key
-
-        unit_key = tmp / "unit.key"
-        unit_key.write_text(fleet_key(self.master).hex())
-        unit_key.chmod(0o600)
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-        self.processes = Processes(tmp, env=env)
+        from comms.auth import Role, issue, security_table
         self.vehicle_ids = tuple(range(1, spec.vehicles + 1))
         self.unit_ids = tuple(m.node for m in plan.movements)
+        # every member its own identity, the roster signed by an authority of this mission
+        self.keydir = tmp / "keys"
+        roster = issue(FLEET, {**{v: Role.ROVER for v in self.vehicle_ids}, **{u: Role.UNIT for u in self.unit_ids},
+                               STATION_ID: Role.GROUND_STATION}, self.keydir)
+        self.security = lambda member, role: security_table(self.keydir, member, Role(role))
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        self.processes = Processes(tmp, env=env)
         self.hub = free_port()
         self.t0: float | None = None
         self._t_ref = time.monotonic()
         self._interrupted = asyncio.Event()
-        self.monitor = Monitor(self.master, self.vehicle_ids, self.sim_time)
+        self.monitor = Monitor(roster, self.vehicle_ids, self.sim_time)
         self.rates = daemon_rates(spec.speedup, radio=spec.transport != "zenoh")
         self.modules: list[dict] = []
         self.lead_s = LEAD_WALL_S * spec.speedup  # simulated seconds a unit stands before walking
@@ -555,7 +551,7 @@ class MissionRun:
             tables["xbee"] = self._xbee(k)
         zn = self._zenoh_table()
         return config_text(
-            vid, FLEET, self.plan.world_ref, address, key_file=str(self.tmp / "fleet.key"), listen=zn["listen"],
+            vid, FLEET, self.plan.world_ref, address, security=self.security(vid, "rover"), listen=zn["listen"],
             connect=zn["connect"], state_rate_hz=rates["state_rate_hz"], tables=tables, zenoh=spec.zenoh,
             state_directory=str(self.tmp / f"rover{vid}.state"), arrival_tolerance_m=1.0,
             **({"start_timeout_s": 120.0} if spec.ardupilot else {}))
@@ -569,7 +565,8 @@ class MissionRun:
         """gs.toml of the ground-station service."""
         spec = self.spec
         lines = [f'fleet = "{FLEET}"', f"station_id = {STATION_ID}", f"world = {json.dumps(self.plan.world_ref)}",
-                 "", "[security]", f"key_file = {json.dumps(str(self.tmp / 'fleet.key'))}",
+                 "", "[security]", *(f"{k} = {json.dumps(v)}" for k, v in
+                                     self.security(STATION_ID, "ground_station").items()),
                  "", "[roster]", f"vehicles = {list(self.vehicle_ids)}", f"units = {list(self.unit_ids)}",
                  "", "[zenoh]", 'mode = "peer"', f'listen = ["tcp/127.0.0.1:{free_port()}"]',
                  f'connect = ["tcp/127.0.0.1:{self.hub}"]']
@@ -630,7 +627,7 @@ class MissionRun:
         spec = self.spec
         lines = [f"unit_id = {unit}", f'fleet = "{FLEET}"', f"world = {json.dumps(self.plan.world_ref)}",
                  f"beacon_rate_hz = {self.rates['beacon_rate_hz']!r}", "",
-                 "[security]", f"key_file = {json.dumps(str(self.tmp / 'unit.key'))}", "",
+                 "[security]", *(f"{key} = {json.dumps(v)}" for key, v in self.security(unit, "unit").items()), "",
                  "[gpsd]", f"port = {gpsd_port}", f"fix_timeout_s = {max(1.0, 3.0 / spec.speedup)!r}"]
         if spec.zenoh:
             zn = self._zenoh_table()

@@ -53,6 +53,7 @@ import json
 import logging
 import math
 import os
+import time
 import random
 import signal
 import struct
@@ -67,9 +68,10 @@ from pathlib import Path
 import numpy as np
 
 from comms import codec
-from comms.codec import TAG_SIZE, Frame
+from comms.codec import SIG_SIZE, Frame
 from comms.messages import UnitBeacon, VehicleState
 from comms.xbee_transport import (
+    Fragments,
     BROADCAST_ADDRESS, KEY_KINDS, DEFAULT_BITRATE, TX_NETWORK_ACK_FAILURE, TX_PAYLOAD_TOO_LARGE, TX_RESOURCE_ERROR,
     TX_ROUTE_NOT_FOUND, TX_SUCCESS, Role, air_time, decode_air,
 )
@@ -298,6 +300,7 @@ class RadioNetwork:
         for i, member in config.bind.items():
             self.modules[i].member = member
         self.stats = RadioStats()
+        self._fragments = Fragments()  # a member's own frames arrive in fragments: read them whole
         self._rng = random.Random(config.seed)
         self._model = LinkModel(kind=config.link, range=config.range) if config.world is not None else None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -520,10 +523,14 @@ class RadioNetwork:
 
     def _sniff(self, module: Module, payload: bytes) -> None:
         """Learn where a member is, and which module is its, from its own state or beacon."""
+        if Fragments.is_fragment(payload):
+            payload = self._fragments.add(module.address.to_bytes(8, "big"), payload, time.monotonic())
+            if payload is None:
+                return
         air = decode_air(payload)
-        if air is None or air.role != Role.PUBLISH or len(air.payload) <= TAG_SIZE or air.kind not in _OWN_KINDS:
+        if air is None or air.role != Role.PUBLISH or len(air.payload) <= SIG_SIZE or air.kind not in _OWN_KINDS:
             return  # a relayed beacon speaks for a unit, not for the module that sends it
-        frame = codec.decode(air.payload[:-TAG_SIZE])
+        frame = codec.decode(air.payload[:-SIG_SIZE])
         if not isinstance(frame, Frame):
             return
         message = frame.message

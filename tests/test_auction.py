@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from comms import codec
 from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
-from comms.messages import AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind
+from comms.messages import NO_WINNER, AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind
 from comms.protocol import Roster
 from sim.auction_net import run_auctions
 from sim.validity_net import run_round
@@ -222,19 +222,38 @@ def test_foreign_and_malformed_frames_are_counted_and_dropped():
         node.bid((1, 1), math.nan, 0.0)
 
 
-@given(st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1), st.integers(0, 0xFFFF), st.integers(0, 0xFFFF),
-       st.floats(0, 1e6, width=32), st.booleans())
+@given(st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1), st.integers(0, 0xFFFF), st.integers(1, 0xFFFE),
+       st.floats(0, codec.MAX_COST_M, width=32), st.booleans())
 def test_auction_messages_round_trip_through_the_codec(who, event, unit, number, cost, flag):
+    kind = AwardKind(number % 3)
+    winner = number if kind == AwardKind.AWARDED else NO_WINNER
     for message in (AuctionCall(who, event, unit, number, number),
                     AuctionBid(who, event, unit, flag, cost if flag else 0.0),
-                    AuctionAward(who, event, unit, AwardKind(number % 3), number, cost, number),
+                    AuctionAward(who, event, unit, kind, winner, cost, number),
                     AuctionAnswer(who, event, unit, flag)):
         frame = codec.encode(message, 5, 6, 7)
-        assert len(frame) + codec.TAG_SIZE <= codec.MAX_FRAME
+        assert len(frame) + codec.SIG_SIZE <= codec.MAX_FRAME
         assert codec.decode(frame).message == message
         for cut in range(len(frame)):
             assert isinstance(codec.decode(frame[:cut]), codec.Rejection)
         assert isinstance(codec.decode(frame + b"\0"), codec.Rejection)
+
+
+@pytest.mark.parametrize("kind, fields", [
+    ("bid", (1, 2, 3, 1, 3.4e38)), ("bid", (1, 2, 3, 1, -1.0)), ("bid", (1, 2, 3, 1, math.inf)),
+    ("award", (1, 2, 3, int(AwardKind.AWARDED), 4, 3.4e38, 100)), ("award", (1, 2, 3, int(AwardKind.AWARDED), 4, -2.0, 100)),
+    ("award", (1, 2, 3, int(AwardKind.AWARDED), 4, 5.0, 0)), ("award", (1, 2, 3, int(AwardKind.GROUND_STATION), 4, 0.0, 0)),
+    ("call", (1, 2, 3, 0, 0)),
+])
+def test_absurd_auction_values_are_refused_by_the_decoder(kind, fields):
+    # (issue 20) a cost of 3.4e38 switched repair of a unit off everywhere until restart;
+    # negative costs and a bidding window of 0 were accepted
+    import struct
+    layout = {"bid": ("<HIHBf", 11), "award": ("<HIHBHfH", 12), "call": ("<HIHHH", 10)}[kind]
+    body = struct.pack(layout[0], *fields)
+    frame = codec.HEADER.pack(codec.FORMAT_VERSION, layout[1], 1, 1, (7).to_bytes(6, "little")) + body
+    result = codec.decode(frame)
+    assert isinstance(result, codec.Rejection) and result.reason == codec.RejectReason.BAD_BYTES
 
 
 def test_bad_auction_fields_are_rejected_not_raised():

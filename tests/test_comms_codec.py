@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 
 from comms import codec
 from comms.codec import (
-    HEADER_SIZE, MAX_FRAME, MAX_SEEN, TAG_SIZE, WAYPOINTS_PER_PART, CodecError, Frame, PartsMismatch,
+    HEADER_SIZE, MAX_FRAME, MAX_SEEN, SIG_SIZE, WAYPOINTS_PER_PART, CodecError, Frame, PartsMismatch,
     Pending, Reassembler, RejectReason, Rejection, split_order,
 )
 from comms.messages import (
@@ -22,6 +22,7 @@ f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 u16 = st.integers(0, 0xFFFF)
 u32 = st.integers(0, 0xFFFFFFFF)
 u48 = st.integers(0, 2**48 - 1)
+coords = st.floats(-codec.MAX_COORD_M, codec.MAX_COORD_M, width=32)
 points = st.tuples(f32, f32)
 
 
@@ -33,7 +34,7 @@ def states(draw):
     known = draw(st.booleans())
     age = st.none() | st.integers(0, 254).map(lambda v: v / 10.0)
     return VehicleState(
-        vehicle_id=draw(u16), x=draw(f32) if known else None, y=draw(f32) if known else None,
+        vehicle_id=draw(u16), x=draw(coords) if known else None, y=draw(coords) if known else None,
         yaw_deg=draw(st.none() | st.integers(0, 35999).map(lambda v: v / 100.0)), mode=draw(st.sampled_from(Mode)),
         armed=draw(st.none() | st.booleans()), position_age_s=draw(age), heartbeat_age_s=draw(age),
         battery_pct=draw(st.none() | st.integers(0, 100)),
@@ -46,7 +47,7 @@ def states(draw):
 
 messages = st.one_of(
     states(),
-    st.builds(UnitBeacon, u16, f32, f32, st.integers(0, 255)),
+    st.builds(UnitBeacon, u16, coords, coords, st.integers(0, 255)),
     st.builds(lambda o, v, e, wps, parts: OrderPart(o, v, e, parts - 1, parts, tuple(wps)),
               u32, u16, u48, st.lists(points, min_size=1, max_size=WAYPOINTS_PER_PART), st.integers(1, 255)),
     st.builds(lambda o, v, n, r, c: OrderAck(o, v, min(r, n), n, c), u32, u16, st.integers(0, 255),
@@ -65,7 +66,7 @@ def frame_of(message, sender=7, seq=1, ts=1_700_000_000_000) -> bytes:
 @given(messages, u16, u32, u48)
 def test_round_trip(message, sender, seq, ts):
     data = codec.encode(message, sender, seq, ts)
-    assert len(data) + TAG_SIZE <= MAX_FRAME
+    assert len(data) + SIG_SIZE <= MAX_FRAME
     assert codec.decode(data) == Frame(sender, seq, ts, message)
 
 
@@ -86,16 +87,16 @@ LARGEST = {
     OrderProgress: OrderProgress(1, 2, ProgressStatus.EN_ROUTE, 0, 1, 5.0),
     OrderRefusal: OrderRefusal(1, 2, RefusalReason.EXPIRED),
 }
-# the whole-frame sizes stated in comms.codec's docstring
-DOCUMENTED = {VehicleState: 65, UnitBeacon: 37, OrderPart: 64, OrderAck: 35, OrderProgress: 41, OrderRefusal: 35}
+# the body sizes stated in comms.codec's docstring
+DOCUMENTED = {VehicleState: 39, UnitBeacon: 11, OrderPart: 38, OrderAck: 9, OrderProgress: 15, OrderRefusal: 9}
 
 
 @pytest.mark.parametrize("kind", list(LARGEST), ids=lambda k: k.__name__)
 def test_largest_encoding_is_as_documented_and_fits_a_frame(kind):
-    size = len(frame_of(LARGEST[kind])) + TAG_SIZE
-    assert size == DOCUMENTED[kind]
-    assert size <= MAX_FRAME
-    assert f"{DOCUMENTED[kind]} bytes" in codec.__doc__ or f"/ {DOCUMENTED[kind]} bytes" in codec.__doc__
+    body = len(frame_of(LARGEST[kind])) - HEADER_SIZE
+    assert body == DOCUMENTED[kind]
+    assert HEADER_SIZE + body + SIG_SIZE <= MAX_FRAME == 118
+    assert f"= {DOCUMENTED[kind]} bytes" in codec.__doc__ or f" {DOCUMENTED[kind]} bytes\n" in codec.__doc__
 
 
 def test_float32_coordinates_are_rounded_not_garbled():

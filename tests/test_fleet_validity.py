@@ -133,7 +133,7 @@ def test_fleet_status_shows_the_vehicles_validity_and_drops_bad_reports(tmp_path
             assert r["roster_digest"] == ROSTER.digest and r["messages"] >= 2 and r["bytes"] > 0, r
             assert 0 <= r["duration_ms"] <= 1500 and 0 <= r["age_s"] < 2.5, r
         drops = json.loads(out.stdout)["drops"]
-        for reason in ("report: bad tag", "report: not its initiator's own", "report: truncated",
+        for reason in ("report: bad signature", "report: not its initiator's own", "report: truncated",
                        "report: unexpected message", "report: another roster"):
             assert drops.get(reason, 0) >= 1, drops
 
@@ -160,7 +160,7 @@ def test_fleet_status_shows_the_vehicles_validity_and_drops_bad_reports(tmp_path
         assert "validity: 2 vehicle(s) reporting (roster of 2 vehicle(s), 1 unit(s))" in lines, out.stdout
         rows = {int(line.split()[0]): line.split() for line in lines if line.split()[1:2] == ["INVALID"]}
         assert set(rows) == {1, 2} and all(r[3:5] == ["units", "10"] for r in rows.values()), out.stdout
-        assert any(line.startswith("dropped: ") and "report: bad tag" in line for line in lines), out.stdout
+        assert any(line.startswith("dropped: ") and "report: bad signature" in line for line in lines), out.stdout
     finally:
         for err in stop_processes(procs):
             assert "Traceback" not in err, err

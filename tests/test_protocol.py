@@ -185,7 +185,7 @@ def test_protocol_messages_round_trip_through_the_codec(who, round_id, digest, b
                     ValidityReply(who, round_id, digest, ReplyKind.ENGAGED),
                     ValidityReport(who, round_id, digest, bool(count & 1), bits, count, size, size)):
         frame = codec.encode(message, 5, 6, 7)
-        assert len(frame) + codec.TAG_SIZE == frame_size(message) <= codec.MAX_FRAME
+        assert len(frame) + codec.SIG_SIZE == frame_size(message) <= codec.MAX_FRAME
         assert codec.decode(frame).message == message
 
 

@@ -37,9 +37,12 @@ def minimal(_changes: dict | None = None, **changes) -> dict:
 
 
 def write_keys(where: Path, mode: int = 0o600) -> None:
-    for name in ("fleet.key", "order.key"):
-        (where / name).write_text(os.urandom(32).hex())
-        (where / name).chmod(mode)
+    """The identity files the example names (rover 1 of a roster with rovers 1..4, unit 101)."""
+    from comms.auth import Role, issue
+    issue("demo", {**{v: Role.ROVER for v in (1, 2, 3, 4)}, 101: Role.UNIT}, where / "issued")
+    for src, dst in (("rover-1.key", "rover.key"), ("roster.json", "roster.json"), ("authority.pub", "authority.pub")):
+        (where / dst).write_bytes((where / "issued" / src).read_bytes())
+    (where / "rover.key").chmod(mode)
 
 
 def test_example_configuration_loads(tmp_path, monkeypatch):
@@ -47,7 +50,7 @@ def test_example_configuration_loads(tmp_path, monkeypatch):
     monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(tmp_path))
     config = load_config(EXAMPLE)
     assert config.vehicle_id == 1 and config.fleet == "demo"
-    assert config.order_key == bytes.fromhex((tmp_path / "order.key").read_text())
+    assert config.credentials.member_id == 1 and not config.credentials.bench
     assert not config.master_key_on_board
     assert config.zenoh.listen and config.autopilot.address == "/dev/serial0"
     assert config.roster.vehicles == (1, 2, 3, 4) and config.recovery.enabled and config.xbee is None
@@ -71,8 +74,8 @@ def test_example_configuration_loads(tmp_path, monkeypatch):
     ({"orders.method": "teleport"}, "orders.method: must be 'guided' or 'mission'"),
     ({"orders.hold_on_arrival": 1}, "orders.hold_on_arrival: expected bool"),
     ({"security.key_hex": "abcd"}, "at least 16 bytes"),
-    ({"security.key_file": "x.key"}, "security: set fleet_key_file and order_key_file, or (bench only)"),
-    ({"security.order_key_file": "o.key"}, "security: set fleet_key_file and order_key_file, or (bench only)"),
+    ({"security.identity_file": "x.key"}, "security: set identity_file, roster_file and authority_file, or (bench"),
+    ({"security.fleet_key_file": "o.key"}, "security.fleet_key_file: unknown key"),
     ({"orders.clearance_m": -1}, "orders.clearance_m: must be >= 0"),
     ({"orders.deadline_factor": 0.5}, "orders.deadline_factor: must be >= 1"),
     ({"zenoh.tls_ca_file": "ca.pem"}, "tls_ca_file, tls_cert_file and tls_key_file go together"),
@@ -104,14 +107,21 @@ def test_bad_configuration_names_the_key(change, message):
 @pytest.mark.parametrize("mode", [0o640, 0o604, 0o660])
 def test_key_files_readable_by_others_are_refused(tmp_path, mode):
     write_keys(tmp_path)
-    (tmp_path / "order.key").chmod(mode)
-    doc = minimal()
-    doc["security"] = {"fleet_key_file": "fleet.key", "order_key_file": "order.key"}
-    with pytest.raises(SightlinkError, match=r"security.order_key_file: .*mode 0\d+ lets group or others"):
+    (tmp_path / "rover.key").chmod(mode)
+    doc = minimal({"vehicle_id": 1, "fleet": "demo"})
+    doc["security"] = {"identity_file": "rover.key", "roster_file": "roster.json", "authority_file": "authority.pub"}
+    with pytest.raises(SightlinkError, match=r"security: identity file .*mode 0\d+ lets group or others"):
         parse_config(doc, source="rover.toml", base=tmp_path)
-    (tmp_path / "order.key").chmod(0o600)
+    (tmp_path / "rover.key").chmod(0o600)
     config = parse_config(doc, source="rover.toml", base=tmp_path)
-    assert config.fleet_key == bytes.fromhex((tmp_path / "fleet.key").read_text())
+    assert config.credentials.member_id == 1
+    # the identity of another member, or a roster of another fleet, is refused
+    doc["vehicle_id"] = 2
+    with pytest.raises(SightlinkError, match="not the key the roster lists for member 2"):
+        parse_config(doc, source="rover.toml", base=tmp_path)
+    doc.update(vehicle_id=1, fleet="other")
+    with pytest.raises(SightlinkError, match="for fleet 'demo', not 'other'"):
+        parse_config(doc, source="rover.toml", base=tmp_path)
 
 
 def test_a_radio_rover_may_leave_zenoh_out_and_a_roster_turns_the_live_network_on():
@@ -127,12 +137,12 @@ def test_a_radio_rover_may_leave_zenoh_out_and_a_roster_turns_the_live_network_o
 
 
 def test_bench_master_key_derives_this_vehicles_keys():
-    from comms.auth import fleet_key, order_key
+    from comms.auth import bench_private_key, fleet_key, public_bytes
     config = parse_config(minimal())
     master = bytes.fromhex("ab" * 16)
-    assert config.master_key_on_board
-    assert (config.fleet_key, config.order_key) == (fleet_key(master), order_key(master, 3))
-    assert order_key(master, 3) != order_key(master, 4) != fleet_key(master)
+    assert config.master_key_on_board and config.credentials.bench
+    assert public_bytes(config.credentials.key) == public_bytes(bench_private_key(fleet_key(master), 3))
+    assert public_bytes(config.credentials.key) != public_bytes(bench_private_key(fleet_key(master), 4))
 
 
 def test_missing_required_key_and_bad_toml(tmp_path):
@@ -231,7 +241,7 @@ def test_systemd_unit_verifies_cleanly(tmp_path):
                        ("ProtectSystem", "strict"), ("ProtectHome", "yes"), ("PrivateTmp", "yes"),
                        ("NoNewPrivileges", "yes"), ("DevicePolicy", "closed"), ("DeviceAllow", "/dev/serial0 rw"),
                        ("DeviceAllow", "/dev/video0 rw"), ("StateDirectory", "sightlink-rover"),
-                       ("LoadCredential", "order.key:/etc/sightlink/order.key"),
+                       ("LoadCredential", "rover.key:/etc/sightlink/rover.key"),
                        ("SystemCallErrorNumber", "EPERM")]:
         assert value in d.get(key, []), (key, value)
     assert "--config /etc/sightlink/rover.toml" in d["ExecStart"][0]
@@ -268,7 +278,7 @@ def test_rover_cli_bad_config_is_one_line_and_exit_2(tmp_path):
     cfg = tmp_path / "rover.toml"
     cfg.write_text(EXAMPLE.read_text().replace("$CREDENTIALS_DIRECTORY/", ""))
     out = run("rover.daemon", "--config", str(cfg), "--check", "--offline")
-    assert out.returncode == 2 and "fleet.key" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == 2 and "rover.key" in out.stderr and "Traceback" not in out.stderr
     # (defect: keys readable by others were only warned about) a key file others can read: exit 2
     write_keys(tmp_path, mode=0o644)
     out = run("rover.daemon", "--config", str(cfg), "--check", "--offline")
@@ -293,7 +303,7 @@ def test_rover_cli_detect_dispatch_fails_cleanly_or_runs():
 
 
 @pytest.mark.parametrize("args, message", [
-    (["goto", "1", "3,4", "--fleet", "f", "--connect", "tcp/127.0.0.1:1"], "no fleet key"),
+    (["goto", "1", "3,4", "--fleet", "f", "--connect", "tcp/127.0.0.1:1"], "no identity"),
     (["goto", "1", "nan,4", "--fleet", "f"], "finite"),
     (["status", "--once", "--fleet", "f", "--key-file", "/nonexistent/k"], "fleet master key file /nonexistent/k: no such file"),
     (["status", "--once", "--key-file", "/nonexistent/k"], "no fleet name"),
@@ -327,30 +337,35 @@ def test_config_text_round_trips():
     assert (config.vehicle_id, config.world, config.state_rate_hz) == (4, "urban", 4.0)
     assert config.zenoh.connect == ("tcp/127.0.0.1:7447",) and config.zenoh.listen == ()
     assert (config.orders.method, config.orders.hold_on_arrival) == ("mission", False)
-    from comms.auth import order_key
-    assert config.order_key == order_key(bytes.fromhex("cd" * 16), 4)
+    assert config.credentials.bench and config.credentials.member_id == 4
 
 
-def test_fleet_keys_derives_what_a_rover_holds(tmp_path):
-    from comms.auth import fleet_key, order_key
-    master = os.urandom(32)
-    (tmp_path / "master.key").write_text(master.hex())
-    (tmp_path / "master.key").chmod(0o600)
-    out_dir = tmp_path / "rover5"
-    out_dir.mkdir()
-    out = run("groundstation.cli", "fleet", "keys", "5", "--key-file", str(tmp_path / "master.key"),
+def test_fleet_keys_issues_identities_a_rover_loads(tmp_path):
+    out_dir = tmp_path / "keys" / "new"  # --out is created
+    out = run("groundstation.cli", "fleet", "keys", "--fleet", "f", "--rovers", "5,6", "--units", "101",
               "--out", str(out_dir))
     assert out.returncode == 0, out.stderr
-    assert bytes.fromhex((out_dir / "order.key").read_text()) == order_key(master, 5)
-    assert bytes.fromhex((out_dir / "fleet.key").read_text()) == fleet_key(master)
-    assert all((out_dir / n).stat().st_mode & 0o777 == 0o600 for n in ("fleet.key", "order.key"))
+    names = {p.name for p in out_dir.iterdir()}
+    assert names == {"authority.key", "authority.pub", "roster.json", "rover-5.key", "rover-6.key", "unit-101.key",
+                     "gs-65280.key"}
+    assert all((out_dir / n).stat().st_mode & 0o777 == 0o600 for n in names if n.endswith(".key"))
     # never over existing files
-    again = run("groundstation.cli", "fleet", "keys", "5", "--key-file", str(tmp_path / "master.key"),
-                "--out", str(out_dir))
+    again = run("groundstation.cli", "fleet", "keys", "--fleet", "f", "--rovers", "5", "--out", str(out_dir))
     assert again.returncode == 2 and "exists" in again.stderr and again.stderr.count("\n") == 1
-    # and a rover configured with them loads
-    doc = minimal()
-    doc["security"] = {"fleet_key_file": "rover5/fleet.key", "order_key_file": "rover5/order.key"}
-    doc["vehicle_id"] = 5
+    # a rover configured with its files loads; with another rover's identity it does not
+    doc = minimal({"vehicle_id": 5})
+    doc["security"] = {"identity_file": "keys/new/rover-5.key", "roster_file": "keys/new/roster.json",
+                       "authority_file": "keys/new/authority.pub"}
     config = parse_config(doc, base=tmp_path)
-    assert config.order_key == order_key(master, 5) and not config.master_key_on_board
+    assert config.credentials.member_id == 5 and not config.master_key_on_board
+    # revocation: a new roster without rover 6, same authority, rover 5 keeps its key
+    revoked = run("groundstation.cli", "fleet", "keys", "--fleet", "f", "--rovers", "5", "--units", "101",
+                  "--from", str(out_dir / "roster.json"), "--authority-file", str(out_dir / "authority.key"),
+                  "--out", str(tmp_path / "v2"))
+    assert revoked.returncode == 0 and "revoked [6]" in revoked.stdout, revoked.stderr
+    doc["security"]["roster_file"] = "v2/roster.json"
+    assert parse_config(doc, base=tmp_path).credentials.roster.version == 2
+    doc["vehicle_id"] = 6
+    doc["security"]["identity_file"] = "keys/new/rover-6.key"
+    with pytest.raises(SightlinkError, match="member 6 is not in it"):
+        parse_config(doc, base=tmp_path)

@@ -289,7 +289,7 @@ def test_drops_are_summarised_not_logged_one_by_one(caplog):
     lines = []
     with caplog.at_level(logging.WARNING, logger="rover.drops"):
         for k in range(21_000):
-            d.count("bad tag" if k % 7 else "replay")
+            d.count("bad signature" if k % 7 else "replay")
             if k % 100 == 0:
                 line = d.summary(T0 + k * 0.001)  # 21 s of flood
                 if line:

@@ -16,7 +16,7 @@ from hypothesis import given, strategies as st
 
 from comms import codec
 from comms.auth import Signer, Verifier
-from comms.codec import TAG_SIZE, Frame
+from comms.codec import SIG_SIZE, Frame
 from comms.messages import UnitBeacon
 from planning.errors import SightlinkError
 from planning.world import Origin, load_world
@@ -109,7 +109,7 @@ def test_beacon_with_accuracy_round_trips(centimetres, mode):
 
 def test_beacon_without_the_extension_keeps_the_old_layout():
     old = codec.encode(UnitBeacon(5, 1.0, 2.0, 1), 5, 1, 1_700_000_000_000)
-    assert len(old) + TAG_SIZE == 37
+    assert len(old) + SIG_SIZE == 37
     assert codec.decode(old).message == UnitBeacon(5, 1.0, 2.0, 1, None, 0)
     # unknown accuracy with a fix mode travels as 65535
     frame = codec.encode(UnitBeacon(5, 1.0, 2.0, 0, None, 1), 5, 1, 1_700_000_000_000)

@@ -292,7 +292,7 @@ def test_forged_and_malformed_frames_are_counted_and_dropped():
     with RadioThread(RadioConfig(modules=2)) as radio:
         accepted, verifier, stats = asyncio.run(run(radio))
     assert accepted == [UnitBeacon(5, 10.0, 20.0, 3)]
-    assert verifier.counts == {RejectReason.BAD_TAG: 2, RejectReason.REPLAY: 1}
+    assert verifier.counts == {RejectReason.BAD_SIGNATURE: 2, RejectReason.REPLAY: 1}
     assert stats.dropped_rx == 2  # the two payloads that are no air frame
 
 
@@ -361,5 +361,5 @@ def test_a_ground_station_order_crosses_the_radio_in_signed_parts():
     assert outcome.status == "accepted"
     assert max(sizes) == 64  # a full order part, under its 4-byte air header
     assert len(orders) == 1 and orders[0].waypoints == tuple((float(k), 2.0 * k) for k in range(7))
-    assert forged == [Reply(b"bad tag", ok=False)]
+    assert forged == [Reply(b"bad signature", ok=False)]
     assert stats.tx_failures == 0 and stats.dropped_tx == 0

@@ -1,7 +1,8 @@
 """The unit beacon daemon's configuration: one TOML file (`/etc/sightlink/unit.toml`), validated.
 
 Every key is documented in `systemd/unit.example.toml`. Loading checks types and ranges,
-rejects unknown keys and sections, reads the fleet key file, and reports the first problem
+rejects unknown keys and sections, reads the unit's identity (`comms.auth`: its own key, the
+signed roster, the authority's public key; or, bench only, the fleet master key), and reports the first problem
 as one `SightlinkError` naming the file and the key. The table checks are those of every
 daemon (`comms.service`), so the rover's and the unit's errors read alike.
 """
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from comms.auth import load_key, parse_key
+from comms.auth import SECURITY_KEYS, Credentials, Role, credentials_from_table
 from comms.service import check_table as _check_table
 from comms.service import positive as _positive
 from comms.service import strings as _strings
@@ -44,7 +45,7 @@ class UnitConfig:
     unit_id: int
     fleet: str
     world: str
-    key: bytes = field(repr=False)
+    key: Credentials = field(repr=False)
     zenoh: ZenohSettings | None
     xbee: XBeeConfig | None = None
     gpsd: GpsdConfig = GpsdConfig()
@@ -54,7 +55,7 @@ class UnitConfig:
 
 _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "": {"unit_id": int, "fleet": str, "world": str, "beacon_rate_hz": (int, float)},
-    "security": {"key_file": str, "key_hex": str},
+    "security": dict(SECURITY_KEYS),
     "gpsd": {"host": str, "port": int, "fix_timeout_s": (int, float), "max_accuracy_m": (int, float)},
     "zenoh": {"mode": str, "listen": list, "connect": list},
 }
@@ -111,16 +112,14 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
             and not os.path.isabs(world):
         world = str((base / world).resolve())
 
-    if ("key_file" in sec) == ("key_hex" in sec):
-        raise fail("security", "set exactly one of key_file and key_hex")
-    if "key_file" in sec:
-        expanded = os.path.expandvars(sec["key_file"])  # "$CREDENTIALS_DIRECTORY/fleet.key"
+    def path_of(value: str, key: str) -> Path:
+        expanded = os.path.expandvars(value)  # "$CREDENTIALS_DIRECTORY/unit.key"
         if "$" in expanded:
-            raise fail("security.key_file", f"{sec['key_file']!r} names an unset environment variable")
-        key_path = Path(expanded)
-        key = load_key(key_path if key_path.is_absolute() or base is None else base / key_path)
-    else:
-        key = parse_key(sec["key_hex"], f"{source}: security.key_hex")
+            raise fail(key, f"{value!r} names an unset environment variable")
+        p = Path(expanded)
+        return p if p.is_absolute() or base is None else base / p
+
+    key = credentials_from_table(sec, unit_id, Role.UNIT, path_of, fail, top["fleet"])
 
     zenoh = None
     if "zenoh" in data:

@@ -43,7 +43,6 @@ from dataclasses import dataclass
 
 import gpsd
 
-from comms.auth import Signer
 from comms.messages import UnitBeacon
 from comms.transport import FleetKeys, Transport, TransportError
 from comms.multi_transport import fleet_transport
@@ -237,7 +236,7 @@ class UnitDaemon:
         self.transports = list(transports)
         self.notifier = notifier or Notifier({})
         self.keys = FleetKeys(config.fleet)
-        self.signer = Signer(config.key, config.unit_id)
+        self.signer = config.key.signer()
         self.state = BeaconState(config.unit_id, origin, config.gpsd.fix_timeout_s, config.gpsd.max_accuracy_m)
         self.published = 0
         self.publish_errors = 0

@@ -377,7 +377,7 @@ def test_forged_and_other_vehicles_orders_are_dropped(rig):
     bad.chmod(0o600)
     out = refused_without_moving(rig, lambda: rig.gs("goto", "1", "20,20", "--json", key_file=bad))
     assert out.returncode == 1
-    assert json.loads(out.stdout)[("status")] == "dropped" and json.loads(out.stdout)["reason"] == "bad tag"
+    assert json.loads(out.stdout)[("status")] == "dropped" and json.loads(out.stdout)["reason"] == "bad signature"
 
     # a captured rover 2 holds the fleet key and its own order key: it cannot move vehicle 1
     async def as_rover_2(client):
@@ -385,7 +385,7 @@ def test_forged_and_other_vehicles_orders_are_dropped(rig):
         frames = [Signer(order_key(rig.key, 2), 2).seal(part), Signer(fleet_key(rig.key), 2).seal(part)]
         return [await client.send_raw(1, f) for f in frames]
     replies = refused_without_moving(rig, lambda: rig.client(as_rover_2))
-    assert [[(r.ok, r.payload) for r in rs] for rs in replies] == [[(False, b"bad tag")]] * 2
+    assert [[(r.ok, r.payload) for r in rs] for rs in replies] == [[(False, b"bad signature")]] * 2
 
 
 def test_orders_into_or_along_obstacles_are_refused(rig):
@@ -558,7 +558,7 @@ def test_a_flood_of_forged_frames_is_counted_and_summarised(rig):
         time.sleep(0.2)  # the summary is written at most every 10 s
     lines = summaries()
     assert summed() >= 2000 and 1 <= len(lines) <= 4, lines[:20]
-    assert all("bad tag" in line for line in lines)
+    assert all("bad signature" in line for line in lines)
     # and orders still get through
     assert rig.goto((15.0, 25.0)).status == "arrived"
 
