@@ -53,7 +53,6 @@ import json
 import logging
 import math
 import os
-import time
 import random
 import signal
 import struct
@@ -68,7 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from comms import codec
-from comms.codec import SIG_SIZE, Frame
+from comms.codec import HEADER_SIZE, SIG_SIZE, Frame
 from comms.messages import UnitBeacon, VehicleState
 from comms.xbee_transport import (
     Fragments,
@@ -300,7 +299,6 @@ class RadioNetwork:
         for i, member in config.bind.items():
             self.modules[i].member = member
         self.stats = RadioStats()
-        self._fragments = Fragments()  # a member's own frames arrive in fragments: read them whole
         self._rng = random.Random(config.seed)
         self._model = LinkModel(kind=config.link, range=config.range) if config.world is not None else None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -524,14 +522,19 @@ class RadioNetwork:
     def _sniff(self, module: Module, payload: bytes) -> None:
         """Learn where a member is, and which module is its, from its own state or beacon."""
         if Fragments.is_fragment(payload):
-            payload = self._fragments.add(module.address.to_bytes(8, "big"), payload, time.monotonic())
-            if payload is None:
+            # the first fragment of a state or beacon holds its whole body (the signature
+            # follows): read it from there, so the position is known before the fragment flies
+            if len(payload) < 2 or payload[1] >> 4 != 0:
                 return
-        air = decode_air(payload)
-        if air is None or air.role != Role.PUBLISH or len(air.payload) <= SIG_SIZE or air.kind not in _OWN_KINDS:
+            air = decode_air(payload[2:])
+            candidates = range(len(air.payload), HEADER_SIZE, -1) if air is not None else ()
+        else:
+            air = decode_air(payload)
+            candidates = (len(air.payload) - SIG_SIZE,) if air is not None else ()
+        if air is None or air.role != Role.PUBLISH or air.kind not in _OWN_KINDS:
             return  # a relayed beacon speaks for a unit, not for the module that sends it
-        frame = codec.decode(air.payload[:-SIG_SIZE])
-        if not isinstance(frame, Frame):
+        frame = next((f for n in candidates if isinstance(f := codec.decode(air.payload[:n]), Frame)), None)
+        if frame is None:
             return
         message = frame.message
         if isinstance(message, VehicleState):

@@ -353,7 +353,7 @@ def test_systemd_unit_verifies_cleanly(tmp_path):
     text = UNIT.read_text()
     for directive in ["Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
                       "ProtectSystem=strict", "NoNewPrivileges=yes", "SystemCallErrorNumber=EPERM",
-                      "LoadCredential=fleet.key:", "serve --config /etc/sightlink/gs.toml"]:
+                      "LoadCredential=gs.key:", "serve --config /etc/sightlink/gs.toml"]:
         assert directive in text
 
 

@@ -102,14 +102,14 @@ KEY = bytes(range(32))
 def test_beacon_with_accuracy_round_trips(centimetres, mode):
     beacon = UnitBeacon(101, 12.5, -3.25, 1, centimetres / 100, mode)
     frame = Signer(KEY, 101).seal(beacon)
-    assert len(frame) == 40
+    assert len(frame) == 92  # header 14, body 14, signature 64
     got = Verifier(KEY).decode(frame)
     assert isinstance(got, Frame) and got.message == beacon
 
 
 def test_beacon_without_the_extension_keeps_the_old_layout():
     old = codec.encode(UnitBeacon(5, 1.0, 2.0, 1), 5, 1, 1_700_000_000_000)
-    assert len(old) + SIG_SIZE == 37
+    assert len(old) + SIG_SIZE == 89
     assert codec.decode(old).message == UnitBeacon(5, 1.0, 2.0, 1, None, 0)
     # unknown accuracy with a fix mode travels as 65535
     frame = codec.encode(UnitBeacon(5, 1.0, 2.0, 0, None, 1), 5, 1, 1_700_000_000_000)
@@ -147,16 +147,19 @@ def minimal(**changes) -> dict:
 
 
 def test_example_configuration_loads_and_documents_every_key(tmp_path, monkeypatch):
-    (tmp_path / "fleet.key").write_text(os.urandom(32).hex())
-    (tmp_path / "fleet.key").chmod(0o600)
+    from comms.auth import Role, issue
+    issue("demo", {101: Role.UNIT, 1: Role.ROVER}, tmp_path / "issued")
+    for src, dst in (("unit-101.key", "unit.key"), ("roster.json", "roster.json"), ("authority.pub", "authority.pub")):
+        (tmp_path / dst).write_bytes((tmp_path / "issued" / src).read_bytes())
+    (tmp_path / "unit.key").chmod(0o600)
     monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(tmp_path))
     config = load_config(EXAMPLE)
     assert config.unit_id == 101 and config.fleet == "demo" and config.zenoh.connect
     assert (config.gpsd.host, config.gpsd.port) == ("127.0.0.1", 2947)
     lines = EXAMPLE.read_text().splitlines()
     keys = [i for i, line in enumerate(lines) if re.match(r"^[a-z_]+ = ", line)]
-    # every key the loader knows appears, except the inline test key and the absent radio
-    known = {name for table in _SCHEMA.values() for name in table} - {"key_hex"}
+    # every key the loader knows appears, except the bench keys and the absent radio
+    known = {name for table in _SCHEMA.values() for name in table} - {"key_hex", "key_file"}
     assert {lines[i].split(" = ")[0] for i in keys} == known
     for i in keys:
         assert lines[i - 1].startswith("#"), f"undocumented key: {lines[i]}"
@@ -247,7 +250,7 @@ def test_systemd_unit_verifies_cleanly(tmp_path):
     for directive in ["Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
                       "ProtectSystem=strict", "DevicePolicy=closed", "NoNewPrivileges=yes",
                       "SystemCallFilter=@system-service", "SystemCallErrorNumber=EPERM",
-                      "LoadCredential=fleet.key:", "--config /etc/sightlink/unit.toml"]:
+                      "LoadCredential=unit.key:", "--config /etc/sightlink/unit.toml"]:
         assert directive in text
 
 

@@ -98,8 +98,9 @@ def test_every_vehicle_follows_the_truth_as_a_unit_walks_out_of_sight_and_back(t
 @pytest.mark.slow
 def test_rounds_over_xbee_radios_that_reach_only_their_neighbours():
     """Four real digi-xbee transports on the emulator, 50 m apart with a 60 m radio range (so a
-    frame reaches only the next vehicle), 15 % of frames lost: every vehicle's rounds decide
-    right: valid while unit 12 is seen, invalid once it is not."""
+    frame reaches only the next vehicle), 8 % of radio packets lost (a signed frame takes two
+    packets at NP 73, so ≈ 15 % of frames): every vehicle's rounds decide right: valid while
+    unit 12 is seen, invalid once it is not."""
     from comms.auth import Signer
     from comms.messages import Mode, VehicleState
     from comms.protocol import ProtocolParams, ValidityNode
@@ -144,7 +145,7 @@ def test_rounds_over_xbee_radios_that_reach_only_their_neighbours():
             await t.close()
         return decided, marks, stats
 
-    config = RadioConfig(modules=len(VEHICLES), range=60.0, loss=0.15, seed=3,
+    config = RadioConfig(modules=len(VEHICLES), range=60.0, loss=0.08, seed=3,
                          at={k: (50.0 * k, 0.0) for k in range(len(VEHICLES))})
     with RadioThread(config) as radio:
         decided, marks, stats = asyncio.run(run(radio))

@@ -170,27 +170,63 @@ def test_loss_is_survived_by_retries():
     assert len(calls) == len(set(calls)) and sb.duplicates > 0
 
 
-def test_a_module_whose_np_is_too_small_is_refused():
+def test_a_module_whose_np_is_too_small_is_refused_and_larger_frames_go_in_fragments():
+    from comms.xbee_transport import MIN_NP
+
     async def run(radio):
         small = transport(radio, 1)
-        with pytest.raises(ModuleRefused, match=f"NP is 60 bytes but frames need {MAX_AIR_PAYLOAD}"):
+        with pytest.raises(ModuleRefused, match=f"NP is 8 bytes but fragments need at least {MIN_NP}"):
             await small.open()
         assert not small.module_up()
         await small.close()
-        # opened anyway on request: a frame that does not fit is refused and counted
+        # opened anyway on request: a frame that needs more than 15 fragments is refused and counted
         lax = transport(radio, 1, check_np=False)
         await lax.open()
-        await lax.publish(KEYS.beacon(1), bytes(57))
-        with pytest.raises(TransportError, match="NP of 60"):
+        with pytest.raises(TransportError, match="fragments at NP 8"):
             await lax.publish(KEYS.beacon(1), bytes(MAX_FRAME))
-        stats = lax.stats()
+        lax_stats = lax.stats()
         await lax.close()
-        return stats
+        # a largest frame crosses a module of NP 60 in fragments and arrives whole, unchanged
+        a, b = transport(radio, 2), transport(radio, 0)
+        await a.open()
+        await b.open()
+        got = []
+        b.subscribe(KEYS.beacon("*"), lambda k, d: got.append(d))
+        frame = os.urandom(MAX_FRAME)
+        await a.publish(KEYS.beacon(3), frame)
+        await asyncio.sleep(0.3)
+        sa, sb = a.stats(), b.stats()
+        await a.close()
+        await b.close()
+        return lax_stats, got, frame, sa, sb
 
-    assert MAX_AIR_PAYLOAD == MAX_FRAME + 4 == 70
-    with RadioThread(RadioConfig(modules=2, np_of={1: 60})) as radio:
-        stats = asyncio.run(run(radio))
-    assert stats.sent == 1 and stats.dropped_tx == 1
+    assert MAX_AIR_PAYLOAD == MAX_FRAME + 4 == 122
+    with RadioThread(RadioConfig(modules=3, np_of={1: 8, 2: 60})) as radio:
+        lax_stats, got, frame, sa, sb = asyncio.run(run(radio))
+    assert lax_stats.sent == 0 and lax_stats.dropped_tx == 1
+    assert got == [frame] and sa.fragments_sent == 3 and sb.reassembled == 1
+
+
+def test_fragments_are_put_back_together_in_bounded_memory():
+    from comms.xbee_transport import FRAGMENT_PENDING, Fragments, fragment
+    data = os.urandom(122)
+    pieces = fragment(data, 40, 5)
+    assert len(pieces) == 4 and all(len(p) <= 40 for p in pieces)
+    f = Fragments()
+    # out of order, interleaved with another sender's payload under the same number
+    other = fragment(os.urandom(100), 40, 5)
+    assert f.add(b"A", pieces[2], 0.0) is None and f.add(b"B", other[0], 0.0) is None
+    assert f.add(b"A", pieces[0], 0.0) is None and f.add(b"A", pieces[1], 0.1) is None
+    assert f.add(b"A", pieces[3], 0.2) == data
+    # a flood of first fragments from one sender keeps at most FRAGMENT_PENDING of its own,
+    # and B's incomplete payload survives it
+    for n in range(100):
+        f.add(b"A", fragment(os.urandom(100), 40, n)[0], 0.3)
+    assert sum(1 for k in f._pending if k[0] == b"A") == FRAGMENT_PENDING
+    assert f.add(b"B", other[1], 0.4) is None and f.add(b"B", other[2], 0.5) is not None
+    # an incomplete payload is forgotten after the timeout
+    f.add(b"C", pieces[0], 1.0)
+    assert f.add(b"C", pieces[1], 10.0) is None and (b"C", 5) in f._pending and len(f._pending) == 1
 
 
 def test_the_port_vanishes_and_the_transport_reopens_it():
@@ -281,8 +317,11 @@ def test_forged_and_malformed_frames_are_counted_and_dropped():
         tampered = bytearray(genuine)
         tampered[16] ^= 1
         head = b"\x04\x05\x00"  # publish, kind 4 (unit beacon), id 5
-        for data in (head + genuine, head + forged, head + bytes(tampered), head + genuine, b"\xff\x00", b"\x1f"):
-            await asyncio.to_thread(raw.send_data_broadcast, data)
+        from comms.xbee_transport import fragment
+        payloads = (head + genuine, head + forged, head + bytes(tampered), head + genuine, b"\xdf\x00", b"\x1f")
+        for n, data in enumerate(payloads):
+            for piece in fragment(data, 73, n):  # the intruder's radio has the same NP as everyone's
+                await asyncio.to_thread(raw.send_data_broadcast, piece)
         await until(lambda: rover.stats().dropped_rx == 2 and verifier.rejected == 3)
         await asyncio.to_thread(raw.close)
         stats = rover.stats()
@@ -326,9 +365,10 @@ def test_a_ground_station_order_crosses_the_radio_in_signed_parts():
         gs, rover = transport(radio, 0), transport(radio, 1)
         await gs.open()
         await rover.open()
-        from comms.auth import order_key
-        # orders to vehicle 3 and its answers go under its own key, derived from the master KEY
-        signer, verifier, parts = Signer(order_key(KEY, 3), 3), Verifier(order_key(KEY, 3)), Reassembler()
+        from comms.auth import fleet_key
+        # bench mode: every member's key derived from the master KEY; orders signed by the ground station
+        secret = fleet_key(KEY)
+        signer, verifier, parts = Signer(secret, 3), Verifier(secret), Reassembler()
         orders = []
 
         async def on_order(key: str, payload: bytes) -> Reply:
@@ -359,7 +399,7 @@ def test_a_ground_station_order_crosses_the_radio_in_signed_parts():
     with RadioThread(RadioConfig(modules=2)) as radio:
         outcome, orders, forged, sizes, stats = asyncio.run(run(radio))
     assert outcome.status == "accepted"
-    assert max(sizes) == 64  # a full order part, under its 4-byte air header
+    assert max(sizes) == 116  # a full order part (38-byte body, 64-byte signature): two radio fragments
     assert len(orders) == 1 and orders[0].waypoints == tuple((float(k), 2.0 * k) for k in range(7))
     assert forged == [Reply(b"bad signature", ok=False)]
     assert stats.tx_failures == 0 and stats.dropped_tx == 0
