@@ -170,7 +170,8 @@ def test_the_radio_command_follows_a_trace_through_the_world(tmp_path):
     assert heard == {1: 3, 2: 0}
     assert proc.returncode == 0, err
     stats = json.loads(out.strip().splitlines()[-1])["stats"]
-    assert stats["transmitted"] == 3 and stats["delivered"] == 3 and stats["out_of_reach"] == 3
+    # radio packets: each signed frame crosses in two fragments at NP 73
+    assert stats["transmitted"] == 6 and stats["delivered"] == 6 and stats["out_of_reach"] == 6
 
 
 @pytest.mark.parametrize("args, message", [
