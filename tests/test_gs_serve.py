@@ -28,7 +28,8 @@ from comms.protocol import Roster
 from comms.station import StationError, ask_status, open_json
 from comms.transport import FleetKeys
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
-from groundstation.serve import member_key, parse_config
+from comms.auth import fleet_key as member_key
+from groundstation.serve import parse_config
 from planning.errors import SightlinkError
 from planning.visibility import visible
 from planning.world import World
