@@ -688,9 +688,9 @@ def credentials_from_table(sec: dict, member_id: int, role: Role, path_of: Calla
     if files:
         if len(files) != len(_FILES):
             raise fail(prefix.rstrip("."), "identity_file, roster_file and authority_file go together")
+        paths = [path_of(sec[k], prefix + k) for k in _FILES]
         try:
-            return Credentials.from_files(member_id, *(path_of(sec[k], prefix + k) for k in _FILES),
-                                          fleet=fleet, role=role)
+            return Credentials.from_files(member_id, *paths, fleet=fleet, role=role)
         except SightlinkError as exc:
             raise fail(prefix.rstrip("."), str(exc)) from None
     if not bench:

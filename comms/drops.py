@@ -33,6 +33,9 @@ class Drops:
     def items(self):
         return self.totals.items()
 
+    def values(self):
+        return self.totals.values()
+
     def __repr__(self) -> str:
         return f"Drops({dict(self.totals)})"
 

@@ -254,12 +254,9 @@ class GroundStation:
 
     # ---------------------------------------------------------------- wiring
     def start(self) -> None:
-        from comms.messages import AuctionAward, AuctionCall, UnitBeacon, ValidityReport, VehicleState
-        k, v, t = self.keys, self._verifiers, self.transport
-        self._subs = [v["state"].subscribe(t, k.state(), self._on_state, VehicleState),
-                      v["beacon"].subscribe(t, k.beacon(), self._on_beacon, UnitBeacon),
-                      v["report"].subscribe(t, k.validity_report(), self._on_report, ValidityReport),
-                      v["auction"].subscribe(t, k.auction_news(), self._on_auction, (AuctionCall, AuctionAward)),
+        k, t = self.keys, self.transport
+        self._subs = [t.subscribe(k.state(), self._on_state), t.subscribe(k.beacon(), self._on_beacon),
+                      t.subscribe(k.validity_report(), self._on_report), t.subscribe(k.auction_news(), self._on_auction),
                       self.transport.serve(k.gs_status(self.config.station_id), self._on_status)]
 
     def close(self) -> None:
@@ -270,19 +267,35 @@ class GroundStation:
     # every handler gets a frame its verifier checked: signature, the sender's role and right
     # to say it (a vehicle's own state, a unit's own beacon, an initiator's own report, an
     # auctioneer's own call or award), values in range and inside the world, freshness
-    def _on_state(self, frame, key: str) -> None:
+    def _on_state(self, key: str, payload: bytes) -> None:
+        from comms.messages import VehicleState
+        self._verifiers["state"].deliver(key, payload, self._state, VehicleState)
+
+    def _on_beacon(self, key: str, payload: bytes) -> None:
+        from comms.messages import UnitBeacon
+        self._verifiers["beacon"].deliver(key, payload, self._beacon, UnitBeacon)
+
+    def _on_report(self, key: str, payload: bytes) -> None:
+        from comms.messages import ValidityReport
+        self._verifiers["report"].deliver(key, payload, self._report, ValidityReport)
+
+    def _on_auction(self, key: str, payload: bytes) -> None:
+        from comms.messages import AuctionAward, AuctionCall
+        self._verifiers["auction"].deliver(key, payload, self._auction, (AuctionCall, AuctionAward))
+
+    def _state(self, frame, key: str) -> None:
         if frame.sender not in self.roster.vehicles:
             self.drops.count("state: not a roster vehicle")
             return
         self.states[frame.sender] = (frame.message, self.clock())
 
-    def _on_beacon(self, frame, key: str) -> None:
+    def _beacon(self, frame, key: str) -> None:
         if frame.sender not in self.roster.units:
             self.drops.count("beacon: not a roster unit")
             return
         self.beacons[frame.sender] = (frame.message, self.clock())
 
-    def _on_report(self, frame, key: str) -> None:
+    def _report(self, frame, key: str) -> None:
         from comms.auction import disconnection
         report = frame.message
         if report.roster_digest != self.roster.digest:
@@ -300,7 +313,7 @@ class GroundStation:
                 self.missing_since.setdefault(unit, now)
         self._wake.set()
 
-    def _on_auction(self, frame, key: str) -> None:
+    def _auction(self, frame, key: str) -> None:
         from comms.messages import AuctionCall, AwardKind
         message = frame.message
         event = (message.auctioneer, message.event)

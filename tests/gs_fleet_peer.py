@@ -25,10 +25,10 @@ from comms.zenoh_transport import ZenohSettings, ZenohTransport, endpoints
 
 
 def keys_for(master: bytes, vehicle: int) -> tuple[bytes, bytes]:
-    """(fleet-wide key, this vehicle's order key); one key for both where the fleet has one."""
-    fleet = getattr(auth, "fleet_key", None)
-    order = getattr(auth, "order_key", None)
-    return (fleet(master) if fleet else master), (order(master, vehicle) if order else master)
+    """(the key this vehicle signs with, the key orders are checked with): bench mode, both the
+    shared secret every member's key is derived from."""
+    secret = auth.fleet_key(master)
+    return secret, secret
 
 
 def state(vehicle: int, x: float, y: float, order_id: int) -> VehicleState:

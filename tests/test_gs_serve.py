@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from comms.auth import Signer, generate_key
-from comms.messages import AuctionAward, AwardKind, UnitBeacon, ValidityReport
+from comms.messages import AuctionAward, AuctionCall, AwardKind, UnitBeacon, ValidityReport
 from comms.protocol import Roster
 from comms.station import StationError, ask_status, open_json
 from comms.transport import FleetKeys
@@ -103,7 +103,7 @@ class Driver:
         await self.transport.close()
 
     def _on_decision(self, key: str, payload: bytes) -> None:
-        self.decisions.append(open_json(self.member, payload))
+        self.decisions.append(open_json(self.member, payload)[0])
 
     async def _beacon_loop(self) -> None:
         while True:
@@ -187,6 +187,7 @@ def test_service_keeps_the_picture_places_on_demand_and_stops_cleanly(tmp_path):
 
             # 2. the auction hands unit 102 to the ground station: a placement, signed orders
             award = AuctionAward(1, 77, 102, AwardKind.GROUND_STATION)
+            await driver.publish(driver.keys.auction_news(1), 1, AuctionCall(1, 77, 102, ROSTER.digest, 1500))
             await driver.publish(driver.keys.auction_news(1), 1, award)
             first = await driver.decision(1, 30)
             assert first["event"] == {"kind": "auction", "auctioneer": 1, "event": 77, "unit": 102}
@@ -269,11 +270,11 @@ def test_status_answer_must_authenticate(tmp_path):
             from comms.transport import Reply
 
             async def forged(key_expr: str, nonce: bytes) -> Reply:
-                return Reply(seal_json(member_key(other), {"fleet": "x"}, nonce))
+                return Reply(seal_json(Signer(member_key(other), STATION), {"fleet": "x"}, nonce))
 
             server.serve(FleetKeys(FLEET).gs_status(STATION), forged)
             await asyncio.sleep(0.5)
-            with pytest.raises(StationError, match="authenticate"):
+            with pytest.raises(StationError, match="does not verify"):
                 await ask_status(client, FleetKeys(FLEET), STATION, member_key(key), 3.0)
 
     asyncio.run(run())
@@ -283,11 +284,14 @@ def test_status_answer_must_authenticate(tmp_path):
 
 
 def example_config(tmp_path: Path) -> Path:
-    key_file = tmp_path / "fleet.key"
-    key_file.write_text(generate_key().hex())
-    key_file.chmod(0o600)
+    from comms.auth import Role, issue
+    issue("demo", {1: Role.ROVER, 2: Role.ROVER, 3: Role.ROVER, 101: Role.UNIT, STATION: Role.GROUND_STATION},
+          tmp_path / "issued")
+    (tmp_path / "issued" / "gs-65280.key").rename(tmp_path / "gs.key")
+    for name in ("roster.json", "authority.pub"):
+        (tmp_path / "issued" / name).rename(tmp_path / name)
     cfg = tmp_path / "gs.toml"
-    cfg.write_text(EXAMPLE.read_text().replace("$CREDENTIALS_DIRECTORY/fleet.key", str(key_file))
+    cfg.write_text(EXAMPLE.read_text().replace("$CREDENTIALS_DIRECTORY/", str(tmp_path) + "/")
                    .replace('"/etc/sightlink/world.geojson"', '"urban"'))
     return cfg
 
@@ -325,7 +329,7 @@ def test_bad_configuration_is_one_line_and_exit_2(tmp_path, change, message):
 
 def test_key_file_readable_by_others_is_refused(tmp_path):
     cfg = example_config(tmp_path)
-    (tmp_path / "fleet.key").chmod(0o640)
+    (tmp_path / "gs.key").chmod(0o640)
     out = gs("serve", "--config", str(cfg), "--check")
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "chmod 600" in out.stderr
     out = gs("serve", "--config", str(tmp_path / "missing.toml"))
@@ -339,7 +343,7 @@ def test_parse_config_needs_a_transport_and_a_key(tmp_path):
     base = {"fleet": "f", "world": "urban", "security": {"key_file": str(key_file)}, "roster": {"vehicles": [1]}}
     with pytest.raises(SightlinkError, match="no transport"):
         parse_config(base)
-    with pytest.raises(SightlinkError, match="key_file"):
+    with pytest.raises(SightlinkError, match="identity_file"):
         parse_config({**base, "security": {}, "zenoh": {"listen": ["tcp/127.0.0.1:1"]}})
     conf = parse_config({**base, "zenoh": {"listen": ["tcp/127.0.0.1:1"]}, "limits": {"range_m": 50}})
     assert conf.limits.range_m == 50.0 and conf.station_id == STATION
@@ -386,6 +390,8 @@ def test_hold_off_waits_for_an_awarded_repair_and_the_auction_asks_at_once(tmp_p
 
     def award(kind: AwardKind, unit: int, event: int, cost: float = 0.0, sender: int = 1) -> None:
         msg = AuctionAward(sender, event, unit, kind, 2 if kind == AwardKind.AWARDED else 0xFFFF, cost, 100)
+        # an award counts only for an event its auctioneer called
+        station._on_auction(keys.auction_news(sender), signer[sender].seal(AuctionCall(sender, event, unit, 0, 1500)))
         station._on_auction(keys.auction_news(sender), signer[sender].seal(msg))
 
     report(2, [101])
