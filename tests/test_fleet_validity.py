@@ -133,7 +133,7 @@ def test_fleet_status_shows_the_vehicles_validity_and_drops_bad_reports(tmp_path
             assert r["roster_digest"] == ROSTER.digest and r["messages"] >= 2 and r["bytes"] > 0, r
             assert 0 <= r["duration_ms"] <= 1500 and 0 <= r["age_s"] < 2.5, r
         drops = json.loads(out.stdout)["drops"]
-        for reason in ("report: bad signature", "report: not its initiator's own", "report: truncated",
+        for reason in ("report: bad signature", "report: not permitted", "report: truncated",
                        "report: unexpected message", "report: another roster"):
             assert drops.get(reason, 0) >= 1, drops
 
