@@ -26,9 +26,9 @@ Keys (`FleetKeys`), for fleet `<fleet>`:
     sightlink/@v1/<fleet>/gs/<id>/decisions      every decision of service <id>, authenticated
                                                  JSON (`comms.station`)
 
-Signing keys (`comms.auth`): states and beacons under the fleet key; order parts, the
-vehicle's replies and its progress under that vehicle's order key, which only it and the
-ground station hold.
+Signing (`comms.auth`): every member signs what it publishes with its own Ed25519 key, and
+a receiver accepts a frame only for what the signer's role may say on it (a vehicle's own
+state, replies and progress; a unit's own beacon; a ground station's order parts).
 
 `@v1` is a Zenoh verbatim chunk: wildcards never match it, so a subscriber to
 `sightlink/**` does not receive another format version by accident. Ids are decimal.
