@@ -49,7 +49,7 @@ module's NP and, on every send, splits a radio payload larger than NP into fragm
     1      1    index << 4 | count        (count 2..15 fragments)
     2      n    the next NP - 2 bytes of the radio payload
 
-Fragments go out one after the other to the same destination; a unicast is acknowledged
+Fragments go out back to back (one payload's at a time) to the same destination; a unicast is acknowledged
 per fragment by the module, and a failed fragment fails the whole payload (the layer above
 retries as before). The receiver puts a payload back together (`Fragments`) only when every
 fragment of one (sender, message number) has arrived within `FRAGMENT_TIMEOUT_S`; it keeps
@@ -516,6 +516,7 @@ class XBeeTransport(Transport):
         self._silent = 0  # transmit statuses missed in a row
         self._fragments = Fragments()
         self._message_number = 0
+        self._fragmenting: asyncio.Lock | None = None
 
     # -------------------------------------------------------------- life cycle
 
@@ -524,6 +525,7 @@ class XBeeTransport(Transport):
         silent is not an error: the transport keeps trying every `reopen_s` (connected() False)."""
         self._loop = asyncio.get_running_loop()
         self._window = asyncio.Semaphore(self.config.window)
+        self._fragmenting = asyncio.Lock()
         self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="xbee-write")
         self._closing = False
         try:
@@ -740,11 +742,14 @@ class XBeeTransport(Transport):
         except TransportError:
             self._stats.dropped_tx += 1
             raise
-        for piece in pieces:
-            self._stats.fragments_sent += 1
-            status = await self._transmit_packet(destination, piece)
-            if status != TX_SUCCESS:
-                return status  # the rest would be of no use: the receiver cannot complete it
+        # one payload's fragments go out back to back: a receiver never holds more than one
+        # incomplete payload of a sender that is alive
+        async with self._fragmenting:
+            for piece in pieces:
+                self._stats.fragments_sent += 1
+                status = await self._transmit_packet(destination, piece)
+                if status != TX_SUCCESS:
+                    return status  # the rest would be of no use: the receiver cannot complete it
         return TX_SUCCESS
 
     async def _transmit_packet(self, destination: bytes, data: bytes) -> int | None:
