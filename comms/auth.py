@@ -24,7 +24,7 @@ identities, applied per member.)
 Bench mode: without identity files, one shared secret (`key_hex` / `key_file`, the old fleet
 master key) stands for the whole fleet: each member's key is derived from it
 (`bench_private_key`, HKDF-SHA256 of RFC 5869), and `BenchRoster` derives any member's public
-key on demand and lets any id take any role. Anyone holding that secret can speak for every
+key on demand (roles by id range: ground stations from 0xFF00). Anyone holding that secret can speak for every
 member: fine on a bench or in a simulation, never in the field (daemons warn).
 
 Every frame (layout in `comms.codec`) carries its sender id, a sequence number and a
@@ -304,7 +304,8 @@ def load_roster(path: str | os.PathLike, authority: Ed25519PublicKey, fleet: str
 
 
 class BenchRoster:
-    """Bench mode: every member's key derived from one shared secret; any id, any role."""
+    """Bench mode: every member's key derived from one shared secret. Roles follow the id
+    ranges: ids from FIRST_STATION_ID on are ground stations, the others rovers or units."""
 
     fleet = None
     version = 0
@@ -314,7 +315,7 @@ class BenchRoster:
         self._cache: dict[int, Ed25519PublicKey] = {}
 
     def public_key(self, member: int, role: Role) -> Ed25519PublicKey | None:
-        if not 0 <= member <= 0xFFFF:
+        if not 0 <= member <= 0xFFFF or (member >= FIRST_STATION_ID) != (role == Role.GROUND_STATION):
             return None
         key = self._cache.get(member)
         if key is None:

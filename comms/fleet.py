@@ -144,18 +144,18 @@ class FleetClient:
         progress_check = self.new_verifier("progress")
         state_check = self.new_verifier("state")
 
-        def on_progress(frame: Frame, key: str) -> None:
+        def progress_frame(frame: Frame, key: str) -> None:
             # the verifier has checked that the sender speaks for itself (vehicle_id == sender)
             if frame.sender == vehicle_id and frame.message.order_id == order.order_id:
                 progress.put_nowait(frame.message)
 
-        def on_state(frame: Frame, key: str) -> None:
+        def state_frame(frame: Frame, key: str) -> None:
             if frame.sender == vehicle_id:
                 last_state[:] = [frame.message]
                 fresh.set()
 
-        subs = [progress_check.subscribe(self.transport, self.keys.progress(vehicle_id), on_progress, OrderProgress),
-                state_check.subscribe(self.transport, self.keys.state(vehicle_id), on_state, VehicleState)]
+        subs = [progress_check.subscribe(self.transport, self.keys.progress(vehicle_id), progress_frame, OrderProgress),
+                state_check.subscribe(self.transport, self.keys.state(vehicle_id), state_frame, VehicleState)]
         try:
             outcome = await self._deliver(order, reply_timeout)
             if outcome is None and not wait:

@@ -7,13 +7,13 @@ import json
 import os
 
 import pytest
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from hypothesis import assume, given, settings, strategies as st
 
 from comms import codec
 from comms.auth import (
     Credentials, Extent, Member, MemberRoster, ReplayStore, Role, Signer, Verifier, bench_private_key,
-    keep_roster_floor, load_key, load_roster, parse_key, public_bytes,
+    load_key, load_roster, parse_key, public_bytes,
 )
 from comms.codec import SIG_SIZE, Frame, RejectReason, Rejection
 from comms.messages import (

@@ -32,7 +32,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega
 
 from backends import SPEEDUP, wait_ready_to_arm
-from comms.auth import Signer, fleet_key, order_key
+from comms.auth import Signer, bench_private_key, fleet_key
 from comms.codec import Rejection, split_order
 from comms.fleet import FleetClient, fleet_client
 from comms.messages import Mode, RelocationOrder, VehicleState
@@ -63,7 +63,7 @@ def home_of(xy=START) -> tuple[float, float]:
 class Rig:
     """One vehicle + one daemon, and ways to look at and talk to them."""
 
-    def __init__(self, tmp: Path, vehicle, **orders) -> None:
+    def __init__(self, tmp: Path, vehicle, state_directory: bool = True, **orders) -> None:
         self.tmp = tmp
         self.vehicle = vehicle
         self.zenoh_port = free_port()
@@ -72,11 +72,7 @@ class Rig:
         self.key_file = tmp / "master.key"
         self.key_file.write_text(self.key.hex())
         self.key_file.chmod(0o600)
-        (tmp / "fleet.key").write_text(fleet_key(self.key).hex())
-        (tmp / "order.key").write_text(order_key(self.key, 1).hex())
-        for name in ("fleet.key", "order.key"):
-            (tmp / name).chmod(0o600)
-        self.state_dir = tmp / "state"
+        self.state_dir = tmp / "state" if state_directory else None
         self.config = tmp / "rover.toml"
         self.write_config(**orders)
         self.notify_path = str(tmp / "notify.sock")
@@ -97,10 +93,10 @@ class Rig:
     def write_config(self, autopilot_options=None, **orders) -> None:
         orders.setdefault("clearance_m", 0.3)
         self.config.write_text(config_text(
-            1, FLEET, WORLD, self.vehicle.address, security={"fleet_key_file": "fleet.key",
-                                                            "order_key_file": "order.key"},
+            1, FLEET, WORLD, self.vehicle.address, security={"key_file": str(self.key_file)},
             listen=[f"tcp/127.0.0.1:{self.zenoh_port}"], connect=[f"tcp/127.0.0.1:{self.gs_port}"],
-            state_rate_hz=5, link_timeout_s=1.5, state_directory=str(self.state_dir),
+            state_rate_hz=5, link_timeout_s=1.5,
+            state_directory=str(self.state_dir) if self.state_dir is not None else None,
             autopilot_options={"arm_retry_s": 5.0, **(autopilot_options or {})}, **orders))
 
     # processes ------------------------------------------------------------
@@ -379,13 +375,16 @@ def test_forged_and_other_vehicles_orders_are_dropped(rig):
     assert out.returncode == 1
     assert json.loads(out.stdout)[("status")] == "dropped" and json.loads(out.stdout)["reason"] == "bad signature"
 
-    # a captured rover 2 holds the fleet key and its own order key: it cannot move vehicle 1
+    # a rover signing an order as itself, or under the ground station's id with its own key,
+    # cannot move vehicle 1
     async def as_rover_2(client):
         part = split_order(RelocationOrder(5, 1, ((20.0, 20.0),), int(time.time() * 1000) + 30_000))[0]
-        frames = [Signer(order_key(rig.key, 2), 2).seal(part), Signer(fleet_key(rig.key), 2).seal(part)]
+        own = bench_private_key(fleet_key(rig.key), 2)
+        frames = [Signer(own, 2).seal(part), Signer(own, 0xFF00).seal(part)]
         return [await client.send_raw(1, f) for f in frames]
     replies = refused_without_moving(rig, lambda: rig.client(as_rover_2))
-    assert [[(r.ok, r.payload) for r in rs] for rs in replies] == [[(False, b"bad signature")]] * 2
+    assert [[(r.ok, r.payload) for r in rs] for rs in replies] == [[(False, b"not permitted")],
+                                                                    [(False, b"bad signature")]]
 
 
 def test_orders_into_or_along_obstacles_are_refused(rig):
@@ -456,6 +455,30 @@ def test_replayed_order_is_dropped_even_after_a_restart(rig):
     again = refused_without_moving(rig, lambda: rig.client(lambda c: c.send_raw(1, frames[0])))
     assert [(x.ok, x.payload) for x in again] == [(False, b"replay")]
     assert rig.wait_state(lambda s: s.rejected >= 1, 10, "the replay counted").rejected >= 1
+
+
+def test_replayed_order_is_dropped_after_a_restart_without_a_state_directory(make_rig):
+    # (issue 20) without a state directory the replay memory is lost on a restart; the daemon
+    # then refuses whatever was signed before it started, so a recorded order cannot drive it
+    rig = make_rig(state_directory=False)
+    rig.start_daemon()
+    here = rig.position()
+    near = (round(here[0] + 4.0, 1), here[1])
+
+    async def go_and_record(client):
+        outcome = await client.send_order(1, [near], arrive_timeout=60)
+        return outcome, list(client.last_frames)
+
+    outcome, frames = rig.client(go_and_record)
+    assert outcome.status == "arrived" and len(frames) == 1
+    assert rig.goto(here).status == "arrived"  # back, so a replay would move the vehicle
+    rig.daemon.send_signal(signal.SIGTERM)
+    assert rig.daemon.wait(20) == 0
+    rig.start_daemon()
+    again = refused_without_moving(rig, lambda: rig.client(lambda c: c.send_raw(1, frames[0])))
+    assert [(x.ok, x.payload) for x in again] == [(False, b"stale")]
+    # a fresh order still drives it
+    assert rig.goto(near).status == "arrived"
 
 
 # ----------------------------------------------------------------------------- a daemon that dies (#5)
