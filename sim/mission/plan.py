@@ -32,14 +32,11 @@ def unit_motion(world: World, spec: MissionSpec) -> tuple[Movement, ...]:
     if spec.mobility == "nomadic":
         groups = [3] * (spec.units // 3) + ([spec.units % 3] if spec.units % 3 else [])
         return mobility.nomadic(world, groups, spec.duration_s, seed=spec.seed, ids=ids)
-    read = mobility.read_movements(spec.mobility)
+    # every waypoint and walk of the file is checked against the world (units named as in the file)
+    read = mobility.read_movements(spec.mobility, world=world)
     if len(read) < spec.units:
         raise SightlinkError(f"{spec.mobility} holds {len(read)} units, --units asks for {spec.units}")
-    out = tuple(Movement(FIRST_UNIT + k, m.waypoints) for k, m in enumerate(read[: spec.units]))
-    bad = [m.node for m in out if not world.contains(m.waypoints[:, 1:]).all()]
-    if bad:
-        raise SightlinkError(f"{spec.mobility}: units {bad} leave the free space of '{world.name}'")
-    return out
+    return tuple(Movement(FIRST_UNIT + k, m.waypoints) for k, m in enumerate(read[: spec.units]))
 
 
 def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | None,

@@ -19,11 +19,17 @@ TRANSPORTS = ("zenoh", "xbee", "both")
 SENSINGS = ("geometry", "camera")
 #: who repairs the network: nobody, the rovers themselves (the auction of Algorithm 5, the
 #: ground station when no rover can help), or the ground station re-placing the whole fleet
-#: (Algorithm 6) whenever the network is invalid
-POLICIES = ("none", "local", "central")
+#: (Algorithm 6) whenever the network is invalid; `proactive` is `local` whose rovers also move
+#: before a unit leaves sight (its predicted exit comes sooner than a repair would)
+POLICIES = ("none", "local", "central", "proactive")
 #: the built-in mission: it finishes in under two minutes on a 2-core machine
 DEFAULT = dict(world="urban", duration=120.0, speedup=4.0, seed=1, vehicles=4, units=4, mobility="nomadic",
                transport="zenoh", sensing="geometry", loss=0.0, range=60.0)
+
+
+def rig_yaws(cameras: int) -> tuple[float, ...]:
+    """Mount yaws (degrees from the heading) of a rover's camera rig of `cameras` spread evenly."""
+    return tuple(360.0 * k / cameras for k in range(cameras))
 
 
 def nmea_rate_hz(speedup: float) -> float:
@@ -53,6 +59,7 @@ class MissionSpec:
     loss: float = DEFAULT["loss"]
     range_m: float | None = DEFAULT["range"]
     policy: str = "local"
+    cameras: int = 1
     ardupilot: str | None = None
     ardupilot_defaults: str | None = None
 
@@ -67,13 +74,14 @@ class MissionSpec:
         need(self.transport in TRANSPORTS, f"--transport must be one of {', '.join(TRANSPORTS)}")
         need(self.policy in POLICIES, f"--policy must be one of {', '.join(POLICIES)}")
         need(self.sensing in SENSINGS, f"--sensing must be one of {', '.join(SENSINGS)}")
+        need(1 <= self.cameras <= 8, "--cameras must be in 1..8")
         need(math.isfinite(self.loss) and 0 <= self.loss < 1, "--loss must be in [0, 1)")
         need(self.loss == 0 or self.transport != "zenoh", "--loss applies to the radio: use --transport xbee or both")
         need(self.range_m is None or (math.isfinite(self.range_m) and self.range_m > 0), "--range must be > 0")
         need(self.sensing != "camera" or FIRST_UNIT + self.units - 1 <= MAX_MARKER_ID,
              f"--sensing camera: marker ids go up to {MAX_MARKER_ID}, so at most {MAX_MARKER_ID - FIRST_UNIT + 1} units")
-        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith(".movements"),
-             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements")
+        need(self.mobility in ("random_waypoint", "nomadic") or self.mobility.endswith((".movements", ".movements.gz")),
+             "--mobility must be random_waypoint, nomadic or a BonnMotion FILE.movements.gz (or .movements)")
 
     @property
     def repair(self) -> bool:
@@ -117,6 +125,10 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
     # a unit is left alone after a repair drive (`recovery.hold_off_s`) for 5 simulated seconds,
     # and at least the few rounds that see the winner's new position
     rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
+    # the lookahead's simulated seconds in the daemons' wall clock, and the simulator's top speed
+    # (3 m/s) as the drive speed until drives are measured
+    rates["recovery"] = {"dwell_s": 10.0 / speedup, "proactive_lead_s": 20.0 / speedup, "min_interval_s": 4.0 / speedup,
+                         "drive_speed_m_s": 3.0 * speedup}
     return rates
 
 
@@ -125,7 +137,8 @@ def station_limits(spec: MissionSpec) -> dict[str, float | str]:
     fix falls to it under `local`, it places the whole fleet under `central`, it only watches
     under `none`. Its periods are wall-clock seconds, so `central`'s are scaled with the
     speed-up (a placement at most every 10 simulated seconds; drives taken at 2 m/s)."""
-    limits: dict[str, float | str] = {"policy": {"none": "off", "local": "fallback", "central": "central"}[spec.policy]}
+    limits: dict[str, float | str] = {"policy": {"none": "off", "local": "fallback", "central": "central",
+                                                   "proactive": "fallback"}[spec.policy]}
     if spec.range_m is not None:
         limits["range_m"] = float(spec.range_m)
     if spec.policy == "central":
