@@ -67,9 +67,10 @@ from pathlib import Path
 import numpy as np
 
 from comms import codec
-from comms.codec import TAG_SIZE, Frame
+from comms.codec import HEADER_SIZE, SIG_SIZE, Frame
 from comms.messages import UnitBeacon, VehicleState
 from comms.xbee_transport import (
+    Fragments,
     BROADCAST_ADDRESS, KEY_KINDS, DEFAULT_BITRATE, TX_NETWORK_ACK_FAILURE, TX_PAYLOAD_TOO_LARGE, TX_RESOURCE_ERROR,
     TX_ROUTE_NOT_FOUND, TX_SUCCESS, Role, air_time, decode_air,
 )
@@ -521,11 +522,20 @@ class RadioNetwork:
 
     def _sniff(self, module: Module, payload: bytes) -> None:
         """Learn where a member is, and which module is its, from its own state or beacon."""
-        air = decode_air(payload)
-        if air is None or air.role != Role.PUBLISH or len(air.payload) <= TAG_SIZE or air.kind not in _OWN_KINDS:
+        if Fragments.is_fragment(payload):
+            # the first fragment of a state or beacon holds its whole body (the signature
+            # follows): read it from there, so the position is known before the fragment flies
+            if len(payload) < 2 or payload[1] >> 4 != 0:
+                return
+            air = decode_air(payload[2:])
+            candidates = range(len(air.payload), HEADER_SIZE, -1) if air is not None else ()
+        else:
+            air = decode_air(payload)
+            candidates = (len(air.payload) - SIG_SIZE,) if air is not None else ()
+        if air is None or air.role != Role.PUBLISH or air.kind not in _OWN_KINDS:
             return  # a relayed beacon speaks for a unit, not for the module that sends it
-        frame = codec.decode(air.payload[:-TAG_SIZE])
-        if not isinstance(frame, Frame):
+        frame = next((f for n in candidates if isinstance(f := codec.decode(air.payload[:n]), Frame)), None)
+        if frame is None:
             return
         message = frame.message
         if isinstance(message, VehicleState):

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from comms.auth import Signer, Verifier, fleet_key
+from comms.auth import Role, Signer, Verifier, fleet_key
 from comms.codec import Rejection
 from comms.messages import AuctionAward, AuctionCall, AwardKind, UnitBeacon, ValidityReport, VehicleState
 from comms.protocol import Roster
@@ -226,7 +226,7 @@ class Watch:
             self.calls.append(frame.message)
 
     def on_repair(self, _key: str, payload: bytes) -> None:
-        self.decisions.append(open_json(self.key, payload))
+        self.decisions.append(open_json(self.key, payload, role=Role.ROVER)[0])
 
     def all_say(self, valid: bool, missing: set[int], since: float, rovers=tuple(ROVERS)) -> bool:
         fresh = [r for v, (t, r) in self.reports.items() if t > since and v in rovers]

@@ -2,9 +2,10 @@
 
 Every key is documented in `systemd/unit.example.toml`. Loading reads the file through
 `planning.inputs` (a regular file, bounded size and nesting, UTF-8, finite numbers), checks
-types and ranges, rejects unknown keys and sections, reads the fleet key file, and reports
-the first problem as one `SightlinkError` naming the file and the key. The checks are those
-of every daemon (`comms.daemonconfig`), so the daemons' errors read alike.
+types and ranges, rejects unknown keys and sections, reads the unit's identity (`comms.auth`:
+its own key, the signed roster, the authority's public key; or, bench only, the fleet master
+key), and reports the first problem as one `SightlinkError` naming the file and the key. The
+checks are those of every daemon (`comms.daemonconfig`), so the daemons' errors read alike.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from comms.auth import load_key, parse_key
+from comms.auth import SECURITY_KEYS, Credentials, Role, credentials_from_table
 from comms.daemonconfig import (check_schema, fleet_name, interval, member_id, number, port, rate, toml_text,
                                  world_name, xbee_config, zenoh_settings)
 from comms.xbee_transport import XBeeConfig
@@ -49,7 +50,7 @@ class UnitConfig:
     unit_id: int
     fleet: str
     world: str
-    key: bytes = field(repr=False)
+    key: Credentials = field(repr=False)
     zenoh: ZenohSettings | None
     xbee: XBeeConfig | None = None
     gpsd: GpsdConfig = GpsdConfig()
@@ -59,7 +60,7 @@ class UnitConfig:
 
 _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "": {"unit_id": int, "fleet": str, "world": str, "beacon_rate_hz": (int, float)},
-    "security": {"key_file": str, "key_hex": str},
+    "security": dict(SECURITY_KEYS),
     "gpsd": {"host": str, "port": int, "fix_timeout_s": (int, float), "max_accuracy_m": (int, float)},
     "zenoh": {"mode": str, "listen": list, "connect": list},
 }
@@ -89,16 +90,14 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     fleet_name(top["fleet"], fail)
     world = world_name(top["world"], base)
 
-    if ("key_file" in sec) == ("key_hex" in sec):
-        raise fail("security", "set exactly one of key_file and key_hex")
-    if "key_file" in sec:
-        expanded = os.path.expandvars(sec["key_file"])  # "$CREDENTIALS_DIRECTORY/fleet.key"
+    def path_of(value: str, key: str) -> Path:
+        expanded = os.path.expandvars(value)  # "$CREDENTIALS_DIRECTORY/unit.key"
         if "$" in expanded:
-            raise fail("security.key_file", f"{sec['key_file']!r} names an unset environment variable")
-        key_path = Path(expanded)
-        key = load_key(key_path if key_path.is_absolute() or base is None else base / key_path)
-    else:
-        key = parse_key(sec["key_hex"], f"{source}: security.key_hex")
+            raise fail(key, f"{value!r} names an unset environment variable")
+        p = Path(expanded)
+        return p if p.is_absolute() or base is None else base / p
+
+    key = credentials_from_table(sec, unit_id, Role.UNIT, path_of, fail, top["fleet"])
 
     zenoh = zenoh_settings(data["zenoh"], fail) if "zenoh" in data else None
     xbee = xbee_config(data["xbee"], source) if "xbee" in data else None
@@ -121,11 +120,12 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                       beacon_rate_hz=beacon_rate, source=source)
 
 
-def config_text(unit_id: int, fleet: str, world: str, *, key_file: str, gpsd_port: int,
+def config_text(unit_id: int, fleet: str, world: str, *, key_file: str | None = None, gpsd_port: int,
                 beacon_rate_hz: float = UnitConfig.beacon_rate_hz, fix_timeout_s: float = GpsdConfig.fix_timeout_s,
-                zenoh: dict | None = None, xbee: dict | None = None) -> str:
+                zenoh: dict | None = None, xbee: dict | None = None, security: dict | None = None) -> str:
     """A unit.toml for scripts that start unit daemons (the mission, tests): `zenoh` is the
-    [zenoh] table ({listen, connect}), `xbee` the [xbee] one; at least one of them."""
+    [zenoh] table ({listen, connect}), `xbee` the [xbee] one; at least one of them. `security`
+    is the [security] table (the unit's identity files), else the bench `key_file`."""
     return toml_text({"unit_id": unit_id, "fleet": fleet, "world": world, "beacon_rate_hz": float(beacon_rate_hz)},
-                     {"security": {"key_file": key_file}, "gpsd": {"port": gpsd_port, "fix_timeout_s": float(fix_timeout_s)},
+                     {"security": security or {"key_file": key_file}, "gpsd": {"port": gpsd_port, "fix_timeout_s": float(fix_timeout_s)},
                       "zenoh": zenoh, "xbee": xbee})
