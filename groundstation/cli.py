@@ -17,6 +17,7 @@ import argparse
 import importlib
 import os
 import sys
+from collections.abc import Callable
 
 from planning.errors import SightlinkError
 
@@ -125,10 +126,24 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
+def guarded(prog: str, command: Callable[[], int]) -> int:
+    """Run `command`; a module of an extra this installation lacks is one line and exit 2."""
+    try:
+        return command()
+    except ModuleNotFoundError as exc:
+        from planning.extras import missing_message
+
+        message = missing_message(exc)
+        if message is None:
+            raise
+        print(f"{prog}: error: {message}", file=sys.stderr)
+        return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run `sightlink-gs` with `argv` (default: the process's arguments)."""
     words = sys.argv[1:] if argv is None else list(argv)
-    code = run(build_parser(argv=words), words)
+    code = guarded("sightlink-gs", lambda: run(build_parser(argv=words), words))
     if argv is None and code == 130:
         exit_now(code)
     return code

@@ -203,7 +203,9 @@ def read_toml(path: str | os.PathLike, *, what: str, max_bytes: int, max_depth: 
 
 def _yaml_loader():
     """A safe YAML loader that refuses aliases and anchors outright (no alias bombs)."""
-    import yaml
+    from planning.extras import need
+
+    yaml = need("yaml", "reading YAML")
 
     class NoAliasLoader(yaml.SafeLoader):
         def compose_node(self, parent, index):  # noqa: D401 - PyYAML hook

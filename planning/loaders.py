@@ -37,6 +37,7 @@ from shapely.geometry import MultiPolygon, Polygon, shape
 
 from planning import inputs
 from planning.errors import SightlinkError, TooLarge
+from planning.extras import need
 from planning.world import Origin, World, polygons_of
 
 __all__ = [
@@ -241,7 +242,7 @@ def world_from_map_server(yaml_path: str | os.PathLike, name: str | None = None,
     cell edges to within half a cell (OpenCV contours of the cell centres, grown by half a
     cell with mitred corners).
     """
-    import cv2
+    cv2 = need("cv2", "a ROS map_server map")
 
     path = Path(yaml_path)
     name = name or path.stem

@@ -10,8 +10,17 @@ set. ArduPilot 4.7 renamed SYSID_MYGCS to MAV_GCS_SYSID; either is accepted.
 from __future__ import annotations
 
 from planning.world import World
-from rover.autopilot import AutopilotError
+from rover.autopilot import Autopilot, AutopilotError
 from rover.config import RoverConfig
+
+
+def open_autopilot(config: RoverConfig, world: World) -> Autopilot:
+    """The autopilot link `config` describes (not yet open), in `world`'s frame; the daemon,
+    `--check` and `doctor` all open it so."""
+    ap = config.autopilot
+    return Autopilot(ap.address, baud=ap.baud, origin=world.origin, link_timeout=ap.link_timeout_s,
+                     command_timeout=ap.command_timeout_s, command_retries=ap.command_retries,
+                     source_system=ap.source_system, signing_key=ap.signing_key)
 
 
 def requirements(config: RoverConfig, values: dict[str, float | None]) -> list[tuple[bool, str]]:
@@ -65,8 +74,6 @@ NAMES = ["MAV_GCS_SYSID", "SYSID_MYGCS", "FS_GCS_ENABLE", "FS_ACTION", "FS_GCS_T
 
 def check_autopilot(config: RoverConfig, world: World, timeout: float = 10.0) -> int:
     """Print the requirements; 0 when all hold, 1 when something is missing or unreachable."""
-    from rover.daemon import open_autopilot
-
     ap = open_autopilot(config, world)
     ap.link.heartbeats_paused = True  # a check must not become the autopilot's ground station
     with ap:

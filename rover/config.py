@@ -15,6 +15,7 @@ simulation only, since a rover holding the master key could move every vehicle.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -34,7 +35,7 @@ from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
 from planning.errors import SightlinkError
 from planning.inputs import read_toml
 
-DEFAULT_PATH = "/etc/sightlink/rover.toml"
+from rover.cli import DEFAULT_PATH  # noqa: F401 - defined where --help needs it without this module
 #: largest configuration file read
 MAX_CONFIG_BYTES = 1 << 20
 
@@ -344,6 +345,9 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
     sn, va, rc = (data.get(s, {}) for s in ("sensing", "validity", "recovery"))
     S, V, R = SensingConfig, ValidityConfig, RecoveryConfig
     range_m = num(sn, "sensing", "range_m", 1.0, hi=1e5) if "range_m" in sn else None
+    if "camera" in sn and importlib.util.find_spec("cv2") is None:
+        raise fail("sensing.camera", "detection needs OpenCV, which this installation lacks: "
+                                     "pip install 'sightlink[camera]'")
     sensing = SensingConfig(
         range_m=None if range_m is None else float(range_m),
         max_age_s=float(num(sn, "sensing", "max_age_s", S.max_age_s, hi=600)),

@@ -2,6 +2,7 @@
 
     sightlink-rover --config /etc/sightlink/rover.toml
     sightlink-rover --config /etc/sightlink/rover.toml --check     # configuration + autopilot parameters
+    sightlink-rover doctor --config /etc/sightlink/rover.toml      # a field engineer's checks (rover.doctor)
     sightlink-rover detect IMAGE ...                               # camera unit detection (rover.detect)
 
 One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the pure
@@ -70,7 +71,8 @@ from planning.errors import SightlinkError
 from planning.world import World, load_world
 from rover.autopilot import Autopilot, AutopilotError, Ticket
 from rover.autopilot.telemetry import Telemetry
-from rover.config import DEFAULT_PATH, RoverConfig, load_config
+from rover.check import open_autopilot
+from rover.config import RoverConfig, load_config
 from rover.drops import Drops
 from rover.journal import OrderJournal
 from rover.orders import (
@@ -486,13 +488,6 @@ class RoverDaemon:
 
 
 # --------------------------------------------------------------------------- entry points
-def open_autopilot(config: RoverConfig, world: World) -> Autopilot:
-    ap = config.autopilot
-    return Autopilot(ap.address, baud=ap.baud, origin=world.origin, link_timeout=ap.link_timeout_s,
-                     command_timeout=ap.command_timeout_s, command_retries=ap.command_retries,
-                     source_system=ap.source_system, signing_key=ap.signing_key)
-
-
 def _world(config: RoverConfig) -> World:
     world = load_world(config.world)
     if world.origin is None:
@@ -522,25 +517,14 @@ async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["detect"]:
-        try:
-            from rover.detect import main as detect_main
-        except ImportError as exc:
-            print(f"sightlink-rover: error: detection is not available in this installation ({exc})",
-                  file=sys.stderr)
-            return 2
-        return detect_main(argv[1:])
-    parser = argparse.ArgumentParser(prog="sightlink-rover", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=DEFAULT_PATH, help=f"rover TOML configuration (default {DEFAULT_PATH})")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log details")
-    parser.add_argument("--check", action="store_true",
-                        help="validate the configuration and the world, read the autopilot's parameters "
-                             "and say what is missing, then exit (0 all set, 1 something missing)")
-    parser.add_argument("--offline", action="store_true", help="with --check: do not contact the autopilot")
-    parser.add_argument("--check-timeout", type=float, default=10.0, metavar="S",
-                        help="with --check: wait S s for the autopilot (10)")
-    args = parser.parse_args(argv)
+    """`sightlink-rover` (parsed by `rover.cli`, which imports this module only to run)."""
+    from rover.cli import main as cli_main
+
+    return cli_main(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run or check the daemon for the parsed command line (`rover.cli.build_parser`)."""
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1` dumps every thread's stack
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")

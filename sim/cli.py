@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from groundstation.cli import build_parser, exit_now, run
+from groundstation.cli import build_parser, exit_now, guarded, run
 
 DESCRIPTION = "sightlink simulators that stand in for the hardware."
 
@@ -25,7 +25,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 def main(argv: list[str] | None = None) -> int:
     """Run `sightlink-sim` with `argv` (default: the process's arguments)."""
     words = sys.argv[1:] if argv is None else list(argv)
-    code = run(build_parser("sightlink-sim", DESCRIPTION, SUBCOMMANDS, argv=words), words)
+    code = guarded("sightlink-sim", lambda: run(build_parser("sightlink-sim", DESCRIPTION, SUBCOMMANDS, argv=words),
+                                                words))
     if argv is None and code == 130:
         exit_now(code)
     return code
