@@ -49,7 +49,7 @@ def test_example_configuration_loads(tmp_path, monkeypatch):
     assert config.vehicle_id == 1 and config.fleet == "demo"
     assert config.order_key == bytes.fromhex((tmp_path / "order.key").read_text())
     assert not config.master_key_on_board
-    assert config.zenoh.listen and config.autopilot.address == "/dev/serial0"
+    assert config.zenoh.listen and config.autopilot.address == "/dev/sightlink/autopilot"
     assert config.roster.vehicles == (1, 2, 3, 4) and config.recovery.enabled and config.xbee is None
     # every key of the example is documented by a comment just above it
     lines = EXAMPLE.read_text().splitlines()
