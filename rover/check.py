@@ -9,9 +9,18 @@ set. ArduPilot 4.7 renamed SYSID_MYGCS to MAV_GCS_SYSID; either is accepted.
 
 from __future__ import annotations
 
-from planning.world import World
+from planning.errors import SightlinkError
+from planning.world import World, load_world
 from rover.autopilot import Autopilot, AutopilotError
 from rover.config import RoverConfig
+
+
+def world_of(config: RoverConfig) -> World:
+    """The rover's world; it must have an origin, since the autopilot speaks latitude and longitude."""
+    world = load_world(config.world)
+    if world.origin is None:
+        raise SightlinkError(f"world {world.name!r} has no origin (lat, lon); the autopilot needs one")
+    return world
 
 
 def open_autopilot(config: RoverConfig, world: World) -> Autopilot:

@@ -68,10 +68,10 @@ from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
-from planning.world import World, load_world
+from planning.world import World
 from rover.autopilot import Autopilot, AutopilotError, Ticket
 from rover.autopilot.telemetry import Telemetry
-from rover.check import open_autopilot
+from rover.check import open_autopilot, world_of
 from rover.config import RoverConfig, load_config
 from rover.drops import Drops
 from rover.journal import OrderJournal
@@ -488,16 +488,9 @@ class RoverDaemon:
 
 
 # --------------------------------------------------------------------------- entry points
-def _world(config: RoverConfig) -> World:
-    world = load_world(config.world)
-    if world.origin is None:
-        raise SightlinkError(f"world {world.name!r} has no origin (lat, lon); the autopilot needs one")
-    return world
-
-
 async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
     """Run the daemon for `config` until SIGTERM/SIGINT (or `stop`). Returns the exit status."""
-    world = _world(config)
+    world = world_of(config)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -534,7 +527,7 @@ def run(args: argparse.Namespace) -> int:
             raise SightlinkError(f"--check-timeout must be in (0, 600], got {args.check_timeout}")
         config = load_config(args.config)
         if args.check:
-            world = _world(config)
+            world = world_of(config)
             print(f"{args.config}: vehicle {config.vehicle_id}, fleet {config.fleet}, world {world.name}: ok")
             if args.offline:
                 return 0
