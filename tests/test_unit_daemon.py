@@ -79,18 +79,27 @@ def test_impossible_positions_are_counted_and_ignored(lat, lon):
     assert state.rejected == 1 and state.beacon(1.0).fix == 0
 
 
-def test_reading_from_gpsd_py3_response():
+def test_reading_from_gpsd_py3_response(caplog):
     import gpsd
     r = gpsd.GpsResponse()
     r.mode, r.lat, r.lon, r.error = 3, 45.0, -75.0, {"x": 8.5, "y": 10.5, "v": 26.9}
     assert reading_from(r, 5.0) == GpsReading(3, 45.0, -75.0, 10.5, 5.0)
     r.error = {"x": 0, "y": 0}
     assert reading_from(r, 5.0).accuracy_m is None
-    # gpsd-py3 turns a missing position into (0, 0): that is no position, counted and dropped
+    # gpsd-py3 turns a missing position into (0, 0), as at every start: no position yet, so
+    # nothing new (a beacon without a fix), neither an impossible position nor a warning
     r.lat = r.lon = 0.0
     state = BeaconState(7, ORIGIN)
+    with caplog.at_level("WARNING"):
+        state.observe(reading_from(r, 5.0))
+    assert state.rejected == 0 and state.beacon(5.0).fix == 0 and state.status(5.0) == "no fix"
+    assert not caplog.records
+    # and it does not hide the fix before it
+    r.lat, r.lon = 45.0, -75.0
     state.observe(reading_from(r, 5.0))
-    assert state.rejected == 1 and state.beacon(5.0).fix == 0
+    r.lat = r.lon = 0.0
+    state.observe(reading_from(r, 5.5))
+    assert state.beacon(5.5).fix == 1
 
 
 # ------------------------------------------------------------------ the beacon on the wire

@@ -110,6 +110,7 @@ def test_beacons_follow_the_trajectory_and_report_no_fix(tmp_path):
         finally:
             code, err = stop_daemon(procs[0])
     assert code == 0, err[-2000:]
+    assert "impossible position" not in err  # gpsd's mode before its first position is no fix
     assert verifier.rejected == 0 and beacons
     fixed = [b for b in beacons if b.fix]
     truth = np.array([[s.x, s.y] for s in samples if s.fix])

@@ -61,13 +61,13 @@ class GpsReading:
     """What gpsd said at `received` (monotonic seconds).
 
     `mode` is gpsd's fix mode (0 unknown, 1 no fix, 2 2-D, 3 3-D); `lat`/`lon` are degrees
-    (meaningful for mode >= 2); `accuracy_m` is the larger of gpsd's 95 % longitude and
+    (meaningful for mode >= 2), None when the report has a mode but no position yet; `accuracy_m` is the larger of gpsd's 95 % longitude and
     latitude error estimates (epx, epy), None when gpsd has none.
     """
 
     mode: int
-    lat: float
-    lon: float
+    lat: float | None
+    lon: float | None
     accuracy_m: float | None
     received: float
 
@@ -92,6 +92,10 @@ class BeaconState:
 
     def observe(self, reading: GpsReading) -> None:
         self.gps_up = True
+        if reading.mode >= 2 and reading.lat is None:
+            # a fix mode whose position has not come yet (every start, and between a cycle's
+            # sentences): nothing new, and nothing impossible either
+            return
         if reading.mode >= 2 and not (math.isfinite(reading.lat) and math.isfinite(reading.lon)
                                       and -90 <= reading.lat <= 90 and -180 <= reading.lon <= 180):
             self.rejected += 1
@@ -131,8 +135,9 @@ def reading_from(response, received: float) -> GpsReading:
     """A GpsReading from a gpsd-py3 GpsResponse; an error estimate of 0 means none.
 
     gpsd-py3 fills a missing latitude or longitude with 0.0 (gpsd reports mode 2 before
-    a cycle has brought the position, e.g. after RMC's status alone), so (0, 0) exactly
-    is taken as "no position" (NaN), which `BeaconState` counts and drops.
+    a cycle has brought the position, e.g. after RMC's status alone, which is what every
+    start looks like), so (0, 0) exactly is taken as "no position yet" (None), which
+    `BeaconState` passes over: not an impossible position to warn about.
     """
     accuracy = None
     lat, lon = float(response.lat), float(response.lon)
@@ -140,7 +145,7 @@ def reading_from(response, received: float) -> GpsReading:
         error = max(float(response.error.get("x", 0) or 0), float(response.error.get("y", 0) or 0))
         accuracy = error if error > 0 and math.isfinite(error) else None
         if lat == 0.0 and lon == 0.0:
-            lat = lon = math.nan
+            return GpsReading(int(response.mode), None, None, accuracy, received)
     return GpsReading(int(response.mode), lat, lon, accuracy, received)
 
 
