@@ -1,0 +1,105 @@
+"""examples/watch_fleet.py and examples/send_order.py against a live rover: a sim vehicle and
+`sightlink-rover` on loopback Zenoh, the examples run as the user runs them.
+
+Also the README's word on key expressions: `sightlink/@v1/<fleet>/**` hears the fleet, `**`
+hears nothing (`@v1` is a verbatim chunk).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from comms.zenoh_transport import ZenohSettings
+from planning.world import load_world
+from rover.config import config_text
+
+from helpers import free_port, stop_processes
+
+REPO = Path(__file__).resolve().parents[1]
+FIELD = load_world("field")
+
+
+@contextlib.contextmanager
+def _live_rover(tmp: Path):
+    """(zenoh endpoint, master key file) of vehicle 1, a sim vehicle at (10, 10) in `field`."""
+    key_file = tmp / "master.key"
+    key_file.write_text(os.urandom(32).hex())
+    key_file.chmod(0o600)
+    lat, lon = FIELD.to_geo([(10.0, 10.0)])[0]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},0",
+                            "--listen", "tcp:127.0.0.1:0", "--sysid", "1", "--arm-delay", "0"], cwd=REPO,
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    procs = [sim]
+    try:
+        address = sim.stdout.readline().split()[-1]
+        port = free_port()
+        cfg = tmp / "rover.toml"
+        cfg.write_text(config_text(1, "demo", "field", address, key_file=str(key_file),
+                                   listen=[f"tcp/127.0.0.1:{port}"], state_rate_hz=4.0, arrival_tolerance_m=1.0))
+        with open(tmp / "rover.log", "w") as log:
+            procs.append(subprocess.Popen([sys.executable, "-m", "rover.daemon", "--config", str(cfg)], cwd=REPO,
+                                          env=env, stdout=subprocess.DEVNULL, stderr=log))
+        yield f"tcp/127.0.0.1:{port}", key_file
+    finally:
+        stop_processes(procs)
+
+
+def _example(name: str, *args: str, timeout: float = 90) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / "examples" / name), *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _heard(endpoint: str, key_expr: str, seconds: float) -> int:
+    count = 0
+
+    def on_sample(sample) -> None:
+        nonlocal count
+        count += 1
+
+    with zenoh.open(ZenohSettings(connect=(endpoint,)).config()) as session:
+        session.declare_subscriber(key_expr, on_sample)
+        time.sleep(seconds)
+    return count
+
+
+def test_watch_then_order(tmp_path):
+    with _live_rover(tmp_path) as (endpoint, key_file):
+        deadline = time.monotonic() + 60  # the daemon's start, on a busy machine
+        while _heard(endpoint, "sightlink/@v1/**", 1.0) == 0:
+            assert time.monotonic() < deadline, (tmp_path / "rover.log").read_text()[-2000:]
+        watch = _example("watch_fleet.py", "--fleet", "demo", "--key-file", str(key_file), "--connect", endpoint,
+                         "--duration", "8")
+        assert watch.returncode == 0, watch.stderr
+        states = [line for line in watch.stdout.splitlines() if line.startswith("sightlink/@v1/demo/vehicle/1/state")]
+        assert len(states) >= 4, watch.stdout + watch.stderr
+        assert "VehicleState(vehicle_id=1" in states[-1]
+        # the verbatim chunk: a key expression that does not spell @v1 hears nothing of the fleet
+        assert _heard(endpoint, "**", 2.0) == 0
+        assert _heard(endpoint, "sightlink/**", 2.0) == 0
+        order = _example("send_order.py", "--fleet", "demo", "--key-file", str(key_file), "--connect", endpoint,
+                         "1", "18,12")
+        assert order.returncode == 0, order.stdout + order.stderr
+        outcome = json.loads(order.stdout.strip().splitlines()[-1])
+        assert outcome["status"] == "arrived" and outcome["vehicle_id"] == 1
+        x, y = outcome["state"]["x"], outcome["state"]["y"]
+        assert abs(x - 18) < 3.5 and abs(y - 12) < 3.5
+    assert "Traceback" not in (tmp_path / "rover.log").read_text()
+
+
+def test_examples_are_short():
+    for name in ("watch_fleet.py", "send_order.py"):
+        text = (REPO / "examples" / name).read_text()
+        body = text.split('"""', 2)[2]
+        code = [line for line in body.splitlines() if line.strip() and not line.strip().startswith("#")]
+        assert len(code) <= 40, (name, len(code))
+        assert re.search(r"^def main\(|^async def main\(", body, re.M) and 'if __name__ == "__main__":' in body
