@@ -243,20 +243,13 @@ def _num(v: float):
     return None if v is None or (isinstance(v, float) and math.isnan(v)) else v
 
 
-def _same_as(results) -> dict:
-    """Each result's first earlier result with the same queues (as sets) and variant: they simulate alike."""
-    first: dict = {}
-    out = {}
-    for r in results:
-        key = (r.variant, tuple(frozenset(q) for q in r.queues))
-        out[r.name] = first.setdefault(key, r.name)
-    return {k: (v if v != k else None) for k, v in out.items()}
-
-
 def _as_json(sc, total, plans, kinds, results, choice) -> dict:
-    same = _same_as(results)
+    from planning.safety.run import describe_variant, same_as
+
+    same = same_as(results)
     return {
         "scenario": sc.name, "orders": total, "evaluated": len(plans), "variants": list(kinds),
+        "variant_changes": {k: describe_variant(sc, k) for k in kinds},
         "plans": [{"plan": r.name, "order_of": r.plan, "variant": r.variant, "order": list(r.order),
                    "queues": [list(q) for q in r.queues], "feasible": r.feasible, "reason": r.reason,
                    "cost": _num(r.cost), "risk": _num(r.risk), "risk_simulated": _num(r.risk_simulated),
@@ -283,8 +276,13 @@ def _print_choice(choice) -> None:
 
 
 def _print_table(sc, total, plans, results, choice) -> None:
+    from planning.safety.run import describe_variant, same_as
+
     print(f"{sc.name}: {total if total is not None else 'uncounted'} plans, {len(plans)} simulated")
-    same = {k: v for k, v in _same_as(results).items() if v}
+    for kind in dict.fromkeys(r.variant for r in results):
+        if kind != "original":
+            print(f"  variant {kind}: {describe_variant(sc, kind)}")
+    same = {k: v for k, v in same_as(results).items() if v}
     if same:
         print("  same queues, same figures: " + ", ".join(f"{k} = {v}" for k, v in same.items()))
     for r in results:

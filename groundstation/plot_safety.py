@@ -1,8 +1,12 @@
 """The HTML report of `sightlink-gs safety --report DIR`: one page with its pictures inline.
 
-- the table of plans like Table 4.1 and the choice;
+- the table of plans like Table 4.1 and the choice: one row per distinct plan, since plans
+  whose queues hold the same activities simulate alike (`planning.safety.run.same_as`), the
+  row naming the plans it stands for;
+- what each variant changes, in the scenario's numbers;
 - heatmaps per plan and queue (eq. 4.11), like Fig. 4.11, for the chosen plan and the first
-  plans of every variant (at most ``MAX_HEATMAP_PLANS`` plans, so a large graph stays readable);
+  distinct plans (at most ``MAX_HEATMAP_PLANS``, so a large graph stays readable). Obstacles
+  and the outside of the site are grey, not the colour of risk 1 that eq. 4.8 gives their cells;
 - curves like Fig. 4.12: (a) time chart of the queues, (b) r_grid(t), (c) risk against the
   equipment count, (d) the speed-risk relation.
 """
@@ -21,9 +25,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from planning.safety.run import describe_variant, same_as  # noqa: E402
 from planning.safety.scores import speed_risk  # noqa: E402
 
 MAX_HEATMAP_PLANS = 6
+#: obstacles and cells outside the site in the heatmaps
+BLOCKED_COLOUR = "#9e9e9e"
 MAX_CURVE_PLANS = 12
 
 
@@ -38,15 +45,19 @@ def _heatmaps(sc, r) -> str:
     qs = r.queue_results
     fig, axes = plt.subplots(1, len(qs), figsize=(4.2 * len(qs), 3.2), squeeze=False)
     x0, y0, x1, y1 = sc.boundary.bounds
+    cmap = plt.get_cmap("RdYlGn_r").with_extremes(bad=BLOCKED_COLOUR)
+    blocked = r.grid.blocked.reshape(r.grid.shape)
     for ax, q in zip(axes[0], qs):
-        im = ax.imshow(q.heatmap, origin="lower", extent=(x0, x0 + r.grid.nx * r.grid.size, y0, y0 + r.grid.ny * r.grid.size),
-                       cmap="RdYlGn_r", vmin=0, vmax=1)
+        # eq. 4.8 sets R = 1 in blocked cells: shown as such, a wall would read as the riskiest place
+        heat = np.ma.masked_array(q.heatmap, mask=blocked)
+        im = ax.imshow(heat, origin="lower", extent=(x0, x0 + r.grid.nx * r.grid.size, y0, y0 + r.grid.ny * r.grid.size),
+                       cmap=cmap, vmin=0, vmax=1)
         for poly in q.obstacles:
             xs, ys = poly.exterior.xy
-            ax.plot(xs, ys, color="k", lw=0.8)
+            ax.fill(xs, ys, color=BLOCKED_COLOUR, ec="k", lw=0.8)
         ax.set_title(f"{r.name}: {'+'.join(q.activities)}", fontsize=9)
         ax.set_aspect("equal")
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="r_agg (eq. 4.11)")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="r_agg (eq. 4.11); grey: obstacle or off site")
     return _png(fig)
 
 
@@ -99,27 +110,38 @@ def write_report(directory: Path, sc, results, choice) -> Path:
     """Write DIR/report.html and return its path."""
     directory.mkdir(parents=True, exist_ok=True)
     scores = {p.plan: p for p in choice.plans} if choice else {}
-    rows = []
+    same = same_as(results)
+    alike: dict[str, list[str]] = {}
     for r in results:
+        alike.setdefault(same[r.name] or r.name, []).append(r.name)
+    distinct = [r for r in results if same[r.name] is None]
+    selected = next((rep for rep, names in alike.items() if choice and choice.selected in names), None)
+    rows = []
+    for r in distinct:
         p = scores.get(r.name)
         dom = ("dominated by " + ", ".join(p.dominated_by) if p.dominated_by else "not dominated") if p else r.reason
-        sel = ' style="background:#cfc"' if choice and r.name == choice.selected else ""
-        rows.append(f"<tr{sel}><td>{html.escape(r.name)}</td><td>{html.escape(' | '.join('+'.join(q) for q in r.queues))}</td>"
+        sel = ' style="background:#cfc"' if r.name == selected else ""
+        names = alike[r.name]
+        label = html.escape(names[0]) + (f" <small>(= {html.escape(', '.join(names[1:]))})</small>" if names[1:] else "")
+        rows.append(f"<tr{sel}><td>{label}</td><td>{html.escape(r.variant)}</td>"
+                    f"<td>{html.escape(' | '.join('+'.join(q) for q in r.queues))}</td>"
                     f"<td>{_fmt(r.cost)}</td><td>{_fmt(r.risk)}</td><td>{_fmt(r.mean_risk)}</td><td>{_fmt(r.std_risk)}</td>"
                     f"<td>{_fmt(r.duration)}</td><td>{_fmt(p.distance) if p else ''}</td><td>{html.escape(dom)}</td></tr>")
-    shown = []
-    if choice:
-        shown += [r for r in results if r.name == choice.selected]
-    shown += [r for r in results if r.feasible and r not in shown][: MAX_HEATMAP_PLANS - len(shown)]
-    maps = "".join(f'<h3>{html.escape(r.name)}</h3><img src="{_heatmaps(sc, r)}">' for r in shown)
+    kinds = list(dict.fromkeys(r.variant for r in results))
+    variants = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(describe_variant(sc, k))}</td></tr>" for k in kinds)
+    shown = [r for r in distinct if r.name == selected]
+    shown += [r for r in distinct if r.feasible and r not in shown][: MAX_HEATMAP_PLANS - len(shown)]
+    maps = "".join(f'<h3>{html.escape(" = ".join(alike[r.name]))}</h3><img src="{_heatmaps(sc, r)}">' for r in shown)
     summary = (f"<p>Selected plan: <b>{html.escape(choice.selected)}</b>; Φ = {choice.phi:.4g} "
                f"(normalised {choice.phi_normalised:.3f}); non-dominated: {html.escape(', '.join(choice.non_dominated))}; "
                f"candidates: {html.escape(', '.join(choice.candidates))}</p>") if choice else "<p>No feasible plan.</p>"
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Safety report: {html.escape(sc.name)}</title>
 <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #aaa;padding:2px 6px;font-size:90%}}</style>
 </head><body><h1>Construction safety: {html.escape(sc.name)}</h1><p>{html.escape(sc.description)}</p>{summary}
-<h2>Plans (Table 4.1)</h2><table><tr><th>plan</th><th>queues</th><th>cost L</th><th>r_π</th><th>μ</th><th>σ</th>
+<h2>Plans (Table 4.1)</h2><p>One row per distinct plan: plans whose queues hold the same activities simulate alike
+and share a row (=).</p><table><tr><th>plan</th><th>variant</th><th>queues</th><th>cost L</th><th>r_π</th><th>μ</th><th>σ</th>
 <th>T (s)</th><th>distance</th><th>domination</th></tr>{''.join(rows)}</table>
+<h2>Variants (§4.11.5)</h2><table><tr><th>variant</th><th>what it changes</th></tr>{variants}</table>
 <h2>Curves (Fig. 4.12)</h2><img src="{_curves(sc, results)}">
 <h2>Heatmaps per plan and queue (Fig. 4.11)</h2>{maps}</body></html>"""
     out = directory / "report.html"

@@ -24,7 +24,8 @@ from planning.safety.scenario import Scenario
 from planning.safety.scores import Choice, Figures, choose_plan, speed_risk
 from planning.safety.simulate import Caches, PlanResult, simulate_plan
 
-__all__ = ["VARIANTS", "Task", "choose", "evaluate", "figures", "run_plans", "variants_of"]
+__all__ = ["VARIANTS", "Task", "choose", "describe_variant", "evaluate", "figures", "run_plans", "same_as",
+           "variants_of"]
 
 VARIANTS = ("original", "resources", "space", "speed")
 
@@ -43,6 +44,38 @@ def variants_of(sc: Scenario, with_variants: bool) -> tuple[str, ...]:
     if not with_variants:
         return ("original",)
     return tuple(k for k in VARIANTS if k != "space" or sc.has_moves())
+
+
+def describe_variant(sc: Scenario, kind: str) -> str:
+    """What a variant changes in `sc`, in the scenario's own numbers (for reports)."""
+    v = sc.variants
+    if kind == "original":
+        return "the scenario as written"
+    if kind == "resources":
+        return f"every activity's equipment count times {v.resource_factor}"
+    if kind == "speed":
+        return (f"every equipment speed times {v.speed_factor:g}; risk = the original plan's r_π plus "
+                f"ξ (s'/s)^4 with ξ = {v.xi:g}, duration and cost simulated with the faster equipment")
+    if kind == "space":
+        moved = [o.name for o in sc.obstacles if o.moved is not None]
+        places = sorted({f"{a.name}'s {e.type}" for a in sc.activities for e in a.equipment
+                         if e.moved_load or e.moved_dump or e.moved_base})
+        parts = ([f"obstacles {', '.join(moved)} moved"] if moved else []) + \
+                ([f"the load, dump or base places of {', '.join(places)} moved"] if places else [])
+        return "; ".join(parts) or "nothing moves (the scenario has no moved places)"
+    raise ValueError(f"unknown variant {kind!r}")
+
+
+def same_as(results: Sequence[PlanResult]) -> dict[str, str | None]:
+    """Each result's name -> the first earlier result with the same variant and the same
+    queues (as sets of activities), which simulates alike; None for that first one. O(n)."""
+    first: dict = {}
+    out: dict[str, str | None] = {}
+    for r in results:
+        key = (r.variant, tuple(frozenset(q) for q in r.queues))
+        rep = first.setdefault(key, r.name)
+        out[r.name] = rep if rep != r.name else None
+    return out
 
 
 def evaluate(task: Task) -> list[PlanResult]:
