@@ -1,5 +1,7 @@
 """examples/watch_fleet.py and examples/send_order.py against a live rover: a sim vehicle and
-`sightlink-rover` on loopback Zenoh, the examples run as the user runs them.
+`sightlink-rover` on loopback Zenoh, the examples run as the user runs them. The rover runs
+as the base install has it: none of the extras' modules can be imported (hidden from its
+process), with a roster, so its live network and local recovery run too.
 
 Also the README's word on key expressions: `sightlink/@v1/<fleet>/**` hears the fleet, `**`
 hears nothing (`@v1` is a verbatim chunk).
@@ -26,6 +28,7 @@ from helpers import free_port, stop_processes
 
 REPO = Path(__file__).resolve().parents[1]
 FIELD = load_world("field")
+NOT_IN_THE_BASE_INSTALL = ["numba", "llvmlite", "matplotlib", "simpy", "mcap", "networkx", "yaml", "cv2"]
 
 
 @contextlib.contextmanager
@@ -45,9 +48,12 @@ def _live_rover(tmp: Path):
         port = free_port()
         cfg = tmp / "rover.toml"
         cfg.write_text(config_text(1, "demo", "field", address, key_file=str(key_file),
-                                   listen=[f"tcp/127.0.0.1:{port}"], state_rate_hz=4.0, arrival_tolerance_m=1.0))
+                                   listen=[f"tcp/127.0.0.1:{port}"], state_rate_hz=4.0, arrival_tolerance_m=1.0,
+                                   tables={"roster": {"vehicles": [1], "units": [10]}}))
+        base_install = (f"import sys\nfor m in {NOT_IN_THE_BASE_INSTALL!r}: sys.modules[m] = None\n"
+                        f"from rover.cli import main\nsys.exit(main(['--config', {str(cfg)!r}]))")
         with open(tmp / "rover.log", "w") as log:
-            procs.append(subprocess.Popen([sys.executable, "-m", "rover.daemon", "--config", str(cfg)], cwd=REPO,
+            procs.append(subprocess.Popen([sys.executable, "-c", base_install], cwd=REPO,
                                           env=env, stdout=subprocess.DEVNULL, stderr=log))
         yield f"tcp/127.0.0.1:{port}", key_file
     finally:
@@ -93,7 +99,8 @@ def test_watch_then_order(tmp_path):
         assert outcome["status"] == "arrived" and outcome["vehicle_id"] == 1
         x, y = outcome["state"]["x"], outcome["state"]["y"]
         assert abs(x - 18) < 3.5 and abs(y - 12) < 3.5
-    assert "Traceback" not in (tmp_path / "rover.log").read_text()
+    log = (tmp_path / "rover.log").read_text()
+    assert "Traceback" not in log and "ModuleNotFoundError" not in log, log[-3000:]
 
 
 def test_examples_are_short():
