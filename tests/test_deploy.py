@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import re
-import shlex
 from pathlib import Path
 
 import pytest
@@ -35,7 +34,7 @@ def _rule_names() -> dict[str, set[str]]:
     for line in RULES.read_text().splitlines():
         if not line.strip() or line.lstrip().startswith("#"):
             continue
-        fields = dict.fromkeys(())
+        fields: dict[str, tuple[str, str]] = {}
         for item in (part.strip() for part in line.split(", ")):
             m = pair.match(item)
             assert m, f"not a udev key/value: {item!r} in {line!r}"

@@ -11,10 +11,8 @@ import os
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import pytest
 
 from comms.zenoh_transport import ZenohSettings
 from planning.world import load_world

@@ -127,6 +127,13 @@ def test_the_daemons_start_without_the_extras():
     assert _loaded_after("import rover.daemon, rover.network, rover.recovery, unit.daemon") == []
 
 
+def test_the_checks_do_not_import_the_daemon():
+    # rover.check opens the autopilot for the daemon, --check and doctor: no circle with the daemon
+    code = "import sys, rover.check, rover.doctor\nprint('rover.daemon' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_rover_help_is_light_and_complete():
     code = ("import contextlib, io, sys\nfrom rover.cli import main\nout = io.StringIO()\n"
             "with contextlib.redirect_stdout(out):\n    try: main(['--help'])\n    except SystemExit: pass\n"
