@@ -137,6 +137,8 @@ def test_doctor_names_each_fault(tmp_path):
     bad = {name for mark, name, _ in lines if mark == "!!"}
     assert code == 1 and {"addresses", "autopilot", "camera", "zenoh"} <= bad, text
     assert any("203.0.113.5 is outside IPAddressAllow" in t for _, _, t in lines), text
+    # the kernel's word on the clock, whichever it is here
+    assert any(n == "clock" and m in ("ok", "!!") and ("synchronised" in t) for m, n, t in lines), text
     assert any(n == "autopilot" and m == "!!" and "MAV_GCS_SYSID = 7" in t for m, n, t in lines), text
 
 
