@@ -341,11 +341,19 @@ def _roster(table: dict | None, me: int, fail) -> Roster | None:
     return Roster(tuple(ids["vehicles"]), tuple(ids["units"]))
 
 
+def _have(module: str) -> bool:
+    """Whether `module` can be imported, without importing it."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ValueError, ImportError):  # hidden (None in sys.modules) or a broken parent
+        return False
+
+
 def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, ValidityConfig, RecoveryConfig]:
     sn, va, rc = (data.get(s, {}) for s in ("sensing", "validity", "recovery"))
     S, V, R = SensingConfig, ValidityConfig, RecoveryConfig
     range_m = num(sn, "sensing", "range_m", 1.0, hi=1e5) if "range_m" in sn else None
-    if "camera" in sn and importlib.util.find_spec("cv2") is None:
+    if "camera" in sn and not _have("cv2"):
         raise fail("sensing.camera", "detection needs OpenCV, which this installation lacks: "
                                      "pip install 'sightlink[camera]'")
     sensing = SensingConfig(

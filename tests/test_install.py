@@ -158,3 +158,19 @@ def test_a_missing_extra_is_one_line(blocked, argv, extra):
     assert out.returncode == 2, out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and f"sightlink[{extra}]" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_a_camera_without_opencv_is_a_configuration_error(tmp_path):
+    from rover.config import config_text
+
+    key = tmp_path / "master.key"
+    key.write_text("ab" * 32)
+    key.chmod(0o600)
+    cfg = tmp_path / "rover.toml"
+    cfg.write_text(config_text(1, "demo", "field", "tcp:127.0.0.1:5760", key_file=str(key),
+                               listen=["tcp/127.0.0.1:7447"], tables={"roster": {"vehicles": [1], "units": [10]},
+                                                                      "sensing": {"camera": "/dev/video0"}}))
+    code = f"import sys\nsys.modules['cv2'] = None\nfrom rover.cli import main\nsys.exit(main(['--config', {str(cfg)!r}]))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "sensing.camera" in out.stderr and "sightlink[camera]" in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
