@@ -30,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The daemon's own options (the subcommands have their parsers in their modules)."""
     parser = argparse.ArgumentParser(
         prog="sightlink-rover", epilog=COMMANDS, formatter_class=argparse.RawDescriptionHelpFormatter,
+        usage="%(prog)s [--config FILE] [-v] [--check [--offline] [--check-timeout S]]\n"
+              "       %(prog)s doctor [--config FILE] ...\n       %(prog)s detect IMAGE ...",
         description="sightlink's vehicle daemon: orders, the live network and local recovery.")
     parser.add_argument("--config", default=DEFAULT_PATH, help=f"rover TOML configuration (default {DEFAULT_PATH})")
     parser.add_argument("-v", "--verbose", action="store_true", help="log details")
