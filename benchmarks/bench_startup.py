@@ -62,7 +62,7 @@ def _rover_ready(tmp: pathlib.Path) -> float:
     """Seconds from launching `sightlink-rover` to its READY=1, against a sim vehicle."""
     import socket
 
-    from planning.world import load_world
+    from planning.loaders import load_world
     from rover.config import config_text
     from sim.processes import free_port
 

@@ -10,7 +10,8 @@ set. ArduPilot 4.7 renamed SYSID_MYGCS to MAV_GCS_SYSID; either is accepted.
 from __future__ import annotations
 
 from planning.errors import SightlinkError
-from planning.world import World, load_world
+from planning.loaders import load_world
+from planning.world import World
 from rover.autopilot import Autopilot, AutopilotError
 from rover.config import RoverConfig
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 from comms.zenoh_transport import ZenohSettings
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.config import config_text
 from sim import nmea
 

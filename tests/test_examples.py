@@ -21,7 +21,7 @@ from pathlib import Path
 import zenoh
 
 from comms.zenoh_transport import ZenohSettings
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.config import config_text
 
 from helpers import free_port, stop_processes
