@@ -97,7 +97,7 @@ SIM_PARAMS = ("MAV_GCS_SYSID=255", "FS_GCS_ENABLE=1", "FS_ACTION=2", "FENCE_ENAB
 def test_doctor_passes_a_rover_that_is_ready(tmp_path):
     origin = FIELD.origin
     track = nmea.write_track(tmp_path / "still.nmea", origin,
-                             nmea.walk([(20, 20), (25, 20)], speed=1.0, rate_hz=1.0, wait_s=30))
+                             nmea.walk([(20, 20), (25, 20)], speed=1.0, rate_hz=1.0, wait_s=120))
     zport = free_port()
     video = _camera(tmp_path)
     with _vehicle(*SIM_PARAMS) as address, _zenoh_peer(zport), gpsfake(track, cycle=0.05) as gport:
