@@ -170,8 +170,8 @@ def check_devices(config, unit: UnitFile) -> Iterator[Line]:
     named = [("autopilot.address", config.autopilot.address)]
     if config.xbee is not None:
         named.append(("xbee.port", config.xbee.port))
-    if config.sensing.camera:
-        named.append(("sensing.camera", config.sensing.camera))
+    for k, source in enumerate(_cameras(config)):
+        named.append((f"sensing.camera[{k}]" if len(_cameras(config)) > 1 else "sensing.camera", source))
     named = [(k, v) for k, v in named if v.startswith("/dev/")]
     if not named:
         yield Line(None, "devices", "the configuration names no device (network autopilot, no radio, no camera)")
@@ -297,14 +297,28 @@ def check_gpsd(where: str, timeout: float) -> Line:
     return Line(False, "gpsd", f"{where}: no fix within {timeout:g} s")
 
 
-def check_camera(config, timeout: float) -> Line:
-    source = config.sensing.camera
-    if not source:
-        return Line(None, "camera", "no sensing.camera: units are seen by geometry")
+def _cameras(config) -> list[str]:
+    """The sources of the rover's camera rig (one or several cameras), in order."""
+    rig = [m.source for m in getattr(config.sensing, "cameras", ())]
+    return rig or ([config.sensing.camera] if config.sensing.camera else [])
+
+
+def check_cameras(config, timeout: float) -> Iterator[Line]:
+    sources = _cameras(config)
+    if not sources:
+        yield Line(None, "camera", "no sensing.camera: units are seen by geometry")
+        return
     try:
-        import cv2
+        import cv2  # noqa: F401
     except ImportError:
-        return Line(False, "camera", "OpenCV is not installed: pip install 'sightlink[camera]'")
+        yield Line(False, "camera", "OpenCV is not installed: pip install 'sightlink[camera]'")
+        return
+    for source in sources:
+        yield check_camera(source, timeout)
+
+
+def check_camera(source: str, timeout: float) -> Line:
+    import cv2
     cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
     try:
         deadline = time.monotonic() + timeout
@@ -439,7 +453,8 @@ def run_checks(args: argparse.Namespace, emit: Callable[[Line], None]) -> int:
             out(check_gpsd(args.gpsd, args.timeout) if args.gpsd
                 else Line(None, "gpsd", "not asked (--gpsd HOST:PORT): the rover's position comes from the autopilot"))
         if "camera" not in skip:
-            out(check_camera(config, args.timeout))
+            for line in check_cameras(config, args.timeout):
+                out(line)
         if "clock" not in skip:
             out(check_clock(config.window_s))
         if "zenoh" not in skip:

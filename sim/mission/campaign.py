@@ -197,7 +197,7 @@ def register(sub) -> None:
     p.add_argument("--speedup", type=positive, default=DEFAULT["speedup"])
     p.add_argument("--vehicles", type=int, default=DEFAULT["vehicles"])
     p.add_argument("--units", type=int, default=DEFAULT["units"])
-    p.add_argument("--mobility", default=DEFAULT["mobility"], help="random_waypoint, nomadic or FILE.movements")
+    p.add_argument("--mobility", default=DEFAULT["mobility"], help="random_waypoint, nomadic or a BonnMotion FILE.movements.gz (or .movements)")
     p.add_argument("--sensing", choices=SENSINGS, default=DEFAULT["sensing"])
     p.add_argument("--transport", choices=TRANSPORTS, default=DEFAULT["transport"])
     p.add_argument("--loss", type=float, default=DEFAULT["loss"])
