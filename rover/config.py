@@ -16,6 +16,7 @@ derived — for a bench or a simulation only, since a rover holding it could spe
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import tomllib
@@ -33,7 +34,7 @@ from comms.zenoh_transport import TlsSettings, ZenohSettings
 from planning.errors import SightlinkError
 from planning.inputs import read_toml
 
-DEFAULT_PATH = "/etc/sightlink/rover.toml"
+from rover.cli import DEFAULT_PATH  # noqa: F401 - defined where --help needs it without this module
 #: largest configuration file read
 MAX_CONFIG_BYTES = 1 << 20
 
@@ -351,10 +352,21 @@ def _roster(table: dict | None, me: int, fail) -> Roster | None:
     return Roster(tuple(ids["vehicles"]), tuple(ids["units"]))
 
 
+def _have(module: str) -> bool:
+    """Whether `module` can be imported, without importing it."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ValueError, ImportError):  # hidden (None in sys.modules) or a broken parent
+        return False
+
+
 def _live_tables(data: dict, num, hz, path_of, fail) -> tuple[SensingConfig, ValidityConfig, RecoveryConfig]:
     sn, va, rc = (data.get(s, {}) for s in ("sensing", "validity", "recovery"))
     S, V, R = SensingConfig, ValidityConfig, RecoveryConfig
     range_m = num(sn, "sensing", "range_m", 1.0, hi=1e5) if "range_m" in sn else None
+    if "camera" in sn and not _have("cv2"):
+        raise fail("sensing.camera", "detection needs OpenCV, which this installation lacks: "
+                                     "pip install 'sightlink[camera]'")
     rig = _camera_rig(sn, path_of, fail)
     sensing = SensingConfig(
         range_m=None if range_m is None else float(range_m),

@@ -2,6 +2,7 @@
 
     sightlink-rover --config /etc/sightlink/rover.toml
     sightlink-rover --config /etc/sightlink/rover.toml --check     # configuration + autopilot parameters
+    sightlink-rover doctor --config /etc/sightlink/rover.toml      # a field engineer's checks (rover.doctor)
     sightlink-rover detect IMAGE ...                               # camera unit detection (rover.detect)
 
 One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the pure
@@ -63,17 +64,17 @@ from comms.messages import (
     Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, RefusalReason, RelocationOrder, VehicleState,
 )
 from comms.multi_transport import fleet_transport, part
-from comms.daemonconfig import daemon_parser, log_to_stderr, run_cli
+from comms.daemonconfig import log_to_stderr, run_cli
 from comms.service import Notifier
 from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
-from planning.loaders import load_world
 from planning.world import World
 from rover.autopilot import Autopilot, AutopilotError, Ticket
 from rover.autopilot.telemetry import Telemetry
-from rover.config import DEFAULT_PATH, RoverConfig, load_config
+from rover.check import open_autopilot, world_of
+from rover.config import RoverConfig, load_config
 from rover.drops import Drops
 from rover.journal import OrderJournal
 from rover.orders import (
@@ -491,23 +492,9 @@ class RoverDaemon:
 
 
 # --------------------------------------------------------------------------- entry points
-def open_autopilot(config: RoverConfig, world: World) -> Autopilot:
-    ap = config.autopilot
-    return Autopilot(ap.address, baud=ap.baud, origin=world.origin, link_timeout=ap.link_timeout_s,
-                     command_timeout=ap.command_timeout_s, command_retries=ap.command_retries,
-                     source_system=ap.source_system, signing_key=ap.signing_key)
-
-
-def _world(config: RoverConfig) -> World:
-    world = load_world(config.world)
-    if world.origin is None:
-        raise SightlinkError(f"world {world.name!r} has no origin (lat, lon); the autopilot needs one")
-    return world
-
-
 async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
     """Run the daemon for `config` until SIGTERM/SIGINT (or `stop`). Returns the exit status."""
-    world = _world(config)
+    world = world_of(config)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -527,32 +514,24 @@ async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["detect"]:
-        try:
-            from rover.detect import main as detect_main
-        except ImportError as exc:
-            print(f"sightlink-rover: error: detection is not available in this installation ({exc})",
-                  file=sys.stderr)
-            return 2
-        return detect_main(argv[1:])
-    parser = daemon_parser("sightlink-rover", __doc__.splitlines()[0], DEFAULT_PATH, "rover",
-                           check_help="validate the configuration and the world, read the autopilot's parameters "
-                                      "and say what is missing, then exit (0 all set, 1 something missing)")
-    parser.add_argument("--offline", action="store_true", help="with --check: do not contact the autopilot")
-    parser.add_argument("--check-timeout", type=float, default=10.0, metavar="S",
-                        help="with --check: wait S s for the autopilot (10)")
-    args = parser.parse_args(argv)
+    """`sightlink-rover` (parsed by `rover.cli`, which imports this module only to run)."""
+    from rover.cli import main as cli_main
+
+    return cli_main(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run or check the daemon for the parsed command line (`rover.cli.build_parser`)."""
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1` dumps every thread's stack
     log_to_stderr(args.verbose)
     logging.getLogger("digi").setLevel(logging.INFO)  # its DEBUG is a hex dump of every frame
 
-    def run() -> int:
+    def check_or_run() -> int:
         if not (math.isfinite(args.check_timeout) and 0 < args.check_timeout <= 600):
             raise SightlinkError(f"--check-timeout must be in (0, 600], got {args.check_timeout}")
         config = load_config(args.config)
         if args.check:
-            world = _world(config)
+            world = world_of(config)
             print(f"{args.config}: vehicle {config.vehicle_id}, fleet {config.fleet}, world {world.name}: ok")
             if args.offline:
                 return 0
@@ -560,7 +539,7 @@ def cli(argv: list[str] | None = None) -> int:
             return check_autopilot(config, world, timeout=args.check_timeout)
         return asyncio.run(main(config))
 
-    return run_cli("sightlink-rover", run)
+    return run_cli("sightlink-rover", check_or_run)
 
 
 if __name__ == "__main__":
