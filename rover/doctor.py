@@ -4,7 +4,9 @@
                            [--timeout S] [--skip NAME,...]
 
 Checks, in order (NAME for `--skip`): `config` (the file and the world load), `keys` (every
-key file exists and only its owner may read it), `devices` (each device the configuration
+key file the configuration names exists, the private ones — identity, bench master key,
+autopilot signing key, TLS key — only their owner may read, and the roster verifies under
+the authority's public key and lists this vehicle as a rover holding its identity), `devices` (each device the configuration
 names exists, is a character device the service's groups may open, and is allowed by the
 unit file's DeviceAllow=), `addresses` (each Zenoh endpoint lies in the unit file's
 IPAddressAllow=, drop-ins included), `autopilot` (heartbeat, then `--check`'s parameter
@@ -114,18 +116,19 @@ class UnitFile:
 
 
 # ------------------------------------------------------------------ checks
-def _key_paths(path: str) -> list[tuple[str, str]]:
-    """(config key, file as written) of every key file the configuration names."""
-    from planning.inputs import read_toml
+#: (table, key, secret) of every key file a rover configuration may name; a secret is mode 0600
+KEY_FILES = (("security", "identity_file", True), ("security", "roster_file", False),
+             ("security", "authority_file", False), ("security", "key_file", True),
+             ("autopilot", "signing_key_file", True), ("zenoh", "tls_key_file", True))
 
-    data = read_toml(path, what="rover configuration", max_bytes=1 << 20)
+
+def _key_paths(data: dict) -> list[tuple[str, str, bool]]:
+    """(config key, file as written, secret) of every key file the configuration names."""
     out = []
-    for table, keys in (("security", ("key_file", "fleet_key_file", "order_key_file")),
-                        ("autopilot", ("signing_key_file",)), ("zenoh", ("tls_key_file",))):
+    for table, key, secret in KEY_FILES:
         section = data.get(table, {})
-        for key in keys:
-            if isinstance(section, dict) and isinstance(section.get(key), str):
-                out.append((f"{table}.{key}", section[key]))
+        if isinstance(section, dict) and isinstance(section.get(key), str):
+            out.append((f"{table}.{key}", section[key], secret))
     return out
 
 
@@ -139,7 +142,11 @@ def _resolve(value: str, unit: UnitFile) -> str:
 
 
 def check_keys(path: str, unit: UnitFile) -> Iterator[Line]:
-    for key, value in _key_paths(path):
+    from planning.inputs import read_toml
+
+    data = read_toml(path, what="rover configuration", max_bytes=1 << 20)
+    usable: dict[str, str] = {}  # config key -> resolved file, for the files that passed
+    for key, value, secret in _key_paths(data):
         file = _resolve(value, unit)
         try:
             st = os.stat(file)
@@ -149,10 +156,41 @@ def check_keys(path: str, unit: UnitFile) -> Iterator[Line]:
         mode = stat.S_IMODE(st.st_mode)
         if not stat.S_ISREG(st.st_mode):
             yield Line(False, "keys", f"{key} {file}: not a regular file")
-        elif mode & 0o077:
+        elif secret and mode & 0o077:
             yield Line(False, "keys", f"{key} {file}: mode {mode:04o} lets group or others read it; chmod 600 {file}")
         else:
-            yield Line(True, "keys", f"{key} {file}: mode {mode:04o}, owner uid {st.st_uid}")
+            usable[key] = file
+            yield Line(True, "keys", f"{key} {file}: mode {mode:04o}, owner uid {st.st_uid}"
+                                     + ("" if secret else " (public)"))
+    if "security.roster_file" in usable and "security.authority_file" in usable:
+        yield check_roster(data, usable)
+
+
+def check_roster(data: dict, files: dict[str, str]) -> Line:
+    """The roster verifies under the authority's key, is the configured fleet's, and lists
+    this vehicle as a rover whose public key is the identity file's."""
+    from comms.auth import Role, load_identity, load_public_key, load_roster, public_bytes
+    from planning.errors import SightlinkError
+
+    roster_file = files["security.roster_file"]
+    fleet = data.get("fleet") if isinstance(data.get("fleet"), str) else None
+    me = data.get("vehicle_id")
+    try:
+        roster = load_roster(roster_file, load_public_key(files["security.authority_file"]), fleet)
+        member = roster.members.get(me) if isinstance(me, int) else None
+        if member is None:
+            return Line(False, "keys", f"roster {roster_file}: vehicle {me} is not in it (revoked?)")
+        if member.role != Role.ROVER:
+            return Line(False, "keys", f"roster {roster_file}: member {me} is a {member.role.value}, not a rover")
+        if "security.identity_file" in files and \
+                public_bytes(load_identity(files["security.identity_file"])) != member.public_key:
+            return Line(False, "keys", f"roster {roster_file}: the identity file {files['security.identity_file']} "
+                                       f"is not the key it lists for vehicle {me}")
+    except SightlinkError as exc:
+        return Line(False, "keys", str(exc))
+    return Line(True, "keys", f"roster {roster_file}: version {roster.version} of fleet {roster.fleet}, "
+                              f"{len(roster.members)} members, signed by the authority; vehicle {me} a rover"
+                              + (", its identity matches" if "security.identity_file" in files else ""))
 
 
 def _credentials_dir(unit: UnitFile) -> tempfile.TemporaryDirectory | None:

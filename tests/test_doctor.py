@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 
+from comms.auth import Role, issue
 from comms.zenoh_transport import ZenohSettings
 from planning.loaders import load_world
 from rover.config import config_text
@@ -71,21 +72,25 @@ def _camera(tmp: Path) -> Path:
     return video
 
 
+#: each identity the unit file loads, and the file `issue` writes for it
+CREDENTIALS = {"rover.key": "rover-1.key", "roster.json": "roster.json", "authority.pub": "authority.pub"}
+
+
 def _setup(tmp: Path, address: str, zport: int, **tables) -> tuple[Path, Path]:
     keys = tmp / "etc"
-    keys.mkdir(exist_ok=True)
-    for name in ("fleet.key", "order.key"):
-        (keys / name).write_text(os.urandom(32).hex())
-        (keys / name).chmod(0o600)
+    issue("demo", {1: Role.ROVER, 10: Role.UNIT, 0xFF00: Role.GROUND_STATION}, keys)
     cfg = tmp / "rover.toml"
     cfg.write_text(config_text(1, "demo", WORLD, address, connect=[f"tcp/127.0.0.1:{zport}"],
-                               security={"fleet_key_file": "$CREDENTIALS_DIRECTORY/fleet.key",
-                                         "order_key_file": "$CREDENTIALS_DIRECTORY/order.key"},
+                               security={"identity_file": "$CREDENTIALS_DIRECTORY/rover.key",
+                                         "roster_file": "$CREDENTIALS_DIRECTORY/roster.json",
+                                         "authority_file": "$CREDENTIALS_DIRECTORY/authority.pub"},
                                tables=tables or None))
     unit = tmp / "sightlink-rover.service"
     text = (REPO / "systemd" / "sightlink-rover.service").read_text()
-    unit.write_text(text.replace("/etc/sightlink/fleet.key", str(keys / "fleet.key"))
-                    .replace("/etc/sightlink/order.key", str(keys / "order.key")))
+    for name, issued in CREDENTIALS.items():
+        assert f"LoadCredential={name}:/etc/sightlink/{name}" in text
+        text = text.replace(f"/etc/sightlink/{name}", str(keys / issued))
+    unit.write_text(text)
     return cfg, unit
 
 
@@ -109,7 +114,10 @@ def test_doctor_passes_a_rover_that_is_ready(tmp_path):
     assert {"keys", "config", "addresses", "autopilot", "position", "gpsd", "camera", "zenoh"} <= names, text
     assert [line for line in lines if line[0] == "!!"] == [], text
     assert code == 0, text
-    assert sum(1 for _, name, _ in lines if name == "keys") == 2
+    # the three files, then the roster checked under the authority's key
+    assert sum(1 for _, name, _ in lines if name == "keys") == 4, text
+    assert any(name == "keys" and t.startswith("roster ") and "signed by the authority" in t
+               and "identity matches" in t for _, name, t in lines), text
     assert any(name == "camera" and "640x480" in t for _, name, t in lines), text
     assert any(name == "gpsd" and "fix" in t for _, name, t in lines), text
 
@@ -118,19 +126,19 @@ def test_doctor_names_each_fault(tmp_path):
     zport = free_port()  # nobody listens there
     with _vehicle("MAV_GCS_SYSID=7") as address:
         cfg, unit = _setup(tmp_path, address, zport, sensing={"camera": str(tmp_path / "no-such.avi")})
-        (tmp_path / "etc" / "order.key").chmod(0o644)
+        (tmp_path / "etc" / "rover-1.key").chmod(0o644)
         # a fleet on a network the unit file does not allow
         cfg.write_text(cfg.read_text().replace(f"tcp/127.0.0.1:{zport}", f"tcp/127.0.0.1:{zport}\", "
                                                f"\"tcp/203.0.113.5:{zport}"))
         code, lines, text = _doctor("--config", str(cfg), "--unit", str(unit), "--timeout", "3")
     bad = {(name, t.split(":")[0]) for mark, name, t in lines if mark == "!!"}
     assert code == 1, text
-    assert ("keys", "security.order_key_file " + str(tmp_path / "etc" / "order.key")) in bad, text
+    assert ("keys", "security.identity_file " + str(tmp_path / "etc" / "rover-1.key")) in bad, text
     assert ("config", str(cfg)) in {(n, t.split(":")[0]) for m, n, t in lines if m == "!!"} or any(
         n == "config" and m == "!!" for m, n, _ in lines), text
     # the key that the config refuses leaves the rest unchecked, each line saying so
     assert all(m == "--" for m, n, _ in lines if n in ("autopilot", "zenoh", "camera")), text
-    (tmp_path / "etc" / "order.key").chmod(0o600)
+    (tmp_path / "etc" / "rover-1.key").chmod(0o600)
     with _vehicle("MAV_GCS_SYSID=7") as address:
         cfg.write_text(re.sub(r'address = "tcp:[^"]+"', f'address = "{address}"', cfg.read_text()))
         code, lines, text = _doctor("--config", str(cfg), "--unit", str(unit), "--timeout", "3")
@@ -140,6 +148,20 @@ def test_doctor_names_each_fault(tmp_path):
     # the kernel's word on the clock, whichever it is here
     assert any(n == "clock" and m in ("ok", "!!") and ("synchronised" in t) for m, n, t in lines), text
     assert any(n == "autopilot" and m == "!!" and "MAV_GCS_SYSID = 7" in t for m, n, t in lines), text
+
+
+def test_doctor_refuses_a_roster_the_authority_did_not_sign(tmp_path):
+    cfg, unit = _setup(tmp_path, "tcp:127.0.0.1:1", free_port())
+    issue("demo", {1: Role.ROVER}, tmp_path / "other")  # another authority's roster, this rover's id in it
+    (tmp_path / "etc" / "roster.json").unlink()
+    (tmp_path / "etc" / "roster.json").write_bytes((tmp_path / "other" / "roster.json").read_bytes())
+    code, lines, text = _doctor("--config", str(cfg), "--unit", str(unit), "--skip", "clock")
+    assert code == 1, text
+    assert [(m, t.split(":")[0]) for m, n, t in lines if n == "keys"][:3] == \
+        [("ok", f"security.{k} {tmp_path / 'etc' / f}") for k, f in
+         zip(("identity_file", "roster_file", "authority_file"), CREDENTIALS.values())], text
+    assert any(m == "!!" and n == "keys" and "does not verify under the authority's key" in t
+               for m, n, t in lines), text
 
 
 def test_doctor_refuses_a_bad_command_line():
