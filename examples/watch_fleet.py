@@ -1,9 +1,12 @@
 """Watch a fleet: print every authenticated vehicle state and unit beacon as it arrives.
 
-    python examples/watch_fleet.py --fleet demo --key-file master.key --connect tcp/127.0.0.1:7447
+    python examples/watch_fleet.py --fleet demo --roster roster.json --authority authority.pub \
+        --connect tcp/127.0.0.1:7447
 
-Subscribe to `sightlink/@v1/<fleet>/**`: `@v1` is a verbatim chunk, which no wildcard matches,
-so `**` alone or `sightlink/**` hears nothing.
+A watcher holds no private key: it checks each frame against its signer's public key in the
+roster, which it trusts because the authority signed it. Subscribe to
+`sightlink/@v1/<fleet>/**`: `@v1` is a verbatim chunk, which no wildcard matches, so `**`
+alone or `sightlink/**` hears nothing.
 """
 
 import argparse
@@ -11,13 +14,13 @@ import time
 
 import zenoh
 
-from comms.auth import Verifier, fleet_key, load_key
+from comms.auth import Verifier, load_public_key, load_roster
 from comms.codec import Rejection
 from comms.messages import UnitBeacon, VehicleState
 
 
-def main(conf: zenoh.Config, fleet: str, key: bytes, duration: float) -> None:
-    verifier = Verifier(fleet_key(key))  # states and beacons are signed with the fleet key
+def main(conf: zenoh.Config, fleet: str, roster_file: str, authority_file: str, duration: float) -> None:
+    verifier = Verifier(load_roster(roster_file, load_public_key(authority_file), fleet))
 
     def on_sample(sample: zenoh.Sample) -> None:
         frame = verifier.decode(sample.payload.to_bytes())
@@ -32,11 +35,12 @@ def main(conf: zenoh.Config, fleet: str, key: bytes, duration: float) -> None:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fleet", default="demo")
-    parser.add_argument("--key-file", required=True, help="the fleet master key (hex)")
+    parser.add_argument("--roster", required=True, help="the fleet's signed roster.json (sightlink-gs fleet keys)")
+    parser.add_argument("--authority", required=True, help="the authority's public key, authority.pub")
     parser.add_argument("--connect", default="tcp/127.0.0.1:7447", help="a Zenoh endpoint of the fleet")
     parser.add_argument("--duration", type=float, default=1e9, help="seconds to watch (Ctrl-C ends it sooner)")
     args = parser.parse_args()
     conf = zenoh.Config()
     conf.insert_json5("connect/endpoints", f'["{args.connect}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    main(conf, args.fleet, load_key(args.key_file), args.duration)
+    main(conf, args.fleet, args.roster, args.authority, args.duration)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import zenoh
 
+from comms.auth import Role, security_table
 from comms.zenoh_transport import ZenohSettings
 from planning.loaders import load_world
 from rover.config import config_text
@@ -33,10 +34,13 @@ NOT_IN_THE_BASE_INSTALL = ["numba", "llvmlite", "matplotlib", "simpy", "mcap", "
 
 @contextlib.contextmanager
 def _live_rover(tmp: Path):
-    """(zenoh endpoint, master key file) of vehicle 1, a sim vehicle at (10, 10) in `field`."""
-    key_file = tmp / "master.key"
-    key_file.write_text(os.urandom(32).hex())
-    key_file.chmod(0o600)
+    """(zenoh endpoint, keys directory) of vehicle 1, a sim vehicle at (10, 10) in `field`, with
+    identities issued as the user issues them (`sightlink-gs fleet keys`)."""
+    keys = tmp / "keys"
+    issued = subprocess.run([sys.executable, "-m", "groundstation.cli", "fleet", "keys", "--fleet", "demo",
+                             "--rovers", "1", "--units", "10", "--stations", "65280", "--out", str(keys)],
+                            cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert issued.returncode == 0, issued.stdout + issued.stderr
     lat, lon = FIELD.to_geo([(10.0, 10.0)])[0]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},0",
@@ -47,7 +51,7 @@ def _live_rover(tmp: Path):
         address = sim.stdout.readline().split()[-1]
         port = free_port()
         cfg = tmp / "rover.toml"
-        cfg.write_text(config_text(1, "demo", "field", address, key_file=str(key_file),
+        cfg.write_text(config_text(1, "demo", "field", address, security=security_table(keys, 1, Role.ROVER),
                                    listen=[f"tcp/127.0.0.1:{port}"], state_rate_hz=4.0, arrival_tolerance_m=1.0,
                                    tables={"roster": {"vehicles": [1], "units": [10]}}))
         base_install = (f"import sys\nfor m in {NOT_IN_THE_BASE_INSTALL!r}: sys.modules[m] = None\n"
@@ -55,7 +59,7 @@ def _live_rover(tmp: Path):
         with open(tmp / "rover.log", "w") as log:
             procs.append(subprocess.Popen([sys.executable, "-c", base_install], cwd=REPO,
                                           env=env, stdout=subprocess.DEVNULL, stderr=log))
-        yield f"tcp/127.0.0.1:{port}", key_file
+        yield f"tcp/127.0.0.1:{port}", keys
     finally:
         stop_processes(procs)
 
@@ -79,12 +83,13 @@ def _heard(endpoint: str, key_expr: str, seconds: float) -> int:
 
 
 def test_watch_then_order(tmp_path):
-    with _live_rover(tmp_path) as (endpoint, key_file):
+    with _live_rover(tmp_path) as (endpoint, keys):
+        public = ("--roster", str(keys / "roster.json"), "--authority", str(keys / "authority.pub"))
         deadline = time.monotonic() + 60  # the daemon's start, on a busy machine
         while _heard(endpoint, "sightlink/@v1/**", 1.0) == 0:
             assert time.monotonic() < deadline, (tmp_path / "rover.log").read_text()[-2000:]
-        watch = _example("watch_fleet.py", "--fleet", "demo", "--key-file", str(key_file), "--connect", endpoint,
-                         "--duration", "8")
+        # the watcher holds public files only: no identity, no authority key
+        watch = _example("watch_fleet.py", "--fleet", "demo", *public, "--connect", endpoint, "--duration", "8")
         assert watch.returncode == 0, watch.stderr
         states = [line for line in watch.stdout.splitlines() if line.startswith("sightlink/@v1/demo/vehicle/1/state")]
         assert len(states) >= 4, watch.stdout + watch.stderr
@@ -92,8 +97,8 @@ def test_watch_then_order(tmp_path):
         # the verbatim chunk: a key expression that does not spell @v1 hears nothing of the fleet
         assert _heard(endpoint, "**", 2.0) == 0
         assert _heard(endpoint, "sightlink/**", 2.0) == 0
-        order = _example("send_order.py", "--fleet", "demo", "--key-file", str(key_file), "--connect", endpoint,
-                         "1", "18,12")
+        order = _example("send_order.py", "--fleet", "demo", "--identity", str(keys / "gs-65280.key"), *public,
+                         "--connect", endpoint, "1", "18,12")
         assert order.returncode == 0, order.stdout + order.stderr
         outcome = json.loads(order.stdout.strip().splitlines()[-1])
         assert outcome["status"] == "arrived" and outcome["vehicle_id"] == 1
