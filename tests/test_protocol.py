@@ -180,13 +180,16 @@ def test_rosters_that_do_not_fit_a_frame_are_refused():
 @given(st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1), st.integers(0, 0xFFFF), st.binary(max_size=21),
        st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1))
 def test_protocol_messages_round_trip_through_the_codec(who, round_id, digest, bits, count, size):
-    for message in (ValidityQuery(who, round_id, digest, count, count & 0xFF, bits),
+    # a query's budget is a window: zero is refused by the decoder (below), so it starts at 1
+    for message in (ValidityQuery(who, round_id, digest, max(count, 1), count & 0xFF, bits),
                     ValidityReply(who, round_id, digest, ReplyKind.REPORT, bits, count, size),
                     ValidityReply(who, round_id, digest, ReplyKind.ENGAGED),
                     ValidityReport(who, round_id, digest, bool(count & 1), bits, count, size, size)):
         frame = codec.encode(message, 5, 6, 7)
         assert len(frame) + codec.SIG_SIZE == frame_size(message) <= codec.MAX_FRAME
         assert codec.decode(frame).message == message
+    zero_budget = codec.encode(ValidityQuery(who, round_id, digest, 0, count & 0xFF, bits), 5, 6, 7)
+    assert isinstance(codec.decode(zero_budget), codec.Rejection)
 
 
 def test_truncated_protocol_frames_are_rejected_not_raised():

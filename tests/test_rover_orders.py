@@ -287,7 +287,7 @@ def test_drops_are_summarised_not_logged_one_by_one(caplog):
     from rover.drops import Drops
     d = Drops(interval_s=10.0)
     lines = []
-    with caplog.at_level(logging.WARNING, logger="rover.drops"):
+    with caplog.at_level(logging.WARNING, logger="comms.drops"):
         for k in range(21_000):
             d.count("bad signature" if k % 7 else "replay")
             if k % 100 == 0:
@@ -296,7 +296,7 @@ def test_drops_are_summarised_not_logged_one_by_one(caplog):
                     lines.append(line)
         lines.append(d.summary(T0 + 40.0))
     assert d.total == 21_000 and d.totals["replay"] == 3000
-    assert 2 <= len([r for r in caplog.records if r.name == "rover.drops"]) <= 4
+    assert 2 <= len([r for r in caplog.records if r.name == "comms.drops"]) <= 4
     assert sum(int(line.split()[1]) for line in lines if line) == 21_000
 
 
