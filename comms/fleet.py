@@ -28,7 +28,8 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import asdict, dataclass
 
 from comms import codec
-from comms.auth import Signer, Verifier, check_key, fleet_key, now_ms, order_key
+from comms.auth import Signer, Verifier, check_key, fleet_key, order_key
+from comms.clock import FleetClock, WallClock
 from comms.codec import Rejection
 from comms.messages import (
     OrderAck, OrderProgress, OrderRefusal, ProgressStatus, RelocationOrder, ValidityReport, VehicleState,
@@ -94,8 +95,10 @@ class FleetClient:
     """
 
     def __init__(self, transport: Transport, keys: FleetKeys, master_key: bytes,
-                 sender: int = GROUND_STATION_ID, window_ms: int = 30_000) -> None:
+                 sender: int = GROUND_STATION_ID, window_ms: int = 30_000, clock: FleetClock | None = None) -> None:
         self.transport = transport
+        #: the fleet's clock (`comms.clock`): frame stamps and order expiries
+        self.clock = clock or WallClock()
         self.keys = keys
         self.sender = sender
         self._master = check_key(master_key)
@@ -109,7 +112,8 @@ class FleetClient:
     def signer(self, vehicle_id: int) -> Signer:
         """Seals orders for `vehicle_id` under its order key."""
         if vehicle_id not in self._signers:
-            self._signers[vehicle_id] = Signer(order_key(self._master, vehicle_id), self.sender)
+            self._signers[vehicle_id] = Signer(order_key(self._master, vehicle_id), self.sender,
+                                               clock=self.clock.stamp_ms)
         return self._signers[vehicle_id]
 
     def reply_verifier(self, vehicle_id: int) -> Verifier:
@@ -122,9 +126,10 @@ class FleetClient:
         not take each other's copy for a replay): of `vehicle_id`'s order answers and
         progress, or with None of vehicle states (fleet key)."""
         if vehicle_id is None:
-            return Verifier(self._fleet_key, window_ms=self._window_ms)
+            return Verifier(self._fleet_key, window_ms=self._window_ms, clock=self.clock.stamp_ms)
         key = order_key(self._master, vehicle_id)
-        return Verifier(lambda sender: key if sender == vehicle_id else None, window_ms=self._window_ms)
+        return Verifier(lambda sender: key if sender == vehicle_id else None, window_ms=self._window_ms,
+                        clock=self.clock.stamp_ms)
 
     async def send_order(self, vehicle_id: int, waypoints: Sequence[tuple[float, float]], *,
                          expiry_s: float = 30.0, reply_timeout: float = 15.0, wait: bool = True,
@@ -138,7 +143,7 @@ class FleetClient:
         t0 = time.monotonic()
         order = RelocationOrder(order_id if order_id is not None else secrets.randbits(32) | 1,
                                 vehicle_id, tuple((float(x), float(y)) for x, y in waypoints),
-                                now_ms() + int(expiry_s * 1000))
+                                self.clock.stamp_ms() + int(expiry_s * 1000))
         progress: asyncio.Queue[OrderProgress] = asyncio.Queue()
         last_state: list[VehicleState] = []
         fresh = asyncio.Event()  # a state arrived since it was last cleared

@@ -10,18 +10,24 @@ other initiators (local recovery acts on both).
 
 A vehicle initiates a round every `period_s`, and soon after what it sees changes (at most
 one round per `min_gap_s`, so a flickering detection does not flood the radio). Everything
-runs in the loop that owns the transport; the node itself is pure.
+runs in the loop that owns the transport; the node itself is pure. Times are the fleet's
+(`comms.clock`): in a simulation, simulated seconds.
+
+Rounds overlap (a round may last its whole budget while newer ones finish sooner), so a
+verdict is published only if no round that started later has been published already: a
+report never goes back in time (the newer verdict stands; the older one is counted in
+`superseded`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 
 from comms.auth import Signer, Verifier
+from comms.clock import FleetClock, WallClock
 from comms.codec import Rejection
 from comms.messages import ValidityQuery, ValidityReply, ValidityReport
 from comms.protocol import Decision, Send, ValidityNode
@@ -30,6 +36,15 @@ from comms.transport import Closeable, FleetKeys, Transport, TransportError
 log = logging.getLogger(__name__)
 
 __all__ = ["ValidityService"]
+
+#: a report signed this much later (ms) than the last one of its initiator counts as newer
+#: whatever its round id (an initiator that restarted numbers its rounds anew)
+RESTART_MS = 10_000
+
+
+def _newer(round_id: int, than: int) -> bool:
+    """Round ids count up modulo 2**32 on each initiator: is `round_id` after `than`?"""
+    return 0 < (round_id - than) & 0xFFFFFFFF < 1 << 31
 
 
 class ValidityService:
@@ -43,7 +58,7 @@ class ValidityService:
                  verifier: Verifier, *, period_s: float = 2.0, min_gap_s: float = 0.5,
                  on_decision: Callable[[Decision], None] | None = None,
                  on_report: Callable[[ValidityReport], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: FleetClock | None = None) -> None:
         if period_s <= 0 or min_gap_s < 0:
             raise ValueError("period_s must be > 0 and min_gap_s >= 0")
         self.node, self.transport, self.keys = node, transport, keys
@@ -51,15 +66,19 @@ class ValidityService:
         self.period_s, self.min_gap_s = period_s, min_gap_s
         self.on_decision = on_decision
         self.on_report = on_report
-        self.clock = clock
+        self.fleet_clock = clock or WallClock()
+        self.clock = self.fleet_clock.now
         self.latest: Decision | None = None
         self.reports: dict[int, ValidityReport] = {}
+        self._report_stamps: dict[int, int] = {}
         self.drops: Counter[str] = Counter()
         self.sent = 0
+        self.superseded = 0
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._want_round = True
         self._last_round = -float("inf")
+        self._published_start = -float("inf")  # start of the newest round whose verdict went out
 
     # ---------------------------------------------------------------- wiring
     def start(self) -> None:
@@ -94,10 +113,7 @@ class ValidityService:
                 if (t := self.node.next_wakeup()) is not None:
                     wakeups.append(t)
                 self._wake.clear()
-                try:
-                    await asyncio.wait_for(self._wake.wait(), max(0.0, min(wakeups) - self.clock()))
-                except asyncio.TimeoutError:
-                    pass
+                await self.fleet_clock.wait(self._wake, min(wakeups) - self.clock())
         finally:
             self.close()
 
@@ -121,7 +137,15 @@ class ValidityService:
             self.drops["bad report"] += 1
             return
         if frame.sender == frame.message.initiator:  # only an initiator speaks for its round
+            before = self.reports.get(frame.sender)
+            stamp = self._report_stamps.get(frame.sender, 0)
+            # an older round's report (or a copy) arriving late: the newer one stands; a report
+            # signed much later is a restarted initiator's (its round ids start anew)
+            if before is not None and not _newer(frame.message.round_id, before.round_id) and \
+                    frame.timestamp_ms - stamp < RESTART_MS:
+                return
             self.reports[frame.sender] = frame.message
+            self._report_stamps[frame.sender] = frame.timestamp_ms
             if self.on_report is not None and frame.sender != self.node.me:
                 self.on_report(frame.message)
 
@@ -129,6 +153,12 @@ class ValidityService:
         for out in outputs:
             try:
                 if isinstance(out, Decision):
+                    started = self.clock() - out.duration_s
+                    if started < self._published_start:
+                        self.superseded += 1  # a newer round's verdict is out already
+                        log.debug("validity round %08x superseded by a newer one", out.round_id)
+                        continue
+                    self._published_start = started
                     self.latest = out
                     log.info("validity round %08x: %s (missing vehicles %s, units %s; %d messages, %.0f ms)",
                              out.round_id, "valid" if out.valid else "INVALID", list(out.missing_vehicles),

@@ -84,6 +84,7 @@ class ServeConfig:
     limits: Limits = Limits()
     window_s: float = 30.0
     source: str = "<memory>"
+    clock: Any = None                # comms.clock.FleetClock ([clock]); None: the wall's
 
 
 _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
@@ -92,6 +93,7 @@ _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
     "xbee": {},  # checked by XBeeConfig
     "roster": {"vehicles": (list,), "units": (list,)},
+    "clock": {"speedup": (int, float), "origin_unix": (int, float)},
     "limits": {name: ((int, float) if name != "max_waypoints" and name != "keep_decisions" else (int,))
                for name in Limits.__dataclass_fields__},
 }
@@ -215,8 +217,9 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
         raise fail("limits.max_waypoints", "at most 765 waypoints fit one order (255 parts of 3)")
     limits = Limits(**{k: (float(v) if isinstance(Limits.__dataclass_fields__[k].default, float)
                            or k == "range_m" else v) for k, v in lim.items()})
+    from comms.clock import clock_from_table
     return ServeConfig(str(data["fleet"]), station, world, key, ids["vehicles"], ids["units"], zenoh, xbee,
-                       limits, window_s, source)
+                       limits, window_s, source, clock_from_table(data.get("clock"), fail))
 
 
 # --------------------------------------------------------------------------- the service
@@ -231,8 +234,9 @@ def member_key(master: bytes) -> bytes:
 class GroundStation:
     """The service's state and decisions over an open transport (see the module docstring)."""
 
-    def __init__(self, config: ServeConfig, world, transport, clock=time.monotonic) -> None:
+    def __init__(self, config: ServeConfig, world, transport, clock=None) -> None:
         from comms.auth import Verifier
+        from comms.clock import WallClock
         from comms.fleet import FleetClient
         from comms.protocol import Roster
         from comms.transport import FleetKeys
@@ -240,13 +244,15 @@ class GroundStation:
         self.config, self.world, self.transport = config, world, transport
         self.keys = FleetKeys(config.fleet)
         self.roster = Roster(config.vehicles, config.units)
-        self.clock = clock
+        #: the fleet's clock (`comms.clock`): every limit is in its seconds; `clock` overrides its reading
+        self.fleet_clock = config.clock or WallClock()
+        self.clock = clock or self.fleet_clock.now
         self.key = member_key(config.key)
         self.client = FleetClient(transport, self.keys, config.key, config.station_id,
-                                  window_ms=int(config.window_s * 1000))
+                                  window_ms=int(config.window_s * 1000), clock=self.fleet_clock)
         window = int(config.window_s * 1000)
         # one verifier per stream: a frame that reaches two subscriptions is no replay
-        self._verifiers = {name: Verifier(self.key, window_ms=window)
+        self._verifiers = {name: Verifier(self.key, window_ms=window, clock=self.fleet_clock.stamp_ms)
                            for name in ("state", "beacon", "report", "auction")}
         self.states: dict[int, tuple[Any, float]] = {}
         self.beacons: dict[int, tuple[Any, float]] = {}
@@ -257,7 +263,7 @@ class GroundStation:
         self.decisions: list[dict] = []
         self.decision_count = 0
         self.drops: Counter[str] = Counter()
-        self.started = clock()
+        self.started = self.clock()
         self._last_placement = -math.inf
         self._asked: set[tuple[int, int]] = set()
         self._wake = asyncio.Event()
@@ -413,14 +419,13 @@ class GroundStation:
         """Placement and orders for `event`; the published decision."""
         from planning.dispatch import dispatch
         from planning.world import require_free
-        from comms.auth import now_ms
 
         self._last_placement = self.clock()
         self.decision_count += 1
         now = self.clock()
         lim = self.config.limits
         decision: dict[str, Any] = {"decision": self.decision_count, "station_id": self.config.station_id,
-                                    "time_ms": now_ms(), "event": event}
+                                    "time_ms": self.fleet_clock.stamp_ms(), "event": event}
         vehicles, units, left_out = {}, {}, {}
         for v in self.roster.vehicles:
             entry = self.states.get(v)
@@ -518,7 +523,7 @@ class GroundStation:
                 self._wake.clear()
                 timeout = 1.0 if when is None else max(0.0, min(1.0, when - self.clock()))
                 waits = [asyncio.ensure_future(self._wake.wait()), asyncio.ensure_future(stop.wait())]
-                await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+                await asyncio.wait(waits, timeout=self.fleet_clock.wall(timeout), return_when=asyncio.FIRST_COMPLETED)
                 for w in waits:
                     w.cancel()
         finally:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import fleet_key, load_key, order_key, parse_key
+from comms.clock import FleetClock, WallClock, clock_from_table
 from comms.service import check_table as _check_table
 from comms.service import strings as _strings
 from comms.protocol import Roster
@@ -131,6 +132,8 @@ class RoverConfig:
     state_directory: str | None = None
     master_key_on_board: bool = False
     source: str = "<memory>"
+    #: the fleet's time base ([clock]; `comms.clock`): every period, window and age above is in its seconds
+    clock: FleetClock = field(default_factory=WallClock, compare=False)
 
 
 _NUM = (int, float)
@@ -148,6 +151,7 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
                "deadline_factor": _NUM, "deadline_margin_s": _NUM, "stall_timeout_s": _NUM,
                "stall_progress_m": _NUM, "position_max_age_s": _NUM, "max_expiry_s": _NUM},
     "roster": {"vehicles": list, "units": list},
+    "clock": {"speedup": _NUM, "origin_unix": _NUM},
     "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": str, "camera_file": str,
                 "marker_size_m": _NUM, "camera_fps": _NUM, "camera_range_m": _NUM},
     "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int},
@@ -317,7 +321,8 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                        zenoh=zenoh, xbee=xbee, roster=roster, sensing=sensing, validity=validity, recovery=recovery,
                        autopilot=autopilot, orders=orders, state_rate_hz=float(rate),
                        window_s=float(window), state_directory=state_dir,
-                       master_key_on_board=bool(master_given), source=source)
+                       master_key_on_board=bool(master_given), source=source,
+                       clock=clock_from_table(data.get("clock"), fail))
 
 
 def _roster(table: dict | None, me: int, fail) -> Roster | None:

@@ -56,7 +56,7 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
-from comms.auth import ReplayStore, Signer, Verifier, now_ms
+from comms.auth import ReplayStore, Signer, Verifier
 from comms.codec import MAX_SEEN, PartsMismatch, Pending, Reassembler, Rejection
 from comms.messages import (
     Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, RefusalReason, RelocationOrder, VehicleState,
@@ -90,6 +90,9 @@ class _Periodic:
     name: str
     period: float
     fn: Callable[[float], Awaitable[None] | None]
+    #: True: `period` and the time passed to `fn` are the fleet's (`comms.clock`); False: the
+    #: wall's (the order machine and the autopilot link count wall time)
+    fleet: bool = True
 
 
 # --------------------------------------------------------------------------- the daemon
@@ -105,8 +108,9 @@ class RoverDaemon:
         self.notifier = notifier or Notifier({})
         self.keys = FleetKeys(config.fleet)
         self.me = config.vehicle_id
-        self.state_signer = Signer(config.fleet_key, self.me)
-        self.order_signer = Signer(config.order_key, self.me)
+        self.clock = config.clock
+        self.state_signer = Signer(config.fleet_key, self.me, clock=self.clock.stamp_ms)
+        self.order_signer = Signer(config.order_key, self.me, clock=self.clock.stamp_ms)
         state_dir = config.state_directory
         if state_dir is not None:
             os.makedirs(state_dir, mode=0o700, exist_ok=True)
@@ -114,7 +118,7 @@ class RoverDaemon:
         # saved (with the journal) before an accepted order reaches the autopilot, not before
         # its ack: the disk's fsyncs stay off the order-to-ack path
         self.verifier = Verifier(config.order_key, window_ms=int(config.window_s * 1000), store=store,
-                                 autosave=False)
+                                 autosave=False, clock=self.clock.stamp_ms)
         self.journal = OrderJournal(state_dir)
         self.reassembler = Reassembler()
         self.drops = Drops()
@@ -123,8 +127,8 @@ class RoverDaemon:
         self._handlers: list[tuple[str, Handler]] = [(self.keys.order(self.me), self._on_order)]
         self._periodic: list[_Periodic] = [
             _Periodic("state", 1.0 / config.state_rate_hz, self._publish_state),
-            _Periodic("orders", 0.1, self._tick),
-            _Periodic("drops", 1.0, lambda now: self.drops.summary(now) and None),
+            _Periodic("orders", 0.1, self._tick, fleet=False),
+            _Periodic("drops", 1.0, lambda now: self.drops.summary(now) and None, fleet=False),
         ]
         self._work: asyncio.Queue[Effect] | None = None
         self._ticket: tuple[int, Ticket] | None = None
@@ -159,7 +163,7 @@ class RoverDaemon:
         self._handlers.append((key, handler))
 
     def add_periodic(self, name: str, period: float, fn: Callable[[float], Awaitable[None] | None]) -> None:
-        """Call `fn(monotonic_now)` every `period` seconds while the daemon runs (before `run`)."""
+        """Call `fn(now)` every `period` seconds of the fleet's clock while the daemon runs (before `run`)."""
         self._periodic.append(_Periodic(name, period, fn))
 
     # -------------------------------------------------------------- lifecycle
@@ -239,15 +243,17 @@ class RoverDaemon:
                 log.error("autopilot commands still pending after %.0f s", timeout)
 
     async def _every(self, p: _Periodic, stop: asyncio.Event) -> None:
+        read = self.clock.now if p.fleet else time.monotonic
+        wall = self.clock.wall if p.fleet else float
         while not stop.is_set():
-            now = time.monotonic()
+            now = read()
             try:
                 result = p.fn(now)
                 if asyncio.iscoroutine(result):
                     await result
             except Exception:  # noqa: BLE001 - a periodic task's bug must not end the daemon
                 log.exception("periodic task %s failed", p.name)
-            await asyncio.sleep(max(0.0, p.period - (time.monotonic() - now)))
+            await asyncio.sleep(max(0.0, wall(p.period - (read() - now))))
 
     # -------------------------------------------------------------- the autopilot side
     async def _telemetry_loop(self, stop: asyncio.Event) -> None:
@@ -382,7 +388,10 @@ class RoverDaemon:
 
     # -------------------------------------------------------------- state
     def state(self, now: float | None = None) -> VehicleState:
+        """This vehicle's state at monotonic wall time `now` (the telemetry's times are the wall's);
+        its ages are fleet seconds (the wall ages times the clock's rate)."""
         now = time.monotonic() if now is None else now
+        rate = self.clock.rate
         s: Telemetry = self.autopilot.state
         links = Link.NONE
         if s.connected:
@@ -403,8 +412,8 @@ class RoverDaemon:
         return VehicleState(
             vehicle_id=self.me, x=s.x if known else None, y=s.y if known else None,
             yaw_deg=yaw if known else None, mode=Mode.from_number(s.mode) if s.connected else Mode.UNKNOWN,
-            armed=s.armed if s.connected else None, position_age_s=s.position_age(now) if known else None,
-            heartbeat_age_s=s.heartbeat_age(now), battery_pct=battery, voltage=voltage,
+            armed=s.armed if s.connected else None, position_age_s=_times(s.position_age(now), rate) if known else None,
+            heartbeat_age_s=_times(s.heartbeat_age(now), rate), battery_pct=battery, voltage=voltage,
             links=links, order_id=self.machine.order_id, autopilot_link_losses=s.link_losses,
             rejected=min(self._rejected(), 0xFFFF), **self._seen_fields(),
         )
@@ -434,8 +443,7 @@ class RoverDaemon:
         """(x, y, yaw in radians, ENU) when the position is at most `max_age_s` old (default:
         as fresh as an order's check needs, `orders.position_max_age_s`), else None."""
         s = self.autopilot.state
-        now = time.monotonic()
-        age = s.position_age(now)
+        age = _times(s.position_age(time.monotonic()), self.clock.rate)  # fleet seconds
         limit = self.config.orders.position_max_age_s if max_age_s is None else max_age_s
         if not s.connected or s.x is None or s.y is None or age is None or age > limit:
             return None
@@ -444,13 +452,13 @@ class RoverDaemon:
 
     async def _drive(self, order: RelocationOrder) -> OrderAck | OrderRefusal:
         """A self-issued order (local recovery): through the same machine and checks as any other."""
-        reply, effects = self.machine.order(order, self.me, time.monotonic(), now_ms())
+        reply, effects = self.machine.order(order, self.me, time.monotonic(), self.clock.stamp_ms())
         await self._apply(effects)
         return reply
 
     async def _publish_state(self, now: float) -> None:
-        self._alive = now
-        await self._publish(self.keys.state(self.me), self.state_signer.seal(self.state(now)))
+        self._alive = time.monotonic()  # the watchdog counts wall time
+        await self._publish(self.keys.state(self.me), self.state_signer.seal(self.state()))
 
     async def _publish(self, key: str, frame: bytes) -> None:
         try:
@@ -471,13 +479,13 @@ class RoverDaemon:
             return Reply(b"not an order part", ok=False)
         if part.vehicle_id != self.me:
             return self._sealed(OrderRefusal(part.order_id, self.me, RefusalReason.WRONG_VEHICLE))
-        got = self.reassembler.add(frame.sender, part, now_ms())
+        got = self.reassembler.add(frame.sender, part, self.clock.stamp_ms())
         if isinstance(got, Pending):
             return self._sealed(OrderAck(part.order_id, self.me, got.received, got.parts, False))
         if isinstance(got, PartsMismatch):
             self.drops.count("parts mismatch", got.detail)
             return self._sealed(OrderRefusal(part.order_id, self.me, RefusalReason.BAD_PARTS))
-        reply, effects = self.machine.order(got, frame.sender, time.monotonic(), now_ms())
+        reply, effects = self.machine.order(got, frame.sender, time.monotonic(), self.clock.stamp_ms())
         await self._apply(effects)
         return self._sealed(reply)
 
@@ -485,12 +493,19 @@ class RoverDaemon:
         return Reply(self.order_signer.seal(message))
 
 
+def _times(age: float | None, rate: float) -> float | None:
+    return None if age is None else age * rate
+
+
 # --------------------------------------------------------------------------- entry points
 def open_autopilot(config: RoverConfig, world: World) -> Autopilot:
     ap = config.autopilot
+    # one heartbeat a second of the fleet's clock: a sped-up autopilot's GCS failsafe counts
+    # simulated seconds (ArduPilot SITL), so a wall-second heartbeat would trip it
     return Autopilot(ap.address, baud=ap.baud, origin=world.origin, link_timeout=ap.link_timeout_s,
                      command_timeout=ap.command_timeout_s, command_retries=ap.command_retries,
-                     source_system=ap.source_system, signing_key=ap.signing_key)
+                     source_system=ap.source_system, signing_key=ap.signing_key,
+                     heartbeat_interval=min(1.0, 1.0 / config.clock.rate))
 
 
 def _world(config: RoverConfig) -> World:

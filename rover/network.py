@@ -8,7 +8,8 @@ fleet's network is communication-valid.
 `LiveNetwork` wires the pure pieces to the daemon's transport:
 
 - it keeps the fleet's picture: the latest authenticated `VehicleState` of every vehicle
-  and `UnitBeacon` of every unit of the roster, with the time each was heard (frames signed
+  and `UnitBeacon` of every unit of the roster, with the fleet time each was heard
+  (`config.clock`, `comms.clock`: simulated seconds in a simulation; frames signed
   with the fleet key; forged, replayed or stale ones are counted as drops and ignored; a
   beacon without a fix is no position);
 - every `sensing.period_s` it works out what this rover sees: units by its camera when one
@@ -40,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
-from comms.auth import Signer, Verifier, now_ms
+from comms.auth import Signer, Verifier
 from comms.codec import TYPE_CODES, Rejection, peek_header
 from comms.messages import UnitBeacon, VehicleState
 from comms.protocol import ProtocolParams, Roster, ValidityNode
@@ -63,7 +64,7 @@ VELOCITY_BASE_S = 1.0
 
 @dataclass
 class FleetPicture:
-    """The latest position of every roster member as heard (monotonic times), the vehicles'
+    """The latest position of every roster member as heard (fleet times), the vehicles'
     yaws, and when each unit was first heard."""
 
     vehicles: dict[int, Sighting]
@@ -133,7 +134,9 @@ class _Camera:
         camera = CameraModel.from_yaml(s.camera_file) if s.camera_file else CameraModel.default()
         self.detector = Detector(camera, DetectorConfig(marker_size_m=s.marker_size_m))
         self.source = FrameSource(s.camera, camera.width, camera.height)
-        self.sightings = CameraSightings(hold_s=max(1.0, 2.5 / s.camera_fps))
+        self.clock = config.clock
+        # frames come `camera_fps` times a wall second; a sighting is held for 2.5 frames (fleet seconds)
+        self.sightings = CameraSightings(hold_s=max(1.0, 2.5 * self.clock.rate / s.camera_fps))
         self.period = 1.0 / s.camera_fps
         self.range_m = s.camera_range_m
         self.units = set(roster.units)
@@ -173,7 +176,7 @@ class _Camera:
                 continue
             ok = [d for d in found if d.unit in self.units and (d.range_m is None or d.range_m <= self.range_m)]
             with self._lock:
-                self.sightings.update(ok, time.monotonic())
+                self.sightings.update(ok, self.clock.now())
 
 
 class LiveNetwork:
@@ -196,14 +199,15 @@ class LiveNetwork:
         #: hears every other vehicle's authentic state after the picture (local recovery)
         self.on_state: Callable[[VehicleState, float], None] | None = None
         self.seen = SeenSets((), ())
+        self.clock = clock = config.clock
         window = int(config.window_s * 1000)
-        self._states = Verifier(config.fleet_key, window_ms=window)
-        self._beacons = Verifier(config.fleet_key, window_ms=window)
+        self._states = Verifier(config.fleet_key, window_ms=window, clock=clock.stamp_ms)
+        self._beacons = Verifier(config.fleet_key, window_ms=window, clock=clock.stamp_ms)
         v = config.validity
         node = ValidityNode(self.me, self.roster, ProtocolParams(budget_ms=v.budget_ms, retry_ms=v.retry_ms))
-        self.service = ValidityService(node, transport, self.keys, Signer(config.fleet_key, self.me),
-                                       Verifier(config.fleet_key, window_ms=window),
-                                       period_s=v.period_s, min_gap_s=v.min_gap_s)
+        self.service = ValidityService(node, transport, self.keys, Signer(config.fleet_key, self.me, clock=clock.stamp_ms),
+                                       Verifier(config.fleet_key, window_ms=window, clock=clock.stamp_ms),
+                                       period_s=v.period_s, min_gap_s=v.min_gap_s, clock=clock)
         self.camera = _Camera(config, self.roster) if config.sensing.camera else None
         self._subs: list[Closeable] = []
         # beacons heard first hand, passed on over the radio (see `relay`)
@@ -234,7 +238,7 @@ class LiveNetwork:
     def _on_state(self, key: str, payload: bytes) -> None:
         msg = self._authentic(self._states, payload, VehicleState, "state")
         if msg is not None and msg.vehicle_id != self.me and msg.vehicle_id in self.roster.vehicles:
-            now = time.monotonic()
+            now = self.clock.now()
             self.picture.heard_state(msg, now)
             if self.on_state is not None:
                 self.on_state(msg, now)
@@ -254,9 +258,9 @@ class LiveNetwork:
             return
         msg, stamp_ms = found
         if msg.unit_id in self.roster.units and math.isfinite(msg.x) and math.isfinite(msg.y):
-            now = time.monotonic()
+            now = self.clock.now()
             # a passed-on beacon is as old as its own timestamp says, not as its arrival
-            heard = now - min(max(0.0, (now_ms() - stamp_ms) / 1000), self.config.window_s)
+            heard = now - min(max(0.0, self.clock.age_s(stamp_ms)), self.config.window_s)
             self.picture.heard_beacon(msg, heard)
             newest = self._heard.get(msg.unit_id)
             if msg.fix and (newest is None or heard > newest[0]):

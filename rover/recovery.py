@@ -55,14 +55,13 @@ import asyncio
 import logging
 import math
 import secrets
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
-from comms.auth import Signer, Verifier, now_ms
+from comms.auth import Signer, Verifier
 from comms.codec import TYPE_CODES, Rejection, peek_header
 from comms.messages import (
     AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, OrderProgress, OrderRefusal, ProgressStatus,
@@ -140,9 +139,10 @@ class LocalRecovery:
         self.node = AuctionNode(self.me, self.roster,
                                 AuctionParams(bid_ms=r.bid_ms, answer_ms=r.answer_ms,
                                               speed_mps=config.orders.speed_m_s, hold_off_s=r.hold_off_s))
-        self.signer = Signer(config.fleet_key, self.me)
+        self.clock = config.clock
+        self.signer = Signer(config.fleet_key, self.me, clock=self.clock.stamp_ms)
         window = int(config.window_s * 1000)
-        self._verifier = Verifier(config.fleet_key, window_ms=window)
+        self._verifier = Verifier(config.fleet_key, window_ms=window, clock=self.clock.stamp_ms)
         # a frame may come first hand, over the other network, or passed on by any rover
         self._copies = Deduplicator(capacity=1024, ttl_s=max(10.0, config.window_s))
         self._radio = part(transport, XBeeTransport)
@@ -164,7 +164,7 @@ class LocalRecovery:
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
-        self._settled_at = time.monotonic() + self.settle_s
+        self._settled_at = self.clock.now() + self.settle_s
         self._subs = [self.transport.subscribe(self.keys.auction(self.me), self._on_frame),
                       self.transport.subscribe(self.keys.auction_news(), self._on_frame)]
         if self._radio is not None:
@@ -180,7 +180,7 @@ class LocalRecovery:
 
     def on_decision(self, result: Decision | ValidityReport) -> None:
         """A validity decision of this rover or a report heard from another initiator."""
-        now = time.monotonic()
+        now = self.clock.now()
         if now < self._settled_at:
             return
         units, network = disconnection(result, self.roster)
@@ -230,11 +230,11 @@ class LocalRecovery:
             return
         to_auctioneer = isinstance(message, (AuctionBid, AuctionAnswer))
         if not (to_auctioneer and message.auctioneer == self.me) and \
-                now_ms() - frame.timestamp_ms < self.relay_ms:
+                self.clock.age_s(frame.timestamp_ms) * 1000 < self.relay_ms:
             self._pass_on(payload)
         if to_auctioneer and message.auctioneer != self.me:
             return  # for another auctioneer: passed on, nothing to do here
-        self._emit(self.node.handle(frame.sender, message, time.monotonic()))
+        self._emit(self.node.handle(frame.sender, message, self.clock.now()))
 
     def _pass_on(self, payload: bytes) -> None:
         """Send `payload` on over the radio, on this rover's relay key (see the module docstring)."""
@@ -272,14 +272,11 @@ class LocalRecovery:
     async def _timers(self) -> None:
         try:
             while True:
-                self._emit(self.node.tick(time.monotonic()))
+                self._emit(self.node.tick(self.clock.now()))
                 self._wake.clear()
                 wakeup = self.node.next_wakeup()
-                timeout = 1.0 if wakeup is None else min(1.0, max(0.0, wakeup - time.monotonic()))
-                try:
-                    await asyncio.wait_for(self._wake.wait(), timeout)
-                except asyncio.TimeoutError:
-                    pass
+                timeout = 1.0 if wakeup is None else min(1.0, max(0.0, wakeup - self.clock.now()))
+                await self.clock.wait(self._wake, timeout)
         finally:
             self.close()
 
@@ -287,21 +284,21 @@ class LocalRecovery:
     async def _bid(self, need: NeedBid) -> None:
         bid = None
         while not self.busy() and self.node.holding is None:
-            until = min(need.deadline - 0.15, time.monotonic() + self.config.recovery.plan_time_s)
+            until = min(need.deadline - 0.15, self.clock.now() + self.config.recovery.plan_time_s)
             try:
                 bid = await self._compute_bid(need.unit, until)
             except Exception:  # noqa: BLE001 - a planner failure is no bid, never a dead daemon
                 log.exception("bid for unit %d failed", need.unit)
             # the round saw the unit go before this rover's picture did (beacons arrive a
             # little apart): look again while the bidding window allows
-            if bid is None or bid.reason != REASONS[0] or time.monotonic() + RECHECK_S + 0.3 > need.deadline:
+            if bid is None or bid.reason != REASONS[0] or self.clock.now() + RECHECK_S + 0.3 > need.deadline:
                 break
-            await asyncio.sleep(RECHECK_S)
+            await self.clock.sleep(RECHECK_S)
         if bid is not None and bid.reason == REASONS[0] and need.event[0] == self.me:
             # the auctioneer itself sees nothing to repair: end the event rather than ask the
             # ground station to move rovers for a unit that is in sight
             log.info("event %d/%08x, unit %d: in sight after all; withdrawn", *need.event, need.unit)
-            self._emit(self.node.withdraw(need.event, time.monotonic()))
+            self._emit(self.node.withdraw(need.event, self.clock.now()))
             return
         cost = bid.cost if bid is not None and bid.can_help else None
         if bid is not None and bid.can_help:
@@ -311,7 +308,7 @@ class LocalRecovery:
         log.info("event %d/%08x, unit %d: %s", need.event[0], need.event[1], need.unit,
                  f"bid {cost:.1f} m" if cost is not None else
                  f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
-        self._emit(self.node.bid(need.event, cost, time.monotonic()))
+        self._emit(self.node.bid(need.event, cost, self.clock.now()))
 
     async def _compute_bid(self, unit: int, until: float) -> RepairBid | None:
         """This rover's bid from the fleet's picture, planned in a worker thread."""
@@ -326,7 +323,7 @@ class LocalRecovery:
         pose = self.pose()
         if pose is None or unit not in self.picture.units:
             return None  # no position of its own, or never heard where the unit is
-        now = time.monotonic()
+        now = self.clock.now()
         max_age = self.config.sensing.max_age_s
         others = sorted(v for v, s in self.picture.vehicles.items() if now - s.heard_s <= max_age and v != self.me)
         poses = [pose] + [(self.picture.vehicles[v].x, self.picture.vehicles[v].y,
@@ -344,7 +341,7 @@ class LocalRecovery:
                               turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
                               tolerance=self.arrival_m,
                               range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
-                              stop=lambda _i: time.monotonic() >= until, seed=secrets.randbits(31))
+                              stop=lambda _i: self.clock.now() >= until, seed=secrets.randbits(31))
         except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge
             log.warning("no bid for unit %d: %s", unit, exc)
             return None
@@ -353,10 +350,10 @@ class LocalRecovery:
     async def _start_move(self, move: Move) -> None:
         bid = self._paths.get(move.event)
         decision = {"event": list(move.event), "unit": move.unit, "kind": "move", "winner": self.me,
-                    "cost": move.cost, "t": time.time()}
+                    "cost": move.cost, "t": self.clock.stamp_ms() / 1000}
         if bid is None or bid.path is None:
             decision.update(outcome="failed", why="no path kept for this event")
-            self.node.finish(move.event, time.monotonic())
+            self.node.finish(move.event, self.clock.now())
             self._decide(decision)
             return
         cfg = self.config
@@ -364,11 +361,11 @@ class LocalRecovery:
         decision["path"] = [[round(x, 2), round(y, 2)] for x, y in waypoints]
         if not waypoints:  # already in the goal region
             decision["outcome"] = "arrived"
-            self.node.finish(move.event, time.monotonic())
+            self.node.finish(move.event, self.clock.now())
             self._decide(decision)
             return
-        order = RelocationOrder(secrets.randbits(32) | 1, self.me, tuple(waypoints), now_ms() + 60_000)
-        self.move = _Move(move.event, move.unit, order.order_id, time.monotonic(), decision)
+        order = RelocationOrder(secrets.randbits(32) | 1, self.me, tuple(waypoints), self.clock.stamp_ms() + 60_000)
+        self.move = _Move(move.event, move.unit, order.order_id, self.clock.now(), decision)
         reply = self.drive(order)
         if asyncio.iscoroutine(reply) or isinstance(reply, asyncio.Future):
             reply = await reply
@@ -382,14 +379,14 @@ class LocalRecovery:
         m, self.move = self.move, None
         if m is None:
             return
-        self.node.finish(m.event, time.monotonic())
-        m.decision.update(outcome=outcome, drive_s=round(time.monotonic() - m.started, 2))
+        self.node.finish(m.event, self.clock.now())
+        m.decision.update(outcome=outcome, drive_s=round(self.clock.now() - m.started, 2))
         self._decide(m.decision)
 
     def _outcome(self, out: Outcome) -> None:
         self._decide({"event": list(out.event), "unit": out.unit, "kind": out.kind, "winner": out.winner,
                       "cost": out.cost, "bids": {str(k): v for k, v in out.bids.items()},
-                      "declined": list(out.declined), "duration_s": round(out.duration_s, 3), "t": time.time()})
+                      "declined": list(out.declined), "duration_s": round(out.duration_s, 3), "t": self.clock.stamp_ms() / 1000})
 
     def _decide(self, decision: dict) -> None:
         decision = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in decision.items()}

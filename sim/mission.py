@@ -31,8 +31,10 @@ sped up, from a seed:
 Truth: a vehicle is where its simulator says (the rover's published state, which comes from
 the simulator's telemetry, interpolated); a unit is where its motion puts it at the NMEA
 instant its gpsd was playing then. Simulated time is `speedup` × wall time since the fleet was
-up; the daemons keep wall-clock periods, so their rates are set from the speed-up, and on a
-radio capped at what its channel carries (`daemon_rates`). Exit status 0 when every daemon stayed up, 1 otherwise, 2 for bad input.
+up; every daemon reads the same simulated time (`[clock]` in its configuration,
+`comms.clock.ScaledClock`), so their periods and windows are simulated seconds whatever the
+speed-up, except on a radio, capped at what its channel carries in wall time
+(`daemon_rates`). The simulators run with the GCS failsafe on (`FAILSAFE`). Exit status 0 when every daemon stayed up, 1 otherwise, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -86,6 +88,9 @@ def nmea_rate_hz(speedup: float) -> float:
 #: wall seconds a unit stands at its start before walking (gpsd and the unit daemons come up meanwhile);
 #: the mission's clock starts when they walk
 LEAD_WALL_S = 15.0
+#: the simulators' GCS failsafe is on, as on a fielded rover: a daemon whose heartbeats stop
+#: (one a simulated second, `rover.daemon.open_autopilot`) has its vehicle held by the autopilot
+FAILSAFE = {"FS_GCS_ENABLE": 1}
 #: wall seconds to wait for the fleet to come up
 START_TIMEOUT_S = 90.0
 
@@ -244,32 +249,49 @@ def _reseeded(spec: MissionSpec, attempt: int) -> MissionSpec:
 
 
 def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
-    """Wall-clock rates and periods of the daemons that keep up with simulated time.
+    """Rates and periods of the daemons, in simulated seconds (the fleet's clock, `comms.clock`).
 
-    On a radio (`radio`) every member shares one channel: the rates are capped at what it
-    carries for a small fleet (states and beacons at 2 Hz, a round a second, positions
-    trusted for 3 s), so a sped-up radio mission reacts more slowly in simulated time rather
-    than saturating the channel and seeing units flicker out of sight.
+    Every daemon reads the simulation's time, so the protocol's constants are the same at any
+    speed-up and the mission's outcome does not depend on it. They are chosen so that a
+    daemon keeps up at 10x on a busy 2-core machine: a bidding window of 2 s is 0.2 wall s
+    there, a validity round's budget of 1.5 s is 0.15 wall s.
+
+    On a radio (`radio`) every member shares one channel, which the emulator carries in wall
+    time: states and beacons are capped at 2 a wall second, a round a wall second, positions
+    trusted for 3 wall seconds, so a sped-up radio mission reacts more slowly in simulated time
+    rather than saturating the channel (its outcome does depend on the speed-up).
     """
     rates = {
-        "state_rate_hz": float(min(10.0, 2.0 * speedup)),
-        "beacon_rate_hz": float(min(10.0, 2.0 * speedup)),
+        "state_rate_hz": 2.0,
+        "beacon_rate_hz": 2.0,
         # what a rover sees is worked out often (geometry is cheap) and a change starts a round
         # soon: together they keep a rover's published validity within 2 s of the truth
-        "sensing_period_s": float(max(0.1, 0.25 / speedup)),
-        "validity_period_s": float(max(0.25, 1.0 / speedup)),
-        "validity_min_gap_s": float(max(0.1, 0.25 / speedup)),
-        "max_age_s": float(max(1.0, 3.0 / speedup)),
+        "sensing_period_s": 0.25,
+        "validity_period_s": 1.0,
+        "validity_min_gap_s": 0.25,
+        # a position heard is trusted this long: two states or beacons may be missed
+        "max_age_s": 1.0,
+        "budget_ms": 1500,
+        "retry_ms": 300,
+        "bid_ms": 2000,
+        "answer_ms": 1500,
+        "plan_time_s": 1.2,
+        # a unit is left alone after a repair drive for the few rounds that see the winner's new position
+        "hold_off_s": 3.0,
     }
     if radio:
-        rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0),
-                     beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0),
-                     validity_period_s=max(rates["validity_period_s"], 1.0),
-                     validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5),
-                     max_age_s=max(rates["max_age_s"], 3.0))
-    # a unit is left alone after a repair drive (`recovery.hold_off_s`) for 5 simulated seconds,
-    # and at least the few rounds that see the winner's new position
-    rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
+        rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0 / speedup),
+                     beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0 / speedup),
+                     validity_period_s=max(rates["validity_period_s"], 1.0 * speedup),
+                     validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5 * speedup),
+                     max_age_s=max(rates["max_age_s"], 3.0 * speedup),
+                     hold_off_s=max(rates["hold_off_s"], 3.0 * speedup),
+                     # a round and an auction as long as they last on the channel (wall time)
+                     budget_ms=min(0xFFFF, max(rates["budget_ms"], round(3000 * speedup))),
+                     retry_ms=min(0xFFFF, max(rates["retry_ms"], round(250 * speedup))),
+                     bid_ms=min(0xFFFF, max(rates["bid_ms"], round(1500 * speedup))),
+                     answer_ms=min(0xFFFF, max(rates["answer_ms"], round(1200 * speedup))))
+        rates["plan_time_s"] = min(max(rates["plan_time_s"], 1.0 * speedup), 0.8 * rates["bid_ms"] / 1000)
     return rates
 
 
@@ -299,16 +321,18 @@ class Records:
 class Monitor:
     """Decodes and records what the fleet publishes (see `Records`)."""
 
-    def __init__(self, master: bytes, roster_vehicles: Sequence[int], clock: Callable[[], float]) -> None:
+    def __init__(self, master: bytes, roster_vehicles: Sequence[int], clock: Callable[[], float],
+                 stamp: Callable[[], int] | None = None) -> None:
         from comms.auth import Verifier, fleet_key, order_key
         from comms.transport import FleetKeys
 
         self.keys = FleetKeys(FLEET)
         self.fleet_key = fleet_key(master)
         self.gs_key = self.fleet_key  # the service signs with the fleet key (groundstation.serve.member_key)
-        self.verifier = Verifier(self.fleet_key)
+        stamps = {"clock": stamp} if stamp is not None else {}  # the fleet's clock: frames carry its stamps
+        self.verifier = Verifier(self.fleet_key, **stamps)
         orders = {v: order_key(master, v) for v in roster_vehicles}
-        self.order_verifier = Verifier(lambda sender: orders.get(sender))
+        self.order_verifier = Verifier(lambda sender: orders.get(sender), **stamps)
         self.clock = clock
         self.records = Records()
 
@@ -360,6 +384,11 @@ class Monitor:
             rec.auction.append((t, frame.sender, m))
         elif isinstance(m, OrderProgress):
             rec.progress.append((t, frame.sender, m))
+
+
+def _clock_lines(table: dict) -> list[str]:
+    """The [clock] table of a daemon's TOML configuration."""
+    return ["[clock]", *(f"{k} = {v!r}" for k, v in table.items())]
 
 
 def _int(text: str) -> int:
@@ -467,7 +496,11 @@ class MissionRun:
         self.t0: float | None = None
         self._t_ref = time.monotonic()
         self._interrupted = asyncio.Event()
-        self.monitor = Monitor(self.master, self.vehicle_ids, self.sim_time)
+        # the fleet's clock (`comms.clock`), in every daemon's configuration: simulated UTC
+        from comms.clock import clock_from_table
+        self.clock_table = {"speedup": float(spec.speedup), "origin_unix": time.time()}
+        self.fleet_clock = clock_from_table(self.clock_table)
+        self.monitor = Monitor(self.master, self.vehicle_ids, self.sim_time, stamp=self.fleet_clock.stamp_ms)
         self.rates = daemon_rates(spec.speedup, radio=spec.transport != "zenoh")
         self.modules: list[dict] = []
         self.lead_s = LEAD_WALL_S * spec.speedup  # simulated seconds a unit stands before walking
@@ -515,7 +548,8 @@ class MissionRun:
             return self._start_ardupilot(k, vid, lat, lon)
         proc = self.processes.spawn(f"sim{vid}", [
             "sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},{world.origin.alt}", "--listen",
-            "tcp:127.0.0.1:0", "--speedup", f"{spec.speedup:g}", "--sysid", str(vid), "--wp-radius", "0.5"])
+            "tcp:127.0.0.1:0", "--speedup", f"{spec.speedup:g}", "--sysid", str(vid), "--wp-radius", "0.5",
+            *(a for name, v in FAILSAFE.items() for a in ("--param", f"{name}={v:g}"))])
         line = proc.stdout.readline().strip()
         if not line.startswith("listening"):
             raise SightlinkError(f"vehicle simulator {vid} did not start: {self.processes.log_tail(f'sim{vid}')}")
@@ -548,8 +582,12 @@ class MissionRun:
         tables = {
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
-            "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
-            "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"]},
+            "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"],
+                         "budget_ms": int(rates["budget_ms"]), "retry_ms": int(rates["retry_ms"])},
+            "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"],
+                         "bid_ms": int(rates["bid_ms"]), "answer_ms": int(rates["answer_ms"]),
+                         "plan_time_s": rates["plan_time_s"]},
+            "clock": self.clock_table,
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)
@@ -578,6 +616,7 @@ class MissionRun:
                                       self._xbee(len(self.vehicle_ids) + len(self.unit_ids)).items())]
         if spec.range_m is not None:
             lines += ["", "[limits]", f"range_m = {float(spec.range_m)!r}"]
+        lines += ["", *_clock_lines(self.clock_table)]
         return "\n".join(lines) + "\n"
 
     def _nmea(self, movement: Movement) -> tuple[Path, int]:
@@ -631,7 +670,8 @@ class MissionRun:
         lines = [f"unit_id = {unit}", f'fleet = "{FLEET}"', f"world = {json.dumps(self.plan.world_ref)}",
                  f"beacon_rate_hz = {self.rates['beacon_rate_hz']!r}", "",
                  "[security]", f"key_file = {json.dumps(str(self.tmp / 'unit.key'))}", "",
-                 "[gpsd]", f"port = {gpsd_port}", f"fix_timeout_s = {max(1.0, 3.0 / spec.speedup)!r}"]
+                 "[gpsd]", f"port = {gpsd_port}", f"fix_timeout_s = {max(1.0, 3.0 / spec.speedup)!r}",
+                 "", *_clock_lines(self.clock_table)]
         if spec.zenoh:
             zn = self._zenoh_table()
             lines += ["", "[zenoh]", f"listen = {json.dumps(zn['listen'])}", f"connect = {json.dumps(zn['connect'])}"]

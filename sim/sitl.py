@@ -66,7 +66,8 @@ def start_ardupilot(processes, name: str, binary: str, defaults: str | None, hom
     work = Path(directory) / name
     work.mkdir(parents=True, exist_ok=True)
     extra = work / "mission.parm"
-    extra.write_text(f"MAV_SYSID {sysid}\nWP_RADIUS 1.0\n")
+    # the GCS failsafe on: the daemon's heartbeats keep it quiet, a dead daemon's vehicle holds
+    extra.write_text(f"MAV_SYSID {sysid}\nWP_RADIUS 1.0\nFS_GCS_ENABLE 1\n")
     listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     listener.bind(("127.0.0.1", 0))
     listener.listen(8)

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import load_key, parse_key
+from comms.clock import FleetClock, WallClock, clock_from_table
 from comms.service import check_table as _check_table
 from comms.service import positive as _positive
 from comms.service import strings as _strings
@@ -50,6 +51,8 @@ class UnitConfig:
     gpsd: GpsdConfig = GpsdConfig()
     beacon_rate_hz: float = 1.0
     source: str = "<memory>"
+    #: the fleet's time base ([clock], `comms.clock`): beacons are stamped and paced by it
+    clock: FleetClock = field(default_factory=WallClock, compare=False)
 
 
 _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
@@ -57,6 +60,7 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "security": {"key_file": str, "key_hex": str},
     "gpsd": {"host": str, "port": int, "fix_timeout_s": (int, float), "max_accuracy_m": (int, float)},
     "zenoh": {"mode": str, "listen": list, "connect": list},
+    "clock": {"speedup": (int, float), "origin_unix": (int, float)},
 }
 #: tables checked by their own loader (comms.xbee_transport.XBeeConfig.from_table)
 _OWN_TABLES = ("xbee",)
@@ -151,4 +155,4 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     if rate > MAX_RATE_HZ:
         raise fail("beacon_rate_hz", f"at most {MAX_RATE_HZ:g} Hz, got {rate}")
     return UnitConfig(unit_id=unit_id, fleet=top["fleet"], world=world, key=key, zenoh=zenoh, xbee=xbee, gpsd=gpsd,
-                      beacon_rate_hz=float(rate), source=source)
+                      beacon_rate_hz=float(rate), source=source, clock=clock_from_table(data.get("clock"), fail))

@@ -237,7 +237,8 @@ class UnitDaemon:
         self.transports = list(transports)
         self.notifier = notifier or Notifier({})
         self.keys = FleetKeys(config.fleet)
-        self.signer = Signer(config.key, config.unit_id)
+        self.clock = config.clock
+        self.signer = Signer(config.key, config.unit_id, clock=self.clock.stamp_ms)
         self.state = BeaconState(config.unit_id, origin, config.gpsd.fix_timeout_s, config.gpsd.max_accuracy_m)
         self.published = 0
         self.publish_errors = 0
@@ -263,10 +264,7 @@ class UnitDaemon:
             while not stop.is_set():
                 self._alive = time.monotonic()
                 await self.send_beacon()
-                try:
-                    await asyncio.wait_for(stop.wait(), period)
-                except asyncio.TimeoutError:
-                    pass
+                await self.clock.wait(stop, period)  # `beacon_rate_hz` beacons a second of the fleet's clock
         finally:
             self.notifier.notify("STOPPING=1")
             watchdog.cancel()
