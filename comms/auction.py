@@ -56,6 +56,17 @@ Choice: a single auctioneer per event decides, and the winner confirms.
 - Deadlines everywhere: a dead bidder is simply not heard; a dead winner leaves an
   UNCONFIRMED outcome at its answer deadline; a dead auctioneer leaves its bidders waiting
   for nothing (they forget the event after its windows), and the next round elects another.
+  A winner that dies while it drives is noticed by the others when its states stop
+  (`vehicle_lost`, called by the owner): its units are free for a new event at once, not
+  after the rest of its expected drive.
+- An award never preempts an order in progress: a rover whose vehicle executes an order of
+  another sender (the ground station's, say: `engaged`, set by the owner) bids "cannot help"
+  and declines an award. The other way round the ground station wins: its order replaces a
+  repair drive (the order machine takes the newer order), the drive ends as aborted, and the
+  unit's event ends with it (`finish`).
+- A split among the vehicles alone (no unit missing, the relay network not connected) is an
+  event for `NO_UNIT`: the bids are for rejoining the relay network, and it is auctioned
+  like a unit (the owner opens it only when a vehicle outside the network is still alive).
 - No rover can help: the outcome is GROUND_STATION, broadcast so every rover knows.
 
 Like `comms.protocol`, the node reads no clock and does no I/O: `start`, `on_disconnected`,
@@ -229,6 +240,8 @@ class AuctionNode:
         self.roster = roster
         self.params = params or AuctionParams()
         self.holding: EventKey | None = None
+        #: the vehicle executes an order of another sender: no bid, no award accepted (set by the owner)
+        self.engaged = False
         self.drops: Counter[str] = Counter()
         self._auctions: OrderedDict[EventKey, _Auction] = OrderedDict()
         self._entries: OrderedDict[EventKey, _Entry] = OrderedDict()
@@ -270,14 +283,15 @@ class AuctionNode:
         auction = self._auctions.get(event)
         if auction is not None:
             if auction.phase == "bidding":
-                auction.bids[self.me] = None if cost is None or self.holding is not None else _f32(cost)
+                free = self.holding is None and not self.engaged
+                auction.bids[self.me] = None if cost is None or not free else _f32(cost)
                 return self._advance(auction, now)
             return []
         entry = self._entries.get(event)
         if entry is None or entry.closed or entry.bid is not None:
             return []
-        if self.holding is not None:
-            cost = None  # it drives for another event already
+        if self.holding is not None or self.engaged:
+            cost = None  # it drives for another event, or an order of another sender, already
         entry.bid = AuctionBid(event[0], event[1], entry.unit, cost is not None, 0.0 if cost is None else cost)
         return [Send(event[0], entry.bid)]
 
@@ -307,6 +321,18 @@ class AuctionNode:
             if award.winner == vehicle and until > settle:
                 self._driving[unit] = (settle, award)
                 self._quiet[unit] = min(self._quiet.get(unit, settle), settle)
+
+    def vehicle_lost(self, vehicle: int, now: float) -> None:
+        """`vehicle` is heard no more (its states stopped): if it was driving a repair, its units
+        are free for a new event from `now` (no hold-off: nobody is coming)."""
+        for unit, (until, award) in list(self._driving.items()):
+            if award.winner == vehicle and until > now:
+                del self._driving[unit]
+                self._quiet[unit] = now
+
+    def driving(self) -> dict[int, int]:
+        """{unit: winner} of the awards this rover knows to be driven now."""
+        return {unit: award.winner for unit, (_, award) in self._driving.items()}
 
     def handle(self, sender: int, message: AuctionMessage, now: float) -> list[Output]:
         """An auction message from vehicle `sender` (already authenticated by the transport)."""
@@ -370,7 +396,7 @@ class AuctionNode:
             # the one decision: lowest (cost, id) among the bids heard, minus rovers that
             # this auctioneer already awarded in another live event
             busy = {a.winner for a in self._auctions.values() if a is not auction and a.phase == "awarding"}
-            if self.holding is not None:
+            if self.holding is not None or self.engaged:
                 busy.add(self.me)
             auction.ranking = sorted((c, v) for v, c in auction.bids.items() if c is not None and v not in busy)
             auction.phase = "awarding"
@@ -387,7 +413,7 @@ class AuctionNode:
             cost, winner = auction.ranking.pop(0)
             auction.winner = winner
             if winner == self.me:
-                if self.holding is not None:
+                if self.holding is not None or self.engaged:
                     auction.declined.append(winner)
                     continue
                 self.holding = auction.key
@@ -456,7 +482,7 @@ class AuctionNode:
         forget = now + call.bid_ms / 1000 + 2 * p.answer_ms / 1000
         entry = _Entry(key, call.unit, forget)
         self._remember(self._entries, key, entry)
-        if self.holding is not None:
+        if self.holding is not None or self.engaged:
             entry.bid = AuctionBid(call.auctioneer, call.event, call.unit, False)
             return out + [Send(call.auctioneer, entry.bid)]
         return out + [NeedBid(key, call.unit, now + call.bid_ms / 1000)]
@@ -492,8 +518,8 @@ class AuctionNode:
         conflict |= other is not None and now < other[0] and (other[1].auctioneer, other[1].event) != key
         # past the event's windows an award is a copy that its auctioneer forwarded to a later
         # caller (`_on_call`), never a reason to drive
-        if self.holding is not None or entry is None or now >= entry.forget_at or entry.bid is None or \
-                not entry.bid.can_help or conflict:
+        if self.holding is not None or self.engaged or entry is None or now >= entry.forget_at or \
+                entry.bid is None or not entry.bid.can_help or conflict:
             return [Send(award.auctioneer, AuctionAnswer(award.auctioneer, award.event, award.unit, False))]
         self.holding = key
         entry.moved = entry.closed = True

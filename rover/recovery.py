@@ -27,7 +27,16 @@ like any order. When no rover can help, the ground station is asked.
   cannot bring it closer to an obstacle than the order check allows, and it ends the
   arrival radius (`arrival_m`, the autopilot's WP_RADIUS) deep inside the goal region;
 - the end of a winner's drive (its own, or another's state showing no order any more) ends
-  the unit's quiet time after `recovery.hold_off_s` (`AuctionNode.drive_ended`);
+  the unit's quiet time after `recovery.hold_off_s` (`AuctionNode.drive_ended`); a winner
+  whose states stop for `lost_s` (twice `sensing.max_age_s`, at least three states) is lost
+  (`AuctionNode.vehicle_lost`): its unit is auctioned again by the next round that misses it;
+- a rover whose vehicle executes an order that is not its own repair (the ground station's)
+  neither bids nor accepts an award (`AuctionNode.engaged`): the ground station wins, an
+  award never preempts its order, and its order replaces a repair drive;
+- a split among the vehicles (a round's network leaves out a vehicle still heard within
+  `sensing.max_age_s`: alive, so not a dead rover) is auctioned as an event for `NO_UNIT`,
+  before any unit (the units that only the other part sees are in sight all along): the
+  bids are `repair_bid(..., unit=None)`, paths that rejoin the relay network;
 - auction frames are signed with the fleet key; those addressed to this rover arrive on
   `vehicle/<me>/auction`, calls and awards on `vehicle/*/auction_news`;
 - on a radio whose links follow line of sight, an auctioneer reaches only its neighbours.
@@ -60,7 +69,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
+from comms.auction import NO_UNIT, AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
 from comms.auth import Signer, Verifier
 from comms.codec import TYPE_CODES, Rejection, peek_header
 from comms.messages import (
@@ -150,6 +159,9 @@ class LocalRecovery:
         self.relay_ms = r.bid_ms + 2 * r.answer_ms
         self._paths: dict[tuple[int, int], RepairBid] = {}
         self._orders: dict[int, int] = {}  # the order id each vehicle last said it executes
+        self._heard_at: dict[int, float] = {}  # when each vehicle's state was last heard
+        #: a winner not heard for this long (fleet seconds) is lost (`AuctionNode.vehicle_lost`)
+        self.lost_s = max(2 * config.sensing.max_age_s, 3 / config.state_rate_hz)
         #: how far from a waypoint the vehicle counts as arrived (the daemon sets the
         #: autopilot's WP_RADIUS once read): the bid's path ends that deep in the goal region
         self.arrival_m = config.orders.arrival_tolerance_m
@@ -184,21 +196,46 @@ class LocalRecovery:
         if now < self._settled_at:
             return
         units, network = disconnection(result, self.roster)
+        if network and self._split_alive(network, now):
+            # the vehicles are split: the units the other part sees are missing from this
+            # round, yet in sight; rejoining the relay network comes first (it brings them back)
+            units = (NO_UNIT,)
         first = self.picture.first_heard
         # nobody can drive to a unit never heard of; one heard only just now may not be in every picture
-        strayed = tuple(u for u in units if u in first and now - first[u] >= self.settle_s)
+        strayed = tuple(u for u in units if u == NO_UNIT or u in first and now - first[u] >= self.settle_s)
         if strayed != units:
             log.debug("units %s missing but not yet heard of long enough: %s", units,
                       {u: round(now - first[u], 1) if u in first else None for u in units})
         units = strayed
         if units:
+            self._sync()
             self._emit(self.node.on_disconnected(units, network, now))
+
+    def _split_alive(self, network, now: float) -> bool:
+        """A vehicle outside `network` is heard (its position younger than `sensing.max_age_s`):
+        the split is worth repairing (a dead rover's is not)."""
+        inside, vehicles = set(network), self.picture.vehicles
+        return any(v not in inside and v in vehicles and now - vehicles[v].heard_s <= self.config.sensing.max_age_s
+                   for v in self.roster.vehicles if v != self.me)
+
+    def _sync(self) -> None:
+        """Tell the auction whether the vehicle executes an order of another sender."""
+        self.node.engaged = self.busy() and self.move is None
+
+    def _check_winners(self, now: float) -> None:
+        """A winner whose states stopped for `lost_s` is lost: its unit may be auctioned again."""
+        for unit, winner in self.node.driving().items():
+            heard = self._heard_at.get(winner)
+            if winner != self.me and heard is not None and now - heard > self.lost_s:
+                log.info("vehicle %d, driving for unit %d, not heard for %.1f s: lost", winner, unit, now - heard)
+                self.node.vehicle_lost(winner, now)
 
     def heard_state(self, state: VehicleState, now: float) -> None:
         """Another vehicle's state: an order id, then none, is the end of its drive, which ends
         the quiet time of the units it was awarded (`AuctionNode.drive_ended`)."""
         before = self._orders.get(state.vehicle_id, 0)
         self._orders[state.vehicle_id] = state.order_id
+        self._heard_at[state.vehicle_id] = now
         if before and not state.order_id:
             self.node.drive_ended(state.vehicle_id, now)
 
@@ -234,6 +271,7 @@ class LocalRecovery:
             self._pass_on(payload)
         if to_auctioneer and message.auctioneer != self.me:
             return  # for another auctioneer: passed on, nothing to do here
+        self._sync()
         self._emit(self.node.handle(frame.sender, message, self.clock.now()))
 
     def _pass_on(self, payload: bytes) -> None:
@@ -272,6 +310,8 @@ class LocalRecovery:
     async def _timers(self) -> None:
         try:
             while True:
+                self._sync()
+                self._check_winners(self.clock.now())
                 self._emit(self.node.tick(self.clock.now()))
                 self._wake.clear()
                 wakeup = self.node.next_wakeup()
@@ -308,6 +348,7 @@ class LocalRecovery:
         log.info("event %d/%08x, unit %d: %s", need.event[0], need.event[1], need.unit,
                  f"bid {cost:.1f} m" if cost is not None else
                  f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
+        self._sync()
         self._emit(self.node.bid(need.event, cost, self.clock.now()))
 
     async def _compute_bid(self, unit: int, until: float) -> RepairBid | None:
@@ -321,7 +362,7 @@ class LocalRecovery:
         """(vehicle ids, poses, unit ids, unit positions) from the picture, copied in the loop
         (the picture changes under a thread that would read it), or None."""
         pose = self.pose()
-        if pose is None or unit not in self.picture.units:
+        if pose is None or unit != NO_UNIT and unit not in self.picture.units:
             return None  # no position of its own, or never heard where the unit is
         now = self.clock.now()
         max_age = self.config.sensing.max_age_s
@@ -337,7 +378,7 @@ class LocalRecovery:
         r, o = self.config.recovery, self.config.orders
         sag = r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
         try:
-            return repair_bid(self.world, vids, poses, uids, units, self.me, unit,
+            return repair_bid(self.world, vids, poses, uids, units, self.me, None if unit == NO_UNIT else unit,
                               turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
                               tolerance=self.arrival_m,
                               range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
@@ -351,8 +392,9 @@ class LocalRecovery:
         bid = self._paths.get(move.event)
         decision = {"event": list(move.event), "unit": move.unit, "kind": "move", "winner": self.me,
                     "cost": move.cost, "t": self.clock.stamp_ms() / 1000}
-        if bid is None or bid.path is None:
-            decision.update(outcome="failed", why="no path kept for this event")
+        if bid is None or bid.path is None or (self.busy() and self.move is None):
+            decision.update(outcome="failed", why="no path kept for this event" if bid is None or bid.path is None
+                            else "an order of another sender in progress")
             self.node.finish(move.event, self.clock.now())
             self._decide(decision)
             return

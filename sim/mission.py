@@ -275,7 +275,10 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
         "retry_ms": 300,
         "bid_ms": 2000,
         "answer_ms": 1500,
-        "plan_time_s": 1.2,
+        "plan_time_s": 1.6,
+        # a bid's planning is bounded by work as well as by time: the same work at any speed-up
+        # where the machine keeps up (RRT* here: about 2 ms an iteration on a busy 2-core machine)
+        "iterations": 600,
         # a unit is left alone after a repair drive for the few rounds that see the winner's new position
         "hold_off_s": 3.0,
     }
@@ -284,10 +287,12 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
                      beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0 / speedup),
                      validity_period_s=max(rates["validity_period_s"], 1.0 * speedup),
                      validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5 * speedup),
-                     max_age_s=max(rates["max_age_s"], 3.0 * speedup),
+                     # two beacons apart, no more: a unit that walked out of a line-of-sight
+                     # radio's reach is not believed in sight for longer
+                     max_age_s=max(rates["max_age_s"], 2.0 / min(rates["beacon_rate_hz"], 2.0 / speedup)),
                      hold_off_s=max(rates["hold_off_s"], 3.0 * speedup),
                      # a round and an auction as long as they last on the channel (wall time)
-                     budget_ms=min(0xFFFF, max(rates["budget_ms"], round(3000 * speedup))),
+                     budget_ms=min(0xFFFF, max(rates["budget_ms"], round(1500 * speedup))),
                      retry_ms=min(0xFFFF, max(rates["retry_ms"], round(250 * speedup))),
                      bid_ms=min(0xFFFF, max(rates["bid_ms"], round(1500 * speedup))),
                      answer_ms=min(0xFFFF, max(rates["answer_ms"], round(1200 * speedup))))
@@ -586,7 +591,7 @@ class MissionRun:
                          "budget_ms": int(rates["budget_ms"]), "retry_ms": int(rates["retry_ms"])},
             "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"],
                          "bid_ms": int(rates["bid_ms"]), "answer_ms": int(rates["answer_ms"]),
-                         "plan_time_s": rates["plan_time_s"]},
+                         "plan_time_s": rates["plan_time_s"], "iterations": int(rates["iterations"])},
             "clock": self.clock_table,
         }
         if spec.radio:

@@ -333,3 +333,70 @@ def test_an_award_forwarded_after_its_windows_moves_nobody():
     late = node.handle(1, award, 30.0)  # the windows closed long ago (the answer was lost)
     assert not any(isinstance(o, Move) for o in late) and node.holding is None
     assert sends(late, AuctionAnswer)[0].message.accept is False
+
+
+def _award_to_2(params):
+    """Auctioneer 1, winner 2 (cost 100 m), bystander 3: the award is out and accepted."""
+    auctioneer, winner, bystander = (AuctionNode(v, ROSTER, params) for v in (1, 2, 3))
+    key, out = auctioneer.start(10, 0.0)
+    call = sends(out, AuctionCall)[0].message
+    for node in (winner, bystander):
+        need = next(o for o in node.handle(1, call, 0.05) if isinstance(o, NeedBid))
+        for s in sends(node.bid(need.event, 100.0 if node is winner else None, 0.1)):
+            auctioneer.handle(node.me, s.message, 0.15)
+    auctioneer.bid(key, None, 0.2)
+    award = sends(auctioneer.tick(1.6), AuctionAward)[0].message
+    won = winner.handle(1, award, 1.7)
+    assert any(isinstance(o, Move) for o in won)
+    auctioneer.handle(2, sends(won, AuctionAnswer)[0].message, 1.75)
+    bystander.handle(1, award, 1.7)
+    return key, auctioneer, winner, bystander
+
+
+def test_a_winner_lost_mid_drive_frees_its_unit_at_once():
+    """A winner that dies while it drives never says its drive ended: once the others notice
+    its states stopped (`vehicle_lost`), the unit may be auctioned again at once, where it
+    waited for the expected drive (100 s) plus the hold-off."""
+    params = AuctionParams(speed_mps=1.0, hold_off_s=5.0)
+    key, auctioneer, winner, bystander = _award_to_2(params)
+    for node in (auctioneer, bystander):
+        assert node.driving() == {10: 2}
+        assert node.start(10, 10.0)[0] is None       # the winner drives: nobody opens an event
+        node.vehicle_lost(3, 11.0)                   # another vehicle lost: changes nothing
+        assert node.start(10, 11.5)[0] is None
+        node.vehicle_lost(2, 12.0)
+        assert node.driving() == {}
+    new_key, out = auctioneer.start(10, 12.1)
+    assert new_key is not None and sends(out, AuctionCall)
+    # a bystander's call for the unit is not answered with the lost winner's award any more
+    call = sends(out, AuctionCall)[0].message
+    answer = bystander.handle(1, call, 12.2)
+    assert not sends(answer, AuctionAward) and any(isinstance(o, NeedBid) for o in answer)
+
+
+def test_an_award_never_preempts_an_order_of_another_sender():
+    """A rover whose vehicle executes the ground station's order bids "cannot help", declines
+    an award that names it (its bid came before the order), and as an auctioneer never awards
+    itself; free again, it takes part as before."""
+    node = AuctionNode(3, ROSTER)
+    need = next(o for o in node.handle(1, AuctionCall(1, 7, 10, ROSTER.digest, 1000), 0.0) if isinstance(o, NeedBid))
+    assert sends(node.bid(need.event, 4.5, 0.1))[0].message.can_help
+    node.engaged = True  # a ground-station order arrives before the award
+    out = node.handle(1, AuctionAward(1, 7, 10, AwardKind.AWARDED, 3, 4.5, 1000), 0.5)
+    assert not any(isinstance(o, Move) for o in out)
+    assert sends(out)[0].message == AuctionAnswer(1, 7, 10, False)
+    need = next(o for o in node.handle(2, AuctionCall(2, 9, 11, ROSTER.digest, 1000), 1.0) if isinstance(o, NeedBid)
+                or isinstance(o, Send))
+    bids = [need.message] if isinstance(need, Send) else [s.message for s in sends(node.bid(need.event, 2.0, 1.1))]
+    assert bids == [AuctionBid(2, 9, 11, False)]
+    # as an auctioneer: its own bid is no offer, the award goes to another rover
+    auctioneer = AuctionNode(3, ROSTER)
+    auctioneer.engaged = True
+    key, _ = auctioneer.start(11, 2.0)
+    auctioneer.bid(key, 1.0, 2.1)
+    auctioneer.handle(4, AuctionBid(3, key[1], 11, True, 9.0), 2.2)
+    award = sends(auctioneer.tick(4.0), AuctionAward)
+    assert award and award[0].message.winner == 4
+    node.engaged = False
+    need = next(o for o in node.handle(1, AuctionCall(1, 8, 10, ROSTER.digest, 1000), 5.0) if isinstance(o, NeedBid))
+    assert sends(node.bid(need.event, 4.5, 5.1))[0].message.can_help
