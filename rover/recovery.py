@@ -82,6 +82,7 @@ from comms.station import seal_json
 from comms.transport import Closeable, FleetKeys, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
 from planning.errors import SightlinkError
+from planning.network import check_network
 from planning.repair import REASONS, RepairBid, repair_bid
 from planning.world import World
 from rover.config import RoverConfig
@@ -212,11 +213,23 @@ class LocalRecovery:
             self._emit(self.node.on_disconnected(units, network, now))
 
     def _split_alive(self, network, now: float) -> bool:
-        """A vehicle outside `network` is heard (its position younger than `sensing.max_age_s`):
-        the split is worth repairing (a dead rover's is not)."""
-        inside, vehicles = set(network), self.picture.vehicles
-        return any(v not in inside and v in vehicles and now - vehicles[v].heard_s <= self.config.sensing.max_age_s
-                   for v in self.roster.vehicles if v != self.me)
+        """The round's network leaves out a vehicle that is heard (its position younger than
+        `sensing.max_age_s`: a dead rover's split is not worth repairing), and the picture
+        agrees that the live vehicles are not one relay network (a round that merely ran out
+        of time leaves vehicles out too)."""
+        inside, vehicles, max_age = set(network), self.picture.vehicles, self.config.sensing.max_age_s
+        alive = [v for v in self.roster.vehicles if v in vehicles and now - vehicles[v].heard_s <= max_age]
+        if not any(v not in inside for v in alive if v != self.me):
+            return False
+        pose = self.pose()
+        points = [(vehicles[v].x, vehicles[v].y) for v in alive if v != self.me]
+        if pose is not None:
+            points.append(pose[:2])
+        try:
+            check = check_network(self.world, np.array(points, float), np.zeros((0, 2)), range=self.config.sensing.range_m)
+        except SightlinkError:  # a position outside free space: this rover cannot judge
+            return False
+        return not check.relay_connected
 
     def _sync(self) -> None:
         """Tell the auction whether the vehicle executes an order of another sender."""

@@ -253,8 +253,9 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
 
     Every daemon reads the simulation's time, so the protocol's constants are the same at any
     speed-up and the mission's outcome does not depend on it. They are chosen so that a
-    daemon keeps up at 10x on a busy 2-core machine: a bidding window of 2 s is 0.2 wall s
-    there, a validity round's budget of 1.5 s is 0.15 wall s.
+    daemon keeps up at 4x on a busy 2-core machine (a validity round's budget of 1.5 s is
+    0.375 wall s there, the bidding window 1.5 wall s); at 10x the planner gets fewer than its
+    iterations and bids come late.
 
     On a radio (`radio`) every member shares one channel, which the emulator carries in wall
     time: states and beacons are capped at 2 a wall second, a round a wall second, positions
@@ -273,12 +274,14 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
         "max_age_s": 1.0,
         "budget_ms": 1500,
         "retry_ms": 300,
-        "bid_ms": 2000,
+        # the bidding window is a bound: the auctioneer decides once every rover has bid, and a
+        # bid's planning is bounded by work (`iterations`) as well as by time, so the bids are
+        # the same at any speed-up where the window leaves the planner its iterations (RRT* here:
+        # 1-4 wall ms an iteration on a busy 2-core machine; 6 s is 1.5 wall s at 4x)
+        "bid_ms": 6000,
         "answer_ms": 1500,
-        "plan_time_s": 1.6,
-        # a bid's planning is bounded by work as well as by time: the same work at any speed-up
-        # where the machine keeps up (RRT* here: about 2 ms an iteration on a busy 2-core machine)
-        "iterations": 600,
+        "plan_time_s": 5.0,
+        "iterations": 400,
         # a unit is left alone after a repair drive for the few rounds that see the winner's new position
         "hold_off_s": 3.0,
     }

@@ -452,3 +452,141 @@ def test_camera_feed_streams_frames_the_detector_reads():
     assert found and found[0].method == "aruco"
     assert found[0].bearing_deg == pytest.approx(math.degrees(math.atan2(0.5, 8.0)), abs=2.0)
     assert found[0].range_m == pytest.approx(math.hypot(8.0, 0.5), abs=1.0)
+
+
+# --------------------------------------------------------------------------- the fleet's clock and faults
+def scripted_walks(duration: float) -> list[Movement]:
+    """Units 35 and 36 walk out of every rover's sight and back, one after the other."""
+    return [out_and_back(FIRST_UNIT + k, s, 8.0 + 12 * (k - 2), 2.0, 6.0, duration) if k in (2, 3)
+            else still(FIRST_UNIT + k, s, duration) for k, s in enumerate(STANDING)]
+
+
+def fleet_episodes(report) -> list[tuple[float, float | None]]:
+    """The disconnections as the fleet published them (the latest report of any rover)."""
+    fleet = mr.verdict(report.truth.times, report.reports())
+    known = np.isfinite(fleet)
+    return mr.episodes(report.truth.times[known], fleet[known] > 0.5)
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_the_same_mission_at_two_speed_ups_has_the_same_episodes():
+    """#19.3: every daemon reads the simulation's time (`comms.clock`), so one scripted mission
+    at 1x and at 4x has the same disconnections, detected as fast in simulated seconds. The
+    tolerances are simulated seconds a busy machine can lose at 4x (a wall hiccup of 0.5 s)."""
+    duration = 50.0
+    runs = {}
+    for speedup in (1.0, 4.0):
+        spec = MissionSpec(duration_s=duration, speedup=speedup, vehicles=4, units=6, transport="zenoh", repair=False)
+        runs[speedup] = run_mission(spec, movements=scripted_walks(duration), starts=ROVERS,
+                                    hooks=[ProtocolRequired(10.0)])
+    slow, fast = runs[1.0], runs[4.0]
+    for r in (slow, fast):
+        assert r.success, r.problems
+        assert r.disconnections >= 2
+    assert abs(slow.valid_fraction - fast.valid_fraction) <= 0.05
+    truth = [mr.episodes(r.truth.times, r.truth.valid) for r in (slow, fast)]
+    assert len(truth[0]) == len(truth[1])
+    for (a0, a1), (b0, b1) in zip(*truth):
+        assert abs(a0 - b0) <= 1.0 and abs(a1 - b1) <= 1.0, truth
+    # the fleet saw each of them, and as soon in simulated time at either speed
+    delays = []
+    for r, eps in zip((slow, fast), truth):
+        published = fleet_episodes(r)
+        d = [min((abs(p0 - t0) for p0, _ in published), default=math.inf) for t0, _ in eps]
+        assert max(d) <= 3.0, (published, eps)
+        delays.append(d)
+    assert all(abs(x - y) <= 2.0 for x, y in zip(*delays)), delays
+
+
+def stale_valid(report, limit_s: float) -> list[tuple[float, int]]:
+    """(t, rover) of every "valid" report published when the truth had been invalid for longer
+    than `limit_s`: no instant of [t - limit_s, t] valid."""
+    t, v = report.truth.times, report.truth.valid
+    bad = []
+    for when, who, valid in report.reports():
+        if not valid or when < t[0] + limit_s or when > t[-1]:
+            continue
+        lo, hi = np.searchsorted(t, when - limit_s, side="left"), np.searchsorted(t, when, side="right")
+        if not v[lo:hi].any():
+            bad.append((round(when, 2), who))
+    return bad
+
+
+@pytest.mark.slow
+@needs_gpsfake
+@pytest.mark.parametrize("loss", [0.0, 0.3])
+def test_no_rover_publishes_valid_2_s_after_the_truth_turned_invalid(loss):
+    """#19.6: over a line-of-sight radio alone (positions heard only while in sight), at 0 % and
+    30 % loss, no "valid" goes out once the truth has been invalid for 2 simulated seconds."""
+    duration = 50.0
+    spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="xbee", loss=loss,
+                       repair=False)
+    report = run_mission(spec, movements=scripted_walks(duration), starts=ROVERS, hooks=[ProtocolRequired(15.0)])
+    assert report.success, report.problems
+    assert report.disconnections >= 2 and report.reports()
+    assert any(not v for _, _, v in report.reports()), "no rover ever published the disconnections"
+    assert stale_valid(report, 2.0) == []
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_a_winner_killed_mid_drive_is_noticed_and_its_unit_auctioned_again():
+    """#19.6: the rover driving a repair dies; the others notice its states stop and auction
+    the unit again within a few seconds (it waited for the expected drive: ~200 s)."""
+    from comms.messages import AuctionCall
+
+    duration = 90.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
+             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    killed = {}
+
+    def kill_winner(run: MissionRun) -> None:
+        awards = [(t, d) for t, _, d in run.monitor.records.repairs if d.get("kind") == "awarded"]
+        if awards and not killed:
+            t, d = awards[0]
+            killed.update(t=run.sim_time(), who=int(d["winner"]), unit=int(d["unit"]))
+            run.processes.kill(f"rover{killed['who']}")
+
+    report = repair_mission("zenoh", units, hooks=[kill_winner], duration=duration)
+    assert killed, f"no repair was ever awarded ({report.repairs})"
+    assert report.success, report.problems  # a rover killed on purpose is not a crash
+    again = [t for t, who, m in report.records.auction
+             if isinstance(m, AuctionCall) and m.unit == killed["unit"] and who != killed["who"] and t > killed["t"]]
+    assert again, "the unit was never auctioned again after its winner died"
+    assert again[0] - killed["t"] <= 15.0, (again[0], killed)
+
+
+@pytest.mark.slow
+@needs_gpsfake
+def test_a_split_among_the_vehicles_alone_is_repaired():
+    """#19.6: the relay rover between rover 1 and rovers 3-4 dies; every unit stays in some
+    rover's sight, but the live rovers are split. The split is auctioned (an event for
+    NO_UNIT) and one rover drives to rejoin the others."""
+    from comms.messages import NO_UNIT, AuctionCall
+
+    duration = 90.0
+    units = [still(FIRST_UNIT, STANDING[0], duration), still(FIRST_UNIT + 1, STANDING[2], duration),
+             still(FIRST_UNIT + 2, STANDING[3], duration)]
+    killed = {}
+
+    def kill_relay(run: MissionRun) -> None:
+        if run.sim_time() > 10.0 and not killed:
+            killed["t"] = run.sim_time()
+            run.processes.kill("rover2")
+
+    report = repair_mission("zenoh", units, hooks=[kill_relay], duration=duration)
+    assert killed and report.success, report.problems
+    calls = [t for t, who, m in report.records.auction
+             if isinstance(m, AuctionCall) and m.unit == NO_UNIT and t > killed["t"]]
+    assert calls, "the split was never auctioned"
+    live = [0, 2, 3]
+    end = report.trace[-1, live]
+    assert np.isfinite(end).all()
+    pairs = [(a, b) for a in range(3) for b in range(a + 1, 3)]
+    seen = visible_pairs(URBAN, end[[a for a, _ in pairs]], end[[b for _, b in pairs]], range=60.0)
+    links = {p for p, s in zip(pairs, seen) if s}
+    reached = {0}
+    for _ in range(2):
+        reached |= {b for a, b in links if a in reached} | {a for a, b in links if b in reached}
+    assert reached == {0, 1, 2}, f"the live rovers are still split at the end (links {links})"
