@@ -55,7 +55,8 @@ STREAMS: dict[int, tuple[str, ...]] = {
     mav.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
     mav.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     mav.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
-    mav.MAV_DATA_STREAM_EXTRA3: ("EKF_STATUS_REPORT",),
+    # SYSTEM_TIME: the autopilot's clock (boot time and UTC), in simulated time as SITL's
+    mav.MAV_DATA_STREAM_EXTRA3: ("EKF_STATUS_REPORT", "SYSTEM_TIME"),
 }
 #: every streamed message, at ArduPilot's default 1 Hz until a client asks otherwise
 DEFAULT_RATES: dict[str, float] = {name: 1.0 for names in STREAMS.values() for name in names}

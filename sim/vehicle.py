@@ -16,8 +16,10 @@ the values and rules are ArduPilot's own (sim/ardupilot.py says where each comes
 - HEARTBEAT at 1 Hz (and at once after a mode or arming change). Streams per link at
   1 Hz until REQUEST_DATA_STREAM or MAV_CMD_SET_MESSAGE_INTERVAL asks otherwise:
   SYS_STATUS, MISSION_CURRENT, GPS_RAW_INT, FENCE_STATUS, GLOBAL_POSITION_INT, ATTITUDE,
-  VFR_HUD, EKF_STATUS_REPORT. All rates, like every time here, are simulated time, as in
-  SITL, whose clock is the simulation's.
+  VFR_HUD, EKF_STATUS_REPORT, SYSTEM_TIME. All rates, like every time here, are simulated
+  time, as in SITL, whose clock is the simulation's: SYSTEM_TIME's `time_boot_ms` counts
+  simulated milliseconds since start and its `time_unix_usec` is the wall clock at start plus
+  simulated time (SITL's GPS time), so both run `--speedup` times faster than the wall.
 - Parameters (PARAM_REQUEST_READ by name or index, PARAM_REQUEST_LIST, PARAM_SET →
   PARAM_VALUE to every link): WP_RADIUS, WP_SPEED, CRUISE_SPEED, FS_*, MAV_GCS_SYSID,
   FENCE_*, AVOID_* …; an unknown name gets PARAM_ERROR (DOES_NOT_EXIST), never a value.
@@ -247,6 +249,9 @@ class RoverSim:
         self._pending: list = []  # messages that came while INITIALISING
         self.battery = battery / 100.0
         self.sim_time = 0.0
+        # UTC as ArduPilot SITL keeps it: the wall clock when the simulation started, plus
+        # simulated time (SYSTEM_TIME.time_unix_usec runs `speedup` times faster than the wall)
+        self.utc_start = time.time()
         self.target: tuple[float, float] | None = None  # GUIDED target, local metres
         self.mission: list[MissionItem] = []
         self.current = 0
@@ -521,6 +526,9 @@ class RoverSim:
         return self.enc.sys_status_encode(
             sensors, sensors, sensors, 100, round(volts * 1000), round(amps * 100),
             round(self.battery * 100), 0, 0, 0, 0, 0, 0)
+
+    def _msg_system_time(self):
+        return self.enc.system_time_encode(int((self.utc_start + self.sim_time) * 1e6), self._boot_ms())
 
     def _msg_gps_raw_int(self):
         lat, lon = self.origin.to_geo((self.body.x, self.body.y))[0]
