@@ -285,6 +285,15 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
         # a unit is left alone after a repair drive for the few rounds that see the winner's new position
         "hold_off_s": 3.0,
     }
+    # no periodic task more often than the machine carries: 10 states a wall second, sensing
+    # every 50 wall ms (above 5x the simulated rates fall; a position is then trusted for two
+    # states, so at 10x a "valid" may lag the truth by more than 2 s)
+    wall_hz = 10.0 / speedup
+    rates.update(state_rate_hz=min(rates["state_rate_hz"], wall_hz),
+                 beacon_rate_hz=min(rates["beacon_rate_hz"], wall_hz),
+                 sensing_period_s=max(rates["sensing_period_s"], 0.05 * speedup),
+                 validity_min_gap_s=max(rates["validity_min_gap_s"], 0.05 * speedup))
+    rates["max_age_s"] = max(rates["max_age_s"], 2.0 / rates["state_rate_hz"])
     if radio:
         rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0 / speedup),
                      beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0 / speedup),
