@@ -97,6 +97,8 @@ _AUCTION = (AuctionCall, AuctionBid, AuctionAward, AuctionAnswer)
 _AUCTION_CODES = frozenset(TYPE_CODES[t] for t in _AUCTION)
 #: pause before a bidder whose picture shows nothing to repair looks again
 RECHECK_S = 0.3
+#: a bid's planning ends this long (fleet seconds, plus wall seconds) before the bidding window closes
+BID_MARGIN_S, BID_MARGIN_WALL_S = 0.15, 0.2
 
 
 def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float, float]]:
@@ -337,7 +339,10 @@ class LocalRecovery:
     async def _bid(self, need: NeedBid) -> None:
         bid = None
         while not self.busy() and self.node.holding is None:
-            until = min(need.deadline - 0.15, self.clock.now() + self.config.recovery.plan_time_s)
+            # the bid must reach the auctioneer before its window closes: the way there is
+            # wall time (a busy loop, the transport), so the margin is too
+            margin = BID_MARGIN_S + BID_MARGIN_WALL_S * self.clock.rate
+            until = min(need.deadline - margin, self.clock.now() + self.config.recovery.plan_time_s)
             try:
                 bid = await self._compute_bid(need.unit, until)
             except Exception:  # noqa: BLE001 - a planner failure is no bid, never a dead daemon
