@@ -16,7 +16,9 @@ runs in the loop that owns the transport; the node itself is pure. Times are the
 Rounds overlap (a round may last its whole budget while newer ones finish sooner), so a
 verdict is published only if no round that started later has been published already: a
 report never goes back in time (the newer verdict stands; the older one is counted in
-`superseded`).
+`superseded`). A "valid" is only as fresh as the views the round gathered, which are as old
+as the round: with `valid_within_s`, a valid verdict of a round that lasted longer is not
+published (`too_slow`); an invalid one always is (it is never too optimistic).
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ class ValidityService:
                  verifier: Verifier, *, period_s: float = 2.0, min_gap_s: float = 0.5,
                  on_decision: Callable[[Decision], None] | None = None,
                  on_report: Callable[[ValidityReport], None] | None = None,
-                 clock: FleetClock | None = None) -> None:
+                 clock: FleetClock | None = None, valid_within_s: float | None = None) -> None:
         if period_s <= 0 or min_gap_s < 0:
             raise ValueError("period_s must be > 0 and min_gap_s >= 0")
         self.node, self.transport, self.keys = node, transport, keys
@@ -74,6 +76,10 @@ class ValidityService:
         self.drops: Counter[str] = Counter()
         self.sent = 0
         self.superseded = 0
+        #: a "valid" from a round that lasted longer than this is not published (its views are
+        #: as old as the round): None, any round's
+        self.valid_within_s = valid_within_s
+        self.too_slow = 0
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._want_round = True
@@ -157,6 +163,10 @@ class ValidityService:
                     if started < self._published_start:
                         self.superseded += 1  # a newer round's verdict is out already
                         log.debug("validity round %08x superseded by a newer one", out.round_id)
+                        continue
+                    if out.valid and self.valid_within_s is not None and out.duration_s > self.valid_within_s:
+                        self.too_slow += 1  # what it saw at the start may be gone: say nothing
+                        log.debug("validity round %08x: valid, but %.0f ms old", out.round_id, out.duration_s * 1000)
                         continue
                     self._published_start = started
                     self.latest = out

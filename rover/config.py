@@ -94,6 +94,8 @@ class ValidityConfig:
     min_gap_s: float = 0.5
     budget_ms: int = 3000
     retry_ms: int = 250
+    #: a "valid" from a round that lasted longer (seconds) is not published; None: any round's
+    valid_within_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -154,7 +156,7 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "clock": {"speedup": _NUM, "origin_unix": _NUM},
     "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": str, "camera_file": str,
                 "marker_size_m": _NUM, "camera_fps": _NUM, "camera_range_m": _NUM},
-    "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int},
+    "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int, "valid_within_s": _NUM},
     "recovery": {"enabled": bool, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
                  "iterations": int, "waypoint_spacing_m": _NUM, "bid_ms": int, "answer_ms": int,
                  "hold_off_s": _NUM},
@@ -364,6 +366,7 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
         min_gap_s=float(num(va, "validity", "min_gap_s", V.min_gap_s, zero=True, hi=60)),
         budget_ms=num(va, "validity", "budget_ms", V.budget_ms, hi=0xFFFF),
         retry_ms=num(va, "validity", "retry_ms", V.retry_ms, hi=0xFFFF),
+        valid_within_s=float(num(va, "validity", "valid_within_s", 1.0, hi=600)) if "valid_within_s" in va else None,
     )
     vehicle = rc.get("vehicle", R.vehicle)
     if vehicle not in ("dubins", "reeds_shepp"):

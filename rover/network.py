@@ -207,7 +207,8 @@ class LiveNetwork:
         node = ValidityNode(self.me, self.roster, ProtocolParams(budget_ms=v.budget_ms, retry_ms=v.retry_ms))
         self.service = ValidityService(node, transport, self.keys, Signer(config.fleet_key, self.me, clock=clock.stamp_ms),
                                        Verifier(config.fleet_key, window_ms=window, clock=clock.stamp_ms),
-                                       period_s=v.period_s, min_gap_s=v.min_gap_s, clock=clock)
+                                       period_s=v.period_s, min_gap_s=v.min_gap_s, clock=clock,
+                                       valid_within_s=v.valid_within_s)
         self.camera = _Camera(config, self.roster) if config.sensing.camera else None
         self._subs: list[Closeable] = []
         # beacons heard first hand, passed on over the radio (see `relay`)

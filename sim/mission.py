@@ -309,6 +309,9 @@ def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
                      bid_ms=min(0xFFFF, max(rates["bid_ms"], round(1500 * speedup))),
                      answer_ms=min(0xFFFF, max(rates["answer_ms"], round(1200 * speedup))))
         rates["plan_time_s"] = min(max(rates["plan_time_s"], 1.0 * speedup), 0.8 * rates["bid_ms"] / 1000)
+    # a "valid" goes out only while what it rests on is fresh: a position at most max_age_s old,
+    # seen at most a sensing period ago, gathered by a round of at most this: 2 s in all
+    rates["valid_within_s"] = max(0.2, 2.0 - rates["max_age_s"] - rates["sensing_period_s"] - 0.1)
     return rates
 
 
@@ -600,7 +603,8 @@ class MissionRun:
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
             "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"],
-                         "budget_ms": int(rates["budget_ms"]), "retry_ms": int(rates["retry_ms"])},
+                         "budget_ms": int(rates["budget_ms"]), "retry_ms": int(rates["retry_ms"]),
+                         "valid_within_s": rates["valid_within_s"]},
             "recovery": {"enabled": bool(spec.repair), "hold_off_s": rates["hold_off_s"],
                          "bid_ms": int(rates["bid_ms"]), "answer_ms": int(rates["answer_ms"]),
                          "plan_time_s": rates["plan_time_s"], "iterations": int(rates["iterations"])},

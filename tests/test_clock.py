@@ -139,3 +139,23 @@ def test_a_rounds_verdict_is_never_published_after_a_newer_ones():
     assert service.superseded == 1 and service.latest.round_id == 3
     reports = [Verifier(key).decode(p).message for k, p in transport.published]
     assert [(r.round_id, r.valid) for r in reports] == [(2, False), (3, True)]
+
+
+def test_a_valid_from_a_round_slower_than_its_freshness_bound_is_not_published():
+    """The views a round gathers are as old as the round: with `valid_within_s` a "valid" of a
+    slower round is held back, an "invalid" never is."""
+    key = generate_key()
+    wall = Ticker(1.7e9)
+    clock = ScaledClock(1.0, wall.unix(), monotonic=wall.monotonic, unix=wall.unix)
+    transport = Recorder()
+    service = ValidityService(ValidityNode(1, Roster((1, 2), (10,))), transport, FleetKeys("f"), Signer(key, 1),
+                              Verifier(key), clock=clock, valid_within_s=0.6)
+    wall.mono += 5.0
+    asyncio.run(service._emit([decision(1, True, 0.9)]))
+    wall.mono += 1.0
+    asyncio.run(service._emit([decision(2, False, 0.9)]))
+    wall.mono += 1.0
+    asyncio.run(service._emit([decision(3, True, 0.3)]))
+    reports = [Verifier(key).decode(p).message for k, p in transport.published]
+    assert [(r.round_id, r.valid) for r in reports] == [(2, False), (3, True)]
+    assert service.too_slow == 1
