@@ -34,9 +34,10 @@ like any order. When no rover can help, the ground station is asked.
   neither bids nor accepts an award (`AuctionNode.engaged`): the ground station wins, an
   award never preempts its order, and its order replaces a repair drive;
 - a split among the vehicles (a round's network leaves out a vehicle still heard within
-  `sensing.max_age_s`: alive, so not a dead rover) is auctioned as an event for `NO_UNIT`,
-  before any unit (the units that only the other part sees are in sight all along): the
-  bids are `repair_bid(..., unit=None)`, paths that rejoin the relay network;
+  `lost_s`: alive, so not a dead rover; and the picture's positions agree) is auctioned as
+  an event for `NO_UNIT`, before any unit (the units that only the other part sees are in
+  sight all along): the bids are `repair_bid(..., unit=None)`, paths that rejoin the relay
+  network;
 - auction frames are signed with the fleet key; those addressed to this rover arrive on
   `vehicle/<me>/auction`, calls and awards on `vehicle/*/auction_news`;
 - on a radio whose links follow line of sight, an auctioneer reaches only its neighbours.
@@ -215,11 +216,11 @@ class LocalRecovery:
             self._emit(self.node.on_disconnected(units, network, now))
 
     def _split_alive(self, network, now: float) -> bool:
-        """The round's network leaves out a vehicle that is heard (its position younger than
-        `sensing.max_age_s`: a dead rover's split is not worth repairing), and the picture
-        agrees that the live vehicles are not one relay network (a round that merely ran out
-        of time leaves vehicles out too)."""
-        inside, vehicles, max_age = set(network), self.picture.vehicles, self.config.sensing.max_age_s
+        """The round's network leaves out a vehicle that is heard (within `lost_s`: a dead
+        rover's split is not worth repairing), and the picture agrees that the live vehicles are
+        not one relay network (a round that merely ran out of time leaves vehicles out too; a
+        state that comes late on a busy machine must not make a hole in the picture)."""
+        inside, vehicles, max_age = set(network), self.picture.vehicles, self.lost_s
         alive = [v for v in self.roster.vehicles if v in vehicles and now - vehicles[v].heard_s <= max_age]
         if not any(v not in inside for v in alive if v != self.me):
             return False

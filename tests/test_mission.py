@@ -547,7 +547,8 @@ def test_a_winner_killed_mid_drive_is_noticed_and_its_unit_auctioned_again():
     killed = {}
 
     def kill_winner(run: MissionRun) -> None:
-        awards = [(t, d) for t, _, d in run.monitor.records.repairs if d.get("kind") == "awarded"]
+        awards = [(t, d) for t, _, d in run.monitor.records.repairs
+                  if d.get("kind") == "awarded" and d.get("unit") == FIRST_UNIT]
         if awards and not killed:
             t, d = awards[0]
             killed.update(t=run.sim_time(), who=int(d["winner"]), unit=int(d["unit"]))
