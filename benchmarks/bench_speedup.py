@@ -29,7 +29,7 @@ from sim.mission import MissionSpec, run_mission  # noqa: E402
 
 def measure(seed: int, speedup: float, duration: float, repair: bool) -> dict:
     load = os.getloadavg()[0]
-    spec = MissionSpec(seed=seed, speedup=speedup, duration_s=duration, repair=repair)
+    spec = MissionSpec(seed=seed, speedup=speedup, duration_s=duration, policy="local" if repair else "none")
     r = run_mission(spec)
     reports = [(t, who, m) for t, who, m in r.records.reports if 0 <= t <= duration]
     rovers = {who for _, who, _ in reports} or {0}
@@ -42,7 +42,7 @@ def measure(seed: int, speedup: float, duration: float, repair: bool) -> dict:
             "reports_per_rover_s": round(len(reports) / len(rovers) / duration, 2),
             "round_ms": float(np.median([m.duration_ms for _, _, m in reports])) if reports else None,
             "events": len(events), "bids_all_in": len(full), "to_gs": r.repairs["to_ground_station"],
-            "tried": r.repairs["tried"], "ok": r.success}
+            "tried": r.repairs["tried"], "ok": r.daemons_ok}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,7 +39,7 @@ import numpy as np
 
 from planning import losgrid
 
-__all__ = ["LinkGraph", "bits_bytes", "count_pairs_in_range", "los_bits", "los_rows", "relax"]
+__all__ = ["LinkGraph", "count_pairs_in_range", "los_bits", "los_rows", "relax"]
 
 
 @dataclass(frozen=True)
@@ -75,18 +75,16 @@ def ready() -> bool:
     return losgrid.ready() and losgrid.ready(_KERNELS, globals())
 
 
-def warm(g: losgrid.EdgeGrid, p: np.ndarray) -> None:
-    """Compile (or load) every kernel here on a tiny case."""
+def warm() -> None:
+    """Compile (or load) the line-of-sight kernels and every kernel here, on a tiny case."""
+    losgrid.warm()
+    g = losgrid.edge_grid(losgrid.unit_square())
+    p = np.array([[0.25, 0.5], [0.75, 0.5]])
     for graph in (los_bits(g, p, 1.0), los_rows(g, p, 1.0, 10.0),
                   los_rows(None, p, 1.0, 10.0, link_costs=lambda a, b: np.hypot(*(a - b).T))):
         out, parent = np.full(len(p), np.inf), np.full(len(p), -1, dtype=np.int32)
         relax(graph, p, np.zeros(len(p)), np.arange(len(p)), out, parent, 1e-12)
     count_pairs_in_range(p, 10.0)
-
-
-def bits_bytes(n: int) -> int:
-    """Bytes of the link bits of n nodes."""
-    return n * ((n + 63) // 64) * 8
 
 
 def los_bits(g: losgrid.EdgeGrid, points: np.ndarray, alpha: float, progress=None) -> LinkGraph:
@@ -101,7 +99,7 @@ def los_bits(g: losgrid.EdgeGrid, points: np.ndarray, alpha: float, progress=Non
     for i0 in range(0, n, step):
         i1 = min(n, i0 + step)
         with losgrid.PARALLEL:
-            _los_bits_rows(pts, i0, i1, *losgrid._args(g), bits)
+            _los_bits_rows(pts, i0, i1, *losgrid.grid_args(g), bits)
         done += (i1 - i0) * (n - i0) - (i1 - i0) * (i1 - i0 + 1) / 2
         if progress is not None:
             progress(min(1.0, done / total) if total else 1.0)
@@ -156,7 +154,7 @@ def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range
         step = max(1, n // 50)
         for i0 in builtins.range(0, n, step):
             with losgrid.PARALLEL:
-                _los_candidates(sp, i0, min(n, i0 + step), up_ptr, up, *losgrid._args(g), keep)
+                _los_candidates(sp, i0, min(n, i0 + step), up_ptr, up, *losgrid.grid_args(g), keep)
             if progress is not None:
                 progress(min(n, i0 + step) / n)
     else:
@@ -225,7 +223,7 @@ if losgrid.numba is not None:
                 if ln <= tol:
                     vis = True
                 else:
-                    vis = not losgrid._blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                    vis = not losgrid.blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                                nx, ny, cell_start, cell_edges, tol, margin)
                 if vis:
                     bits[i, j >> 6] |= one << np.uint64(j & 63)
@@ -295,7 +293,7 @@ if losgrid.numba is not None:
                 if ln <= tol:
                     keep[s] = True
                 else:
-                    keep[s] = not losgrid._blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
+                    keep[s] = not losgrid.blocked(stamp, j, ox, oy, wx / ln, wy / ln, ln, D, x0, y0, h,
                                                    nx, ny, cell_start, cell_edges, tol, margin)
 
     @_jit
@@ -382,3 +380,11 @@ if losgrid.numba is not None:
                             best = s
                             arg = u
             _settle(v, best, arg, out, parent, keep_factor)
+
+
+if __name__ == "__main__":  # python -m planning.linkgraph: fill the cache of every compiled kernel
+    import time
+
+    t0 = time.perf_counter()
+    warm()
+    print(f"compiled kernels ready ({time.perf_counter() - t0:.1f} s)")

@@ -53,7 +53,9 @@ Complexity
 from __future__ import annotations
 
 import builtins
+import logging
 import os
+import threading
 import weakref
 from dataclasses import dataclass
 
@@ -69,7 +71,16 @@ __all__ = [
     "visibility_polygon",
     "visible",
     "visible_pairs",
+    # for the modules that build on the kernels (relaymap's link graph): the per-world edge
+    # arrays, the compiled kernel's grid when it answers, the free-and-snap of points
+    "Kernel",
+    "kernel",
+    "compiled_grid",
+    "free_and_snapped",
+    "numpy_seconds",
 ]
+
+log = logging.getLogger(__name__)
 
 _ANG_EPS = 1e-12
 #: float64 elements per temporary array in one chunk of rays
@@ -79,8 +90,8 @@ _FAN_CHUNK = 1 << 15
 
 
 @dataclass(frozen=True)
-class _Kernel:
-    """Per-world arrays for the ray primitive."""
+class Kernel:
+    """Per-world arrays for the ray primitive (one per world, :func:`kernel`)."""
 
     a: np.ndarray  # (E, 2) edge starts = vertices
     e: np.ndarray  # (E, 2) edge vectors
@@ -95,10 +106,11 @@ class _Kernel:
     tol: float
 
 
-_KERNELS: "weakref.WeakKeyDictionary[World, _Kernel]" = weakref.WeakKeyDictionary()
+_KERNELS: "weakref.WeakKeyDictionary[World, Kernel]" = weakref.WeakKeyDictionary()
 
 
-def _kernel(world: World) -> _Kernel:
+def kernel(world: World) -> Kernel:
+    """The world's edge arrays for the ray primitive, built once per world."""
     k = _KERNELS.get(world)
     if k is None:
         edges = world.edges
@@ -111,71 +123,135 @@ def _kernel(world: World) -> _Kernel:
         w_in = -eu[prev]
         c = _cross(w_out, w_in)
         kind = np.where(c > _ANG_EPS, 1, np.where(c < -_ANG_EPS, -1, 0)).astype(np.int8)
-        k = _Kernel(a, e, eu, length, world.edge_next.copy(), prev.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
+        k = Kernel(a, e, eu, length, world.edge_next.copy(), prev.copy(), _cross(a, e), w_out, w_in, kind, world.tol)
         _KERNELS[world] = k
     return k
 
 
-#: the compiled kernel answers a call once its numpy cost (segments × edges) passes the cost
-#: of getting it ready: loading numba and the compiled code from the on-disk cache (about
-#: 0.3 s), or compiling it when no cache exists yet (seconds, once per installation)
-JIT_MIN_SEGMENTS = 2048
-JIT_WARM_WORK = 5e7
-JIT_COLD_WORK = 1e9
+#: the numpy kernel's time per call type, fitted on `cluttered` (270 edges) and `urban` (57)
+#: on 2 cores: `visible_pairs` ≈ 7.4e-8 s per segment·edge (20 s per million segments on
+#: `cluttered`); `visible` ≈ 2.4e-7 s·min(N, M)·E^1.5 for the fans plus 5e-8 s·N·M for the
+#: answers (1.1 s for 1,000 × 1,000 on `cluttered`, 0.15 s on `urban`)
+NUMPY_PAIR_S = 7.4e-8
+NUMPY_FAN_S = 2.4e-7
+NUMPY_ANSWER_S = 5e-8
+#: numpy time below which a call never loads numba: a command that needs a few tests starts
+#: as fast as before, and no compile is begun for it
+JIT_MIN_SECONDS = 0.05
+#: seconds to import numba and load a first kernel from its on-disk cache (0.5 s idle on 2
+#: cores, 1–2 s busy): a call cheaper than that in numpy loads the compiled kernel behind it
+IMPORT_S = 0.5
+
+
+def numpy_seconds(call: str, n: int, m: int, edges: int) -> float:
+    """Estimated seconds of the numpy kernel for `visible_pairs` of n segments (``"pairs"``)
+    or `visible` of n × m points (``"matrix"``) in a world of `edges` edges."""
+    if call == "pairs":
+        return NUMPY_PAIR_S * n * edges
+    return NUMPY_FAN_S * min(n, m) * edges ** 1.5 + NUMPY_ANSWER_S * n * m
+
 
 _GRIDS: "weakref.WeakKeyDictionary[World, object]" = weakref.WeakKeyDictionary()
+#: planning.losgrid once imported completely (by a call, or by the thread that loads it
+#: behind a numpy answer), and that thread
+_LOSGRID = None
+_LOADER: threading.Thread | None = None
+_LOADER_LOCK = threading.Lock()
 
 
-def _jit_grid(world: World, k: _Kernel, segments: int):
-    """The compiled kernel's cell index for this call, or None for the numpy kernel.
+def _import_losgrid():
+    global _LOSGRID
+    from planning import losgrid
 
-    ``SIGHTLINK_JIT=0`` always takes numpy, ``=1`` the compiled kernel when numba imports.
+    _LOSGRID = losgrid
+    return losgrid
+
+
+def _load_behind(call: str) -> None:
+    """Import numba and the compiled kernel on a daemon thread, and begin its compile (or its
+    load from the on-disk cache), while this call answers in numpy. The one thread of this
+    module; it runs no line-of-sight test itself."""
+    global _LOADER
+    with _LOADER_LOCK:
+        if _LOADER is not None:
+            return
+
+        def load() -> None:
+            try:
+                lg = _import_losgrid()
+                if lg.available():
+                    lg.compile_behind(call)
+            except Exception:  # noqa: BLE001 - numpy keeps answering
+                log.warning("loading the compiled line-of-sight kernel failed", exc_info=True)
+
+        _LOADER = threading.Thread(target=load, name="sightlink-los-load", daemon=True)
+        _LOADER.start()
+
+
+def compiled_grid(world: World, k: Kernel, call: str, seconds: float):
+    """The compiled kernel's cell index for a call of type `call` whose numpy answer would take
+    about `seconds`, or None for the numpy kernel.
+
+    Below JIT_MIN_SECONDS numba is not even loaded; below IMPORT_S it is loaded behind the
+    call; above, :func:`planning.losgrid.prepare` decides (load from the cache, compile in
+    the background, or wait for that compile). ``SIGHTLINK_JIT=0`` always takes numpy,
+    ``=1`` the compiled kernel when numba imports.
     """
     choice = os.environ.get("SIGHTLINK_JIT", "")
-    if choice == "0" or segments == 0:
+    if choice == "0" or seconds <= 0:
         return None
-    if choice != "1":
-        import sys
-
-        lg = sys.modules.get("planning.losgrid")
-        if not (lg is not None and lg.ready()):  # once loaded, it answers every call
-            work = segments * len(k.a)
-            if segments < JIT_MIN_SEGMENTS or work < JIT_WARM_WORK:
-                return None
-            if work < JIT_COLD_WORK:
-                from planning import losgrid
-
-                if not losgrid.cached():
-                    return None
+    lg = _LOSGRID
+    if choice == "1":
+        lg = lg or _import_losgrid()
+        if not lg.available():
+            return None
+    elif lg is None or not lg.ready(lg.CALLS[call]):
+        if seconds < JIT_MIN_SECONDS:
+            return None
+        if lg is None and seconds < IMPORT_S:
+            _load_behind(call)
+            return None
+        lg = lg or _import_losgrid()
+        if not lg.prepare(call, seconds):
+            return None
     g = _GRIDS.get(world)
     if g is None:
-        from planning import losgrid
-
-        if not losgrid.available():
-            return None
-        g = losgrid.edge_grid(k)
+        g = lg.edge_grid(k)
         _GRIDS[world] = g
     return g
 
 
-def _free_and_snap(world: World, g, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """world.contains(pts) and the snapped points, from the compiled kernel (the world's own
-    test decides the few points near the outline)."""
-    from planning import losgrid
+def free_and_snapped(world: World, k: Kernel, g, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """world.contains(pts) and the snapped points: from the compiled kernel when `g` is given
+    and its kernel is ready (the world's own test decides the few points near the outline),
+    else from numpy. Both give the same numbers."""
+    if g is not None:
+        from planning import losgrid
 
-    state, snapped = losgrid.free_and_snap(g, pts)
-    free = state == 1
-    ask = np.flatnonzero(state < 0)
-    if len(ask):
-        free[ask] = world.contains(pts[ask])
-    return free, snapped
+        if losgrid.ready(losgrid.CALLS["snap"]) or not losgrid.compiling():
+            state, snapped = losgrid.free_and_snap(g, pts)
+            free = state == 1
+            ask = np.flatnonzero(state < 0)
+            if len(ask):
+                free[ask] = world.contains(pts[ask])
+            return free, snapped
+    return world.contains(pts), _snap(k, pts)
+
+
+def _switch(world: World, k: Kernel, call: str):
+    """Between the blocks of a numpy answer: the compiled kernel's grid once a background
+    compile has made it ready, else None."""
+    lg = _LOSGRID
+    if lg is None or os.environ.get("SIGHTLINK_JIT") == "0" or not lg.ready(lg.CALLS[call]):
+        return None
+    return compiled_grid(world, k, call, np.inf)
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
-def _wedge_depth(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
+def _wedge_depth(k: Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
     """How far direction d[i] points into the blocked wedge at vertex vtx[i]: the sine of its
     angle to the nearer side of the wedge, > 0 inside, ≤ 0 outside."""
     w1, w0, kind = k.w_out[vtx], k.w_in[vtx], k.w_kind[vtx]
@@ -184,7 +260,7 @@ def _wedge_depth(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.where(kind > 0, np.minimum(c1, c0), np.where(kind < 0, np.maximum(c1, c0), c1))
 
 
-def _in_wedge(k: _Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
+def _in_wedge(k: Kernel, vtx: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Whether direction d[i] lies strictly inside the blocked wedge at vertex vtx[i]."""
     return _wedge_depth(k, vtx, d) > _ANG_EPS
 
@@ -196,7 +272,7 @@ def _start_depth_distance(depth: np.ndarray, tol: float) -> np.ndarray:
         return np.where(depth > 0, tol / np.maximum(depth, 0.0), np.inf)
 
 
-def _snap(k: _Kernel, pts: np.ndarray) -> np.ndarray:
+def _snap(k: Kernel, pts: np.ndarray) -> np.ndarray:
     """Points within tol of an edge moved onto it (onto the vertex when near one).
 
     Within tol a point is on the outline; moving it there exactly keeps the directions from it
@@ -242,7 +318,7 @@ class _Views:
     on_edge: np.ndarray  # (B, E) edges whose interior holds the origin
 
 
-def _views(k: _Kernel, p: np.ndarray) -> _Views:
+def _views(k: Kernel, p: np.ndarray) -> _Views:
     rx = p[:, None, 0] - k.a[None, :, 0]
     ry = p[:, None, 1] - k.a[None, :, 1]
     facing = k.eu[None, :, 0] * ry - k.eu[None, :, 1] * rx  # signed distance from each edge's line, > 0 blocked side
@@ -254,7 +330,7 @@ def _views(k: _Kernel, p: np.ndarray) -> _Views:
     return _Views(p, cols, front, on_edge)
 
 
-def _crossing_block(k: _Kernel, side: np.ndarray, ri: np.ndarray, ej: np.ndarray, fe: np.ndarray,
+def _crossing_block(k: Kernel, side: np.ndarray, ri: np.ndarray, ej: np.ndarray, fe: np.ndarray,
                     fa: np.ndarray, fb: np.ndarray, oo: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     """(a) The nearest proper crossing ahead of each of m rays, and its edge (-1: none).
 
@@ -275,7 +351,7 @@ def _crossing_block(k: _Kernel, side: np.ndarray, ri: np.ndarray, ej: np.ndarray
     return t_min, e_idx
 
 
-def _vertex_block(k: _Kernel, dd: np.ndarray, oo: np.ndarray, ri: np.ndarray, vi: np.ndarray, m: int) -> np.ndarray:
+def _vertex_block(k: Kernel, dd: np.ndarray, oo: np.ndarray, ri: np.ndarray, vi: np.ndarray, m: int) -> np.ndarray:
     """(b) and (c): where each of m rays first enters a blocked wedge at a vertex on its line.
 
     (ri, vi) are the (ray, vertex) pairs with the vertex within tol of the ray line. A vertex
@@ -315,7 +391,7 @@ def _sides(dd: np.ndarray, oo: np.ndarray, vx: np.ndarray, vy: np.ndarray, fa: n
     return side, ~(pos | neg), proper
 
 
-def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _ray_events(k: Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First-block distance for rays origin[i] + t·d[i] (d unit), and the edge crossed there.
 
     The edge is -1 when the ray is blocked at its start or through a vertex rather than by a
@@ -360,7 +436,7 @@ def _ray_events(k: _Kernel, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarr
     return t_best, e_best
 
 
-def _fan_rays(k: _Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _fan_rays(k: Kernel, views: _Views, ro: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`_ray_events` for rays views.p[ro[i]] + t·d[i] (d unit, ro sorted) testing, for each
     ray, only what its origin can hit first.
 
@@ -446,7 +522,7 @@ def first_block(world: World, origins: np.ndarray, directions: np.ndarray) -> np
     norm = np.hypot(d[:, 0], d[:, 1])
     if (norm == 0).any():
         raise SightlinkError("ray direction of zero length")
-    k = _kernel(world)
+    k = kernel(world)
     return _ray_events(k, _snap(k, o), d / norm[:, None])[0]
 
 
@@ -460,25 +536,35 @@ def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | Non
     b = as_points(b, "segment end")
     if a.shape != b.shape:
         raise SightlinkError(f"segment starts and ends differ in number: {len(a)} vs {len(b)}")
-    k = _kernel(world)
-    g = _jit_grid(world, k, len(a))
+    k = kernel(world)
+    g = compiled_grid(world, k, "pairs", numpy_seconds("pairs", len(a), 1, len(k.a)))
+    fa, a = free_and_snapped(world, k, g, a)
+    fb, b = free_and_snapped(world, k, g, b)
+    ok = fa & fb
     if g is not None:
         from planning import losgrid
 
-        fa, a = _free_and_snap(world, g, a)
-        fb, b = _free_and_snap(world, g, b)
-        return losgrid.pairs_visible(g, a, b, fa & fb, np.inf if range is None else range)
-    ok = world.contains(a) & world.contains(b)
-    a, b = _snap(k, a), _snap(k, b)
+        return losgrid.pairs_visible(g, a, b, ok, np.inf if range is None else range)
     w = b - a
     length = np.hypot(w[:, 0], w[:, 1])
     if range is not None:
         ok &= length <= range
     test = ok & (length > k.tol)
-    if test.any():
-        idx = np.flatnonzero(test)
-        t, _ = _ray_events(k, a[idx], w[idx] / length[idx, None])
-        ok[idx] = length[idx] <= t + k.tol
+    idx = np.flatnonzero(test)
+    # in chunks: a compile finished in the background takes over the rest
+    step = max(1, _CHUNK_ELEMENTS // max(len(k.a), 1))
+    for s in builtins.range(0, len(idx), step):
+        g = _switch(world, k, "pairs")
+        if g is not None:
+            from planning import losgrid
+
+            rest = idx[s:]
+            ok[rest] = losgrid.pairs_visible(g, a[rest], b[rest], np.ones(len(rest), bool),
+                                             np.inf if range is None else range)
+            break
+        i = idx[s : s + step]
+        t, _ = _ray_events(k, a[i], w[i] / length[i, None])
+        ok[i] = length[i] <= t + k.tol
     return ok
 
 
@@ -507,7 +593,7 @@ class _Fans:
     gap_t: np.ndarray  # (K,) the gap's distance where gap_edge is -1
 
 
-def _fans(k: _Kernel, p: np.ndarray) -> _Fans:
+def _fans(k: Kernel, p: np.ndarray) -> _Fans:
     """The fans of the free, snapped origins p (B, 2), built together."""
     tol = k.tol
     B = len(p)
@@ -560,7 +646,7 @@ def _fans(k: _Kernel, p: np.ndarray) -> _Fans:
     return _Fans(views, start, o, ang, dirs, dist, nxt, eg, tg)
 
 
-def _gap_distance(k: _Kernel, fans: _Fans, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
+def _gap_distance(k: Kernel, fans: _Fans, gap: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Distance from the gap's origin to the visible boundary in direction d[i], inside gap[i]."""
     edge = fans.gap_edge[gap]
     has = edge >= 0
@@ -604,7 +690,7 @@ def _bin(theta: np.ndarray) -> np.ndarray:
     return x.astype(np.intp)
 
 
-def _lookup(k: _Kernel, fans: _Fans) -> _Lookup:
+def _lookup(k: Kernel, fans: _Fans) -> _Lookup:
     B = len(fans.start) - 1
     K = np.diff(fans.start)
     e_start = fans.start[:-1] + np.arange(B)
@@ -633,7 +719,7 @@ def _lookup(k: _Kernel, fans: _Fans) -> _Lookup:
     return _Lookup(base, count, first, gap, closing, lo, hi, v_near, num, ex, ey, fans.gap_t[gap])
 
 
-def _fans_visible(k: _Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np.ndarray,
+def _fans_visible(k: Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np.ndarray,
                   range: float | None) -> np.ndarray:
     """(len(rows), M) whether origins `rows` of the block see each free, snapped q."""
     tol = k.tol
@@ -713,33 +799,35 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     q = as_points(q, "point")
     if len(q) < len(p):
         return visible(world, q, p, range).T
-    k = _kernel(world)
-    g = _jit_grid(world, k, len(p) * len(q))
+    k = kernel(world)
+    g = compiled_grid(world, k, "matrix", numpy_seconds("matrix", len(p), len(q), len(k.a)))
+    fp, p = free_and_snapped(world, k, g, p)
+    fq, q = free_and_snapped(world, k, g, q)
+    out = np.zeros((len(p), len(q)), dtype=bool)
+    pi, qi = np.flatnonzero(fp), np.flatnonzero(fq)
+    if not (len(pi) and len(qi)):
+        return out
+    every = len(pi) == len(p) and len(qi) == len(q)
+    rng = np.inf if range is None else range
     if g is not None:
         from planning import losgrid
 
-        fp, p = _free_and_snap(world, g, p)
-        fq, q = _free_and_snap(world, g, q)
-        out = np.zeros((len(p), len(q)), dtype=bool)
-        pi, qi = np.flatnonzero(fp), np.flatnonzero(fq)
-        if len(pi) and len(qi):
-            vis = losgrid.matrix_visible(g, p[pi], q[qi], np.inf if range is None else range)
-            if len(pi) == len(p) and len(qi) == len(q):
-                return vis
-            out[np.ix_(pi, qi)] = vis
+        vis = losgrid.matrix_visible(g, p[pi], q[qi], rng)
+        if every:
+            return vis
+        out[np.ix_(pi, qi)] = vis
         return out
-    out = np.zeros((len(p), len(q)), dtype=bool)
-    fp, fq = world.contains(p), world.contains(q)
-    if not fq.any():
-        return out
-    p, q = _snap(k, p), _snap(k, q)
-    qi = np.flatnonzero(fq)
     qs = q[qi]
     every_q = len(qi) == len(q)
-    pi = np.flatnonzero(fp)
     rows_per_step = max(1, _ANSWER_ELEMENTS // len(qi))
     cols_per_step = min(len(qi), _ANSWER_ELEMENTS)
     for s in builtins.range(0, len(pi), _BLOCK):
+        g = _switch(world, k, "matrix")
+        if g is not None:  # a compile finished in the background: it answers the rest
+            from planning import losgrid
+
+            out[np.ix_(pi[s:], qi)] = losgrid.matrix_visible(g, p[pi[s:]], qs, rng)
+            break
         block = pi[s : s + _BLOCK]
         fans = _fans(k, p[block])
         look = _lookup(k, fans)
@@ -777,7 +865,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
     if not free.all():
         x, y = pts[int(np.flatnonzero(~free)[0])]
         raise SightlinkError(f"observer at ({x:g}, {y:g}) is not in free space of world '{world.name}'")
-    k = _kernel(world)
+    k = kernel(world)
     out = np.empty(len(pts), dtype=object)
     for s0 in builtins.range(0, len(pts), _BLOCK):
         block = pts[s0 : s0 + _BLOCK]
@@ -794,7 +882,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
     return out[0] if single else out
 
 
-def _polygon_of_fan(k: _Kernel, origin: np.ndarray, dirs: np.ndarray, r_minus: np.ndarray,
+def _polygon_of_fan(k: Kernel, origin: np.ndarray, dirs: np.ndarray, r_minus: np.ndarray,
                     r_plus: np.ndarray, observer: np.ndarray, range: float | None) -> Polygon:
     """V(p) from the one-sided limits at the critical directions of one observer's fan."""
     r = np.column_stack([r_minus, r_plus]).reshape(-1)

@@ -11,7 +11,7 @@ import tomllib
 from comms.auth import Signer, Verifier, fleet_key
 from comms.messages import AuctionAnswer, AuctionAward, AuctionCall, AwardKind
 from comms.transport import Closeable, Transport
-from planning.world import load_world
+from planning.loaders import load_world
 from rover.config import config_text, parse_config
 from rover.drops import Drops
 from rover.network import FleetPicture
