@@ -52,6 +52,10 @@ def register(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--config", default=DEFAULT_PATH, help=f"service TOML file (default {DEFAULT_PATH})")
     p.add_argument("--check", action="store_true", help="validate the configuration and the world, then exit")
+    p.add_argument("--foxglove", type=int, metavar="PORT",
+                   help="serve a live Foxglove view of the fleet on ws://HOST:PORT (see README: Foxglove)")
+    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the live view (default 127.0.0.1, loopback only)")
     p.set_defaults(handler=_serve)
 
 
@@ -97,11 +101,17 @@ _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "": {"fleet": (str,), "station_id": (int,), "world": (str,)},
     "security": {"key_file": (str,), "window_s": (int, float)},
     "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
-    "xbee": {},  # checked by XBeeConfig
     "roster": {"vehicles": (list,), "units": (list,)},
     "clock": {"speedup": (int, float), "origin_unix": (int, float)},
     "limits": {name: ((str,) if name == "policy" else (int,) if name in ("max_waypoints", "keep_decisions")
                       else (int, float)) for name in Limits.__dataclass_fields__},
+}
+#: [limits]: (zero allowed, upper bound) of each value; times in seconds, lengths in metres
+_LIMITS: dict[str, tuple[bool, float]] = {
+    "hold_off_s": (True, 3600.0), "min_interval_s": (True, 86400.0), "state_max_age_s": (False, 3600.0),
+    "clearance_m": (True, 50.0), "arrived_m": (True, 100.0), "range_m": (False, 1e5),
+    "order_expiry_s": (False, 86400.0), "reply_timeout_s": (False, 600.0),
+    "max_waypoints": (False, 765), "drive_speed_mps": (False, 100.0), "keep_decisions": (False, 10_000),
 }
 
 
@@ -128,41 +138,21 @@ def load_config(path: str | os.PathLike) -> ServeConfig:
 
 def parse_config(data: dict, source: str = "<memory>", base: Path | None = None) -> ServeConfig:
     """Validate a parsed gs.toml; the first problem is one SightlinkError naming the key."""
-    from comms.transport import FleetKeys
-    from comms.xbee_transport import XBeeConfig
-    from comms.zenoh_transport import ZenohSettings, endpoints
+    from comms.daemonconfig import (check_schema, fleet_name, interval, number, world_name, xbee_config,
+                                     zenoh_settings)
 
     def fail(key: str, message: str) -> SightlinkError:
         return SightlinkError(f"{source}: {key}: {message}")
 
-    for name, value in data.items():
-        if isinstance(value, dict):
-            if name not in _SCHEMA or name == "":
-                raise fail(name, f"unknown table (known: {', '.join(sorted(k for k in _SCHEMA if k))})")
-            if name == "xbee":
-                continue
-            for key, item in value.items():
-                if key not in _SCHEMA[name]:
-                    raise fail(f"{name}.{key}", "unknown key")
-                if not isinstance(item, _SCHEMA[name][key]) or isinstance(item, bool):
-                    raise fail(f"{name}.{key}", f"expected {' or '.join(t.__name__ for t in _SCHEMA[name][key])}")
-        elif name not in _SCHEMA[""]:
-            raise fail(name, "unknown key")
-        elif not isinstance(value, _SCHEMA[""][name]) or isinstance(value, bool):
-            raise fail(name, f"expected {_SCHEMA[''][name][0].__name__}")
+    check_schema(data, _SCHEMA, fail, own=("xbee",))
     for name in ("fleet", "world"):
         if name not in data:
             raise fail(name, "missing (required)")
-    try:
-        FleetKeys(data["fleet"])
-    except SightlinkError as exc:
-        raise fail("fleet", str(exc)) from None
+    fleet_name(data["fleet"], fail)
     station = data.get("station_id", 0xFF00)
     if not 0xFF00 <= station <= 0xFFFE:
         raise fail("station_id", f"must be in {0xFF00}..{0xFFFE} (the ground stations' ids), got {station}")
-    world = data["world"]
-    if ("/" in world or world.endswith((".geojson", ".json", ".yaml"))) and base is not None and not os.path.isabs(world):
-        world = str((base / world).resolve())
+    world = world_name(data["world"], base)
 
     sec = data.get("security", {})
     if "key_file" not in sec:
@@ -193,38 +183,22 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
     except ValueError as exc:
         raise fail("roster", str(exc)) from None
 
-    zenoh = xbee = None
-    if "zenoh" in data:
-        zn = data["zenoh"]
-        try:
-            zenoh = ZenohSettings(listen=endpoints(zn.get("listen", [])), connect=endpoints(zn.get("connect", [])),
-                                  mode=zn.get("mode", "peer"))
-        except (SightlinkError, TypeError) as exc:
-            raise fail("zenoh", str(exc)) from None
-    if "xbee" in data:
-        try:
-            xbee = XBeeConfig(**data["xbee"])
-        except TypeError as exc:
-            raise fail("xbee", str(exc).split("__init__() ")[-1]) from None
-        except SightlinkError as exc:
-            raise fail("xbee", str(exc)) from None
+    zenoh = zenoh_settings(data["zenoh"], fail) if "zenoh" in data else None
+    xbee = xbee_config(data["xbee"], source) if "xbee" in data else None
     if zenoh is None and xbee is None:
         raise fail("zenoh", "no transport: give a [zenoh] table, an [xbee] table, or both")
 
     lim = dict(data.get("limits", {}))
     if lim.get("policy", "fallback") not in POLICIES:
         raise fail("limits.policy", f"must be one of {', '.join(POLICIES)}, got {lim['policy']!r}")
+    if lim.get("max_waypoints", 1) > 765:
+        raise fail("limits.max_waypoints", "at most 765 waypoints fit one order (255 parts of 3)")
     for name, value in lim.items():
         if name == "policy":
             continue
-        if not math.isfinite(value) or value < 0:
-            raise fail(f"limits.{name}", f"must be a finite number >= 0, got {value}")
-    for name in ("order_expiry_s", "reply_timeout_s", "max_waypoints", "drive_speed_mps", "keep_decisions",
-                 "state_max_age_s", "range_m"):
-        if name in lim and lim[name] <= 0:
-            raise fail(f"limits.{name}", f"must be > 0, got {lim[name]}")
-    if lim.get("max_waypoints", 1) > 765:
-        raise fail("limits.max_waypoints", "at most 765 waypoints fit one order (255 parts of 3)")
+        zero, hi = _LIMITS[name]
+        check = interval if name.endswith("_s") else number
+        check(value, f"limits.{name}", fail, zero=zero, hi=hi)
     limits = Limits(**{k: (float(v) if isinstance(Limits.__dataclass_fields__[k].default, float)
                            or k == "range_m" else v) for k, v in lim.items()})
     from comms.clock import clock_from_table
@@ -238,7 +212,7 @@ def config_text(fleet: str, world: str, *, key_file: str, vehicles: list[int], u
                 limits: dict | None = None, clock: dict | None = None) -> str:
     """A gs.toml for scripts that start the service (the mission, tests); `zenoh`, `xbee`,
     `limits` and `clock` (`comms.clock`) are whole tables."""
-    from comms.service import toml_text
+    from comms.daemonconfig import toml_text
 
     return toml_text({"fleet": fleet, "station_id": station_id, "world": world},
                      {"security": {"key_file": key_file}, "roster": {"vehicles": list(vehicles), "units": list(units)},
@@ -292,6 +266,7 @@ class GroundStation:
         self._wake = asyncio.Event()
         self._pending: list[dict] = []
         self._subs: list = []
+        self.view = None  # a groundstation.fleetview.LiveFleet, when the live view is on
 
     # ---------------------------------------------------------------- wiring
     def start(self) -> None:
@@ -327,6 +302,8 @@ class GroundStation:
             self.drops["state: not a roster vehicle speaking for itself"] += 1
             return
         self.states[frame.sender] = (frame.message, self.clock())
+        if self.view is not None:
+            self.view.state(frame.message)
 
     def _on_beacon(self, key: str, payload: bytes) -> None:
         from comms.messages import UnitBeacon
@@ -340,6 +317,8 @@ class GroundStation:
             self.drops["beacon: not a finite position"] += 1
             return
         self.beacons[frame.sender] = (frame.message, self.clock())
+        if self.view is not None:
+            self.view.beacon(frame.message)
 
     def _on_report(self, key: str, payload: bytes) -> None:
         from comms.auction import disconnection
@@ -543,6 +522,8 @@ class GroundStation:
         from comms.station import seal_json
         from comms.transport import TransportError
         self.decisions = (self.decisions + [decision])[-self.config.limits.keep_decisions:]
+        if self.view is not None:
+            self.view.orders(decision.get("orders", []))
         log.info("decision %d on %s: %s, %d order(s)", decision["decision"], decision["event"]["kind"],
                  decision["outcome"], len(decision.get("orders", [])))
         try:
@@ -620,7 +601,9 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"{config.source}: fleet {config.fleet}, station {config.station_id}, world {world.name}, "
               f"{len(config.vehicles)} vehicle(s), {len(config.units)} unit(s)")
         return 0
-    return asyncio.run(main(config, world))
+    if args.foxglove is not None and not 0 < args.foxglove < 65536:
+        raise SightlinkError(f"--foxglove must be a TCP port in 1..65535, got {args.foxglove}")
+    return asyncio.run(main(config, world, foxglove=args.foxglove, foxglove_host=args.foxglove_host))
 
 
 def _warm(world) -> None:
@@ -639,7 +622,7 @@ def _warm(world) -> None:
             pass
 
 
-async def main(config: ServeConfig, world) -> int:
+async def main(config: ServeConfig, world, foxglove: int | None = None, foxglove_host: str = "127.0.0.1") -> int:
     from comms.multi_transport import fleet_transport
     from comms.transport import TransportError
     from comms.service import Notifier
@@ -660,6 +643,18 @@ async def main(config: ServeConfig, world) -> int:
     except TransportError as exc:
         raise SightlinkError(f"cannot open the transport: {exc}") from None
     station = GroundStation(config, world, transport)
+    live = None
+    if foxglove is not None:
+        from groundstation.fleetview import LiveFleet, start_live
+
+        try:
+            live, view = start_live(world, foxglove, foxglove_host, name=f"sightlink fleet {config.fleet}")
+        except SightlinkError:
+            await transport.close()
+            raise
+        station.view = LiveFleet(view, config.limits.range_m)
+        logging.getLogger().addHandler(station.view.handler())
+        log.info("live Foxglove view on ws://%s:%d", foxglove_host, foxglove)
     watchdog = None
     if notifier.watchdog_interval:
         async def ping() -> None:
@@ -682,4 +677,6 @@ async def main(config: ServeConfig, world) -> int:
         await asyncio.gather(task, return_exceptions=True)
         await transport.close()
         notifier.close()
+        if live is not None:
+            live.stop()
     return 0

@@ -25,12 +25,11 @@ from typing import Any
 
 from comms.auth import fleet_key, load_key, order_key, parse_key
 from comms.clock import FleetClock, WallClock, clock_from_table
-from comms.service import check_table as _check_table
-from comms.service import strings as _strings
+from comms.daemonconfig import (check_schema, directory, fleet_name, member_id, number, rate, world_name,
+                                 xbee_config, zenoh_settings)
 from comms.protocol import Roster
-from comms.transport import FleetKeys
 from comms.xbee_transport import XBeeConfig
-from comms.zenoh_transport import TlsSettings, ZenohSettings, endpoints
+from comms.zenoh_transport import TlsSettings, ZenohSettings
 from planning.errors import SightlinkError
 from planning.inputs import read_toml
 
@@ -72,8 +71,24 @@ class OrderConfig:
 
 
 @dataclass(frozen=True)
+class CameraMount:
+    """One camera of a rover's rig: its `source` (cv2.VideoCapture: a V4L2 device or a stream
+    URL), its intrinsics (`file`, OpenCV's calibration YAML; None: the default camera) and its
+    mount yaw from the vehicle's heading (degrees, ENU: counter-clockwise, 0 looks ahead)."""
+
+    source: str
+    file: str | None = None
+    yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True)
 class SensingConfig:
-    """How the rover knows what it sees (`rover.sensing`, `rover.detect`)."""
+    """How the rover knows what it sees (`rover.sensing`, `rover.detect`).
+
+    `camera` (one source or a list), `camera_file` (one for all, or one per camera) and
+    `camera_yaw_deg` (one per camera; default: spread evenly from 0) make the camera rig,
+    `cameras`; `camera` and `camera_file` keep the first camera's.
+    """
 
     range_m: float | None = None      # line-of-sight range; None: unlimited
     max_age_s: float = 3.0            # a peer's position older than this is not seen
@@ -83,6 +98,7 @@ class SensingConfig:
     marker_size_m: float = 0.30       # side of the units' ArUco markers
     camera_fps: float = 5.0           # frames analysed per second
     camera_range_m: float = 30.0      # marker detections beyond this are not trusted
+    cameras: tuple[CameraMount, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -110,6 +126,22 @@ class RecoveryConfig:
     bid_ms: int = 1500
     answer_ms: int = 1200
     hold_off_s: float = 5.0
+    #: bids aim at where the units will be (their beacons' velocity × the drive's time), and
+    #: the unit must stay in sight `dwell_s` after arrival (`planning.repair.Lookahead`); off by
+    #: default until measurements show it helps (it does not yet, see README); `proactive` needs it
+    lookahead: bool = False
+    dwell_s: float = 10.0
+    #: the drive speed assumed until drives are measured (m per second of the fleet's clock;
+    #: None: the autopilot's WP_SPEED)
+    drive_speed_m_s: float | None = None
+    #: move before a unit leaves sight when its predicted exit is within `proactive_lead_s`
+    proactive: bool = False
+    proactive_lead_s: float = 20.0
+    #: a unit is repaired at most once per this interval (a unit that lies about its position
+    #: cannot keep the fleet driving)
+    min_interval_s: float = 4.0
+    #: a beacon farther than this from where a camera sees its unit is flagged and not acted on
+    beacon_tolerance_m: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -153,11 +185,14 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
                "stall_progress_m": _NUM, "position_max_age_s": _NUM, "max_expiry_s": _NUM},
     "roster": {"vehicles": list, "units": list},
     "clock": {"speedup": _NUM, "origin_unix": _NUM},
-    "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": str, "camera_file": str,
+    "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": (str, list),
+                "camera_file": (str, list), "camera_yaw_deg": (int, float, list),
                 "marker_size_m": _NUM, "camera_fps": _NUM, "camera_range_m": _NUM},
     "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int, "valid_within_s": _NUM},
     "recovery": {"enabled": bool, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
                  "iterations": int, "waypoint_spacing_m": _NUM, "bid_ms": int, "answer_ms": int,
+                 "lookahead": bool, "dwell_s": _NUM, "drive_speed_m_s": _NUM, "proactive": bool, "proactive_lead_s": _NUM,
+                 "min_interval_s": _NUM, "beacon_tolerance_m": _NUM,
                  "hold_off_s": _NUM},
 }
 #: tables checked by their own loader (comms.xbee_transport.XBeeConfig.from_table)
@@ -190,23 +225,16 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         except SightlinkError as exc:
             raise fail(key, str(exc)) from None
 
-    _check_schema(data, fail)
+    check_schema(data, _SCHEMA, fail, own=_OWN_TABLES)
     top = {k: v for k, v in data.items() if not isinstance(v, dict)}
     sec, ap, zn, od = (data.get(s, {}) for s in ("security", "autopilot", "zenoh", "orders"))
 
     for name in ("vehicle_id", "fleet", "world"):
         if name not in top:
             raise fail(name, "missing (required)")
-    vehicle_id = top["vehicle_id"]
-    if not 1 <= vehicle_id <= 0xFEFF:
-        raise fail("vehicle_id", f"must be in 1..{0xFEFF} (ids from 0xFF00 are ground stations), got {vehicle_id}")
-    try:
-        FleetKeys(top["fleet"])
-    except SightlinkError as exc:
-        raise fail("fleet", str(exc)) from None
-    world = top["world"]
-    if ("/" in world or world.endswith((".geojson", ".json", ".yaml"))) and base is not None:
-        world = str((base / world).resolve()) if not os.path.isabs(world) else world
+    vehicle_id = member_id(top["vehicle_id"], "vehicle_id", fail)
+    fleet_name(top["fleet"], fail)
+    world = world_name(top["world"], base)
 
     master_given = [k for k in ("key_file", "key_hex") if k in sec]
     split_given = [k for k in ("fleet_key_file", "order_key_file") if k in sec]
@@ -230,27 +258,22 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         raise fail("zenoh", "tls_ca_file, tls_cert_file and tls_key_file go together")
     zenoh = None
     if "zenoh" in data or "xbee" not in data:  # without [zenoh] and [xbee]: Zenoh's defaults
-        try:
-            tls = None
-            if tls_keys:
+        tls = None
+        if tls_keys:
+            try:
                 tls = TlsSettings(str(path_of(zn["tls_ca_file"], "zenoh.tls_ca_file")),
                                   str(path_of(zn["tls_cert_file"], "zenoh.tls_cert_file")),
                                   str(path_of(zn["tls_key_file"], "zenoh.tls_key_file")))
-            zenoh = ZenohSettings(listen=endpoints(_strings(zn.get("listen", []), "zenoh.listen", fail)),
-                                  connect=endpoints(_strings(zn.get("connect", []), "zenoh.connect", fail)),
-                                  mode=zn.get("mode", "peer"), tls=tls)
-        except SightlinkError as exc:
-            raise fail("zenoh", str(exc)) from None
-    xbee = XBeeConfig.from_table(data["xbee"], source) if "xbee" in data else None  # None: Zenoh only
+            except SightlinkError as exc:
+                raise fail("zenoh", str(exc)) from None
+        zenoh = zenoh_settings(zn, fail, tls=tls)
+    xbee = xbee_config(data["xbee"], source) if "xbee" in data else None  # None: Zenoh only
 
     def num(table: dict, section: str, name: str, default, *, zero: bool = False, hi: float | None = None):
-        value = table.get(name, default)
-        key = f"{section}.{name}" if section else name
-        if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
-            raise fail(key, f"must be {'>= 0' if zero else '> 0'}, got {value!r}")
-        if hi is not None and value > hi:
-            raise fail(key, f"at most {hi:g}, got {value!r}")
-        return value
+        return number(table.get(name, default), f"{section}.{name}" if section else name, fail, zero=zero, hi=hi)
+
+    def hz(table: dict, section: str, name: str, default, *, hi: float) -> float:
+        return rate(table.get(name, default), f"{section}.{name}" if section else name, fail, hi=hi)
 
     A, O = AutopilotConfig, OrderConfig
     signing = None
@@ -260,7 +283,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
             raise fail("autopilot.signing_key_file", f"a MAVLink 2 signing key is 32 bytes, got {len(signing)}")
     autopilot = AutopilotConfig(
         address=ap.get("address", A.address),
-        baud=num(ap, "autopilot", "baud", A.baud),
+        baud=num(ap, "autopilot", "baud", A.baud, hi=4_000_000),
         link_timeout_s=num(ap, "autopilot", "link_timeout_s", A.link_timeout_s, hi=60),
         command_timeout_s=num(ap, "autopilot", "command_timeout_s", A.command_timeout_s, hi=30),
         command_retries=num(ap, "autopilot", "command_retries", A.command_retries, zero=True, hi=20),
@@ -284,7 +307,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     orders = OrderConfig(
         arrival_tolerance_m=num(od, "orders", "arrival_tolerance_m", O.arrival_tolerance_m, hi=100),
         max_waypoints=max_waypoints, method=method,
-        progress_rate_hz=num(od, "orders", "progress_rate_hz", O.progress_rate_hz, hi=50),
+        progress_rate_hz=hz(od, "orders", "progress_rate_hz", O.progress_rate_hz, hi=50),
         hold_on_arrival=od.get("hold_on_arrival", O.hold_on_arrival),
         start_timeout_s=num(od, "orders", "start_timeout_s", O.start_timeout_s, hi=3600),
         clearance_m=num(od, "orders", "clearance_m", O.clearance_m, zero=True, hi=50),
@@ -309,18 +332,20 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                    f"must exceed what a start may take: autopilot.arm_retry_s + 3 commands "
                    f"({one_command:g} s each with retries) + autopilot.link_timeout_s = {start_needs:g} s, "
                    f"got {orders.start_timeout_s:g}")
-    rate = num(top, "", "state_rate_hz", 2.0, hi=50)
+    state_rate = hz(top, "", "state_rate_hz", 2.0, hi=50)
     window = num(sec, "security", "window_s", 30.0, hi=3600)
     state_dir = top.get("state_directory")
     if state_dir is not None:
         state_dir = str(path_of(state_dir, "state_directory"))
     else:
         state_dir = os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None  # systemd's StateDirectory=
+    if state_dir is not None:
+        state_dir = directory(state_dir, "state_directory", fail)
     roster = _roster(data.get("roster"), vehicle_id, fail)
-    sensing, validity, recovery = _live_tables(data, num, path_of, fail)
+    sensing, validity, recovery = _live_tables(data, num, hz, path_of, fail)
     return RoverConfig(vehicle_id=vehicle_id, fleet=top["fleet"], world=world, fleet_key=fleet, order_key=order,
                        zenoh=zenoh, xbee=xbee, roster=roster, sensing=sensing, validity=validity, recovery=recovery,
-                       autopilot=autopilot, orders=orders, state_rate_hz=float(rate),
+                       autopilot=autopilot, orders=orders, state_rate_hz=state_rate,
                        window_s=float(window), state_directory=state_dir,
                        master_key_on_board=bool(master_given), source=source,
                        clock=clock_from_table(data.get("clock"), fail))
@@ -346,18 +371,20 @@ def _roster(table: dict | None, me: int, fail) -> Roster | None:
     return Roster(tuple(ids["vehicles"]), tuple(ids["units"]))
 
 
-def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, ValidityConfig, RecoveryConfig]:
+def _live_tables(data: dict, num, hz, path_of, fail) -> tuple[SensingConfig, ValidityConfig, RecoveryConfig]:
     sn, va, rc = (data.get(s, {}) for s in ("sensing", "validity", "recovery"))
     S, V, R = SensingConfig, ValidityConfig, RecoveryConfig
     range_m = num(sn, "sensing", "range_m", 1.0, hi=1e5) if "range_m" in sn else None
+    rig = _camera_rig(sn, path_of, fail)
     sensing = SensingConfig(
         range_m=None if range_m is None else float(range_m),
         max_age_s=float(num(sn, "sensing", "max_age_s", S.max_age_s, hi=600)),
         period_s=float(num(sn, "sensing", "period_s", S.period_s, hi=60)),
-        camera=sn.get("camera"),
-        camera_file=str(path_of(sn["camera_file"], "sensing.camera_file")) if "camera_file" in sn else None,
+        camera=rig[0].source if rig else None,
+        camera_file=rig[0].file if rig else None,
+        cameras=rig,
         marker_size_m=float(num(sn, "sensing", "marker_size_m", S.marker_size_m, hi=10)),
-        camera_fps=float(num(sn, "sensing", "camera_fps", S.camera_fps, hi=60)),
+        camera_fps=hz(sn, "sensing", "camera_fps", S.camera_fps, hi=60),
         camera_range_m=float(num(sn, "sensing", "camera_range_m", S.camera_range_m, hi=1000)),
     )
     validity = ValidityConfig(
@@ -379,6 +406,13 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
         bid_ms=num(rc, "recovery", "bid_ms", R.bid_ms, hi=0xFFFF),
         answer_ms=num(rc, "recovery", "answer_ms", R.answer_ms, hi=0xFFFF),
         hold_off_s=float(num(rc, "recovery", "hold_off_s", R.hold_off_s, zero=True, hi=3600)),
+        lookahead=rc.get("lookahead", R.lookahead),
+        dwell_s=float(num(rc, "recovery", "dwell_s", R.dwell_s, zero=True, hi=600)),
+        drive_speed_m_s=float(num(rc, "recovery", "drive_speed_m_s", 1.0, hi=1000)) if "drive_speed_m_s" in rc else None,
+        proactive=rc.get("proactive", R.proactive),
+        proactive_lead_s=float(num(rc, "recovery", "proactive_lead_s", R.proactive_lead_s, hi=600)),
+        min_interval_s=float(num(rc, "recovery", "min_interval_s", R.min_interval_s, zero=True, hi=3600)),
+        beacon_tolerance_m=float(num(rc, "recovery", "beacon_tolerance_m", R.beacon_tolerance_m, hi=1000)),
     )
     if recovery.plan_time_s * 1000 >= recovery.bid_ms:
         raise fail("recovery.plan_time_s", f"a bid must be planned within the bidding window "
@@ -386,17 +420,37 @@ def _live_tables(data: dict, num, path_of, fail) -> tuple[SensingConfig, Validit
     return sensing, validity, recovery
 
 
-def _check_schema(data: dict, fail) -> None:
-    for key, value in data.items():
-        if isinstance(value, dict):
-            if key in _OWN_TABLES:
-                continue
-            if key not in _SCHEMA or key == "":
-                known = [s for s in _SCHEMA if s] + list(_OWN_TABLES)
-                raise fail(f"[{key}]", f"unknown section (known: {', '.join(known)})")
-            _check_table(value, _SCHEMA[key], f"{key}.", fail)
-        else:
-            _check_table({key: value}, _SCHEMA[""], "", fail)
+def _camera_rig(sn: dict, path_of, fail) -> tuple[CameraMount, ...]:
+    """The cameras of [sensing] `camera`, `camera_file`, `camera_yaw_deg` (see `SensingConfig`)."""
+    def listed(key: str, kind) -> list | None:
+        if key not in sn:
+            return None
+        value = sn[key]
+        items = value if isinstance(value, list) else [value]
+        if not items or not all(isinstance(v, kind) and not isinstance(v, bool) for v in items):
+            raise fail(f"sensing.{key}", f"must be one value or a non-empty list of them, got {value!r}")
+        return items
+
+    sources = listed("camera", str)
+    if sources is None:
+        for key in ("camera_file", "camera_yaw_deg"):
+            if key in sn:
+                raise fail(f"sensing.{key}", "names no camera: set sensing.camera too")
+        return ()
+    if len(sources) > 8:
+        raise fail("sensing.camera", f"at most 8 cameras, got {len(sources)}")
+    n = len(sources)
+    files = listed("camera_file", str) or [None]
+    yaws = listed("camera_yaw_deg", (int, float)) or [360.0 * k / n for k in range(n)]
+    if len(files) not in (1, n):
+        raise fail("sensing.camera_file", f"one file for all cameras or one per camera ({n}), got {len(files)}")
+    if len(yaws) != n:
+        raise fail("sensing.camera_yaw_deg", f"one yaw per camera ({n}), got {len(yaws)}")
+    if not all(math.isfinite(y) and -360 <= y <= 360 for y in yaws):
+        raise fail("sensing.camera_yaw_deg", f"yaws must be finite degrees in [-360, 360], got {yaws}")
+    files = files * n if len(files) == 1 else files
+    return tuple(CameraMount(src, None if f is None else str(path_of(f, "sensing.camera_file")), float(y))
+                 for src, f, y in zip(sources, files, yaws))
 
 
 def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_file: str | None = None,
@@ -412,7 +466,7 @@ def config_text(vehicle_id: int, fleet: str, world: str, autopilot: str, *, key_
     `zenoh=False` leaves [zenoh] out (a radio-only rover, with an [xbee] table). The text is
     validated by parsing it back when it names no files.
     """
-    from comms.service import toml_value as value
+    from comms.daemonconfig import toml_value as value
 
     sec = {"key_file": key_file} if key_file is not None else ({"key_hex": key_hex} if key_hex else {})
     sec.update(security or {})

@@ -329,9 +329,15 @@ def assert_repaired(report, leave_at: float):
     broke = t[(t > leave_at) & ~valid]
     assert len(broke), "the unit never left the fleet's sight"
     assert valid[t > broke[0]].any(), f"validity never came back (repairs {report.repairs})"
-    assert report.repairs["tried"] >= 1 and report.repairs["succeeded"] >= 1
-    movers = [k for k in range(4) if moved(report, k) > 1.0]  # the fix is a short move (Algorithm 5: ~2 m)
-    assert len(movers) == 1, f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}"
+    by_rovers = [d for d in report.drives if not d.placement]
+    assert report.repairs["tried"] >= 1 and any(d.succeeded for d in by_rovers), (report.repairs, report.drives)
+    # the fix is a short move of one rover (Algorithm 5: ~2 m): one rover drove the auction's
+    # repairs; the ground station may also place the fleet (its hold-off, sooner than a slow
+    # radio auction), and only without a placement must every other rover have stood still
+    assert len({d.vehicle for d in by_rovers}) == 1, report.drives
+    if not any(any(o.get("status") == "accepted" for o in d.get("orders", [])) for _, d in report.records.decisions):
+        movers = [k for k in range(4) if moved(report, k) > 1.0]
+        assert len(movers) == 1, (f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}", report.episodes)
 
 
 @pytest.mark.slow
@@ -344,6 +350,58 @@ def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
              still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
     report = repair_mission(transport, units, duration=duration)
     assert_repaired(report, 10.0)
+
+
+#: the restore target of a repair (simulated seconds from the unit's loss to a valid network)
+RESTORE_S = 15.0
+
+
+@pytest.mark.slow
+@needs_gpsfake
+@pytest.mark.xfail(strict=False, reason="measured at load 35-45 on 2 cores: restored after 28 s; bids miss the "
+                                        "wall-clock bidding window when RRT* gets ~40 iterations a second")
+def test_a_strayed_unit_is_back_in_true_sight_within_the_restore_target():
+    """#19.4: a unit walks out of sight on a scripted path and stays; one rover moves; the
+    network is valid again (the unit in true sight) within RESTORE_S, and no other unit lost sight."""
+    duration = 80.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
+             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    report = repair_mission("zenoh", units, duration=duration)
+    assert report.success, report.problems
+    t, valid = report.truth.times, report.truth.valid
+    lost = t[(t > 10.0) & ~valid]
+    assert len(lost), "the unit never left the fleet's sight"
+    back = t[(t > lost[0]) & valid]
+    assert len(back) and back[0] - lost[0] <= RESTORE_S, \
+        f"lost at {lost[0]:.1f} s, valid again at {back[0] if len(back) else None} (repairs {report.repairs})"
+    assert FIRST_UNIT not in report.truth.uncovered[int(np.searchsorted(t, back[0]))]
+    others = {u for lost_now in report.truth.uncovered for u in lost_now} - {FIRST_UNIT}
+    assert not others, f"units {others} lost sight"
+    movers = [k for k in range(4) if moved(report, k) > 1.0]
+    assert len(movers) == 1, f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}"
+
+
+@pytest.mark.slow
+@needs_gpsfake
+@pytest.mark.xfail(strict=False, reason="measured at load 35-45 on 2 cores: the proactive events opened, but no "
+                                        "bid reached the auctioneer within the wall-clock bidding window")
+def test_proactive_a_rover_moves_before_a_walking_unit_leaves_sight():
+    """#19.4, the proactive policy: a unit walks slowly toward the edge of its server's region;
+    a repair drive starts before the unit leaves every rover's true sight."""
+    duration = 90.0
+    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 0.6, duration),
+             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    spec = MissionSpec(duration_s=duration, speedup=4.0, vehicles=4, units=len(units), transport="zenoh",
+                       policy="proactive")
+    report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0)],
+                         keep=os.environ.get("SIGHTLINK_KEEP"))
+    assert report.success, report.problems
+    t = report.truth.times
+    gone = [ti for ti, lost_now in zip(t, report.truth.uncovered) if FIRST_UNIT in lost_now]
+    drives = [(tm - d["drive_s"] * spec.speedup) for tm, _, d in report.records.repairs
+              if d.get("kind") == "move" and d.get("unit") == FIRST_UNIT and d.get("drive_s") is not None]
+    assert drives, f"no rover drove for the unit (repairs {report.repairs})"
+    assert not gone or min(drives) < gone[0], f"first drive at {min(drives):.1f} s, unit out of sight at {gone[0]:.1f} s"
 
 
 @pytest.mark.slow
@@ -414,8 +472,10 @@ def test_ardupilot_sitl_variant():
     assert report.valid_fraction == 1.0  # nobody moved: the start was valid and stays so
 
 
-def test_camera_feed_streams_frames_the_detector_reads():
-    """A rover's camera as cv2.VideoCapture opens it: MJPEG over HTTP, rendered at its pose."""
+@pytest.mark.parametrize("mount, at", [(0.0, (108.0, 65.5)), (90.0, (100.5, 72.0))])
+def test_camera_feed_streams_frames_the_detector_reads(mount, at):
+    """A rover's camera as cv2.VideoCapture opens it: MJPEG over HTTP, rendered at its pose and
+    its mount's yaw (a camera mounted 90° left sees the unit north of an east-facing rover ahead)."""
     import asyncio
     from types import SimpleNamespace
 
@@ -430,9 +490,9 @@ def test_camera_feed_streams_frames_the_detector_reads():
 
     async def scenario():
         stop = asyncio.Event()
-        feeds = CameraFeeds(URBAN, records, lambda: {unit: (108.0, 65.5)})
+        feeds = CameraFeeds(URBAN, records, lambda: {unit: at})
         server = asyncio.create_task(feeds.serve(stop))
-        url = (await feeds.urls([1]))[1]
+        url = (await feeds.urls([1], (mount,)))[1][0]
 
         def grab():
             cap = cv2.VideoCapture(url)
@@ -450,8 +510,9 @@ def test_camera_feed_streams_frames_the_detector_reads():
     assert ok and frame.shape == (240, 320, 3)
     found = [d for d in Detector(CameraFeeds(URBAN, records, dict).camera).detect(frame) if d.unit == unit]
     assert found and found[0].method == "aruco"
-    assert found[0].bearing_deg == pytest.approx(math.degrees(math.atan2(0.5, 8.0)), abs=2.0)
-    assert found[0].range_m == pytest.approx(math.hypot(8.0, 0.5), abs=1.0)
+    rel = np.subtract(at, (100.0, 65.0))
+    assert found[0].bearing_deg == pytest.approx(math.degrees(math.atan2(rel[1], rel[0])) - mount, abs=2.0)
+    assert found[0].range_m == pytest.approx(math.hypot(*rel), abs=1.0)
 
 
 # --------------------------------------------------------------------------- the fleet's clock and faults
