@@ -25,12 +25,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections import Counter
 from collections.abc import Callable, Iterable
 
 from comms.auth import Signer, Verifier
 from comms.clock import FleetClock, WallClock
-from comms.codec import Rejection
+from comms.codec import Frame
 from comms.messages import ValidityQuery, ValidityReply, ValidityReport
 from comms.protocol import Decision, Send, ValidityNode
 from comms.transport import Closeable, FleetKeys, Transport, TransportError
@@ -53,7 +52,8 @@ class ValidityService:
     """One vehicle's part in the distributed validity check.
 
     `latest` is the newest decision of this vehicle's own rounds, `reports` the newest
-    report heard from each initiator, `drops` the frames dropped by reason.
+    report heard from each initiator, `drops` the frames dropped by reason (the verifier's
+    counter), `unsent` the frames a link that was down lost.
     """
 
     def __init__(self, node: ValidityNode, transport: Transport, keys: FleetKeys, signer: Signer,
@@ -72,8 +72,9 @@ class ValidityService:
         self.clock = self.fleet_clock.now
         self.latest: Decision | None = None
         self.reports: dict[int, ValidityReport] = {}
+        self.drops = verifier.drops
+        self.unsent = 0
         self._report_stamps: dict[int, int] = {}
-        self.drops: Counter[str] = Counter()
         self.sent = 0
         self.superseded = 0
         #: a "valid" from a round that lasted longer than this is not published (its views are
@@ -89,8 +90,10 @@ class ValidityService:
     # ---------------------------------------------------------------- wiring
     def start(self) -> None:
         """Subscribe to this vehicle's protocol key and to every initiator's reports."""
-        self._subs.append(self.transport.subscribe(self.keys.validity(self.node.me), self._on_frame))
-        self._subs.append(self.transport.subscribe(self.keys.validity_report(), self._on_report))
+        v = self.verifier
+        self._subs.append(v.subscribe(self.transport, self.keys.validity(self.node.me), self._on_frame,
+                                      (ValidityQuery, ValidityReply)))
+        self._subs.append(v.subscribe(self.transport, self.keys.validity_report(), self._on_report, ValidityReport))
 
     def close(self) -> None:
         for sub in self._subs:
@@ -124,36 +127,25 @@ class ValidityService:
             self.close()
 
     # ---------------------------------------------------------------- frames
-    def _on_frame(self, key: str, payload: bytes) -> None:
-        frame = self.verifier.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops[frame.reason.value] += 1
-            return
-        if not isinstance(frame.message, (ValidityQuery, ValidityReply)):
-            self.drops["not a protocol message"] += 1
-            return
+    def _on_frame(self, frame: Frame, key: str) -> None:
         outputs = self.node.handle(frame.sender, frame.message, self.clock())
         if outputs:
             asyncio.ensure_future(self._emit(outputs))
         self._wake.set()  # the node's next wake-up may have moved
 
-    def _on_report(self, key: str, payload: bytes) -> None:
-        frame = self.verifier.decode(payload)
-        if isinstance(frame, Rejection) or not isinstance(frame.message, ValidityReport):
-            self.drops["bad report"] += 1
+    def _on_report(self, frame: Frame, key: str) -> None:
+        # the verifier has checked that only an initiator speaks for its round
+        before = self.reports.get(frame.sender)
+        stamp = self._report_stamps.get(frame.sender, 0)
+        # an older round's report (or a copy) arriving late: the newer one stands; a report
+        # signed much later is a restarted initiator's (its round ids start anew)
+        if before is not None and not _newer(frame.message.round_id, before.round_id) and \
+                frame.timestamp_ms - stamp < RESTART_MS:
             return
-        if frame.sender == frame.message.initiator:  # only an initiator speaks for its round
-            before = self.reports.get(frame.sender)
-            stamp = self._report_stamps.get(frame.sender, 0)
-            # an older round's report (or a copy) arriving late: the newer one stands; a report
-            # signed much later is a restarted initiator's (its round ids start anew)
-            if before is not None and not _newer(frame.message.round_id, before.round_id) and \
-                    frame.timestamp_ms - stamp < RESTART_MS:
-                return
-            self.reports[frame.sender] = frame.message
-            self._report_stamps[frame.sender] = frame.timestamp_ms
-            if self.on_report is not None and frame.sender != self.node.me:
-                self.on_report(frame.message)
+        self.reports[frame.sender] = frame.message
+        self._report_stamps[frame.sender] = frame.timestamp_ms
+        if self.on_report is not None and frame.sender != self.node.me:
+            self.on_report(frame.message)
 
     async def _emit(self, outputs: list[Send | Decision]) -> None:
         for out in outputs:
@@ -181,5 +173,5 @@ class ValidityService:
                     self.sent += 1
                     await self.transport.publish(self.keys.validity(out.to), self.signer.seal(out.message))
             except TransportError as exc:  # a link that is down loses the frame; the protocol retries
-                self.drops["transport down"] += 1
+                self.unsent += 1
                 log.debug("protocol frame not sent: %s", exc)

@@ -2,15 +2,17 @@
 
     sightlink-rover --config /etc/sightlink/rover.toml
     sightlink-rover --config /etc/sightlink/rover.toml --check     # configuration + autopilot parameters
+    sightlink-rover doctor --config /etc/sightlink/rover.toml      # a field engineer's checks (rover.doctor)
     sightlink-rover detect IMAGE ...                               # camera unit detection (rover.detect)
 
 One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the pure
 `rover.orders.OrderMachine`; this module only feeds it events and carries out its effects:
 
 - order parts arrive as requests on the vehicle's order key (`comms.transport.FleetKeys`);
-  only frames signed with this vehicle's order key, fresh and never seen before are let
+  only frames signed by a ground station of the roster, fresh and never seen before are let
   through (`comms.auth.Verifier`, its memory kept in the state directory so a restart or a
-  clock step does not reopen it); they are reassembled and handed to the machine, whose
+  clock step does not reopen it; without a state directory, nothing signed before the
+  daemon started); they are reassembled and handed to the machine, whose
   reply (ack or refusal) is signed and returned at once — before arming;
 - telemetry is consumed as it arrives (`async for s in autopilot.telemetry()`);
 - effects that touch the autopilot run one after the other in a worker; a start runs under
@@ -18,9 +20,10 @@ One asyncio loop (`RoverDaemon.run`). Every decision about orders is made by the
 - accepted and ended orders are journaled (`rover.journal`), with the replay memory saved,
   before the order reaches the autopilot; a daemon that finds an unfinished order or a
   moving vehicle at start holds it;
-- the vehicle state (`comms.messages.VehicleState`, signed with the fleet key) is published
+- the vehicle state (`comms.messages.VehicleState`, signed by this rover) is published
   at `state_rate_hz`, honest about ages and about what it does not know;
-- drops are counted per reason and logged as a rate-limited summary (`rover.drops`).
+- drops are counted per reason, in one counter for every part of the daemon, and logged as a
+  rate-limited summary (`comms.drops`).
 
 With a `[roster]` the rover takes part in the live network (`rover.network`): it hears the
 fleet's states and the units' beacons, works out what it sees (camera or geometry) every
@@ -55,23 +58,23 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
-from comms.auth import ReplayStore, Signer, Verifier
+from comms.auth import Extent, ReplayStore, keep_roster_floor
 from comms.codec import MAX_SEEN, PartsMismatch, Pending, Reassembler, Rejection
 from comms.messages import (
     Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, RefusalReason, RelocationOrder, VehicleState,
 )
 from comms.multi_transport import fleet_transport, part
-from comms.daemonconfig import daemon_parser, log_to_stderr, run_cli
+from comms.daemonconfig import log_to_stderr, run_cli
 from comms.service import Notifier
 from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
-from planning.loaders import load_world
 from planning.world import World
 from rover.autopilot import Autopilot, AutopilotError, Ticket
 from rover.autopilot.telemetry import Telemetry
-from rover.config import DEFAULT_PATH, RoverConfig, load_config
+from rover.check import open_autopilot, world_of
+from rover.config import RoverConfig, load_config
 from rover.drops import Drops
 from rover.journal import OrderJournal
 from rover.orders import (
@@ -110,19 +113,23 @@ class RoverDaemon:
         self.keys = FleetKeys(config.fleet)
         self.me = config.vehicle_id
         self.clock = config.clock
-        self.state_signer = Signer(config.fleet_key, self.me, clock=self.clock.stamp_ms)
-        self.order_signer = Signer(config.order_key, self.me, clock=self.clock.stamp_ms)
+        # one signer for every part of the daemon: its sequence numbers never repeat
+        self.signer = config.credentials.signer(self.clock.stamp_ms)
         state_dir = config.state_directory
         if state_dir is not None:
             os.makedirs(state_dir, mode=0o700, exist_ok=True)
+            keep_roster_floor(config.credentials, os.path.join(state_dir, "roster_version"))
         store = ReplayStore(os.path.join(state_dir, "replay.json")) if state_dir else None
+        self.drops = Drops()
         # saved (with the journal) before an accepted order reaches the autopilot, not before
-        # its ack: the disk's fsyncs stay off the order-to-ack path
-        self.verifier = Verifier(config.order_key, window_ms=int(config.window_s * 1000), store=store,
-                                 autosave=False, clock=self.clock.stamp_ms)
+        # its ack: the disk's fsyncs stay off the order-to-ack path. Without a store, what was
+        # signed before this process started is refused (a replay after a restart)
+        self.verifier = config.credentials.verifier(
+            window_ms=int(config.window_s * 1000), store=store, autosave=False,
+            skew_ms=int(config.skew_s * 1000), not_before_ms=None if store is not None else self.clock.stamp_ms(),
+            extent=Extent.of(world), drops=self.drops, clock=self.clock.stamp_ms)
         self.journal = OrderJournal(state_dir)
         self.reassembler = Reassembler()
-        self.drops = Drops()
         self.machine = OrderMachine(self.me, world, config.orders, arm=config.autopilot.arm)
         self.published = 0
         self._handlers: list[tuple[str, Handler]] = [(self.keys.order(self.me), self._on_order)]
@@ -144,8 +151,8 @@ class RoverDaemon:
         """Sensing and the validity protocol, and local recovery on top ([roster] configured)."""
         from rover.network import LiveNetwork
 
-        self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops,
-                                    pose=lambda: self._pose(self.config.sensing.max_age_s))
+        self.live = LiveNetwork(self.config, self.world, self.transport, self._position, self.drops, self.signer,
+                                pose=lambda: self._pose(self.config.sensing.max_age_s))
         self.add_periodic("sensing", self.config.sensing.period_s, self.live.sense)
         self.add_periodic("relay", self.live.relay_period_s / 2, self.live.relay)
         self._services.append(self.live.start)
@@ -153,7 +160,8 @@ class RoverDaemon:
             from rover.recovery import LocalRecovery
 
             self.recovery = LocalRecovery(self.config, self.world, self.transport, self.live.picture, self._pose,
-                                          self._drive, lambda: self.machine.order_id != 0, self.drops)
+                                          self._drive, lambda: self.machine.order_id != 0, self.drops,
+                                          self.signer)
             self.live.service.on_decision = self.recovery.on_decision
             self.live.service.on_report = self.recovery.on_decision
             self.live.on_state = self.recovery.heard_state
@@ -174,7 +182,8 @@ class RoverDaemon:
             log.warning("no state directory: replay memory and the order journal do not survive a restart")
         if self.config.master_key_on_board:
             log.warning("this rover holds the fleet master key: fine on a bench, but a captured rover "
-                        "could then move every vehicle (use fleet_key_file and order_key_file)")
+                        "could then speak for every member (use identity_file, roster_file and "
+                        "authority_file from sightlink-gs fleet keys)")
         self._work = asyncio.Queue()
         workers = [asyncio.create_task(self._worker(), name="autopilot worker"),
                    asyncio.create_task(self._telemetry_loop(stop), name="telemetry"),
@@ -320,7 +329,7 @@ class RoverDaemon:
                     await asyncio.to_thread(self._ticket[1].cancel)  # waits for a send under way
                     self._ticket = None
             elif isinstance(e, Publish):
-                await self._publish(self.keys.progress(self.me), self.order_signer.seal(e.message))
+                await self._publish(self.keys.progress(self.me), self.signer.seal(e.message))
                 if self.recovery is not None and isinstance(e.message, OrderProgress):
                     self.recovery.progress(e.message)
             else:
@@ -423,12 +432,9 @@ class RoverDaemon:
         )
 
     def _rejected(self) -> int:
-        """Frames dropped: orders, states, beacons and auction frames (`drops`), and the
-        validity protocol's frames that did not authenticate or fit (its own counter)."""
-        total = self.drops.total
-        if self.live is not None:
-            total += sum(n for why, n in self.live.service.drops.items() if why != "transport down")
-        return total
+        """Frames dropped: orders, states, beacons, the validity protocol's and auction frames
+        (one counter, `drops`)."""
+        return self.drops.total
 
     def _seen_fields(self) -> dict:
         """What the rover sees, as far as a state frame carries it (MAX_SEEN ids, vehicles first)."""
@@ -462,7 +468,7 @@ class RoverDaemon:
 
     async def _publish_state(self, now: float) -> None:
         self._alive = time.monotonic()  # the watchdog counts wall time
-        await self._publish(self.keys.state(self.me), self.state_signer.seal(self.state()))
+        await self._publish(self.keys.state(self.me), self.signer.seal(self.state()))
 
     async def _publish(self, key: str, frame: bytes) -> None:
         try:
@@ -473,14 +479,10 @@ class RoverDaemon:
 
     # -------------------------------------------------------------- orders
     async def _on_order(self, key: str, payload: bytes) -> Reply | None:
-        frame = self.verifier.decode(payload)
-        if isinstance(frame, Rejection):
-            self.drops.count(frame.reason.value, frame.detail)
+        frame = self.verifier.check(payload, OrderPart)
+        if isinstance(frame, Rejection):  # counted by the verifier; the reason goes back to the sender
             return Reply(frame.reason.value.encode(), ok=False)
         part = frame.message
-        if not isinstance(part, OrderPart):
-            self.drops.count("not an order part", type(part).__name__)
-            return Reply(b"not an order part", ok=False)
         if part.vehicle_id != self.me:
             return self._sealed(OrderRefusal(part.order_id, self.me, RefusalReason.WRONG_VEHICLE))
         got = self.reassembler.add(frame.sender, part, self.clock.stamp_ms())
@@ -494,7 +496,7 @@ class RoverDaemon:
         return self._sealed(reply)
 
     def _sealed(self, message) -> Reply:
-        return Reply(self.order_signer.seal(message))
+        return Reply(self.signer.seal(message))
 
 
 def _times(age: float | None, rate: float) -> float | None:
@@ -502,26 +504,9 @@ def _times(age: float | None, rate: float) -> float | None:
 
 
 # --------------------------------------------------------------------------- entry points
-def open_autopilot(config: RoverConfig, world: World) -> Autopilot:
-    ap = config.autopilot
-    # one heartbeat a second of the fleet's clock: a sped-up autopilot's GCS failsafe counts
-    # simulated seconds (ArduPilot SITL), so a wall-second heartbeat would trip it
-    return Autopilot(ap.address, baud=ap.baud, origin=world.origin, link_timeout=ap.link_timeout_s,
-                     command_timeout=ap.command_timeout_s, command_retries=ap.command_retries,
-                     source_system=ap.source_system, signing_key=ap.signing_key,
-                     heartbeat_interval=min(1.0, 1.0 / config.clock.rate))
-
-
-def _world(config: RoverConfig) -> World:
-    world = load_world(config.world)
-    if world.origin is None:
-        raise SightlinkError(f"world {world.name!r} has no origin (lat, lon); the autopilot needs one")
-    return world
-
-
 async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
     """Run the daemon for `config` until SIGTERM/SIGINT (or `stop`). Returns the exit status."""
-    world = _world(config)
+    world = world_of(config)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -541,32 +526,24 @@ async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["detect"]:
-        try:
-            from rover.detect import main as detect_main
-        except ImportError as exc:
-            print(f"sightlink-rover: error: detection is not available in this installation ({exc})",
-                  file=sys.stderr)
-            return 2
-        return detect_main(argv[1:])
-    parser = daemon_parser("sightlink-rover", __doc__.splitlines()[0], DEFAULT_PATH, "rover",
-                           check_help="validate the configuration and the world, read the autopilot's parameters "
-                                      "and say what is missing, then exit (0 all set, 1 something missing)")
-    parser.add_argument("--offline", action="store_true", help="with --check: do not contact the autopilot")
-    parser.add_argument("--check-timeout", type=float, default=10.0, metavar="S",
-                        help="with --check: wait S s for the autopilot (10)")
-    args = parser.parse_args(argv)
+    """`sightlink-rover` (parsed by `rover.cli`, which imports this module only to run)."""
+    from rover.cli import main as cli_main
+
+    return cli_main(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run or check the daemon for the parsed command line (`rover.cli.build_parser`)."""
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1` dumps every thread's stack
     log_to_stderr(args.verbose)
     logging.getLogger("digi").setLevel(logging.INFO)  # its DEBUG is a hex dump of every frame
 
-    def run() -> int:
+    def check_or_run() -> int:
         if not (math.isfinite(args.check_timeout) and 0 < args.check_timeout <= 600):
             raise SightlinkError(f"--check-timeout must be in (0, 600], got {args.check_timeout}")
         config = load_config(args.config)
         if args.check:
-            world = _world(config)
+            world = world_of(config)
             print(f"{args.config}: vehicle {config.vehicle_id}, fleet {config.fleet}, world {world.name}: ok")
             if args.offline:
                 return 0
@@ -574,7 +551,7 @@ def cli(argv: list[str] | None = None) -> int:
             return check_autopilot(config, world, timeout=args.check_timeout)
         return asyncio.run(main(config))
 
-    return run_cli("sightlink-rover", run)
+    return run_cli("sightlink-rover", check_or_run)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from hypothesis import given, strategies as st
 
 from comms import codec
 from comms.auth import Signer, Verifier
-from comms.codec import TAG_SIZE, Frame
+from comms.codec import SIG_SIZE, Frame
 from comms.messages import UnitBeacon
 from planning.errors import SightlinkError
 from planning.loaders import load_world
@@ -80,18 +80,27 @@ def test_impossible_positions_are_counted_and_ignored(lat, lon):
     assert state.rejected == 1 and state.beacon(1.0).fix == 0
 
 
-def test_reading_from_gpsd_py3_response():
+def test_reading_from_gpsd_py3_response(caplog):
     import gpsd
     r = gpsd.GpsResponse()
     r.mode, r.lat, r.lon, r.error = 3, 45.0, -75.0, {"x": 8.5, "y": 10.5, "v": 26.9}
     assert reading_from(r, 5.0) == GpsReading(3, 45.0, -75.0, 10.5, 5.0)
     r.error = {"x": 0, "y": 0}
     assert reading_from(r, 5.0).accuracy_m is None
-    # gpsd-py3 turns a missing position into (0, 0): that is no position, counted and dropped
+    # gpsd-py3 turns a missing position into (0, 0), as at every start: no position yet, so
+    # nothing new (a beacon without a fix), neither an impossible position nor a warning
     r.lat = r.lon = 0.0
     state = BeaconState(7, ORIGIN)
+    with caplog.at_level("WARNING"):
+        state.observe(reading_from(r, 5.0))
+    assert state.rejected == 0 and state.beacon(5.0).fix == 0 and state.status(5.0) == "no fix"
+    assert not caplog.records
+    # and it does not hide the fix before it
+    r.lat, r.lon = 45.0, -75.0
     state.observe(reading_from(r, 5.0))
-    assert state.rejected == 1 and state.beacon(5.0).fix == 0
+    r.lat = r.lon = 0.0
+    state.observe(reading_from(r, 5.5))
+    assert state.beacon(5.5).fix == 1
 
 
 # ------------------------------------------------------------------ the beacon on the wire
@@ -103,14 +112,14 @@ KEY = bytes(range(32))
 def test_beacon_with_accuracy_round_trips(centimetres, mode):
     beacon = UnitBeacon(101, 12.5, -3.25, 1, centimetres / 100, mode)
     frame = Signer(KEY, 101).seal(beacon)
-    assert len(frame) == 40
+    assert len(frame) == 92  # header 14, body 14, signature 64
     got = Verifier(KEY).decode(frame)
     assert isinstance(got, Frame) and got.message == beacon
 
 
 def test_beacon_without_the_extension_keeps_the_old_layout():
     old = codec.encode(UnitBeacon(5, 1.0, 2.0, 1), 5, 1, 1_700_000_000_000)
-    assert len(old) + TAG_SIZE == 37
+    assert len(old) + SIG_SIZE == 89
     assert codec.decode(old).message == UnitBeacon(5, 1.0, 2.0, 1, None, 0)
     # unknown accuracy with a fix mode travels as 65535
     frame = codec.encode(UnitBeacon(5, 1.0, 2.0, 0, None, 1), 5, 1, 1_700_000_000_000)
@@ -148,16 +157,19 @@ def minimal(**changes) -> dict:
 
 
 def test_example_configuration_loads_and_documents_every_key(tmp_path, monkeypatch):
-    (tmp_path / "fleet.key").write_text(os.urandom(32).hex())
-    (tmp_path / "fleet.key").chmod(0o600)
+    from comms.auth import Role, issue
+    issue("demo", {101: Role.UNIT, 1: Role.ROVER}, tmp_path / "issued")
+    for src, dst in (("unit-101.key", "unit.key"), ("roster.json", "roster.json"), ("authority.pub", "authority.pub")):
+        (tmp_path / dst).write_bytes((tmp_path / "issued" / src).read_bytes())
+    (tmp_path / "unit.key").chmod(0o600)
     monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(tmp_path))
     config = load_config(EXAMPLE)
     assert config.unit_id == 101 and config.fleet == "demo" and config.zenoh.connect
     assert (config.gpsd.host, config.gpsd.port) == ("127.0.0.1", 2947)
     lines = EXAMPLE.read_text().splitlines()
     keys = [i for i, line in enumerate(lines) if re.match(r"^[a-z_]+ = ", line)]
-    # every key the loader knows appears, except the inline test key and the absent radio
-    known = {name for table in _SCHEMA.values() for name in table} - {"key_hex"}
+    # every key the loader knows appears, except the bench keys and the absent radio
+    known = {name for table in _SCHEMA.values() for name in table} - {"key_hex", "key_file"}
     assert {lines[i].split(" = ")[0] for i in keys} == known
     for i in keys:
         assert lines[i - 1].startswith("#"), f"undocumented key: {lines[i]}"
@@ -248,7 +260,7 @@ def test_systemd_unit_verifies_cleanly(tmp_path):
     for directive in ["Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
                       "ProtectSystem=strict", "DevicePolicy=closed", "NoNewPrivileges=yes",
                       "SystemCallFilter=@system-service", "SystemCallErrorNumber=EPERM",
-                      "LoadCredential=fleet.key:", "--config /etc/sightlink/unit.toml"]:
+                      "LoadCredential=unit.key:", "--config /etc/sightlink/unit.toml"]:
         assert directive in text
 
 

@@ -86,19 +86,16 @@ class MissionRun:
 
     def __init__(self, spec: MissionSpec, plan: Plan, tmp: Path, say: Callable[[str], None]) -> None:
         self.spec, self.plan, self.tmp, self.say = spec, plan, tmp, say
-        self.master = os.urandom(32)
-        key_file = tmp / "fleet.key"
-        key_file.write_text(self.master.hex())
-        key_file.chmod(0o600)
-        from comms.auth import fleet_key
-
-        unit_key = tmp / "unit.key"
-        unit_key.write_text(fleet_key(self.master).hex())
-        unit_key.chmod(0o600)
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-        self.processes = Processes(tmp, env=env)
+        from comms.auth import Role, issue, security_table
         self.vehicle_ids = tuple(range(1, spec.vehicles + 1))
         self.unit_ids = tuple(m.node for m in plan.movements)
+        # every member its own identity, the roster signed by an authority of this mission
+        self.keydir = tmp / "keys"
+        roster = issue(FLEET, {**{v: Role.ROVER for v in self.vehicle_ids}, **{u: Role.UNIT for u in self.unit_ids},
+                               STATION_ID: Role.GROUND_STATION}, self.keydir)
+        self.security = lambda member, role: security_table(self.keydir, member, Role(role))
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        self.processes = Processes(tmp, env=env)
         self.hub = free_port()
         self.t0: float | None = None
         self._t_ref = time.monotonic()
@@ -107,7 +104,7 @@ class MissionRun:
         from comms.clock import clock_from_table
         self.clock_table = {"speedup": float(spec.speedup), "origin_unix": time.time()}
         self.fleet_clock = clock_from_table(self.clock_table)
-        self.monitor = Monitor(self.master, self.vehicle_ids, self.sim_time, stamp=self.fleet_clock.stamp_ms)
+        self.monitor = Monitor(roster, self.vehicle_ids, self.sim_time, stamp=self.fleet_clock.stamp_ms)
         self.rates = daemon_rates(spec.speedup, radio=spec.transport != "zenoh")
         self.modules: list[dict] = []
         self.lead_s = LEAD_WALL_S * spec.speedup  # simulated seconds a unit stands before walking
@@ -204,7 +201,7 @@ class MissionRun:
             tables["xbee"] = self._xbee(k)
         zn = self._zenoh_table()
         return config_text(
-            vid, FLEET, self.plan.world_ref, address, key_file=str(self.tmp / "fleet.key"), listen=zn["listen"],
+            vid, FLEET, self.plan.world_ref, address, security=self.security(vid, "rover"), listen=zn["listen"],
             connect=zn["connect"], state_rate_hz=rates["state_rate_hz"], tables=tables, zenoh=spec.zenoh,
             state_directory=str(self.tmp / f"rover{vid}.state"), arrival_tolerance_m=1.0,
             **({"start_timeout_s": 120.0} if spec.ardupilot else {}))
@@ -220,7 +217,8 @@ class MissionRun:
 
         spec = self.spec
         return config_text(
-            FLEET, self.plan.world_ref, key_file=str(self.tmp / "fleet.key"), vehicles=list(self.vehicle_ids),
+            FLEET, self.plan.world_ref, security=self.security(STATION_ID, "ground_station"),
+            vehicles=list(self.vehicle_ids),
             units=list(self.unit_ids), station_id=STATION_ID, zenoh={"mode": "peer", **self._zenoh_table()},
             xbee=self._xbee(len(self.vehicle_ids) + len(self.unit_ids)) if spec.radio else None,
             limits=station_limits(spec), clock=self.clock_table)
@@ -276,7 +274,7 @@ class MissionRun:
 
         spec = self.spec
         return config_text(
-            unit, FLEET, self.plan.world_ref, key_file=str(self.tmp / "unit.key"), gpsd_port=gpsd_port,
+            unit, FLEET, self.plan.world_ref, security=self.security(unit, "unit"), gpsd_port=gpsd_port,
             beacon_rate_hz=self.rates["beacon_rate_hz"], fix_timeout_s=max(1.0, 3.0 / spec.speedup),
             zenoh=self._zenoh_table() if spec.zenoh else None,
             xbee=self._xbee(len(self.vehicle_ids) + k) if spec.radio else None, clock=self.clock_table)
@@ -420,7 +418,7 @@ class MissionRun:
         while True:
             self._check_interrupt()
             try:
-                await ask_status(transport, keys, STATION_ID, self.monitor.gs_key, timeout=1.0)
+                await ask_status(transport, keys, STATION_ID, self.monitor.roster, timeout=1.0)
                 return
             except StationError:
                 pass

@@ -41,18 +41,16 @@ class Records:
 class Monitor:
     """Decodes and records what the fleet publishes (see `Records`)."""
 
-    def __init__(self, master: bytes, roster_vehicles: Sequence[int], clock: Callable[[], float],
+    def __init__(self, roster, roster_vehicles: Sequence[int], clock: Callable[[], float],
                  stamp: Callable[[], int] | None = None) -> None:
-        from comms.auth import Verifier, fleet_key, order_key
+        from comms.auth import Verifier
         from comms.transport import FleetKeys
 
         self.keys = FleetKeys(FLEET)
-        self.fleet_key = fleet_key(master)
-        self.gs_key = self.fleet_key  # the service signs with the fleet key (groundstation.serve.member_key)
+        self.roster = roster  # every member signs as itself (comms.auth)
         stamps = {"clock": stamp} if stamp is not None else {}  # the fleet's clock: frames carry its stamps
-        self.verifier = Verifier(self.fleet_key, **stamps)
-        orders = {v: order_key(master, v) for v in roster_vehicles}
-        self.order_verifier = Verifier(lambda sender: orders.get(sender), **stamps)
+        self.verifier = Verifier(roster, **stamps)
+        self.order_verifier = Verifier(roster, **stamps)
         self.clock = clock
         self.records = Records()
 
@@ -72,6 +70,7 @@ class Monitor:
     def _on_sample(self, key: str, data: bytes) -> None:
         from comms.codec import Rejection
         from comms.messages import AuctionAward, AuctionCall, OrderProgress, UnitBeacon, ValidityReport, VehicleState
+        from comms.auth import Role
         from comms.station import StationError, open_json
 
         t = self.clock()
@@ -80,7 +79,7 @@ class Monitor:
         rec = self.records
         if leaf in ("repair", "decisions"):
             try:
-                value = open_json(self.fleet_key if leaf == "repair" else self.gs_key, data)
+                value, _ = open_json(self.roster, data, role=Role.ROVER if leaf == "repair" else Role.GROUND_STATION)
             except StationError:
                 rec.rejected += 1
                 return
