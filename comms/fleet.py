@@ -29,7 +29,8 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import asdict, dataclass
 
 from comms import codec
-from comms.auth import Credentials, Verifier, now_ms
+from comms.auth import Credentials, Verifier
+from comms.clock import FleetClock, WallClock
 from comms.codec import Frame, RejectReason, Rejection
 from comms.drops import Drops
 from comms.messages import (
@@ -97,15 +98,18 @@ class FleetClient:
     """
 
     def __init__(self, transport: Transport, keys: FleetKeys, credentials: Credentials | bytes,
-                 sender: int = GROUND_STATION_ID, window_ms: int = 30_000, drops: Drops | None = None) -> None:
+                 sender: int = GROUND_STATION_ID, window_ms: int = 30_000, drops: Drops | None = None,
+                 clock: FleetClock | None = None) -> None:
         self.transport = transport
+        #: the fleet's clock (`comms.clock`): frame stamps and order expiries
+        self.clock = clock or WallClock()
         self.keys = keys
         if not isinstance(credentials, Credentials):
             credentials = Credentials.from_secret(credentials, sender)
         self.credentials = credentials
         self.sender = credentials.member_id
         self._window_ms = window_ms
-        self._signer = credentials.signer()
+        self._signer = credentials.signer(self.clock.stamp_ms)
         self._replies: dict[int, Verifier] = {}
         self.drops = drops if drops is not None else Drops()
         #: the frames sent for the last order (tests replay them)
@@ -123,7 +127,8 @@ class FleetClient:
     def new_verifier(self, stream: str = "") -> Verifier:
         """A verifier for one stream (concurrent subscriptions that receive the same frame must
         not take each other's copy for a replay), counting into `drops`."""
-        return self.credentials.verifier(window_ms=self._window_ms, drops=self.drops, stream=stream)
+        return self.credentials.verifier(window_ms=self._window_ms, drops=self.drops, stream=stream,
+                                        clock=self.clock.stamp_ms)
 
     async def send_order(self, vehicle_id: int, waypoints: Sequence[tuple[float, float]], *,
                          expiry_s: float = 30.0, reply_timeout: float = 15.0, wait: bool = True,
@@ -137,7 +142,7 @@ class FleetClient:
         t0 = time.monotonic()
         order = RelocationOrder(order_id if order_id is not None else secrets.randbits(32) | 1,
                                 vehicle_id, tuple((float(x), float(y)) for x, y in waypoints),
-                                now_ms() + int(expiry_s * 1000))
+                                self.clock.stamp_ms() + int(expiry_s * 1000))
         progress: asyncio.Queue[OrderProgress] = asyncio.Queue()
         last_state: list[VehicleState] = []
         fresh = asyncio.Event()  # a state arrived since it was last cleared

@@ -91,6 +91,7 @@ class ServeConfig:
     window_s: float = 30.0
     source: str = "<memory>"
     skew_s: float = 2.0
+    clock: Any = None                # comms.clock.FleetClock ([clock]); None: the wall's
 
 
 POLICIES = ("fallback", "central", "off")
@@ -101,6 +102,7 @@ _SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
                  "window_s": (int, float), "skew_s": (int, float)},
     "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
     "roster": {"vehicles": (list,), "units": (list,)},
+    "clock": {"speedup": (int, float), "origin_unix": (int, float)},
     "limits": {name: ((str,) if name == "policy" else (int,) if name in ("max_waypoints", "keep_decisions")
                       else (int, float)) for name in Limits.__dataclass_fields__},
 }
@@ -191,29 +193,31 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
         check(value, f"limits.{name}", fail, zero=zero, hi=hi)
     limits = Limits(**{k: (float(v) if isinstance(Limits.__dataclass_fields__[k].default, float)
                            or k == "range_m" else v) for k, v in lim.items()})
+    from comms.clock import clock_from_table
     return ServeConfig(str(data["fleet"]), station, world, key, ids["vehicles"], ids["units"], zenoh, xbee,
-                       limits, window_s, source, skew_s)
+                       limits, window_s, source, skew_s, clock_from_table(data.get("clock"), fail))
 
 
 
 def config_text(fleet: str, world: str, *, key_file: str | None = None, vehicles: list[int], units: list[int],
                 station_id: int = 0xFF00, zenoh: dict | None = None, xbee: dict | None = None,
-                limits: dict | None = None, security: dict | None = None) -> str:
+                limits: dict | None = None, security: dict | None = None, clock: dict | None = None) -> str:
     """A gs.toml for scripts that start the service (the mission, tests); `zenoh`, `xbee`,
-    `limits` and `security` (the identity files, `comms.auth.security_table`; else the bench
-    `key_file`) are whole tables."""
+    `limits`, `security` (the identity files, `comms.auth.security_table`; else the bench
+    `key_file`) and `clock` (`comms.clock`) are whole tables."""
     from comms.daemonconfig import toml_text
 
     return toml_text({"fleet": fleet, "station_id": station_id, "world": world},
                      {"security": security or {"key_file": key_file}, "roster": {"vehicles": list(vehicles), "units": list(units)},
-                      "zenoh": zenoh, "xbee": xbee, "limits": limits})
+                      "zenoh": zenoh, "xbee": xbee, "limits": limits, "clock": clock})
 
 # --------------------------------------------------------------------------- the service
 class GroundStation:
     """The service's state and decisions over an open transport (see the module docstring)."""
 
-    def __init__(self, config: ServeConfig, world, transport, clock=time.monotonic) -> None:
+    def __init__(self, config: ServeConfig, world, transport, clock=None) -> None:
         from comms.auth import Extent
+        from comms.clock import WallClock
         from comms.drops import Drops
         from comms.fleet import FleetClient
         from comms.protocol import Roster
@@ -222,15 +226,17 @@ class GroundStation:
         self.config, self.world, self.transport = config, world, transport
         self.keys = FleetKeys(config.fleet)
         self.roster = Roster(config.vehicles, config.units)
-        self.clock = clock
+        #: the fleet's clock (`comms.clock`): every limit is in its seconds; `clock` overrides its reading
+        self.fleet_clock = config.clock or WallClock()
+        self.clock = clock or self.fleet_clock.now
         self.drops = Drops()
         self.client = FleetClient(transport, self.keys, config.key, config.station_id,
-                                  window_ms=int(config.window_s * 1000), drops=self.drops)
+                                  window_ms=int(config.window_s * 1000), drops=self.drops, clock=self.fleet_clock)
         self.signer = self.client.signer()
         # one verifier per stream (a frame that reaches two subscriptions is no replay), one counter
         self._verifiers = {name: config.key.verifier(window_ms=int(config.window_s * 1000),
                                                      skew_ms=int(config.skew_s * 1000), extent=Extent.of(world),
-                                                     drops=self.drops, stream=name)
+                                                     drops=self.drops, stream=name, clock=self.fleet_clock.stamp_ms)
                            for name in ("state", "beacon", "report", "auction")}
         self.states: dict[int, tuple[Any, float]] = {}
         self.beacons: dict[int, tuple[Any, float]] = {}
@@ -242,7 +248,7 @@ class GroundStation:
         self.decision_count = 0
         #: (auctioneer, event) -> unit of every call heard: an award for another is not acted on
         self.calls: dict[tuple[int, int], int] = {}
-        self.started = clock()
+        self.started = self.clock()
         self._last_placement = -math.inf
         self._busy_until = -math.inf
         self._asked: set[tuple[int, int]] = set()
@@ -422,14 +428,13 @@ class GroundStation:
         """Placement and orders for `event`; the published decision."""
         from planning.dispatch import dispatch
         from planning.world import require_free
-        from comms.auth import now_ms
 
         self._last_placement = self.clock()
         self.decision_count += 1
         now = self.clock()
         lim = self.config.limits
         decision: dict[str, Any] = {"decision": self.decision_count, "station_id": self.config.station_id,
-                                    "time_ms": now_ms(), "event": event}
+                                    "time_ms": self.fleet_clock.stamp_ms(), "event": event}
         vehicles, units, left_out = {}, {}, {}
         for v in self.roster.vehicles:
             entry = self.states.get(v)
@@ -530,7 +535,7 @@ class GroundStation:
                 self._wake.clear()
                 timeout = 1.0 if when is None else max(0.0, min(1.0, when - self.clock()))
                 waits = [asyncio.ensure_future(self._wake.wait()), asyncio.ensure_future(stop.wait())]
-                await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+                await asyncio.wait(waits, timeout=self.fleet_clock.wall(timeout), return_when=asyncio.FIRST_COMPLETED)
                 for w in waits:
                     w.cancel()
         finally:

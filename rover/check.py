@@ -28,9 +28,12 @@ def open_autopilot(config: RoverConfig, world: World) -> Autopilot:
     """The autopilot link `config` describes (not yet open), in `world`'s frame; the daemon,
     `--check` and `doctor` all open it so."""
     ap = config.autopilot
+    # one heartbeat a second of the fleet's clock: a sped-up autopilot's GCS failsafe counts
+    # simulated seconds (ArduPilot SITL), so a wall-second heartbeat would trip it
     return Autopilot(ap.address, baud=ap.baud, origin=world.origin, link_timeout=ap.link_timeout_s,
                      command_timeout=ap.command_timeout_s, command_retries=ap.command_retries,
-                     source_system=ap.source_system, signing_key=ap.signing_key)
+                     source_system=ap.source_system, signing_key=ap.signing_key,
+                     heartbeat_interval=min(1.0, 1.0 / config.clock.rate))
 
 
 def requirements(config: RoverConfig, values: dict[str, float | None]) -> list[tuple[bool, str]]:

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import SECURITY_KEYS, Credentials, Role, credentials_from_table, load_key
+from comms.clock import FleetClock, WallClock, clock_from_table
 from comms.daemonconfig import (check_schema, directory, fleet_name, member_id, number, rate, world_name,
                                  xbee_config, zenoh_settings)
 from comms.protocol import Roster
@@ -110,6 +111,8 @@ class ValidityConfig:
     min_gap_s: float = 0.5
     budget_ms: int = 3000
     retry_ms: int = 250
+    #: a "valid" from a round that lasted longer (seconds) is not published; None: any round's
+    valid_within_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -164,6 +167,8 @@ class RoverConfig:
     state_directory: str | None = None
     master_key_on_board: bool = False
     source: str = "<memory>"
+    #: the fleet's time base ([clock]; `comms.clock`): every period, window and age above is in its seconds
+    clock: FleetClock = field(default_factory=WallClock, compare=False)
 
 
 _NUM = (int, float)
@@ -180,10 +185,11 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
                "deadline_factor": _NUM, "deadline_margin_s": _NUM, "stall_timeout_s": _NUM,
                "stall_progress_m": _NUM, "position_max_age_s": _NUM, "max_expiry_s": _NUM},
     "roster": {"vehicles": list, "units": list},
+    "clock": {"speedup": _NUM, "origin_unix": _NUM},
     "sensing": {"range_m": _NUM, "max_age_s": _NUM, "period_s": _NUM, "camera": (str, list),
                 "camera_file": (str, list), "camera_yaw_deg": (int, float, list),
                 "marker_size_m": _NUM, "camera_fps": _NUM, "camera_range_m": _NUM},
-    "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int},
+    "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int, "valid_within_s": _NUM},
     "recovery": {"enabled": bool, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
                  "iterations": int, "waypoint_spacing_m": _NUM, "bid_ms": int, "answer_ms": int,
                  "lookahead": bool, "dwell_s": _NUM, "drive_speed_m_s": _NUM, "proactive": bool, "proactive_lead_s": _NUM,
@@ -329,7 +335,8 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
                        zenoh=zenoh, xbee=xbee, roster=roster, sensing=sensing, validity=validity, recovery=recovery,
                        autopilot=autopilot, orders=orders, state_rate_hz=state_rate,
                        window_s=float(window), skew_s=float(skew), state_directory=state_dir,
-                       master_key_on_board=bool(master_given), source=source)
+                       master_key_on_board=bool(master_given), source=source,
+                       clock=clock_from_table(data.get("clock"), fail))
 
 
 def _roster(table: dict | None, me: int, fail) -> Roster | None:
@@ -384,6 +391,7 @@ def _live_tables(data: dict, num, hz, path_of, fail) -> tuple[SensingConfig, Val
         min_gap_s=float(num(va, "validity", "min_gap_s", V.min_gap_s, zero=True, hi=60)),
         budget_ms=num(va, "validity", "budget_ms", V.budget_ms, hi=0xFFFF),
         retry_ms=num(va, "validity", "retry_ms", V.retry_ms, hi=0xFFFF),
+        valid_within_s=float(num(va, "validity", "valid_within_s", 1.0, hi=600)) if "valid_within_s" in va else None,
     )
     vehicle = rc.get("vehicle", R.vehicle)
     if vehicle not in ("dubins", "reeds_shepp"):

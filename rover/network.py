@@ -8,7 +8,7 @@ fleet's network is communication-valid.
 `LiveNetwork` wires the pure pieces to the daemon's transport:
 
 - it keeps the fleet's picture: the latest authenticated `VehicleState` of every vehicle
-  and `UnitBeacon` of every unit of the roster, with the time each was heard (each frame
+  and `UnitBeacon` of every unit of the roster, with the fleet time each was heard (`comms.clock`; each frame
   signed by its own member, a vehicle's state by that vehicle and a unit's beacon by that
   unit, with positions inside the world; forged, replayed, stale or out-of-range ones are
   counted as drops and ignored; a beacon without a fix is no position);
@@ -43,7 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
-from comms.auth import Extent, Signer, now_ms
+from comms.auth import Extent, Signer
 from comms.codec import TYPE_CODES, Frame, Rejection, peek_header
 from comms.messages import UnitBeacon, VehicleState
 from comms.protocol import ProtocolParams, Roster, ValidityNode
@@ -67,7 +67,7 @@ VELOCITY_BASE_S = 1.0
 
 @dataclass
 class FleetPicture:
-    """The latest position of every roster member as heard (monotonic times), the vehicles'
+    """The latest position of every roster member as heard (fleet times), the vehicles'
     yaws, and when each unit was first heard."""
 
     vehicles: dict[int, Sighting]
@@ -136,7 +136,9 @@ class _Camera:
         self.hfov_deg = camera.hfov_deg
         self.detector = Detector(camera, DetectorConfig(marker_size_m=s.marker_size_m))
         self.source = FrameSource(mount.source, camera.width, camera.height)
-        self.sightings = CameraSightings(hold_s=max(1.0, 2.5 / s.camera_fps))
+        self.clock = config.clock
+        # frames come `camera_fps` times a wall second; a sighting is held for 2.5 frames (fleet seconds)
+        self.sightings = CameraSightings(hold_s=max(1.0, 2.5 * self.clock.rate / s.camera_fps))
         self.period = 1.0 / s.camera_fps
         self.range_m = s.camera_range_m
         self.units = set(roster.units)
@@ -187,7 +189,7 @@ class _Camera:
                 continue
             ok = [d for d in found if d.unit in self.units and (d.range_m is None or d.range_m <= self.range_m)]
             with self._lock:
-                self.sightings.update(ok, time.monotonic())
+                self.sightings.update(ok, self.clock.now())
 
 
 class LiveNetwork:
@@ -214,16 +216,18 @@ class LiveNetwork:
         #: hears every other vehicle's authentic state after the picture (local recovery)
         self.on_state: Callable[[VehicleState, float], None] | None = None
         self.seen = SeenSets((), ())
+        self.clock = clock = config.clock
         # one verifier per stream (a frame heard on two keys is no replay), one drop counter
         check = dict(window_ms=int(config.window_s * 1000), skew_ms=int(config.skew_s * 1000),
-                     extent=Extent.of(world), drops=drops)
+                     extent=Extent.of(world), drops=drops, clock=clock.stamp_ms)
         self._states = config.credentials.verifier(stream="state", **check)
         self._beacons = config.credentials.verifier(stream="beacon", **check)
         v = config.validity
         node = ValidityNode(self.me, self.roster, ProtocolParams(budget_ms=v.budget_ms, retry_ms=v.retry_ms))
-        self.service = ValidityService(node, transport, self.keys, signer or config.credentials.signer(),
+        self.service = ValidityService(node, transport, self.keys, signer or config.credentials.signer(clock.stamp_ms),
                                        config.credentials.verifier(stream="validity", **check),
-                                       period_s=v.period_s, min_gap_s=v.min_gap_s)
+                                       period_s=v.period_s, min_gap_s=v.min_gap_s, clock=clock,
+                                       valid_within_s=v.valid_within_s)
         self.cameras = [_Camera(config, self.roster, mount) for mount in config.sensing.cameras]
         self.rig = Rig(tuple(c.mount.yaw_deg for c in self.cameras), tuple(c.hfov_deg for c in self.cameras),
                        config.sensing.camera_range_m) if self.cameras else None
@@ -266,7 +270,7 @@ class LiveNetwork:
     def _on_state(self, frame: Frame, key: str) -> None:
         msg = frame.message  # checked: a rover's own state
         if msg.vehicle_id != self.me and msg.vehicle_id in self.roster.vehicles:
-            now = time.monotonic()
+            now = self.clock.now()
             self.picture.heard_state(msg, now)
             if self.on_state is not None:
                 self.on_state(msg, now)
@@ -287,9 +291,9 @@ class LiveNetwork:
     def _heard_beacon(self, frame: Frame, payload: bytes) -> None:
         msg, stamp_ms = frame.message, frame.timestamp_ms  # checked: a unit's own beacon, in the world
         if msg.unit_id in self.roster.units:
-            now = time.monotonic()
+            now = self.clock.now()
             # a passed-on beacon is as old as its own timestamp says, not as its arrival
-            heard = now - min(max(0.0, (now_ms() - stamp_ms) / 1000), self.config.window_s)
+            heard = now - min(max(0.0, self.clock.age_s(stamp_ms)), self.config.window_s)
             self.picture.heard_beacon(msg, heard)
             newest = self._heard.get(msg.unit_id)
             if msg.fix and (newest is None or heard > newest[0]):

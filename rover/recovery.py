@@ -27,7 +27,17 @@ like any order. When no rover can help, the ground station is asked.
   cannot bring it closer to an obstacle than the order check allows, and it ends the
   arrival radius (`arrival_m`, the autopilot's WP_RADIUS) deep inside the goal region;
 - the end of a winner's drive (its own, or another's state showing no order any more) ends
-  the unit's quiet time after `recovery.hold_off_s` (`AuctionNode.drive_ended`);
+  the unit's quiet time after `recovery.hold_off_s` (`AuctionNode.drive_ended`); a winner
+  whose states stop for `lost_s` (twice `sensing.max_age_s`, at least three states) is lost
+  (`AuctionNode.vehicle_lost`): its unit is auctioned again by the next round that misses it;
+- a rover whose vehicle executes an order that is not its own repair (the ground station's)
+  neither bids nor accepts an award (`AuctionNode.engaged`): the ground station wins, an
+  award never preempts its order, and its order replaces a repair drive;
+- a split among the vehicles (a round's network leaves out a vehicle still heard within
+  `lost_s`: alive, so not a dead rover; and the picture's positions agree) is auctioned as
+  an event for `NO_UNIT`, before any unit (the units that only the other part sees are in
+  sight all along): the bids are `repair_bid(..., unit=None)`, paths that rejoin the relay
+  network;
 - auction frames are signed by this rover (`comms.auth`: a rover may call and award only
   its own auctions, and the verifier drops the rest before the node hears it); those addressed to this rover arrive on
   `vehicle/<me>/auction`, calls and awards on `vehicle/*/auction_news`;
@@ -56,14 +66,13 @@ import asyncio
 import logging
 import math
 import secrets
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from comms.auction import AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
-from comms.auth import Extent, Signer, now_ms
+from comms.auction import NO_UNIT, AuctionNode, AuctionParams, Move, NeedBid, Outcome, Send, disconnection
+from comms.auth import Extent, Signer
 from comms.codec import TYPE_CODES, Frame, Rejection, peek_header
 from comms.messages import (
     AuctionAnswer, AuctionAward, AuctionBid, AuctionCall, AwardKind, OrderProgress, OrderRefusal, ProgressStatus,
@@ -76,6 +85,7 @@ from comms.transport import Closeable, FleetKeys, Transport, TransportError
 from comms.xbee_transport import XBeeTransport
 from planning.anticipate import exit_time
 from planning.errors import SightlinkError
+from planning.network import check_network
 from planning.repair import REASONS, Lookahead, RepairBid, repair_bid
 from planning.world import World
 from rover.config import RoverConfig
@@ -90,6 +100,8 @@ _AUCTION = (AuctionCall, AuctionBid, AuctionAward, AuctionAnswer)
 _AUCTION_CODES = frozenset(TYPE_CODES[t] for t in _AUCTION)
 #: pause before a bidder whose picture shows nothing to repair looks again
 RECHECK_S = 0.3
+#: a bid's planning ends this long (fleet seconds, plus wall seconds) before the bidding window closes
+BID_MARGIN_S, BID_MARGIN_WALL_S = 0.15, 0.2
 #: weight of a new drive-speed sample in the running estimate
 SPEED_GAIN = 0.3
 
@@ -144,10 +156,11 @@ class LocalRecovery:
         self.node = AuctionNode(self.me, self.roster,
                                 AuctionParams(bid_ms=r.bid_ms, answer_ms=r.answer_ms,
                                               speed_mps=config.orders.speed_m_s, hold_off_s=r.hold_off_s))
-        self.signer = signer or config.credentials.signer()
+        self.clock = config.clock
+        self.signer = signer or config.credentials.signer(self.clock.stamp_ms)
         self._verifier = config.credentials.verifier(
             window_ms=int(config.window_s * 1000), skew_ms=int(config.skew_s * 1000), extent=Extent.of(world),
-            drops=drops, stream="auction")
+            drops=drops, stream="auction", clock=self.clock.stamp_ms)
         # a frame may come first hand, over the other network, or passed on by any rover
         self._copies = Deduplicator(capacity=1024, ttl_s=max(10.0, config.window_s))
         self._radio = part(transport, XBeeTransport)
@@ -155,6 +168,9 @@ class LocalRecovery:
         self.relay_ms = r.bid_ms + 2 * r.answer_ms
         self._paths: dict[tuple[int, int], RepairBid] = {}
         self._orders: dict[int, int] = {}  # the order id each vehicle last said it executes
+        self._heard_at: dict[int, float] = {}  # when each vehicle's state was last heard
+        #: a winner not heard for this long (fleet seconds) is lost (`AuctionNode.vehicle_lost`)
+        self.lost_s = max(2 * config.sensing.max_age_s, 3 / config.state_rate_hz)
         #: how far from a waypoint the vehicle counts as arrived (the daemon sets the
         #: autopilot's WP_RADIUS once read): the bid's path ends that deep in the goal region
         self.arrival_m = config.orders.arrival_tolerance_m
@@ -179,7 +195,7 @@ class LocalRecovery:
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
-        self._settled_at = time.monotonic() + self.settle_s
+        self._settled_at = self.clock.now() + self.settle_s
         self._subs = [self.transport.subscribe(self.keys.auction(self.me), self._on_frame),
                       self.transport.subscribe(self.keys.auction_news(), self._on_frame)]
         if self._radio is not None:
@@ -195,18 +211,23 @@ class LocalRecovery:
 
     def on_decision(self, result: Decision | ValidityReport) -> None:
         """A validity decision of this rover or a report heard from another initiator."""
-        now = time.monotonic()
+        now = self.clock.now()
         if now < self._settled_at:
             return
         units, network = disconnection(result, self.roster)
+        if network and self._split_alive(network, now):
+            # the vehicles are split: the units the other part sees are missing from this
+            # round, yet in sight; rejoining the relay network comes first (it brings them back)
+            units = (NO_UNIT,)
         first = self.picture.first_heard
         # nobody can drive to a unit never heard of; one heard only just now may not be in every picture
-        strayed = tuple(u for u in units if u in first and now - first[u] >= self.settle_s)
+        strayed = tuple(u for u in units if u == NO_UNIT or u in first and now - first[u] >= self.settle_s)
         if strayed != units:
             log.debug("units %s missing but not yet heard of long enough: %s", units,
                       {u: round(now - first[u], 1) if u in first else None for u in units})
         units = tuple(u for u in strayed if self._may_repair(u, now))
         if units:
+            self._sync()
             self._emit(self.node.on_disconnected(units, network, now))
         if self.config.recovery.proactive and result.valid:
             self._anticipate(result, now)
@@ -255,11 +276,43 @@ class LocalRecovery:
                 self.proactive_events.pop()
             self._emit(out)
 
+    def _split_alive(self, network, now: float) -> bool:
+        """The round's network leaves out a vehicle that is heard (within `lost_s`: a dead
+        rover's split is not worth repairing), and the picture agrees that the live vehicles are
+        not one relay network (a round that merely ran out of time leaves vehicles out too; a
+        state that comes late on a busy machine must not make a hole in the picture)."""
+        inside, vehicles, max_age = set(network), self.picture.vehicles, self.lost_s
+        alive = [v for v in self.roster.vehicles if v in vehicles and now - vehicles[v].heard_s <= max_age]
+        if not any(v not in inside for v in alive if v != self.me):
+            return False
+        pose = self.pose()
+        points = [(vehicles[v].x, vehicles[v].y) for v in alive if v != self.me]
+        if pose is not None:
+            points.append(pose[:2])
+        try:
+            check = check_network(self.world, np.array(points, float), np.zeros((0, 2)), range=self.config.sensing.range_m)
+        except SightlinkError:  # a position outside free space: this rover cannot judge
+            return False
+        return not check.relay_connected
+
+    def _sync(self) -> None:
+        """Tell the auction whether the vehicle executes an order of another sender."""
+        self.node.engaged = self.busy() and self.move is None
+
+    def _check_winners(self, now: float) -> None:
+        """A winner whose states stopped for `lost_s` is lost: its unit may be auctioned again."""
+        for unit, winner in self.node.driving().items():
+            heard = self._heard_at.get(winner)
+            if winner != self.me and heard is not None and now - heard > self.lost_s:
+                log.info("vehicle %d, driving for unit %d, not heard for %.1f s: lost", winner, unit, now - heard)
+                self.node.vehicle_lost(winner, now)
+
     def heard_state(self, state: VehicleState, now: float) -> None:
         """Another vehicle's state: an order id, then none, is the end of its drive, which ends
         the quiet time of the units it was awarded (`AuctionNode.drive_ended`)."""
         before = self._orders.get(state.vehicle_id, 0)
         self._orders[state.vehicle_id] = state.order_id
+        self._heard_at[state.vehicle_id] = now
         if before and not state.order_id:
             self.node.drive_ended(state.vehicle_id, now)
         if state.order_id and state.x is not None and state.y is not None:
@@ -293,7 +346,7 @@ class LocalRecovery:
         if message.status == ProgressStatus.EN_ROUTE:
             pose = self.pose()
             if pose is not None:
-                self._speed_sample(self.me, time.monotonic(), pose[0], pose[1])
+                self._speed_sample(self.me, self.clock.now(), pose[0], pose[1])
             return
         self._drive_seen.pop(self.me, None)
         self._end_move(message.status.name.lower())
@@ -316,13 +369,14 @@ class LocalRecovery:
         message = frame.message
         to_auctioneer = isinstance(message, (AuctionBid, AuctionAnswer))
         if not (to_auctioneer and message.auctioneer == self.me) and \
-                now_ms() - frame.timestamp_ms < self.relay_ms:
+                self.clock.age_s(frame.timestamp_ms) * 1000 < self.relay_ms:
             self._pass_on(payload)
         if to_auctioneer and message.auctioneer != self.me:
             return  # for another auctioneer: passed on, nothing to do here
         if isinstance(message, AuctionAward) and message.kind == AwardKind.AWARDED:
-            self.repaired_at[message.unit] = time.monotonic()
-        self._emit(self.node.handle(frame.sender, message, time.monotonic()))
+            self.repaired_at[message.unit] = self.clock.now()
+        self._sync()
+        self._emit(self.node.handle(frame.sender, message, self.clock.now()))
 
     def _pass_on(self, payload: bytes) -> None:
         """Send `payload` on over the radio, on this rover's relay key (see the module docstring)."""
@@ -342,7 +396,7 @@ class LocalRecovery:
             elif isinstance(out, NeedBid):
                 self._spawn(self._bid(out))
             elif isinstance(out, Move):
-                self.repaired_at[out.unit] = time.monotonic()
+                self.repaired_at[out.unit] = self.clock.now()
                 self._spawn(self._start_move(out))
             elif isinstance(out, Outcome):
                 self._outcome(out)
@@ -373,39 +427,41 @@ class LocalRecovery:
     async def _timers(self) -> None:
         try:
             while True:
-                self._emit(self.node.tick(time.monotonic()))
+                self._sync()
+                self._check_winners(self.clock.now())
+                self._emit(self.node.tick(self.clock.now()))
                 self._wake.clear()
                 wakeup = self.node.next_wakeup()
-                timeout = 1.0 if wakeup is None else min(1.0, max(0.0, wakeup - time.monotonic()))
-                try:
-                    await asyncio.wait_for(self._wake.wait(), timeout)
-                except asyncio.TimeoutError:
-                    pass
+                timeout = 1.0 if wakeup is None else min(1.0, max(0.0, wakeup - self.clock.now()))
+                await self.clock.wait(self._wake, timeout)
         finally:
             self.close()
 
     # ------------------------------------------------------------------ bids
     async def _bid(self, need: NeedBid) -> None:
         bid = None
-        if not self._may_repair(need.unit, time.monotonic()):
-            self._emit(self.node.bid(need.event, None, time.monotonic()))
+        if not self._may_repair(need.unit, self.clock.now()):
+            self._emit(self.node.bid(need.event, None, self.clock.now()))
             return
         while not self.busy() and self.node.holding is None:
-            until = min(need.deadline - 0.15, time.monotonic() + self.config.recovery.plan_time_s)
+            # the bid must reach the auctioneer before its window closes: the way there is
+            # wall time (a busy loop, the transport), so the margin is too
+            margin = BID_MARGIN_S + BID_MARGIN_WALL_S * self.clock.rate
+            until = min(need.deadline - margin, self.clock.now() + self.config.recovery.plan_time_s)
             try:
                 bid = await self._compute_bid(need.unit, until, need.deadline)
             except Exception:  # noqa: BLE001 - a planner failure is no bid, never a dead daemon
                 log.exception("bid for unit %d failed", need.unit)
             # the round saw the unit go before this rover's picture did (beacons arrive a
             # little apart): look again while the bidding window allows
-            if bid is None or bid.reason != REASONS[0] or time.monotonic() + RECHECK_S + 0.3 > need.deadline:
+            if bid is None or bid.reason != REASONS[0] or self.clock.now() + RECHECK_S + 0.3 > need.deadline:
                 break
-            await asyncio.sleep(RECHECK_S)
+            await self.clock.sleep(RECHECK_S)
         if bid is not None and bid.reason == REASONS[0] and need.event[0] == self.me:
             # the auctioneer itself sees nothing to repair: end the event rather than ask the
             # ground station to move rovers for a unit that is in sight
             log.info("event %d/%08x, unit %d: in sight after all; withdrawn", *need.event, need.unit)
-            self._emit(self.node.withdraw(need.event, time.monotonic()))
+            self._emit(self.node.withdraw(need.event, self.clock.now()))
             return
         cost = bid.cost if bid is not None and bid.can_help else None
         if bid is not None and bid.can_help:
@@ -415,7 +471,8 @@ class LocalRecovery:
         log.info("event %d/%08x, unit %d: %s", need.event[0], need.event[1], need.unit,
                  f"bid {cost:.1f} m" if cost is not None else
                  f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
-        self._emit(self.node.bid(need.event, cost, time.monotonic()))
+        self._sync()
+        self._emit(self.node.bid(need.event, cost, self.clock.now()))
 
     async def _compute_bid(self, unit: int, until: float, deadline: float) -> RepairBid | None:
         """This rover's bid from the fleet's picture, planned in a worker thread."""
@@ -428,7 +485,7 @@ class LocalRecovery:
             uids = inputs[2]
             velocities = np.array([self.picture.velocity.get(u, (0.0, 0.0)) for u in uids], float)
             # the drive starts once the auction is decided: the bidding window's rest and an answer
-            latency = max(0.0, deadline - time.monotonic()) + r.answer_ms / 2000
+            latency = max(0.0, deadline - self.clock.now()) + r.answer_ms / 2000
             look = (velocities, Lookahead(self.drive_speed, latency, r.dwell_s))
         return await asyncio.to_thread(self._plan_bid, unit, until, *inputs, look)
 
@@ -436,9 +493,9 @@ class LocalRecovery:
         """(vehicle ids, poses, unit ids, unit positions) from the picture, copied in the loop
         (the picture changes under a thread that would read it), or None."""
         pose = self.pose()
-        if pose is None or (unit is not None and unit not in self.picture.units):
+        if pose is None or (unit is not None and unit != NO_UNIT and unit not in self.picture.units):
             return None  # no position of its own, or never heard where the unit is
-        now = time.monotonic()
+        now = self.clock.now()
         max_age = self.config.sensing.max_age_s
         others = sorted(v for v, s in self.picture.vehicles.items() if now - s.heard_s <= max_age and v != self.me)
         poses = [pose] + [(self.picture.vehicles[v].x, self.picture.vehicles[v].y,
@@ -454,11 +511,11 @@ class LocalRecovery:
         sag = r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
         velocities, lookahead = look if look is not None else (None, None)
         try:
-            return repair_bid(self.world, vids, poses, uids, units, self.me, unit,
+            return repair_bid(self.world, vids, poses, uids, units, self.me, None if unit == NO_UNIT else unit,
                               turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
                               tolerance=self.arrival_m,
                               range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
-                              stop=lambda _i: time.monotonic() >= until, seed=secrets.randbits(31),
+                              stop=lambda _i: self.clock.now() >= until, seed=secrets.randbits(31),
                               velocities=velocities, lookahead=lookahead)
         except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge
             log.warning("no bid for unit %d: %s", unit, exc)
@@ -468,10 +525,11 @@ class LocalRecovery:
     async def _start_move(self, move: Move) -> None:
         bid = self._paths.get(move.event)
         decision = {"event": list(move.event), "unit": move.unit, "kind": "move", "winner": self.me,
-                    "cost": move.cost, "t": time.time()}
-        if bid is None or bid.path is None:
-            decision.update(outcome="failed", why="no path kept for this event")
-            self.node.finish(move.event, time.monotonic())
+                    "cost": move.cost, "t": self.clock.stamp_ms() / 1000}
+        if bid is None or bid.path is None or (self.busy() and self.move is None):
+            decision.update(outcome="failed", why="no path kept for this event" if bid is None or bid.path is None
+                            else "an order of another sender in progress")
+            self.node.finish(move.event, self.clock.now())
             self._decide(decision)
             return
         cfg = self.config
@@ -482,16 +540,16 @@ class LocalRecovery:
         if waypoints and not self.world.contains(np.array(waypoints, float)).all():
             # a path is planned in the world; a waypoint outside it means a bad picture: never drive it
             decision.update(outcome="refused: outside the world")
-            self.node.finish(move.event, time.monotonic())
+            self.node.finish(move.event, self.clock.now())
             self._decide(decision)
             return
         if not waypoints:  # already in the goal region
             decision["outcome"] = "arrived"
-            self.node.finish(move.event, time.monotonic())
+            self.node.finish(move.event, self.clock.now())
             self._decide(decision)
             return
-        order = RelocationOrder(secrets.randbits(32) | 1, self.me, tuple(waypoints), now_ms() + 60_000)
-        self.move = _Move(move.event, move.unit, order.order_id, time.monotonic(), decision)
+        order = RelocationOrder(secrets.randbits(32) | 1, self.me, tuple(waypoints), self.clock.stamp_ms() + 60_000)
+        self.move = _Move(move.event, move.unit, order.order_id, self.clock.now(), decision)
         reply = self.drive(order)
         if asyncio.iscoroutine(reply) or isinstance(reply, asyncio.Future):
             reply = await reply
@@ -505,14 +563,14 @@ class LocalRecovery:
         m, self.move = self.move, None
         if m is None:
             return
-        self.node.finish(m.event, time.monotonic())
-        m.decision.update(outcome=outcome, drive_s=round(time.monotonic() - m.started, 2))
+        self.node.finish(m.event, self.clock.now())
+        m.decision.update(outcome=outcome, drive_s=round(self.clock.now() - m.started, 2))
         self._decide(m.decision)
 
     def _outcome(self, out: Outcome) -> None:
         self._decide({"event": list(out.event), "unit": out.unit, "kind": out.kind, "winner": out.winner,
                       "cost": out.cost, "bids": {str(k): v for k, v in out.bids.items()},
-                      "declined": list(out.declined), "duration_s": round(out.duration_s, 3), "t": time.time()})
+                      "declined": list(out.declined), "duration_s": round(out.duration_s, 3), "t": self.clock.stamp_ms() / 1000})
 
     def _decide(self, decision: dict) -> None:
         decision = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in decision.items()}

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from comms.auth import SECURITY_KEYS, Credentials, Role, credentials_from_table
+from comms.clock import FleetClock, WallClock, clock_from_table
 from comms.daemonconfig import (check_schema, fleet_name, interval, member_id, number, port, rate, toml_text,
                                  world_name, xbee_config, zenoh_settings)
 from comms.xbee_transport import XBeeConfig
@@ -56,6 +57,8 @@ class UnitConfig:
     gpsd: GpsdConfig = GpsdConfig()
     beacon_rate_hz: float = 1.0
     source: str = "<memory>"
+    #: the fleet's time base ([clock], `comms.clock`): beacons are stamped and paced by it
+    clock: FleetClock = field(default_factory=WallClock, compare=False)
 
 
 _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
@@ -63,6 +66,7 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "security": dict(SECURITY_KEYS),
     "gpsd": {"host": str, "port": int, "fix_timeout_s": (int, float), "max_accuracy_m": (int, float)},
     "zenoh": {"mode": str, "listen": list, "connect": list},
+    "clock": {"speedup": (int, float), "origin_unix": (int, float)},
 }
 #: tables checked by their own loader (comms.xbee_transport.XBeeConfig.from_table)
 _OWN_TABLES = ("xbee",)
@@ -117,15 +121,17 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     )
     beacon_rate = rate(top.get("beacon_rate_hz", UnitConfig.beacon_rate_hz), "beacon_rate_hz", fail, hi=MAX_RATE_HZ)
     return UnitConfig(unit_id=unit_id, fleet=top["fleet"], world=world, key=key, zenoh=zenoh, xbee=xbee, gpsd=gpsd,
-                      beacon_rate_hz=beacon_rate, source=source)
+                      beacon_rate_hz=beacon_rate, source=source, clock=clock_from_table(data.get("clock"), fail))
 
 
 def config_text(unit_id: int, fleet: str, world: str, *, key_file: str | None = None, gpsd_port: int,
                 beacon_rate_hz: float = UnitConfig.beacon_rate_hz, fix_timeout_s: float = GpsdConfig.fix_timeout_s,
-                zenoh: dict | None = None, xbee: dict | None = None, security: dict | None = None) -> str:
+                zenoh: dict | None = None, xbee: dict | None = None, security: dict | None = None,
+                clock: dict | None = None) -> str:
     """A unit.toml for scripts that start unit daemons (the mission, tests): `zenoh` is the
     [zenoh] table ({listen, connect}), `xbee` the [xbee] one; at least one of them. `security`
-    is the [security] table (the unit's identity files), else the bench `key_file`."""
+    is the [security] table (the unit's identity files), else the bench `key_file`; `clock` the
+    fleet's clock (`comms.clock`)."""
     return toml_text({"unit_id": unit_id, "fleet": fleet, "world": world, "beacon_rate_hz": float(beacon_rate_hz)},
                      {"security": security or {"key_file": key_file}, "gpsd": {"port": gpsd_port, "fix_timeout_s": float(fix_timeout_s)},
-                      "zenoh": zenoh, "xbee": xbee})
+                      "zenoh": zenoh, "xbee": xbee, "clock": clock})

@@ -31,8 +31,10 @@ sped up, from a seed:
 Truth: a vehicle is where its simulator says (the rover's published state, which comes from
 the simulator's telemetry, interpolated); a unit is where its motion puts it at the NMEA
 instant its gpsd was playing then. Simulated time is `speedup` × wall time since the fleet was
-up; the daemons keep wall-clock periods, so their rates are set from the speed-up, and on a
-radio capped at what its channel carries (`daemon_rates`). Exit status 0 when every daemon
+up; every daemon reads the same simulated time (`[clock]` in its configuration,
+`comms.clock.ScaledClock`), so their periods and windows are simulated seconds whatever the
+speed-up, except on a radio, capped at what its channel carries in wall time
+(`daemon_rates`). The simulators run with the GCS failsafe on (`FAILSAFE`). Exit status 0 when every daemon
 stayed up (and, with `--require-valid F`, the network was valid at least F of the time), 1
 otherwise, 2 for bad input.
 """
@@ -63,8 +65,8 @@ from sim.mission.draw import draw, write_trace
 from sim.mission.plan import Plan, plan_mission
 from sim.mission.report import MissionReport, network_verdict, table
 from sim.mission.spec import (
-    DEFAULT, FLEET, LEAD_WALL_S, POLICIES, SENSINGS, START_TIMEOUT_S, STATION_ID, TRANSPORTS, MissionSpec, daemon_rates,
-    nmea_rate_hz, rig_yaws, station_limits,
+    DEFAULT, FAILSAFE, FLEET, LEAD_WALL_S, POLICIES, SENSINGS, START_TIMEOUT_S, STATION_ID, TRANSPORTS, MissionSpec,
+    daemon_rates, nmea_rate_hz, rig_yaws, station_limits,
 )
 from sim.mission.truth import (
     agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
@@ -98,7 +100,11 @@ class MissionRun:
         self.t0: float | None = None
         self._t_ref = time.monotonic()
         self._interrupted = asyncio.Event()
-        self.monitor = Monitor(roster, self.vehicle_ids, self.sim_time)
+        # the fleet's clock (`comms.clock`), in every daemon's configuration: simulated UTC
+        from comms.clock import clock_from_table
+        self.clock_table = {"speedup": float(spec.speedup), "origin_unix": time.time()}
+        self.fleet_clock = clock_from_table(self.clock_table)
+        self.monitor = Monitor(roster, self.vehicle_ids, self.sim_time, stamp=self.fleet_clock.stamp_ms)
         self.rates = daemon_rates(spec.speedup, radio=spec.transport != "zenoh")
         self.modules: list[dict] = []
         self.lead_s = LEAD_WALL_S * spec.speedup  # simulated seconds a unit stands before walking
@@ -146,7 +152,8 @@ class MissionRun:
             return self._start_ardupilot(k, vid, lat, lon)
         proc = self.processes.spawn(f"sim{vid}", [
             "sim.cli", "vehicle", "--home", f"{lat:.9f},{lon:.9f},{world.origin.alt}", "--listen",
-            "tcp:127.0.0.1:0", "--speedup", f"{spec.speedup:g}", "--sysid", str(vid), "--wp-radius", "0.5"])
+            "tcp:127.0.0.1:0", "--speedup", f"{spec.speedup:g}", "--sysid", str(vid), "--wp-radius", "0.5",
+            *(a for name, v in FAILSAFE.items() for a in ("--param", f"{name}={v:g}"))])
         line = proc.stdout.readline().strip()
         if not line.startswith("listening"):
             raise SightlinkError(f"vehicle simulator {vid} did not start: {self.processes.log_tail(f'sim{vid}')}")
@@ -180,10 +187,15 @@ class MissionRun:
         tables = {
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
             "sensing": sensing,
-            "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"]},
+            "validity": {"period_s": rates["validity_period_s"], "min_gap_s": rates["validity_min_gap_s"],
+                         "budget_ms": int(rates["budget_ms"]), "retry_ms": int(rates["retry_ms"]),
+                         "valid_within_s": rates["valid_within_s"]},
             "recovery": {"enabled": spec.policy in ("local", "proactive"), "hold_off_s": rates["hold_off_s"],
                          "proactive": spec.policy == "proactive", "lookahead": spec.policy == "proactive",
+                         "bid_ms": int(rates["bid_ms"]), "answer_ms": int(rates["answer_ms"]),
+                         "plan_time_s": rates["plan_time_s"], "iterations": int(rates["iterations"]),
                          **rates["recovery"]},
+            "clock": self.clock_table,
         }
         if spec.radio:
             tables["xbee"] = self._xbee(k)
@@ -209,7 +221,7 @@ class MissionRun:
             vehicles=list(self.vehicle_ids),
             units=list(self.unit_ids), station_id=STATION_ID, zenoh={"mode": "peer", **self._zenoh_table()},
             xbee=self._xbee(len(self.vehicle_ids) + len(self.unit_ids)) if spec.radio else None,
-            limits=station_limits(spec))
+            limits=station_limits(spec), clock=self.clock_table)
 
     def _nmea(self, movement: Movement) -> tuple[Path, int]:
         """The unit's NMEA file and its number of epochs."""
@@ -265,7 +277,7 @@ class MissionRun:
             unit, FLEET, self.plan.world_ref, security=self.security(unit, "unit"), gpsd_port=gpsd_port,
             beacon_rate_hz=self.rates["beacon_rate_hz"], fix_timeout_s=max(1.0, 3.0 / spec.speedup),
             zenoh=self._zenoh_table() if spec.zenoh else None,
-            xbee=self._xbee(len(self.vehicle_ids) + k) if spec.radio else None)
+            xbee=self._xbee(len(self.vehicle_ids) + k) if spec.radio else None, clock=self.clock_table)
 
     # -------------------------------------------------------------- watching
     async def _gpsd_clock(self, unit: int, port: int, stop: asyncio.Event) -> None:

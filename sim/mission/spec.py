@@ -41,6 +41,9 @@ def nmea_rate_hz(speedup: float) -> float:
 #: clock starts when they walk, or when the service answers if that is later — which shifts the
 #: units' motion against the mission's start, so the lead leaves room for a loaded machine
 LEAD_WALL_S = 25.0
+#: the simulators' GCS failsafe is on, as on a fielded rover: a daemon whose heartbeats stop
+#: (one a simulated second, `rover.daemon.open_autopilot`) has its vehicle held by the autopilot
+FAILSAFE = {"FS_GCS_ENABLE": 1}
 #: wall seconds to wait for the fleet to come up
 START_TIMEOUT_S = 90.0
 
@@ -99,49 +102,84 @@ class MissionSpec:
 
 
 def daemon_rates(speedup: float, radio: bool = False) -> dict[str, float]:
-    """Wall-clock rates and periods of the daemons that keep up with simulated time.
+    """Rates and periods of the daemons, in simulated seconds (the fleet's clock, `comms.clock`).
 
-    On a radio (`radio`) every member shares one channel: the rates are capped at what it
-    carries for a small fleet (states and beacons at 2 Hz, a round a second, positions
-    trusted for 3 s), so a sped-up radio mission reacts more slowly in simulated time rather
-    than saturating the channel and seeing units flicker out of sight.
+    Every daemon reads the simulation's time, so the protocol's constants are the same at any
+    speed-up and the mission's outcome does not depend on it. They are chosen so that a
+    daemon keeps up at 4x on a busy 2-core machine (a validity round's budget of 1.5 s is
+    0.375 wall s there, the bidding window 1.5 wall s); at 10x the planner gets fewer than its
+    iterations and bids come late.
+
+    On a radio (`radio`) every member shares one channel, which the emulator carries in wall
+    time: states and beacons are capped at 2 a wall second, a round a wall second, positions
+    trusted for 3 wall seconds, so a sped-up radio mission reacts more slowly in simulated time
+    rather than saturating the channel (its outcome does depend on the speed-up).
     """
     rates = {
-        "state_rate_hz": float(min(10.0, 2.0 * speedup)),
-        "beacon_rate_hz": float(min(10.0, 2.0 * speedup)),
+        "state_rate_hz": 2.0,
+        "beacon_rate_hz": 2.0,
         # what a rover sees is worked out often (geometry is cheap) and a change starts a round
         # soon: together they keep a rover's published validity within 2 s of the truth
-        "sensing_period_s": float(max(0.1, 0.25 / speedup)),
-        "validity_period_s": float(max(0.25, 1.0 / speedup)),
-        "validity_min_gap_s": float(max(0.1, 0.25 / speedup)),
-        "max_age_s": float(max(1.0, 3.0 / speedup)),
+        "sensing_period_s": 0.25,
+        "validity_period_s": 1.0,
+        "validity_min_gap_s": 0.25,
+        # a position heard is trusted this long: two states or beacons may be missed
+        "max_age_s": 1.0,
+        "budget_ms": 1500,
+        "retry_ms": 300,
+        # the bidding window is a bound: the auctioneer decides once every rover has bid, and a
+        # bid's planning is bounded by work (`iterations`) as well as by time, so the bids are
+        # the same at any speed-up where the window leaves the planner its iterations (RRT* here:
+        # 1-4 wall ms an iteration on a busy 2-core machine; 6 s is 1.5 wall s at 4x)
+        "bid_ms": 6000,
+        "answer_ms": 1500,
+        "plan_time_s": 5.0,
+        "iterations": 400,
+        # a unit is left alone after a repair drive for the few rounds that see the winner's new position
+        "hold_off_s": 3.0,
     }
+    # no periodic task more often than the machine carries: 10 states a wall second, sensing
+    # every 50 wall ms (above 5x the simulated rates fall; a position is then trusted for two
+    # states, so at 10x a "valid" may lag the truth by more than 2 s)
+    wall_hz = 10.0 / speedup
+    rates.update(state_rate_hz=min(rates["state_rate_hz"], wall_hz),
+                 beacon_rate_hz=min(rates["beacon_rate_hz"], wall_hz),
+                 sensing_period_s=max(rates["sensing_period_s"], 0.05 * speedup),
+                 validity_min_gap_s=max(rates["validity_min_gap_s"], 0.05 * speedup))
+    rates["max_age_s"] = max(rates["max_age_s"], 2.0 / rates["state_rate_hz"])
     if radio:
-        rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0),
-                     beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0),
-                     validity_period_s=max(rates["validity_period_s"], 1.0),
-                     validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5),
-                     max_age_s=max(rates["max_age_s"], 3.0))
-    # a unit is left alone after a repair drive (`recovery.hold_off_s`) for 5 simulated seconds,
-    # and at least the few rounds that see the winner's new position
-    rates["hold_off_s"] = float(max(5.0 / speedup, 3 * rates["validity_period_s"]))
-    # the lookahead's simulated seconds in the daemons' wall clock, and the simulator's top speed
-    # (3 m/s) as the drive speed until drives are measured
-    rates["recovery"] = {"dwell_s": 10.0 / speedup, "proactive_lead_s": 20.0 / speedup, "min_interval_s": 4.0 / speedup,
-                         "drive_speed_m_s": 3.0 * speedup}
+        rates.update(state_rate_hz=min(rates["state_rate_hz"], 2.0 / speedup),
+                     beacon_rate_hz=min(rates["beacon_rate_hz"], 2.0 / speedup),
+                     validity_period_s=max(rates["validity_period_s"], 1.0 * speedup),
+                     validity_min_gap_s=max(rates["validity_min_gap_s"], 0.5 * speedup),
+                     # two beacons apart, no more: a unit that walked out of a line-of-sight
+                     # radio's reach is not believed in sight for longer
+                     max_age_s=max(rates["max_age_s"], 2.0 / min(rates["beacon_rate_hz"], 2.0 / speedup)),
+                     hold_off_s=max(rates["hold_off_s"], 3.0 * speedup),
+                     # a round and an auction as long as they last on the channel (wall time)
+                     budget_ms=min(0xFFFF, max(rates["budget_ms"], round(1500 * speedup))),
+                     retry_ms=min(0xFFFF, max(rates["retry_ms"], round(250 * speedup))),
+                     bid_ms=min(0xFFFF, max(rates["bid_ms"], round(1500 * speedup))),
+                     answer_ms=min(0xFFFF, max(rates["answer_ms"], round(1200 * speedup))))
+        rates["plan_time_s"] = min(max(rates["plan_time_s"], 1.0 * speedup), 0.8 * rates["bid_ms"] / 1000)
+    # a "valid" goes out only while what it rests on is fresh: a position at most max_age_s old,
+    # seen at most a sensing period ago, gathered by a round of at most this: 2 s in all
+    rates["valid_within_s"] = max(0.2, 2.0 - rates["max_age_s"] - rates["sensing_period_s"] - 0.1)
+    # the lookahead's constants (simulated seconds: the fleet's clock), and the simulator's top
+    # speed (3 m/s) as the drive speed until drives are measured
+    rates["recovery"] = {"dwell_s": 10.0, "proactive_lead_s": 20.0, "min_interval_s": 4.0, "drive_speed_m_s": 3.0}
     return rates
 
 
 def station_limits(spec: MissionSpec) -> dict[str, float | str]:
     """The ground-station service's [limits] for the mission's policy: what the rovers cannot
     fix falls to it under `local`, it places the whole fleet under `central`, it only watches
-    under `none`. Its periods are wall-clock seconds, so `central`'s are scaled with the
-    speed-up (a placement at most every 10 simulated seconds; drives taken at 2 m/s)."""
+    under `none`. Its periods are the fleet's clock's, simulated seconds (`comms.clock`): under
+    `central` a placement at most every 10 s, drives taken at 2 m/s."""
     limits: dict[str, float | str] = {"policy": {"none": "off", "local": "fallback", "central": "central",
                                                    "proactive": "fallback"}[spec.policy]}
     if spec.range_m is not None:
         limits["range_m"] = float(spec.range_m)
     if spec.policy == "central":
-        limits.update(min_interval_s=float(max(1.0, 10.0 / spec.speedup)),
-                      hold_off_s=float(max(0.5, 2.0 / spec.speedup)), drive_speed_mps=float(2.0 * spec.speedup))
+        limits.update(min_interval_s=10.0, hold_off_s=2.0, drive_speed_mps=2.0)
     return limits

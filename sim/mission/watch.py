@@ -41,14 +41,16 @@ class Records:
 class Monitor:
     """Decodes and records what the fleet publishes (see `Records`)."""
 
-    def __init__(self, roster, roster_vehicles: Sequence[int], clock: Callable[[], float]) -> None:
+    def __init__(self, roster, roster_vehicles: Sequence[int], clock: Callable[[], float],
+                 stamp: Callable[[], int] | None = None) -> None:
         from comms.auth import Verifier
         from comms.transport import FleetKeys
 
         self.keys = FleetKeys(FLEET)
         self.roster = roster  # every member signs as itself (comms.auth)
-        self.verifier = Verifier(roster)
-        self.order_verifier = Verifier(roster)
+        stamps = {"clock": stamp} if stamp is not None else {}  # the fleet's clock: frames carry its stamps
+        self.verifier = Verifier(roster, **stamps)
+        self.order_verifier = Verifier(roster, **stamps)
         self.clock = clock
         self.records = Records()
 

@@ -24,8 +24,10 @@ the values and rules are ArduPilot's own (sim/ardupilot.py says where each comes
 - HEARTBEAT at 1 Hz (and at once after a mode or arming change). Streams per link at
   1 Hz until REQUEST_DATA_STREAM or MAV_CMD_SET_MESSAGE_INTERVAL asks otherwise:
   SYS_STATUS, MISSION_CURRENT, GPS_RAW_INT, FENCE_STATUS, GLOBAL_POSITION_INT, ATTITUDE,
-  VFR_HUD, EKF_STATUS_REPORT. All rates, like every time here, are simulated time, as in
-  SITL, whose clock is the simulation's.
+  VFR_HUD, EKF_STATUS_REPORT, SYSTEM_TIME. All rates, like every time here, are simulated
+  time, as in SITL, whose clock is the simulation's: SYSTEM_TIME's `time_boot_ms` counts
+  simulated milliseconds since start and its `time_unix_usec` is the wall clock at start plus
+  simulated time (SITL's GPS time), so both run `--speedup` times faster than the wall.
 - Parameters (PARAM_REQUEST_READ by name or index, PARAM_REQUEST_LIST, PARAM_SET →
   PARAM_VALUE to every link): WP_RADIUS, WP_SPEED, CRUISE_SPEED, FS_*, MAV_GCS_SYSID,
   FENCE_*, AVOID_* …; an unknown name gets PARAM_ERROR (DOES_NOT_EXIST), never a value.

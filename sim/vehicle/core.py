@@ -12,6 +12,7 @@ import os
 import random
 import selectors
 import socket
+import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -80,6 +81,9 @@ class RoverSim(Endpoints, Streams, Commands, ParamProtocol, Signing, Storage, Ge
         self._pending: list = []  # messages that came while INITIALISING
         self.battery = battery / 100.0
         self.sim_time = 0.0
+        # UTC as ArduPilot SITL keeps it: the wall clock when the simulation started, plus
+        # simulated time (SYSTEM_TIME.time_unix_usec runs `speedup` times faster than the wall)
+        self.utc_start = time.time()
         self.target: tuple[float, float] | None = None  # GUIDED target, local metres
         self.mission: list[MissionItem] = []
         self.current = 0

@@ -72,6 +72,9 @@ class Streams:
             sensors, sensors, sensors, 100, round(volts * 1000), round(amps * 100),
             round(self.battery * 100), 0, 0, 0, 0, 0, 0)
 
+    def _msg_system_time(self):
+        return self.enc.system_time_encode(int((self.utc_start + self.sim_time) * 1e6), self._boot_ms())
+
     def _msg_gps_raw_int(self):
         lat, lon = self.origin.to_geo((self.body.x, self.body.y))[0]
         fix = mav.GPS_FIX_TYPE_3D_FIX if self._estimate() else mav.GPS_FIX_TYPE_NO_FIX
