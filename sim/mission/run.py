@@ -311,11 +311,12 @@ class MissionRun:
     async def _tail_tap(self, stop: asyncio.Event, decode: bool) -> None:
         """Radio frames from the emulator's tap: counted, and decoded for an XBee-only fleet."""
         from comms.transport import FleetKeys
-        from comms.xbee_transport import Role, decode_air, key_of
+        from comms.xbee_transport import Fragments, Role, decode_air, key_of
 
         keys = FleetKeys(FLEET)
         path = self.tmp / "radio.tap"
         offset, rest = 0, b""
+        fragments = Fragments()  # the tap holds what went on air: a signed frame is often two packets
         while True:
             try:
                 with path.open("rb") as f:
@@ -327,11 +328,16 @@ class MissionRun:
             *lines, rest = (rest + chunk).split(b"\n")
             for line in lines:
                 try:
-                    _, _, payload = line.split()
+                    at, sender, payload = line.split()
                     data = bytes.fromhex(payload.decode())
+                    at_s = float(at)
                 except ValueError:
                     continue
                 self.monitor.count("xbee", len(data))
+                if decode and Fragments.is_fragment(data):
+                    data = fragments.add(sender, data, at_s)
+                    if data is None:
+                        continue
                 air = decode_air(data) if decode else None
                 if air is not None and air.role == Role.PUBLISH:
                     try:
