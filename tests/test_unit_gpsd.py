@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from comms.auth import Verifier
+from comms.auth import Verifier, fleet_key
 from comms.codec import Frame
 from comms.messages import UnitBeacon
 from comms.transport import FleetKeys
@@ -73,7 +73,7 @@ def stop_daemon(proc: subprocess.Popen) -> tuple[int, str]:
 async def collect(port: int, until, timeout: float, start=None) -> tuple[list[UnitBeacon], Verifier]:
     """Signed beacons on the fleet's beacon keys until `until(beacons)` or `timeout` seconds;
     `start()` runs once the subscriber listens (so that no early beacon is lost)."""
-    verifier = Verifier(KEY)
+    verifier = Verifier(fleet_key(KEY))
     beacons: list[UnitBeacon] = []
     keys = FleetKeys("gpstest")
 
@@ -111,7 +111,7 @@ def test_beacons_follow_the_trajectory_and_report_no_fix(tmp_path):
             code, err = stop_daemon(procs[0])
     assert code == 0, err[-2000:]
     assert "impossible position" not in err  # gpsd's mode before its first position is no fix
-    assert verifier.rejected == 0 and beacons
+    assert verifier.rejected == 0 and beacons, dict(verifier.counts)
     fixed = [b for b in beacons if b.fix]
     truth = np.array([[s.x, s.y] for s in samples if s.fix])
     xy = np.array([[b.x, b.y] for b in fixed])
@@ -178,14 +178,14 @@ def test_beacons_over_xbee_and_zenoh_at_once(tmp_path):
         proc = start_daemon(cfg)
         try:
             async def listen():
-                verifier = Verifier(KEY)
+                verifier = Verifier(fleet_key(KEY))
                 heard: list[tuple[str, UnitBeacon]] = []
                 xbee = XBeeTransport(XBeeConfig(port=radio.ports[1]), keys)
                 zenoh = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{zport}",)))
                 async with xbee, zenoh:
                     for name, t in (("xbee", xbee), ("zenoh", zenoh)):
                         t.subscribe(keys.beacon("*"), lambda k, d, name=name: heard.append(
-                            (name, Verifier(KEY).decode(d))))
+                            (name, Verifier(fleet_key(KEY)).decode(d))))
                     end = time.monotonic() + 60
                     while time.monotonic() < end:
                         fixes = [b for n, b in heard if n == "xbee" and isinstance(b, Frame) and b.message.fix]
