@@ -132,6 +132,16 @@ def directory(value: str, key: str, fail: Fail) -> str:
         raise fail(key, f"{value}{where} is {_kind(mode)}, not a directory")
 
 
+def config_path(value: str, key: str, base: Path | None, fail: Callable[[str, str], Exception]) -> Path:
+    """A path named in a configuration file: environment variables expanded (e.g.
+    "$CREDENTIALS_DIRECTORY/rover.key" under systemd's LoadCredential), relative to `base`."""
+    expanded = os.path.expandvars(value)
+    if "$" in expanded:
+        raise fail(key, f"{value!r} names an unset environment variable")
+    p = Path(expanded)
+    return p if p.is_absolute() or base is None else base / p
+
+
 def _kind(mode: int) -> str:
     if stat.S_ISREG(mode):
         return "a regular file"

@@ -124,7 +124,7 @@ def load_config(path: str | os.PathLike) -> ServeConfig:
 
 def parse_config(data: dict, source: str = "<memory>", base: Path | None = None) -> ServeConfig:
     """Validate a parsed gs.toml; the first problem is one SightlinkError naming the key."""
-    from comms.daemonconfig import (check_schema, fleet_name, interval, number, world_name, xbee_config,
+    from comms.daemonconfig import (check_schema, config_path, fleet_name, interval, number, world_name, xbee_config,
                                      zenoh_settings)
 
     def fail(key: str, message: str) -> SightlinkError:
@@ -143,11 +143,7 @@ def parse_config(data: dict, source: str = "<memory>", base: Path | None = None)
     sec = data.get("security", {})
 
     def path_of(value: str, key: str) -> Path:
-        expanded = os.path.expandvars(value)  # "$CREDENTIALS_DIRECTORY/gs.key"
-        if "$" in expanded:
-            raise fail(key, f"{value!r} names an unset environment variable")
-        p = Path(expanded)
-        return p if p.is_absolute() or base is None else base / p
+        return config_path(value, key, base, fail)
 
     from comms.auth import Role, credentials_from_table
     key = credentials_from_table(sec, station, Role.GROUND_STATION, path_of, fail, str(data["fleet"]))

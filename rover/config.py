@@ -27,8 +27,8 @@ from typing import Any
 
 from comms.auth import SECURITY_KEYS, Credentials, Role, credentials_from_table, load_key
 from comms.clock import FleetClock, WallClock, clock_from_table
-from comms.daemonconfig import (check_schema, directory, fleet_name, member_id, number, rate, world_name,
-                                 xbee_config, zenoh_settings)
+from comms.daemonconfig import (check_schema, config_path, directory, fleet_name, member_id, number, rate,
+                                 world_name, xbee_config, zenoh_settings)
 from comms.protocol import Roster
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import TlsSettings, ZenohSettings
@@ -213,12 +213,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
         return SightlinkError(f"{source}: {key}: {message}")
 
     def path_of(value: str, key: str) -> Path:
-        # "$CREDENTIALS_DIRECTORY/fleet.key" under systemd's LoadCredential
-        expanded = os.path.expandvars(value)
-        if "$" in expanded:
-            raise fail(key, f"{value!r} names an unset environment variable")
-        p = Path(expanded)
-        return p if p.is_absolute() or base is None else base / p
+        return config_path(value, key, base, fail)
 
     def key_from(key: str, value: str) -> bytes:
         try:

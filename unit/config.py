@@ -17,7 +17,7 @@ from typing import Any
 
 from comms.auth import SECURITY_KEYS, Credentials, Role, credentials_from_table
 from comms.clock import FleetClock, WallClock, clock_from_table
-from comms.daemonconfig import (check_schema, fleet_name, interval, member_id, number, port, rate, toml_text,
+from comms.daemonconfig import (check_schema, config_path, fleet_name, interval, member_id, number, port, rate, toml_text,
                                  world_name, xbee_config, zenoh_settings)
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import ZenohSettings
@@ -95,11 +95,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
     world = world_name(top["world"], base)
 
     def path_of(value: str, key: str) -> Path:
-        expanded = os.path.expandvars(value)  # "$CREDENTIALS_DIRECTORY/unit.key"
-        if "$" in expanded:
-            raise fail(key, f"{value!r} names an unset environment variable")
-        p = Path(expanded)
-        return p if p.is_absolute() or base is None else base / p
+        return config_path(value, key, base, fail)
 
     key = credentials_from_table(sec, unit_id, Role.UNIT, path_of, fail, top["fleet"])
 
