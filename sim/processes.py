@@ -156,8 +156,9 @@ class Processes:
         return [Usage(name, *self._usage.get(name, (0.0, 0.0))) for name, _ in self.procs
                 if not prefixes or name.startswith(tuple(prefixes))]
 
-    def stop(self, groups: Sequence[str] = (), grace_s: float = 10.0) -> None:
-        """SIGTERM each group of names (by prefix, in order; then the rest), wait, then SIGKILL."""
+    def stop(self, groups: Sequence[str | tuple[str, ...]] = (), grace_s: float = 10.0) -> None:
+        """SIGTERM each group of names (by prefix or a tuple of prefixes, in order; then the rest),
+        wait, then SIGKILL."""
         self.sample()
         order = [[n for n, _ in self.procs if n.startswith(g)] for g in groups]
         named = {n for g in order for n in g}

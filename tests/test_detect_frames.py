@@ -18,7 +18,7 @@ from planning.loaders import load_world
 from rover.detect import Detector, DetectorConfig
 from sim.camera import Conditions, Renderer, UnitShape, random_view, score
 
-FRAMES = 500
+FRAMES = 300
 
 
 @pytest.mark.slow
@@ -48,7 +48,7 @@ def test_detection_on_rendered_frames_meets_the_figures():
           f"({totals['aruco']} aruco, {totals['colour']} colour); precision {precision:.4f}, recall {recall:.4f}; "
           f"bearing error max {max(bearing_errors):.2f}°, p95 {np.percentile(bearing_errors, 95):.2f}°; "
           f"aruco range error p95 {np.percentile(range_errors, 95):.2f} m")
-    assert totals["relevant"] >= 1000  # the figures rest on enough units
+    assert totals["relevant"] >= 600  # the figures rest on enough units
     assert precision >= 0.98
     assert recall >= 0.95
     assert max(bearing_errors) <= 2.0

@@ -340,17 +340,33 @@ def assert_repaired(report, leave_at: float):
         assert len(movers) == 1, (f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}", report.episodes)
 
 
+#: simulated seconds of the missions in which one unit strays for good
+STRAYED_S = 100.0
+
+
+def strayed_units(duration: float) -> list[Movement]:
+    """Unit 33 walks out of every rover's sight at 10 s and stays; 34 and 35 stand."""
+    return [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
+            still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+
+
+@pytest.fixture(scope="module")
+def strayed():
+    """One mission over Zenoh in which a unit strays for good, judged by the tests that follow."""
+    if shutil.which("gpsfake") is None:
+        pytest.skip("gpsfake not installed (gpsd-clients)")
+    return repair_mission("zenoh", strayed_units(STRAYED_S), duration=STRAYED_S)
+
+
 @pytest.mark.slow
 @needs_gpsfake
 @pytest.mark.parametrize("transport", ["zenoh", pytest.param("xbee", marks=pytest.mark.xfail(
     reason="over XBee alone a signed frame is two packets; the winner's move brings the unit back in "
            "sight (82.5 s) but cuts a relay link, so it does not count as a repair (measured twice)"))])
-def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport):
+def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport, request):
     """#13: a unit walks out of sight and stays; one rover moves; validity returns."""
-    duration = 100.0
-    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
-             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
-    report = repair_mission(transport, units, duration=duration)
+    report = request.getfixturevalue("strayed") if transport == "zenoh" else \
+        repair_mission(transport, strayed_units(STRAYED_S), duration=STRAYED_S)
     assert_repaired(report, 10.0)
 
 
@@ -362,13 +378,10 @@ RESTORE_S = 15.0
 @needs_gpsfake
 @pytest.mark.xfail(strict=False, reason="measured at load 35-45 on 2 cores: restored after 28 s; bids miss the "
                                         "wall-clock bidding window when RRT* gets ~40 iterations a second")
-def test_a_strayed_unit_is_back_in_true_sight_within_the_restore_target():
+def test_a_strayed_unit_is_back_in_true_sight_within_the_restore_target(strayed):
     """#19.4: a unit walks out of sight on a scripted path and stays; one rover moves; the
     network is valid again (the unit in true sight) within RESTORE_S, and no other unit lost sight."""
-    duration = 80.0
-    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
-             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
-    report = repair_mission("zenoh", units, duration=duration)
+    report = strayed
     assert report.success, report.problems
     t, valid = report.truth.times, report.truth.valid
     lost = t[(t > 10.0) & ~valid]
@@ -400,8 +413,7 @@ def test_proactive_a_rover_moves_before_a_walking_unit_leaves_sight():
     assert report.success, report.problems
     t = report.truth.times
     gone = [ti for ti, lost_now in zip(t, report.truth.uncovered) if FIRST_UNIT in lost_now]
-    drives = [(tm - d["drive_s"] * spec.speedup) for tm, _, d in report.records.repairs
-              if d.get("kind") == "move" and d.get("unit") == FIRST_UNIT and d.get("drive_s") is not None]
+    drives = [d.start for d in report.drives if d.unit == FIRST_UNIT and not d.placement]
     assert drives, f"no rover drove for the unit (repairs {report.repairs})"
     assert not gone or min(drives) < gone[0], f"first drive at {min(drives):.1f} s, unit out of sight at {gone[0]:.1f} s"
 
@@ -416,9 +428,9 @@ def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
     report = repair_mission("zenoh", units, duration=duration)
     assert report.daemons_ok, report.problems
     drives: dict[int, list[tuple[float, float]]] = {}
-    for t, _, d in report.records.repairs:
-        if d.get("kind") == "move" and d.get("drive_s") is not None:
-            drives.setdefault(int(d["winner"]), []).append((t - d["drive_s"] * 4.0, t))  # sim s (speed-up 4)
+    for d in report.drives:  # the order runs of the winners' drives, in simulated seconds
+        if not d.placement:
+            drives.setdefault(d.vehicle, []).append((d.start, d.end))
     for winner, spans in drives.items():
         spans.sort()
         for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
@@ -432,8 +444,7 @@ def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet():
     from comms.messages import AuctionCall
 
     duration = 100.0
-    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
-             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    units = strayed_units(duration)
     killed = {}
 
     def kill_auctioneer(run: MissionRun) -> None:
@@ -535,18 +546,18 @@ def fleet_episodes(report) -> list[tuple[float, float | None]]:
 @needs_gpsfake
 def test_the_same_mission_at_two_speed_ups_has_the_same_episodes():
     """#19.3: every daemon reads the simulation's time (`comms.clock`), so one scripted mission
-    at 1x and at 4x has the same disconnections, detected as fast in simulated seconds. The
+    at 2x and at 4x has the same disconnections, detected as fast in simulated seconds. The
     tolerances are simulated seconds a busy machine can lose at 4x (a wall hiccup of 0.5 s).
     The units' walks are played by gpsfake in wall time, and on a busy machine they start up to
     a wall second late against the mission's clock: episodes are compared from the first one's
     start (their lengths and spacing), the fleet's detection against each run's own truth."""
     duration = 60.0
     runs = {}
-    for speedup in (1.0, 4.0):
+    for speedup in (2.0, 4.0):
         spec = MissionSpec(duration_s=duration, speedup=speedup, vehicles=4, units=6, transport="zenoh", policy="none")
         runs[speedup] = run_mission(spec, movements=scripted_walks(duration), starts=ROVERS,
                                     hooks=[ProtocolRequired(10.0)])
-    slow, fast = runs[1.0], runs[4.0]
+    slow, fast = runs[2.0], runs[4.0]
     for r in (slow, fast):
         assert r.daemons_ok, r.problems
         assert r.disconnections >= 2
@@ -607,8 +618,7 @@ def test_a_winner_killed_mid_drive_is_noticed_and_its_unit_auctioned_again():
     from comms.messages import NO_UNIT, AuctionCall
 
     duration = 90.0
-    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
-             still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
+    units = strayed_units(duration)
     killed = {}
 
     def kill_winner(run: MissionRun) -> None:

@@ -409,8 +409,9 @@ class MissionRun:
             stop.set()
             for sig in signals:
                 loop.remove_signal_handler(sig)
-            # the service first: members going away one by one must not set off its decisions
-            self.processes.stop(("gs", "unit", "gpsfake", "rover", "sim", "radio"))
+            # the service first: members going away one by one must not set off its decisions;
+            # the simulators (and the radio) last: a stopping rover holds its vehicle through them
+            self.processes.stop(("gs", ("unit", "gpsfake", "rover"), ("sim", "radio")))
             self.returncodes = {name: p.returncode for name, p in self.processes.procs}
             await asyncio.gather(*tasks, return_exceptions=True)
             await transport.close()

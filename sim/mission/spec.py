@@ -39,8 +39,10 @@ def nmea_rate_hz(speedup: float) -> float:
 #: wall seconds a unit stands at its start before walking (gpsd, the unit daemons and then the
 #: ground-station service, which compiles its placement first, come up meanwhile); the mission's
 #: clock starts when they walk, or when the service answers if that is later — which shifts the
-#: units' motion against the mission's start, so the lead leaves room for a loaded machine
-LEAD_WALL_S = 25.0
+#: units' motion against the mission's start (the truth follows the gpsd clocks either way), so
+#: the lead leaves room for a loaded machine: measured on 2 cores at load 7, beacons 2 s after
+#: the unit daemons start and the service answering 2 s after it starts
+LEAD_WALL_S = 10.0
 #: the simulators' GCS failsafe is on, as on a fielded rover: a daemon whose heartbeats stop
 #: (one a simulated second, `rover.daemon.open_autopilot`) has its vehicle held by the autopilot
 FAILSAFE = {"FS_GCS_ENABLE": 1}
