@@ -13,11 +13,24 @@ clearance (a disc of that radius must fit there). A vehicle whose every move wou
 some other vehicle or a unit it alone sees without a link has an empty region, and does not
 bid. A vehicle stops anywhere within its arrival radius of the path's end, so the region is
 shrunk by that radius too (`tolerance`) where it has room: a path to the nearest edge of
-the region would otherwise end a stop short of repairing anything. The path is planned by the car-like RRT* of `planning.motion` (Dubins, or Reeds-Shepp
-for a vehicle that may reverse) from the vehicle's pose into the whole region: the planner
-picks the cheapest piece, where eq. 3.9 keeps the largest, because the bid is the motion
-cost. Planning is bounded by an iteration budget and, for a time budget, by the caller's
-`stop` condition (the caller owns the clock: this module reads none).
+the region would otherwise end a stop short of repairing anything.
+
+The bid's cost, two ways. With `shortest` (a `ShortestPaths`, what the rovers use): the
+exact shortest collision-free path of a disc of the clearance's radius from the vehicle's
+position into the whole region (`planning.shortest_path.VisibilityGraphPlanner` on the world
+inflated by the clearance). It is a deterministic function of the fleet's picture that costs
+milliseconds, so every rover's bid is the same at any speed-up and on any load, and it is a
+lower bound of the length of every car-like path into the region that keeps the clearance
+(a car path is one collision-free path among all). The path to drive is the shortest path in
+the world inflated by the clearance and the arrival radius too, as straight legs: a vehicle
+that stops anywhere within the arrival radius of a corner and drives straight on to the next
+corner stays within that radius of the planned leg, so it keeps the clearance (ArduPilot
+Rover steers along waypoints itself). Without `shortest`: the car-like RRT* of
+`planning.motion` (Dubins, or Reeds-Shepp for a vehicle that may reverse) from the vehicle's
+pose into the whole region, bounded by an iteration budget and, for a time budget, by the
+caller's `stop` condition (the caller owns the clock: this module reads none). Either way the
+planner picks the cheapest piece, where eq. 3.9 keeps the largest, because the bid is the
+motion cost.
 
 Lookahead (`velocities` with a `Lookahead`): a repair arrives after an auction and a drive, and
 units walk meanwhile. The target unit's positions now, on the predicted arrival and `dwell`
@@ -32,7 +45,9 @@ Why in `planning` and not in the rover: it is a pure function of plain values (w
 unit positions) that returns a dataclass, and the ground station and the simulator ask the
 same question (what would each rover bid) without a daemon.
 
-Complexity: one `feasible_region` (O(n + |H_i|) visibility polygons intersected) plus one
+Complexity: one `feasible_region` (O(n + |H_i|) visibility polygons intersected) plus, with
+`shortest`, two or three point-to-region queries of the visibility graph (O(W·K) LoS tests for
+W world vertices and a region of K edges; the graphs are built once, O(W²) LoS tests), or one
 RRT* run of at most `iterations` iterations, O(k log n) steering and validity work each.
 """
 
@@ -50,15 +65,16 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from planning.anticipate import walk
-from planning.errors import BadParameter
+from planning.errors import BadParameter, SightlinkError
 from planning.network import evaluate_graphs, graph_edges, prepare_state, validate_range
 from planning.recovery import VisibilityCache, feasible_region, goal_pieces, region_margin
+from planning.shortest_path import PlannedPath, VisibilityGraphPlanner
 from planning.visibility import visible_pairs
-from planning.world import World
+from planning.world import World, inflate
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RepairBid", "CarPath", "Lookahead", "repair_bid", "plan_car_path"]
+__all__ = ["RepairBid", "CarPath", "Lookahead", "ShortestPaths", "repair_bid", "plan_car_path", "poses_along"]
 
 #: why a vehicle does not bid (`RepairBid.reason`)
 REASONS = ("nothing to repair", "no goal region", "no room for the clearance in the goal region",
@@ -98,6 +114,77 @@ class RepairBid:
     #: seconds the vehicle's hard-constrained units are predicted out of every vehicle's sight
     #: while it drives (counted in `cost`, see `repair_bid`'s `velocities`)
     hard_lost_s: float = 0.0
+    #: (k, 2) the ends of the straight legs to drive (the start left out), for a bid planned
+    #: with `ShortestPaths`; None for a car-like path (drive `path`)
+    waypoints: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class ShortestPaths:
+    """The exact shortest-path planners of `repair_bid`'s `shortest`, built once per world,
+    clearance and arrival radius (`ShortestPaths.build`).
+
+    `cost`: in the world inflated by `clearance` with inscribed round corners
+    (`planning.world.inflate`): its path length is the bid, a lower bound of every path that
+    keeps the clearance. `drive`: inflated by `clearance + tolerance` with mitred corners (which
+    keep at least that), the legs to drive (None where that leaves no room). `plain`: the world itself, for a start within the clearance band.
+    """
+
+    world: World
+    clearance: float
+    tolerance: float
+    cost: VisibilityGraphPlanner
+    drive: VisibilityGraphPlanner | None
+    plain: VisibilityGraphPlanner
+
+    @classmethod
+    def build(cls, world: World, clearance: float, tolerance: float = 0.0) -> "ShortestPaths":
+        """Planners for a vehicle of radius `clearance` that stops within `tolerance` of a waypoint.
+        O(W²) LoS tests for each of the (up to) three visibility graphs of W world vertices."""
+        for name, x in (("clearance", clearance), ("tolerance", tolerance)):
+            if not (math.isfinite(x) and x >= 0):
+                raise BadParameter(name, x, "a finite number >= 0")
+        plain = VisibilityGraphPlanner(world)
+        cost = VisibilityGraphPlanner(inflate(world, clearance, inscribed=True)) if clearance > 0 else plain
+        try:
+            drive = VisibilityGraphPlanner(inflate(world, clearance + tolerance)) if tolerance > 0 else cost
+        except SightlinkError:  # no room for the larger disc anywhere: drive the cost's legs
+            drive = None
+        return cls(world, float(clearance), float(tolerance), cost, drive, plain)
+
+    def into(self, start: np.ndarray, goal: BaseGeometry) -> tuple[PlannedPath, PlannedPath] | None:
+        """(the bid's path, the path to drive) from the point `start` into `goal`, None if the goal
+        is out of reach. Each planner is asked only from a start in its own free space; the
+        drive falls back to the cost's path, then to the lower bound's, when it finds none."""
+        start = np.asarray(start, float).reshape(2)
+
+        def ask(planner: VisibilityGraphPlanner | None) -> PlannedPath | None:
+            if planner is None or not bool(planner.world.contains(start[None])[0]):
+                return None
+            return planner(start, goal)
+
+        low = ask(self.cost) or ask(self.plain)
+        if low is None:
+            return None
+        drive = ask(self.drive) if self.drive is not self.cost else None
+        return low, drive or ask(self.cost) or low
+
+
+def poses_along(points: np.ndarray, step: float = 0.5) -> np.ndarray:
+    """(P, 3) x, y, yaw sampled at most `step` metres apart along the polyline `points` (k, 2),
+    every corner included; yaw (ENU radians) is the heading of the leg a pose lies on."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    if len(pts) < 2:
+        return np.c_[pts, np.zeros(len(pts))]
+    out = []
+    for a, b in zip(pts[:-1], pts[1:]):
+        d = float(np.hypot(*(b - a)))
+        n = max(1, int(math.ceil(d / step)))
+        t = np.arange(n)[:, None] / n
+        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+        out.append(np.c_[a + t * (b - a), np.full(n, yaw)])
+    out.append(np.array([[*pts[-1], out[-1][-1, 2]]]))
+    return np.vstack(out)
 
 
 def plan_car_path(world: World, start: np.ndarray, goal: BaseGeometry, *, vehicle: str = "dubins",
@@ -166,7 +253,8 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
                me: int, unit: int | None, *, turning_radius: float, clearance: float = 0.0,
                tolerance: float = 0.0, range: float | None = None, vehicle: str = "dubins", iterations: int = 2000,
                stop: Callable[[int], bool] | None = None, seed: int = 0,
-               velocities=None, lookahead: Lookahead | None = None) -> RepairBid:
+               velocities=None, lookahead: Lookahead | None = None,
+               shortest: ShortestPaths | None = None) -> RepairBid:
     """Vehicle `me`'s bid for bringing unit `unit` back into sight (None: rejoin the relay network).
 
     Parameters
@@ -183,6 +271,13 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     vehicle : "dubins" (forward only) or "reeds_shepp"
     iterations : RRT* budget; stop : the caller's time budget, `stop(iterations) -> bool`
     seed : of the planner's random generator
+    shortest : `ShortestPaths.build(world, clearance, tolerance)`: the bid is then the exact
+        shortest collision-free path into the goal region, not a car-like path (see the module
+        docstring): `cost` is its length in the world inflated by `clearance`, a lower bound
+        of any car path into the region that keeps the clearance and of the path to drive;
+        `waypoints` are that path's legs with the arrival radius kept as clearance too, and
+        `path` their poses. Deterministic, and no RRT* runs (`iterations`, `stop`, `seed`
+        and `vehicle` are not used)
     velocities : (m, 2) the units' velocities, with `lookahead`: the goal region is built for
         where the units will be (`planning.anticipate.walk`), not where they are: the unit
         in sight from the arrival for `lookahead.dwell`, the units only this vehicle sees
@@ -220,6 +315,10 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
         raise BadParameter("clearance", clearance, "a finite number >= 0")
     if not (math.isfinite(tolerance) and tolerance >= 0):
         raise BadParameter("tolerance", tolerance, "a finite number >= 0")
+    if shortest is not None and (shortest.world is not world or shortest.clearance != clearance
+                                 or shortest.tolerance != tolerance):
+        raise BadParameter("shortest", (shortest.world.name, shortest.clearance, shortest.tolerance),
+                           f"planners built for this world, clearance {clearance:g} and tolerance {tolerance:g}")
     q, r = prepare_state(world, p[:, :2], units)
     if len(r) != len(uids):
         raise BadParameter("units", len(r), f"{len(uids)} positions, one per unit id")
@@ -297,6 +396,7 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     if vel is None or j in check.disconnected_units:
         levels.append((False, 0.0))
     used = 0
+    planned = False  # a planner ran (with `shortest`, `used` stays 0)
     last_region: BaseGeometry | None = None
     best: RepairBid | None = None
     for predicted, dwell in levels:
@@ -319,9 +419,13 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
                 break
             # a first plan only sets the arrival time: half the budget
             budget = iterations // 2 if predicted and attempt == 0 else max(iterations // 2, iterations - used)
-            bid = _plan_into_parts(world, start, parts, region, me, unit, vehicle, turning_radius, clearance,
-                                   max(budget, 1), stop, seed)
+            if shortest is not None:
+                bid = _shortest_into_parts(shortest, start, parts, region, me, unit)
+            else:
+                bid = _plan_into_parts(world, start, parts, region, me, unit, vehicle, turning_radius, clearance,
+                                       max(budget, 1), stop, seed)
             used += bid.iterations
+            planned = True
             if not bid.can_help:
                 break
             best = bid
@@ -338,7 +442,7 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             return best
     if last_region is not None and not last_region.is_empty and not goal_for(last_region):
         return no(REASONS[2], last_region, used)
-    if used or (stop is not None and stop(used) and last_region is not None and not last_region.is_empty):
+    if used or planned or (stop is not None and stop(used) and last_region is not None and not last_region.is_empty):
         return no(REASONS[4], last_region, used)  # the planner ran, or the caller's time ran out first
     return no(REASONS[1], last_region, used)
 
@@ -364,6 +468,28 @@ def _plan_into_parts(world: World, start: np.ndarray, parts: list[Polygon], regi
         return RepairBid(me, unit, False, math.inf, REASONS[4], region, iterations=car.iterations)
     return RepairBid(me, unit, True, car.length, "", region, ending[0], car.poses[-1, :2].copy(),
                      car.poses, car.iterations)
+
+
+def _shortest_into_parts(shortest: ShortestPaths, start: np.ndarray, parts: list[Polygon], region: BaseGeometry,
+                         me: int, unit: int | None) -> RepairBid:
+    """A bid: the exact shortest path from `start` into the union of `parts` (`ShortestPaths.into`)."""
+    goal = shapely.union_all(parts)
+    here = shapely.Point(start[:2])
+    if goal.covers(here):
+        piece = next(g for g in parts if g.covers(here))
+        return RepairBid(me, unit, True, 0.0, "", region, piece, start[:2].copy(), start[None, :].copy(),
+                         waypoints=np.zeros((0, 2)))
+    found = shortest.into(start[:2], goal)
+    if found is None:
+        return RepairBid(me, unit, False, math.inf, REASONS[4], region)
+    low, drive = found
+    end = drive.path[-1]
+    # the path ends on the region's edge: the piece nearest its end is the one it enters
+    piece = min(parts, key=lambda g: g.distance(shapely.Point(end)))
+    poses = poses_along(drive.path)
+    poses[0, 2] = start[2]  # the vehicle's own heading where it stands
+    return RepairBid(me, unit, True, float(low.cost), "", region, piece, end.copy(), poses,
+                     waypoints=np.asarray(drive.path[1:], float).copy())
 
 
 def _with_hard_cost(world: World, q: np.ndarray, r: np.ndarray, i: int, check, bid: RepairBid,

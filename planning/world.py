@@ -292,21 +292,24 @@ def require_free(world: World, points: Any, what: str = "point") -> np.ndarray:
     return pts
 
 
-def inflate(world: World, clearance: float) -> World:
+def inflate(world: World, clearance: float, *, inscribed: bool = False) -> World:
     """The world a disc of radius `clearance` sees as a point: obstacles grown and the
     boundary shrunk by it (configuration space), with mitred corners, which overshoot and so
     keep at least `clearance` everywhere. Where the shrunk boundary splits, the largest piece
-    is kept.
+    is kept. `inscribed`: corners bevelled by chords inscribed in the arcs (one chord a right
+    angle, so up to 29 % short of the clearance at a corner): a path of a disc that keeps the
+    clearance is free in this world, so its shortest paths are lower bounds of such paths.
     """
     if not (math.isfinite(clearance) and clearance >= 0):
         raise SightlinkError(f"clearance must be a finite number >= 0, got {clearance}")
     if clearance == 0:
         return world
-    boundary = polygons_of(world.boundary.buffer(-clearance, join_style="mitre"))
+    style = dict(join_style="round", quad_segs=1) if inscribed else dict(join_style="mitre")
+    boundary = polygons_of(world.boundary.buffer(-clearance, **style))
     if not boundary:
         raise SightlinkError(f"world '{world.name}' has no room for a vehicle of clearance {clearance:g} m")
     inner = max(boundary, key=lambda p: p.area)
-    grown = [shapely.intersection(ob.buffer(clearance, join_style="mitre", mitre_limit=2.0), inner)
+    grown = [shapely.intersection(ob.buffer(clearance, **(style if inscribed else dict(style, mitre_limit=2.0))), inner)
              for ob in world.obstacles]
     parts = [(p, props) for g, props in zip(grown, world.obstacle_properties) for p in polygons_of(g) if p.area > 0]
     return World.from_polygons(inner, [p for p, _ in parts], [props for _, props in parts],

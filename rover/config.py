@@ -120,6 +120,10 @@ class RecoveryConfig:
     """Local recovery (`rover.recovery`): bids with a car-like path, the auction."""
 
     enabled: bool = True
+    #: "shortest": a bid is the exact shortest path's length (milliseconds, the same at any
+    #: speed-up or load) and the winner drives its legs as waypoints; "car": a bid is a car-like
+    #: RRT* path planned within `plan_time_s` (`vehicle`, `turning_radius_m`, `iterations`)
+    path: str = "shortest"
     vehicle: str = "dubins"           # or "reeds_shepp" for a rover that may reverse
     turning_radius_m: float = 2.0
     plan_time_s: float = 1.0          # planning budget of one bid
@@ -190,7 +194,7 @@ _SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
                 "camera_file": (str, list), "camera_yaw_deg": (int, float, list),
                 "marker_size_m": _NUM, "camera_fps": _NUM, "camera_range_m": _NUM},
     "validity": {"period_s": _NUM, "min_gap_s": _NUM, "budget_ms": int, "retry_ms": int, "valid_within_s": _NUM},
-    "recovery": {"enabled": bool, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
+    "recovery": {"enabled": bool, "path": str, "vehicle": str, "turning_radius_m": _NUM, "plan_time_s": _NUM,
                  "iterations": int, "waypoint_spacing_m": _NUM, "bid_ms": int, "answer_ms": int,
                  "lookahead": bool, "dwell_s": _NUM, "drive_speed_m_s": _NUM, "proactive": bool, "proactive_lead_s": _NUM,
                  "min_interval_s": _NUM, "beacon_tolerance_m": _NUM,
@@ -391,8 +395,11 @@ def _live_tables(data: dict, num, hz, path_of, fail) -> tuple[SensingConfig, Val
     vehicle = rc.get("vehicle", R.vehicle)
     if vehicle not in ("dubins", "reeds_shepp"):
         raise fail("recovery.vehicle", f"must be 'dubins' or 'reeds_shepp', got {vehicle!r}")
+    path = rc.get("path", R.path)
+    if path not in ("shortest", "car"):
+        raise fail("recovery.path", f"must be 'shortest' or 'car', got {path!r}")
     recovery = RecoveryConfig(
-        enabled=rc.get("enabled", R.enabled), vehicle=vehicle,
+        enabled=rc.get("enabled", R.enabled), path=path, vehicle=vehicle,
         turning_radius_m=float(num(rc, "recovery", "turning_radius_m", R.turning_radius_m, hi=100)),
         plan_time_s=float(num(rc, "recovery", "plan_time_s", R.plan_time_s, hi=60)),
         iterations=num(rc, "recovery", "iterations", R.iterations, hi=100_000),

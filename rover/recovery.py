@@ -1,9 +1,9 @@
 """Local recovery on the rover: when a unit strays out of sight, one rover drives to bring it back.
 
 Problem (dissertation §3.6, §3.8.2, Algorithm 5): a validity round reports units that no
-vehicle sees. Every rover that can help bids the cost of a car-like path into its exact goal
-region; one is picked by a short auction over the transport, and it drives that path, checked
-like any order. When no rover can help, the ground station is asked.
+vehicle sees. Every rover that can help bids the cost of a path into its exact goal region;
+one is picked by a short auction over the transport, and it drives that path, checked like
+any order. When no rover can help, the ground station is asked.
 
 `LocalRecovery` wires the pure pieces to the daemon:
 
@@ -16,11 +16,18 @@ like any order. When no rover can help, the ground station is asked.
 - a `NeedBid` is answered by `planning.repair.repair_bid` in a worker thread, from the fleet's
   picture (`rover.network.FleetPicture`: the vehicles heard within `sensing.max_age_s` — a
   dead rover is no relay — and where every unit probably is: its last position, dead-reckoned
-  along its last velocity once it has not been heard for `max_age_s`), bounded by
-  `recovery.plan_time_s` and the bidding deadline; a rover that is executing an order does
-  not bid;
-- a `Move` (this rover won) becomes a `RelocationOrder` of the path's poses thinned to
-  waypoints, handed to the daemon's order machine as if it had come signed from the ground
+  along its last velocity once it has not been heard for `max_age_s`). With
+  `recovery.path = "shortest"` (the default) the bid is the exact shortest path's length
+  (`planning.repair.ShortestPaths`, built once): milliseconds of work that depend on nothing
+  but the picture, so the auction's outcome is the same at any speed-up and on any load (a
+  time-bounded RRT* was not: at 4x on a loaded machine it ran ~40 iterations a wall second,
+  bids missed the window and auctions went to the ground station). With "car" it is a
+  car-like RRT* path bounded by `recovery.plan_time_s` and the bidding deadline. A rover that
+  is executing an order does not bid;
+- a `Move` (this rover won) becomes a `RelocationOrder` of the shortest path's corners (the
+  path planned with the arrival radius as clearance too, so stopping anywhere within that
+  radius of a corner and driving straight on keeps the clearance), or of the car path's poses
+  thinned to waypoints, handed to the daemon's order machine as if it had come signed from the ground
   station (`drive`): refused if any leg is not clear in the world grown by
   `orders.clearance_m`, with its deadline, stall and hold rules. The path is planned with
   the clearance grown by the chord's sag (spacing² / 8 R), so thinning it to straight legs
@@ -56,8 +63,8 @@ like any order. When no rover can help, the ground station is asked.
   drive ends, its `outcome`: arrived, failed, stalled, timed_out, blocked, aborted or
   "refused: <reason>").
 
-Complexity: one `repair_bid` (a feasible region and a time-bounded RRT*) per event this rover
-hears; O(1) per auction frame; on a radio, each frame is sent at most once by every rover.
+Complexity: one `repair_bid` (a feasible region and two shortest-path queries, or a
+time-bounded RRT*) per event this rover hears; O(1) per auction frame; on a radio, each frame is sent at most once by every rover.
 """
 
 from __future__ import annotations
@@ -86,7 +93,7 @@ from comms.xbee_transport import XBeeTransport
 from planning.anticipate import exit_time
 from planning.errors import SightlinkError
 from planning.network import check_network
-from planning.repair import REASONS, Lookahead, RepairBid, repair_bid
+from planning.repair import REASONS, Lookahead, RepairBid, ShortestPaths, repair_bid
 from planning.world import World
 from rover.config import RoverConfig
 from rover.drops import Drops
@@ -174,6 +181,7 @@ class LocalRecovery:
         #: how far from a waypoint the vehicle counts as arrived (the daemon sets the
         #: autopilot's WP_RADIUS once read): the bid's path ends that deep in the goal region
         self.arrival_m = config.orders.arrival_tolerance_m
+        self._shortest: ShortestPaths | None = None  # the planners of the last (clearance, arrival radius)
         self.move: _Move | None = None
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
@@ -200,7 +208,11 @@ class LocalRecovery:
                       self.transport.subscribe(self.keys.auction_news(), self._on_frame)]
         if self._radio is not None:
             self._subs.append(self.transport.subscribe(self.keys.relay(), self._on_relayed))
-        return [asyncio.create_task(self._timers(), name="auction")]
+        tasks = [asyncio.create_task(self._timers(), name="auction")]
+        if self.config.recovery.path == "shortest":
+            # the visibility graphs take a few hundred ms: build them before the first bid needs them
+            tasks.append(asyncio.create_task(asyncio.to_thread(self._shortest_paths), name="shortest paths"))
+        return tasks
 
     def close(self) -> None:
         for sub in self._subs:
@@ -504,19 +516,36 @@ class LocalRecovery:
         units = [self.picture.unit_estimate(u, now, max_age, self.world) for u in uids]
         return [self.me] + others, np.array(poses, float), uids, np.array(units, float)
 
+    def _clearance(self) -> float:
+        """The clearance a bid's path keeps: the orders' own, grown by the chord's sag of a car
+        path thinned to waypoints (a shortest path's legs are its own chords, but one clearance
+        for both keeps the two bids comparable)."""
+        r = self.config.recovery
+        return self.config.orders.clearance_m + r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
+
+    def _shortest_paths(self) -> ShortestPaths:
+        """Blocking: the shortest-path planners for this rover's clearance and arrival radius,
+        built again only when the arrival radius changes (the autopilot's WP_RADIUS read)."""
+        clearance, tolerance = self._clearance(), self.arrival_m
+        have = self._shortest
+        if have is None or have.clearance != clearance or have.tolerance != tolerance:
+            have = self._shortest = ShortestPaths.build(self.world, clearance, tolerance)
+        return have
+
     def _plan_bid(self, unit: int, until: float, vids, poses, uids, units, look=None) -> RepairBid | None:
-        """Blocking: `planning.repair.repair_bid` with this rover's vehicle and time budget;
-        `look` (velocities, Lookahead) aims at where the units will be."""
-        r, o = self.config.recovery, self.config.orders
-        sag = r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
+        """Blocking: `planning.repair.repair_bid` with this rover's vehicle (and, for a car path,
+        its time budget); `look` (velocities, Lookahead) aims at where the units will be."""
+        r = self.config.recovery
         velocities, lookahead = look if look is not None else (None, None)
+        shortest = self._shortest_paths() if r.path == "shortest" else None
         try:
             return repair_bid(self.world, vids, poses, uids, units, self.me, None if unit == NO_UNIT else unit,
-                              turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
-                              tolerance=self.arrival_m,
+                              turning_radius=r.turning_radius_m, clearance=self._clearance(),
+                              tolerance=shortest.tolerance if shortest is not None else self.arrival_m,
                               range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
-                              stop=lambda _i: self.clock.now() >= until, seed=secrets.randbits(31),
-                              velocities=velocities, lookahead=lookahead)
+                              stop=None if shortest is not None else (lambda _i: self.clock.now() >= until),
+                              seed=secrets.randbits(31), velocities=velocities, lookahead=lookahead,
+                              shortest=shortest)
         except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge
             log.warning("no bid for unit %d: %s", unit, exc)
             return None
@@ -535,7 +564,10 @@ class LocalRecovery:
         cfg = self.config
         if move.event in self.proactive_events:
             decision["proactive"] = True
-        waypoints = thin_path(bid.path, cfg.recovery.waypoint_spacing_m, cfg.orders.max_waypoints)
+        if bid.waypoints is not None and len(bid.waypoints) <= cfg.orders.max_waypoints:
+            waypoints = [(float(x), float(y)) for x, y in bid.waypoints]  # the shortest path's corners
+        else:
+            waypoints = thin_path(bid.path, cfg.recovery.waypoint_spacing_m, cfg.orders.max_waypoints)
         decision["path"] = [[round(x, 2), round(y, 2)] for x, y in waypoints]
         if waypoints and not self.world.contains(np.array(waypoints, float)).all():
             # a path is planned in the world; a waypoint outside it means a bad picture: never drive it
