@@ -21,8 +21,9 @@ position into the whole region (`planning.shortest_path.VisibilityGraphPlanner` 
 inflated by the clearance). It is a deterministic function of the fleet's picture that costs
 milliseconds, so every rover's bid is the same at any speed-up and on any load, and it is a
 lower bound of the length of every car-like path into the region that keeps the clearance
-(a car path is one collision-free path among all). The path to drive is the shortest path in
-the world inflated by the clearance and the arrival radius too, as straight legs: a vehicle
+(a car path is one collision-free path among all). Only the winner plans the path it drives
+(`ShortestPaths.legs`): the shortest path in the world inflated by the clearance and the
+arrival radius too, as straight legs: a vehicle
 that stops anywhere within the arrival radius of a corner and drives straight on to the next
 corner stays within that radius of the planned leg, so it keeps the clearance (ArduPilot
 Rover steers along waypoints itself). Without `shortest`: the car-like RRT* of
@@ -46,7 +47,7 @@ unit positions) that returns a dataclass, and the ground station and the simulat
 same question (what would each rover bid) without a daemon.
 
 Complexity: one `feasible_region` (O(n + |H_i|) visibility polygons intersected) plus, with
-`shortest`, two or three point-to-region queries of the visibility graph (O(W·K) LoS tests for
+`shortest`, one point-to-region query of the visibility graph (O(W·K) LoS tests for
 W world vertices and a region of K edges; the graphs are built once, O(W²) LoS tests), or one
 RRT* run of at most `iterations` iterations, O(k log n) steering and validity work each.
 """
@@ -114,7 +115,7 @@ class RepairBid:
     #: seconds the vehicle's hard-constrained units are predicted out of every vehicle's sight
     #: while it drives (counted in `cost`, see `repair_bid`'s `velocities`)
     hard_lost_s: float = 0.0
-    #: (k, 2) the ends of the straight legs to drive (the start left out), for a bid planned
+    #: (k, 2) the corners of the bid's shortest path (the start left out), for a bid planned
     #: with `ShortestPaths`; None for a car-like path (drive `path`)
     waypoints: np.ndarray | None = None
 
@@ -127,7 +128,8 @@ class ShortestPaths:
     `cost`: in the world inflated by `clearance` with inscribed round corners
     (`planning.world.inflate`): its path length is the bid, a lower bound of every path that
     keeps the clearance. `drive`: inflated by `clearance + tolerance` with mitred corners (which
-    keep at least that), the legs to drive (None where that leaves no room). `plain`: the world itself, for a start within the clearance band.
+    keep at least that), for the winner's `legs` (None where that leaves no room). `plain`: the
+    world itself, for a start within the clearance band.
     """
 
     world: World
@@ -152,22 +154,25 @@ class ShortestPaths:
             drive = None
         return cls(world, float(clearance), float(tolerance), cost, drive, plain)
 
-    def into(self, start: np.ndarray, goal: BaseGeometry) -> tuple[PlannedPath, PlannedPath] | None:
-        """(the bid's path, the path to drive) from the point `start` into `goal`, None if the goal
-        is out of reach. Each planner is asked only from a start in its own free space; the
-        drive falls back to the cost's path, then to the lower bound's, when it finds none."""
+    def _ask(self, planner: VisibilityGraphPlanner | None, start: np.ndarray, goal: BaseGeometry
+             ) -> PlannedPath | None:
+        """`planner`'s path, asked only from a start in its own free space."""
         start = np.asarray(start, float).reshape(2)
-
-        def ask(planner: VisibilityGraphPlanner | None) -> PlannedPath | None:
-            if planner is None or not bool(planner.world.contains(start[None])[0]):
-                return None
-            return planner(start, goal)
-
-        low = ask(self.cost) or ask(self.plain)
-        if low is None:
+        if planner is None or not bool(planner.world.contains(start[None])[0]):
             return None
-        drive = ask(self.drive) if self.drive is not self.cost else None
-        return low, drive or ask(self.cost) or low
+        return planner(start, goal)
+
+    def lower_bound(self, start: np.ndarray, goal: BaseGeometry) -> PlannedPath | None:
+        """The bid's path from the point `start` into `goal` (None: out of reach): in the world
+        inflated by the clearance, or in the world itself from a start within the clearance band."""
+        return self._ask(self.cost, start, goal) or self._ask(self.plain, start, goal)
+
+    def legs(self, start: np.ndarray, goal: BaseGeometry) -> PlannedPath | None:
+        """The path to drive from `start` into `goal`: its legs keep the clearance from wherever
+        within the arrival radius of a corner the vehicle stops; else (no room for that) the
+        lower bound's path; None when the goal is out of reach."""
+        found = self._ask(self.drive, start, goal) if self.drive is not self.cost else None
+        return found or self.lower_bound(start, goal)
 
 
 def poses_along(points: np.ndarray, step: float = 0.5) -> np.ndarray:
@@ -274,10 +279,10 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     shortest : `ShortestPaths.build(world, clearance, tolerance)`: the bid is then the exact
         shortest collision-free path into the goal region, not a car-like path (see the module
         docstring): `cost` is its length in the world inflated by `clearance`, a lower bound
-        of any car path into the region that keeps the clearance and of the path to drive;
-        `waypoints` are that path's legs with the arrival radius kept as clearance too, and
-        `path` their poses. Deterministic, and no RRT* runs (`iterations`, `stop`, `seed`
-        and `vehicle` are not used)
+        of any car path into the region that keeps the clearance and of the path driven;
+        `waypoints` are its corners and `path` their poses. Deterministic, and no RRT* runs
+        (`iterations`, `stop`, `seed` and `vehicle` are not used). The winner plans the legs
+        it drives with `ShortestPaths.legs` into `goal_region`
     velocities : (m, 2) the units' velocities, with `lookahead`: the goal region is built for
         where the units will be (`planning.anticipate.walk`), not where they are: the unit
         in sight from the arrival for `lookahead.dwell`, the units only this vehicle sees
@@ -479,17 +484,16 @@ def _shortest_into_parts(shortest: ShortestPaths, start: np.ndarray, parts: list
         piece = next(g for g in parts if g.covers(here))
         return RepairBid(me, unit, True, 0.0, "", region, piece, start[:2].copy(), start[None, :].copy(),
                          waypoints=np.zeros((0, 2)))
-    found = shortest.into(start[:2], goal)
-    if found is None:
+    low = shortest.lower_bound(start[:2], goal)
+    if low is None:
         return RepairBid(me, unit, False, math.inf, REASONS[4], region)
-    low, drive = found
-    end = drive.path[-1]
+    end = low.path[-1]
     # the path ends on the region's edge: the piece nearest its end is the one it enters
     piece = min(parts, key=lambda g: g.distance(shapely.Point(end)))
-    poses = poses_along(drive.path)
+    poses = poses_along(low.path)
     poses[0, 2] = start[2]  # the vehicle's own heading where it stands
     return RepairBid(me, unit, True, float(low.cost), "", region, piece, end.copy(), poses,
-                     waypoints=np.asarray(drive.path[1:], float).copy())
+                     waypoints=np.asarray(low.path[1:], float).copy())
 
 
 def _with_hard_cost(world: World, q: np.ndarray, r: np.ndarray, i: int, check, bid: RepairBid,

@@ -452,6 +452,7 @@ class LocalRecovery:
     # ------------------------------------------------------------------ bids
     async def _bid(self, need: NeedBid) -> None:
         bid = None
+        began = self.clock.now()
         if not self._may_repair(need.unit, self.clock.now()):
             self._emit(self.node.bid(need.event, None, self.clock.now()))
             return
@@ -480,9 +481,11 @@ class LocalRecovery:
             self._paths[need.event] = bid
             while len(self._paths) > 16:
                 self._paths.pop(next(iter(self._paths)))
-        log.info("event %d/%08x, unit %d: %s", need.event[0], need.event[1], need.unit,
+        log.info("event %d/%08x, unit %d: %s (%.2f s after the call, %.2f s before its window closes)",
+                 need.event[0], need.event[1], need.unit,
                  f"bid {cost:.1f} m" if cost is not None else
-                 f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
+                 f"no bid ({bid.reason if bid is not None else 'busy or no position'})",
+                 self.clock.now() - began, need.deadline - self.clock.now())
         self._sync()
         self._emit(self.node.bid(need.event, cost, self.clock.now()))
 
@@ -564,8 +567,15 @@ class LocalRecovery:
         cfg = self.config
         if move.event in self.proactive_events:
             decision["proactive"] = True
-        if bid.waypoints is not None and len(bid.waypoints) <= cfg.orders.max_waypoints:
-            waypoints = [(float(x), float(y)) for x, y in bid.waypoints]  # the shortest path's corners
+        corners = bid.waypoints
+        if corners is not None and bid.goal_region is not None and len(corners):
+            pose = self.pose()
+            start = np.asarray(pose[:2] if pose is not None else bid.path[0, :2], float)
+            legs = await asyncio.to_thread(self._shortest_paths().legs, start, bid.goal_region)
+            if legs is not None:
+                corners = legs.path[1:]
+        if corners is not None and len(corners) <= cfg.orders.max_waypoints:
+            waypoints = [(float(x), float(y)) for x, y in corners]  # the shortest path's corners
         else:
             waypoints = thin_path(bid.path, cfg.recovery.waypoint_spacing_m, cfg.orders.max_waypoints)
         decision["path"] = [[round(x, 2), round(y, 2)] for x, y in waypoints]

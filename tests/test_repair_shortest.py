@@ -59,12 +59,11 @@ def test_the_bid_path_is_the_shortest_for_the_clearance_against_a_sampled_visibi
     goal = box(*(c - rng.uniform(2, 8)), *(c + rng.uniform(2, 8))).intersection(space)
     goal = max(getattr(goal, "geoms", [goal]), key=lambda g: g.area)
     assume(goal.area > 1.0)
-    found = ShortestPaths.build(world, clearance).into(s, goal)
+    low = ShortestPaths.build(world, clearance).lower_bound(s, goal)
     ref = _reference_length(space, s, goal)
-    if found is None:
+    if low is None:
         assert ref == math.inf
         return
-    low, _ = found
     assert path_is_free(space, low.path, tol=1e-6)
     assert goal.distance(Point(low.path[-1])) < 1e-7
     assert low.cost == pytest.approx(path_length(low.path), abs=1e-9)
@@ -89,9 +88,9 @@ def test_stopping_anywhere_within_the_arrival_radius_of_a_corner_keeps_the_clear
     c = free_points(deep, 1, rng, clearance=0.05)[0]
     goal = Point(c).buffer(1.5).intersection(deep)
     assume(goal.area > 0.5)
-    found = ShortestPaths.build(world, clearance, tolerance).into(s, goal)
-    assume(found is not None)
-    low, drive = found
+    shortest = ShortestPaths.build(world, clearance, tolerance)
+    low, drive = shortest.lower_bound(s, goal), shortest.legs(s, goal)
+    assume(drive is not None)
     assert drive.cost >= low.cost - 1e-9
     walls = free.boundary
     legs = drive.path
@@ -176,9 +175,10 @@ def test_a_bid_over_a_wall_repairs_and_keeps_clear_of_it():
     bid = repair_bid(world, [1, 2], np.c_[vehicles, np.zeros(2)], [7], units, 2, 7, turning_radius=2.0,
                      clearance=0.5, tolerance=1.0, shortest=shortest)
     assert bid.can_help and bid.waypoints is not None and len(bid.waypoints) >= 1
-    drive = np.vstack([vehicles[1], bid.waypoints])
-    assert bid.cost <= path_length(drive) + 1e-9
     assert np.allclose(bid.path[0, :2], vehicles[1]) and np.allclose(bid.path[-1, :2], bid.waypoints[-1])
+    assert bid.cost == pytest.approx(path_length(np.vstack([vehicles[1], bid.waypoints])))
+    drive = shortest.legs(vehicles[1], bid.goal_region).path
+    assert bid.cost <= path_length(drive) + 1e-9 and bid.goal_region.distance(Point(drive[-1])) < 1e-7
     wall = shapely.box(20, 0, 30, 30)
     assert LineString(drive).distance(wall) >= 1.5 - 1e-6
     moved = vehicles.copy()
