@@ -157,9 +157,12 @@ class VisibilityGraphPlanner:
         order = [int(i) for i in np.argsort(lower) if np.isfinite(lower[i])]
         edges = region_edges(goal)
         best, best_node, best_point = np.inf, -1, None
-        chunk = 24
-        for c in range(0, len(order), chunk):
+        # batches that grow (1, 4, 16, 24, ...): the start alone often sees the goal, and its
+        # straight leg then bounds every other node out after one visibility fan
+        c, chunk = 0, 1
+        while c < len(order):
             idx = [i for i in order[c:c + chunk] if lower[i] < best]
+            c, chunk = c + chunk, min(4 * chunk, 24)
             if not idx:
                 break
             idx = np.asarray(idx)
