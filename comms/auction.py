@@ -1,8 +1,8 @@
 """The short auction that picks one rover to repair a disconnection, as a pure state machine.
 
 Problem: a validity round (`comms.protocol`) reports unit B_j seen by no vehicle. Every rover
-that can help computes a bid (`planning.repair.repair_bid`: the cost of its car-like path
-into its goal region); exactly one should drive, the cheapest (ties by the lower id), and
+that can help computes a bid (`planning.repair.repair_bid`: the length of its shortest path,
+or of a car-like path, into its goal region); exactly one should drive, the cheapest (ties by the lower id), and
 nobody at all when none can help, in which case the ground station is asked. Messages may
 be lost and rovers may die at any moment.
 
@@ -84,8 +84,9 @@ to this rover: bids and answers to its events, forwarded awards) and `vehicle/*/
 (calls and awards, broadcast by their auctioneer); send a `Send` with `to` set on
 `vehicle/<to>/auction`, one with `to` None on `vehicle/<me>/auction_news`. Feed every own
 `Decision` and every invalid `ValidityReport` through `disconnection` into `on_disconnected`;
-answer a `NeedBid` with `planning.repair.repair_bid` (in a worker thread, with `stop` at the
-`NeedBid`'s deadline) and pass its cost to `bid`, keeping the path; on `Move` drive that path
+answer a `NeedBid` with `planning.repair.repair_bid` (in a worker thread; a time-bounded
+planner with `stop` at the `NeedBid`'s deadline) and pass its cost to `bid`, keeping the path;
+on `Move` drive that path
 (checked like any order) and call `finish` when the drive ends; publish every `Outcome`, and
 ask the ground station on "ground_station"; call `tick` at `next_wakeup()`.
 
