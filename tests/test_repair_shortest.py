@@ -186,3 +186,26 @@ def test_a_bid_over_a_wall_repairs_and_keeps_clear_of_it():
     after = check_network(world, moved, units)
     assert 0 in check_network(world, vehicles, units).disconnected_units
     assert after.relay_connected and 0 not in after.disconnected_units
+
+
+def test_a_lookahead_bid_from_the_shortest_path_sees_the_walking_unit_on_arrival_and_after():
+    """As test_anticipate's street, with the shortest-path bid: the arrival is its length over
+    the speed, and the goal sees the unit then and for the dwell after (check_network)."""
+    from planning.repair import Lookahead
+    from test_anticipate import street_world
+    world = street_world()
+    vehicles = np.array([[10, 50], [40, 50]], float)
+    poses = np.c_[vehicles, np.zeros(2)]
+    unit = np.array([[75, 75]], float)
+    v = np.array([[0.0, 1.0]])
+    look = Lookahead(speed=3.0, latency=3.0, dwell=6.0)
+    shortest = ShortestPaths.build(world, 0.3, 1.0)
+    bid = repair_bid(world, [1, 2], poses, [7], unit, 2, 7, turning_radius=2.0, clearance=0.3, tolerance=1.0,
+                     velocities=v, lookahead=look, shortest=shortest)
+    assert bid.can_help, bid.reason
+    arrival = look.latency + bid.cost / look.speed
+    moved = vehicles.copy()
+    moved[1] = bid.goal
+    for dt in (0.0, look.dwell / 2, look.dwell):
+        at = unit[0] + v[0] * (arrival + dt)
+        assert check_network(world, moved, at[None]).valid, (dt, at, bid.goal)
