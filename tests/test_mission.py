@@ -360,8 +360,6 @@ RESTORE_S = 15.0
 
 @pytest.mark.slow
 @needs_gpsfake
-@pytest.mark.xfail(strict=False, reason="measured at load 35-45 on 2 cores: restored after 28 s; bids miss the "
-                                        "wall-clock bidding window when RRT* gets ~40 iterations a second")
 def test_a_strayed_unit_is_back_in_true_sight_within_the_restore_target():
     """#19.4: a unit walks out of sight on a scripted path and stays; one rover moves; the
     network is valid again (the unit in true sight) within RESTORE_S, and no other unit lost sight."""
@@ -385,8 +383,6 @@ def test_a_strayed_unit_is_back_in_true_sight_within_the_restore_target():
 
 @pytest.mark.slow
 @needs_gpsfake
-@pytest.mark.xfail(strict=False, reason="measured at load 35-45 on 2 cores: the proactive events opened, but no "
-                                        "bid reached the auctioneer within the wall-clock bidding window")
 def test_proactive_a_rover_moves_before_a_walking_unit_leaves_sight():
     """#19.4, the proactive policy: a unit walks slowly toward the edge of its server's region;
     a repair drive starts before the unit leaves every rover's true sight."""
