@@ -117,7 +117,7 @@ class ValidityConfig:
 
 @dataclass(frozen=True)
 class RecoveryConfig:
-    """Local recovery (`rover.recovery`): bids with a car-like path, the auction."""
+    """Local recovery (`rover.recovery`): bids (a shortest or a car-like path), the auction."""
 
     enabled: bool = True
     #: "shortest": a bid is the exact shortest path's length (milliseconds, the same at any
