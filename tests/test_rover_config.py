@@ -93,6 +93,7 @@ def test_example_configuration_loads(tmp_path, monkeypatch):
     ({"sensing.camera_fps": float("inf")}, "sensing.camera_fps: must be > 0"),
     ({"validity.budget_ms": 70000}, "validity.budget_ms: at most 65535"),
     ({"recovery.vehicle": "tank"}, "recovery.vehicle: must be 'dubins' or 'reeds_shepp'"),
+    ({"recovery.path": "rrt"}, "recovery.path: must be 'shortest' or 'car'"),
     ({"recovery.plan_time_s": 2.0, "recovery.bid_ms": 1500}, "recovery.plan_time_s: a bid must be planned within"),
     ({"recovery.enabled": "yes"}, "recovery.enabled: expected bool"),
     ({"xbee.baud": 115200}, "xbee.port: missing (required)"),
