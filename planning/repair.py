@@ -18,15 +18,16 @@ the region would otherwise end a stop short of repairing anything.
 The bid's cost, two ways. With `shortest` (a `ShortestPaths`, what the rovers use): the
 exact shortest collision-free path of a disc of the clearance's radius from the vehicle's
 position into the whole region (`planning.shortest_path.VisibilityGraphPlanner` on the world
-inflated by the clearance). It is a deterministic function of the fleet's picture that costs
-milliseconds, so every rover's bid is the same at any speed-up and on any load, and it is a
-lower bound of the length of every car-like path into the region that keeps the clearance
-(a car path is one collision-free path among all). Only the winner plans the path it drives
-(`ShortestPaths.legs`): the shortest path in the world inflated by the clearance and the
-arrival radius too, as straight legs: a vehicle
-that stops anywhere within the arrival radius of a corner and drives straight on to the next
-corner stays within that radius of the planned leg, so it keeps the clearance (ArduPilot
-Rover steers along waypoints itself). Without `shortest`: the car-like RRT* of
+inflated by the clearance, its corners bevelled by chords inscribed in the arcs). It is a
+deterministic function of the fleet's picture that costs milliseconds, so every rover's bid
+is the same at any speed-up and on any load, and it is a lower bound of the length of every
+car-like path into the region that keeps the clearance (a car path is one collision-free path
+among all; the bevels only let more through). Only the winner plans the path it drives
+(`ShortestPaths.legs`): the shortest path in the world inflated, with mitred corners, by the
+clearance and the arrival radius, as straight legs. A vehicle that stops anywhere within the
+arrival radius of a corner and drives straight on to the next corner stays within that
+radius of the planned leg, so it keeps the clearance (ArduPilot Rover steers along
+waypoints itself). Without `shortest`: the car-like RRT* of
 `planning.motion` (Dubins, or Reeds-Shepp for a vehicle that may reverse) from the vehicle's
 pose into the whole region, bounded by an iteration budget and, for a time budget, by the
 caller's `stop` condition (the caller owns the clock: this module reads none). Either way the
