@@ -571,7 +571,8 @@ class LocalRecovery:
         if corners is not None and bid.goal_region is not None and len(corners):
             pose = self.pose()
             start = np.asarray(pose[:2] if pose is not None else bid.path[0, :2], float)
-            legs = await asyncio.to_thread(self._shortest_paths().legs, start, bid.goal_region)
+            goal = bid.goal_region  # the planners too are built in the thread, if the arrival radius changed
+            legs = await asyncio.to_thread(lambda: self._shortest_paths().legs(start, goal))
             if legs is not None:
                 corners = legs.path[1:]
         if corners is not None and len(corners) <= cfg.orders.max_waypoints:
