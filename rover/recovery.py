@@ -520,10 +520,12 @@ class LocalRecovery:
         return [self.me] + others, np.array(poses, float), uids, np.array(units, float)
 
     def _clearance(self) -> float:
-        """The clearance a bid's path keeps: the orders' own, grown by the chord's sag of a car
-        path thinned to waypoints (a shortest path's legs are its own chords, but one clearance
-        for both keeps the two bids comparable)."""
+        """The clearance a bid's path keeps: the orders' own; a car path's grown by the sag of
+        its chords once thinned to waypoints (a shortest path's legs are straight already: a
+        larger clearance would only keep a rover that stands near a wall from bidding)."""
         r = self.config.recovery
+        if r.path == "shortest":
+            return self.config.orders.clearance_m
         return self.config.orders.clearance_m + r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
 
     def _shortest_paths(self) -> ShortestPaths:
