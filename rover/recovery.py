@@ -72,7 +72,9 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import queue
 import secrets
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -132,6 +134,54 @@ def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float,
     return points[:most]
 
 
+class PlannerThread:
+    """One daemon thread for the planner's blocking calls, in the order they come.
+
+    Not the loop's default executor: a bid or a leg plan never waits behind (nor holds up) the
+    autopilot's calls, which stop the vehicle, and a plan still running when the daemon stops
+    never keeps the process from exiting (the executor's threads are joined at exit).
+    """
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+
+    async def run(self, fn: Callable, *args):
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="planner", daemon=True)
+            self._thread.start()
+        self._queue.put((loop, future, fn, args))
+        return await future
+
+    def close(self) -> None:
+        self._queue.put(None)
+
+    def _work(self) -> None:
+        while (item := self._queue.get()) is not None:
+            loop, future, fn, args = item
+            if future.cancelled():
+                continue  # its caller is gone (a bidding window closed, the daemon stopping)
+            try:
+                result, error = fn(*args), None
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller, raised there
+                result, error = None, exc
+            try:
+                loop.call_soon_threadsafe(_settle, future, result, error)
+            except RuntimeError:  # the loop has closed: nobody waits for this answer
+                return
+
+
+def _settle(future: asyncio.Future, result, error: BaseException | None) -> None:
+    if future.cancelled():
+        return
+    if error is not None:
+        future.set_exception(error)
+    else:
+        future.set_result(result)
+
+
 @dataclass
 class _Move:
     event: tuple[int, int]
@@ -186,6 +236,7 @@ class LocalRecovery:
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._bidding: set[asyncio.Task] = set()
+        self._planner = PlannerThread()
         # a rover that has just started, or a unit just heard of, is not yet in every rover's
         # picture: the first rounds are invalid for want of hearing, not because anything strayed
         self.settle_s = 2 * (config.sensing.max_age_s + config.validity.period_s) + 1.0
@@ -211,7 +262,7 @@ class LocalRecovery:
         tasks = [asyncio.create_task(self._timers(), name="auction")]
         if self.config.recovery.path == "shortest":
             # the visibility graphs take a few hundred ms: build them before the first bid needs them
-            tasks.append(asyncio.create_task(asyncio.to_thread(self._shortest_paths), name="shortest paths"))
+            tasks.append(asyncio.create_task(self._planner.run(self._shortest_paths), name="shortest paths"))
         return tasks
 
     def close(self) -> None:
@@ -220,6 +271,7 @@ class LocalRecovery:
         self._subs = []
         for task in self._bidding:
             task.cancel()
+        self._planner.close()
 
     def on_decision(self, result: Decision | ValidityReport) -> None:
         """A validity decision of this rover or a report heard from another initiator."""
@@ -502,7 +554,7 @@ class LocalRecovery:
             # the drive starts once the auction is decided: the bidding window's rest and an answer
             latency = max(0.0, deadline - self.clock.now()) + r.answer_ms / 2000
             look = (velocities, Lookahead(self.drive_speed, latency, r.dwell_s))
-        return await asyncio.to_thread(self._plan_bid, unit, until, *inputs, look)
+        return await self._planner.run(self._plan_bid, unit, until, *inputs, look)
 
     def _bid_inputs(self, unit: int | None):
         """(vehicle ids, poses, unit ids, unit positions) from the picture, copied in the loop
@@ -574,7 +626,7 @@ class LocalRecovery:
             pose = self.pose()
             start = np.asarray(pose[:2] if pose is not None else bid.path[0, :2], float)
             goal = bid.goal_region  # the planners too are built in the thread, if the arrival radius changed
-            legs = await asyncio.to_thread(lambda: self._shortest_paths().legs(start, goal))
+            legs = await self._planner.run(lambda: self._shortest_paths().legs(start, goal))
             if legs is not None:
                 corners = legs.path[1:]
         if corners is not None and len(corners) <= cfg.orders.max_waypoints:

@@ -31,19 +31,23 @@ def kernel(request):
 
 
 #: modules whose tests run daemons, simulators or radios against the clock. The suite runs on
-#: two workers (`pytest -n 2 --dist loadgroup`, README): these go to one worker, one after
-#: another, so no two fleets share the machine; the computations run beside them on the other
-LIVE = frozenset({
-    "test_attacks", "test_comms_zenoh", "test_doctor", "test_examples", "test_fleet_validity", "test_foxglove",
-    "test_gs_serve", "test_gs_serve_dispatch", "test_mission", "test_mission_outcomes", "test_nmea",
-    "test_qgc_plans", "test_rover_live", "test_rover_orders", "test_unit_daemon", "test_unit_gpsd",
-    "test_validity_service", "test_xbee_emulator", "test_xbee_multi", "test_xbee_transport",
+#: two workers (`pytest -n 2 --dist loadgroup`, README): the fleets (many daemons at once) go to
+#: one worker, one after another, so no two fleets share the machine; the tests of one daemon or
+#: one radio to the other, one after another; the computations fill in beside them
+FLEETS = frozenset({"test_mission", "test_mission_outcomes", "test_foxglove", "test_rover_live", "test_examples"})
+RIGS = frozenset({
+    "test_attacks", "test_comms_zenoh", "test_doctor", "test_fleet_validity", "test_gs_serve",
+    "test_gs_serve_dispatch", "test_nmea", "test_qgc_plans", "test_rover_orders", "test_unit_daemon",
+    "test_unit_gpsd", "test_validity_service", "test_xbee_emulator", "test_xbee_multi", "test_xbee_transport",
     "test_autopilot", "test_rover_daemon", "test_simulator", "test_demo",
 })
 
 
 def pytest_collection_modifyitems(config, items):
-    live = pytest.mark.xdist_group("live")
+    fleet, rig = pytest.mark.xdist_group("fleet"), pytest.mark.xdist_group("rig")
     for item in items:
-        if Path(str(item.fspath)).stem in LIVE:
-            item.add_marker(live)
+        stem = Path(str(item.fspath)).stem
+        if stem in FLEETS:
+            item.add_marker(fleet)
+        elif stem in RIGS:
+            item.add_marker(rig)
