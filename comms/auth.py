@@ -8,7 +8,11 @@ fleet authority's own Ed25519 key (`MemberRoster`; `sightlink-gs fleet keys` iss
 authority key, each member's identity and the signed roster). The authority's private key
 stays with the operator, off every vehicle; members hold only its public key. Revoking a
 member is a new roster without it and with a higher version; a daemon with a state
-directory remembers the highest version it accepted and refuses an older roster.
+directory remembers the highest version it accepted and refuses an older roster. A running
+daemon reads its roster file again on SIGHUP (`RosterFile.reload`): it adopts the file only
+when the authority signed it and its version is higher, and otherwise logs, counts the drop
+("roster: ...") and keeps the roster it has; every verifier built from the daemon's credentials
+checks against the adopted roster from the next frame on.
 
 Who may say what (`PERMITTED`, checked in `Verifier.decode` before the message reaches any
 handler): a unit only its own beacon (`beacon.unit_id == sender`); a rover only its own state,
@@ -236,6 +240,10 @@ def _roster_body(fleet: str, version: int, members: Iterable[Member]) -> bytes:
                       separators=(",", ":")).encode()
 
 
+class RosterSignatureError(SightlinkError):
+    """A roster file whose signature does not verify under the fleet authority's key."""
+
+
 class MemberRoster:
     """Every member's id, role and public key, as the fleet authority signed them."""
 
@@ -282,7 +290,7 @@ class MemberRoster:
         try:
             authority.verify(signature, _ROSTER_DOMAIN + _roster_body(fleet, version, members))
         except InvalidSignature:
-            raise SightlinkError(f"{source}: the signature does not verify under the authority's key") from None
+            raise RosterSignatureError(f"{source}: the signature does not verify under the authority's key") from None
         return cls(fleet, version, members)
 
 
@@ -301,6 +309,85 @@ def load_roster(path: str | os.PathLike, authority: Ed25519PublicKey, fleet: str
     if floor_file is not None:
         keep_roster_floor(Credentials(0, None, roster), floor_file)
     return roster
+
+
+class RosterFile:
+    """The roster a daemon checks frames against, read from its file and read again on demand.
+
+    It answers like the `MemberRoster` it holds (`current`); verifiers share this object, so
+    adopting a newer roster (`reload`) changes what every one of them accepts. A file is
+    adopted only when it verifies under the authority's key, is for the same fleet and has a
+    higher version: an attacker who can write the file can neither forge a roster nor bring
+    back a revoked member with an older one.
+    """
+
+    def __init__(self, path: str | os.PathLike, authority: Ed25519PublicKey, fleet: str | None = None,
+                 floor_file: str | os.PathLike | None = None) -> None:
+        self.path, self.authority = Path(path), authority
+        self.current = load_roster(self.path, authority, fleet, floor_file)
+        self.fleet_name = fleet
+
+    @property
+    def fleet(self) -> str:
+        return self.current.fleet
+
+    @property
+    def version(self) -> int:
+        return self.current.version
+
+    @property
+    def members(self) -> dict[int, Member]:
+        return self.current.members
+
+    def public_key(self, member: int, role: Role) -> Ed25519PublicKey | None:
+        return self.current.public_key(member, role)
+
+    def ids(self, role: Role) -> tuple[int, ...]:
+        return self.current.ids(role)
+
+    def reload(self, drops: Drops | None = None, floor_file: str | os.PathLike | None = None,
+               own: int | None = None) -> bool:
+        """Read the file again; adopt it if it is newer and signed by the authority. True when adopted.
+
+        A refused file is logged and counted in `drops` ("roster: bad signature", "roster: not
+        newer", "roster: unreadable") and the roster in use stays. `floor_file` (a state
+        directory's) is raised to the adopted version. `own`: this member's id, to warn when
+        the new roster no longer lists it (it has been revoked: others now drop its frames).
+        """
+        drops = drops if drops is not None else Drops()
+        try:
+            new = load_roster(self.path, self.authority, self.fleet_name or self.current.fleet)
+        except RosterSignatureError as exc:
+            return self._refuse(drops, "roster: bad signature", str(exc))
+        except SightlinkError as exc:
+            return self._refuse(drops, "roster: unreadable", str(exc))
+        if new.version <= self.current.version:
+            return self._refuse(drops, "roster: not newer",
+                                f"{self.path}: version {new.version}, in use {self.current.version}")
+        if floor_file is not None:
+            keep_roster_floor(Credentials(0, None, new), floor_file)
+        gone = sorted(set(self.current.members) - set(new.members))
+        self.current = new
+        log.warning("roster %s: version %d adopted (%d members; no longer listed: %s)", self.path, new.version,
+                    len(new.members), gone or "none")
+        if own is not None and own not in new.members:
+            log.error("roster %s: version %d no longer lists this member (%d): the fleet drops its frames",
+                      self.path, new.version, own)
+        return True
+
+    def _refuse(self, drops: Drops, reason: str, detail: str) -> bool:
+        drops.count(reason, detail)
+        log.warning("roster not reloaded, version %d kept: %s", self.current.version, detail)
+        return False
+
+
+def reload_roster(credentials: "Credentials", drops: Drops | None = None,
+                  floor_file: str | os.PathLike | None = None) -> bool:
+    """A daemon's SIGHUP: `RosterFile.reload` of its credentials' roster (bench mode: nothing to read)."""
+    if not isinstance(credentials.roster, RosterFile):
+        log.warning("SIGHUP: no roster file to reload (bench mode)")
+        return False
+    return credentials.roster.reload(drops, floor_file, own=credentials.member_id)
 
 
 class BenchRoster:
@@ -325,7 +412,7 @@ class BenchRoster:
         return key
 
 
-AnyRoster = MemberRoster | BenchRoster
+AnyRoster = MemberRoster | RosterFile | BenchRoster
 
 
 @dataclasses.dataclass(frozen=True)
@@ -351,7 +438,7 @@ class Credentials:
                    authority_file: str | os.PathLike, fleet: str | None = None,
                    floor_file: str | os.PathLike | None = None, role: Role | None = None) -> "Credentials":
         key = load_identity(identity_file)
-        roster = load_roster(roster_file, load_public_key(authority_file), fleet, floor_file)
+        roster = RosterFile(roster_file, load_public_key(authority_file), fleet, floor_file)
         member = roster.members.get(member_id)
         if member is None:
             raise SightlinkError(f"roster {roster_file}: member {member_id} is not in it (revoked?)")
@@ -708,7 +795,7 @@ def credentials_from_table(sec: dict, member_id: int, role: Role, path_of: Calla
 def keep_roster_floor(credentials: Credentials, floor_file: str | os.PathLike) -> None:
     """Refuse a roster older than the newest one accepted before (kept in `floor_file`)."""
     roster = credentials.roster
-    if not isinstance(roster, MemberRoster):
+    if not isinstance(roster, (MemberRoster, RosterFile)):
         return
     floor_path = Path(floor_file)
     floor = 0

@@ -261,9 +261,19 @@ class GroundStation:
                       self.transport.serve(k.gs_status(self.config.station_id), self._on_status)]
 
     def close(self) -> None:
+        if self._subs:  # the last picture, for whoever reads the log (an XBee-only service answers no status)
+            import json
+            p = self.status()
+            log.info("final picture: %s", json.dumps({"vehicles": [v["vehicle_id"] for v in p["vehicles"]],
+                                                      **{k: p[k] for k in ("units", "decisions", "drops")}}))
         for sub in self._subs:
             sub.close()
         self._subs = []
+
+    def reload_roster(self) -> bool:
+        """SIGHUP: adopt a newer roster signed by the authority (`comms.auth.RosterFile.reload`)."""
+        from comms.auth import reload_roster
+        return reload_roster(self.config.key, self.drops)
 
     # every handler gets a frame its verifier checked: signature, the sender's role and right
     # to say it (a vehicle's own state, a unit's own beacon, an initiator's own report, an
@@ -520,6 +530,7 @@ class GroundStation:
         self.start()
         try:
             while not stop.is_set():
+                self.drops.summary(time.monotonic())  # at most one line per interval (comms.drops)
                 event, when = self.due()
                 if event is not None:
                     try:
@@ -625,6 +636,7 @@ async def main(config: ServeConfig, world, foxglove: int | None = None, foxglove
     except TransportError as exc:
         raise SightlinkError(f"cannot open the transport: {exc}") from None
     station = GroundStation(config, world, transport)
+    loop.add_signal_handler(signal.SIGHUP, station.reload_roster)
     live = None
     if foxglove is not None:
         from groundstation.fleetview import LiveFleet, start_live

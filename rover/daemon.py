@@ -58,7 +58,7 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
-from comms.auth import Extent, ReplayStore, keep_roster_floor
+from comms.auth import Extent, ReplayStore, keep_roster_floor, reload_roster
 from comms.codec import MAX_SEEN, PartsMismatch, Pending, Reassembler, Rejection
 from comms.messages import (
     Link, Mode, OrderAck, OrderPart, OrderProgress, OrderRefusal, RefusalReason, RelocationOrder, VehicleState,
@@ -132,6 +132,7 @@ class RoverDaemon:
         self.reassembler = Reassembler()
         self.machine = OrderMachine(self.me, world, config.orders, arm=config.autopilot.arm)
         self.published = 0
+        self._roster_floor = os.path.join(state_dir, "roster_version") if state_dir else None
         self._handlers: list[tuple[str, Handler]] = [(self.keys.order(self.me), self._on_order)]
         self._periodic: list[_Periodic] = [
             _Periodic("state", 1.0 / config.state_rate_hz, self._publish_state),
@@ -495,6 +496,10 @@ class RoverDaemon:
         await self._apply(effects)
         return self._sealed(reply)
 
+    def reload_roster(self) -> bool:
+        """SIGHUP: adopt a newer roster signed by the authority (`comms.auth.RosterFile.reload`)."""
+        return reload_roster(self.config.credentials, self.drops, self._roster_floor)
+
     def _sealed(self, message) -> Reply:
         return Reply(self.signer.seal(message))
 
@@ -516,6 +521,7 @@ async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
     autopilot.open()
     transport = fleet_transport(config.fleet, zenoh=config.zenoh, xbee=config.xbee)
     daemon = RoverDaemon(config, world, autopilot, transport, notifier)
+    loop.add_signal_handler(signal.SIGHUP, daemon.reload_roster)
     try:
         await daemon.run(stop)
     finally:

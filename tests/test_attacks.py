@@ -1,17 +1,27 @@
-"""The attacks of issue 20, each against live processes over Zenoh on loopback.
+"""The attacks of issue 20, against live processes, over Zenoh on loopback and over XBee.
 
-The fleet's identities come from `sightlink-gs fleet keys`. The attacker is this test's own
-Zenoh session holding exactly what one captured member keeps on disk (its identity file,
-the roster, the authority's public key); the victim is a real `sightlink-gs serve` process,
-asked for its picture through `sightlink-gs fleet status --via-service` (itself a process).
-Each test would fail on the one-fleet-key design: there a captured rover held the key that
-signed every beacon, award and status answer.
+The fleet's identities come from `sightlink-gs fleet keys`. The attacker holds exactly what one
+captured member keeps on disk (its identity file, the roster, the authority's public key) and
+talks through its own transport: a Zenoh session, or its own XBee module on the radio
+emulator (`sim.radio`). The victim is a real `sightlink-gs serve` process whose only transport
+is that network; what it did is read from the picture it logs when it stops (an XBee-only
+service answers no status request: its picture does not fit a radio frame). One victim takes
+every attack in turn, since each leaves it honest: forged unit beacons and a future-stamped
+flood, a forged ground-station award, absurd values, a runtime revocation (roster reloaded on
+SIGHUP), and over Zenoh a spoofed status answer to `sightlink-gs fleet status --via-service`.
+A last test attacks a rover daemon that drives (the simulator's autopilot) and reads its true
+position from the simulator. Each would fail on the one-fleet-key design: there a captured
+rover held the key that signed every beacon, award and status answer.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import math
+import shutil
+import signal
 import struct
 import subprocess
 import sys
@@ -22,10 +32,12 @@ import pytest
 
 from comms import codec
 from comms.auth import Credentials, Role, Signer, load_identity, now_ms, security_table
-from comms.messages import AuctionAward, AuctionCall, AwardKind, UnitBeacon
+from comms.messages import AuctionAward, AuctionCall, AwardKind, UnitBeacon, VehicleState
 from comms.station import seal_json
 from comms.transport import FleetKeys, Reply
+from comms.xbee_transport import XBeeConfig, XBeeTransport
 from comms.zenoh_transport import ZenohSettings, ZenohTransport
+from sim.radio import RadioConfig, RadioThread
 
 from helpers import ROOT, free_ports, start_module, stop_processes
 from test_gs_serve import world_json
@@ -42,46 +54,9 @@ def cli(*argv: str) -> subprocess.CompletedProcess:
                           timeout=60, cwd=ROOT)
 
 
-@pytest.fixture
-def fleet(tmp_path):
-    """Issued identities, a running ground-station service, and the attacker's session port."""
-    keys = tmp_path / "keys"
-    out = cli("fleet", "keys", "--fleet", FLEET, "--rovers", "1,2,3", "--units", "101,102", "--out", str(keys))
-    assert out.returncode == 0, out.stderr
-    (tmp_path / "world.geojson").write_text(json.dumps(world_json()))
-    hub, gs_port = free_ports(2)
-    sec = security_table(keys, STATION, Role.GROUND_STATION)
-    cfg = tmp_path / "gs.toml"
-    cfg.write_text(f'fleet = "{FLEET}"\nstation_id = {STATION}\nworld = "world.geojson"\n[security]\n'
-                   + "".join(f'{k} = "{v}"\n' for k, v in sec.items())
-                   + f"[roster]\nvehicles = {list(VEHICLES)}\nunits = {list(UNITS)}\n"
-                   f'[zenoh]\nlisten = ["tcp/127.0.0.1:{gs_port}"]\nconnect = ["tcp/127.0.0.1:{hub}"]\n'
-                   "[limits]\nhold_off_s = 1000\nmin_interval_s = 1.0\n")
-    proc = start_module("groundstation.cli", "serve", "--config", str(cfg))
-    yield keys, (hub, gs_port), cfg
-    for err in stop_processes([proc]):
-        assert "Traceback" not in err, err
-
-
-def status(keys: Path, ports: tuple[int, int], station: int = STATION) -> subprocess.CompletedProcess:
-    sec = security_table(keys, STATION, Role.GROUND_STATION)
-    return cli("fleet", "status", "--via-service", "--station", str(station), "--json", "--fleet", FLEET,
-               "--identity-file", sec["identity_file"], "--roster-file", sec["roster_file"],
-               "--authority-file", sec["authority_file"], "--listen", f"tcp/127.0.0.1:{free_ports(1)[0]}",
-               "--connect", ",".join(f"tcp/127.0.0.1:{p}" for p in ports))
-
-
-def picture(keys: Path, ports: tuple[int, int], until=lambda p: True, timeout: float = 20.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        out = status(keys, ports)
-        if out.returncode == 0:
-            p = json.loads(out.stdout)
-            if until(p) or time.monotonic() > deadline:
-                return p
-        elif time.monotonic() > deadline:
-            raise AssertionError(out.stderr)
-        time.sleep(0.3)
+def issue_keys(out: Path, rovers: str = "1,2,3") -> None:
+    done = cli("fleet", "keys", "--fleet", FLEET, "--rovers", rovers, "--units", "101,102", "--out", str(out))
+    assert done.returncode == 0, done.stderr
 
 
 def captured(keys: Path, member: int, role: Role) -> Credentials:
@@ -95,116 +70,208 @@ def raw_frame(signer_key, sender: int, code: int, body: bytes, ts: int | None = 
     return head + body + signer_key.sign(head + body)
 
 
-async def attacker(ports: tuple[int, int], act) -> None:
-    transport = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{ports[0]}",)))
-    async with transport:
+def wait_log(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 30.0) -> str:
+    """The log once it holds `needle` (the process still running)."""
+    deadline = time.monotonic() + timeout
+    while needle not in (text := path.read_text()):
+        assert proc.poll() is None and time.monotonic() < deadline, f"no {needle!r} in:\n{text[-3000:]}"
+        time.sleep(0.1)
+    return text
+
+
+class Victim:
+    """A `sightlink-gs serve` whose only transport is `network`; the attacker's endpoint beside it."""
+
+    def __init__(self, tmp: Path, network: str, radio: RadioThread | None) -> None:
+        self.tmp, self.network, self.radio = tmp, network, radio
+        self.keys = tmp / "keys"
+        issue_keys(self.keys)
+        (tmp / "world.geojson").write_text(json.dumps(world_json()))
+        sec = security_table(self.keys, STATION, Role.GROUND_STATION)
+        self.hub, gs_port = free_ports(2)
+        link = (f'[zenoh]\nlisten = ["tcp/127.0.0.1:{gs_port}"]\nconnect = ["tcp/127.0.0.1:{self.hub}"]\n'
+                if network == "zenoh" else f'[xbee]\nport = "{radio.ports[0]}"\n')
+        self.ports = (self.hub, gs_port)
+        cfg = tmp / "gs.toml"
+        cfg.write_text(f'fleet = "{FLEET}"\nstation_id = {STATION}\nworld = "world.geojson"\n[security]\n'
+                       + "".join(f'{k} = "{v}"\n' for k, v in sec.items())
+                       + f"[roster]\nvehicles = {list(VEHICLES)}\nunits = {list(UNITS)}\n" + link
+                       + "[limits]\nhold_off_s = 1000\nmin_interval_s = 1.0\n")
+        self.log = tmp / "gs.log"
+        with open(self.log, "w") as err:
+            self.proc = start_module("groundstation.cli", "-v", "serve", "--config", str(cfg), stderr=err)
+        wait_log(self.log, "serving fleet", self.proc)
+
+    def transport(self):
+        """The attacker's own endpoint: a Zenoh session the service connects to, or a second radio."""
+        if self.network == "zenoh":
+            return ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{self.hub}",)))
+        return XBeeTransport(XBeeConfig(port=self.radio.ports[1]), KEYS)
+
+    async def attack(self, act) -> None:
+        async with self.transport() as t:
+            if self.network == "zenoh":
+                deadline = time.monotonic() + 10
+                while not t.connected() and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                await asyncio.sleep(1.5)  # the service's subscriptions reach this session
+            await act(t)
+            await asyncio.sleep(1.0)  # the last frames are through (the radio: fragments reassembled)
+
+    def hup(self, expect: str) -> None:
+        """SIGHUP, then wait until the service logged `expect` (one more time than before)."""
+        before = self.log.read_text().count(expect)
+        self.proc.send_signal(signal.SIGHUP)
         deadline = time.monotonic() + 10
-        while not transport.connected() and time.monotonic() < deadline:
-            await asyncio.sleep(0.05)
-        await asyncio.sleep(1.5)  # the service's subscriptions reach this session
-        await act(transport)
+        while self.log.read_text().count(expect) == before:
+            assert time.monotonic() < deadline, self.log.read_text()[-2000:]
+            time.sleep(0.05)
+
+    def stop(self) -> dict:
+        """Stop the service; the picture it logged last."""
+        stop_processes([self.proc])
+        text = self.log.read_text()
+        assert "Traceback" not in text, text
+        line = [ln for ln in text.splitlines() if "final picture: " in ln][-1]
+        return json.loads(line.split("final picture: ", 1)[1])
 
 
-def test_a_captured_rover_cannot_forge_unit_beacons_nor_flood_the_replay_memory(fleet):
-    keys, hub, _ = fleet
+@pytest.fixture(params=["zenoh", "xbee"])
+def victim(request, tmp_path):
+    with contextlib.ExitStack() as stack:
+        radio = stack.enter_context(RadioThread(RadioConfig(modules=2))) if request.param == "xbee" else None
+        v = Victim(tmp_path, request.param, radio)
+        try:
+            yield v
+        finally:
+            if v.proc.poll() is None:
+                stop_processes([v.proc])
+
+
+async def forged_beacons(t, keys: Path, n: int) -> None:
+    """A captured rover speaks for unit 101, the captured unit floods future stamps, then the real unit."""
+    rover, unit = captured(keys, 3, Role.ROVER), captured(keys, 101, Role.UNIT)
+    own, as_unit, flood = rover.signer(), Signer(rover.key, 101), unit.signer()  # as_unit: its key, the unit's id
+    for k in range(n):
+        await t.publish(KEYS.beacon(101), own.seal(UnitBeacon(101, 90.0, 10.0, 1)))  # a rover speaking for a unit
+        await t.publish(KEYS.beacon(101), as_unit.seal(UnitBeacon(101, 90.0, 10.0, 1),
+                                                       timestamp_ms=now_ms() + 29_000 + k))
+        await t.publish(KEYS.beacon(101), flood.seal(UnitBeacon(101, 80.0, 80.0, 1),  # dropped before the memory
+                                                     timestamp_ms=now_ms() + 29_000 + k))
+    await asyncio.sleep(0.5)
+    # the genuine unit's beacons (a fresh process: its sequence starts over) are still heard
+    genuine = Signer(load_identity(keys / "unit-101.key"), 101)
+    for _ in range(5):
+        await t.publish(KEYS.beacon(101), genuine.seal(UnitBeacon(101, 20.0, 85.0, 1)))
+        await asyncio.sleep(0.2)
+
+
+async def forged_awards(t, keys: Path) -> None:
+    """Ground-station awards: under rover 1's id, as itself for rover 1's auction, for an event never called."""
     rover = captured(keys, 3, Role.ROVER)
-    unit = captured(keys, 101, Role.UNIT)
-
-    async def act(t):
-        own = rover.signer()
-        as_unit = Signer(rover.key, 101)  # the rover's key under the unit's id
-        for k in range(300):
-            await t.publish(KEYS.beacon(101), own.seal(UnitBeacon(101, 90.0, 10.0, 1)))  # a rover speaking for a unit
-            await t.publish(KEYS.beacon(101), as_unit.seal(UnitBeacon(101, 90.0, 10.0, 1),
-                                                           timestamp_ms=now_ms() + 29_000 + k))
-        # the captured unit itself floods future stamps: dropped before the memory
-        flood = unit.signer()
-        for k in range(300):
-            await t.publish(KEYS.beacon(101), flood.seal(UnitBeacon(101, 80.0, 80.0, 1),
-                                                         timestamp_ms=now_ms() + 29_000 + k))
-        await asyncio.sleep(0.5)
-        # the genuine unit's beacons (a fresh process: its sequence starts over) are still heard
-        genuine = Signer(load_identity(keys / "unit-101.key"), 101)
-        for _ in range(5):
-            await t.publish(KEYS.beacon(101), genuine.seal(UnitBeacon(101, 20.0, 85.0, 1)))
-            await asyncio.sleep(0.2)
-
-    asyncio.run(attacker(hub, act))
-    p = picture(keys, hub, lambda p: p["units"])
-    assert [(u["unit_id"], u["x"], u["y"]) for u in p["units"]] == [(101, 20.0, 85.0)]
-    drops = p["drops"]
-    assert drops.get("beacon: not permitted", 0) >= 250 and drops.get("beacon: bad signature", 0) >= 250, drops
-    assert drops.get("beacon: future", 0) >= 250, drops
+    s, as_one = rover.signer(), Signer(rover.key, 1)
+    await t.publish(KEYS.auction_news(1), as_one.seal(AuctionCall(1, 7, 101, 0, 1500)))
+    await t.publish(KEYS.auction_news(1), as_one.seal(AuctionAward(1, 7, 101, AwardKind.GROUND_STATION)))
+    await t.publish(KEYS.auction_news(3), s.seal(AuctionAward(1, 7, 101, AwardKind.GROUND_STATION)))
+    await t.publish(KEYS.auction_news(3), s.seal(AuctionAward(3, 9, 101, AwardKind.GROUND_STATION)))
 
 
-def test_a_forged_ground_station_award_moves_nobody(fleet):
-    keys, hub, _ = fleet
-    rover = captured(keys, 3, Role.ROVER)
-
-    async def act(t):
-        s = rover.signer()
-        as_one = Signer(rover.key, 1)  # posing as auctioneer 1
-        await t.publish(KEYS.auction_news(1), as_one.seal(AuctionCall(1, 7, 101, 0, 1500)))
-        await t.publish(KEYS.auction_news(1), as_one.seal(AuctionAward(1, 7, 101, AwardKind.GROUND_STATION)))
-        # as itself, for an auction of rover 1, and for an event it never called
-        await t.publish(KEYS.auction_news(3), s.seal(AuctionAward(1, 7, 101, AwardKind.GROUND_STATION)))
-        await t.publish(KEYS.auction_news(3), s.seal(AuctionAward(3, 9, 101, AwardKind.GROUND_STATION)))
-        await asyncio.sleep(1.0)
-
-    asyncio.run(attacker(hub, act))
-    time.sleep(2.0)  # min_interval_s is 1 s: a decision would have come by now
-    p = picture(keys, hub)
-    assert p["decisions"] == 0, p["recent_decisions"]
-    drops = p["drops"]
-    assert drops.get("auction: bad signature", 0) == 2, drops
-    assert drops.get("auction: not permitted", 0) == 1 and drops.get("auction: award for an event never called") == 1
+async def absurd_values(t, keys: Path) -> None:
+    rover, unit = captured(keys, 3, Role.ROVER), captured(keys, 101, Role.UNIT)
+    s = rover.signer()
+    await t.publish(KEYS.auction_news(3), s.seal(AuctionCall(3, 5, 101, 0, 1500)))
+    bodies = [(12, struct.pack("<HIHBHfH", 3, 5, 101, 0, 2, 3.4e38, 100)),   # AWARDED at 3.4e38 m
+              (12, struct.pack("<HIHBHfH", 3, 5, 101, 0, 2, -5.0, 100)),     # a negative cost
+              (10, struct.pack("<HIHHH", 3, 6, 102, 0, 0))]                  # no bidding window
+    for seq, (code, body) in enumerate(bodies, start=100):
+        await t.publish(KEYS.auction_news(3), raw_frame(rover.key, 3, code, body, seq=seq))
+    # within the codec's bound but far outside this 100 m world
+    await t.publish(KEYS.auction_news(3), s.seal(AuctionAward(3, 5, 101, AwardKind.AWARDED, 2, 9e4, 100)))
+    await t.publish(KEYS.beacon(101), raw_frame(unit.key, 101, 2, struct.pack("<HffB", 101, 1e7, 5.0, 1)))
+    await t.publish(KEYS.beacon(101), unit.signer().seal(UnitBeacon(101, 5000.0, 5.0, 1)))
 
 
-def test_absurd_values_are_dropped(fleet):
-    keys, hub, _ = fleet
-    rover = captured(keys, 3, Role.ROVER)
-    unit = captured(keys, 101, Role.UNIT)
-
-    async def act(t):
-        s = rover.signer()
-        await t.publish(KEYS.auction_news(3), s.seal(AuctionCall(3, 5, 101, 0, 1500)))
-        bodies = [(12, struct.pack("<HIHBHfH", 3, 5, 101, 0, 2, 3.4e38, 100)),   # AWARDED at 3.4e38 m
-                  (12, struct.pack("<HIHBHfH", 3, 5, 101, 0, 2, -5.0, 100)),     # a negative cost
-                  (10, struct.pack("<HIHHH", 3, 6, 102, 0, 0))]                  # no bidding window
-        for seq, (code, body) in enumerate(bodies, start=100):
-            await t.publish(KEYS.auction_news(3), raw_frame(rover.key, 3, code, body, seq=seq))
-        # within the codec's bound but far outside this 100 m world
-        await t.publish(KEYS.auction_news(3), s.seal(AuctionAward(3, 5, 101, AwardKind.AWARDED, 2, 9e4, 100)))
-        await t.publish(KEYS.beacon(101), raw_frame(unit.key, 101, 2, struct.pack("<HffB", 101, 1e7, 5.0, 1)))
-        await t.publish(KEYS.beacon(101), unit.signer().seal(UnitBeacon(101, 5000.0, 5.0, 1)))
-        await asyncio.sleep(1.0)
-
-    asyncio.run(attacker(hub, act))
-    p = picture(keys, hub)
-    drops = p["drops"]
-    assert drops.get("auction: bad bytes", 0) == 3, drops
-    assert drops.get("auction: out of range", 0) == 1 and drops.get("beacon: bad bytes", 0) == 1, drops
-    assert drops.get("beacon: out of range", 0) == 1 and p["units"] == [], p
-    assert p["missing_since_s"] == {} and p["decisions"] == 0
+def status(keys: Path, ports: tuple[int, int], station: int) -> subprocess.CompletedProcess:
+    sec = security_table(keys, STATION, Role.GROUND_STATION)
+    return cli("fleet", "status", "--via-service", "--station", str(station), "--json", "--fleet", FLEET,
+               "--identity-file", sec["identity_file"], "--roster-file", sec["roster_file"],
+               "--authority-file", sec["authority_file"], "--listen", f"tcp/127.0.0.1:{free_ports(1)[0]}",
+               "--connect", ",".join(f"tcp/127.0.0.1:{p}" for p in ports))
 
 
-def test_a_spoofed_status_answer_is_refused(fleet):
-    keys, hub, _ = fleet
-    rover = captured(keys, 3, Role.ROVER)
+async def spoofed_status(t, keys: Path, ports: tuple[int, int]) -> None:
+    """The captured rover answers for a ground-station service: the status command refuses it."""
+    signer = captured(keys, 3, Role.ROVER).signer()
     fake = {"fleet": FLEET, "station_id": STATION + 1, "uptime_s": 1, "vehicles": [], "units": [], "decisions": 0,
             "validity": None}
 
-    async def act(t):
-        signer = rover.signer()
+    async def answer(key: str, nonce: bytes) -> Reply:
+        return Reply(seal_json(signer, fake, nonce))
 
-        async def answer(key: str, nonce: bytes) -> Reply:
-            return Reply(seal_json(signer, fake, nonce))
+    t.serve(KEYS.gs_status(STATION + 1), answer)
+    out = await asyncio.get_running_loop().run_in_executor(None, status, keys, ports, STATION + 1)
+    assert out.returncode == 2, out.stdout
+    assert "member 3 is no ground_station" in out.stderr or "not by 65281" in out.stderr, out.stderr
+    assert out.stderr.count("\n") == 1
 
-        t.serve(KEYS.gs_status(STATION + 1), answer)
-        loop = asyncio.get_running_loop()
-        out = await loop.run_in_executor(None, status, keys, hub, STATION + 1)
-        assert out.returncode == 2, out.stdout
-        assert "member 3 is no ground_station" in out.stderr or "not by 65281" in out.stderr, out.stderr
-        assert out.stderr.count("\n") == 1
 
-    asyncio.run(attacker(hub, act))
+async def states(t, keys: Path, rovers) -> None:
+    """Each rover's genuine state (the test holds their files, as the rovers would)."""
+    for v in rovers:
+        s = captured(keys, v, Role.ROVER).signer()
+        for k in range(3):
+            await t.publish(KEYS.state(v), s.seal(VehicleState(v, 10.0 + k, 10.0)))
+            await asyncio.sleep(0.1)
+
+
+@pytest.mark.slow
+def test_a_captured_member_cannot_move_mute_or_impersonate_through_the_ground_station(victim):
+    keys, zenoh = victim.keys, victim.network == "zenoh"
+    n = 300 if zenoh else 20  # the radio carries ~100 frames/s: the flood's point is made by its kind
+
+    async def attacks(t):
+        await forged_beacons(t, keys, n)
+        await forged_awards(t, keys)
+        await absurd_values(t, keys)
+        if zenoh:  # the status command speaks Zenoh only
+            await spoofed_status(t, keys, victim.ports)
+
+    asyncio.run(victim.attack(attacks))
+    time.sleep(1.5)  # min_interval_s is 1 s: a decision would have come by now
+
+    # revocation at runtime: rover 3 left out of roster version 2; a forged and an older roster refused
+    roster = keys / "roster.json"
+    v1 = roster.read_bytes()
+    other = victim.tmp / "other"
+    issue_keys(other, rovers="1,2")  # another authority's roster
+    shutil.copy(other / "roster.json", roster)
+    victim.hup("roster not reloaded")
+    revoked = victim.tmp / "v2"
+    (keys / "roster.v1.json").write_bytes(v1)
+    done = cli("fleet", "keys", "--fleet", FLEET, "--from", str(keys / "roster.v1.json"), "--authority-file",
+               str(keys / "authority.key"), "--rovers", "1,2", "--units", "101,102", "--out", str(revoked))
+    assert done.returncode == 0 and "revoked [3]" in done.stdout, done.stderr
+    shutil.copy(revoked / "roster.json", roster)
+    victim.hup("version 2 adopted")
+    roster.write_bytes(v1)  # version 1, which still lists rover 3: never taken back
+    victim.hup("roster not reloaded")
+    asyncio.run(victim.attack(lambda t: states(t, keys, (1, 3))))
+
+    p = victim.stop()
+    drops = p["drops"]
+    # forged beacons and the flood: none heard, the genuine unit still is
+    assert [(u["unit_id"], u["x"], u["y"]) for u in p["units"]] == [(101, 20.0, 85.0)], p
+    assert drops.get("beacon: not permitted", 0) >= n - 5 and drops.get("beacon: bad signature", 0) >= n - 5, drops
+    assert drops.get("beacon: future", 0) >= n - 5, drops
+    # the forged ground-station awards moved nobody
+    assert p["decisions"] == 0, p
+    assert drops.get("auction: bad signature", 0) == 2, drops
+    assert drops.get("auction: not permitted", 0) == 1 and drops.get("auction: award for an event never called") == 1
+    # absurd values
+    assert drops.get("auction: bad bytes", 0) == 3, drops
+    assert drops.get("auction: out of range", 0) == 1 and drops.get("beacon: bad bytes", 0) == 1, drops
+    assert drops.get("beacon: out of range", 0) == 1, drops
+    # revocation: the revoked rover's genuine states dropped, the others' accepted
+    assert p["vehicles"] == [1], p
+    assert drops.get("state: not permitted", 0) >= 2, drops
+    assert drops.get("roster: bad signature") == 1 and drops.get("roster: not newer") == 1, drops

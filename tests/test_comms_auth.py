@@ -16,6 +16,7 @@ from comms.auth import (
     load_key, load_roster, parse_key, public_bytes,
 )
 from comms.codec import SIG_SIZE, Frame, RejectReason, Rejection
+from comms.drops import Drops
 from comms.messages import (
     AuctionAward, AuctionCall, AwardKind, OrderAck, OrderPart, UnitBeacon, ValidityReport, VehicleState,
 )
@@ -149,6 +150,35 @@ def test_roster_file_is_checked_under_the_authority_and_never_goes_back(fleet, t
     clock = Clock()
     revoked = Signer(keys[2], 2, clock=clock).seal(VehicleState(2, 1.0, 2.0))
     assert Verifier(newer, clock=clock).decode(revoked).reason == RejectReason.NOT_PERMITTED
+
+
+def test_a_reloaded_roster_is_adopted_only_when_newer_and_signed_by_the_authority(fleet, tmp_path):
+    from comms.auth import RosterFile
+    keys, roster, authority = fleet
+    path, floor = tmp_path / "roster.json", tmp_path / "roster_version"
+    path.write_bytes(roster.signed(authority))
+    live = RosterFile(path, authority.public_key(), "demo")
+    clock = Clock()
+    verifier, drops = Verifier(live, clock=clock), Drops()
+    signer = Signer(keys[2], 2, clock=clock)
+    assert isinstance(verifier.decode(signer.seal(VehicleState(2, 1.0, 2.0))), Frame)
+    refusals = [
+        (roster.signed(Ed25519PrivateKey.generate()), "roster: bad signature"),  # not the authority's
+        (roster.signed(authority), "roster: not newer"),                        # the same version again
+        (b"{", "roster: unreadable"),
+    ]
+    for text, reason in refusals:
+        path.write_bytes(text)
+        assert not live.reload(drops)
+        assert drops[reason] == 1 and live.version == 1
+    # revocation: version 3 without rover 2, adopted; the verifier built before now drops rover 2
+    path.write_bytes(MemberRoster("demo", 3, [m for i, m in roster.members.items() if i != 2]).signed(authority))
+    assert live.reload(drops, floor_file=floor) and live.version == 3 and floor.read_text() == "3\n"
+    assert verifier.decode(signer.seal(VehicleState(2, 1.0, 2.0))).reason == RejectReason.NOT_PERMITTED
+    assert isinstance(verifier.decode(Signer(keys[1], 1, clock=clock).seal(VehicleState(1, 1.0, 2.0))), Frame)
+    # an older roster that still lists rover 2 never comes back
+    path.write_bytes(MemberRoster("demo", 2, roster.members.values()).signed(authority))
+    assert not live.reload(drops) and drops["roster: not newer"] == 2 and 2 not in live.members
 
 
 def test_credentials_from_files_check_the_identity_against_the_roster(fleet, tmp_path):

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import gpsd
 
+from comms.auth import reload_roster
 from comms.daemonconfig import daemon_parser, log_to_stderr, run_cli
 from comms.messages import UnitBeacon
 from comms.transport import FleetKeys, Transport, TransportError
@@ -333,6 +334,8 @@ async def main(config: UnitConfig, stop: asyncio.Event | None = None) -> int:
     notifier = Notifier()
     transport = fleet_transport(config.fleet, zenoh=config.zenoh, xbee=config.xbee)
     daemon = UnitDaemon(config, origin, [transport], notifier)
+    # the unit checks no frames today; a newer roster is still adopted (and its revocation logged)
+    loop.add_signal_handler(signal.SIGHUP, lambda: reload_roster(config.key))
     try:
         await daemon.run(stop)
     finally:
