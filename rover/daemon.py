@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import asyncio
 import faulthandler
+import json
 import logging
 import math
 import os
@@ -527,7 +528,7 @@ async def main(config: RoverConfig, stop: asyncio.Event | None = None) -> int:
     finally:
         notifier.close()
         autopilot.close()
-    log.info("vehicle %d stopped", config.vehicle_id)
+    log.info("vehicle %d stopped; frames dropped in all: %s", config.vehicle_id, json.dumps(dict(daemon.drops.totals)))
     return 0
 
 

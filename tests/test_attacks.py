@@ -275,3 +275,101 @@ def test_a_captured_member_cannot_move_mute_or_impersonate_through_the_ground_st
     assert p["vehicles"] == [1], p
     assert drops.get("state: not permitted", 0) >= 2, drops
     assert drops.get("roster: bad signature") == 1 and drops.get("roster: not newer") == 1, drops
+
+
+# --------------------------------------------------------------------------- a rover that drives
+SEEN, HIDDEN = (20.0, 20.0), (74.0, 70.0)  # from the rover's start (10, 10): in sight, behind the obstacle
+
+
+@pytest.mark.slow
+def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path):
+    """Rover 1 drives a simulated vehicle and repairs on its own (alone, it wins every auction
+    it calls). A captured rover 3 places unit 101 out of sight with forged beacons and awards
+    rover 1 forged auctions: the vehicle's true position, read from the simulator by a second
+    client, does not move. Then the genuine unit walks out of sight, and the same rover drives:
+    the victim could move, and was not moved by the attacker."""
+    sys.path.insert(0, str(ROOT / "tests" / "sitl"))
+    from backends import start_vehicle
+    from planning.loaders import load_world
+    from rover.autopilot import Autopilot
+    from rover.config import config_text
+
+    field = load_world("field")
+    keys = tmp_path / "keys"
+    issue_keys(keys)
+    lat, lon = field.to_geo([(10.0, 10.0)])[0]
+    hub, port = free_ports(2)
+    with start_vehicle("sim", home=(float(lat), float(lon)), speedup=4.0, wp_radius=0.5) as vehicle:
+        cfg = tmp_path / "rover.toml"
+        cfg.write_text(config_text(
+            1, FLEET, "field", vehicle.address, security=security_table(keys, 1, Role.ROVER),
+            listen=[f"tcp/127.0.0.1:{port}"], connect=[f"tcp/127.0.0.1:{hub}"], state_rate_hz=4.0,
+            arrival_tolerance_m=1.0,
+            tables={"roster": {"vehicles": list(VEHICLES), "units": [101]}, "sensing": {"period_s": 0.25},
+                    "validity": {"period_s": 1.0, "min_gap_s": 0.2},
+                    "recovery": {"enabled": True, "plan_time_s": 0.8, "turning_radius_m": 2.0}}))
+        observer = Autopilot(vehicle.observer_address, origin=field.origin, link_timeout=2.0, source_system=245)
+        observer.open()
+        log = tmp_path / "rover.log"
+        with open(log, "w") as err:
+            rover = start_module("rover.daemon", "-v", "--config", str(cfg), stderr=err)
+        try:
+            start = observer.wait_position(30)
+            moved = asyncio.run(_attack_a_driving_rover(keys, hub, log, rover, observer, (start.x, start.y)))
+        finally:
+            stop_processes([rover])
+            observer.close()
+    text = log.read_text()
+    assert "Traceback" not in text, text[-3000:]
+    assert moved > 1.0, f"the genuine unit out of sight never moved the rover:\n{text[-3000:]}"
+    drops = json.loads(text.split("frames dropped in all: ", 1)[1].splitlines()[0])
+    assert drops.get("beacon: bad signature", 0) >= 10 and drops.get("beacon: not permitted", 0) >= 10, drops
+    assert drops.get("auction: bad signature", 0) >= 3, drops
+
+
+async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observer, start) -> float:
+    unit = Signer(load_identity(keys / "unit-101.key"), 101)
+    attacker = captured(keys, 3, Role.ROVER)
+    own, as_unit, as_one = attacker.signer(), Signer(attacker.key, 101), Signer(attacker.key, 1)
+    where = {"unit": SEEN}
+    heard = asyncio.Event()
+
+    def away() -> float:
+        s = observer.wait_position(10)
+        return math.dist(start, (s.x, s.y))
+
+    async with ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{hub}",))) as t:
+        t.subscribe(KEYS.state(1), lambda k, d: heard.set())
+
+        async def beacons() -> None:  # the genuine unit, where it really is
+            while True:
+                await t.publish(KEYS.beacon(101), unit.seal(UnitBeacon(101, *where["unit"], 1)))
+                await asyncio.sleep(0.25)
+
+        task = asyncio.create_task(beacons())
+        try:
+            await asyncio.wait_for(heard.wait(), 30)
+            wait_log(log, "valid", rover)  # the rover runs its validity rounds
+            # unit 101 placed behind the obstacle: under the unit's id with the rover's key, and as itself
+            for k in range(40):
+                await t.publish(KEYS.beacon(101), as_unit.seal(UnitBeacon(101, *HIDDEN, 1)))
+                await t.publish(KEYS.beacon(101), own.seal(UnitBeacon(101, *HIDDEN, 1)))
+                if k % 10 == 0:  # awards for rover 1: under its own id (an auction it "ran"), and as rover 3
+                    e = 100 + k
+                    await t.publish(KEYS.auction_news(1), as_one.seal(AuctionCall(1, e, 101, 0, 300)))
+                    await t.publish(KEYS.auction_news(1), as_one.seal(
+                        AuctionAward(1, e, 101, AwardKind.AWARDED, 1, 20.0, 100)))
+                    await t.publish(KEYS.auction_news(3), own.seal(
+                        AuctionAward(3, e, 101, AwardKind.AWARDED, 1, 20.0, 100)))  # never called
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(3.0)  # a repair would have started: validity every second, plan 0.8 s
+            assert rover.poll() is None, log.read_text()[-3000:]
+            assert away() < 0.5, f"the forged frames moved the rover:\n{log.read_text()[-3000:]}"
+            # the genuine unit walks out of sight: now the rover drives
+            where["unit"] = HIDDEN
+            deadline = time.monotonic() + 40
+            while (moved := away()) <= 1.0 and time.monotonic() < deadline and rover.poll() is None:
+                await asyncio.sleep(0.5)
+            return moved
+        finally:
+            task.cancel()
