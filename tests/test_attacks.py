@@ -79,6 +79,14 @@ def wait_log(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 3
     return text
 
 
+async def until_logged(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    """`wait_log` that lets the event loop run (the test's own publishers go on meanwhile)."""
+    deadline = time.monotonic() + timeout
+    while needle not in (text := path.read_text()):
+        assert proc.poll() is None and time.monotonic() < deadline, f"no {needle!r} in:\n{text[-3000:]}"
+        await asyncio.sleep(0.1)
+
+
 class Victim:
     """A `sightlink-gs serve` whose only transport is `network`; the attacker's endpoint beside it."""
 
@@ -325,6 +333,7 @@ def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path):
     drops = json.loads(text.split("frames dropped in all: ", 1)[1].splitlines()[0])
     assert drops.get("beacon: bad signature", 0) >= 10 and drops.get("beacon: not permitted", 0) >= 10, drops
     assert drops.get("auction: bad signature", 0) >= 3, drops
+    assert drops.get("state: not permitted", 0) >= 10, drops  # the revoked rover's genuine states
 
 
 async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observer, start) -> float:
@@ -346,10 +355,11 @@ async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observ
                 await t.publish(KEYS.beacon(101), unit.seal(UnitBeacon(101, *where["unit"], 1)))
                 await asyncio.sleep(0.25)
 
+        await asyncio.wait_for(heard.wait(), 30)
+        await asyncio.sleep(1.0)  # the rover's subscriptions reach this session before the first beacon
         task = asyncio.create_task(beacons())
         try:
-            await asyncio.wait_for(heard.wait(), 30)
-            wait_log(log, "valid", rover)  # the rover runs its validity rounds
+            await until_logged(log, "units []", rover)  # its validity rounds see the unit: nothing to repair
             # unit 101 placed behind the obstacle: under the unit's id with the rover's key, and as itself
             for k in range(40):
                 await t.publish(KEYS.beacon(101), as_unit.seal(UnitBeacon(101, *HIDDEN, 1)))
@@ -370,6 +380,26 @@ async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observ
             deadline = time.monotonic() + 40
             while (moved := away()) <= 1.0 and time.monotonic() < deadline and rover.poll() is None:
                 await asyncio.sleep(0.5)
+            # revocation at runtime: rover 3 left out of roster version 2, the rover's SIGHUP
+            (keys / "roster.v1.json").write_bytes((keys / "roster.json").read_bytes())
+            done = cli("fleet", "keys", "--fleet", FLEET, "--from", str(keys / "roster.v1.json"), "--authority-file",
+                       str(keys / "authority.key"), "--rovers", "1,2", "--units", "101,102", "--out",
+                       str(keys.parent / "v2"))
+            assert done.returncode == 0, done.stderr
+            shutil.copy(keys.parent / "v2" / "roster.json", keys / "roster.json")
+            rover.send_signal(signal.SIGHUP)
+            await until_logged(log, "version 2 adopted", rover)
+            check = captured(keys, STATION, Role.GROUND_STATION).verifier()
+            seen: list[VehicleState] = []
+            t.subscribe(KEYS.state(1), lambda k, d: seen.append(getattr(check.decode(d), "message", None)))
+            others = {v: Signer(load_identity(keys / f"rover-{v}.key"), v) for v in (2, 3)}  # their own keys
+            for _ in range(12):  # rovers 2 and 3 beside rover 1, in its sight: only rover 2 is believed
+                s = observer.wait_position(10)
+                for v, signer in others.items():
+                    await t.publish(KEYS.state(v), signer.seal(VehicleState(v, s.x + 1.0, s.y + v - 2.0)))
+                await asyncio.sleep(0.25)
+            last = [m for m in seen if isinstance(m, VehicleState)][-1]
+            assert 2 in last.seen_vehicles and 3 not in last.seen_vehicles, last
             return moved
         finally:
             task.cancel()
