@@ -11,7 +11,8 @@ kept by the operator, never on a vehicle; `--authority-file` reuses one), its pu
 0600) and the roster signed by the authority (`roster.json`). Each member gets its own key
 file, `roster.json` and `authority.pub`. Revoking a member: `--from keys/roster.json` with
 the members that stay (they keep their keys) and the same `--authority-file`: the new roster
-has a higher version, and a daemon that has seen it refuses the old one. Existing files are
+has a higher version, and a daemon that has seen it refuses the old one; a running daemon
+takes it on SIGHUP (`systemctl reload`), after it is installed over its roster file. Existing files are
 never overwritten; `--out` is created if missing.
 
 The ground station signs as itself: `--identity-file`, `--roster-file`, `--authority-file`

@@ -403,3 +403,39 @@ async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observ
             return moved
         finally:
             task.cancel()
+
+
+@pytest.mark.slow
+def test_the_unit_daemon_takes_only_a_newer_authority_roster_on_sighup(tmp_path):
+    """The third daemon: a live `sightlink-unit` (no gpsd: it keeps retrying) reloads on SIGHUP,
+    refuses another authority's roster, and logs its own revocation when a newer one leaves it out."""
+    keys = tmp_path / "keys"
+    issue_keys(keys)
+    cfg = tmp_path / "unit.toml"
+    cfg.write_text(f'unit_id = 101\nfleet = "{FLEET}"\nworld = "field"\n[security]\n'
+                   + "".join(f'{k} = "{v}"\n' for k, v in security_table(keys, 101, Role.UNIT).items())
+                   + f'[gpsd]\nport = {free_ports(1)[0]}\n[zenoh]\nlisten = ["tcp/127.0.0.1:{free_ports(1)[0]}"]\n')
+    roster = keys / "roster.json"
+    v1 = tmp_path / "roster.v1.json"
+    v1.write_bytes(roster.read_bytes())
+    done = cli("fleet", "keys", "--fleet", FLEET, "--from", str(v1), "--authority-file", str(keys / "authority.key"),
+               "--rovers", "1,2,3", "--units", "102", "--out", str(tmp_path / "v2"))
+    assert done.returncode == 0 and "revoked [101]" in done.stdout, done.stderr
+    issue_keys(tmp_path / "other")
+    log = tmp_path / "unit.log"
+    with open(log, "w") as err:
+        proc = start_module("unit.daemon", "--config", str(cfg), stderr=err)
+    try:
+        wait_log(log, "zenoh session", proc)
+        for source, expect in ((tmp_path / "other" / "roster.json", "does not verify under the authority"),
+                               (v1, "version 1, in use 1"),
+                               (tmp_path / "v2" / "roster.json", "no longer lists this member (101)")):
+            shutil.copy(source, roster)
+            proc.send_signal(signal.SIGHUP)
+            wait_log(log, expect, proc)
+        assert proc.poll() is None  # revoked, it still runs: the others now drop its beacons
+    finally:
+        stop_processes([proc])
+    text = log.read_text()
+    assert "Traceback" not in text and text.count("roster not reloaded, version 1 kept") == 2, text
+    assert "version 2 adopted" in text, text
