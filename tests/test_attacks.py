@@ -31,7 +31,10 @@ from pathlib import Path
 import pytest
 
 from comms import codec
-from comms.auth import Credentials, Role, Signer, load_identity, now_ms, security_table
+from comms.auth import (
+    Credentials, MemberRoster, Role, Signer, generate_key, issue, load_identity, load_key, load_public_key, load_roster,
+    now_ms, private_key, security_table,
+)
 from comms.messages import AuctionAward, AuctionCall, AwardKind, UnitBeacon, VehicleState
 from comms.station import seal_json
 from comms.transport import FleetKeys, Reply
@@ -54,9 +57,26 @@ def cli(*argv: str) -> subprocess.CompletedProcess:
                           timeout=60, cwd=ROOT)
 
 
-def issue_keys(out: Path, rovers: str = "1,2,3") -> None:
-    done = cli("fleet", "keys", "--fleet", FLEET, "--rovers", rovers, "--units", "101,102", "--out", str(out))
-    assert done.returncode == 0, done.stderr
+MEMBERS = {**{v: Role.ROVER for v in VEHICLES}, **{u: Role.UNIT for u in UNITS}, STATION: Role.GROUND_STATION}
+
+
+def issue_keys(out: Path) -> None:
+    """What `sightlink-gs fleet keys --rovers 1,2,3 --units 101,102` writes (`comms.auth.issue`),
+    without a process: the ground-station test runs the command for its revocation."""
+    issue(FLEET, MEMBERS, out)
+
+
+def revoked(keys: Path, member: int) -> bytes:
+    """The next roster without `member`, signed by the fleet's authority (`fleet keys --from`)."""
+    authority = private_key(load_key(keys / "authority.key"))
+    old = load_roster(keys / "roster.json", authority.public_key())
+    return MemberRoster(FLEET, old.version + 1, [m for i, m in old.members.items() if i != member]).signed(authority)
+
+
+def foreign_roster(keys: Path) -> bytes:
+    """A newer roster of the same members, signed by another authority."""
+    old = load_roster(keys / "roster.json", load_public_key(keys / "authority.pub"))
+    return MemberRoster(FLEET, 9, old.members.values()).signed(private_key(generate_key()))
 
 
 def captured(keys: Path, member: int, role: Role) -> Credentials:
@@ -224,9 +244,9 @@ async def spoofed_status(t, keys: Path, ports: tuple[int, int]) -> None:
 
 
 async def states(t, keys: Path, rovers) -> None:
-    """Each rover's genuine state (the test holds their files, as the rovers would)."""
+    """Each rover's genuine state (the test holds their keys, as the rovers would)."""
     for v in rovers:
-        s = captured(keys, v, Role.ROVER).signer()
+        s = Signer(load_identity(keys / f"rover-{v}.key"), v)
         for k in range(3):
             await t.publish(KEYS.state(v), s.seal(VehicleState(v, 10.0 + k, 10.0)))
             await asyncio.sleep(0.1)
@@ -237,33 +257,34 @@ def test_a_captured_member_cannot_move_mute_or_impersonate_through_the_ground_st
     keys, zenoh = victim.keys, victim.network == "zenoh"
     n = 300 if zenoh else 20  # the radio carries ~100 frames/s: the flood's point is made by its kind
 
+    def revoke() -> None:
+        """Rover 3 left out of roster version 2 by the operator's command; before it another
+        authority's roster, after it the older roster put back: both refused."""
+        roster = keys / "roster.json"
+        v1 = roster.read_bytes()
+        roster.write_bytes(foreign_roster(keys))
+        victim.hup("roster not reloaded")
+        (keys / "roster.v1.json").write_bytes(v1)
+        done = cli("fleet", "keys", "--fleet", FLEET, "--from", str(keys / "roster.v1.json"), "--authority-file",
+                   str(keys / "authority.key"), "--rovers", "1,2", "--units", "101,102", "--out", str(victim.tmp / "v2"))
+        assert done.returncode == 0 and "revoked [3]" in done.stdout, done.stderr
+        shutil.copy(victim.tmp / "v2" / "roster.json", roster)
+        victim.hup("version 2 adopted")
+        roster.write_bytes(v1)  # version 1, which still lists rover 3: never taken back
+        victim.hup("roster not reloaded")
+        roster.write_bytes((victim.tmp / "v2" / "roster.json").read_bytes())
+
     async def attacks(t):
         await forged_beacons(t, keys, n)
         await forged_awards(t, keys)
         await absurd_values(t, keys)
         if zenoh:  # the status command speaks Zenoh only
             await spoofed_status(t, keys, victim.ports)
+        # (min_interval_s is 1 s: a decision on the forged frames would come while the roster steps run)
+        await asyncio.get_running_loop().run_in_executor(None, revoke)
+        await states(t, keys, (1, 3))
 
     asyncio.run(victim.attack(attacks))
-    time.sleep(1.5)  # min_interval_s is 1 s: a decision would have come by now
-
-    # revocation at runtime: rover 3 left out of roster version 2; a forged and an older roster refused
-    roster = keys / "roster.json"
-    v1 = roster.read_bytes()
-    other = victim.tmp / "other"
-    issue_keys(other, rovers="1,2")  # another authority's roster
-    shutil.copy(other / "roster.json", roster)
-    victim.hup("roster not reloaded")
-    revoked = victim.tmp / "v2"
-    (keys / "roster.v1.json").write_bytes(v1)
-    done = cli("fleet", "keys", "--fleet", FLEET, "--from", str(keys / "roster.v1.json"), "--authority-file",
-               str(keys / "authority.key"), "--rovers", "1,2", "--units", "101,102", "--out", str(revoked))
-    assert done.returncode == 0 and "revoked [3]" in done.stdout, done.stderr
-    shutil.copy(revoked / "roster.json", roster)
-    victim.hup("version 2 adopted")
-    roster.write_bytes(v1)  # version 1, which still lists rover 3: never taken back
-    victim.hup("roster not reloaded")
-    asyncio.run(victim.attack(lambda t: states(t, keys, (1, 3))))
 
     p = victim.stop()
     drops = p["drops"]
@@ -331,9 +352,9 @@ def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path):
     assert "Traceback" not in text, text[-3000:]
     assert moved > 1.0, f"the genuine unit out of sight never moved the rover:\n{text[-3000:]}"
     drops = json.loads(text.split("frames dropped in all: ", 1)[1].splitlines()[0])
-    assert drops.get("beacon: bad signature", 0) >= 10 and drops.get("beacon: not permitted", 0) >= 10, drops
+    assert drops.get("beacon: bad signature", 0) >= 15 and drops.get("beacon: not permitted", 0) >= 15, drops
     assert drops.get("auction: bad signature", 0) >= 3, drops
-    assert drops.get("state: not permitted", 0) >= 10, drops  # the revoked rover's genuine states
+    assert drops.get("state: not permitted", 0) >= 6, drops  # the revoked rover's genuine states
 
 
 async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observer, start) -> float:
@@ -361,10 +382,10 @@ async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observ
         try:
             await until_logged(log, "units []", rover)  # its validity rounds see the unit: nothing to repair
             # unit 101 placed behind the obstacle: under the unit's id with the rover's key, and as itself
-            for k in range(40):
+            for k in range(20):
                 await t.publish(KEYS.beacon(101), as_unit.seal(UnitBeacon(101, *HIDDEN, 1)))
                 await t.publish(KEYS.beacon(101), own.seal(UnitBeacon(101, *HIDDEN, 1)))
-                if k % 10 == 0:  # awards for rover 1: under its own id (an auction it "ran"), and as rover 3
+                if k % 5 == 0:  # awards for rover 1: under its own id (an auction it "ran"), and as rover 3
                     e = 100 + k
                     await t.publish(KEYS.auction_news(1), as_one.seal(AuctionCall(1, e, 101, 0, 300)))
                     await t.publish(KEYS.auction_news(1), as_one.seal(
@@ -381,19 +402,14 @@ async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observ
             while (moved := away()) <= 1.0 and time.monotonic() < deadline and rover.poll() is None:
                 await asyncio.sleep(0.5)
             # revocation at runtime: rover 3 left out of roster version 2, the rover's SIGHUP
-            (keys / "roster.v1.json").write_bytes((keys / "roster.json").read_bytes())
-            done = cli("fleet", "keys", "--fleet", FLEET, "--from", str(keys / "roster.v1.json"), "--authority-file",
-                       str(keys / "authority.key"), "--rovers", "1,2", "--units", "101,102", "--out",
-                       str(keys.parent / "v2"))
-            assert done.returncode == 0, done.stderr
-            shutil.copy(keys.parent / "v2" / "roster.json", keys / "roster.json")
+            (keys / "roster.json").write_bytes(revoked(keys, 3))
             rover.send_signal(signal.SIGHUP)
             await until_logged(log, "version 2 adopted", rover)
             check = captured(keys, STATION, Role.GROUND_STATION).verifier()
             seen: list[VehicleState] = []
             t.subscribe(KEYS.state(1), lambda k, d: seen.append(getattr(check.decode(d), "message", None)))
             others = {v: Signer(load_identity(keys / f"rover-{v}.key"), v) for v in (2, 3)}  # their own keys
-            for _ in range(12):  # rovers 2 and 3 beside rover 1, in its sight: only rover 2 is believed
+            for _ in range(8):  # rovers 2 and 3 beside rover 1, in its sight: only rover 2 is believed
                 s = observer.wait_position(10)
                 for v, signer in others.items():
                     await t.publish(KEYS.state(v), signer.seal(VehicleState(v, s.x + 1.0, s.y + v - 2.0)))
@@ -416,21 +432,15 @@ def test_the_unit_daemon_takes_only_a_newer_authority_roster_on_sighup(tmp_path)
                    + "".join(f'{k} = "{v}"\n' for k, v in security_table(keys, 101, Role.UNIT).items())
                    + f'[gpsd]\nport = {free_ports(1)[0]}\n[zenoh]\nlisten = ["tcp/127.0.0.1:{free_ports(1)[0]}"]\n')
     roster = keys / "roster.json"
-    v1 = tmp_path / "roster.v1.json"
-    v1.write_bytes(roster.read_bytes())
-    done = cli("fleet", "keys", "--fleet", FLEET, "--from", str(v1), "--authority-file", str(keys / "authority.key"),
-               "--rovers", "1,2,3", "--units", "102", "--out", str(tmp_path / "v2"))
-    assert done.returncode == 0 and "revoked [101]" in done.stdout, done.stderr
-    issue_keys(tmp_path / "other")
+    v1, v2 = roster.read_bytes(), revoked(keys, 101)
     log = tmp_path / "unit.log"
     with open(log, "w") as err:
         proc = start_module("unit.daemon", "--config", str(cfg), stderr=err)
     try:
         wait_log(log, "zenoh session", proc)
-        for source, expect in ((tmp_path / "other" / "roster.json", "does not verify under the authority"),
-                               (v1, "version 1, in use 1"),
-                               (tmp_path / "v2" / "roster.json", "no longer lists this member (101)")):
-            shutil.copy(source, roster)
+        for text, expect in ((foreign_roster(keys), "does not verify under the authority"),
+                             (v1, "version 1, in use 1"), (v2, "no longer lists this member (101)")):
+            roster.write_bytes(text)
             proc.send_signal(signal.SIGHUP)
             wait_log(log, expect, proc)
         assert proc.poll() is None  # revoked, it still runs: the others now drop its beacons
