@@ -365,7 +365,12 @@ class RosterFile:
             return self._refuse(drops, "roster: not newer",
                                 f"{self.path}: version {new.version}, in use {self.current.version}")
         if floor_file is not None:
-            keep_roster_floor(Credentials(0, None, new), floor_file)
+            try:
+                keep_roster_floor(Credentials(0, None, new), floor_file)
+            except SightlinkError as exc:  # below the version a state directory accepted before
+                return self._refuse(drops, "roster: not newer", str(exc))
+            except OSError as exc:  # revocation still takes effect now; the floor is raised next time
+                log.warning("roster version floor %s not saved: %s", floor_file, exc)
         gone = sorted(set(self.current.members) - set(new.members))
         self.current = new
         log.warning("roster %s: version %d adopted (%d members; no longer listed: %s)", self.path, new.version,

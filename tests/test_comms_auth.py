@@ -176,9 +176,12 @@ def test_a_reloaded_roster_is_adopted_only_when_newer_and_signed_by_the_authorit
     assert live.reload(drops, floor_file=floor) and live.version == 3 and floor.read_text() == "3\n"
     assert verifier.decode(signer.seal(VehicleState(2, 1.0, 2.0))).reason == RejectReason.NOT_PERMITTED
     assert isinstance(verifier.decode(Signer(keys[1], 1, clock=clock).seal(VehicleState(1, 1.0, 2.0))), Frame)
-    # an older roster that still lists rover 2 never comes back
+    # an older roster that still lists rover 2 never comes back, nor one below a state directory's floor
     path.write_bytes(MemberRoster("demo", 2, roster.members.values()).signed(authority))
     assert not live.reload(drops) and drops["roster: not newer"] == 2 and 2 not in live.members
+    floor.write_text("5\n")
+    path.write_bytes(MemberRoster("demo", 4, roster.members.values()).signed(authority))
+    assert not live.reload(drops, floor_file=floor) and drops["roster: not newer"] == 3 and live.version == 3
 
 
 def test_credentials_from_files_check_the_identity_against_the_roster(fleet, tmp_path):
