@@ -90,21 +90,19 @@ def raw_frame(signer_key, sender: int, code: int, body: bytes, ts: int | None = 
     return head + body + signer_key.sign(head + body)
 
 
-def wait_log(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 30.0) -> str:
-    """The log once it holds `needle` (the process still running)."""
+async def until_logged(path: Path, needle: str, proc: subprocess.Popen, count: int = 1,
+                       timeout: float = 30.0) -> str:
+    """The log once it holds `needle` `count` times (the process still running); the event loop
+    runs meanwhile (the test's own publishers go on)."""
     deadline = time.monotonic() + timeout
-    while needle not in (text := path.read_text()):
-        assert proc.poll() is None and time.monotonic() < deadline, f"no {needle!r} in:\n{text[-3000:]}"
-        time.sleep(0.1)
+    while (text := path.read_text()).count(needle) < count:
+        assert proc.poll() is None and time.monotonic() < deadline, f"no {needle!r} x{count} in:\n{text[-3000:]}"
+        await asyncio.sleep(0.05)
     return text
 
 
-async def until_logged(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 30.0) -> None:
-    """`wait_log` that lets the event loop run (the test's own publishers go on meanwhile)."""
-    deadline = time.monotonic() + timeout
-    while needle not in (text := path.read_text()):
-        assert proc.poll() is None and time.monotonic() < deadline, f"no {needle!r} in:\n{text[-3000:]}"
-        await asyncio.sleep(0.1)
+def wait_log(path: Path, needle: str, proc: subprocess.Popen, count: int = 1) -> str:
+    return asyncio.run(until_logged(path, needle, proc, count))
 
 
 class Victim:
@@ -150,10 +148,7 @@ class Victim:
         """SIGHUP, then wait until the service logged `expect` (one more time than before)."""
         before = self.log.read_text().count(expect)
         self.proc.send_signal(signal.SIGHUP)
-        deadline = time.monotonic() + 10
-        while self.log.read_text().count(expect) == before:
-            assert time.monotonic() < deadline, self.log.read_text()[-2000:]
-            time.sleep(0.05)
+        wait_log(self.log, expect, self.proc, before + 1)
 
     def stop(self) -> dict:
         """Stop the service; the picture it logged last."""
