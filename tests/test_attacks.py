@@ -306,12 +306,15 @@ SEEN, HIDDEN = (20.0, 20.0), (74.0, 70.0)  # from the rover's start (10, 10): in
 
 
 @pytest.mark.slow
-def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path):
+@pytest.mark.parametrize("network", ["zenoh", "xbee"])
+def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path, network):
     """Rover 1 drives a simulated vehicle and repairs on its own (alone, it wins every auction
     it calls). A captured rover 3 places unit 101 out of sight with forged beacons and awards
     rover 1 forged auctions: the vehicle's true position, read from the simulator by a second
     client, does not move. Then the genuine unit walks out of sight, and the same rover drives:
-    the victim could move, and was not moved by the attacker."""
+    the victim could move, and was not moved by the attacker. Over XBee the rover's radio is its
+    only transport and the attacker has its own module; forged beacons also come as frames
+    rover 3 "passes on" (the relay key, which rovers use on the radio)."""
     sys.path.insert(0, str(ROOT / "tests" / "sitl"))
     from backends import start_vehicle
     from planning.loaders import load_world
@@ -323,13 +326,17 @@ def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path):
     issue_keys(keys)
     lat, lon = field.to_geo([(10.0, 10.0)])[0]
     hub, port = free_ports(2)
-    with start_vehicle("sim", home=(float(lat), float(lon)), speedup=4.0, wp_radius=0.5) as vehicle:
+    with contextlib.ExitStack() as stack:
+        radio = stack.enter_context(RadioThread(RadioConfig(modules=2))) if network == "xbee" else None
+        vehicle = stack.enter_context(start_vehicle("sim", home=(float(lat), float(lon)), speedup=4.0,
+                                                    wp_radius=0.5))
         cfg = tmp_path / "rover.toml"
         cfg.write_text(config_text(
             1, FLEET, "field", vehicle.address, security=security_table(keys, 1, Role.ROVER),
             listen=[f"tcp/127.0.0.1:{port}"], connect=[f"tcp/127.0.0.1:{hub}"], state_rate_hz=4.0,
-            arrival_tolerance_m=1.0,
-            tables={"roster": {"vehicles": list(VEHICLES), "units": [101]}, "sensing": {"period_s": 0.25},
+            arrival_tolerance_m=1.0, zenoh=radio is None,
+            tables={**({"xbee": {"port": radio.ports[0]}} if radio else {}),
+                    "roster": {"vehicles": list(VEHICLES), "units": [101]}, "sensing": {"period_s": 0.25},
                     "validity": {"period_s": 1.0, "min_gap_s": 0.2},
                     "recovery": {"enabled": True, "plan_time_s": 0.8, "turning_radius_m": 2.0}}))
         observer = Autopilot(vehicle.observer_address, origin=field.origin, link_timeout=2.0, source_system=245)
@@ -339,7 +346,9 @@ def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path):
             rover = start_module("rover.daemon", "-v", "--config", str(cfg), stderr=err)
         try:
             start = observer.wait_position(30)
-            moved = asyncio.run(_attack_a_driving_rover(keys, hub, log, rover, observer, (start.x, start.y)))
+            endpoint = (XBeeTransport(XBeeConfig(port=radio.ports[1]), KEYS) if radio else
+                        ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{hub}",))))
+            moved = asyncio.run(_attack_a_driving_rover(keys, endpoint, log, rover, observer, (start.x, start.y)))
         finally:
             stop_processes([rover])
             observer.close()
@@ -347,12 +356,13 @@ def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path):
     assert "Traceback" not in text, text[-3000:]
     assert moved > 1.0, f"the genuine unit out of sight never moved the rover:\n{text[-3000:]}"
     drops = json.loads(text.split("frames dropped in all: ", 1)[1].splitlines()[0])
-    assert drops.get("beacon: bad signature", 0) >= 15 and drops.get("beacon: not permitted", 0) >= 15, drops
+    # 20 under the unit's id first hand and 20 "passed on", 20 signed as rover 3 itself
+    assert drops.get("beacon: bad signature", 0) >= 35 and drops.get("beacon: not permitted", 0) >= 15, drops
     assert drops.get("auction: bad signature", 0) >= 3, drops
     assert drops.get("state: not permitted", 0) >= 6, drops  # the revoked rover's genuine states
 
 
-async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observer, start) -> float:
+async def _attack_a_driving_rover(keys: Path, endpoint, log: Path, rover, observer, start) -> float:
     unit = Signer(load_identity(keys / "unit-101.key"), 101)
     attacker = captured(keys, 3, Role.ROVER)
     own, as_unit, as_one = attacker.signer(), Signer(attacker.key, 101), Signer(attacker.key, 1)
@@ -363,7 +373,7 @@ async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observ
         s = observer.wait_position(10)
         return math.dist(start, (s.x, s.y))
 
-    async with ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{hub}",))) as t:
+    async with endpoint as t:
         t.subscribe(KEYS.state(1), lambda k, d: heard.set())
 
         async def beacons() -> None:  # the genuine unit, where it really is
@@ -380,6 +390,7 @@ async def _attack_a_driving_rover(keys: Path, hub: int, log: Path, rover, observ
             for k in range(20):
                 await t.publish(KEYS.beacon(101), as_unit.seal(UnitBeacon(101, *HIDDEN, 1)))
                 await t.publish(KEYS.beacon(101), own.seal(UnitBeacon(101, *HIDDEN, 1)))
+                await t.publish(KEYS.relay(3), as_unit.seal(UnitBeacon(101, *HIDDEN, 1)))  # "passed on"
                 if k % 5 == 0:  # awards for rover 1: under its own id (an auction it "ran"), and as rover 3
                     e = 100 + k
                     await t.publish(KEYS.auction_news(1), as_one.seal(AuctionCall(1, e, 101, 0, 300)))
