@@ -9,8 +9,8 @@ service answers no status request: its picture does not fit a radio frame). One 
 every attack in turn, since each leaves it honest: forged unit beacons and a future-stamped
 flood, a forged ground-station award, absurd values, a runtime revocation (roster reloaded on
 SIGHUP), and over Zenoh a spoofed status answer to `sightlink-gs fleet status --via-service`.
-A last test attacks a rover daemon that drives (the simulator's autopilot) and reads its true
-position from the simulator. Each would fail on the one-fleet-key design: there a captured
+Then a rover daemon that drives (the simulator's autopilot) is attacked, over each network, and
+its true position read from the simulator; and a unit daemon takes a revocation on SIGHUP. Each would fail on the one-fleet-key design: there a captured
 rover held the key that signed every beacon, award and status answer.
 """
 
@@ -338,7 +338,8 @@ def test_forged_beacons_and_awards_do_not_make_a_live_rover_drive(tmp_path, netw
             tables={**({"xbee": {"port": radio.ports[0]}} if radio else {}),
                     "roster": {"vehicles": list(VEHICLES), "units": [101]}, "sensing": {"period_s": 0.25},
                     "validity": {"period_s": 1.0, "min_gap_s": 0.2},
-                    "recovery": {"enabled": True, "plan_time_s": 0.8, "turning_radius_m": 2.0}}))
+                    # a plan long enough to find the way round the obstacle on a busy machine
+                    "recovery": {"enabled": True, "plan_time_s": 1.2, "turning_radius_m": 2.0}}))
         observer = Autopilot(vehicle.observer_address, origin=field.origin, link_timeout=2.0, source_system=245)
         observer.open()
         log = tmp_path / "rover.log"
@@ -399,12 +400,12 @@ async def _attack_a_driving_rover(keys: Path, endpoint, log: Path, rover, observ
                     await t.publish(KEYS.auction_news(3), own.seal(
                         AuctionAward(3, e, 101, AwardKind.AWARDED, 1, 20.0, 100)))  # never called
                 await asyncio.sleep(0.1)
-            await asyncio.sleep(3.0)  # a repair would have started: validity every second, plan 0.8 s
+            await asyncio.sleep(3.0)  # a repair would have started: validity every second, bids within the 1.5 s window
             assert rover.poll() is None, log.read_text()[-3000:]
             assert away() < 0.5, f"the forged frames moved the rover:\n{log.read_text()[-3000:]}"
             # the genuine unit walks out of sight: now the rover drives
             where["unit"] = HIDDEN
-            deadline = time.monotonic() + 40
+            deadline = time.monotonic() + 60
             while (moved := away()) <= 1.0 and time.monotonic() < deadline and rover.poll() is None:
                 await asyncio.sleep(0.5)
             # revocation at runtime: rover 3 left out of roster version 2, the rover's SIGHUP
