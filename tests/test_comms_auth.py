@@ -241,12 +241,12 @@ def test_stale_and_future_frames_are_rejected():
 
 
 def test_a_future_stamped_flood_never_touches_the_memory_nor_another_senders_floor():
-    # the attack of issue 20: 4,200 frames stamped 29 s ahead filled the memory and raised the
-    # floor, after which the genuine sender's frames were replays
+    # the attack of issue 20: 4,200 frames stamped 29 s ahead filled the memory (4,096) and raised
+    # the floor, after which the genuine sender's frames were replays; the same with a memory of 256
     clock = Clock()
-    verifier = Verifier(KEY, clock=clock, max_remembered=4096)
+    verifier = Verifier(KEY, clock=clock, max_remembered=256)
     flood = Signer(KEY, 5, clock=clock)
-    for k in range(4200):
+    for k in range(300):
         assert verifier.decode(flood.seal(beacon(), timestamp_ms=T0 + 29_000 + k)).reason == RejectReason.FUTURE
     assert verifier._seen == {} and verifier._floor == {}
     genuine = Signer(KEY, 5, clock=clock)
