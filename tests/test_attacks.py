@@ -250,7 +250,8 @@ async def states(t, keys: Path, rovers) -> None:
 @pytest.mark.slow
 def test_a_captured_member_cannot_move_mute_or_impersonate_through_the_ground_station(victim):
     keys, zenoh = victim.keys, victim.network == "zenoh"
-    n = 300 if zenoh else 20  # the radio carries ~100 frames/s: the flood's point is made by its kind
+    # on the radio each frame is two packets at 250 kbit/s: the flood's point is made by its kind, not its size
+    n = 300 if zenoh else 20
 
     def revoke() -> None:
         """Rover 3 left out of roster version 2 by the operator's command; before it another
@@ -267,7 +268,6 @@ def test_a_captured_member_cannot_move_mute_or_impersonate_through_the_ground_st
         victim.hup("version 2 adopted")
         roster.write_bytes(v1)  # version 1, which still lists rover 3: never taken back
         victim.hup("roster not reloaded")
-        roster.write_bytes((victim.tmp / "v2" / "roster.json").read_bytes())
 
     async def attacks(t):
         await forged_beacons(t, keys, n)
