@@ -1,213 +1,28 @@
-"""`sightlink-gs serve`: the ground-station service — the fleet's picture, and placements on demand.
+"""The ground-station service itself: what it hears of the fleet, and when and how it steps in.
 
-    sightlink-gs serve --config /etc/sightlink/gs.toml
-
-One asyncio loop, run by systemd (`systemd/sightlink-gs.service`, Type=notify, watchdog):
-
-- keeps the latest authenticated state of every vehicle (`FleetKeys.state`), beacon of every
-  unit (`FleetKeys.beacon`), validity report (`FleetKeys.validity_report`) and auction award
-  (`FleetKeys.auction_news`) of the roster, and answers status requests on its own key
-  `FleetKeys.gs_status(station_id)` with that picture (`comms.station`; `sightlink-gs fleet
-  status --via-service` prints it);
-- steps in when the fleet cannot repair itself: on an `AuctionAward` of kind GROUND_STATION
-  (the auction found no rover that can help, `comms.auction`), or when units stay missing
-  from the validity reports for `hold_off_s` with no rover awarded their repair. It then
-  computes a placement with Algorithm 6 for the units in service and matches the vehicles to
-  its points (`planning.dispatch`), and sends each moving vehicle a signed order through
-  `comms.fleet.FleetClient`, the path `sightlink-gs fleet goto` takes;
-- publishes every decision (event, inputs, placement, orders, outcome) as authenticated
-  JSON on `FleetKeys.gs_decisions(station_id)`.
-
-Transports come and go (Zenoh reconnects its endpoints, the XBee port is reopened): a
-failed publish or order is recorded in the decision, never fatal. SIGTERM/SIGINT end the
-loop, close the transports and exit 0. Bad configuration: one line on stderr, exit 2
-(`--check` validates and exits). Every key of the configuration is described in
-`systemd/gs.example.toml`.
+`GroundStation` subscribes to the roster's states, beacons, validity reports and auction news
+(every frame through its stream's verifier), keeps the latest of each, and decides
+(`due`): on an auction's hand-over to the ground station, after units stay missing
+`hold_off_s` with no repair awarded, or (policy "central") whenever the newest report says
+invalid. A decision is a placement of Algorithm 6 matched to the vehicles
+(`planning.dispatch`, O(placement)), signed orders through `comms.fleet.FleetClient`, and a
+published record. `main` runs it as the daemon (systemd notify, watchdog, signals).
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import logging
 import math
-import os
 import signal
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
+from groundstation.serve.config import ServeConfig
 from planning.errors import SightlinkError
 
-log = logging.getLogger(__name__)
-
-DEFAULT_PATH = "/etc/sightlink/gs.toml"
+log = logging.getLogger("groundstation.serve")
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser("serve", help="ground-station service: fleet status, placements when the fleet asks",
-                              description=__doc__.splitlines()[0])
-    p.add_argument("--config", default=DEFAULT_PATH, help=f"service TOML file (default {DEFAULT_PATH})")
-    p.add_argument("--check", action="store_true", help="validate the configuration and the world, then exit")
-    p.add_argument("--foxglove", type=int, metavar="PORT",
-                   help="serve a live Foxglove view of the fleet on ws://HOST:PORT (see README: Foxglove)")
-    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
-                   help="address of the live view (default 127.0.0.1, loopback only)")
-    p.set_defaults(handler=_serve)
-
-
-# --------------------------------------------------------------------------- configuration
-@dataclass(frozen=True)
-class Limits:
-    hold_off_s: float = 10.0         # units missing this long with no repair awarded: step in
-    min_interval_s: float = 30.0     # at least this long between two placements
-    state_max_age_s: float = 10.0    # older vehicle states (and beacons) are not used
-    clearance_m: float = 0.5         # kept from obstacles by every path sent
-    arrived_m: float = 0.5           # a vehicle this close to its point gets no order
-    range_m: float | None = None     # line-of-sight range cap of the placement
-    order_expiry_s: float = 60.0     # an order is void after this
-    reply_timeout_s: float = 5.0     # wait for a vehicle to take an order
-    max_waypoints: int = 64          # longest order sent (the rover's orders.max_waypoints)
-    drive_speed_mps: float = 1.0     # to turn an awarded repair's cost into its drive time
-    keep_decisions: int = 16         # decisions kept for status
-    # when to place the fleet: "fallback" (the auction hands a unit over, or units stay missing
-    # hold_off_s with no repair awarded), "central" (whenever the newest validity report says
-    # invalid: the whole fleet re-placed from what the service hears), "off" (watch only)
-    policy: str = "fallback"
-
-
-@dataclass(frozen=True)
-class ServeConfig:
-    fleet: str
-    station_id: int
-    world: str
-    key: Any = field(repr=False)      # comms.auth.Credentials: the station's own identity and the roster
-    vehicles: tuple[int, ...]
-    units: tuple[int, ...]
-    zenoh: Any = None                # comms.zenoh_transport.ZenohSettings
-    xbee: Any = None                 # comms.xbee_transport.XBeeConfig
-    limits: Limits = Limits()
-    window_s: float = 30.0
-    source: str = "<memory>"
-    skew_s: float = 2.0
-    clock: Any = None                # comms.clock.FleetClock ([clock]); None: the wall's
-
-
-POLICIES = ("fallback", "central", "off")
-
-_SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
-    "": {"fleet": (str,), "station_id": (int,), "world": (str,)},
-    "security": {"identity_file": (str,), "roster_file": (str,), "authority_file": (str,), "key_file": (str,),
-                 "window_s": (int, float), "skew_s": (int, float)},
-    "zenoh": {"mode": (str,), "listen": (list,), "connect": (list,)},
-    "roster": {"vehicles": (list,), "units": (list,)},
-    "clock": {"speedup": (int, float), "origin_unix": (int, float)},
-    "limits": {name: ((str,) if name == "policy" else (int,) if name in ("max_waypoints", "keep_decisions")
-                      else (int, float)) for name in Limits.__dataclass_fields__},
-}
-#: [limits]: (zero allowed, upper bound) of each value; times in seconds, lengths in metres
-_LIMITS: dict[str, tuple[bool, float]] = {
-    "hold_off_s": (True, 3600.0), "min_interval_s": (True, 86400.0), "state_max_age_s": (False, 3600.0),
-    "clearance_m": (True, 50.0), "arrived_m": (True, 100.0), "range_m": (False, 1e5),
-    "order_expiry_s": (False, 86400.0), "reply_timeout_s": (False, 600.0),
-    "max_waypoints": (False, 765), "drive_speed_mps": (False, 100.0), "keep_decisions": (False, 10_000),
-}
-
-
-def load_config(path: str | os.PathLike) -> ServeConfig:
-    from planning.inputs import read_toml
-    p = Path(path)
-    data = read_toml(p, what="ground-station configuration", max_bytes=1 << 20, max_depth=8)
-    return parse_config(data, str(p), p.parent)
-
-
-def parse_config(data: dict, source: str = "<memory>", base: Path | None = None) -> ServeConfig:
-    """Validate a parsed gs.toml; the first problem is one SightlinkError naming the key."""
-    from comms.daemonconfig import (check_schema, config_path, fleet_name, interval, number, world_name, xbee_config,
-                                     zenoh_settings)
-
-    def fail(key: str, message: str) -> SightlinkError:
-        return SightlinkError(f"{source}: {key}: {message}")
-
-    check_schema(data, _SCHEMA, fail, own=("xbee",))
-    for name in ("fleet", "world"):
-        if name not in data:
-            raise fail(name, "missing (required)")
-    fleet_name(data["fleet"], fail)
-    station = data.get("station_id", 0xFF00)
-    if not 0xFF00 <= station <= 0xFFFE:
-        raise fail("station_id", f"must be in {0xFF00}..{0xFFFE} (the ground stations' ids), got {station}")
-    world = world_name(data["world"], base)
-
-    sec = data.get("security", {})
-
-    def path_of(value: str, key: str) -> Path:
-        return config_path(value, key, base, fail)
-
-    from comms.auth import Role, credentials_from_table
-    key = credentials_from_table(sec, station, Role.GROUND_STATION, path_of, fail, str(data["fleet"]))
-    window_s = float(sec.get("window_s", 30.0))
-    if not 1 <= window_s <= 600:
-        raise fail("security.window_s", f"must be in 1..600 s, got {window_s:g}")
-    skew_s = float(sec.get("skew_s", 2.0))
-    if not 0 < skew_s <= window_s:
-        raise fail("security.skew_s", f"must be in 0..window_s ({window_s:g}) s and > 0, got {skew_s:g}")
-
-    roster = data.get("roster", {})
-    ids = {}
-    for kind in ("vehicles", "units"):
-        items = roster.get(kind, [])
-        if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < 0xFF00 for i in items):
-            raise fail(f"roster.{kind}", "expected a list of ids in 0..65279")
-        if len(set(items)) != len(items):
-            raise fail(f"roster.{kind}", "ids must be unique")
-        ids[kind] = tuple(sorted(items))
-    if not ids["vehicles"]:
-        raise fail("roster.vehicles", "at least one vehicle is needed")
-    try:
-        from comms.protocol import Roster
-        Roster(ids["vehicles"], ids["units"])
-    except ValueError as exc:
-        raise fail("roster", str(exc)) from None
-
-    zenoh = zenoh_settings(data["zenoh"], fail) if "zenoh" in data else None
-    xbee = xbee_config(data["xbee"], source) if "xbee" in data else None
-    if zenoh is None and xbee is None:
-        raise fail("zenoh", "no transport: give a [zenoh] table, an [xbee] table, or both")
-
-    lim = dict(data.get("limits", {}))
-    if lim.get("policy", "fallback") not in POLICIES:
-        raise fail("limits.policy", f"must be one of {', '.join(POLICIES)}, got {lim['policy']!r}")
-    if lim.get("max_waypoints", 1) > 765:
-        raise fail("limits.max_waypoints", "at most 765 waypoints fit one order (255 parts of 3)")
-    for name, value in lim.items():
-        if name == "policy":
-            continue
-        zero, hi = _LIMITS[name]
-        check = interval if name.endswith("_s") else number
-        check(value, f"limits.{name}", fail, zero=zero, hi=hi)
-    limits = Limits(**{k: (float(v) if isinstance(Limits.__dataclass_fields__[k].default, float)
-                           or k == "range_m" else v) for k, v in lim.items()})
-    from comms.clock import clock_from_table
-    return ServeConfig(str(data["fleet"]), station, world, key, ids["vehicles"], ids["units"], zenoh, xbee,
-                       limits, window_s, source, skew_s, clock_from_table(data.get("clock"), fail))
-
-
-
-def config_text(fleet: str, world: str, *, key_file: str | None = None, vehicles: list[int], units: list[int],
-                station_id: int = 0xFF00, zenoh: dict | None = None, xbee: dict | None = None,
-                limits: dict | None = None, security: dict | None = None, clock: dict | None = None) -> str:
-    """A gs.toml for scripts that start the service (the mission, tests); `zenoh`, `xbee`,
-    `limits`, `security` (the identity files, `comms.auth.security_table`; else the bench
-    `key_file`) and `clock` (`comms.clock`) are whole tables."""
-    from comms.daemonconfig import toml_text
-
-    return toml_text({"fleet": fleet, "station_id": station_id, "world": world},
-                     {"security": security or {"key_file": key_file}, "roster": {"vehicles": list(vehicles), "units": list(units)},
-                      "zenoh": zenoh, "xbee": xbee, "limits": limits, "clock": clock})
-
-# --------------------------------------------------------------------------- the service
 class GroundStation:
     """The service's state and decisions over an open transport (see the module docstring)."""
 
@@ -348,36 +163,14 @@ class GroundStation:
             self._wake.set()
 
     async def _on_status(self, key: str, payload: bytes):
-        from comms.station import NONCE_SIZE, seal_json
-        from comms.transport import Reply
-        if len(payload) != NONCE_SIZE:
-            self.drops.count("status: bad request")
-            return Reply(b"status request must be a 16-byte nonce", ok=False)
-        return Reply(seal_json(self.signer, self.status(), payload))
+        from groundstation.serve.status import answer
+        return answer(self, payload)
 
     # ---------------------------------------------------------------- the picture
     def status(self) -> dict:
-        from comms.auction import disconnection
-        from comms.fleet import state_json
-        now = self.clock()
-        vehicles = [{**state_json(s), "age_s": round(now - t, 3)} for _, (s, t) in sorted(self.states.items())]
-        units = [{"unit_id": b.unit_id, "x": b.x, "y": b.y, "fix": b.fix, "age_s": round(now - t, 3)}
-                 for _, (b, t) in sorted(self.beacons.items())]
-        validity = None
-        if self.reports:
-            initiator, (report, t) = max(self.reports.items(), key=lambda kv: kv[1][1])
-            missing = self.roster.ids(report.missing) or frozenset()
-            validity = {"initiator": initiator, "round_id": report.round_id, "valid": report.valid,
-                        "missing_vehicles": sorted(v for v in missing if v in self.roster.vehicles),
-                        "missing_units": list(disconnection(report, self.roster)[0]),
-                        "age_s": round(now - t, 3)}
-        return {"fleet": self.config.fleet, "station_id": self.config.station_id,
-                "uptime_s": round(now - self.started, 3),
-                "roster": {"vehicles": list(self.roster.vehicles), "units": list(self.roster.units)},
-                "vehicles": vehicles, "units": units, "validity": validity,
-                "missing_since_s": {str(u): round(now - t, 3) for u, t in sorted(self.missing_since.items())},
-                "decisions": self.decision_count, "recent_decisions": self.decisions[-3:],
-                "drops": dict(self.drops.totals), "connected": self.transport.connected()}
+        """The picture a status request is answered with (`groundstation.serve.status.picture`)."""
+        from groundstation.serve.status import picture
+        return picture(self)
 
     # ---------------------------------------------------------------- decisions
     def due(self) -> tuple[dict | None, float | None]:
@@ -536,56 +329,6 @@ class GroundStation:
                     w.cancel()
         finally:
             self.close()
-
-
-# --------------------------------------------------------------------------- fleet status --via-service
-def print_status(conn, station: int, as_json: bool, timeout: float = 3.0) -> int:
-    """`sightlink-gs fleet status --via-service`: the service's picture, printed."""
-    import json
-
-    from comms.station import ask_status
-    from comms.transport import FleetKeys
-    from comms.zenoh_transport import ZenohTransport
-
-    async def ask() -> dict:
-        async with ZenohTransport(conn.zenoh) as transport:
-            deadline = time.monotonic() + timeout
-            while not transport.connected() and time.monotonic() < deadline:
-                await asyncio.sleep(0.05)
-            return await ask_status(transport, FleetKeys(conn.fleet), station, conn.key, timeout)
-
-    picture = asyncio.run(ask())
-    if as_json:
-        print(json.dumps(picture))
-        return 0
-    print(f"fleet {picture['fleet']} (service {picture['station_id']}, up {picture['uptime_s']:.0f} s): "
-          f"{len(picture['vehicles'])} vehicle(s), {len(picture['units'])} unit(s), "
-          f"{picture['decisions']} decision(s)")
-    print(f"{'id':>5} {'mode':<8} {'x':>9} {'y':>9} {'order':>10} {'age':>6}")
-    for v in picture["vehicles"]:
-        xy = [f"{c:>9.2f}" if c is not None else f"{'-':>9}" for c in (v["x"], v["y"])]
-        print(f"{v['vehicle_id']:>5} {v['mode']:<8} {xy[0]} {xy[1]} {v['order_id'] or '-':>10} {v['age_s']:>6.1f}")
-    for u in picture["units"]:
-        print(f"{'unit':>5} {u['unit_id']:<8} {u['x']:>9.2f} {u['y']:>9.2f} {'':>10} {u['age_s']:>6.1f}")
-    validity = picture["validity"]
-    if validity is not None:
-        state = "valid" if validity["valid"] else f"INVALID, units missing {validity['missing_units']}"
-        print(f"validity (vehicle {validity['initiator']}, {validity['age_s']:.1f} s ago): {state}")
-    return 0
-
-
-# --------------------------------------------------------------------------- entry
-def _serve(args: argparse.Namespace) -> int:
-    from planning.loaders import load_world
-    config = load_config(args.config)
-    world = load_world(config.world)
-    if args.check:
-        print(f"{config.source}: fleet {config.fleet}, station {config.station_id}, world {world.name}, "
-              f"{len(config.vehicles)} vehicle(s), {len(config.units)} unit(s)")
-        return 0
-    if args.foxglove is not None and not 0 < args.foxglove < 65536:
-        raise SightlinkError(f"--foxglove must be a TCP port in 1..65535, got {args.foxglove}")
-    return asyncio.run(main(config, world, foxglove=args.foxglove, foxglove_host=args.foxglove_host))
 
 
 def _warm(world) -> None:
