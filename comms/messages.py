@@ -331,14 +331,14 @@ class AuctionAnswer:
 
 AuctionMessage = AuctionCall | AuctionBid | AuctionAward | AuctionAnswer
 
+#: every message a frame carries (`comms.codec` registers a type code for each)
 Message = (VehicleState | UnitBeacon | OrderPart | OrderAck | OrderProgress | OrderRefusal
-           | ValidityQuery | ValidityReply | ValidityReport)
+           | ValidityQuery | ValidityReply | ValidityReport | AuctionMessage)
 
 __all__ = [
     "MAX_ID", "Mode", "Link", "VehicleState", "UnitBeacon", "RelocationOrder", "OrderPart",
     "OrderAck", "ProgressStatus", "OrderProgress", "RefusalReason", "OrderRefusal", "Message",
     "ReplyKind", "ValidityQuery", "ValidityReply", "ValidityReport",
+    "NO_UNIT", "NO_WINNER", "AwardKind", "AuctionCall", "AuctionBid", "AuctionAward", "AuctionAnswer",
+    "AuctionMessage",
 ]
-Message = Message | AuctionMessage
-__all__ += ["NO_UNIT", "NO_WINNER", "AwardKind", "AuctionCall", "AuctionBid", "AuctionAward", "AuctionAnswer",
-            "AuctionMessage"]
