@@ -15,6 +15,11 @@ share one MAVLink session:
   mission protocol;
 - `params` (`rover.autopilot.params.Params`): the parameter protocol.
 
+A facade method that only passes a call on is a `Forward` of the service's own method
+(`rover.autopilot.forward`: its signature, docstring and static types, declared once); the
+facade writes out only what it adds: the local frame (`goto_xy`, `upload_mission_xy`,
+`upload_fence_world`), the mode shortcuts, and the mission type of `download_*`/`clear_mission`.
+
 Addresses: ``/dev/...`` (serial, with `baud`), ``tcp:HOST:PORT`` (ArduPilot SITL,
 `sightlink-sim vehicle`), ``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (listen; replies go to the
 last sender), ``udpout:HOST:PORT``.
@@ -62,7 +67,7 @@ prints to stdout and spins on a closed socket).
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
@@ -74,6 +79,7 @@ from rover.autopilot.commands import FORCE_ARM_MAGIC, TYPE_MASK_POSITION_ONLY, C
 from rover.autopilot.errors import (
     AutopilotError, AutopilotTimeout, Cancelled, CommandRejected, LinkDown, MissionUploadFailed,
 )
+from rover.autopilot.forward import Forward
 from rover.autopilot.link import MavLink, Ticket, parse_address
 from rover.autopilot.missions import MissionItem, Missions, fence_items
 from rover.autopilot.params import Params
@@ -157,16 +163,9 @@ class Autopilot:
     def bad_messages(self) -> int:
         return self.link.bad_messages
 
-    def add_listener(self, callback: Callable[[Telemetry], None]) -> Callable[[], None]:
-        return self.telemetry.add_listener(callback)
-
-    def wait(self, predicate: Callable[[Telemetry], bool], timeout: float,
-             what: str = "the vehicle state") -> Telemetry:
-        return self.telemetry.wait(predicate, timeout, what)
-
-    async def wait_async(self, predicate: Callable[[Telemetry], bool], timeout: float,
-                         what: str = "the vehicle state") -> Telemetry:
-        return await self.telemetry.wait_async(predicate, timeout, what)
+    add_listener = Forward("telemetry", TelemetryService.add_listener)
+    wait = Forward("telemetry", TelemetryService.wait)
+    wait_async = Forward("telemetry", TelemetryService.wait_async)
 
     def wait_connected(self, timeout: float = 10.0) -> Telemetry:
         """Wait for a HEARTBEAT from the autopilot."""
@@ -195,16 +194,12 @@ class Autopilot:
         return self.origin
 
     # ---------------------------------------------------------------- commands
-    def ticket(self) -> Ticket:
-        """A group of sends that `Ticket.cancel()` stops for good."""
-        return self.link.ticket()
-
-    def command_long(self, command: int, *params: float, timeout: float | None = None,
-                     retries: int | None = None, ticket: Ticket | None = None) -> None:
-        self.commands.command_long(command, *params, timeout=timeout, retries=retries, ticket=ticket)
-
-    def set_mode(self, mode: int, *, timeout: float | None = None, ticket: Ticket | None = None) -> None:
-        self.commands.set_mode(mode, timeout=timeout, ticket=ticket)
+    ticket = Forward("link", MavLink.ticket)
+    command_long = Forward("commands", Commands.command_long)
+    set_mode = Forward("commands", Commands.set_mode)
+    arm = Forward("commands", Commands.arm)
+    disarm = Forward("commands", Commands.disarm)
+    goto = Forward("commands", Commands.goto)
 
     def hold(self) -> None:
         self.set_mode(Mode.HOLD)
@@ -215,22 +210,13 @@ class Autopilot:
     def guided(self, *, ticket: Ticket | None = None) -> None:
         self.set_mode(Mode.GUIDED, ticket=ticket)
 
-    def arm(self, *, force: bool = False, retry_for: float = 0.0, ticket: Ticket | None = None) -> None:
-        self.commands.arm(force=force, retry_for=retry_for, ticket=ticket)
-
-    def disarm(self, *, force: bool = False) -> None:
-        self.commands.disarm(force=force)
-
-    def goto(self, lat: float, lon: float, alt: float = 0.0, *, ticket: Ticket | None = None) -> None:
-        self.commands.goto(lat, lon, alt, ticket=ticket)
-
     def goto_xy(self, x: float, y: float, *, ticket: Ticket | None = None) -> None:
         """`goto` a point of the local frame."""
         self.goto(*self.to_latlon(x, y), ticket=ticket)
 
     # ---------------------------------------------------------------- missions and fences
-    def upload_mission(self, waypoints: Iterable[Sequence[float]], **kwargs) -> int:
-        return self.missions.upload_mission(waypoints, **kwargs)
+    upload_mission = Forward("missions", Missions.upload_mission)
+    start_mission = Forward("missions", Missions.start)
 
     def upload_mission_xy(self, points: Iterable[Sequence[float]], **kwargs) -> int:
         """`upload_mission` for points of the local frame."""
@@ -244,9 +230,6 @@ class Autopilot:
 
     def clear_mission(self, *, timeout: float | None = None) -> None:
         self.missions.clear(mav.MAV_MISSION_TYPE_MISSION, timeout=timeout)
-
-    def start_mission(self, *, ticket: Ticket | None = None) -> None:
-        self.missions.start(ticket=ticket)
 
     def upload_fence_world(self, world, **kwargs) -> int:
         """The world as a geofence: its boundary the inclusion polygon, each obstacle an

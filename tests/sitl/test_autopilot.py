@@ -841,3 +841,24 @@ def test_mavlink2_signing_both_ways():
     finally:
         fake.close()
     assert fake.received == []
+
+
+def test_the_facade_forwards_to_its_services_own_methods():
+    """Each forwarded facade method is the bound method of its service: one signature, one docstring."""
+    import inspect
+
+    from rover.autopilot import LinkDown
+    from rover.autopilot.forward import Forward
+
+    ap = Autopilot("tcp:127.0.0.1:9", origin=ORIGIN)  # never opened
+    forwards = {name: f for name, f in vars(Autopilot).items() if isinstance(f, Forward)}
+    assert {"set_mode", "arm", "goto", "wait", "wait_async", "upload_mission", "start_mission", "ticket"} <= set(forwards)
+    for name, forward in forwards.items():
+        bound = getattr(ap, name)
+        assert bound.__self__ is getattr(ap, forward.service), name
+        assert bound.__func__ is forward.method and getattr(Autopilot, name).__doc__ == forward.method.__doc__
+        assert inspect.signature(getattr(Autopilot, name)) == inspect.signature(forward.method)
+    assert ap.ticket().cancelled is False and ap.state is ap.telemetry.state
+    assert type(Autopilot.ticket(ap)) is type(ap.link.ticket())  # called on the class, as a plain method
+    with pytest.raises(LinkDown):  # the link was never opened: the service's own error comes through
+        ap.goto_xy(1.0, 2.0)
