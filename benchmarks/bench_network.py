@@ -62,17 +62,17 @@ def _strayed(world, n, m, rng, rad=None):
     """A relay-connected fleet serving m units, then one unit strays out of sight."""
     for _ in range(500):
         q = _free_points(world, n, rng)
-        if nx.is_connected(nx.from_numpy_array(visible(world, q, q, range=rad).astype(int))):
+        if nx.is_connected(nx.from_numpy_array(visible(world, q, q, sight_range=rad).astype(int))):
             break
     r = []
     while len(r) < m:
         u = _free_points(world, 1, rng)
-        if visible(world, q, u, range=rad).any():
+        if visible(world, q, u, sight_range=rad).any():
             r.append(u[0])
     r = np.array(r)
     while True:
         u = _free_points(world, 1, rng)
-        if not visible(world, q, u, range=rad).any():
+        if not visible(world, q, u, sight_range=rad).any():
             r[0] = u[0]
             return q, r
 
@@ -154,8 +154,8 @@ def main(quick: bool = False) -> None:
     shapely.prepare(cfree)
     q, r = _strayed(clut, 10, 20, rng, rad=40.0)
     r[1], r[2] = _free_points(clut, 1, rng)[0], _free_points(clut, 1, rng)[0]
-    t = median_of(lambda: recover(clut, q, r, range=40.0), 1 if quick else 3)
-    res = recover(clut, q, r, range=40.0)
+    t = median_of(lambda: recover(clut, q, r, sight_range=40.0), 1 if quick else 3)
+    res = recover(clut, q, r, sight_range=40.0)
     step = 8.0 if quick else 4.0
     t_ref = median_of(lambda: _reference_recovery(cfree, clut, q, r, 0, step, 40.0), 1)
     row(f"recovery, cluttered, range 40 ({len(res.moves)} moves, {len(res.remaining)} left)",

@@ -40,7 +40,7 @@ def states(count: int, n: int = 10, m: int = 10, seed: int = 0):
         while True:
             a = anchors[rng.integers(len(anchors))]
             p = a + rng.uniform(-55, 55, size=2)
-            if world.contains(p[None])[0] and visible(world, a[None], p[None], range=60.0)[0, 0]:
+            if world.contains(p[None])[0] and visible(world, a[None], p[None], sight_range=60.0)[0, 0]:
                 return p
 
     out = []
@@ -51,7 +51,7 @@ def states(count: int, n: int = 10, m: int = 10, seed: int = 0):
         units = np.array([near(vehicles) for _ in range(m)])
         if len(out) % 2:
             units[rng.integers(m)] = free(1)[0]
-        check = check_network(world, vehicles, units, range=60.0)
+        check = check_network(world, vehicles, units, sight_range=60.0)
         vids, uids = tuple(range(1, n + 1)), tuple(range(100, 100 + m))
         views = {vids[i]: ({vids[j] for j in range(n) if check.relay[i, j]},
                            {uids[k] for k in range(m) if check.coverage[i, k]}) for i in range(n)}
@@ -89,7 +89,7 @@ def main(quick: bool = False) -> None:
         run_round(views, roster, roster.vehicles[0], rng=random.Random(k))
         ours.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        check_network(world, vehicles, units, range=60.0)
+        check_network(world, vehicles, units, sight_range=60.0)
         ref.append(time.perf_counter() - t0)
     row("CPU per round, all ten state machines (median)", statistics.median(ours) * 1000, "ms",
         reference=statistics.median(ref) * 1000)

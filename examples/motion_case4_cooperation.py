@@ -37,7 +37,7 @@ def mutual_visibility(world, a: np.ndarray, b: np.ndarray, sight: float) -> floa
     n = max(len(a), len(b))
     ia = np.minimum(np.arange(n), len(a) - 1)
     ib = np.minimum(np.arange(n), len(b) - 1)
-    return float(visible_pairs(world, a[ia, :2], b[ib, :2], range=sight).mean())
+    return float(visible_pairs(world, a[ia, :2], b[ib, :2], sight_range=sight).mean())
 
 
 def main(out_dir: str = ".", quick: bool = False) -> dict:

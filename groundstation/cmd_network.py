@@ -188,10 +188,10 @@ def run_check(args) -> int:
     from planning.network import check_network
 
     world, vid, q, uid, r = _load(args)
-    result = check_network(world, q, r, range=args.range)
+    result = check_network(world, q, r, sight_range=args.range)
     if args.plot:
         from groundstation.plot_network import plot_check
-        plot_check(world, q, r, result, args.plot, range=args.range)
+        plot_check(world, q, r, result, args.plot, sight_range=args.range)
     if args.json:
         print(json.dumps(check_json(result, vid, uid, args.range)))
     else:
@@ -244,10 +244,10 @@ def run_recover(args) -> int:
     from planning.recovery import recover
 
     world, vid, q, uid, r = _load(args)
-    res = recover(world, q, r, range=args.range, piece=args.piece)
+    res = recover(world, q, r, sight_range=args.range, piece=args.piece)
     if args.plot:
         from groundstation.plot_network import plot_recovery
-        plot_recovery(world, q, r, res, args.plot, range=args.range)
+        plot_recovery(world, q, r, res, args.plot, sight_range=args.range)
     if args.json:
         print(json.dumps(recover_json(res, vid, uid, args.range)))
         return 0
@@ -308,7 +308,7 @@ def run_place(args) -> int:
     if args.qgc_plan:
         pl, plans = _place_plans(args, world, state, uid, r, n)
     else:
-        pl = place(world, r, n, range=args.range)
+        pl = place(world, r, n, sight_range=args.range)
     if args.plot:
         from groundstation.plot_network import plot_placement
         plot_placement(world, r, pl, args.plot)
@@ -376,7 +376,7 @@ def _place_plans(args, world, state, uid: list[str], r: np.ndarray, n: int):
 
     require_free(world, q, "vehicle")
     d = dispatch(world, {k: tuple(p) for k, p in enumerate(q)}, {k: tuple(p) for k, p in enumerate(r)},
-                 range=args.range, clearance=args.clearance)
+                 sight_range=args.range, clearance=args.clearance)
     if d.unsafe or d.unreachable:
         bad = sorted(set(d.unsafe) | set(d.unreachable))
         raise SightlinkError(f"no collision-free drive for vehicle(s) {', '.join(vid[k] for k in bad)}")

@@ -32,7 +32,7 @@ def run(args) -> int:
     world = load_world(args.world, args)
     at = require_free(world, [args.at], "observer")[0]
     t0 = time.perf_counter()
-    poly = visibility_polygon(world, at, range=args.range)
+    poly = visibility_polygon(world, at, sight_range=args.range)
     elapsed = time.perf_counter() - t0
     share = poly.area / world.free_space.area
     if args.plot:

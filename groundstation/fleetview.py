@@ -319,7 +319,7 @@ def links_of(world, members: Sequence[Member], range_m: float | None = None) -> 
         return []
     p = np.array([[a.x, a.y] for a, _ in pairs], float)
     q = np.array([[b.x, b.y] for _, b in pairs], float)
-    ok = visible_pairs(world, p, q, range=range_m)
+    ok = visible_pairs(world, p, q, sight_range=range_m)
     return [pr for pr, k in zip(pairs, ok) if k]
 
 

@@ -43,7 +43,7 @@ def _lam(v: float | None) -> str:
 
 
 def plot_check(world: World, vehicles, units, check: NetworkCheck, path: str,
-               range: float | None = None) -> str:
+               sight_range: float | None = None) -> str:
     """G_A (solid) and G_B (dashed) edges, disconnected units ringed in red (cf. Fig. 3.6)."""
     q = np.asarray(vehicles, float).reshape(-1, 2)
     r = np.asarray(units, float).reshape(-1, 2)
@@ -56,7 +56,7 @@ def plot_check(world: World, vehicles, units, check: NetworkCheck, path: str,
 
 
 def plot_recovery(world: World, vehicles, units, res: Recovery, path: str,
-                  range: float | None = None) -> str:
+                  sight_range: float | None = None) -> str:
     """Each move: the unit's visibility polygon, every candidate's region, goal and path."""
     q = np.asarray(vehicles, float).reshape(-1, 2)
     r = np.asarray(units, float).reshape(-1, 2)
@@ -65,7 +65,7 @@ def plot_recovery(world: World, vehicles, units, res: Recovery, path: str,
     for k, m in enumerate(res.moves):
         colour = _REGION_COLOURS[k % len(_REGION_COLOURS)]
         if m.unit is not None:
-            ax.add_patch(polygon_patch(visibility_polygon(world, r[m.unit], range=range),
+            ax.add_patch(polygon_patch(visibility_polygon(world, r[m.unit], sight_range=sight_range),
                                        facecolor=COLOURS["visible"], alpha=0.25, lw=0, zorder=1))
         for c in m.candidates:
             if not c.region.is_empty and c.vehicle != m.vehicle:

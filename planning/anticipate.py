@@ -63,7 +63,7 @@ def walk(world: World, position, velocity, times: Sequence[float] | np.ndarray) 
 
 
 def exit_time(world: World, vehicles, position, velocity, *, horizon: float, step: float = 0.5,
-              range: float | None = None) -> float:
+              sight_range: float | None = None) -> float:
     """Seconds until the unit at `position`, walking at `velocity`, is seen by none of `vehicles`
     ((n, 2) positions that stay where they are): 0 when no vehicle sees it now, `math.inf` when
     it stays in sight up to `horizon`. Exact up to `step` (the first unseen sample is returned).
@@ -79,7 +79,7 @@ def exit_time(world: World, vehicles, position, velocity, *, horizon: float, ste
     path = walk(world, position, velocity, t)
     a = np.repeat(q, len(t), axis=0)
     b = np.tile(path, (len(q), 1))
-    seen = visible_pairs(world, a, b, range=range).reshape(len(q), len(t)).any(axis=0)
+    seen = visible_pairs(world, a, b, sight_range=sight_range).reshape(len(q), len(t)).any(axis=0)
     if seen.all():
         return math.inf
     return float(t[int(np.argmin(seen))])

@@ -119,7 +119,7 @@ def path_is_clear(world: World, start, waypoints) -> bool:
 
 
 def dispatch(world: World, vehicles: Mapping[int, tuple[float, float]],
-             units: Mapping[int, tuple[float, float]], *, range: float | None = None,
+             units: Mapping[int, tuple[float, float]], *, sight_range: float | None = None,
              clearance: float = 0.5, arrived_m: float = 0.5, max_waypoints: int = 765) -> Dispatch:
     """Algorithm 6 for `units`, then one order per vehicle of `vehicles` (id -> position).
 
@@ -128,10 +128,10 @@ def dispatch(world: World, vehicles: Mapping[int, tuple[float, float]],
     world : World
     vehicles : mapping id -> (x, y), at least one; positions in free space
     units : mapping id -> (x, y), at least one; positions in free space
-    range : float, optional   line-of-sight range cap
-    clearance : float         radius kept from obstacles and the boundary by every path, >= 0
-    arrived_m : float         a vehicle this close to its point gets no order
-    max_waypoints : int       an order with more waypoints is cut (a patrol tour), >= 1
+    sight_range : float, optional  line-of-sight range cap
+    clearance : float              radius kept from obstacles and the boundary by every path, >= 0
+    arrived_m : float              a vehicle this close to its point gets no order
+    max_waypoints : int            an order with more waypoints is cut (a patrol tour), >= 1
 
     Raises
     ------
@@ -151,7 +151,7 @@ def dispatch(world: World, vehicles: Mapping[int, tuple[float, float]],
     roomy = inflate(world, clearance)
     planner = VisibilityGraphPlanner(roomy)
     plain = VisibilityGraphPlanner(world)  # for a start or goal inside the clearance band
-    result = place(world, r, len(ids), range=range, planner=planner)
+    result = place(world, r, len(ids), sight_range=sight_range, planner=planner)
 
     goals = [np.asarray(a.goal, float) for a in result.assignments]
     tails: list[np.ndarray] = []

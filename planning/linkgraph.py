@@ -31,7 +31,6 @@ Complexity
 
 from __future__ import annotations
 
-import builtins
 import math
 from dataclasses import dataclass
 
@@ -118,18 +117,18 @@ def _node_cells(points: np.ndarray, size: float) -> tuple:
     return c[:, 0].copy(), c[:, 1].copy(), nx, ny, start, order.astype(np.int64)
 
 
-def count_pairs_in_range(points: np.ndarray, range: float) -> int:
-    """Unordered pairs of `points` closer than `range` (no line of sight needed)."""
+def count_pairs_in_range(points: np.ndarray, sight_range: float) -> int:
+    """Unordered pairs of `points` closer than `sight_range` (no line of sight needed)."""
     pts = np.ascontiguousarray(points, dtype=float)
-    cx, cy, nx, ny, start, order = _node_cells(pts, range)
+    cx, cy, nx, ny, start, order = _node_cells(pts, sight_range)
     count = np.zeros(len(pts), dtype=np.int64)
-    _count_per_node(pts, range * range, cx, cy, nx, ny, start, order, count)
+    _count_per_node(pts, sight_range * sight_range, cx, cy, nx, ny, start, order, count)
     return int(count.sum())
 
 
-def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range: float,
+def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, sight_range: float,
              snapped: np.ndarray | None = None, link_costs=None, progress=None) -> LinkGraph:
-    """The links between `points` closer than `range` (d² < range², as the cost matrix
+    """The links between `points` closer than `sight_range` (d² < sight_range², as the cost matrix
     decides), as sparse rows.
 
     With `g`, a link is a line of sight between the `snapped` points (its cost α·d²); with
@@ -139,8 +138,8 @@ def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range
     """
     pts = np.ascontiguousarray(points, dtype=float)
     n = len(pts)
-    r2 = range * range if g is not None else range * range * (1 + 1e-9)
-    cx, cy, nx, ny, start, order = _node_cells(pts, range * (1 + 1e-9))
+    r2 = sight_range * sight_range if g is not None else sight_range * sight_range * (1 + 1e-9)
+    cx, cy, nx, ny, start, order = _node_cells(pts, sight_range * (1 + 1e-9))
     count = np.zeros(n, dtype=np.int64)
     _count_per_node(pts, r2, cx, cy, nx, ny, start, order, count)
     up_ptr = np.zeros(n + 1, dtype=np.int64)
@@ -152,7 +151,7 @@ def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range
     if g is not None:
         sp = np.ascontiguousarray(pts if snapped is None else snapped, dtype=float)
         step = max(1, n // 50)
-        for i0 in builtins.range(0, n, step):
+        for i0 in range(0, n, step):
             with losgrid.PARALLEL:
                 _los_candidates(sp, i0, min(n, i0 + step), up_ptr, up, *losgrid.grid_args(g), keep)
             if progress is not None:
@@ -161,7 +160,7 @@ def los_rows(g: losgrid.EdgeGrid | None, points: np.ndarray, alpha: float, range
         costs_up = np.empty(len(up))
         owner = np.repeat(np.arange(n), count)
         step = 1 << 18
-        for s in builtins.range(0, len(up), step):
+        for s in range(0, len(up), step):
             i, j = owner[s : s + step], up[s : s + step]
             costs_up[s : s + step] = link_costs(pts[i], pts[j])
             if progress is not None:

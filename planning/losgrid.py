@@ -336,30 +336,30 @@ def free_and_snap(g: EdgeGrid, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return state, out
 
 
-def pairs_visible(g: EdgeGrid, a: np.ndarray, b: np.ndarray, ok: np.ndarray, range: float) -> np.ndarray:
+def pairs_visible(g: EdgeGrid, a: np.ndarray, b: np.ndarray, ok: np.ndarray, sight_range: float) -> np.ndarray:
     """(N,) visibility of snapped segments a[k]–b[k] whose ends are free (`ok`)."""
     out = np.zeros(len(a), dtype=np.bool_)
     a = np.ascontiguousarray(a, dtype=float)
     b = np.ascontiguousarray(b, dtype=float)
     ok = np.ascontiguousarray(ok, dtype=np.bool_)
     if not _parallel("_pairs", len(a)):
-        _pairs_serial(a, b, ok, float(range), *grid_args(g), out)
+        _pairs_serial(a, b, ok, float(sight_range), *grid_args(g), out)
         return out
     with PARALLEL:
-        _pairs(a, b, ok, float(range), *grid_args(g), out)
+        _pairs(a, b, ok, float(sight_range), *grid_args(g), out)
     return out
 
 
-def matrix_visible(g: EdgeGrid, p: np.ndarray, q: np.ndarray, range: float) -> np.ndarray:
+def matrix_visible(g: EdgeGrid, p: np.ndarray, q: np.ndarray, sight_range: float) -> np.ndarray:
     """(N, M) visibility between snapped free points p[i] and q[j] (rays from p)."""
     out = np.zeros((len(p), len(q)), dtype=np.bool_)
     p = np.ascontiguousarray(p, dtype=float)
     q = np.ascontiguousarray(q, dtype=float)
     if not _parallel("_matrix", len(p) * len(q)):
-        _matrix_serial(p, q, float(range), *grid_args(g), out)
+        _matrix_serial(p, q, float(sight_range), *grid_args(g), out)
         return out
     with PARALLEL:
-        _matrix(p, q, float(range), *grid_args(g), out)
+        _matrix(p, q, float(sight_range), *grid_args(g), out)
     return out
 
 

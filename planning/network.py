@@ -90,20 +90,20 @@ class NetworkCheck:
     coverage: np.ndarray
 
 
-def validate_range(range: float | None) -> float | None:
+def validate_range(sight_range: float | None) -> float | None:
     """The optional line-of-sight range: None, or a finite number > 0."""
-    if range is None:
+    if sight_range is None:
         return None
-    r = float(range)
+    r = float(sight_range)
     if not np.isfinite(r) or r <= 0:
-        raise SightlinkError(f"range must be a finite number > 0, got {range!r}")
+        raise SightlinkError(f"range must be a finite number > 0, got {sight_range!r}")
     return r
 
 
-def relay_adjacency(world: World, vehicles: np.ndarray, range: float | None = None) -> np.ndarray:
+def relay_adjacency(world: World, vehicles: np.ndarray, sight_range: float | None = None) -> np.ndarray:
     """Adjacency of the vehicle relay graph G_A (eq. 3.5): vehicles that see each other."""
     q = np.asarray(vehicles, dtype=float).reshape(-1, 2)
-    adj = visible(world, q, q, range=range) if len(q) else np.zeros((0, 0), bool)
+    adj = visible(world, q, q, sight_range=sight_range) if len(q) else np.zeros((0, 0), bool)
     # LoS is symmetric by definition; enforce it so that round-off can never make G_A directed.
     adj = np.asarray(adj, bool) & np.asarray(adj, bool).T
     np.fill_diagonal(adj, False)
@@ -111,24 +111,24 @@ def relay_adjacency(world: World, vehicles: np.ndarray, range: float | None = No
 
 
 def coverage(world: World, vehicles: np.ndarray, units: np.ndarray,
-             range: float | None = None) -> np.ndarray:
+             sight_range: float | None = None) -> np.ndarray:
     """Edges of the unit graph G_B (eq. 3.6): (n, m) bool, vehicle i sees unit j."""
     q = np.asarray(vehicles, dtype=float).reshape(-1, 2)
     r = np.asarray(units, dtype=float).reshape(-1, 2)
     if len(q) == 0 or len(r) == 0:
         return np.zeros((len(q), len(r)), bool)
-    return np.asarray(visible(world, q, r, range=range), bool)
+    return np.asarray(visible(world, q, r, sight_range=sight_range), bool)
 
 
 def graph_edges(world: World, vehicles: np.ndarray, units: np.ndarray,
-                range: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                sight_range: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(G_A adjacency, G_B coverage) from one LoS call: one visibility fan per vehicle."""
     q = np.asarray(vehicles, dtype=float).reshape(-1, 2)
     r = np.asarray(units, dtype=float).reshape(-1, 2)
     n = len(q)
     if n == 0:
         return np.zeros((0, 0), bool), np.zeros((0, len(r)), bool)
-    both = np.asarray(visible(world, q, np.vstack([q, r]), range=range), bool)
+    both = np.asarray(visible(world, q, np.vstack([q, r]), sight_range=sight_range), bool)
     relay = both[:, :n] & both[:, :n].T
     np.fill_diagonal(relay, False)
     return relay, both[:, n:].copy()
@@ -225,7 +225,7 @@ def evaluate_graphs(relay: np.ndarray, cover: np.ndarray) -> NetworkCheck:
     )
 
 
-def check_network(world: World, vehicles, units, range: float | None = None) -> NetworkCheck:
+def check_network(world: World, vehicles, units, sight_range: float | None = None) -> NetworkCheck:
     """Algorithm 3: is the state communication-valid?
 
     Parameters
@@ -235,7 +235,7 @@ def check_network(world: World, vehicles, units, range: float | None = None) -> 
         Vehicle positions q_i; n >= 1.
     units : array-like (m, 2)
         Unit positions r_j; m may be 0.
-    range : float, optional
+    sight_range : float, optional
         Line-of-sight range cap (metres); None for unlimited.
 
     Returns
@@ -249,7 +249,7 @@ def check_network(world: World, vehicles, units, range: float | None = None) -> 
         range.
     """
     q, r = prepare_state(world, vehicles, units)
-    result = evaluate_graphs(*graph_edges(world, q, r, validate_range(range)))
+    result = evaluate_graphs(*graph_edges(world, q, r, validate_range(sight_range)))
     log.info("network check: %d vehicles, %d units, valid=%s, %d relay components, %d disconnected",
              len(q), len(r), result.valid, len(result.components), len(result.disconnected_units))
     return result

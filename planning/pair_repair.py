@@ -103,7 +103,7 @@ def _lead_candidates(world: World, start: np.ndarray, others: np.ndarray, region
     return out[:most]
 
 
-def pair_repair(world: World, vehicles, units, unit: int, *, range: float | None = None,
+def pair_repair(world: World, vehicles, units, unit: int, *, sight_range: float | None = None,
                 planner: MotionPlanner | None = None, candidates: int = 8) -> PairRepair:
     """The cheapest pair of moves found that brings unit index `unit` back into sight with the
     state valid (see the module docstring).
@@ -113,7 +113,7 @@ def pair_repair(world: World, vehicles, units, unit: int, *, range: float | None
     world : World
     vehicles, units : (n, 2), (m, 2) positions
     unit : index of the lost unit
-    range : line-of-sight range cap, None for unlimited
+    sight_range : line-of-sight range cap, None for unlimited
     planner : motion cost and path into a region (default `VisibilityGraphPlanner(world)`)
     candidates : lead points tried per lead vehicle
 
@@ -136,7 +136,7 @@ def pair_repair(world: World, vehicles, units, unit: int, *, range: float | None
     if candidates < 1:
         raise BadParameter("candidates", candidates, "at least 1")
     j = int(unit)
-    rng = validate_range(range)
+    rng = validate_range(sight_range)
     planner = planner or VisibilityGraphPlanner(world)
     vis = VisibilityCache(world, rng)
     margin = region_margin(world)
@@ -165,7 +165,7 @@ def pair_repair(world: World, vehicles, units, unit: int, *, range: float | None
                 if b == a:
                     continue
                 tried += 1
-                fr = feasible_region(world, moved, r, b, after.disconnected_units, range=rng, check=after,
+                fr = feasible_region(world, moved, r, b, after.disconnected_units, sight_range=rng, check=after,
                                      polygons=vis)
                 for piece in goal_pieces(fr, margin)[:2]:
                     plan = planner(q[b], piece)

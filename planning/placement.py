@@ -283,7 +283,7 @@ def _goal_points(world: World, regions: list[Region], margin: float, rng_range: 
         pts = pts[shapely.contains_xy(g.polygon, pts[:, 0], pts[:, 1])][:samples]
         cands = np.vstack([cands, pts])
         if goals:
-            seen = np.asarray(visible(world, cands, np.asarray(goals), range=rng_range), bool)
+            seen = np.asarray(visible(world, cands, np.asarray(goals), sight_range=rng_range), bool)
             best = int(np.argmax(seen.sum(axis=1)))  # ties keep the deepest point (index 0)
         else:
             best = 0
@@ -367,7 +367,7 @@ def _realise(planner: MotionPlanner, nodes: list[BaseGeometry], order: tuple[int
     return np.asarray(path), length
 
 
-def place(world: World, units, vehicles: int, *, range: float | None = None,
+def place(world: World, units, vehicles: int, *, sight_range: float | None = None,
           weights: ScoreWeights = ScoreWeights(), planner: MotionPlanner | None = None
           ) -> Placement:
     """Algorithm 6 and §3.7.3: regions, vehicle assignments and the patrol tour.
@@ -378,7 +378,7 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
     units : array-like (m, 2), m >= 1
     vehicles : int
         Number n of vehicles available, n >= 1.
-    range : float, optional
+    sight_range : float, optional
         Line-of-sight range cap.
     weights : ScoreWeights
         α, β, γ of eq. 3.11.
@@ -405,7 +405,7 @@ def place(world: World, units, vehicles: int, *, range: float | None = None,
     if not whole:
         raise SightlinkError(f"the number of vehicles must be a whole number >= 1, got {vehicles!r}")
     n = int(vehicles)
-    rad = validate_range(range)
+    rad = validate_range(sight_range)
     margin = region_margin(world)
     polys = VisibilityCache(world, rad)
     vis = [polys(p) for p in r]

@@ -125,16 +125,16 @@ class CarLikePlanner:
 class VisibilityCache:
     """Visibility polygons of units and vehicles, recomputed only for what moved."""
 
-    def __init__(self, world: World, range: float | None) -> None:
+    def __init__(self, world: World, sight_range: float | None) -> None:
         self.world = world
-        self.range = range
+        self.sight_range = sight_range
         self._poly: dict[tuple[str, bytes], Polygon] = {}
 
     def __call__(self, point: np.ndarray) -> Polygon:
         p = np.asarray(point, dtype=float).reshape(2)
         key = ("p", p.tobytes())
         if key not in self._poly:
-            self._poly[key] = visibility_polygon(self.world, p, range=self.range)
+            self._poly[key] = visibility_polygon(self.world, p, sight_range=self.sight_range)
         return self._poly[key]
 
 
@@ -145,7 +145,7 @@ def region_margin(world: World) -> float:
 
 
 def feasible_region(world: World, vehicles: np.ndarray, units: np.ndarray, vehicle: int,
-                    targets, *, range: float | None = None, check: NetworkCheck | None = None,
+                    targets, *, sight_range: float | None = None, check: NetworkCheck | None = None,
                     polygons: VisibilityCache | None = None) -> BaseGeometry:
     """Exact set of points where `vehicle` may go so that the state becomes valid.
 
@@ -157,7 +157,7 @@ def feasible_region(world: World, vehicles: np.ndarray, units: np.ndarray, vehic
     """
     q = np.asarray(vehicles, dtype=float).reshape(-1, 2)
     r = np.asarray(units, dtype=float).reshape(-1, 2)
-    rng = validate_range(range)
+    rng = validate_range(sight_range)
     if check is None:
         check = evaluate_graphs(*graph_edges(world, q, r, rng))
     vis = polygons or VisibilityCache(world, rng)
@@ -266,7 +266,7 @@ def _best_move(world: World, q: np.ndarray, r: np.ndarray, unit: int | None,
     targets = () if unit is None else (unit,)
     cands = []
     for i in range(len(q)):
-        region = feasible_region(world, q, r, i, targets, range=rng, check=check,
+        region = feasible_region(world, q, r, i, targets, sight_range=rng, check=check,
                                  polygons=polygons)
         pieces = goal_pieces(region, margin)
         chosen, plan = None, None
@@ -289,7 +289,7 @@ def _best_move(world: World, q: np.ndarray, r: np.ndarray, unit: int | None,
                 best.motion_cost, tuple(cands))
 
 
-def recover(world: World, vehicles, units, *, range: float | None = None,
+def recover(world: World, vehicles, units, *, sight_range: float | None = None,
             planner: MotionPlanner | None = None, piece: str = "largest") -> Recovery:
     """Algorithm 5 for every disconnected unit in turn, the state updated after each move.
 
@@ -297,7 +297,7 @@ def recover(world: World, vehicles, units, *, range: float | None = None,
     ----------
     world : World
     vehicles, units : array-like (n, 2), (m, 2)
-    range : float, optional
+    sight_range : float, optional
         Line-of-sight range cap.
     planner : MotionPlanner, optional
         Motion cost and path from a vehicle's position into a goal region; defaults to
@@ -319,7 +319,7 @@ def recover(world: World, vehicles, units, *, range: float | None = None,
         raise SightlinkError(f"piece must be 'largest' or 'cheapest', got {piece!r}")
     q, r = prepare_state(world, vehicles, units)
     q = q.copy()
-    rng = validate_range(range)
+    rng = validate_range(sight_range)
     planner = planner or VisibilityGraphPlanner(world)
     polygons = VisibilityCache(world, rng)
     margin = region_margin(world)

@@ -38,7 +38,6 @@ RRT* run of at most `iterations` iterations, O(k log n) steering and validity wo
 
 from __future__ import annotations
 
-import builtins
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -136,7 +135,7 @@ def _seen_by(world: World, q: np.ndarray, points: np.ndarray, rng: float | None)
         return np.zeros(len(pts), bool)
     a = np.repeat(q, len(pts), axis=0)
     b = np.tile(pts, (len(q), 1))
-    return visible_pairs(world, a, b, range=rng).reshape(len(q), len(pts)).any(axis=0)
+    return visible_pairs(world, a, b, sight_range=rng).reshape(len(q), len(pts)).any(axis=0)
 
 
 @dataclass(frozen=True)
@@ -164,7 +163,7 @@ class Lookahead:
 
 def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequence[int], units,
                me: int, unit: int | None, *, turning_radius: float, clearance: float = 0.0,
-               tolerance: float = 0.0, range: float | None = None, vehicle: str = "dubins", iterations: int = 2000,
+               tolerance: float = 0.0, sight_range: float | None = None, vehicle: str = "dubins", iterations: int = 2000,
                stop: Callable[[int], bool] | None = None, seed: int = 0,
                velocities=None, lookahead: Lookahead | None = None) -> RepairBid:
     """Vehicle `me`'s bid for bringing unit `unit` back into sight (None: rejoin the relay network).
@@ -179,7 +178,7 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     tolerance : how far from the path's end the vehicle may stop (its arrival radius), metres:
         the path ends at least this deep inside the goal region where the region has room for
         it, so the vehicle repairs wherever within that radius it stops
-    range : line-of-sight range cap, None for unlimited
+    sight_range : line-of-sight range cap, None for unlimited
     vehicle : "dubins" (forward only) or "reeds_shepp"
     iterations : RRT* budget; stop : the caller's time budget, `stop(iterations) -> bool`
     seed : of the planner's random generator
@@ -223,7 +222,7 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     q, r = prepare_state(world, p[:, :2], units)
     if len(r) != len(uids):
         raise BadParameter("units", len(r), f"{len(uids)} positions, one per unit id")
-    rng = validate_range(range)
+    rng = validate_range(sight_range)
     i = vids.index(me)
     j = None if unit is None else uids.index(unit)
     check = evaluate_graphs(*graph_edges(world, q, r, rng))
@@ -279,15 +278,15 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
         """Feasible region for the units where they will be at `arrival` (None: now)."""
         targets = () if j is None else (j,)
         if arrival is None:
-            return feasible_region(world, q, r, i, targets, range=rng, check=check, polygons=polygons)
-        at = np.array([ahead(k, [arrival])[0] for k in builtins.range(len(r))]).reshape(-1, 2)
+            return feasible_region(world, q, r, i, targets, sight_range=rng, check=check, polygons=polygons)
+        at = np.array([ahead(k, [arrival])[0] for k in range(len(r))]).reshape(-1, 2)
         # the unit where it is now too: a unit that stops (at a waypoint, a pause) is still seen
         extra = [r[j][None]] + ([ahead(j, [arrival + dwell])] if dwell > 0 else [])
         if dwell > 0:
             extra += [ahead(h, [arrival + dwell]) for h in check.hard_constrained[i]]
         points = np.vstack([at, *extra]) if extra else at
-        targets = (j,) + tuple(builtins.range(len(r), len(points)))  # `range` is the LoS cap here
-        return feasible_region(world, q, points, i, targets, range=rng, check=check, polygons=polygons)
+        targets = (j,) + tuple(range(len(r), len(points)))
+        return feasible_region(world, q, points, i, targets, sight_range=rng, check=check, polygons=polygons)
 
     # the levels tried in turn: the unit in sight from now to the dwell's end, then now only
     # (a unit already lost whose walk leads nowhere that can be seen)
@@ -308,7 +307,7 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
             # needs only to see it), then once more from the path planned for it
             toward = float(np.hypot(*(ahead(j, [lookahead.latency])[0] - start[:2])))
             arrival = lookahead.latency + 0.5 * toward / lookahead.speed
-        for attempt in builtins.range(2 if predicted else 1):
+        for attempt in range(2 if predicted else 1):
             region = region_at(arrival, dwell)
             last_region = region
             parts = goal_for(region)
@@ -383,7 +382,7 @@ def _with_hard_cost(world: World, q: np.ndarray, r: np.ndarray, i: int, check, b
     lost = np.zeros(len(idx), bool)
     for h in hard:
         pts = np.array([walk(world, r[h], vel[h], [t])[0] for t in times])
-        mine = visible_pairs(world, xy[idx], pts, range=rng)
+        mine = visible_pairs(world, xy[idx], pts, sight_range=rng)
         lost |= ~mine & ~_seen_by(world, others, pts, rng)
     dt = np.diff(times, append=times[-1])
     lost_s = float(np.sum(dt[lost]))

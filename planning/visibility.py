@@ -52,7 +52,6 @@ Complexity
 
 from __future__ import annotations
 
-import builtins
 import logging
 import os
 import threading
@@ -526,7 +525,7 @@ def first_block(world: World, origins: np.ndarray, directions: np.ndarray) -> np
     return _ray_events(k, _snap(k, o), d / norm[:, None])[0]
 
 
-def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | None = None) -> np.ndarray:
+def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, sight_range: float | None = None) -> np.ndarray:
     """(N,) line of sight for the segments a[k]–b[k].
 
     O(N·E) with the numpy kernel; with the compiled one (large batches) O(cells crossed and
@@ -544,23 +543,23 @@ def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | Non
     if g is not None:
         from planning import losgrid
 
-        return losgrid.pairs_visible(g, a, b, ok, np.inf if range is None else range)
+        return losgrid.pairs_visible(g, a, b, ok, np.inf if sight_range is None else sight_range)
     w = b - a
     length = np.hypot(w[:, 0], w[:, 1])
-    if range is not None:
-        ok &= length <= range
+    if sight_range is not None:
+        ok &= length <= sight_range
     test = ok & (length > k.tol)
     idx = np.flatnonzero(test)
     # in chunks: a compile finished in the background takes over the rest
     step = max(1, _CHUNK_ELEMENTS // max(len(k.a), 1))
-    for s in builtins.range(0, len(idx), step):
+    for s in range(0, len(idx), step):
         g = _switch(world, k, "pairs")
         if g is not None:
             from planning import losgrid
 
             rest = idx[s:]
             ok[rest] = losgrid.pairs_visible(g, a[rest], b[rest], np.ones(len(rest), bool),
-                                             np.inf if range is None else range)
+                                             np.inf if sight_range is None else sight_range)
             break
         i = idx[s : s + step]
         t, _ = _ray_events(k, a[i], w[i] / length[i, None])
@@ -720,7 +719,7 @@ def _lookup(k: Kernel, fans: _Fans) -> _Lookup:
 
 
 def _fans_visible(k: Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np.ndarray,
-                  range: float | None) -> np.ndarray:
+                  sight_range: float | None) -> np.ndarray:
     """(len(rows), M) whether origins `rows` of the block see each free, snapped q."""
     tol = k.tol
     p = fans.views.p[rows]
@@ -776,19 +775,19 @@ def _fans_visible(k: Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np
             reach = _fan_rays(k, fans.views, rows[r], d)[0]
             vis.flat[sel] = length.flat[sel] <= reach + tol
     vis |= length <= tol
-    if range is not None:
-        vis &= length <= range
+    if sight_range is not None:
+        vis &= length <= sight_range
     return vis
 
 
-def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = None) -> np.ndarray:
+def visible(world: World, p: np.ndarray, q: np.ndarray, sight_range: float | None = None) -> np.ndarray:
     """(N, M) line of sight between every p[i] and every q[j].
 
     Parameters
     ----------
     world : the World.
     p, q : (N, 2) and (M, 2) points (a single point may be given as (2,)).
-    range : optional maximum length of a line of sight, metres.
+    sight_range : optional maximum length of a line of sight, metres.
 
     Returns
     -------
@@ -798,7 +797,7 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     p = as_points(p, "point")
     q = as_points(q, "point")
     if len(q) < len(p):
-        return visible(world, q, p, range).T
+        return visible(world, q, p, sight_range).T
     k = kernel(world)
     g = compiled_grid(world, k, "matrix", numpy_seconds("matrix", len(p), len(q), len(k.a)))
     fp, p = free_and_snapped(world, k, g, p)
@@ -808,7 +807,7 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     if not (len(pi) and len(qi)):
         return out
     every = len(pi) == len(p) and len(qi) == len(q)
-    rng = np.inf if range is None else range
+    rng = np.inf if sight_range is None else sight_range
     if g is not None:
         from planning import losgrid
 
@@ -821,7 +820,7 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     every_q = len(qi) == len(q)
     rows_per_step = max(1, _ANSWER_ELEMENTS // len(qi))
     cols_per_step = min(len(qi), _ANSWER_ELEMENTS)
-    for s in builtins.range(0, len(pi), _BLOCK):
+    for s in range(0, len(pi), _BLOCK):
         g = _switch(world, k, "matrix")
         if g is not None:  # a compile finished in the background: it answers the rest
             from planning import losgrid
@@ -831,10 +830,10 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
         block = pi[s : s + _BLOCK]
         fans = _fans(k, p[block])
         look = _lookup(k, fans)
-        for r in builtins.range(0, len(block), rows_per_step):
+        for r in range(0, len(block), rows_per_step):
             rows = np.arange(r, min(r + rows_per_step, len(block)))
-            for c in builtins.range(0, len(qi), cols_per_step):
-                vis = _fans_visible(k, fans, look, rows, qs[c : c + cols_per_step], range)
+            for c in range(0, len(qi), cols_per_step):
+                vis = _fans_visible(k, fans, look, rows, qs[c : c + cols_per_step], sight_range)
                 if every_q:
                     out[block[rows], c : c + cols_per_step] = vis
                 else:
@@ -842,13 +841,13 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     return out
 
 
-def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
+def visibility_polygon(world: World, p: np.ndarray, sight_range: float | None = None):
     """The exact visibility polygon V(p) (eq. 3.1) of each observer, as shapely Polygons.
 
     Parameters
     ----------
     p : one observer (2,), or observers (N, 2).
-    range : optional; V(p) is then clipped to the disc of that radius (256 segments).
+    sight_range : optional; V(p) is then clipped to the disc of that radius (256 segments).
 
     Returns
     -------
@@ -867,7 +866,7 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
         raise SightlinkError(f"observer at ({x:g}, {y:g}) is not in free space of world '{world.name}'")
     k = kernel(world)
     out = np.empty(len(pts), dtype=object)
-    for s0 in builtins.range(0, len(pts), _BLOCK):
+    for s0 in range(0, len(pts), _BLOCK):
         block = pts[s0 : s0 + _BLOCK]
         fans = _fans(k, _snap(k, block))
         gaps = np.arange(len(fans.angles))
@@ -875,15 +874,15 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None):
         prev = first + (gaps - first - 1) % np.diff(fans.start)[fans.owner]
         r_plus = _gap_distance(k, fans, gaps, fans.dirs)
         r_minus = _gap_distance(k, fans, prev, fans.dirs)
-        for b in builtins.range(len(block)):
+        for b in range(len(block)):
             sl = slice(fans.start[b], fans.start[b + 1])
             out[s0 + b] = _polygon_of_fan(k, fans.views.p[b], fans.dirs[sl], r_minus[sl], r_plus[sl],
-                                          block[b], range)
+                                          block[b], sight_range)
     return out[0] if single else out
 
 
 def _polygon_of_fan(k: Kernel, origin: np.ndarray, dirs: np.ndarray, r_minus: np.ndarray,
-                    r_plus: np.ndarray, observer: np.ndarray, range: float | None) -> Polygon:
+                    r_plus: np.ndarray, observer: np.ndarray, sight_range: float | None) -> Polygon:
     """V(p) from the one-sided limits at the critical directions of one observer's fan."""
     r = np.column_stack([r_minus, r_plus]).reshape(-1)
     # a ray that leaves p into blocked space is stopped within a few tol: that is p itself
@@ -896,8 +895,8 @@ def _polygon_of_fan(k: Kernel, origin: np.ndarray, dirs: np.ndarray, r_minus: np
     poly = Polygon(pts)
     if not poly.is_valid:
         poly = _largest_polygonal(shapely.make_valid(poly))
-    if range is not None:
-        poly = _largest_polygonal(poly.intersection(shapely.Point(observer).buffer(range, quad_segs=64)))
+    if sight_range is not None:
+        poly = _largest_polygonal(poly.intersection(shapely.Point(observer).buffer(sight_range, quad_segs=64)))
     return poly
 
 

@@ -263,7 +263,7 @@ class LocalRecovery:
                 continue
             try:
                 t = exit_time(self.world, poses[:, :2], units[k], v, horizon=lead, step=lead / 16,
-                              range=self.config.sensing.range_m)
+                              sight_range=self.config.sensing.range_m)
             except SightlinkError:
                 continue
             if 0 < t <= lead:
@@ -290,7 +290,7 @@ class LocalRecovery:
         if pose is not None:
             points.append(pose[:2])
         try:
-            check = check_network(self.world, np.array(points, float), np.zeros((0, 2)), range=self.config.sensing.range_m)
+            check = check_network(self.world, np.array(points, float), np.zeros((0, 2)), sight_range=self.config.sensing.range_m)
         except SightlinkError:  # a position outside free space: this rover cannot judge
             return False
         return not check.relay_connected
@@ -514,7 +514,7 @@ class LocalRecovery:
             return repair_bid(self.world, vids, poses, uids, units, self.me, None if unit == NO_UNIT else unit,
                               turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
                               tolerance=self.arrival_m,
-                              range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
+                              sight_range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
                               stop=lambda _i: self.clock.now() >= until, seed=secrets.randbits(31),
                               velocities=velocities, lookahead=lookahead)
         except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge

@@ -101,7 +101,7 @@ def seen_from_geometry(world: World, me: tuple[float, float] | None, vehicles: M
         return SeenSets((), cam, cam)
     where = np.array([[s.x, s.y] for _, _, s in fresh])
     # `visible` is False wherever an end lies outside free space
-    sees = visible(world, np.array([me], float), where, range=range_m)[0]
+    sees = visible(world, np.array([me], float), where, sight_range=range_m)[0]
     if rig is not None and yaw is not None and np.isfinite(yaw):
         looked = rig.covers(me[0], me[1], yaw, where)
         sees = sees & ~(looked & np.array([kind == "u" for kind, _, _ in fresh]))

@@ -224,7 +224,7 @@ def run_demo(world_spec: str, operator, unit, n_relays: int, parked, *, grid: fl
     achieved = np.full(len(a), np.inf)
     valid = ok[:-1] & ok[1:]
     if valid.any():
-        hold[valid] = visible_pairs(world, a[valid], b[valid], range=radio_range)
+        hold[valid] = visible_pairs(world, a[valid], b[valid], sight_range=radio_range)
         achieved[valid] = link_costs(world, model, a[valid], b[valid])
     picture = None
     if plot:

@@ -71,10 +71,10 @@ def free_points(world: World, n: int, rng: np.random.Generator, grid: bool = Fal
     return np.concatenate(out)[:n]
 
 
-def ref_visible(world: World, p, q, range: float | None = None) -> bool:
+def ref_visible(world: World, p, q, sight_range: float | None = None) -> bool:
     """DESIGN.md's definition, literally: the closed segment lies in closed free space."""
     p, q = np.asarray(p, float), np.asarray(q, float)
-    if range is not None and np.hypot(*(q - p)) > range:
+    if sight_range is not None and np.hypot(*(q - p)) > sight_range:
         return False
     if np.allclose(p, q):
         return bool(world.free_space.covers(shapely.Point(p)))

@@ -53,7 +53,6 @@ Complexity
 
 from __future__ import annotations
 
-import builtins
 import weakref
 from dataclasses import dataclass
 
@@ -397,7 +396,7 @@ def first_block(world: World, origins: np.ndarray, directions: np.ndarray) -> np
     return _ray_events(k, _snap(k, o), d / norm[:, None])[0]
 
 
-def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | None = None) -> np.ndarray:
+def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, sight_range: float | None = None) -> np.ndarray:
     """(N,) line of sight for the segments a[k]–b[k]; O(N·E)."""
     a = as_points(a, "segment start")
     b = as_points(b, "segment end")
@@ -408,8 +407,8 @@ def visible_pairs(world: World, a: np.ndarray, b: np.ndarray, range: float | Non
     a, b = _snap(k, a), _snap(k, b)
     w = b - a
     length = np.hypot(w[:, 0], w[:, 1])
-    if range is not None:
-        ok &= length <= range
+    if sight_range is not None:
+        ok &= length <= sight_range
     test = ok & (length > k.tol)
     if test.any():
         idx = np.flatnonzero(test)
@@ -570,7 +569,7 @@ def _lookup(k: _Kernel, fans: _Fans) -> _Lookup:
 
 
 def _fans_visible(k: _Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: np.ndarray,
-                  range: float | None) -> np.ndarray:
+                  sight_range: float | None) -> np.ndarray:
     """(len(rows), M) whether origins `rows` of the block see each free, snapped q."""
     tol = k.tol
     p = fans.views.p[rows]
@@ -626,12 +625,12 @@ def _fans_visible(k: _Kernel, fans: _Fans, look: _Lookup, rows: np.ndarray, q: n
             reach = _fan_rays(k, fans.views, rows[r], d)[0]
             vis.flat[sel] = length.flat[sel] <= reach + tol
     vis |= length <= tol
-    if range is not None:
-        vis &= length <= range
+    if sight_range is not None:
+        vis &= length <= sight_range
     return vis
 
 
-def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = None) -> np.ndarray:
+def visible(world: World, p: np.ndarray, q: np.ndarray, sight_range: float | None = None) -> np.ndarray:
     """(N, M) line of sight between every p[i] and every q[j].
 
     Parameters
@@ -648,7 +647,7 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     p = as_points(p, "point")
     q = as_points(q, "point")
     if len(q) < len(p):
-        return visible(world, q, p, range).T
+        return visible(world, q, p, sight_range).T
     k = _kernel(world)
     out = np.zeros((len(p), len(q)), dtype=bool)
     fp, fq = world.contains(p), world.contains(q)
@@ -661,14 +660,14 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     pi = np.flatnonzero(fp)
     rows_per_step = max(1, _ANSWER_ELEMENTS // len(qi))
     cols_per_step = min(len(qi), _ANSWER_ELEMENTS)
-    for s in builtins.range(0, len(pi), _BLOCK):
+    for s in range(0, len(pi), _BLOCK):
         block = pi[s : s + _BLOCK]
         fans = _fans(k, p[block])
         look = _lookup(k, fans)
-        for r in builtins.range(0, len(block), rows_per_step):
+        for r in range(0, len(block), rows_per_step):
             rows = np.arange(r, min(r + rows_per_step, len(block)))
-            for c in builtins.range(0, len(qi), cols_per_step):
-                vis = _fans_visible(k, fans, look, rows, qs[c : c + cols_per_step], range)
+            for c in range(0, len(qi), cols_per_step):
+                vis = _fans_visible(k, fans, look, rows, qs[c : c + cols_per_step], sight_range)
                 if every_q:
                     out[block[rows], c : c + cols_per_step] = vis
                 else:
@@ -676,7 +675,7 @@ def visible(world: World, p: np.ndarray, q: np.ndarray, range: float | None = No
     return out
 
 
-def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) -> Polygon:
+def visibility_polygon(world: World, p: np.ndarray, sight_range: float | None = None) -> Polygon:
     """The exact visibility polygon V(p) (eq. 3.1) as a shapely Polygon.
 
     With `range`, V(p) is clipped to the disc of that radius (drawn with 256 segments).
@@ -708,8 +707,8 @@ def visibility_polygon(world: World, p: np.ndarray, range: float | None = None) 
     poly = Polygon(pts)
     if not poly.is_valid:
         poly = _largest_polygonal(shapely.make_valid(poly))
-    if range is not None:
-        poly = _largest_polygonal(poly.intersection(shapely.Point(p[0]).buffer(range, quad_segs=64)))
+    if sight_range is not None:
+        poly = _largest_polygonal(poly.intersection(shapely.Point(p[0]).buffer(sight_range, quad_segs=64)))
     return poly
 
 

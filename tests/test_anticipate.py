@@ -52,13 +52,13 @@ def test_exit_time_is_the_first_unseen_instant_of_the_walk(seed):
         p = free_points(world, 1, rng)[0]
         v = rng.uniform(-2, 2, 2)
         horizon = 20.0
-        t = exit_time(world, q, p, v, horizon=horizon, step=0.5, range=40.0)
+        t = exit_time(world, q, p, v, horizon=horizon, step=0.5, sight_range=40.0)
         samples = np.arange(0.0, horizon + 1e-9, 0.5)
         line = LineString([p, p + v * horizon])
         if not world.free_space.covers(line):
             continue  # the walk would hit an obstacle: the straight line is not the reference
         unseen = [k for k, s in enumerate(samples)
-                  if check_network(world, q, (p + v * s)[None], range=40.0).disconnected_units]
+                  if check_network(world, q, (p + v * s)[None], sight_range=40.0).disconnected_units]
         assert t == (samples[unseen[0]] if unseen else math.inf)
 
 
@@ -73,8 +73,8 @@ def street_world():
     return world
 
 
-def seen_at(world, vehicles, unit_xy, range=None) -> bool:
-    return not check_network(world, vehicles, np.asarray(unit_xy, float)[None], range=range).disconnected_units
+def seen_at(world, vehicles, unit_xy, sight_range=None) -> bool:
+    return not check_network(world, vehicles, np.asarray(unit_xy, float)[None], sight_range=sight_range).disconnected_units
 
 
 def test_a_lookahead_bid_ends_where_the_walking_unit_is_seen_on_arrival_and_after():
@@ -152,17 +152,17 @@ def test_a_bid_keeps_the_units_only_it_sees_in_sight_on_arrival():
     units = np.array([[75, 80], [100, 45]], float)  # 7 lost up the side street, 8 seen by 2 only
     v = np.array([[0.0, 0.5], [1.5, 0.0]])
     look = Lookahead(speed=3.0, latency=2.0, dwell=4.0)
-    before = check_network(world, vehicles, units, range=60.0)
+    before = check_network(world, vehicles, units, sight_range=60.0)
     assert before.disconnected_units == (0,) and before.hard_constrained[1] == (1,)
     bid = repair_bid(world, [1, 2], poses, [7, 8], units, 2, 7, turning_radius=2.0, velocities=v,
-                     lookahead=look, iterations=3000, seed=3, range=60.0)
+                     lookahead=look, iterations=3000, seed=3, sight_range=60.0)
     assert bid.can_help, bid.reason
     moved = vehicles.copy()
     moved[1] = bid.goal
     arrival = look.latency + bid.cost / look.speed
     for dt in (0.0, look.dwell):
         at = np.array([walk(world, units[k], v[k], [arrival + dt])[0] for k in range(2)])
-        assert check_network(world, moved, at, range=60.0).valid, (dt, at, bid.goal)
+        assert check_network(world, moved, at, sight_range=60.0).valid, (dt, at, bid.goal)
 
 
 # ----------------------------------------------------------------------------- two vehicles at once
@@ -181,7 +181,7 @@ def single_moves(world, vehicles, units, j, rng_cap, step=2.0):
         for p in pts:
             moved = vehicles.copy()
             moved[i] = p
-            if check_network(world, moved, units, range=rng_cap).valid:
+            if check_network(world, moved, units, sight_range=rng_cap).valid:
                 found.append((i, p))
     return found
 
@@ -192,15 +192,15 @@ def test_two_vehicles_move_when_no_single_move_exists():
     world = corridor()
     vehicles = np.array([[5, 10], [15, 10], [10, 15]], float)
     units = np.array([[2, 10], [80, 10]], float)
-    assert check_network(world, vehicles, units, range=30.0).disconnected_units == (1,)
+    assert check_network(world, vehicles, units, sight_range=30.0).disconnected_units == (1,)
     assert not single_moves(world, vehicles, units, 1, 30.0)
-    assert recover(world, vehicles, units, range=30.0).remaining == (1,)
-    pair = pair_repair(world, vehicles, units, 1, range=30.0)
+    assert recover(world, vehicles, units, sight_range=30.0).remaining == (1,)
+    pair = pair_repair(world, vehicles, units, 1, sight_range=30.0)
     assert pair.found
     final = vehicles.copy()
     final[pair.lead.vehicle] = pair.lead.goal
     final[pair.follower.vehicle] = pair.follower.goal
-    assert check_network(world, final, units, range=30.0).valid  # independent of the module's own check
+    assert check_network(world, final, units, sight_range=30.0).valid  # independent of the module's own check
     assert pair.lead.vehicle != pair.follower.vehicle
     for move in (pair.lead, pair.follower):
         assert np.allclose(move.path[0], vehicles[move.vehicle]) and np.allclose(move.path[-1], move.goal)
@@ -213,7 +213,7 @@ def test_no_pair_is_claimed_for_a_unit_no_pair_can_reach():
     world = corridor()
     vehicles = np.array([[5, 10], [15, 10]], float)
     units = np.array([[2, 10], [95, 10]], float)  # needs three vehicles: 2 → ≥ 65 → ≤ 32 … ≥ 35 is too far
-    pair = pair_repair(world, vehicles, units, 1, range=30.0)
+    pair = pair_repair(world, vehicles, units, 1, sight_range=30.0)
     assert not pair.found and math.isinf(pair.cost)
 
 
@@ -225,16 +225,16 @@ def test_every_pair_found_on_random_worlds_makes_the_state_valid(seed):
     for _ in range(30):
         q = free_points(world, 3, rng)
         r = free_points(world, 3, rng)
-        c = check_network(world, q, r, range=45.0)
+        c = check_network(world, q, r, sight_range=45.0)
         if not c.relay_connected or len(c.disconnected_units) != 1:
             continue
         j = c.disconnected_units[0]
-        pair = pair_repair(world, q, r, j, range=45.0, candidates=4)
+        pair = pair_repair(world, q, r, j, sight_range=45.0, candidates=4)
         if pair.found:
             final = q.copy()
             final[pair.lead.vehicle] = pair.lead.goal
             final[pair.follower.vehicle] = pair.follower.goal
-            assert check_network(world, final, r, range=45.0).valid
+            assert check_network(world, final, r, sight_range=45.0).valid
             done += 1
         if done >= 2:
             break

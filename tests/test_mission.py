@@ -56,7 +56,7 @@ def test_truth_timeline_equals_algorithm_3_at_every_instant(case):
     ids = list(range(FIRST_UNIT, FIRST_UNIT + m))
     truth = mr.truth_timeline(URBAN, np.arange(T) * 0.5, q, r, ids, rng_cap)
     for k in range(T):
-        ref = check_network(URBAN, q[k], r[k], range=rng_cap)
+        ref = check_network(URBAN, q[k], r[k], sight_range=rng_cap)
         assert truth.valid[k] == ref.valid
         assert truth.relay_connected[k] == ref.relay_connected
         assert truth.uncovered[k] == tuple(ids[j] for j in ref.disconnected_units)
@@ -166,13 +166,13 @@ def test_initial_placement_is_valid(seed):
     q = initial_placement(URBAN, units, 4, 60.0, rng)
     if q is not None:  # None is allowed (the mission then draws other motion), a wrong answer is not
         assert q.shape == (4, 2)
-        assert check_network(URBAN, q, units, range=60.0).valid
+        assert check_network(URBAN, q, units, sight_range=60.0).valid
 
 
 def test_plan_mission_starts_valid_and_refuses_bad_input(tmp_path):
     plan = plan_mission(MissionSpec(vehicles=4, units=5, duration_s=60.0, seed=3))
     units = np.array([mv.position(0.0) for mv in plan.movements])
-    assert check_network(plan.world, plan.starts, units, range=60.0).valid
+    assert check_network(plan.world, plan.starts, units, sight_range=60.0).valid
     from planning.errors import SightlinkError
 
     with pytest.raises(SightlinkError):
@@ -246,7 +246,7 @@ def hiding_place(start, rovers=ROVERS, rmax: float = 45.0, seed: int = 0) -> np.
     c = c[visible_pairs(URBAN, np.repeat(s[None], len(c), 0), c)]
     seen = np.zeros(len(c), bool)
     for r in rovers:
-        seen |= visible_pairs(URBAN, np.repeat(r[None], len(c), 0), c, range=60.0)
+        seen |= visible_pairs(URBAN, np.repeat(r[None], len(c), 0), c, sight_range=60.0)
     c = c[~seen]
     return c[np.argmin(np.hypot(*(c - s).T))]
 
@@ -655,7 +655,7 @@ def test_a_split_among_the_vehicles_alone_is_repaired():
     end = report.trace[-1, live]
     assert np.isfinite(end).all()
     pairs = [(a, b) for a in range(3) for b in range(a + 1, 3)]
-    seen = visible_pairs(URBAN, end[[a for a, _ in pairs]], end[[b for _, b in pairs]], range=60.0)
+    seen = visible_pairs(URBAN, end[[a for a, _ in pairs]], end[[b for _, b in pairs]], sight_range=60.0)
     links = {p for p, s in zip(pairs, seen) if s}
     reached = {0}
     for _ in range(2):

@@ -34,7 +34,7 @@ needs_gpsfake = pytest.mark.skipif(shutil.which("gpsfake") is None, reason="gpsf
 
 
 def seen(q, r) -> list[bool]:
-    check = check_network(WALLED, np.array(q), np.array(r), range=RANGE)
+    check = check_network(WALLED, np.array(q), np.array(r), sight_range=RANGE)
     return [j not in check.disconnected_units for j in range(len(r))]
 
 
@@ -44,7 +44,7 @@ def test_the_geometry_is_what_the_tests_say():
     assert seen([ROVER1, ARRIVE], [HIDDEN, NEAR_ROVER1]) == [True, True]
     assert seen([ROVER1, ASIDE], [HIDDEN, NEAR_START]) == [False, True]
     for q in ([ROVER1, START], [ROVER1, ARRIVE], [ROVER1, ASIDE]):
-        assert check_network(WALLED, np.array(q), np.zeros((0, 2)), range=RANGE).relay_connected
+        assert check_network(WALLED, np.array(q), np.zeros((0, 2)), sight_range=RANGE).relay_connected
 
 
 def scenario(end_at, other_unit, drive=(4.0, 8.0)):
@@ -124,7 +124,7 @@ def test_bound_against_a_brute_force_reading():
     r2 = np.zeros((len(T), 2, 2))
     r2[:, 0], r2[:, 1] = (5.0, 5.0), (95.0, 5.0)        # 90 m apart, the wall between: two vehicles too few
     assert seen([(5.0, 30.0), (95.0, 30.0)], [(5.0, 5.0), (95.0, 5.0)]) == [True, True]
-    assert not check_network(WALLED, np.array([(5.0, 30.0), (95.0, 30.0)]), np.zeros((0, 2)), range=RANGE).valid
+    assert not check_network(WALLED, np.array([(5.0, 30.0), (95.0, 30.0)]), np.zeros((0, 2)), sight_range=RANGE).valid
     assert outcomes.bound(WALLED, T, r2, 2, RANGE) == 0.0
 
 

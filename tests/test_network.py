@@ -29,7 +29,7 @@ def test_check_matches_brute_force(seed, n, m, ranged):
     q = free_points(free, n, rng)
     r = free_points(free, m, rng)
     rad = float(rng.uniform(20, 80)) if ranged else None
-    res = check_network(world, q, r, range=rad)
+    res = check_network(world, q, r, sight_range=rad)
 
     vv = los(free, q, q, rad)
     np.fill_diagonal(vv, False)
@@ -82,9 +82,9 @@ def test_union_connected_but_relay_broken_is_invalid():
 def test_grazing_and_range_edges():
     world = World.from_polygons(box(0, 0, 10, 10), [box(4, 4, 6, 6)])
     # the segment runs along the obstacle's edge: visible by the closed-set rule
-    res = check_network(world, [[2, 4], [8, 4]], [[5, 4]], range=6.0)
+    res = check_network(world, [[2, 4], [8, 4]], [[5, 4]], sight_range=6.0)
     assert res.valid
-    res = check_network(world, [[2, 4], [8, 4]], [[5, 4]], range=5.9)
+    res = check_network(world, [[2, 4], [8, 4]], [[5, 4]], sight_range=5.9)
     assert not res.relay_connected and res.disconnected_units == ()
 
 
@@ -109,4 +109,4 @@ def test_bad_range_raises():
     world = load_world("urban")
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(SightlinkError, match="range"):
-            check_network(world, [[5, 5]], [], range=bad)
+            check_network(world, [[5, 5]], [], sight_range=bad)

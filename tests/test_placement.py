@@ -28,7 +28,7 @@ def _setup(seed, m, ranged):
        ranged=st.booleans())
 def test_regions_see_their_units_and_cover_all(seed, m, n, ranged):
     rng, world, free, r, rad = _setup(seed, m, ranged)
-    pl = place(world, r, n, range=rad)
+    pl = place(world, r, n, sight_range=rad)
     covered = set()
     for g in pl.regions:
         pts = sample_in(g.polygon, 30, rng)
@@ -49,7 +49,7 @@ def test_regions_see_their_units_and_cover_all(seed, m, n, ranged):
 @given(seed=st.integers(0, 2**32 - 1), m=st.integers(1, 7), ranged=st.booleans())
 def test_face_labels_match_brute_force(seed, m, ranged):
     rng, world, free, r, rad = _setup(seed, m, ranged)
-    pl = place(world, r, 1, range=rad)
+    pl = place(world, r, 1, sight_range=rad)
     assert pl.faces
     for f in pl.faces:
         inner = f.polygon.buffer(-1e-3)
@@ -73,7 +73,7 @@ def test_face_labels_match_brute_force(seed, m, ranged):
        ranged=st.booleans())
 def test_cases_assignments_and_patrol(seed, m, n, ranged):
     rng, world, free, r, rad = _setup(seed, m, ranged)
-    pl = place(world, r, n, range=rad)
+    pl = place(world, r, n, sight_range=rad)
     k = len(pl.regions)
     static = [a for a in pl.assignments if not a.patrol]
     patrols = [a for a in pl.assignments if a.patrol]

@@ -31,7 +31,7 @@ def random_state(seed: int):
     n, m = int(rng.integers(1, 10)), int(rng.integers(0, 10))
     vehicles = free_points(world, n, rng)
     units = free_points(world, m, rng) if m else np.zeros((0, 2))
-    check = check_network(world, vehicles, units, range=[None, 40.0, 60.0][seed % 3])
+    check = check_network(world, vehicles, units, sight_range=[None, 40.0, 60.0][seed % 3])
     vids = tuple(range(1, n + 1))
     uids = tuple(range(100, 100 + m))
     views = {vids[i]: ({vids[j] for j in range(n) if check.relay[i, j]},

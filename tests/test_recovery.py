@@ -68,12 +68,12 @@ def _state(seed, n, m, rad=None):
 def test_feasible_region_is_exact_on_a_grid(seed, n, m, ranged):
     rad = 25.0 + seed % 40 if ranged else None
     rng, world, free, q, r = _state(seed, n, m, rad)
-    chk = check_network(world, q, r, range=rad)
+    chk = check_network(world, q, r, sight_range=rad)
     d = chk.disconnected_units
     targets = [d[int(rng.integers(0, len(d)))]] if d else []  # recovery only targets units of D
     ignore = set(d) - set(targets)
     for i in range(n):
-        region = feasible_region(world, q, r, i, targets, range=rad, check=chk)
+        region = feasible_region(world, q, r, i, targets, sight_range=rad, check=chk)
         pts, ok = _grid_feasible(free, q, r, i, ignore, rad)
         # points within 1 mm of the region's outline are round-off territory
         far = shapely.distance(region.boundary, shapely.points(pts)) > 1e-3 if not region.is_empty \
@@ -92,7 +92,7 @@ def _replay_check(world, free, q0, r, res, rad, rng):
     """Every move is sound: sampled goal-region points (and the goal) give a valid state."""
     q = q0.copy()
     for mv in res.moves:
-        before = check_network(world, q, r, range=rad)
+        before = check_network(world, q, r, sight_range=rad)
         ignore = set(before.disconnected_units) - ({mv.unit} if mv.unit is not None else set())
         assert np.allclose(mv.path[0], q[mv.vehicle])
         assert np.allclose(mv.path[-1], mv.goal)
@@ -106,7 +106,7 @@ def _replay_check(world, free, q0, r, res, rad, rng):
         q[mv.vehicle] = mv.goal
     assert np.allclose(q, res.vehicles)
     assert res.recoverable == brute_valid(free, q, r, rad)
-    final = check_network(world, q, r, range=rad)
+    final = check_network(world, q, r, sight_range=rad)
     assert set(res.remaining) == set(final.disconnected_units)
 
 
@@ -117,7 +117,7 @@ def _replay_check(world, free, q0, r, res, rad, rng):
 def test_recovery_is_sound(seed, n, m, ranged, piece):
     rad = 25.0 + seed % 40 if ranged else None
     rng, world, free, q, r = _state(seed, n, m, rad)
-    res = recover(world, q, r, range=rad, piece=piece)
+    res = recover(world, q, r, sight_range=rad, piece=piece)
     _replay_check(world, free, q, r, res, rad, rng)
 
 
@@ -128,18 +128,18 @@ def test_recovery_is_sound(seed, n, m, ranged, piece):
 def test_recovery_is_complete_against_grid_search(seed, n, m, ranged):
     rad = 25.0 + seed % 40 if ranged else None
     rng, world, free, q, r = _state(seed, n, m, rad)
-    chk = check_network(world, q, r, range=rad)
+    chk = check_network(world, q, r, sight_range=rad)
     assume(chk.disconnected_units)  # only states with something to recover
     j = chk.disconnected_units[0]
     ignore = set(chk.disconnected_units) - {j}
     exists = any(_grid_feasible(free, q, r, i, ignore, rad)[1].any() for i in range(n))
-    res = recover(world, q, r, range=rad)
+    res = recover(world, q, r, sight_range=rad)
     served_first = bool(res.moves) and res.moves[0].unit == j
     if exists:
         assert served_first, "a single move exists on the grid but recovery found none"
     if not served_first:
         # no move at all for j: the exact regions are empty for every vehicle
-        assert all(feasible_region(world, q, r, i, [j], range=rad, check=chk).area < 1e-6
+        assert all(feasible_region(world, q, r, i, [j], sight_range=rad, check=chk).area < 1e-6
                    for i in range(n))
 
 
@@ -269,6 +269,6 @@ def test_recovery_on_builtin_worlds_is_sound(name, rad, seed):
     free = world.free_space
     rng = np.random.default_rng(seed)
     q, r = chained_fleet(free, world.bounds, 6, 12, rad, 3, rng)
-    res = recover(world, q, r, range=rad)
+    res = recover(world, q, r, sight_range=rad)
     assert res.initial.disconnected_units
     _replay_check(world, free, q, r, res, rad, rng)

@@ -34,7 +34,7 @@ def cut_world():
     return world, vehicles, units
 
 
-def assert_good_bid(world, vehicles, units, index, j, bid, clearance, range=None):
+def assert_good_bid(world, vehicles, units, index, j, bid, clearance, sight_range=None):
     """Independent checks of a bid that can help."""
     path = bid.path
     assert path is not None and path.shape[1] == 3 and np.isfinite(path).all()
@@ -52,20 +52,20 @@ def assert_good_bid(world, vehicles, units, index, j, bid, clearance, range=None
         assert bid.cost >= line.length - 1e-6  # arcs are longer than their chords
     moved = vehicles.copy()
     moved[index] = bid.goal
-    before, after = check_network(world, vehicles, units, range), check_network(world, moved, units, range)
+    before, after = check_network(world, vehicles, units, sight_range), check_network(world, moved, units, sight_range)
     assert after.relay_connected
     assert j not in after.disconnected_units
     assert set(after.disconnected_units) <= set(before.disconnected_units) - {j}
 
 
-def repairs_from(world, vehicles, units, index, j, points, range=None):
+def repairs_from(world, vehicles, units, index, j, points, sight_range=None):
     """Brute force: which sample points, with vehicle `index` moved there, repair unit j."""
-    before = check_network(world, vehicles, units, range)
+    before = check_network(world, vehicles, units, sight_range)
     out = []
     for p in points:
         moved = vehicles.copy()
         moved[index] = p
-        after = check_network(world, moved, units, range)
+        after = check_network(world, moved, units, sight_range)
         out.append(after.relay_connected and j not in after.disconnected_units
                    and set(after.disconnected_units) <= set(before.disconnected_units))
     return np.array(out)
@@ -103,7 +103,7 @@ def test_random_states_bids_are_valid_and_no_bid_means_no_repairing_point():
         rng = np.random.default_rng(seed)
         world = random_world(seed % 60, n_obstacles=5)
         vehicles, units = free_points(world, 3, rng), free_points(world, 4, rng)
-        check = check_network(world, vehicles, units, range=45.0)
+        check = check_network(world, vehicles, units, sight_range=45.0)
         if not check.relay_connected or not check.disconnected_units:
             continue
         j = check.disconnected_units[0]
@@ -113,14 +113,14 @@ def test_random_states_bids_are_valid_and_no_bid_means_no_repairing_point():
                 iterations = 1  # only the region matters now
             else:
                 iterations = 250
-            bid = repair_bid(world, [7, 8, 9], poses, [20, 21, 22, 23], units, 7 + me, 20 + j, range=45.0,
+            bid = repair_bid(world, [7, 8, 9], poses, [20, 21, 22, 23], units, 7 + me, 20 + j, sight_range=45.0,
                              turning_radius=TURNING, clearance=0.3, iterations=iterations, seed=seed)
             if bid.can_help:
-                assert_good_bid(world, vehicles, units, me, j, bid, 0.3, range=45.0)
+                assert_good_bid(world, vehicles, units, me, j, bid, 0.3, sight_range=45.0)
                 checked_bids += 1
             elif bid.reason == "no goal region":
                 points = grid_points(world, 4.0)
-                assert not repairs_from(world, vehicles, units, me, j, points, range=45.0).any(), (seed, me)
+                assert not repairs_from(world, vehicles, units, me, j, points, sight_range=45.0).any(), (seed, me)
                 checked_none += 1
         if checked_bids >= 4 and checked_none >= 2:
             break

@@ -360,7 +360,7 @@ def test_on_a_line_of_sight_radio_the_auction_reaches_past_the_auctioneers_neigh
     from rover.drops import Drops
     from rover.recovery import LocalRecovery
 
-    ranged = dict(range=45.0)
+    ranged = dict(sight_range=45.0)
     xy = np.array(list(COLUMN.values()))
     assert visible(FIELD, xy, xy, **ranged)[0, 1] and not visible(FIELD, xy, xy, **ranged)[0, 2]
     assert not visible(FIELD, xy, np.array([FAR_UNIT]), **ranged).any()

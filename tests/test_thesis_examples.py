@@ -150,9 +150,9 @@ def test_fig_3_7_candidates_and_goal_regions():
     from planning.recovery import recover
 
     world = World.from_polygons(shapely.box(0, 0, 100, 100), name="fig-3.7")
-    before = check_network(world, FIG37_VEHICLES, FIG37_UNITS, range=20.0)
+    before = check_network(world, FIG37_VEHICLES, FIG37_UNITS, sight_range=20.0)
     assert before.disconnected_units == (E,) or list(before.disconnected_units) == [E]
-    res = recover(world, FIG37_VEHICLES, FIG37_UNITS, range=20.0)
+    res = recover(world, FIG37_VEHICLES, FIG37_UNITS, sight_range=20.0)
     assert res.recoverable and len(res.moves) == 1
     move = res.moves[0]
     assert move.unit == E

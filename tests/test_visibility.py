@@ -81,17 +81,17 @@ def test_range_caps_line_of_sight():
     world = load_world("field")
     p = np.array([[5.0, 5.0]])
     q = np.array([[5.0, 25.0], [5.0, 45.0]])
-    np.testing.assert_array_equal(visible(world, p, q, range=30.0)[0], [True, False])
-    np.testing.assert_array_equal(visible_pairs(world, np.repeat(p, 2, 0), q, range=30.0), [True, False])
+    np.testing.assert_array_equal(visible(world, p, q, sight_range=30.0)[0], [True, False])
+    np.testing.assert_array_equal(visible_pairs(world, np.repeat(p, 2, 0), q, sight_range=30.0), [True, False])
 
 
-def _check_polygon(world: World, p, rng, n=400, range=None):
-    poly = visibility_polygon(world, p, range=range)
+def _check_polygon(world: World, p, rng, n=400, sight_range=None):
+    poly = visibility_polygon(world, p, sight_range=sight_range)
     assert poly.is_valid and poly.area > 0
     q = free_points(world, n, rng)
     inside = shapely.contains_xy(poly, q[:, 0], q[:, 1])
     away = shapely.distance(poly.boundary, shapely.points(q)) > 1e-6
-    vis = visible(world, p, q, range=range)[0]
+    vis = visible(world, p, q, sight_range=sight_range)[0]
     np.testing.assert_array_equal(inside[away], vis[away])
     return poly
 
@@ -166,7 +166,7 @@ def test_obstacle_with_courtyard():
 def test_polygon_with_range_is_clipped():
     world = load_world("field")
     rng = np.random.default_rng(11)
-    poly = _check_polygon(world, np.array([10.0, 10.0]), rng, range=25.0)
+    poly = _check_polygon(world, np.array([10.0, 10.0]), rng, sight_range=25.0)
     assert poly.area <= np.pi * 25**2 + 1e-6
 
 
@@ -224,9 +224,9 @@ def test_polygon_array_form_equals_one_observer_at_a_time():
     world = load_world("cluttered")
     rng = np.random.default_rng(4)
     pts = np.concatenate([free_points(world, 70, rng), world.vertices[:5]])  # more than one block
-    many = visibility_polygon(world, pts, range=30.0)
+    many = visibility_polygon(world, pts, sight_range=30.0)
     assert many.shape == (len(pts),)
     for p, poly in zip(pts, many):
-        assert poly.equals_exact(visibility_polygon(world, p, range=30.0), 0.0)
+        assert poly.equals_exact(visibility_polygon(world, p, sight_range=30.0), 0.0)
     with pytest.raises(SightlinkError, match="not in free space"):
         visibility_polygon(world, np.vstack([pts[:2], [[-5.0, -5.0]]]))

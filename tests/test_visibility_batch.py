@@ -24,11 +24,11 @@ from planning.loaders import load_world
 pytestmark = pytest.mark.usefixtures("kernel")
 
 
-def _pairs_matrix(world, p, q, range=None):
+def _pairs_matrix(world, p, q, sight_range=None):
     """(N, M) from the per-segment path, one segment per pair."""
     a = np.repeat(p, len(q), axis=0)
     b = np.tile(q, (len(p), 1))
-    return visible_pairs(world, a, b, range=range).reshape(len(p), len(q))
+    return visible_pairs(world, a, b, sight_range=sight_range).reshape(len(p), len(q))
 
 
 def _outline_points(world):
@@ -88,7 +88,7 @@ def test_points_outside_free_space_and_range_in_blocks(small_blocks):
     q = rng.uniform([x0 - 5, y0 - 5], [x1 + 5, y1 + 5], size=(40, 2))
     assert not world.contains(p).all() and not world.contains(q).all()
     for r in (None, 35.0):
-        np.testing.assert_array_equal(visible(world, p, q, range=r), _pairs_matrix(world, p, q, range=r))
+        np.testing.assert_array_equal(visible(world, p, q, sight_range=r), _pairs_matrix(world, p, q, sight_range=r))
 
 
 @pytest.mark.parametrize("name,step", [("urban", 5.2173913), ("field", 6.0)])

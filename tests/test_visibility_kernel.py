@@ -88,7 +88,7 @@ def test_kernels_equal_the_reference_bit_for_bit(kind, key, jit, monkeypatch):
     p = _points(world, seed, 40, beyond_tol=False)
     q = _points(world, seed + 1, 30, beyond_tol=False)
     want = ref.visible(world, p, q)
-    want_r = ref.visible(world, p, q, range=35.0)
+    want_r = ref.visible(world, p, q, sight_range=35.0)
     a, b = _points(world, seed + 2, 100), _points(world, seed + 3, 100)
     n = min(len(a), len(b))
     a, b = a[:n], b[:n]
@@ -96,14 +96,14 @@ def test_kernels_equal_the_reference_bit_for_bit(kind, key, jit, monkeypatch):
     rng = np.random.default_rng(seed)
     ia, ib = rng.integers(0, len(p), 2000), rng.integers(0, len(q), 2000)
     want_pairs = ref.visible_pairs(world, a, b)
-    want_pairs_r = ref.visible_pairs(world, a, b, range=35.0)
+    want_pairs_r = ref.visible_pairs(world, a, b, sight_range=35.0)
     want_all = ref.visible_pairs(world, p[ia], q[ib])
     monkeypatch.setenv("SIGHTLINK_JIT", jit)
     np.testing.assert_array_equal(visible(world, p, q), want)
     np.testing.assert_array_equal(visible(world, q, p), want.T)
-    np.testing.assert_array_equal(visible(world, p, q, range=35.0), want_r)
+    np.testing.assert_array_equal(visible(world, p, q, sight_range=35.0), want_r)
     np.testing.assert_array_equal(visible_pairs(world, a, b), want_pairs)
-    np.testing.assert_array_equal(visible_pairs(world, a, b, range=35.0), want_pairs_r)
+    np.testing.assert_array_equal(visible_pairs(world, a, b, sight_range=35.0), want_pairs_r)
     np.testing.assert_array_equal(visible_pairs(world, p[ia], q[ib]), want_all)
 
 

@@ -256,7 +256,7 @@ class GroundStation:
             decision.update(placement=None, orders=[], outcome="no_vehicles" if not vehicles else "no_units")
             return await self._publish(decision)
         try:
-            plan = await asyncio.to_thread(dispatch, self.world, vehicles, units, range=lim.range_m,
+            plan = await asyncio.to_thread(dispatch, self.world, vehicles, units, sight_range=lim.range_m,
                                            clearance=lim.clearance_m, arrived_m=lim.arrived_m,
                                            max_waypoints=lim.max_waypoints)
         except SightlinkError as exc:

@@ -222,7 +222,7 @@ def plan_cooperative(first: RRTStar, second: RRTStar, iterations: int, sight_ran
         if a is None or b is None:
             continue
         pa, pb = first.states[a, :2], second.states[b, :2]
-        ok = visible_pairs(world, pa[None], pb[None], range=sight_range)[0]
+        ok = visible_pairs(world, pa[None], pb[None], sight_range=sight_range)[0]
         delta = -reward if ok else penalty
         seen += int(ok)
         first.adjust_cost(a, delta)

@@ -129,7 +129,7 @@ def _index(times: np.ndarray, t: float) -> int:
 
 def judge_drives(world: World, truth: Truth, vehicles: np.ndarray, units: np.ndarray, vehicle_ids: Sequence[int],
                  unit_ids: Sequence[int], drives: Iterable[tuple],
-                 range: float | None = None, settle_s: float = SETTLE_S) -> list[Drive]:
+                 sight_range: float | None = None, settle_s: float = SETTLE_S) -> list[Drive]:
     """Each drive judged: its unit back in true sight within `settle_s` of its end, at no cost.
 
     `vehicles` (T, n, 2) and `units` (T, m, 2) are the trace at `truth.times`. A drive without
@@ -157,7 +157,7 @@ def judge_drives(world: World, truth: Truth, vehicles: np.ndarray, units: np.nda
         q_put_back = q.copy()
         q_put_back[vpos[v]] = vehicles[_index(t, start), vpos[v]]
         both = truth_timeline(world, [0.0, 1.0], np.stack([q, q_put_back]), np.stack([units[back]] * 2),
-                              unit_ids, range)
+                              unit_ids, sight_range)
         cost = [f"unit {u}" for u in both.uncovered[0] if u != unit and u not in both.uncovered[1]]
         if both.relay_connected[1] and not both.relay_connected[0]:
             cost.append("relay link")
@@ -165,7 +165,7 @@ def judge_drives(world: World, truth: Truth, vehicles: np.ndarray, units: np.nda
     return out
 
 
-def _split_off(world: World, q: np.ndarray, vehicle_ids: Sequence[int], range: float | None) -> set[int]:
+def _split_off(world: World, q: np.ndarray, vehicle_ids: Sequence[int], sight_range: float | None) -> set[int]:
     """Vehicles outside the largest relay group of positions q (an unknown position sees nothing;
     one outside free space too, as in `truth_timeline`)."""
     from planning.visibility import visible_pairs
@@ -177,7 +177,7 @@ def _split_off(world: World, q: np.ndarray, vehicle_ids: Sequence[int], range: f
     known = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
     linked = np.zeros(len(a), bool)
     if known.any():
-        linked[known] = visible_pairs(world, a[known], b[known], range=range)
+        linked[known] = visible_pairs(world, a[known], b[known], sight_range=sight_range)
     parent = list(np.arange(n))
     for e in np.flatnonzero(linked):
         x, y = _find(parent, int(iu[e])), _find(parent, int(ju[e]))
@@ -191,7 +191,7 @@ def _split_off(world: World, q: np.ndarray, vehicle_ids: Sequence[int], range: f
 def disconnection_episodes(world: World, truth: Truth, vehicles: np.ndarray, vehicle_ids: Sequence[int],
                            reports: Iterable[tuple[float, int, bool]], decisions: Iterable[tuple[float, int, Mapping]],
                            gs_decisions: Iterable[tuple[float, Mapping]], drives: Sequence[Drive],
-                           range: float | None = None) -> list[Episode]:
+                           sight_range: float | None = None) -> list[Episode]:
     """Every disconnection of the truth with its cause, detection, decision, drive and restoration."""
     from sim.mission.truth import episodes
 
@@ -207,7 +207,7 @@ def disconnection_episodes(world: World, truth: Truth, vehicles: np.ndarray, veh
         lost_units = sorted({u for k in np.flatnonzero(inside) for u in truth.uncovered[k]})
         lost_vehicles: set[int] = set()
         for k in np.flatnonzero(inside & ~np.asarray(truth.relay_connected, bool)):
-            lost_vehicles |= _split_off(world, vehicles[k], vehicle_ids, range)
+            lost_vehicles |= _split_off(world, vehicles[k], vehicle_ids, sight_range)
         detected = next((x for x in bad if start <= x < until), None)
         decision = "none"
         first = next(((x, d) for x, d in decided if start <= x < until), None)
@@ -242,7 +242,7 @@ def unit_outages(truth: Truth, unit_ids: Sequence[int]) -> list[tuple[int, float
             if s > t[0]]
 
 
-def bound(world: World, times: Sequence[float], units: np.ndarray, n: int, range: float | None,
+def bound(world: World, times: Sequence[float], units: np.ndarray, n: int, sight_range: float | None,
           step_s: float = 1.0, seed: int = 0) -> float | None:
     """Share of judged instants (one every `step_s`) at which Algorithm 6 places n vehicles validly
     for the units' true positions `units` (T, m, 2); None when no instant can be judged."""
@@ -262,7 +262,7 @@ def bound(world: World, times: Sequence[float], units: np.ndarray, n: int, range
             continue
         judged += 1
         try:
-            ok += initial_placement(world, r, n, range, rng) is not None
+            ok += initial_placement(world, r, n, sight_range, rng) is not None
         except SightlinkError:
             pass
     return ok / judged if judged else None

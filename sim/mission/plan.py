@@ -52,7 +52,7 @@ def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | 
     from planning.visibility import visible_pairs
 
     if len(units):
-        p = place(world, units, n, range=range_m)
+        p = place(world, units, n, sight_range=range_m)
         if p.case not in ("single", "static"):
             return None
         points = [np.asarray(a.goal, float) for a in p.assignments if not a.patrol][:n]
@@ -73,13 +73,13 @@ def initial_placement(world: World, units: np.ndarray, n: int, range_m: float | 
         cand = cand[world.contains(cand) & (np.hypot(*(cand - base).T) > 2.0)]
         if not len(cand):
             continue
-        ok = visible_pairs(world, np.repeat(base[None], len(cand), 0), cand, range=range_m)
+        ok = visible_pairs(world, np.repeat(base[None], len(cand), 0), cand, sight_range=range_m)
         if ok.any():
             points.append(cand[int(np.flatnonzero(ok)[0])])
     if len(points) < n:
         return None
     q = np.array(points, float)
-    return q if check_network(world, q, units.reshape(-1, 2), range=range_m).valid else None
+    return q if check_network(world, q, units.reshape(-1, 2), sight_range=range_m).valid else None
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,7 +111,7 @@ def plan_mission(spec: MissionSpec, movements: Sequence[Movement] | None = None,
             q = np.asarray(starts, float).reshape(-1, 2)
             if len(q) != spec.vehicles:
                 raise SightlinkError(f"{spec.vehicles} vehicles need {spec.vehicles} start positions, got {len(q)}")
-            if not check_network(world, q, u, range=spec.range_m).valid:
+            if not check_network(world, q, u, sight_range=spec.range_m).valid:
                 raise SightlinkError("the given start positions do not make a valid state")
             return Plan(world, ref, moves, q)
         q = initial_placement(world, u, spec.vehicles, spec.range_m, rng)

@@ -61,7 +61,7 @@ def _find(parent: list[int], i: int) -> int:
 
 
 def truth_timeline(world: World, times: Sequence[float], vehicles: np.ndarray, units: np.ndarray,
-                   unit_ids: Sequence[int], range: float | None = None) -> Truth:
+                   unit_ids: Sequence[int], sight_range: float | None = None) -> Truth:
     """Validity of the true state at each instant; `vehicles` (T, n, 2), `units` (T, m, 2)."""
     t = np.asarray(times, float)
     q = np.asarray(vehicles, float).reshape(len(t), -1, 2)
@@ -73,7 +73,7 @@ def truth_timeline(world: World, times: Sequence[float], vehicles: np.ndarray, u
     known = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
     seen = np.zeros(len(a), bool)
     if known.any():
-        seen[known] = visible_pairs(world, a[known], b[known], range=range)
+        seen[known] = visible_pairs(world, a[known], b[known], sight_range=sight_range)
     relay = seen[: T * len(iu)].reshape(T, len(iu))
     cover = seen[T * len(iu):].reshape(T, n, m)
     valid = np.zeros(T, bool)

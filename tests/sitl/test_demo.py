@@ -26,7 +26,7 @@ def test_demo_mission_builds_a_chain_that_holds(tmp_path):
     # every link of operator → relays → unit holds at the final positions (independent check)
     chain = [report["operator"], *[r["final"] for r in relays], report["unit"]]
     for a, b in zip(chain[:-1], chain[1:]):
-        assert ref_visible(world, a, b, range=60.0), (a, b)
+        assert ref_visible(world, a, b, sight_range=60.0), (a, b)
     assert len(report["link_costs"]) == 4 and all(np.isfinite(report["link_costs"]))
     assert picture.stat().st_size > 10_000
 
