@@ -8,7 +8,7 @@ two families cannot claim one code. Look-ups are O(1).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,7 +42,7 @@ class Registry:
             self._by_code[row.code] = row
             self._by_class[row.cls] = row
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[BodyCodec]:
         return iter(self._by_code.values())
 
     def __len__(self) -> int:

@@ -21,6 +21,8 @@ DEFAULT_PATH = "/etc/sightlink/gs.toml"
 
 @dataclass(frozen=True)
 class Limits:
+    """[limits]: when the service steps in and how far its orders go (bounds in `_LIMITS`)."""
+
     hold_off_s: float = 10.0         # units missing this long with no repair awarded: step in
     min_interval_s: float = 30.0     # at least this long between two placements
     state_max_age_s: float = 10.0    # older vehicle states (and beacons) are not used
@@ -40,6 +42,8 @@ class Limits:
 
 @dataclass(frozen=True)
 class ServeConfig:
+    """A checked gs.toml: the fleet, this station's identity and roster, its transports and limits."""
+
     fleet: str
     station_id: int
     world: str
