@@ -1,9 +1,9 @@
 """Local recovery on the rover: when a unit strays out of sight, one rover drives to bring it back.
 
 Problem (dissertation §3.6, §3.8.2, Algorithm 5): a validity round reports units that no
-vehicle sees. Every rover that can help bids the cost of a car-like path into its exact goal
-region; one is picked by a short auction over the transport, and it drives that path, checked
-like any order. When no rover can help, the ground station is asked.
+vehicle sees. Every rover that can help bids the cost of a path into its exact goal region;
+one is picked by a short auction over the transport, and it drives that path, checked like
+any order. When no rover can help, the ground station is asked.
 
 `LocalRecovery` wires the pure pieces to the daemon:
 
@@ -16,11 +16,18 @@ like any order. When no rover can help, the ground station is asked.
 - a `NeedBid` is answered by `planning.repair.repair_bid` in a worker thread, from the fleet's
   picture (`rover.network.FleetPicture`: the vehicles heard within `sensing.max_age_s` — a
   dead rover is no relay — and where every unit probably is: its last position, dead-reckoned
-  along its last velocity once it has not been heard for `max_age_s`), bounded by
-  `recovery.plan_time_s` and the bidding deadline; a rover that is executing an order does
-  not bid;
-- a `Move` (this rover won) becomes a `RelocationOrder` of the path's poses thinned to
-  waypoints, handed to the daemon's order machine as if it had come signed from the ground
+  along its last velocity once it has not been heard for `max_age_s`). With
+  `recovery.path = "shortest"` (the default) the bid is the exact shortest path's length
+  (`planning.repair.ShortestPaths`, built once): milliseconds of work that depend on nothing
+  but the picture, so the auction's outcome is the same at any speed-up and on any load (a
+  time-bounded RRT* was not: at 4x on a loaded machine it ran ~40 iterations a wall second,
+  bids missed the window and auctions went to the ground station). With "car" it is a
+  car-like RRT* path bounded by `recovery.plan_time_s` and the bidding deadline. A rover that
+  is executing an order does not bid;
+- a `Move` (this rover won) becomes a `RelocationOrder` of the shortest path's corners (the
+  path planned with the arrival radius as clearance too, so stopping anywhere within that
+  radius of a corner and driving straight on keeps the clearance), or of the car path's poses
+  thinned to waypoints, handed to the daemon's order machine as if it had come signed from the ground
   station (`drive`): refused if any leg is not clear in the world grown by
   `orders.clearance_m`, with its deadline, stall and hold rules. The path is planned with
   the clearance grown by the chord's sag (spacing² / 8 R), so thinning it to straight legs
@@ -56,8 +63,8 @@ like any order. When no rover can help, the ground station is asked.
   drive ends, its `outcome`: arrived, failed, stalled, timed_out, blocked, aborted or
   "refused: <reason>").
 
-Complexity: one `repair_bid` (a feasible region and a time-bounded RRT*) per event this rover
-hears; O(1) per auction frame; on a radio, each frame is sent at most once by every rover.
+Complexity: one `repair_bid` (a feasible region and two shortest-path queries, or a
+time-bounded RRT*) per event this rover hears; O(1) per auction frame; on a radio, each frame is sent at most once by every rover.
 """
 
 from __future__ import annotations
@@ -65,7 +72,9 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import queue
 import secrets
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -86,7 +95,7 @@ from comms.xbee_transport import XBeeTransport
 from planning.anticipate import exit_time
 from planning.errors import SightlinkError
 from planning.network import check_network
-from planning.repair import REASONS, Lookahead, RepairBid, repair_bid
+from planning.repair import REASONS, Lookahead, RepairBid, ShortestPaths, repair_bid
 from planning.world import World
 from rover.config import RoverConfig
 from rover.drops import Drops
@@ -123,6 +132,54 @@ def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float,
     if len(points) >= 2 and math.dist(points[-2], points[-1]) < 0.25 * step:
         points.pop(-2)  # no stub of a leg just before the end
     return points[:most]
+
+
+class PlannerThread:
+    """One daemon thread for the planner's blocking calls, in the order they come.
+
+    Not the loop's default executor: a bid or a leg plan never waits behind (nor holds up) the
+    autopilot's calls, which stop the vehicle, and a plan still running when the daemon stops
+    never keeps the process from exiting (the executor's threads are joined at exit).
+    """
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+
+    async def run(self, fn: Callable, *args):
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="planner", daemon=True)
+            self._thread.start()
+        self._queue.put((loop, future, fn, args))
+        return await future
+
+    def close(self) -> None:
+        self._queue.put(None)
+
+    def _work(self) -> None:
+        while (item := self._queue.get()) is not None:
+            loop, future, fn, args = item
+            if future.cancelled():
+                continue  # its caller is gone (a bidding window closed, the daemon stopping)
+            try:
+                result, error = fn(*args), None
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller, raised there
+                result, error = None, exc
+            try:
+                loop.call_soon_threadsafe(_settle, future, result, error)
+            except RuntimeError:  # the loop has closed: nobody waits for this answer
+                return
+
+
+def _settle(future: asyncio.Future, result, error: BaseException | None) -> None:
+    if future.cancelled():
+        return
+    if error is not None:
+        future.set_exception(error)
+    else:
+        future.set_result(result)
 
 
 @dataclass
@@ -174,10 +231,12 @@ class LocalRecovery:
         #: how far from a waypoint the vehicle counts as arrived (the daemon sets the
         #: autopilot's WP_RADIUS once read): the bid's path ends that deep in the goal region
         self.arrival_m = config.orders.arrival_tolerance_m
+        self._shortest: ShortestPaths | None = None  # the planners of the last (clearance, arrival radius)
         self.move: _Move | None = None
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._bidding: set[asyncio.Task] = set()
+        self._planner = PlannerThread()
         # a rover that has just started, or a unit just heard of, is not yet in every rover's
         # picture: the first rounds are invalid for want of hearing, not because anything strayed
         self.settle_s = 2 * (config.sensing.max_age_s + config.validity.period_s) + 1.0
@@ -200,7 +259,11 @@ class LocalRecovery:
                       self.transport.subscribe(self.keys.auction_news(), self._on_frame)]
         if self._radio is not None:
             self._subs.append(self.transport.subscribe(self.keys.relay(), self._on_relayed))
-        return [asyncio.create_task(self._timers(), name="auction")]
+        tasks = [asyncio.create_task(self._timers(), name="auction")]
+        if self.config.recovery.path == "shortest":
+            # the visibility graphs take a few hundred ms: build them before the first bid needs them
+            tasks.append(asyncio.create_task(self._planner.run(self._shortest_paths), name="shortest paths"))
+        return tasks
 
     def close(self) -> None:
         for sub in self._subs:
@@ -208,6 +271,7 @@ class LocalRecovery:
         self._subs = []
         for task in self._bidding:
             task.cancel()
+        self._planner.close()
 
     def on_decision(self, result: Decision | ValidityReport) -> None:
         """A validity decision of this rover or a report heard from another initiator."""
@@ -440,6 +504,7 @@ class LocalRecovery:
     # ------------------------------------------------------------------ bids
     async def _bid(self, need: NeedBid) -> None:
         bid = None
+        began = self.clock.now()
         if not self._may_repair(need.unit, self.clock.now()):
             self._emit(self.node.bid(need.event, None, self.clock.now()))
             return
@@ -468,9 +533,11 @@ class LocalRecovery:
             self._paths[need.event] = bid
             while len(self._paths) > 16:
                 self._paths.pop(next(iter(self._paths)))
-        log.info("event %d/%08x, unit %d: %s", need.event[0], need.event[1], need.unit,
+        log.info("event %d/%08x, unit %d: %s (%.2f s after the call, %.2f s before its window closes)",
+                 need.event[0], need.event[1], need.unit,
                  f"bid {cost:.1f} m" if cost is not None else
-                 f"no bid ({bid.reason if bid is not None else 'busy or no position'})")
+                 f"no bid ({bid.reason if bid is not None else 'busy or no position'})",
+                 self.clock.now() - began, need.deadline - self.clock.now())
         self._sync()
         self._emit(self.node.bid(need.event, cost, self.clock.now()))
 
@@ -487,7 +554,7 @@ class LocalRecovery:
             # the drive starts once the auction is decided: the bidding window's rest and an answer
             latency = max(0.0, deadline - self.clock.now()) + r.answer_ms / 2000
             look = (velocities, Lookahead(self.drive_speed, latency, r.dwell_s))
-        return await asyncio.to_thread(self._plan_bid, unit, until, *inputs, look)
+        return await self._planner.run(self._plan_bid, unit, until, *inputs, look)
 
     def _bid_inputs(self, unit: int | None):
         """(vehicle ids, poses, unit ids, unit positions) from the picture, copied in the loop
@@ -504,19 +571,38 @@ class LocalRecovery:
         units = [self.picture.unit_estimate(u, now, max_age, self.world) for u in uids]
         return [self.me] + others, np.array(poses, float), uids, np.array(units, float)
 
+    def _clearance(self) -> float:
+        """The clearance a bid's path keeps: the orders' own; a car path's grown by the sag of
+        its chords once thinned to waypoints (a shortest path's legs are straight already: a
+        larger clearance would only keep a rover that stands near a wall from bidding)."""
+        r = self.config.recovery
+        if r.path == "shortest":
+            return self.config.orders.clearance_m
+        return self.config.orders.clearance_m + r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
+
+    def _shortest_paths(self) -> ShortestPaths:
+        """Blocking: the shortest-path planners for this rover's clearance and arrival radius,
+        built again only when the arrival radius changes (the autopilot's WP_RADIUS read)."""
+        clearance, tolerance = self._clearance(), self.arrival_m
+        have = self._shortest
+        if have is None or have.clearance != clearance or have.tolerance != tolerance:
+            have = self._shortest = ShortestPaths.build(self.world, clearance, tolerance)
+        return have
+
     def _plan_bid(self, unit: int, until: float, vids, poses, uids, units, look=None) -> RepairBid | None:
-        """Blocking: `planning.repair.repair_bid` with this rover's vehicle and time budget;
-        `look` (velocities, Lookahead) aims at where the units will be."""
-        r, o = self.config.recovery, self.config.orders
-        sag = r.waypoint_spacing_m ** 2 / (8 * r.turning_radius_m)
+        """Blocking: `planning.repair.repair_bid` with this rover's vehicle (and, for a car path,
+        its time budget); `look` (velocities, Lookahead) aims at where the units will be."""
+        r = self.config.recovery
         velocities, lookahead = look if look is not None else (None, None)
+        shortest = self._shortest_paths() if r.path == "shortest" else None
         try:
             return repair_bid(self.world, vids, poses, uids, units, self.me, None if unit == NO_UNIT else unit,
-                              turning_radius=r.turning_radius_m, clearance=o.clearance_m + sag,
-                              tolerance=self.arrival_m,
+                              turning_radius=r.turning_radius_m, clearance=self._clearance(),
+                              tolerance=shortest.tolerance if shortest is not None else self.arrival_m,
                               sight_range=self.config.sensing.range_m, vehicle=r.vehicle, iterations=r.iterations,
-                              stop=lambda _i: self.clock.now() >= until, seed=secrets.randbits(31),
-                              velocities=velocities, lookahead=lookahead)
+                              stop=None if shortest is not None else (lambda _i: self.clock.now() >= until),
+                              seed=secrets.randbits(31), velocities=velocities, lookahead=lookahead,
+                              shortest=shortest)
         except SightlinkError as exc:  # a member outside free space, say: this rover cannot judge
             log.warning("no bid for unit %d: %s", unit, exc)
             return None
@@ -535,7 +621,18 @@ class LocalRecovery:
         cfg = self.config
         if move.event in self.proactive_events:
             decision["proactive"] = True
-        waypoints = thin_path(bid.path, cfg.recovery.waypoint_spacing_m, cfg.orders.max_waypoints)
+        corners = bid.waypoints
+        if corners is not None and bid.goal_region is not None and len(corners):
+            pose = self.pose()
+            start = np.asarray(pose[:2] if pose is not None else bid.path[0, :2], float)
+            goal = bid.goal_region  # the planners too are built in the thread, if the arrival radius changed
+            legs = await self._planner.run(lambda: self._shortest_paths().legs(start, goal))
+            if legs is not None:
+                corners = legs.path[1:]
+        if corners is not None and len(corners) <= cfg.orders.max_waypoints:
+            waypoints = [(float(x), float(y)) for x, y in corners]  # the shortest path's corners
+        else:
+            waypoints = thin_path(bid.path, cfg.recovery.waypoint_spacing_m, cfg.orders.max_waypoints)
         decision["path"] = [[round(x, 2), round(y, 2)] for x, y in waypoints]
         if waypoints and not self.world.contains(np.array(waypoints, float)).all():
             # a path is planned in the world; a waypoint outside it means a bad picture: never drive it
