@@ -123,7 +123,7 @@ def test_the_shortest_bid_never_exceeds_a_car_bid_and_is_deterministic():
     for seed in range(200):
         rng = np.random.default_rng(seed)
         world, free, q, r = strayed_state(rng, 3, 3, rad=45.0, k=int(rng.integers(1, 4)))
-        check = check_network(world, q, r, range=45.0)
+        check = check_network(world, q, r, sight_range=45.0)
         if not check.relay_connected or not check.disconnected_units:
             continue
         j = int(check.disconnected_units[0])
@@ -131,7 +131,7 @@ def test_the_shortest_bid_never_exceeds_a_car_bid_and_is_deterministic():
         ids, uids = list(range(1, len(q) + 1)), list(range(20, 20 + len(r)))
         shortest = ShortestPaths.build(world, 0.3, 1.0)
         for me in ids:
-            kw = dict(turning_radius=2.0, clearance=0.3, tolerance=1.0, range=45.0)
+            kw = dict(turning_radius=2.0, clearance=0.3, tolerance=1.0, sight_range=45.0)
             a = repair_bid(world, ids, poses, uids, r, me, uids[j], shortest=shortest, seed=1, **kw)
             b = repair_bid(world, ids, poses, uids, r, me, uids[j], shortest=shortest, seed=2, **kw)
             assert (a.can_help, a.cost, a.reason) == (b.can_help, b.cost, b.reason)
@@ -141,7 +141,7 @@ def test_the_shortest_bid_never_exceeds_a_car_bid_and_is_deterministic():
             assert a.goal_region.distance(Point(a.goal)) < 1e-6 and a.region.covers(a.goal_region.buffer(-1e-6))
             moved = q.copy()
             moved[me - 1] = a.goal
-            after = check_network(world, moved, r, range=45.0)
+            after = check_network(world, moved, r, sight_range=45.0)
             assert after.relay_connected and j not in after.disconnected_units
             car = repair_bid(world, ids, poses, uids, r, me, uids[j], iterations=300, seed=seed, **kw)
             if car.can_help:
