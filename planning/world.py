@@ -32,9 +32,7 @@ __all__ = [
     "Origin",
     "World",
     "as_points",
-    "builtin_worlds",
     "inflate",
-    "load_world",
     "polygons_of",
     "require_free",
 ]

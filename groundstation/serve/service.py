@@ -15,6 +15,7 @@ import asyncio
 import logging
 import math
 import signal
+import time
 from typing import Any
 
 from groundstation.serve.config import ServeConfig
