@@ -77,6 +77,7 @@ def seen_at(world, vehicles, unit_xy, sight_range=None) -> bool:
     return not check_network(world, vehicles, np.asarray(unit_xy, float)[None], sight_range=sight_range).disconnected_units
 
 
+@pytest.mark.slow
 def test_a_lookahead_bid_ends_where_the_walking_unit_is_seen_on_arrival_and_after():
     """Unit walks north up the side street (out of every vehicle's sight); the bid's goal
     sees it at the predicted arrival and for the dwell after, by check_network at those instants."""
@@ -103,6 +104,7 @@ def test_a_lookahead_bid_ends_where_the_walking_unit_is_seen_on_arrival_and_afte
     assert check_network(world, moved, unit).valid and not check_network(world, moved, late[None]).valid
 
 
+@pytest.mark.slow
 def test_a_unit_that_walks_back_by_itself_needs_no_repair():
     world = street_world()
     vehicles = np.array([[10, 50], [40, 50]], float)
@@ -119,6 +121,7 @@ def test_a_unit_that_walks_back_by_itself_needs_no_repair():
     assert on.can_help
 
 
+@pytest.mark.slow
 def test_a_unit_still_in_sight_but_about_to_leave_gets_a_move_before_it_is_lost():
     """Proactive: seen now (from the street's end), predicted out of sight within the window."""
     world = street_world()
@@ -143,6 +146,7 @@ def test_a_unit_still_in_sight_but_about_to_leave_gets_a_move_before_it_is_lost(
     assert repair_bid(world, [1, 2], poses, [7], unit, 2, 7, turning_radius=2.0).reason == REASONS[0]
 
 
+@pytest.mark.slow
 def test_a_bid_keeps_the_units_only_it_sees_in_sight_on_arrival():
     """Vehicle 2 alone sees unit 8 (walking east along the street, range 60 m); its goal must
     see unit 8 where it will be on arrival and after, not only where it is now."""
@@ -186,6 +190,7 @@ def single_moves(world, vehicles, units, j, rng_cap, step=2.0):
     return found
 
 
+@pytest.mark.slow
 def test_two_vehicles_move_when_no_single_move_exists():
     """Range 30 m in an open corridor: the lost unit at x = 80 is more than 60 m from the fleet,
     so one vehicle cannot see it and the others; two can (one near it, one half way)."""

@@ -155,6 +155,7 @@ def _certificates(tmp, names=("rover", "gs"), ca_name="fleet CA"):
     return out
 
 
+@pytest.mark.slow
 def test_tls_with_mutual_authentication(tmp_path):
     pytest.importorskip("cryptography")
     from comms.zenoh_transport import TlsSettings

@@ -123,6 +123,7 @@ def test_renderer_draws_a_post_where_its_truth_says():
         assert math.degrees(math.atan2(CameraModel.default().cx - u, 530.0)) == pytest.approx(bearing, abs=0.25)
 
 
+@pytest.mark.slow
 def test_renderer_occlusion_agrees_with_line_of_sight():
     """Walls hide a post iff planning's line of sight says so (up to the post's half width)."""
     world = load_world("urban")

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 
 from comms.auth import Role, issue
 from comms.zenoh_transport import ZenohSettings
@@ -99,6 +100,7 @@ SIM_PARAMS = ("MAV_GCS_SYSID=255", "FS_GCS_ENABLE=1", "FS_ACTION=2", "FENCE_ENAB
 
 
 @needs_gpsfake
+@pytest.mark.slow
 def test_doctor_passes_a_rover_that_is_ready(tmp_path):
     origin = FIELD.origin
     track = nmea.write_track(tmp_path / "still.nmea", origin,
@@ -122,6 +124,7 @@ def test_doctor_passes_a_rover_that_is_ready(tmp_path):
     assert any(name == "gpsd" and "fix" in t for _, name, t in lines), text
 
 
+@pytest.mark.slow
 def test_doctor_names_each_fault(tmp_path):
     zport = free_port()  # nobody listens there
     with _vehicle("MAV_GCS_SYSID=7") as address:

@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from comms.auth import Role, security_table
@@ -82,6 +83,7 @@ def _heard(endpoint: str, key_expr: str, seconds: float) -> int:
     return count
 
 
+@pytest.mark.slow
 def test_watch_then_order(tmp_path):
     with _live_rover(tmp_path) as (endpoint, keys):
         public = ("--roster", str(keys / "roster.json"), "--authority", str(keys / "authority.pub"))

@@ -6,6 +6,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 import shapely
 from helpers import assert_user_error, run_cli
 
@@ -14,6 +15,7 @@ from planning.loaders import load_world
 BASE = ("plan-path", "field", "--start", "10,10,0", "--goal", "90,10,4")
 
 
+@pytest.mark.slow
 def test_json_contract_and_qgc_plan(tmp_path):
     plan, png = tmp_path / "p.plan", tmp_path / "p.png"
     proc = run_cli(*BASE, "--observe", "50,85", "--avoid", "50,20,3,10", "--iterations", "300", "--seed", "2",
@@ -63,6 +65,7 @@ def test_no_path_is_not_an_error():
     assert out["found"] is False and out["path"] == [] and out["length"] is None
 
 
+@pytest.mark.slow
 def test_bad_input_exits_2():
     inside = ("--start", "50,50,0")  # inside the field's obstacle
     assert_user_error(run_cli("plan-path", "field", *inside, "--goal", "90,10", "--iterations", "5"), "start", "obstacle")
@@ -76,7 +79,6 @@ def test_bad_input_exits_2():
 
 
 def test_qgc_writer_rejects_bad_positions(tmp_path):
-    import pytest
 
     from groundstation.qgc import plan_document, write_plan
 

@@ -107,6 +107,7 @@ def test_planning_errors_name_planning_parameters():
     assert exc.value.name == "method"
 
 
+@pytest.mark.slow
 def test_cli_front_json_and_plot(tmp_path, capsys):
     png = tmp_path / "front.png"
     code = main(["plan-path", "field", "--start", "10,10,0", "--goal", "90,10,4", "--observe", "50,85",

@@ -94,6 +94,7 @@ SINGLE_UNIT = dict(start=np.array([10.0, 10.0, 0.0]), goal=GoalRegion.point(90, 
                    units=np.array([[50.0, 85.0]]), sight_range=50.0)
 
 
+@pytest.mark.slow
 def test_multi_objective_sees_the_unit_more_than_plain_rrtstar():
     world = load_world("field")
     vis = {"multi": [], "rrtstar": []}
@@ -119,6 +120,7 @@ def test_scalarised_baselines_run_in_the_same_tree_code(method):
     assert SINGLE_UNIT["goal"].contains(sol.poses[-1:])[0]
 
 
+@pytest.mark.slow
 def test_adversary_trees_keep_the_vehicle_out_of_sight():
     world = load_world("field")
     adv = [Adversary(50.0, 15.0, 6.0, 14.0)]

@@ -63,6 +63,7 @@ def check_path(world, sol, goal, radius, turning, kind, space=None):
 
 
 @pytest.mark.parametrize("kind", ["point", "dubins", "reedsshepp"])
+@pytest.mark.slow
 def test_paths_are_valid_and_end_in_the_goal(kind):
     world = load_world("urban")
     goal = GoalRegion.point(230, 170, 4.0)
@@ -74,6 +75,7 @@ def test_paths_are_valid_and_end_in_the_goal(kind):
     assert sol.length <= p.best_cost()[0] + 1e-9
 
 
+@pytest.mark.slow
 def test_polygon_goal_region():
     world = load_world("urban")
     region = shapely.Polygon([(200, 120), (235, 120), (235, 130), (200, 130)])
@@ -118,6 +120,7 @@ def test_no_path_within_a_tiny_budget():
     assert not p.solution().found
 
 
+@pytest.mark.slow
 def test_point_robot_cost_approaches_the_visibility_graph_optimum():
     world = load_world("urban")
     start, goal_xy, tol = np.array([10.0, 10.0]), np.array([230.0, 170.0]), 2.0

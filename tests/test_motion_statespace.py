@@ -168,6 +168,7 @@ BRUTE = [((0, 0, 0), (6.0, 3.0, 1.0)), ((0, 0, 0), (1.0, 1.0, 3.0)), ((0, 0, 0),
 
 
 @pytest.mark.parametrize("a,b", BRUTE)
+@pytest.mark.slow
 def test_dubins_matches_brute_force_over_words(a, b):
     want = brute_force(a, b, R, list(dubins_families(R)))
     got = DubinsSpace(R).distance(np.array(a), np.array(b))[0]
@@ -175,6 +176,7 @@ def test_dubins_matches_brute_force_over_words(a, b):
 
 
 @pytest.mark.parametrize("a,b", BRUTE[:3])
+@pytest.mark.slow
 def test_reeds_shepp_matches_brute_force_over_word_families(a, b):
     want = brute_force(a, b, R, list(reeds_shepp_families(R)))
     got = ReedsSheppSpace(R).distance(np.array(a), np.array(b))[0]

@@ -39,6 +39,7 @@ def random_state(seed: int):
     return Roster(vids, uids), views, check.valid, int(check.relay.sum()) // 2
 
 
+@pytest.mark.slow
 def test_agrees_with_the_centralised_check_without_loss():
     valid_states = 0
     for seed in range(1000):
@@ -69,6 +70,7 @@ def _covered_truth(roster: Roster, views, initiator: int) -> set[int]:
     return seen | {x for v in seen for x in views[v][0] | views[v][1]}
 
 
+@pytest.mark.slow
 def test_never_valid_for_an_invalid_state_and_right_under_30_percent_loss():
     right = total = 0
     for seed in range(600):

@@ -146,6 +146,7 @@ def test_relay_tree_plans_and_a_single_file_needs_a_single_vehicle(tmp_path, veh
         assert proc.returncode == 2 and "give a directory" in proc.stderr
 
 
+@pytest.mark.slow
 def test_plan_path_legs_are_thinned_to_wp_radius_and_home_is_not_repeated(tmp_path, vehicle):
     world = load_world("urban")
     plan = tmp_path / "path.plan"

@@ -240,6 +240,7 @@ def test_split_relay_network_is_rejoined_by_one_move():
     _replay_check(world, free, q, r, res, None, np.random.default_rng(1))
 
 
+@pytest.mark.slow
 def test_car_like_rrtstar_plugs_in_as_the_planner():
     from planning.recovery import CarLikePlanner
 

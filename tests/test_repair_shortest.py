@@ -116,6 +116,7 @@ def test_poses_along_keeps_every_corner_and_the_legs_headings():
     assert poses_along(pts[:1]).shape == (1, 3)
 
 
+@pytest.mark.slow
 def test_the_shortest_bid_never_exceeds_a_car_bid_and_is_deterministic():
     """The same states bid by RRT* (car paths keep the clearance too): where it finds a path,
     the shortest path's length is no longer; the shortest bid is the same whatever the seed."""

@@ -273,6 +273,7 @@ def run(*cmd: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.slow
 def test_rover_cli_bad_config_is_one_line_and_exit_2(tmp_path):
     out = run("rover.daemon", "--config", str(tmp_path / "missing.toml"))
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "no such file" in out.stderr
@@ -316,6 +317,7 @@ def test_fleet_cli_bad_input_is_one_line_and_exit_2(args, message, monkeypatch):
     assert message in out.stderr and out.stderr.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_fleet_goto_without_vehicle_reports_no_reply(tmp_path):
     port = socket.socket()
     port.bind(("127.0.0.1", 0))

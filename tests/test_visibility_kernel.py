@@ -132,6 +132,7 @@ def test_large_batches_take_the_compiled_kernel_and_agree(monkeypatch):
 
 @needs_numba
 @pytest.mark.parametrize("call", ["pairs", "matrix"])
+@pytest.mark.slow
 def test_a_numpy_answer_that_switches_to_the_compiled_kernel_midway_is_the_same(call, monkeypatch):
     """A background compile that finishes while numpy answers takes over the rest of the call
     (between the numpy blocks); the answer is the reference's, whichever block it switches at."""

@@ -215,6 +215,7 @@ def test_goto_outside_guided_switches_mode_and_hold_stops(sims):
         ap.wait(lambda s: s.distance_to_xy(0.0, 0.0) < 1.0 and s.groundspeed == 0.0, 30, "home")
 
 
+@pytest.mark.slow
 def test_mission_upload_over_lossy_link_and_auto(sims):
     sim = sims("--drop-rate", "0.25", "--seed", "7", "--speedup", "12")
     square = [(25.0, 0.0), (25.0, 25.0), (0.0, 25.0), (-10.0, 10.0), (0.0, 0.0)]
@@ -813,6 +814,7 @@ def test_world_uploads_as_a_polygon_fence():
     assert all(math.dist(a, b) < 0.05 for a, b in zip(back, ring))
 
 
+@pytest.mark.slow
 def test_mavlink2_signing_both_ways():
     key = os.urandom(32)
     fake = ServingAutopilot({"WP_RADIUS": 2.0}, signing_key=key)

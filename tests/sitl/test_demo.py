@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from helpers import assert_user_error, ref_visible, run_cli
 from planning.loaders import load_world
 
 
+@pytest.mark.slow
 def test_demo_mission_builds_a_chain_that_holds(tmp_path):
     picture = tmp_path / "demo.png"
     proc = run_cli("demo", "--json", "--speedup", "10", "--plot", str(picture), prog="sim.cli", timeout=240)
