@@ -546,9 +546,10 @@ def test_the_same_mission_at_two_speed_ups_has_the_same_episodes():
     """#19.3: every daemon reads the simulation's time (`comms.clock`), so one scripted mission
     at 2x and at 4x has the same disconnections, detected as fast in simulated seconds. The
     tolerances are simulated seconds a busy machine can lose at 4x (a wall hiccup of 0.5 s).
-    The units' walks are played by gpsfake in wall time, and on a busy machine they start up to
-    a wall second late against the mission's clock: episodes are compared from the first one's
-    start (their lengths and spacing), the fleet's detection against each run's own truth."""
+    The units' walks are played by gpsfake in wall time, one gpsfake each, and on a busy machine
+    each starts up to a wall second late against the mission's clock (4 simulated seconds at
+    4x; measured: the two walks 8.5 and 12.5 s apart in the two runs): the episodes' lengths are
+    compared, not their spacing, and the fleet's detection against each run's own truth."""
     duration = 60.0
     runs = {}
     for speedup in (2.0, 4.0):
@@ -562,9 +563,7 @@ def test_the_same_mission_at_two_speed_ups_has_the_same_episodes():
     assert abs(slow.valid_fraction - fast.valid_fraction) <= 0.05
     truth = [mr.episodes(r.truth.times, r.truth.valid) for r in (slow, fast)]
     assert len(truth[0]) == len(truth[1]) and all(end is not None for eps in truth for _, end in eps), truth
-    (first_slow, _), (first_fast, _) = truth[0][0], truth[1][0]
     for (a0, a1), (b0, b1) in zip(*truth):
-        assert abs((a0 - first_slow) - (b0 - first_fast)) <= 1.5, truth
         assert abs((a1 - a0) - (b1 - b0)) <= 1.5, truth
     # the fleet saw each of them, and as soon in simulated time at either speed
     delays = []
