@@ -25,6 +25,17 @@ from tests.helpers import free_points, random_world
 # ----------------------------------------------------------------------------- walks
 
 
+
+def assert_seen_through_the_dwell(world, vehicles, mover: int, bid, unit, velocity, look) -> None:
+    """With vehicle `mover` at the bid's goal, the walking unit is in sight on arrival (the
+    auction's latency plus the drive at `look.speed`) and until the dwell's end."""
+    arrival = look.latency + bid.cost / look.speed
+    moved = vehicles.copy()
+    moved[mover] = bid.goal
+    for dt in (0.0, look.dwell / 2, look.dwell):
+        at = unit + velocity * (arrival + dt)
+        assert check_network(world, moved, at[None]).valid, (dt, at, bid.goal)
+
 def test_walk_is_the_straight_line_in_the_open_and_stops_at_a_wall():
     world = World.from_polygons(shapely.box(0, 0, 100, 100), [shapely.box(40, 0, 50, 60)])
     t = np.array([0.0, 1.0, 5.0, 10.0])
@@ -91,14 +102,10 @@ def test_a_lookahead_bid_ends_where_the_walking_unit_is_seen_on_arrival_and_afte
     bid = repair_bid(world, [1, 2], poses, [7], unit, 2, 7, turning_radius=2.0, velocities=v, lookahead=look,
                      iterations=3000, seed=1)
     assert bid.can_help, bid.reason
-    arrival = look.latency + bid.cost / look.speed
-    moved = vehicles.copy()
-    moved[1] = bid.goal
-    for dt in (0.0, look.dwell / 2, look.dwell):
-        at = unit[0] + v[0] * (arrival + dt)
-        assert check_network(world, moved, at[None]).valid, (dt, at, bid.goal)
+    assert_seen_through_the_dwell(world, vehicles, 1, bid, unit[0], v[0], look)
     # the bid for where the unit is now (no lookahead) is seen now, but not on arrival
     now = repair_bid(world, [1, 2], poses, [7], unit, 2, 7, turning_radius=2.0, iterations=3000, seed=1)
+    moved = vehicles.copy()
     moved[1] = now.goal
     late = unit[0] + v[0] * (look.latency + now.cost / look.speed + look.dwell)
     assert check_network(world, moved, unit).valid and not check_network(world, moved, late[None]).valid

@@ -20,6 +20,7 @@ from shapely.geometry import LineString, Point, box
 from planning.errors import BadParameter
 from planning.network import check_network
 from planning.repair import ShortestPaths, poses_along, repair_bid
+from test_anticipate import assert_seen_through_the_dwell
 from test_network_brute import free_points, los, path_is_free, path_length, random_world, strayed_state
 
 
@@ -204,9 +205,4 @@ def test_a_lookahead_bid_from_the_shortest_path_sees_the_walking_unit_on_arrival
     bid = repair_bid(world, [1, 2], poses, [7], unit, 2, 7, turning_radius=2.0, clearance=0.3, tolerance=1.0,
                      velocities=v, lookahead=look, shortest=shortest)
     assert bid.can_help, bid.reason
-    arrival = look.latency + bid.cost / look.speed
-    moved = vehicles.copy()
-    moved[1] = bid.goal
-    for dt in (0.0, look.dwell / 2, look.dwell):
-        at = unit[0] + v[0] * (arrival + dt)
-        assert check_network(world, moved, at[None]).valid, (dt, at, bid.goal)
+    assert_seen_through_the_dwell(world, vehicles, 1, bid, unit[0], v[0], look)
