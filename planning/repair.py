@@ -452,15 +452,25 @@ def repair_bid(world: World, vehicle_ids: Sequence[int], poses, unit_ids: Sequen
     return no(REASONS[1], last_region, used)
 
 
+def _standing_in(goal: BaseGeometry, parts: list[Polygon], start: np.ndarray, region: BaseGeometry, me: int,
+                 unit: int | None) -> RepairBid | None:
+    """The bid of a vehicle already in its goal region `goal` (the union of `parts`): cost 0,
+    no drive; None when it is not."""
+    here = shapely.Point(start[:2])
+    if not goal.covers(here):
+        return None
+    piece = next(g for g in parts if g.covers(here))
+    return RepairBid(me, unit, True, 0.0, "", region, piece, start[:2].copy(), start[None, :].copy())
+
+
 def _plan_into_parts(world: World, start: np.ndarray, parts: list[Polygon], region: BaseGeometry, me: int,
                      unit: int | None, vehicle: str, turning_radius: float, clearance: float, iterations: int,
                      stop: Callable[[int], bool] | None, seed: int) -> RepairBid:
     """A bid: the car-like path from `start` into the union of `parts` (the shrunk region)."""
     goal = shapely.union_all(parts)
-    here = shapely.Point(start[:2])
-    if goal.covers(here):
-        piece = next(g for g in parts if g.covers(here))
-        return RepairBid(me, unit, True, 0.0, "", region, piece, start[:2].copy(), start[None, :].copy())
+    there = _standing_in(goal, parts, start, region, me, unit)
+    if there is not None:
+        return there
     car = plan_car_path(world, start, goal, vehicle=vehicle, turning_radius=turning_radius,
                         clearance=clearance, iterations=iterations, stop=stop, seed=seed)
     if not car.found:
@@ -477,13 +487,11 @@ def _plan_into_parts(world: World, start: np.ndarray, parts: list[Polygon], regi
 
 def _shortest_into_parts(shortest: ShortestPaths, start: np.ndarray, parts: list[Polygon], region: BaseGeometry,
                          me: int, unit: int | None) -> RepairBid:
-    """A bid: the exact shortest path from `start` into the union of `parts` (`ShortestPaths.into`)."""
+    """A bid: the exact shortest path from `start` into the union of `parts` (`ShortestPaths.lower_bound`)."""
     goal = shapely.union_all(parts)
-    here = shapely.Point(start[:2])
-    if goal.covers(here):
-        piece = next(g for g in parts if g.covers(here))
-        return RepairBid(me, unit, True, 0.0, "", region, piece, start[:2].copy(), start[None, :].copy(),
-                         waypoints=np.zeros((0, 2)))
+    there = _standing_in(goal, parts, start, region, me, unit)
+    if there is not None:
+        return replace(there, waypoints=np.zeros((0, 2)))  # nothing to drive
     low = shortest.lower_bound(start[:2], goal)
     if low is None:
         return RepairBid(me, unit, False, math.inf, REASONS[4], region)
