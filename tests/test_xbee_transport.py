@@ -390,7 +390,10 @@ def test_a_ground_station_order_crosses_the_radio_in_signed_parts():
         client = FleetClient(gs, KEYS, KEY)
         waypoints = [(float(k), 2.0 * k) for k in range(7)]  # three parts of at most three
         outcome = await client.send_order(3, waypoints, wait=False, reply_timeout=3.0)
-        forged = await client.send_raw(3, client.last_frames[0][:-1] + b"\x00", timeout=2.0)
+        sealed = client.last_frames[0]
+        # one bit of the signature flipped: setting its last byte instead would leave it
+        # unchanged one time in 256, and the rover would rightly call that a replay
+        forged = await client.send_raw(3, sealed[:-1] + bytes([sealed[-1] ^ 0x01]), timeout=2.0)
         sizes = [len(f) for f in client.last_frames]
         stats = gs.stats()
         await gs.close()
