@@ -36,10 +36,13 @@ from comms.auth import Signer, bench_private_key, fleet_key
 from comms.codec import Rejection, split_order
 from comms.fleet import FleetClient, fleet_client
 from comms.messages import Mode, RelocationOrder, VehicleState
+from comms.transport import FleetKeys
+from comms.xbee_transport import XBeeConfig, XBeeTransport
 from comms.zenoh_transport import ZenohSettings
 from planning.loaders import load_world
 from rover.autopilot import Autopilot, AutopilotTimeout
 from rover.config import config_text
+from sim.radio import RadioConfig, RadioThread
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))
@@ -61,11 +64,13 @@ def home_of(xy=START) -> tuple[float, float]:
 
 
 class Rig:
-    """One vehicle + one daemon, and ways to look at and talk to them."""
+    """One vehicle + one daemon, and ways to look at and talk to them: over Zenoh, or, given a
+    radio (`sim.radio`), over XBee alone (the daemon on module 0, the test's client on 1)."""
 
-    def __init__(self, tmp: Path, vehicle, state_directory: bool = True, **orders) -> None:
+    def __init__(self, tmp: Path, vehicle, state_directory: bool = True, radio=None, **orders) -> None:
         self.tmp = tmp
         self.vehicle = vehicle
+        self.radio = radio
         self.zenoh_port = free_port()
         self.gs_port = free_port()  # a ground station that listens; the daemon connects to it
         self.key = os.urandom(32)  # the fleet master key
@@ -97,7 +102,8 @@ class Rig:
             listen=[f"tcp/127.0.0.1:{self.zenoh_port}"], connect=[f"tcp/127.0.0.1:{self.gs_port}"],
             state_rate_hz=5, link_timeout_s=1.5,
             state_directory=str(self.state_dir) if self.state_dir is not None else None,
-            autopilot_options={"arm_retry_s": 5.0, **(autopilot_options or {})}, **orders))
+            autopilot_options={"arm_retry_s": 5.0, **(autopilot_options or {})}, zenoh=self.radio is None,
+            tables={"xbee": {"port": self.radio.ports[0]}} if self.radio else None, **orders))
 
     # processes ------------------------------------------------------------
     def start_daemon(self, wait: bool = True, launcher=None) -> subprocess.Popen:
@@ -191,6 +197,10 @@ class Rig:
     def client(self, coro_fn, **kwargs):
         """Run `await coro_fn(client)` with a FleetClient connected to the daemon."""
         async def run():
+            if self.radio is not None:
+                keys = FleetKeys(FLEET)
+                async with XBeeTransport(XBeeConfig(port=self.radio.ports[1]), keys) as radio:
+                    return await coro_fn(FleetClient(radio, keys, self.key, **kwargs))
             settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{self.zenoh_port}",))
             async with fleet_client(FLEET, self.key, settings, **kwargs) as client:
                 return await coro_fn(client)
@@ -231,8 +241,9 @@ class Rig:
 @pytest.fixture
 def make_rig(vehicles, tmp_path):
     rigs: list[Rig] = []
+    radios = contextlib.ExitStack()
 
-    def make(vehicle_options=None, **orders) -> Rig:
+    def make(vehicle_options=None, network: str = "zenoh", **orders) -> Rig:
         opts = dict(vehicle_options or {})
         ready = opts.pop("ready", True)
         vehicle = vehicles(home=home_of(opts.pop("start", START)), **opts)
@@ -240,13 +251,15 @@ def make_rig(vehicles, tmp_path):
             wait_ready_to_arm(vehicle.observer_address, timeout=180)
         where = tmp_path / f"rig{len(rigs)}"
         where.mkdir()
-        rig = Rig(where, vehicle, **orders)
+        radio = radios.enter_context(RadioThread(RadioConfig(modules=2))) if network == "xbee" else None
+        rig = Rig(where, vehicle, radio=radio, **orders)
         rigs.append(rig)
         return rig
 
-    yield make
-    for rig in rigs:
-        rig.stop()
+    with radios:
+        yield make
+        for rig in rigs:
+            rig.stop()
 
 
 @pytest.fixture
@@ -457,10 +470,12 @@ def test_replayed_order_is_dropped_even_after_a_restart(rig):
     assert rig.wait_state(lambda s: s.rejected >= 1, 10, "the replay counted").rejected >= 1
 
 
-def test_replayed_order_is_dropped_after_a_restart_without_a_state_directory(make_rig):
+@pytest.mark.parametrize("network", ["zenoh", "xbee"])
+def test_replayed_order_is_dropped_after_a_restart_without_a_state_directory(make_rig, network):
     # (issue 20) without a state directory the replay memory is lost on a restart; the daemon
-    # then refuses whatever was signed before it started, so a recorded order cannot drive it
-    rig = make_rig(state_directory=False)
+    # then refuses whatever was signed before it started, so a recorded order cannot drive it,
+    # over either network
+    rig = make_rig(state_directory=False, network=network)
     rig.start_daemon()
     here = rig.position()
     near = (round(here[0] + 4.0, 1), here[1])
