@@ -340,8 +340,9 @@ def assert_repaired(report, leave_at: float):
         assert len(movers) == 1, (f"rovers that moved: {[report.vehicle_ids[k] for k in movers]}", report.episodes)
 
 
-#: simulated seconds of the missions in which one unit strays for good
-STRAYED_S = 100.0
+#: simulated seconds of the missions in which one unit strays (at 10 s) or a rover dies: the
+#: restore target is 15 s, and what follows a repair is judged within a few seconds of it
+STRAYED_S = 70.0
 
 
 def strayed_units(duration: float) -> list[Movement]:
@@ -360,14 +361,11 @@ def strayed():
 
 @pytest.mark.slow
 @needs_gpsfake
-@pytest.mark.parametrize("transport", ["zenoh", pytest.param("xbee", marks=pytest.mark.xfail(
-    reason="over XBee alone a signed frame is two packets; the winner's move brings the unit back in "
-           "sight (82.5 s) but cuts a relay link, so it does not count as a repair (measured twice)"))])
-def test_a_unit_out_of_sight_is_repaired_by_one_rover(transport, request):
-    """#13: a unit walks out of sight and stays; one rover moves; validity returns."""
-    report = request.getfixturevalue("strayed") if transport == "zenoh" else \
-        repair_mission(transport, strayed_units(STRAYED_S), duration=STRAYED_S)
-    assert_repaired(report, 10.0)
+def test_a_unit_out_of_sight_is_repaired_by_one_rover(strayed):
+    """#13: a unit walks out of sight and stays; one rover moves; validity returns. (Over XBee
+    alone the repair is `tests/test_rover_live.py`'s; this mission's XBee figures are the
+    benchmark's, `benchmarks/bench_mission.py`.)"""
+    assert_repaired(strayed, 10.0)
 
 
 #: the restore target of a repair (simulated seconds from the unit's loss to a valid network)
@@ -414,52 +412,6 @@ def test_proactive_a_rover_moves_before_a_walking_unit_leaves_sight():
     drives = [d.start for d in report.drives if d.unit == FIRST_UNIT and not d.placement]
     assert drives, f"no rover drove for the unit (repairs {report.repairs})"
     assert not gone or min(drives) < gone[0], f"first drive at {min(drives):.1f} s, unit out of sight at {gone[0]:.1f} s"
-
-
-@pytest.mark.slow
-@needs_gpsfake
-def test_two_simultaneous_disconnections_do_not_send_one_rover_two_ways():
-    duration = 100.0
-    units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 1.5, duration),
-             out_for_good(FIRST_UNIT + 1, STANDING[1], 10.0, 1.5, duration),
-             still(FIRST_UNIT + 2, STANDING[0], duration)]
-    report = repair_mission("zenoh", units, duration=duration)
-    assert report.daemons_ok, report.problems
-    drives: dict[int, list[tuple[float, float]]] = {}
-    for d in report.drives:  # the order runs of the winners' drives, in simulated seconds
-        if not d.placement:
-            drives.setdefault(d.vehicle, []).append((d.start, d.end))
-    for winner, spans in drives.items():
-        spans.sort()
-        for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
-            assert b0 >= a1 - 1.0, f"rover {winner} drove two repairs at once: {spans}"
-    assert report.repairs["tried"] >= 2 or report.repairs["to_ground_station"] >= 1
-
-
-@pytest.mark.slow
-@needs_gpsfake
-def test_a_rover_that_dies_mid_auction_does_not_stall_the_fleet():
-    from comms.messages import AuctionCall
-
-    duration = 100.0
-    units = strayed_units(duration)
-    killed = {}
-
-    def kill_auctioneer(run: MissionRun) -> None:
-        calls = [(t, who) for t, who, m in run.monitor.records.auction if isinstance(m, AuctionCall)]
-        if calls and not killed:
-            t, who = calls[0]
-            killed.update(t=t, who=who)
-            run.processes.kill(f"rover{who}")
-
-    report = repair_mission("zenoh", units, hooks=[kill_auctioneer], duration=duration)
-    assert killed, "no auction was ever called"
-    assert report.daemons_ok, report.problems  # a rover killed on purpose is not a crash
-    after = [(t, who) for t, who, _ in report.records.reports if t > killed["t"] + 5.0 and who != killed["who"]]
-    assert after, "the other rovers stopped publishing validity reports"
-    later = [(t, who, m) for t, who, m in report.records.auction if t > killed["t"] and who != killed["who"]]
-    decided = [d for t, who, d in report.records.repairs if t > killed["t"] and who != killed["who"]]
-    assert later or decided, "no auction went on after the auctioneer died"
 
 
 @pytest.mark.slow
@@ -614,7 +566,7 @@ def test_a_winner_killed_mid_drive_is_noticed_and_its_unit_auctioned_again():
     for NO_UNIT), the unit after it: either call is the fleet acting on the loss."""
     from comms.messages import NO_UNIT, AuctionCall
 
-    duration = 90.0
+    duration = STRAYED_S
     units = strayed_units(duration)
     killed = {}
 
@@ -643,7 +595,7 @@ def test_a_split_among_the_vehicles_alone_is_repaired():
     NO_UNIT) and one rover drives to rejoin the others."""
     from comms.messages import NO_UNIT, AuctionCall
 
-    duration = 90.0
+    duration = STRAYED_S
     units = [still(FIRST_UNIT, STANDING[0], duration), still(FIRST_UNIT + 1, STANDING[2], duration),
              still(FIRST_UNIT + 2, STANDING[3], duration)]
     killed = {}

@@ -191,7 +191,7 @@ def register(sub) -> None:
                                    "dask.distributed cluster) and print, per policy, the valid fraction (mean, "
                                    "worst), the bound, restore times, unit outage success and messages per repair.")
     p.add_argument("--seeds", default="1-4", help="A-B, A,B,C or N (default 1-4)")
-    p.add_argument("--policy", default=",".join(POLICIES), help="comma-separated: none,local,central (default all)")
+    p.add_argument("--policy", default=",".join(POLICIES), help=f"comma-separated: {','.join(POLICIES)} (default all)")
     p.add_argument("--world", default=DEFAULT["world"])
     p.add_argument("--duration", type=positive, default=DEFAULT["duration"], metavar="S")
     p.add_argument("--speedup", type=positive, default=DEFAULT["speedup"])
