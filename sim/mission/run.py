@@ -384,22 +384,16 @@ class MissionRun:
             addresses = [self._start_vehicle(k, v) for k, v in enumerate(self.vehicle_ids)]
             for k, (v, a) in enumerate(zip(self.vehicle_ids, addresses)):
                 self._start_rover(k, v, a)
-
-            def states() -> bool:
-                return self._reporting(self.monitor.records.states, "vehicle_id", self.vehicle_ids)
-
-            if spec.ardupilot:  # a real SITL takes up to minutes to come up: the units' walks wait for it
-                await self._wait(states, "vehicle states", START_TIMEOUT_S * 4)
-            # otherwise the units come up while the rovers do (each waits for nobody): start-up
-            # takes the slower of the two, not their sum
+            say(f"started {len(addresses)} vehicle simulators and {len(addresses)} rover daemons; "
+                f"waiting for their states")
+            await self._wait(lambda: self._reporting(self.monitor.records.states, "vehicle_id", self.vehicle_ids),
+                             "vehicle states", START_TIMEOUT_S * (4 if spec.ardupilot else 1))
             ports = self._start_gpsfakes({m.node: self._nmea(m) for m in self.plan.movements})
             for k, m in enumerate(self.plan.movements):
                 tasks.append(asyncio.create_task(self._gpsd_clock(m.node, ports[m.node], stop)))
                 self._start_unit(k, m.node, ports[m.node])
-            say(f"started {len(addresses)} vehicle simulators, {len(addresses)} rover daemons, "
-                f"{len(self.unit_ids)} gpsd feeds and unit daemons; waiting for their states and beacons")
-            await self._wait(states, "vehicle states", START_TIMEOUT_S)
             if self.unit_ids:
+                say(f"started {len(self.unit_ids)} gpsd feeds and unit daemons; waiting for their beacons")
                 await self._wait(lambda: self._reporting([b for b in self.monitor.records.beacons if b[1].fix],
                                                          "unit_id", self.unit_ids), "unit beacons", START_TIMEOUT_S)
             # the service last: units missing while their daemons start must not look like strays
