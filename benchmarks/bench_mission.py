@@ -7,13 +7,14 @@
 
 A campaign (`sim.mission.campaign.run_campaign`, every mission's members real processes) of
 the same seeds under each policy — `none` (nobody repairs), `local` (the rovers' auction,
-the ground station when none can help), `central` (the ground station re-places the whole
-fleet whenever the network is invalid) — and `local` over XBee only with 20 % of the radio
+the ground station when none can help), `proactive` (the auction that also moves before a unit
+leaves sight: the default), `central` (the ground station re-places the whole fleet whenever
+the network is invalid) — and `local` over XBee only with 20 % of the radio
 transmissions lost. Per configuration the campaign's table: valid fraction (mean, worst),
 the estimated bound (Algorithm 6 placing at the units' true positions every simulated
 second), restore time (median, p95), unit outage success, repairs that restored their unit's
-sight over drives, messages per repair. Headlines: `local` against `none` (mean difference and
-the worst seed's difference) and `local` as a share of the bound. These are figures of a
+sight over drives, messages per repair. Headlines: `local` and `proactive` against `none` (mean
+difference and the worst seed's difference) and each as a share of the bound. These are figures of a
 simulation on a shared machine, so the load is printed.
 """
 
@@ -45,7 +46,7 @@ def main(quick: bool = False, emit_json: bool = False, workers: int = 1) -> dict
         what = m.error or f"valid {m.valid_fraction:.3f}, bound {m.bound if m.bound is None else round(m.bound, 3)}"
         print(f"  [{done}/{total}] seed {m.seed}, {m.policy}: {what}, {m.wall_s:.0f} s wall", flush=True)
 
-    policies = ["none", "local", "central"]
+    policies = ["none", "local", "proactive", "central"]
     missions = run_campaign([replace(base, seed=s, policy=p) for s in seeds for p in policies], workers=workers,
                             progress=progress)
     figures = aggregate(missions, policies)
@@ -55,17 +56,17 @@ def main(quick: bool = False, emit_json: bool = False, workers: int = 1) -> dict
     print()
     print(table(figures, seeds))
     by = {(m.seed, m.policy): m.valid_fraction for m in missions if m.error is None}
-    diffs = [by[(s, "local")] - by[(s, "none")] for s in seeds if (s, "local") in by and (s, "none") in by]
-    bound = figures["local"]["bound_mean"]
-    headline = {
-        "local_minus_none_mean": float(np.mean(diffs)) if diffs else None,
-        "local_minus_none_worst": min(diffs) if diffs else None,
-        "local_share_of_bound": (figures["local"]["valid_mean"] / bound) if bound and figures["local"]["valid_mean"]
-        is not None else None,
-    }
-    print(f"\n  local - none: mean {headline['local_minus_none_mean']}, worst seed {headline['local_minus_none_worst']}"
-          f"; local / bound: {headline['local_share_of_bound']}   (targets: mean >= +0.15, never below -0.02, "
-          ">= 0.85 of the bound)")
+    headline = {}
+    for policy in ("local", "proactive"):  # the auction, and the default (the auction that also looks ahead)
+        diffs = [by[(s, policy)] - by[(s, "none")] for s in seeds if (s, policy) in by and (s, "none") in by]
+        bound, mean = figures[policy]["bound_mean"], figures[policy]["valid_mean"]
+        headline[policy] = {"minus_none_mean": float(np.mean(diffs)) if diffs else None,
+                            "minus_none_worst": min(diffs) if diffs else None,
+                            "share_of_bound": mean / bound if bound and mean is not None else None}
+        h = headline[policy]
+        print(f"  {policy} - none: mean {h['minus_none_mean']}, worst seed {h['minus_none_worst']}; "
+              f"{policy} / bound: {h['share_of_bound']}")
+    print("  (targets: mean >= +0.15, never below -0.02, >= 0.85 of the bound)")
     result = {"duration_s": base.duration_s, "seeds": seeds, "speedup": base.speedup, "load": os.getloadavg()[0],
               "configurations": figures, "headline": headline}
     if emit_json:

@@ -133,8 +133,9 @@ class RecoveryConfig:
     answer_ms: int = 1200
     hold_off_s: float = 5.0
     #: bids aim at where the units will be (their beacons' velocity × the drive's time), and
-    #: the unit must stay in sight `dwell_s` after arrival (`planning.repair.Lookahead`); off by
-    #: default until measurements show it helps (it does not yet, see README); `proactive` needs it
+    #: the unit must stay in sight `dwell_s` after arrival (`planning.repair.Lookahead`); off when
+    #: left out, on in the example configuration with `proactive`, which needs it (with both the
+    #: campaign kept the network valid longest, README "Many missions")
     lookahead: bool = False
     dwell_s: float = 10.0
     #: the drive speed assumed until drives are measured (m per second of the fleet's clock;

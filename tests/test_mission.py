@@ -317,7 +317,9 @@ def test_every_rover_follows_the_truth_within_2_s(tmp_path):
 
 
 def repair_mission(transport: str, units, *, hooks=(), duration: float = 100.0, speedup: float = 4.0):
-    spec = MissionSpec(duration_s=duration, speedup=speedup, vehicles=4, units=len(units), transport=transport)
+    # the auction's repair of a unit already out of sight (policy local), not the proactive default
+    spec = MissionSpec(duration_s=duration, speedup=speedup, vehicles=4, units=len(units), transport=transport,
+                       policy="local")
     return run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0), *hooks],
                        keep=os.environ.get("SIGHTLINK_KEEP"))
 

@@ -684,9 +684,9 @@ def register(sub) -> None:
     p.add_argument("--range", type=float, default=DEFAULT["range"], metavar="M",
                    help="line-of-sight range in metres (default 60; 0 = unlimited)")
     p.add_argument("--policy", choices=POLICIES, default=None,
-                   help="who repairs: none, local (the rovers' auction, the ground station when none can help; "
-                        "default), central (the ground station re-places the fleet whenever it is invalid) or "
-                        "proactive (local, and rovers also move before a unit leaves sight)")
+                   help="who repairs: none, local (the rovers' auction, the ground station when none can help), "
+                        "central (the ground station re-places the fleet whenever it is invalid) or proactive "
+                        "(local, and rovers also move before a unit leaves sight; the default)")
     p.add_argument("--cameras", type=int, default=1,
                    help="cameras per rover with --sensing camera, spread evenly from the heading (default 1)")
     p.add_argument("--no-repair", action="store_true", help="the same as --policy none")
@@ -722,7 +722,7 @@ def _run(args: argparse.Namespace) -> int:
             defaults = default_parameters(args.ardupilot)
     if args.no_repair and args.policy not in (None, "none"):
         raise SightlinkError(f"--no-repair contradicts --policy {args.policy}")
-    policy = "none" if args.no_repair else args.policy or "local"
+    policy = "none" if args.no_repair else args.policy or MissionSpec.policy
     required = args.require_valid
     if required is not None and not (math.isfinite(required) and 0 <= required <= 1):
         raise SightlinkError("--require-valid must be a share in [0, 1]")

@@ -63,7 +63,8 @@ class MissionSpec:
     sensing: str = DEFAULT["sensing"]
     loss: float = DEFAULT["loss"]
     range_m: float | None = DEFAULT["range"]
-    policy: str = "local"
+    #: the campaign's best on 20 seeds of the default mission (README, "Many missions")
+    policy: str = "proactive"
     cameras: int = 1
     ardupilot: str | None = None
     ardupilot_defaults: str | None = None
