@@ -206,17 +206,24 @@ TINY = ["--duration", "6", "--vehicles", "2", "--units", "1", "--speedup", "2"]
 
 @pytest.mark.slow
 @needs_gpsfake
-def test_campaign_runs_two_tiny_missions_in_a_local_pool(capsys):
+def test_campaign_runs_two_tiny_missions_in_a_local_pool(capsys, tmp_path):
     import json
 
     from sim.cli import main
 
-    code = main(["campaign", "--seeds", "1-2", "--policy", "none", "--workers", "2", "--json", *TINY])
+    code = main(["campaign", "--seeds", "1-2", "--policy", "none", "--workers", "2", "--json", "--keep",
+                 str(tmp_path), *TINY])
     out = json.loads(capsys.readouterr().out)
     assert code == 0, out
     assert sorted(m["seed"] for m in out["missions"]) == [1, 2]
-    assert all(m["error"] is None and m["daemons_ok"] and 0 <= m["valid_fraction"] <= 1 for m in out["missions"])
+    assert all(m["error"] is None and m["daemons_ok"] and 0 <= m["valid_fraction"] <= 1 and m["problems"] == []
+               for m in out["missions"])
     assert out["policies"]["none"]["missions"] == 2
+    # every mission's logs kept apart, for the mission whose daemons did not all stay up
+    for seed in (1, 2):
+        kept = tmp_path / f"seed{seed}-none"
+        assert (kept / "gs.log").exists() and "vehicle_id = 2" in (kept / "rover2.toml").read_text()
+        assert {f.name for f in kept.glob("rover*.log")} == {"rover1.log", "rover2.log"}
 
 
 @pytest.mark.slow

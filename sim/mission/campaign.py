@@ -52,22 +52,27 @@ class MissionSummary:
     daemons_ok: bool = False
     wall_s: float = 0.0
     error: str | None = None
+    #: what went wrong with the daemons (which exited how, the end of its log), as the report says
+    problems: tuple[str, ...] = ()
 
 
-def run_one(spec: MissionSpec) -> MissionSummary:
-    """One mission, summarised; a mission that cannot run comes back with its `error`."""
+def run_one(spec: MissionSpec, keep: str | None = None) -> MissionSummary:
+    """One mission, summarised; a mission that cannot run comes back with its `error`. With
+    `keep`, every process's configuration and log go to `keep/seed<S>-<policy>` (on the machine
+    that runs the mission)."""
     from sim.mission.run import run_mission
 
     t0 = time.monotonic()
+    where = os.path.join(keep, f"seed{spec.seed}-{spec.policy}") if keep else None
     try:
-        r = run_mission(spec)
+        r = run_mission(spec, keep=where)
     except SightlinkError as exc:
         return MissionSummary(spec.seed, spec.policy, wall_s=time.monotonic() - t0, error=str(exc))
     restore = tuple(float(e["end"] - e["start"]) for e in r.episodes if e["end"] is not None)
     return MissionSummary(
         spec.seed, spec.policy, r.valid_fraction, r.bound, restore, r.unit_outages["count"],
         r.unit_outages["ended"], r.repairs["drives"], r.repairs["succeeded"],
-        sum(m["count"] for m in r.messages.values()), r.daemons_ok, r.wall_s)
+        sum(m["count"] for m in r.messages.values()), r.daemons_ok, r.wall_s, problems=tuple(r.problems))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -148,9 +153,10 @@ def table(figures: dict[str, dict], seeds: Sequence[int]) -> str:
 
 
 def run_campaign(specs: Sequence[MissionSpec], *, workers: int = 1, scheduler: str | None = None,
-                 progress: Callable[[int, int, MissionSummary], None] = lambda done, total, m: None
-                 ) -> list[MissionSummary]:
-    """Run every spec once: in a process pool of `workers`, or on the dask cluster at `scheduler`."""
+                 progress: Callable[[int, int, MissionSummary], None] = lambda done, total, m: None,
+                 keep: str | None = None) -> list[MissionSummary]:
+    """Run every spec once: in a process pool of `workers`, or on the dask cluster at `scheduler`;
+    `keep`: a folder for every mission's configurations and logs (`run_one`)."""
     out: list[MissionSummary] = []
     if scheduler:
         try:
@@ -162,14 +168,14 @@ def run_campaign(specs: Sequence[MissionSpec], *, workers: int = 1, scheduler: s
         except (OSError, TimeoutError, ValueError) as exc:
             raise SightlinkError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
         with client:
-            futures = client.map(run_one, list(specs), pure=False)
+            futures = client.map(run_one, list(specs), pure=False, keep=keep)
             for future in as_completed(futures):
                 out.append(future.result())
                 progress(len(out), len(specs), out[-1])
         return out
     if workers <= 1:
         for spec in specs:
-            out.append(run_one(spec))
+            out.append(run_one(spec, keep))
             progress(len(out), len(specs), out[-1])
         return out
     import multiprocessing
@@ -177,7 +183,7 @@ def run_campaign(specs: Sequence[MissionSpec], *, workers: int = 1, scheduler: s
 
     # spawned, not forked: a mission's process runs threads (Zenoh, asyncio) of its own
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for future in done_first([pool.submit(run_one, s) for s in specs]):
+        for future in done_first([pool.submit(run_one, s, keep) for s in specs]):
             out.append(future.result())
             progress(len(out), len(specs), out[-1])
     return out
@@ -205,6 +211,7 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="missions at once in the local pool (default 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="dask.distributed scheduler, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--json", action="store_true", help="print the figures and every mission as JSON")
+    p.add_argument("--keep", metavar="DIR", help="copy every mission's configurations and logs to DIR/seed<S>-<policy>")
     p.set_defaults(handler=_run)
 
 
@@ -229,13 +236,16 @@ def _run(args: argparse.Namespace) -> int:
 
     def progress(done: int, total: int, m: MissionSummary) -> None:
         what = f"error: {m.error}" if m.error else f"valid {m.valid_fraction:.3f}, bound {_cell(m.bound, '{:.3f}')}"
+        if m.problems:  # the first line of each: which daemon exited how
+            what += "; daemons: " + "; ".join(p.splitlines()[0] for p in m.problems)
         print(f"  [{done}/{total}] seed {m.seed}, {m.policy}: {what} ({time.monotonic() - t0:.0f} s)",
               file=sys.stderr, flush=True)
 
     print(f"campaign: {len(specs)} missions ({len(seeds)} seeds x {', '.join(policies)}) on "
           f"{args.scheduler or f'{args.workers} local worker(s)'}; load {os.getloadavg()[0]:.2f}",
           file=sys.stderr, flush=True)
-    missions = run_campaign(specs, workers=args.workers, scheduler=args.scheduler, progress=progress)
+    missions = run_campaign(specs, workers=args.workers, scheduler=args.scheduler, progress=progress,
+                            keep=args.keep)
     missions.sort(key=lambda m: (m.seed, policies.index(m.policy)))
     figures = aggregate(missions, policies)
     if args.json:
