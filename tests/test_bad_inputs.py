@@ -480,6 +480,7 @@ def test_ctrl_c_ends_a_command_with_130(prog, argv, busy, corpus):
             proc.kill()
             proc.wait()
     reader.join(10)
+    proc.stdout.close()
     out = "".join(lines)
     if prog == SIM:  # the simulator stops cleanly on SIGINT, as on SIGTERM
         assert code in (0, 130), out

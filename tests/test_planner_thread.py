@@ -89,3 +89,5 @@ asyncio.run(main())
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
