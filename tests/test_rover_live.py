@@ -331,8 +331,11 @@ def _repair_scenario(fleet: Fleet, radio) -> Watch:
             await until(lambda: watch.all_say(True, set(), t2), 90, "validity never came back")
             moved = {v for v in ROVERS if math.dist(starts[v], watch.track[v][-1]) > 1.0}
             winners = {a.winner for a in watch.awards if a.kind == AwardKind.AWARDED}
-            assert len(moved) == 1 and moved == winners, (moved, watch.awards)
-            (winner,) = winners
+            # this process's own radio can miss the award's broadcast on the lossy emulator (with a CPU
+            # hog beside the suite it heard none); an award it did hear must name the one that moved
+            assert len(moved) == 1 and (moved == winners or (radio is not None and not winners)), \
+                (moved, watch.awards)
+            (winner,) = moved
             assert not [a for a in watch.awards if a.kind != AwardKind.AWARDED], watch.awards  # nothing at start
             assert visible(FIELD, np.array([watch.track[winner][-1]]), np.array([HIDDEN]))[0, 0]  # it sees the unit
             if radio is None:  # the decisions, with the path and the outcome, come over Zenoh

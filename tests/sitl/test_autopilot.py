@@ -145,7 +145,9 @@ def test_heartbeat_telemetry_and_clean_sigterm(sims):
 
 
 def test_mode_changes_and_arming(sims):
-    sim = sims("--arm-delay", "4")  # 4 simulated seconds = 0.5 s at speed-up 8
+    # 40 simulated seconds = 5 s at speed-up 8: the connection and four mode changes come well
+    # before the estimate on a busy machine too (with 0.5 s, at load 4, they did not)
+    sim = sims("--arm-delay", "40")
     with connect(sim.address) as ap:
         ap.wait_connected(5)
         # end in GUIDED: a mode that needs a position, so arming waits for the estimate
@@ -158,7 +160,7 @@ def test_mode_changes_and_arming(sims):
         assert info.value.result == mav.MAV_RESULT_FAILED
         assert "Position Estimate" in info.value.text
         assert not ap.state.armed
-        ap.arm(retry_for=10)
+        ap.arm(retry_for=30)
         assert ap.state.armed
         ap.disarm()
         assert not ap.state.armed
