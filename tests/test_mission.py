@@ -28,7 +28,7 @@ from planning.visibility import visible_pairs
 from planning.world import World
 from sim.mission import truth as mr
 from sim.mission import (
-    FIRST_UNIT, MissionRun, MissionSpec, Plan, initial_placement, plan_mission, run_mission,
+    FIRST_UNIT, MissionRun, MissionSpec, initial_placement, plan_mission, run_mission,
 )
 from sim.mobility import Movement, nomadic
 
@@ -104,7 +104,14 @@ def test_verdict_agreement_and_follows_against_loops(seed):
         judged = [k for k in range(len(times)) if not np.isnan(mine[k])]
         good = sum(any(truth[j] == bool(mine[k]) for j in range(len(times))
                        if times[k] - tol - 1e-9 <= times[j] <= times[k]) for k in judged)
-        assert got[rover] == (good / len(judged) if judged else 0.0)
+        assert got[rover] == pytest.approx(good / len(judged) if judged else 0.0)
+    hold = float(rng.choice([0.0, 1.0, 2.0]))
+    late = mr.stale_valid(times, truth, reports, [1, 2, 3], hold)
+    for rover in (1, 2, 3):
+        mine = brute_verdict(times, reports, {rover})
+        expect = sum(1 for k in range(len(times)) if mine[k] == 1.0 and not any(
+            truth[j] for j in range(len(times)) if times[k] - hold - 1e-9 <= times[j] <= times[k]))
+        assert late[rover] == expect
 
 
 @pytest.mark.parametrize("seed", range(20))

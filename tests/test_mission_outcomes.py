@@ -175,6 +175,7 @@ def test_campaign_arguments():
 
 def test_campaign_figures_against_plain_loops():
     from sim.mission.campaign import MissionSummary, aggregate
+    from sim.mission.campaign import table as campaign_table
 
     rng = np.random.default_rng(5)
     rows = []
@@ -184,8 +185,10 @@ def test_campaign_figures_against_plain_loops():
             rows.append(MissionSummary(seed, policy, float(rng.random()), float(rng.random()),
                                        tuple(float(x) for x in rng.uniform(1, 60, k)), int(rng.integers(0, 5)), 0,
                                        int(rng.integers(0, 3)), 0, int(rng.integers(100, 1000)), True))
-    rows = [replace(r, unit_outages_ended=min(r.unit_outages, 2), repairs_succeeded=min(r.drives, 1)) for r in rows]
-    rows.append(MissionSummary(9, "local", error="no valid start"))
+    rows = [replace(r, unit_outages_ended=min(r.unit_outages, 2), repairs_succeeded=min(r.drives, 1),
+                    agreement=None if k == 0 else float(rng.random()), stale_valid=k, judged=10 + k)
+            for r, k in zip(rows, rng.integers(0, 3, len(rows)))]
+    rows.append(MissionSummary(9, "local", error="no valid start", stale_valid=99))
     got = aggregate(rows, ["none", "local"])
     for policy in ("none", "local"):
         mine = [r for r in rows if r.policy == policy and r.error is None]
@@ -199,6 +202,10 @@ def test_campaign_figures_against_plain_loops():
         assert f["unit_outage_success"] == (sum(r.unit_outages_ended for r in mine) / outages if outages else None)
         drives = sum(r.drives for r in mine)
         assert f["messages_per_repair"] == (sum(r.messages for r in mine) / drives if drives else None)
+        agree = [r.agreement for r in mine if r.agreement is not None]
+        assert f["agreement_mean"] == (pytest.approx(sum(agree) / len(agree)) if agree else None)
+        assert (f["stale_valid"], f["judged"]) == (sum(r.stale_valid for r in mine), sum(r.judged for r in mine))
+    assert "late valid" in campaign_table(got, list(range(6)))
 
 
 TINY = ["--duration", "6", "--vehicles", "2", "--units", "1", "--speedup", "2"]

@@ -52,6 +52,11 @@ class MissionSummary:
     daemons_ok: bool = False
     wall_s: float = 0.0
     error: str | None = None
+    #: share of the instants at which the fleet's published validity equals the truth
+    agreement: float | None = None
+    #: rover-instants that said valid after the truth had been invalid for over 2 s, of those judged
+    stale_valid: int = 0
+    judged: int = 0
     #: what went wrong with the daemons (which exited how, the end of its log), as the report says
     problems: tuple[str, ...] = ()
 
@@ -72,7 +77,8 @@ def run_one(spec: MissionSpec, keep: str | None = None) -> MissionSummary:
     return MissionSummary(
         spec.seed, spec.policy, r.valid_fraction, r.bound, restore, r.unit_outages["count"],
         r.unit_outages["ended"], r.repairs["drives"], r.repairs["succeeded"],
-        sum(m["count"] for m in r.messages.values()), r.daemons_ok, r.wall_s, problems=tuple(r.problems))
+        sum(m["count"] for m in r.messages.values()), r.daemons_ok, r.wall_s, problems=tuple(r.problems),
+        agreement=r.protocol_agreement, stale_valid=r.stale_valid["instants"], judged=r.stale_valid["judged"])
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -118,6 +124,7 @@ def aggregate(missions: Iterable[MissionSummary], policies: Sequence[str]) -> di
         outages = sum(m.unit_outages for m in ran)
         drives = sum(m.drives for m in ran)
         median, p95 = _stats(restore)
+        agree = [m.agreement for m in ran if m.agreement is not None]
         out[policy] = {
             "missions": len(ran), "failed_to_run": sum(1 for m in rows if m.policy == policy and m.error),
             "valid_mean": float(np.mean(valid)) if valid else None, "valid_worst": min(valid) if valid else None,
@@ -127,6 +134,8 @@ def aggregate(missions: Iterable[MissionSummary], policies: Sequence[str]) -> di
             "unit_outages": outages, "drives": drives, "repairs_succeeded": sum(m.repairs_succeeded for m in ran),
             "messages_per_repair": sum(m.messages for m in ran) / drives if drives else None,
             "daemons_ok": all(m.daemons_ok for m in ran),
+            "agreement_mean": float(np.mean(agree)) if agree else None,
+            "stale_valid": sum(m.stale_valid for m in ran), "judged": sum(m.judged for m in ran),
         }
     return out
 
@@ -139,7 +148,8 @@ def table(figures: dict[str, dict], seeds: Sequence[int]) -> str:
     lines = [f"campaign: {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}) per policy; valid = share of the time the "
              "true network was valid; bound = Algorithm 6 placing at every instant (an estimate)",
              f"  {'policy':<8} {'runs':>4} {'valid mean':>10} {'worst':>6} {'bound':>6} {'restore s':>9} "
-             f"{'p95':>6} {'unit back':>9} {'repaired/drives':>15} {'msg/repair':>10} {'daemons':>8}"]
+             f"{'p95':>6} {'unit back':>9} {'repaired/drives':>15} {'msg/repair':>10} {'agrees':>7} {'late valid':>10} "
+             f"{'daemons':>8}"]
     for policy, f in figures.items():
         r = f["restore_s"]
         lines.append(
@@ -147,7 +157,8 @@ def table(figures: dict[str, dict], seeds: Sequence[int]) -> str:
             f"{_cell(f['valid_worst'], '{:.3f}'):>6} {_cell(f['bound_mean'], '{:.3f}'):>6} "
             f"{_cell(r['median'], '{:.1f}'):>9} {_cell(r['p95'], '{:.1f}'):>6} "
             f"{_cell(f['unit_outage_success'], '{:.0%}'):>9} {f['repairs_succeeded']:>7}/{f['drives']:<7} "
-            f"{_cell(f['messages_per_repair'], '{:.0f}'):>10} {'all up' if f['daemons_ok'] else 'FAILED':>8}"
+            f"{_cell(f['messages_per_repair'], '{:.0f}'):>10} {_cell(f['agreement_mean'], '{:.1%}'):>7} "
+            f"{f['stale_valid']:>10} {'all up' if f['daemons_ok'] else 'FAILED':>8}"
             + (f"  ({f['failed_to_run']} did not run)" if f["failed_to_run"] else ""))
     return "\n".join(lines)
 
@@ -205,6 +216,8 @@ def register(sub) -> None:
     p.add_argument("--units", type=int, default=DEFAULT["units"])
     p.add_argument("--mobility", default=DEFAULT["mobility"], help="random_waypoint, nomadic or a BonnMotion FILE.movements.gz (or .movements)")
     p.add_argument("--sensing", choices=SENSINGS, default=DEFAULT["sensing"])
+    p.add_argument("--cameras", type=int, default=1,
+                   help="cameras per rover with --sensing camera, spread evenly from the heading (default 1)")
     p.add_argument("--transport", choices=TRANSPORTS, default=DEFAULT["transport"])
     p.add_argument("--loss", type=float, default=DEFAULT["loss"])
     p.add_argument("--range", type=float, default=DEFAULT["range"], metavar="M", help="0 = unlimited")
@@ -220,7 +233,7 @@ def specs_for(args: argparse.Namespace, seeds: Sequence[int], policies: Sequence
         raise SightlinkError("--range must be >= 0 (0 = unlimited)")
     base = MissionSpec(world=args.world, duration_s=args.duration, speedup=args.speedup, vehicles=args.vehicles,
                        units=args.units, mobility=args.mobility, transport=args.transport, sensing=args.sensing,
-                       loss=args.loss, range_m=None if args.range == 0 else args.range)
+                       loss=args.loss, range_m=None if args.range == 0 else args.range, cameras=args.cameras)
     from planning.loaders import load_world
 
     load_world(base.world)  # a bad world is one message now, not one per mission

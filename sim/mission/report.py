@@ -51,6 +51,9 @@ class MissionReport:
     daemons: list
     daemons_ok: bool
     required_valid: float | None = None
+    #: rover-instants at which a rover's latest verdict said valid while the truth had been invalid
+    #: for longer than 2 s ({"instants", "judged", "by_rover"}; issue 19's fault rule)
+    stale_valid: dict = field(default_factory=lambda: {"instants": 0, "judged": 0, "by_rover": {}})
     # not in --json: for the tests, the plot, the recording
     wall_s: float = 0.0
     problems: tuple[str, ...] = ()
@@ -63,7 +66,8 @@ class MissionReport:
     drives: tuple = ()  # sim.mission.outcomes.Drive, each judged
 
     JSON_KEYS = ("world", "seed", "duration_s", "vehicles", "units", "transport", "sensing", "policy", "repair",
-                 "range", "valid_fraction", "bound", "network", "protocol_agreement", "disconnections", "episodes",
+                 "range", "valid_fraction", "bound", "network", "protocol_agreement", "stale_valid", "disconnections",
+                 "episodes",
                  "detection_delay_s", "repair_time_s", "repairs", "unit_outages", "messages", "daemons",
                  "daemons_ok", "required_valid", "meets_required", "success")
 
@@ -125,6 +129,8 @@ def table(r: MissionReport) -> str:
              f"placing every instant, an estimate) {pct(r.bound)}",
              "  fleet agrees with truth    " + ("no report received" if r.protocol_agreement is None
                                                else f"{pct(r.protocol_agreement)} of the time"),
+             f"  late valid verdicts        {r.stale_valid['instants']} of {r.stale_valid['judged']} rover-instants "
+             "said valid after the truth had been invalid for over 2 s",
              f"  disconnections             {r.disconnections}" +
              (f", {sum(1 for e in r.episodes if e['end'] is None)} still open at the end" if r.disconnections else "")]
     lines += [episode_line(e) for e in r.episodes]

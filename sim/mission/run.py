@@ -69,7 +69,8 @@ from sim.mission.spec import (
     daemon_rates, nmea_rate_hz, rig_yaws, station_limits,
 )
 from sim.mission.truth import (
-    agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, truth_timeline, verdict,
+    agreement, auction_counts, detection_delays, episodes, quantiles, repair_counts, repair_times, stale_valid,
+    truth_timeline, verdict,
 )
 from sim.mission.watch import Monitor
 from sim.mobility import TRACE_STEP_S, Movement
@@ -596,6 +597,8 @@ class MissionRun:
         reps = [(t, who, bool(r.valid)) for t, who, r in rec.reports if t >= 0]
         fleet = verdict(times, [(t, w, bool(r.valid)) for t, w, r in rec.reports])  # with those before 0
         events = episodes(times, truth.valid)
+        stale = stale_valid(times, truth.valid, reps, self.vehicle_ids)
+        judged = sum(int(np.isfinite(verdict(times, reps, [v])).sum()) for v in self.vehicle_ids)
         runs = outcomes.order_runs((t, s.vehicle_id, s.order_id) for t, s in rec.states)
         drives = outcomes.judge_drives(world, truth, trace[:, :n], trace[:, n:], self.vehicle_ids, self.unit_ids,
                                        self._drive_rows(runs), spec.range_m)
@@ -624,6 +627,7 @@ class MissionRun:
             bound=outcomes.bound(world, times, trace[:, n:], n, spec.range_m, seed=spec.seed),
             network=network_verdict(truth.valid),
             protocol_agreement=agreement(truth.valid, fleet), disconnections=len(events),
+            stale_valid={"instants": sum(stale.values()), "judged": judged, "by_rover": stale},
             episodes=[e.to_json() for e in eps],
             detection_delay_s=quantiles(detection_delays(events, reps)),
             repair_time_s=quantiles(repair_times(events)), repairs=repairs,

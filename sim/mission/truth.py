@@ -18,7 +18,9 @@ of plain arrays, so that the tests check it against brute force:
 - `detection_delays` / `repair_times`: per disconnection, from its start to the first report
   that says invalid (before the next disconnection starts), and to the end of the run.
 - `follows`: per rover, the share of instants at which its latest report equals the truth at
-  some instant at most `tolerance_s` earlier (a rover that follows within 2 s scores 1).
+  some instant at most `tolerance_s` earlier (a rover that follows within 2 s scores 1);
+  `stale_valid`, per rover, the instants at which it says valid while the truth has been
+  invalid for longer than that (the fault a late verdict is).
 - `quantiles`: {median, p95} of a list (None for an empty one); `repair_counts` over the
   repair decisions the rovers published, `auction_counts` from the auction awards and order
   arrivals when only the radio carried the fleet (the decisions do not fit its frames).
@@ -38,7 +40,7 @@ from planning.world import World
 
 _count = range  # `range` is the line-of-sight range below, as in planning
 
-__all__ = ["Truth", "truth_timeline", "verdict", "agreement", "episodes", "detection_delays", "repair_times",
+__all__ = ["Truth", "truth_timeline", "verdict", "agreement", "episodes", "detection_delays", "repair_times", "stale_valid",
            "follows", "quantiles", "repair_counts", "auction_counts"]
 
 
@@ -152,26 +154,39 @@ def repair_times(events: Sequence[tuple[float, float | None]]) -> list[float]:
     return [end - start for start, end in events if end is not None]
 
 
+def _in_window(times: np.ndarray, flags: np.ndarray, window_s: float) -> np.ndarray:
+    """(T,) bool: whether `flags` holds at some instant of [t − window_s, t], for every instant t."""
+    c = np.concatenate(([0], np.cumsum(flags, dtype=np.int64)))
+    lo = np.searchsorted(times, times - window_s - 1e-9, side="left")
+    return c[np.arange(1, len(times) + 1)] - c[lo] > 0
+
+
 def follows(times: Sequence[float], truth_valid: Sequence[bool], reports: Iterable[tuple[float, int, bool]],
             rovers: Iterable[int], tolerance_s: float, after: float = 0.0) -> dict[int, float]:
     """Per rover: share of the instants from `after` on (and from its first report on) at which
-    its latest report equals the truth at some instant in [t − tolerance_s, t]."""
+    its latest report equals the truth at some instant in [t − tolerance_s, t]. O(T log T) per rover."""
     t = np.asarray(times, float)
     v = np.asarray(truth_valid, bool)
+    was_valid, was_invalid = _in_window(t, v, tolerance_s), _in_window(t, ~v, tolerance_s)
     rows = list(reports)
     out: dict[int, float] = {}
     for rover in rovers:
         mine = verdict(t, rows, [rover])
-        judged = np.flatnonzero(np.isfinite(mine) & (t >= after))
-        if not len(judged):
-            out[rover] = 0.0
-            continue
-        good = 0
-        for k in judged:
-            lo = int(np.searchsorted(t, t[k] - tolerance_s - 1e-9, side="left"))
-            good += bool(np.any(v[lo:k + 1] == (mine[k] > 0.5)))
-        out[rover] = good / len(judged)
+        judged = np.isfinite(mine) & (t >= after)
+        good = np.where(mine > 0.5, was_valid, was_invalid) & judged
+        out[rover] = float(good.sum() / judged.sum()) if judged.any() else 0.0
     return out
+
+
+def stale_valid(times: Sequence[float], truth_valid: Sequence[bool], reports: Iterable[tuple[float, int, bool]],
+                rovers: Iterable[int], hold_s: float = 2.0) -> dict[int, int]:
+    """Per rover: the instants at which its latest report says valid while the truth has been
+    invalid at every instant of [t − hold_s, t]: a "valid" older than it may be (a verdict is
+    allowed to lag the truth by `hold_s`, not more)."""
+    t = np.asarray(times, float)
+    was_valid = _in_window(t, np.asarray(truth_valid, bool), hold_s)
+    rows = list(reports)
+    return {rover: int(np.sum((verdict(t, rows, [rover]) > 0.5) & ~was_valid)) for rover in rovers}
 
 
 def quantiles(values: Iterable[float | None]) -> dict[str, float | None]:
