@@ -30,6 +30,7 @@ from comms.clock import FleetClock, WallClock, clock_from_table
 from comms.daemonconfig import (check_schema, config_path, directory, fleet_name, member_id, number, rate,
                                  world_name, xbee_config, zenoh_settings)
 from comms.protocol import Roster
+from rover.sensing import DEFAULT_MARKER_SIZE_M
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import TlsSettings, ZenohSettings
 from planning.errors import SightlinkError
@@ -97,9 +98,11 @@ class SensingConfig:
     period_s: float = 0.5             # how often the seen sets are worked out
     camera: str | None = None         # cv2.VideoCapture source (a V4L2 device or a stream URL)
     camera_file: str | None = None    # intrinsics in OpenCV's calibration YAML
-    marker_size_m: float = 0.30       # side of the units' ArUco markers
+    marker_size_m: float = DEFAULT_MARKER_SIZE_M  # side of the units' ArUco markers
     camera_fps: float = 5.0           # frames analysed per second
-    camera_range_m: float = 30.0      # marker detections beyond this are not trusted
+    #: detections farther than this are not trusted; None: where a marker still spans
+    #: `rover.sensing.MARKER_MIN_PX` pixels in each camera (from its calibration)
+    camera_range_m: float | None = None
     cameras: tuple[CameraMount, ...] = ()
 
 
@@ -384,7 +387,8 @@ def _live_tables(data: dict, num, hz, path_of, fail) -> tuple[SensingConfig, Val
         cameras=rig,
         marker_size_m=float(num(sn, "sensing", "marker_size_m", S.marker_size_m, hi=10)),
         camera_fps=hz(sn, "sensing", "camera_fps", S.camera_fps, hi=60),
-        camera_range_m=float(num(sn, "sensing", "camera_range_m", S.camera_range_m, hi=1000)),
+        camera_range_m=(float(num(sn, "sensing", "camera_range_m", 1.0, hi=1000)) if "camera_range_m" in sn
+                        else None),
     )
     validity = ValidityConfig(
         period_s=float(num(va, "validity", "period_s", V.period_s, hi=600)),

@@ -47,6 +47,7 @@ Bad configuration: one line on stderr, exit 2.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import faulthandler
 import json
@@ -208,8 +209,11 @@ class RoverDaemon:
             await stop.wait()
         finally:
             self.notifier.notify("STOPPING=1")
+            # the fleet's work first: nothing it decides now could be carried out, and on a busy
+            # computer it would slow the stop the vehicle is waiting for
+            await self._stop_tasks(tasks)
             await self._shutdown()
-            await self._stop_tasks(tasks + workers)
+            await self._stop_tasks(workers)
 
     @staticmethod
     async def _stop_tasks(tasks: list[asyncio.Task]) -> None:
@@ -234,11 +238,14 @@ class RoverDaemon:
 
     async def _shutdown(self) -> None:
         log.info("stopping: holding the vehicle")
+        took = {}
+        t = time.monotonic()
         effects = self.machine.shutdown()
         if self.autopilot.state.connected and not any(isinstance(e, Hold) for e in effects):
             effects.append(Hold("the daemon is stopping"))  # whatever the vehicle was doing
         await self._apply(effects)
         await self._drain(6.0)
+        took["hold"], t = time.monotonic() - t, time.monotonic()
         for service in (self.recovery, self.live):
             if service is not None:
                 service.close()
@@ -246,7 +253,10 @@ class RoverDaemon:
             await self.transport.close()
         except Exception:  # noqa: BLE001 - closing must not stop the autopilot from closing
             log.exception("closing the transport failed")
+        took["transport"], t = time.monotonic() - t, time.monotonic()
         await asyncio.to_thread(self.autopilot.close)
+        took["autopilot"] = time.monotonic() - t
+        log.info("stop took %s", ", ".join(f"{k} {v:.2f} s" for k, v in took.items()))
 
     async def _drain(self, timeout: float) -> None:
         if self._work is not None:

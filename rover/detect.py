@@ -55,11 +55,10 @@ import cv2
 import numpy as np
 
 from planning.errors import SightlinkError
+from rover.sensing import DEFAULT_MARKER_SIZE_M, marker_range_m
 
 log = logging.getLogger(__name__)
 
-#: side of the black square of a marker, metres, when nothing says otherwise
-DEFAULT_MARKER_SIZE_M = 0.4
 DEFAULT_DICTIONARY = "DICT_4X4_50"
 
 #: named colours: (hue ranges in OpenCV's 0..179 scale); saturation and value floors apply to all
@@ -155,6 +154,10 @@ class CameraModel:
     @property
     def dist(self) -> np.ndarray:
         return np.asarray(self.distortion, dtype=float)
+
+    def marker_range_m(self, marker_size_m: float) -> float:
+        """Where a marker of this side still spans `rover.sensing.MARKER_MIN_PX` pixels facing the camera."""
+        return marker_range_m(self.fx, marker_size_m)
 
     @property
     def hfov_deg(self) -> float:

@@ -140,7 +140,7 @@ class _Camera:
         # frames come `camera_fps` times a wall second; a sighting is held for 2.5 frames (fleet seconds)
         self.sightings = CameraSightings(hold_s=max(1.0, 2.5 * self.clock.rate / s.camera_fps))
         self.period = 1.0 / s.camera_fps
-        self.range_m = s.camera_range_m
+        self.range_m = s.camera_range_m if s.camera_range_m is not None else camera.marker_range_m(s.marker_size_m)
         self.units = set(roster.units)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -230,7 +230,7 @@ class LiveNetwork:
                                        valid_within_s=v.valid_within_s)
         self.cameras = [_Camera(config, self.roster, mount) for mount in config.sensing.cameras]
         self.rig = Rig(tuple(c.mount.yaw_deg for c in self.cameras), tuple(c.hfov_deg for c in self.cameras),
-                       config.sensing.camera_range_m) if self.cameras else None
+                       tuple(c.range_m for c in self.cameras)) if self.cameras else None
         #: beacons a camera contradicted (`recovery.beacon_tolerance_m`), counted per unit
         self.disputes: dict[int, int] = {}
         #: unit sightings by the sensor that gave them, over the daemon's life (which sensor saw what)

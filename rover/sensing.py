@@ -9,13 +9,19 @@ sensing range) from the announced positions, ignoring reports older than `max_ag
 unit that stopped beaconing is not seen). Camera detections, when present, are merged in:
 a unit the camera sees is seen even if its beacon is late.
 
-A camera rig (`Rig`: one or more cameras, each with its mount yaw and field of view, and the
+A camera rig (`Rig`: one or more cameras, each with its mount yaw, field of view and the
 range within which its detections are trusted) has a *footprint*: the sectors it looks into
 from the rover's pose. Where the rig looks, a unit is seen only if a camera detects it (the
 camera is the line-of-sight sensor there); where it does not look, geometry on the beacons
 answers. So a forward camera does not make the rover blind behind itself, and a rover with
 four cameras all round relies on detection alone within their range. `SeenSets.by_camera`
 says which units the cameras gave.
+
+A camera's range, unless configured, is where a marker facing it still spans
+`MARKER_MIN_PX` pixels (`marker_range_m`): measured on rendered frames at random bearings and
+marker yaws, the ArUco detector finds a marker within that range in 97-98 % of the frames (and
+a sighting is held for a few frames), so inside the footprint detection and true line of sight
+agree; farther out a camera that is trusted would call visible units unseen.
 
 One vectorised LoS call per update: O((n + m) · E) for n vehicles, m units and E obstacle edges.
 """
@@ -31,7 +37,19 @@ import numpy as np
 from planning.visibility import visible
 from planning.world import World
 
-__all__ = ["Rig", "Sighting", "SeenSets", "seen_from_geometry", "sighted_at"]
+__all__ = ["DEFAULT_MARKER_SIZE_M", "MARKER_MIN_PX", "Rig", "Sighting", "SeenSets", "marker_range_m",
+           "seen_from_geometry", "sighted_at"]
+
+#: side of the black square of a unit's marker, metres, when nothing says otherwise
+DEFAULT_MARKER_SIZE_M = 0.4
+#: pixels a marker's side must span, facing the camera, for the detector to be trusted with it
+MARKER_MIN_PX = 16.0
+
+
+def marker_range_m(fx_px: float, marker_size_m: float, min_px: float = MARKER_MIN_PX) -> float:
+    """The distance (metres) at which a marker of side `marker_size_m` facing a pinhole camera of
+    focal length `fx_px` spans `min_px` pixels: fx · size / min_px."""
+    return fx_px * marker_size_m / min_px
 
 
 @dataclass(frozen=True)
@@ -55,16 +73,16 @@ class SeenSets:
 @dataclass(frozen=True)
 class Rig:
     """Where a rover's cameras look: each camera's mount yaw from the heading (degrees, ENU) and
-    horizontal field of view (degrees), and the range (metres) within which detections count."""
+    horizontal field of view (degrees), and the range (metres) within which its detections count."""
 
     yaws_deg: tuple[float, ...]
     hfovs_deg: tuple[float, ...]
-    range_m: float
+    ranges_m: tuple[float, ...]
 
     def __post_init__(self) -> None:
-        if len(self.yaws_deg) != len(self.hfovs_deg) or not self.yaws_deg:
-            raise ValueError("a rig has one field of view per camera, and at least one camera")
-        if not all(0 < f <= 360 for f in self.hfovs_deg) or not self.range_m > 0:
+        if not len(self.yaws_deg) == len(self.hfovs_deg) == len(self.ranges_m) or not self.yaws_deg:
+            raise ValueError("a rig has one field of view and range per camera, and at least one camera")
+        if not all(0 < f <= 360 for f in self.hfovs_deg) or not all(r > 0 for r in self.ranges_m):
             raise ValueError("fields of view must be in (0, 360] degrees and the range > 0")
 
     def covers(self, x: float, y: float, yaw: float, points) -> np.ndarray:
@@ -74,10 +92,10 @@ class Rig:
         dist = np.hypot(d[:, 0], d[:, 1])
         bearing = np.degrees(np.arctan2(d[:, 1], d[:, 0]) - yaw)
         out = np.zeros(len(p), bool)
-        for mount, fov in zip(self.yaws_deg, self.hfovs_deg):
+        for mount, fov, reach in zip(self.yaws_deg, self.hfovs_deg, self.ranges_m):
             off = (bearing - mount + 180.0) % 360.0 - 180.0
-            out |= np.abs(off) <= fov / 2
-        return out & (dist <= self.range_m)
+            out |= (np.abs(off) <= fov / 2) & (dist <= reach)
+        return out
 
 
 def seen_from_geometry(world: World, me: tuple[float, float] | None, vehicles: Mapping[int, Sighting],

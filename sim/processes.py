@@ -158,7 +158,8 @@ class Processes:
 
     def stop(self, groups: Sequence[str | tuple[str, ...]] = (), grace_s: float = 10.0) -> None:
         """SIGTERM each group of names (by prefix or a tuple of prefixes, in order; then the rest),
-        wait, then SIGKILL."""
+        wait, then SIGUSR1 (a rover daemon writes every thread's stack to its log: where it hung)
+        and SIGKILL."""
         self.sample()
         order = [[n for n, _ in self.procs if n.startswith(g)] for g in groups]
         named = {n for g in order for n in g}
@@ -173,6 +174,10 @@ class Processes:
                 try:
                     p.wait(timeout=grace_s)
                 except subprocess.TimeoutExpired:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(p.pid, signal.SIGUSR1)
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        p.wait(timeout=1.0)
                     with contextlib.suppress(ProcessLookupError):
                         os.killpg(p.pid, signal.SIGKILL)
                     p.wait()

@@ -185,6 +185,30 @@ def test_aruco_range_and_bearing_over_poses_of_the_box():
         assert abs(found[0].range_m - truth.range_m) < 0.05 * truth.range_m
 
 
+@pytest.mark.parametrize("width, height", [(320, 240), (640, 480)])
+def test_markers_are_found_within_the_derived_range_and_lost_beyond_it(width, height):
+    """The range a rover trusts its camera with by default (fx × size / 16 px): inside it an
+    unpainted unit at a random bearing and yaw is detected by its marker, at twice it hardly ever."""
+    cam = CameraModel.default().scaled(width, height)
+    detector = Detector(cam, DetectorConfig(marker_size_m=SHAPE.marker_size))
+    reach = cam.marker_range_m(SHAPE.marker_size)
+    assert reach == pytest.approx(cam.fx * SHAPE.marker_size / 16)
+    rng = np.random.default_rng(width)
+
+    def found(lo: float, hi: float, n: int = 30) -> float:
+        hits = 0
+        for _ in range(n):
+            u = unit_at(40, float(rng.uniform(-0.45, 0.45) * cam.hfov_deg), float(rng.uniform(lo, hi)), None,
+                        float(rng.uniform(0, 2 * math.pi)))
+            frame = Renderer(open_world(), [u], cam, SHAPE, supersample=1).render(Pose(20.0, 50.0, 0.0),
+                                                                                Conditions(noise_sigma=1.5))
+            hits += any(d.unit == 40 and d.method == "aruco" for d in detector.detect(frame.image))
+        return hits / n
+
+    assert found(0.4 * reach, reach) >= 0.85
+    assert found(2.0 * reach, 2.5 * reach) <= 0.25
+
+
 def test_far_units_fall_back_to_colour_and_unconfigured_colours_are_ignored():
     pose = Pose(10.0, 50.0, 0.0)
     units = [unit_at(1, 5.0, 25.0, "yellow", pose=pose), unit_at(2, -8.0, 28.0, "green", pose=pose),

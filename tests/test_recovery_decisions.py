@@ -143,7 +143,7 @@ def test_proactive_on_a_unit_walking_out_of_sight_is_auctioned_before_it_is_lost
 
 
 def test_the_rig_footprint_is_its_sectors_within_range():
-    rig = Rig((0.0, 90.0), (60.0, 60.0), 30.0)
+    rig = Rig((0.0, 90.0), (60.0, 60.0), (30.0, 30.0))
     pts = np.array([[20, 0], [0, 20], [-20, 0], [0, -20], [40, 0], [20, 11], [20, 12]], float)
     # ahead, left (the 90° camera), behind, right, too far, 28.8° off ahead (in), 30.96° (out)
     assert rig.covers(0.0, 0.0, 0.0, pts).tolist() == [True, True, False, False, False, True, False]
@@ -152,7 +152,7 @@ def test_the_rig_footprint_is_its_sectors_within_range():
 
 
 def test_where_the_rig_looks_only_detection_counts_and_elsewhere_geometry():
-    rig = Rig((0.0,), (60.0,), 30.0)
+    rig = Rig((0.0,), (60.0,), (30.0,))
     units = {10: Sighting(20.0, 10.0, 0.0), 11: Sighting(10.0, 25.0, 0.0), 12: Sighting(5.0, 20.0, 0.0)}
     me = (10.0, 10.0)
     # rover faces east: unit 10 (10 m ahead) is in the footprint, 11 and 12 (north) are not

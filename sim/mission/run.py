@@ -183,7 +183,11 @@ class MissionRun:
         if spec.range_m is not None:
             sensing["range_m"] = float(spec.range_m)
         if spec.sensing == "camera":
+            from sim.camera import UnitShape
+
+            # the rendered markers' size (sim.camera.UnitShape), so that ranges come out right
             sensing.update(camera=self.cameras[vid], camera_file=self.camera_file, camera_fps=2.0,
+                           marker_size_m=UnitShape().marker_size,
                            camera_yaw_deg=list(rig_yaws(spec.cameras)))
         tables = {
             "roster": {"vehicles": list(self.vehicle_ids), "units": list(self.unit_ids)},
