@@ -71,11 +71,25 @@ class FleetClock:
 
     async def wait(self, event: asyncio.Event, fleet_s: float) -> bool:
         """Wait for `event` at most `fleet_s` fleet seconds; True if it was set."""
-        try:
-            await asyncio.wait_for(event.wait(), max(0.0, self.wall(fleet_s)))
-            return True
-        except asyncio.TimeoutError:
-            return False
+        return await wait_event(event, self.wall(fleet_s))
+
+
+async def wait_event(event: asyncio.Event, seconds: float) -> bool:
+    """Wait for `event` at most `seconds` (wall); True if it was set.
+
+    Not `asyncio.wait_for(event.wait(), ...)`: on Python 3.11 that swallows a cancellation that
+    arrives as the event is set, and a loop waiting that way in a task outlives `task.cancel()`
+    (a daemon that never stops). `asyncio.wait` lets the cancellation through."""
+    if event.is_set():
+        return True
+    if seconds <= 0:
+        return False
+    waiter = asyncio.ensure_future(event.wait())
+    try:
+        done, _ = await asyncio.wait((waiter,), timeout=seconds)
+    finally:
+        waiter.cancel()
+    return bool(done)
 
 
 class WallClock(FleetClock):

@@ -93,6 +93,7 @@ from digi.xbee.exception import ATCommandException, TimeoutException
 from digi.xbee.models.address import XBee16BitAddress, XBee64BitAddress
 from digi.xbee.packets.common import ReceivePacket, TransmitPacket, TransmitStatusPacket
 
+from comms.clock import wait_event
 from comms.codec import MAX_FRAME
 from comms.daemonconfig import interval
 from comms.transport import Callback, Closeable, FleetKeys, Handler, Reply, Transport, TransportError
@@ -864,9 +865,9 @@ class XBeeTransport(Transport):
                         destination = None  # a learned address that does not answer: ask everyone
                     # the module says it did not arrive: ask again soon, not at the end of the share
                     try_end = min(try_end, loop.time() + _RETRY_PAUSE_S * (attempt + 1))
-                if await _wait(outstanding.done, try_end - loop.time()) or outstanding.replies:
+                if await wait_event(outstanding.done, try_end - loop.time()) or outstanding.replies:
                     break  # finished, or answered and more may follow: no need to ask again
-            await _wait(outstanding.done, deadline - loop.time())
+            await wait_event(outstanding.done, deadline - loop.time())
             return list(outstanding.replies)
         finally:
             del self._requests[token]
@@ -926,18 +927,6 @@ class XBeeTransport(Transport):
         task = self._loop.create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
-
-
-async def _wait(event: asyncio.Event, seconds: float) -> bool:
-    if event.is_set():
-        return True
-    if seconds <= 0:
-        return False
-    try:
-        await asyncio.wait_for(event.wait(), seconds)
-        return True
-    except asyncio.TimeoutError:
-        return False
 
 
 def _digimesh(port: str, baud: int, timeout: float) -> DigiMeshDevice:

@@ -216,10 +216,22 @@ class RoverDaemon:
             await self._stop_tasks(workers)
 
     @staticmethod
-    async def _stop_tasks(tasks: list[asyncio.Task]) -> None:
-        for task in tasks:
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+    async def _stop_tasks(tasks: list[asyncio.Task], patience_s: float = 3.0) -> None:
+        """Cancel `tasks` and wait for them, cancelling again those that carry on (a cancellation
+        can be lost in a race inside a library), for at most `patience_s`."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + patience_s
+        pending = {t for t in tasks if not t.done()}
+        while pending and loop.time() < deadline:
+            for task in pending:
+                task.cancel()
+            _, pending = await asyncio.wait(pending, timeout=min(0.5, max(0.0, deadline - loop.time())))
+        if pending:
+            log.error("tasks still running after %.0f s of stopping: %s", patience_s,
+                      ", ".join(sorted(t.get_name() for t in pending)))
+        for task in tasks:  # retrieved, so that asyncio does not log them as never retrieved
+            if task.done() and not task.cancelled():
+                task.exception()
 
     async def _open_transport(self, stop: asyncio.Event) -> None:
         delay = 0.5

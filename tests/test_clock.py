@@ -159,3 +159,39 @@ def test_a_valid_from_a_round_slower_than_its_freshness_bound_is_not_published()
     reports = [Verifier(key).decode(p).message for k, p in transport.published]
     assert [(r.round_id, r.valid) for r in reports] == [(2, False), (3, True)]
     assert service.too_slow == 1
+
+
+def test_a_loop_waiting_on_an_event_stops_when_cancelled_as_the_event_is_set():
+    """The race that kept rover daemons from stopping: the event is set and the task cancelled in
+    the same turn of the loop. `asyncio.wait_for(event.wait(), ...)` on Python 3.11 loses the
+    cancellation there (the loop below then runs on for ever); `wait_event` must not."""
+    from comms.clock import wait_event
+
+    async def trial() -> bool:
+        event = asyncio.Event()
+
+        async def loop() -> None:
+            while True:
+                await wait_event(event, 10.0)
+                event.clear()
+
+        task = asyncio.create_task(loop())
+        await asyncio.sleep(0)
+        event.set()
+        task.cancel()
+        done, _ = await asyncio.wait({task}, timeout=2.0)
+        return bool(done) and task.cancelled()
+
+    async def main() -> list[bool]:
+        return [await trial() for _ in range(20)]
+
+    assert all(asyncio.run(main()))
+    # and it still answers as a wait does: set before, set during, never set
+    async def answers() -> tuple[bool, bool, bool]:
+        e = asyncio.Event()
+        e.set()
+        later = asyncio.Event()
+        asyncio.get_running_loop().call_later(0.05, later.set)
+        return await wait_event(e, 0.0), await wait_event(later, 5.0), await wait_event(asyncio.Event(), 0.05)
+
+    assert asyncio.run(answers()) == (True, True, False)
