@@ -162,6 +162,9 @@ class Decision:
     messages: int
     bytes_sent: int
     duration_s: float
+    #: vehicles this initiator asked that had not answered when its budget ran out: what only
+    #: they see is missing, and the round cannot tell whether they are cut off or only late
+    unanswered: tuple[int, ...] = ()
 
     def report(self, roster: Roster) -> ValidityReport:
         """The message that publishes this decision."""
@@ -308,13 +311,14 @@ class ValidityNode:
         return out + self._finish(rnd, now)
 
     def _finish(self, rnd: _Round, now: float) -> list[Send | Decision]:
+        unanswered = tuple(sorted(rnd.pending))
         rnd.pending.clear()
         if rnd.parent is None:
             missing = set(self.roster.members) - rnd.covered
             rnd.decision = Decision(
                 self.me, rnd.round_id, not missing, frozenset(rnd.covered),
                 tuple(sorted(missing & set(self.roster.vehicles))), tuple(sorted(missing & set(self.roster.units))),
-                rnd.messages, rnd.bytes_sent, now - rnd.started)
+                rnd.messages, rnd.bytes_sent, now - rnd.started, unanswered)
             return [rnd.decision]
         reply = ValidityReply(rnd.initiator, rnd.round_id, self.roster.digest, ReplyKind.REPORT,
                               self.roster.bitmap(rnd.covered), 0, 0)

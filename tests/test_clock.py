@@ -4,6 +4,7 @@ frame freshness in its seconds, and validity reports that never go back in time.
 from __future__ import annotations
 
 import asyncio
+from dataclasses import replace
 
 import pytest
 from hypothesis import given
@@ -12,8 +13,8 @@ from hypothesis import strategies as st
 from comms.auth import Signer, Verifier, generate_key
 from comms.clock import MAX_SPEEDUP, ScaledClock, WallClock, clock_from_table
 from comms.codec import Rejection
-from comms.messages import Mode, VehicleState
-from comms.protocol import Decision, Roster, ValidityNode
+from comms.messages import Mode, ReplyKind, ValidityReply, VehicleState
+from comms.protocol import Decision, ProtocolParams, Roster, Send, ValidityNode
 from comms.transport import Closeable, FleetKeys, Transport
 from comms.validity import ValidityService
 from planning.errors import SightlinkError
@@ -195,3 +196,43 @@ def test_a_loop_waiting_on_an_event_stops_when_cancelled_as_the_event_is_set():
         return await wait_event(e, 0.0), await wait_event(later, 5.0), await wait_event(asyncio.Event(), 0.05)
 
     assert asyncio.run(answers()) == (True, True, False)
+
+
+def test_an_invalid_round_with_a_vehicle_that_did_not_answer_is_asked_again_before_it_is_published():
+    """A vehicle asked and never heard from may be cut off or only late: the first such invalid
+    verdict is held back and a round is asked for; the next one is published whatever it is. An
+    invalid round in which everybody answered is published at once."""
+    key = generate_key()
+    wall = Ticker(1.7e9)
+    clock = ScaledClock(1.0, wall.unix(), monotonic=wall.monotonic, unix=wall.unix)
+    transport = Recorder()
+    service = ValidityService(ValidityNode(1, Roster((1, 2), (10,))), transport, FleetKeys("f"), Signer(key, 1),
+                              Verifier(key), clock=clock)
+    late = lambda r: replace(decision(r, False, 0.2), missing_vehicles=(2,), unanswered=(2,))  # noqa: E731
+    service._want_round = False
+    for round_id, d in enumerate([late(1), late(2), decision(3, False, 0.2), late(4), decision(5, True, 0.2)], 1):
+        wall.mono += 1.0
+        asyncio.run(service._emit([d]))
+        if round_id in (1, 4):
+            assert service._want_round, "a held-back round asks for the next one"
+    reports = [Verifier(key).decode(p).message for k, p in transport.published]
+    assert [(r.round_id, r.valid) for r in reports] == [(2, False), (3, False), (5, True)]
+    assert service.inconclusive == 2
+
+
+def test_a_decision_names_the_vehicles_that_never_answered():
+    """Vehicle 1 sees 2 and 3, unit 10 is behind 3 (only 3 sees it), and 3 never answers: the
+    round is invalid for want of unit 10, and says that 3 did not answer."""
+    node = ValidityNode(1, Roster((1, 2, 3), (10,)), ProtocolParams(budget_ms=500, retry_ms=100))
+    node.observe([2, 3], [])
+    _, sent = node.initiate(0.0)
+    assert sorted(s.to for s in sent if isinstance(s, Send)) == [2, 3]
+    reply = ValidityReply(1, sent[0].message.round_id, node.roster.digest, ReplyKind.REPORT,
+                          node.roster.bitmap({2}), 1, 40)
+    node.handle(2, reply, 0.1)
+    t, out = 0.1, []
+    while not any(isinstance(o, Decision) for o in out) and t < 2.0:
+        t += 0.05
+        out = node.tick(t)
+    (d,) = [o for o in out if isinstance(o, Decision)]
+    assert not d.valid and d.unanswered == (3,) and d.missing_units == (10,)
