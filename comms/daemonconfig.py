@@ -288,9 +288,11 @@ def daemon_parser(prog: str, description: str, default_path: str, what: str,
 
 
 def log_to_stderr(verbose: bool) -> None:
-    """The daemons' logging: one line per record on stderr (journald adds the time)."""
+    """The daemons' logging: one line per record on stderr; under systemd journald adds the time
+    (it sets JOURNAL_STREAM), elsewhere (a mission's log files, a terminal) the line carries it."""
+    stamp = "" if os.environ.get("JOURNAL_STREAM") else "%(asctime)s "
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
+                        format=stamp + "%(levelname)s %(name)s: %(message)s")
 
 
 def run_cli(prog: str, body: Callable[[], int]) -> int:

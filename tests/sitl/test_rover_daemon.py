@@ -587,7 +587,7 @@ def test_a_flood_of_forged_frames_is_counted_and_summarised(rig):
     assert st.rejected >= 2000
 
     def summaries() -> list[str]:
-        return [line for line in rig.log().splitlines() if line.startswith("WARNING comms.drops: dropped")]
+        return [line for line in rig.log().splitlines() if "WARNING comms.drops: dropped" in line]
 
     def summed() -> int:
         return sum(int(line.split()[3]) for line in summaries())
