@@ -186,7 +186,8 @@ def test_campaign_figures_against_plain_loops():
                                        tuple(float(x) for x in rng.uniform(1, 60, k)), int(rng.integers(0, 5)), 0,
                                        int(rng.integers(0, 3)), 0, int(rng.integers(100, 1000)), True))
     rows = [replace(r, unit_outages_ended=min(r.unit_outages, 2), repairs_succeeded=min(r.drives, 1),
-                    agreement=None if k == 0 else float(rng.random()), stale_valid=k, judged=10 + k)
+                    agreement=None if k == 0 else float(rng.random()), stale_valid=k, judged=10 + k,
+                    unit_outages_young=min(k, r.unit_outages - min(r.unit_outages, 2)))
             for r, k in zip(rows, rng.integers(0, 3, len(rows)))]
     rows.append(MissionSummary(9, "local", error="no valid start", stale_valid=99))
     got = aggregate(rows, ["none", "local"])
@@ -202,6 +203,8 @@ def test_campaign_figures_against_plain_loops():
         assert f["unit_outage_success"] == (sum(r.unit_outages_ended for r in mine) / outages if outages else None)
         drives = sum(r.drives for r in mine)
         assert f["messages_per_repair"] == (sum(r.messages for r in mine) / drives if drives else None)
+        judged = outages - sum(r.unit_outages_young for r in mine)
+        assert f["unit_outage_success_judged"] == (sum(r.unit_outages_ended for r in mine) / judged if judged else None)
         agree = [r.agreement for r in mine if r.agreement is not None]
         assert f["agreement_mean"] == (pytest.approx(sum(agree) / len(agree)) if agree else None)
         assert (f["stale_valid"], f["judged"]) == (sum(r.stale_valid for r in mine), sum(r.judged for r in mine))

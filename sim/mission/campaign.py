@@ -46,6 +46,8 @@ class MissionSummary:
     restore_s: tuple[float, ...] = ()
     unit_outages: int = 0
     unit_outages_ended: int = 0
+    #: outages still open at the end that began less than the restore target (15 s) before it
+    unit_outages_young: int = 0
     drives: int = 0
     repairs_succeeded: int = 0
     messages: int = 0
@@ -78,7 +80,8 @@ def run_one(spec: MissionSpec, keep: str | None = None) -> MissionSummary:
         spec.seed, spec.policy, r.valid_fraction, r.bound, restore, r.unit_outages["count"],
         r.unit_outages["ended"], r.repairs["drives"], r.repairs["succeeded"],
         sum(m["count"] for m in r.messages.values()), r.daemons_ok, r.wall_s, problems=tuple(r.problems),
-        agreement=r.protocol_agreement, stale_valid=r.stale_valid["instants"], judged=r.stale_valid["judged"])
+        agreement=r.protocol_agreement, stale_valid=r.stale_valid["instants"], judged=r.stale_valid["judged"],
+        unit_outages_young=r.unit_outages.get("young", 0))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -131,7 +134,12 @@ def aggregate(missions: Iterable[MissionSummary], policies: Sequence[str]) -> di
             "bound_mean": float(np.mean(bounds)) if bounds else None,
             "restore_s": {"median": median, "p95": p95, "count": len(restore)},
             "unit_outage_success": sum(m.unit_outages_ended for m in ran) / outages if outages else None,
-            "unit_outages": outages, "drives": drives, "repairs_succeeded": sum(m.repairs_succeeded for m in ran),
+            "unit_outages": outages,
+            # the same without the outages too young to judge (begun in a mission's last 15 s, still open)
+            "unit_outage_success_judged": (sum(m.unit_outages_ended for m in ran) / judged_outages
+                                           if (judged_outages := outages - sum(m.unit_outages_young for m in ran))
+                                           else None),
+            "drives": drives, "repairs_succeeded": sum(m.repairs_succeeded for m in ran),
             "messages_per_repair": sum(m.messages for m in ran) / drives if drives else None,
             "daemons_ok": all(m.daemons_ok for m in ran),
             "agreement_mean": float(np.mean(agree)) if agree else None,

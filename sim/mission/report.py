@@ -142,7 +142,8 @@ def table(r: MissionReport) -> str:
               "  drive outcomes             " + (", ".join(f"{k} {v}" for k, v in rep["drive_outcomes"].items())
                                                or "no drive"),
               f"  unit outages               {r.unit_outages['ended']} of {r.unit_outages['count']} ended "
-              "before the mission did"]
+              "before the mission did" + (f" ({r.unit_outages['young']} of the others began in its last 15 s)"
+                                          if r.unit_outages.get("young") else "")]
     for name, m in r.messages.items():
         lines.append(f"  messages over {name:<12} {m['count']} ({m['bytes'] / 1024:.1f} KiB)")
     lines.append("  daemons (CPU s, peak MiB): " + ", ".join(

@@ -635,12 +635,17 @@ class MissionRun:
             episodes=[e.to_json() for e in eps],
             detection_delay_s=quantiles(detection_delays(events, reps)),
             repair_time_s=quantiles(repair_times(events)), repairs=repairs,
-            unit_outages={"count": len(outages), "ended": sum(1 for *_, e in outages if e is not None)},
+            unit_outages={"count": len(outages), "ended": sum(1 for *_, e in outages if e is not None),
+                          # still open, but begun less than the restore target before the end: too young to judge
+                          "young": sum(1 for _, s, e in outages if e is None and spec.duration_s - s < RESTORE_TARGET_S)},
             messages={k: {"count": c, "bytes": b} for k, (c, b) in sorted(rec.messages.items())},
             daemons=daemons, daemons_ok=not problems, required_valid=required_valid, wall_s=wall_s,
             problems=tuple(problems), truth=truth, fleet=fleet, trace=trace, records=rec,
             vehicle_ids=self.vehicle_ids, unit_ids=self.unit_ids, drives=tuple(drives))
 
+
+#: the restore time a repair is judged by (issue 19's target, simulated seconds)
+RESTORE_TARGET_S = 15.0
 
 #: the NMEA feeds' first instant (any fixed date: only differences matter)
 NMEA_START = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
