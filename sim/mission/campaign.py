@@ -46,8 +46,6 @@ class MissionSummary:
     restore_s: tuple[float, ...] = ()
     unit_outages: int = 0
     unit_outages_ended: int = 0
-    #: outages still open at the end that began less than the restore target (15 s) before it
-    unit_outages_young: int = 0
     drives: int = 0
     repairs_succeeded: int = 0
     messages: int = 0
@@ -59,6 +57,8 @@ class MissionSummary:
     #: rover-instants that said valid after the truth had been invalid for over 2 s, of those judged
     stale_valid: int = 0
     judged: int = 0
+    #: outages still open at the end that began less than the restore target (15 s) before it
+    unit_outages_young: int = 0
     #: what went wrong with the daemons (which exited how, the end of its log), as the report says
     problems: tuple[str, ...] = ()
 
