@@ -18,13 +18,10 @@ verdict is published only if no round that started later has been published alre
 report never goes back in time (the newer verdict stands; the older one is counted in
 `superseded`). A "valid" is only as fresh as the views the round gathered, which are as old
 as the round: with `valid_within_s`, a valid verdict of a round that lasted longer is not
-published (`too_slow`); an invalid one always is (it is never too optimistic) — except that
-an invalid round in which a vehicle this one asked never answered (`Decision.unanswered`: cut
-off, or only late on a busy computer or a lossy link) is first asked again: the next round
-starts at once and its verdict is published whatever it is (`inconclusive` counts the rounds
-held back). Measured in a mission of four rovers at 4x on a loaded 2-core machine, a third
-of one rover's rounds came out invalid with vehicles missing while its own picture of the
-fleet was valid throughout; those rounds lasted up to 1.8 s against a budget of 1.5 s.
+published (`too_slow`); an invalid one always is (it is never too optimistic). A decision
+names the vehicles it asked that never answered (`Decision.unanswered`, logged). Holding such
+an invalid verdict back for one more round was tried and withdrawn: with it, rovers followed
+the truth within 2 s at only 88-97 % of the instants in the mission test that asks for all.
 """
 
 from __future__ import annotations
@@ -87,9 +84,6 @@ class ValidityService:
         #: as old as the round): None, any round's
         self.valid_within_s = valid_within_s
         self.too_slow = 0
-        #: invalid rounds with an unanswered vehicle, asked again before being published
-        self.inconclusive = 0
-        self._held_back = False
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._want_round = True
@@ -169,15 +163,9 @@ class ValidityService:
                         self.too_slow += 1  # what it saw at the start may be gone: say nothing
                         log.debug("validity round %08x: valid, but %.0f ms old", out.round_id, out.duration_s * 1000)
                         continue
-                    if not out.valid and out.unanswered and not self._held_back:
-                        self.inconclusive += 1  # cut off or late? ask again before saying so
-                        self._held_back = True
-                        self._want_round = True  # the next round starts once min_gap_s allows
-                        self._wake.set()
-                        log.debug("validity round %08x: vehicles %s did not answer; asking again", out.round_id,
+                    if not out.valid and out.unanswered:
+                        log.debug("validity round %08x: vehicles %s did not answer", out.round_id,
                                   list(out.unanswered))
-                        continue
-                    self._held_back = False
                     self._published_start = started
                     self.latest = out
                     log.info("validity round %08x: %s (missing vehicles %s, units %s; %d messages, %.0f ms)",

@@ -4,7 +4,6 @@ frame freshness in its seconds, and validity reports that never go back in time.
 from __future__ import annotations
 
 import asyncio
-from dataclasses import replace
 
 import pytest
 from hypothesis import given
@@ -196,28 +195,6 @@ def test_a_loop_waiting_on_an_event_stops_when_cancelled_as_the_event_is_set():
         return await wait_event(e, 0.0), await wait_event(later, 5.0), await wait_event(asyncio.Event(), 0.05)
 
     assert asyncio.run(answers()) == (True, True, False)
-
-
-def test_an_invalid_round_with_a_vehicle_that_did_not_answer_is_asked_again_before_it_is_published():
-    """A vehicle asked and never heard from may be cut off or only late: the first such invalid
-    verdict is held back and a round is asked for; the next one is published whatever it is. An
-    invalid round in which everybody answered is published at once."""
-    key = generate_key()
-    wall = Ticker(1.7e9)
-    clock = ScaledClock(1.0, wall.unix(), monotonic=wall.monotonic, unix=wall.unix)
-    transport = Recorder()
-    service = ValidityService(ValidityNode(1, Roster((1, 2), (10,))), transport, FleetKeys("f"), Signer(key, 1),
-                              Verifier(key), clock=clock)
-    late = lambda r: replace(decision(r, False, 0.2), missing_vehicles=(2,), unanswered=(2,))  # noqa: E731
-    service._want_round = False
-    for round_id, d in enumerate([late(1), late(2), decision(3, False, 0.2), late(4), decision(5, True, 0.2)], 1):
-        wall.mono += 1.0
-        asyncio.run(service._emit([d]))
-        if round_id in (1, 4):
-            assert service._want_round, "a held-back round asks for the next one"
-    reports = [Verifier(key).decode(p).message for k, p in transport.published]
-    assert [(r.round_id, r.valid) for r in reports] == [(2, False), (3, False), (5, True)]
-    assert service.inconclusive == 2
 
 
 def test_a_decision_names_the_vehicles_that_never_answered():

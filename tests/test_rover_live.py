@@ -515,7 +515,7 @@ def test_with_a_camera_the_units_seen_are_the_units_it_detects(tmp_path):
     cfg = tmp_path / "rover.toml"
     cfg.write_text(config_text(1, FLEET, WORLD, address, key_file=str(key_file), connect=[f"tcp/127.0.0.1:{port}"],
                                tables={"roster": {"vehicles": [1], "units": [10, 11]},
-                                       "sensing": {"camera": str(video), "camera_fps": 10.0, "period_s": 0.25},
+                                       "sensing": {"camera": str(video), "camera_fps": 10.0, "period_s": 0.25, "camera_range_m": 30.0},
                                        "recovery": {"enabled": False}}))
     with open(tmp_path / "rover.log", "w") as log:
         procs.append(subprocess.Popen([sys.executable, "-m", "rover.daemon", "--config", str(cfg)], cwd=REPO,

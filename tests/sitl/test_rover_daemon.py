@@ -590,7 +590,7 @@ def test_a_flood_of_forged_frames_is_counted_and_summarised(rig):
         return [line for line in rig.log().splitlines() if "WARNING comms.drops: dropped" in line]
 
     def summed() -> int:
-        return sum(int(line.split()[3]) for line in summaries())
+        return sum(int(line.partition("WARNING comms.drops: dropped ")[2].split()[0]) for line in summaries())
     deadline = time.monotonic() + 15
     while summed() < 2000 and time.monotonic() < deadline:
         time.sleep(0.2)  # the summary is written at most every 10 s
