@@ -30,7 +30,7 @@ from comms.clock import FleetClock, WallClock, clock_from_table
 from comms.daemonconfig import (check_schema, config_path, directory, fleet_name, member_id, number, rate,
                                  world_name, xbee_config, zenoh_settings)
 from comms.protocol import Roster
-from rover.sensing import DEFAULT_MARKER_SIZE_M
+from rover.markers import DEFAULT_MARKER_SIZE_M
 from comms.xbee_transport import XBeeConfig
 from comms.zenoh_transport import TlsSettings, ZenohSettings
 from planning.errors import SightlinkError

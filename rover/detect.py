@@ -55,7 +55,7 @@ import cv2
 import numpy as np
 
 from planning.errors import SightlinkError
-from rover.sensing import DEFAULT_MARKER_SIZE_M, marker_range_m
+from rover.markers import DEFAULT_MARKER_SIZE_M, marker_range_m
 
 log = logging.getLogger(__name__)
 
