@@ -80,10 +80,10 @@ async def wait_event(event: asyncio.Event, seconds: float) -> bool:
     Not `asyncio.wait_for(event.wait(), ...)`: on Python 3.11 that swallows a cancellation that
     arrives as the event is set, and a loop waiting that way in a task outlives `task.cancel()`
     (a daemon that never stops). `asyncio.wait` lets the cancellation through."""
-    if event.is_set():
-        return True
-    if seconds <= 0:
-        return False
+    if event.is_set() or seconds <= 0:
+        # yield to the loop all the same: a loop that waits 0 s must not starve the others
+        await asyncio.sleep(0)
+        return event.is_set()
     waiter = asyncio.ensure_future(event.wait())
     try:
         done, _ = await asyncio.wait((waiter,), timeout=seconds)
