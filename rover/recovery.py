@@ -9,8 +9,12 @@ any order. When no rover can help, the ground station is asked.
 
 - validity decisions (this rover's own rounds and the reports heard from other initiators)
   go through `comms.auction.disconnection` into the `comms.auction.AuctionNode`, once the
-  rover has had time to hear the fleet (`settle_s` after start) and only for units whose
-  position was first heard at least `settle_s` ago; an auctioneer whose own picture, looked
+  rover has had time to hear the fleet (`settle_s` after its start and after the first state
+  of every vehicle of its roster: while a rover is still starting, its neighbours would see a
+  split or missing units that nobody has lost) and only for units whose position was first
+  heard at least `settle_s` ago. A round that leaves out a vehicle still heard (its answer was
+  late or lost) misses the units only that vehicle sees: from such a round, only the units
+  that the picture too shows out of every vehicle's sight are auctioned. An auctioneer whose own picture, looked
   at again within the bidding window, shows the unit in sight withdraws the event (CANCELLED:
   nobody moves, the ground station is not asked);
 - a `NeedBid` is answered by `planning.repair.repair_bid` in a worker thread, from the fleet's
@@ -113,6 +117,8 @@ RECHECK_S = 0.3
 BID_MARGIN_S, BID_MARGIN_WALL_S = 0.15, 0.2
 #: weight of a new drive-speed sample in the running estimate
 SPEED_GAIN = 0.3
+#: a vehicle of the roster not heard within this many settle times of the start is given up on
+FORM_S = 4
 
 
 def thin_path(poses: np.ndarray, spacing: float, most: int) -> list[tuple[float, float]]:
@@ -241,6 +247,10 @@ class LocalRecovery:
         # picture: the first rounds are invalid for want of hearing, not because anything strayed
         self.settle_s = 2 * (config.sensing.max_age_s + config.validity.period_s) + 1.0
         self._settled_at = math.inf
+        self._started_at = math.inf
+        self._formed = False  # every vehicle of the roster heard (or given up on), see `_settled`
+        self._first_heard: dict[int, float] = {}
+        self._picture_units: list[int] = []
         #: how fast a repair drive goes, in this rover's clock (m/s): measured on the drives of
         #: every vehicle (the daemon starts it at the autopilot's WP_SPEED); it turns a bid's
         #: path into the time the units walk meanwhile
@@ -254,7 +264,8 @@ class LocalRecovery:
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> list[asyncio.Task]:
-        self._settled_at = self.clock.now() + self.settle_s
+        self._started_at = self.clock.now()
+        self._settled_at = self._started_at + self.settle_s
         self._subs = [self.transport.subscribe(self.keys.auction(self.me), self._on_frame),
                       self.transport.subscribe(self.keys.auction_news(), self._on_frame)]
         if self._radio is not None:
@@ -276,13 +287,27 @@ class LocalRecovery:
     def on_decision(self, result: Decision | ValidityReport) -> None:
         """A validity decision of this rover or a report heard from another initiator."""
         now = self.clock.now()
-        if now < self._settled_at:
+        if not self._settled(now):
             return
         units, network = disconnection(result, self.roster)
-        if network and self._split_alive(network, now):
-            # the vehicles are split: the units the other part sees are missing from this
-            # round, yet in sight; rejoining the relay network comes first (it brings them back)
-            units = (NO_UNIT,)
+        silent = self._silent(network, now) if network else ()
+        if silent:
+            check = self._picture_check(now)
+            if check is None:  # a position outside free space: this rover cannot judge
+                return
+            if not check.relay_connected:
+                # the vehicles are split: the units the other part sees are missing from this
+                # round, yet in sight; rejoining the relay network comes first (it brings them back)
+                units = (NO_UNIT,)
+            else:
+                # the round ran out of time (a state late on a busy machine, a lost answer): the
+                # units the silent vehicles see are missing from it, yet in sight. Only those
+                # that the picture too shows out of every vehicle's sight have strayed
+                unseen = {self._picture_units[j] for j in check.disconnected_units}
+                if set(units) - unseen:
+                    log.debug("round without vehicles %s: units %s missing from it, of which the picture "
+                              "shows %s unseen", silent, units, sorted(unseen & set(units)))
+                units = tuple(u for u in units if u in unseen)
         first = self.picture.first_heard
         # nobody can drive to a unit never heard of; one heard only just now may not be in every picture
         strayed = tuple(u for u in units if u == NO_UNIT or u in first and now - first[u] >= self.settle_s)
@@ -340,24 +365,49 @@ class LocalRecovery:
                 self.proactive_events.pop()
             self._emit(out)
 
-    def _split_alive(self, network, now: float) -> bool:
-        """The round's network leaves out a vehicle that is heard (within `lost_s`: a dead
-        rover's split is not worth repairing), and the picture agrees that the live vehicles are
-        not one relay network (a round that merely ran out of time leaves vehicles out too; a
-        state that comes late on a busy machine must not make a hole in the picture)."""
-        inside, vehicles, max_age = set(network), self.picture.vehicles, self.lost_s
-        alive = [v for v in self.roster.vehicles if v in vehicles and now - vehicles[v].heard_s <= max_age]
-        if not any(v not in inside for v in alive if v != self.me):
+    def _settled(self, now: float) -> bool:
+        """The rover has had time to hear the fleet: `settle_s` after its start and after the
+        first state of every vehicle of the roster (one not heard by `FORM_S` settle times
+        after the start counts as absent: the fleet works without it)."""
+        if now < self._settled_at:
             return False
+        if self._formed:
+            return True
+        unheard = [v for v in self.roster.vehicles if v != self.me and v not in self._heard_at]
+        if unheard and now < self._started_at + FORM_S * self.settle_s:
+            return False
+        if unheard:
+            log.info("vehicles %s never heard since the start: the fleet goes on without them", unheard)
+        else:
+            latest = max((self._first_heard[v] for v in self.roster.vehicles if v != self.me), default=-math.inf)
+            self._settled_at = max(self._settled_at, latest + self.settle_s)
+        self._formed = True
+        return now >= self._settled_at
+
+    def _silent(self, network, now: float) -> tuple[int, ...]:
+        """The vehicles heard within `lost_s` (alive: a dead rover's split is not worth
+        repairing, nor does it answer) that the round's network leaves out."""
+        inside, vehicles = set(network), self.picture.vehicles
+        return tuple(v for v in self.roster.vehicles if v not in inside and v != self.me and v in vehicles
+                     and now - vehicles[v].heard_s <= self.lost_s)
+
+    def _picture_check(self, now: float):
+        """`planning.network.check_network` of the picture: the live vehicles (heard within
+        `lost_s`, this one at its own pose) and the units where they probably are; the unit
+        ids by column in `_picture_units`. None if a position is outside free space."""
+        vehicles, max_age = self.picture.vehicles, self.config.sensing.max_age_s
+        points = [(vehicles[v].x, vehicles[v].y) for v in self.roster.vehicles
+                  if v != self.me and v in vehicles and now - vehicles[v].heard_s <= self.lost_s]
         pose = self.pose()
-        points = [(vehicles[v].x, vehicles[v].y) for v in alive if v != self.me]
         if pose is not None:
             points.append(pose[:2])
+        self._picture_units = sorted(self.picture.units)
+        units = [self.picture.unit_estimate(u, now, max_age, self.world) for u in self._picture_units]
         try:
-            check = check_network(self.world, np.array(points, float), np.zeros((0, 2)), sight_range=self.config.sensing.range_m)
-        except SightlinkError:  # a position outside free space: this rover cannot judge
-            return False
-        return not check.relay_connected
+            return check_network(self.world, np.array(points, float), np.array(units, float).reshape(-1, 2),
+                                 sight_range=self.config.sensing.range_m)
+        except SightlinkError:
+            return None
 
     def _sync(self) -> None:
         """Tell the auction whether the vehicle executes an order of another sender."""
@@ -377,6 +427,7 @@ class LocalRecovery:
         before = self._orders.get(state.vehicle_id, 0)
         self._orders[state.vehicle_id] = state.order_id
         self._heard_at[state.vehicle_id] = now
+        self._first_heard.setdefault(state.vehicle_id, now)
         if before and not state.order_id:
             self.node.drive_ended(state.vehicle_id, now)
         if state.order_id and state.x is not None and state.y is not None:

@@ -39,11 +39,11 @@ class StubTransport:
         return None
 
 
-def recovery(tmp_path, me=1, proactive=False, min_interval_s=4.0):
+def recovery(tmp_path, me=1, proactive=False, min_interval_s=4.0, vehicles=(1, 2), settled=True):
     import tomllib
 
     text = config_text(me, "t", "field", "tcp:127.0.0.1:5760", key_hex="11" * 32, connect=["tcp/127.0.0.1:7447"],
-                       tables={"roster": {"vehicles": [1, 2], "units": [10, 11]},
+                       tables={"roster": {"vehicles": list(vehicles), "units": [10, 11]},
                                "recovery": {"proactive": proactive, "min_interval_s": min_interval_s,
                                             "proactive_lead_s": 8.0, "dwell_s": 4.0}})
     config = parse_config(tomllib.loads(text))
@@ -51,7 +51,8 @@ def recovery(tmp_path, me=1, proactive=False, min_interval_s=4.0):
     drives = []
     rec = LocalRecovery(config, FIELD, StubTransport(), picture, pose=lambda: (10.0, 10.0, 0.0),
                         drive=drives.append, busy=lambda: False, drops=Drops("test"))
-    rec._settled_at = -math.inf
+    if settled:
+        rec._settled_at, rec._formed = -math.inf, True
     return rec, picture, drives
 
 
@@ -137,6 +138,82 @@ def test_proactive_on_a_unit_walking_out_of_sight_is_auctioned_before_it_is_lost
         rec.on_decision(Decision(1, 1, True, frozenset({1, 2}), (), (), 0, 0, 0.0))
         opened = [a.unit for a in events(rec)]
         assert opened == ([10] if proactive else []), (proactive, opened)
+
+
+def test_a_round_that_left_out_a_live_vehicle_opens_events_only_for_units_the_picture_shows_unseen(tmp_path):
+    """Vehicle 3 is heard but did not answer the round (late on a busy machine): unit 10, which
+    only 3 sees, is missing from the round yet in sight, so nothing is auctioned; once the
+    picture too shows 10 out of every vehicle's sight, it is. With 3 silent for `lost_s`
+    (dead), the round is judged as it is."""
+    import time
+
+    rng = np.random.default_rng(3)
+    q = np.array([[10.0, 10.0], [10.0, 50.0], [30.0, 90.0]])
+    c = rng.uniform(2, 98, (4000, 2))
+    c = c[FIELD.contains(c)]
+    sees = np.stack([visible(FIELD, q[k:k + 1], c)[0] for k in range(3)])
+    only3 = c[sees[2] & ~sees[0] & ~sees[1]][0]
+    nobody = c[~sees.any(axis=0)][0]
+    assert visible(FIELD, q[1:2], q[2:3])[0, 0] and visible(FIELD, q[:1], q[1:2])[0, 0]  # one relay network
+
+    def setup(unit_at, heard_3_ago=0.0):
+        rec, pic, _ = recovery(tmp_path, vehicles=(1, 2, 3))
+        now = time.monotonic()
+        pic.heard_state(VehicleState(2, *q[1], 0.0), now=now)
+        pic.heard_state(VehicleState(3, *q[2], 0.0), now=now - heard_3_ago)
+        pic.heard_beacon(UnitBeacon(10, *unit_at), now=now - 40.0)
+        pic.units[10] = Sighting(*unit_at, now)
+        rec._emit = lambda outputs: None
+        rec.on_decision(invalid([10], covered=(1, 2)))
+        return [a.unit for a in events(rec)]
+
+    assert setup(only3) == []
+    assert setup(nobody) == [10]
+    assert setup(only3, heard_3_ago=60.0) == [10]
+
+
+class ManualClock:
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+    def stamp_ms(self) -> int:
+        return int(self.t * 1000)
+
+
+def test_no_event_before_every_vehicle_of_the_roster_was_heard_or_given_up_on(tmp_path):
+    """A rover just started does not act while a vehicle of its roster has never been heard
+    (it may still be starting: the fleet is not formed), nor within `settle_s` of the last one's
+    first state; one never heard is given up on `FORM_S` settle times after the start."""
+    from rover.recovery import FORM_S
+
+    def fleet(hear_2_at):
+        rec, pic, _ = recovery(tmp_path, settled=False)
+        clock = rec.clock = ManualClock(1000.0)
+        rec._started_at, rec._settled_at = clock.t, clock.t + rec.settle_s
+        pic.heard_beacon(UnitBeacon(10, 80.0, 80.0), now=clock.t - 100.0)
+        rec._emit = lambda outputs: None
+        opened = []
+        for dt in np.arange(0.0, FORM_S * rec.settle_s + 2.0, 0.5):
+            clock.t = 1000.0 + dt
+            if hear_2_at is not None and abs(dt - hear_2_at) < 0.25:
+                rec.heard_state(VehicleState(2, 10.0, 50.0, 0.0), clock.t)
+            if not events(rec):
+                rec.on_decision(invalid([10], covered=(1,) if hear_2_at is None or dt < hear_2_at else (1, 2)))
+                if events(rec):
+                    opened.append(dt)
+        return rec, opened
+
+    rec, opened = fleet(hear_2_at=2 * rec_settle(tmp_path))
+    assert opened and opened[0] == pytest.approx(3 * rec.settle_s, abs=0.5)
+    rec, opened = fleet(hear_2_at=None)
+    assert opened and opened[0] == pytest.approx(FORM_S * rec.settle_s, abs=0.5)
+
+
+def rec_settle(tmp_path) -> float:
+    return recovery(tmp_path)[0].settle_s
 
 
 # ----------------------------------------------------------------------------- the camera rig
