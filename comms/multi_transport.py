@@ -4,7 +4,8 @@ Problem: a daemon that speaks over Zenoh and over an XBee radio receives most fr
 and must hand each to its callbacks and handlers once; a frame must still get through when
 either network alone carries it.
 
-Publish goes out on every open transport. A received payload is delivered once per
+Publish goes out on every open transport, and returns as soon as one has taken the message
+(the others catch up in the background, a bounded backlog each). A received payload is delivered once per
 subscription: its identity is a 16-byte BLAKE2b digest of (key, payload). For the fleet's
 signed frames that is the sender, sequence number and timestamp of the header together with
 the tag — and including the tag matters: an identity of (sender, sequence) alone would let a
@@ -81,7 +82,7 @@ class MultiTransport(Transport):
     (logged) unless none opens."""
 
     def __init__(self, transports: Sequence[Transport], remember: int = 4096, remember_s: float = 10.0,
-                 grace: float = 0.1) -> None:
+                 grace: float = 0.1, backlog: int = 32) -> None:
         if not transports:
             raise ValueError("MultiTransport needs at least one transport")
         self.transports = list(transports)
@@ -91,6 +92,12 @@ class MultiTransport(Transport):
         self._answers: collections.OrderedDict[bytes, tuple[float, asyncio.Future]] = collections.OrderedDict()
         #: repeats dropped (subscriptions and requests)
         self.duplicates = 0
+        #: messages one transport may still be sending when `publish` returns
+        self.backlog = backlog
+        #: by transport class: messages not sent on it because it was `backlog` behind
+        self.behind: collections.Counter[str] = collections.Counter()
+        self._pending: collections.Counter[int] = collections.Counter()
+        self._background: set[asyncio.Task] = set()
 
     async def open(self) -> None:
         results = await asyncio.gather(*(t.open() for t in self.transports), return_exceptions=True)
@@ -105,18 +112,57 @@ class MultiTransport(Transport):
             raise TransportError(f"no transport opened: {first}") from first
 
     async def close(self) -> None:
+        for task in list(self._background):
+            task.cancel()
+        await asyncio.gather(*self._background, return_exceptions=True)
         await asyncio.gather(*(t.close() for t in self._open), return_exceptions=True)
         self._open = []
 
     async def publish(self, key: str, payload: bytes) -> None:
-        results = await asyncio.gather(*(t.publish(key, payload) for t in self._open), return_exceptions=True)
-        errors = [r for r in results if isinstance(r, BaseException)]
-        for error in errors:
-            if not isinstance(error, TransportError):
-                raise error
-            log.debug("publish on %s: %s", key, error)
-        if errors and len(errors) == len(results):
+        """Out on every open transport; returns once one of them has taken the message. The
+        slower ones finish in the background (a radio that waits for its airtime must not hold
+        back a frame that Zenoh delivers in a millisecond), at most `backlog` messages behind
+        each; beyond that a message is not queued on that transport (counted in `behind`)."""
+        loop = asyncio.get_running_loop()
+        tasks = []
+        for t in self._open:
+            if self._pending[id(t)] >= self.backlog:
+                self.behind[type(t).__name__] += 1
+                continue
+            self._pending[id(t)] += 1
+            task = loop.create_task(t.publish(key, payload))
+            task.add_done_callback(lambda _, k=id(t): self._pending.__setitem__(k, self._pending[k] - 1))
+            tasks.append(task)
+        if not tasks:
+            raise TransportError(f"publish on {key}: every transport is {self.backlog} messages behind")
+        pending, errors = set(tasks), []
+        try:
+            while pending:
+                done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
+                for task in done:
+                    if task.cancelled():
+                        continue
+                    error = task.exception()
+                    if error is None:
+                        return
+                    if not isinstance(error, TransportError):
+                        raise error
+                    log.debug("publish on %s: %s", key, error)
+                    errors.append(error)
             raise TransportError(f"publish on {key} failed on every transport: {errors[0]}")
+        except asyncio.CancelledError:
+            for task in pending:
+                task.cancel()
+            raise
+        finally:
+            for task in pending:
+                self._background.add(task)
+                task.add_done_callback(self._finished)
+
+    def _finished(self, task: asyncio.Task) -> None:
+        self._background.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.debug("publish in the background: %s", task.exception())
 
     def subscribe(self, key: str, callback: Callback) -> Closeable:
         seen = Deduplicator(self._remember, self._remember_s)

@@ -728,15 +728,16 @@ class XBeeTransport(Transport):
 
     # -------------------------------------------------------------- sending
 
-    async def _transmit(self, destination: bytes, data: bytes) -> int | None:
+    async def _transmit(self, destination: bytes, data: bytes, wait: bool = True) -> int | None:
         """Hand one radio payload to the module, in fragments when it exceeds NP; the transmit
-        status (the first that is not a success, for fragments), or None if none came in time."""
+        status (the first that is not a success, for fragments), or None if none came in time.
+        With `wait` False, return once it is written (the statuses are counted as they come)."""
         settings = self._settings
         if self._device is None or settings is None:
             self._stats.dropped_tx += 1
             raise _Down(f"xbee module on {self.config.port} is down")
         if len(data) <= settings.np:
-            return await self._transmit_packet(destination, data)
+            return await self._transmit_packet(destination, data, wait)
         self._message_number = (self._message_number + 1) & 0x1F
         try:
             pieces = fragment(data, settings.np, self._message_number)
@@ -748,13 +749,16 @@ class XBeeTransport(Transport):
         async with self._fragmenting:
             for piece in pieces:
                 self._stats.fragments_sent += 1
-                status = await self._transmit_packet(destination, piece)
-                if status != TX_SUCCESS:
+                status = await self._transmit_packet(destination, piece, wait)
+                if wait and status != TX_SUCCESS:
                     return status  # the rest would be of no use: the receiver cannot complete it
-        return TX_SUCCESS
+        return TX_SUCCESS if wait else None
 
-    async def _transmit_packet(self, destination: bytes, data: bytes) -> int | None:
-        """Hand one RF packet to the module; its transmit status, or None if none came in time."""
+    async def _transmit_packet(self, destination: bytes, data: bytes, wait: bool = True) -> int | None:
+        """Hand one RF packet to the module; its transmit status, or None if none came in time.
+        With `wait` False, return once the packet is written: its status is then taken in the
+        background, the packet keeping its place in the window until then (the window bounds
+        what is in flight either way)."""
         device = self._device
         settings = self._settings
         if device is None or settings is None:
@@ -763,7 +767,9 @@ class XBeeTransport(Transport):
         if len(data) > settings.np:
             self._stats.dropped_tx += 1
             raise TransportError(f"{len(data)} bytes do not fit the module's NP of {settings.np}")
-        async with self._window:
+        window = self._window
+        await window.acquire()
+        try:
             frame_id = device.get_next_frame_id()
             while frame_id in self._pending:  # 255 ids; the window keeps far fewer in flight
                 frame_id = device.get_next_frame_id()
@@ -775,16 +781,33 @@ class XBeeTransport(Transport):
                 # one writer thread: digi-xbee does not lock the port, and frames must not interleave
                 await self._loop.run_in_executor(self._writer, device.send_packet, packet)
                 self._stats.sent += 1
-                result = await asyncio.wait_for(future, self.config.tx_timeout_s)
-            except asyncio.TimeoutError:
-                result = None
             except Exception as exc:  # noqa: BLE001 - the port failed under the write
+                self._pending.pop(frame_id, None)
                 self._stats.dropped_tx += 1
                 if self._device is device:
                     await self._detach()
                 raise _Down(f"xbee write failed: {exc}") from None
-            finally:
-                self._pending.pop(frame_id, None)
+        except BaseException:
+            window.release()
+            raise
+        status = self._status(device, destination, data, frame_id, future, window)
+        if wait:
+            return await status
+        task = self._loop.create_task(status)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return None
+
+    async def _status(self, device, destination: bytes, data: bytes, frame_id: int, future: asyncio.Future,
+                      window: asyncio.Semaphore) -> int | None:
+        """The transmit status of a written packet (None if none came in time), counted."""
+        try:
+            result = await asyncio.wait_for(future, self.config.tx_timeout_s)
+        except asyncio.TimeoutError:
+            result = None
+        finally:
+            self._pending.pop(frame_id, None)
+            window.release()
         if result is None:
             self._silent += 1
             if self._silent >= _SILENT_LIMIT and self._device is device:
@@ -808,11 +831,11 @@ class XBeeTransport(Transport):
         if kind in ADDRESSED_KINDS:
             destination = self._book.get((_KIND_KEYS[kind][0], ident), BROADCAST_ADDRESS)
         try:
-            status = await self._transmit(destination, encode_air(Role.PUBLISH, kind, ident, payload))
+            # a publish is not answered: its transmit status is counted, not waited for (a
+            # round's queries to several neighbours go out back to back, not one airtime apart)
+            await self._transmit(destination, encode_air(Role.PUBLISH, kind, ident, payload), wait=False)
         except _Down as exc:
             raise TransportError(str(exc)) from None
-        if status != TX_SUCCESS:
-            log.debug("broadcast on %s: transmit status %s", key, _hex(status))
 
     async def _send_reply(self, destination: bytes, data: bytes) -> None:
         for attempt in range(self.config.retries + 1):

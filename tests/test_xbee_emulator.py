@@ -230,6 +230,10 @@ def test_the_channel_carries_one_frame_at_a_time_at_its_bitrate():
         got = []
         b.subscribe(KEYS.beacon("*"), lambda k, d: got.append(d))
         await asyncio.gather(*(a.publish(KEYS.beacon(1), bytes([k]) * 67) for k in range(10)))
+        for _ in range(100):  # a publish does not wait for its transmit status: the ten come later
+            if sum(a.stats().statuses.values()) == 10:
+                break
+            await asyncio.sleep(0.05)
         await asyncio.sleep(0.2)
         stats = a.stats()
         await a.close()

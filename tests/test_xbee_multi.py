@@ -115,3 +115,40 @@ def test_a_daemon_gets_zenoh_xbee_or_both():
     assert part(both, XBeeTransport) is both.transports[1] and part(only, ZenohTransport) is None
     with pytest.raises(TransportError, match="no transport"):
         fleet_transport("f")
+
+
+def test_a_radio_that_holds_its_frames_does_not_hold_back_zenoh():
+    """The radio module stops answering (no transmit status: its buffer stays full): every
+    message still goes out over Zenoh at once, publish returning before a single status came
+    back, and the radio's share waits in a bounded backlog (the rest counted as behind)."""
+    async def run(radio):
+        port = free_port()
+        za = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
+        zb = ZenohTransport(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+        xa = XBeeTransport(XBeeConfig(port=radio.ports[0], window=2, tx_timeout_s=30.0), KEYS)
+        sender = MultiTransport([za, xa], backlog=4)
+        await sender.open()
+        await zb.open()
+        await connected(za, zb)
+        got = []
+        zb.subscribe(KEYS.beacon("*"), lambda k, d: got.append(d))
+        await asyncio.sleep(0.5)  # zenoh declarations propagate
+        radio.freeze(0, 60.0)
+        for k in range(40):
+            await sender.publish(KEYS.beacon(8), bytes([k]))
+        statuses = dict(xa.stats().statuses)
+        for _ in range(100):
+            if len(got) == 40:
+                break
+            await asyncio.sleep(0.05)
+        behind = sender.behind["XBeeTransport"]
+        await sender.close()
+        await zb.close()
+        return got, statuses, behind
+
+    with RadioThread(RadioConfig(modules=2)) as radio:
+        got, statuses, behind = asyncio.run(run(radio))
+    assert got == [bytes([k]) for k in range(40)]
+    assert statuses == {}  # not one transmit status came back while the forty went out
+    # taken by the radio: the window's two once written, and a backlog of four unfinished
+    assert 40 - 2 - 4 <= behind <= 40 - 4

@@ -264,9 +264,11 @@ def test_a_module_that_stops_answering_is_reopened():
         radio.freeze(0, 1.5)
         for _ in range(3):
             await t.publish(KEYS.state(1), b"x")  # no transmit status comes back
-        down = not t.module_up()
+        # a publish does not wait for its status; three missed in a row take the module down
+        down = await until(lambda: not t.module_up(), 3.0)
         up = await until(t.module_up, 8.0)
         await t.publish(KEYS.state(1), b"y")
+        await until(lambda: t.stats().statuses, 2.0)
         stats = t.stats()
         await t.close()
         return down, up, stats
