@@ -60,6 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from planning.errors import SightlinkError
+from planning.inputs import file_kind
 
 #: builds the exception for a bad key: fail(key, message)
 Fail = Callable[[str, str], Exception]
@@ -129,7 +130,7 @@ def directory(value: str, key: str, fail: Fail) -> str:
         if stat.S_ISDIR(mode):
             return path
         where = "" if probe == path else f" (its part {probe})"
-        raise fail(key, f"{value}{where} is {_kind(mode)}, not a directory")
+        raise fail(key, f"{value}{where} is {file_kind(mode)}, not a directory")
 
 
 def config_path(value: str, key: str, base: Path | None, fail: Callable[[str, str], Exception]) -> Path:
@@ -140,18 +141,6 @@ def config_path(value: str, key: str, base: Path | None, fail: Callable[[str, st
         raise fail(key, f"{value!r} names an unset environment variable")
     p = Path(expanded)
     return p if p.is_absolute() or base is None else base / p
-
-
-def _kind(mode: int) -> str:
-    if stat.S_ISREG(mode):
-        return "a regular file"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO (named pipe)"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "a device"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    return "not a directory"
 
 
 def strings(value: Any, key: str, fail: Fail) -> list[str]:

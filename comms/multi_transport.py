@@ -131,7 +131,8 @@ class MultiTransport(Transport):
                 continue
             self._pending[id(t)] += 1
             task = loop.create_task(t.publish(key, payload))
-            task.add_done_callback(lambda _, k=id(t): self._pending.__setitem__(k, self._pending[k] - 1))
+            task.add_done_callback(lambda done, k=id(t): self._finished(done, k))
+            self._background.add(task)
             tasks.append(task)
         if not tasks:
             raise TransportError(f"publish on {key}: every transport is {self.backlog} messages behind")
@@ -140,29 +141,24 @@ class MultiTransport(Transport):
             while pending:
                 done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
                 for task in done:
-                    if task.cancelled():
-                        continue
-                    error = task.exception()
-                    if error is None:
+                    error = None if task.cancelled() else task.exception()
+                    if error is None and not task.cancelled():
                         return
-                    if not isinstance(error, TransportError):
+                    if error is not None and not isinstance(error, TransportError):
                         raise error
-                    log.debug("publish on %s: %s", key, error)
                     errors.append(error)
             raise TransportError(f"publish on {key} failed on every transport: {errors[0]}")
         except asyncio.CancelledError:
             for task in pending:
                 task.cancel()
             raise
-        finally:
-            for task in pending:
-                self._background.add(task)
-                task.add_done_callback(self._finished)
 
-    def _finished(self, task: asyncio.Task) -> None:
+    def _finished(self, task: asyncio.Task, transport: int) -> None:
+        """A publish on one transport ended (taken, failed or cancelled): its error logged."""
+        self._pending[transport] -= 1
         self._background.discard(task)
         if not task.cancelled() and task.exception() is not None:
-            log.debug("publish in the background: %s", task.exception())
+            log.debug("publish: %s", task.exception())
 
     def subscribe(self, key: str, callback: Callback) -> Closeable:
         seen = Deduplicator(self._remember, self._remember_s)

@@ -25,14 +25,16 @@ import numbers
 import os
 import stat
 import zipfile
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from planning.errors import BadParameter, SightlinkError, TooLarge
 
+if TYPE_CHECKING:
+    import numpy as np
+
 __all__ = [
     "finite",
+    "file_kind",
     "read_bytes",
     "read_gzip_text",
     "read_json",
@@ -54,16 +56,15 @@ def _short(text: object) -> str:
     return line if len(line) <= _DETAIL else line[:_DETAIL] + "…"
 
 
-def _kind(mode: int) -> str:
-    if stat.S_ISDIR(mode):
-        return "a directory"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO (named pipe)"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "a device"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    return "not a regular file"
+def file_kind(mode: int) -> str:
+    """What a `stat` mode says a path is, for an error message ("a directory", "a FIFO (named
+    pipe)", ...)."""
+    for test, kind in ((stat.S_ISDIR, "a directory"), (stat.S_ISREG, "a regular file"),
+                       (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a device"),
+                       (stat.S_ISBLK, "a device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
+        if test(mode):
+            return kind
+    return "of an unknown kind"
 
 
 def read_bytes(path: str | os.PathLike, *, what: str, max_bytes: int) -> bytes:
@@ -91,7 +92,7 @@ def read_bytes(path: str | os.PathLike, *, what: str, max_bytes: int) -> bytes:
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise SightlinkError(f"{what} {name}: is {_kind(st.st_mode)}, not a regular file")
+            raise SightlinkError(f"{what} {name}: is {file_kind(st.st_mode)}, not a regular file")
         if st.st_size > max_bytes:
             raise SightlinkError(f"{what} {name}: {st.st_size} bytes, over the limit of {max_bytes} bytes")
         chunks, left = [], max_bytes + 1
@@ -291,6 +292,8 @@ def read_npz(path: str | os.PathLike, *, what: str, max_bytes: int, max_inflated
     its declared size, so neither a zip bomb nor a forged array header can allocate more than
     `max_inflated`. Object arrays (pickles) are refused.
     """
+    import numpy as np  # here: a daemon's configuration reads files without it
+
     data = read_bytes(path, what=what, max_bytes=max_bytes)
     where = f"{what} {os.fspath(path)}"
     try:

@@ -520,7 +520,7 @@ def _with_hard_cost(world: World, q: np.ndarray, r: np.ndarray, i: int, check, b
     others = np.delete(q, i, axis=0)
     lost = np.zeros(len(idx), bool)
     for h in hard:
-        pts = np.array([walk(world, r[h], vel[h], [t])[0] for t in times])
+        pts = walk(world, r[h], vel[h], times)
         mine = visible_pairs(world, xy[idx], pts, sight_range=rng)
         lost |= ~mine & ~_seen_by(world, others, pts, rng)
     dt = np.diff(times, append=times[-1])

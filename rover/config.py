@@ -101,7 +101,7 @@ class SensingConfig:
     marker_size_m: float = DEFAULT_MARKER_SIZE_M  # side of the units' ArUco markers
     camera_fps: float = 5.0           # frames analysed per second
     #: detections farther than this are not trusted; None: where a marker still spans
-    #: `rover.sensing.MARKER_MIN_PX` pixels in each camera (from its calibration)
+    #: `rover.markers.MARKER_MIN_PX` pixels in each camera (from its calibration)
     camera_range_m: float | None = None
     cameras: tuple[CameraMount, ...] = ()
 

@@ -156,7 +156,7 @@ class CameraModel:
         return np.asarray(self.distortion, dtype=float)
 
     def marker_range_m(self, marker_size_m: float) -> float:
-        """Where a marker of this side still spans `rover.sensing.MARKER_MIN_PX` pixels facing the camera."""
+        """Where a marker of this side still spans `rover.markers.MARKER_MIN_PX` pixels facing the camera."""
         return marker_range_m(self.fx, marker_size_m)
 
     @property

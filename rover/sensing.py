@@ -18,7 +18,7 @@ four cameras all round relies on detection alone within their range. `SeenSets.b
 says which units the cameras gave.
 
 A camera's range, unless configured, is where a marker facing it still spans
-`MARKER_MIN_PX` pixels (`marker_range_m`): measured on rendered frames at random bearings and
+`rover.markers.MARKER_MIN_PX` pixels (`rover.markers.marker_range_m`): measured on rendered frames at random bearings and
 marker yaws, the ArUco detector finds a marker within that range in 97-98 % of the frames (and
 a sighting is held for a few frames), so inside the footprint detection and true line of sight
 agree; farther out a camera that is trusted would call visible units unseen.
@@ -35,11 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from planning.visibility import visible
-from rover.markers import DEFAULT_MARKER_SIZE_M, MARKER_MIN_PX, marker_range_m  # noqa: F401 - re-exported
 from planning.world import World
 
-__all__ = ["DEFAULT_MARKER_SIZE_M", "MARKER_MIN_PX", "Rig", "Sighting", "SeenSets", "marker_range_m",
-           "seen_from_geometry", "sighted_at"]
+__all__ = ["Rig", "Sighting", "SeenSets", "seen_from_geometry", "sighted_at"]
 
 
 
