@@ -306,14 +306,16 @@ def _with(outcome: OrderOutcome, **changes) -> OrderOutcome:
 
 @contextlib.asynccontextmanager
 async def fleet_client(fleet: str, credentials: Credentials | bytes, settings: ZenohSettings,
-                       sender: int = GROUND_STATION_ID, connect_timeout: float = 5.0) -> AsyncIterator[FleetClient]:
-    """An open FleetClient over Zenoh; waits up to `connect_timeout` s for a first peer."""
+                       sender: int = GROUND_STATION_ID, connect_timeout: float = 5.0,
+                       clock: FleetClock | None = None) -> AsyncIterator[FleetClient]:
+    """An open FleetClient over Zenoh (stamping with `clock`, the wall's by default); waits up
+    to `connect_timeout` s for a first peer."""
     transport = ZenohTransport(settings)
     async with transport:
         deadline = time.monotonic() + connect_timeout
         while not transport.connected() and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
-        yield FleetClient(transport, FleetKeys(fleet), credentials, sender)
+        yield FleetClient(transport, FleetKeys(fleet), credentials, sender, clock=clock)
 
 
 def goto(vehicle_id: int, waypoints: Sequence[tuple[float, float]], *, fleet: str, key: Credentials | bytes,

@@ -20,8 +20,9 @@ The ground station signs as itself: `--identity-file`, `--roster-file`, `--autho
 derived). Connection settings come from `--config` (a TOML file: `fleet`, `identity_file`,
 `roster_file` and `authority_file`, or `key_file` / `key_hex`, `sender`, a `[zenoh]` table with `mode`,
 `listen`, `connect` and optionally `tls_ca_file`, `tls_cert_file`, `tls_key_file`, as in the
-rover's file, and a `[roster]` table with `vehicles` and `units`, as in gs.toml), overridden
-by flags. The order flow itself is `comms.fleet.FleetClient`.
+rover's file, a `[roster]` table with `vehicles` and `units`, as in gs.toml, and for a
+simulation the `[clock]` table its members share: `speedup`, `origin_unix`), overridden
+by flags; frames and order expiries are stamped in that clock. The order flow itself is `comms.fleet.FleetClient`.
 
 `status` also shows every vehicle's latest authenticated validity report (Algorithm 4's
 published decision, `comms.messages.ValidityReport`). A report names the missing members as a
@@ -42,12 +43,13 @@ import re
 import sys
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from comms.auth import (
     Credentials, Member, Role, issue, load_key, load_roster, parse_key, private_key,
 )
+from comms.clock import FleetClock, WallClock, clock_from_table
 from comms.codec import MAX_PARTS, WAYPOINTS_PER_PART
 from comms.fleet import GROUND_STATION_ID, OrderOutcome, fleet_client, state_json
 from comms.messages import Link, ValidityReport, VehicleState
@@ -72,6 +74,8 @@ class Connection:
     zenoh: ZenohSettings
     sender: int
     roster: Roster | None = None
+    #: the fleet's clock (the config's `[clock]` table: a simulation's speed-up and origin)
+    clock: FleetClock = field(default_factory=WallClock)
 
 
 def register(subparsers) -> None:
@@ -234,7 +238,7 @@ def connection(args: argparse.Namespace) -> Connection:
         where = str(path)
         conf = inputs.read_toml(path, what="ground-station config", max_bytes=1 << 20)
         base = path.parent
-        unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh", "roster", *_IDENTITY_FILES}
+        unknown = set(conf) - {"fleet", "key_file", "key_hex", "sender", "zenoh", "roster", "clock", *_IDENTITY_FILES}
         if unknown:
             raise SightlinkError(f"{path}: unknown key(s) {', '.join(sorted(unknown))[:200]}")
     zconf = conf.get("zenoh", {})
@@ -270,8 +274,12 @@ def connection(args: argparse.Namespace) -> Connection:
             raise SightlinkError(f"{where}: zenoh TLS files must be paths (text)")
         tls = TlsSettings(*(str(Path(zconf[k]) if Path(zconf[k]).is_absolute() else base / zconf[k])
                             for k in tls_keys))
+    table = conf.get("clock")
+    if table is not None and not isinstance(table, dict):
+        raise SightlinkError(f"{where}: [clock] must be a table (speedup, origin_unix)")
+    clock = clock_from_table(table, lambda name, message: SightlinkError(f"{where}: {name}: {message}"))
     settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"), tls=tls)
-    return Connection(str(fleet), key, settings, sender, _roster(args, conf.get("roster"), where))
+    return Connection(str(fleet), key, settings, sender, _roster(args, conf.get("roster"), where), clock)
 
 
 _IDENTITY_FILES = ("identity_file", "roster_file", "authority_file")
@@ -355,7 +363,7 @@ async def _watch(conn: Connection, duration: float | None, as_json: bool) -> int
             return
         reports[report.initiator] = (report, time.monotonic())
 
-    async with fleet_client(conn.fleet, conn.key, conn.zenoh, conn.sender) as client:
+    async with fleet_client(conn.fleet, conn.key, conn.zenoh, conn.sender, clock=conn.clock) as client:
         listen = functools.partial(client.collect_states, on_state=on_state, on_report=on_report, drops=drops)
         if duration is not None:
             await listen(duration)
@@ -451,7 +459,7 @@ async def _send(conn: Connection, args: argparse.Namespace) -> OrderOutcome:
             print(f"  {p.status.name.lower()}: {p.reached}/{p.total} waypoints, {p.remaining_m:.1f} m to go",
                   file=sys.stderr)
 
-    async with fleet_client(conn.fleet, conn.key, conn.zenoh, conn.sender) as client:
+    async with fleet_client(conn.fleet, conn.key, conn.zenoh, conn.sender, clock=conn.clock) as client:
         return await client.send_order(args.vehicle, args.waypoints, expiry_s=args.expiry,
                                        reply_timeout=args.reply_timeout, wait=not args.no_wait,
                                        arrive_timeout=args.timeout, on_progress=on_progress)

@@ -149,6 +149,8 @@ def corpus(tmp_path_factory):
     put("gs_deep.toml", "a = " + "[" * 5000 + "]" * 5000 + "\n")
     put("gs_nan.toml", 'fleet = "f"\nsender = nan\n')
     put("gs_fleet_int.toml", 'fleet = 5\nkey_hex = "' + "00" * 32 + '"\n')
+    put("gs_clock_origin.toml", 'fleet = "f"\nkey_hex = "' + "00" * 32 + '"\n[clock]\nspeedup = 4\n')
+    put("gs_clock_zero.toml", 'fleet = "f"\nkey_hex = "' + "00" * 32 + '"\n[clock]\nspeedup = 0\norigin_unix = 1\n')
     (d / "gs_zero.toml").symlink_to("/dev/zero")
     f["gs_zero.toml"] = str(d / "gs_zero.toml")
     os.mkfifo(d / "gs_fifo.toml")
@@ -266,6 +268,8 @@ IN_PROCESS = [
     (GS, ["fleet", "status", "--once", "--config", "{gs_deep.toml}"], "nested"),
     (GS, ["fleet", "status", "--once", "--config", "{gs_nan.toml}"], "range"),
     (GS, ["fleet", "status", "--once", "--config", "{gs_fleet_int.toml}"], "fleet"),
+    (GS, ["fleet", "status", "--once", "--config", "{gs_clock_origin.toml}"], "origin_unix"),
+    (GS, ["fleet", "goto", "1", "3,4", "--config", "{gs_clock_zero.toml}"], "clock.speedup"),
     (GS, ["fleet", "status", "--once", "--config", "{dir}"], "directory"),
     *[(GS, ["fleet", "status", "--once", "--fleet", "f", "--key-file", "{%s}" % k], needle)
       for k, needle in [("key_binary", "binary"), ("key_latin1", "UTF-8"), ("key_short", "key"),
