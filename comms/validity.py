@@ -18,8 +18,7 @@ verdict is published only if no round that started later has been published alre
 report never goes back in time (the newer verdict stands; the older one is counted in
 `superseded`). A "valid" is only as fresh as the views the round gathered, which are as old
 as the round: with `valid_within_s`, a valid verdict of a round that lasted longer is not
-published (`too_slow`; `on_slow_valid` hears it, for the rover's own look-ahead); an invalid
-one always is (it is never too optimistic). A decision
+published (`too_slow`); an invalid one always is (it is never too optimistic). A decision
 names the vehicles it asked that never answered (`Decision.unanswered`, logged). Holding such
 an invalid verdict back for one more round was tried and withdrawn: with it, rovers followed
 the truth within 2 s at only 88-97 % of the instants in the mission test that asks for all.
@@ -85,8 +84,6 @@ class ValidityService:
         #: as old as the round): None, any round's
         self.valid_within_s = valid_within_s
         self.too_slow = 0
-        #: called with a valid decision held back for `valid_within_s` (not published)
-        self.on_slow_valid: Callable[[Decision], None] | None = None
         self._subs: list[Closeable] = []
         self._wake = asyncio.Event()
         self._want_round = True
@@ -163,13 +160,8 @@ class ValidityService:
                         log.debug("validity round %08x superseded by a newer one", out.round_id)
                         continue
                     if out.valid and self.valid_within_s is not None and out.duration_s > self.valid_within_s:
-                        # what it saw at the start may be gone: say nothing to the fleet. This
-                        # rover's own recovery still hears it (a valid round is where it looks
-                        # ahead for units about to leave sight; it never moves a vehicle by itself)
-                        self.too_slow += 1
+                        self.too_slow += 1  # what it saw at the start may be gone: say nothing
                         log.debug("validity round %08x: valid, but %.0f ms old", out.round_id, out.duration_s * 1000)
-                        if self.on_slow_valid is not None:
-                            self.on_slow_valid(out)
                         continue
                     if not out.valid and out.unanswered:
                         log.debug("validity round %08x: vehicles %s did not answer", out.round_id,

@@ -167,9 +167,6 @@ class RoverDaemon:
                                           self.signer)
             self.live.service.on_decision = self.recovery.on_decision
             self.live.service.on_report = self.recovery.on_decision
-            # a valid round too slow to publish: no unit is missing in it, and the proactive
-            # policy's look-ahead still runs (over a radio at a speed-up nearly every round is)
-            self.live.service.on_slow_valid = self.recovery.on_decision
             self.live.on_state = self.recovery.heard_state
             self._services.append(self.recovery.start)
 

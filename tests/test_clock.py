@@ -150,9 +150,6 @@ def test_a_valid_from_a_round_slower_than_its_freshness_bound_is_not_published()
     transport = Recorder()
     service = ValidityService(ValidityNode(1, Roster((1, 2), (10,))), transport, FleetKeys("f"), Signer(key, 1),
                               Verifier(key), clock=clock, valid_within_s=0.6)
-    heard = []
-    service.on_decision, service.on_slow_valid = (lambda d: heard.append(("published", d.round_id)),
-                                                  lambda d: heard.append(("held", d.round_id)))
     wall.mono += 5.0
     asyncio.run(service._emit([decision(1, True, 0.9)]))
     wall.mono += 1.0
@@ -162,8 +159,6 @@ def test_a_valid_from_a_round_slower_than_its_freshness_bound_is_not_published()
     reports = [Verifier(key).decode(p).message for k, p in transport.published]
     assert [(r.round_id, r.valid) for r in reports] == [(2, False), (3, True)]
     assert service.too_slow == 1
-    # the rover's own recovery hears the held-back "valid" too (for its look-ahead), marked apart
-    assert heard == [("held", 1), ("published", 2), ("published", 3)]
 
 
 def test_a_loop_waiting_on_an_event_stops_when_cancelled_as_the_event_is_set():
