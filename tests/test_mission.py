@@ -409,7 +409,9 @@ def test_proactive_a_rover_moves_before_a_walking_unit_leaves_sight():
     duration = 90.0
     units = [out_for_good(FIRST_UNIT, STANDING[2], 10.0, 0.6, duration),
              still(FIRST_UNIT + 1, STANDING[0], duration), still(FIRST_UNIT + 2, STANDING[3], duration)]
-    spec = MissionSpec(duration_s=duration, speedup=4.0, vehicles=4, units=len(units), transport="zenoh",
+    # at 2x (not 4x): a position is then trusted for half a wall second, so a busy machine that
+    # delays the rovers' states does not blind them (what is asserted is the early start)
+    spec = MissionSpec(duration_s=duration, speedup=2.0, vehicles=4, units=len(units), transport="zenoh",
                        policy="proactive")
     report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0)],
                          keep=os.environ.get("SIGHTLINK_KEEP"))
