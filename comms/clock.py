@@ -144,6 +144,8 @@ def clock_from_table(table: dict | None, fail: Callable[[str, str], Exception] |
     def error(name: str, message: str) -> Exception:
         return fail(name, message) if fail is not None else SightlinkError(f"{name}: {message}")
 
+    if table is not None and not isinstance(table, dict):
+        raise error("clock", "must be a table (speedup, origin_unix)")
     if not table:
         return WallClock()
     unknown = set(table) - {"speedup", "origin_unix"}

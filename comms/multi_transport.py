@@ -141,13 +141,15 @@ class MultiTransport(Transport):
             while pending:
                 done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
                 for task in done:
-                    error = None if task.cancelled() else task.exception()
-                    if error is None and not task.cancelled():
+                    if task.cancelled():
+                        continue
+                    error = task.exception()
+                    if error is None:
                         return
-                    if error is not None and not isinstance(error, TransportError):
+                    if not isinstance(error, TransportError):
                         raise error
                     errors.append(error)
-            raise TransportError(f"publish on {key} failed on every transport: {errors[0]}")
+            raise TransportError(f"publish on {key} failed on every transport: {errors[0] if errors else 'cancelled'}")
         except asyncio.CancelledError:
             for task in pending:
                 task.cancel()

@@ -274,10 +274,7 @@ def connection(args: argparse.Namespace) -> Connection:
             raise SightlinkError(f"{where}: zenoh TLS files must be paths (text)")
         tls = TlsSettings(*(str(Path(zconf[k]) if Path(zconf[k]).is_absolute() else base / zconf[k])
                             for k in tls_keys))
-    table = conf.get("clock")
-    if table is not None and not isinstance(table, dict):
-        raise SightlinkError(f"{where}: [clock] must be a table (speedup, origin_unix)")
-    clock = clock_from_table(table, lambda name, message: SightlinkError(f"{where}: {name}: {message}"))
+    clock = clock_from_table(conf.get("clock"), lambda name, message: SightlinkError(f"{where}: {name}: {message}"))
     settings = ZenohSettings(listen=listen, connect=connect, mode=zconf.get("mode", "peer"), tls=tls)
     return Connection(str(fleet), key, settings, sender, _roster(args, conf.get("roster"), where), clock)
 

@@ -250,7 +250,6 @@ class LocalRecovery:
         self._started_at = math.inf
         self._formed = False  # every vehicle of the roster heard (or given up on), see `_settled`
         self._first_heard: dict[int, float] = {}
-        self._picture_units: list[int] = []
         #: how fast a repair drive goes, in this rover's clock (m/s): measured on the drives of
         #: every vehicle (the daemon starts it at the autopilot's WP_SPEED); it turns a bid's
         #: path into the time the units walk meanwhile
@@ -290,9 +289,10 @@ class LocalRecovery:
         if not self._settled(now):
             return
         units, network = disconnection(result, self.roster)
-        silent = self._silent(network, now) if network else ()
+        alive = self._alive(now)
+        silent = tuple(v for v in alive if v not in network) if network else ()
         if silent:
-            check = self._picture_check(now)
+            check, uids = self._picture_check(alive, now)
             if check is None:  # a position outside free space: this rover cannot judge
                 return
             if not check.relay_connected:
@@ -303,7 +303,7 @@ class LocalRecovery:
                 # the round ran out of time (a state late on a busy machine, a lost answer): the
                 # units the silent vehicles see are missing from it, yet in sight. Only those
                 # that the picture too shows out of every vehicle's sight have strayed
-                unseen = {self._picture_units[j] for j in check.disconnected_units}
+                unseen = {uids[j] for j in check.disconnected_units}
                 if set(units) - unseen:
                     log.debug("round without vehicles %s: units %s missing from it, of which the picture "
                               "shows %s unseen", silent, units, sorted(unseen & set(units)))
@@ -384,30 +384,29 @@ class LocalRecovery:
         self._formed = True
         return now >= self._settled_at
 
-    def _silent(self, network, now: float) -> tuple[int, ...]:
-        """The vehicles heard within `lost_s` (alive: a dead rover's split is not worth
-        repairing, nor does it answer) that the round's network leaves out."""
-        inside, vehicles = set(network), self.picture.vehicles
-        return tuple(v for v in self.roster.vehicles if v not in inside and v != self.me and v in vehicles
-                     and now - vehicles[v].heard_s <= self.lost_s)
+    def _alive(self, now: float) -> tuple[int, ...]:
+        """The other vehicles of the roster heard within `lost_s` (a dead rover's split is not
+        worth repairing, nor does it answer a round)."""
+        vehicles = self.picture.vehicles
+        return tuple(v for v in self.roster.vehicles
+                     if v != self.me and v in vehicles and now - vehicles[v].heard_s <= self.lost_s)
 
-    def _picture_check(self, now: float):
-        """`planning.network.check_network` of the picture: the live vehicles (heard within
-        `lost_s`, this one at its own pose) and the units where they probably are; the unit
-        ids by column in `_picture_units`. None if a position is outside free space."""
+    def _picture_check(self, alive: tuple[int, ...], now: float):
+        """(`planning.network.check_network` of the picture, the unit ids by column): the
+        `alive` vehicles, this one at its own pose, and the units where they probably are.
+        (None, ids) if a position is outside free space."""
         vehicles, max_age = self.picture.vehicles, self.config.sensing.max_age_s
-        points = [(vehicles[v].x, vehicles[v].y) for v in self.roster.vehicles
-                  if v != self.me and v in vehicles and now - vehicles[v].heard_s <= self.lost_s]
+        points = [(vehicles[v].x, vehicles[v].y) for v in alive]
         pose = self.pose()
         if pose is not None:
             points.append(pose[:2])
-        self._picture_units = sorted(self.picture.units)
-        units = [self.picture.unit_estimate(u, now, max_age, self.world) for u in self._picture_units]
+        uids = sorted(self.picture.units)
+        units = [self.picture.unit_estimate(u, now, max_age, self.world) for u in uids]
         try:
             return check_network(self.world, np.array(points, float), np.array(units, float).reshape(-1, 2),
-                                 sight_range=self.config.sensing.range_m)
+                                 sight_range=self.config.sensing.range_m), uids
         except SightlinkError:
-            return None
+            return None, uids
 
     def _sync(self) -> None:
         """Tell the auction whether the vehicle executes an order of another sender."""

@@ -69,6 +69,7 @@ def test_a_stamp_ages_in_simulated_seconds_and_a_wall_clock_is_the_default():
     ({"speedup": 4}, "clock.origin_unix"), ({"speedup": 0, "origin_unix": 1.0}, "clock.speedup"),
     ({"speedup": 1000, "origin_unix": 1.0}, "clock.speedup"), ({"speedup": True, "origin_unix": 1.0}, "clock.speedup"),
     ({"speedup": 2, "origin_unix": float("nan")}, "clock.origin_unix"), ({"rate": 2}, "clock.rate"),
+    (5, "clock"), ("4x", "clock"),
 ])
 def test_a_bad_clock_table_is_one_clear_error(table, field):
     with pytest.raises(SightlinkError, match=field):
