@@ -516,8 +516,11 @@ def test_the_same_mission_at_two_speed_ups_has_the_same_episodes():
     The units' walks are played by gpsfake in wall time, one gpsfake each, and on a busy machine
     each starts up to a wall second late against the mission's clock (4 simulated seconds at
     4x; measured: the two walks 8.5 and 12.5 s apart in the two runs): the episodes' lengths are
-    compared, not their spacing, and the fleet's detection against each run's own truth."""
-    duration = 60.0
+    compared, not their spacing, and the fleet's detection against each run's own truth. gpsfake
+    sleeps a cycle after every sentence, so on a busy machine a walk also drifts late (measured:
+    unit 36's 6.5 simulated seconds at 2x, its episode then still open at 60 s): the mission
+    lasts 12 s past the second walk's planned end."""
+    duration = 72.0
     runs = {}
     for speedup in (2.0, 4.0):
         spec = MissionSpec(duration_s=duration, speedup=speedup, vehicles=4, units=6, transport="zenoh", policy="none")

@@ -3,6 +3,13 @@
 `Monitor.on_sample` takes one publication (Zenoh sample or radio frame) and files it in
 `Records` with the mission's simulated time; it never raises (a bad frame is counted in
 `rejected`). O(1) per publication.
+
+A signed frame is filed at the instant its member *published* it — the frame's stamp, on the
+fleet clock that every member and the mission share — not when the watcher heard it: the
+mission judges what the fleet said and when, and the watcher is one more busy process (on a
+loaded machine, Zenoh samples measured reaching it 3.3 s late, every rover's at once, while
+the rovers heard each other in time). The ground station's JSON decisions carry no frame
+stamp and are filed when heard.
 """
 
 from __future__ import annotations
@@ -18,7 +25,8 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Records:
-    """Everything the mission saw, stamped with simulated seconds (negative: before the start)."""
+    """Everything the mission saw, stamped with simulated seconds (negative: before the start): a
+    signed frame when it was published, so a list is in the order heard, not always of its stamps."""
 
     states: list[tuple[float, object]] = field(default_factory=list)       # (t, VehicleState)
     beacons: list[tuple[float, object]] = field(default_factory=list)      # (t, UnitBeacon)
@@ -52,7 +60,15 @@ class Monitor:
         self.verifier = Verifier(roster, **stamps)
         self.order_verifier = Verifier(roster, **stamps)
         self.clock = clock
+        self.stamp = stamp
         self.records = Records()
+
+    def published(self, heard: float, stamp_ms: int) -> float:
+        """The mission time at which a frame stamped `stamp_ms` was published, heard at `heard`
+        (no earlier than the verifier's window allows; never after it was heard)."""
+        if self.stamp is None:
+            return heard
+        return heard - max(0.0, (self.stamp() - stamp_ms) / 1000)
 
     def count(self, transport: str, size: int) -> None:
         c = self.records.messages.setdefault(transport, [0, 0])
@@ -93,6 +109,7 @@ class Monitor:
             rec.rejected += 1
             return
         m = frame.message
+        t = self.published(t, frame.timestamp_ms)
         if isinstance(m, VehicleState):
             rec.states.append((t, m))
         elif isinstance(m, UnitBeacon):
