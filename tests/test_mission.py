@@ -566,7 +566,7 @@ def test_no_rover_publishes_valid_2_s_after_the_truth_turned_invalid(loss):
     """#19.6: over a line-of-sight radio alone (positions heard only while in sight), at 0 % and
     30 % loss, no "valid" goes out once the truth has been invalid for 2 simulated seconds."""
     duration = 50.0
-    spec = MissionSpec(duration_s=duration, speedup=1.0, vehicles=4, units=6, transport="xbee", loss=loss,
+    spec = MissionSpec(duration_s=duration, speedup=2.0, vehicles=4, units=6, transport="xbee", loss=loss,
                        policy="none")
     report = run_mission(spec, movements=scripted_walks(duration), starts=ROVERS, hooks=[ProtocolRequired(15.0)])
     assert report.daemons_ok, report.problems

@@ -241,8 +241,10 @@ class MissionRun:
                                 start=NMEA_START)
         return path, len(samples)
 
-    def _start_gpsfakes(self, feeds: dict[int, tuple[Path, int]]) -> dict[int, int]:
-        """One gpsfake (and its gpsd) per unit: {unit: (NMEA file, epochs)} -> {unit: gpsd port}."""
+    async def _start_gpsfakes(self, feeds: dict[int, tuple[Path, int]],
+                              meanwhile: Awaitable | None = None) -> dict[int, int]:
+        """One gpsfake (and its gpsd) per unit: {unit: (NMEA file, epochs)} -> {unit: gpsd port}.
+        `meanwhile` (the rovers' start) is awaited while the first gpsfakes come up."""
         ports: dict[int, int] = {}
         todo = dict(feeds)
         for attempt in range(5):
@@ -256,7 +258,12 @@ class MissionRun:
                 started[unit] = port, self.processes.spawn(
                     f"gpsfake{unit}", ["gpsfake", "-q", "-P", str(port), "-1", "-c", f"{cycle:.5f}", str(track)],
                     python=False, stdout=subprocess.DEVNULL)
-            time.sleep(2.5)  # a port another gpsd took makes gpsfake exit within about 2 s
+            spawned = time.monotonic()
+            if meanwhile is not None:
+                await meanwhile
+                meanwhile = None
+            # a port another gpsd took makes gpsfake exit within about 2 s
+            await asyncio.sleep(max(0.0, spawned + 2.5 - time.monotonic()))
             for unit, (port, proc) in started.items():
                 if proc.poll() is None:
                     ports[unit] = port
@@ -355,6 +362,15 @@ class MissionRun:
                 return
             await asyncio.sleep(0.1)
 
+    async def _start_fleet(self, states: Awaitable) -> None:
+        """The vehicle simulators and their rover daemons, until every vehicle's state is heard."""
+        addresses = [self._start_vehicle(k, v) for k, v in enumerate(self.vehicle_ids)]
+        for k, (v, a) in enumerate(zip(self.vehicle_ids, addresses)):
+            self._start_rover(k, v, a)
+        self.say(f"started {len(addresses)} vehicle simulators and {len(addresses)} rover daemons; "
+                 f"waiting for their states")
+        await states
+
     async def run(self, hooks: Sequence[Hook] = ()) -> None:
         from comms.transport import FleetKeys
         from comms.zenoh_transport import ZenohSettings, ZenohTransport
@@ -386,14 +402,11 @@ class MissionRun:
                 tasks.append(asyncio.create_task(self._tail_tap(stop, decode=spec.transport == "xbee")))
             if spec.sensing == "camera":
                 self.cameras = await self._start_cameras(stop, tasks)
-            addresses = [self._start_vehicle(k, v) for k, v in enumerate(self.vehicle_ids)]
-            for k, (v, a) in enumerate(zip(self.vehicle_ids, addresses)):
-                self._start_rover(k, v, a)
-            say(f"started {len(addresses)} vehicle simulators and {len(addresses)} rover daemons; "
-                f"waiting for their states")
-            await self._wait(lambda: self._reporting(self.monitor.records.states, "vehicle_id", self.vehicle_ids),
-                             "vehicle states", START_TIMEOUT_S * (4 if spec.ardupilot else 1))
-            ports = self._start_gpsfakes({m.node: self._nmea(m) for m in self.plan.movements})
+            feeds = {m.node: self._nmea(m) for m in self.plan.movements}
+            # the gpsd feeds first: their lead (the units standing) runs while the rovers start
+            states = self._wait(lambda: self._reporting(self.monitor.records.states, "vehicle_id", self.vehicle_ids),
+                                "vehicle states", START_TIMEOUT_S * (4 if spec.ardupilot else 1))
+            ports = await self._start_gpsfakes(feeds, meanwhile=self._start_fleet(states))
             for k, m in enumerate(self.plan.movements):
                 tasks.append(asyncio.create_task(self._gpsd_clock(m.node, ports[m.node], stop)))
                 self._start_unit(k, m.node, ports[m.node])

@@ -36,13 +36,14 @@ def nmea_rate_hz(speedup: float) -> float:
     """NMEA epochs per simulated second of the units' gpsfake feeds: up to 8 a wall second."""
     return float(min(4.0, max(1.0, 8.0 / speedup)))
 
-#: wall seconds a unit stands at its start before walking (gpsd, the unit daemons and then the
-#: ground-station service, which compiles its placement first, come up meanwhile); the mission's
-#: clock starts when they walk, or when the service answers if that is later — which shifts the
-#: units' motion against the mission's start (the truth follows the gpsd clocks either way), so
-#: the lead leaves room for a loaded machine: measured on 2 cores at load 7, beacons 2 s after
-#: the unit daemons start and the service answering 2 s after it starts
-LEAD_WALL_S = 10.0
+#: wall seconds a unit stands at its start before walking (its gpsd feed starts first; the rover
+#: daemons, the unit daemons and then the ground-station service, which compiles its placement
+#: first, come up meanwhile); the mission's clock starts when they walk, or when the service
+#: answers if that is later — which shifts the units' motion against the mission's start (the
+#: truth follows the gpsd clocks either way), so the lead leaves room for a loaded machine:
+#: measured on 2 cores, the service answering 6.4 s after the feeds started when idle and 7.6 s
+#: beside a two-process CPU hog
+LEAD_WALL_S = 8.0
 #: the simulators' GCS failsafe is on, as on a fielded rover: a daemon whose heartbeats stop
 #: (one a simulated second, `rover.daemon.open_autopilot`) has its vehicle held by the autopilot
 FAILSAFE = {"FS_GCS_ENABLE": 1}
