@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 from comms import codec
 from comms.auth import Credentials, Verifier
-from comms.clock import FleetClock, WallClock
+from comms.clock import FleetClock, WallClock, wait_event
 from comms.codec import Frame, RejectReason, Rejection
 from comms.drops import Drops
 from comms.messages import (
@@ -170,8 +170,7 @@ class FleetClient:
                 outcome = _with(outcome, elapsed_s=time.monotonic() - t0)
                 # report where the vehicle is after the end, not the state just before it
                 fresh.clear()
-                with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(fresh.wait(), state_wait)
+                await wait_event(fresh, state_wait)
         finally:
             for sub in subs:
                 sub.close()

@@ -37,10 +37,13 @@ state, replies and progress; a unit's own beacon; a ground station's order parts
 from __future__ import annotations
 
 import abc
+import asyncio
+import logging
 import re
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
+from comms.clock import wait_event
 from planning.errors import SightlinkError
 
 _FLEET = re.compile(r"[A-Za-z0-9_-]{1,32}")
@@ -159,3 +162,20 @@ class Transport(abc.ABC):
 
     async def __aexit__(self, *exc) -> None:
         await self.close()
+
+
+async def open_until(transport: Transport, stop: asyncio.Event, log: logging.Logger,
+                     first_s: float = 0.5, most_s: float = 10.0) -> bool:
+    """Open `transport`, trying again after `first_s`, doubling up to `most_s` wall seconds, until
+    it opens (True) or `stop` is set (False). A daemon starts before its network does (Zenoh's
+    router, the radio's serial device): it waits for it, saying so in `log`."""
+    delay = first_s
+    while not stop.is_set():
+        try:
+            await transport.open()
+            return True
+        except TransportError as exc:
+            log.warning("%s; retrying in %.1f s", exc, delay)
+            await wait_event(stop, delay)
+            delay = min(delay * 2, most_s)
+    return False

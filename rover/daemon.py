@@ -68,7 +68,7 @@ from comms.messages import (
 from comms.multi_transport import fleet_transport, part
 from comms.daemonconfig import log_to_stderr, run_cli
 from comms.service import Notifier
-from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError
+from comms.transport import FleetKeys, Handler, Reply, Transport, TransportError, open_until
 from comms.xbee_transport import XBeeTransport
 from comms.zenoh_transport import ZenohTransport
 from planning.errors import SightlinkError
@@ -234,19 +234,7 @@ class RoverDaemon:
                 task.exception()
 
     async def _open_transport(self, stop: asyncio.Event) -> None:
-        delay = 0.5
-        while not stop.is_set():
-            try:
-                await self.transport.open()
-                self._transport_up = True
-                return
-            except TransportError as exc:
-                log.warning("%s; retrying in %.1f s", exc, delay)
-                try:
-                    await asyncio.wait_for(stop.wait(), delay)
-                except asyncio.TimeoutError:
-                    pass
-                delay = min(delay * 2, 10.0)
+        self._transport_up = await open_until(self.transport, stop, log)
 
     async def _shutdown(self) -> None:
         log.info("stopping: holding the vehicle")

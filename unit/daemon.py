@@ -45,7 +45,7 @@ import gpsd
 from comms.auth import reload_roster
 from comms.daemonconfig import daemon_parser, log_to_stderr, run_cli
 from comms.messages import UnitBeacon
-from comms.transport import FleetKeys, Transport, TransportError
+from comms.transport import FleetKeys, Transport, TransportError, open_until
 from comms.multi_transport import fleet_transport
 from comms.service import Notifier
 from planning.errors import SightlinkError
@@ -252,7 +252,7 @@ class UnitDaemon:
         self._status = ""
 
     async def run(self, stop: asyncio.Event) -> None:
-        opened = [t for t in self.transports if await self._open(t, stop)]
+        opened = [t for t in self.transports if await open_until(t, stop, log)]
         if stop.is_set():
             return
         self.transports = opened
@@ -300,20 +300,6 @@ class UnitDaemon:
                 log.warning("%s", exc)
         return beacon
 
-    async def _open(self, transport: Transport, stop: asyncio.Event) -> bool:
-        delay = 0.5
-        while not stop.is_set():
-            try:
-                await transport.open()
-                return True
-            except TransportError as exc:
-                log.warning("%s; retrying in %.1f s", exc, delay)
-                try:
-                    await asyncio.wait_for(stop.wait(), delay)
-                except asyncio.TimeoutError:
-                    pass
-                delay = min(delay * 2, 10.0)
-        return False
 
 
 # --------------------------------------------------------------------------- entry points
