@@ -266,6 +266,20 @@ def still(unit: int, at, duration: float) -> Movement:
     return walk(unit, [at, at], [0.0, duration])
 
 
+class EndAfterMove:
+    """A hook that ends a mission `after_s` simulated seconds after a rover's first repair drive
+    for the first unit: what a test judges by then is decided (the drive's start against the
+    unit's exit)."""
+
+    def __init__(self, after_s: float) -> None:
+        self.after_s = after_s
+
+    def __call__(self, run: MissionRun) -> None:
+        moves = [t for t, _, d in run.monitor.records.repairs if d.get("kind") == "move" and d.get("unit") == FIRST_UNIT]
+        if moves:
+            run.end_at(min(moves) + self.after_s)
+
+
 def out_and_back(unit: int, start, t_leave: float, speed: float, stay: float, duration: float) -> Movement:
     away = hiding_place(start)
     leg = float(np.hypot(*(away - np.asarray(start)))) / speed
@@ -418,7 +432,7 @@ def test_proactive_a_rover_moves_before_a_walking_unit_leaves_sight():
     # delays the rovers' states does not blind them (what is asserted is the early start)
     spec = MissionSpec(duration_s=duration, speedup=2.0, vehicles=4, units=len(units), transport="zenoh",
                        policy="proactive")
-    report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0)],
+    report = run_mission(spec, movements=units, starts=ROVERS, hooks=[ProtocolRequired(20.0), EndAfterMove(8.0)],
                          keep=os.environ.get("SIGHTLINK_KEEP"))
     # what the policy adds is the early start; whether the network is then kept is the campaign's measure
     assert report.daemons_ok, report.problems
@@ -595,6 +609,11 @@ def test_a_winner_killed_mid_drive_is_noticed_and_its_unit_auctioned_again():
             t, d = awards[0]
             killed.update(t=run.sim_time(), who=int(d["winner"]), unit=int(d["unit"]))
             run.processes.kill(f"rover{killed['who']}")
+        elif killed:  # decided once the unit is auctioned again: the mission may end soon after
+            again = [t for t, who, m in run.monitor.records.auction if isinstance(m, AuctionCall)
+                     and m.unit in (killed["unit"], NO_UNIT) and who != killed["who"] and t > killed["t"]]
+            if again:
+                run.end_at(max(run.sim_time(), again[0]) + 2.0)
 
     report = repair_mission("zenoh", units, hooks=[kill_winner], duration=duration)
     assert killed, f"no repair was ever awarded ({report.repairs})"

@@ -109,7 +109,13 @@ class MissionRun:
         self.rates = daemon_rates(spec.speedup, radio=spec.transport != "zenoh")
         self.modules: list[dict] = []
         self.lead_s = LEAD_WALL_S * spec.speedup  # simulated seconds a unit stands before walking
+        self.end_s = spec.duration_s  # when the mission ends (simulated seconds; `end_at`)
         self.returncodes: dict[str, int | None] = {}
+
+    def end_at(self, t: float) -> None:
+        """End the mission at simulated second `t`, if that is sooner than planned: a hook that
+        has seen what it waits for (the report then covers [0, t])."""
+        self.end_s = min(self.end_s, max(0.0, t))
 
     def sim_time(self) -> float:
         """Simulated seconds since the mission's start (before it: since the run began, shifted
@@ -503,7 +509,7 @@ class MissionRun:
     async def _watch(self, hooks: Sequence[Hook]) -> None:
         spec, say = self.spec, self.say
         last_say = -math.inf
-        while self.sim_time() < spec.duration_s:
+        while self.sim_time() < self.end_s:
             self._check_interrupt()
             self.processes.sample()
             for hook in hooks:
@@ -607,8 +613,8 @@ class MissionRun:
         from sim.mission import outcomes
 
         spec, rec = self.spec, self.monitor.records
-        world, n = self.plan.world, len(self.vehicle_ids)
-        times = np.arange(0.0, spec.duration_s + 1e-9, TRACE_STEP_S)
+        world, n, end = self.plan.world, len(self.vehicle_ids), self.end_s
+        times = np.arange(0.0, end + 1e-9, TRACE_STEP_S)
         trace = self.trace(times)
         truth = truth_timeline(world, times, trace[:, :n], trace[:, n:], self.unit_ids, spec.range_m)
         reps = [(t, who, bool(r.valid)) for t, who, r in rec.reports if t >= 0]
@@ -638,7 +644,7 @@ class MissionRun:
                    "placements": sum(1 for _, d in placements if any(o.get("status") == "accepted"
                                                                       for o in d.get("orders", [])))}
         return MissionReport(
-            world=world.name, seed=spec.seed, duration_s=spec.duration_s, vehicles=n,
+            world=world.name, seed=spec.seed, duration_s=end, vehicles=n,
             units=len(self.unit_ids), transport=spec.transport, sensing=spec.sensing, policy=spec.policy,
             range=spec.range_m, valid_fraction=float(np.mean(truth.valid)),
             bound=outcomes.bound(world, times, trace[:, n:], n, spec.range_m, seed=spec.seed),
@@ -650,7 +656,7 @@ class MissionRun:
             repair_time_s=quantiles(repair_times(events)), repairs=repairs,
             unit_outages={"count": len(outages), "ended": sum(1 for *_, e in outages if e is not None),
                           # still open, but begun less than the restore target before the end: too young to judge
-                          "young": sum(1 for _, s, e in outages if e is None and spec.duration_s - s < RESTORE_TARGET_S)},
+                          "young": sum(1 for _, s, e in outages if e is None and end - s < RESTORE_TARGET_S)},
             messages={k: {"count": c, "bytes": b} for k, (c, b) in sorted(rec.messages.items())},
             daemons=daemons, daemons_ok=not problems, required_valid=required_valid, wall_s=wall_s,
             problems=tuple(problems), truth=truth, fleet=fleet, trace=trace, records=rec,
