@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,8 +27,17 @@ from pathlib import Path
 _TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
+#: the last ports handed out by this process, not handed out again: a port picked for a process
+#: that has not yet listened on it (a gpsd that gpsfake is still starting) is free to bind, and
+#: a second pick could otherwise coincide with it (the oldest are forgotten: long since bound)
+_HANDED: dict[int, None] = {}
+_HANDED_MOST = 2048
+_HANDED_LOCK = threading.Lock()
+
+
 def free_ports(n: int) -> list[int]:
-    """`n` distinct TCP ports free on 127.0.0.1 now, below the kernel's ephemeral range.
+    """`n` distinct TCP ports free on 127.0.0.1 now, below the kernel's ephemeral range, and
+    none of the last `_HANDED_MOST` this process handed out.
 
     A port from that range (bind to 0) can be taken, between picking and listening, as the
     local end of some outgoing connection (every Zenoh and MAVLink client makes them), and a
@@ -41,21 +51,29 @@ def free_ports(n: int) -> list[int]:
         low = 32768
     rng = random.Random()
     socks: list[socket.socket] = []
-    try:
-        for _ in range(50 * n + 1000):
-            if len(socks) == n:
-                return [s.getsockname()[1] for s in socks]
-            s = socket.socket()
-            try:
-                s.bind(("127.0.0.1", rng.randrange(max(1024, low - 12000), low)))
-            except OSError:
+    with _HANDED_LOCK:
+        try:
+            for _ in range(50 * n + 1000):
+                if len(socks) == n:
+                    ports = [s.getsockname()[1] for s in socks]
+                    _HANDED.update(dict.fromkeys(ports))
+                    for old in list(_HANDED)[:max(0, len(_HANDED) - _HANDED_MOST)]:
+                        del _HANDED[old]
+                    return ports
+                port = rng.randrange(max(1024, low - 12000), low)
+                if port in _HANDED:
+                    continue
+                s = socket.socket()
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    s.close()
+                    continue
+                socks.append(s)
+            raise RuntimeError("no free loopback ports below the ephemeral range")
+        finally:
+            for s in socks:
                 s.close()
-                continue
-            socks.append(s)
-        raise RuntimeError("no free loopback ports below the ephemeral range")
-    finally:
-        for s in socks:
-            s.close()
 
 
 def free_port() -> int:
