@@ -301,7 +301,6 @@ class UnitDaemon:
         return beacon
 
 
-
 # --------------------------------------------------------------------------- entry points
 def _origin(config: UnitConfig) -> Origin:
     world = load_world(config.world)

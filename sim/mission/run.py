@@ -368,14 +368,15 @@ class MissionRun:
                 return
             await asyncio.sleep(0.1)
 
-    async def _start_fleet(self, states: Awaitable) -> None:
+    async def _start_fleet(self) -> None:
         """The vehicle simulators and their rover daemons, until every vehicle's state is heard."""
         addresses = [self._start_vehicle(k, v) for k, v in enumerate(self.vehicle_ids)]
         for k, (v, a) in enumerate(zip(self.vehicle_ids, addresses)):
             self._start_rover(k, v, a)
         self.say(f"started {len(addresses)} vehicle simulators and {len(addresses)} rover daemons; "
                  f"waiting for their states")
-        await states
+        await self._wait(lambda: self._reporting(self.monitor.records.states, "vehicle_id", self.vehicle_ids),
+                         "vehicle states", START_TIMEOUT_S * (4 if self.spec.ardupilot else 1))
 
     async def run(self, hooks: Sequence[Hook] = ()) -> None:
         from comms.transport import FleetKeys
@@ -410,9 +411,7 @@ class MissionRun:
                 self.cameras = await self._start_cameras(stop, tasks)
             feeds = {m.node: self._nmea(m) for m in self.plan.movements}
             # the gpsd feeds first: their lead (the units standing) runs while the rovers start
-            states = self._wait(lambda: self._reporting(self.monitor.records.states, "vehicle_id", self.vehicle_ids),
-                                "vehicle states", START_TIMEOUT_S * (4 if spec.ardupilot else 1))
-            ports = await self._start_gpsfakes(feeds, meanwhile=self._start_fleet(states))
+            ports = await self._start_gpsfakes(feeds, meanwhile=self._start_fleet())
             for k, m in enumerate(self.plan.movements):
                 tasks.append(asyncio.create_task(self._gpsd_clock(m.node, ports[m.node], stop)))
                 self._start_unit(k, m.node, ports[m.node])
@@ -507,7 +506,7 @@ class MissionRun:
             await asyncio.sleep(0.2)
 
     async def _watch(self, hooks: Sequence[Hook]) -> None:
-        spec, say = self.spec, self.say
+        say = self.say
         last_say = -math.inf
         while self.sim_time() < self.end_s:
             self._check_interrupt()
